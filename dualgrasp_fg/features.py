@@ -119,6 +119,8 @@ __all__ = [
     "center_weights",
     "center_covariance",
     "cluster_grasps",
+    "partial_direction",
+    "assign_partial_grasps",
     "approach_vector",
     "body_axis",
     "build_gobb",
@@ -178,6 +180,16 @@ class FeatureParams:
         Monte Carlo draws for ``GOBB.extents_std``; 0 turns the sampling off (``extents_std`` None).
     seed : int
         Seed of the Generator used for the draws (same seed, same numbers).
+    assign_partial : bool
+        Beyond the paper (module docstring, step 3b): a second pass that gives the grasps eq. 12 could not
+        cluster because they lack a thumb contact or a second thumb–finger pair ("partial" grasps) the body
+        of the fully observed grasp they match. Default True; False gives the paper's clustering, in which
+        such grasps are unclustered.
+    assign_proximity_m : float
+        For a partial grasp that has no direction at all (one thumb–finger pair, or a single contact point):
+        the largest distance (metres) from one of its contact points to a contact point of a body for it to
+        join that body — touching the same place of the part. Default 20 mm, under the finger spacing (the
+        scale of ``colocation_m``); 0 leaves such grasps unclustered.
     """
 
     angle_threshold_deg: float = 20.0
@@ -192,6 +204,8 @@ class FeatureParams:
     margin_m: float = 0.0
     n_samples: int = 256
     seed: int = 0
+    assign_partial: bool = True
+    assign_proximity_m: float = 0.020
 
     def __post_init__(self) -> None:
         checks = [
@@ -206,13 +220,16 @@ class FeatureParams:
             (0.0 <= self.contact_correlation <= 1.0, "contact_correlation must be in [0, 1]"),
             (self.margin_sigma >= 0.0 and self.margin_m >= 0.0, "margin_sigma and margin_m must be >= 0"),
             (int(self.n_samples) == self.n_samples and self.n_samples >= 0, "n_samples must be an integer >= 0"),
+            (isinstance(self.assign_partial, (bool, np.bool_)), "assign_partial must be True or False"),
+            (self.assign_proximity_m >= 0.0, "assign_proximity_m must be >= 0 metres"),
         ]
         for ok, msg in checks:
             if not (ok is True or ok == True):  # noqa: E712  (numpy bools)
                 raise FeatureError(f"FeatureParams: {msg}; got {self!r}")
         if not all(math.isfinite(float(v)) for v in (self.angle_threshold_deg, self.distance_threshold_m, self.colocation_m,
                                                        self.axis_min_spread_m, self.contact_correlation,
-                                                       self.margin_sigma, self.margin_m)):
+                                                       self.margin_sigma, self.margin_m,
+                                                       self.assign_proximity_m)):
             raise FeatureError(f"FeatureParams: thresholds must be finite numbers; got {self!r}")
 
 
@@ -355,6 +372,127 @@ def cluster_grasps(
     for b, m in enumerate(groups):
         labels[m] = b
     return labels
+
+
+def partial_direction(contacts: np.ndarray, fingers: Sequence[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Eq. 10's direction ``D`` ``[3]`` and a location ``[3]`` of a grasp *without* a thumb contact point.
+
+    The middle points of eq. 10 differ only by the other fingers' differences, ``m_j - m_k = (f'_j - f'_k) / 2``,
+    whatever the thumb's position: their first principal component — ``D`` — is that of the other fingers'
+    contact points, so ``D`` is exact without the thumb (same sign rule as :func:`direction_and_center`). The
+    center (eq. 11), ``c = f'_thumb / 2 + mean_j f'_j / 2``, is not: the location returned is ``mean_j f'_j``,
+    which lies half the thumb–fingers span (half the part's width in a precision grasp) from ``c``.
+
+    Returns
+    -------
+    (D, location)
+        ``(None, None)`` when the thumb has a contact point (use :func:`direction_and_center`) or no other
+        finger has one; ``D`` is None with fewer than two other fingers or when they coincide.
+    """
+    contacts = np.asarray(contacts, float)
+    rows = [k for k, f in enumerate(FINGERS) if f in fingers and np.all(np.isfinite(contacts[k]))]
+    if not rows or rows[0] == 0:
+        return None, None
+    P = contacts[rows]
+    loc = P.mean(axis=0)
+    if len(P) < 2:
+        return None, loc
+    _, s, vt = np.linalg.svd(P - loc, full_matrices=False)
+    if s[0] < _EPS:
+        return None, loc
+    D = vt[0] if vt[0] @ (P[-1] - P[0]) >= 0 else -vt[0]
+    return D / np.linalg.norm(D), loc
+
+
+def assign_partial_grasps(
+    labels: np.ndarray,
+    directions: Sequence[np.ndarray | None],
+    centers: Sequence[np.ndarray | None],
+    contacts: Sequence[np.ndarray],
+    params: FeatureParams | None = None,
+) -> tuple[np.ndarray, list[int]]:
+    """The second pass of the clustering (beyond the paper; module docstring, step 3b).
+
+    Parameters
+    ----------
+    labels : (G,) int array
+        Eq. 12's labels (:func:`cluster_grasps`), ``-1`` unclustered.
+    directions, centers : sequences of (3,) arrays or None
+        Per grasp. A grasp with both is *fully observed*; a grasp with a direction and no center is a
+        thumbless one, whose direction comes from :func:`partial_direction`.
+    contacts : sequence of (r, 3) arrays
+        Per grasp, its finite contact points in the atom (metres).
+
+    Returns
+    -------
+    (labels, assigned)
+        New labels (bodies renumbered in the order of their first grasp) and the grasps the pass gave a body.
+
+    Rules, for each grasp that eq. 12 left unclustered and is not fully observed:
+
+    a. With a direction (no thumb, >= 2 other fingers): the fully observed grasps that pass both tests of
+       eq. 12 against it — angle ``arccos |D_i . D_j| <=`` ``angle_threshold_deg``, and the distance from its
+       location (:func:`partial_direction`) to their center ``<=`` ``distance_threshold_m`` — are candidates;
+       the nearest is its anchor. It joins the anchor's body; an anchor that eq. 12 left unclustered forms a
+       body with the partial grasps it anchors when they are at least ``min_body_size`` together.
+    b. Otherwise (one thumb–finger pair, a single contact point, or no candidate in a): it joins the body
+       one of whose contact points is nearest to one of its own, if within ``assign_proximity_m``.
+
+    Partial grasps are leaves: they never link two groups of fully observed grasps, nor form a body among
+    themselves, so they cannot merge parts that eq. 12 keeps apart. Grasps without any contact point stay
+    unclustered.
+    """
+    p = params or FeatureParams()
+    labels = np.asarray(labels, dtype=int).copy()
+    G = len(labels)
+    full = [j for j in range(G) if directions[j] is not None and centers[j] is not None]
+    partial = [i for i in range(G) if labels[i] < 0 and i not in set(full) and len(contacts[i]) > 0]
+    if not partial or not full:
+        return labels, []
+    cos_min = math.cos(math.radians(p.angle_threshold_deg))
+    Df = np.stack([np.asarray(directions[j], float) for j in full])
+    Cf = np.stack([np.asarray(centers[j], float) for j in full])
+    anchored: dict[int, list[int]] = {}
+    rest = []
+    for i in partial:
+        if directions[i] is not None:
+            loc = np.asarray(contacts[i], float).mean(axis=0)
+            d = np.linalg.norm(Cf - loc, axis=1)
+            ok = (np.abs(Df @ np.asarray(directions[i], float)) >= cos_min - 1e-12) & (d <= p.distance_threshold_m + 1e-12)
+            if ok.any():
+                anchored.setdefault(full[int(np.flatnonzero(ok)[np.argmin(d[ok])])], []).append(i)
+                continue
+        rest.append(i)
+    assigned: list[int] = []
+    next_label = int(labels.max()) + 1
+    for j, leaves in anchored.items():
+        if labels[j] >= 0:
+            labels[leaves] = labels[j]
+            assigned.extend(leaves)
+        elif 1 + len(leaves) >= p.min_body_size:
+            labels[[j] + leaves] = next_label
+            next_label += 1
+            assigned.extend([j] + leaves)
+    if p.assign_proximity_m > 0:
+        body_pts = {b: np.concatenate([np.asarray(contacts[k], float).reshape(-1, 3) for k in np.flatnonzero(labels == b)])
+                    for b in np.unique(labels[labels >= 0])}
+        for i in rest:
+            P = np.asarray(contacts[i], float).reshape(-1, 3)
+            best = None
+            for b, Q in body_pts.items():  # the bodies as they were before this step: leaves do not chain
+                if len(Q) == 0:
+                    continue
+                dmin = float(np.min(np.linalg.norm(P[:, None, :] - Q[None, :, :], axis=-1)))
+                if dmin <= p.assign_proximity_m + 1e-12 and (best is None or dmin < best[0]):
+                    best = (dmin, b)
+            if best is not None:
+                labels[i] = best[1]
+                assigned.append(i)
+    # renumber: bodies 0, 1, ... in the order of their first grasp
+    order = sorted(np.unique(labels[labels >= 0]), key=lambda b: int(np.flatnonzero(labels == b)[0]))
+    remap = {int(b): n for n, b in enumerate(order)}
+    labels = np.array([remap[int(l)] if l >= 0 else -1 for l in labels], dtype=int)
+    return labels, sorted(assigned)
 
 
 # -- eq. 13 ----------------------------------------------------------------------------------------------
@@ -590,32 +728,46 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
         ccovs.append(center_covariance(g, p.contact_correlation) if c is not None else None)
         approaches.append(approach_vector(g, c))
     labels = cluster_grasps(dirs, centers, p)
+    assigned: list[int] = []
+    if p.assign_partial:
+        # step 3b (beyond the paper): thumbless grasps get eq. 10's direction from their other fingers (exact),
+        # then the partial grasps are given the bodies of the fully observed grasps they match
+        for i, g in enumerate(grasps):
+            if centers[i] is None:
+                dirs[i] = partial_direction(g.contacts, g.fingers)[0]
+        labels, assigned = assign_partial_grasps(
+            labels, dirs, centers, [np.asarray(g.contacts, float)[_atom_rows(g)] for g in grasps], p)
 
     rng = np.random.default_rng(p.seed)
     gobbs: list[GOBB | None] = [None] * len(grasps)
     bodies = []
     for b in range(int(labels.max()) + 1 if len(labels) else 0):
         members = [i for i in range(len(grasps)) if labels[i] == b]
-        C = np.stack([centers[i] for i in members])
-        Dm = np.stack([dirs[i] for i in members])
+        # the body's axis comes from its fully observed grasps (direction and center, eqs. 10-11); the partial
+        # grasps of step 3b add their contact points to the box only
+        full = [i for i in members if dirs[i] is not None and centers[i] is not None]
+        if not full:  # cannot happen (step 3b anchors every body at a fully observed grasp); kept as a guard
+            raise FeatureError(f"body {b} (grasps {[grasps[i].id for i in members]}) has no fully observed grasp")
+        C = np.stack([centers[i] for i in full])
+        Dm = np.stack([dirs[i] for i in full])
         axis, from_centers = body_axis(C, Dm, p.axis_min_spread_m, p.axis_max_roundness, p.axis_source)
         bodies.append(Body(id=b, grasps=tuple(grasps[i].id for i in members), axis=axis))
         boxed = [i for i in members if approaches[i] is not None]
         if not boxed:
             continue
-        # the body's contact points, and W: grasp centers as weighted sums of them (eq. 11)
+        # the body's contact points, and W: the full grasps' centers as weighted sums of them (eq. 11)
         pts, covs, W_rows, owner = [], [], [], []
         for i in members:
             rows = _atom_rows(grasps[i])
-            w = center_weights(rows)
             start = len(pts)
             pts.extend(np.asarray(grasps[i].contacts, float)[rows])
             cc = grasps[i].contact_cov
             covs.extend(np.asarray(cc, float)[rows] if cc is not None else [np.full((3, 3), np.nan)] * len(rows))
             owner.extend([i] * len(rows))
-            W_rows.append((start, w))
+            if i in full:
+                W_rows.append((start, center_weights(rows)))
         pts = np.asarray(pts)
-        W = np.zeros((len(members), len(pts)))
+        W = np.zeros((len(full), len(pts)))
         for r, (start, w) in enumerate(W_rows):
             W[r, start : start + len(w)] = w
         axis_point = C.mean(axis=0)
@@ -641,8 +793,8 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
             if oc is not None:
                 origin_draws[:, n] += rng.standard_normal((S, 3)) @ _sqrtm_psd(oc)
         adirs = np.stack([approaches[i].direction for i in boxed])
-        v1_draws = _axis_draws(draws, W, [len(W_rows[r][1]) for r in range(len(members))],
-                               [W_rows[r][0] for r in range(len(members))], axis, p)
+        v1_draws = _axis_draws(draws, W, [len(W_rows[r][1]) for r in range(len(full))],
+                               [W_rows[r][0] for r in range(len(full))], axis, p)
         ext = _batched_extents(draws, W, origin_draws, adirs, v1_draws)
         std = ext.std(axis=0, ddof=1) if S > 1 else np.zeros((len(boxed), 3))
         for n, i in enumerate(boxed):
@@ -655,7 +807,8 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
             g, direction=dirs[i], center=centers[i], center_cov=ccovs[i], body=body,
             approach=approaches[i], gobb=gobbs[i] if body is not None else None,
         ))
-    meta = {**dict(model.meta), "features": dataclasses.asdict(p)}
+    meta = {**dict(model.meta), "features": dataclasses.asdict(p),
+            "features_assigned": [int(grasps[i].id) for i in assigned]}
     return dataclasses.replace(model, grasps=tuple(new), bodies=tuple(bodies), meta=meta)
 
 

@@ -1,0 +1,167 @@
+"""The features (issue 7) on the real estimators' models: clustering ARI, GOBB containment, body-axis error.
+
+    .venv/bin/python benchmarks/bench_features.py                                  # 5 objects, seeds 0-4, both methods
+    .venv/bin/python benchmarks/bench_features.py --objects drill --seeds 0 1 --methods graph --diagnose
+    .venv/bin/python benchmarks/bench_features.py --set assign_m=0 --set svd_margin=none   # the paper's behaviour
+
+For each object and seed: ``drivers.sim.simulate(object, seed, rate, noise="default")`` (10 grasps), then
+``pipeline.reconstruct(rec, method, features=False)`` — the estimator's model, cached in ``--cache`` (a pickle
+per recording and method, so that the features can be re-run with other parameters without re-estimating) —
+then ``features.extract_features(model, FeatureParams(**--set))`` and ``evaluate.evaluate``. Printed per
+object and method: the mean and the worst ``clustering_ari`` and ``gobb_containment`` (true contact points)
+over the seeds, and the mean / max angle between a body's axis and the true axis of the cylindrical part most
+of its grasps hold (bodies of >= 3 grasps), plus the fraction of matched grasps that end up unclustered.
+
+``--diagnose`` prints, per recording, every matched grasp: its true part, the number of contact points it
+reached the features with, whether it has a direction, and its body (``-`` unclustered; ``*`` marks a grasp
+given its body by the proximity pass), then the parts split across bodies and the bodies that join parts.
+
+Not a test: the cache makes a rerun cheap, the first run estimates 2 x 25 recordings (a few minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import math
+import pickle
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _model(obj: str, seed: int, rate: float, method: str, cache: Path):
+    import drivers.sim as sim
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = sim.simulate(obj, seed=seed, rate=rate, noise="default")
+    path = cache / f"{obj}-{seed}-{rate:g}-{method}.pkl"
+    if path.exists():
+        with open(path, "rb") as fh:
+            return rec, pickle.load(fh)
+    model = reconstruct(rec, method, features=False).model
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        pickle.dump(model, fh)
+    return rec, model
+
+
+def _part_axes(rec, t0: int) -> dict[str, np.ndarray]:
+    from drivers.sim import OBJECTS
+    from drivers.sim.objects import Cylinder
+
+    R0 = rec.truth.world_T_object[t0][:3, :3]
+    return {p.part: R0 @ p.R[:, 2] for p in OBJECTS[rec.truth.object_name].primitives if isinstance(p, Cylinder)}
+
+
+def _angle_deg(a, b) -> float:
+    c = abs(float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(min(1.0, c)))
+
+
+def _one(rec, fm, diagnose: bool, label: str) -> dict:
+    from dualgrasp_fg.evaluate import evaluate, match_grasps
+    from dualgrasp_fg.features import _atom_rows
+
+    ev = evaluate(fm, rec)
+    matches = match_grasps(fm, rec)
+    part = {g.id: rec.truth.grasps[matches[g.id]].part for g in fm.grasps if g.id in matches}
+    axes = _part_axes(rec, int(fm.frames[0]))
+    errs = []
+    for b in fm.bodies:
+        ps = [part[i] for i in b.grasps if i in part]
+        if len(b.grasps) < 3 or not ps or b.axis is None:
+            continue
+        major = max(sorted(set(ps)), key=ps.count)
+        if major in axes:
+            errs.append(_angle_deg(b.axis, axes[major]))
+    unclustered = [g.id for g in fm.grasps if g.id in part and g.body is None]
+    assigned = set(fm.meta.get("features_assigned", []))
+    if diagnose:
+        print(f"  {label}: ARI {ev['clustering_ari']}, containment {ev['gobb_containment']}")
+        for g in fm.grasps:
+            if g.id not in part:
+                print(f"    grasp {g.id:2d} ({g.hand_name}) unmatched")
+                continue
+            n = len(_atom_rows(g))
+            mark = "*" if g.id in assigned else " "
+            print(f"    grasp {g.id:2d} ({g.hand_name:5s}) part {part[g.id]:8s} contacts {n} "
+                  f"dir {'y' if g.direction is not None else 'n'} body {'-' if g.body is None else g.body}{mark}")
+        by_part: dict[str, set] = {}
+        by_body: dict[int, set] = {}
+        for g in fm.grasps:
+            if g.id in part and g.body is not None:
+                by_part.setdefault(part[g.id], set()).add(g.body)
+                by_body.setdefault(g.body, set()).add(part[g.id])
+        print("    split parts:", {k: sorted(v) for k, v in by_part.items() if len(v) > 1},
+              " merged bodies:", {k: sorted(v) for k, v in by_body.items() if len(v) > 1})
+    return {"ari": ev["clustering_ari"], "containment": ev["gobb_containment"], "axis_errors": errs,
+            "unclustered": len(unclustered), "matched": len(part), "bodies": len(fm.bodies)}
+
+
+def _parse_set(items) -> dict:
+    out = {}
+    for s in items or []:
+        k, _, v = s.partition("=")
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--objects", nargs="+", default=["drill", "hammer", "phone", "bottle", "orange"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    ap.add_argument("--methods", nargs="+", default=["svd", "graph"])
+    ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/dualgrasp-bench-features"))
+    ap.add_argument("--set", action="append", metavar="K=V", help="a FeatureParams field (repeatable)")
+    ap.add_argument("--diagnose", action="store_true")
+    ap.add_argument("--json", action="store_true", help="also print every result as one JSON line")
+    args = ap.parse_args(argv)
+
+    from dualgrasp_fg.features import FeatureParams, extract_features
+
+    params = FeatureParams(**_parse_set(args.set))
+    print(f"# FeatureParams: {dataclasses.asdict(params)}")
+    print(f"# rate {args.rate:g} Hz, default noise, 10 grasps, seeds {args.seeds}")
+    rows = []
+    t_all = time.perf_counter()
+    for method in args.methods:
+        for obj in args.objects:
+            res = []
+            for seed in args.seeds:
+                rec, model = _model(obj, seed, args.rate, method, args.cache)
+                fm = extract_features(model, params)
+                r = _one(rec, fm, args.diagnose, f"{method} {obj} seed {seed}")
+                res.append(r)
+                if args.json:
+                    print(json.dumps({"method": method, "object": obj, "seed": seed, **r}))
+            aris = [r["ari"] for r in res if r["ari"] is not None]
+            conts = [r["containment"] for r in res if r["containment"] is not None]
+            errs = [e for r in res for e in r["axis_errors"]]
+            unc = sum(r["unclustered"] for r in res) / max(1, sum(r["matched"] for r in res))
+            rows.append((method, obj,
+                         f"{statistics.mean(aris):.3f} ({min(aris):.3f})" if aris else "-",
+                         f"{statistics.mean(conts):.3f} ({min(conts):.3f})" if conts else "-",
+                         f"{statistics.mean(errs):.1f} / {max(errs):.1f} (n={len(errs)})" if errs else "-",
+                         f"{unc:.2f}",
+                         " ".join(str(r["bodies"]) for r in res)))
+    head = ("method", "object", "ARI mean (worst)", "containment mean (worst)", "axis err deg mean / max",
+            "unclustered", "bodies per seed")
+    w = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
+    for r in [head] + rows:
+        print("  ".join(str(c).ljust(w[i]) for i, c in enumerate(r)))
+    print(f"# {time.perf_counter() - t_all:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
