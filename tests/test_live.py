@@ -265,9 +265,11 @@ def test_live_problem_stays_bounded(demo, live_model):
     p = LiveParams()
     batch = round(p.batch_seconds * rec.rate)
     assert stats.frames_processed == rec.n_frames
-    # a window holds one batch of frames plus the two carried poses, and the diodes of at most two grasps
+    # a window holds one batch of frames plus the two carried poses, and the diodes and drift knots of at most
+    # two grasps (a grasp's knots in a window: the two carried ones and those its new frames reach)
     assert stats.window_poses_max <= batch + 2
-    assert stats.window_dofs_max <= 6 * (batch + 2) + 3 * 8 * 2
+    knots = int(np.ceil(p.batch_seconds / p.graph.drift_interval)) + 2
+    assert stats.window_dofs_max <= 6 * (batch + 2) + (3 * 8 + knots) * 2
     # (whether it keeps up in wall time is measured by benchmarks/bench_live.py, not asserted on a shared machine)
     assert stats.updates >= stats.held_frames // batch
 
@@ -292,7 +294,7 @@ def _batch(rec, **over):
     from dualgrasp_fg.timeline import build_timeline, detect_contacts
 
     tl = build_timeline(rec, detect_contacts(rec))
-    return estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams(**{"centre": False, **over}))
+    return estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams(**over))
 
 
 def _tangent(A, B):
@@ -312,11 +314,13 @@ def test_live_agrees_with_the_batch_graph_within_its_3_sigma(demo, live_model):
 
 
 def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
-    """Without drift knots the batch graph is exactly the live model: the marginalisation loses only
-    linearisation, so the final pose and its covariance agree closely (not just within 3 sigma)."""
+    """The live window solves the default batch graph's model (centred world, drift knots with their OU prior):
+    the marginalisation loses only linearisation and the knots' placement (every drift_interval from a grasp's
+    start instead of evenly over it), so the final pose and its covariance agree closely (not just within 3
+    sigma). Measured: 0.02 sigma, sigma ratios 0.998-1.000."""
     rec, _ = demo
     model, _ = live_model
-    batch = _batch(rec, drift=False)
+    batch = _batch(rec)
     P = batch.final_covariance
     sd = np.sqrt(np.diag(P))
     xi = _tangent(batch.world_T_object[-1], model.world_T_object[-1])
@@ -327,6 +331,7 @@ def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
     last_l, last_b = model.grasps[-1], batch.grasps[-1]
     err = np.linalg.norm(last_l.diodes_object[:8] - last_b.diodes_object[:8], axis=1)
     assert np.nanmax(err) < 3 * np.sqrt(np.nanmax(np.trace(last_b.diodes_cov[:8], axis1=1, axis2=2))), err
+    assert model.solver.extra["n_drift_knots"] > 0 and model.solver.extra["centre_m"] is not None
 
 
 def test_push_rejects_bad_blocks():
@@ -347,25 +352,30 @@ def sim20():
     return rec, build_timeline(rec, detect_contacts(rec))
 
 
-def test_live_matches_the_batch_on_a_simulated_recording_with_default_noise(sim20):
-    """On the same grasp periods (the batch front end's timeline), the live final pose is the batch solve's
-    without drift knots to a fraction of its sigma (first-estimate Jacobians: without them this recording
-    gave 4-6.5 sigma) and within 3 sigma of the default batch solve (with drift knots)."""
+def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_noise(sim20):
+    """On the same grasp periods (the batch front end's timeline), the live final pose is within a sigma of the
+    default batch graph solve (GraphParams(): centred, drift knots with the OU prior) — measured 0.62 sigma, where
+    the live window without centring and drift knots was 3.4 sigma off — and, without drift knots on both sides,
+    the batch solve of that model to a small fraction of its sigma (measured 0.06; first-estimate Jacobians:
+    without them this recording gave 4-6.5 sigma)."""
     from dualgrasp_fg.calibration import DEFAULT_OFFSETS
     from dualgrasp_fg.estimate.graph import GraphParams, estimate_graph
 
     rec, tl = sim20
     assert len(tl.grasps) >= 4
     m = estimate_live(rec, timeline=tl)
-    same = estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams(drift=False, centre=False))
-    sd = np.sqrt(np.diag(same.final_covariance))
-    xi = _tangent(same.world_T_object[-1], m.world_T_object[-1])
-    assert np.all(np.abs(xi) <= 0.5 * sd), xi / sd
-    assert np.all(np.abs(np.sqrt(np.diag(m.final_covariance)) / sd - 1.0) < 0.05)
-    batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams(centre=False))  # live solves in the world as given
+    batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams())
     sd = np.sqrt(np.diag(batch.final_covariance))
     xi = _tangent(batch.world_T_object[-1], m.world_T_object[-1])
-    assert np.all(np.abs(xi) <= 3 * sd), xi / sd
+    assert np.all(np.abs(xi) <= 1.0 * sd), xi / sd
+    assert np.all(np.abs(np.sqrt(np.diag(m.final_covariance)) / sd - 1.0) < 0.1)
+    nd = GraphParams(drift=False)
+    m = estimate_live(rec, params=LiveParams(graph=nd), timeline=tl)
+    same = estimate_graph(rec, tl, DEFAULT_OFFSETS, nd)
+    sd = np.sqrt(np.diag(same.final_covariance))
+    xi = _tangent(same.world_T_object[-1], m.world_T_object[-1])
+    assert np.all(np.abs(xi) <= 0.3 * sd), xi / sd
+    assert np.all(np.abs(np.sqrt(np.diag(m.final_covariance)) / sd - 1.0) < 0.05)
 
 
 @pytest.mark.lsl

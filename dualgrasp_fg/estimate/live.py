@@ -56,6 +56,7 @@ import contextlib
 import ctypes
 import dataclasses
 import time
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -66,8 +67,8 @@ from ..errors import EstimationError
 from ..geometry import FIT_OK, rigid_fit_batch
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
-from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv
-from .graph import GraphParams
+from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv, so3_exp
+from .graph import GraphParams, _shift_model, pivots
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",
            "sighting_terms", "cv_terms"]
@@ -235,30 +236,40 @@ class GivenTimeline:
 
 # -- the factors, vectorised ------------------------------------------------------------------------------------
 
-def sighting_terms(T: np.ndarray, P: np.ndarray, si: np.ndarray, sj: np.ndarray, z: np.ndarray, sigma: float,
-                   robust_k: float | None, gate: float | None = None, jacobians: bool = True,
-                   P_jac: np.ndarray | None = None):
-    """The sighting factors (eq. 4's correspondences) of a window, whitened, with their Jacobians.
+def drift_sighting_terms(T: np.ndarray, P: np.ndarray, si: np.ndarray, sj: np.ndarray, z: np.ndarray,
+                         theta: np.ndarray, centroid: np.ndarray, axis: np.ndarray, sigma: float,
+                         robust_k: float | None, gate: float | None = None, jacobians: bool = True,
+                         P_jac: np.ndarray | None = None):
+    """The sighting factors of a window with the hand's drift (the batch graph's model), whitened.
+
+    A sighting ``z`` of diode ``p`` (object frame at the grasp's start) predicts
+    ``T (c + Exp(theta u) (p - c))``: the hand turned by the drift angle ``theta`` about its pivot axis ``u``
+    through ``c`` (:mod:`dualgrasp_fg.estimate.graph`, ``graph.sighting_factor``).
 
     Parameters
     ----------
     T : (n_p, 4, 4) poses ``world_T_object``; P : (n_d, 3) diode positions (object frame, m).
     si, sj : (S,) int, the pose and the diode of each sighting; z : (S, 3) its world position (m).
+    theta : (S,) drift angle of each sighting (rad; interpolated between its grasp's knots by the caller).
+    centroid, axis : (S, 3) the pivot ``c`` (m, object frame) and unit axis ``u`` of each sighting's grasp.
     sigma : mocap noise (m); robust_k : Huber threshold on the whitened distance (None: least squares);
     gate : sightings farther than this many sigmas get weight 0 (None: none).
-    P_jac : (n_d, 3), optional: the diode positions at which the pose Jacobian's lever arms are taken (the
-    first-estimate Jacobians of the live window; default ``P``).
+    P_jac : (n_d, 3), optional: the diode positions at which the lever arms of the pose and drift Jacobians are
+    taken (the first-estimate Jacobians of the live window; default ``P``).
 
     Returns
     -------
-    e : (S, 3) whitened residuals ``(T p - z) / sigma``; w : (S,) IRLS weights (Huber, 0 when gated);
+    e : (S, 3) whitened residuals; w : (S,) IRLS weights (Huber, 0 when gated);
     Jx : (S, 3, 6) ``∂e/∂xi`` for ``T <- T Exp(xi)``, Pose3 tangent order (rotation, translation):
-    ``[-R hat(p), R] / sigma``; Jp : (S, 3, 3) ``∂e/∂p = R / sigma``; cost : 0.5 Σ whitened² with the Huber
-    loss in place of the square (the value of gtsam's ``noiseModel.Robust`` factors).
+    ``[-R hat(q), R] / sigma`` with ``q = c + Exp(theta u)(p - c)``; Jp : (S, 3, 3) ``∂e/∂p = R Exp(theta u) / sigma``;
+    Jt : (S, 3) ``∂e/∂theta = R Exp(theta u) (u x (p - c)) / sigma``; cost : 0.5 Σ whitened² with the Huber loss
+    in place of the square (the value of gtsam's ``noiseModel.Robust`` factors).
     """
     R = T[si, :3, :3]
     p = P[sj]
-    e = (np.einsum("sij,sj->si", R, p) + T[si, :3, 3] - z) / sigma
+    Ra = so3_exp(theta[:, None] * axis)
+    q = centroid + np.einsum("sij,sj->si", Ra, p - centroid)
+    e = (np.einsum("sij,sj->si", R, q) + T[si, :3, 3] - z) / sigma
     n = np.linalg.norm(e, axis=1)
     if robust_k is None:
         w = np.ones_like(n)
@@ -273,11 +284,29 @@ def sighting_terms(T: np.ndarray, P: np.ndarray, si: np.ndarray, sj: np.ndarray,
         w = np.where(out, 0.0, w)
         rho = np.where(out, 0.0, rho)
     if not jacobians:
-        return e, w, None, None, float(rho.sum())
+        return e, w, None, None, None, float(rho.sum())
     pj = p if P_jac is None else P_jac[sj]
-    Jx = np.concatenate([-R @ hat(pj), R], axis=2) / sigma
-    Jp = R / sigma
-    return e, w, Jx, Jp, float(rho.sum())
+    RRa = R @ Ra
+    qj = centroid + np.einsum("sij,sj->si", Ra, pj - centroid)
+    Jx = np.concatenate([-R @ hat(qj), R], axis=2) / sigma
+    Jp = RRa / sigma
+    Jt = np.einsum("sij,sj->si", RRa, np.cross(axis, pj - centroid)) / sigma
+    return e, w, Jx, Jp, Jt, float(rho.sum())
+
+
+def sighting_terms(T: np.ndarray, P: np.ndarray, si: np.ndarray, sj: np.ndarray, z: np.ndarray, sigma: float,
+                   robust_k: float | None, gate: float | None = None, jacobians: bool = True,
+                   P_jac: np.ndarray | None = None):
+    """The sighting factors (eq. 4's correspondences) without drift, ``z = T p + N(0, sigma² I)``, whitened.
+
+    The arguments and the returns ``(e, w, Jx, Jp, cost)`` are those of :func:`drift_sighting_terms` with
+    ``theta = 0`` (``Jx = [-R hat(p), R] / sigma``, ``Jp = R / sigma``).
+    """
+    S = np.shape(si)[0]
+    e, w, Jx, Jp, _, cost = drift_sighting_terms(T, P, si, sj, z, np.zeros(S), np.zeros((S, 3)),
+                                                 np.tile([0.0, 0.0, 1.0], (S, 1)), sigma, robust_k, gate,
+                                                 jacobians, P_jac)
+    return e, w, Jx, Jp, cost
 
 
 def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians: bool = True):
@@ -310,89 +339,162 @@ def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians:
 
 @dataclasses.dataclass
 class _Prior:
-    """A Gaussian prior in information form on the carried poses (the first ``n_pose`` window poses) and the
-    diodes ``keys``: cost ``g·dx + 0.5 dx·H·dx`` with ``dx = (Log(T0^-1 T) per pose, p - p0 per diode)``."""
+    """A Gaussian prior in information form on the carried poses (the first ``n_pose`` window poses), the
+    diodes ``keys`` and the drift knots ``kkeys``: cost ``g·dx + 0.5 dx·H·dx`` with
+    ``dx = (Log(T0^-1 T) per pose, p - p0 per diode, theta - theta0 per knot)``."""
 
     T0: np.ndarray          # (n_pose, 4, 4)
     keys: list              # diode keys, in dof order after the poses
     P0: np.ndarray          # (len(keys), 3)
     H: np.ndarray
     g: np.ndarray
+    kkeys: list = dataclasses.field(default_factory=list)   # knot keys (grasp id, knot), after the diodes
+    K0: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+
+@dataclasses.dataclass
+class _Drift:
+    """The drift model of one window: each sighting's two knots (window knot index, -1 for a knot fixed at 0 —
+    knot 0 of a grasp — or a grasp without drift), its interpolation weight ``alpha`` and its grasp's pivot
+    ``c, u``; and the drift prior's pairs ``theta_b - a theta_a ~ N(0, var)`` (``ia = -1``: ``theta_a = 0``)."""
+
+    ka: np.ndarray      # (S,)
+    kb: np.ndarray      # (S,)
+    alpha: np.ndarray   # (S,)
+    c: np.ndarray       # (S, 3)
+    u: np.ndarray       # (S, 3)
+    ia: np.ndarray      # (m,)
+    ib: np.ndarray      # (m,)
+    a: np.ndarray       # (m,)
+    var: np.ndarray     # (m,)
+
+    @staticmethod
+    def none(S: int) -> "_Drift":
+        e = np.zeros(0, np.int64)
+        return _Drift(np.full(S, -1, np.int64), np.full(S, -1, np.int64), np.zeros(S), np.zeros((S, 3)),
+                      np.tile([0.0, 0.0, 1.0], (S, 1)), e, e, np.zeros(0), np.zeros(0))
+
+    def theta(self, K: np.ndarray) -> np.ndarray:
+        Kx = np.append(K, 0.0)  # index -1 -> 0
+        return (1.0 - self.alpha) * Kx[self.ka] + self.alpha * Kx[self.kb]
+
+    def prior_terms(self, K: np.ndarray):
+        """Residuals ``r = theta_b - a theta_a`` ``(m,)`` and the cost ``0.5 Σ r² / var``."""
+        Kx = np.append(K, 0.0)
+        r = Kx[self.ib] - self.a * Kx[self.ia]
+        return r, float(0.5 * np.sum(r * r / self.var)) if r.size else 0.0
 
 
 class _Window:
-    """One window problem: poses ``T (n_p)`` at times ``t``, diodes ``P (n_d)``, sightings, the prior on the
-    first ``n_carry`` poses and some diodes, the constant-velocity triples whose last pose is new, and poses
-    ``fixed`` exactly (the gauge)."""
+    """One window problem: poses ``T (n_p)`` at times ``t``, diodes ``P (n_d)``, drift knots ``K (n_k)``,
+    sightings, the prior on the first ``n_carry`` poses and some diodes and knots, the constant-velocity triples
+    whose last pose is new, the drift prior's new pairs, and poses ``fixed`` exactly (the gauge). Unknowns in
+    the order poses (6 each), diodes (3 each), knots (1 each)."""
 
-    def __init__(self, T, t, P, si, sj, z, prior: _Prior | None, prior_dofs, n_carry, fixed, gp: GraphParams,
-                 P_fej: np.ndarray | None = None):
-        self.T, self.t, self.P = T, t, P
+    def __init__(self, T, t, P, K, si, sj, z, drift: _Drift, prior: _Prior | None, prior_dofs, n_carry, fixed,
+                 gp: GraphParams, P_fej: np.ndarray | None = None):
+        self.T, self.t, self.P, self.K = T, t, P, K
         self.P_fej = P_fej  # (n_d, 3) with NaN rows: diodes without a first estimate yet
         self.si, self.sj, self.z = si, sj, z
+        self.drift = drift
         self.prior, self.prior_dofs = prior, prior_dofs
-        self.n_p, self.n_d = T.shape[0], P.shape[0]
+        self.n_p, self.n_d, self.n_k = T.shape[0], P.shape[0], K.shape[0]
         self.ks = np.arange(max(1, n_carry - 1), self.n_p - 1)
         self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
         self.gp = gp
 
     @property
     def n(self) -> int:
-        return 6 * self.n_p + 3 * self.n_d
+        return 6 * self.n_p + 3 * self.n_d + self.n_k
 
-    def _prior_dx(self, T, P):
+    def _prior_dx(self, T, P, K):
         pr = self.prior
         npose = pr.T0.shape[0]
         dxp = se3_log(pose_between(pr.T0, T[:npose])) if npose else np.zeros((0, 6))
-        jdx = self.prior_dofs[6 * npose:]
-        pd = (jdx[::3] - 6 * self.n_p) // 3
-        dxd = P[pd] - pr.P0
-        return dxp, np.concatenate([dxp.ravel(), dxd.ravel()])
+        nd = len(pr.keys)
+        dxd = P[:nd] - pr.P0               # the prior's diodes and knots come first in the window's order
+        dxk = K[:len(pr.kkeys)] - pr.K0
+        return dxp, np.concatenate([dxp.ravel(), dxd.ravel(), dxk])
 
-    def cost(self, T, P, gate) -> float:
-        gp = self.gp
-        c = sighting_terms(T, P, self.si, self.sj, self.z, gp.sigma, gp.robust_k, gate, jacobians=False)[4] \
-            if self.si.size else 0.0
+    def _sightings(self, T, P, K, gate, jacobians=True):
+        gp, dr = self.gp, self.drift
+        Pj = None
+        if jacobians and self.P_fej is not None:
+            Pj = np.where(np.isfinite(self.P_fej), self.P_fej, P)
+        return drift_sighting_terms(T, P, self.si, self.sj, self.z, dr.theta(K), dr.c, dr.u, gp.sigma, gp.robust_k,
+                                    gate, jacobians, Pj)
+
+    def cost(self, T, P, K, gate) -> float:
+        c = self._sightings(T, P, K, gate, jacobians=False)[5] if self.si.size else 0.0
         if self.ks.size:
-            c += cv_terms(T, self.t, self.ks, gp.accel_psd, jacobians=False)[2]
+            c += cv_terms(T, self.t, self.ks, self.gp.accel_psd, jacobians=False)[2]
+        c += self.drift.prior_terms(K)[1]
         if self.prior is not None:
-            _, dx = self._prior_dx(T, P)
+            _, dx = self._prior_dx(T, P, K)
             c += float(self.prior.g @ dx + 0.5 * dx @ self.prior.H @ dx)
         return c
 
-    def system(self, T, P, gate):
-        """Gauss-Newton information ``H (n, n)`` and gradient ``g (n)`` at ``(T, P)``, and the cost."""
-        gp = self.gp
-        n_p, n_d = self.n_p, self.n_d
+    def system(self, T, P, K, gate):
+        """Gauss-Newton information ``H (n, n)`` and gradient ``g (n)`` at ``(T, P, K)``, and the cost."""
+        gp, dr = self.gp, self.drift
+        n_p, n_d, n_k = self.n_p, self.n_d, self.n_k
         nx = 6 * n_p
+        nk0 = nx + 3 * n_d                 # first knot dof
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
         H4 = np.zeros((n_p, 6, n_p, 6))
         gx = np.zeros((n_p, 6))
         cost = 0.0
         if self.si.size:
-            Pj = None
-            if self.P_fej is not None:
-                Pj = np.where(np.isfinite(self.P_fej), self.P_fej, P)
-            e, w, Jx, Jp, c = sighting_terms(T, P, self.si, self.sj, self.z, gp.sigma, gp.robust_k, gate, P_jac=Pj)
+            e, w, Jx, Jp, Jt, c = self._sightings(T, P, K, gate)
             cost += c
             wJx = Jx * w[:, None, None]
+            wJp = Jp * w[:, None, None]
             hxx = np.zeros((n_p, 6, 6))
             np.add.at(hxx, self.si, np.swapaxes(wJx, 1, 2) @ Jx)
             ar = np.arange(n_p)
             H4[ar, :, ar, :] += hxx
             np.add.at(gx, self.si, np.einsum("sai,sa->si", wJx, e))
-            hpp = np.zeros(n_d)
-            np.add.at(hpp, self.sj, w / gp.sigma ** 2)
+            hpp = np.zeros((n_d, 3, 3))
+            np.add.at(hpp, self.sj, np.swapaxes(wJp, 1, 2) @ Jp)
             gpd = np.zeros((n_d, 3))
-            np.add.at(gpd, self.sj, np.einsum("sai,sa->si", Jp * w[:, None, None], e))
+            np.add.at(gpd, self.sj, np.einsum("sai,sa->si", wJp, e))
             hxp = np.zeros((n_p * n_d, 6, 3))
             np.add.at(hxp, self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp)
             B = hxp.reshape(n_p, n_d, 6, 3).transpose(0, 2, 1, 3).reshape(nx, 3 * n_d)
-            H[:nx, nx:] = B
-            H[nx:, :nx] = B.T
-            H[np.arange(nx, self.n), np.arange(nx, self.n)] = np.repeat(hpp, 3)
-            g[nx:] = gpd.ravel()
+            H[:nx, nx:nk0] = B
+            H[nx:nk0, :nx] = B.T
+            dd = nx + 3 * np.arange(n_d)
+            for a in range(3):
+                for b in range(3):
+                    H[dd + a, dd + b] = hpp[:, a, b]
+            g[nx:nk0] = gpd.ravel()
+            if n_k:
+                # the drift knots: theta = (1 - alpha) theta_a + alpha theta_b
+                xt = np.einsum("sai,sa->si", wJx, Jt)           # (S, 6) J_x^T J_theta
+                pt = np.einsum("sai,sa->si", wJp, Jt)           # (S, 3) J_p^T J_theta
+                tt = w * np.sum(Jt * Jt, axis=1)                # (S,)
+                te = w * np.sum(Jt * e, axis=1)                 # (S,)
+                hxk = np.zeros((n_p, n_k + 1, 6))
+                hpk = np.zeros((n_d, n_k + 1, 3))
+                hkk = np.zeros((n_k + 1, n_k + 1))
+                gk = np.zeros(n_k + 1)
+                kk = (dr.ka, dr.kb)
+                bb = (1.0 - dr.alpha, dr.alpha)
+                for j in range(2):
+                    np.add.at(hxk, (self.si, kk[j]), bb[j][:, None] * xt)
+                    np.add.at(hpk, (self.sj, kk[j]), bb[j][:, None] * pt)
+                    np.add.at(gk, kk[j], bb[j] * te)
+                    for l in range(2):
+                        np.add.at(hkk, (kk[j], kk[l]), bb[j] * bb[l] * tt)
+                Bxk = hxk[:, :n_k].transpose(0, 2, 1).reshape(nx, n_k)
+                Bpk = hpk[:, :n_k].transpose(0, 2, 1).reshape(3 * n_d, n_k)
+                H[:nx, nk0:] = Bxk
+                H[nk0:, :nx] = Bxk.T
+                H[nx:nk0, nk0:] = Bpk
+                H[nk0:, nx:nk0] = Bpk.T
+                H[nk0:, nk0:] = hkk[:n_k, :n_k]
+                g[nk0:] = gk[:n_k]
         if self.ks.size:
             r, Js, c = cv_terms(T, self.t, self.ks, gp.accel_psd)
             cost += c
@@ -403,9 +505,24 @@ class _Window:
                     H4[ia, :, self.ks - 1 + b, :] += np.swapaxes(Js[a], 1, 2) @ Js[b]
         H[:nx, :nx] = H4.reshape(nx, nx)
         g[:nx] = gx.ravel()
+        if dr.ib.size:
+            # the drift prior (OU AR(1) or random walk between knots): r = theta_b - a theta_a ~ N(0, var)
+            r, c = dr.prior_terms(K)
+            cost += c
+            L = 1.0 / dr.var
+            hk = np.zeros((n_k + 1, n_k + 1))
+            gk = np.zeros(n_k + 1)
+            np.add.at(gk, dr.ib, L * r)
+            np.add.at(gk, dr.ia, -dr.a * L * r)
+            np.add.at(hk, (dr.ib, dr.ib), L)
+            np.add.at(hk, (dr.ia, dr.ia), dr.a ** 2 * L)
+            np.add.at(hk, (dr.ia, dr.ib), -dr.a * L)
+            np.add.at(hk, (dr.ib, dr.ia), -dr.a * L)
+            H[nk0:, nk0:] += hk[:n_k, :n_k]
+            g[nk0:] += gk[:n_k]
         if self.prior is not None:
             pr = self.prior
-            dxp, dx = self._prior_dx(T, P)
+            dxp, dx = self._prior_dx(T, P, K)
             J = np.eye(dx.size)
             for k in range(dxp.shape[0]):
                 J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
@@ -422,34 +539,38 @@ class _Window:
             g[f] = 0.0
         return H, g, cost
 
+    def _step(self, T, P, K, d, lam):
+        nx, nk0 = 6 * self.n_p, 6 * self.n_p + 3 * self.n_d
+        return (T @ se3_exp(lam * d[:nx].reshape(-1, 6)), P + lam * d[nx:nk0].reshape(-1, 3),
+                K + lam * d[nk0:])
+
     def solve(self, iterations: int, step_tol: float):
         """Gauss-Newton with IRLS weights and step halving; the outlier gate from the second iteration on.
-        Returns ``(T, P, H, g, cost, iterations)`` with ``H, g`` at the solution."""
-        T, P = self.T, self.P
+        Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
+        T, P, K = self.T, self.P, self.K
         gate = None
         it = 0
         for it in range(1, iterations + 1):
-            H, g, c0 = self.system(T, P, gate)
+            H, g, c0 = self.system(T, P, K, gate)
             d = _spd_solve(H, -g)
             lam = 1.0
             for _ in range(6):
-                Tn = T @ se3_exp(lam * d[:6 * self.n_p].reshape(-1, 6))
-                Pn = P + lam * d[6 * self.n_p:].reshape(-1, 3)
-                c1 = self.cost(Tn, Pn, gate)
+                Tn, Pn, Kn = self._step(T, P, K, d, lam)
+                c1 = self.cost(Tn, Pn, Kn, gate)
                 if c1 <= c0 + 1e-12 * abs(c0):
                     break
                 lam *= 0.5
             else:
-                Tn, Pn, c1 = T, P, c0
-            T, P = Tn, Pn
+                Tn, Pn, Kn, c1 = T, P, K, c0
+            T, P, K = Tn, Pn, Kn
             small = lam * np.max(np.abs(d), initial=0.0) < step_tol
             flat = c0 - c1 <= self.gp.rel_tol * max(c0, 1e-300)
             if (small or flat) and (gate is not None or self.gp.outlier_gate is None):
                 # converged: the information of this last linearisation, its gradient moved to the solution
-                return T, P, H, g + lam * (H @ d), c1, it
+                return T, P, K, H, g + lam * (H @ d), c1, it
             gate = self.gp.outlier_gate
-        H, g, cost = self.system(T, P, gate)
-        return T, P, H, g, cost, it
+        H, g, cost = self.system(T, P, K, gate)
+        return T, P, K, H, g, cost, it
 
 
 _BLAS_SETTERS: list | None = None
@@ -539,6 +660,8 @@ class _Grasp:
     frames: int = 0
     wrist_sum: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     wrist_n: int = 0
+    pivot_c: np.ndarray | None = None   # drift pivot centre (object frame of the solve) and unit axis
+    pivot_u: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -600,6 +723,8 @@ class LiveReconstructor:
         self._dcov: dict[int, np.ndarray] = {}
         self._dcount: dict[int, int] = {}
         self._pfej: dict[int, np.ndarray] = {}   # first estimates of diodes in the prior (their Jacobians' lever arms)
+        self._kval: dict[tuple[int, int], float] = {}  # drift knot (grasp id, knot) -> angle (rad)
+        self._w0: np.ndarray | None = None       # the solve's world = the recording's world shifted by -w0
         self._prior: _Prior | None = None
         self._final_cov: np.ndarray | None = None
         self._problems: list[str] = []
@@ -723,13 +848,48 @@ class LiveReconstructor:
         with single_threaded_blas():
             self._solve_window()
 
+    def _centre(self, first: int) -> np.ndarray:
+        """The batch graph's world shift (``GraphParams.centre``): the centroid of the rigid diodes (both hands)
+        in the first held frame that shows any — frame ``first`` on, among the frames received so far (causal:
+        it is chosen once, before the first window solve, and the model is mapped back exactly at the end)."""
+        rig = list(RIGID_ROLES)
+        for i in range(first, len(self._d)):
+            z = self._d[i][:, rig].reshape(-1, 3)
+            z = z[np.all(np.isfinite(z), axis=1)]
+            if len(z):
+                return z.mean(axis=0)
+        return np.zeros(3)
+
+    def _drift_coeffs(self) -> tuple[float, float]:
+        """``(a, var)`` of the drift prior between consecutive knots ``drift_interval`` apart:
+        ``theta_b = a theta_a + w``, ``w ~ N(0, var)`` (``_graph_core.drift_pairs``: OU AR(1) or random walk)."""
+        gp = self.gp
+        dt = float(gp.drift_interval)
+        if gp.drift_model == "ou":
+            a = float(np.exp(-dt / gp.drift_tau))
+            return a, float(gp.drift_amplitude ** 2 * (1.0 - a * a))
+        return 1.0, float(gp.drift_rate ** 2 * dt)
+
+    def _set_pivot(self, g: _Grasp, shape8: np.ndarray) -> None:
+        """The grasp's drift pivot (``graph.pivots``: thumb nail -> mean of the other contacting nails, through
+        their middle), from its diode estimates after its first window; left unset while fewer than two of its
+        diodes are known."""
+        if np.isfinite(shape8[:, 0]).sum() < 2:
+            return
+        mask = g.contact_counts * 2 > max(g.frames, 1)
+        tl = SimpleNamespace(grasps=[SimpleNamespace(finger_mask=mask)])
+        C, U = pivots(tl, [shape8])
+        g.pivot_c, g.pivot_u = C[0], U[0]
+
     def _solve_window(self) -> None:
         t0 = time.perf_counter()
         pend, self._pending = self._pending, []
         F = np.array([i for i, _ in pend], np.int64)
         B = F.size
         tt = np.array([self._t[i] for i in F])
-        D = np.array([self._d[i] for i in F])
+        if self._w0 is None:
+            self._w0 = self._centre(int(F[0])) if self.gp.centre else np.zeros(3)
+        D = np.array([self._d[i] for i in F]) - self._w0            # the solve's (centred) world
         pl, pslot, pg = [], [], []
         for b, (_, gids) in enumerate(pend):
             for s, gid in enumerate(gids):
@@ -765,15 +925,74 @@ class LiveReconstructor:
         sj = np.array([kidx[k] for k in keys.tolist()], np.int64)
         base = len(self._poses) - n_carry          # global index of window pose 0
         fixed = [0 - base] if base <= 0 < base + n_p else []
-        if pr is not None:
-            prior_dofs = np.concatenate([np.arange(6 * n_carry), 6 * n_p + np.arange(3 * len(pr.keys))])
-        else:
-            prior_dofs = np.zeros(0, np.int64)
         P_fej = None
         if self.p.first_estimate_jacobians:
             P_fej = np.array([self._pfej.get(k, (np.nan,) * 3) for k in wkeys], float).reshape(-1, 3)
-        win = _Window(T, tw, P, si, sj, z, pr, prior_dofs, n_carry, fixed, self.gp, P_fej)
-        T, P, H, g, cost, it = win.solve(self.p.iterations, self.p.step_tol)
+
+        # the drift: each (frame, grasp) pair's knot interval and weight (knots every drift_interval from the
+        # grasp's start; knot 0 is 0)
+        ivl = float(self.gp.drift_interval)
+        pair_t = tt[pl] - np.array([self._grasps[g].t_start for g in pg])
+        pair_k = np.floor(pair_t / ivl + 1e-9).astype(np.int64)
+        pair_al = np.clip(pair_t / ivl - pair_k, 0.0, 1.0)
+        new_pivot = []
+        if self.gp.drift:
+            new_pivot = sorted({int(g) for g in pg if self._grasps[g].pivot_c is None})
+
+        def build(T, P, kval):
+            """The window with drift for every grasp whose pivot is known."""
+            active = {int(g) for g in pg if self._grasps[g].pivot_c is not None} if self.gp.drift else set()
+            kkeys = list(pr.kkeys) if pr is not None else []
+            kpos = {k: j for j, k in enumerate(kkeys)}
+            ia, ib = [], []
+            a_c, var_c = self._drift_coeffs()
+            for gid in sorted(active):
+                sel = pg == gid
+                lo = min([m for (h, m) in kkeys if h == gid], default=1)
+                for m in range(max(lo, 1), int(pair_k[sel].max()) + 2):
+                    if (gid, m) in kpos:
+                        continue
+                    kpos[(gid, m)] = len(kkeys)
+                    kkeys.append((gid, m))
+                    ia.append(kpos.get((gid, m - 1), -1))
+                    ib.append(kpos[(gid, m)])
+            K = np.array([kval.get(k, 0.0) for k in kkeys], float)
+            act = np.array([int(g) in active for g in pg[pair]], bool)
+            ka = np.array([kpos.get((int(g), int(m)), -1) for g, m in zip(pg[pair], pair_k[pair])], np.int64)
+            kb = np.array([kpos.get((int(g), int(m) + 1), -1) for g, m in zip(pg[pair], pair_k[pair])], np.int64)
+            ka[~act] = -1
+            kb[~act] = -1
+            dr = _Drift.none(pair.size)
+            dr.ka, dr.kb, dr.alpha = ka, kb, np.where(act, pair_al[pair], 0.0)
+            for gid in active:
+                m = pg[pair] == gid
+                dr.c[m] = self._grasps[gid].pivot_c
+                dr.u[m] = self._grasps[gid].pivot_u
+            dr.ia, dr.ib = np.array(ia, np.int64), np.array(ib, np.int64)
+            dr.a, dr.var = np.full(len(ib), a_c), np.full(len(ib), var_c)
+            if pr is not None:
+                prior_dofs = np.concatenate([np.arange(6 * n_carry), 6 * n_p + np.arange(3 * len(pr.keys)),
+                                             6 * n_p + 3 * len(wkeys) + np.arange(len(pr.kkeys))])
+            else:
+                prior_dofs = np.zeros(0, np.int64)
+            win = _Window(T, tw, P, K, si, sj, z, dr, pr, prior_dofs, n_carry, fixed, self.gp, P_fej)
+            return win, kkeys
+
+        kval = dict(self._kval)
+        win, kkeys = build(T, P, kval)
+        T, P, K, H, g, cost, it = win.solve(self.p.iterations, self.p.step_tol)
+        if new_pivot:
+            # a grasp's first window: its pivot from the solution without its drift, then the window again with it
+            for gid in new_pivot:
+                sh = np.full((N_RIGID, 3), np.nan)
+                for j, k in enumerate(wkeys):
+                    if k // N_RIGID == gid:
+                        sh[k % N_RIGID] = P[j]
+                self._set_pivot(self._grasps[gid], sh)
+            kval.update(zip(kkeys, K.tolist()))
+            win, kkeys = build(T, P, kval)
+            T, P, K, H, g, cost, it2 = win.solve(self.p.iterations, self.p.step_tol)
+            it += it2
         self._cost = cost
 
         # store the window's estimates
@@ -784,6 +1003,8 @@ class LiveReconstructor:
         self._pose_t.extend(tt.tolist())
         for j, k in enumerate(wkeys):
             self._dval[k] = P[j]
+        for k, v in zip(kkeys, K.tolist()):
+            self._kval[k] = v
         wr = D[pl, hands, WRIST]
         sel = np.isfinite(wr[:, 0])
         if sel.any():
@@ -793,11 +1014,17 @@ class LiveReconstructor:
                 self._grasps[gid].wrist_sum += w
                 self._grasps[gid].wrist_n += 1
 
-        # marginalise every pose but the last two, and the diodes of grasps that have ended
+        # marginalise every pose but the last two, the diodes of grasps that have ended, and every knot but the
+        # open grasps' current ones (the knot that starts the interval of their last frame, and the next)
         nk = min(2, n_p)
         keep_d = [j for j, k in enumerate(wkeys) if self._grasps[k // N_RIGID].end is None]
         drop_d = [j for j, k in enumerate(wkeys) if self._grasps[k // N_RIGID].end is not None]
+        k_last = {}
+        for gid, kq in zip(pg.tolist(), pair_k.tolist()):
+            k_last[gid] = kq                       # pairs are in frame order: the last one wins
+        keep_k = [j for j, (gid, m) in enumerate(kkeys) if self._grasps[gid].end is None and m >= k_last.get(gid, 0)]
         nx = 6 * n_p
+        nk0 = nx + 3 * len(wkeys)
         if drop_d:
             self._check_handovers({wkeys[j] // N_RIGID for j in drop_d}, tt[-1])
             dofs = (nx + 3 * np.array(drop_d)[:, None] + np.arange(3)).ravel()
@@ -805,12 +1032,14 @@ class LiveReconstructor:
             for a, j in enumerate(drop_d):
                 self._dcov[wkeys[j]] = S[3 * a:3 * a + 3, 3 * a:3 * a + 3]
         keep = np.concatenate([np.arange(6 * (n_p - nk), nx),
-                               (nx + 3 * np.array(keep_d, np.int64)[:, None] + np.arange(3)).ravel()])
+                               (nx + 3 * np.array(keep_d, np.int64)[:, None] + np.arange(3)).ravel(),
+                               nk0 + np.array(keep_k, np.int64)])
         Hk, gk = _marginalise(H, g, keep)
         for j in keep_d:
             self._pfej.setdefault(wkeys[j], P[j].copy())
         self._prior = _Prior(T0=T[n_p - nk:].copy(), keys=[wkeys[j] for j in keep_d],
-                             P0=P[keep_d].copy().reshape(-1, 3), H=Hk, g=gk)
+                             P0=P[keep_d].copy().reshape(-1, 3), H=Hk, g=gk,
+                             kkeys=[kkeys[j] for j in keep_k], K0=K[keep_k].copy())
         dt = time.perf_counter() - t0
         self._update_times.append(dt)
         self._iters.append(it)
@@ -919,10 +1148,13 @@ class LiveReconstructor:
             "update_seconds_mean": st.update_seconds_mean, "update_seconds_max": st.update_seconds_max,
             "window_poses_max": st.window_poses_max, "window_dofs_max": st.window_dofs_max,
             "iterations_mean": st.iterations_mean, "frames_processed": st.frames_processed,
-            "drift": "not modelled (each grasp's diode set is rigid)",
+            "drift": (f"knots every {self.gp.drift_interval} s from each grasp's start, {self.gp.drift_model} prior, "
+                      "marginalised with the poses") if self.gp.drift else "not modelled (each grasp's diode set is rigid)",
+            "n_drift_knots": len(self._kval),
+            "centre_m": None if self._w0 is None else [float(x) for x in self._w0],
             "poses": "each frame's pose as estimated in the window that solved it (not re-smoothed)",
         }
-        return ObjectModel(
+        model = ObjectModel(
             method="live", frames=np.array(self._pose_frames, np.int64), t=np.array(self._pose_t),
             world_T_object=np.array(self._poses).reshape(N, 4, 4), covariance=cov, grasps=tuple(grasps),
             solver=SolverReport(iterations=int(sum(self._iters)), final_error=self._cost, seconds=st.busy_seconds,
@@ -932,6 +1164,8 @@ class LiveReconstructor:
                   "covariance_convention": "Pose3 tangent (rotation, translation), body frame; diode/contact "
                                            "covariances in the object frame"},
         )
+        # the solve's world is the recording's shifted by -w0 (GraphParams.centre): map the model back exactly
+        return _shift_model(model, self._w0) if self._w0 is not None and np.any(self._w0) else model
 
 
 def estimate_live(rec, offsets: np.ndarray | None = None, params: LiveParams | None = None,
