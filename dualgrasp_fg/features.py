@@ -33,6 +33,29 @@ The steps, and the exact reading of the paper this module implements:
    :attr:`~FeatureParams.distance_threshold_m` (80 mm) apart. A component with at least :attr:`~FeatureParams.min_body_size` (2) grasps is a body; the
    rest, and the grasps without a direction, are *unclustered* (``body=None``; the triangles of Fig. 8).
    Bodies are numbered 0, 1, ... in the order of their first grasp.
+
+   3b. **Partially observed grasps** (beyond the paper, :attr:`~FeatureParams.assign_partial`, default on;
+   off gives the paper's step 3 exactly). A grasp whose thumb nail, or all but one of its finger nails,
+   stayed hidden reaches the features with too few contact points for eqs. 10–11 and would be unclustered
+   whatever its part. On the simulated default profile (five objects, seeds 0–4, 60 Hz; measured with
+   ``benchmarks/bench_features.py --diagnose``) eq. 12 leaves 16 % of the graph models' grasps of the drill
+   and the phone unclustered and 32–60 % of the svd models' grasps of the drill, hammer and phone; of
+   all unclustered grasps, 17 of 20 (graph) and 74 of 86 (svd) lack the thumb's contact point (9 and 50),
+   have a single thumb–finger pair (1 and 5) or no contact point at all (7 and 19). Eq. 10 still gives
+   such a grasp's direction when the thumb is missing: the middle points differ only by the other fingers'
+   differences, so ``D`` is the first principal component of the other fingers' contact points (:func:`partial_direction`; exact, reported in
+   ``GraspEstimate.direction``). Its center (eq. 11) stays unknown (``center`` None, hence no approach vector
+   and no GOBB of its own), and the mean of its fingers' contact points stands for it, half the grasp's
+   thumb–fingers span away from where the center would be. :func:`assign_partial_grasps` then gives each
+   partial grasp the body of the fully observed grasp that passes both of eq. 12's tests against it (20°,
+   80 mm from that stand-in) and is nearest; failing that — or with no direction at all (one thumb–finger
+   pair, a single contact) — the body that has a contact point within
+   :attr:`~FeatureParams.assign_proximity_m` (20 mm, touching the same place) of one of its own. Partial
+   grasps are leaves: they never link groups of fully observed grasps, nor make a body among themselves,
+   so they cannot merge parts that eq. 12 keeps apart; a fully observed grasp that eq. 12 left alone makes
+   a body with the partial grasps that match it. Their contact points join their body's (so the GOBBs
+   bound them); the body axis uses the fully observed grasps. Grasps with no contact point at all stay
+   unclustered. The grasps this pass placed are listed in ``meta["features_assigned"]``.
 4. **Approach vectors** (eq. 13): ``a_i = ((l_h1 + l_h2) / 2 + l_w) / 2`` from the hand configuration's
    BACK1, BACK2 and WRIST rows of ``diodes_object``, directed towards the grasp center ``c_i`` (unit
    vector). The wrist is not rigid with the hand (A2): the wrist row of ``diodes_object`` is, by the
@@ -73,7 +96,11 @@ The steps, and the exact reading of the paper this module implements:
    it: per face and per point a 2.3 % escape, which a small body — nine points, most of them on a face —
    shows as 8/9 contained, e.g. the simulated hammer's two-grasp head, seed 0.) ``margin_sigma=0`` gives
    the paper's box. A model without covariances (the ``svd`` estimator's) gets no widening but
-   ``margin_m``.
+   ``margin_m`` (0 by default), and ``meta["features_gobb_margin"]`` says so: such a model carries no
+   statement of its own error, and none is invented here — its GOBBs bound its own contact points only,
+   while its contact points are 5–10 mm from the true ones on the simulated default profile (graph: 2.5–9
+   mm; ``contact_rmse_m``, drill/hammer/phone, seeds 0–4, 60 Hz). A user who knows the error of such an
+   estimator (e.g. from a simulated campaign) can set ``margin_m`` to it.
 
    Degenerate cases: a body whose grasp centers coincide (RMS spread along their PC1 under
    :attr:`~FeatureParams.axis_min_spread_m`, 5 mm), including a one-grasp body (``min_body_size=1``), or
@@ -807,8 +834,14 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
             g, direction=dirs[i], center=centers[i], center_cov=ccovs[i], body=body,
             approach=approaches[i], gobb=gobbs[i] if body is not None else None,
         ))
+    has_cov = any(g.contact_cov is not None and np.isfinite(np.asarray(g.contact_cov, float)[_atom_rows(g)]).all()
+                  and len(_atom_rows(g)) > 0 for g in grasps)
+    margin = (f"{p.margin_sigma:.3g}-sigma contact ellipsoids" if has_cov and p.margin_sigma > 0
+              else "none: the model has no contact covariances" if p.margin_sigma > 0 else "none: margin_sigma = 0")
+    if p.margin_m > 0:
+        margin += f", plus {p.margin_m:.4g} m on every face"
     meta = {**dict(model.meta), "features": dataclasses.asdict(p),
-            "features_assigned": [int(grasps[i].id) for i in assigned]}
+            "features_assigned": [int(grasps[i].id) for i in assigned], "features_gobb_margin": margin}
     return dataclasses.replace(model, grasps=tuple(new), bodies=tuple(bodies), meta=meta)
 
 

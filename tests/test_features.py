@@ -560,3 +560,166 @@ def test_gobb_bounds_every_points_confidence_ellipsoid():
     from scipy.stats import chi2
 
     assert F.FeatureParams().margin_sigma == pytest.approx(math.sqrt(chi2.ppf(0.95, 3)), abs=1e-12)
+
+
+# -- round 3: partially observed grasps (FeatureParams.assign_partial) -------------------------------------
+
+
+def _hide(g, fingers):
+    """The grasp with the contact points of ``fingers`` unseen (NaN), as when their nails stay hidden."""
+    c = np.array(g.contacts, float)
+    cc = None if g.contact_cov is None else np.array(g.contact_cov, float)
+    for f in fingers:
+        c[FINGERS.index(f)] = np.nan
+        if cc is not None:
+            cc[FINGERS.index(f)] = np.nan
+    return dataclasses.replace(g, contacts=c, contact_cov=cc)
+
+
+def test_partial_direction_is_eq10_direction_whatever_the_thumb():
+    """Eq. 10's direction does not depend on the thumb's contact point: the thumbless reading equals it."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        contacts = rng.normal(0.0, 0.03, (5, 3))
+        D_full, c = F.direction_and_center(contacts, FINGERS)
+        no_thumb = contacts.copy()
+        no_thumb[0] = np.nan
+        D, loc = F.partial_direction(no_thumb, FINGERS)
+        np.testing.assert_allclose(D, D_full, atol=1e-9)  # same sign rule too
+        np.testing.assert_allclose(loc, contacts[1:].mean(axis=0), atol=1e-15)
+        np.testing.assert_allclose(c - loc, (contacts[0] - loc) / 2, atol=1e-15)  # eq. 11's center: half-way to the thumb
+        contacts[0] = rng.normal(0.0, 0.05, 3)  # another thumb: the direction stays
+        np.testing.assert_allclose(F.direction_and_center(contacts, FINGERS)[0], D_full, atol=1e-9)
+    # with the thumb there, or with one other finger only, it gives no direction
+    assert F.partial_direction(contacts, FINGERS) == (None, None)
+    one = np.full((5, 3), np.nan)
+    one[2] = [0.01, 0.02, 0.03]
+    D, loc = F.partial_direction(one, FINGERS)
+    assert D is None
+    np.testing.assert_allclose(loc, one[2])
+
+
+def test_thumbless_grasps_join_the_body_of_their_part():
+    m, truth, parts, axes = synthetic_drill(0)
+    hidden = {1: ["thumb"], 4: ["thumb", "little"], 7: ["thumb"], 10: ["thumb", "index"]}
+    grasps = [(_hide(g, hidden[g.id]) if g.id in hidden else g) for g in m.grasps]
+    m2 = dataclasses.replace(m, grasps=tuple(grasps))
+    paper = F.extract_features(m2, F.FeatureParams(assign_partial=False))
+    assert all(paper.grasps[i].body is None and paper.grasps[i].direction is None for i in hidden)
+    assert paper.meta["features_assigned"] == []
+    fm = F.extract_features(m2)
+    assert sorted(fm.meta["features_assigned"]) == sorted(hidden)
+    assert F.adjusted_rand_index(F.body_labels(fm), parts) == 1.0
+    assert F.adjusted_rand_index(F.body_labels(paper), parts) < 0.9
+    for i in hidden:
+        g = fm.grasps[i]
+        assert g.center is None and g.approach is None and g.gobb is None  # eq. 11 needs the thumb
+        # the direction is eq. 10's, from the other fingers: along the part's axis, as the full grasps'
+        assert angle_deg(g.direction, axes[parts[i]]) < 15.0
+    assert F.gobb_containment(fm) == 1.0  # the other grasps' boxes bound the partial grasps' points too
+    assert F.gobb_containment(fm, truth) >= 0.95
+    # the body axis comes from the fully observed grasps: the same as without the partial grasps
+    full_only = F.extract_features(dataclasses.replace(m, grasps=tuple(g for g in m.grasps if g.id not in hidden)))
+    for b, b0 in zip(fm.bodies, full_only.bodies):
+        np.testing.assert_allclose(b.axis, b0.axis, atol=1e-12)
+
+
+def _row_grasp(gid, centre, direction, thumb=True, n=4, span=0.03):
+    """A grasp whose finger contacts lie on a line through ``centre + span/2 * e_z`` along ``direction`` and
+    whose thumb sits at ``centre - span/2 * e_z`` (center = ``centre``); fingers beyond ``n`` unseen."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    z = np.array([0.0, 0.0, 1.0])
+    c = np.full((5, 3), np.nan)
+    if thumb:
+        c[0] = centre - span / 2 * z
+    for k in range(1, 1 + n):
+        c[k] = centre + span / 2 * z + (k - 2.5) * 0.019 * d
+    diodes = np.zeros((9, 3))
+    diodes[:] = np.asarray(centre) + np.array([0.0, -0.08, 0.0])
+    return make_grasp(gid, gid % 2, c, diodes)
+
+
+def test_partial_grasps_are_leaves_they_never_merge_parts():
+    x = np.array([1.0, 0.0, 0.0])
+    # two groups along x, 120 mm apart (eq. 12 keeps them apart); a thumbless grasp between, 55 mm from the
+    # first group's nearest center and 65 mm from the second's: it joins the nearer only
+    grasps = [_row_grasp(0, [0.0, 0, 0], x), _row_grasp(1, [0.03, 0, 0], x),
+              _row_grasp(2, [0.15, 0, 0], x), _row_grasp(3, [0.18, 0, 0], x),
+              _row_grasp(4, [0.085, 0, 0], x, thumb=False)]
+    fm = F.extract_features(model_of(grasps), F.FeatureParams(n_samples=0))
+    assert [g.body for g in fm.grasps] == [0, 0, 1, 1, 0]
+    assert fm.meta["features_assigned"] == [4]
+    # a thumbless grasp whose direction disagrees (> 20°) and that touches nothing within 20 mm: unclustered
+    y = np.array([0.0, 1.0, 0.0])
+    fm = F.extract_features(model_of(grasps[:4] + [_row_grasp(4, [0.085, 0, 0], y, thumb=False)]),
+                            F.FeatureParams(n_samples=0))
+    assert fm.grasps[4].body is None and fm.grasps[4].direction is not None
+    # partial grasps never make a body among themselves ...
+    lonely = [_row_grasp(0, [0.0, 0, 0], x), _row_grasp(1, [0.03, 0, 0], x),
+              _row_grasp(2, [0.5, 0, 0], x, thumb=False), _row_grasp(3, [0.52, 0, 0], x, thumb=False)]
+    fm = F.extract_features(model_of(lonely), F.FeatureParams(n_samples=0))
+    assert [g.body for g in fm.grasps] == [0, 0, None, None]
+    # ... but a fully observed grasp that eq. 12 left alone makes one with those that match it
+    alone = lonely[:2] + [_row_grasp(2, [0.5, 0, 0], x), _row_grasp(3, [0.52, 0, 0], x, thumb=False)]
+    fm = F.extract_features(model_of(alone), F.FeatureParams(n_samples=0))
+    assert [g.body for g in fm.grasps] == [0, 0, 1, 1]
+    assert fm.meta["features_assigned"] == [2, 3]
+    assert fm.bodies[1].grasps == (2, 3)
+    # the paper: unclustered
+    fm = F.extract_features(model_of(alone), F.FeatureParams(n_samples=0, assign_partial=False))
+    assert [g.body for g in fm.grasps] == [0, 0, None, None]
+
+
+def test_directionless_partial_grasps_join_by_contact_proximity():
+    x = np.array([1.0, 0.0, 0.0])
+    base = [_row_grasp(0, [0.0, 0, 0], x), _row_grasp(1, [0.03, 0, 0], x)]
+    thumb_plus_one = _row_grasp(2, [0.03, 0, 0], x, n=1)  # one thumb-finger pair: a center, no direction
+    near = dataclasses.replace(thumb_plus_one, contacts=np.array(thumb_plus_one.contacts) + [0.0, 0.015, 0.0])
+    far = dataclasses.replace(thumb_plus_one, contacts=np.array(thumb_plus_one.contacts) + [0.0, 0.025, 0.0])
+    none = dataclasses.replace(thumb_plus_one, contacts=np.full((5, 3), np.nan), contact_cov=None)
+    p = F.FeatureParams(n_samples=0)
+    assert F.extract_features(model_of(base + [near]), p).grasps[2].body == 0  # 15 mm from a body's contact
+    assert F.extract_features(model_of(base + [far]), p).grasps[2].body is None  # 25 mm: not the same place
+    assert F.extract_features(model_of(base + [far]), dataclasses.replace(p, assign_proximity_m=0.03)).grasps[2].body == 0
+    assert F.extract_features(model_of(base + [near]), dataclasses.replace(p, assign_proximity_m=0.0)).grasps[2].body is None
+    fm = F.extract_features(model_of(base + [none]), p)  # no contact point at all: nothing to place it by
+    assert fm.grasps[2].body is None and fm.meta["features_assigned"] == []
+    # a thumb-plus-one grasp in a body has a center, hence an approach vector and a GOBB of its own
+    g = F.extract_features(model_of(base + [near]), p).grasps[2]
+    assert g.center is not None and g.direction is None and g.gobb is not None
+
+
+def test_gobb_margin_is_stated_in_meta():
+    m, truth, parts, axes = synthetic_drill(0, cov=False)
+    assert F.extract_features(m, F.FeatureParams(n_samples=0)).meta["features_gobb_margin"].startswith("none: the model has no")
+    fm = F.extract_features(m, F.FeatureParams(n_samples=0, margin_m=0.004))
+    assert fm.meta["features_gobb_margin"].endswith("plus 0.004 m on every face")
+    own = F.extract_features(m, F.FeatureParams(n_samples=0))
+    for g, g0 in zip(fm.grasps, own.grasps):  # margin_m widens every face by exactly that much
+        np.testing.assert_allclose(g.gobb.extents, g0.gobb.extents + 0.008, atol=1e-12)
+    m, truth, parts, axes = synthetic_drill(0, cov=True)
+    assert "ellipsoids" in F.extract_features(m, F.FeatureParams(n_samples=0)).meta["features_gobb_margin"]
+    with pytest.raises(FeatureError, match="assign_proximity_m"):
+        F.FeatureParams(assign_proximity_m=-1.0)
+
+
+@pytest.mark.parametrize("method", ["svd", "graph"])
+def test_partial_pass_on_an_estimator_model_puts_grasps_on_their_true_part(method):
+    """End to end (drill, seed 1, 60 Hz, default noise): thumbless grasps reach the features; every grasp the
+    second pass places lands in the body of its true part's grasps, and ARI does not drop below the paper's."""
+    import drivers.sim as sim
+    from dualgrasp_fg.evaluate import evaluate, match_grasps
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = sim.simulate("drill", seed=1, rate=60.0, noise="default")
+    base = reconstruct(rec, method, features=False).model
+    fm = F.extract_features(base, F.FeatureParams(n_samples=16))
+    paper = F.extract_features(base, F.FeatureParams(n_samples=16, assign_partial=False))
+    assert fm.meta["features_assigned"], "no partially observed grasp in this recording any more"
+    matches = match_grasps(fm, rec)
+    part = {g.id: rec.truth.grasps[matches[g.id]].part for g in fm.grasps if g.id in matches}
+    for gid in fm.meta["features_assigned"]:
+        body = fm.grasps[gid].body
+        others = [part[i] for i in fm.bodies[body].grasps if i in part and i not in fm.meta["features_assigned"]]
+        assert others and max(set(others), key=others.count) == part[gid], (gid, part[gid], others)
+    assert evaluate(fm, rec)["clustering_ari"] >= evaluate(paper, rec)["clustering_ari"]
