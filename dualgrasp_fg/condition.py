@@ -10,17 +10,22 @@ moves and re-acquires a diode after a gap.
 
 What it does to a recording
 ---------------------------
-1. **Gate.** Two gated filters run over each track, one forward and one backward in time. A sighting whose
-   squared Mahalanobis distance to a filter's prediction ``d^2 = |z - x^-|^2 / (P^-_pp + r^2)`` exceeds the
-   chi-square(3) quantile ``gate_probability`` is *flagged* by that filter and not used by it. A sighting is
-   **rejected** when every filter that had information there flags it (and at least one had): an outlier is
-   unexpected from both sides, while a good sighting right after a gap or at the start of a track, where one
-   direction knows nothing, is judged by the other. A filter that has flagged everything for ``reset_after_s``
+1. **Gate.** Two gated filters run over each track, one forward and one backward in time. Each keeps out of
+   its own update the sightings whose squared Mahalanobis distance to its prediction
+   ``d^2 = |z - x^-|^2 / (P^-_pp + r^2)`` exceeds the chi-square(3) quantile ``gate_probability`` (it *flags*
+   them). The verdict on a sighting fuses the two predictions of it — the forward one from the sightings
+   before it, the backward one from those after — into the leave-one-out (two-filter smoother) prediction
+   ``P_c = (1/P_f + 1/P_b)^-1``, ``x_c = P_c (x_f/P_f + x_b/P_b)``, and the sighting is **rejected** when
+   ``|z - x_c|^2 / (P_c + r^2)`` exceeds the same quantile (:func:`_combine`). Each side counts by what it
+   knows: right after a gap, where one direction knows nothing (or has just restarted and predicts
+   centimetres wide), the other decides. A filter that has used fewer than ``_CONFIRM`` (6) sightings since it
+   started is not fused with a confirmed one (it may have started on an outlier), and a filter that flags the
+   first sighting after its start restarts there. A filter that has flagged everything for ``reset_after_s``
    restarts from the current sighting (re-acquisition after a real jump), and a filter that has used nothing
-   for ``reset_gap_s`` starts afresh (after that long its prediction carries no useful information). A kept
-   sighting flagged by one filter is *contested*; a run of contested sightings with rejected ones right
-   before and after it lies inside an outlier burst (each filter, coasting through a long reflection, ends up
-   taking a few of its sightings) and is rejected too.
+   for ``reset_gap_s`` starts afresh. A kept sighting flagged by one filter is *contested*; a run of contested
+   sightings with rejected ones right before and after it lies inside an outlier burst and is rejected too.
+   (Before this, a sighting was rejected only when every informed filter flagged it; at 120 Hz that let a
+   quarter of the simulator's outliers through, most of them next to a gap.)
 2. **Fill.** With the rejected sightings removed, a Kalman filter + Rauch-Tung-Striebel smoother runs around
    each *interior* gap (seen on both sides, by uncontested sightings) of at most ``max_gap_s``, and its
    samples get the smoothed position. Longer gaps, and gaps at the start or end of a track, stay NaN.
@@ -41,9 +46,13 @@ about 150 times slower). 120 s of both gloves at 480 Hz take a few seconds (benc
 
 Limits
 ------
-At low rates a hand moves centimetres between frames in ways no smooth model predicts: at 25 Hz the gate
-catches only gross outliers (on the simulator's 2-6 cm reflections about a third to a half of them), at
-100 Hz most, at 480 Hz all.
+At low rates a hand moves centimetres between frames in ways no smooth model predicts, and the motion scales
+estimated from finite differences are inflated by the mocap noise: at 25 Hz the model's spread is about ten
+times the actual innovations' (median d^2 0.27 against chi-square(3)'s 2.37 on the simulator) and the gate
+catches only about two thirds of the simulator's 2-6 cm reflections; from 120 Hz up it meets >= 95 %
+(benchmarks/bench_frontend.py). ``scale_window_s`` rescales the gate by the track's local robust innovation
+scale; it is off by default: at 25 Hz it catches every outlier but rejects ~1 % of good sightings, which are
+mostly next to outliers a one-sided filter took.
 """
 
 from __future__ import annotations
@@ -68,6 +77,7 @@ __all__ = [
     "gap_runs",
 ]
 
+_CONFIRM = 6  # sightings a (re)started filter must have used before its prediction is fused with the other side's
 _N_STD_FLOOR = 5e-5  # m: the noise estimate is never below 0.05 mm (no optical mocap is that precise)
 
 
@@ -103,6 +113,9 @@ class ConditionParams:
         A filter that has not used a sighting for this long starts afresh.
     reset_after_s : float
         A filter that has flagged every sighting for this long restarts from the current one.
+    scale_window_s : float
+        Half-width (s) of the window over which the gate measures the track's own robust innovation scale
+        (see the module docstring, *Gate*); 0 turns it off (the model's spread alone).
     chunk_frames, chunk_overlap_frames : int
         Batching of long tracks (see the module docstring); the overlap is raised to at least four times
         the longest fillable gap.
@@ -120,6 +133,7 @@ class ConditionParams:
     max_gap_s: float = 0.05
     reset_gap_s: float = 0.25
     reset_after_s: float = 0.2
+    scale_window_s: float = 0.0
     chunk_frames: int = 2048
     chunk_overlap_frames: int = 256
     backend: str = "numpy"
@@ -138,6 +152,7 @@ class ConditionParams:
                 pos(n)
         for n in ("reset_gap_s", "reset_after_s"):
             pos(n)
+        pos("scale_window_s", allow_zero=True)
         pos("max_gap_s", allow_zero=True)
         if not 0.5 < self.gate_probability < 1.0:
             raise ConditioningError(f"ConditionParams.gate_probability must lie in (0.5, 1), got {self.gate_probability!r}")
@@ -332,6 +347,7 @@ class _Model:
     thr: float  # gate on d^2 (inf: no gate)
     reset_gap: float
     reset_after: float
+    scale_window: float = 0.0  # half-width (s) of the gate's robust local innovation scale (0: none)
 
 
 def _q(dt, sa2):
@@ -372,14 +388,17 @@ def _predict(P, x, d, h, m: _Model, q):
     x[1] += d * x[2]
 
 
-def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool):
+def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool, predictions: bool = False):
     """One Kalman filter pass over N tracks (gated when ``m.thr`` is finite).
 
     ``z`` [N, L, 3] (NaN: not seen), ``dt`` [N, L] (``dt[:, k]`` from step k-1 to k). The x, y and z axes
     share one covariance (``m.order`` x ``m.order``, kept as its upper-triangle entries). Returns ``flag``
     [N, L] (sighting flagged by the gate), ``informed`` [N, L] (the filter had information when the sighting
     came) and, with ``store``, the filtered states [N, L, 3, order], filtered and predicted covariance entries
-    [N, L, entries] and ``linked`` [N, L] (step k was predicted from step k-1) for :func:`_rts`.
+    [N, L, entries] and ``linked`` [N, L] (step k was predicted from step k-1) for :func:`_rts`; with
+    ``predictions``, instead, the predicted position [N, L, 3] and its variance per axis [N, L] at each step
+    (from the sightings before it; NaN where the filter had no information) and whether the filter was still
+    unconfirmed there (fewer than ``_CONFIRM`` sightings used since its start), for :func:`_combine`.
     """
     N, L, _ = z.shape
     n = m.order
@@ -404,6 +423,7 @@ def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool):
     since = np.zeros(N)  # time since the last used sighting
     rej = np.zeros(N)  # duration of the current run of flagged sightings
     inrej = np.zeros(N, bool)
+    nused = np.zeros(N, np.int64)  # sightings used since the filter (re)started
     flag = np.zeros((L, N), bool)
     informed = np.zeros((L, N), bool)
     if store:
@@ -411,6 +431,10 @@ def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool):
         Pf = np.full((L, ne, N), np.nan)
         Pp = np.full((L, ne, N), np.nan)
         linked = np.zeros((L, N), bool)
+    if predictions:
+        xp = np.full((L, 3, N), np.nan)
+        vp = np.full((L, N), np.nan)
+        young = np.zeros((L, N), bool)
     gate = math.isfinite(m.thr)
     no = np.zeros(N, bool)
     for k in range(L):
@@ -426,13 +450,18 @@ def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool):
             linked[k] = init
             Pp[k] = P
         inf_k = init & sk
+        if predictions:
+            xp[k][:, init] = x[0][:, init]
+            vp[k][init] = P[0][init]
+            young[k] = init & (nused < _CONFIRM)
         S = P[0] + m.r2
         y = zz[k] - x[0]  # [3, N]
         if gate:
             d2 = np.einsum("ij,ij->j", y, y) / S
             fl = inf_k & (d2 > m.thr)
-            # re-acquisition: a filter that flagged everything for reset_after restarts here
-            restart = fl & inrej & (rej >= m.reset_after)
+            # re-acquisition: a filter that flagged everything for reset_after restarts here, and so does one
+            # that flags the first sighting after its start (it started on an outlier)
+            restart = fl & ((inrej & (rej >= m.reset_after)) | (nused == 1))
             fl ^= restart
             flag[k] = fl
             upd = inf_k & ~fl & ~restart
@@ -457,6 +486,8 @@ def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool):
                 linked[k, new] = False
         used = upd | new
         since[used] = 0.0
+        nused[upd] += 1
+        nused[new] = 1
         if gate:
             rej[fl & ~inrej] = 0.0  # a run of flagged sightings starts
             inrej = (inrej | fl) & ~used
@@ -465,6 +496,8 @@ def _forward(z: np.ndarray, dt: np.ndarray, m: _Model, store: bool):
             Pf[k][:, init] = P[:, init]
     if store:
         return flag.T, informed.T, (xs.transpose(3, 0, 2, 1), Pf.transpose(2, 0, 1), Pp.transpose(2, 0, 1), linked.T)
+    if predictions:
+        return flag.T, informed.T, (xp.transpose(2, 0, 1), vp.T, young.T)
     return flag.T, informed.T, None
 
 
@@ -509,13 +542,102 @@ def _rts(dt, xs, Pf, Pp, linked):
     return xsm[..., 0], Ps[..., 0, 0]
 
 
-def _combine(fwd_flag, fwd_inf, bwd_flag, bwd_inf):
-    """Rejected = flagged by every filter that was informed there, with at least one informed; contested =
-    kept, but flagged by one informed filter."""
+def _combine(z, fwd_flag, fwd_inf, fwd_pred, bwd_flag, bwd_inf, bwd_pred, r2: float, thr: float):
+    """The gate's verdict on each sighting from both filters' predictions of it.
+
+    The forward filter predicts sighting k from the sightings before it, ``N(x_f, P_f)`` per axis, the backward
+    filter from those after it, ``N(x_b, P_b)``; given the track they are independent, so the leave-one-out
+    (two-filter smoother) prediction of k is their fusion ``P_c = (1/P_f + 1/P_b)^-1``,
+    ``x_c = P_c (x_f / P_f + x_b / P_b)`` (only the informed side where one knows nothing). A sighting is
+    judged by ``d^2 = |z - x_c|^2 / (P_c + r^2)`` (see :func:`_decide`): each side counts by what it knows, so
+    a filter that has just restarted after a gap (a wide prediction) no longer vetoes what the other side
+    clearly sees as an outlier, and a sighting surrounded by good ones is judged on both sides at once.
+
+    Parameters
+    ----------
+    z : (n, T, 3) sightings (NaN: unseen)
+    fwd_flag, fwd_inf, bwd_flag, bwd_inf : (n, T) bool
+        Each filter's own gate flags and whether it had information there.
+    fwd_pred, bwd_pred : ((n, T, 3), (n, T), (n, T) bool)
+        Each filter's predicted position, its variance per axis and whether it was unconfirmed (from
+        :func:`_forward`). An unconfirmed side (fewer than ``_CONFIRM`` sightings since it started: it may have
+        started on an outlier) is left out where the other side is confirmed.
+
+    Returns
+    -------
+    d2 : (n, T) float
+        The fused squared Mahalanobis distance (NaN where neither filter was informed or nothing was seen).
+    s : (n, T) float
+        Its denominator ``P_c + r^2`` (metres^2 per axis).
+    flagged : (n, T) bool
+        Flagged by at least one informed filter's own gate.
+    """
     ff = fwd_flag & fwd_inf
     bf = bwd_flag & bwd_inf
-    rejected = (ff | ~fwd_inf) & (bf | ~bwd_inf) & (fwd_inf | bwd_inf)
-    return rejected, (ff | bf) & ~rejected
+    # a filter that has only just (re)started may have started on an outlier: its prediction is not fused
+    # with a confirmed one from the other side (track confirmation); two unconfirmed sides are fused
+    fuse_f = fwd_inf & ~(fwd_pred[2] & bwd_inf & ~bwd_pred[2])
+    fuse_b = bwd_inf & ~(bwd_pred[2] & fwd_inf & ~fwd_pred[2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wf = np.where(fuse_f, 1.0 / fwd_pred[1], 0.0)
+        wb = np.where(fuse_b, 1.0 / bwd_pred[1], 0.0)
+        w = wf + wb
+        xc = (np.where(fuse_f[..., None], fwd_pred[0], 0.0) * wf[..., None]
+              + np.where(fuse_b[..., None], bwd_pred[0], 0.0) * wb[..., None]) / w[..., None]
+        S = 1.0 / w + r2
+        d2 = np.sum((z - xc) ** 2, axis=-1) / S
+    ok = (fwd_inf | bwd_inf) & (w > 0) & ~np.isnan(d2)
+    return np.where(ok, d2, np.nan), np.where(ok, S, np.nan), ff | bf
+
+
+def _decide(d2, S, flagged, t, r2: float, thr: float, scale_window_s: float):
+    """Rejected and contested sightings from the fused distances of :func:`_combine`, with a robust scale.
+
+    The model's predicted spread is set for the recording's fastest moves (:func:`estimate_motion`), so where
+    the hand moves gently — most of the time, and at low frame rates by far the largest part of the spread —
+    it is too wide and lets centimetre outliers through. Each sighting's ``d^2`` is therefore rescaled by the
+    local robust innovation scale ``kappa = median(d^2) / median(chi2_3)`` over the track's own sightings within
+    ``scale_window_s`` of it (medians of 0.25 s bins, then the median of the bins in the window; blind to the
+    odd outlier), never widened (``kappa <= 1``) and never narrower than the sighting's own white noise
+    (``kappa S >= r^2``): ``d^2_eff = |z - x_c|^2 / max(kappa S, r^2)``. Where the model fits
+    (480 Hz, kappa ~ 1) this changes nothing. Works on (n, T) arrays; ``t`` (T,) timestamps.
+    """
+    from scipy.stats import chi2
+
+    n, T = d2.shape
+    kappa = np.ones((n, T))
+    if scale_window_s > 0 and T > 1:
+        med = float(chi2.median(3))
+        b = np.floor((t - t[0]) / 0.25).astype(np.int64)
+        nb = int(b[-1]) + 1
+        half = max(1, int(round(scale_window_s / 0.25)))
+        for i in range(n):
+            ok = np.isfinite(d2[i])
+            if ok.sum() < 20:
+                continue
+            order = np.lexsort((d2[i][ok], b[ok]))  # by bin, then by value
+            bins = b[ok][order]
+            vals = d2[i][ok][order]
+            starts = np.searchsorted(bins, np.arange(nb))
+            ends = np.searchsorted(bins, np.arange(nb), side="right")
+            cnt = ends - starts
+            bm = np.full(nb, np.nan)
+            has = cnt > 0
+            bm[has] = vals[starts[has] + (cnt[has] - 1) // 2]  # lower median of each bin
+            pad = np.r_[np.full(half, np.nan), bm, np.full(half, np.nan)]
+            win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
+            with np.errstate(all="ignore"):
+                import warnings
+
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    loc = np.nanmedian(win, axis=1)
+            loc = np.where(np.isfinite(loc), loc / med, 1.0)
+            kappa[i] = np.minimum(loc[b], 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        eff = d2 * S / np.maximum(kappa * S, r2)
+    rejected = np.isfinite(eff) & (eff > thr)
+    return rejected, flagged & ~rejected
 
 
 def _sandwich(rejected: np.ndarray, contested: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -548,7 +670,8 @@ def _windows(T: int, chunk: int, overlap: int):
     return out
 
 
-def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: int, overlap: int, fill_mask):
+def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: int, overlap: int, fill_mask,
+                 passes: int = 1):
     """Gate and smooth tracks Z [n, T, 3]; returns rejected [n, T], smoothed pos [n, T, 3], var [n, T].
 
     The gate runs on chunks of the tracks side by side (see the module docstring); the smoother runs on one
@@ -572,17 +695,35 @@ def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: 
     win = _windows(T, chunk, overlap)
     spans = [(i, ws, we) for ws, we, _, _ in win for i in range(n)]
     zb, db = batch(Z, spans)
-    ff, fi, _ = _forward(zb, db, gated, store=False)
     dr = np.roll(db[:, ::-1], 1, axis=1)
     dr[:, 0] = 0.0
-    bf, bi, _ = _forward(zb[:, ::-1], dr, gated, store=False)
-    rb, cb = _combine(ff, fi, bf[:, ::-1], bi[:, ::-1])
-    rejected = np.empty((n, T), bool)
-    contested = np.empty((n, T), bool)
-    for r, (i, ws, we) in enumerate(spans):
-        es, ee = win[r // n][2:]
-        rejected[i, es:ee] = rb[r, es - ws : ee - ws]
-        contested[i, es:ee] = cb[r, es - ws : ee - ws]
+
+    def gate_pass(src):
+        """Both gated filters over the tracks ``src`` (sightings removed as NaN), judging every sighting of Z."""
+        sb_, _ = batch(src, spans)
+        unseen = np.isnan(sb_[..., 0])
+        ff, fi, fp = _forward(sb_, db, gated, store=False, predictions=True)
+        bf, bi, bp = _forward(sb_[:, ::-1], dr, gated, store=False, predictions=True)
+        bf, bi, bp = bf[:, ::-1], bi[:, ::-1], tuple(a[:, ::-1] for a in bp)
+        # a sighting removed from src is still judged by the filters' predictions of it
+        fi = fi | (unseen & np.isfinite(fp[1]))
+        bi = bi | (unseen & np.isfinite(bp[1]))
+        db2, sb, flb = _combine(zb, ff, fi, fp, bf, bi, bp, gated.r2, gated.thr)
+        d2 = np.empty((n, T))
+        S = np.empty((n, T))
+        flagged = np.empty((n, T), bool)
+        for r, (i, ws, we) in enumerate(spans):
+            es, ee = win[r // n][2:]
+            d2[i, es:ee] = db2[r, es - ws : ee - ws]
+            S[i, es:ee] = sb[r, es - ws : ee - ws]
+            flagged[i, es:ee] = flb[r, es - ws : ee - ws]
+        return _decide(d2, S, flagged, t, gated.r2, gated.thr, gated.scale_window)
+
+    rejected, contested = gate_pass(Z)
+    for _ in range(passes - 1):
+        # again, with the rejected sightings out of the filters: an outlier a filter took no longer pulls its
+        # predictions of the good sightings next to it
+        rejected, contested = gate_pass(np.where(rejected[..., None], np.nan, Z))
     seen = ~np.isnan(Z[..., 0])
     rejected = _sandwich(rejected, contested, seen)
     contested &= ~rejected
@@ -634,8 +775,12 @@ def _filterpy_pass(z: np.ndarray, t: np.ndarray, m: _Model, store: bool):
 
     flag = np.zeros(T, bool)
     informed = np.zeros(T, bool)
+    xp = np.full((T, 3), np.nan)  # predicted position and its variance per axis (before each update)
+    vp = np.full(T, np.nan)
+    young = np.zeros(T, bool)
     init = False
     since = rej = 0.0
+    nused = 0
     inrej = False
     segs, cur = [], None  # filtered (k, x, P, F, Q) of each stretch between restarts
     for k in range(T):
@@ -653,12 +798,16 @@ def _filterpy_pass(z: np.ndarray, t: np.ndarray, m: _Model, store: bool):
             init = False
         seen = not np.isnan(z[k, 0])
         restart = False
+        if init:
+            xp[k] = kf.x[[0, n, 2 * n], 0]
+            vp[k] = kf.P[0, 0]
+            young[k] = nused < _CONFIRM
         if init and seen:
             y = z[k] - kf.H @ kf.x[:, 0]
             S = kf.H @ kf.P @ kf.H.T + kf.R
             d2 = float(y @ np.linalg.solve(S, y))
             fl = d2 > m.thr
-            if fl and inrej and rej >= m.reset_after:
+            if fl and ((inrej and rej >= m.reset_after) or nused == 1):
                 restart, fl = True, False
             flag[k] = fl
             informed[k] = not restart
@@ -667,7 +816,10 @@ def _filterpy_pass(z: np.ndarray, t: np.ndarray, m: _Model, store: bool):
             used = not fl
         else:
             used = seen
+        if used and init and not restart:
+            nused += 1
         if seen and (not init or restart):
+            nused = 1
             kf.x = np.zeros((3 * n, 1))
             kf.x[[0, n, 2 * n], 0] = z[k]
             kf.P = np.diag(prior)
@@ -685,7 +837,7 @@ def _filterpy_pass(z: np.ndarray, t: np.ndarray, m: _Model, store: bool):
         elif store:
             cur = None
     if not store:
-        return flag, informed, None
+        return flag, informed, (xp, vp, young)
     pos = np.full((T, 3), np.nan)
     var = np.full(T, np.nan)
     for seg in segs:
@@ -705,9 +857,11 @@ def _run_filterpy(Z, t, m, gated, fill_mask):
     tr = -t[::-1]
     contested = np.zeros((n, T), bool)
     for i in range(n):
-        ff, fi, _ = _filterpy_pass(Z[i], t, gated, store=False)
-        bf, bi, _ = _filterpy_pass(Z[i][::-1], tr, gated, store=False)
-        rejected[i], contested[i] = _combine(ff, fi, bf[::-1], bi[::-1])
+        ff, fi, fp = _filterpy_pass(Z[i], t, gated, store=False)
+        bf, bi, bp = _filterpy_pass(Z[i][::-1], tr, gated, store=False)
+        d2, S, fl = _combine(Z[i][None], ff[None], fi[None], tuple(a[None] for a in fp), bf[None, ::-1],
+                             bi[None, ::-1], tuple(a[None, ::-1] for a in bp), gated.r2, gated.thr)
+        rejected[i], contested[i] = (a[0] for a in _decide(d2, S, fl, t, gated.r2, gated.thr, gated.scale_window))
     rejected = _sandwich(rejected, contested, ~np.isnan(Z[..., 0]))
     contested &= ~rejected
     clean = np.where(rejected[..., None], np.nan, Z)
@@ -765,7 +919,7 @@ def condition_recording(rec: Recording, params: ConditionParams | None = None) -
         model = _Model(3, noise**2, jerk**2, 2, vstd**2, accel**2, math.inf, p.reset_gap_s, p.reset_after_s)
     else:
         model = _Model(2, noise**2, accel**2, 0, vstd**2, 0.0, math.inf, p.reset_gap_s, p.reset_after_s)
-    gated = dataclasses.replace(model, thr=thr)
+    gated = dataclasses.replace(model, thr=thr, scale_window=float(p.scale_window_s))
 
     D = np.asarray(rec.diodes).reshape(T, 18, 3).transpose(1, 0, 2)  # [18, T, 3]
     seen_in = ~np.isnan(D[..., 0])

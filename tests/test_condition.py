@@ -166,8 +166,11 @@ def test_outlier_at_track_start_and_after_reacquisition():
     meas[1200, 0, 0] += [0.02, 0.02, 0.0]  # ... and the first sighting after it is bad
     cond, rep = condition_recording(Recording(t=t, diodes=meas, fsr=None))
     assert rep.rejected[0, 0, 0] and rep.rejected[1200, 0, 0]
+    # a filter that started on the reflection restarts at the next sighting instead of rejecting the good ones
     assert rep.rejected[:, 0, 0].sum() == 2
-    assert rep.rejected.sum() == 2
+    # the other tracks: the fused two-sided gate's own false-alarm rate (1e-4 per sighting at p = 0.9999; the
+    # hand's fastest moves are where the model is tightest), nothing more
+    assert rep.rejected.sum() - 2 <= max(1, 5e-4 * rep.n_seen)
 
 
 def test_rigid_motion_of_the_world_changes_nothing():
@@ -284,3 +287,23 @@ def test_simulated_fills(simulated):
                 for a, b in zip(s[long_or_open], e[long_or_open]):
                     assert not f[a:b, h, d].any(), (obj, h, d, a, b)
     assert np.concatenate(within).mean() >= 0.97
+
+
+def test_an_outlier_next_to_a_gap_is_judged_by_the_side_that_knows():
+    """Right before a long gap, the backward filter has only just started (its prediction is centimetres
+    wide) and the forward filter alone knows where the diode should be: the fused two-sided prediction lets
+    it decide. (The earlier rule, 'rejected only if every informed filter flags it', kept such outliers.)"""
+    rate, T = 120.0, 1200
+    t, truth = hand_motion(T, rate, seed=11, amp=0.05)
+    rng = np.random.default_rng(11)
+    meas = truth + 3e-4 * rng.standard_normal(truth.shape)
+    ks = [200, 500, 800]
+    for k in ks:
+        meas[k + 1 : k + 45, 0, 0] = np.nan  # a 0.37 s occlusion right after the outlier ...
+        meas[k, 0, 0] += [0.0, 0.0, 0.02]  # ... which is 2 cm off
+        meas[k + 100 : k + 145, 1, 2] = np.nan  # and the mirror case: an outlier right after a gap
+        meas[k + 145, 1, 2] += [0.02, 0.0, 0.0]
+    _, rep = condition_recording(Recording(t=t, diodes=meas, fsr=None))
+    for k in ks:
+        assert rep.rejected[k, 0, 0] and rep.rejected[k + 145, 1, 2]
+    assert rep.rejected.sum() - 2 * len(ks) <= max(1, 5e-4 * rep.n_seen)
