@@ -11,10 +11,15 @@ then ``features.extract_features(model, FeatureParams(**--set))`` and ``evaluate
 object and method: the mean and the worst ``clustering_ari`` and ``gobb_containment`` (true contact points)
 over the seeds, and the mean / max angle between a body's axis and the true axis of the cylindrical part most
 of its grasps hold (bodies of >= 3 grasps), plus the fraction of matched grasps that end up unclustered.
+Also: "ARI seen", the same ARI over only the grasps that reached the features with at least one contact point
+(a grasp whose nails were never seen has nothing to be clustered by); "assigned / wrong", how many grasps
+the second pass (``FeatureParams.assign_partial``) placed and how many of them landed in a body whose other
+grasps are mostly on another part; the number of bodies per seed, and the smallest share of the matched
+grasps in the largest body (for the one-body objects: bottle, orange).
 
 ``--diagnose`` prints, per recording, every matched grasp: its true part, the number of contact points it
 reached the features with, whether it has a direction, and its body (``-`` unclustered; ``*`` marks a grasp
-given its body by the proximity pass), then the parts split across bodies and the bodies that join parts.
+given its body by the second pass, with its rule), then the parts split across bodies and the bodies that join parts.
 
 Not a test: the cache makes a rerun cheap, the first run estimates 2 x 25 recordings (a few minutes).
 """
@@ -82,6 +87,28 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
             errs.append(_angle_deg(b.axis, axes[major]))
     unclustered = [g.id for g in fm.grasps if g.id in part and g.body is None]
     assigned = set(fm.meta.get("features_assigned", []))
+    rules = dict((int(i), r) for i, r in fm.meta.get("features_assignment", []))
+    # a grasp the second pass placed is wrong when its true part is not the majority of its body's grasps that
+    # eq. 12 clustered (or, in a body the pass made, the part of its anchor)
+    wrong = []
+    for gid in assigned:
+        g = fm.grasps[gid]
+        members = fm.bodies[g.body].grasps
+        others = [part[i] for i in members if i in part and i not in assigned]
+        if not others:  # a body the pass made: its anchor (the fully observed grasp eq. 12 left alone)
+            others = [part[i] for i in members if i in part and rules.get(i) == "anchor"]
+        if rules.get(gid) == "anchor":
+            continue
+        if gid in part and (not others or max(sorted(set(others)), key=others.count) != part[gid]):
+            wrong.append(gid)
+    # ARI over the grasps that reached the features with at least one contact point
+    from dualgrasp_fg.features import adjusted_rand_index, body_labels
+
+    seen = [g.id for g in fm.grasps if g.id in part and len(_atom_rows(g)) > 0]
+    labels = dict(zip([g.id for g in fm.grasps], body_labels(fm)))
+    ari_seen = adjusted_rand_index([labels[i] for i in seen], [part[i] for i in seen]) if len(seen) >= 2 else None
+    sizes = sorted((len([i for i in b.grasps if i in part]) for b in fm.bodies), reverse=True)
+    largest = sizes[0] / len(part) if sizes and part else 0.0
     if diagnose:
         print(f"  {label}: ARI {ev['clustering_ari']}, containment {ev['gobb_containment']}")
         for g in fm.grasps:
@@ -89,7 +116,7 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
                 print(f"    grasp {g.id:2d} ({g.hand_name}) unmatched")
                 continue
             n = len(_atom_rows(g))
-            mark = "*" if g.id in assigned else " "
+            mark = (f"* ({rules.get(g.id, '?')}{', WRONG' if g.id in wrong else ''})" if g.id in assigned else "")
             print(f"    grasp {g.id:2d} ({g.hand_name:5s}) part {part[g.id]:8s} contacts {n} "
                   f"dir {'y' if g.direction is not None else 'n'} body {'-' if g.body is None else g.body}{mark}")
         by_part: dict[str, set] = {}
@@ -100,8 +127,9 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
                 by_body.setdefault(g.body, set()).add(part[g.id])
         print("    split parts:", {k: sorted(v) for k, v in by_part.items() if len(v) > 1},
               " merged bodies:", {k: sorted(v) for k, v in by_body.items() if len(v) > 1})
-    return {"ari": ev["clustering_ari"], "containment": ev["gobb_containment"], "axis_errors": errs,
-            "unclustered": len(unclustered), "matched": len(part), "bodies": len(fm.bodies)}
+    return {"ari": ev["clustering_ari"], "ari_seen": ari_seen, "containment": ev["gobb_containment"],
+            "axis_errors": errs, "unclustered": len(unclustered), "matched": len(part), "bodies": len(fm.bodies),
+            "assigned": len(assigned), "wrong": len(wrong), "largest_body": largest}
 
 
 def _parse_set(items) -> dict:
@@ -145,17 +173,21 @@ def main(argv=None) -> int:
                 if args.json:
                     print(json.dumps({"method": method, "object": obj, "seed": seed, **r}))
             aris = [r["ari"] for r in res if r["ari"] is not None]
+            seen = [r["ari_seen"] for r in res if r["ari_seen"] is not None]
             conts = [r["containment"] for r in res if r["containment"] is not None]
             errs = [e for r in res for e in r["axis_errors"]]
             unc = sum(r["unclustered"] for r in res) / max(1, sum(r["matched"] for r in res))
             rows.append((method, obj,
                          f"{statistics.mean(aris):.3f} ({min(aris):.3f})" if aris else "-",
+                         f"{statistics.mean(seen):.3f} ({min(seen):.3f})" if seen else "-",
                          f"{statistics.mean(conts):.3f} ({min(conts):.3f})" if conts else "-",
                          f"{statistics.mean(errs):.1f} / {max(errs):.1f} (n={len(errs)})" if errs else "-",
                          f"{unc:.2f}",
-                         " ".join(str(r["bodies"]) for r in res)))
-    head = ("method", "object", "ARI mean (worst)", "containment mean (worst)", "axis err deg mean / max",
-            "unclustered", "bodies per seed")
+                         f"{sum(r['assigned'] for r in res)} / {sum(r['wrong'] for r in res)}",
+                         " ".join(str(r["bodies"]) for r in res),
+                         f"{min(r['largest_body'] for r in res):.2f}"))
+    head = ("method", "object", "ARI mean (worst)", "ARI seen", "containment mean (worst)",
+            "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed", "largest body (min)")
     w = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
     for r in [head] + rows:
         print("  ".join(str(c).ljust(w[i]) for i, c in enumerate(r)))

@@ -54,8 +54,23 @@ The steps, and the exact reading of the paper this module implements:
    grasps are leaves: they never link groups of fully observed grasps, nor make a body among themselves,
    so they cannot merge parts that eq. 12 keeps apart; a fully observed grasp that eq. 12 left alone makes
    a body with the partial grasps that match it. Their contact points join their body's (so the GOBBs
-   bound them); the body axis uses the fully observed grasps. Grasps with no contact point at all stay
-   unclustered. The grasps this pass placed are listed in ``meta["features_assigned"]``.
+   bound them); the body axis uses the fully observed grasps. The grasps this pass placed are listed in
+   ``meta["features_assigned"]``, with the rule that placed each in ``meta["features_assignment"]``.
+
+   3c. **The hand model** (beyond the paper, :attr:`~FeatureParams.hand_model`, default on with 3b): a
+   grasp with no direction — no contact point at all (every nail hidden: 7 of the 50 graph models' grasps
+   above, 19 of the svd models'), or one thumb–finger pair — is matched (rule a of 3b) by the direction
+   and the center that its back-of-hand diodes predict. In a precision grasp the hand holds the part in
+   front of the palm with the finger row along the knuckles, so in the frame of BACK1–3
+   (:func:`hand_frame`) the grasp direction and center change little from grasp to grasp; the relation is
+   learned per hand from the same model's fully observed grasps (:func:`hand_models`; the mean center and
+   the principal direction in that frame) and used only where those grasps show it (RMS scatter within
+   :attr:`~FeatureParams.hand_model_max_deg`, 10°, and :attr:`~FeatureParams.hand_model_max_m`, 20 mm, from
+   at least :attr:`~FeatureParams.hand_model_min_grasps`, 3). Measured on the graph models above (drill,
+   hammer, phone, seeds 0–4, per hand): median scatter of the centers 5–15 mm, of the directions 1–5°. On
+   real hands it may be larger — the check then turns the model off. A grasp placed this way has its body
+   only: no direction, center, approach vector or GOBB of its own (a grasp with one thumb–finger pair keeps
+   its eq. 11 center and so gets an approach vector and a GOBB).
 4. **Approach vectors** (eq. 13): ``a_i = ((l_h1 + l_h2) / 2 + l_w) / 2`` from the hand configuration's
    BACK1, BACK2 and WRIST rows of ``diodes_object``, directed towards the grasp center ``c_i`` (unit
    vector). The wrist is not rigid with the hand (A2): the wrist row of ``diodes_object`` is, by the
@@ -136,7 +151,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from .errors import FeatureError
-from .layout import BACK1, BACK2, FINGERS, WRIST
+from .layout import BACK1, BACK2, BACK3, FINGERS, WRIST
 from .model import GOBB, Approach, Body, GraspEstimate, ObjectModel
 
 __all__ = [
@@ -148,6 +163,9 @@ __all__ = [
     "cluster_grasps",
     "partial_direction",
     "assign_partial_grasps",
+    "hand_frame",
+    "hand_models",
+    "predict_from_hand",
     "approach_vector",
     "body_axis",
     "build_gobb",
@@ -217,6 +235,17 @@ class FeatureParams:
         the largest distance (metres) from one of its contact points to a contact point of a body for it to
         join that body — touching the same place of the part. Default 20 mm, under the finger spacing (the
         scale of ``colocation_m``); 0 leaves such grasps unclustered.
+    hand_model : bool
+        Beyond the paper (module docstring, step 3c; only with ``assign_partial``): a grasp with no direction
+        (no contact point, or one thumb–finger pair) is matched by the direction and center that the hand's
+        back diodes (BACK1–3) predict, learned from the same hand's fully observed grasps in the model —
+        when they show that relation to be stable (the three limits below). Default True.
+    hand_model_min_grasps : int
+        Fewest fully observed grasps of a hand (with BACK1–3 seen) to learn it from. Default 3.
+    hand_model_max_deg, hand_model_max_m : float
+        The hand model is used only when its grasps' directions lie within this RMS angle (degrees; default
+        10°, half of eq. 12's 20°) of their mean in the hand's back frame, and their centers within this RMS
+        distance (metres; default 20 mm, a quarter of eq. 12's 80 mm) of their mean.
     """
 
     angle_threshold_deg: float = 20.0
@@ -233,6 +262,10 @@ class FeatureParams:
     seed: int = 0
     assign_partial: bool = True
     assign_proximity_m: float = 0.020
+    hand_model: bool = True
+    hand_model_min_grasps: int = 3
+    hand_model_max_deg: float = 10.0
+    hand_model_max_m: float = 0.020
 
     def __post_init__(self) -> None:
         checks = [
@@ -249,6 +282,11 @@ class FeatureParams:
             (int(self.n_samples) == self.n_samples and self.n_samples >= 0, "n_samples must be an integer >= 0"),
             (isinstance(self.assign_partial, (bool, np.bool_)), "assign_partial must be True or False"),
             (self.assign_proximity_m >= 0.0, "assign_proximity_m must be >= 0 metres"),
+            (isinstance(self.hand_model, (bool, np.bool_)), "hand_model must be True or False"),
+            (int(self.hand_model_min_grasps) == self.hand_model_min_grasps and self.hand_model_min_grasps >= 2,
+             "hand_model_min_grasps must be an integer >= 2"),
+            (0.0 <= self.hand_model_max_deg <= 90.0 and self.hand_model_max_m >= 0.0,
+             "hand_model_max_deg must be in [0, 90] degrees and hand_model_max_m >= 0 metres"),
         ]
         for ok, msg in checks:
             if not (ok is True or ok == True):  # noqa: E712  (numpy bools)
@@ -256,7 +294,8 @@ class FeatureParams:
         if not all(math.isfinite(float(v)) for v in (self.angle_threshold_deg, self.distance_threshold_m, self.colocation_m,
                                                        self.axis_min_spread_m, self.contact_correlation,
                                                        self.margin_sigma, self.margin_m,
-                                                       self.assign_proximity_m)):
+                                                       self.assign_proximity_m, self.hand_model_max_deg,
+                                                       self.hand_model_max_m)):
             raise FeatureError(f"FeatureParams: thresholds must be finite numbers; got {self!r}")
 
 
@@ -431,13 +470,101 @@ def partial_direction(contacts: np.ndarray, fingers: Sequence[str]) -> tuple[np.
     return D / np.linalg.norm(D), loc
 
 
+def hand_frame(diodes_object: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The back-of-hand frame of a grasp from rows BACK1, BACK2, BACK3 of ``diodes_object`` ``[9, 3]``.
+
+    Returns ``(origin [3], R [3, 3])``: origin the three diodes' mean, rows of ``R`` the frame's axes in the
+    object frame — x from BACK1 to BACK2, z normal to the three, y = z x x — so ``R @ (p - origin)`` is ``p``
+    in the hand frame. None when a row is not finite or the three are (nearly) collinear.
+    """
+    b = np.asarray(diodes_object, float)[[BACK1, BACK2, BACK3]]
+    if not np.all(np.isfinite(b)):
+        return None
+    x = b[1] - b[0]
+    n = np.cross(x, b[2] - b[0])
+    nx, nn = np.linalg.norm(x), np.linalg.norm(n)
+    if nx < 1e-6 or nn < 1e-6 * nx:
+        return None
+    x, n = x / nx, n / nn
+    return b.mean(axis=0), np.stack([x, np.cross(n, x), n])
+
+
+def hand_models(
+    grasps: Sequence[GraspEstimate], directions: Sequence[np.ndarray | None], centers: Sequence[np.ndarray | None],
+    params: FeatureParams | None = None,
+) -> dict[int, dict[str, tuple[np.ndarray, float, int]]]:
+    """Per hand, the grasp direction and the grasp center in the back-of-hand frame (:func:`hand_frame`),
+    learned from the hand's grasps in the model (module docstring, step 3c).
+
+    Returns
+    -------
+    dict hand -> {"direction": (D_local [3], rms_angle_deg, n), "center": (c_local [3], rms_m, n)}
+        Learned from the hand's fully observed grasps (eqs. 10–11; a thumbless grasp's direction is exact but,
+        from fewer fingers, less certain: on simulated phone seed 0 one lay 26° off the others) with BACK1–3
+        seen: ``"direction"`` the principal axis of their ``sum D D^T`` in the hand frame, ``"center"`` the
+        mean of their centers there. Each only with at least ``hand_model_min_grasps`` grasps whose RMS
+        scatter about it is within ``hand_model_max_deg`` / ``hand_model_max_m``.
+    """
+    p = params or FeatureParams()
+    out: dict[int, dict[str, tuple[np.ndarray, float, int]]] = {}
+    for hand in sorted({g.hand for g in grasps}):
+        Ds, Cs = [], []
+        for i, g in enumerate(grasps):
+            if g.hand != hand or directions[i] is None or centers[i] is None:
+                continue
+            f = hand_frame(g.diodes_object)
+            if f is None:
+                continue
+            Ds.append(f[1] @ np.asarray(directions[i], float))
+            Cs.append(f[1] @ (np.asarray(centers[i], float) - f[0]))
+        model = {}
+        if len(Ds) >= p.hand_model_min_grasps:
+            Ds = np.stack(Ds)
+            _, V = np.linalg.eigh(Ds.T @ Ds)
+            D = V[:, -1]
+            rms_deg = float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(np.abs(Ds @ D), 0.0, 1.0))) ** 2)))
+            if rms_deg <= p.hand_model_max_deg:
+                model["direction"] = (D, rms_deg, len(Ds))
+        if len(Cs) >= p.hand_model_min_grasps:
+            Cs = np.stack(Cs)
+            c = Cs.mean(axis=0)
+            rms_m = float(np.sqrt(np.mean(np.sum((Cs - c) ** 2, axis=1))))
+            if rms_m <= p.hand_model_max_m:
+                model["center"] = (c, rms_m, len(Cs))
+        if model:
+            out[hand] = model
+    return out
+
+
+def predict_from_hand(
+    grasps: Sequence[GraspEstimate], directions: Sequence[np.ndarray | None], centers: Sequence[np.ndarray | None],
+    params: FeatureParams | None = None,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Grasp index -> (direction [3], center [3]) predicted from the hand model (:func:`hand_models`) for every
+    grasp without a direction whose BACK1–3 were seen and whose hand has a model; the center is the grasp's
+    own eq. 11 center where it has one (one thumb–finger pair), the predicted one otherwise."""
+    models = hand_models(grasps, directions, centers, params)
+    out = {}
+    for i, g in enumerate(grasps):
+        model = models.get(g.hand, {})
+        if directions[i] is not None or "direction" not in model or (centers[i] is None and "center" not in model):
+            continue
+        f = hand_frame(g.diodes_object)
+        if f is None:
+            continue
+        c = np.asarray(centers[i], float) if centers[i] is not None else f[0] + f[1].T @ model["center"][0]
+        out[i] = (f[1].T @ model["direction"][0], c)
+    return out
+
+
 def assign_partial_grasps(
     labels: np.ndarray,
     directions: Sequence[np.ndarray | None],
     centers: Sequence[np.ndarray | None],
     contacts: Sequence[np.ndarray],
     params: FeatureParams | None = None,
-) -> tuple[np.ndarray, list[int]]:
+    predicted: Mapping[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> tuple[np.ndarray, dict[int, str]]:
     """The second pass of the clustering (beyond the paper; module docstring, step 3b).
 
     Parameters
@@ -449,11 +576,17 @@ def assign_partial_grasps(
         thumbless one, whose direction comes from :func:`partial_direction`.
     contacts : sequence of (r, 3) arrays
         Per grasp, its finite contact points in the atom (metres).
+    predicted : mapping grasp index -> (D [3], location [3]), optional
+        For grasps without a direction: the direction and center that the hand model predicts (step 3c;
+        :func:`predict_from_hand`); they then go through rule a with these.
 
     Returns
     -------
     (labels, assigned)
-        New labels (bodies renumbered in the order of their first grasp) and the grasps the pass gave a body.
+        New labels (bodies renumbered in the order of their first grasp) and, for every grasp the pass gave a
+        body, by which rule: ``"direction"`` (a, its own eq. 10 direction), ``"hand"`` (a, the hand model's
+        prediction), ``"anchor"`` (a fully observed grasp that eq. 12 left alone, now the anchor of a body)
+        or ``"proximity"`` (b).
 
     Rules, for each grasp that eq. 12 left unclustered and is not fully observed:
 
@@ -473,38 +606,48 @@ def assign_partial_grasps(
     labels = np.asarray(labels, dtype=int).copy()
     G = len(labels)
     full = [j for j in range(G) if directions[j] is not None and centers[j] is not None]
-    partial = [i for i in range(G) if labels[i] < 0 and i not in set(full) and len(contacts[i]) > 0]
+    predicted = dict(predicted or {})
+    fullset = set(full)
+    partial = [i for i in range(G) if labels[i] < 0 and i not in fullset and (len(contacts[i]) > 0 or i in predicted)]
     if not partial or not full:
-        return labels, []
+        return labels, {}
     cos_min = math.cos(math.radians(p.angle_threshold_deg))
     Df = np.stack([np.asarray(directions[j], float) for j in full])
     Cf = np.stack([np.asarray(centers[j], float) for j in full])
     anchored: dict[int, list[int]] = {}
     rest = []
     for i in partial:
+        probe = None
         if directions[i] is not None:
-            loc = np.asarray(contacts[i], float).mean(axis=0)
-            d = np.linalg.norm(Cf - loc, axis=1)
-            ok = (np.abs(Df @ np.asarray(directions[i], float)) >= cos_min - 1e-12) & (d <= p.distance_threshold_m + 1e-12)
+            probe = (directions[i], np.asarray(contacts[i], float).mean(axis=0))
+        elif i in predicted:
+            probe = predicted[i]
+        if probe is not None:
+            d = np.linalg.norm(Cf - np.asarray(probe[1], float), axis=1)
+            ok = (np.abs(Df @ np.asarray(probe[0], float)) >= cos_min - 1e-12) & (d <= p.distance_threshold_m + 1e-12)
             if ok.any():
                 anchored.setdefault(full[int(np.flatnonzero(ok)[np.argmin(d[ok])])], []).append(i)
                 continue
         rest.append(i)
-    assigned: list[int] = []
+    assigned: dict[int, str] = {}
     next_label = int(labels.max()) + 1
     for j, leaves in anchored.items():
-        if labels[j] >= 0:
-            labels[leaves] = labels[j]
-            assigned.extend(leaves)
-        elif 1 + len(leaves) >= p.min_body_size:
-            labels[[j] + leaves] = next_label
+        if labels[j] < 0:
+            if 1 + len(leaves) < p.min_body_size:
+                rest.extend(leaves)
+                continue
+            labels[j] = next_label
             next_label += 1
-            assigned.extend([j] + leaves)
+            assigned[j] = "anchor"
+        labels[leaves] = labels[j]
+        assigned.update({i: "direction" if directions[i] is not None else "hand" for i in leaves})
     if p.assign_proximity_m > 0:
         body_pts = {b: np.concatenate([np.asarray(contacts[k], float).reshape(-1, 3) for k in np.flatnonzero(labels == b)])
                     for b in np.unique(labels[labels >= 0])}
         for i in rest:
             P = np.asarray(contacts[i], float).reshape(-1, 3)
+            if len(P) == 0:
+                continue
             best = None
             for b, Q in body_pts.items():  # the bodies as they were before this step: leaves do not chain
                 if len(Q) == 0:
@@ -514,12 +657,12 @@ def assign_partial_grasps(
                     best = (dmin, b)
             if best is not None:
                 labels[i] = best[1]
-                assigned.append(i)
+                assigned[i] = "proximity"
     # renumber: bodies 0, 1, ... in the order of their first grasp
     order = sorted(np.unique(labels[labels >= 0]), key=lambda b: int(np.flatnonzero(labels == b)[0]))
     remap = {int(b): n for n, b in enumerate(order)}
     labels = np.array([remap[int(l)] if l >= 0 else -1 for l in labels], dtype=int)
-    return labels, sorted(assigned)
+    return labels, dict(sorted(assigned.items()))
 
 
 # -- eq. 13 ----------------------------------------------------------------------------------------------
@@ -755,15 +898,16 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
         ccovs.append(center_covariance(g, p.contact_correlation) if c is not None else None)
         approaches.append(approach_vector(g, c))
     labels = cluster_grasps(dirs, centers, p)
-    assigned: list[int] = []
+    assigned: dict[int, str] = {}
     if p.assign_partial:
         # step 3b (beyond the paper): thumbless grasps get eq. 10's direction from their other fingers (exact),
         # then the partial grasps are given the bodies of the fully observed grasps they match
         for i, g in enumerate(grasps):
             if centers[i] is None:
                 dirs[i] = partial_direction(g.contacts, g.fingers)[0]
+        predicted = predict_from_hand(grasps, dirs, centers, p) if p.hand_model else {}
         labels, assigned = assign_partial_grasps(
-            labels, dirs, centers, [np.asarray(g.contacts, float)[_atom_rows(g)] for g in grasps], p)
+            labels, dirs, centers, [np.asarray(g.contacts, float)[_atom_rows(g)] for g in grasps], p, predicted)
 
     rng = np.random.default_rng(p.seed)
     gobbs: list[GOBB | None] = [None] * len(grasps)
@@ -841,7 +985,9 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
     if p.margin_m > 0:
         margin += f", plus {p.margin_m:.4g} m on every face"
     meta = {**dict(model.meta), "features": dataclasses.asdict(p),
-            "features_assigned": [int(grasps[i].id) for i in assigned], "features_gobb_margin": margin}
+            "features_assigned": [int(grasps[i].id) for i in assigned],
+            "features_assignment": [[int(grasps[i].id), rule] for i, rule in assigned.items()],
+            "features_gobb_margin": margin}
     return dataclasses.replace(model, grasps=tuple(new), bodies=tuple(bodies), meta=meta)
 
 

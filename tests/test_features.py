@@ -723,3 +723,78 @@ def test_partial_pass_on_an_estimator_model_puts_grasps_on_their_true_part(metho
         others = [part[i] for i in fm.bodies[body].grasps if i in part and i not in fm.meta["features_assigned"]]
         assert others and max(set(others), key=others.count) == part[gid], (gid, part[gid], others)
     assert evaluate(fm, rec)["clustering_ari"] >= evaluate(paper, rec)["clustering_ari"]
+
+
+# -- step 3c: the hand model for grasps with no direction ------------------------------------------------------
+
+
+def test_hand_frame_follows_the_back_diodes():
+    from scipy.spatial.transform import Rotation
+
+    d = np.full((9, 3), np.nan)
+    d[5], d[6], d[7] = [0.0, 0, 0], [0.03, 0, 0], [0.01, 0.02, 0]
+    o, R = F.hand_frame(d)
+    np.testing.assert_allclose(o, d[5:8].mean(axis=0))
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
+    Q = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
+    t = np.array([0.2, -0.4, 1.0])
+    o2, R2 = F.hand_frame(d @ Q.T + t)  # a rigid motion of the hand moves its frame with it
+    np.testing.assert_allclose(o2, Q @ o + t, atol=1e-12)
+    np.testing.assert_allclose(R2, R @ Q.T, atol=1e-12)
+    collinear = d.copy()
+    collinear[7] = [0.06, 0, 0]
+    assert F.hand_frame(collinear) is None
+    hidden = d.copy()
+    hidden[7] = np.nan
+    assert F.hand_frame(hidden) is None
+
+
+def _blank(g):
+    return dataclasses.replace(g, contacts=np.full((5, 3), np.nan),
+                               contact_cov=None if g.contact_cov is None else np.full((5, 3, 3), np.nan))
+
+
+def test_grasps_without_contacts_are_placed_by_the_hand_model():
+    """synthetic_drill's hands hold every grasp the same way relative to their back diodes (BACK1-3), as a
+    hand in a precision grasp does: a grasp whose nails were never seen is placed by what its back predicts."""
+    m, truth, parts, axes = synthetic_drill(1)
+    blank = {3, 8, 9}
+    m2 = dataclasses.replace(m, grasps=tuple(_blank(g) if g.id in blank else g for g in m.grasps))
+    fm = F.extract_features(m2, F.FeatureParams(n_samples=0))
+    assert F.adjusted_rand_index(F.body_labels(fm), parts) == 1.0
+    assert {i: r for i, r in fm.meta["features_assignment"]} == {i: "hand" for i in blank}
+    # one thumb-finger pair (a center, no direction): the hand model gives the direction, its own center stays
+    pair = dataclasses.replace(m2, grasps=tuple(_hide(g, ["middle", "ring", "little"]) if g.id == 5 else g
+                                                for g in m2.grasps))
+    fp = F.extract_features(pair, F.FeatureParams(n_samples=0))
+    assert dict(fp.meta["features_assignment"])[5] == "hand" and fp.grasps[5].body == fm.grasps[5].body
+    assert fp.grasps[5].direction is None and fp.grasps[5].center is not None and fp.grasps[5].gobb is not None
+    for i in blank:  # no contact point: no direction, center, approach or box of its own
+        g = fm.grasps[i]
+        assert g.direction is None and g.center is None and g.approach is None and g.gobb is None
+    off = F.extract_features(m2, F.FeatureParams(n_samples=0, hand_model=False))
+    assert all(off.grasps[i].body is None for i in blank)
+    # the model, learned per hand from the fully observed grasps, says how well it holds
+    dirs = [g.direction for g in fm.grasps]
+    cents = [g.center for g in fm.grasps]
+    models = F.hand_models(list(m2.grasps), dirs, cents)
+    for hand in (0, 1):
+        D, rms_deg, n = models[hand]["direction"]
+        assert n == sum(1 for g in m2.grasps if g.hand == hand and g.id not in blank)
+        assert rms_deg < 5.0 and models[hand]["center"][1] < 0.01
+    # a hand whose grasps do not agree in its frame gets no model: BACK3 anywhere turns the frame about
+    # BACK1->BACK2 at random, so the centers scatter (no center model) while the directions, along
+    # BACK1->BACK2 here, still agree; a grasp without contacts needs both, so nothing is predicted
+    rng = np.random.default_rng(0)
+    scrambled = []
+    for g in m2.grasps:
+        d = np.array(g.diodes_object)
+        d[7] = d[5] + rng.normal(0.0, 0.03, 3)
+        scrambled.append(dataclasses.replace(g, diodes_object=d))
+    sm = F.hand_models(scrambled, dirs, cents)
+    assert all("center" not in v and "direction" in v for v in sm.values()) and sm
+    fs = F.extract_features(dataclasses.replace(m2, grasps=tuple(scrambled)), F.FeatureParams(n_samples=0))
+    assert all(fs.grasps[i].body is None for i in blank)
+    # too few fully observed grasps of a hand (hand 0 has 5, hand 1 has 4): no model for it
+    assert set(F.hand_models(list(m2.grasps), dirs, cents, F.FeatureParams(hand_model_min_grasps=5))) == {0}
+    assert F.hand_models(list(m2.grasps), dirs, cents, F.FeatureParams(hand_model_min_grasps=6)) == {}
