@@ -1,7 +1,8 @@
 """Figures of an object model, like the paper's Fig. 8.
 
 :func:`plot_model` draws, in the model's object frame: the contact points (squares coloured by body for
-clustered grasps, grey triangles for unclustered ones), every grasp-oriented bounding box (GOBB) as a wire
+clustered grasps — hollow for the partially observed grasps that the features' second pass placed,
+``meta["features_assigned"]`` — grey triangles for unclustered ones), every grasp-oriented bounding box (GOBB) as a wire
 box in its body's colour, and every approach vector as a blue arrow from its origin ``a_i`` to the grasp
 center. Axes are 3D with equal aspect. Without an ``ax`` the figure has three views: a perspective one and
 two orthographic ones (looking down the object frame's z axis, and along its y axis).
@@ -50,15 +51,26 @@ def box_corners(box: GOBB) -> np.ndarray:
     return np.asarray(box.center) + (signs * half) @ np.asarray(box.axes)
 
 
+def _assigned(model: ObjectModel) -> set[int]:
+    """Ids of the grasps the features' second pass placed (features.py, steps 3b-3c), from the model's meta."""
+    meta = model.meta if isinstance(model.meta, dict) else dict(model.meta or {})
+    return {int(i) for i in meta.get("features_assigned", []) or []}
+
+
 def _draw(ax, model: ObjectModel) -> list[np.ndarray]:
     """Draw the model into one 3D axes; return the arrays of drawn points (for the limits)."""
     extent = []
+    assigned = _assigned(model)
     for g in model.grasps:
         pts = g.contact_points()
         if len(pts) == 0:
             continue
         extent.append(pts)
         clustered = g.body is not None
+        if clustered and g.id in assigned:  # hollow: in its body by the second pass, not by eq. 12
+            ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], marker="s", s=26, facecolors="none",
+                       edgecolors=_color(g.body), linewidths=1.1, depthshade=False, zorder=3)
+            continue
         ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], marker="s" if clustered else "^", s=26 if clustered else 34,
                    c=_color(g.body), edgecolors="k", linewidths=0.4, depthshade=False, zorder=3)
     for g in model.grasps:
@@ -108,6 +120,10 @@ def _legend_handles(model: ObjectModel):
         extra = f", approach spread {spread[b.id]:.0f}°" if b.id in spread else ""
         handles.append(Line2D([], [], ls="none", marker="s", mfc=_color(b.id), mec="k", mew=0.4, ms=6,
                               label=f"body {b.id} ({len(b.grasps)} grasps{extra})"))
+    n_as = sum(1 for g in model.grasps if g.body is not None and g.id in _assigned(model))
+    if n_as:
+        handles.append(Line2D([], [], ls="none", marker="s", mfc="none", mec="k", mew=1.0, ms=6,
+                              label=f"partially observed, placed by the second pass ({n_as} grasps)"))
     n_un = sum(1 for g in model.grasps if g.body is None)
     if n_un:
         handles.append(Line2D([], [], ls="none", marker="^", mfc=UNCLUSTERED_COLOR, mec="k", mew=0.4, ms=7,

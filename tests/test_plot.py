@@ -98,3 +98,30 @@ def test_bad_input_and_paths(tmp_path, drill):
 
     with pytest.raises(DualgraspError, match="3D axes"):
         plot.plot_model(drill, ax=Figure().add_subplot())
+
+
+def test_grasps_placed_by_the_second_pass_are_hollow(tmp_path):
+    """A grasp whose thumb was never seen joins its body by the features' second pass: drawn as a hollow
+    square in its body's colour, and named in the legend."""
+    from dualgrasp_fg.layout import FINGERS
+    from matplotlib.colors import to_rgba
+
+    m, *_ = synthetic_drill(0)
+    gs = list(m.grasps)
+    c = np.array(gs[2].contacts)
+    c[FINGERS.index("thumb")] = np.nan
+    gs[2] = dataclasses.replace(gs[2], contacts=c)
+    fm = F.extract_features(dataclasses.replace(m, grasps=tuple(gs)), F.FeatureParams(n_samples=0))
+    assert fm.meta["features_assigned"] == [2] and fm.grasps[2].body is not None
+    from matplotlib.figure import Figure
+
+    fig = Figure()
+    ax = fig.add_subplot(projection="3d")
+    plot.plot_model(fm, ax=ax)
+    scat = [col for col in ax.collections if hasattr(col, "_offsets3d") and len(col._offsets3d[0]) > 0]
+    hollow = [col for col in scat if len(col.get_facecolor()) == 0 or col.get_facecolor()[0][3] == 0.0]
+    assert len(hollow) == 1 and len(hollow[0]._offsets3d[0]) == len(fm.grasps[2].contact_points())
+    np.testing.assert_allclose(hollow[0].get_edgecolor()[0], to_rgba(plot.BODY_COLORS[fm.grasps[2].body]))
+    fig3 = plot.plot_model(fm, tmp_path / "fig.png")
+    labels = [t.get_text() for t in fig3.legends[0].get_texts()]
+    assert "partially observed, placed by the second pass (1 grasps)" in labels
