@@ -15,7 +15,9 @@ Also: "ARI seen", the same ARI over only the grasps that reached the features wi
 (a grasp whose nails were never seen has nothing to be clustered by); "assigned / wrong", how many grasps
 the second pass (``FeatureParams.assign_partial``) placed and how many of them landed in a body whose other
 grasps are mostly on another part; the number of bodies per seed, and the smallest share of the matched
-grasps in the largest body (for the one-body objects: bottle, orange).
+grasps in the largest body (for the one-body objects: bottle, orange), and the mean approach spread
+(``features.approach_spread_deg``, RMS angle to the mean approach) of the bodies of >= 3 grasps by their
+majority part (the paper: consistent on the drill's handle, spread on its core).
 
 ``--diagnose`` prints, per recording, every matched grasp: its true part, the number of contact points it
 reached the features with, whether it has a direction, and its body (``-`` unclustered; ``*`` marks a grasp
@@ -127,7 +129,15 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
                 by_body.setdefault(g.body, set()).add(part[g.id])
         print("    split parts:", {k: sorted(v) for k, v in by_part.items() if len(v) > 1},
               " merged bodies:", {k: sorted(v) for k, v in by_body.items() if len(v) > 1})
-    return {"ari": ev["clustering_ari"], "ari_seen": ari_seen, "containment": ev["gobb_containment"],
+    # approach spread (features.approach_spread_deg) per true part, for the bodies of >= 3 grasps
+    from dualgrasp_fg.features import approach_spread_deg
+
+    spread = {}
+    for bid, deg in approach_spread_deg(fm).items():
+        ps = [part[i] for i in fm.bodies[bid].grasps if i in part]
+        if len(fm.bodies[bid].grasps) >= 3 and ps:
+            spread.setdefault(max(sorted(set(ps)), key=ps.count), []).append(deg)
+    return {"ari": ev["clustering_ari"], "ari_seen": ari_seen, "approach_spread": spread, "containment": ev["gobb_containment"],
             "axis_errors": errs, "unclustered": len(unclustered), "matched": len(part), "bodies": len(fm.bodies),
             "assigned": len(assigned), "wrong": len(wrong), "largest_body": largest}
 
@@ -185,9 +195,13 @@ def main(argv=None) -> int:
                          f"{unc:.2f}",
                          f"{sum(r['assigned'] for r in res)} / {sum(r['wrong'] for r in res)}",
                          " ".join(str(r["bodies"]) for r in res),
-                         f"{min(r['largest_body'] for r in res):.2f}"))
+                         f"{min(r['largest_body'] for r in res):.2f}",
+                         " ".join(f"{k} {statistics.mean(v):.0f}" for k, v in sorted(
+                             {k: [d for r in res for d in r["approach_spread"].get(k, [])] for k in
+                              {k for r in res for k in r["approach_spread"]}}.items()))))
     head = ("method", "object", "ARI mean (worst)", "ARI seen", "containment mean (worst)",
-            "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed", "largest body (min)")
+            "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed", "largest body (min)",
+            "approach spread deg (mean per part)")
     w = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
     for r in [head] + rows:
         print("  ".join(str(c).ljust(w[i]) for i, c in enumerate(r)))
