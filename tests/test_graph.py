@@ -442,7 +442,8 @@ def test_noise_free_is_exact():
     for ge, sb in zip(m.grasps, truth["shapes_body"]):
         true_obj = sb @ W0[:3, :3].T + W0[:3, 3]
         np.testing.assert_allclose(ge.diodes_object[:8], true_obj, atol=1e-6)
-    assert m.solver.converged and m.solver.iterations >= 1
+    # the initial guess is already exact here, so the Gauss-Newton model predicts no decrease: 0 steps is right
+    assert m.solver.converged and m.solver.final_error <= m.solver.initial_error
     np.testing.assert_allclose(m.world_T_object[0], np.eye(4), atol=1e-12)
 
 

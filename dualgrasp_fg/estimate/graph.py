@@ -160,11 +160,16 @@ class GraphParams:
     max_iterations : int
         Gauss-Newton iterations at most (per phase: before and after the outlier gate).
     rel_tol : float
-        Convergence: relative decrease of the cost below this.
+        Convergence: relative decrease of the cost below this (the decrease an accepted step achieved, or the
+        one the Gauss-Newton model predicts for the next step).
     gate_tol : float
         The outlier gate is applied once the relative decrease is below this (a loose first convergence: the
         residuals are then within a fraction of a sigma of their final values); the solve then continues to
         ``rel_tol`` without the rejected sightings.
+    gate_after : int
+        ... or after at most this many Gauss-Newton iterations, whichever comes first (the first steps from the
+        initial guess carry the poses to within a fraction of the gate of their final values; outliers are
+        centimetres off, i.e. tens of sigmas).
     frame_covariances : bool
         Compute the marginal covariance of every frame's pose (slower); otherwise only the final pose's.
     centre : bool
@@ -198,6 +203,7 @@ class GraphParams:
     max_iterations: int = 25
     rel_tol: float = 1e-6
     gate_tol: float = 1e-4
+    gate_after: int = 2
     frame_covariances: bool = False
     contact_direction_std: float = CONTACT_DIRECTION_STD
     offset_std: float | None = None
@@ -233,6 +239,8 @@ class GraphParams:
             raise EstimationError(f"GraphParams.max_iterations must be >= 1, got {self.max_iterations!r}")
         pos("rel_tol", self.rel_tol)
         pos("gate_tol", self.gate_tol)
+        if int(self.gate_after) < 1:
+            raise EstimationError(f"GraphParams.gate_after must be >= 1, got {self.gate_after!r}")
         pos("max_bridge", self.max_bridge)
         pos("gauge_sigma", self.gauge_sigma)
 
@@ -703,15 +711,36 @@ def _joint_refit(grasps, Z, f0, N, shapes, T, have, gate):
 # ----------------------------------------------------------------------------------------------------------------
 # the estimator
 # ----------------------------------------------------------------------------------------------------------------
-def _gauss_newton(prob, st, rejected, params, log, rel_tol):
+def _gauss_newton(prob, st, rejected, params, log, rel_tol, max_iterations=None):
+    """Gauss-Newton with step halving until the relative decrease of the cost is below ``rel_tol``.
+
+    Convergence is declared when either the decrease the Gauss-Newton model predicts for the next step
+    (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted step achieved is below
+    ``rel_tol`` times the cost. In the first case that last step is taken without a new linearisation and the
+    returned ``lin`` and ``fact`` (the factorised normal equations, reused for the covariances) are those of
+    the state just before it; otherwise ``fact`` is None.
+    """
     cols = prob.fg_columns()
     lin = core.linearize(prob, st, rejected, cols)
     cost = lin.cost
     iters = 0
     converged = False
     fact = None
-    for it in range(int(params.max_iterations)):
+    n_max = int(params.max_iterations if max_iterations is None else max_iterations)
+    for it in range(n_max):
         dxi, dy, fact = core.solve_step(prob, lin, keep=False)
+        predicted = -0.5 * (float(np.sum(lin.gf * dxi)) + float(lin.gy @ dy))
+        if 0 <= predicted < rel_tol * max(cost, 1e-300):
+            # converged: take this last (tiny) step without a new linearisation when it does not raise the
+            # cost (in the flat directions a negligible decrease can still move the poses by ~1e-8); the
+            # factorisation and linearisation returned are those of the state just before it
+            cand = core.apply_step(prob, st, dxi, dy, 1.0)
+            c_new = core.total_cost(prob, cand, rejected)[0]
+            if c_new <= cost:
+                st, cost = cand, c_new
+            log.append({"cost": float(cost), "predicted_decrease": predicted, "converged": True})
+            converged = True
+            break
         scale = 1.0
         cand = core.apply_step(prob, st, dxi, dy, scale)
         lin_c = core.linearize(prob, cand, rejected, cols)
@@ -726,8 +755,10 @@ def _gauss_newton(prob, st, rejected, params, log, rel_tol):
             lin_c = core.linearize(prob, cand, rejected, cols)
         iters += 1
         dec = cost - lin_c.cost
-        log.append({"cost": float(lin_c.cost), "step_scale": scale, "max_rot": float(np.abs(dxi[:, :3]).max(initial=0)),
+        log.append({"cost": float(lin_c.cost), "step_scale": scale, "predicted_decrease": predicted,
+                    "max_rot": float(np.abs(dxi[:, :3]).max(initial=0)),
                     "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0))})
+        fact = None
         if lin_c.cost <= cost:
             st, lin = cand, lin_c
         rel = dec / max(cost, 1e-300)
@@ -740,7 +771,7 @@ def _gauss_newton(prob, st, rejected, params, log, rel_tol):
         if small:
             converged = True
             break
-    return st, lin, cost, iters, converged, cols
+    return st, lin, cost, iters, converged, cols, fact
 
 
 def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams | None = None, *,
@@ -851,7 +882,10 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     initial_cost = core.total_cost(prob, st, None)[0]
     gated = params.outlier_gate is not None
     tol1 = max(params.rel_tol, params.gate_tol) if gated else params.rel_tol
-    st, lin, cost, it1, conv1, cols = _gauss_newton(prob, st, None, params, log, tol1)
+    st, lin, cost, it1, conv1, cols, fact = _gauss_newton(prob, st, None, params, log, tol1,
+                                                          params.gate_after if gated else None)
+    if gated and it1 >= int(params.gate_after):
+        conv1 = True  # the first phase ends at the gate by design
     rejected = None
     n_rej = 0
     it2 = 0
@@ -865,7 +899,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
             rejected = rej
             log.append({"phase": "outlier gate", "rejected": n_rej})
         if n_rej or tol1 > params.rel_tol:
-            st, lin, cost, it2, conv2, cols = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+            st, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
     timings["solve"] = time.perf_counter() - t2
 
     # covariances from the information at the solution
@@ -873,7 +907,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     off_std = params.offset_std
     if off_std is None:
         off_std = DEFAULT_OFFSET_STD if np.allclose(offsets, DEFAULT_OFFSETS) else CALIBRATED_OFFSET_STD
-    _, _, fact = core.solve_step(prob, lin, keep=params.frame_covariances)
+    if fact is None:  # the last accepted step was not followed by a factorisation at the new state
+        _, _, fact = core.solve_step(prob, lin, keep=params.frame_covariances)
     N = prob.N
     six = np.arange(6)
     nS = 6 * int(prob.sep.sum())
