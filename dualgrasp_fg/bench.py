@@ -82,6 +82,20 @@ TIMING_KEYS: frozenset[str] = frozenset({"seconds", "solver_seconds", "wall_s", 
 
 METHODS = ("svd", "graph")
 
+#: estimator variants a campaign may name beside the pipeline's methods: name -> (method, GraphParams fields).
+#: ``graph+drift``: the graph with the hand-wobble knots (``GraphParams.drift``, off by default).
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True})}
+
+
+def _method_and_params(name: str):
+    """``(pipeline method, estimator params or None)`` of a campaign's method or variant name."""
+    if name in VARIANTS:
+        from .estimate.graph import GraphParams
+
+        method, fields = VARIANTS[name]
+        return method, GraphParams(**fields)
+    return name, None
+
 
 class BenchError(DualgraspError):
     """A campaign that cannot run: unknown name, unreachable scheduler, no simulator."""
@@ -121,7 +135,8 @@ def campaign(name: str, quick: bool = False) -> Campaign:
     if name == "paper":
         seeds = range(4) if quick else range(10)
         rate = 60.0 if quick else 120.0
-        base = dict(campaign="paper", object="bottle", grasps=10, noise="default", rate=rate, methods=methods)
+        base = dict(campaign="paper", object="bottle", grasps=10, noise="default", rate=rate,
+                    methods=methods + ["graph+drift"])
         trials = _trials(base, seed=list(seeds))
         return Campaign("paper", "Final pose error, bottle, 10 grasps, default noise (paper Section V-A)",
                         tuple(trials), quick=quick)
@@ -139,7 +154,7 @@ def campaign(name: str, quick: bool = False) -> Campaign:
     if name == "nees":
         n = 16 if quick else 60
         rate = 30.0 if quick else 120.0
-        base = dict(campaign="nees", object="bottle", grasps=10, rate=rate, methods=methods)
+        base = dict(campaign="nees", object="bottle", grasps=10, rate=rate, methods=methods + ["graph+drift"])
         trials = _trials({**base, "noise": "gaussian"}, seed=list(range(1000, 1000 + n)))
         # the same on the realistic profile (bias, occlusion, outliers, drift), for contrast
         trials += _trials({**base, "noise": "default"}, seed=list(range(1000, 1000 + (4 if quick else 20))))
@@ -256,7 +271,8 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                r = reconstruct(rec, method, timeline=timeline)
+                base_method, est_params = _method_and_params(method)
+                r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
             row["warnings"] = len(caught)
             m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None,
                          contacts=r.timeline.contacts)
@@ -319,8 +335,9 @@ def _child_main() -> int:
     warnings.simplefilter("ignore")  # the parent reads stdout; warnings are counted by the accuracy campaigns
     rec = load_recording(job["path"])
     before = _rss_now_mb()
+    base_method, est_params = _method_and_params(job["method"])
     t0 = time.perf_counter()
-    r = reconstruct(rec, job["method"])
+    r = reconstruct(rec, base_method, estimator_params=est_params)
     wall = time.perf_counter() - t0
     peak = _peak_rss_mb()
     m = evaluate(r.model, rec)
@@ -676,7 +693,7 @@ def plot_campaign(result: CampaignResult, path: str | Path | None = None):
 
     name, rows = result.campaign.name, [r for r in result.rows if not r.get("error")]
     methods = sorted({r["method"] for r in result.rows})
-    colors = {"svd": "tab:orange", "graph": "tab:blue"}
+    colors = {"svd": "tab:orange", "graph": "tab:blue", "graph+drift": "tab:green"}
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     if name == "paper":
         for ax, key, scale, label in ((axes[0], "final_position_error_m", 1e3, "final position error [mm]"),

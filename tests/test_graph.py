@@ -454,7 +454,7 @@ def test_matches_gtsam_optimizer_on_a_small_recording():
     from dualgrasp_fg.estimate.graph import _centre
 
     rec = rec.with_diodes(np.asarray(rec.diodes) - _centre(rec, tl))
-    params = GraphParams(sigma=1e-3, drift_interval=1.0, outlier_gate=None, rel_tol=1e-12)
+    params = GraphParams(sigma=1e-3, drift=True, drift_interval=1.0, outlier_gate=None, rel_tol=1e-12)
     m = estimate_graph(rec, tl, OFFSETS, params)
     # same centroids as the batch solve: rebuild with those of its problem
     T0, shapes = initial_guess(rec, tl, params)
@@ -522,7 +522,7 @@ def test_outliers_do_not_pull():
 def test_drift_is_modelled():
     kw = dict(seed=9, rate=100.0, duration=6.0, n_grasps=3, sigma=0.3e-3, drift=0.01)
     rec, tl, truth = synthetic(**kw)
-    m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=0.3e-3, drift_rate=0.01))
+    m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=0.3e-3, drift=True, drift_rate=0.01))
     assert m.solver.extra["n_drift_knots"] > 0
     assert m.solver.converged
 

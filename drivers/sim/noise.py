@@ -119,9 +119,9 @@ NOISE_PROFILES: dict[str, NoiseProfile] = {
     "low": _DEFAULT.scaled("low", 0.5),
     "high": dataclasses.replace(_DEFAULT.scaled("high", 2.0), led_half_angle_deg=70.0),
     # the covariance-honesty (NEES) campaign: white Gaussian diode noise of the default sigma and nothing
-    # else that is noise (no slowly varying bias, no outliers, no hand drift, FSR exact so the timeline is the
-    # truth's, no pad compression in the calibration presses); occlusion and dropouts as in the default
-    # profile — which diodes are seen is not noise, and an estimator's covariance must follow it
+    # else that is noise (no slowly varying bias, no outliers, FSR exact so the timeline is the
+    # truth's, no pad compression in the calibration presses); occlusion, dropouts and the hand's wobble inside
+    # a grasp as in the default profile — which diodes are seen and how the hand moves are not noise
     "gaussian": dataclasses.replace(
         _DEFAULT, name="gaussian", diode_bias_sigma=0.0, outlier_rate=0.0, fsr_sigma=0.0,
         fsr_baseline=0.0, fsr_timing_jitter=0.0, fsr_false_touch_rate=0.0, fsr_dropout_rate=0.0,

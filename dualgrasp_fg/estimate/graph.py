@@ -135,7 +135,15 @@ class GraphParams:
         ``Qc`` of the constant-velocity prior: white-noise angular acceleration [rad²/s³] and linear
         acceleration [m²/s³] power spectral densities. Larger is weaker.
     drift : bool
-        Model the hand's drift inside a grasp (Section III-B); False: each grasp's diode set is rigid.
+        Model the hand's drift inside a grasp (Section III-B) as a wobble about the grasp's squeeze axis on knots
+        (below); False (default): each grasp's diode set is rigid (the paper's assumption A2). Off by default
+        because, measured on the simulator's default profile, the wobble knots fit the slowly varying mocap
+        error (treated as white, it is over-counted; the knots reach 4 sigma of their prior at 480 Hz) and
+        carry it through the handovers: bottle, 10 grasps, 120 Hz, seeds 0-9: worst final error 3.51 mm /
+        4.37 deg with drift, 3.08 mm / 2.67 deg without; 60 s at 480 Hz (bottle seeds 2-4, drill seed 0):
+        final position 6.2-10.9 mm with drift, 2.0-5.1 mm without. It also doubles the solve time. Turn it
+        on where the hands visibly wobble and the mocap error is close to white (with the simulator's
+        white-noise profile plus the wobble, drift on gives honest covariances, mean NEES 6.17 over 60 trials).
     drift_interval : float
         Seconds between drift knots.
     drift_model : {"ou", "brownian"}
@@ -192,7 +200,7 @@ class GraphParams:
     robust_k: float | None = 3.0
     outlier_gate: float | None = 8.0
     accel_psd: tuple[float, float] = (400.0, 20.0)
-    drift: bool = True
+    drift: bool = False
     drift_interval: float = 0.25
     drift_model: str = "ou"
     drift_amplitude: float = 0.0076
