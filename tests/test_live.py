@@ -212,6 +212,124 @@ def test_cv_terms_match_the_batch_graph_factor_and_numerical_derivatives():
     assert np.isclose(cost, ref, rtol=1e-9)
 
 
+def test_drift_sighting_terms_match_the_batch_graphs_gtsam_factor_and_numerical_derivatives():
+    """The live sighting with the hand's drift is the batch graph's factor (``graph.sighting_factor`` with drift
+    keys, a gtsam CustomFactor): same whitened error and Jacobians; and those Jacobians are central differences on
+    the manifold (pose), in R^3 (diode) and in the drift angle."""
+    import gtsam
+
+    from dualgrasp_fg.estimate.graph import sighting_factor
+    from dualgrasp_fg.estimate.live import drift_sighting_terms
+
+    rng = np.random.default_rng(11)
+    X = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+    T = X.matrix()[None]
+    p = rng.normal(scale=0.05, size=3)
+    c = rng.normal(scale=0.03, size=3)
+    u = rng.normal(size=3)
+    u /= np.linalg.norm(u)
+    th_a, th_b, alpha = 0.01, -0.02, 0.3
+    z = rng.normal(size=3)
+    sigma = 0.0005
+    f = sighting_factor(gtsam.symbol("x", 0), gtsam.symbol("p", 0), z, sigma, None,
+                        drift_keys=(gtsam.symbol("d", 1), gtsam.symbol("d", 2)), alpha=alpha, centroid=c, axis=u)
+    v = gtsam.Values()
+    v.insert(gtsam.symbol("x", 0), X)
+    v.insert(gtsam.symbol("p", 0), p)
+    v.insert(gtsam.symbol("d", 1), np.array([th_a]))
+    v.insert(gtsam.symbol("d", 2), np.array([th_b]))
+    th = np.array([(1 - alpha) * th_a + alpha * th_b])
+    one = np.zeros(1, int)
+
+    def terms(TT, pp, tt):
+        return drift_sighting_terms(TT, pp[None], one, one, z[None], tt, c[None], u[None], sigma, None)
+
+    e, w, Jx, Jp, Jt, cost = terms(T, p, th)
+    assert np.allclose(e[0], f.whitenedError(v), rtol=1e-9, atol=1e-9)
+    assert np.isclose(cost, f.error(v), rtol=1e-9)
+    lin = f.linearize(v)
+    A, _ = lin.jacobian()                  # whitened [3, 6 + 3 + 1 + 1] in the factor's key order
+    assert np.allclose(Jx[0], A[:, :6], rtol=1e-7, atol=1e-7 * np.abs(A).max())
+    assert np.allclose(Jp[0], A[:, 6:9], rtol=1e-7, atol=1e-7 * np.abs(A).max())
+    assert np.allclose((1 - alpha) * Jt[0], A[:, 9], rtol=1e-7, atol=1e-7 * np.abs(A).max())
+    assert np.allclose(alpha * Jt[0], A[:, 10], rtol=1e-7, atol=1e-7 * np.abs(A).max())
+    num = _numerical_pose_jacobian(lambda TT: terms(TT[None], p, th)[0][0], T[0])
+    assert np.allclose(Jx[0], num, atol=1e-5 * np.abs(num).max())
+    eps = 1e-7
+    nump = np.stack([(terms(T, p + eps * d, th)[0][0] - terms(T, p - eps * d, th)[0][0]) / (2 * eps)
+                     for d in np.eye(3)], axis=1)
+    assert np.allclose(Jp[0], nump, atol=1e-5 * np.abs(nump).max())
+    numt = (terms(T, p, th + eps)[0][0] - terms(T, p, th - eps)[0][0]) / (2 * eps)
+    assert np.allclose(Jt[0], numt, atol=1e-5 * np.abs(numt).max())
+    # theta = 0 is the rigid sighting
+    e0 = drift_sighting_terms(T, p[None], one, one, z[None], np.zeros(1), c[None], u[None], sigma, None)[0]
+    assert np.allclose(e0, sighting_terms(T, p[None], one, one, z[None], sigma, None)[0], atol=1e-12)
+
+
+def test_live_drift_prior_is_the_batch_graphs():
+    """The prior between two knots ``drift_interval`` apart: the batch graph's ``drift_pairs`` (OU AR(1) and
+    random walk)."""
+    from types import SimpleNamespace
+
+    from dualgrasp_fg.estimate import _graph_core as core
+    from dualgrasp_fg.estimate.graph import GraphParams
+
+    for gp in (GraphParams(), GraphParams(drift_model="brownian", drift_interval=0.4),
+               GraphParams(drift_tau=0.2, drift_amplitude=0.01)):
+        live = LiveReconstructor(rate=480.0, params=LiveParams(graph=gp))
+        prob = SimpleNamespace(drift=True, n_grasps=1, knot_var=[np.array([-1, 0, 1])],
+                               knot_t=[np.array([0.0, 1.0, 2.0]) * gp.drift_interval],
+                               drift_sigma=gp.drift_amplitude if gp.drift_model == "ou" else gp.drift_rate,
+                               drift_tau=gp.drift_tau if gp.drift_model == "ou" else None)
+        for _, _, a, var in core.drift_pairs(prob):
+            assert np.allclose(live._drift_coeffs(), (a, var), rtol=1e-12)
+
+
+def test_window_gradient_is_the_cost_gradient_with_drift_knots_and_a_prior():
+    """A window problem with drift knots (one fixed at 0), the drift prior, the motion prior and a prior on a
+    carried pose, a diode and a knot: its gradient is the central-difference gradient of its cost (poses through
+    the right retraction) and its information is symmetric positive definite."""
+    from dualgrasp_fg.estimate._graph_lie import se3_exp
+    from dualgrasp_fg.estimate.graph import GraphParams
+    from dualgrasp_fg.estimate.live import _Drift, _Prior, _Window
+
+    rng = np.random.default_rng(4)
+    n_p, n_d, n_k = 5, 4, 3
+    T = np.stack([se3_exp(np.r_[0.1 * i, 0.02 * i, 0.0, 0.01 * i, 0.0, 0.005 * i] + rng.normal(scale=0.01, size=6))
+                  for i in range(n_p)])
+    t = np.arange(n_p) / 480.0
+    P = rng.normal(scale=0.05, size=(n_d, 3))
+    K = rng.normal(scale=0.01, size=n_k)
+    si = np.repeat(np.arange(n_p), n_d)
+    sj = np.tile(np.arange(n_d), n_p)
+    S = si.size
+    z = np.einsum("sij,sj->si", T[si, :3, :3], P[sj]) + T[si, :3, 3] + rng.normal(scale=0.001, size=(S, 3))
+    dr = _Drift.none(S)
+    dr.ka = np.where(si < 3, -1, 0)                 # knot 0 of the grasp (fixed) then window knots 0, 1, 2
+    dr.kb = np.where(si < 3, 0, np.where(si < 4, 1, 2))
+    dr.alpha = rng.random(S)
+    dr.c[:] = [0.01, 0.0, 0.02]
+    dr.u[:] = [0.0, 0.6, 0.8]
+    dr.ia, dr.ib = np.array([-1, 0, 1]), np.array([0, 1, 2])
+    dr.a, dr.var = np.full(3, 0.6), np.full(3, 1e-4)
+    gp = GraphParams(robust_k=None, outlier_gate=None)
+    Hp = np.diag(rng.uniform(1e2, 1e4, 6 + 3 + 1))
+    pr = _Prior(T0=T[:1] @ se3_exp(rng.normal(scale=0.01, size=6)), keys=[0], P0=P[:1] + 0.001,
+                H=Hp, g=rng.normal(size=10), kkeys=[(0, 1)], K0=K[:1] + 0.001)
+    prior_dofs = np.concatenate([np.arange(6), 6 * n_p + np.arange(3), 6 * n_p + 3 * n_d + np.arange(1)])
+    win = _Window(T, t, P, K, si, sj, z, dr, pr, prior_dofs, 1, [], gp, None)
+    H, g, cost = win.system(T, P, K, None)
+    assert np.isclose(cost, win.cost(T, P, K, None), rtol=1e-12)
+    assert np.allclose(H, H.T) and np.all(np.linalg.eigvalsh(H) > 0)
+    eps = 1e-6
+    num = np.zeros(win.n)
+    for c in range(win.n):
+        d = np.zeros(win.n)
+        d[c] = eps
+        num[c] = (win.cost(*win._step(T, P, K, d, 1.0), None) - win.cost(*win._step(T, P, K, -d, 1.0), None)) / (2 * eps)
+    assert np.allclose(g, num, rtol=1e-4, atol=1e-6 * np.abs(num).max())
+
+
 # -- the whole estimator -------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -314,10 +432,9 @@ def test_live_agrees_with_the_batch_graph_within_its_3_sigma(demo, live_model):
 
 
 def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
-    """The live window solves the default batch graph's model (centred world, drift knots with their OU prior):
-    the marginalisation loses only linearisation and the knots' placement (every drift_interval from a grasp's
-    start instead of evenly over it), so the final pose and its covariance agree closely (not just within 3
-    sigma). Measured: 0.02 sigma, sigma ratios 0.998-1.000."""
+    """The live window solves the default batch graph's model (GraphParams(): centred world, rigid grasps): the
+    marginalisation loses only linearisation, so the final pose and its covariance agree closely (not just
+    within 3 sigma). Measured: 0.02 sigma, sigma ratios 0.998-1.000."""
     rec, _ = demo
     model, _ = live_model
     batch = _batch(rec)
@@ -331,7 +448,56 @@ def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
     last_l, last_b = model.grasps[-1], batch.grasps[-1]
     err = np.linalg.norm(last_l.diodes_object[:8] - last_b.diodes_object[:8], axis=1)
     assert np.nanmax(err) < 3 * np.sqrt(np.nanmax(np.trace(last_b.diodes_cov[:8], axis1=1, axis2=2))), err
-    assert model.solver.extra["n_drift_knots"] > 0 and model.solver.extra["centre_m"] is not None
+    assert model.solver.extra["centre_m"] is not None
+
+
+def test_live_with_drift_knots_equals_the_batch_solve_with_them(demo):
+    """With the hand's drift on (GraphParams(drift=True): knots with their OU prior, marginalised with the
+    poses; knots every drift_interval from a grasp's start instead of evenly over it, the pivot from the grasp's
+    first window) the live final pose is still the batch's to a fraction of its sigma. Measured: 0.02 sigma."""
+    from dualgrasp_fg.estimate.graph import GraphParams
+
+    rec, _ = demo
+    gp = GraphParams(drift=True)
+    model = estimate_live(rec, params=LiveParams(graph=gp))
+    batch = _batch(rec, drift=True)
+    sd = np.sqrt(np.diag(batch.final_covariance))
+    xi = _tangent(batch.world_T_object[-1], model.world_T_object[-1])
+    assert np.all(np.abs(xi) <= 0.2 * sd), xi / sd
+    assert np.all(np.abs(np.sqrt(np.diag(model.final_covariance)) / sd - 1.0) < 0.05)
+    assert model.solver.extra["n_drift_knots"] > 0
+
+
+def _moved(rec, G):
+    """The recording seen from a world moved by the rigid transform ``G`` (4x4): every diode ``G · z``."""
+    import dataclasses
+
+    return dataclasses.replace(rec, diodes=np.einsum("ij,...j->...i", G[:3, :3], rec.diodes) + G[:3, 3])
+
+
+def test_live_model_does_not_depend_on_where_the_mocap_origin_is(demo, live_model):
+    """Moving the mocap world by a rigid transform ``G`` (3 m away, turned) moves the model with it and changes
+    nothing else: poses ``G T G^-1``, object-frame points ``G p`` (the object frame is the world at the first
+    held frame), as the centred batch graph (GraphParams.centre). Without centring the solve is not equivariant
+    (the motion prior is on body twists, whose translation depends on the origin)."""
+    from dualgrasp_fg.estimate.graph import GraphParams
+
+    rec, _ = demo
+    model, _ = live_model
+    G = np.eye(4)
+    G[:3, :3] = Rotation.from_rotvec([0.3, -0.5, 1.1]).as_matrix()
+    G[:3, 3] = [2.5, -1.7, 0.9]
+    moved = estimate_live(_moved(rec, G))
+    assert np.array_equal(moved.frames, model.frames)
+    expect = G @ model.world_T_object @ np.linalg.inv(G)
+    assert np.allclose(moved.world_T_object, expect, atol=1e-9)
+    for a, b in zip(moved.grasps, model.grasps):
+        assert np.allclose(a.diodes_object, b.diodes_object @ G[:3, :3].T + G[:3, 3], atol=1e-9, equal_nan=True)
+        assert np.allclose(a.contacts, b.contacts @ G[:3, :3].T + G[:3, 3], atol=1e-9, equal_nan=True)
+    raw = LiveParams(graph=GraphParams(centre=False))
+    m0, m1 = estimate_live(rec, params=raw), estimate_live(_moved(rec, G), params=raw)
+    d = np.abs(m1.world_T_object[-1] - G @ m0.world_T_object[-1] @ np.linalg.inv(G)).max()
+    assert d > 1e-4, d  # measured: 2.6e-2 without centring, 1.9e-13 with it
 
 
 def test_push_rejects_bad_blocks():
@@ -353,29 +519,22 @@ def sim20():
 
 
 def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_noise(sim20):
-    """On the same grasp periods (the batch front end's timeline), the live final pose is within a sigma of the
-    default batch graph solve (GraphParams(): centred, drift knots with the OU prior) — measured 0.62 sigma, where
-    the live window without centring and drift knots was 3.4 sigma off — and, without drift knots on both sides,
-    the batch solve of that model to a small fraction of its sigma (measured 0.06; first-estimate Jacobians:
-    without them this recording gave 4-6.5 sigma)."""
+    """On the same grasp periods (the batch front end's timeline), the live final pose is the default batch
+    graph solve's (GraphParams(): centred, rigid grasps) to a small fraction of its sigma (measured 0.06;
+    first-estimate Jacobians: without them this recording gave 4-6.5 sigma; without centring 3.4 sigma off the
+    centred batch), and with drift knots on both sides within a sigma (measured 0.6)."""
     from dualgrasp_fg.calibration import DEFAULT_OFFSETS
     from dualgrasp_fg.estimate.graph import GraphParams, estimate_graph
 
     rec, tl = sim20
     assert len(tl.grasps) >= 4
-    m = estimate_live(rec, timeline=tl)
-    batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams())
-    sd = np.sqrt(np.diag(batch.final_covariance))
-    xi = _tangent(batch.world_T_object[-1], m.world_T_object[-1])
-    assert np.all(np.abs(xi) <= 1.0 * sd), xi / sd
-    assert np.all(np.abs(np.sqrt(np.diag(m.final_covariance)) / sd - 1.0) < 0.1)
-    nd = GraphParams(drift=False)
-    m = estimate_live(rec, params=LiveParams(graph=nd), timeline=tl)
-    same = estimate_graph(rec, tl, DEFAULT_OFFSETS, nd)
-    sd = np.sqrt(np.diag(same.final_covariance))
-    xi = _tangent(same.world_T_object[-1], m.world_T_object[-1])
-    assert np.all(np.abs(xi) <= 0.3 * sd), xi / sd
-    assert np.all(np.abs(np.sqrt(np.diag(m.final_covariance)) / sd - 1.0) < 0.05)
+    for gp, tol in ((GraphParams(), 0.3), (GraphParams(drift=True), 1.0)):
+        m = estimate_live(rec, params=LiveParams(graph=gp), timeline=tl)
+        batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp)
+        sd = np.sqrt(np.diag(batch.final_covariance))
+        xi = _tangent(batch.world_T_object[-1], m.world_T_object[-1])
+        assert np.all(np.abs(xi) <= tol * sd), (gp.drift, xi / sd)
+        assert np.all(np.abs(np.sqrt(np.diag(m.final_covariance)) / sd - 1.0) < 0.1), gp.drift
 
 
 @pytest.mark.lsl

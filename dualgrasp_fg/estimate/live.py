@@ -1,38 +1,53 @@
 """The ``live`` estimator: the batch graph's model solved as a bounded sliding-window smoother on a stream.
 
-The measurement model is the batch graph's (:mod:`dualgrasp_fg.estimate.graph`, with its
-:class:`~dualgrasp_fg.estimate.graph.GraphParams`): an object pose ``world_T_object(i)`` (Pose3) at every held
-frame; each grasp's rigid diodes (all but ``WRIST``, assumption A2) in the object frame, ``p_{g,d}`` (Point3);
-one factor per diode sighting (eq. 4's correspondence) ``z = world_T_object(i) · p_{g,d} + N(0, sigma² I)`` with
-a Huber loss (``robust_k``) on the whitened distance and, after the first Gauss-Newton step of a window,
-sightings farther than ``outlier_gate`` sigmas rejected; the constant-velocity (white-noise-on-acceleration)
-prior on every three consecutive held poses, ``Log(T_i^-1 T_{i+1}) / dt_b - Log(T_{i-1}^-1 T_i) / dt_a ~
-N(0, Qc (dt_a + dt_b) / 3)`` (``accel_psd``); the gauge: the first held pose is the identity (the object frame
-is the world frame at the first held frame), fixed exactly.
+The model is the batch graph's (:mod:`dualgrasp_fg.estimate.graph`, with its
+:class:`~dualgrasp_fg.estimate.graph.GraphParams`, defaults included): an object pose ``world_T_object(i)``
+(Pose3) at every held frame; each grasp's rigid diodes (all but ``WRIST``, assumption A2) in the object frame at
+the grasp's start, ``p_{g,d}`` (Point3); the hand's slow drift inside a grasp (Section III-B), angles
+``theta_{g,k}`` at knots of a rotation about the grasp's pivot axis ``u_g`` through ``c_g``, linearly
+interpolated between knots, ``theta_{g,0} = 0``; one factor per diode sighting (eq. 4's correspondence)
+``z = world_T_object(i) · (c_g + Exp(theta(t) u_g)(p_{g,d} - c_g)) + N(0, sigma² I)`` with a Huber loss
+(``robust_k``) on the whitened distance and, after the first Gauss-Newton step of a window, sightings farther than
+``outlier_gate`` sigmas rejected; the constant-velocity (white-noise-on-acceleration) prior on every three
+consecutive held poses, ``Log(T_i^-1 T_{i+1}) / dt_b - Log(T_{i-1}^-1 T_i) / dt_a ~ N(0, Qc (dt_a + dt_b) / 3)``
+(``accel_psd``); the drift prior between consecutive knots (Ornstein-Uhlenbeck AR(1)
+``theta_{k+1} = a theta_k + w``, ``a = exp(-dt / drift_tau)``, ``var(w) = drift_amplitude² (1 - a²)``, or the
+random walk); the gauge: the first held pose is the identity (the object frame is the world frame at the first
+held frame), fixed exactly.
 
-**Simplification**: no drift knots (``GraphParams.drift`` is ignored): each grasp's diode set is rigid for the
-whole grasp. Measured (README, ``benchmarks/bench_live.py``): against the batch solve of this same model
-(``GraphParams(drift=False)``) the live final pose is within a fraction of the batch's sigma (0.8 sigma at most
-on 60 s of default-noise simulation, 22 grasps; 0.02 sigma on the "gaussian" noise profile); against the default
-batch solve (with drift knots) it is within 3 sigma on 20 s (5 grasps) but not on 60 s (up to 11.7 sigma), where
-the two batch variants disagree with each other by as much.
+Like the batch solve (``GraphParams.centre``), the window solves in a world shifted to the object — by the
+centroid of the rigid diodes in the first held frame that shows any, the batch's own rule, chosen before the
+first window — so that the motion prior on body twists does not depend on where the mocap origin is; the model
+is mapped back exactly (``graph._shift_model``) whenever it is read.
+
+What differs from the batch model, causally forced: the batch spreads a grasp's knots evenly over the grasp
+(``ceil(duration / drift_interval)`` intervals), which needs the grasp's end; here knots are every
+``drift_interval`` from the grasp's start (the last one may lie after the end, held by its prior alone). The
+pivot ``c_g, u_g`` (``graph.pivots``: thumb nail -> the other contacting nails) is taken from the grasp's
+diode estimates after its first window (that window is solved once without the grasp's drift to find them, then
+again with it); the batch takes it from its initial guess over the whole grasp.
+
+Measured (``benchmarks/bench_live.py``, README): against the default batch solve the live final pose is within
+a sigma on 20 s of default-noise simulation with the batch front end's grasp periods (0.62 sigma; 3.4 sigma
+without centring and drift knots), and the 60 s recordings of the README.
 
 How it stays bounded (a sliding-window filter/smoother, the information form of a fixed-lag smoother):
 
-- The persistent state is the diode sets of the *open* grasps (at most two hands x 8 diodes) and the last two
-  poses (the constant-velocity prior needs two), with a Gaussian prior in information form ``(H, g)`` about a
+- The persistent state is the diode sets of the *open* grasps (at most two hands x 8 diodes), their current
+  drift knots (the knot that starts the interval of the last frame, and the next) and the last two poses (the
+  constant-velocity prior needs two), with a Gaussian prior in information form ``(H, g)`` about a
   linearisation point that summarises every frame processed so far.
 - Frames are taken ``batch_seconds`` at a time (default 0.1 s, 48 frames at 480 Hz). For each batch the small
-  problem {two carried poses + the batch's poses + the open grasps' diodes} (~350 unknowns) is solved by a few
-  Gauss-Newton iterations with the prior (IRLS weights for the Huber loss, step halving, the poses retracted on
-  the right ``T <- T Exp(xi)`` as in gtsam), dense and vectorised in numpy.
-- Then every pose but the last two, and the diodes of grasps that have ended, are marginalised into the prior
-  (Schur complement of the Gauss-Newton information at the solution). A grasp's diode set keeps the estimate
-  and marginal covariance it had when it left the window.
+  problem {two carried poses + the batch's poses + the open grasps' diodes and knots} (~360 unknowns) is solved
+  by a few Gauss-Newton iterations with the prior (IRLS weights for the Huber loss, step halving, the poses
+  retracted on the right ``T <- T Exp(xi)`` as in gtsam), dense and vectorised in numpy.
+- Then every pose but the last two, every knot but the open grasps' current ones, and the diodes and knots of
+  grasps that have ended, are marginalised into the prior (Schur complement of the Gauss-Newton information at
+  the solution). A grasp's diode set keeps the estimate and marginal covariance it had when it left the window.
 
 So the cost per batch does not depend on how long the stream has run. What the batch solve does that this one
-does not: later frames do not revise poses that have left the window, nor the diode sets of ended grasps (a
-filter beyond the window), and marginalised factors keep their linearisation point. The final pose and its
+does not: later frames do not revise poses or knots that have left the window, nor the diode sets of ended
+grasps (a filter beyond the window), and marginalised factors keep their linearisation point. The final pose and its
 covariance (the inverse of the prior's information, relative to the gauge) are those of the full problem up to
 those linearisations.
 
@@ -81,8 +96,9 @@ THUMB = 0
 class LiveParams:
     """Parameters of the live estimator (SI units).
 
-    - ``graph``: the measurement model's parameters, shared with the batch graph solve (``sigma``,
-      ``robust_k``, ``outlier_gate``, ``accel_psd``); its drift settings are not used (module docstring).
+    - ``graph``: the model's parameters, shared with the batch graph solve (``sigma``, ``robust_k``,
+      ``outlier_gate``, ``accel_psd``, ``drift`` and its prior, ``centre``, ``min_sightings``, the contact
+      covariance settings); the default is the batch's default model (module docstring).
     - ``batch_seconds``: stream seconds per window solve (latency vs. Python overhead per frame).
     - ``first_estimate_jacobians``: the lever arms of the sighting Jacobians of a diode that is already in the
       prior are taken at its estimate when it entered the prior (first-estimate Jacobians), so that new frames
@@ -215,7 +231,14 @@ class GivenTimeline:
         self._grasping = np.zeros((contacts.shape[0], 2), bool)
         for g in timeline.grasps:
             self._grasping[g.start:g.end, g.hand] = True
+        t = np.asarray(timeline.times, float)
+        self._durations = {(g.hand, g.start): float(t[g.end - 1] - t[g.start]) for g in timeline.grasps}
         self._n = 0
+
+    def grasp_duration(self, hand: int, start: int) -> float | None:
+        """Seconds from the first to the last frame of the grasp of ``hand`` that starts at frame ``start``
+        (known in advance), or None."""
+        return self._durations.get((hand, start))
 
     def push(self, fsr: np.ndarray) -> None:
         self._n = min(self._n + np.asarray(fsr).shape[0], self._contacts.shape[0])
@@ -660,6 +683,7 @@ class _Grasp:
     frames: int = 0
     wrist_sum: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     wrist_n: int = 0
+    knot_dt: float = float("nan")       # seconds between the grasp's drift knots
     pivot_c: np.ndarray | None = None   # drift pivot centre (object frame of the solve) and unit axis
     pivot_u: np.ndarray | None = None
 
@@ -779,7 +803,7 @@ class LiveReconstructor:
         t = self._t[i]
         for h in range(2):
             if grasping[h] and h not in self._open:
-                g = _Grasp(id=len(self._grasps), hand=h, start=i, t_start=t)
+                g = _Grasp(id=len(self._grasps), hand=h, start=i, t_start=t, knot_dt=self._knot_dt(h, i))
                 self._grasps.append(g)
                 if self._poses or self._pending:
                     if not self._open and self._last_held != i - 1:
@@ -860,11 +884,21 @@ class LiveReconstructor:
                 return z.mean(axis=0)
         return np.zeros(3)
 
-    def _drift_coeffs(self) -> tuple[float, float]:
-        """``(a, var)`` of the drift prior between consecutive knots ``drift_interval`` apart:
+    def _knot_dt(self, hand: int, start: int) -> float:
+        """Seconds between a new grasp's knots: ``drift_interval``; where the front end knows the grasp's end in
+        advance (:class:`GivenTimeline`), the batch graph's spacing ``duration / ceil(duration / drift_interval)``
+        (its knots evenly over the grasp, the last one at its end)."""
+        ivl = float(self.gp.drift_interval)
+        dur = getattr(self.front, "grasp_duration", lambda h, i: None)(hand, start)
+        if dur is None or not dur > 0:
+            return ivl
+        return dur / max(1, int(np.ceil(dur / ivl - 1e-9)))
+
+    def _drift_coeffs(self, dt: float | None = None) -> tuple[float, float]:
+        """``(a, var)`` of the drift prior between consecutive knots ``dt`` apart (default ``drift_interval``):
         ``theta_b = a theta_a + w``, ``w ~ N(0, var)`` (``_graph_core.drift_pairs``: OU AR(1) or random walk)."""
         gp = self.gp
-        dt = float(gp.drift_interval)
+        dt = float(gp.drift_interval if dt is None else dt)
         if gp.drift_model == "ou":
             a = float(np.exp(-dt / gp.drift_tau))
             return a, float(gp.drift_amplitude ** 2 * (1.0 - a * a))
@@ -931,7 +965,7 @@ class LiveReconstructor:
 
         # the drift: each (frame, grasp) pair's knot interval and weight (knots every drift_interval from the
         # grasp's start; knot 0 is 0)
-        ivl = float(self.gp.drift_interval)
+        ivl = np.array([self._grasps[g].knot_dt for g in pg])
         pair_t = tt[pl] - np.array([self._grasps[g].t_start for g in pg])
         pair_k = np.floor(pair_t / ivl + 1e-9).astype(np.int64)
         pair_al = np.clip(pair_t / ivl - pair_k, 0.0, 1.0)
@@ -944,9 +978,9 @@ class LiveReconstructor:
             active = {int(g) for g in pg if self._grasps[g].pivot_c is not None} if self.gp.drift else set()
             kkeys = list(pr.kkeys) if pr is not None else []
             kpos = {k: j for j, k in enumerate(kkeys)}
-            ia, ib = [], []
-            a_c, var_c = self._drift_coeffs()
+            ia, ib, a_c, var_c = [], [], [], []
             for gid in sorted(active):
+                ac, vc = self._drift_coeffs(self._grasps[gid].knot_dt)
                 sel = pg == gid
                 lo = min([m for (h, m) in kkeys if h == gid], default=1)
                 for m in range(max(lo, 1), int(pair_k[sel].max()) + 2):
@@ -956,6 +990,8 @@ class LiveReconstructor:
                     kkeys.append((gid, m))
                     ia.append(kpos.get((gid, m - 1), -1))
                     ib.append(kpos[(gid, m)])
+                    a_c.append(ac)
+                    var_c.append(vc)
             K = np.array([kval.get(k, 0.0) for k in kkeys], float)
             act = np.array([int(g) in active for g in pg[pair]], bool)
             ka = np.array([kpos.get((int(g), int(m)), -1) for g, m in zip(pg[pair], pair_k[pair])], np.int64)
@@ -969,7 +1005,7 @@ class LiveReconstructor:
                 dr.c[m] = self._grasps[gid].pivot_c
                 dr.u[m] = self._grasps[gid].pivot_u
             dr.ia, dr.ib = np.array(ia, np.int64), np.array(ib, np.int64)
-            dr.a, dr.var = np.full(len(ib), a_c), np.full(len(ib), var_c)
+            dr.a, dr.var = np.array(a_c, float), np.array(var_c, float)
             if pr is not None:
                 prior_dofs = np.concatenate([np.arange(6 * n_carry), 6 * n_p + np.arange(3 * len(pr.keys)),
                                              6 * n_p + 3 * len(wkeys) + np.arange(len(pr.kkeys))])
