@@ -798,3 +798,29 @@ def test_grasps_without_contacts_are_placed_by_the_hand_model():
     # too few fully observed grasps of a hand (hand 0 has 5, hand 1 has 4): no model for it
     assert set(F.hand_models(list(m2.grasps), dirs, cents, F.FeatureParams(hand_model_min_grasps=5))) == {0}
     assert F.hand_models(list(m2.grasps), dirs, cents, F.FeatureParams(hand_model_min_grasps=6)) == {}
+
+
+def test_second_pass_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
+    from scipy.spatial.transform import Rotation
+
+    m, truth, parts, axes = synthetic_drill(3)
+    hidden = {0: ["thumb"], 5: ["thumb", "ring"], 9: FINGERS, 11: ["middle", "ring", "little"]}
+    grasps = [(_hide(g, hidden[g.id]) if g.id in hidden else g) for g in m.grasps]
+    a = F.extract_features(model_of(grasps), F.FeatureParams(n_samples=0))
+    assert set(a.meta["features_assigned"]) == set(hidden)
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation(len(grasps))
+        b = F.extract_features(model_of([dataclasses.replace(grasps[k], id=i) for i, k in enumerate(perm)]),
+                               F.FeatureParams(n_samples=0))
+        labels_a = [a.grasps[k].body if a.grasps[k].body is not None else ("u", k) for k in perm]
+        labels_b = [g.body if g.body is not None else ("u", int(perm[g.id])) for g in b.grasps]
+        assert F.adjusted_rand_index(labels_a, labels_b) == 1.0
+    Q = Rotation.from_rotvec([0.4, 1.2, -0.3]).as_matrix()
+    t = np.array([0.3, -1.0, 0.5])
+    moved = [dataclasses.replace(g, contacts=np.asarray(g.contacts) @ Q.T + t,
+                                 diodes_object=np.asarray(g.diodes_object) @ Q.T + t,
+                                 contact_cov=None if g.contact_cov is None else Q @ np.asarray(g.contact_cov) @ Q.T)
+             for g in grasps]
+    c = F.extract_features(model_of(moved), F.FeatureParams(n_samples=0))
+    assert [g.body for g in c.grasps] == [g.body for g in a.grasps]
+    assert c.meta["features_assignment"] == a.meta["features_assignment"]
