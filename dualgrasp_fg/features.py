@@ -56,10 +56,15 @@ The steps, and the exact reading of the paper this module implements:
    a body with the partial grasps that match it. Their contact points join their body's (so the GOBBs
    bound them); the body axis uses the fully observed grasps. The grasps this pass placed are listed in
    ``meta["features_assigned"]``, with the rule that placed each in ``meta["features_assignment"]``.
+   Measured with 3c (``benchmarks/bench_features.py --seeds 0 1 2 3 4 5 6 7 8 9``, 60 Hz, default profile,
+   at commit 9a8c139), mean ``clustering_ari`` without -> with the pass: graph drill 0.64 -> 0.95, hammer
+   0.90 -> 0.94, phone 0.75 -> 0.99; svd drill 0.34 -> 0.91, hammer 0.44 -> 0.88, phone 0.38 -> 0.88;
+   of the 183 grasps it placed (six objects, both estimators), none went to a body of another part but 4 on
+   the svd bottle, whose body and neck make one body anyway.
 
    3c. **The hand model** (beyond the paper, :attr:`~FeatureParams.hand_model`, default on with 3b): a
-   grasp with no direction — no contact point at all (every nail hidden: 7 of the 50 graph models' grasps
-   above, 19 of the svd models'), or one thumb–finger pair — is matched (rule a of 3b) by the direction
+   grasp with no direction — no contact point at all (every nail hidden: 7 grasps of the 25 graph models
+   above, 19 of the svd ones), or one thumb–finger pair — is matched (rule a of 3b) by the direction
    and the center that its back-of-hand diodes predict. In a precision grasp the hand holds the part in
    front of the palm with the finger row along the knuckles, so in the frame of BACK1–3
    (:func:`hand_frame`) the grasp direction and center change little from grasp to grasp; the relation is
