@@ -6,7 +6,8 @@
 
 For each object and seed: ``drivers.sim.simulate(object, seed, rate, noise="default")`` (10 grasps), then
 ``pipeline.reconstruct(rec, method, features=False)`` — the estimator's model, cached in ``--cache`` (a pickle
-per recording and method, so that the features can be re-run with other parameters without re-estimating) —
+per recording and method under a digest of the estimating code, so that the features can be re-run with other
+parameters without re-estimating) —
 then ``features.extract_features(model, FeatureParams(**--set))`` and ``evaluate.evaluate``. Printed per
 object and method: the mean and the worst ``clustering_ari`` and ``gobb_containment`` (true contact points)
 over the seeds, and the mean / max angle between a body's axis and the true axis of the cylindrical part most
@@ -42,17 +43,39 @@ from pathlib import Path
 import numpy as np
 
 
+_CODE_DIGEST: str | None = None
+
+
+def _code_digest() -> str:
+    """A digest of the sources the cached models depend on (the library but the features, plot and metrics,
+    and the simulator), so that a cache never serves models made by other code."""
+    global _CODE_DIGEST
+    if _CODE_DIGEST is None:
+        import hashlib
+
+        import drivers.sim
+        import dualgrasp_fg
+
+        h = hashlib.sha256()
+        for root in (Path(dualgrasp_fg.__file__).parent, Path(drivers.sim.__file__).parent):
+            for f in sorted(root.rglob("*.py")):
+                if f.name not in ("features.py", "plot.py", "evaluate.py"):
+                    h.update(f.read_bytes())
+        _CODE_DIGEST = h.hexdigest()[:12]
+    return _CODE_DIGEST
+
+
 def _model(obj: str, seed: int, rate: float, method: str, cache: Path):
     import drivers.sim as sim
     from dualgrasp_fg.pipeline import reconstruct
 
     rec = sim.simulate(obj, seed=seed, rate=rate, noise="default")
-    path = cache / f"{obj}-{seed}-{rate:g}-{method}.pkl"
+    path = cache / _code_digest() / f"{obj}-{seed}-{rate:g}-{method}.pkl"
     if path.exists():
         with open(path, "rb") as fh:
             return rec, pickle.load(fh)
     model = reconstruct(rec, method, features=False).model
-    cache.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as fh:
         pickle.dump(model, fh)
     return rec, model
