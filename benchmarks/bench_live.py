@@ -7,9 +7,11 @@
    on loopback, and waits for both.
 3. Reads live's report: how far the processed frames lag behind the stream clock over time (beyond the
    front end's fixed latency), the solver's busy fraction, the window size.
-4. Runs the batch graph solve on the same recording (default GraphParams, with drift knots; and without them,
-   which is the live model) and checks the live pose of the batch's final frame within the batch model's 3 sigma
-   (per tangent component, Pose3 order rotation, translation), and reports the NEES of the difference.
+4. Runs the batch graph solve on the same recording (default GraphParams — centred, rigid grasps — the model
+   the live window solves by default; and, for contrast, with the hand's drift knots, GraphParams(drift=True))
+   and checks the live pose of the batch's final frame within the batch model's 3 sigma (per tangent component,
+   Pose3 order rotation, translation), and reports the NEES of the difference. ``--drift`` runs live with the
+   drift knots too (then the first comparison is against the batch with them).
 5. Records the load average before and after (the machine is shared).
 
 Prints one JSON object with ``--json``.
@@ -39,17 +41,20 @@ def _log_se3(D: np.ndarray) -> np.ndarray:
     return pose_log(D)
 
 
-def compare_with_batch(rec, live_model) -> dict:
-    """The live final pose against the batch graph solve on ``rec`` (default GraphParams, drift knots included):
-    the difference in the batch final pose's tangent, its sigmas, whether every component is within 3 sigma, the
-    NEES of the difference; and the same against the batch solve without drift knots (the live model itself)."""
+def compare_with_batch(rec, live_model, drift: bool = False) -> dict:
+    """The live final pose against the batch graph solve on ``rec`` (``batch``: the live model's, GraphParams()
+    or with ``drift`` GraphParams(drift=True)): the difference in the batch final pose's tangent, its sigmas,
+    whether every component is within 3 sigma, the NEES of the difference; and the same against the other
+    variant (``batch_other``: with drift knots when live ran without, and the other way round)."""
     from dualgrasp_fg.calibration import DEFAULT_OFFSETS
     from dualgrasp_fg.estimate.graph import GraphParams, estimate_graph
     from dualgrasp_fg.timeline import build_timeline, detect_contacts
 
     tl = build_timeline(rec, detect_contacts(rec))
     out = {"live_grasps": len(live_model.grasps), "final_frame_live": int(live_model.frames[-1])}
-    for key, gp in (("batch", GraphParams()), ("batch_no_drift", GraphParams(drift=False))):
+    same, other = GraphParams(drift=drift), GraphParams(drift=not drift)
+    out["live_drift"] = bool(drift)
+    for key, gp in (("batch", same), ("batch_other", other)):
         t = time.perf_counter()
         batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp)
         secs = time.perf_counter() - t
@@ -78,6 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--object", default="bottle")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--drift", action="store_true", help="run live with the hand's drift knots (GraphParams.drift)")
     ap.add_argument("--out", help="folder for the recording, model, PNG and report (default: a temp folder)")
     args = ap.parse_args(argv)
 
@@ -95,7 +101,8 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     live = subprocess.Popen(cli + ["live", "--name", name, "--out", str(out / "live.json"), "--png",
                                    str(out / "live.png"), "--report", str(out / "report.json"), "--idle", "3",
-                                   "--quiet"], cwd=REPO, stderr=subprocess.PIPE, text=True)
+                                   "--quiet"] + (["--drift"] if args.drift else []), cwd=REPO, stderr=subprocess.PIPE,
+                            text=True)
     rp = subprocess.run(cli + ["replay", str(src), "--name", name, "--wait", "60", "--quiet"], cwd=REPO,
                         capture_output=True, text=True)
     _, err = live.communicate(timeout=args.seconds + 120)
@@ -118,7 +125,7 @@ def main(argv=None) -> int:
     from dualgrasp_fg.errors import DualgraspError
 
     try:
-        summary["vs_batch"] = compare_with_batch(rec, model)
+        summary["vs_batch"] = compare_with_batch(rec, model, drift=args.drift)
     except (ImportError, DualgraspError) as exc:
         summary["vs_batch"] = f"not run: {exc}"
     if args.json:
@@ -131,9 +138,10 @@ def main(argv=None) -> int:
               f"{[round(x * 1e3) for x in summary['lag_by_10s']]} ms")
         vb = summary["vs_batch"]
         if isinstance(vb, dict):
-            for key in ("batch", "batch_no_drift"):
+            for key in ("batch", "batch_other"):
                 b = vb[key]
-                print(f"vs {key}: final frame {b['final_frame']} (live {vb['final_frame_live']}); difference in its "
+                label = f"{key} ({'with' if vb['live_drift'] != (key == 'batch_other') else 'without'} drift knots)"
+                print(f"vs {label}: final frame {b['final_frame']} (live {vb['final_frame_live']}); difference in its "
                       f"sigmas {np.round(b['diff_in_sigmas'], 2).tolist()}, within 3 sigma: {b['within_3_sigma']}, "
                       f"NEES {b['diff_nees']:.2f}; live sigma / batch sigma "
                       f"{np.round(b['live_sigma_over_batch_sigma'], 2).tolist()}")

@@ -31,6 +31,8 @@ def register(sub) -> None:
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the streams (default 30)")
     p.add_argument("--batch", type=float, default=0.1,
                    help="seconds of stream per window solve (default 0.1; longer: less overhead, more latency)")
+    p.add_argument("--drift", action="store_true",
+                   help="model the hand's drift inside a grasp (drift knots, as the batch graph with its drift on)")
     p.add_argument("--fsr-on", type=float, help="FSR contact threshold (default 0.3)")
     p.add_argument("--fsr-off", type=float, help="FSR release threshold (default 0.15)")
     p.add_argument("--report", metavar="FILE.json", help="write timing (lag behind the stream over time) here")
@@ -70,6 +72,10 @@ def run(args) -> int:
         over["fsr_on"] = args.fsr_on
     if args.fsr_off is not None:
         over["fsr_off"] = args.fsr_off
+    if args.drift:
+        from ..estimate.graph import GraphParams
+
+        over["graph"] = GraphParams(drift=True)
     params = dataclasses.replace(LiveParams(), **over)
     viewer = _Rerun() if args.rerun else None
     stop = threading.Event()

@@ -1,10 +1,10 @@
 """The ``live`` estimator: the batch graph's model solved as a bounded sliding-window smoother on a stream.
 
 The model is the batch graph's (:mod:`dualgrasp_fg.estimate.graph`, with its
-:class:`~dualgrasp_fg.estimate.graph.GraphParams`, defaults included): an object pose ``world_T_object(i)``
-(Pose3) at every held frame; each grasp's rigid diodes (all but ``WRIST``, assumption A2) in the object frame at
-the grasp's start, ``p_{g,d}`` (Point3); the hand's slow drift inside a grasp (Section III-B), angles
-``theta_{g,k}`` at knots of a rotation about the grasp's pivot axis ``u_g`` through ``c_g``, linearly
+:class:`~dualgrasp_fg.estimate.graph.GraphParams`; by default the batch's default: centred world, rigid grasps):
+an object pose ``world_T_object(i)`` (Pose3) at every held frame; each grasp's rigid diodes (all but ``WRIST``,
+assumption A2) in the object frame at the grasp's start, ``p_{g,d}`` (Point3); with ``GraphParams.drift`` the
+hand's slow drift inside a grasp (Section III-B), angles ``theta_{g,k}`` at knots of a rotation about the grasp's pivot axis ``u_g`` through ``c_g``, linearly
 interpolated between knots, ``theta_{g,0} = 0``; one factor per diode sighting (eq. 4's correspondence)
 ``z = world_T_object(i) · (c_g + Exp(theta(t) u_g)(p_{g,d} - c_g)) + N(0, sigma² I)`` with a Huber loss
 (``robust_k``) on the whitened distance and, after the first Gauss-Newton step of a window, sightings farther than
@@ -20,16 +20,21 @@ centroid of the rigid diodes in the first held frame that shows any, the batch's
 first window — so that the motion prior on body twists does not depend on where the mocap origin is; the model
 is mapped back exactly (``graph._shift_model``) whenever it is read.
 
-What differs from the batch model, causally forced: the batch spreads a grasp's knots evenly over the grasp
-(``ceil(duration / drift_interval)`` intervals), which needs the grasp's end; here knots are every
-``drift_interval`` from the grasp's start (the last one may lie after the end, held by its prior alone). The
-pivot ``c_g, u_g`` (``graph.pivots``: thumb nail -> the other contacting nails) is taken from the grasp's
-diode estimates after its first window (that window is solved once without the grasp's drift to find them, then
-again with it); the batch takes it from its initial guess over the whole grasp.
+With drift knots, what differs from the batch model, causally forced: the batch spreads a grasp's knots evenly
+over the grasp (``ceil(duration / drift_interval)`` intervals), which needs the grasp's end; here knots are every
+``drift_interval`` from the grasp's start (the last one may lie after the end, held by its prior alone), except
+with a :class:`GivenTimeline`, which knows the ends (then the batch's spacing). The pivot ``c_g, u_g``
+(``graph.pivots``: thumb nail -> the other contacting nails) is taken from the grasp's diode estimates once its
+thumb and contacting nails have been seen (``LiveParams.pivot_wait``; that window is solved once without the
+grasp's drift to find them, then again with it); the batch takes it from its initial guess over the whole grasp.
 
-Measured (``benchmarks/bench_live.py``, README): against the default batch solve the live final pose is within
-a sigma on 20 s of default-noise simulation with the batch front end's grasp periods (0.62 sigma; 3.4 sigma
-without centring and drift knots), and the 60 s recordings of the README.
+Measured (``benchmarks/bench_live.py --seconds 60``, README): against the default batch solve (centred, rigid)
+the live final pose (its own causal front end) is within 0.6 sigma on bottle seed 0 (within 3 sigma per
+component; without centring the live window was 11.7 sigma off the centred batch with drift); on 20 s with the
+batch front end's grasp periods 0.06 sigma. With drift knots on both sides it agrees within about a sigma on
+20 s (1.1 sigma with the batch front end's grasp periods) but not over 60 s (3-5 sigma on bottle seed 0: the
+chain of 22 grasps carries the small differences in knot placement, pivots and linearisation, and the drift is
+weakly separable from the object's rotation while one hand holds it).
 
 How it stays bounded (a sliding-window filter/smoother, the information form of a fixed-lag smoother):
 
@@ -107,6 +112,8 @@ class LiveParams:
       component is below this (rad or m).
     - front end: ``fsr_on`` / ``fsr_off`` hysteresis thresholds (FSR units), ``contact_min_frames`` (a contact
       change must last that long), ``grasp_min_frames`` (same for a hand's grasp state).
+    - ``pivot_wait``: with drift knots, a grasp's drift pivot is taken once its thumb and every contacting nail
+      have been seen, or after this many seconds with what has been seen (its drift is off until then).
     """
 
     graph: GraphParams = dataclasses.field(default_factory=GraphParams)
@@ -118,6 +125,7 @@ class LiveParams:
     fsr_off: float = 0.15
     contact_min_frames: int = 5
     grasp_min_frames: int = 24
+    pivot_wait: float = 0.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.graph, GraphParams):
@@ -126,6 +134,8 @@ class LiveParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise EstimationError(f"LiveParams.{name} must be a positive number, got {v}")
+        if not (np.isfinite(self.pivot_wait) and self.pivot_wait >= 0):
+            raise EstimationError(f"LiveParams.pivot_wait must be a number of seconds >= 0, got {self.pivot_wait}")
         if self.fsr_off > self.fsr_on:
             raise EstimationError(f"LiveParams: fsr_off ({self.fsr_off}) must not exceed fsr_on ({self.fsr_on})")
         for name in ("iterations", "contact_min_frames", "grasp_min_frames"):
@@ -908,9 +918,13 @@ class LiveReconstructor:
         """The grasp's drift pivot (``graph.pivots``: thumb nail -> mean of the other contacting nails, through
         their middle), from its diode estimates after its first window; left unset while fewer than two of its
         diodes are known."""
-        if np.isfinite(shape8[:, 0]).sum() < 2:
-            return
+        known = np.isfinite(shape8[:, 0])
         mask = g.contact_counts * 2 > max(g.frames, 1)
+        nails = known[:5] & mask
+        complete = bool(nails[THUMB] and nails[1:].any() and not np.any(mask & ~known[:5]))
+        # wait (the grasp's drift stays off) until every contacting nail has been seen, at most pivot_wait seconds
+        if known.sum() < 2 or (not complete and g.frames < self.p.pivot_wait * self.rate):
+            return
         tl = SimpleNamespace(grasps=[SimpleNamespace(finger_mask=mask)])
         C, U = pivots(tl, [shape8])
         g.pivot_c, g.pivot_u = C[0], U[0]
@@ -1017,14 +1031,15 @@ class LiveReconstructor:
         kval = dict(self._kval)
         win, kkeys = build(T, P, kval)
         T, P, K, H, g, cost, it = win.solve(self.p.iterations, self.p.step_tol)
-        if new_pivot:
-            # a grasp's first window: its pivot from the solution without its drift, then the window again with it
-            for gid in new_pivot:
-                sh = np.full((N_RIGID, 3), np.nan)
-                for j, k in enumerate(wkeys):
-                    if k // N_RIGID == gid:
-                        sh[k % N_RIGID] = P[j]
-                self._set_pivot(self._grasps[gid], sh)
+        for gid in new_pivot:
+            # a grasp's first window(s): its pivot from the solution without its drift
+            sh = np.full((N_RIGID, 3), np.nan)
+            for j, k in enumerate(wkeys):
+                if k // N_RIGID == gid:
+                    sh[k % N_RIGID] = P[j]
+            self._set_pivot(self._grasps[gid], sh)
+        if any(self._grasps[gid].pivot_c is not None for gid in new_pivot):
+            # then the window again with the drift of the grasps whose pivot is now known
             kval.update(zip(kkeys, K.tolist()))
             win, kkeys = build(T, P, kval)
             T, P, K, H, g, cost, it2 = win.solve(self.p.iterations, self.p.step_tol)
