@@ -119,6 +119,15 @@ class Problem:
                 kv[m, 1] = kvar[self.fg_k[m] + 1]
         return kv
 
+    def frame_runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The frames that have (frame, grasp) pairs and the index of each one's first pair (pairs are sorted
+        by frame)."""
+        cached = getattr(self, "_frame_runs", None)
+        if cached is None:
+            cached = np.unique(self.fg_i, return_index=True)
+            self._frame_runs = cached
+        return cached
+
     def fg_columns(self) -> np.ndarray:
         """``[F, 26]`` global column of each local column of a (frame, grasp) pair (-1: none)."""
         F = self.fg_i.shape[0]
@@ -160,17 +169,28 @@ def drift_at(prob: Problem, K: np.ndarray) -> np.ndarray:
 # residuals, cost, linearisation
 # ----------------------------------------------------------------------------------------------------------------
 def sighting_residuals(prob: Problem, st: State):
-    """Object-frame residuals ``e`` ``[S, 3]`` and the per-sighting quantities the linearisation reuses."""
+    """Object-frame residuals ``e`` ``[S, 3]`` and the per-sighting quantities the linearisation reuses.
+
+    Without drift knots ``pp``, ``Ras`` and ``Ra`` are None (every ``R_a`` is the identity).
+    """
     th = drift_at(prob, st.K)
-    u_fg = prob.axis[prob.fg_g]
-    Ra = so3_exp(th[:, None] * u_fg)             # [F, 3, 3]
     fgs = prob.s_fg
-    c = prob.centroid[prob.fg_g[fgs]]           # [S, 3]
-    pp = st.P[prob.s_var] - c                   # p'
-    Ras = Ra[fgs]
-    q = c + np.einsum("sij,sj->si", Ras, pp)
     Ti = st.T[prob.fg_i[fgs]]
-    e = q - np.einsum("sji,sj->si", Ti[:, :3, :3], prob.s_z - Ti[:, :3, 3])
+    if not prob.drift or prob.n_knot == 0:
+        # rigid grasps: R_a = I, q = p (the common case; no per-sighting rotations to build or apply)
+        q = st.P[prob.s_var]
+        pp = Ras = Ra = None
+    else:
+        u_fg = prob.axis[prob.fg_g]
+        Ra = so3_exp(th[:, None] * u_fg)             # [F, 3, 3]
+        c = prob.centroid[prob.fg_g[fgs]]           # [S, 3]
+        pp = st.P[prob.s_var] - c                   # p'
+        Ras = Ra[fgs]
+        q = c + np.einsum("sij,sj->si", Ras, pp)
+    d = prob.s_z - Ti[:, :3, 3]
+    R = Ti[:, :3, :3]
+    # R^T d, written out (an einsum over [S, 3, 3] is several times slower here)
+    e = q - (R[:, 0, :] * d[:, 0:1] + R[:, 1, :] * d[:, 1:2] + R[:, 2, :] * d[:, 2:3])
     return e, q, pp, Ras, th, Ra
 
 
@@ -297,19 +317,36 @@ def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
     gfg = np.concatenate([Swqxe, Swe], axis=1)
     D = np.zeros((N, 6, 6))
     gf = np.zeros((N, 6))
-    np.add.at(D, prob.fg_i, Dfg)
-    np.add.at(gf, prob.fg_i, gfg)
+    fr_u, fr_start = prob.frame_runs()
+    if fr_u.size:
+        D[fr_u] = np.add.reduceat(Dfg, fr_start, axis=0)
+        gf[fr_u] = np.add.reduceat(gfg, fr_start, axis=0)
 
     # --- frame-global coupling ---------------------------------------------------------------------------------
     B = np.zeros((F, 6, NCOL))
-    # [q]x R_a by columns: q x R_a[:, j]
-    # [q]x R_a and R_a, weighted, written into each sighting's (pair, diode) slot in one scatter
     Bv = B[:, :, :24].reshape(F, 6, 8, 3)                       # a view of B's diode columns
-    Bv[fgs, 3:, prob.s_slot, :] = Ras * ws[:, None, None]
-    Bv[fgs, :3, prob.s_slot, :] = (hat(q) @ Ras) * ws[:, None, None]
+    if Ras is None:
+        # rigid grasps: the block of a sighting is w [[q]x; I]; each (pair, diode) slot has at most one
+        # sighting, so gather w and w q per slot ([F, 8] and [F, 8, 3], small) and write B's entries plainly
+        slot = fgs * 8 + prob.s_slot
+        Wd = np.zeros(F * 8)
+        Wd[slot] = ws
+        Qd = np.zeros((F * 8, 3))
+        Qd[slot] = wq
+        Wd = Wd.reshape(F, 8)
+        Qd = Qd.reshape(F, 8, 3)
+        Bv[:, 0, :, 1], Bv[:, 0, :, 2] = -Qd[..., 2], Qd[..., 1]
+        Bv[:, 1, :, 0], Bv[:, 1, :, 2] = Qd[..., 2], -Qd[..., 0]
+        Bv[:, 2, :, 0], Bv[:, 2, :, 1] = -Qd[..., 1], Qd[..., 0]
+        Bv[:, 3, :, 0] = Bv[:, 4, :, 1] = Bv[:, 5, :, 2] = Wd
+        Rte = e
+    else:
+        # [q]x R_a and R_a, weighted, written into each sighting's (pair, diode) slot in one scatter
+        Bv[fgs, 3:, prob.s_slot, :] = Ras * ws[:, None, None]
+        Bv[fgs, :3, prob.s_slot, :] = (hat(q) @ Ras) * ws[:, None, None]
+        Rte = np.einsum("sji,sj->si", Ras, e)          # R_a^T e
     gy = np.zeros(M)
     nvar = prob.n_shape
-    Rte = np.einsum("sji,sj->si", Ras, e)          # R_a^T e
     wsum_var = np.bincount(prob.s_var, weights=ws, minlength=nvar)
     for c in range(3):
         gy[3 * np.arange(nvar) + c] = np.bincount(prob.s_var, weights=ws * Rte[:, c], minlength=nvar)
