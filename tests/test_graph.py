@@ -622,3 +622,49 @@ def test_moving_the_whole_world_does_not_change_the_object_model():
     back = np.linalg.inv(G) @ b.world_T_object @ G
     np.testing.assert_allclose(back[:, :3, :3], a.world_T_object[:, :3, :3], atol=1e-4)
     np.testing.assert_allclose(back[:, :3, 3], a.world_T_object[:, :3, 3], atol=1e-4)
+
+
+def test_outlier_gate_is_local_and_an_early_gate_that_breaks_the_graph_is_undone(monkeypatch):
+    """The gate rejects a sighting that disagrees with its hand's other sightings in that frame, not the
+    sightings of a frame whose pose is still far off (all of them disagree: nothing to compare with); and if an
+    early gate (``gate_after``) leaves the graph singular, the solve converges without it and gates again."""
+    from dualgrasp_fg.estimate import graph as graph_mod
+
+    rec, tl, truth = synthetic(seed=12, rate=60.0, duration=3.0, n_grasps=2, sigma=0.5e-3)
+    params = GraphParams()
+    T0, shapes = initial_guess(rec, tl, params)
+    prob, _ = build_problem(rec, tl, params, init_shapes=shapes)
+    Pv = np.array([shapes[g][d] for g, d in zip(prob.var_g, prob.var_d)])
+    st = core.State(T0.copy(), Pv, np.zeros(prob.n_knot))
+    # frames 40..49 rotated by 5 degrees: every sighting there is far off
+    far = np.arange(40, 50)
+    st.T[far] = st.T[far] @ lie.se3_exp(np.tile([0.0, 0.0, np.radians(5.0), 0, 0, 0], (far.size, 1)))
+    # one sighting elsewhere moved by 3 cm: an outlier among good ones
+    pair = int(np.flatnonzero((prob.fg_i == 20) & (np.diff(prob.fg_start) >= 4))[0])
+    s_out = int(prob.fg_start[pair])
+    z = prob.s_z.copy()
+    z[s_out] += [0.03, 0.0, 0.0]
+    prob.s_z = z
+    e, *_ = core.sighting_residuals(prob, st)
+    u = np.linalg.norm(e, axis=1) / prob.sigma
+    in_far = np.isin(prob.fg_i[prob.s_fg], far)
+    assert (u[in_far] > params.outlier_gate).mean() > 0.5           # a plain threshold would drop them
+    rej = graph_mod._outlier_gate(prob, st, params.outlier_gate)
+    assert rej[s_out] and not rej[in_far].any() and rej.sum() == 1
+
+    # an early gate that rejects a whole grasp's sightings makes the graph singular: undone, gated again
+    calls = []
+    real_gate = graph_mod._outlier_gate
+
+    def bad_first_gate(prob_, st_, gate):
+        calls.append(1)
+        if len(calls) == 1:
+            return prob_.fg_g[prob_.s_fg] == 1
+        return real_gate(prob_, st_, gate)
+
+    ref = estimate_graph(rec, tl, OFFSETS, GraphParams(gate_after=25, rel_tol=1e-9, gate_tol=1e-9))
+    monkeypatch.setattr(graph_mod, "_outlier_gate", bad_first_gate)
+    m = estimate_graph(rec, tl, OFFSETS, GraphParams(gate_after=1, rel_tol=1e-9, gate_tol=1e-9))
+    assert len(calls) == 2  # the bad early gate, then the one after convergence
+    assert any("undone" in str(entry.get("phase", "")) for entry in m.solver.extra["log"])
+    np.testing.assert_allclose(m.world_T_object[-1], ref.world_T_object[-1], atol=1e-6)

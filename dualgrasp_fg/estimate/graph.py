@@ -130,7 +130,8 @@ class GraphParams:
         Huber threshold on the whitened 3-D distance ``|z - ẑ| / sigma`` (None: plain least squares). 3.0 keeps
         97 % of Gaussian sightings in the quadratic region (chi with 3 dof), so the covariances stay honest.
     outlier_gate : float or None
-        After the first convergence, sightings farther than this many sigmas are rejected (None: never).
+        After the first (loose) convergence, sightings farther than this many sigmas, and more than three times
+        the median distance of their hand's sightings in that frame, are rejected (None: never).
     accel_psd : (2,) floats
         ``Qc`` of the constant-velocity prior: white-noise angular acceleration [rad²/s³] and linear
         acceleration [m²/s³] power spectral densities. Larger is weaker.
@@ -523,11 +524,13 @@ def _fit(shape: np.ndarray, Zw: np.ndarray, gate: float):
         pred = src @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]
         r = np.linalg.norm(pred - Zw, axis=-1)
         bad = r > gate
-        if np.any(bad & ok[:, None]):
-            w = np.where(bad | ~np.isfinite(r), 0.0, 1.0)
-            T2, st2 = rigid_fit_batch(src, np.where(w[..., None] > 0, Zw, np.nan))
-            redo = np.any(bad, axis=1) & (st2 == FIT_OK)
-            T[redo] = T2[redo]
+        rows = np.flatnonzero(np.any(bad & ok[:, None], axis=1))
+        if rows.size:
+            # refit only the frames with a point beyond the gate, without those points
+            keep = ~(bad[rows] | ~np.isfinite(r[rows]))
+            T2, st2 = rigid_fit_batch(src[rows], np.where(keep[..., None], Zw[rows], np.nan))
+            good = st2 == FIT_OK
+            T[rows[good]] = T2[good]
     return T, ok
 
 
@@ -601,7 +604,7 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
             refined = _robust_center(obj)
             shapes[gi] = np.where(np.isfinite(refined), refined, shape)
         # joint refit of every frame with every active hand, then the diode sets again
-        for _ in range(2):
+        for _ in range(JOINT_REFITS):
             T, have = _joint_refit(grasps, Z, f0, N, shapes, T, have, gate)
             have = have & ~_spikes(T, have, rec.t[f0:f1])
             for gi, g in enumerate(grasps):
@@ -622,6 +625,9 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
     Ginv = pose_inv(G0)  # object_new_T_object_old = T_old[0]
     shapes = [np.einsum("ij,kj->ki", Ginv[:3, :3], s) + Ginv[:3, 3] for s in shapes]
     return T, shapes
+
+
+JOINT_REFITS = 2  # rounds of joint refit + spike filter + diode sets in the initial guess
 
 
 def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, rate_rot: float = 1.5,
@@ -782,6 +788,28 @@ def _gauss_newton(prob, st, rejected, params, log, rel_tol, max_iterations=None)
     return st, lin, cost, iters, converged, cols, fact
 
 
+def _outlier_gate(prob, st, gate: float) -> np.ndarray:
+    """``[S]`` bool: sightings farther than ``gate`` sigmas from their prediction *and* more than three times
+    the median distance of their hand's sightings in the same frame.
+
+    The second condition keeps the gate local: an outlier is a sighting that disagrees with its neighbours,
+    whereas a frame whose every sighting is far off is a pose not yet converged (for instance in a stretch the
+    motion prior carries), whose sightings are needed. A hand with fewer than three sightings in a frame is
+    never gated (nothing to compare with).
+    """
+    e, *_ = core.sighting_residuals(prob, st)
+    u = np.linalg.norm(e, axis=1) / prob.sigma
+    F = prob.fg_i.shape[0]
+    U = np.full((F, 8), np.nan)
+    U[prob.s_fg, prob.s_slot] = u
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(U, axis=1)
+    n = np.isfinite(U).sum(axis=1)
+    med = np.where(n >= 3, med, np.inf)
+    return (u > gate) & (u > 3.0 * med[prob.s_fg])
+
+
 def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams | None = None, *,
                    filled=None, initial: ObjectModel | None = None) -> ObjectModel:
     """Reconstruct the object with the joint factor-graph smoothing solve (module docstring).
@@ -890,24 +918,39 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     initial_cost = core.total_cost(prob, st, None)[0]
     gated = params.outlier_gate is not None
     tol1 = max(params.rel_tol, params.gate_tol) if gated else params.rel_tol
+    st0 = st
     st, lin, cost, it1, conv1, cols, fact = _gauss_newton(prob, st, None, params, log, tol1,
                                                           params.gate_after if gated else None)
-    if gated and it1 >= int(params.gate_after):
+    early = gated and it1 >= int(params.gate_after) and not conv1
+    if gated:
         conv1 = True  # the first phase ends at the gate by design
     rejected = None
     n_rej = 0
     it2 = 0
     conv2 = True
     if gated:
-        e, *_ = core.sighting_residuals(prob, st)
-        u = np.linalg.norm(e, axis=1) / prob.sigma
-        rej = u > params.outlier_gate
+        rej = _outlier_gate(prob, st, params.outlier_gate)
         n_rej = int(rej.sum())
         if n_rej:
             rejected = rej
             log.append({"phase": "outlier gate", "rejected": n_rej})
         if n_rej or tol1 > params.rel_tol:
-            st, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+            try:
+                st1, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+            except EstimationError:
+                if not early:
+                    raise
+                # the gate came before the first phase had converged and left part of the graph without
+                # sightings: converge fully without it first (the slower, safe order), then gate again
+                log.append({"phase": "outlier gate undone: the graph became singular; gating after convergence"})
+                st, lin, cost, it1b, conv1, cols, fact = _gauss_newton(prob, st0, None, params, log, tol1)
+                it1 += it1b
+                rej = _outlier_gate(prob, st, params.outlier_gate)
+                n_rej = int(rej.sum())
+                rejected = rej if n_rej else None
+                log.append({"phase": "outlier gate", "rejected": n_rej})
+                st1, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+            st = st1
     timings["solve"] = time.perf_counter() - t2
 
     # covariances from the information at the solution
