@@ -99,6 +99,8 @@ __all__ = [
     "estimate_graph",
     "build_problem",
     "initial_guess",
+    "shift_model",
+    "pivots",
     "build_gtsam_graph",
     "sighting_factor",
     "constant_velocity_factor",
@@ -854,9 +856,9 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     w0 = _centre(rec, timeline)
     shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
     if initial is not None:
-        initial = _shift_model(initial, -w0)
+        initial = shift_model(initial, -w0)
     model = _estimate_graph(shifted, timeline, offsets, params, filled, initial)
-    return _shift_model(model, w0)
+    return shift_model(model, w0)
 
 
 def _centre(rec: Recording, timeline: Timeline) -> np.ndarray:
@@ -872,7 +874,7 @@ def _centre(rec: Recording, timeline: Timeline) -> np.ndarray:
     return z.mean(axis=0) if len(z) else np.zeros(3)
 
 
-def _shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
+def shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
     """The model of the same solution in a world moved by ``+w`` (object frame = world at the first held frame).
 
     ``world_T_object = Tr(w) · T · Tr(-w)``; object-frame points move by ``+w``; a body-frame pose covariance

@@ -18,7 +18,7 @@ held frame), fixed exactly.
 Like the batch solve (``GraphParams.centre``), the window solves in a world shifted to the object — by the
 centroid of the rigid diodes in the first held frame that shows any, the batch's own rule, chosen before the
 first window — so that the motion prior on body twists does not depend on where the mocap origin is; the model
-is mapped back exactly (``graph._shift_model``) whenever it is read.
+is mapped back exactly (``graph.shift_model``) whenever it is read.
 
 With drift knots, what differs from the batch model, causally forced: the batch spreads a grasp's knots evenly
 over the grasp (``ceil(duration / drift_interval)`` intervals), which needs the grasp's end; here knots are every
@@ -88,7 +88,7 @@ from ..geometry import FIT_OK, rigid_fit_batch
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv, so3_exp
-from .graph import GraphParams, _shift_model, pivots
+from .graph import GraphParams, shift_model, pivots
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",
            "sighting_terms", "cv_terms"]
@@ -1216,7 +1216,7 @@ class LiveReconstructor:
                                            "covariances in the object frame"},
         )
         # the solve's world is the recording's shifted by -w0 (GraphParams.centre): map the model back exactly
-        return _shift_model(model, self._w0) if self._w0 is not None and np.any(self._w0) else model
+        return shift_model(model, self._w0) if self._w0 is not None and np.any(self._w0) else model
 
 
 def estimate_live(rec, offsets: np.ndarray | None = None, params: LiveParams | None = None,
