@@ -22,6 +22,8 @@ frames and every global unknown) is a small sparse system (SuperLU).
 from __future__ import annotations
 
 import dataclasses
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.linalg as sla
@@ -281,8 +283,54 @@ class Linear:
     cost: float
 
 
+def _motion_terms(prob: Problem, T: np.ndarray):
+    """The constant-velocity prior's normal-equation terms: frame blocks ``D`` ``[N, 6, 6]``, gradient
+    ``[N, 6]``, off-diagonal blocks ``O1`` ``[N-1, 6, 6]`` (``H[i, i+1]``), ``O2`` ``[N-2, 6, 6]``, and cost."""
+    N = prob.N
+    D = np.zeros((N, 6, 6))
+    gf = np.zeros((N, 6))
+    O1 = np.zeros((max(N - 1, 0), 6, 6))
+    O2 = np.zeros((max(N - 2, 0), 6, 6))
+    cost = 0.0
+    em, lam, pa, pb, da, db = motion_residuals(prob, T)
+    if em.shape[0]:
+        Lam = lam[:, None] / prob.accel_psd[None, :]          # [N-2, 6] diagonal information
+        cost = 0.5 * float(np.sum(Lam * em * em))
+        # Jr^-1(+-phi) of every increment once: pa = phi[:-1], pb = phi[1:]
+        Jpos, Jneg = se3_right_jacobian_inv_pm(np.concatenate([pa, pb[-1:]], axis=0))
+        Jm = Jneg[:-1] / da[:, None, None]
+        Jp = Jpos[1:] / db[:, None, None]
+        J0 = -Jneg[1:] / db[:, None, None] - Jpos[:-1] / da[:, None, None]
+        Js = (Jm, J0, Jp)
+        n = em.shape[0]
+        for r_ in range(3):
+            gf[r_:r_ + n] += np.einsum("nji,nj->ni", Js[r_], Lam * em)
+            LJr = Lam[:, :, None] * Js[r_]
+            for c_ in range(r_, 3):
+                blkm = np.swapaxes(LJr, 1, 2) @ Js[c_]
+                if c_ == r_:
+                    D[r_:r_ + n] += blkm
+                elif c_ - r_ == 1:
+                    O1[r_:r_ + n] += blkm
+                else:
+                    O2[r_:r_ + n] += blkm
+    return D, gf, O1, O2, cost
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="dualgrasp-graph")
+    return _POOL
+
+
 def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
     N, M, F = prob.N, prob.M, prob.fg_i.shape[0]
+    # the motion prior's terms do not depend on the sightings: a second thread computes them meanwhile
+    motion = _pool().submit(_motion_terms, prob, st.T) if _THREADS > 1 and N > 1000 else None
     sig2 = prob.sigma**2
     e, q, pp, Ras, a, Ra = sighting_residuals(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sigma
@@ -415,31 +463,11 @@ def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
             colz += [off + va[h], off + vb[h], off + va[h]]
             vals += [ac[h] ** 2 * L[h], -ac[h] * L[h], -ac[h] * L[h]]
 
-    # --- motion prior (constant velocity, 3-frame factors) -------------------------------------------------
-    O1 = np.zeros((max(N - 1, 0), 6, 6))
-    O2 = np.zeros((max(N - 2, 0), 6, 6))
-    em, lam, pa, pb, da, db = motion_residuals(prob, st.T)
-    if em.shape[0]:
-        Lam = lam[:, None] / prob.accel_psd[None, :]          # [N-2, 6] diagonal information
-        cost += 0.5 * float(np.sum(Lam * em * em))
-        # Jr^-1(+-phi) of every increment once: pa = phi[:-1], pb = phi[1:]
-        Jpos, Jneg = se3_right_jacobian_inv_pm(np.concatenate([pa, pb[-1:]], axis=0))
-        Jm = Jneg[:-1] / da[:, None, None]
-        Jp = Jpos[1:] / db[:, None, None]
-        J0 = -Jneg[1:] / db[:, None, None] - Jpos[:-1] / da[:, None, None]
-        Js = (Jm, J0, Jp)
-        n = em.shape[0]
-        for r_ in range(3):
-            gf[r_:r_ + n] += np.einsum("nji,nj->ni", Js[r_], Lam * em)
-            LJr = Lam[:, :, None] * Js[r_]
-            for c_ in range(r_, 3):
-                blkm = np.swapaxes(LJr, 1, 2) @ Js[c_]
-                if c_ == r_:
-                    D[r_:r_ + n] += blkm
-                elif c_ - r_ == 1:
-                    O1[r_:r_ + n] += blkm
-                else:
-                    O2[r_:r_ + n] += blkm
+    # --- motion prior (constant velocity, 3-frame factors), computed beside the sightings' terms ------------
+    Dm, gm, O1, O2, cost_m = motion.result() if motion is not None else _motion_terms(prob, st.T)
+    D += Dm
+    gf += gm
+    cost += cost_m
 
     # --- gauge: frame 0 fixed ---------------------------------------------------------------------------------
     D[0] = np.eye(6)
@@ -466,6 +494,9 @@ def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
 # recording. With Y_p = L_p^-1 [C_p | g_p] the Schur complement is S = H_RR - sum_p Y_C^T Y_C and its gradient
 # g_R - sum_p Y_C^T Y_g (forward solves and one symmetric product: no backward solve with many right-hand
 # sides); S is sparse (SuperLU). The interior step follows from one forward and one backward solve per piece.
+#: threads for the independent batches of the structured solve (DUALGRASP_THREADS; default: up to 2 of the
+#: machine's cores)
+_THREADS = max(1, int(os.environ.get("DUALGRASP_THREADS", min(2, os.cpu_count() or 1))))
 BATCH_FRAMES = 12000  # frames (pieces x longest piece) eliminated per batch: bounds the memory of Y
 
 
@@ -774,10 +805,9 @@ def solve_step(prob: Problem, lin: "Linear", keep: bool = False):
     colz.append(Hyy.col + nS)
     vals.append(Hyy.data)
 
-    factors = []
-    for bt in plan.batches:
+    def eliminate(bt):
+        """Factor one batch of pieces and its Schur-complement contributions (independent of the others)."""
         fac = _factor_batch(prob, lin, bt)
-        factors.append(fac)
         Rd, Rr = _coupling(lin, bt)
         Y = _forward(fac, Rd)
         Yright = _forward_right(fac, bt, Rr)
@@ -793,6 +823,17 @@ def solve_step(prob: Problem, lin: "Linear", keep: bool = False):
         Yd_at = Y[q[:, None], pos]                              # [P, 2, 6, nc + 1]
         Xrd = np.einsum("pjki,pjkl->pil", Yright, Yd_at)        # [P, 12, nc + 1]
         Xrr = np.einsum("pjki,pjkl->pil", Yright, Yright)       # [P, 12, 12]
+        return fac, SS, Xrd, Xrr
+
+    # the batches are independent: two threads (numpy and BLAS release the GIL in the heavy parts)
+    if len(plan.batches) > 1 and _THREADS > 1:
+        results = list(_pool().map(eliminate, plan.batches))
+    else:
+        results = [eliminate(bt) for bt in plan.batches]
+    factors = []
+    for bt, (fac, SS, Xrd, Xrr) in zip(plan.batches, results):
+        factors.append(fac)
+        nc = bt.nc
         okc = bt.idx >= 0
         ci = np.where(okc, bt.idx, 0)
         V = np.where(okc[:, :, None] & okc[:, None, :], -SS[:, :nc, :nc], 0.0)
@@ -803,7 +844,7 @@ def solve_step(prob: Problem, lin: "Linear", keep: bool = False):
         add_blocks(bt.idx_r, bt.idx_r, -Xrr)
         np.add.at(g_red, ci[okc], -SS[:, :nc, nc][okc])
         np.add.at(g_red, bt.idx_r.ravel(), -Xrd[:, :, nc].ravel())
-        del Y, Yf, SS
+    del results
 
     S = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(colz))), shape=(n_red, n_red))
     try:

@@ -517,10 +517,21 @@ def _to_object(T: np.ndarray, Zw: np.ndarray) -> np.ndarray:
     return Zw @ np.swapaxes(Ti[:, :3, :3], 1, 2) + Ti[:, None, :3, 3]
 
 
+def _rigid_fits(src: np.ndarray, dst: np.ndarray):
+    """:func:`~dualgrasp_fg.geometry.rigid_fit_batch` over a stack ``[n, k, 3]``, split in two threads when the
+    stack is large (LAPACK releases the GIL; the fits are independent)."""
+    n = dst.shape[0]
+    if core._THREADS < 2 or n < 4000:
+        return rigid_fit_batch(src, dst)
+    h = n // 2
+    parts = list(core._pool().map(lambda sl: rigid_fit_batch(src[sl], dst[sl]), (slice(0, h), slice(h, n))))
+    return np.concatenate([parts[0][0], parts[1][0]]), np.concatenate([parts[0][1], parts[1][1]])
+
+
 def _fit(shape: np.ndarray, Zw: np.ndarray, gate: float):
     """Per-frame LS fits of ``shape`` ``[k, 3]`` (object) onto ``Zw`` ``[n, k, 3]`` (world), one outlier pass."""
     src = np.broadcast_to(shape, Zw.shape)
-    T, status = rigid_fit_batch(src, Zw)
+    T, status = _rigid_fits(src, Zw)
     ok = status == FIT_OK
     if ok.any():
         pred = src @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]
@@ -530,7 +541,7 @@ def _fit(shape: np.ndarray, Zw: np.ndarray, gate: float):
         if rows.size:
             # refit only the frames with a point beyond the gate, without those points
             keep = ~(bad[rows] | ~np.isfinite(r[rows]))
-            T2, st2 = rigid_fit_batch(src[rows], np.where(keep[..., None], Zw[rows], np.nan))
+            T2, st2 = _rigid_fits(src[rows], np.where(keep[..., None], Zw[rows], np.nan))
             good = st2 == FIT_OK
             T[rows[good]] = T2[good]
     return T, ok
@@ -650,13 +661,22 @@ def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, ra
     pos = np.arange(idx.size)
     xis = np.empty((2 * window, idx.size, 6))
     dt = np.zeros(idx.size)
-    for n, k in enumerate([k for k in range(-window, window + 1) if k]):
+    Ti = T[idx]
+
+    def neighbour(nk):
+        n, k = nk
         p2 = pos + k
         p2 = np.where(p2 < 0, p2 + 2 * window + 1, p2)                      # at the ends: from the other side
         p2 = np.where(p2 >= idx.size, p2 - 2 * window - 1, p2)
         nb = idx[p2]
-        xis[n] = _log_between(T[idx], T[nb])
-        dt = np.maximum(dt, np.abs(t[nb] - t[idx]))
+        xis[n] = _log_between(Ti, T[nb])
+        return np.abs(t[nb] - t[idx])
+
+    offsets = list(enumerate([k for k in range(-window, window + 1) if k]))
+    gaps = list(core._pool().map(neighbour, offsets)) if core._THREADS > 1 and idx.size >= 4000 else \
+        [neighbour(nk) for nk in offsets]
+    for g in gaps:
+        dt = np.maximum(dt, g)
     med = np.median(xis, axis=0)
     bad = (np.linalg.norm(med[:, :3], axis=1) > tol_rot + rate_rot * dt) | \
           (np.linalg.norm(med[:, 3:], axis=1) > tol_trans + rate_trans * dt)
@@ -705,7 +725,7 @@ def _joint_refit(grasps, Z, f0, N, shapes, T, have, gate):
             src_all[loc[m], 8 * k:8 * k + 8] = shapes[gi]
             dst_all[loc[m], 8 * k:8 * k + 8] = Z[fr[m], g.hand, :8]
         slot[loc] = np.minimum(s + 1, 1)
-    Tn, status = rigid_fit_batch(src_all, dst_all)
+    Tn, status = _rigid_fits(src_all, dst_all)
     ok = status == FIT_OK
     pred = src_all @ np.swapaxes(Tn[:, :3, :3], 1, 2) + Tn[:, None, :3, 3]
     r = np.linalg.norm(pred - dst_all, axis=-1)
@@ -714,7 +734,7 @@ def _joint_refit(grasps, Z, f0, N, shapes, T, have, gate):
         rows = np.any(bad, axis=1)
         d2 = dst_all[rows].copy()
         d2[bad[rows]] = np.nan
-        T2, st2 = rigid_fit_batch(src_all[rows], d2)
+        T2, st2 = _rigid_fits(src_all[rows], d2)
         Tr = Tn[rows]
         good = st2 == FIT_OK
         Tr[good] = T2[good]
