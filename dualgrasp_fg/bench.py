@@ -82,21 +82,6 @@ TIMING_KEYS: frozenset[str] = frozenset({"seconds", "solver_seconds", "wall_s", 
 
 METHODS = ("svd", "graph")
 
-#: estimator variants a campaign may name beside the pipeline's methods: name -> (method, GraphParams fields).
-#: ``graph+drift``: the graph with the hand-wobble knots (``GraphParams.drift``, off by default).
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True})}
-
-
-def _method_and_params(name: str):
-    """``(pipeline method, estimator params or None)`` of a campaign's method or variant name."""
-    if name in VARIANTS:
-        from .estimate.graph import GraphParams
-
-        method, fields = VARIANTS[name]
-        return method, GraphParams(**fields)
-    return name, None
-
-
 class BenchError(DualgraspError):
     """A campaign that cannot run: unknown name, unreachable scheduler, no simulator."""
 
@@ -252,7 +237,7 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
     number of grasps estimated, and ``error`` (None, or the one-line reason the method failed).
     """
     from .evaluate import METRIC_KEYS, evaluate
-    from .pipeline import reconstruct
+    from .pipeline import method_and_params, reconstruct
 
     base = _flat_spec(spec)
     rows = []
@@ -271,7 +256,7 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                base_method, est_params = _method_and_params(method)
+                base_method, est_params = method_and_params(method)
                 r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
             row["warnings"] = len(caught)
             m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None,
@@ -330,12 +315,12 @@ def _child_main() -> int:
     job = json.loads(sys.stdin.read())
     from .evaluate import evaluate
     from .io import load_recording
-    from .pipeline import reconstruct
+    from .pipeline import method_and_params, reconstruct
 
     warnings.simplefilter("ignore")  # the parent reads stdout; warnings are counted by the accuracy campaigns
     rec = load_recording(job["path"])
     before = _rss_now_mb()
-    base_method, est_params = _method_and_params(job["method"])
+    base_method, est_params = method_and_params(job["method"])
     t0 = time.perf_counter()
     r = reconstruct(rec, base_method, estimator_params=est_params)
     wall = time.perf_counter() - t0

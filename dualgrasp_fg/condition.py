@@ -542,7 +542,7 @@ def _rts(dt, xs, Pf, Pp, linked):
     return xsm[..., 0], Ps[..., 0, 0]
 
 
-def _combine(z, fwd_flag, fwd_inf, fwd_pred, bwd_flag, bwd_inf, bwd_pred, r2: float, thr: float):
+def _combine(z, fwd_flag, fwd_inf, fwd_pred, bwd_flag, bwd_inf, bwd_pred, r2: float):
     """The gate's verdict on each sighting from both filters' predictions of it.
 
     The forward filter predicts sighting k from the sightings before it, ``N(x_f, P_f)`` per axis, the backward
@@ -670,8 +670,7 @@ def _windows(T: int, chunk: int, overlap: int):
     return out
 
 
-def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: int, overlap: int, fill_mask,
-                 passes: int = 1):
+def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: int, overlap: int, fill_mask):
     """Gate and smooth tracks Z [n, T, 3]; returns rejected [n, T], smoothed pos [n, T, 3], var [n, T].
 
     The gate runs on chunks of the tracks side by side (see the module docstring); the smoother runs on one
@@ -708,7 +707,7 @@ def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: 
         # a sighting removed from src is still judged by the filters' predictions of it
         fi = fi | (unseen & np.isfinite(fp[1]))
         bi = bi | (unseen & np.isfinite(bp[1]))
-        db2, sb, flb = _combine(zb, ff, fi, fp, bf, bi, bp, gated.r2, gated.thr)
+        db2, sb, flb = _combine(zb, ff, fi, fp, bf, bi, bp, gated.r2)
         d2 = np.empty((n, T))
         S = np.empty((n, T))
         flagged = np.empty((n, T), bool)
@@ -720,10 +719,6 @@ def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: 
         return _decide(d2, S, flagged, t, gated.r2, gated.thr, gated.scale_window)
 
     rejected, contested = gate_pass(Z)
-    for _ in range(passes - 1):
-        # again, with the rejected sightings out of the filters: an outlier a filter took no longer pulls its
-        # predictions of the good sightings next to it
-        rejected, contested = gate_pass(np.where(rejected[..., None], np.nan, Z))
     seen = ~np.isnan(Z[..., 0])
     rejected = _sandwich(rejected, contested, seen)
     contested &= ~rejected
@@ -860,7 +855,7 @@ def _run_filterpy(Z, t, m, gated, fill_mask):
         ff, fi, fp = _filterpy_pass(Z[i], t, gated, store=False)
         bf, bi, bp = _filterpy_pass(Z[i][::-1], tr, gated, store=False)
         d2, S, fl = _combine(Z[i][None], ff[None], fi[None], tuple(a[None] for a in fp), bf[None, ::-1],
-                             bi[None, ::-1], tuple(a[None, ::-1] for a in bp), gated.r2, gated.thr)
+                             bi[None, ::-1], tuple(a[None, ::-1] for a in bp), gated.r2)
         rejected[i], contested[i] = (a[0] for a in _decide(d2, S, fl, t, gated.r2, gated.thr, gated.scale_window))
     rejected = _sandwich(rejected, contested, ~np.isnan(Z[..., 0]))
     contested &= ~rejected

@@ -54,8 +54,9 @@ The steps, and the exact reading of the paper this module implements:
    grasps are leaves: they never link groups of fully observed grasps, nor make a body among themselves,
    so they cannot merge parts that eq. 12 keeps apart; a fully observed grasp that eq. 12 left alone makes
    a body with the partial grasps that match it. Their contact points join their body's (so the GOBBs
-   bound them); the body axis uses the fully observed grasps. The grasps this pass placed are listed in
-   ``meta["features_assigned"]``, with the rule that placed each in ``meta["features_assignment"]``.
+   bound them); the body axis uses the fully observed grasps. The partial grasps this pass placed are listed
+   in ``meta["features_assigned"]``; ``meta["features_assignment"]`` gives the rule that placed each, and also
+   lists (rule ``"anchor"``) the fully observed grasps that eq. 12 left alone and that now anchor a body.
    Measured with 3c (``benchmarks/bench_features.py --seeds 0 1 2 3 4 5 6 7 8 9``, 60 Hz, default profile,
    at commit 9a8c139), mean ``clustering_ari`` without -> with the pass: graph drill 0.64 -> 0.95, hammer
    0.90 -> 0.94, phone 0.75 -> 0.99; svd drill 0.34 -> 0.91, hammer 0.44 -> 0.88, phone 0.38 -> 0.88;
@@ -236,8 +237,8 @@ class FeatureParams:
         of the fully observed grasp they match. Default True; False gives the paper's clustering, in which
         such grasps are unclustered.
     assign_proximity_m : float
-        For a partial grasp that has no direction at all (one thumb–finger pair, or a single contact point):
-        the largest distance (metres) from one of its contact points to a contact point of a body for it to
+        For a partial grasp that has no direction at all (one thumb–finger pair, or a single contact point), or
+        whose direction matched no fully observed grasp: the largest distance (metres) from one of its contact points to a contact point of a body for it to
         join that body — touching the same place of the part. Default 20 mm, under the finger spacing (the
         scale of ``colocation_m``); 0 leaves such grasps unclustered.
     hand_model : bool
@@ -605,7 +606,7 @@ def assign_partial_grasps(
 
     Partial grasps are leaves: they never link two groups of fully observed grasps, nor form a body among
     themselves, so they cannot merge parts that eq. 12 keeps apart. Grasps without any contact point stay
-    unclustered.
+    unclustered here (the hand model, step 3c, may place them).
     """
     p = params or FeatureParams()
     labels = np.asarray(labels, dtype=int).copy()
@@ -990,7 +991,7 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
     if p.margin_m > 0:
         margin += f", plus {p.margin_m:.4g} m on every face"
     meta = {**dict(model.meta), "features": dataclasses.asdict(p),
-            "features_assigned": [int(grasps[i].id) for i in assigned],
+            "features_assigned": [int(grasps[i].id) for i, rule in assigned.items() if rule != "anchor"],
             "features_assignment": [[int(grasps[i].id), rule] for i, rule in assigned.items()],
             "features_gobb_margin": margin}
     return dataclasses.replace(model, grasps=tuple(new), bodies=tuple(bodies), meta=meta)

@@ -20,9 +20,26 @@ from .model import ObjectModel
 from .recording import Recording
 from .timeline import Timeline
 
-__all__ = ["Reconstruction", "reconstruct", "METHODS"]
+__all__ = ["Reconstruction", "reconstruct", "METHODS", "VARIANTS", "method_and_params"]
 
 METHODS = ("svd", "graph")
+
+#: named estimator variants beside :data:`METHODS` (for ``dualgrasp compare --methods`` and the benchmark
+#: campaigns): name -> (method, fields of its params). ``graph+drift``: the graph with the hand-wobble knots
+#: (``GraphParams.drift``, off by default).
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True})}
+
+
+def method_and_params(name: str):
+    """``(method, estimator params or None)`` of a method of :data:`METHODS` or a variant of :data:`VARIANTS`."""
+    if name in VARIANTS:
+        from .estimate.graph import GraphParams
+
+        method, fields = VARIANTS[name]
+        return method, GraphParams(**fields)
+    if name not in METHODS:
+        raise DualgraspError(f"unknown method {name!r}; choose one of {', '.join((*METHODS, *VARIANTS))}")
+    return name, None
 
 
 @dataclasses.dataclass(frozen=True)

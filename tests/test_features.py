@@ -663,7 +663,9 @@ def test_partial_grasps_are_leaves_they_never_merge_parts():
     alone = lonely[:2] + [_row_grasp(2, [0.5, 0, 0], x), _row_grasp(3, [0.52, 0, 0], x, thumb=False)]
     fm = F.extract_features(model_of(alone), F.FeatureParams(n_samples=0))
     assert [g.body for g in fm.grasps] == [0, 0, 1, 1]
-    assert fm.meta["features_assigned"] == [2, 3]
+    assert fm.meta["features_assigned"] == [3]  # the partial grasp; 2 is the fully observed anchor
+    rules = {int(g): r for g, r in fm.meta["features_assignment"]}
+    assert rules[2] == "anchor" and rules[3] != "anchor"
     assert fm.bodies[1].grasps == (2, 3)
     # the paper: unclustered
     fm = F.extract_features(model_of(alone), F.FeatureParams(n_samples=0, assign_partial=False))

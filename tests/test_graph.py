@@ -665,6 +665,34 @@ def test_outlier_gate_is_local_and_an_early_gate_that_breaks_the_graph_is_undone
     ref = estimate_graph(rec, tl, OFFSETS, GraphParams(gate_after=25, rel_tol=1e-9, gate_tol=1e-9))
     monkeypatch.setattr(graph_mod, "_outlier_gate", bad_first_gate)
     m = estimate_graph(rec, tl, OFFSETS, GraphParams(gate_after=1, rel_tol=1e-9, gate_tol=1e-9))
-    assert len(calls) == 2  # the bad early gate, then the one after convergence
+    assert len(calls) == 3  # the bad early gate, the one after convergence, the check at the solution
     assert any("undone" in str(entry.get("phase", "")) for entry in m.solver.extra["log"])
     np.testing.assert_allclose(m.world_T_object[-1], ref.world_T_object[-1], atol=1e-6)
+
+
+def test_sightings_the_early_gate_rejected_wrongly_are_put_back(monkeypatch):
+    """The gate is evaluated again at the solution: good sightings an early gate rejected are restored and the
+    solve continues, ending where a solve that never rejected them ends."""
+    from dualgrasp_fg.estimate import graph as graph_mod
+
+    rec, tl, truth = synthetic(seed=13, rate=60.0, duration=3.0, n_grasps=2, sigma=0.5e-3)
+    params = GraphParams(rel_tol=1e-10, gate_tol=1e-10)
+    ref = estimate_graph(rec, tl, OFFSETS, params)
+    assert ref.solver.extra["n_rejected"] == 0
+    real_gate = graph_mod._outlier_gate
+    calls = []
+
+    def wrong_first_gate(prob_, st_, gate):
+        calls.append(1)
+        out = real_gate(prob_, st_, gate)
+        if len(calls) == 1:
+            out = out.copy()
+            out[::7] = True          # good sightings, spread over the recording
+        return out
+
+    monkeypatch.setattr(graph_mod, "_outlier_gate", wrong_first_gate)
+    m = estimate_graph(rec, tl, OFFSETS, params)
+    restore = [e for e in m.solver.extra["log"] if e.get("phase") == "outlier gate at the solution"]
+    assert restore and restore[0]["restored"] > 10 and restore[0]["rejected"] == 0
+    assert m.solver.extra["n_rejected"] == 0 and m.solver.converged
+    np.testing.assert_allclose(m.world_T_object[-1], ref.world_T_object[-1], atol=1e-8)

@@ -77,3 +77,30 @@ def test_reconstruct_writes_a_model(tmp_path, capsys):
     model = load_model(out)
     final_true = truth[model.frames[-1]] @ np.linalg.inv(truth[model.frames[0]])
     assert np.abs(model.final_world_T_object - final_true).max() < 1e-6
+
+
+def test_drift_is_a_graph_option(tmp_path, capsys):
+    path, rec, tl, truth = scene_file(tmp_path)
+    rc = main(["reconstruct", str(path), "--method", "svd", "--drift", "--out", str(tmp_path / "m.json")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "--drift is a parameter of the graph method" in err
+    out = tmp_path / "g.json"
+    rc = main(["reconstruct", str(path), "--method", "graph", "--drift", "--no-condition", "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    d = json.loads(out.read_text())
+    assert d["meta"]["params"]["drift"] is True and d["solver"]["n_drift_knots"] > 0
+    rc = main(["reconstruct", str(path), "--method", "graph", "--no-condition", "--quiet", "--out", str(out)])
+    d = json.loads(out.read_text())
+    assert rc == 0 and d["meta"]["params"]["drift"] is False and d["solver"]["n_drift_knots"] == 0
+
+
+def test_method_variants():
+    from dualgrasp_fg.errors import DualgraspError
+    from dualgrasp_fg.estimate.graph import GraphParams
+    from dualgrasp_fg.pipeline import method_and_params
+
+    assert method_and_params("svd") == ("svd", None)
+    m, p = method_and_params("graph+drift")
+    assert m == "graph" and isinstance(p, GraphParams) and p.drift and not GraphParams().drift
+    with pytest.raises(DualgraspError, match="graph\\+drift"):
+        method_and_params("kalman")

@@ -15,7 +15,8 @@ def register(sub) -> None:
         "metric side by side; without it, the solver statistics and the final object pose of each method.",
     )
     p.add_argument("recording", metavar="REC", help="recording (HDF5, C3D, TSV, CSV, XDF by extension)")
-    p.add_argument("--methods", default="svd,graph", help="comma-separated methods (default: svd,graph)")
+    p.add_argument("--methods", default="svd,graph",
+                   help="comma-separated methods or variants: svd, graph, graph+drift (default: svd,graph)")
     p.add_argument("--layout", metavar="LAYOUT.toml", help="marker/FSR names of the gloves")
     p.add_argument("--json", action="store_true", help="print one JSON object {method: metrics}")
     add_quiet(p)
@@ -24,24 +25,25 @@ def register(sub) -> None:
 
 def parse_methods(text: str) -> list[str]:
     from ..errors import DualgraspError
-    from ..pipeline import METHODS
+    from ..pipeline import METHODS, VARIANTS
 
     methods = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in methods if m not in METHODS]
+    bad = [m for m in methods if m not in METHODS and m not in VARIANTS]
     if not methods or bad:
-        raise DualgraspError(f"--methods {text!r}: choose among {', '.join(METHODS)} (comma-separated)")
+        raise DualgraspError(f"--methods {text!r}: choose among {', '.join((*METHODS, *VARIANTS))} (comma-separated)")
     return methods
 
 
 def compare(rec, methods, quiet: bool = True) -> dict:
     """``{method: (Reconstruction, metrics or None)}`` for every method on ``rec``."""
     from ..evaluate import evaluate
-    from ..pipeline import reconstruct
+    from ..pipeline import method_and_params, reconstruct
     from ._common import progress
 
     out = {}
     for method in progress(methods, total=len(methods), desc="methods", quiet=quiet):
-        r = reconstruct(rec, method)
+        base, params = method_and_params(method)
+        r = reconstruct(rec, base, estimator_params=params)
         m = None
         if rec.truth is not None:
             m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None, contacts=r.timeline.contacts)

@@ -56,6 +56,8 @@ def register(sub) -> None:
     p.add_argument("--figure", metavar="FILE.png", help="also write a Fig. 8-like figure of the model")
     p.add_argument("--no-condition", action="store_true",
                    help="use the raw diode tracks (no outlier gating or gap filling)")
+    p.add_argument("--drift", action="store_true",
+                   help="graph only: model the hand's wobble inside a grasp (GraphParams.drift; off by default)")
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -84,6 +86,14 @@ def run(args) -> int:
         raise DualgraspError(f"--out {out}: the folder {out.parent} does not exist; create it first")
     if args.figure and not Path(args.figure).parent.exists():
         raise DualgraspError(f"--figure {args.figure}: the folder {Path(args.figure).parent} does not exist")
+    est_params = None
+    if args.drift:
+        if args.method != "graph":
+            raise DualgraspError(f"--drift is a parameter of the graph method, not of {args.method}; "
+                                 "use --method graph --drift")
+        from ..estimate.graph import GraphParams
+
+        est_params = GraphParams(drift=True)
     rec = read_recording(args.recording, args.layout)
     session = _calibration_session(args.calibration, args.layout) if args.calibration else None
     if args.table_plane is not None and session is None and rec.calibration is None:
@@ -107,7 +117,7 @@ def run(args) -> int:
 
     try:
         result = reconstruct(rec, args.method, condition=not args.no_condition, calibration_session=session,
-                             table_plane=args.table_plane, progress=on_stage)
+                             table_plane=args.table_plane, progress=on_stage, estimator_params=est_params)
     finally:
         if bar is not None:
             bar.close()

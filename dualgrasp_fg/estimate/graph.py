@@ -11,8 +11,8 @@ them, at the recording's full rate):
 - ``world_T_object(i)`` (Pose3) for every held frame;
 - for every grasp ``g``, its rigid diode set (all but ``WRIST``, assumption A2) in the object frame at the
   grasp's start, ``p_{g,d}`` (Point3), for each diode seen at least ``min_sightings`` times;
-- for every grasp, the hand's slow drift relative to the object (Section III-B, "the hand makes moves,
-  imperceptible for a human"): angles ``theta_{g,k}`` every ``drift_interval`` seconds of a rotation of the hand
+- with ``drift=True`` (off by default, see :class:`GraphParams`), for every grasp, the hand's slow drift
+  relative to the object (Section III-B, "the hand makes moves, imperceptible for a human"): angles ``theta_{g,k}`` every ``drift_interval`` seconds of a rotation of the hand
   about the grasp's *pivot axis* — the thumb-to-fingers squeeze axis ``u_g`` through the grasp centre ``c_g``
   (from the nails: ``c_g = (f_thumb + mean_j f_j) / 2``, eq. 11's centre of the middle points) — linearly
   interpolated between knots; ``theta_{g,0} = 0`` (the diode set is defined at the grasp's start). A precision
@@ -25,8 +25,11 @@ Factors:
   diode ``d`` of grasp ``g``'s hand at frame ``i`` is
   ``z = world_T_object(i) · (c_g + Exp(theta(t) u_g) (p_{g,d} - c_g)) + n``, ``n ~ N(0, sigma² I)``, with a
   Huber loss on the whitened distance (``gtsam.noiseModel.Robust`` with ``mEstimator.Huber(robust_k)``), so
-  that outliers (reflections, swaps) do not pull the solution; after a first, loose convergence (``gate_tol``), sightings farther
-  than ``outlier_gate`` sigmas are rejected outright and the solve continues without them. Samples marked
+  that outliers (reflections, swaps) do not pull the solution; after a first, loose convergence (``gate_tol``,
+  or ``gate_after`` iterations), sightings farther than ``outlier_gate`` sigmas *and* three times the median of
+  their hand's sightings in that frame are rejected outright and the solve continues without them; at the
+  end the gate is evaluated again and a sighting it no longer rejects is put back (the solve then continues
+  once more). Samples marked
   ``filled`` by conditioning are interpolations, not measurements: they are left out.
 - **a constant-velocity motion prior** on every three consecutive poses: the object's body velocity
   ``v_i = Log(T_i^-1 T_{i+1}) / dt_i`` changes by white-noise acceleration of power spectral density ``Qc``
@@ -35,7 +38,7 @@ Factors:
   velocities under a white-noise-on-acceleration (WNOA) process; consecutive factors' small correlation
   (1/4) is neglected. It is weak where diodes are seen and carries the pose (with a growing covariance)
   through frames with fewer than three visible diodes. Screw motions (constant body twist) cost nothing.
-- **a prior on each grasp's drift**: by default a bounded, mean-reverting wobble about the grasp's start
+- **a prior on each grasp's drift** (``drift=True``): by default a bounded, mean-reverting wobble about the grasp's start
   (Ornstein-Uhlenbeck, exact AR(1) between knots: ``theta_{g,k+1} = a theta_{g,k} + w``, ``a = exp(-dt/tau)``,
   ``var(w) = s² (1 - a²)``, ``s = drift_amplitude``, ``tau = drift_tau``); or (``drift_model="brownian"``) the
   random walk ``theta_{g,k+1} - theta_{g,k} ~ N(0, drift_rate² dt)``.
@@ -46,8 +49,8 @@ Factors:
 The solve
 ---------
 Gauss-Newton with robust (IRLS) weights, retracting each pose on the right, ``T ← T Exp(xi)`` (GTSAM's Pose3
-``Expmap``/``retract``), with step halving if the cost rises, until the relative decrease of the cost is below
-``rel_tol`` (``SolverReport``: iterations, initial and final cost ``0.5 Σ whitened²`` with the Huber loss in
+``Expmap``/``retract``), with step halving if the cost rises, until the relative decrease of the cost — achieved by a step, or
+predicted by the Gauss-Newton model for the next one — is below ``rel_tol`` (``SolverReport``: iterations, initial and final cost ``0.5 Σ whitened²`` with the Huber loss in
 place of the square for sightings — the value ``gtsam.NonlinearFactorGraph.error`` gives on the same graph —,
 wall time). The linear algebra is done by hand rather than by ``gtsam``'s optimizers (which grow
 quadratically with Python factors on this machine, ../DESIGN.md): frames between *separator* frames form
@@ -169,7 +172,7 @@ class GraphParams:
     max_piece : int
         Longest run of frames eliminated as one banded block (a separator pair is put every ``max_piece``).
     max_iterations : int
-        Gauss-Newton iterations at most (per phase: before and after the outlier gate).
+        Gauss-Newton iterations at most per phase (before the outlier gate: at most ``gate_after``; after it).
     rel_tol : float
         Convergence: relative decrease of the cost below this (the decrease an accepted step achieved, or the
         one the Gauss-Newton model predicts for the next step).
@@ -944,21 +947,19 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     st, lin, cost, it1, conv1, cols, fact = _gauss_newton(prob, st, None, params, log, tol1,
                                                           params.gate_after if gated else None)
     early = gated and it1 >= int(params.gate_after) and not conv1
-    if gated:
-        conv1 = True  # the first phase ends at the gate by design
     rejected = None
     n_rej = 0
     it2 = 0
-    conv2 = True
+    conv2 = conv1
     if gated:
         rej = _outlier_gate(prob, st, params.outlier_gate)
         n_rej = int(rej.sum())
         if n_rej:
             rejected = rej
             log.append({"phase": "outlier gate", "rejected": n_rej})
-        if n_rej or tol1 > params.rel_tol:
+        if n_rej or tol1 > params.rel_tol or not conv1:
             try:
-                st1, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+                st, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
             except EstimationError:
                 if not early:
                     raise
@@ -971,8 +972,19 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
                 n_rej = int(rej.sum())
                 rejected = rej if n_rej else None
                 log.append({"phase": "outlier gate", "rejected": n_rej})
-                st1, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
-            st = st1
+                st, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+        # the gate once more at the solution: a sighting rejected while its frame was still off, and now within
+        # the gate, is put back (and a new outlier taken out); the solve continues once if anything changed
+        rej2 = _outlier_gate(prob, st, params.outlier_gate)
+        if rejected is not None or rej2.any():
+            old = rejected if rejected is not None else np.zeros_like(rej2)
+            if np.any(old != rej2):
+                log.append({"phase": "outlier gate at the solution", "restored": int(np.sum(old & ~rej2)),
+                            "rejected": int(np.sum(rej2 & ~old))})
+                rejected = rej2 if rej2.any() else None
+                n_rej = int(rej2.sum())
+                st, lin, cost, it3, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
+                it2 += it3
     timings["solve"] = time.perf_counter() - t2
 
     # covariances from the information at the solution
@@ -1045,8 +1057,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         "iterations_before_gate": it1,
         "iterations_after_gate": it2,
         "cost_terms": costs,
-        "rms_residual_m": float(np.sqrt(np.mean(np.sum(e[u <= (params.outlier_gate or np.inf)] ** 2, axis=1)) / 3))
-        if e.size else float("nan"),
+        "rms_residual_m": float(np.sqrt(np.mean(np.sum((e if rejected is None else e[~rejected]) ** 2, axis=1)) / 3))
+        if e.size and (rejected is None or not rejected.all()) else float("nan"),
         "drift_angle_at_end_rad": drift_final,
         "log": log,
         "timings": timings,
@@ -1063,7 +1075,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         method="graph", frames=frames, t=rec.t[frames], world_T_object=st.T, covariance=cov,
         grasps=tuple(grasp_models),
         solver=SolverReport(iterations=it1 + it2, final_error=float(cost), seconds=seconds,
-                            converged=bool(conv1 and conv2), initial_error=float(initial_cost), extra=extra),
+                            converged=bool(conv2), initial_error=float(initial_cost), extra=extra),
         meta=meta)
 
 

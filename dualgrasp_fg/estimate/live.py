@@ -8,7 +8,9 @@ hand's slow drift inside a grasp (Section III-B), angles ``theta_{g,k}`` at knot
 interpolated between knots, ``theta_{g,0} = 0``; one factor per diode sighting (eq. 4's correspondence)
 ``z = world_T_object(i) · (c_g + Exp(theta(t) u_g)(p_{g,d} - c_g)) + N(0, sigma² I)`` with a Huber loss
 (``robust_k``) on the whitened distance and, after the first Gauss-Newton step of a window, sightings farther than
-``outlier_gate`` sigmas rejected; the constant-velocity (white-noise-on-acceleration) prior on every three
+``outlier_gate`` sigmas rejected (a plain threshold: unlike the batch gate, not also relative to the frame's other
+sightings, and not revisited later — a window's poses start from the previous window's, close to their final
+values); the constant-velocity (white-noise-on-acceleration) prior on every three
 consecutive held poses, ``Log(T_i^-1 T_{i+1}) / dt_b - Log(T_{i-1}^-1 T_i) / dt_a ~ N(0, Qc (dt_a + dt_b) / 3)``
 (``accel_psd``); the drift prior between consecutive knots (Ornstein-Uhlenbeck AR(1)
 ``theta_{k+1} = a theta_k + w``, ``a = exp(-dt / drift_tau)``, ``var(w) = drift_amplitude² (1 - a²)``, or the
