@@ -14,8 +14,10 @@ Campaigns (:func:`campaign`; ``quick=True`` gives a smaller version that finishe
     Accuracy against the diode noise level (the default profile's sigma scaled) and against the sample rate
     (25 to 480 Hz).
 ``nees``
-    Covariance honesty: the mean NEES of the final pose over >= 50 trials on a Gaussian-noise-only profile,
-    with its 95 % chi-square interval (:func:`dualgrasp_fg.evaluate.nees_interval`).
+    Covariance honesty: the mean NEES of the final pose over >= 50 trials with its 95 % chi-square interval
+    (:func:`dualgrasp_fg.evaluate.nees_interval`), with the graph told the simulated noise (``sigma`` 0.4 mm):
+    white Gaussian diode noise only ("white"), and the same plus the hand's wobble ("gaussian"), each with
+    and without the wobble knots; the realistic default profile with default parameters for contrast.
 ``speed``
     Wall time and peak memory against recording length (30 s to 600 s at 480 Hz). Each reconstruction runs in
     a fresh Python process (``python -m dualgrasp_fg.bench --child``) so that its peak resident memory
@@ -139,10 +141,18 @@ def campaign(name: str, quick: bool = False) -> Campaign:
     if name == "nees":
         n = 16 if quick else 60
         rate = 30.0 if quick else 120.0
-        base = dict(campaign="nees", object="bottle", grasps=10, rate=rate, methods=methods + ["graph+drift"])
-        trials = _trials({**base, "noise": "gaussian"}, seed=list(range(1000, 1000 + n)))
-        # the same on the realistic profile (bias, occlusion, outliers, drift), for contrast
-        trials += _trials({**base, "noise": "default"}, seed=list(range(1000, 1000 + (4 if quick else 20))))
+        # the consistency test proper: the estimator told the simulated noise (the profiles' white diode noise,
+        # 0.4 mm per axis), on data its model describes — rigid grasps (the default graph) on "white" (the
+        # gaussian profile without the hand's wobble), the wobble knots (graph+drift) on "gaussian" (with it)
+        told = {"sigma": 0.0004}
+        base = dict(campaign="nees", object="bottle", grasps=10, rate=rate, graph_params=told)
+        trials = _trials({**base, "noise": "white", "methods": ["graph", "graph+drift"]},
+                         seed=list(range(1000, 1000 + n)))
+        trials += _trials({**base, "noise": "gaussian", "methods": ["graph", "graph+drift"]},
+                          seed=list(range(1000, 1000 + n)))
+        # the realistic profile (bias, outliers, FSR noise) with every estimator as it comes, for contrast
+        trials += _trials(dict(campaign="nees", object="bottle", grasps=10, rate=rate, noise="default",
+                               methods=methods + ["graph+drift"]), seed=list(range(1000, 1000 + (4 if quick else 20))))
         return Campaign("nees", "Covariance honesty: mean NEES of the final pose, Gaussian noise only",
                         tuple(trials), quick=quick)
     if name == "speed":
@@ -186,6 +196,9 @@ def _resolve(path: str) -> Callable:
 #: honest covariance must give NEES ~ chi-square(6).
 NOISE_PRESETS: dict[str, dict[str, Any]] = {
     "gaussian": {"noise": "noise-free", "diode_sigma": 0.0004},
+    # the simulator's "gaussian" profile without the hand's wobble inside a grasp: white diode noise the only
+    # error of anything (occlusion and dropouts stay: which diodes are seen is not noise)
+    "white": {"noise": "gaussian", "hand_drift": 0.0},
 }
 
 
@@ -223,7 +236,8 @@ def simulate_trial(spec: Mapping[str, Any]):
 
 
 def _flat_spec(spec: Mapping[str, Any]) -> dict:
-    return {k: v for k, v in spec.items() if k not in ("methods", "simulator")}
+    return {k: (json.dumps(v, sort_keys=True) if isinstance(v, Mapping) else v) for k, v in spec.items()
+            if k not in ("methods", "simulator")}
 
 
 def _error_text(exc: BaseException) -> str:
@@ -257,6 +271,11 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 base_method, est_params = method_and_params(method)
+                if base_method == "graph" and spec.get("graph_params"):
+                    # the trial sets some of the graph's parameters (e.g. the noise it is told)
+                    from .estimate.graph import GraphParams
+
+                    est_params = dataclasses.replace(est_params or GraphParams(), **dict(spec["graph_params"]))
                 r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
             row["warnings"] = len(caught)
             m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None,

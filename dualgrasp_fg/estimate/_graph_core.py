@@ -327,10 +327,11 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
-def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
+def _sighting_terms_general(prob: Problem, st: State, rejected):
+    """The sightings' (and drift knots') normal-equation terms, any model: ``D, gf, B, gy, rows, colz, vals,
+    cost`` (frame blocks, frame gradient, frame-global coupling, global gradient, the global-global entries as
+    COO lists)."""
     N, M, F = prob.N, prob.M, prob.fg_i.shape[0]
-    # the motion prior's terms do not depend on the sightings: a second thread computes them meanwhile
-    motion = _pool().submit(_motion_terms, prob, st.T) if _THREADS > 1 and N > 1000 else None
     sig2 = prob.sigma**2
     e, q, pp, Ras, a, Ra = sighting_residuals(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sigma
@@ -373,26 +374,10 @@ def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
     # --- frame-global coupling ---------------------------------------------------------------------------------
     B = np.zeros((F, 6, NCOL))
     Bv = B[:, :, :24].reshape(F, 6, 8, 3)                       # a view of B's diode columns
-    if Ras is None:
-        # rigid grasps: the block of a sighting is w [[q]x; I]; each (pair, diode) slot has at most one
-        # sighting, so gather w and w q per slot ([F, 8] and [F, 8, 3], small) and write B's entries plainly
-        slot = fgs * 8 + prob.s_slot
-        Wd = np.zeros(F * 8)
-        Wd[slot] = ws
-        Qd = np.zeros((F * 8, 3))
-        Qd[slot] = wq
-        Wd = Wd.reshape(F, 8)
-        Qd = Qd.reshape(F, 8, 3)
-        Bv[:, 0, :, 1], Bv[:, 0, :, 2] = -Qd[..., 2], Qd[..., 1]
-        Bv[:, 1, :, 0], Bv[:, 1, :, 2] = Qd[..., 2], -Qd[..., 0]
-        Bv[:, 2, :, 0], Bv[:, 2, :, 1] = -Qd[..., 1], Qd[..., 0]
-        Bv[:, 3, :, 0] = Bv[:, 4, :, 1] = Bv[:, 5, :, 2] = Wd
-        Rte = e
-    else:
-        # [q]x R_a and R_a, weighted, written into each sighting's (pair, diode) slot in one scatter
-        Bv[fgs, 3:, prob.s_slot, :] = Ras * ws[:, None, None]
-        Bv[fgs, :3, prob.s_slot, :] = (hat(q) @ Ras) * ws[:, None, None]
-        Rte = np.einsum("sji,sj->si", Ras, e)          # R_a^T e
+    # [q]x R_a and R_a, weighted, written into each sighting's (pair, diode) slot in one scatter
+    Bv[fgs, 3:, prob.s_slot, :] = Ras * ws[:, None, None]
+    Bv[fgs, :3, prob.s_slot, :] = (hat(q) @ Ras) * ws[:, None, None]
+    Rte = np.einsum("sji,sj->si", Ras, e)          # R_a^T e
     gy = np.zeros(M)
     nvar = prob.n_shape
     wsum_var = np.bincount(prob.s_var, weights=ws, minlength=nvar)
@@ -462,6 +447,108 @@ def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
             rows += [off + va[h], off + va[h], off + vb[h]]
             colz += [off + va[h], off + vb[h], off + va[h]]
             vals += [ac[h] ** 2 * L[h], -ac[h] * L[h], -ac[h] * L[h]]
+
+    return D, gf, B, gy, rows, colz, vals, cost
+
+
+def _rigid_part(prob: Problem, st: State, rejected, f_lo: int, f_hi: int, B: np.ndarray):
+    """Rigid grasps: the terms of the pairs ``f_lo:f_hi`` and their sightings; writes those pairs' rows of
+    ``B``. Returns the pairs' frame blocks ``[n, 6, 6]`` and gradients ``[n, 6]``, the cost, and per shape
+    variable the weight sum ``[n_shape]`` and gradient ``[n_shape, 3]``."""
+    s_lo, s_hi = int(prob.fg_start[f_lo]), int(prob.fg_start[f_hi])
+    Fp = f_hi - f_lo
+    nvar = prob.n_shape
+    sl = slice(s_lo, s_hi)
+    fgs = prob.s_fg[sl] - f_lo
+    svar = prob.s_var[sl]
+    Ti = st.T[prob.fg_i[prob.s_fg[sl]]]
+    q = st.P[svar]
+    d = prob.s_z[sl] - Ti[:, :3, 3]
+    R = Ti[:, :3, :3]
+    e = q - (R[:, 0, :] * d[:, 0:1] + R[:, 1, :] * d[:, 1:2] + R[:, 2, :] * d[:, 2:3])
+    u = np.linalg.norm(e, axis=1) / prob.sigma
+    w, rho = robust_weights(u, prob.robust_k, None if rejected is None else rejected[sl])
+    ws = w / prob.sigma**2
+    cost = float(rho.sum())
+    starts = prob.fg_start[f_lo:f_hi] - s_lo
+    nonempty = prob.fg_start[f_lo + 1:f_hi + 1] - s_lo > starts
+
+    def fgsum(x):
+        out = np.zeros((Fp,) + x.shape[1:])
+        if x.shape[0]:
+            out[nonempty] = np.add.reduceat(x, starts[nonempty], axis=0)
+        return out
+
+    wq = ws[:, None] * q
+    Sw = fgsum(ws)
+    Swq = fgsum(wq)
+    Swqq = fgsum(wq[:, :, None] * q[:, None, :])
+    Swqxe = fgsum(ws[:, None] * np.cross(q, e))
+    Swe = fgsum(ws[:, None] * e)
+    Dfg = np.zeros((Fp, 6, 6))
+    tr = np.trace(Swqq, axis1=1, axis2=2)
+    Dfg[:, :3, :3] = tr[:, None, None] * np.eye(3) - Swqq
+    Hq = hat(Swq)
+    Dfg[:, :3, 3:] = Hq
+    Dfg[:, 3:, :3] = -Hq
+    Dfg[:, 3:, 3:] = Sw[:, None, None] * np.eye(3)
+    gfg = np.concatenate([Swqxe, Swe], axis=1)
+    # B: the block of a sighting is w [[q]x; I]; each (pair, diode) slot has at most one sighting, so gather
+    # w and w q per slot and write B's entries plainly
+    Bv = B[f_lo:f_hi, :, :24].reshape(Fp, 6, 8, 3)              # a view of these pairs' diode columns
+    slot = fgs * 8 + prob.s_slot[sl]
+    Wd = np.zeros(Fp * 8)
+    Wd[slot] = ws
+    Qd = np.zeros((Fp * 8, 3))
+    Qd[slot] = wq
+    Wd = Wd.reshape(Fp, 8)
+    Qd = Qd.reshape(Fp, 8, 3)
+    Bv[:, 0, :, 1], Bv[:, 0, :, 2] = -Qd[..., 2], Qd[..., 1]
+    Bv[:, 1, :, 0], Bv[:, 1, :, 2] = Qd[..., 2], -Qd[..., 0]
+    Bv[:, 2, :, 0], Bv[:, 2, :, 1] = -Qd[..., 1], Qd[..., 0]
+    Bv[:, 3, :, 0] = Bv[:, 4, :, 1] = Bv[:, 5, :, 2] = Wd
+    wsum_var = np.bincount(svar, weights=ws, minlength=nvar)
+    gv = np.stack([np.bincount(svar, weights=ws * e[:, c], minlength=nvar) for c in range(3)], axis=1)
+    return Dfg, gfg, cost, wsum_var, gv
+
+
+def _sighting_terms_rigid(prob: Problem, st: State, rejected):
+    """:func:`_sighting_terms_general` for rigid grasps (no drift knots), the pairs in two threads."""
+    N, M, F = prob.N, prob.M, prob.fg_i.shape[0]
+    B = np.zeros((F, 6, NCOL))
+    cuts = [0, F] if _THREADS < 2 or F < 4000 else [0, F // 2, F]
+    ranges = list(zip(cuts[:-1], cuts[1:]))
+    futures = [_pool().submit(_rigid_part, prob, st, rejected, lo, hi, B) for lo, hi in ranges[1:]]
+    parts = [_rigid_part(prob, st, rejected, *ranges[0], B)] + [f.result() for f in futures]
+    Dfg = np.concatenate([x[0] for x in parts]) if len(parts) > 1 else parts[0][0]
+    gfg = np.concatenate([x[1] for x in parts]) if len(parts) > 1 else parts[0][1]
+    cost = float(sum(x[2] for x in parts))
+    wsum_var = sum(x[3] for x in parts)
+    gv = sum(x[4] for x in parts)
+    D = np.zeros((N, 6, 6))
+    gf = np.zeros((N, 6))
+    fr_u, fr_start = prob.frame_runs()
+    if fr_u.size:
+        D[fr_u] = np.add.reduceat(Dfg, fr_start, axis=0)
+        gf[fr_u] = np.add.reduceat(gfg, fr_start, axis=0)
+    nvar = prob.n_shape
+    gy = np.zeros(M)
+    gy[:3 * nvar] = gv.ravel()
+    idx = 3 * np.arange(nvar)
+    rows = [np.repeat(idx, 3) + np.tile(np.arange(3), nvar)]
+    colz = [rows[0].copy()]
+    vals = [np.repeat(wsum_var, 3)]
+    return D, gf, B, gy, rows, colz, vals, cost
+
+
+def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
+    N, M, F = prob.N, prob.M, prob.fg_i.shape[0]
+    # the motion prior's terms do not depend on the sightings: a second thread computes them meanwhile
+    motion = _pool().submit(_motion_terms, prob, st.T) if _THREADS > 1 and N > 1000 else None
+    if prob.drift and prob.n_knot:
+        D, gf, B, gy, rows, colz, vals, cost = _sighting_terms_general(prob, st, rejected)
+    else:
+        D, gf, B, gy, rows, colz, vals, cost = _sighting_terms_rigid(prob, st, rejected)
 
     # --- motion prior (constant velocity, 3-frame factors), computed beside the sightings' terms ------------
     Dm, gm, O1, O2, cost_m = motion.result() if motion is not None else _motion_terms(prob, st.T)

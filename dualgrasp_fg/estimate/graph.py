@@ -509,9 +509,16 @@ def build_problem(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
 # initial guess
 # ----------------------------------------------------------------------------------------------------------------
 def _robust_center(X: np.ndarray, axis=0) -> np.ndarray:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(X, axis=axis)
+    """``np.nanmedian(X, axis)`` (NaN where a column has no finite value), by one sort instead of a median per
+    column."""
+    X = np.moveaxis(np.asarray(X, dtype=np.float64), axis, 0)
+    if X.shape[0] == 0:
+        return np.full(X.shape[1:], np.nan)
+    srt = np.sort(X, axis=0)                    # NaN last
+    cnt = np.isfinite(X).sum(axis=0)
+    lo = np.take_along_axis(srt, np.maximum((cnt - 1) // 2, 0)[None], axis=0)[0]
+    hi = np.take_along_axis(srt, np.maximum(cnt // 2, 0)[None], axis=0)[0]
+    return np.where(cnt > 0, 0.5 * (lo + hi), np.nan)
 
 
 def _to_object(T: np.ndarray, Zw: np.ndarray) -> np.ndarray:
@@ -524,7 +531,7 @@ def _rigid_fits(src: np.ndarray, dst: np.ndarray):
     """:func:`~dualgrasp_fg.geometry.rigid_fit_batch` over a stack ``[n, k, 3]``, split in two threads when the
     stack is large (LAPACK releases the GIL; the fits are independent)."""
     n = dst.shape[0]
-    if core._THREADS < 2 or n < 4000:
+    if core._THREADS < 2 or n < 1000:
         return rigid_fit_batch(src, dst)
     h = n // 2
     parts = list(core._pool().map(lambda sl: rigid_fit_batch(src[sl], dst[sl]), (slice(0, h), slice(h, n))))
