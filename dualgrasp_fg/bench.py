@@ -157,7 +157,8 @@ def campaign(name: str, quick: bool = False) -> Campaign:
                         tuple(trials), quick=quick)
     if name == "speed":
         durations = (15.0, 30.0) if quick else (30.0, 60.0, 120.0, 300.0, 600.0)
-        base = dict(campaign="speed", object="bottle", noise="default", rate=480.0, seed=0, methods=methods)
+        base = dict(campaign="speed", object="bottle", noise="default", rate=480.0, seed=0, methods=methods,
+                    launch_env=_launch_env())
         trials = _trials(base, duration=list(durations))
         return Campaign("speed", "Wall time and peak memory against recording length, 480 Hz",
                         tuple(trials), trial="dualgrasp_fg.bench:speed_trial", exclusive=True, quick=quick)
@@ -354,8 +355,35 @@ def _child_main() -> int:
     return 0
 
 
+#: environment variables a Dask nanny sets in its workers (``distributed.nanny.pre-spawn-environ``: one BLAS
+#: thread, an aggressive ``malloc`` trim) that would otherwise pass to the timed child process: with
+#: ``MALLOC_TRIM_THRESHOLD_=65536`` the graph solve of 120 s at 480 Hz measured 11.0 s instead of 9.5 s
+_NANNY_ENV = ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def _launch_env() -> dict[str, str | None]:
+    """The values of :data:`_NANNY_ENV` in this (the launching) process, carried in the speed trials' specs."""
+    return {k: os.environ.get(k) for k in _NANNY_ENV}
+
+
+def _child_env(spec: Mapping[str, Any]) -> dict[str, str]:
+    """The timed child's environment: the worker's, with the nanny's settings replaced by the values of the
+    process that defined the campaign (``spec["launch_env"]``), so that a reconstruction is timed as a user's
+    shell would run it."""
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    orig = spec.get("launch_env")
+    if orig is not None:
+        for k in _NANNY_ENV:
+            if orig.get(k) is None:
+                env.pop(k, None)
+            else:
+                env[k] = str(orig[k])
+    return env
+
+
 def speed_trial(spec: Mapping[str, Any]) -> list[dict]:
-    """Simulate one recording, save it, and time each method's reconstruction in a fresh process."""
+    """Simulate one recording, save it, and time each method's reconstruction in a fresh process (whose
+    environment is the launching shell's as far as threads and ``malloc`` go: :func:`_child_env`)."""
     from .io import save_recording
 
     base = _flat_spec(spec)
@@ -375,7 +403,7 @@ def speed_trial(spec: Mapping[str, Any]) -> list[dict]:
             proc = subprocess.run(
                 [sys.executable, "-m", "dualgrasp_fg.bench", "--child"],
                 input=json.dumps({"path": str(path), "method": method}), capture_output=True, text=True,
-                env={**os.environ, "MPLBACKEND": "Agg"},
+                env=_child_env(spec),
             )
             if proc.returncode == 0:
                 row.update(json.loads(proc.stdout.strip().splitlines()[-1]), error=None)

@@ -215,3 +215,18 @@ def test_partial_results_are_kept_as_trials_finish(tmp_path):
     lines = [json.loads(x) for x in part.read_text().splitlines()]
     assert len(lines) == len(res.rows) == 6
     assert sorted({x["trial"] for x in lines}) == [0, 1, 2]
+
+
+def test_speed_child_gets_the_launching_shells_thread_and_malloc_settings(monkeypatch):
+    """A Dask nanny sets MALLOC_TRIM_THRESHOLD_ and one-thread BLAS in its workers; the timed child must not
+    inherit them (they slow the graph solve by ~15 %), but what the launching shell had."""
+    from dualgrasp_fg import bench
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    spec = {"launch_env": {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "4", "MKL_NUM_THREADS": None,
+                           "OPENBLAS_NUM_THREADS": None}}
+    env = bench._child_env(spec)
+    assert "MALLOC_TRIM_THRESHOLD_" not in env and env["OMP_NUM_THREADS"] == "4" and env["MPLBACKEND"] == "Agg"
+    assert bench._child_env({})["MALLOC_TRIM_THRESHOLD_"] == "65536"  # no launcher values: left as they are
+    assert all(t["launch_env"].keys() == set(bench._NANNY_ENV) for t in bench.campaign("speed").trials)
