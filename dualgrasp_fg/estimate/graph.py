@@ -834,9 +834,7 @@ def _outlier_gate(prob, st, gate: float) -> np.ndarray:
     F = prob.fg_i.shape[0]
     U = np.full((F, 8), np.nan)
     U[prob.s_fg, prob.s_slot] = u
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(U, axis=1)
+    med = _robust_center(U, axis=1)
     n = np.isfinite(U).sum(axis=1)
     med = np.where(n >= 3, med, np.inf)
     return (u > gate) & (u > 3.0 * med[prob.s_fg])
