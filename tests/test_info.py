@@ -48,7 +48,14 @@ def test_json_summary_and_conditioning(tmp_path, capsys):
     f = {(x["hand"], x["finger"]): x for x in s["fsr"]}
     assert f[("left", "little")]["on"] is None and f[("right", "little")]["contacts"] == 1
     assert [g["hand"] for g in s["timeline"]["grasps"]] == ["left", "right", "left"]
-    assert s["conditioning"]["rejected"] < 10 and s["conditioning"]["filled"] <= 2 * s["conditioning"]["rejected"]
+    # no outliers in this recording: what the gate rejects are its false alarms, (1 - gate_probability) of the
+    # ~81,600 white-noise sightings on average (8.2); allow three times that
+    from dualgrasp_fg.condition import ConditionParams
+
+    n_seen = sum(round(x["seen_fraction"] * s["frames"]) for x in s["diodes"])
+    expected = (1 - ConditionParams().gate_probability) * n_seen
+    assert 70_000 < n_seen < 90_000 and s["conditioning"]["rejected"] < 3 * expected
+    assert s["conditioning"]["filled"] <= 2 * s["conditioning"]["rejected"]
 
 
 def test_timeline_failure_is_shown_not_fatal(tmp_path, capsys):
