@@ -327,6 +327,52 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
+def _pair_summer(starts: np.ndarray, ends: np.ndarray):
+    """A function summing per-sighting arrays ``[S, ...]`` per (frame, grasp) pair ``-> [F, ...]``; pair ``f``'s
+    sightings are ``starts[f]:ends[f]`` (sorted by pair; empty pairs give 0)."""
+    F = starts.shape[0]
+    nonempty = ends > starts
+
+    def fgsum(x):
+        out = np.zeros((F,) + x.shape[1:])
+        if x.shape[0]:
+            out[nonempty] = np.add.reduceat(x, starts[nonempty], axis=0)
+        return out
+
+    return fgsum
+
+
+def _pair_blocks(ws: np.ndarray, q: np.ndarray, e: np.ndarray, fgsum):
+    """Frame blocks ``[F, 6, 6]`` and gradients ``[F, 6]`` of each pair's sightings (``J_xi = [-[q]x, I]``,
+    weights ``ws``, object-frame residuals ``e``), and ``ws q``."""
+    wq = ws[:, None] * q
+    Sw = fgsum(ws)
+    Swq = fgsum(wq)
+    Swqq = fgsum(wq[:, :, None] * q[:, None, :])
+    Swqxe = fgsum(ws[:, None] * np.cross(q, e))
+    Swe = fgsum(ws[:, None] * e)
+    Dfg = np.zeros((Sw.shape[0], 6, 6))
+    tr = np.trace(Swqq, axis1=1, axis2=2)
+    Dfg[:, :3, :3] = tr[:, None, None] * np.eye(3) - Swqq
+    Hq = hat(Swq)
+    Dfg[:, :3, 3:] = Hq
+    Dfg[:, 3:, :3] = -Hq
+    Dfg[:, 3:, 3:] = Sw[:, None, None] * np.eye(3)
+    return Dfg, np.concatenate([Swqxe, Swe], axis=1), wq
+
+
+def _frame_sums(prob: Problem, Dfg: np.ndarray, gfg: np.ndarray):
+    """The pairs' blocks summed per frame: ``D`` ``[N, 6, 6]``, ``gf`` ``[N, 6]``."""
+    N = prob.N
+    D = np.zeros((N, 6, 6))
+    gf = np.zeros((N, 6))
+    fr_u, fr_start = prob.frame_runs()
+    if fr_u.size:
+        D[fr_u] = np.add.reduceat(Dfg, fr_start, axis=0)
+        gf[fr_u] = np.add.reduceat(gfg, fr_start, axis=0)
+    return D, gf
+
+
 def _sighting_terms_general(prob: Problem, st: State, rejected):
     """The sightings' (and drift knots') normal-equation terms, any model: ``D, gf, B, gy, rows, colz, vals,
     cost`` (frame blocks, frame gradient, frame-global coupling, global gradient, the global-global entries as
@@ -339,37 +385,11 @@ def _sighting_terms_general(prob: Problem, st: State, rejected):
     ws = w / sig2
     cost = float(rho.sum())
     fgs = prob.s_fg
-    starts = prob.fg_start[:-1]
-    nonempty = prob.fg_start[1:] > starts
-
-    def fgsum(x):
-        """Sum per (frame, grasp) pair of per-sighting arrays [S, ...] -> [F, ...]."""
-        out = np.zeros((F,) + x.shape[1:])
-        if x.shape[0]:
-            out[nonempty] = np.add.reduceat(x, starts[nonempty], axis=0)
-        return out
+    fgsum = _pair_summer(prob.fg_start[:-1], prob.fg_start[1:])
 
     # --- frame blocks from the sightings (eq: J_xi = [-[q]x, I]) ---------------------------------------------
-    wq = ws[:, None] * q
-    Sw = fgsum(ws)
-    Swq = fgsum(wq)
-    Swqq = fgsum(wq[:, :, None] * q[:, None, :])
-    Swqxe = fgsum(ws[:, None] * np.cross(q, e))
-    Swe = fgsum(ws[:, None] * e)
-    Dfg = np.zeros((F, 6, 6))
-    tr = np.trace(Swqq, axis1=1, axis2=2)
-    Dfg[:, :3, :3] = tr[:, None, None] * np.eye(3) - Swqq
-    Hq = hat(Swq)
-    Dfg[:, :3, 3:] = Hq
-    Dfg[:, 3:, :3] = -Hq
-    Dfg[:, 3:, 3:] = Sw[:, None, None] * np.eye(3)
-    gfg = np.concatenate([Swqxe, Swe], axis=1)
-    D = np.zeros((N, 6, 6))
-    gf = np.zeros((N, 6))
-    fr_u, fr_start = prob.frame_runs()
-    if fr_u.size:
-        D[fr_u] = np.add.reduceat(Dfg, fr_start, axis=0)
-        gf[fr_u] = np.add.reduceat(gfg, fr_start, axis=0)
+    Dfg, gfg, wq = _pair_blocks(ws, q, e, fgsum)
+    D, gf = _frame_sums(prob, Dfg, gfg)
 
     # --- frame-global coupling ---------------------------------------------------------------------------------
     B = np.zeros((F, 6, NCOL))
@@ -470,29 +490,8 @@ def _rigid_part(prob: Problem, st: State, rejected, f_lo: int, f_hi: int, B: np.
     w, rho = robust_weights(u, prob.robust_k, None if rejected is None else rejected[sl])
     ws = w / prob.sigma**2
     cost = float(rho.sum())
-    starts = prob.fg_start[f_lo:f_hi] - s_lo
-    nonempty = prob.fg_start[f_lo + 1:f_hi + 1] - s_lo > starts
-
-    def fgsum(x):
-        out = np.zeros((Fp,) + x.shape[1:])
-        if x.shape[0]:
-            out[nonempty] = np.add.reduceat(x, starts[nonempty], axis=0)
-        return out
-
-    wq = ws[:, None] * q
-    Sw = fgsum(ws)
-    Swq = fgsum(wq)
-    Swqq = fgsum(wq[:, :, None] * q[:, None, :])
-    Swqxe = fgsum(ws[:, None] * np.cross(q, e))
-    Swe = fgsum(ws[:, None] * e)
-    Dfg = np.zeros((Fp, 6, 6))
-    tr = np.trace(Swqq, axis1=1, axis2=2)
-    Dfg[:, :3, :3] = tr[:, None, None] * np.eye(3) - Swqq
-    Hq = hat(Swq)
-    Dfg[:, :3, 3:] = Hq
-    Dfg[:, 3:, :3] = -Hq
-    Dfg[:, 3:, 3:] = Sw[:, None, None] * np.eye(3)
-    gfg = np.concatenate([Swqxe, Swe], axis=1)
+    fgsum = _pair_summer(prob.fg_start[f_lo:f_hi] - s_lo, prob.fg_start[f_lo + 1:f_hi + 1] - s_lo)
+    Dfg, gfg, wq = _pair_blocks(ws, q, e, fgsum)
     # B: the block of a sighting is w [[q]x; I]; each (pair, diode) slot has at most one sighting, so gather
     # w and w q per slot and write B's entries plainly
     Bv = B[f_lo:f_hi, :, :24].reshape(Fp, 6, 8, 3)              # a view of these pairs' diode columns
@@ -525,12 +524,7 @@ def _sighting_terms_rigid(prob: Problem, st: State, rejected):
     cost = float(sum(x[2] for x in parts))
     wsum_var = sum(x[3] for x in parts)
     gv = sum(x[4] for x in parts)
-    D = np.zeros((N, 6, 6))
-    gf = np.zeros((N, 6))
-    fr_u, fr_start = prob.frame_runs()
-    if fr_u.size:
-        D[fr_u] = np.add.reduceat(Dfg, fr_start, axis=0)
-        gf[fr_u] = np.add.reduceat(gfg, fr_start, axis=0)
+    D, gf = _frame_sums(prob, Dfg, gfg)
     nvar = prob.n_shape
     gy = np.zeros(M)
     gy[:3 * nvar] = gv.ravel()
