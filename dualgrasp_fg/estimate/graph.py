@@ -986,10 +986,16 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
             if np.any(old != rej2):
                 log.append({"phase": "outlier gate at the solution", "restored": int(np.sum(old & ~rej2)),
                             "rejected": int(np.sum(rej2 & ~old))})
-                rejected = rej2 if rej2.any() else None
-                n_rej = int(rej2.sum())
-                st, lin, cost, it3, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
-                it2 += it3
+                try:
+                    out = _gauss_newton(prob, st, rej2 if rej2.any() else None, params, log, params.rel_tol)
+                except EstimationError:
+                    # the new set would leave part of the graph without sightings: keep the solution as it is
+                    log.append({"phase": "outlier gate at the solution not applied: the graph became singular"})
+                else:
+                    st, lin, cost, it3, conv2, cols, fact = out
+                    it2 += it3
+                    rejected = rej2 if rej2.any() else None
+                    n_rej = int(rej2.sum())
     timings["solve"] = time.perf_counter() - t2
 
     # covariances from the information at the solution
