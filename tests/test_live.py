@@ -4,6 +4,8 @@ within its 3 sigma with drift knots, and closely without them (the same model)."
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -116,9 +118,44 @@ def test_hysteresis_holds_between_thresholds():
     assert [bool(tl.contact(i)[0, 0]) for i in range(3)] == [True, True, False]
 
 
+def test_thresholds_derived_from_an_earlier_recording_work_on_raw_counts():
+    """A glove that reports raw counts (here 1000 x the normalised reading + 200): the fixed defaults see a
+    contact everywhere; thresholds derived from an earlier recording of the same gloves by the batch rule
+    (LiveParams.with_thresholds_of) find the true contacts as well as the defaults do on the normalised signal
+    — including the right little finger, which never touched in the earlier recording (median thresholds)."""
+    from drivers.sim import simulate
+
+    rec = simulate("bottle", seed=3, rate=120.0, grasps=4, calibration=False)
+    earlier = simulate("bottle", seed=4, rate=120.0, grasps=4, calibration=False)
+    raw = lambda r: dataclasses.replace(r, fsr=1000.0 * np.asarray(r.fsr) + 200.0)  # noqa: E731
+
+    def contacts(params, fsr):
+        tl = OnlineTimeline(params)
+        tl.push(fsr)
+        tl.flush()
+        return np.array([tl.contact(i) for i in range(fsr.shape[0])])
+
+    truth = np.asarray(rec.truth.contact)
+    ref = (contacts(LiveParams(), np.asarray(rec.fsr)) == truth).mean(axis=0)
+    assert contacts(LiveParams(), np.asarray(raw(rec).fsr)).all()          # the defaults are for normalised FSR
+    assert truth[:, 1, 4].any() and not np.asarray(earlier.truth.contact)[:, 1, 4].any()
+    p = LiveParams().with_thresholds_of(raw(earlier))
+    on, off = p.thresholds()
+    assert on.shape == (2, 5) and np.all(np.isfinite(on)) and np.all(off <= on) and np.all(off > 200)
+    got = (contacts(p, np.asarray(raw(rec).fsr)) == truth).mean(axis=0)
+    assert np.all(got > ref - 0.01) and got.min() > 0.99
+
+
 def test_params_are_checked():
     with pytest.raises(EstimationError, match="fsr_off"):
         LiveParams(fsr_on=0.2, fsr_off=0.5)
+    on = np.full((2, 5), 0.3)
+    off = np.full((2, 5), 0.1)
+    off[1, 3] = 0.4
+    with pytest.raises(EstimationError, match="right ring"):
+        LiveParams(fsr_on=on, fsr_off=off)
+    with pytest.raises(EstimationError, match=r"\[2, 5\] arrays"):
+        LiveParams(fsr_on=np.ones(3))
     with pytest.raises(EstimationError, match="batch_seconds"):
         LiveParams(batch_seconds=0.0)
     with pytest.raises(EstimationError, match="GraphParams"):
@@ -580,3 +617,11 @@ def test_live_cli_over_lsl_equals_estimate_live_on_what_it_received(tmp_path):
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["frames"] == rec.n_frames and report["held_frames"] == len(ref.frames)
     assert report["window_poses_max"] <= round(LiveParams().batch_seconds * rec.rate) + 2
+
+
+def test_live_cli_fsr_from_a_missing_file_is_one_clear_line(tmp_path, capsys):
+    from dualgrasp_fg.cli import main
+
+    rc = main(["live", "--fsr-from", str(tmp_path / "nope.h5"), "--timeout", "0.1", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "nope.h5" in err and len(err.strip().splitlines()) == 1

@@ -35,6 +35,9 @@ def register(sub) -> None:
                    help="model the hand's drift inside a grasp (drift knots, as the batch graph with its drift on)")
     p.add_argument("--fsr-on", type=float, help="FSR contact threshold (default 0.3)")
     p.add_argument("--fsr-off", type=float, help="FSR release threshold (default 0.15)")
+    p.add_argument("--fsr-from", metavar="REC",
+                   help="derive per-channel FSR thresholds from an earlier recording of the same gloves, by the batch "
+                   "front end's rule (for gloves that report raw counts); overrides --fsr-on/--fsr-off")
     p.add_argument("--report", metavar="FILE.json", help="write timing (lag behind the stream over time) here")
     p.add_argument("--network", action="store_true",
                    help="use liblsl's own network configuration instead of loopback only")
@@ -77,6 +80,14 @@ def run(args) -> int:
 
         over["graph"] = GraphParams(drift=True)
     params = dataclasses.replace(LiveParams(), **over)
+    if args.fsr_from:
+        from ._common import read_recording
+
+        params = params.with_thresholds_of(read_recording(args.fsr_from, args.layout))
+        if not args.quiet:
+            on, off = params.thresholds()
+            print(f"FSR thresholds from {args.fsr_from}: on {np.array2string(on, precision=3)}, "
+                  f"off {np.array2string(off, precision=3)}", file=sys.stderr)
     viewer = _Rerun() if args.rerun else None
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())

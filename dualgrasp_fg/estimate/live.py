@@ -112,8 +112,11 @@ class LiveParams:
       add no spurious information along the object-frame gauge that the prior alone carries.
     - ``iterations``: Gauss-Newton iterations per window at most; ``step_tol``: stop when the largest step
       component is below this (rad or m).
-    - front end: ``fsr_on`` / ``fsr_off`` hysteresis thresholds (FSR units), ``contact_min_frames`` (a contact
-      change must last that long), ``grasp_min_frames`` (same for a hand's grasp state).
+    - front end: ``fsr_on`` / ``fsr_off`` hysteresis thresholds (FSR units; one number for every channel, or
+      ``[2, 5]`` per hand and finger, e.g. the ones :func:`~dualgrasp_fg.timeline.contact_thresholds` derives
+      from an earlier recording of the same gloves — :meth:`with_thresholds_of`; ``inf``: a channel that never
+      touches), ``contact_min_frames`` (a contact change must last that long), ``grasp_min_frames`` (same for
+      a hand's grasp state).
     - ``pivot_wait``: with drift knots, a grasp's drift pivot is taken once its thumb and every contacting nail
       have been seen, or after this many seconds with what has been seen (its drift is off until then).
     """
@@ -123,8 +126,8 @@ class LiveParams:
     iterations: int = 5
     first_estimate_jacobians: bool = True
     step_tol: float = 1e-7
-    fsr_on: float = 0.3
-    fsr_off: float = 0.15
+    fsr_on: Any = 0.3
+    fsr_off: Any = 0.15
     contact_min_frames: int = 5
     grasp_min_frames: int = 24
     pivot_wait: float = 0.5
@@ -138,11 +141,45 @@ class LiveParams:
                 raise EstimationError(f"LiveParams.{name} must be a positive number, got {v}")
         if not (np.isfinite(self.pivot_wait) and self.pivot_wait >= 0):
             raise EstimationError(f"LiveParams.pivot_wait must be a number of seconds >= 0, got {self.pivot_wait}")
-        if self.fsr_off > self.fsr_on:
-            raise EstimationError(f"LiveParams: fsr_off ({self.fsr_off}) must not exceed fsr_on ({self.fsr_on})")
+        on, off = self.thresholds()
+        if np.any(np.isnan(on)) or np.any(np.isnan(off)):
+            raise EstimationError("LiveParams: fsr_on/fsr_off must be numbers (inf for a channel that never touches)")
+        if np.any(off > on):
+            h, f = np.argwhere(off > on)[0]
+            raise EstimationError(f"LiveParams: fsr_off ({off[h, f]}) must not exceed fsr_on ({on[h, f]}) "
+                                  f"({HANDS[h]} {FINGERS[f]})")
         for name in ("iterations", "contact_min_frames", "grasp_min_frames"):
             if int(getattr(self, name)) < 1:
                 raise EstimationError(f"LiveParams.{name} must be at least 1")
+
+    def thresholds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(on, off)`` ``[2, 5]`` per hand and finger."""
+        try:
+            on = np.broadcast_to(np.asarray(self.fsr_on, dtype=float), (2, len(FINGERS))).copy()
+            off = np.broadcast_to(np.asarray(self.fsr_off, dtype=float), (2, len(FINGERS))).copy()
+        except (TypeError, ValueError):
+            raise EstimationError(f"LiveParams: fsr_on/fsr_off must be numbers or [2, 5] arrays (hand, finger), got "
+                                  f"{np.shape(self.fsr_on)} and {np.shape(self.fsr_off)}") from None
+        return on, off
+
+    def with_thresholds_of(self, rec_or_session, contact_params=None) -> "LiveParams":
+        """These parameters with the FSR thresholds the batch front end derives from ``rec_or_session`` (a
+        Recording or CalibrationSession of the same gloves; :func:`dualgrasp_fg.timeline.contact_thresholds`:
+        Otsu's split of each channel into rest and pressed, so raw-count gloves need no hand-set numbers). A
+        channel that never touched in that recording gets the median thresholds of the channels that did."""
+        from ..timeline import contact_thresholds
+
+        th = contact_thresholds(rec_or_session, contact_params)
+        on, off = np.array(th.on, float), np.array(th.off, float)
+        seen = np.isfinite(on) & np.isfinite(off)
+        if not seen.any():
+            raise EstimationError("LiveParams.with_thresholds_of: no FSR channel of that recording ever touches; "
+                                  "derive the thresholds from a recording with contacts, or give --fsr-on/--fsr-off")
+        # a channel that never touched there: the median thresholds of those that did (same gloves, similar
+        # sensors) rather than "never touches", which would hide every contact of that finger here
+        on[~seen], off[~seen] = np.median(on[seen]), np.median(off[seen])
+        as_rows = lambda a: tuple(tuple(float(x) for x in row) for row in a)  # noqa: E731
+        return dataclasses.replace(self, fsr_on=as_rows(on), fsr_off=as_rows(off))
 
     @property
     def latency_frames(self) -> int:
@@ -194,6 +231,8 @@ class OnlineTimeline:
 
     def __init__(self, params: LiveParams):
         self.p = params
+        on, off = params.thresholds()
+        self._on, self._off = on.ravel(), off.ravel()
         self._raw = np.zeros(2 * len(FINGERS), bool)
         self.contacts = _Debounce(2 * len(FINGERS), params.contact_min_frames)
         self.grasps = _Debounce(2, params.grasp_min_frames)
@@ -202,7 +241,7 @@ class OnlineTimeline:
     def push(self, fsr: np.ndarray) -> None:
         fsr = np.asarray(fsr, float).reshape(-1, 2 * len(FINGERS))
         for row in fsr:
-            self._raw = np.where(row > self.p.fsr_on, True, np.where(row < self.p.fsr_off, False, self._raw))
+            self._raw = np.where(row > self._on, True, np.where(row < self._off, False, self._raw))
             self.contacts.step(self._raw)
         # grasp states are computed from final contact states only
         upto = self.contacts.final_upto()
