@@ -696,3 +696,26 @@ def test_sightings_the_early_gate_rejected_wrongly_are_put_back(monkeypatch):
     assert restore and restore[0]["restored"] > 10 and restore[0]["rejected"] == 0
     assert m.solver.extra["n_rejected"] == 0 and m.solver.converged
     np.testing.assert_allclose(m.world_T_object[-1], ref.world_T_object[-1], atol=1e-8)
+
+
+def _solve_in_child(_):
+    # long enough (4800 frames) for every threaded part of the solve to use the pool
+    rec, tl, truth = synthetic(seed=3, rate=480.0, duration=10.0, n_grasps=3, sigma=0.5e-3)
+    return float(estimate_graph(rec, tl, OFFSETS).world_T_object[-1][0, 3])
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="no fork on this platform")
+def test_the_graph_runs_in_a_forked_child_after_the_parent_used_its_threads():
+    """The solve's worker threads do not survive a fork; a child (multiprocessing's fork start method, as
+    joblib and Pool use on Linux) must make its own rather than wait on the parent's forever."""
+    import multiprocessing as mp
+
+    from dualgrasp_fg.estimate import _graph_core
+
+    if _graph_core._THREADS < 2:
+        pytest.skip("the solve runs single-threaded here (DUALGRASP_THREADS=1 or one core)")
+    _graph_core._pool().submit(int).result()            # the parent's pool exists
+    here = _solve_in_child(0)
+    with mp.get_context("fork").Pool(1) as pool:
+        there = pool.map_async(_solve_in_child, [0]).get(timeout=60)[0]
+    assert there == pytest.approx(here, abs=1e-12)
