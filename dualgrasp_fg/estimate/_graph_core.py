@@ -170,6 +170,14 @@ def drift_at(prob: Problem, K: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------------
 # residuals, cost, linearisation
 # ----------------------------------------------------------------------------------------------------------------
+def _to_object_frame(T: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """World points ``z`` ``[S, 3]`` in the frames of poses ``T`` ``[S, 4, 4]``: ``R^T (z - t)``, written out (an
+    einsum over ``[S, 3, 3]`` is several times slower here)."""
+    d = z - T[:, :3, 3]
+    R = T[:, :3, :3]
+    return R[:, 0, :] * d[:, 0:1] + R[:, 1, :] * d[:, 1:2] + R[:, 2, :] * d[:, 2:3]
+
+
 def sighting_residuals(prob: Problem, st: State):
     """Object-frame residuals ``e`` ``[S, 3]`` and the per-sighting quantities the linearisation reuses.
 
@@ -189,10 +197,7 @@ def sighting_residuals(prob: Problem, st: State):
         pp = st.P[prob.s_var] - c                   # p'
         Ras = Ra[fgs]
         q = c + np.einsum("sij,sj->si", Ras, pp)
-    d = prob.s_z - Ti[:, :3, 3]
-    R = Ti[:, :3, :3]
-    # R^T d, written out (an einsum over [S, 3, 3] is several times slower here)
-    e = q - (R[:, 0, :] * d[:, 0:1] + R[:, 1, :] * d[:, 1:2] + R[:, 2, :] * d[:, 2:3])
+    e = q - _to_object_frame(Ti, prob.s_z)
     return e, q, pp, Ras, th, Ra
 
 
@@ -494,9 +499,7 @@ def _rigid_part(prob: Problem, st: State, rejected, f_lo: int, f_hi: int, B: np.
     svar = prob.s_var[sl]
     Ti = st.T[prob.fg_i[prob.s_fg[sl]]]
     q = st.P[svar]
-    d = prob.s_z[sl] - Ti[:, :3, 3]
-    R = Ti[:, :3, :3]
-    e = q - (R[:, 0, :] * d[:, 0:1] + R[:, 1, :] * d[:, 1:2] + R[:, 2, :] * d[:, 2:3])
+    e = q - _to_object_frame(Ti, prob.s_z[sl])
     u = np.linalg.norm(e, axis=1) / prob.sigma
     w, rho = robust_weights(u, prob.robust_k, None if rejected is None else rejected[sl])
     ws = w / prob.sigma**2
