@@ -546,6 +546,27 @@ def test_chain_break_and_too_few_diodes_are_named():
         estimate_graph(rec, bad, OFFSETS)
 
 
+def test_a_handover_the_old_hand_barely_sees_is_named_and_non_convergence_is_warned():
+    rec, tl, _ = synthetic(seed=12, rate=60.0, duration=4.0, n_grasps=2)
+    o, g0 = tl.overlaps[0], tl.grasps[0]
+    d = np.array(rec.diodes)
+    # the old hand shows one rigid diode from 0.2 s before the two-hand state to its end
+    d[o.start - 12:g0.end, g0.hand, 1:8] = np.nan
+    with pytest.warns(GraphWarning, match=r"weak handover from grasp 0 \(.* hand\) to grasp 1 .*at most 1 in the "
+                      r"two-hand state.*motion prior across 0\.2"):
+        m = estimate_graph(rec.with_diodes(d), tl, OFFSETS)
+    assert any("weak handover" in w for w in m.solver.extra["warnings"])
+    # an intact handover gives no such warning
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        estimate_graph(rec, tl, OFFSETS)
+    assert not [w for w in caught if "weak handover" in str(w.message)]
+    # a solve cut short says so
+    with pytest.warns(GraphWarning, match="stopped after 1 iterations without converging"):
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(max_iterations=1, gate_after=1, outlier_gate=None))
+    assert not m.solver.converged
+
+
 def test_bad_input_errors():
     rec, tl, _ = synthetic(seed=11, rate=30.0, duration=2.0, n_grasps=2)
     with pytest.raises(EstimationError, match="offsets"):

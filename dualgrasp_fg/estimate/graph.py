@@ -173,6 +173,9 @@ class GraphParams:
         Longest run of frames eliminated as one banded block (a separator pair is put every ``max_piece``).
     max_iterations : int
         Gauss-Newton iterations at most per phase (before the outlier gate: at most ``gate_after``; after it).
+        A well-linked recording converges in 3-11 (measured, 30-600 s at 480 Hz); a handover the motion prior
+        alone bridges (see the weak-handover warning) can take 60-90, hence the default of 100. Stopping short
+        is reported as a :class:`GraphWarning` and ``solver.converged = False``.
     rel_tol : float
         Convergence: relative decrease of the cost below this (the decrease an accepted step achieved, or the
         one the Gauss-Newton model predicts for the next step).
@@ -214,7 +217,7 @@ class GraphParams:
     drift_rate: float = 0.0076
     min_sightings: int = 3
     max_piece: int = 480
-    max_iterations: int = 25
+    max_iterations: int = 100
     rel_tol: float = 1e-6
     gate_tol: float = 1e-4
     gate_after: int = 2
@@ -939,7 +942,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         P0[bad] = prob.centroid[prob.var_g[bad]]
     st = core.State(T=T0, P=P0, K=np.zeros(prob.n_knot))
     timings["build"] = time.perf_counter() - t1
-    warn_list = _bridge_warnings(rec, prob, params)
+    warn_list = _bridge_warnings(rec, prob, params) + _handover_warnings(rec, timeline, prob)
     for w in warn_list:
         warnings.warn(w, GraphWarning, stacklevel=2)
 
@@ -997,6 +1000,14 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
                     rejected = rej2 if rej2.any() else None
                     n_rej = int(rej2.sum())
     timings["solve"] = time.perf_counter() - t2
+    if not conv2:
+        last = [e for e in log if "cost" in e]
+        w = (f"{src}: the Gauss-Newton solve stopped after {it1 + it2} iterations without converging (relative "
+             f"decrease still above rel_tol={params.rel_tol:g}; last step scale {last[-1].get('step_scale', 1.0):g}): "
+             "the model is not a minimum of the graph's cost; look for the weak handovers or bridged stretches "
+             "named above, or raise GraphParams.max_iterations")
+        warn_list.append(w)
+        warnings.warn(w, GraphWarning, stacklevel=2)
 
     # covariances from the information at the solution
     t3 = time.perf_counter()
@@ -1109,7 +1120,51 @@ def _bridge_warnings(rec, prob, params) -> list[str]:
         if dur > params.max_bridge:
             out.append(f"{src}: held frames {prob.f0 + a}..{prob.f0 + b - 1} (t={prob.t[a]:.3f}..{prob.t[b - 1]:.3f} s, "
                        f"{dur:.2f} s) show fewer than three diodes of any holding hand; the motion prior alone "
-                       "carries the object pose there (its covariance says how well)")
+                       "carries the object pose there (its covariance, a linearisation, says how well while the stretch is short and can understate a long one)")
+    return out
+
+
+def _handover_warnings(rec, timeline, prob) -> list[str]:
+    """Handovers whose two hands never show three rigid diodes in the same frame.
+
+    Such a handover ties the new grasp's diode set to the object frame only through the motion prior, which
+    has to carry the pose from the last frame where the old hand pins it to the first where the new hand is
+    seen (the SVD baseline takes the object as still there). The poses after it can then be far off, and their
+    covariance, a linearisation at the solution, can understate that. Returns one message per such handover
+    (an empty list when every handover has a common frame).
+    """
+    out = []
+    src = _src(rec)
+    N, f0 = prob.N, prob.f0
+    cnt = np.diff(prob.fg_start)
+    n_seen = np.zeros((prob.n_grasps, N), dtype=np.int64)
+    n_seen[prob.fg_g, prob.fg_i] = cnt
+    for o in timeline.overlaps:
+        a, b = o.first, o.second
+        ga, gb = timeline.grasps[a], timeline.grasps[b]
+        lo, hi = o.start - f0, o.end - f0
+        both = (n_seen[a, lo:hi] >= 3) & (n_seen[b, lo:hi] >= 3)
+        if both.any():
+            continue
+        old_ok = np.flatnonzero(n_seen[a] >= 3)
+        new_ok = np.flatnonzero(n_seen[b] >= 3)
+        if old_ok.size == 0 or new_ok.size == 0:
+            continue  # a grasp without three diodes in any frame is an error raised elsewhere
+        # the shortest stretch the motion prior must carry between a pinned pose and the new hand's sighting
+        j = np.clip(np.searchsorted(old_ok, new_ok), 1, old_ok.size) - 1
+        k = np.clip(j + 1, 0, old_ok.size - 1)
+        gap = np.minimum(np.abs(new_ok - old_ok[j]), np.abs(new_ok - old_ok[k]))
+        best = int(np.argmin(gap))
+        fb = int(new_ok[best])
+        fa = int(old_ok[j[best]] if abs(fb - old_ok[j[best]]) <= abs(fb - old_ok[k[best]]) else old_ok[k[best]])
+        shown = int(n_seen[a, lo:hi].max(initial=0))
+        t = prob.t
+        out.append(
+            f"{src}: weak handover from grasp {a} ({ga.hand_name} hand) to grasp {b} ({gb.hand_name} hand), "
+            f"t={t[lo]:.3f}..{t[hi - 1]:.3f} s: no frame shows three rigid diodes of both hands (the {ga.hand_name} "
+            f"hand shows at most {shown} in the two-hand state); grasp {b}'s diode set is tied to the object frame "
+            f"only through the motion prior across {abs(t[fb] - t[fa]):.3f} s (t={min(t[fa], t[fb]):.3f}..{max(t[fa], t[fb]):.3f} s). "
+            "The poses from there on can be far off, and their covariance (a linearisation) can understate it")
     return out
 
 
