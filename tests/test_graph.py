@@ -534,11 +534,16 @@ def test_chain_break_and_too_few_diodes_are_named():
     d[g1.start:g1.end, g1.hand, 2:8] = np.nan
     with pytest.raises(EstimationError, match=r"grasp 1 \(right hand, t=.*only 2 rigid diodes"):
         estimate_graph(rec.with_diodes(d), tl, OFFSETS)
-    # the overlap hides the new hand: chain break named with times
+    # the new hand hidden through the overlap and 0.2 s beyond: a weak handover, named with times
     d = np.array(rec.diodes)
     o = tl.overlaps[0]
+    d[o.start:o.end + 10, g1.hand] = np.nan
+    with pytest.raises(EstimationError, match=r"weak handover from grasp 0 .* across 0\.2\d\d s"):
+        estimate_graph(rec.with_diodes(d), tl, OFFSETS)
+    # ... hidden through the overlap only: the prior bridges the one frame to its end, with a warning
+    d = np.array(rec.diodes)
     d[o.start:o.end, g1.hand] = np.nan
-    with pytest.raises(EstimationError, match="chain break at the handover from grasp 0"):
+    with pytest.warns(GraphWarning, match=r"weak handover from grasp 0 .* across 0\.020 s"):
         estimate_graph(rec.with_diodes(d), tl, OFFSETS)
     bad = Timeline((tl.grasps[0], dataclasses.replace(tl.grasps[1], start=tl.grasps[0].end + 5)), (), tl.contacts,
                    tl.held, tl.times)
@@ -546,21 +551,40 @@ def test_chain_break_and_too_few_diodes_are_named():
         estimate_graph(rec, bad, OFFSETS)
 
 
-def test_a_handover_the_old_hand_barely_sees_is_named_and_non_convergence_is_warned():
-    rec, tl, _ = synthetic(seed=12, rate=60.0, duration=4.0, n_grasps=2)
+def test_weak_handovers_are_named_and_handled_as_asked():
+    from dualgrasp_fg.estimate.graph import weak_handovers
+
+    rec, tl, truth = synthetic(seed=12, rate=60.0, duration=6.0, n_grasps=3)
     o, g0 = tl.overlaps[0], tl.grasps[0]
     d = np.array(rec.diodes)
-    # the old hand shows one rigid diode from 0.2 s before the two-hand state to its end
+    # the old hand shows one rigid diode from 0.2 s before the first two-hand state to its end
     d[o.start - 12:g0.end, g0.hand, 1:8] = np.nan
-    with pytest.warns(GraphWarning, match=r"weak handover from grasp 0 \(.* hand\) to grasp 1 .*at most 1 in the "
-                      r"two-hand state.*motion prior across 0\.2"):
-        m = estimate_graph(rec.with_diodes(d), tl, OFFSETS)
-    assert any("weak handover" in w for w in m.solver.extra["warnings"])
-    # an intact handover gives no such warning
+    weak_rec = rec.with_diodes(d)
+    assert weak_handovers(rec, tl) == []
+    (w,) = weak_handovers(weak_rec, tl)
+    assert (w["first"], w["second"], w["old_shows"]) == (0, 1, 1) and w["gap_s"] == pytest.approx(13 / 60.0)
+    # default: an error that names the handover, the gap and the ways out
+    with pytest.raises(EstimationError, match=r"weak handover from grasp 0 \(.* hand\) to grasp 1 .*at most 1 of "
+                       r"the .* hand.*across 0\.21\d s.*on_weak_handover='longest'"):
+        estimate_graph(weak_rec, tl, OFFSETS)
+    # longest: grasps 1..2 are solved, grasp 0 is left out and said so
+    with pytest.warns(GraphWarning, match=r"grasps 1\.\.2 .* are solved.*grasps 0 are left out"):
+        m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(on_weak_handover="longest"))
+    assert len(m.grasps) == 2 and m.frames[0] == tl.grasps[1].start
+    xi = pose_errors(m, truth)
+    assert np.abs(xi[-1, :3]).max() < 0.02
+    # bridge: solved across the gap, with the warning
+    with pytest.warns(GraphWarning, match="bridged by the motion prior as asked"):
+        m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(on_weak_handover="bridge"))
+    assert len(m.grasps) == 3 and any("weak handover" in x for x in m.solver.extra["warnings"])
+    # a gap within max_handover_gap is bridged with a warning
+    with pytest.warns(GraphWarning, match=r"the motion prior bridges it \(within max_handover_gap=0\.3 s\)"):
+        estimate_graph(weak_rec, tl, OFFSETS, GraphParams(max_handover_gap=0.3))
+    # an intact recording gives no such warning
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         estimate_graph(rec, tl, OFFSETS)
-    assert not [w for w in caught if "weak handover" in str(w.message)]
+    assert not [x for x in caught if "weak handover" in str(x.message)]
     # a solve cut short says so
     with pytest.warns(GraphWarning, match="stopped after 1 iterations without converging"):
         m = estimate_graph(rec, tl, OFFSETS, GraphParams(max_iterations=1, gate_after=1, outlier_gate=None))

@@ -94,6 +94,18 @@ def test_drift_is_a_graph_option(tmp_path, capsys):
     assert rc == 0 and d["meta"]["params"]["drift"] is False and d["solver"]["n_drift_knots"] == 0
 
 
+def test_weak_handover_is_a_graph_option(tmp_path, capsys):
+    path, rec, tl, truth = scene_file(tmp_path)
+    rc = main(["reconstruct", str(path), "--method", "svd", "--weak-handover", "longest", "--out", str(tmp_path / "m.json")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "--weak-handover is a parameter of the graph method" in err
+    out = tmp_path / "g.json"
+    rc = main(["reconstruct", str(path), "--method", "graph", "--weak-handover", "bridge", "--no-condition", "--quiet",
+               "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads(out.read_text())["meta"]["params"]["on_weak_handover"] == "bridge"
+
+
 def test_method_variants():
     from dualgrasp_fg.errors import DualgraspError
     from dualgrasp_fg.estimate.graph import GraphParams

@@ -58,6 +58,10 @@ def register(sub) -> None:
                    help="use the raw diode tracks (no outlier gating or gap filling)")
     p.add_argument("--drift", action="store_true",
                    help="graph only: model the hand's wobble inside a grasp (GraphParams.drift; off by default)")
+    p.add_argument("--weak-handover", choices=("error", "longest", "bridge"), default=None,
+                   help="graph only: what to do with a handover in which no frame shows three diodes of both hands "
+                        "for longer than 0.1 s (GraphParams.on_weak_handover): stop with an error (default), solve "
+                        "the longest soundly linked run of grasps, or let the motion prior bridge it")
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -87,13 +91,19 @@ def run(args) -> int:
     if args.figure and not Path(args.figure).parent.exists():
         raise DualgraspError(f"--figure {args.figure}: the folder {Path(args.figure).parent} does not exist")
     est_params = None
+    graph_fields = {}
     if args.drift:
+        graph_fields["drift"] = True
+    if args.weak_handover is not None:
+        graph_fields["on_weak_handover"] = args.weak_handover
+    if graph_fields:
         if args.method != "graph":
-            raise DualgraspError(f"--drift is a parameter of the graph method, not of {args.method}; "
-                                 "use --method graph --drift")
+            flag = "--drift" if args.drift else "--weak-handover"
+            raise DualgraspError(f"{flag} is a parameter of the graph method, not of {args.method}; "
+                                 f"use --method graph {flag}")
         from ..estimate.graph import GraphParams
 
-        est_params = GraphParams(drift=True)
+        est_params = GraphParams(**graph_fields)
     rec = read_recording(args.recording, args.layout)
     session = _calibration_session(args.calibration, args.layout) if args.calibration else None
     if args.table_plane is not None and session is None and rec.calibration is None:

@@ -100,6 +100,7 @@ __all__ = [
     "GraphParams",
     "GraphWarning",
     "estimate_graph",
+    "weak_handovers",
     "build_problem",
     "initial_guess",
     "shift_model",
@@ -201,6 +202,16 @@ class GraphParams:
         offsets are the defaults, :data:`CALIBRATED_OFFSET_STD` when they came from a calibration session).
     max_bridge : float
         Warn (:class:`GraphWarning`) when the motion prior alone carries the pose for longer than this [s].
+    max_handover_gap, on_weak_handover : float, {"error", "longest", "bridge"}
+        A *weak handover* is one in which no frame shows three rigid diodes of both hands, so that only the
+        motion prior ties the new grasp's diode set to the object frame, across the time between the last
+        frame the old hand pins and the first the new hand shows (:func:`weak_handovers`). Measured on the
+        simulator: across 0.2-0.5 s the solution turned 90-107 deg off (the prior is weak enough to let the
+        object turn that far at almost no cost) while its linearised covariance claimed a few degrees. Up to
+        ``max_handover_gap`` seconds (default 0.1) the prior bridges it, with a warning. Beyond it,
+        ``on_weak_handover`` decides: ``"error"`` (default) raises an EstimationError naming the handover;
+        ``"longest"`` solves the longest run of grasps linked by sound handovers and warns which grasps were
+        left out; ``"bridge"`` lets the prior bridge it anyway, with a warning.
     gauge_sigma : float
         Standard deviation of the gauge prior in :func:`build_gtsam_graph` (the batch solve fixes it exactly).
     """
@@ -226,6 +237,8 @@ class GraphParams:
     offset_std: float | None = None
     centre: bool = True
     max_bridge: float = 0.5
+    max_handover_gap: float = 0.1
+    on_weak_handover: str = "error"
     gauge_sigma: float = 1e-9
 
     def __post_init__(self):
@@ -259,6 +272,11 @@ class GraphParams:
         if int(self.gate_after) < 1:
             raise EstimationError(f"GraphParams.gate_after must be >= 1, got {self.gate_after!r}")
         pos("max_bridge", self.max_bridge)
+        if not (np.isfinite(self.max_handover_gap) and self.max_handover_gap >= 0):
+            raise EstimationError(f"GraphParams.max_handover_gap must be >= 0 seconds, got {self.max_handover_gap!r}")
+        if self.on_weak_handover not in ("error", "longest", "bridge"):
+            raise EstimationError("GraphParams.on_weak_handover must be 'error', 'longest' or 'bridge', got "
+                                  f"{self.on_weak_handover!r}")
         pos("gauge_sigma", self.gauge_sigma)
 
 
@@ -616,6 +634,19 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
                 shape = _robust_center(obj)
                 nseen = int(np.isfinite(shape[:, 0]).sum())
                 if nseen < 3:
+                    # the new hand shows its diodes only after the old hand's last fitted frame (a weak handover
+                    # that the parameters let the motion prior bridge): start from the object held still across
+                    # the gap, as the SVD baseline does
+                    last = np.flatnonzero(have)
+                    t_last = rec.t[f0 + last[-1]] if last.size else -np.inf
+                    reach = np.inf if params.on_weak_handover == "bridge" else params.max_handover_gap
+                    near = (rec.t[fr] > t_last) & (rec.t[fr] - t_last <= reach + 1e-9)
+                    if near.any():
+                        Tk = _fill_poses(T, have)
+                        obj = _to_object(Tk[loc[known | near]], Zg[known | near])
+                        shape = _robust_center(obj)
+                        nseen = int(np.isfinite(shape[:, 0]).sum())
+                if nseen < 3:
                     prev = grasps[gi - 1]
                     o0, o1 = max(prev.start, g.start), min(prev.end, g.end)
                     raise EstimationError(
@@ -878,17 +909,20 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     if not isinstance(params, GraphParams):
         raise EstimationError(f"estimate_graph: params must be GraphParams, got {type(params).__name__}")
     offsets, filled, _ = _validate(rec, timeline, offsets, filled)
+    timeline, notes = _weak_handover_policy(rec, timeline, params, filled)
+    for w in notes:
+        warnings.warn(w, GraphWarning, stacklevel=2)
     # Solve in a world shifted to the diodes' centroid at the first held frame, so that the object frame's
     # origin sits at the object rather than wherever the mocap system put its origin: the motion prior is on
     # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
     # result is then the same whatever the world origin (tested), and is mapped back exactly below.
     if not params.centre:
-        return _estimate_graph(rec, timeline, offsets, params, filled, initial)
+        return _estimate_graph(rec, timeline, offsets, params, filled, initial, notes)
     w0 = _centre(rec, timeline)
     shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
     if initial is not None:
         initial = shift_model(initial, -w0)
-    model = _estimate_graph(shifted, timeline, offsets, params, filled, initial)
+    model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, notes)
     return shift_model(model, w0)
 
 
@@ -926,7 +960,8 @@ def shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
     return dataclasses.replace(model, world_T_object=poses, covariance=cov, grasps=grasps)
 
 
-def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams, filled, initial) -> ObjectModel:
+def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams, filled, initial,
+                    pre_warnings=()) -> ObjectModel:
     t_start = time.perf_counter()
     src = _src(rec)
     timings = {}
@@ -942,9 +977,10 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         P0[bad] = prob.centroid[prob.var_g[bad]]
     st = core.State(T=T0, P=P0, K=np.zeros(prob.n_knot))
     timings["build"] = time.perf_counter() - t1
-    warn_list = _bridge_warnings(rec, prob, params) + _handover_warnings(rec, timeline, prob)
+    warn_list = _bridge_warnings(rec, prob, params)
     for w in warn_list:
         warnings.warn(w, GraphWarning, stacklevel=2)
+    warn_list = list(pre_warnings) + warn_list
 
     t2 = time.perf_counter()
     log: list[dict] = []
@@ -1124,48 +1160,101 @@ def _bridge_warnings(rec, prob, params) -> list[str]:
     return out
 
 
-def _handover_warnings(rec, timeline, prob) -> list[str]:
-    """Handovers whose two hands never show three rigid diodes in the same frame.
+def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_diodes: int = 3) -> list[dict]:
+    """The handovers of ``timeline`` in which no frame shows ``min_diodes`` rigid diodes of both hands.
 
-    Such a handover ties the new grasp's diode set to the object frame only through the motion prior, which
-    has to carry the pose from the last frame where the old hand pins it to the first where the new hand is
-    seen (the SVD baseline takes the object as still there). The poses after it can then be far off, and their
-    covariance, a linearisation at the solution, can understate that. Returns one message per such handover
-    (an empty list when every handover has a common frame).
+    In such a handover only the motion prior ties the new grasp's diode set to the object frame, across the
+    ``gap_s`` seconds between the last frame in which the old hand is seen with three diodes and the first in
+    which the new hand is (the SVD baseline takes the object as still there). Returns one dict per weak
+    handover: ``overlap`` (its index), ``first``, ``second`` (grasp indices), ``t`` (the two-hand state's
+    start and end times), ``gap_s`` and ``gap_t`` (the bridged stretch), ``old_shows`` and ``new_shows`` (the
+    most rigid diodes each hand shows in one frame of the two-hand state), and ``message``. ``filled``
+    samples (``[T, 2, 9]``, from conditioning) are not sightings.
     """
-    out = []
+    Z = _held_diodes(rec, filled)
+    seen = np.isfinite(Z[..., 0])[:, :, list(RIGID_ROLES)].sum(axis=2)      # [T, 2]
+    t = rec.t
     src = _src(rec)
-    N, f0 = prob.N, prob.f0
-    cnt = np.diff(prob.fg_start)
-    n_seen = np.zeros((prob.n_grasps, N), dtype=np.int64)
-    n_seen[prob.fg_g, prob.fg_i] = cnt
+    out = []
     for o in timeline.overlaps:
-        a, b = o.first, o.second
-        ga, gb = timeline.grasps[a], timeline.grasps[b]
-        lo, hi = o.start - f0, o.end - f0
-        both = (n_seen[a, lo:hi] >= 3) & (n_seen[b, lo:hi] >= 3)
+        ga, gb = timeline.grasps[o.first], timeline.grasps[o.second]
+        both = (seen[o.start:o.end, ga.hand] >= min_diodes) & (seen[o.start:o.end, gb.hand] >= min_diodes)
         if both.any():
             continue
-        old_ok = np.flatnonzero(n_seen[a] >= 3)
-        new_ok = np.flatnonzero(n_seen[b] >= 3)
+        old_ok = ga.start + np.flatnonzero(seen[ga.start:ga.end, ga.hand] >= min_diodes)
+        new_ok = gb.start + np.flatnonzero(seen[gb.start:gb.end, gb.hand] >= min_diodes)
         if old_ok.size == 0 or new_ok.size == 0:
-            continue  # a grasp without three diodes in any frame is an error raised elsewhere
-        # the shortest stretch the motion prior must carry between a pinned pose and the new hand's sighting
-        j = np.clip(np.searchsorted(old_ok, new_ok), 1, old_ok.size) - 1
-        k = np.clip(j + 1, 0, old_ok.size - 1)
-        gap = np.minimum(np.abs(new_ok - old_ok[j]), np.abs(new_ok - old_ok[k]))
-        best = int(np.argmin(gap))
-        fb = int(new_ok[best])
-        fa = int(old_ok[j[best]] if abs(fb - old_ok[j[best]]) <= abs(fb - old_ok[k[best]]) else old_ok[k[best]])
-        shown = int(n_seen[a, lo:hi].max(initial=0))
-        t = prob.t
-        out.append(
-            f"{src}: weak handover from grasp {a} ({ga.hand_name} hand) to grasp {b} ({gb.hand_name} hand), "
-            f"t={t[lo]:.3f}..{t[hi - 1]:.3f} s: no frame shows three rigid diodes of both hands (the {ga.hand_name} "
-            f"hand shows at most {shown} in the two-hand state); grasp {b}'s diode set is tied to the object frame "
-            f"only through the motion prior across {abs(t[fb] - t[fa]):.3f} s (t={min(t[fa], t[fb]):.3f}..{max(t[fa], t[fb]):.3f} s). "
-            "The poses from there on can be far off, and their covariance (a linearisation) can understate it")
+            continue  # a grasp that never shows three diodes is an error of its own (_check_diode_counts)
+        j = np.searchsorted(old_ok, new_ok)
+        lo = old_ok[np.clip(j - 1, 0, old_ok.size - 1)]
+        hi = old_ok[np.clip(j, 0, old_ok.size - 1)]
+        near = np.where(np.abs(t[new_ok] - t[lo]) <= np.abs(t[new_ok] - t[hi]), lo, hi)
+        gaps = np.abs(t[new_ok] - t[near])
+        k = int(np.argmin(gaps))
+        fa, fb = int(near[k]), int(new_ok[k])
+        t0, t1 = sorted((float(t[fa]), float(t[fb])))
+        old_shows = int(seen[o.start:o.end, ga.hand].max(initial=0))
+        new_shows = int(seen[o.start:o.end, gb.hand].max(initial=0))
+        msg = (f"{src}: weak handover from grasp {o.first} ({ga.hand_name} hand) to grasp {o.second} "
+               f"({gb.hand_name} hand), t={t[o.start]:.3f}..{t[o.end - 1]:.3f} s: no frame shows three rigid diodes "
+               f"of both hands (at most {old_shows} of the {ga.hand_name} and {new_shows} of the {gb.hand_name} hand "
+               f"in one frame of the two-hand state), so only the motion prior ties grasp {o.second}'s diode set to "
+               f"the object frame, across {t1 - t0:.3f} s (t={t0:.3f}..{t1:.3f} s)")
+        out.append(dict(overlap=o.index, first=o.first, second=o.second, t=(float(t[o.start]), float(t[o.end - 1])),
+                        gap_s=t1 - t0, gap_t=(t0, t1), old_shows=old_shows, new_shows=new_shows, message=msg))
     return out
+
+
+def _sub_timeline(timeline: Timeline, a: int, b: int, note: str) -> Timeline:
+    """Grasps ``a..b-1`` of ``timeline`` (renumbered from 0) with their overlaps; the others go to ``dropped``."""
+    grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(timeline.grasps[a:b]))
+    overlaps = tuple(dataclasses.replace(o, index=i, first=i, second=i + 1)
+                     for i, o in enumerate(timeline.overlaps[a:b - 1]))
+    held = np.zeros_like(np.asarray(timeline.held))
+    held[grasps[0].start:max(g.end for g in grasps)] = True
+    left = [dataclasses.replace(g, index=-1) for k, g in enumerate(timeline.grasps) if not a <= k < b]
+    dropped = tuple(sorted((*timeline.dropped, *left), key=lambda g: (g.start, g.hand)))
+    return dataclasses.replace(timeline, grasps=grasps, overlaps=overlaps, held=held,
+                               problems=(*timeline.problems, note), dropped=dropped)
+
+
+def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams, filled):
+    """``(timeline, warnings)`` after applying ``params.on_weak_handover`` to the weak handovers (GraphParams)."""
+    weak = weak_handovers(rec, timeline, filled)
+    if not weak:
+        return timeline, []
+    limit = params.max_handover_gap
+    bad = [w for w in weak if w["gap_s"] > limit]
+    notes = [w["message"] + (f"; the motion prior bridges it (within max_handover_gap={limit:g} s)"
+                             if w["gap_s"] <= limit else "") for w in weak if w["gap_s"] <= limit]
+    if not bad:
+        return timeline, notes
+    risk = ("across that long a gap the prior lets the object turn tens of degrees at almost no cost, and the "
+            "linearised covariance does not show it")
+    if params.on_weak_handover == "bridge":
+        return timeline, notes + [w["message"] + f"; bridged by the motion prior as asked (on_weak_handover='bridge'): "
+                                  f"{risk}" for w in bad]
+    if params.on_weak_handover == "error":
+        w = bad[0]
+        more = f" ({len(bad) - 1} more weak handover(s) after it)" if len(bad) > 1 else ""
+        raise EstimationError(
+            w["message"] + f", longer than GraphParams.max_handover_gap={limit:g} s; {risk}{more}. Keep the longest "
+            "soundly linked run of grasps with GraphParams(on_weak_handover='longest') (command line: "
+            "--weak-handover longest), bridge it anyway with on_weak_handover='bridge', or record that handover "
+            "again with both hands in view for a moment")
+    # longest run of grasps linked by sound handovers
+    cuts = sorted(w["second"] for w in bad)
+    bounds = [0, *cuts, len(timeline.grasps)]
+    runs = [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
+    t = rec.t
+    a, b = max(runs, key=lambda r: (r[1] - r[0], t[timeline.grasps[r[1] - 1].end - 1] - t[timeline.grasps[r[0]].start]))
+    gs = timeline.grasps
+    note = (f"{_src(rec)}: grasps {a}..{b - 1} (t={t[gs[a].start]:.3f}..{t[gs[b - 1].end - 1]:.3f} s) are solved, the "
+            f"longest run linked by sound handovers (on_weak_handover='longest'); grasps "
+            f"{', '.join(str(k) for k in range(len(gs)) if not a <= k < b)} are left out")
+    kept = [w for w in weak if a <= w["first"] and w["second"] < b]
+    notes = [w["message"] + f"; the motion prior bridges it (within max_handover_gap={limit:g} s)" for w in kept]
+    return _sub_timeline(timeline, a, b, note), [*(w["message"] for w in bad), note, *notes]
 
 
 def _contacts_with_cov(nails, finger_mask, offsets, nail_ok, Sig, ok8):
