@@ -198,8 +198,16 @@ def main(argv=None) -> int:
     for method in args.methods:
         for obj in args.objects:
             res = []
+            failed = []
             for seed in args.seeds:
-                rec, model = _model(obj, seed, args.rate, method, args.cache)
+                from dualgrasp_fg.errors import EstimationError
+
+                try:
+                    rec, model = _model(obj, seed, args.rate, method, args.cache)
+                except EstimationError as exc:  # e.g. the graph's weak-handover error: no model to extract from
+                    failed.append(seed)
+                    print(f"# {method} {obj} seed {seed}: no model: {str(exc)[:300]}")
+                    continue
                 fm = extract_features(model, params)
                 r = _one(rec, fm, args.diagnose, f"{method} {obj} seed {seed}")
                 res.append(r)
@@ -218,13 +226,14 @@ def main(argv=None) -> int:
                          f"{unc:.2f}",
                          f"{sum(r['assigned'] for r in res)} / {sum(r['wrong'] for r in res)}",
                          " ".join(str(r["bodies"]) for r in res),
-                         f"{min(r['largest_body'] for r in res):.2f}",
+                         f"{min(r['largest_body'] for r in res):.2f}" if res else "-",
+                         " ".join(str(k) for k in failed) or "-",
                          " ".join(f"{k} {statistics.mean(v):.0f}" for k, v in sorted(
                              {k: [d for r in res for d in r["approach_spread"].get(k, [])] for k in
                               {k for r in res for k in r["approach_spread"]}}.items()))))
     head = ("method", "object", "ARI mean (worst)", "ARI seen", "containment mean (worst)",
             "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed", "largest body (min)",
-            "approach spread deg (mean per part)")
+            "seeds without a model", "approach spread deg (mean per part)")
     w = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
     for r in [head] + rows:
         print("  ".join(str(c).ljust(w[i]) for i, c in enumerate(r)))
