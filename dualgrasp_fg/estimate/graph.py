@@ -684,7 +684,10 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
     return T, shapes
 
 
-JOINT_REFITS = 2  # rounds of joint refit + spike filter + diode sets in the initial guess
+#: rounds of joint refit + spike filter + diode sets in the initial guess. One: a second round changed no
+#: solution (bottle 10 grasps 120 Hz seeds 0-9, drill seeds 4-6 and phone seeds 0-2 at 240 Hz 30 s: the same
+#: final errors, iterations and costs) and cost 0.04-0.12 s per 30 s of data at 240 Hz
+JOINT_REFITS = 1
 
 
 def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, rate_rot: float = 1.5,
@@ -791,14 +794,16 @@ def _joint_refit(grasps, Z, f0, N, shapes, T, have, gate):
 # ----------------------------------------------------------------------------------------------------------------
 # the estimator
 # ----------------------------------------------------------------------------------------------------------------
-def _gauss_newton(prob, st, rejected, params, log, rel_tol, max_iterations=None):
+def _gauss_newton(prob, st, rejected, params, log, rel_tol, max_iterations=None, defer_last=False):
     """Gauss-Newton with step halving until the relative decrease of the cost is below ``rel_tol``.
 
     Convergence is declared when either the decrease the Gauss-Newton model predicts for the next step
     (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted step achieved is below
     ``rel_tol`` times the cost. In the first case that last step is taken without a new linearisation and the
     returned ``lin`` and ``fact`` (the factorised normal equations, reused for the covariances) are those of
-    the state just before it; otherwise ``fact`` is None.
+    the state just before it; otherwise ``fact`` is None. With ``defer_last`` the last allowed iteration's step
+    is accepted on the cost alone and not linearised (``lin`` is None): the caller changes the graph there (the
+    outlier gate) and linearises the changed graph itself.
     """
     cols = prob.fg_columns()
     lin = core.linearize(prob, st, rejected, cols)
@@ -823,6 +828,20 @@ def _gauss_newton(prob, st, rejected, params, log, rel_tol, max_iterations=None)
             break
         scale = 1.0
         cand = core.apply_step(prob, st, dxi, dy, scale)
+        if defer_last and it == n_max - 1:
+            c_try = core.total_cost(prob, cand, rejected)[0]
+            while not c_try <= cost and scale > 0.01:
+                scale *= 0.5
+                cand = core.apply_step(prob, st, dxi, dy, scale)
+                c_try = core.total_cost(prob, cand, rejected)[0]
+            iters += 1
+            log.append({"cost": float(c_try), "step_scale": scale, "predicted_decrease": predicted,
+                        "max_rot": float(np.abs(dxi[:, :3]).max(initial=0)),
+                        "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)), "linearised": False})
+            if c_try <= cost:
+                converged = 0 <= (cost - c_try) / max(cost, 1e-300) < rel_tol
+                st, cost = cand, c_try
+            return st, None, cost, iters, converged, cols, None
         lin_c = core.linearize(prob, cand, rejected, cols)
         if not (lin_c.cost <= cost or not np.isfinite(cost)):
             # step halving on the cost alone (cheaper than a linearisation); linearise the accepted step
@@ -989,7 +1008,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     tol1 = max(params.rel_tol, params.gate_tol) if gated else params.rel_tol
     st0 = st
     st, lin, cost, it1, conv1, cols, fact = _gauss_newton(prob, st, None, params, log, tol1,
-                                                          params.gate_after if gated else None)
+                                                          params.gate_after if gated else None, defer_last=gated)
     early = gated and it1 >= int(params.gate_after) and not conv1
     rejected = None
     n_rej = 0
