@@ -125,8 +125,11 @@ def campaign(name: str, quick: bool = False) -> Campaign:
         base = dict(campaign="paper", object="bottle", grasps=10, noise="default", rate=rate,
                     methods=methods + ["graph+drift"])
         trials = _trials(base, seed=list(seeds))
-        return Campaign("paper", "Final pose error, bottle, 10 grasps, default noise (paper Section V-A)",
-                        tuple(trials), quick=quick)
+        # the same recordings' demonstrations with white diode noise only (no slowly varying error, no wobble of
+        # the hand inside a grasp): what the estimators reach when nothing the glove cannot see is in the data
+        trials += _trials({**base, "noise": "white", "methods": methods}, seed=list(seeds))
+        return Campaign("paper", "Final pose error, bottle, 10 grasps, default noise (paper Section V-A); "
+                        "and with white diode noise only", tuple(trials), quick=quick)
     if name == "sweep":
         seeds = range(2) if quick else range(5)
         scales = (0.5, 1.0, 4.0) if quick else (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
@@ -604,9 +607,9 @@ def summarize(name: str, rows: Sequence[Mapping[str, Any]]) -> list[dict]:
     """The summary table of campaign ``name`` from its rows (see the module docstring)."""
     out = []
     if name == "paper":
-        for (method,), rs in _group(rows, "method").items():
+        for (noise, method), rs in _group(rows, "noise", "method").items():
             p, a = _vals(rs, "final_position_error_m", 1e3), _vals(rs, "final_rotation_error_deg")
-            out.append({"method": method, "trials": len(rs), "failed": sum(bool(r.get("error")) for r in rs),
+            out.append({"noise": noise, "method": method, "trials": len(rs), "failed": sum(bool(r.get("error")) for r in rs),
                         "median_final_position_mm": _stat(np.median, p), "worst_final_position_mm": _stat(np.max, p),
                         "median_final_rotation_deg": _stat(np.median, a), "worst_final_rotation_deg": _stat(np.max, a),
                         "median_trajectory_rmse_mm": _stat(np.median, _vals(rs, "trajectory_rmse_position_m", 1e3)),
@@ -728,6 +731,7 @@ def plot_campaign(result: CampaignResult, path: str | Path | None = None):
     colors = {"svd": "tab:orange", "graph": "tab:blue", "graph+drift": "tab:green"}
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     if name == "paper":
+        rows = [r for r in rows if r.get("noise", "default") == "default"]
         for ax, key, scale, label in ((axes[0], "final_position_error_m", 1e3, "final position error [mm]"),
                                       (axes[1], "final_rotation_error_deg", 1.0, "final rotation error [deg]")):
             data = [_vals([r for r in rows if r["method"] == m], key, scale) for m in methods]

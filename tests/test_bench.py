@@ -40,8 +40,8 @@ def test_every_campaign_is_defined_as_the_issue_asks():
             assert c.trials and c.quick == quick
             json.dumps(list(c.trials))  # trials travel to workers as plain data
     paper = campaign("paper")
-    assert len({t["seed"] for t in paper.trials}) == 10
-    assert all(t["object"] == "bottle" and t["grasps"] >= 10 and t["noise"] == "default" for t in paper.trials)
+    assert len({t["seed"] for t in paper.trials if t["noise"] == "default"}) == 10
+    assert all(t["object"] == "bottle" and t["grasps"] >= 10 and t["noise"] in ("default", "white") for t in paper.trials)
     rates = {t["rate"] for t in campaign("sweep").trials if t["axis"] == "rate"}
     assert min(rates) == 25.0 and max(rates) == 480.0
     assert sum(t["noise"] == "gaussian" for t in campaign("nees").trials) >= 50
