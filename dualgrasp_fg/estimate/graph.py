@@ -1175,7 +1175,8 @@ def _bridge_warnings(rec, prob, params) -> list[str]:
         if dur > params.max_bridge:
             out.append(f"{src}: held frames {prob.f0 + a}..{prob.f0 + b - 1} (t={prob.t[a]:.3f}..{prob.t[b - 1]:.3f} s, "
                        f"{dur:.2f} s) show fewer than three diodes of any holding hand; the motion prior alone "
-                       "carries the object pose there (its covariance, a linearisation, says how well while the stretch is short and can understate a long one)")
+                       "carries the object pose there (its covariance, a linearisation, says how well while the "
+                       "stretch is short and can understate a long one)")
     return out
 
 
