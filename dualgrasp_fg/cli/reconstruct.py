@@ -152,6 +152,8 @@ def run(args) -> int:
         ]
         for problem in result.timeline.problems:
             lines.append(f"timeline: {problem}")
+        for note in model.solver.extra.get("notes") or ():
+            lines.append(f"{model.method}: {note}")
         if args.figure:
             lines.append(f"figure: {args.figure}")
         print("\n".join(lines))
