@@ -142,11 +142,12 @@ class GloveCalibration:
         ``offsets[hand, finger]``: distance from the nail diode to the pad's contact point (the ``d_j`` of
         :func:`contact_points`); :data:`DEFAULT_OFFSETS` for a finger that never touched.
     std : (2, 5) array, metres
-        Standard deviation of the nail-to-plane distance over the frames used (noise and the finger's
-        rocking during the touches); NaN for a finger that never touched. The offset's own standard error is
-        about ``std / sqrt(n_touches)`` (frames within one touch are not independent).
+        Standard deviation of the touches' values (each touch's median nail-to-plane distance) about their
+        mean — the press-to-press scatter; for a finger with one touch, the spread of that touch's frames; NaN
+        for a finger that never touched. The offset's standard error is ``std / sqrt(n_touches)``
+        (:attr:`stderr`).
     n_touches : (2, 5) int
-        Number of separate touches (FSR contact runs) used.
+        Number of separate touches (FSR contact runs as long as at least half the finger's median one) used.
     plane : (4,) array
         The table plane ``[a, b, c, d]`` (unit normal) the distances were taken to.
     notes : tuple of str
@@ -193,9 +194,13 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
 
     The operator presses each fingertip flat on a table whose plane is known. While a finger touches
     (its FSR says so, :func:`~dualgrasp_fg.timeline.detect_contacts`), its pad lies on the plane, so the nail
-    diode's distance to the plane ``|n . l + d|`` is the finger's offset. Per finger: the distances of the
-    central ``1 - 2 trim`` of each touch (the pressing phase, away from touch-down and lift-off) are pooled,
-    and the offset is their median (robust to the odd outlier sighting).
+    diode's distance to the plane ``|n . l + d|`` is the finger's offset. Per finger and touch: the median of
+    the distances of the central ``1 - 2 trim`` of the touch (the pressing phase, away from touch-down and
+    lift-off; robust to the odd outlier sighting). The offset is the mean of these per-touch medians: the
+    error of a touch (the pad's compression, the tracker's slowly varying error) is nearly constant within it
+    and independent between touches, so each touch is one sample and weighs the same. Touches shorter than
+    half the finger's median touch are not presses (FSR false touches, often with the finger in the air) and
+    are left out.
 
     Parameters
     ----------
@@ -252,14 +257,20 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
             nail = diodes[:, h, NAIL[f]]
             dist = np.abs(nail @ P[:3] + P[3])
             starts, ends = _runs(contacts[:, h, f])
-            vals, n = [], 0
+            if starts.size:
+                # a deliberate press lasts about as long as the finger's other presses; a much shorter FSR
+                # run is a false touch, not a press
+                keep = (ends - starts) >= 0.5 * np.median(ends - starts)
+                starts, ends = starts[keep], ends[keep]
+            vals, meds = [], []
             for a, b in zip(starts, ends):
                 cut = int(np.floor(trim * (b - a)))
                 d = dist[a + cut : b - cut]
                 d = d[np.isfinite(d)]
                 if d.size:
                     vals.append(d)
-                    n += 1
+                    meds.append(float(np.median(d)))
+            n = len(meds)
             name = f"{HANDS[h]} {finger}"
             if not vals:
                 why = "never touches" if starts.size == 0 else "is never seen while touching"
@@ -267,7 +278,7 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
                              f"{1e3 * DEFAULT_OFFSETS[h, f]:.1f} mm is used")
                 continue
             d = np.concatenate(vals)
-            med = float(np.median(d))
+            med = float(np.mean(meds))
             if not _PLAUSIBLE[0] <= med <= _PLAUSIBLE[1]:
                 raise CalibrationError(
                     f"calibration session: the {name} nail diode is {1e3 * med:.1f} mm from the table plane "
@@ -276,7 +287,8 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
                     "(metres, same world frame as the diodes) and that the session is a table-touch session"
                 )
             offsets[h, f] = med
-            std[h, f] = float(np.std(d))
+            # the spread of the touches' values (each touch one sample); one touch: its frames' spread
+            std[h, f] = float(np.std(meds, ddof=1)) if n >= 2 else float(np.std(d))
             n_touch[h, f] = n
     return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
 

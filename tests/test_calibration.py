@@ -57,9 +57,25 @@ def test_offsets_are_recovered_on_a_tilted_plane():
     assert isinstance(cal, GloveCalibration)
     assert offset_error_m(cal, truth) < 1e-4
     assert np.all(cal.n_touches == 3) and cal.notes == ()
-    assert np.all(cal.std > 1e-4) and np.all(cal.std < 5e-4)  # the 0.2 mm noise, seen
+    # std is the touches' scatter: each touch's median of many frames of 0.2 mm noise varies by far less
+    assert np.all(cal.std > 0) and np.all(cal.std < 1e-4)
     assert np.all(np.abs(cal.offsets - truth) < 5 * cal.stderr)
     np.testing.assert_allclose(np.linalg.norm(cal.plane[:3]), 1.0)
+
+
+def test_a_false_touch_in_the_air_is_not_a_press():
+    truth = true_offsets(4)
+    s = touch_session(truth)
+    fsr = np.array(s.fsr)
+    # the right index's FSR reads a touch for 0.1 s between two presses, the finger 3 cm above the table
+    k = int(0.3 * RATE) + 3 * int(0.8 * RATE) + int(0.5 * RATE)  # 0.1 s after the first index press ends
+    fsr[k:k + int(0.1 * RATE), 1, 1] += 0.8
+    pl = np.asarray(s.plane) / np.linalg.norm(np.asarray(s.plane)[:3])
+    z = np.asarray(s.diodes)[k:k + 20, 1, 1]
+    assert np.all(np.isnan(z[:, 0]) | (z @ pl[:3] + pl[3] > 0.02))  # the nail is in the air meanwhile
+    cal = calibrate(CalibrationSession(t=s.t, diodes=s.diodes, fsr=fsr, plane=s.plane))
+    assert abs(cal.offsets[1, 1] - truth[1, 1]) < 1e-4
+    assert cal.n_touches[1, 1] == 3 and cal.std[1, 1] < 1e-4
 
 
 def test_a_plane_given_separately_and_a_flipped_normal():
