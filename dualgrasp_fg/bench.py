@@ -364,9 +364,17 @@ def _child_main() -> int:
 _NANNY_ENV = ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
+#: the launching process's values of :data:`_NANNY_ENV`, taken when this module is first imported: a
+#: ``LocalCluster`` started in this process writes the nanny's values into ``os.environ`` of the *parent* too
+#: (measured with distributed 2025: ``MALLOC_TRIM_THRESHOLD_=65536`` and one-thread BLAS after the cluster
+#: starts), and ``dualgrasp bench`` defines its campaigns after starting the cluster
+_ENV_AT_IMPORT = {k: os.environ.get(k) for k in _NANNY_ENV}
+
+
 def _launch_env() -> dict[str, str | None]:
-    """The values of :data:`_NANNY_ENV` in this (the launching) process, carried in the speed trials' specs."""
-    return {k: os.environ.get(k) for k in _NANNY_ENV}
+    """The launching process's values of :data:`_NANNY_ENV` (as at this module's import, before any local
+    Dask cluster changed them), carried in the speed trials' specs."""
+    return dict(_ENV_AT_IMPORT)
 
 
 def _child_env(spec: Mapping[str, Any]) -> dict[str, str]:

@@ -230,3 +230,9 @@ def test_speed_child_gets_the_launching_shells_thread_and_malloc_settings(monkey
     assert "MALLOC_TRIM_THRESHOLD_" not in env and env["OMP_NUM_THREADS"] == "4" and env["MPLBACKEND"] == "Agg"
     assert bench._child_env({})["MALLOC_TRIM_THRESHOLD_"] == "65536"  # no launcher values: left as they are
     assert all(t["launch_env"].keys() == set(bench._NANNY_ENV) for t in bench.campaign("speed").trials)
+    # what the process had when bench was imported, not what a local cluster wrote into os.environ since
+    # (the monkeypatched values above stand for it)
+    launch = bench.campaign("speed").trials[0]["launch_env"]
+    assert launch == bench._ENV_AT_IMPORT
+    if bench._ENV_AT_IMPORT["OMP_NUM_THREADS"] != "1":
+        assert launch["OMP_NUM_THREADS"] != "1"
