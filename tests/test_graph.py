@@ -591,6 +591,18 @@ def test_weak_handovers_are_named_and_handled_as_asked():
     assert not m.solver.converged
 
 
+def test_noisier_sightings_than_sigma_are_reported():
+    rec, tl, _ = synthetic(seed=13, rate=60.0, duration=4.0, n_grasps=2, sigma=2e-3)
+    with pytest.warns(GraphWarning, match=r"per-axis sigma of [12]\.\d\d mm, \d\.\d times GraphParams\.sigma=0\.50 mm"):
+        m = estimate_graph(rec, tl, OFFSETS)
+    assert m.solver.extra["sigma_hat_m"] == pytest.approx(2e-3, rel=0.2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=2e-3))
+    assert not [w for w in caught if "scatter" in str(w.message)]
+    assert m.solver.extra["sigma_hat_m"] == pytest.approx(2e-3, rel=0.2)
+
+
 def test_bad_input_errors():
     rec, tl, _ = synthetic(seed=11, rate=30.0, duration=2.0, n_grasps=2)
     with pytest.raises(EstimationError, match="offsets"):

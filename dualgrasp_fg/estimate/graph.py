@@ -689,6 +689,10 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
 #: final errors, iterations and costs) and cost 0.04-0.12 s per 30 s of data at 240 Hz
 JOINT_REFITS = 1
 
+_CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
+#: warn when the sightings' robust scale at the solution exceeds GraphParams.sigma by this factor
+SIGMA_WARN_RATIO = 1.5
+
 
 def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, rate_rot: float = 1.5,
             rate_trans: float = 0.5, tol_rot: float = 0.03, tol_trans: float = 0.005) -> np.ndarray:
@@ -1118,6 +1122,20 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
 
     costs = core.total_cost(prob, st, rejected)[1]
     u = np.linalg.norm(e, axis=1) / prob.sigma
+    # the sightings' own scale: the median 3-D distance of the kept sightings over that of a chi with 3 dof,
+    # corrected for the unknowns fitted to them (residuals shrink by sqrt(1 - unknowns / residuals))
+    kept = e if rejected is None else e[~rejected]
+    n_res, n_unk = 3 * kept.shape[0], 6 * (N - 1) + 3 * prob.n_shape
+    sigma_hat = (float(np.median(np.linalg.norm(kept, axis=1)) / _CHI3_MEDIAN / np.sqrt(1.0 - n_unk / n_res))
+                 if n_res > n_unk else float("nan"))
+    if sigma_hat > SIGMA_WARN_RATIO * params.sigma:
+        w = (f"{src}: the sightings scatter about the solution like a per-axis sigma of {1e3 * sigma_hat:.2f} mm, "
+             f"{sigma_hat / params.sigma:.1f} times GraphParams.sigma={1e3 * params.sigma:.2f} mm: the Huber loss "
+             f"down-weights {np.mean(u > (params.robust_k or np.inf)):.0%} of them, the gate rejected {n_rej}, and "
+             "the covariances assume the smaller noise (too small by about that factor in standard deviation). "
+             f"Give the mocap's noise: GraphParams(sigma={sigma_hat:.2g})")
+        warn_list.append(w)
+        warnings.warn(w, GraphWarning, stacklevel=2)
     seconds = time.perf_counter() - t_start
     frames = np.arange(prob.f0, prob.f0 + N)
     drift_final = [float(st.K[kv[-1]]) if kv[-1] >= 0 else 0.0 for kv in prob.knot_var]
@@ -1134,6 +1152,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         "iterations_before_gate": it1,
         "iterations_after_gate": it2,
         "cost_terms": costs,
+        "sigma_hat_m": sigma_hat,
         "rms_residual_m": float(np.sqrt(np.mean(np.sum((e if rejected is None else e[~rejected]) ** 2, axis=1)) / 3))
         if e.size and (rejected is None or not rejected.all()) else float("nan"),
         "drift_angle_at_end_rad": drift_final,
