@@ -3,6 +3,7 @@ world-frame equivariance, filled samples, parameters and errors. Hand-built scen
 with an object) plus, where the simulator is installed, simulated recordings."""
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from dualgrasp_fg import Recording
 from dualgrasp_fg.calibration import DEFAULT_OFFSETS, contact_points
 from dualgrasp_fg.errors import EstimationError
-from dualgrasp_fg.estimate.svd import SVDParams, estimate_svd
+from dualgrasp_fg.estimate.svd import SVDParams, SVDWarning, estimate_svd
 from dualgrasp_fg.geometry import inverse_pose, make_pose, pose_distance, transform_points
 from dualgrasp_fg.layout import RIGID_ROLES
 from dualgrasp_fg.model import load_model, save_model
@@ -241,9 +242,15 @@ def test_hand_hidden_through_a_handover_uses_the_nearest_frame_of_its_grasp():
     rec, tl, truth, _ = scene(seed=8)
     d = np.array(rec.diodes)
     d[o.start:o.end, 0, 1:] = np.nan
-    model = estimate_svd(dataclasses.replace(rec, diodes=d), tl, DEFAULT_OFFSETS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SVDWarning)  # references one frame apart: no stillness worth a warning
+        model = estimate_svd(dataclasses.replace(rec, diodes=d), tl, DEFAULT_OFFSETS)
     dt, dr = pose_distance(model.world_T_object, truth[model.frames])
     assert 1e-6 < dr[-1] < 0.2
+    # hidden 0.2 s beyond the two-hand state: the assumed stillness is warned about, with its length
+    d[o.start:o.end + 20, 0, 1:] = np.nan
+    with pytest.warns(SVDWarning, match=r"two-hand state 1 .*takes the object as still for 0\.2\d\d s"):
+        estimate_svd(dataclasses.replace(rec, diodes=d), tl, DEFAULT_OFFSETS)
 
 
 def test_hand_hidden_through_its_whole_grasp_is_a_clear_error():

@@ -83,6 +83,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import numpy as np
 
@@ -102,7 +103,14 @@ from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
 
-__all__ = ["SVDParams", "estimate_svd"]
+__all__ = ["SVDParams", "SVDWarning", "estimate_svd"]
+
+#: a stillness the baseline assumes across a handover is warned about beyond this many seconds
+STILL_WARN_S = 0.1
+
+
+class SVDWarning(UserWarning):
+    """The SVD baseline assumed something the data does not show (the object still across a handover)."""
 
 _NR = len(RIGID_ROLES)
 
@@ -491,6 +499,13 @@ def estimate_svd(
                 f"two-hand state {i} (frames {o.start}..{o.end - 1}): no frame shows both hands with three diodes; "
                 f"references {refs[ha]} ({HANDS[ha]}) and {refs[hb]} ({HANDS[hb]}), the object taken as still between them"
             )
+            still = abs(float(rec.t[refs[hb]] - rec.t[refs[ha]]))
+            if still > STILL_WARN_S:
+                warnings.warn(
+                    f"{rec.meta.get('source', '') or 'recording'}: two-hand state {i} (t={rec.t[o.start]:.3f}..{rec.t[o.end - 1]:.3f} s): no frame "
+                    f"shows three diodes of both hands, so the baseline takes the object as still for {still:.3f} s "
+                    f"(frames {min(refs[ha], refs[hb])}..{max(refs[ha], refs[hb])}); the poses after it carry whatever "
+                    "the object turned meanwhile", SVDWarning, stacklevel=3)
         keys.append(_Key(f"two-hand state {i}", ref, configs, frames, refs=refs))
 
     # -- chaining (eqs. 6-7) with inter-hand transformations (eq. 9) ----------------------------------------
