@@ -213,6 +213,7 @@ def main(argv=None) -> int:
                 res.append(r)
                 if args.json:
                     print(json.dumps({"method": method, "object": obj, "seed": seed, **r}))
+            by_seed = {k: r for k, r in zip([x for x in args.seeds if x not in failed], res)}
             aris = [r["ari"] for r in res if r["ari"] is not None]
             seen = [r["ari_seen"] for r in res if r["ari_seen"] is not None]
             conts = [r["containment"] for r in res if r["containment"] is not None]
@@ -225,14 +226,15 @@ def main(argv=None) -> int:
                          f"{statistics.mean(errs):.1f} / {max(errs):.1f} (n={len(errs)})" if errs else "-",
                          f"{unc:.2f}",
                          f"{sum(r['assigned'] for r in res)} / {sum(r['wrong'] for r in res)}",
-                         " ".join(str(r["bodies"]) for r in res),
+                         " ".join(str(by_seed[k]["bodies"]) if k in by_seed else "x" for k in args.seeds),
                          f"{min(r['largest_body'] for r in res):.2f}" if res else "-",
                          " ".join(str(k) for k in failed) or "-",
                          " ".join(f"{k} {statistics.mean(v):.0f}" for k, v in sorted(
                              {k: [d for r in res for d in r["approach_spread"].get(k, [])] for k in
                               {k for r in res for k in r["approach_spread"]}}.items()))))
     head = ("method", "object", "ARI mean (worst)", "ARI seen", "containment mean (worst)",
-            "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed", "largest body (min)",
+            "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed (x: no model)",
+            "largest body (min)",
             "seeds without a model", "approach spread deg (mean per part)")
     w = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
     for r in [head] + rows:

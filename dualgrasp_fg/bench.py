@@ -9,7 +9,8 @@ Campaigns (:func:`campaign`; ``quick=True`` gives a smaller version that finishe
 
 ``paper``
     The paper's pose-error experiment (Section V-A): a bottle, >= 10 grasps, the default noise profile,
-    10 seeds; worst and median final position and rotation errors of each method.
+    10 seeds; worst and median final position and rotation errors of each method. The same seeds again with
+    white diode noise only (the ``white`` preset: no slowly varying error, no hand wobble), svd and graph.
 ``sweep``
     Accuracy against the diode noise level (the default profile's sigma scaled) and against the sample rate
     (25 to 480 Hz).

@@ -143,8 +143,7 @@ class GloveCalibration:
         :func:`contact_points`); :data:`DEFAULT_OFFSETS` for a finger that never touched.
     std : (2, 5) array, metres
         Standard deviation of the touches' values (each touch's median nail-to-plane distance) about their
-        mean — the press-to-press scatter; for a finger with one touch, the spread of that touch's frames; NaN
-        for a finger that never touched. The offset's standard error is ``std / sqrt(n_touches)``
+        mean — the press-to-press scatter; NaN for a finger with fewer than two touches. The offset's standard error is ``std / sqrt(n_touches)``
         (:attr:`stderr`).
     n_touches : (2, 5) int
         Number of separate touches (FSR contact runs as long as at least half the finger's median one) used.
@@ -200,7 +199,8 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
     error of a touch (the pad's compression, the tracker's slowly varying error) is nearly constant within it
     and independent between touches, so each touch is one sample and weighs the same. Touches shorter than
     half the finger's median touch are not presses (FSR false touches, often with the finger in the air) and
-    are left out.
+    are left out, and so, with three touches or more, is a touch whose value lies more than 2 mm and 3 robust
+    sigmas from the touches' median.
 
     Parameters
     ----------
@@ -278,7 +278,7 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
                              f"{1e3 * DEFAULT_OFFSETS[h, f]:.1f} mm is used")
                 continue
             d = np.concatenate(vals)
-            med = float(np.mean(meds))
+            med = _touch_mean(np.asarray(meds))
             if not _PLAUSIBLE[0] <= med <= _PLAUSIBLE[1]:
                 raise CalibrationError(
                     f"calibration session: the {name} nail diode is {1e3 * med:.1f} mm from the table plane "
@@ -287,10 +287,23 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
                     "(metres, same world frame as the diodes) and that the session is a table-touch session"
                 )
             offsets[h, f] = med
-            # the spread of the touches' values (each touch one sample); one touch: its frames' spread
-            std[h, f] = float(np.std(meds, ddof=1)) if n >= 2 else float(np.std(d))
+            # the spread of the touches' values (each touch one sample); one touch gives none (NaN, noted)
+            std[h, f] = float(np.std(meds, ddof=1)) if n >= 2 else float("nan")
+            if n == 1:
+                notes.append(f"{name}: one touch only, so its offset's error cannot be estimated (std is NaN)")
             n_touch[h, f] = n
     return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
+
+
+def _touch_mean(levels: np.ndarray) -> float:
+    """Mean of the touches' values without those more than 2 mm *and* 3 robust sigmas from their median (a
+    touch not on the table); the 2 mm floor keeps every press of a normal session (their errors are ~0.5 mm)."""
+    if levels.size >= 3:
+        med = float(np.median(levels))
+        dev = np.abs(levels - med)
+        keep = (dev <= 2e-3) | (dev <= 3.0 * 1.4826 * float(np.median(dev)))
+        levels = levels[keep]
+    return float(np.mean(levels))
 
 
 def offset_error_m(offsets, truth) -> float:

@@ -76,6 +76,10 @@ def test_a_false_touch_in_the_air_is_not_a_press():
     cal = calibrate(CalibrationSession(t=s.t, diodes=s.diodes, fsr=fsr, plane=s.plane))
     assert abs(cal.offsets[1, 1] - truth[1, 1]) < 1e-4
     assert cal.n_touches[1, 1] == 3 and cal.std[1, 1] < 1e-4
+    # a false touch half as long as a press (0.2 s against 0.4 s) is left out by its value, 3 cm off the others
+    fsr[k:k + int(0.2 * RATE), 1, 1] += 0.8
+    cal = calibrate(CalibrationSession(t=s.t, diodes=s.diodes, fsr=fsr, plane=s.plane))
+    assert abs(cal.offsets[1, 1] - truth[1, 1]) < 1e-4
 
 
 def test_a_plane_given_separately_and_a_flipped_normal():

@@ -568,9 +568,21 @@ def test_weak_handovers_are_named_and_handled_as_asked():
                        r"the .* hand.*across 0\.21\d s.*on_weak_handover='longest'"):
         estimate_graph(weak_rec, tl, OFFSETS)
     # longest: grasps 1..2 are solved, grasp 0 is left out and said so
-    with pytest.warns(GraphWarning, match=r"grasps 1\.\.2 .* are solved.*grasps 0 are left out"):
+    with pytest.warns(GraphWarning, match=r"timeline grasps 1\.\.2, .* are solved as the model's grasps 0\.\.1.*"
+                                          r"timeline grasps 0 are left out"):
         m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(on_weak_handover="longest"))
     assert len(m.grasps) == 2 and m.frames[0] == tl.grasps[1].start
+    assert m.solver.extra["timeline_grasps"] == [1, 2] and "left out" in m.solver.extra["notes"][0]
+    xi = pose_errors(m, truth)
+    assert np.abs(xi[-1, :3]).max() < 0.02
+    # the mirror: weak at the last handover, the run (grasps 0..1) ends where grasp 1's hand last shows three
+    # diodes, not where the prior alone would carry it
+    o1, g1 = tl.overlaps[1], tl.grasps[1]
+    d2 = np.array(rec.diodes)
+    d2[o1.start - 12:g1.end, g1.hand, 1:8] = np.nan
+    m = estimate_graph(rec.with_diodes(d2), tl, OFFSETS, GraphParams(on_weak_handover="longest"))
+    assert m.solver.extra["timeline_grasps"] == [0, 1]
+    assert m.frames[-1] == o1.start - 13
     xi = pose_errors(m, truth)
     assert np.abs(xi[-1, :3]).max() < 0.02
     # bridge: solved across the gap, with the warning

@@ -98,12 +98,25 @@ def test_weak_handover_is_a_graph_option(tmp_path, capsys):
     path, rec, tl, truth = scene_file(tmp_path)
     rc = main(["reconstruct", str(path), "--method", "svd", "--weak-handover", "longest", "--out", str(tmp_path / "m.json")])
     err = capsys.readouterr().err
-    assert rc == 1 and "--weak-handover is a parameter of the graph method" in err
+    assert rc == 1 and "--weak-handover longest is a parameter of the graph method, not of svd" in err
     out = tmp_path / "g.json"
     rc = main(["reconstruct", str(path), "--method", "graph", "--weak-handover", "bridge", "--no-condition", "--quiet",
                "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     assert json.loads(out.read_text())["meta"]["params"]["on_weak_handover"] == "bridge"
+
+
+def test_the_summary_shows_the_estimators_notes(tmp_path, capsys):
+    rec, tl, truth, _ = scene(seed=8)
+    d = np.array(rec.diodes)
+    o = tl.overlaps[1]
+    d[o.start:o.end, 0, 1:] = np.nan  # the left hand shows one diode through two-hand state 1
+    fsr = np.where(tl.contacts, 4.0, 0.05) + 0.01 * np.random.default_rng(8).random(tl.contacts.shape)
+    path = tmp_path / "hidden.h5"
+    save_recording(dataclasses.replace(rec, diodes=d, fsr=fsr), path)
+    rc = main(["reconstruct", str(path), "--method", "svd", "--no-condition", "--out", str(tmp_path / "s.json")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "svd: two-hand state 1" in out and "taken as still" in out
 
 
 def test_method_variants():

@@ -59,9 +59,10 @@ def register(sub) -> None:
     p.add_argument("--drift", action="store_true",
                    help="graph only: model the hand's wobble inside a grasp (GraphParams.drift; off by default)")
     p.add_argument("--weak-handover", choices=("error", "longest", "bridge"), default=None,
-                   help="graph only: what to do with a handover in which no frame shows three diodes of both hands "
-                        "for longer than 0.1 s (GraphParams.on_weak_handover): stop with an error (default), solve "
-                        "the longest soundly linked run of grasps, or let the motion prior bridge it")
+                   help="graph only: what to do with a handover in which no frame shows three diodes of both hands, "
+                        "when the motion prior would have to bridge more than 0.1 s (GraphParams.on_weak_handover): "
+                        "stop with an error (default), solve the longest soundly linked run of grasps, or let the "
+                        "motion prior bridge it")
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -98,9 +99,10 @@ def run(args) -> int:
         graph_fields["on_weak_handover"] = args.weak_handover
     if graph_fields:
         if args.method != "graph":
-            flag = "--drift" if args.drift else "--weak-handover"
-            raise DualgraspError(f"{flag} is a parameter of the graph method, not of {args.method}; "
-                                 f"use --method graph {flag}")
+            flags = " ".join(([] if not args.drift else ["--drift"])
+                             + ([] if args.weak_handover is None else [f"--weak-handover {args.weak_handover}"]))
+            raise DualgraspError(f"{flags} {'is a parameter' if ' --' not in flags else 'are parameters'} of the "
+                                 f"graph method, not of {args.method}; use --method graph {flags}")
         from ..estimate.graph import GraphParams
 
         est_params = GraphParams(**graph_fields)

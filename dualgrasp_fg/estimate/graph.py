@@ -92,7 +92,7 @@ from ..geometry import FIT_OK, rigid_fit_batch
 from ..layout import DIODE_ROLES, FINGERS, HANDS, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
-from ..timeline import Timeline
+from ..timeline import Timeline, TwoHandState
 from . import _graph_core as core
 from ._graph_lie import interp_poses, pose_inv, se3_exp
 
@@ -210,8 +210,9 @@ class GraphParams:
         object turn that far at almost no cost) while its linearised covariance claimed a few degrees. Up to
         ``max_handover_gap`` seconds (default 0.1) the prior bridges it, with a warning. Beyond it,
         ``on_weak_handover`` decides: ``"error"`` (default) raises an EstimationError naming the handover;
-        ``"longest"`` solves the longest run of grasps linked by sound handovers and warns which grasps were
-        left out; ``"bridge"`` lets the prior bridge it anyway, with a warning.
+        ``"longest"`` solves the longest run of grasps linked by sound handovers, cut at its ends where the
+        hand there stops showing three diodes, and warns which grasps were left out; ``"bridge"`` lets the
+        prior bridge it anyway, with a warning.
     gauge_sigma : float
         Standard deviation of the gauge prior in :func:`build_gtsam_graph` (the batch solve fixes it exactly).
     """
@@ -639,7 +640,12 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
                     # the gap, as the SVD baseline does
                     last = np.flatnonzero(have)
                     t_last = rec.t[f0 + last[-1]] if last.size else -np.inf
-                    reach = np.inf if params.on_weak_handover == "bridge" else params.max_handover_gap
+                    reach = params.max_handover_gap
+                    if params.on_weak_handover == "bridge":
+                        # as far as the new hand's first frame with three diodes, and 0.1 s of them
+                        later = (rec.t[fr] > t_last) & (np.isfinite(Zg[..., 0]).sum(axis=1) >= 3)
+                        if later.any():
+                            reach = max(reach, float(rec.t[fr[later][0]] - t_last) + 0.1)
                     near = (rec.t[fr] > t_last) & (rec.t[fr] - t_last <= reach + 1e-9)
                     if near.any():
                         Tk = _fill_poses(T, have)
@@ -920,21 +926,26 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     ObjectModel
         ``method="graph"``; poses of every held frame (object frame = world at the first held frame) with
         covariances (final pose always; every frame with ``params.frame_covariances``), grasps' diode sets and
-        contact points with covariances, and the solver report.
+        contact points with covariances, and the solver report. With ``on_weak_handover="longest"`` the model
+        covers only the run of grasps it kept (``solver.extra["timeline_grasps"]`` gives their timeline
+        indices). Warnings (:class:`GraphWarning`, also in ``solver.extra["warnings"]``): weak handovers
+        within ``max_handover_gap``, stretches the motion prior alone carries, a solve stopped short, sightings
+        noisier than ``sigma``.
 
     Raises
     ------
     EstimationError
-        A chain break or a grasp with fewer than three usable rigid diodes (naming grasp, hand and time), or
-        bad input.
+        A chain break, a weak handover beyond ``max_handover_gap`` (with ``on_weak_handover="error"``), or a
+        grasp with fewer than three usable rigid diodes (naming grasp, hand and time), or bad input.
     """
     params = params or GraphParams()
     if not isinstance(params, GraphParams):
         raise EstimationError(f"estimate_graph: params must be GraphParams, got {type(params).__name__}")
     offsets, filled, _ = _validate(rec, timeline, offsets, filled)
-    timeline, notes = _weak_handover_policy(rec, timeline, params, filled)
+    timeline, notes, solved_as = _weak_handover_policy(rec, timeline, params, filled)
     for w in notes:
         warnings.warn(w, GraphWarning, stacklevel=2)
+    notes = (notes, solved_as)
     # Solve in a world shifted to the diodes' centroid at the first held frame, so that the object frame's
     # origin sits at the object rather than wherever the mocap system put its origin: the motion prior is on
     # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
@@ -984,7 +995,7 @@ def shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
 
 
 def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams, filled, initial,
-                    pre_warnings=()) -> ObjectModel:
+                    pre=((), None)) -> ObjectModel:
     t_start = time.perf_counter()
     src = _src(rec)
     timings = {}
@@ -1003,7 +1014,10 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     warn_list = _bridge_warnings(rec, prob, params)
     for w in warn_list:
         warnings.warn(w, GraphWarning, stacklevel=2)
+    pre_warnings, solved_as = pre
     warn_list = list(pre_warnings) + warn_list
+    if solved_as is not None:
+        notes = [solved_as[1], *notes]
 
     t2 = time.perf_counter()
     log: list[dict] = []
@@ -1024,7 +1038,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         if n_rej:
             rejected = rej
             log.append({"phase": "outlier gate", "rejected": n_rej})
-        if n_rej or tol1 > params.rel_tol or not conv1:
+        if n_rej or tol1 > params.rel_tol or not conv1 or lin is None:
             try:
                 st, lin, cost, it2, conv2, cols, fact = _gauss_newton(prob, st, rejected, params, log, params.rel_tol)
             except EstimationError:
@@ -1123,9 +1137,12 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     costs = core.total_cost(prob, st, rejected)[1]
     u = np.linalg.norm(e, axis=1) / prob.sigma
     # the sightings' own scale: the median 3-D distance of the kept sightings over that of a chi with 3 dof,
-    # corrected for the unknowns fitted to them (residuals shrink by sqrt(1 - unknowns / residuals))
+    # corrected for the diode sets fitted to them (residuals shrink by sqrt(1 - unknowns / residuals)). The poses
+    # are not counted: the motion prior takes most of their freedom at high rates (counting them overstated the
+    # scale by 1.39x at 480 Hz with 60 % of the sightings dropped); with free poses (low rates, many diodes per
+    # frame) the estimate is then up to ~13 % low
     kept = e if rejected is None else e[~rejected]
-    n_res, n_unk = 3 * kept.shape[0], 6 * (N - 1) + 3 * prob.n_shape
+    n_res, n_unk = 3 * kept.shape[0], 3 * prob.n_shape
     sigma_hat = (float(np.median(np.linalg.norm(kept, axis=1)) / _CHI3_MEDIAN / np.sqrt(1.0 - n_unk / n_res))
                  if n_res > n_unk else float("nan"))
     if sigma_hat > SIGMA_WARN_RATIO * params.sigma:
@@ -1160,6 +1177,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         "timings": timings,
         "warnings": warn_list,
         "notes": notes,
+        # the timeline's grasp index of each model grasp (they differ when on_weak_handover='longest' cut it)
+        "timeline_grasps": list(solved_as[0]) if solved_as is not None else list(range(len(timeline.grasps))),
     }
     meta = {
         "estimator": "graph",
@@ -1203,19 +1222,20 @@ def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_diodes: 
     """The handovers of ``timeline`` in which no frame shows ``min_diodes`` rigid diodes of both hands.
 
     In such a handover only the motion prior ties the new grasp's diode set to the object frame, across the
-    ``gap_s`` seconds between the last frame in which the old hand is seen with three diodes and the first in
-    which the new hand is (the SVD baseline takes the object as still there). Returns one dict per weak
+    ``gap_s`` seconds between the nearest pair of frames, one in which the old hand is seen with three diodes
+    and one in which the new hand is (either may come first; the SVD baseline takes the object as still there).
+    The two-hand states are taken from consecutive grasps (the overlap of grasp ``i`` and ``i + 1``), whatever
+    ``timeline.overlaps`` holds. Returns one dict per weak
     handover: ``overlap`` (its index), ``first``, ``second`` (grasp indices), ``t`` (the two-hand state's
     start and end times), ``gap_s`` and ``gap_t`` (the bridged stretch), ``old_shows`` and ``new_shows`` (the
     most rigid diodes each hand shows in one frame of the two-hand state), and ``message``. ``filled``
     samples (``[T, 2, 9]``, from conditioning) are not sightings.
     """
-    Z = _held_diodes(rec, filled)
-    seen = np.isfinite(Z[..., 0])[:, :, list(RIGID_ROLES)].sum(axis=2)      # [T, 2]
+    seen = _rigid_seen(rec, filled)
     t = rec.t
     src = _src(rec)
     out = []
-    for o in timeline.overlaps:
+    for o in _overlaps(timeline):
         ga, gb = timeline.grasps[o.first], timeline.grasps[o.second]
         both = (seen[o.start:o.end, ga.hand] >= min_diodes) & (seen[o.start:o.end, gb.hand] >= min_diodes)
         if both.any():
@@ -1244,11 +1264,37 @@ def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_diodes: 
     return out
 
 
-def _sub_timeline(timeline: Timeline, a: int, b: int, note: str) -> Timeline:
-    """Grasps ``a..b-1`` of ``timeline`` (renumbered from 0) with their overlaps; the others go to ``dropped``."""
-    grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(timeline.grasps[a:b]))
-    overlaps = tuple(dataclasses.replace(o, index=i, first=i, second=i + 1)
-                     for i, o in enumerate(timeline.overlaps[a:b - 1]))
+def _rigid_seen(rec: Recording, filled) -> np.ndarray:
+    """``[T, 2]`` rigid diodes of each hand seen in each frame (filled samples are not sightings)."""
+    Z = _held_diodes(rec, filled)
+    return np.isfinite(Z[..., 0])[:, :, list(RIGID_ROLES)].sum(axis=2)
+
+
+def _overlaps(timeline: Timeline) -> list[TwoHandState]:
+    """The two-hand states of consecutive grasps (``[start, end)`` of grasp ``i``'s overlap with ``i + 1``)."""
+    gs = timeline.grasps
+    return [TwoHandState(i, i, i + 1, gs[i + 1].start, min(gs[i].end, gs[i + 1].end)) for i in range(len(gs) - 1)]
+
+
+def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, seen: np.ndarray, cut_before: bool,
+                  cut_after: bool) -> Timeline:
+    """Grasps ``a..b-1`` of ``timeline`` (renumbered from 0) with their overlaps; the others go to ``dropped``.
+
+    At a weak handover the run ends (``cut_after``) with the last frame in which its last grasp's hand shows three
+    rigid diodes, and begins (``cut_before``) with the first frame in which its first grasp's hand does: the
+    frames beyond them only the motion prior would carry."""
+    grasps = list(timeline.grasps[a:b])
+    if cut_before:
+        g = grasps[0]
+        ok = np.flatnonzero(seen[g.start:g.end, g.hand] >= 3)
+        grasps[0] = dataclasses.replace(g, start=g.start + int(ok[0]))
+    if cut_after:
+        g = grasps[-1]
+        ok = np.flatnonzero(seen[g.start:g.end, g.hand] >= 3)
+        grasps[-1] = dataclasses.replace(g, end=g.start + int(ok[-1]) + 1)
+    grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(grasps))
+    overlaps = tuple(TwoHandState(i, i, i + 1, grasps[i + 1].start, min(grasps[i].end, grasps[i + 1].end))
+                     for i in range(len(grasps) - 1))
     held = np.zeros_like(np.asarray(timeline.held))
     held[grasps[0].start:max(g.end for g in grasps)] = True
     left = [dataclasses.replace(g, index=-1) for k, g in enumerate(timeline.grasps) if not a <= k < b]
@@ -1258,21 +1304,23 @@ def _sub_timeline(timeline: Timeline, a: int, b: int, note: str) -> Timeline:
 
 
 def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams, filled):
-    """``(timeline, warnings)`` after applying ``params.on_weak_handover`` to the weak handovers (GraphParams)."""
+    """``(timeline, warnings, solved_as)`` after applying ``params.on_weak_handover`` to the weak handovers
+    (GraphParams); ``solved_as`` is None, or (with ``"longest"``) the original indices of the grasps kept and the
+    note that says so."""
     weak = weak_handovers(rec, timeline, filled)
     if not weak:
-        return timeline, []
+        return timeline, [], None
     limit = params.max_handover_gap
     bad = [w for w in weak if w["gap_s"] > limit]
     notes = [w["message"] + (f"; the motion prior bridges it (within max_handover_gap={limit:g} s)"
                              if w["gap_s"] <= limit else "") for w in weak if w["gap_s"] <= limit]
     if not bad:
-        return timeline, notes
+        return timeline, notes, None
     risk = ("across that long a gap the prior lets the object turn tens of degrees at almost no cost, and the "
             "linearised covariance does not show it")
     if params.on_weak_handover == "bridge":
         return timeline, notes + [w["message"] + f"; bridged by the motion prior as asked (on_weak_handover='bridge'): "
-                                  f"{risk}" for w in bad]
+                                  f"{risk}" for w in bad], None
     if params.on_weak_handover == "error":
         w = bad[0]
         more = f" ({len(bad) - 1} more weak handover(s) after it)" if len(bad) > 1 else ""
@@ -1288,12 +1336,16 @@ def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParam
     t = rec.t
     a, b = max(runs, key=lambda r: (r[1] - r[0], t[timeline.grasps[r[1] - 1].end - 1] - t[timeline.grasps[r[0]].start]))
     gs = timeline.grasps
-    note = (f"{_src(rec)}: grasps {a}..{b - 1} (t={t[gs[a].start]:.3f}..{t[gs[b - 1].end - 1]:.3f} s) are solved, the "
-            f"longest run linked by sound handovers (on_weak_handover='longest'); grasps "
-            f"{', '.join(str(k) for k in range(len(gs)) if not a <= k < b)} are left out")
+    sub = _sub_timeline(timeline, a, b, "", _rigid_seen(rec, filled), cut_before=a > 0, cut_after=b < len(gs))
+    s0, s1 = sub.grasps[0].start, sub.grasps[-1].end
+    note = (f"{_src(rec)}: timeline grasps {a}..{b - 1}, from t={t[s0]:.3f} to t={t[s1 - 1]:.3f} s (frames "
+            f"{s0}..{s1 - 1}), are solved as the model's grasps 0..{b - a - 1}: the longest run linked by sound "
+            "handovers, cut where the hand at its ends stops showing three diodes (on_weak_handover='longest'); "
+            f"timeline grasps {', '.join(str(k) for k in range(len(gs)) if not a <= k < b)} are left out")
+    sub = dataclasses.replace(sub, problems=(*timeline.problems, note))
     kept = [w for w in weak if a <= w["first"] and w["second"] < b]
     notes = [w["message"] + f"; the motion prior bridges it (within max_handover_gap={limit:g} s)" for w in kept]
-    return _sub_timeline(timeline, a, b, note), [*(w["message"] for w in bad), note, *notes]
+    return sub, [*(w["message"] for w in bad), note, *notes], (list(range(a, b)), note)
 
 
 def _contacts_with_cov(nails, finger_mask, offsets, nail_ok, Sig, ok8):
