@@ -615,6 +615,35 @@ def test_noisier_sightings_than_sigma_are_reported():
     assert m.solver.extra["sigma_hat_m"] == pytest.approx(2e-3, rel=0.2)
 
 
+def test_diodes_in_a_row_and_a_diode_seen_only_beside_them_do_not_fix_the_rotation():
+    from dualgrasp_fg.estimate.graph import pinned_frames
+
+    n = 200
+    t = np.arange(n) / 100.0
+    shape = np.array([[0.0, 0.03, 0.02],                          # a thumb, off the row
+                      [0.00, 0, 0], [0.02, 0, 0.0005], [0.04, 0, 0], [0.06, 0, 0.0005],  # four nails in a row
+                      [0.01, -0.06, 0.0], [0.05, -0.07, 0.01], [0.03, -0.09, 0.0], [0.03, -0.08, -0.05]])
+    diodes = np.full((n, 2, 9, 3), np.nan)
+    diodes[:, 0] = shape + 0.5  # held still: the geometry is what matters
+    diodes[:100, 0, 0] = np.nan       # the thumb hidden while the back of the hand is seen ...
+    diodes[100:, 0, 5:8] = np.nan     # ... and the back hidden once the thumb appears
+    rec = Recording(t=t, diodes=diodes, fsr=None, meta={"source": "row"})
+    g = HandGrasp(0, 0, 0, n, tuple(FINGERS))
+    held = np.ones(n, bool)
+    tl = Timeline((g,), (), np.zeros((n, 2, 5), bool), held, t.copy())
+    pin = pinned_frames(rec, tl)
+    assert pin[:100].all() and not pin[100:].any()
+    # once the thumb is also seen beside the back of the hand, its place is known and it fixes the rotation
+    d2 = diodes.copy()
+    d2[40:60, 0, 0] = shape[0] + 0.5
+    assert pinned_frames(rec.with_diodes(d2), tl).all()
+    # without the back diodes' frames the row alone (0.2 mm off its line) never fixes it
+    d3 = diodes.copy()
+    d3[:, 0, 5:8] = np.nan
+    d3[:, 0, 0] = np.nan
+    assert not pinned_frames(rec.with_diodes(d3), tl).any()
+
+
 def test_bad_input_errors():
     rec, tl, _ = synthetic(seed=11, rate=30.0, duration=2.0, n_grasps=2)
     with pytest.raises(EstimationError, match="offsets"):

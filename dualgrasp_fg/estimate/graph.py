@@ -101,6 +101,7 @@ __all__ = [
     "GraphWarning",
     "estimate_graph",
     "weak_handovers",
+    "pinned_frames",
     "build_problem",
     "initial_guess",
     "shift_model",
@@ -202,6 +203,9 @@ class GraphParams:
         offsets are the defaults, :data:`CALIBRATED_OFFSET_STD` when they came from a calibration session).
     max_bridge : float
         Warn (:class:`GraphWarning`) when the motion prior alone carries the pose for longer than this [s].
+    min_spread : float
+        Metres: diodes spread less than this across the line that fits them best do not fix the rotation about
+        it (:func:`pinned_frames`); stretches without such a set longer than ``max_bridge`` are warned about.
     max_handover_gap, on_weak_handover : float, {"error", "longest", "bridge"}
         A *weak handover* is one in which no frame shows three rigid diodes of both hands, so that only the
         motion prior ties the new grasp's diode set to the object frame, across the time between the last
@@ -238,6 +242,7 @@ class GraphParams:
     offset_std: float | None = None
     centre: bool = True
     max_bridge: float = 0.5
+    min_spread: float = 5e-3
     max_handover_gap: float = 0.1
     on_weak_handover: str = "error"
     gauge_sigma: float = 1e-9
@@ -273,6 +278,8 @@ class GraphParams:
         if int(self.gate_after) < 1:
             raise EstimationError(f"GraphParams.gate_after must be >= 1, got {self.gate_after!r}")
         pos("max_bridge", self.max_bridge)
+        if not (np.isfinite(self.min_spread) and self.min_spread >= 0):
+            raise EstimationError(f"GraphParams.min_spread must be >= 0 metres, got {self.min_spread!r}")
         if not (np.isfinite(self.max_handover_gap) and self.max_handover_gap >= 0):
             raise EstimationError(f"GraphParams.max_handover_gap must be >= 0 seconds, got {self.max_handover_gap!r}")
         if self.on_weak_handover not in ("error", "longest", "bridge"):
@@ -1011,7 +1018,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         P0[bad] = prob.centroid[prob.var_g[bad]]
     st = core.State(T=T0, P=P0, K=np.zeros(prob.n_knot))
     timings["build"] = time.perf_counter() - t1
-    warn_list = _bridge_warnings(rec, prob, params)
+    warn_list = _bridge_warnings(rec, prob, params) + _row_warnings(rec, timeline, prob, params, filled)
     for w in warn_list:
         warnings.warn(w, GraphWarning, stacklevel=2)
     pre_warnings, solved_as = pre
@@ -1215,6 +1222,77 @@ def _bridge_warnings(rec, prob, params) -> list[str]:
                        f"{dur:.2f} s) show fewer than three diodes of any holding hand; the motion prior alone "
                        "carries the object pose there (its covariance, a linearisation, says how well while the "
                        "stretch is short and can understate a long one)")
+    return out
+
+
+def _spread2(n, s, S):
+    """RMS spread ``[m]`` along the second principal axis of point sets given by count ``n``, sum ``s`` and
+    sum of outer products ``S`` (NaN where fewer than three points)."""
+    nn = np.maximum(n, 1)[:, None]
+    m = s / nn
+    C = S / nn[..., None] - m[:, :, None] * m[:, None, :]
+    ev = np.linalg.eigvalsh(C)                                    # ascending: ev[:, 1] is the middle one
+    return np.where(n >= 3, np.sqrt(np.maximum(ev[:, 1], 0.0)), np.nan)
+
+
+def pinned_frames(rec: Recording, timeline: Timeline, filled=None, min_spread: float = 5e-3) -> np.ndarray:
+    """``[T]`` bool: frames in which some holding hand shows rigid diodes that fix the object's rotation.
+
+    A hand fixes it in a frame when at least three of its visible rigid diodes are *anchored* and spread more
+    than ``min_spread`` (RMS, metres) across the line that fits them best: four nails of a precision grasp lie
+    nearly in a row, and about that row the millimetre errors of the mocap then leave the rotation open (the
+    SVD baseline's ``min_spread``, 5 mm, for the same reason). A diode is anchored in a grasp when some frame
+    shows it together with three or more other diodes of that grasp spread more than ``min_spread``: a diode
+    seen only beside a row (a thumb that appears once the back of the hand has gone out of view) has no place
+    in the grasp but the one those same frames give it, so it cannot fix their rotation.
+    """
+    Z = _held_diodes(rec, filled)
+    out = np.zeros(rec.n_frames, dtype=bool)
+    rig = list(RIGID_ROLES)
+    for g in timeline.grasps:
+        X = Z[g.start:g.end, g.hand][:, rig]                      # [n, 8, 3]
+        vis = np.isfinite(X[..., 0])
+        if not vis.any():
+            continue
+        X = np.where(vis[..., None], X - np.nanmean(X[vis], axis=0), 0.0)  # centred: no cancellation
+        n = vis.sum(axis=1)
+        s = X.sum(axis=1)
+        S = np.einsum("nki,nkj->nij", X, X)
+        anchored = np.zeros(len(rig), dtype=bool)
+        # anchoring asks whether such a frame exists: every k-th frame of a long grasp is enough (about 500)
+        k = max(1, len(n) // 500)
+        for d in range(len(rig)):
+            sel = vis[::k, d] & (n[::k] >= 4)
+            if sel.any():
+                x = X[::k][sel, d]
+                sp = _spread2(n[::k][sel] - 1, s[::k][sel] - x, S[::k][sel] - x[:, :, None] * x[:, None, :])
+                anchored[d] = bool(np.any(sp >= min_spread))
+        va = vis & anchored[None, :]
+        Xa = np.where(va[..., None], X, 0.0)
+        sp = _spread2(va.sum(axis=1), Xa.sum(axis=1), np.einsum("nki,nkj->nij", Xa, Xa))
+        out[g.start:g.end] |= sp >= min_spread
+    return out
+
+
+def _row_warnings(rec, timeline, prob, params, filled) -> list[str]:
+    """Stretches in which the holding hands show three diodes or more but none fixes the rotation
+    (:func:`pinned_frames`), longer than ``max_bridge``."""
+    cnt = np.diff(prob.fg_start)
+    best = np.zeros(prob.N, dtype=np.int64)
+    np.maximum.at(best, prob.fg_i, cnt)
+    pinned = pinned_frames(rec, timeline, filled, params.min_spread)[prob.f0:prob.f0 + prob.N]
+    weak = (best >= 3) & ~pinned
+    out = []
+    edges = np.diff(np.concatenate([[0], weak.astype(np.int8), [0]]))
+    src = _src(rec)
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        dur = prob.t[b - 1] - prob.t[a] if b - 1 > a else 0.0
+        if dur > params.max_bridge:
+            out.append(f"{src}: held frames {prob.f0 + a}..{prob.f0 + b - 1} (t={prob.t[a]:.3f}..{prob.t[b - 1]:.3f} s, "
+                       f"{dur:.2f} s): the diodes the holding hands show there lie nearly in a row (less than "
+                       f"{1e3 * params.min_spread:g} mm across it, counting only diodes whose place in their grasp "
+                       "other frames fix), so only the motion prior holds the rotation about that row; errors of "
+                       "tens of degrees can follow, and the covariance does not show them")
     return out
 
 
