@@ -642,6 +642,18 @@ def test_diodes_in_a_row_and_a_diode_seen_only_beside_them_do_not_fix_the_rotati
     d3[:, 0, 5:8] = np.nan
     d3[:, 0, 0] = np.nan
     assert not pinned_frames(rec.with_diodes(d3), tl).any()
+    # a grasp whose hand shows nothing but the row is a weak handover for the chain, however many diodes it shows
+    from dualgrasp_fg.estimate.graph import weak_handovers
+
+    d4 = np.full((n, 2, 9, 3), np.nan)
+    d4[:150, 0] = shape + 0.5
+    d4[100:, 1, 1:5] = shape[1:5] + 0.6
+    g0, g1 = HandGrasp(0, 0, 0, 150, tuple(FINGERS)), HandGrasp(1, 1, 100, n, tuple(FINGERS))
+    tl2 = Timeline((g0, g1), (TwoHandState(0, 0, 1, 100, 150),), np.zeros((n, 2, 5), bool), held, t.copy())
+    (w,) = weak_handovers(rec.with_diodes(d4), tl2)
+    assert w["never"] == 1 and w["gap_s"] == np.inf and "never shows three rigid diodes that fix the rotation" in w["message"]
+    with pytest.raises(EstimationError, match="grasp 1's right hand never shows three rigid diodes that fix"):
+        estimate_graph(rec.with_diodes(d4), tl2, OFFSETS)
 
 
 def test_bad_input_errors():

@@ -1246,8 +1246,13 @@ def pinned_frames(rec: Recording, timeline: Timeline, filled=None, min_spread: f
     seen only beside a row (a thumb that appears once the back of the hand has gone out of view) has no place
     in the grasp but the one those same frames give it, so it cannot fix their rotation.
     """
+    return _pinned_by_hand(rec, timeline, filled, min_spread).any(axis=1)
+
+
+def _pinned_by_hand(rec: Recording, timeline: Timeline, filled, min_spread: float) -> np.ndarray:
+    """``[T, 2]`` bool: :func:`pinned_frames` for each hand during its grasps."""
     Z = _held_diodes(rec, filled)
-    out = np.zeros(rec.n_frames, dtype=bool)
+    out = np.zeros((rec.n_frames, 2), dtype=bool)
     rig = list(RIGID_ROLES)
     for g in timeline.grasps:
         X = Z[g.start:g.end, g.hand][:, rig]                      # [n, 8, 3]
@@ -1270,7 +1275,7 @@ def pinned_frames(rec: Recording, timeline: Timeline, filled=None, min_spread: f
         va = vis & anchored[None, :]
         Xa = np.where(va[..., None], X, 0.0)
         sp = _spread2(va.sum(axis=1), Xa.sum(axis=1), np.einsum("nki,nkj->nij", Xa, Xa))
-        out[g.start:g.end] |= sp >= min_spread
+        out[g.start:g.end, g.hand] |= sp >= min_spread
     return out
 
 
@@ -1296,8 +1301,10 @@ def _row_warnings(rec, timeline, prob, params, filled) -> list[str]:
     return out
 
 
-def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_diodes: int = 3) -> list[dict]:
-    """The handovers of ``timeline`` in which no frame shows ``min_diodes`` rigid diodes of both hands.
+def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_spread: float = 5e-3) -> list[dict]:
+    """The handovers of ``timeline`` in which no frame shows both hands fixing the object's rotation: three
+    rigid diodes or more of each, spread more than ``min_spread`` across the line that fits them best and
+    placed in their grasp by other frames too (:func:`pinned_frames`).
 
     In such a handover only the motion prior ties the new grasp's diode set to the object frame, across the
     ``gap_s`` seconds between the nearest pair of frames, one in which the old hand is seen with three diodes
@@ -1310,18 +1317,32 @@ def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_diodes: 
     samples (``[T, 2, 9]``, from conditioning) are not sightings.
     """
     seen = _rigid_seen(rec, filled)
+    pin = _pinned_by_hand(rec, timeline, filled, min_spread)
     t = rec.t
     src = _src(rec)
     out = []
     for o in _overlaps(timeline):
         ga, gb = timeline.grasps[o.first], timeline.grasps[o.second]
-        both = (seen[o.start:o.end, ga.hand] >= min_diodes) & (seen[o.start:o.end, gb.hand] >= min_diodes)
+        both = pin[o.start:o.end, ga.hand] & pin[o.start:o.end, gb.hand]
         if both.any():
             continue
-        old_ok = ga.start + np.flatnonzero(seen[ga.start:ga.end, ga.hand] >= min_diodes)
-        new_ok = gb.start + np.flatnonzero(seen[gb.start:gb.end, gb.hand] >= min_diodes)
+        old_ok = ga.start + np.flatnonzero(pin[ga.start:ga.end, ga.hand])
+        new_ok = gb.start + np.flatnonzero(pin[gb.start:gb.end, gb.hand])
+        old_shows = int(seen[o.start:o.end, ga.hand].max(initial=0))
+        new_shows = int(seen[o.start:o.end, gb.hand].max(initial=0))
         if old_ok.size == 0 or new_ok.size == 0:
-            continue  # a grasp that never shows three diodes is an error of its own (_check_diode_counts)
+            k, g = (o.first, ga) if old_ok.size == 0 else (o.second, gb)
+            if not np.any(seen[g.start:g.end, g.hand] >= 3):
+                continue  # never three diodes at all: an error of its own (_check_diode_counts)
+            msg = (f"{src}: weak handover from grasp {o.first} ({ga.hand_name} hand) to grasp {o.second} "
+                   f"({gb.hand_name} hand), t={t[o.start]:.3f}..{t[o.end - 1]:.3f} s: grasp {k}'s {g.hand_name} hand "
+                   f"never shows three rigid diodes that fix the rotation in its whole grasp (t={t[g.start]:.3f}.."
+                   f"{t[g.end - 1]:.3f} s: fewer than three, or nearly in a row), so only the motion prior carries "
+                   "the object frame through it")
+            out.append(dict(overlap=o.index, first=o.first, second=o.second, t=(float(t[o.start]), float(t[o.end - 1])),
+                            gap_s=float("inf"), gap_t=(float(t[g.start]), float(t[g.end - 1])), old_shows=old_shows,
+                            new_shows=new_shows, message=msg, never=k))
+            continue
         j = np.searchsorted(old_ok, new_ok)
         lo = old_ok[np.clip(j - 1, 0, old_ok.size - 1)]
         hi = old_ok[np.clip(j, 0, old_ok.size - 1)]
@@ -1330,15 +1351,15 @@ def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_diodes: 
         k = int(np.argmin(gaps))
         fa, fb = int(near[k]), int(new_ok[k])
         t0, t1 = sorted((float(t[fa]), float(t[fb])))
-        old_shows = int(seen[o.start:o.end, ga.hand].max(initial=0))
-        new_shows = int(seen[o.start:o.end, gb.hand].max(initial=0))
         msg = (f"{src}: weak handover from grasp {o.first} ({ga.hand_name} hand) to grasp {o.second} "
                f"({gb.hand_name} hand), t={t[o.start]:.3f}..{t[o.end - 1]:.3f} s: no frame shows three rigid diodes "
-               f"of both hands (at most {old_shows} of the {ga.hand_name} and {new_shows} of the {gb.hand_name} hand "
-               f"in one frame of the two-hand state), so only the motion prior ties grasp {o.second}'s diode set to "
-               f"the object frame, across {t1 - t0:.3f} s (t={t0:.3f}..{t1:.3f} s)")
+               f"of both hands that fix the rotation (at most {old_shows} of the {ga.hand_name} and {new_shows} of the "
+               f"{gb.hand_name} hand in one frame of the two-hand state; fewer than three, or nearly in a row), so "
+               f"only the motion prior ties grasp {o.second}'s diode set to the object frame, across "
+               f"{t1 - t0:.3f} s (t={t0:.3f}..{t1:.3f} s)")
         out.append(dict(overlap=o.index, first=o.first, second=o.second, t=(float(t[o.start]), float(t[o.end - 1])),
-                        gap_s=t1 - t0, gap_t=(t0, t1), old_shows=old_shows, new_shows=new_shows, message=msg))
+                        gap_s=t1 - t0, gap_t=(t0, t1), old_shows=old_shows, new_shows=new_shows, message=msg,
+                        never=None))
     return out
 
 
@@ -1354,21 +1375,21 @@ def _overlaps(timeline: Timeline) -> list[TwoHandState]:
     return [TwoHandState(i, i, i + 1, gs[i + 1].start, min(gs[i].end, gs[i + 1].end)) for i in range(len(gs) - 1)]
 
 
-def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, seen: np.ndarray, cut_before: bool,
+def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, pinned: np.ndarray, cut_before: bool,
                   cut_after: bool) -> Timeline:
     """Grasps ``a..b-1`` of ``timeline`` (renumbered from 0) with their overlaps; the others go to ``dropped``.
 
-    At a weak handover the run ends (``cut_after``) with the last frame in which its last grasp's hand shows three
-    rigid diodes, and begins (``cut_before``) with the first frame in which its first grasp's hand does: the
-    frames beyond them only the motion prior would carry."""
+    At a weak handover the run ends (``cut_after``) with the last frame in which its last grasp's hand fixes the
+    rotation (``pinned`` ``[T, 2]``), and begins (``cut_before``) with the first frame in which its first grasp's
+    hand does: the frames beyond them only the motion prior would carry."""
     grasps = list(timeline.grasps[a:b])
     if cut_before:
         g = grasps[0]
-        ok = np.flatnonzero(seen[g.start:g.end, g.hand] >= 3)
+        ok = np.flatnonzero(pinned[g.start:g.end, g.hand])
         grasps[0] = dataclasses.replace(g, start=g.start + int(ok[0]))
     if cut_after:
         g = grasps[-1]
-        ok = np.flatnonzero(seen[g.start:g.end, g.hand] >= 3)
+        ok = np.flatnonzero(pinned[g.start:g.end, g.hand])
         grasps[-1] = dataclasses.replace(g, end=g.start + int(ok[-1]) + 1)
     grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(grasps))
     overlaps = tuple(TwoHandState(i, i, i + 1, grasps[i + 1].start, min(grasps[i].end, grasps[i + 1].end))
@@ -1385,7 +1406,7 @@ def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParam
     """``(timeline, warnings, solved_as)`` after applying ``params.on_weak_handover`` to the weak handovers
     (GraphParams); ``solved_as`` is None, or (with ``"longest"``) the original indices of the grasps kept and the
     note that says so."""
-    weak = weak_handovers(rec, timeline, filled)
+    weak = weak_handovers(rec, timeline, filled, params.min_spread)
     if not weak:
         return timeline, [], None
     limit = params.max_handover_gap
@@ -1402,19 +1423,25 @@ def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParam
     if params.on_weak_handover == "error":
         w = bad[0]
         more = f" ({len(bad) - 1} more weak handover(s) after it)" if len(bad) > 1 else ""
+        longer = "" if w["never"] is not None else f", longer than GraphParams.max_handover_gap={limit:g} s"
         raise EstimationError(
-            w["message"] + f", longer than GraphParams.max_handover_gap={limit:g} s; {risk}{more}. Keep the longest "
+            w["message"] + f"{longer}; {risk}{more}. Keep the longest "
             "soundly linked run of grasps with GraphParams(on_weak_handover='longest') (command line: "
             "--weak-handover longest), bridge it anyway with on_weak_handover='bridge', or record that handover "
             "again with both hands in view for a moment")
-    # longest run of grasps linked by sound handovers
-    cuts = sorted(w["second"] for w in bad)
-    bounds = [0, *cuts, len(timeline.grasps)]
-    runs = [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
-    t = rec.t
-    a, b = max(runs, key=lambda r: (r[1] - r[0], t[timeline.grasps[r[1] - 1].end - 1] - t[timeline.grasps[r[0]].start]))
+    # longest run of grasps linked by sound handovers (a grasp that never fixes the rotation is in none)
     gs = timeline.grasps
-    sub = _sub_timeline(timeline, a, b, "", _rigid_seen(rec, filled), cut_before=a > 0, cut_after=b < len(gs))
+    pin = _pinned_by_hand(rec, timeline, filled, params.min_spread)
+    never = {w["never"] for w in bad if w["never"] is not None}
+    cuts = sorted(w["second"] for w in bad)
+    bounds = [0, *cuts, len(gs)]
+    runs = [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
+    runs = [(a, b) for a, b in runs if not any(k in never for k in range(a, b))]
+    if not runs:
+        raise EstimationError(bad[0]["message"] + "; no run of grasps is soundly linked (on_weak_handover='longest')")
+    t = rec.t
+    a, b = max(runs, key=lambda r: (r[1] - r[0], t[gs[r[1] - 1].end - 1] - t[gs[r[0]].start]))
+    sub = _sub_timeline(timeline, a, b, "", pin, cut_before=a > 0, cut_after=b < len(gs))
     s0, s1 = sub.grasps[0].start, sub.grasps[-1].end
     note = (f"{_src(rec)}: timeline grasps {a}..{b - 1}, from t={t[s0]:.3f} to t={t[s1 - 1]:.3f} s (frames "
             f"{s0}..{s1 - 1}), are solved as the model's grasps 0..{b - a - 1}: the longest run linked by sound "
