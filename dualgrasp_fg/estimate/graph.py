@@ -945,14 +945,15 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
         A chain break, a weak handover beyond ``max_handover_gap`` (with ``on_weak_handover="error"``), or a
         grasp with fewer than three usable rigid diodes (naming grasp, hand and time), or bad input.
     """
+    t_begin = time.perf_counter()
     params = params or GraphParams()
     if not isinstance(params, GraphParams):
         raise EstimationError(f"estimate_graph: params must be GraphParams, got {type(params).__name__}")
     offsets, filled, _ = _validate(rec, timeline, offsets, filled)
-    timeline, notes, solved_as = _weak_handover_policy(rec, timeline, params, filled)
+    timeline, notes, solved_as, pin = _weak_handover_policy(rec, timeline, params, filled)
     for w in notes:
         warnings.warn(w, GraphWarning, stacklevel=2)
-    notes = (notes, solved_as)
+    notes = (notes, solved_as, pin if solved_as is None else None, t_begin)
     # Solve in a world shifted to the diodes' centroid at the first held frame, so that the object frame's
     # origin sits at the object rather than wherever the mocap system put its origin: the motion prior is on
     # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
@@ -1002,13 +1003,15 @@ def shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
 
 
 def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams, filled, initial,
-                    pre=((), None)) -> ObjectModel:
-    t_start = time.perf_counter()
+                    pre=((), None, None, None)) -> ObjectModel:
+    # the wall time counts from estimate_graph's start (the weak-handover checks come before this)
+    t_ig = time.perf_counter()
+    t_start = pre[3] if pre[3] is not None else t_ig
     src = _src(rec)
-    timings = {}
+    timings = {"checks": t_ig - t_start}
     _check_diode_counts(rec, timeline, params, _diode_counts(rec, timeline, filled))
     T0, shapes0 = initial_guess(rec, timeline, params, filled=filled, initial=initial)
-    timings["initial_guess"] = time.perf_counter() - t_start
+    timings["initial_guess"] = time.perf_counter() - t_ig
     t1 = time.perf_counter()
     prob, notes = build_problem(rec, timeline, params, filled=filled, init_shapes=shapes0)
     P0 = np.array([shapes0[g][d] for g, d in zip(prob.var_g, prob.var_d)]).reshape(-1, 3)
@@ -1018,10 +1021,11 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         P0[bad] = prob.centroid[prob.var_g[bad]]
     st = core.State(T=T0, P=P0, K=np.zeros(prob.n_knot))
     timings["build"] = time.perf_counter() - t1
-    warn_list = _bridge_warnings(rec, prob, params) + _row_warnings(rec, timeline, prob, params, filled)
+    pinned = pre[2].any(axis=1) if pre[2] is not None else None
+    warn_list = _bridge_warnings(rec, prob, params) + _row_warnings(rec, timeline, prob, params, filled, pinned)
     for w in warn_list:
         warnings.warn(w, GraphWarning, stacklevel=2)
-    pre_warnings, solved_as = pre
+    pre_warnings, solved_as = pre[0], pre[1]
     warn_list = list(pre_warnings) + warn_list
     if solved_as is not None:
         notes = [solved_as[1], *notes]
@@ -1279,13 +1283,15 @@ def _pinned_by_hand(rec: Recording, timeline: Timeline, filled, min_spread: floa
     return out
 
 
-def _row_warnings(rec, timeline, prob, params, filled) -> list[str]:
+def _row_warnings(rec, timeline, prob, params, filled, pinned=None) -> list[str]:
     """Stretches in which the holding hands show three diodes or more but none fixes the rotation
     (:func:`pinned_frames`), longer than ``max_bridge``."""
     cnt = np.diff(prob.fg_start)
     best = np.zeros(prob.N, dtype=np.int64)
     np.maximum.at(best, prob.fg_i, cnt)
-    pinned = pinned_frames(rec, timeline, filled, params.min_spread)[prob.f0:prob.f0 + prob.N]
+    if pinned is None:
+        pinned = pinned_frames(rec, timeline, filled, params.min_spread)
+    pinned = pinned[prob.f0:prob.f0 + prob.N]
     weak = (best >= 3) & ~pinned
     out = []
     edges = np.diff(np.concatenate([[0], weak.astype(np.int8), [0]]))
@@ -1301,7 +1307,8 @@ def _row_warnings(rec, timeline, prob, params, filled) -> list[str]:
     return out
 
 
-def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_spread: float = 5e-3) -> list[dict]:
+def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_spread: float = 5e-3, *,
+                   _pinned=None) -> list[dict]:
     """The handovers of ``timeline`` in which no frame shows both hands fixing the object's rotation: three
     rigid diodes or more of each, spread more than ``min_spread`` across the line that fits them best and
     placed in their grasp by other frames too (:func:`pinned_frames`).
@@ -1317,7 +1324,7 @@ def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_spread: 
     samples (``[T, 2, 9]``, from conditioning) are not sightings.
     """
     seen = _rigid_seen(rec, filled)
-    pin = _pinned_by_hand(rec, timeline, filled, min_spread)
+    pin = _pinned_by_hand(rec, timeline, filled, min_spread) if _pinned is None else _pinned
     t = rec.t
     src = _src(rec)
     out = []
@@ -1403,23 +1410,25 @@ def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, pinned: np.ndar
 
 
 def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams, filled):
-    """``(timeline, warnings, solved_as)`` after applying ``params.on_weak_handover`` to the weak handovers
+    """``(timeline, warnings, solved_as, pinned)`` after applying ``params.on_weak_handover`` to the weak handovers
     (GraphParams); ``solved_as`` is None, or (with ``"longest"``) the original indices of the grasps kept and the
-    note that says so."""
-    weak = weak_handovers(rec, timeline, filled, params.min_spread)
+    note that says so; ``pinned`` the ``[T, 2]`` frames each hand fixes the rotation in (None when the timeline
+    was cut)."""
+    pin = _pinned_by_hand(rec, timeline, filled, params.min_spread)
+    weak = weak_handovers(rec, timeline, filled, params.min_spread, _pinned=pin)
     if not weak:
-        return timeline, [], None
+        return timeline, [], None, pin
     limit = params.max_handover_gap
     bad = [w for w in weak if w["gap_s"] > limit]
     notes = [w["message"] + (f"; the motion prior bridges it (within max_handover_gap={limit:g} s)"
                              if w["gap_s"] <= limit else "") for w in weak if w["gap_s"] <= limit]
     if not bad:
-        return timeline, notes, None
+        return timeline, notes, None, pin
     risk = ("across that long a gap the prior lets the object turn tens of degrees at almost no cost, and the "
             "linearised covariance does not show it")
     if params.on_weak_handover == "bridge":
         return timeline, notes + [w["message"] + f"; bridged by the motion prior as asked (on_weak_handover='bridge'): "
-                                  f"{risk}" for w in bad], None
+                                  f"{risk}" for w in bad], None, pin
     if params.on_weak_handover == "error":
         w = bad[0]
         more = f" ({len(bad) - 1} more weak handover(s) after it)" if len(bad) > 1 else ""
@@ -1431,7 +1440,6 @@ def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParam
             "again with both hands in view for a moment")
     # longest run of grasps linked by sound handovers (a grasp that never fixes the rotation is in none)
     gs = timeline.grasps
-    pin = _pinned_by_hand(rec, timeline, filled, params.min_spread)
     never = {w["never"] for w in bad if w["never"] is not None}
     cuts = sorted(w["second"] for w in bad)
     bounds = [0, *cuts, len(gs)]
@@ -1450,7 +1458,7 @@ def _weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParam
     sub = dataclasses.replace(sub, problems=(*timeline.problems, note))
     kept = [w for w in weak if a <= w["first"] and w["second"] < b]
     notes = [w["message"] + f"; the motion prior bridges it (within max_handover_gap={limit:g} s)" for w in kept]
-    return sub, [*(w["message"] for w in bad), note, *notes], (list(range(a, b)), note)
+    return sub, [*(w["message"] for w in bad), note, *notes], (list(range(a, b)), note), None
 
 
 def _contacts_with_cov(nails, finger_mask, offsets, nail_ok, Sig, ok8):
