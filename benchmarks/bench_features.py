@@ -188,6 +188,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="also print every result as one JSON line")
     args = ap.parse_args(argv)
 
+    from dualgrasp_fg.errors import EstimationError
     from dualgrasp_fg.features import FeatureParams, extract_features
 
     params = FeatureParams(**_parse_set(args.set))
@@ -200,8 +201,6 @@ def main(argv=None) -> int:
             res = []
             failed = []
             for seed in args.seeds:
-                from dualgrasp_fg.errors import EstimationError
-
                 try:
                     rec, model = _model(obj, seed, args.rate, method, args.cache)
                 except EstimationError as exc:  # e.g. the graph's weak-handover error: no model to extract from

@@ -262,22 +262,20 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
                 # run is a false touch, not a press
                 keep = (ends - starts) >= 0.5 * np.median(ends - starts)
                 starts, ends = starts[keep], ends[keep]
-            vals, meds = [], []
+            meds = []
             for a, b in zip(starts, ends):
                 cut = int(np.floor(trim * (b - a)))
                 d = dist[a + cut : b - cut]
                 d = d[np.isfinite(d)]
                 if d.size:
-                    vals.append(d)
                     meds.append(float(np.median(d)))
             n = len(meds)
             name = f"{HANDS[h]} {finger}"
-            if not vals:
+            if not meds:
                 why = "never touches" if starts.size == 0 else "is never seen while touching"
                 notes.append(f"{name}: {why} in the calibration session; the default offset "
                              f"{1e3 * DEFAULT_OFFSETS[h, f]:.1f} mm is used")
                 continue
-            d = np.concatenate(vals)
             med = _touch_mean(np.asarray(meds))
             if not _PLAUSIBLE[0] <= med <= _PLAUSIBLE[1]:
                 raise CalibrationError(

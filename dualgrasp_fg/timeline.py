@@ -23,6 +23,7 @@ from .layout import FINGERS, HANDS
 __all__ = [
     "HandGrasp",
     "TwoHandState",
+    "overlaps_of",
     "Timeline",
     "timeline_from_truth",
     "ContactParams",
@@ -70,6 +71,12 @@ class TwoHandState:
     second: int
     start: int
     end: int
+
+
+def overlaps_of(grasps) -> tuple[TwoHandState, ...]:
+    """The two-hand states of consecutive grasps: grasp ``i``'s overlap ``[start, end)`` with grasp ``i + 1``."""
+    return tuple(TwoHandState(i, i, i + 1, grasps[i + 1].start, min(grasps[i].end, grasps[i + 1].end))
+                 for i in range(len(grasps) - 1))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -606,9 +613,7 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
                 )
                 dropped.extend(c)
     grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(best))
-    overlaps = tuple(
-        TwoHandState(i, i, i + 1, grasps[i + 1].start, min(grasps[i].end, grasps[i + 1].end)) for i in range(len(grasps) - 1)
-    )
+    overlaps = overlaps_of(grasps)
     if grasps[0].start == 0:
         problems.append(f"{_describe(grasps[0], times)} starts at the first frame: it may have begun before the recording")
     if grasps[-1].end == T:

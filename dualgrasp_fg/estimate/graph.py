@@ -92,7 +92,7 @@ from ..geometry import FIT_OK, rigid_fit_batch
 from ..layout import DIODE_ROLES, FINGERS, HANDS, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
-from ..timeline import Timeline, TwoHandState
+from ..timeline import Timeline, overlaps_of
 from . import _graph_core as core
 from ._graph_lie import interp_poses, pose_inv, se3_exp
 
@@ -1205,28 +1205,31 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         meta=meta)
 
 
-def _bridge_warnings(rec, prob, params) -> list[str]:
-    """Periods in which no holding hand shows three diodes (the motion prior alone carries the pose)."""
-    n = np.zeros(prob.N, dtype=np.int64)
-    cnt = np.diff(prob.fg_start)
+def _best_count(prob) -> np.ndarray:
+    """``[N]`` the most sightings any holding hand has in each held frame."""
     best = np.zeros(prob.N, dtype=np.int64)
-    np.maximum.at(best, prob.fg_i, cnt)
-    n = best
-    weak = n < 3
-    out = []
-    if not weak.any():
-        return out
+    np.maximum.at(best, prob.fg_i, np.diff(prob.fg_start))
+    return best
+
+
+def _long_stretches(rec, prob, params, weak: np.ndarray) -> list[str]:
+    """``"<src>: held frames a..b (t=.. s, d s)"`` of each run of ``weak`` frames longer than ``max_bridge``."""
     edges = np.diff(np.concatenate([[0], weak.astype(np.int8), [0]]))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     src = _src(rec)
-    for a, b in zip(starts, ends):
+    out = []
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
         dur = prob.t[b - 1] - prob.t[a] if b - 1 > a else 0.0
         if dur > params.max_bridge:
             out.append(f"{src}: held frames {prob.f0 + a}..{prob.f0 + b - 1} (t={prob.t[a]:.3f}..{prob.t[b - 1]:.3f} s, "
-                       f"{dur:.2f} s) show fewer than three diodes of any holding hand; the motion prior alone "
-                       "carries the object pose there (its covariance, a linearisation, says how well while the "
-                       "stretch is short and can understate a long one)")
+                       f"{dur:.2f} s)")
     return out
+
+
+def _bridge_warnings(rec, prob, params) -> list[str]:
+    """Periods in which no holding hand shows three diodes (the motion prior alone carries the pose)."""
+    return [f"{where} show fewer than three diodes of any holding hand; the motion prior alone carries the object "
+            "pose there (its covariance, a linearisation, says how well while the stretch is short and can "
+            "understate a long one)" for where in _long_stretches(rec, prob, params, _best_count(prob) < 3)]
 
 
 def _spread2(n, s, S):
@@ -1286,25 +1289,13 @@ def _pinned_by_hand(rec: Recording, timeline: Timeline, filled, min_spread: floa
 def _row_warnings(rec, timeline, prob, params, filled, pinned=None) -> list[str]:
     """Stretches in which the holding hands show three diodes or more but none fixes the rotation
     (:func:`pinned_frames`), longer than ``max_bridge``."""
-    cnt = np.diff(prob.fg_start)
-    best = np.zeros(prob.N, dtype=np.int64)
-    np.maximum.at(best, prob.fg_i, cnt)
     if pinned is None:
         pinned = pinned_frames(rec, timeline, filled, params.min_spread)
-    pinned = pinned[prob.f0:prob.f0 + prob.N]
-    weak = (best >= 3) & ~pinned
-    out = []
-    edges = np.diff(np.concatenate([[0], weak.astype(np.int8), [0]]))
-    src = _src(rec)
-    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
-        dur = prob.t[b - 1] - prob.t[a] if b - 1 > a else 0.0
-        if dur > params.max_bridge:
-            out.append(f"{src}: held frames {prob.f0 + a}..{prob.f0 + b - 1} (t={prob.t[a]:.3f}..{prob.t[b - 1]:.3f} s, "
-                       f"{dur:.2f} s): the diodes the holding hands show there lie nearly in a row (less than "
-                       f"{1e3 * params.min_spread:g} mm across it, counting only diodes whose place in their grasp "
-                       "other frames fix), so only the motion prior holds the rotation about that row; errors of "
-                       "tens of degrees can follow, and the covariance does not show them")
-    return out
+    weak = (_best_count(prob) >= 3) & ~pinned[prob.f0:prob.f0 + prob.N]
+    return [f"{where}: the diodes the holding hands show there lie nearly in a row (less than "
+            f"{1e3 * params.min_spread:g} mm across it, counting only diodes whose place in their grasp other frames "
+            "fix), so only the motion prior holds the rotation about that row; errors of tens of degrees can follow, "
+            "and the covariance does not show them" for where in _long_stretches(rec, prob, params, weak)]
 
 
 def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_spread: float = 5e-3, *,
@@ -1328,7 +1319,7 @@ def weak_handovers(rec: Recording, timeline: Timeline, filled=None, min_spread: 
     t = rec.t
     src = _src(rec)
     out = []
-    for o in _overlaps(timeline):
+    for o in overlaps_of(timeline.grasps):
         ga, gb = timeline.grasps[o.first], timeline.grasps[o.second]
         both = pin[o.start:o.end, ga.hand] & pin[o.start:o.end, gb.hand]
         if both.any():
@@ -1376,12 +1367,6 @@ def _rigid_seen(rec: Recording, filled) -> np.ndarray:
     return np.isfinite(Z[..., 0])[:, :, list(RIGID_ROLES)].sum(axis=2)
 
 
-def _overlaps(timeline: Timeline) -> list[TwoHandState]:
-    """The two-hand states of consecutive grasps (``[start, end)`` of grasp ``i``'s overlap with ``i + 1``)."""
-    gs = timeline.grasps
-    return [TwoHandState(i, i, i + 1, gs[i + 1].start, min(gs[i].end, gs[i + 1].end)) for i in range(len(gs) - 1)]
-
-
 def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, pinned: np.ndarray, cut_before: bool,
                   cut_after: bool) -> Timeline:
     """Grasps ``a..b-1`` of ``timeline`` (renumbered from 0) with their overlaps; the others go to ``dropped``.
@@ -1399,8 +1384,7 @@ def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, pinned: np.ndar
         ok = np.flatnonzero(pinned[g.start:g.end, g.hand])
         grasps[-1] = dataclasses.replace(g, end=g.start + int(ok[-1]) + 1)
     grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(grasps))
-    overlaps = tuple(TwoHandState(i, i, i + 1, grasps[i + 1].start, min(grasps[i].end, grasps[i + 1].end))
-                     for i in range(len(grasps) - 1))
+    overlaps = overlaps_of(grasps)
     held = np.zeros_like(np.asarray(timeline.held))
     held[grasps[0].start:max(g.end for g in grasps)] = True
     left = [dataclasses.replace(g, index=-1) for k, g in enumerate(timeline.grasps) if not a <= k < b]
