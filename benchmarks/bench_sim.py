@@ -22,11 +22,13 @@ reconstruction (``pipeline.reconstruct`` then ``evaluate.evaluate``: ``final_pos
 5 mm / 7 deg for its SVD method on a real bottle. ``--set`` overrides simulator parameters (e.g.
 ``--set hand_drift_model=brownian``).
 
-    .venv/bin/python benchmarks/bench_sim.py --calib
+    .venv/bin/python benchmarks/bench_sim.py --calib [--seeds 0-199]
 
-the front end's glove-calibration error (``calibration.calibrate`` then ``offset_error_m``: the worst finger of
-both hands) on the bottle's table-touch sessions, seeds 0-9, default noise, with 3 and with 6 presses per
-finger, and the session's length.
+the front end's glove-calibration error (``calibration.calibrate`` against the true offsets) on the
+table-touch sessions of ``--seeds`` (default 0-9), default noise, for four protocols: 3 and 6 presses per
+finger made finger by finger, 6 and 12 (the recommended protocol) in rounds of thumb-to-little presses. Per
+protocol: the worst finger of both hands per session (``offset_error_m``; median and worst over the seeds),
+the rms error and the share beyond 0.5 mm over all fingers, and the session's length.
 
     .venv/bin/python benchmarks/bench_sim.py --coverage
 
@@ -108,17 +110,24 @@ def paper(rate: float, seeds, method: str, noise: str, overrides: dict, obj: str
               f"({len(pos)}/{len(list(seeds))} runs; the paper's worst over 10 runs: 5 mm, 7 deg)")
 
 
-def calib(seeds=range(10), presses=(3, 6)) -> None:
-    from dualgrasp_fg.calibration import calibrate, offset_error_m
+def calib(seeds=range(10), protocols=((3, False), (6, False), (6, True), (12, True))) -> None:
+    """The glove calibration's offset error per finger, for (presses per finger, in rounds) protocols."""
+    from dualgrasp_fg.calibration import calibrate
 
-    for n in presses:
-        errs, length = [], 0.0
+    for n, rounds in protocols:
+        worst, fingers, length = [], [], 0.0
         for seed in seeds:
-            rec = simulate("bottle", seed=seed, rate=120.0, grasps=2, noise="default", calibration_presses=n)
-            errs.append(offset_error_m(calibrate(rec.calibration), rec) * 1e3)
+            rec = simulate("bottle", seed=seed, rate=120.0, grasps=1, noise="default", calibration_presses=n,
+                           calibration_interleaved=rounds)
+            err = np.abs(calibrate(rec.calibration).offsets - rec.truth.diode_offsets).ravel() * 1e3
+            worst.append(err.max())
+            fingers.extend(err)
             length = float(rec.calibration.t[-1])
-        print(f"{n} presses per finger: worst-finger offset error {np.median(errs):.3f} mm median, {max(errs):.3f} mm "
-              f"worst over seeds {list(seeds)}; session {length:.1f} s")
+        f = np.asarray(fingers)
+        print(f"{n:2d} presses per finger, {'in rounds     ' if rounds else 'finger by finger'} (session {length:5.1f} s): "
+              f"worst finger {np.median(worst):.3f} mm median, {max(worst):.3f} mm worst over {len(worst)} seeds; "
+              f"{f.size} fingers: rms {np.sqrt(np.mean(f ** 2)):.3f} mm, {100 * np.mean(f > 0.5):.2f} % beyond 0.5 mm; "
+              f"sessions with a finger beyond 0.5 mm: {sum(w > 0.5 for w in worst)}/{len(worst)}")
 
 
 def coverage(seeds=range(20), grasps: int = 10) -> None:
@@ -148,21 +157,22 @@ def main(argv=None) -> int:
     p.add_argument("--method", default="svd")
     p.add_argument("--seeds", default="0-9", help="a range a-b or a comma list")
     p.add_argument("--set", nargs="*", default=[], metavar="K=V", help="simulator parameter overrides")
-    p.add_argument("--calib", action="store_true", help="glove-calibration error with 3 and 6 presses")
+    p.add_argument("--calib", action="store_true",
+                   help="glove-calibration error per protocol (3 or 6 presses finger by finger, 6 or 12 in rounds) over --seeds")
     p.add_argument("--coverage", action="store_true", help="grasps per part over seeds 0-19")
     args = p.parse_args(argv)
     if args.coverage:
         coverage()
         return 0
+    if "-" in args.seeds:
+        a, b = (int(x) for x in args.seeds.split("-"))
+        seeds = range(a, b + 1)
+    else:
+        seeds = [int(x) for x in args.seeds.split(",")]
     if args.calib:
-        calib()
+        calib(seeds)
         return 0
     if args.paper:
-        if "-" in args.seeds:
-            a, b = (int(x) for x in args.seeds.split("-"))
-            seeds = range(a, b + 1)
-        else:
-            seeds = [int(x) for x in args.seeds.split(",")]
         over = dict((k, _value(v)) for k, _, v in (kv.partition("=") for kv in args.set))
         rate = 120.0 if "--rate" not in (argv or sys.argv) else args.rate
         paper(rate, seeds, args.method, args.noise, over)

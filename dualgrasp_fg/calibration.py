@@ -28,6 +28,7 @@ __all__ = [
     "CONTACT_DIRECTION_STD",
     "DEFAULT_OFFSET_STD",
     "GloveCalibration",
+    "RECOMMENDED_PRESSES",
     "calibrate",
     "offset_error_m",
 ]
@@ -130,6 +131,13 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
 
 
 _PLAUSIBLE = (0.002, 0.040)
+
+#: Presses per finger of the recommended table-touch protocol (README, "Calibration"): 12 rounds of
+#: thumb-to-little presses, each held about half a second, both hands at once (about 100 s). A press's error
+#: (the pad's compression, the tracker's slowly varying error) is nearly constant through it and independent
+#: between presses, so the offset's error falls as 1/sqrt(presses); on the simulator's default profile 12
+#: rounds keep every finger within 0.5 mm in nearly all sessions and 6 do not (README).
+RECOMMENDED_PRESSES = 12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,6 +298,15 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
             if n == 1:
                 notes.append(f"{name}: one touch only, so its offset's error cannot be estimated (std is NaN)")
             n_touch[h, f] = n
+    few = (n_touch > 0) & (n_touch < RECOMMENDED_PRESSES)
+    if few.any():
+        se = np.where(few & (n_touch > 1), std / np.sqrt(np.maximum(n_touch, 1)), np.nan)
+        spread = (f"; their offsets' standard errors are {1e3 * np.nanmin(se):.2f}-{1e3 * np.nanmax(se):.2f} mm"
+                  if np.isfinite(se).any() else "")
+        notes.append(
+            f"{int(few.sum())} of {int((n_touch > 0).sum())} calibrated fingers have fewer than the recommended "
+            f"{RECOMMENDED_PRESSES} touches ({int(n_touch[few].min())}-{int(n_touch[few].max())}){spread}; the "
+            "error falls as 1/sqrt(touches): record rounds of thumb-to-little presses (README, Calibration)")
     return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
 
 

@@ -79,7 +79,9 @@ def reconstruct(
         Condition the diode tracks (outlier gate, short-gap filling) before estimating.
     calibration_session, table_plane
         A table-touch session (defaults to ``recording.calibration``) and its plane ``[a, b, c, d]``
-        (defaults to the session's own). Without either, :data:`calibration.DEFAULT_OFFSETS` is used.
+        (defaults to the session's own). Without either, :data:`calibration.DEFAULT_OFFSETS` is used. With a
+        session, the graph's ``offset_std`` (unless given) is the calibration's pooled standard error
+        (``sqrt(mean(GloveCalibration.stderr²))``), recorded in ``meta["params"]``.
     timeline, offsets
         Give these to skip the corresponding stage (e.g. ``timeline_from_truth`` to take segmentation
         errors out of a comparison).
@@ -125,9 +127,14 @@ def reconstruct(
 
         model = estimate_svd(rec, timeline, offsets, estimator_params, filled=filled)
     else:
-        from .estimate.graph import estimate_graph
+        from .estimate.graph import GraphParams, estimate_graph
 
-        model = estimate_graph(rec, timeline, offsets, estimator_params, filled=filled)
+        gp = estimator_params if estimator_params is not None else GraphParams()
+        se = calib.stderr if calib is not None else np.full(1, np.nan)
+        if isinstance(gp, GraphParams) and gp.offset_std is None and np.isfinite(se).any():
+            # the contacts' offset uncertainty is the calibration's own: its fingers' pooled standard error
+            gp = dataclasses.replace(gp, offset_std=float(np.sqrt(np.nanmean(se ** 2))))
+        model = estimate_graph(rec, timeline, offsets, gp, filled=filled)
     if features:
         from .features import extract_features
 
@@ -137,6 +144,13 @@ def reconstruct(
     meta = {**dict(model.meta), "source": recording.meta.get("source", ""), "pipeline_seconds": total,
             "conditioned": bool(condition), "calibrated": calib is not None,
             "offsets_m": np.asarray(offsets, dtype=float).tolist()}
+    if calib is not None:
+        se = calib.stderr
+        meta["calibration"] = {
+            "touches": calib.n_touches.tolist(),
+            "stderr_m": [[float(x) if np.isfinite(x) else None for x in row] for row in se],
+            "notes": list(calib.notes),
+        }
     model = dataclasses.replace(model, meta=meta)
     return Reconstruction(model=model, timeline=timeline, offsets=np.asarray(offsets), calibration=calib,
                           conditioning=conditioning, recording=rec)

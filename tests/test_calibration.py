@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dualgrasp_fg import CalibrationSession
-from dualgrasp_fg.calibration import DEFAULT_OFFSETS, GloveCalibration, calibrate, offset_error_m
+from dualgrasp_fg.calibration import DEFAULT_OFFSETS, RECOMMENDED_PRESSES, GloveCalibration, calibrate, offset_error_m
 from dualgrasp_fg.errors import CalibrationError, EvaluationError
 
 RATE = 200.0
@@ -56,7 +56,13 @@ def test_offsets_are_recovered_on_a_tilted_plane():
     cal = calibrate(touch_session(truth))
     assert isinstance(cal, GloveCalibration)
     assert offset_error_m(cal, truth) < 1e-4
-    assert np.all(cal.n_touches == 3) and cal.notes == ()
+    assert np.all(cal.n_touches == 3)
+    # three touches is a short session: one note says so, with the standard errors and what to do
+    assert len(cal.notes) == 1 and cal.notes[0].startswith(
+        f"10 of 10 calibrated fingers have fewer than the recommended {RECOMMENDED_PRESSES} touches (3-3)")
+    assert "standard errors are" in cal.notes[0] and "rounds of thumb-to-little presses" in cal.notes[0]
+    full = calibrate(touch_session(truth, touches=RECOMMENDED_PRESSES))
+    assert full.notes == () and np.all(full.n_touches == RECOMMENDED_PRESSES)
     # std is the touches' scatter: each touch's median of many frames of 0.2 mm noise varies by far less
     assert np.all(cal.std > 0) and np.all(cal.std < 1e-4)
     assert np.all(np.abs(cal.offsets - truth) < 5 * cal.stderr)
@@ -151,8 +157,27 @@ def test_on_simulated_sessions(obj, seed):
     rec = sim.simulate(obj, seed=seed, grasps=2, noise="default")
     cal = calibrate(rec.calibration)
     err = np.abs(cal.offsets - rec.truth.diode_offsets)
-    # the default profile changes the pad by 0.3 mm press to press and carries a slow 0.4 mm diode error,
-    # with 3 presses per finger: about 0.3 mm per finger, so the worst of ten fingers lands near 0.5-0.8 mm
-    assert err.mean() < 0.0005
-    assert err.max() < 0.001
+    # the default profile changes the pad by 0.3 mm press to press and carries a slow 0.4 mm diode error;
+    # the recommended 12 rounds of presses average them to about 0.15 mm rms per finger
+    assert np.all(cal.n_touches == RECOMMENDED_PRESSES) and cal.notes == ()
+    assert err.mean() < 0.0003
+    assert err.max() < 0.0005
     assert np.all(err < 4 * cal.stderr)
+
+
+def test_the_simulated_session_presses_in_rounds():
+    """The recommended protocol (and the simulator's default): rounds of thumb-to-little presses, so that a
+    finger's presses are a round apart; ``calibration_interleaved=False`` gives the finger-by-finger order."""
+    import drivers.sim as sim
+    from dualgrasp_fg.timeline import _runs, detect_contacts
+
+    def order(rec):
+        c = detect_contacts(rec.calibration)
+        starts = sorted((int(_runs(c[:, 0, f])[0][k]), f) for f in range(5) for k in range(len(_runs(c[:, 0, f])[0])))
+        return [f for _, f in starts]
+
+    rounds = sim.simulate("bottle", seed=2, rate=60, grasps=1, noise="noise-free")
+    assert order(rounds) == list(range(5)) * RECOMMENDED_PRESSES
+    blocks = sim.simulate("bottle", seed=2, rate=60, grasps=1, noise="noise-free", calibration_presses=3,
+                          calibration_interleaved=False)
+    assert order(blocks) == [f for f in range(5) for _ in range(3)]

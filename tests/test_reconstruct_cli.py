@@ -129,3 +129,26 @@ def test_method_variants():
     assert m == "graph" and isinstance(p, GraphParams) and p.drift and not GraphParams().drift
     with pytest.raises(DualgraspError, match="graph\\+drift"):
         method_and_params("kalman")
+
+
+def test_a_short_calibration_session_is_named_and_its_error_carried(tmp_path, capsys):
+    """A session with fewer presses than the recommended protocol gets a note in the summary; the model
+    records the touches and standard errors, and the graph's offset uncertainty is the session's own."""
+    import drivers.sim as sim
+    from dualgrasp_fg.calibration import RECOMMENDED_PRESSES
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = sim.simulate("bottle", seed=3, rate=40, grasps=3, noise="default", calibration_presses=3)
+    path = tmp_path / "short.h5"
+    save_recording(rec, path)
+    rc = main(["reconstruct", str(path), "--method", "svd", "--out", str(tmp_path / "m.json")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert f"calibration: 10 of 10 calibrated fingers have fewer than the recommended {RECOMMENDED_PRESSES} touches" in out
+    meta = json.loads((tmp_path / "m.json").read_text())["meta"]
+    assert meta["calibration"]["touches"] == [[3] * 5] * 2
+    se = np.array(meta["calibration"]["stderr_m"], float)
+    assert se.shape == (2, 5) and np.all((se > 0) & (se < 1e-3))
+    r = reconstruct(rec, "graph")
+    assert r.model.meta["params"]["offset_std"] == pytest.approx(float(np.sqrt(np.mean(se ** 2))))
+    assert r.model.meta["calibration"]["notes"] == list(r.calibration.notes)

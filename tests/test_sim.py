@@ -352,13 +352,14 @@ def test_calibration_session_noise_free(clean):
             m = on[:, h, f]
             # a few separate presses per finger
             presses = np.sum(np.diff(m.astype(int)) == 1)
-            assert presses == 6  # the recommended protocol (ScenarioParams.calibration_presses)
+            assert presses == 12  # the recommended protocol (ScenarioParams.calibration_presses)
             dist = cal.diodes[m, h, f] @ plane[:3] + plane[3]
             assert np.max(np.abs(dist - rec.truth.diode_offsets[h, f])) < 1e-9
-            # the other nails are well clear of the table during the press
+            # the other fingers are well clear of the table during the press (their pads 5 mm or more above it,
+            # with the hand tilted by up to 10 degrees)
             others = [k for k in range(5) if k != f]
             clear = cal.diodes[m, h][:, others] @ plane[:3] + plane[3]
-            assert clear.min() > rec.truth.diode_offsets[h].max() + 0.01
+            assert clear.min() > rec.truth.diode_offsets[h].max() + 0.005
 
 
 def test_calibration_session_default_noise(noisy_drill):

@@ -1,11 +1,14 @@
 """The glove calibration session (Section III-B.3): every finger presses on a table of known plane.
 
-Each hand, independently and at the same time, presses each of its fingers (thumb to little) ``presses``
-times on the table top ``z = table_height`` (plane ``[0, 0, 1, -table_height]``), each press at a fresh spot
-in front of that hand: the finger extended down, the others curled 3–4 cm higher, the hand turned by a random
-yaw and tilted by up to 10°. During a press the nail diode sits ``d_f`` above the plane along its normal
-(``d_f`` the true offset of that finger, :attr:`GroundTruth.diode_offsets`), changed per press by the pad's
-compression (``NoiseProfile.calib_press_sigma``); its FSR reads a touch for the press. The session is seen by
+Each hand, independently and at the same time, presses each of its fingers ``presses`` times on the table
+top ``z = table_height`` (plane ``[0, 0, 1, -table_height]``). With ``interleaved`` (the recommended
+protocol) the presses go in rounds — thumb to little, then again — so that one finger's presses are a round
+(about 8 s) apart, well beyond the ~1 s correlation time of the tracker's slowly varying error; otherwise each
+finger makes all its presses (about 1.6 s apart) before the next finger, thumb to little. Each press lands at a
+fresh spot in front of that hand: the finger extended down, the others curled 3–4 cm higher, the hand turned
+by a random yaw and tilted by up to 10°. During a press the nail diode sits ``d_f`` above the plane along its
+normal (``d_f`` the true offset of that finger, :attr:`GroundTruth.diode_offsets`), changed per press by the
+pad's compression (``NoiseProfile.calib_press_sigma``); its FSR reads a touch for the press. The session is seen by
 the same cameras with the same noise as the demonstration (no object in the scene).
 """
 
@@ -36,7 +39,8 @@ def _shape(model, finger: int):
     return nails
 
 
-def calibration_session(plan, rate: float, profile: NoiseProfile, seed: int, presses: int = 6) -> CalibrationSession:
+def calibration_session(plan, rate: float, profile: NoiseProfile, seed: int, presses: int = 12,
+                        interleaved: bool = True) -> CalibrationSession:
     """The table-touch session for the hands and offsets of ``plan`` (see the module docstring)."""
     ss = np.random.SeedSequence([int(seed), 7])
     r_plan, r_shape, r_noise, r_fsr = [np.random.default_rng(s) for s in ss.spawn(4)]
@@ -50,19 +54,20 @@ def calibration_session(plan, rate: float, profile: NoiseProfile, seed: int, pre
         chi = model.chirality
         tt = 0.4 + r_plan.uniform(0, 0.2)
         items = []
-        for f in range(5):
-            for _ in range(presses):
-                yaw = r_plan.uniform(-0.5, 0.5) + np.pi / 2 - 0.3 * chi
-                tilt = exp_so3(np.deg2rad(10.0) * np.sqrt(r_plan.random()) * np.append(
-                    np.array([np.cos(a := r_plan.uniform(0, 2 * np.pi)), np.sin(a)]), 0.0))
-                R = tilt @ rot_z(yaw)
-                p = np.array([prm.start_xy[0] + chi * r_plan.uniform(0.12, 0.28),
-                              prm.start_xy[1] + r_plan.uniform(-0.08, 0.08), table])
-                d = plan.offsets[h, f] + profile.calib_press_sigma * r_plan.standard_normal()
-                down = tt + 0.35
-                up = down + r_plan.uniform(0.4, 0.7)
-                items.append((f, down, up, R, p, d))
-                tt = up + 0.3 + r_plan.uniform(0.3, 0.6)
+        order = [f for _ in range(presses) for f in range(5)] if interleaved else \
+            [f for f in range(5) for _ in range(presses)]
+        for f in order:
+            yaw = r_plan.uniform(-0.5, 0.5) + np.pi / 2 - 0.3 * chi
+            tilt = exp_so3(np.deg2rad(10.0) * np.sqrt(r_plan.random()) * np.append(
+                np.array([np.cos(a := r_plan.uniform(0, 2 * np.pi)), np.sin(a)]), 0.0))
+            R = tilt @ rot_z(yaw)
+            p = np.array([prm.start_xy[0] + chi * r_plan.uniform(0.12, 0.28),
+                          prm.start_xy[1] + r_plan.uniform(-0.08, 0.08), table])
+            d = plan.offsets[h, f] + profile.calib_press_sigma * r_plan.standard_normal()
+            down = tt + 0.35
+            up = down + r_plan.uniform(0.4, 0.7)
+            items.append((f, down, up, R, p, d))
+            tt = up + 0.3 + r_plan.uniform(0.3, 0.6)
         schedule.append(items)
         t_end = max(t_end, tt + 0.3)
     T = int(round(t_end * rate))

@@ -145,7 +145,8 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         contact=fr.contact, grasps=tuple(true_grasps), diode_offsets=plan.offsets, object_name=object_name,
         part_names=obj.part_names,
     )
-    session = calibration_session(plan, rate, profile, seed, presses=int(prm.calibration_presses)) if calibration else None
+    session = calibration_session(plan, rate, profile, seed, presses=int(prm.calibration_presses),
+                                  interleaved=bool(prm.calibration_interleaved)) if calibration else None
     params = {
         "object": object_name, "seed": seed, "rate": rate, "grasps": K, "duration": duration,
         "calibration": bool(calibration), "scenario": dataclasses.asdict(prm), "noise": dataclasses.asdict(profile),

@@ -77,7 +77,8 @@ class ScenarioParams:
     wrist_dev_deg: float = 6.0  #: sigma of the wrist deviation angle
     min_hand_gap: float = 0.02  #: m, closest approach of the two hands' points while both hold
     forearm_cone_deg: float = 80.0  #: the forearm points within this of the shoulder (plausible reach)
-    calibration_presses: int = 6  #: presses of each finger in the table-touch calibration session (recommended protocol)
+    calibration_presses: int = 12  #: presses of each finger in the table-touch calibration session (recommended protocol)
+    calibration_interleaved: bool = True  #: the presses go in rounds, thumb to little (recommended); False: finger by finger
     min_dorsal_up: float = -0.3  #: the back of a grasping hand faces no further down than this (z of its normal), all through the grasp
 
 

@@ -154,6 +154,8 @@ def run(args) -> int:
         ]
         for problem in result.timeline.problems:
             lines.append(f"timeline: {problem}")
+        for note in (result.calibration.notes if result.calibration is not None else ()):
+            lines.append(f"calibration: {note}")
         for note in model.solver.extra.get("notes") or ():
             lines.append(f"{model.method}: {note}")
         if args.figure:

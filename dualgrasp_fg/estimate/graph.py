@@ -120,8 +120,9 @@ class GraphWarning(UserWarning):
     """A part of the graph is only weakly constrained (frames bridged by the motion prior alone, ...)."""
 
 
-#: Offset uncertainty [m] after a table-touch calibration: the front end's calibration errors on simulated
-#: sessions (6 presses per finger) had means of 0.16–0.31 mm per finger.
+#: Offset uncertainty [m] for calibrated offsets given without their session (``pipeline.reconstruct``
+#: passes the session's own pooled standard error instead): the front end's error on simulated sessions of
+#: 6 presses per finger, about 0.2 mm rms, rounded up (0.15 mm with the recommended 12 rounds; README).
 CALIBRATED_OFFSET_STD = 0.0003
 
 
