@@ -6,6 +6,13 @@ Simulates one recording (default: 120 s at 480 Hz, the size the pipeline must ha
 each stage and reports its accuracy against the simulator's truth. It also times the filterpy reference
 (``ConditionParams(backend="filterpy")``, one diode at a time) on a slice and extrapolates it to the whole
 recording, to show what the batched implementation saves. Not a test: numbers depend on the machine's load.
+
+    .venv/bin/python benchmarks/bench_frontend.py --gate-survey [--rates 25 50 120] [--seeds 0 1 2]
+
+The outlier gate over objects (drill, bottle, book, phone), seeds and rates (60 s recordings, default noise), with
+the hand-shape check and without it (``ConditionParams(shape_gate=0)``, the Kalman gate alone): the share of the
+simulator's outliers (sightings more than 1 cm off the truth) rejected and of the good sightings rejected, per
+rate over all recordings, and the shape check's threshold.
 """
 
 from __future__ import annotations
@@ -24,7 +31,12 @@ def main(argv=None) -> int:
     ap.add_argument("--object", default="drill")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reference-frames", type=int, default=4000, help="frames of the filterpy reference slice")
+    ap.add_argument("--gate-survey", action="store_true", help="the outlier gate with and without the shape check")
+    ap.add_argument("--rates", type=float, nargs="+", default=[25.0, 50.0, 120.0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     a = ap.parse_args(argv)
+    if a.gate_survey:
+        return gate_survey(a.rates, a.seeds)
 
     from drivers.sim import simulate
 
@@ -92,6 +104,37 @@ def main(argv=None) -> int:
     err = np.abs(cal.offsets - tr.diode_offsets)
     print(f"calibrate: {t_cal:.3f} s, offset error max {1e3 * offset_error_m(cal, rec):.2f} mm, mean {1e3 * err.mean():.2f} mm")
     print(f"front end total (condition + contacts + timeline + calibration): {min(runs) + t_c + t_tl + t_cal:.2f} s")
+    return 0
+
+
+def gate_survey(rates, seeds, objects=("drill", "bottle", "book", "phone"), duration=60.0) -> int:
+    from drivers.sim import simulate
+
+    from dualgrasp_fg.condition import ConditionParams, condition_recording
+
+    print(f"objects {', '.join(objects)}; seeds {seeds}; {duration:g} s, default noise")
+    print(f"{'rate_hz':>7} {'check':>6} {'outliers':>8} {'rejected_%':>10} {'good_rejected_%':>15} {'threshold_mm':>12}")
+    for rate in rates:
+        tot = {sg: np.zeros(4) for sg in (4.0, 0.0)}
+        thr = []
+        for obj in objects:
+            for seed in seeds:
+                rec = simulate(obj, seed=seed, rate=rate, duration=duration, noise="default")
+                tr = rec.truth
+                world = (np.einsum("thij,thdj->thdi", tr.world_T_hand[..., :3, :3], tr.hand_diodes)
+                         + tr.world_T_hand[:, :, None, :3, 3])
+                vis = rec.visible
+                out = vis & (np.linalg.norm(rec.diodes - world, axis=-1) > 0.01)
+                good = vis & ~out
+                for sg in tot:
+                    _, rep = condition_recording(rec, ConditionParams(shape_gate=sg))
+                    tot[sg] += [out.sum(), (rep.rejected & out).sum(), good.sum(), (rep.rejected & good).sum()]
+                    if sg > 0:
+                        thr.append(rep.shape_threshold_m)
+        for sg, (n_out, n_rej, n_good, n_false) in tot.items():
+            th = f"{1e3 * np.median(thr):.2f}" if sg > 0 else "-"
+            print(f"{rate:7.0f} {'on' if sg > 0 else 'off':>6} {int(n_out):8d} {100 * n_rej / max(1, n_out):10.1f} "
+                  f"{100 * n_false / n_good:15.4f} {th:>12}")
     return 0
 
 

@@ -10,6 +10,20 @@ moves and re-acquires a diode after a gap.
 
 What it does to a recording
 ---------------------------
+0. **Hand-shape check** (:func:`shape_residuals`, :attr:`ConditionParams.shape_gate`). The diodes of one
+   glove move together: whatever a hand does between frames that a straight line in time does not follow is
+   nearly the same for all its diodes. Per sighting, the residual is what is left of its own deviation from a
+   linear prediction out of two other frames once the hand's median deviation (over its other diodes seen in
+   the same three frames) is taken out, minimised over four such predictions (two interpolations, two
+   extrapolations, so that one bad neighbouring frame cannot condemn a good sighting). A sighting whose
+   residual exceeds ``shape_gate`` (4) times the recording's 99th percentile of residuals, and 2 mm, is
+   rejected before the Kalman pass, which then never sees it. This is what catches reflections at low rates,
+   where a hand moves centimetres between frames and no per-diode motion model can tell them from motion:
+   at the paper's 25 Hz, on the simulator's default profile (drill, bottle, book, phone, seeds 0-2, 60 s),
+   99.3 % of the 2-6 cm outliers are rejected and 0.06 % of the good sightings, against 53.5 % and 0.33 % with
+   the Kalman gate alone; from 50 Hz up the result is the same with or without it (120 Hz: 98.6 % and
+   0.006 % either way). It needs four diodes of a hand seen in three frames; elsewhere the Kalman gate alone
+   decides.
 1. **Gate.** Two gated filters run over each track, one forward and one backward in time. Each keeps out of
    its own update the sightings whose squared Mahalanobis distance to its prediction
    ``d^2 = |z - x^-|^2 / (P^-_pp + r^2)`` exceeds the chi-square(3) quantile ``gate_probability`` (it *flags*
@@ -47,12 +61,14 @@ about 150 times slower). 120 s of both gloves at 480 Hz take a few seconds (benc
 Limits
 ------
 At low rates a hand moves centimetres between frames in ways no smooth model predicts, and the motion scales
-estimated from finite differences are inflated by the mocap noise: at 25 Hz the model's spread is about ten
-times the actual innovations' (median d^2 0.27 against chi-square(3)'s 2.37 on the simulator) and the gate
-catches only about two thirds of the simulator's 2-6 cm reflections; from 120 Hz up it meets >= 95 %
-(benchmarks/bench_frontend.py). ``scale_window_s`` rescales the gate by the track's local robust innovation
-scale; it is off by default: at 25 Hz it catches every outlier but rejects ~1 % of good sightings, which are
-mostly next to outliers a one-sided filter took.
+estimated from finite differences are inflated by the mocap noise: at 25 Hz the Kalman model's spread is about
+ten times the actual innovations' (median d^2 0.27 against chi-square(3)'s 2.37 on the simulator), and alone
+it catches about half of the simulator's 2-6 cm reflections; the hand-shape check (step 0) covers that. Its
+threshold follows the recording's own residuals, so where the hand turns fast between frames (a hand turning
+at several rad/s at 25 Hz) or the rate is lower still (10 Hz) the threshold rises to centimetres and the check
+loses its power rather than throwing good sightings away. A reflection that sits where the diode will be a
+frame later, or two outliers among a hand's four seen diodes, can pass it. ``scale_window_s`` rescales the
+Kalman gate by the track's local robust innovation scale; it is off by default.
 """
 
 from __future__ import annotations
@@ -75,6 +91,8 @@ __all__ = [
     "noise_components",
     "estimate_motion",
     "gap_runs",
+    "shape_residuals",
+    "shape_outliers",
 ]
 
 _CONFIRM = 6  # sightings a (re)started filter must have used before its prediction is fused with the other side's
@@ -116,6 +134,10 @@ class ConditionParams:
     scale_window_s : float
         Half-width (s) of the window over which the gate measures the track's own robust innovation scale
         (see the module docstring, *Gate*); 0 turns it off (the model's spread alone).
+    shape_gate : float
+        The hand-shape check (module docstring, step 0): a sighting is rejected before the Kalman gate when its
+        shape residual exceeds ``shape_gate`` times the 99th percentile of the recording's shape residuals.
+        Default 4; 0 turns the check off (the Kalman gate alone).
     chunk_frames, chunk_overlap_frames : int
         Batching of long tracks (see the module docstring); the overlap is raised to at least four times
         the longest fillable gap.
@@ -134,6 +156,7 @@ class ConditionParams:
     reset_gap_s: float = 0.25
     reset_after_s: float = 0.2
     scale_window_s: float = 0.0
+    shape_gate: float = 4.0
     chunk_frames: int = 2048
     chunk_overlap_frames: int = 256
     backend: str = "numpy"
@@ -153,6 +176,7 @@ class ConditionParams:
         for n in ("reset_gap_s", "reset_after_s"):
             pos(n)
         pos("scale_window_s", allow_zero=True)
+        pos("shape_gate", allow_zero=True)
         pos("max_gap_s", allow_zero=True)
         if not 0.5 < self.gate_probability < 1.0:
             raise ConditioningError(f"ConditionParams.gate_probability must lie in (0.5, 1), got {self.gate_probability!r}")
@@ -184,6 +208,10 @@ class ConditionReport:
     contested : (T, 2, 9) bool
         Kept sightings that one of the two gated filters flagged (near an outlier burst, or in a move the
         model did not expect); no gap is filled from a contested sighting.
+    shape_rejected : (T, 2, 9) bool
+        The part of ``rejected`` that the hand-shape check took out (step 0), before the Kalman gate.
+    shape_threshold_m : float
+        The shape check's threshold (metres; ``inf`` when it is off or had nothing to judge).
     model, noise_m, jerk_std_m_s3, accel_std_m_s2, velocity_std_m_s, gate_d2, max_gap_frames : the model used
         (given or estimated; ``gate_d2`` is the chi-square threshold on d^2).
     n_seen, n_rejected, n_filled, n_gaps_left : int
@@ -211,9 +239,13 @@ class ConditionReport:
     n_filled: int
     n_gaps_left: int
     seconds: float
+    shape_rejected: np.ndarray | None = None
+    shape_threshold_m: float = math.inf
 
     def __post_init__(self) -> None:
-        for k in ("rejected", "filled", "fill_std_m", "contested"):
+        if self.shape_rejected is None:
+            object.__setattr__(self, "shape_rejected", np.zeros_like(np.asarray(self.rejected, bool)))
+        for k in ("rejected", "filled", "fill_std_m", "contested", "shape_rejected"):
             a = np.array(getattr(self, k), copy=True)
             a.setflags(write=False)
             object.__setattr__(self, k, a)
@@ -221,7 +253,9 @@ class ConditionReport:
     def summary(self) -> str:
         """One line for logs and ``dualgrasp info``."""
         frac = self.n_rejected / self.n_seen if self.n_seen else 0.0
-        return (f"{self.n_rejected} of {self.n_seen} sightings rejected ({100 * frac:.2f} %), {self.n_filled} samples "
+        n_shape = int(np.sum(self.shape_rejected))
+        return (f"{self.n_rejected} of {self.n_seen} sightings rejected ({100 * frac:.2f} %; {n_shape} by the hand-shape "
+                f"check), {self.n_filled} samples "
                 f"filled (gaps <= {self.max_gap_frames} frames), {self.n_gaps_left} longer gaps left; mocap noise "
                 f"{1e3 * self.noise_m:.3f} mm{' (estimated)' if self.noise_estimated else ''}, {self.model.upper()} model "
                 f"(jerk {self.jerk_std_m_s3:.3g} m/s^3, acceleration {self.accel_std_m_s2:.3g} m/s^2), gate d2 > {self.gate_d2:.1f}")
@@ -870,6 +904,76 @@ def _run_filterpy(Z, t, m, gated, fill_mask):
 # ---------------------------------------------------------------------------------------------------------
 
 
+#: The shape check's predictors of a frame from two others, as frame offsets: two interpolations and two
+#: extrapolations, so that one outlier next to a sighting cannot make every prediction of it wrong.
+_SHAPE_PREDICTORS = ((-1, 1), (-2, 2), (-2, -1), (1, 2))
+_SHAPE_MIN_OTHERS = 3  # other diodes of the hand seen in all three frames for a predictor to judge
+_SHAPE_MIN_PREDICTORS = 2  # predictors that must judge a sighting for the check to give a verdict
+_SHAPE_PERCENTILE = 99.0
+#: The shape check's threshold is never below this (metres): a sighting a millimetre or two off its hand's shape
+#: is noise for the estimators' own robust losses, not an outlier (a mocap like Qualisys, 0.03 mm median
+#: residual, would otherwise lose its fastest finger moves).
+_SHAPE_FLOOR_M = 0.002
+
+
+def shape_residuals(diodes: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Hand-shape residual ``[T, 2, 9]`` (metres) of every sighting: how far it breaks its hand's shape.
+
+    For a sighting of diode ``i`` at frame ``k`` and a predictor ``(a, b)`` (two other frames, see
+    ``_SHAPE_PREDICTORS``), ``u_i`` is the sighting minus its linear prediction (in time) from frames ``k+a``
+    and ``k+b``. A move of the whole hand that a straight line does not follow is the same in every ``u`` of
+    that hand and frame, so the hand's median ``u`` (per axis, over its diodes seen in all three frames, at
+    least four) takes it out: ``|u_i - median(u)|`` is what the hand's motion does not explain, a fraction of a
+    millimetre for a hand moving and turning, even at 25 Hz. The residual is its minimum over the predictors
+    (at least 2 must judge): an outlier breaks every prediction of itself, while an outlier in one of the other
+    frames spoils only some predictions, and one among the hand's other diodes barely moves the median. NaN
+    where the check cannot judge (a hand showing fewer than four diodes, or a sighting next to gaps).
+    """
+    D = np.asarray(diodes, float)
+    t = np.asarray(t, float)
+    T = D.shape[0]
+    out = np.full((T, 2, 9), np.nan)
+    if T < 3:
+        return out
+    for h in range(2):
+        P = D[:, h]  # [T, 9, 3]
+        best = np.full((T, 9), np.inf)
+        count = np.zeros((T, 9), np.int64)
+        for a, b in _SHAPE_PREDICTORS:
+            lo, hi = max(0, -min(a, b)), T - max(0, a, b)
+            if hi <= lo:
+                continue
+            k = np.arange(lo, hi)
+            w = ((t[k] - t[k + a]) / (t[k + b] - t[k + a]))[:, None, None]
+            u = P[k] - (P[k + a] + w * (P[k + b] - P[k + a]))  # [n, 9, 3], NaN unless seen in all three frames
+            n = np.sum(np.isfinite(u[..., 0]), axis=1)  # [n]
+            srt = np.sort(u, axis=1)  # NaN last
+            lo_i = np.clip((n - 1) // 2, 0, 8)[:, None, None]
+            hi_i = np.clip(n // 2, 0, 8)[:, None, None]
+            med = 0.5 * (np.take_along_axis(srt, np.broadcast_to(lo_i, (len(k), 1, 3)), 1)
+                         + np.take_along_axis(srt, np.broadcast_to(hi_i, (len(k), 1, 3)), 1))  # [n, 1, 3]
+            r = np.linalg.norm(u - med, axis=-1)  # [n, 9], NaN where not seen in all three frames
+            ok = (n >= _SHAPE_MIN_OTHERS + 1)[:, None] & np.isfinite(r)
+            best[k] = np.where(ok, np.minimum(best[k], np.where(ok, r, np.inf)), best[k])
+            count[k] += ok
+        out[:, h] = np.where(count >= _SHAPE_MIN_PREDICTORS, best, np.nan)
+    return out
+
+
+def shape_outliers(diodes: np.ndarray, t: np.ndarray, factor: float) -> tuple[np.ndarray, float]:
+    """Sightings ``[T, 2, 9]`` whose :func:`shape_residuals` exceed ``factor`` times the recording's 99th
+    percentile of them (and 2 mm), and that threshold (metres; ``inf`` when fewer than 100 sightings could be
+    judged). Outliers are far fewer than 1 % of the sightings, so the percentile is the good sightings' own:
+    the threshold follows the recording's rate, noise and motion."""
+    r = shape_residuals(diodes, t)
+    judged = r[np.isfinite(r)]
+    if judged.size < 100:
+        return np.zeros(r.shape, bool), math.inf
+    thr = max(float(factor * np.percentile(judged, _SHAPE_PERCENTILE)), _SHAPE_FLOOR_M)
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(r, nan=0.0) > thr, thr
+
+
 def condition_recording(rec: Recording, params: ConditionParams | None = None) -> tuple[Recording, ConditionReport]:
     """Gate outliers and fill short gaps of every diode track (see the module docstring).
 
@@ -916,9 +1020,16 @@ def condition_recording(rec: Recording, params: ConditionParams | None = None) -
         model = _Model(2, noise**2, accel**2, 0, vstd**2, 0.0, math.inf, p.reset_gap_s, p.reset_after_s)
     gated = dataclasses.replace(model, thr=thr, scale_window=float(p.scale_window_s))
 
-    D = np.asarray(rec.diodes).reshape(T, 18, 3).transpose(1, 0, 2)  # [18, T, 3]
+    raw = np.asarray(rec.diodes, float)
+    shape_rej = np.zeros((T, 2, 9), bool)
+    shape_thr = math.inf
+    if p.shape_gate > 0:
+        shape_rej, shape_thr = shape_outliers(raw, t, p.shape_gate)
+    D = raw.reshape(T, 18, 3).transpose(1, 0, 2)  # [18, T, 3]
     seen_in = ~np.isnan(D[..., 0])
-    tracks = np.flatnonzero(seen_in.any(axis=1))
+    pre = shape_rej.reshape(T, 18).T  # [18, T]: taken out before the Kalman pass
+    D_kf = np.where(pre[..., None], np.nan, D)
+    tracks = np.flatnonzero((seen_in & ~pre).any(axis=1))
 
     def fill_mask(seen, contested):
         """[n, T] -> frames of interior gaps of at most max_gap frames, bounded by uncontested sightings."""
@@ -937,13 +1048,14 @@ def condition_recording(rec: Recording, params: ConditionParams | None = None) -
     pos = np.full((18, T, 3), np.nan)
     var = np.full((18, T), np.nan)
     if tracks.size:
-        Z = D[tracks]
+        Z = D_kf[tracks]
         if p.backend == "numpy":
             overlap = max(int(p.chunk_overlap_frames), 4 * max_gap)
             r, c, ps, vs = _run_batched(Z, t, model, gated, int(p.chunk_frames), overlap, fill_mask)
         else:
             r, c, ps, vs = _run_filterpy(Z, t, model, gated, fill_mask)
         rejected[tracks], contested[tracks], pos[tracks], var[tracks] = r, c, ps, vs
+    rejected |= pre
     clean_seen = seen_in & ~rejected
     want = fill_mask(clean_seen, contested)
     good = want & np.isfinite(pos[..., 0]) & np.isfinite(var)
@@ -965,8 +1077,10 @@ def condition_recording(rec: Recording, params: ConditionParams | None = None) -
         noise_m=noise, noise_estimated=estimated, slow_noise_m=slow,
         model=p.model, jerk_std_m_s3=jerk, accel_std_m_s2=accel, velocity_std_m_s=vstd, gate_d2=thr, max_gap_frames=max_gap, n_seen=int(seen_in.sum()),
         n_rejected=int(rejected.sum()), n_filled=int(good.sum()), n_gaps_left=n_left, seconds=time.perf_counter() - t0,
+        shape_rejected=shape_rej, shape_threshold_m=shape_thr,
     )
-    prov = (f"condition_recording: {p.model.upper()} Kalman gate (p={p.gate_probability}) + RTS fill <= {p.max_gap_s} s; "
+    prov = (f"condition_recording: hand-shape check (x{p.shape_gate:g}, {1e3 * shape_thr:.2f} mm) + "
+            f"{p.model.upper()} Kalman gate (p={p.gate_probability}) + RTS fill <= {p.max_gap_s} s; "
             f"noise {1e3 * noise:.3f} mm{' estimated' if estimated else ''}, jerk {jerk:.3g} m/s^3, accel {accel:.3g} m/s^2; "
             f"{report.n_rejected} rejected, {report.n_filled} filled ({p.backend})")
     return rec.with_diodes(diodes, conditioning=prov), report

@@ -13,6 +13,7 @@ from dualgrasp_fg.condition import (
     estimate_motion,
     estimate_noise,
     gap_runs,
+    shape_residuals,
 )
 from dualgrasp_fg.errors import ConditioningError
 
@@ -307,3 +308,69 @@ def test_an_outlier_next_to_a_gap_is_judged_by_the_side_that_knows():
     for k in ks:
         assert rep.rejected[k, 0, 0] and rep.rejected[k + 145, 1, 2]
     assert rep.rejected.sum() - 2 * len(ks) <= max(1, 5e-4 * rep.n_seen)
+
+
+# -- the hand-shape check (step 0) -------------------------------------------------------------------------
+
+
+def test_the_shape_check_catches_at_25_hz_what_the_kalman_gate_cannot():
+    """At 25 Hz a hand moves centimetres between frames and the per-diode Kalman gate must stay wide; the
+    other diodes of the same hand share that motion, so a 5-50 mm outlier still breaks the hand's shape. The
+    check catches every outlier twice its threshold (set from the recording's own residuals) that it can judge,
+    and none is lost by it that the Kalman gate alone caught."""
+    rate = 25.0
+    T = int(100 * rate)
+    for seed in (3, 4):
+        t, truth = hand_motion(T, rate, seed, freq=0.5, diodes=[(h, d) for h in range(2) for d in range(9)])
+        meas, out, vis = corrupt(truth, rate, seed, n_gaps=60)
+        rec = Recording(t=t, diodes=meas, fsr=None)
+        _, alone = condition_recording(rec, ConditionParams(shape_gate=0.0))
+        _, rep = condition_recording(rec)
+        off = np.linalg.norm(meas - truth, axis=-1)
+        big = out & (off > 2 * rep.shape_threshold_m)
+        assert 0.003 < rep.shape_threshold_m < 0.01 and big.sum() > 50
+        judged = np.isfinite(shape_residuals(meas, t))  # not next to gaps or at the ends
+        assert (rep.shape_rejected & big & judged).sum() == (big & judged).sum()
+        assert (big & ~judged).sum() <= 0.05 * big.sum()
+        caught, caught_alone = ((r.rejected & out).sum() / out.sum() for r in (rep, alone))
+        assert caught >= 0.9 and caught_alone < 0.7, (caught, caught_alone)
+        assert not (alone.rejected & out & ~rep.rejected).any()
+        assert (rep.rejected & vis & ~out).sum() / (vis & ~out).sum() < 0.001
+        assert not alone.shape_rejected.any() and np.isinf(alone.shape_threshold_m)
+        assert np.all(rep.rejected[rep.shape_rejected])  # part of rejected, so NaN or filled in the output
+
+
+def test_shape_residuals_judge_only_hands_with_four_diodes():
+    rate, T = 100.0, 400
+    t, truth = hand_motion(T, rate, seed=2, amp=0.05, diodes=[(0, d) for d in range(4)] + [(1, 0), (1, 1), (1, 2)])
+    meas = truth + 2e-4 * np.random.default_rng(2).standard_normal(truth.shape)
+    meas[200, 0, 1] += [0.02, 0.0, 0.0]
+    r = shape_residuals(meas, t)
+    assert np.isnan(r[:, 1]).all()  # three diodes: no verdict
+    assert r[200, 0, 1] > 0.015 and np.nanmax(np.delete(r[:, 0], 200, axis=0)) < 0.005
+    assert np.isnan(r[[0, -1], 0]).all() or np.isfinite(r[[0, -1], 0]).sum() < 8
+
+
+@pytest.fixture(scope="module")
+def simulated_25hz():
+    import drivers.sim as sim
+    out = []
+    for obj, seed in SIMS[:2]:
+        rec = sim.simulate(obj, seed=seed, rate=25.0, duration=60, noise="default")
+        tr = rec.truth
+        world = np.einsum("thij,thdj->thdi", tr.world_T_hand[..., :3, :3], tr.hand_diodes) + tr.world_T_hand[:, :, None, :3, 3]
+        out.append((obj, rec, world, condition_recording(rec)[1], condition_recording(rec, ConditionParams(shape_gate=0))[1]))
+    return out
+
+
+def test_simulated_gate_at_the_papers_25_hz(simulated_25hz):
+    """The paper's system ran at 25 Hz; the simulator's reflections (2-6 cm) are caught there too."""
+    for obj, rec, world, rep, alone in simulated_25hz:
+        vis = rec.visible
+        out = vis & (np.linalg.norm(rec.diodes - world, axis=-1) > 0.01)
+        assert out.sum() > 20, obj
+        caught = (rep.rejected & out).sum() / out.sum()
+        false = (rep.rejected & vis & ~out).sum() / (vis & ~out).sum()
+        assert caught >= 0.95, (obj, caught)
+        assert false < 0.01, (obj, false)
+        assert (alone.rejected & out).sum() / out.sum() < 0.8, obj  # the Kalman gate alone does not
