@@ -19,11 +19,12 @@ What it does to a recording
    residual exceeds ``shape_gate`` (4) times the recording's 99th percentile of residuals, and 2 mm, is
    rejected before the Kalman pass, which then never sees it. This is what catches reflections at low rates,
    where a hand moves centimetres between frames and no per-diode motion model can tell them from motion:
-   at the paper's 25 Hz, on the simulator's default profile (drill, bottle, book, phone, seeds 0-2, 60 s),
-   99.3 % of the 2-6 cm outliers are rejected and 0.06 % of the good sightings, against 53.5 % and 0.33 % with
-   the Kalman gate alone; from 50 Hz up the result is the same with or without it (120 Hz: 98.6 % and
-   0.006 % either way). It needs four diodes of a hand seen in three frames; elsewhere the Kalman gate alone
-   decides.
+   at the paper's 25 Hz, on the simulator's default profile (drill, bottle, book, phone, seeds 0-2, 60 s;
+   ``benchmarks/bench_frontend.py --gate-survey``), 99.3 % of the 2-6 cm outliers are rejected and 0.061 % of
+   the good sightings, against 53.5 % and 0.33 % with the Kalman gate alone. From 50 Hz up the Kalman gate
+   alone rejects as many outliers (50 Hz: 99.8 % either way, good sightings 0.004 % with the check against
+   0.022 % without; 120 and 240 Hz: the same to 0.001 %). It needs four diodes of a hand seen in three frames;
+   elsewhere the Kalman gate alone decides.
 1. **Gate.** Two gated filters run over each track, one forward and one backward in time. Each keeps out of
    its own update the sightings whose squared Mahalanobis distance to its prediction
    ``d^2 = |z - x^-|^2 / (P^-_pp + r^2)`` exceeds the chi-square(3) quantile ``gate_probability`` (it *flags*
