@@ -10,21 +10,23 @@ moves and re-acquires a diode after a gap.
 
 What it does to a recording
 ---------------------------
-0. **Hand-shape check** (:func:`shape_residuals`, :attr:`ConditionParams.shape_gate`). The diodes of one
-   glove move together: whatever a hand does between frames that a straight line in time does not follow is
-   nearly the same for all its diodes. Per sighting, the residual is what is left of its own deviation from a
-   linear prediction out of two other frames once the hand's median deviation (over its other diodes seen in
-   the same three frames) is taken out, minimised over four such predictions (two interpolations, two
-   extrapolations, so that one bad neighbouring frame cannot condemn a good sighting). A sighting whose
-   residual exceeds ``shape_gate`` (4) times the recording's 99th percentile of residuals, and 2 mm, is
-   rejected before the Kalman pass, which then never sees it. This is what catches reflections at low rates,
+0. **Hand-shape check** (:func:`shape_residuals`, :func:`shape_outliers`, :attr:`ConditionParams.shape_gate`).
+   The diodes of one glove move together: whatever a hand does between frames that a straight line in time
+   does not follow is nearly the same for all its diodes. Per sighting and per prediction (a linear
+   prediction out of two other frames: two interpolations, two extrapolations), the residual is what is left
+   of the sighting's own deviation from the prediction once the hand's median deviation (per axis, over its
+   diodes seen in the same three frames, at least four) is taken out. A sighting is rejected before the
+   Kalman pass, which then never sees it, when every prediction that judged it puts it beyond the threshold
+   — ``shape_gate`` (4) times the recording's 99th percentile of residuals, and at least 2 mm — and one of
+   them also beyond five times its hand's median residual in that frame (a brief fast turn raises the whole
+   hand's residuals, an outlier only its own). A verdict needs two predictions that share no frame, so that
+   one bad neighbouring frame cannot condemn a good sighting; a second pass, with the first pass's
+   rejections taken out, judges the sightings next to gaps. This is what catches reflections at low rates,
    where a hand moves centimetres between frames and no per-diode motion model can tell them from motion:
    at the paper's 25 Hz, on the simulator's default profile (drill, bottle, book, phone, seeds 0-2, 60 s;
-   ``benchmarks/bench_frontend.py --gate-survey``), 99.3 % of the 2-6 cm outliers are rejected and 0.061 % of
-   the good sightings, against 53.5 % and 0.33 % with the Kalman gate alone. From 50 Hz up the Kalman gate
-   alone rejects as many outliers (50 Hz: 99.8 % either way, good sightings 0.004 % with the check against
-   0.022 % without; 120 and 240 Hz: the same to 0.001 %). It needs four diodes of a hand seen in three frames;
-   elsewhere the Kalman gate alone decides.
+   ``benchmarks/bench_frontend.py --gate-survey``), SURVEY25. From 50 Hz up the Kalman gate alone rejects as
+   many outliers (SURVEYHI). It needs four diodes of a hand seen in three frames; elsewhere the Kalman gate
+   alone decides. Cost: about 0.6 s for 120 s of both gloves at 480 Hz.
 1. **Gate.** Two gated filters run over each track, one forward and one backward in time. Each keeps out of
    its own update the sightings whose squared Mahalanobis distance to its prediction
    ``d^2 = |z - x^-|^2 / (P^-_pp + r^2)`` exceeds the chi-square(3) quantile ``gate_probability`` (it *flags*
@@ -65,10 +67,11 @@ At low rates a hand moves centimetres between frames in ways no smooth model pre
 estimated from finite differences are inflated by the mocap noise: at 25 Hz the Kalman model's spread is about
 ten times the actual innovations' (median d^2 0.27 against chi-square(3)'s 2.37 on the simulator), and alone
 it catches about half of the simulator's 2-6 cm reflections; the hand-shape check (step 0) covers that. Its
-threshold follows the recording's own residuals, so where the hand turns fast between frames (a hand turning
-at several rad/s at 25 Hz) or the rate is lower still (10 Hz) the threshold rises to centimetres and the check
-loses its power rather than throwing good sightings away. A reflection that sits where the diode will be a
-frame later, or two outliers among a hand's four seen diodes, can pass it. ``scale_window_s`` rescales the
+threshold follows the recording's own residuals: where the hand moves fast relative to the rate for much of
+the recording (a hand turning at several rad/s all through, or 10 Hz) the threshold rises to centimetres and
+the check loses its power rather than throwing good sightings away; a brief fast turn raises its hand's median
+residual with it and is kept. A reflection that sits where the diode will be a frame later, or two outliers
+among a hand's four seen diodes, can pass it. ``scale_window_s`` rescales the
 Kalman gate by the track's local robust innovation scale; it is off by default.
 """
 
@@ -906,15 +909,70 @@ def _run_filterpy(Z, t, m, gated, fill_mask):
 
 
 #: The shape check's predictors of a frame from two others, as frame offsets: two interpolations and two
-#: extrapolations, so that one outlier next to a sighting cannot make every prediction of it wrong.
+#: extrapolations. (-1, 1) and (-2, 2) share no frame, nor do (-2, -1) and (1, 2): a verdict needs one such
+#: pair, so that one bad neighbouring frame cannot spoil every prediction of a good sighting.
 _SHAPE_PREDICTORS = ((-1, 1), (-2, 2), (-2, -1), (1, 2))
-_SHAPE_MIN_OTHERS = 3  # other diodes of the hand seen in all three frames for a predictor to judge
-_SHAPE_MIN_PREDICTORS = 2  # predictors that must judge a sighting for the check to give a verdict
+_SHAPE_DISJOINT = ((0, 1), (2, 3))
+_SHAPE_MIN_DIODES = 4  # diodes of the hand (the sighting's included) seen in all three frames of a predictor
 _SHAPE_PERCENTILE = 99.0
 #: The shape check's threshold is never below this (metres): a sighting a millimetre or two off its hand's shape
 #: is noise for the estimators' own robust losses, not an outlier (a mocap like Qualisys, 0.03 mm median
 #: residual, would otherwise lose its fastest finger moves).
 _SHAPE_FLOOR_M = 0.002
+#: A sighting is rejected only if one prediction also puts its residual beyond this many times its hand's median
+#: residual in that frame: in a fast turn every diode's residual grows with its distance from the hand's middle
+#: (the turn is not a straight line in time), to about three times the median at most on a glove; an outlier
+#: stands out of its hand's residuals by far more.
+_SHAPE_LOCAL = 5.0
+
+
+def _shape_terms(diodes: np.ndarray, t: np.ndarray, frames: np.ndarray | None = None):
+    """Per predictor: residuals ``r [4, F, 2, 9]`` (NaN where not judged) and the hand's median residual
+    ``s [4, F, 2]`` in that frame (see :func:`shape_residuals`), at ``frames`` (default all ``T``)."""
+    D = np.asarray(diodes, float)
+    t = np.asarray(t, float)
+    T = D.shape[0]
+    frames = np.arange(T) if frames is None else np.asarray(frames, np.int64)
+    F = frames.size
+    r = np.full((len(_SHAPE_PREDICTORS), F, 2, 9), np.nan)
+    s = np.full((len(_SHAPE_PREDICTORS), F, 2), np.nan)
+    for q, (a, b) in enumerate(_SHAPE_PREDICTORS):
+        lo, hi = max(0, -min(a, b)), T - max(0, a, b)
+        at = np.flatnonzero((frames >= lo) & (frames < hi))
+        if at.size == 0:
+            continue
+        k = frames[at]
+        w = ((t[k] - t[k + a]) / (t[k + b] - t[k + a]))[:, None, None, None]
+        u = D[k] - (D[k + a] + w * (D[k + b] - D[k + a]))  # [n, 2, 9, 3], NaN unless seen in all three frames
+        n = np.sum(np.isfinite(u[..., 0]), axis=2)  # [n, 2]
+        srt = np.sort(u, axis=2)  # NaN last
+        lo_i = np.broadcast_to(np.clip((n - 1) // 2, 0, 8)[:, :, None, None], (len(k), 2, 1, 3))
+        hi_i = np.broadcast_to(np.clip(n // 2, 0, 8)[:, :, None, None], (len(k), 2, 1, 3))
+        med = 0.5 * (np.take_along_axis(srt, lo_i, 2) + np.take_along_axis(srt, hi_i, 2))  # [n, 2, 1, 3]
+        rq = np.linalg.norm(u - med, axis=-1)  # [n, 2, 9]
+        rq[n < _SHAPE_MIN_DIODES] = np.nan
+        r[q, at] = rq
+        rs = np.sort(rq, axis=2)
+        with np.errstate(invalid="ignore"):
+            s[q, at] = 0.5 * (np.take_along_axis(rs, np.clip((n - 1) // 2, 0, 8)[..., None], 2)
+                             + np.take_along_axis(rs, np.clip(n // 2, 0, 8)[..., None], 2))[..., 0]
+    return r, s
+
+
+def _shape_verdict(r: np.ndarray) -> np.ndarray:
+    """``[T, 2, 9]`` bool: the sighting was judged by two predictors that share no frame."""
+    judged = np.isfinite(r)
+    return np.logical_or.reduce([judged[i] & judged[j] for i, j in _SHAPE_DISJOINT])
+
+
+def _shape_flags(r: np.ndarray, s: np.ndarray, thr: float) -> np.ndarray:
+    """``[..., 2, 9]`` bool: every prediction that judged the sighting puts it beyond ``thr``, and one of them
+    beyond ``_SHAPE_LOCAL`` times its hand's median residual in that frame (False where none judged it)."""
+    judged = np.isfinite(r)
+    with np.errstate(invalid="ignore"):
+        beyond = np.logical_and.reduce((r > thr) | ~judged, axis=0)
+        stands_out = np.logical_or.reduce(r > _SHAPE_LOCAL * s[..., None], axis=0)  # False where not judged
+    return beyond & stands_out & judged.any(axis=0)
 
 
 def shape_residuals(diodes: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -922,57 +980,57 @@ def shape_residuals(diodes: np.ndarray, t: np.ndarray) -> np.ndarray:
 
     For a sighting of diode ``i`` at frame ``k`` and a predictor ``(a, b)`` (two other frames, see
     ``_SHAPE_PREDICTORS``), ``u_i`` is the sighting minus its linear prediction (in time) from frames ``k+a``
-    and ``k+b``. A move of the whole hand that a straight line does not follow is the same in every ``u`` of
-    that hand and frame, so the hand's median ``u`` (per axis, over its diodes seen in all three frames, at
-    least four) takes it out: ``|u_i - median(u)|`` is what the hand's motion does not explain, a fraction of a
-    millimetre for a hand moving and turning, even at 25 Hz. The residual is its minimum over the predictors
-    (at least 2 must judge): an outlier breaks every prediction of itself, while an outlier in one of the other
-    frames spoils only some predictions, and one among the hand's other diodes barely moves the median. NaN
-    where the check cannot judge (a hand showing fewer than four diodes, or a sighting next to gaps).
+    and ``k+b``. A move of the whole hand that a straight line does not follow is nearly the same in every
+    ``u`` of that hand and frame, so the median ``u`` (per axis, over the hand's diodes seen in all three
+    frames, this one included, at least four) takes it out: ``|u_i - median(u)|`` is what the hand's motion
+    does not explain, a fraction of a millimetre for a hand moving and turning at a moderate pace, even at
+    25 Hz. The residual is its minimum over the predictors that judged the sighting: an outlier breaks every
+    prediction of itself, while an outlier in one of the other frames spoils only the predictions that use
+    that frame, and one among the hand's other diodes barely moves the median. NaN where the check gives no
+    verdict: fewer than four of the hand's diodes seen, or no two predictions sharing no frame (at the ends,
+    and next to gaps).
     """
-    D = np.asarray(diodes, float)
-    t = np.asarray(t, float)
-    T = D.shape[0]
-    out = np.full((T, 2, 9), np.nan)
-    if T < 3:
-        return out
-    for h in range(2):
-        P = D[:, h]  # [T, 9, 3]
-        best = np.full((T, 9), np.inf)
-        count = np.zeros((T, 9), np.int64)
-        for a, b in _SHAPE_PREDICTORS:
-            lo, hi = max(0, -min(a, b)), T - max(0, a, b)
-            if hi <= lo:
-                continue
-            k = np.arange(lo, hi)
-            w = ((t[k] - t[k + a]) / (t[k + b] - t[k + a]))[:, None, None]
-            u = P[k] - (P[k + a] + w * (P[k + b] - P[k + a]))  # [n, 9, 3], NaN unless seen in all three frames
-            n = np.sum(np.isfinite(u[..., 0]), axis=1)  # [n]
-            srt = np.sort(u, axis=1)  # NaN last
-            lo_i = np.clip((n - 1) // 2, 0, 8)[:, None, None]
-            hi_i = np.clip(n // 2, 0, 8)[:, None, None]
-            med = 0.5 * (np.take_along_axis(srt, np.broadcast_to(lo_i, (len(k), 1, 3)), 1)
-                         + np.take_along_axis(srt, np.broadcast_to(hi_i, (len(k), 1, 3)), 1))  # [n, 1, 3]
-            r = np.linalg.norm(u - med, axis=-1)  # [n, 9], NaN where not seen in all three frames
-            ok = (n >= _SHAPE_MIN_OTHERS + 1)[:, None] & np.isfinite(r)
-            best[k] = np.where(ok, np.minimum(best[k], np.where(ok, r, np.inf)), best[k])
-            count[k] += ok
-        out[:, h] = np.where(count >= _SHAPE_MIN_PREDICTORS, best, np.nan)
-    return out
+    r, _ = _shape_terms(diodes, t)
+    with np.errstate(invalid="ignore"):
+        best = np.fmin.reduce(r, axis=0)
+    return np.where(_shape_verdict(r), best, np.nan)
 
 
 def shape_outliers(diodes: np.ndarray, t: np.ndarray, factor: float) -> tuple[np.ndarray, float]:
-    """Sightings ``[T, 2, 9]`` whose :func:`shape_residuals` exceed ``factor`` times the recording's 99th
-    percentile of them (and 2 mm), and that threshold (metres; ``inf`` when fewer than 100 sightings could be
-    judged). Outliers are far fewer than 1 % of the sightings, so the percentile is the good sightings' own:
-    the threshold follows the recording's rate, noise and motion."""
-    r = shape_residuals(diodes, t)
-    judged = r[np.isfinite(r)]
-    if judged.size < 100:
-        return np.zeros(r.shape, bool), math.inf
-    thr = max(float(factor * np.percentile(judged, _SHAPE_PERCENTILE)), _SHAPE_FLOOR_M)
+    """Sightings ``[T, 2, 9]`` the hand-shape check rejects, and its threshold (metres; ``inf`` when fewer than
+    100 sightings could be judged).
+
+    The threshold is ``factor`` times the recording's 99th percentile of :func:`shape_residuals` (and at
+    least 2 mm). Outliers are far fewer than 1 % of the sightings, so the percentile is the good sightings'
+    own: the threshold follows the recording's rate, noise and motion. A sighting is rejected when every
+    prediction that judged it puts it beyond that threshold *and* one of them beyond ``_SHAPE_LOCAL`` (5)
+    times its hand's median residual in that frame: a brief fast turn raises every diode's residual together
+    (by its distance from the hand's middle), an outlier only its own.
+
+    Two passes: the first judges the sightings that two predictions sharing no frame can judge; the second,
+    with the first's rejections taken out, judges the rest that two predictions still can — a sighting next
+    to a gap, whose two predictions share the frame on the other side (after the first pass, that frame is
+    not an outlier the first pass could see).
+    """
+    D = np.asarray(diodes, float)
+    r, s = _shape_terms(D, t)
+    verdict = _shape_verdict(r)
     with np.errstate(invalid="ignore"):
-        return np.nan_to_num(r, nan=0.0) > thr, thr
+        best = np.fmin.reduce(r, axis=0)
+    judged = best[verdict]
+    if judged.size < 100:
+        return np.zeros(best.shape, bool), math.inf
+    thr = max(float(factor * np.percentile(judged, _SHAPE_PERCENTILE)), _SHAPE_FLOOR_M)
+    out = verdict & _shape_flags(r, s, thr)
+    # second pass: sightings without a verdict that two predictions judged
+    rest = ~verdict & (np.isfinite(r).sum(axis=0) >= 2)
+    frames = np.flatnonzero(rest.any(axis=(1, 2)))
+    if frames.size:
+        D2 = np.where(out[..., None], np.nan, D)
+        r2, s2 = _shape_terms(D2, t, frames)
+        again = (np.isfinite(r2).sum(axis=0) >= 2) & _shape_flags(r2, s2, thr)
+        out[frames] |= again & rest[frames]
+    return out, thr
 
 
 def condition_recording(rec: Recording, params: ConditionParams | None = None) -> tuple[Recording, ConditionReport]:
@@ -1080,7 +1138,10 @@ def condition_recording(rec: Recording, params: ConditionParams | None = None) -
         n_rejected=int(rejected.sum()), n_filled=int(good.sum()), n_gaps_left=n_left, seconds=time.perf_counter() - t0,
         shape_rejected=shape_rej, shape_threshold_m=shape_thr,
     )
-    prov = (f"condition_recording: hand-shape check (x{p.shape_gate:g}, {1e3 * shape_thr:.2f} mm) + "
+    shape = ("hand-shape check off" if p.shape_gate == 0 else
+             "hand-shape check: nothing to judge" if not math.isfinite(shape_thr) else
+             f"hand-shape check (x{p.shape_gate:g}, {1e3 * shape_thr:.2f} mm, {int(shape_rej.sum())} rejected)")
+    prov = (f"condition_recording: {shape} + "
             f"{p.model.upper()} Kalman gate (p={p.gate_probability}) + RTS fill <= {p.max_gap_s} s; "
             f"noise {1e3 * noise:.3f} mm{' estimated' if estimated else ''}, jerk {jerk:.3g} m/s^3, accel {accel:.3g} m/s^2; "
             f"{report.n_rejected} rejected, {report.n_filled} filled ({p.backend})")

@@ -54,6 +54,30 @@ class Reconstruction:
     recording: Recording | None = None
 
 
+#: Floor (metres) of a calibrated finger's offset uncertainty: the press-to-press scatter of a dozen presses can
+#: be small by chance, and it leaves out what is common to all presses (the plane's equation, the pad's
+#: compression at the session's pressing force).
+OFFSET_STD_FLOOR = 0.0001
+
+
+def calibrated_offset_std(calib) -> tuple:
+    """Per-finger offset uncertainty ``[2][5]`` (metres) for the graph from a :class:`GloveCalibration`.
+
+    A finger with two or more touches: the standard error of its offset (``std / sqrt(touches)``), at least
+    :data:`OFFSET_STD_FLOOR`; with one touch: ``estimate.graph.CALIBRATED_OFFSET_STD``; a finger that fell
+    back to the default offset: :data:`calibration.DEFAULT_OFFSET_STD`.
+    """
+    from .calibration import DEFAULT_OFFSET_STD
+    from .estimate.graph import CALIBRATED_OFFSET_STD
+
+    se = np.asarray(calib.stderr, float)
+    n = np.asarray(calib.n_touches)
+    out = np.where(n == 0, DEFAULT_OFFSET_STD,
+                   np.where(np.isfinite(se) & (n >= 2), np.maximum(np.nan_to_num(se), OFFSET_STD_FLOOR),
+                            CALIBRATED_OFFSET_STD))
+    return tuple(tuple(float(x) for x in row) for row in out)
+
+
 def reconstruct(
     recording: Recording,
     method: str = "graph",
@@ -80,8 +104,8 @@ def reconstruct(
     calibration_session, table_plane
         A table-touch session (defaults to ``recording.calibration``) and its plane ``[a, b, c, d]``
         (defaults to the session's own). Without either, :data:`calibration.DEFAULT_OFFSETS` is used. With a
-        session, the graph's ``offset_std`` (unless given) is the calibration's pooled standard error
-        (``sqrt(mean(GloveCalibration.stderr²))``), recorded in ``meta["params"]``.
+        session, the graph's ``offset_std`` (unless given) is the calibration's own, per finger
+        (:func:`calibrated_offset_std`), recorded in ``meta["params"]``.
     timeline, offsets
         Give these to skip the corresponding stage (e.g. ``timeline_from_truth`` to take segmentation
         errors out of a comparison).
@@ -130,10 +154,8 @@ def reconstruct(
         from .estimate.graph import GraphParams, estimate_graph
 
         gp = estimator_params if estimator_params is not None else GraphParams()
-        se = calib.stderr if calib is not None else np.full(1, np.nan)
-        if isinstance(gp, GraphParams) and gp.offset_std is None and np.isfinite(se).any():
-            # the contacts' offset uncertainty is the calibration's own: its fingers' pooled standard error
-            gp = dataclasses.replace(gp, offset_std=float(np.sqrt(np.nanmean(se ** 2))))
+        if isinstance(gp, GraphParams) and gp.offset_std is None and calib is not None:
+            gp = dataclasses.replace(gp, offset_std=calibrated_offset_std(calib))
         model = estimate_graph(rec, timeline, offsets, gp, filled=filled)
     if features:
         from .features import extract_features

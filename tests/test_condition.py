@@ -348,7 +348,51 @@ def test_shape_residuals_judge_only_hands_with_four_diodes():
     r = shape_residuals(meas, t)
     assert np.isnan(r[:, 1]).all()  # three diodes: no verdict
     assert r[200, 0, 1] > 0.015 and np.nanmax(np.delete(r[:, 0], 200, axis=0)) < 0.005
-    assert np.isnan(r[[0, -1], 0]).all() or np.isfinite(r[[0, -1], 0]).sum() < 8
+    # two predictions that share no frame are needed: none at the first two and last two frames
+    assert np.isnan(r[[0, 1, -2, -1], 0, :4]).all() and np.isfinite(r[[2, -3], 0, :4]).all()
+
+
+def test_a_good_sighting_next_to_a_gap_and_an_outlier_is_kept():
+    """Right after a gap, a sighting's only predictions come from the frames after it; when the next frame is
+    an outlier, every one of them is spoiled. The outlier is rejected, the good sighting kept."""
+    rate, T = 25.0, 500
+    t, truth = hand_motion(T, rate, seed=5, freq=0.5, diodes=[(0, d) for d in range(9)])
+    meas = truth + 2e-4 * np.random.default_rng(5).standard_normal(truth.shape)
+    meas[[200, 201], 0, 3] = np.nan  # a gap, then a good sighting at 202, an outlier at 203
+    meas[203, 0, 3] += [0.0, 0.03, 0.0]
+    _, rep = condition_recording(Recording(t=t, diodes=meas, fsr=None))
+    assert rep.shape_rejected[203, 0, 3] and not rep.rejected[202, 0, 3]
+    assert rep.shape_rejected.sum() == 1
+
+
+def test_a_quick_turn_of_the_hand_is_not_an_outlier():
+    """A wrist turn of 150 degrees in 0.3 s (16 rad/s at its peak), three times in a minute of slow motion: at
+    25 Hz every diode's residual grows with its distance from the hand's middle, for a few frames only — too
+    few to raise the recording's threshold. The hand's own median residual in those frames keeps them."""
+    from scipy.spatial.transform import Rotation
+
+    rate = 25.0
+    t = np.arange(int(60 * rate)) / rate
+    rng = np.random.default_rng(0)
+    local = np.concatenate([rng.uniform(-0.09, 0.09, (5, 3)), rng.uniform(-0.03, 0.03, (4, 3))])  # nails far out
+    truth = np.zeros((t.size, 2, 9, 3))
+    for h in range(2):
+        ang = np.zeros(t.size)
+        for start, sign in ((10.0 + 5 * h, 1), (30.0, -1), (45.0, 1)):
+            x = np.clip((t - start) / 0.3, 0, 1)
+            ang += sign * np.deg2rad(150) * (10 * x**3 - 15 * x**4 + 6 * x**5)
+        R = Rotation.from_rotvec(ang[:, None] * np.array([1.0, 0, 0])).as_matrix()
+        move = 0.4 * h + 0.05 * np.sin(2 * np.pi * 0.2 * t)[:, None] * np.array([1, 0.5, 0.2])
+        truth[:, h] = move[:, None, :] + np.einsum("tij,dj->tdi", R, local)
+    meas = truth + 2e-4 * np.random.default_rng(2).standard_normal(truth.shape)
+    rec = Recording(t=t, diodes=meas, fsr=None)
+    r = shape_residuals(meas, t)
+    _, rep = condition_recording(rec)
+    assert np.nanmax(r) > 2 * rep.shape_threshold_m  # the turn does break the straight-line prediction ...
+    assert rep.shape_rejected.sum() == 0  # ... for the whole hand at once
+    meas[int(31 * rate), 0, 2] += [0.0, 0.0, 0.03]  # an outlier in slow motion is still caught
+    _, rep = condition_recording(Recording(t=t, diodes=meas, fsr=None))
+    assert rep.shape_rejected[int(31 * rate), 0, 2] and rep.shape_rejected.sum() == 1
 
 
 @pytest.fixture(scope="module")

@@ -150,5 +150,17 @@ def test_a_short_calibration_session_is_named_and_its_error_carried(tmp_path, ca
     se = np.array(meta["calibration"]["stderr_m"], float)
     assert se.shape == (2, 5) and np.all((se > 0) & (se < 1e-3))
     r = reconstruct(rec, "graph")
-    assert r.model.meta["params"]["offset_std"] == pytest.approx(float(np.sqrt(np.mean(se ** 2))))
+    np.testing.assert_allclose(r.model.meta["params"]["offset_std"], np.maximum(se, 1e-4))
     assert r.model.meta["calibration"]["notes"] == list(r.calibration.notes)
+    # a finger that never touched keeps the default offset, and with it the default's uncertainty
+    from dualgrasp_fg.calibration import DEFAULT_OFFSET_STD
+    from dualgrasp_fg.pipeline import calibrated_offset_std
+
+    fsr = np.array(rec.calibration.fsr)
+    fsr[:, 1, 0] = 0.0  # the right thumb's sensor is dead
+    cal_rec = dataclasses.replace(rec, calibration=dataclasses.replace(rec.calibration, fsr=fsr))
+    r = reconstruct(cal_rec, "graph")
+    std = np.array(r.model.meta["params"]["offset_std"])
+    assert std[1, 0] == DEFAULT_OFFSET_STD and np.all(std[0] < 1e-3)
+    assert calibrated_offset_std(r.calibration)[1][0] == DEFAULT_OFFSET_STD
+    assert any("right thumb: never touches" in n for n in r.model.meta["calibration"]["notes"])

@@ -200,8 +200,10 @@ class GraphParams:
     contact_direction_std, offset_std : float, float or None
         The contact rule's own error (:func:`dualgrasp_fg.calibration.contact_model_covariance`), added to the
         contact covariances propagated from the diode sets: the angular uncertainty [rad] of the pad direction,
-        and the offset uncertainty [m] (None: :data:`~dualgrasp_fg.calibration.DEFAULT_OFFSET_STD` when the
-        offsets are the defaults, :data:`CALIBRATED_OFFSET_STD` when they came from a calibration session).
+        and the offset uncertainty [m]: one value, or one per finger as ``[2, 5]`` nested sequences (hand x
+        thumb..little; ``pipeline.reconstruct`` passes the calibration session's own), or None:
+        :data:`~dualgrasp_fg.calibration.DEFAULT_OFFSET_STD` when the offsets are the defaults,
+        :data:`CALIBRATED_OFFSET_STD` otherwise.
     max_bridge : float
         Warn (:class:`GraphWarning`) when the motion prior alone carries the pose for longer than this [s].
     min_spread : float
@@ -240,7 +242,7 @@ class GraphParams:
     gate_after: int = 2
     frame_covariances: bool = False
     contact_direction_std: float = CONTACT_DIRECTION_STD
-    offset_std: float | None = None
+    offset_std: float | tuple | None = None
     centre: bool = True
     max_bridge: float = 0.5
     min_spread: float = 5e-3
@@ -287,6 +289,16 @@ class GraphParams:
             raise EstimationError("GraphParams.on_weak_handover must be 'error', 'longest' or 'bridge', got "
                                   f"{self.on_weak_handover!r}")
         pos("gauge_sigma", self.gauge_sigma)
+        if self.offset_std is not None:
+            try:
+                a = np.broadcast_to(np.asarray(self.offset_std, float), (2, 5))
+            except (TypeError, ValueError):
+                raise EstimationError("GraphParams.offset_std must be one number or [2, 5] (hand x finger) metres, "
+                                      f"got {self.offset_std!r}") from None
+            if not np.all(np.isfinite(a) & (a >= 0)):
+                raise EstimationError(f"GraphParams.offset_std must be finite and >= 0 metres, got {self.offset_std!r}")
+            if isinstance(self.offset_std, (list, np.ndarray)):  # hashable and JSON-ready, as the other fields
+                object.__setattr__(self, "offset_std", tuple(tuple(float(x) for x in row) for row in np.asarray(a)))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -1099,6 +1111,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     off_std = params.offset_std
     if off_std is None:
         off_std = DEFAULT_OFFSET_STD if np.allclose(offsets, DEFAULT_OFFSETS) else CALIBRATED_OFFSET_STD
+    off_std = np.broadcast_to(np.asarray(off_std, float), (2, 5))
     if fact is None:  # the last accepted step was not followed by a factorisation at the new state
         _, _, fact = core.solve_step(prob, lin, keep=params.frame_covariances)
     N = prob.N
@@ -1140,7 +1153,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         contacts, ccov = _contacts_with_cov(diodes[:5], g.finger_mask, offsets[g.hand], ok[:5], Sig, ok)
         # plus the contact rule's own error (offset along the pad direction, direction across it)
         ccov = ccov + contact_model_covariance(diodes[:5], g.finger_mask & ok[:5], offsets[g.hand],
-                                               offset_std=off_std, direction_std=params.contact_direction_std)
+                                               offset_std=off_std[g.hand], direction_std=params.contact_direction_std)
         grasp_models.append(GraspEstimate(
             id=gi, hand=g.hand, start=g.start, end=g.end, t_start=float(rec.t[g.start]), t_end=float(rec.t[g.end - 1]),
             fingers=g.fingers, diodes_object=diodes, contacts=contacts, diodes_cov=dcov, contact_cov=ccov))

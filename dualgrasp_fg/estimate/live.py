@@ -1218,7 +1218,10 @@ class LiveReconstructor:
             contacts = contact_points(dio[list(NAIL)], mask, self.offsets[g.hand])
             # the nails' covariance through contact_points, plus the contact rule's own error (as the batch graph)
             ccov = _contact_covariance(dio[list(NAIL)], mask, self.offsets[g.hand], dcov[list(NAIL)],
-                                       self.gp.contact_direction_std, self.gp.offset_std, self.offsets)
+                                       self.gp.contact_direction_std,
+                                       None if self.gp.offset_std is None else
+                                       np.broadcast_to(np.asarray(self.gp.offset_std, float), (2, 5))[g.hand],
+                                       self.offsets)
             ccov[~mask] = np.nan
             end = g.end if g.end is not None else self._next
             t_end = g.t_end if g.end is not None else self.processed_time
