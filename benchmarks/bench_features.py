@@ -15,14 +15,16 @@ of its grasps hold (bodies of >= 3 grasps), plus the fraction of matched grasps 
 Also: "ARI seen", the same ARI over only the grasps that reached the features with at least one contact point
 (a grasp whose nails were never seen has nothing to be clustered by); "assigned / wrong", how many grasps
 the second pass (``FeatureParams.assign_partial``) placed and how many of them landed in a body whose other
-grasps are mostly on another part; the number of bodies per seed, and the smallest share of the matched
-grasps in the largest body (for the one-body objects: bottle, orange), and the mean approach spread
+grasps are mostly on another part; "slab bodies", how many bodies the plate rule
+(``FeatureParams.merge_slabs``, step 3a) made, over all seeds; the number of bodies per seed, and the smallest
+share of the matched grasps in the largest body (for the one-body objects: bottle, orange), and the mean approach spread
 (``features.approach_spread_deg``, RMS angle to the mean approach) of the bodies of >= 3 grasps by their
 majority part (the paper: consistent on the drill's handle, spread on its core).
 
 ``--diagnose`` prints, per recording, every matched grasp: its true part, the number of contact points it
 reached the features with, whether it has a direction, and its body (``-`` unclustered; ``*`` marks a grasp
-given its body by the second pass, with its rule), then the parts split across bodies and the bodies that join parts.
+given its body by the second pass, with its rule), then the parts split across bodies and the bodies that join parts,
+and the groups of grasps the plate rule joined.
 
 Not a test: the cache makes a rerun cheap, the first run estimates 2 x 25 recordings (a few minutes).
 """
@@ -152,6 +154,9 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
                 by_body.setdefault(g.body, set()).add(part[g.id])
         print("    split parts:", {k: sorted(v) for k, v in by_part.items() if len(v) > 1},
               " merged bodies:", {k: sorted(v) for k, v in by_body.items() if len(v) > 1})
+        for s in fm.meta.get("features_slabs", []):
+            print(f"    slab body {s['body']}: joined {s['groups']} (thickness {s['thickness_m'] * 1000:.1f} mm, "
+                  f"residual {s['max_residual_m'] * 1000:.1f} mm, angle {s['max_angle_deg']:.1f} deg)")
     # approach spread (features.approach_spread_deg) per true part, for the bodies of >= 3 grasps
     from dualgrasp_fg.features import approach_spread_deg
 
@@ -162,7 +167,8 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
             spread.setdefault(max(sorted(set(ps)), key=ps.count), []).append(deg)
     return {"ari": ev["clustering_ari"], "ari_seen": ari_seen, "approach_spread": spread, "containment": ev["gobb_containment"],
             "axis_errors": errs, "unclustered": len(unclustered), "matched": len(part), "bodies": len(fm.bodies),
-            "assigned": len(assigned), "wrong": len(wrong), "largest_body": largest}
+            "assigned": len(assigned), "wrong": len(wrong), "largest_body": largest,
+            "slabs": len(fm.meta.get("features_slabs", []))}
 
 
 def _parse_set(items) -> dict:
@@ -225,6 +231,7 @@ def main(argv=None) -> int:
                          f"{statistics.mean(errs):.1f} / {max(errs):.1f} (n={len(errs)})" if errs else "-",
                          f"{unc:.2f}",
                          f"{sum(r['assigned'] for r in res)} / {sum(r['wrong'] for r in res)}",
+                         str(sum(r["slabs"] for r in res)),
                          " ".join(str(by_seed[k]["bodies"]) if k in by_seed else "x" for k in args.seeds),
                          f"{min(r['largest_body'] for r in res):.2f}" if res else "-",
                          " ".join(str(k) for k in failed) or "-",
@@ -232,7 +239,8 @@ def main(argv=None) -> int:
                              {k: [d for r in res for d in r["approach_spread"].get(k, [])] for k in
                               {k for r in res for k in r["approach_spread"]}}.items()))))
     head = ("method", "object", "ARI mean (worst)", "ARI seen", "containment mean (worst)",
-            "axis err deg mean / max", "unclustered", "assigned / wrong", "bodies per seed (x: no model)",
+            "axis err deg mean / max", "unclustered", "assigned / wrong", "slab bodies",
+            "bodies per seed (x: no model)",
             "largest body (min)",
             "seeds without a model", "approach spread deg (mean per part)")
     w = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]

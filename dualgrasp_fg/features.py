@@ -34,6 +34,54 @@ The steps, and the exact reading of the paper this module implements:
    rest, and the grasps without a direction, are *unclustered* (``body=None``; the triangles of Fig. 8).
    Bodies are numbered 0, 1, ... in the order of their first grasp.
 
+   3a. **Plates** (beyond the paper, :attr:`~FeatureParams.merge_slabs`, default on; off gives eq. 12's bodies
+   exactly). A plate pinched across its thickness from outside its edges — the simulated book, 230 x 160 x 30 mm,
+   thumb on one cover and fingers on the other — gives each grasp the direction of the edge it holds (eq. 10: the
+   finger row), so the grasps of two perpendicular edges fail step 1 and those of opposite edges, 150–190 mm
+   apart, fail step 2: eq. 12 makes a body per edge (3–4 on the simulated book). What the grasps of one plate
+   share is how they squeeze it. A grasp's *squeeze axis* (:func:`squeeze_axis`) is the perpendicular from its
+   thumb to the line of its finger row (the thumb presses between index and middle finger, so the line from the
+   thumb to the fingers' mean leans along the row: 6–36° off the book's normal on the simulated graph models, the
+   perpendicular 0.2–3.2°; seeds 0–9, 80 grasps). :func:`merge_slab_bodies` joins two *groups* — eq. 12 bodies, or
+   fully observed grasps eq. 12 left alone — when (1) every grasp's squeeze axis lies within
+   :attr:`~FeatureParams.angle_threshold_deg` (20°) of the normal of the two parallel planes fitted to their
+   contact points (:func:`slab_fit`: total least squares, each grasp's thumb on one plane and its fingers on the
+   other); (2) every grasp's thumb, and the mean of its fingers, lie within
+   :attr:`~FeatureParams.slab_tolerance_m` (5 mm) of their plane; (3) a contact point of one lies within
+   :attr:`~FeatureParams.distance_threshold_m` (80 mm) of a contact point of the other. Single linkage under (3),
+   the pair with the nearest contact points first, each joined group tested anew as a whole, so every body the
+   rule makes passes (1) and (2) as a whole.
+
+   Why these. (1) and (2) are what a plate is to a pinching hand; the grasps of a cylinder squeeze along axes
+   spread around its own axis, and a sphere's anyway, so (1) fails there. (2) is per grasp because the contact
+   points of a grasp share most of their error (the object's and the hand's pose over the grasp): on the graph
+   models of the simulated book the contact covariances give 0.4–2.5 mm (median 0.8) along the covers' normal,
+   while a whole grasp's mid-plane sits a median 1.0 mm, at worst 6.6 mm, off the book's (svd models: median 2.3
+   mm, 90th percentile 7.7 mm). 5 mm is a few times the former, and under half of what separates the faces of a 40
+   mm handle and a 64 mm core squeezed along one axis (12 mm: any fit of the two leaves one group's faces at least
+   6 mm off). (3) takes contact points, not centers: on a plate a grasp's center lies 20–35 mm in from the edge
+   while its finger row spans ~60 mm along it, so grasps of adjacent edges touch the cover near the corner while
+   their centers may be far apart (on the simulated book, graph models, seeds 0–9: nearest centers of adjacent
+   edges' bodies 33–127 mm, nearest contact points 14–80 mm). Two plates on the same two planes with a gap between
+   them — the telephone receiver's earpiece and mouthpiece, 60 mm boxes 120 mm apart pinched top to bottom — pass
+   (1) and (2), but their contact points are 178–198 mm apart: they stay two bodies. The rule also joins, on a
+   plate, grasps along one edge whose centers step 2 found more than 80 mm apart but whose touched regions are
+   within 80 mm. It runs before 3b, so the partial grasps then join the bodies it made.
+
+   Measured with ``benchmarks/bench_features.py --seeds 0 1 2 3 4 5 6 7 8 9`` (60 Hz, default profile; the book
+   with four edge parts): bodies per seed of the book, without -> with the rule, graph 4 4 3 4 3 4 3 4 -> 1 on
+   each of the eight seeds with a model, svd 4 4 3 2 4 2 4 4 3 4 -> 2 1 1 2 1 2 3 2 1 2 (the svd models'
+   whole-grasp offsets exceed (2) on those seeds); drill, hammer, bottle, orange unchanged, the phone's graph
+   models unchanged and one svd model with two lone mouthpiece grasps joined. On models built from the true
+   contacts with 1.5 mm noise (50 Hz, seeds 0–49) the drill, bottle and orange are unchanged, the rule only joined
+   lone grasps of one part on the hammer (its head, a box pinched across: 10 seeds) and the phone (an end: 5
+   seeds), and the book was one body on 49. Limits: a plate whose touched regions are more than 80 mm apart on
+   every path stays split (a synthetic book with two grasps per edge: one body on 93 of 100 seeds; three per edge:
+   100); a thin plate pinched with the thumb off the finger row's perpendicular tilts the squeeze axis by
+   atan(offset / thickness) and may fail (1). ``meta["features_slabs"]`` lists every body the rule made: its final
+   id (``body``), the grasp ids of the groups it joined (``groups``), the planes' ``normal``, ``thickness_m``, and
+   the largest residual and angle of (1)–(2) (``max_residual_m``, ``max_angle_deg``).
+
    3b. **Partially observed grasps** (beyond the paper, :attr:`~FeatureParams.assign_partial`, default on;
    off gives the paper's step 3 exactly). A grasp whose thumb nail, or all but one of its finger nails,
    stayed hidden reaches the features with too few contact points for eqs. 10–11 and would be unclustered
@@ -167,6 +215,9 @@ __all__ = [
     "center_weights",
     "center_covariance",
     "cluster_grasps",
+    "squeeze_axis",
+    "slab_fit",
+    "merge_slab_bodies",
     "partial_direction",
     "assign_partial_grasps",
     "hand_frame",
@@ -202,6 +253,17 @@ class FeatureParams:
         step 1, whatever their directions — they hold the same place of the object, and their different
         directions say how that place can be held (a sphere: any way), not that it is another part.
         0 gives the paper's step 1 exactly. Default 20 mm, under the hand's finger spacing.
+    merge_slabs : bool
+        Beyond the paper (module docstring, step 3a): after eq. 12, join the bodies (and the fully observed
+        grasps eq. 12 left alone) that pinch one plate — every grasp squeezing along one axis within
+        ``angle_threshold_deg``, every grasp within ``slab_tolerance_m`` of two planes perpendicular to it
+        (thumb on one, fingers on the other), and contact points of the two within ``distance_threshold_m`` of
+        each other. Default True; False gives eq. 12's bodies.
+    slab_tolerance_m : float
+        Step 3a: the largest distance (metres) of a grasp's thumb, or of its fingers' mean, from its plane.
+        Default 5 mm: a few times the error of a contact point across a flat face, and under half the 12 mm
+        by which the faces of a 40 mm handle and of a 64 mm core squeezed along one axis differ (module
+        docstring, step 3a).
     min_body_size : int
         Fewest grasps in a body; smaller groups are unclustered. 2 by default (a body of one grasp is a
         grasp no other resembles: the paper's unclustered triangles).
@@ -257,6 +319,8 @@ class FeatureParams:
     angle_threshold_deg: float = 20.0
     distance_threshold_m: float = 0.080
     colocation_m: float = 0.020
+    merge_slabs: bool = True
+    slab_tolerance_m: float = 0.005
     min_body_size: int = 2
     axis_min_spread_m: float = 0.005
     axis_max_roundness: float = 0.5
@@ -278,6 +342,8 @@ class FeatureParams:
             (0.0 <= self.angle_threshold_deg <= 90.0, "angle_threshold_deg must be in [0, 90] degrees"),
             (self.distance_threshold_m >= 0.0, "distance_threshold_m must be >= 0 metres"),
             (self.colocation_m >= 0.0, "colocation_m must be >= 0 metres"),
+            (isinstance(self.merge_slabs, (bool, np.bool_)), "merge_slabs must be True or False"),
+            (self.slab_tolerance_m >= 0.0, "slab_tolerance_m must be >= 0 metres"),
             (int(self.min_body_size) == self.min_body_size and self.min_body_size >= 1, "min_body_size must be an integer >= 1"),
             (self.axis_min_spread_m >= 0.0, "axis_min_spread_m must be >= 0 metres"),
             (0.0 < self.axis_max_roundness <= 1.0, "axis_max_roundness must be in (0, 1]"),
@@ -298,6 +364,7 @@ class FeatureParams:
             if not (ok is True or ok == True):  # noqa: E712  (numpy bools)
                 raise FeatureError(f"FeatureParams: {msg}; got {self!r}")
         if not all(math.isfinite(float(v)) for v in (self.angle_threshold_deg, self.distance_threshold_m, self.colocation_m,
+                                                       self.slab_tolerance_m,
                                                        self.axis_min_spread_m, self.contact_correlation,
                                                        self.margin_sigma, self.margin_m,
                                                        self.assign_proximity_m, self.hand_model_max_deg,
@@ -444,6 +511,194 @@ def cluster_grasps(
     for b, m in enumerate(groups):
         labels[m] = b
     return labels
+
+
+# -- step 3a (beyond the paper): plates ------------------------------------------------------------------
+
+
+def squeeze_axis(contacts: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+    """The squeeze axis ``n_i`` ``[3]`` (unit) of a fully observed grasp: from the thumb to its finger row.
+
+    ``contacts`` ``[r, 3]`` are the grasp's contact points, thumb first (rows of the atom, FINGERS order);
+    ``direction`` is its eq. 10 direction ``D`` (the finger row). ``n_i`` is ``mean_j f'_j - f'_thumb`` with
+    its component along ``D`` removed: the thumb presses between the index and the middle finger, not
+    opposite the fingers' mean (on the simulated book, the raw thumb-to-mean line is 5–36° off the cover's
+    normal, the perpendicular 1–3°), and on a plate the part of that line along the row is only that offset.
+    None when the thumb lies on the line of the finger row.
+    """
+    P = np.asarray(contacts, float)
+    D = np.asarray(direction, float) / np.linalg.norm(direction)
+    v = P[1:].mean(axis=0) - P[0]
+    v = v - (v @ D) * D
+    n = float(np.linalg.norm(v))
+    return None if n < 1e-6 else v / n
+
+
+def slab_fit(
+    contacts: Sequence[np.ndarray], axes: Sequence[np.ndarray], min_spread: float = 0.005,
+) -> dict[str, object]:
+    """Two parallel planes through the contact points of pinch grasps (module docstring, step 3a).
+
+    Parameters
+    ----------
+    contacts : sequence of (r_i, 3) arrays
+        Per grasp, its contact points, thumb first (metres).
+    axes : sequence of (3,) arrays
+        Per grasp, its squeeze axis (:func:`squeeze_axis`), thumb -> fingers.
+    min_spread : float
+        Below this RMS spread (metres) of the points about a line in their planes, the points do not fix the
+        planes' tilt about that line; the normal then comes from the squeeze axes.
+
+    Returns
+    -------
+    dict
+        ``normal`` ``[3]`` (unit; from the thumb side of the first grasp towards its fingers), ``offsets``
+        ``(d_lo, d_hi)`` of the two planes ``normal . x = d``, ``thickness`` ``d_hi - d_lo`` (m),
+        ``max_residual`` (m) the largest, over the grasps, distance of a grasp's thumb from the thumb's plane
+        and of its fingers' mean from the fingers' plane (along ``normal``), ``max_angle_deg`` the largest angle
+        between a grasp's squeeze axis and ``normal``.
+
+    The planes are the total least-squares fit: a grasp's thumb lies on one plane and its fingers on the
+    other, the thumb on the ``d_lo`` plane when its squeeze axis points along the axes' principal direction
+    ``n0`` (dominant eigenvector of ``sum n_i n_i^T``); ``normal`` minimises the sum of squared distances of
+    the points from their plane — the eigenvector of the smallest eigenvalue of the points' scatter about
+    their plane's mean, pooled over the two planes — unless the points lie on a line within ``min_spread``
+    (then ``n0`` made perpendicular to that line). The residual is taken per grasp — its thumb, and its
+    fingers' mean — because a grasp's contact points share most of their error (the object's and the hand's
+    pose over the grasp shift them together) while the points' own scatter would make the largest of 40–50
+    point residuals grow with their number.
+    """
+    N = np.stack([np.asarray(a, float) for a in axes])
+    _, V = np.linalg.eigh(N.T @ N)
+    n0 = V[:, -1] if V[:, -1] @ N[0] >= 0 else -V[:, -1]
+    lo, hi = [], []
+    for P, a in zip(contacts, N):
+        P = np.asarray(P, float)
+        thumb, fingers = P[:1], P[1:]
+        (lo, hi)[0 if a @ n0 >= 0 else 1].append(thumb)
+        (hi, lo)[0 if a @ n0 >= 0 else 1].append(fingers)
+    lo, hi = np.concatenate(lo), np.concatenate(hi)
+    X = np.concatenate([lo - lo.mean(axis=0), hi - hi.mean(axis=0)])
+    L, U = np.linalg.eigh(X.T @ X)
+    if math.sqrt(max(L[1], 0.0) / len(X)) >= min_spread:
+        n = U[:, 0]
+    else:  # the points lie on a line: its tilt about that line is the squeeze axes'
+        n = n0 - (n0 @ U[:, 2]) * U[:, 2]
+    n = n / np.linalg.norm(n)
+    n = n if n @ n0 >= 0 else -n
+    d_lo, d_hi = float(lo.mean(axis=0) @ n), float(hi.mean(axis=0) @ n)
+    # per grasp: its thumb's distance from the thumb's plane, and its fingers' mean distance from theirs
+    res = []
+    for P, a in zip(contacts, N):
+        P = np.asarray(P, float)
+        d_thumb, d_fingers = (d_lo, d_hi) if a @ n0 >= 0 else (d_hi, d_lo)
+        res.extend([P[0] @ n - d_thumb, float(np.mean(P[1:] @ n)) - d_fingers])
+    ang = np.degrees(np.arccos(np.clip(np.abs(N @ n), 0.0, 1.0)))
+    return {"normal": n, "offsets": (d_lo, d_hi), "thickness": d_hi - d_lo,
+            "max_residual": float(np.max(np.abs(res))), "max_angle_deg": float(np.max(ang))}
+
+
+def merge_slab_bodies(
+    labels: np.ndarray,
+    directions: Sequence[np.ndarray | None],
+    centers: Sequence[np.ndarray | None],
+    contacts: Sequence[np.ndarray],
+    params: FeatureParams | None = None,
+) -> tuple[np.ndarray, list[dict[str, object]]]:
+    """Join the bodies (and lone fully observed grasps) that pinch one plate (beyond the paper; module
+    docstring, step 3a).
+
+    Parameters
+    ----------
+    labels : (G,) int array
+        Eq. 12's labels (:func:`cluster_grasps`), ``-1`` unclustered.
+    directions, centers : sequences of (3,) arrays or None
+        Per grasp; the grasps with both (fully observed) take part.
+    contacts : sequence of (r, 3) arrays
+        Per grasp, its finite contact points in the atom, thumb first (metres).
+
+    Returns
+    -------
+    (labels, merges)
+        New labels (bodies renumbered in the order of their first grasp) and, for every body the rule made,
+        a dict: ``groups`` (the grasp indices of each eq. 12 body or lone grasp it joined), ``normal``,
+        ``thickness_m``, ``max_residual_m``, ``max_angle_deg`` (:func:`slab_fit` of the whole body).
+
+    A *group* is an eq. 12 body or a fully observed grasp eq. 12 left alone. Two groups are joined when
+
+    1. every grasp of the two squeezes along one axis: its squeeze axis (:func:`squeeze_axis`) lies within
+       ``angle_threshold_deg`` of the normal of the planes fitted to both groups' contact points;
+    2. every grasp of the two lies on the two planes within ``slab_tolerance_m``: its thumb on one, its
+       fingers (their mean) on the other (:func:`slab_fit`);
+    3. they touch the plate near each other: a contact point of one within ``distance_threshold_m`` of a
+       contact point of the other.
+
+    Agglomerative, single linkage under 3: the pair of groups with the nearest contact points among those
+    that pass 1–3 is joined first, and the joined group is tested anew, as a whole, against the others, until
+    no pair passes; so every body the rule makes passes 1 and 2 as a whole. A joined group of lone grasps is
+    a body when it has ``min_body_size`` grasps.
+    """
+    p = params or FeatureParams()
+    labels = np.asarray(labels, dtype=int).copy()
+    G = len(labels)
+    full = [i for i in range(G) if directions[i] is not None and centers[i] is not None]
+    axes = {i: squeeze_axis(contacts[i], directions[i]) for i in full}
+    full = [i for i in full if axes[i] is not None]
+    groups: list[list[int]] = [sorted(i for i in full if labels[i] == b) for b in np.unique(labels[labels >= 0])]
+    groups = [m for m in groups if m] + [[i] for i in full if labels[i] < 0]
+    if len(groups) < 2:
+        return labels, []
+    parts: dict[tuple, list[list[int]]] = {tuple(m): [m] for m in groups}
+    pts = {tuple(m): np.concatenate([np.asarray(contacts[i], float).reshape(-1, 3) for i in m]) for m in groups}
+    angle_ok = p.angle_threshold_deg + 1e-9
+    tested: dict[frozenset, dict | None] = {}
+
+    def fit(a: list[int], b: list[int]) -> dict | None:
+        key = frozenset(a) | frozenset(b)
+        if key not in tested:
+            m = sorted(key)
+            s = slab_fit([contacts[i] for i in m], [axes[i] for i in m], p.slab_tolerance_m)
+            ok = s["max_angle_deg"] <= angle_ok and s["max_residual"] <= p.slab_tolerance_m + 1e-12
+            tested[key] = s if ok else None
+        return tested[key]
+
+    fits: dict[tuple, dict] = {}
+    while True:
+        best = None
+        for x in range(len(groups)):
+            for y in range(x + 1, len(groups)):
+                a, b = groups[x], groups[y]
+                gap = float(np.min(np.linalg.norm(pts[tuple(a)][:, None, :] - pts[tuple(b)][None, :, :], axis=-1)))
+                if gap > p.distance_threshold_m + 1e-12 or (best is not None and gap >= best[0]):
+                    continue
+                s = fit(a, b)
+                if s is not None:
+                    best = (gap, x, y, s)
+        if best is None:
+            break
+        _, x, y, s = best
+        a, b = groups[x], groups[y]
+        m = sorted(a + b)
+        parts[tuple(m)] = parts.pop(tuple(a)) + parts.pop(tuple(b))
+        pts[tuple(m)] = np.concatenate([pts.pop(tuple(a)), pts.pop(tuple(b))])
+        fits.pop(tuple(a), None)
+        fits.pop(tuple(b), None)
+        fits[tuple(m)] = s
+        groups = [g for k, g in enumerate(groups) if k not in (x, y)] + [m]
+    merges = []
+    for m in groups:
+        if len(parts[tuple(m)]) < 2:
+            continue
+        if len(m) < p.min_body_size:  # lone grasps joined, still too few for a body
+            continue
+        labels[m] = G + len(merges)  # a fresh label, renumbered below
+        s = fits[tuple(m)]
+        merges.append({"groups": sorted(parts[tuple(m)]), "normal": s["normal"], "thickness_m": s["thickness"],
+                       "max_residual_m": s["max_residual"], "max_angle_deg": s["max_angle_deg"]})
+    order = sorted(np.unique(labels[labels >= 0]), key=lambda b: int(np.flatnonzero(labels == b)[0]))
+    remap = {int(b): n for n, b in enumerate(order)}
+    labels = np.array([remap[int(l)] if l >= 0 else -1 for l in labels], dtype=int)
+    return labels, merges
 
 
 def partial_direction(contacts: np.ndarray, fingers: Sequence[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -904,6 +1159,11 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
         ccovs.append(center_covariance(g, p.contact_correlation) if c is not None else None)
         approaches.append(approach_vector(g, c))
     labels = cluster_grasps(dirs, centers, p)
+    atom_contacts = [np.asarray(g.contacts, float)[_atom_rows(g)] for g in grasps]
+    slabs: list[dict[str, object]] = []
+    if p.merge_slabs:
+        # step 3a (beyond the paper): the bodies that pinch one plate are one body
+        labels, slabs = merge_slab_bodies(labels, dirs, centers, atom_contacts, p)
     assigned: dict[int, str] = {}
     if p.assign_partial:
         # step 3b (beyond the paper): thumbless grasps get eq. 10's direction from their other fingers (exact),
@@ -912,8 +1172,7 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
             if centers[i] is None:
                 dirs[i] = partial_direction(g.contacts, g.fingers)[0]
         predicted = predict_from_hand(grasps, dirs, centers, p) if p.hand_model else {}
-        labels, assigned = assign_partial_grasps(
-            labels, dirs, centers, [np.asarray(g.contacts, float)[_atom_rows(g)] for g in grasps], p, predicted)
+        labels, assigned = assign_partial_grasps(labels, dirs, centers, atom_contacts, p, predicted)
 
     rng = np.random.default_rng(p.seed)
     gobbs: list[GOBB | None] = [None] * len(grasps)
@@ -993,6 +1252,11 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
     meta = {**dict(model.meta), "features": dataclasses.asdict(p),
             "features_assigned": [int(grasps[i].id) for i, rule in assigned.items() if rule != "anchor"],
             "features_assignment": [[int(grasps[i].id), rule] for i, rule in assigned.items()],
+            "features_slabs": [{"body": int(labels[s["groups"][0][0]]),
+                                "groups": [[int(grasps[i].id) for i in m] for m in s["groups"]],
+                                "normal": [float(x) for x in s["normal"]], "thickness_m": float(s["thickness_m"]),
+                                "max_residual_m": float(s["max_residual_m"]),
+                                "max_angle_deg": float(s["max_angle_deg"])} for s in slabs],
             "features_gobb_margin": margin}
     return dataclasses.replace(model, grasps=tuple(new), bodies=tuple(bodies), meta=meta)
 

@@ -237,3 +237,82 @@ def majority_parts(model, parts_of_grasp):
         if ps:
             out[b.id] = max(sorted(set(ps)), key=ps.count)
     return out
+
+
+def pinch_grasp(centre, normal, row, out, thickness, rng, spacing=0.019, n_fingers=4, thumb_side=1.0, jitter=0.001):
+    """True contacts [5, 3] and diodes [9, 3] of a pinch across a plate of ``thickness`` (as the simulator's
+    book and phone ends are held): the thumb on one face, the fingers in a row along ``row`` on the other, the
+    hand coming from ``out`` (in the plate, away from the part's inside). ``centre`` lies on the plate's mid
+    plane; ``thumb_side`` +1 puts the thumb on the ``-normal`` face, -1 on the ``+normal`` face. The thumb
+    sits at row position +1.0 spacing (between index and middle), the fingers at 1.5, 0.5, -0.5, -1.5."""
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    y = np.asarray(row, float) / np.linalg.norm(row)
+    a = np.asarray(out, float) / np.linalg.norm(out)
+    centre = np.asarray(centre, float)
+    contacts = np.full((5, 3), np.nan)
+    pos = [1.0, 1.5, 0.5, -0.5, -1.5][: 1 + n_fingers]
+    side = [-thumb_side] + [thumb_side] * n_fingers
+    for k, (s, sd) in enumerate(zip(pos, side)):
+        contacts[k] = centre + sd * thickness / 2 * n + (s + rng.uniform(-0.2, 0.2)) * spacing * y
+        contacts[k] += rng.normal(0.0, jitter, 3) * (1 - np.abs(n))  # along the face only: it is flat
+    diodes = np.zeros((9, 3))
+    for k in range(5):
+        nail = contacts[k] if np.all(np.isfinite(contacts[k])) else centre + pos[min(k, len(pos) - 1)] * spacing * y
+        diodes[k] = nail + 0.011 * side[min(k, len(side) - 1)] * n
+    back = centre + 0.06 * a - thumb_side * 0.03 * n
+    diodes[5], diodes[6], diodes[7] = back + 0.015 * y, back - 0.015 * y, back + 0.03 * a
+    diodes[WRIST] = back + 0.07 * a
+    return contacts, diodes
+
+
+BOOK_HALF = np.array([0.115, 0.08, 0.015])  # the simulator's book: 230 x 160 x 30 mm, covers at z = +-15 mm
+
+
+def synthetic_book(seed=0, per_edge=2, sigma=0.0015, edges=("spine", "fore_edge", "head", "tail")):
+    """A book (230 x 160 x 30 mm, centred at the origin, covers normal to z) pinched across its thickness from
+    outside its edges, ``per_edge`` grasps per edge, as ``drivers.sim``'s book: grasp centres 20-35 mm in from
+    the edge, spread along it, the thumb on either cover. Returns ``(model, true_contacts {grasp id: [5, 3]},
+    edges [G])``."""
+    rng = np.random.default_rng(seed)
+    X, Y, Z = BOOK_HALF
+    z = np.array([0.0, 0.0, 1.0])
+    plan = [e for e in edges for _ in range(per_edge)]
+    plan = [plan[k] for k in rng.permutation(len(plan))]
+    grasps, truth = [], {}
+    for gid, e in enumerate(plan):
+        depth = rng.uniform(0.02, 0.035)
+        if e in ("spine", "fore_edge"):
+            sx = -1.0 if e == "spine" else 1.0
+            centre = np.array([sx * (X - depth), rng.uniform(-Y + 0.045, Y - 0.045), 0.0])
+            row, out = np.array([0.0, 1.0, 0.0]), np.array([sx, 0.0, 0.0])
+        else:
+            sy = 1.0 if e == "head" else -1.0
+            centre = np.array([rng.uniform(-X + 0.06, X - 0.06), sy * (Y - depth), 0.0])
+            row, out = np.array([1.0, 0.0, 0.0]), np.array([0.0, sy, 0.0])
+        c, d = pinch_grasp(centre, z, row, out, 2 * Z, rng, thumb_side=float(rng.choice([-1.0, 1.0])))
+        grasps.append(make_grasp(gid, gid % 2, c, d, sigma=sigma, rng=rng))
+        truth[gid] = c
+    return model_of(grasps), truth, plan
+
+
+def two_plates(seed=0, per_plate=3, gap=0.12, sigma=0.0015, rows=("y", "y")):
+    """Two boxes 60 x 52 x 40 mm with their faces on the same two planes (z = 0.005, 0.045), centred at
+    ``x = -/+ (gap / 2 + 0.03)`` — the simulator's telephone receiver without its handle: each end pinched
+    top to bottom from beyond the end, the finger row across (``"y"``) or along (``"x"``) the receiver.
+    Returns ``(model, true_contacts, parts [G])``."""
+    rng = np.random.default_rng(seed)
+    z = np.array([0.0, 0.0, 1.0])
+    grasps, truth, parts = [], {}, []
+    half = gap / 2 + 0.03
+    for gid in range(2 * per_plate):
+        k = gid % 2
+        sx = -1.0 if k == 0 else 1.0
+        centre = np.array([sx * (half + rng.uniform(0.004, 0.012)), rng.uniform(-0.004, 0.004), 0.025])
+        row = np.array([0.0, 1.0, 0.0]) if rows[k] == "y" else np.array([1.0, 0.0, 0.0])
+        c, d = pinch_grasp(centre, z, row, np.array([sx, 0.0, 0.0]), 0.04, rng, spacing=0.016,
+                           n_fingers=int(rng.choice([3, 4])), thumb_side=1.0)
+        grasps.append(make_grasp(gid, gid % 2, c, d, sigma=sigma, rng=rng,
+                                 fingers=FINGERS[: 1 + int(np.sum(np.isfinite(c[1:, 0])))]))
+        truth[gid] = c
+        parts.append("earpiece" if k == 0 else "mouthpiece")
+    return model_of(grasps), truth, parts

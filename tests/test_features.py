@@ -435,17 +435,13 @@ def test_sim_orange_is_one_body(sim_truth_models):
 def test_sim_no_part_is_split_across_bodies(sim_truth_models, name):
     """The simulator's bottle has two parts (body, neck) on one axis and its book four (the regions by each
     edge): a body may join whole parts (the bottle's body and neck share the grasp direction and lie within
-    80 mm) but no part's grasps fall into two bodies. (Grasps left alone on their part — one grasp on a
-    book edge, or two 90 mm apart along it — are unclustered, as the paper's 80 mm says.)"""
+    80 mm; the book's edges are one plate, step 3a) but no part's grasps fall into two bodies."""
     for rec, fm in sim_truth_models(name):
         body_of_part = {}
         for g in fm.grasps:
             if g.body is not None:
                 body_of_part.setdefault(rec.truth.grasps[g.id].part, set()).add(g.body)
         assert all(len(v) == 1 for v in body_of_part.values()), body_of_part
-    if name == "book":
-        aris = [_sim_ari(rec, fm) for rec, fm in sim_truth_models(name)]
-        assert np.mean(aris) >= 0.8, aris
 
 
 @pytest.mark.parametrize("name", ["drill", "hammer", "phone", "orange", "bottle", "book"])
@@ -642,17 +638,20 @@ def _row_grasp(gid, centre, direction, thumb=True, n=4, span=0.03):
 def test_partial_grasps_are_leaves_they_never_merge_parts():
     x = np.array([1.0, 0.0, 0.0])
     # two groups along x, 120 mm apart (eq. 12 keeps them apart); a thumbless grasp between, 55 mm from the
-    # first group's nearest center and 65 mm from the second's: it joins the nearer only
+    # first group's nearest center and 65 mm from the second's: it joins the nearer only. (The two groups pinch
+    # the same two planes and their contact points are 63 mm apart: to step 3a they are one plate, so it is
+    # off here — this is step 3b on eq. 12's bodies.)
+    eq12 = F.FeatureParams(n_samples=0, merge_slabs=False)
     grasps = [_row_grasp(0, [0.0, 0, 0], x), _row_grasp(1, [0.03, 0, 0], x),
               _row_grasp(2, [0.15, 0, 0], x), _row_grasp(3, [0.18, 0, 0], x),
               _row_grasp(4, [0.085, 0, 0], x, thumb=False)]
-    fm = F.extract_features(model_of(grasps), F.FeatureParams(n_samples=0))
+    fm = F.extract_features(model_of(grasps), eq12)
     assert [g.body for g in fm.grasps] == [0, 0, 1, 1, 0]
     assert fm.meta["features_assigned"] == [4]
+    assert [g.body for g in F.extract_features(model_of(grasps), F.FeatureParams(n_samples=0)).grasps] == [0] * 5
     # a thumbless grasp whose direction disagrees (> 20°) and that touches nothing within 20 mm: unclustered
     y = np.array([0.0, 1.0, 0.0])
-    fm = F.extract_features(model_of(grasps[:4] + [_row_grasp(4, [0.085, 0, 0], y, thumb=False)]),
-                            F.FeatureParams(n_samples=0))
+    fm = F.extract_features(model_of(grasps[:4] + [_row_grasp(4, [0.085, 0, 0], y, thumb=False)]), eq12)
     assert fm.grasps[4].body is None and fm.grasps[4].direction is not None
     # partial grasps never make a body among themselves ...
     lonely = [_row_grasp(0, [0.0, 0, 0], x), _row_grasp(1, [0.03, 0, 0], x),
@@ -826,3 +825,225 @@ def test_second_pass_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
     c = F.extract_features(model_of(moved), F.FeatureParams(n_samples=0))
     assert [g.body for g in c.grasps] == [g.body for g in a.grasps]
     assert c.meta["features_assignment"] == a.meta["features_assignment"]
+
+
+# -- step 3a: plates (FeatureParams.merge_slabs) ------------------------------------------------------------
+
+
+def test_squeeze_axis_is_the_perpendicular_from_the_thumb_to_the_finger_row():
+    # fingers on the face z = 0.03 along x, the thumb on z = 0 at row position +1.0 (between index and middle):
+    # the thumb-to-fingers'-mean line leans 32 degrees along the row; the squeeze axis is the face's normal
+    s = 0.019
+    P = np.array([[s, 0, 0], [1.5 * s, 0, 0.03], [0.5 * s, 0, 0.03], [-0.5 * s, 0, 0.03], [-1.5 * s, 0, 0.03]])
+    D, _ = F.direction_and_center(P, FINGERS)
+    raw = P[1:].mean(axis=0) - P[0]
+    assert angle_deg(raw, [0, 0, 1]) > 30.0
+    np.testing.assert_allclose(F.squeeze_axis(P, D), [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(F.squeeze_axis(P * [1, 1, -1], D), [0.0, 0.0, -1.0], atol=1e-12)  # thumb -> fingers
+    on_the_row = P.copy()
+    on_the_row[0] = [0.005, 0, 0.03]
+    assert F.squeeze_axis(on_the_row, D) is None
+
+
+def test_slab_fit_finds_the_two_faces_and_measures_each_grasp_against_them():
+    from scipy.spatial.transform import Rotation
+
+    from ._truth_model import pinch_grasp
+
+    rng = np.random.default_rng(1)
+    z = np.array([0.0, 0.0, 1.0])
+    pts, axes = [], []
+    for k, (row, side) in enumerate([([1, 0, 0], 1.0), ([0, 1, 0], -1.0), ([1, 1, 0], 1.0), ([0, 1, 0], 1.0)]):
+        c, _ = pinch_grasp(rng.uniform(-0.08, 0.08, 3) * [1, 1, 0], z, row, [0, -1, 0], 0.03, rng, thumb_side=side,
+                           jitter=0.0)
+        P = c[np.all(np.isfinite(c), axis=1)]
+        pts.append(P)
+        axes.append(F.squeeze_axis(P, F.direction_and_center(c, FINGERS)[0]))
+    s = F.slab_fit(pts, axes)
+    assert angle_deg(s["normal"], z) < 1e-6 and s["normal"] @ axes[0] > 0
+    assert s["thickness"] == pytest.approx(0.03, abs=1e-9)
+    assert s["max_residual"] < 1e-9 and s["max_angle_deg"] < 1e-6
+    # one grasp 4 mm off both faces (its pose error): its thumb and its fingers are that far from the planes,
+    # less the share of the fit it pulls
+    shifted = [P + (0.004 * z if k == 1 else 0.0) for k, P in enumerate(pts)]
+    r = F.slab_fit(shifted, axes)["max_residual"]
+    assert 0.002 < r < 0.004
+    # a rigid motion moves the planes with the points
+    Q = Rotation.from_rotvec([0.3, -0.8, 0.5]).as_matrix()
+    t = np.array([0.1, 0.2, -0.3])
+    m = F.slab_fit([P @ Q.T + t for P in pts], [Q @ a for a in axes])
+    np.testing.assert_allclose(m["normal"], Q @ s["normal"], atol=1e-9)
+    assert m["thickness"] == pytest.approx(s["thickness"], abs=1e-9) and m["max_residual"] < 1e-9
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_book_pinched_from_its_four_edges_is_one_body(seed):
+    """Eq. 12 makes one body per edge (the finger rows of perpendicular edges are perpendicular, opposite
+    edges are ~170 mm apart); the slab rule (step 3a) joins them: every grasp squeezes along the covers'
+    normal, its thumb on one cover and its fingers on the other."""
+    from ._truth_model import synthetic_book
+
+    m, truth, edges = synthetic_book(seed, per_edge=3)
+    paper = F.extract_features(m, F.FeatureParams(merge_slabs=False, n_samples=0))
+    assert len(paper.bodies) >= 3
+    assert all(len({edges[i] for i in b.grasps}) == 1 for b in paper.bodies)  # eq. 12: an edge at most
+    assert paper.meta["features_slabs"] == []
+    fm = F.extract_features(m)
+    assert len(fm.bodies) == 1 and fm.bodies[0].grasps == tuple(range(len(m.grasps)))
+    (slab,) = fm.meta["features_slabs"]
+    assert slab["body"] == 0
+    # it joined eq. 12's bodies (and the grasps it left alone), each whole
+    joined = sorted(tuple(g) for g in slab["groups"])
+    eq12 = sorted([b.grasps for b in paper.bodies] + [(g.id,) for g in paper.grasps if g.body is None])
+    assert joined == eq12
+    assert angle_deg(slab["normal"], [0, 0, 1]) < 3.0 and slab["thickness_m"] == pytest.approx(0.030, abs=0.002)
+    assert slab["max_residual_m"] <= 0.005 and slab["max_angle_deg"] <= 20.0
+    assert F.gobb_containment(fm) == 1.0 and F.gobb_containment(fm, truth) >= 0.95
+    # off, eq. 12's bodies exactly (every grasp here is fully observed, so the second pass has nothing to do)
+    dirs = [g.direction for g in paper.grasps]
+    cents = [g.center for g in paper.grasps]
+    assert [g.body if g.body is not None else -1 for g in paper.grasps] == list(F.cluster_grasps(dirs, cents))
+
+
+def test_two_plates_on_the_same_two_planes_stay_two_bodies():
+    """The telephone receiver's two ends without its handle: two boxes 120 mm apart with their faces on the
+    same two planes, each pinched top to bottom. Tests 1 and 2 of the slab rule hold for the two together;
+    their contact points are ~180 mm apart (test 3), so they stay apart — unless they are brought close."""
+    from ._truth_model import two_plates
+
+    for seed in range(3):
+        for rows in (("y", "y"), ("y", "x")):
+            m, truth, parts = two_plates(seed, rows=rows)
+            fm = F.extract_features(m, F.FeatureParams(n_samples=0))
+            assert len(fm.bodies) == 2 and fm.meta["features_slabs"] == []
+            assert F.adjusted_rand_index(F.body_labels(fm), parts) == 1.0
+            both = F.slab_fit([np.asarray(g.contacts)[F._atom_rows(g)] for g in fm.grasps],
+                              [F.squeeze_axis(np.asarray(g.contacts)[F._atom_rows(g)], g.direction) for g in fm.grasps])
+            assert both["max_angle_deg"] <= 20.0 and both["max_residual"] <= 0.005
+            assert angle_deg(both["normal"], [0, 0, 1]) < 10.0 and both["thickness"] == pytest.approx(0.04, abs=0.003)
+    # finger rows along the receiver, the two boxes 30 mm apart: their contact points come within 80 mm
+    # (eq. 12 still keeps them apart: their centers are ~105 mm apart) and the rule joins them
+    m, truth, parts = two_plates(0, rows=("x", "x"), gap=0.03)
+    assert len(F.extract_features(m, F.FeatureParams(n_samples=0, merge_slabs=False)).bodies) == 2
+    fm = F.extract_features(m, F.FeatureParams(n_samples=0))
+    assert len(fm.bodies) == 1 and len(fm.meta["features_slabs"]) == 1
+    m, truth, parts = two_plates(0, rows=("x", "x"), gap=0.12)
+    assert len(F.extract_features(m, F.FeatureParams(n_samples=0)).bodies) == 2
+
+
+def test_faces_that_differ_by_more_than_twice_the_tolerance_are_not_joined():
+    """Two groups squeezed along one axis with perpendicular finger rows, next to each other, on blocks 40 mm
+    and 64 mm thick with a common mid-plane (as the drill's handle and core would be when squeezed along one
+    axis): whatever the fit, one of the two groups' faces is at least 6 mm off it, beyond slab_tolerance_m
+    (5 mm)."""
+    from ._truth_model import pinch_grasp
+
+    def group(x0, row, width, first_id, rng):
+        out = []
+        for k in range(3):
+            c, d = pinch_grasp([x0 + 0.02 * k, 0.01 * k, 0.0], [0, 0, 1], row, [0, -1, 0], width, rng,
+                               thumb_side=(1.0, -1.0)[k % 2], jitter=0.0)
+            out.append(make_grasp(first_id + k, k % 2, c, d))
+        return out
+
+    rng = np.random.default_rng(0)
+    m = model_of(group(0.0, [1, 0, 0], 0.040, 0, rng) + group(0.09, [0, 1, 0], 0.064, 3, rng))
+    p = F.FeatureParams(n_samples=0)
+    eq12 = F.extract_features(m, dataclasses.replace(p, merge_slabs=False))
+    assert [g.body for g in eq12.grasps] == [0] * 3 + [1] * 3
+    fm = F.extract_features(m, p)
+    assert [g.body for g in fm.grasps] == [0] * 3 + [1] * 3 and fm.meta["features_slabs"] == []
+    s = F.slab_fit([np.asarray(g.contacts)[F._atom_rows(g)] for g in fm.grasps],
+                   [F.squeeze_axis(np.asarray(g.contacts)[F._atom_rows(g)], g.direction) for g in fm.grasps])
+    assert 0.006 - 1e-9 <= s["max_residual"] < 0.01
+    loose = F.extract_features(m, dataclasses.replace(p, slab_tolerance_m=s["max_residual"] + 0.0005))
+    assert len(loose.bodies) == 1 and loose.meta["features_slabs"][0]["groups"] == [[0, 1, 2], [3, 4, 5]]
+    same = model_of(group(0.0, [1, 0, 0], 0.040, 0, rng) + group(0.09, [0, 1, 0], 0.040, 3, rng))
+    assert len(F.extract_features(same, p).bodies) == 1  # one thickness: one plate
+
+
+def test_slab_rule_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
+    from scipy.spatial.transform import Rotation
+
+    from ._truth_model import synthetic_book
+
+    m, truth, edges = synthetic_book(5, per_edge=2)
+    # a fifth group: a plate 20 mm thick 20 mm under the book's lower cover, its finger rows at 45° to the
+    # book's edges, its contact points within 40 mm of the book's: the slab rule's plane test keeps it apart
+    from ._truth_model import pinch_grasp
+
+    rng = np.random.default_rng(5)
+    extra = []
+    for k in range(2):
+        c, d = pinch_grasp([0.03 * k, 0.0, -0.045], [0, 0, 1], [1, 1, 0], [0, -1, 0], 0.02, rng)
+        extra.append(make_grasp(len(m.grasps) + k, k, c, d, sigma=0.0015, rng=rng))
+    grasps = list(m.grasps) + extra
+    p = F.FeatureParams(n_samples=0)
+    a = F.extract_features(model_of(grasps), p)
+    assert a.meta["features_slabs"] and {a.grasps[-1].body, a.grasps[-2].body}.isdisjoint({a.grasps[0].body})
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation(len(grasps))
+        b = F.extract_features(model_of([dataclasses.replace(grasps[k], id=i) for i, k in enumerate(perm)]), p)
+        labels_a = [a.grasps[k].body if a.grasps[k].body is not None else ("u", k) for k in perm]
+        labels_b = [g.body if g.body is not None else ("u", int(perm[g.id])) for g in b.grasps]
+        assert F.adjusted_rand_index(labels_a, labels_b) == 1.0
+    Q = Rotation.from_rotvec([0.4, 1.2, -0.3]).as_matrix()
+    t = np.array([0.3, -1.0, 0.5])
+    moved = [dataclasses.replace(g, contacts=np.asarray(g.contacts) @ Q.T + t,
+                                 diodes_object=np.asarray(g.diodes_object) @ Q.T + t,
+                                 contact_cov=None if g.contact_cov is None else Q @ np.asarray(g.contact_cov) @ Q.T)
+             for g in grasps]
+    c = F.extract_features(model_of(moved), p)
+    assert [g.body for g in c.grasps] == [g.body for g in a.grasps]
+    assert [s["groups"] for s in c.meta["features_slabs"]] == [s["groups"] for s in a.meta["features_slabs"]]
+    for s, s0 in zip(c.meta["features_slabs"], a.meta["features_slabs"]):
+        assert angle_deg(s["normal"], Q @ np.asarray(s0["normal"])) < 1e-6
+
+
+def test_slab_meta_survives_the_json_round_trip_and_parameters_are_checked(tmp_path):
+    from dualgrasp_fg.model import load_model, save_model
+
+    from ._truth_model import synthetic_book
+
+    m, truth, edges = synthetic_book(0, per_edge=3)
+    fm = F.extract_features(m, F.FeatureParams(n_samples=0))
+    back = load_model(save_model(fm, tmp_path / "book.json"))
+    assert back.meta["features_slabs"] == json_like(fm.meta["features_slabs"])
+    assert back.meta["features"]["merge_slabs"] is True
+    with pytest.raises(FeatureError, match="merge_slabs"):
+        F.FeatureParams(merge_slabs="yes")
+    with pytest.raises(FeatureError, match="slab_tolerance_m"):
+        F.FeatureParams(slab_tolerance_m=-0.001)
+
+
+def json_like(v):
+    import json
+
+    return json.loads(json.dumps(v))
+
+
+def test_sim_book_is_one_body(sim_truth_models):
+    """The simulated book, pinched across its thickness from outside its edges: one body holding every grasp;
+    eq. 12 alone (merge_slabs off) gives one per edge."""
+    split = 0
+    for rec, fm in sim_truth_models("book"):
+        assert len(fm.bodies) == 1 and len(fm.bodies[0].grasps) == len(fm.grasps), [g.body for g in fm.grasps]
+        assert len(fm.meta["features_slabs"]) == 1
+        paper = F.extract_features(fm, F.FeatureParams(merge_slabs=False, n_samples=0))
+        split += len(paper.bodies) >= 2
+    assert split >= 1
+
+
+@pytest.mark.parametrize("name", ["drill", "hammer", "phone", "bottle", "orange"])
+def test_sim_slab_rule_never_joins_two_parts(sim_truth_models, name):
+    """On the cylinders and the sphere the grasps of a part squeeze along axes spread around it, so test 1
+    fails; the phone's ends are plates on the same two planes, ~180 mm apart (test 3). The rule may only join
+    grasps of one part (e.g. a phone end's two grasps whose rows differ by over 20°)."""
+    for rec, fm in sim_truth_models(name):
+        parts = {g.id: rec.truth.grasps[g.id].part for g in fm.grasps}
+        paper = F.extract_features(fm, F.FeatureParams(merge_slabs=False, n_samples=0))
+        for s in fm.meta["features_slabs"]:
+            assert len({parts[i] for grp in s["groups"] for i in grp}) == 1, s["groups"]
+        if name in ("drill", "hammer"):
+            assert [g.body for g in fm.grasps] == [g.body for g in paper.grasps]
+            assert fm.meta["features_slabs"] == []
