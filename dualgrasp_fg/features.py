@@ -691,7 +691,11 @@ def merge_slab_bodies(
             continue
         if len(m) < p.min_body_size:  # lone grasps joined, still too few for a body
             continue
-        labels[m] = G + len(merges)  # a fresh label, renumbered below
+        # a fresh label (renumbered below) for its grasps and for every other grasp of the bodies it joined (a
+        # grasp whose thumb lies on its finger row has no squeeze axis, takes no part, and stays with its body)
+        joined = np.isin(labels, [labels[g[0]] for g in parts[tuple(m)] if labels[g[0]] >= 0])
+        joined[m] = True
+        labels[joined] = G + len(merges)
         s = fits[tuple(m)]
         merges.append({"groups": sorted(parts[tuple(m)]), "normal": s["normal"], "thickness_m": s["thickness"],
                        "max_residual_m": s["max_residual"], "max_angle_deg": s["max_angle_deg"]})

@@ -905,6 +905,26 @@ def test_book_pinched_from_its_four_edges_is_one_body(seed):
     assert [g.body if g.body is not None else -1 for g in paper.grasps] == list(F.cluster_grasps(dirs, cents))
 
 
+def test_a_grasp_without_a_squeeze_axis_stays_with_its_body_when_the_rule_joins_it():
+    from ._truth_model import synthetic_book
+
+    m, truth, edges = synthetic_book(0, per_edge=3)
+    paper = F.extract_features(m, F.FeatureParams(merge_slabs=False, n_samples=0))
+    body = next(b for b in paper.bodies if len(b.grasps) >= 3)
+    gid = body.grasps[0]
+    c = np.array(m.grasps[gid].contacts)
+    D0, mean = paper.grasps[gid].direction, c[1:].mean(axis=0)
+    c[0] = mean + ((c[0] - mean) @ D0) * D0  # the thumb moved onto the finger row's line, at its place along it
+    D = F.direction_and_center(c, FINGERS)[0]
+    assert F.squeeze_axis(c, D) is None
+    m2 = dataclasses.replace(m, grasps=tuple(dataclasses.replace(g, contacts=c) if g.id == gid else g for g in m.grasps))
+    before = F.extract_features(m2, F.FeatureParams(merge_slabs=False, n_samples=0))
+    assert before.grasps[gid].body == before.grasps[body.grasps[1]].body  # eq. 12 keeps it in its body
+    fm = F.extract_features(m2, F.FeatureParams(n_samples=0))
+    assert len(fm.bodies) == 1 and fm.grasps[gid].body == 0
+    assert all(gid not in grp for grp in fm.meta["features_slabs"][0]["groups"])  # it took no part in the tests
+
+
 def test_two_plates_on_the_same_two_planes_stay_two_bodies():
     """The telephone receiver's two ends without its handle: two boxes 120 mm apart with their faces on the
     same two planes, each pinched top to bottom. Tests 1 and 2 of the slab rule hold for the two together;
