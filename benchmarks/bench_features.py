@@ -1,6 +1,6 @@
 """The features (issue 7) on the real estimators' models: clustering ARI, GOBB containment, body-axis error.
 
-    .venv/bin/python benchmarks/bench_features.py                                  # 5 objects, seeds 0-4, both methods
+    .venv/bin/python benchmarks/bench_features.py                                  # 6 objects, seeds 0-4, both methods
     .venv/bin/python benchmarks/bench_features.py --objects drill --seeds 0 1 --methods graph --diagnose
     .venv/bin/python benchmarks/bench_features.py --set assign_m=0 --set svd_margin=none   # the paper's behaviour
 
@@ -17,16 +17,18 @@ Also: "ARI seen", the same ARI over only the grasps that reached the features wi
 the second pass (``FeatureParams.assign_partial``) placed and how many of them landed in a body whose other
 grasps are mostly on another part; "slab bodies", how many bodies the plate rule
 (``FeatureParams.merge_slabs``, step 3a) made, over all seeds; the number of bodies per seed, and the smallest
-share of the matched grasps in the largest body (for the one-body objects: bottle, orange), and the mean approach spread
-(``features.approach_spread_deg``, RMS angle to the mean approach) of the bodies of >= 3 grasps by their
-majority part (the paper: consistent on the drill's handle, spread on its core).
+share of the matched grasps in the largest body (for the one-body objects: bottle, orange, book; the orange
+and the book are one true part each, and an ARI against a single part is 1 when one body holds every matched
+grasp and 0 for anything else, so its mean over the seeds is the share of seeds that come out whole), and the
+mean approach spread (``features.approach_spread_deg``, RMS angle to the mean approach) of the bodies of >= 3
+grasps by their majority part (the paper: consistent on the drill's handle, spread on its core).
 
 ``--diagnose`` prints, per recording, every matched grasp: its true part, the number of contact points it
 reached the features with, whether it has a direction, and its body (``-`` unclustered; ``*`` marks a grasp
 given its body by the second pass, with its rule), then the parts split across bodies and the bodies that join parts,
 and the groups of grasps the plate rule joined.
 
-Not a test: the cache makes a rerun cheap, the first run estimates 2 x 25 recordings (a few minutes).
+Not a test: the cache makes a rerun cheap, the first run estimates 2 x 30 recordings (a few minutes).
 """
 
 from __future__ import annotations
@@ -184,7 +186,7 @@ def _parse_set(items) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--objects", nargs="+", default=["drill", "hammer", "phone", "bottle", "orange"])
+    ap.add_argument("--objects", nargs="+", default=["drill", "hammer", "phone", "bottle", "orange", "book"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     ap.add_argument("--methods", nargs="+", default=["svd", "graph"])
     ap.add_argument("--rate", type=float, default=60.0)

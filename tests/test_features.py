@@ -433,9 +433,9 @@ def test_sim_orange_is_one_body(sim_truth_models):
 
 @pytest.mark.parametrize("name", ["bottle", "book"])
 def test_sim_no_part_is_split_across_bodies(sim_truth_models, name):
-    """The simulator's bottle has two parts (body, neck) on one axis and its book four (the regions by each
-    edge): a body may join whole parts (the bottle's body and neck share the grasp direction and lie within
-    80 mm; the book's edges are one plate, step 3a) but no part's grasps fall into two bodies."""
+    """The simulator's bottle has two parts (body, neck) on one axis and its book one (held by any of its four
+    edges): a body may join whole parts (the bottle's body and neck share the grasp direction and lie within
+    80 mm) but no part's grasps fall into two bodies (the book's edges are one plate, step 3a)."""
     for rec, fm in sim_truth_models(name):
         body_of_part = {}
         for g in fm.grasps:
@@ -1047,7 +1047,9 @@ def test_sim_book_is_one_body(sim_truth_models):
     eq. 12 alone (merge_slabs off) gives one per edge."""
     split = 0
     for rec, fm in sim_truth_models("book"):
+        assert rec.truth.part_names == ("book",)
         assert len(fm.bodies) == 1 and len(fm.bodies[0].grasps) == len(fm.grasps), [g.body for g in fm.grasps]
+        assert _sim_ari(rec, fm) == 1.0
         assert len(fm.meta["features_slabs"]) == 1
         paper = F.extract_features(fm, F.FeatureParams(merge_slabs=False, n_samples=0))
         split += len(paper.bodies) >= 2

@@ -108,7 +108,9 @@ def test_contacts_on_surface_and_nail_model(clean, name):
         c = g.contacts_object[f]
         assert np.all(np.isnan(g.contacts_object[~f]))
         assert np.max(np.abs(obj.sdf(c))) < 1e-9
-        assert set(obj.part_names[i] for i in obj.part_of(c)) == {g.part}
+        # every contact on one region of the object, and that region on the grasp's true part
+        regions = set(obj.part_names[i] for i in obj.part_of(c))
+        assert len(regions) == 1 and {obj.true_part(r) for r in regions} == {g.part}
         # the nail diode sits at contact + d_f * n_out (the model calibration.contact_points inverts)
         nails = g.diodes_object[:5][f]
         expected = c + tr.diode_offsets[g.hand][f][:, None] * obj.normal(c)

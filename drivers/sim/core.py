@@ -139,11 +139,11 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
     for g, (a, b) in zip(plan.grasps, fr.grasp_frames):
         d_obj = apply(inv_pose(fr.world_T_object[a]), fr.world_diodes[a, g.hand])
         true_grasps.append(TrueGrasp(hand=g.hand, start=a, end=b, fingers=tuple(bool(x) for x in g.fingers),
-                                     part=g.part, contacts_object=g.contacts, diodes_object=d_obj))
+                                     part=obj.true_part(g.part), contacts_object=g.contacts, diodes_object=d_obj))
     truth = GroundTruth(
         world_T_object=fr.world_T_object, world_T_hand=fr.world_T_hand, hand_diodes=fr.hand_diodes,
         contact=fr.contact, grasps=tuple(true_grasps), diode_offsets=plan.offsets, object_name=object_name,
-        part_names=obj.part_names,
+        part_names=obj.truth_part_names,
     )
     session = calibration_session(plan, rate, profile, seed, presses=int(prm.calibration_presses),
                                   interleaved=bool(prm.calibration_interleaved)) if calibration else None

@@ -354,6 +354,10 @@ class SimObject:
     part_fn : callable, optional
         ``part_fn(points [N, 3]) -> [N] int`` index into ``part_names`` for surface points, for objects whose
         parts are regions of one primitive (the book's edges). Default: the part of the nearest primitive.
+    true_parts : dict, optional
+        The object's parts as the ground truth gives them, when the regions the scenario plans its visits by
+        (``part_names``) are not parts: region name -> true part name (the book's four edges -> ``"book"``).
+        Default: every region is a part. :attr:`truth_part_names` and :meth:`true_part` apply it.
     description : str
         Sizes and where they come from.
     rest_rotation : (3, 3) array, optional
@@ -361,7 +365,8 @@ class SimObject:
         body z up). The book stands on its tail edge, as on a shelf.
     """
 
-    def __init__(self, name, primitives, sites, part_names=None, part_fn=None, description="", rest_rotation=None):
+    def __init__(self, name, primitives, sites, part_names=None, part_fn=None, description="", rest_rotation=None,
+                 true_parts=None):
         self.name = name
         self.rest_rotation = np.eye(3) if rest_rotation is None else np.asarray(rest_rotation, float)
         self.primitives = tuple(primitives)
@@ -369,6 +374,7 @@ class SimObject:
         if part_names is None:
             part_names = tuple(dict.fromkeys(p.part for p in self.primitives))
         self.part_names = tuple(part_names)
+        self._true_parts = dict(true_parts or {})
         self._part_fn = part_fn
         self.description = description
         self._prim_part = np.array([self.part_names.index(p.part) for p in self.primitives])
@@ -480,6 +486,15 @@ class SimObject:
     def grasped_parts(self) -> tuple[str, ...]:
         return tuple(dict.fromkeys(s.part for s in self.sites))
 
+    def true_part(self, region: str) -> str:
+        """The true part (``GroundTruth``) a planned region belongs to (itself unless ``true_parts`` says)."""
+        return self._true_parts.get(region, region)
+
+    @property
+    def truth_part_names(self) -> tuple[str, ...]:
+        """The parts the ground truth names (``GroundTruth.part_names``)."""
+        return tuple(dict.fromkeys(self.true_part(p) for p in self.part_names))
+
 
 # ---------------------------------------------------------------------------------------------------------
 # the six objects
@@ -536,9 +551,13 @@ def _book() -> SimObject:
         box_site(box, "tail", 0.25, approach=[0, 1, 0], row=[1, 0, 0], centre_lo=[-X + 0.06, -Y + 0.02, 0],
                  centre_hi=[X - 0.06, -Y + 0.035, 0], wrap=(0, 0)),
     ]
+    # one true part: a book is one rigid block whichever edge the hand takes it by (the features make one body of
+    # it, dualgrasp_fg.features step 3a); the four edge regions are where the scenario plans its visits, so that
+    # each edge is visited, and where a grasp's contacts must land
     return SimObject("book", [box], sites, part_names=_BOOK_PARTS, part_fn=_book_part, rest_rotation=_rx(np.pi / 2),
-                     description="book 230 x 160 x 30 mm standing on its tail edge; parts are the regions nearest "
-                     "each edge")
+                     true_parts={p: "book" for p in _BOOK_PARTS},
+                     description="book 230 x 160 x 30 mm standing on its tail edge, one part; the scenario plans "
+                     "its visits by the regions nearest each edge")
 
 
 def _hammer() -> SimObject:
