@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_features.py                                  # 6 objects, seeds 0-4, both methods
     .venv/bin/python benchmarks/bench_features.py --objects drill --seeds 0 1 --methods graph --diagnose
-    .venv/bin/python benchmarks/bench_features.py --set assign_m=0 --set svd_margin=none   # the paper's behaviour
+    .venv/bin/python benchmarks/bench_features.py --set colocation_m=0 --set merge_slabs=False \
+        --set assign_partial=False --set axis_source=centers --set margin_sigma=0           # the paper's behaviour
 
 For each object and seed: ``drivers.sim.simulate(object, seed, rate, noise="default")`` (10 grasps), then
 ``pipeline.reconstruct(rec, method, features=False)`` — the estimator's model, cached in ``--cache`` (a pickle

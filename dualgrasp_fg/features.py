@@ -52,8 +52,8 @@ The steps, and the exact reading of the paper this module implements:
    the pair with the nearest contact points first, each joined group tested anew as a whole, so every body the
    rule makes passes (1) and (2) as a whole.
 
-   Why these. (1) and (2) are what a plate is to a pinching hand; the grasps of a cylinder squeeze along axes
-   spread around its own axis, and a sphere's anyway, so (1) fails there. (2) is per grasp because the contact
+   Why these. (1) and (2) are what a plate is to a pinching hand; the grasps of a cylinder held from all round
+   squeeze along axes spread around its own axis, and a sphere's anyway, so (1) fails there. (2) is per grasp because the contact
    points of a grasp share most of their error (the object's and the hand's pose over the grasp): on the graph
    models of the simulated book the contact covariances give 0.4–2.5 mm (median 0.8) along the covers' normal,
    while a whole grasp's mid-plane sits a median 1.0 mm, at worst 6.6 mm, off the book's (svd models: median 2.3
@@ -68,19 +68,24 @@ The steps, and the exact reading of the paper this module implements:
    plate, grasps along one edge whose centers step 2 found more than 80 mm apart but whose touched regions are
    within 80 mm. It runs before 3b, so the partial grasps then join the bodies it made.
 
-   Measured with ``benchmarks/bench_features.py --seeds 0 1 2 3 4 5 6 7 8 9`` (60 Hz, default profile; the book
-   with four edge parts): bodies per seed of the book, without -> with the rule, graph 4 4 3 4 3 4 3 4 -> 1 on
-   each of the eight seeds with a model, svd 4 4 3 2 4 2 4 4 3 4 -> 2 1 1 2 1 2 3 2 1 2 (the svd models'
-   whole-grasp offsets exceed (2) on those seeds); drill, hammer, bottle, orange unchanged, the phone's graph
-   models unchanged and one svd model with two lone mouthpiece grasps joined. On models built from the true
-   contacts with 1.5 mm noise (50 Hz, seeds 0–49) the drill, bottle and orange are unchanged, the rule only joined
-   lone grasps of one part on the hammer (its head, a box pinched across: 10 seeds) and the phone (an end: 5
-   seeds), and the book was one body on 49. Limits: a plate whose touched regions are more than 80 mm apart on
-   every path stays split (a synthetic book with two grasps per edge: one body on 93 of 100 seeds; three per edge:
-   100); a thin plate pinched with the thumb off the finger row's perpendicular tilts the squeeze axis by
-   atan(offset / thickness) and may fail (1). ``meta["features_slabs"]`` lists every body the rule made: its final
-   id (``body``), the grasp ids of the groups it joined (``groups``), the planes' ``normal``, ``thickness_m``, and
-   the largest residual and angle of (1)–(2) (``max_residual_m``, ``max_angle_deg``).
+   Measured with ``benchmarks/bench_features.py --seeds 0 1 2 3 4 5 6 7 8 9`` (60 Hz, default profile; at
+   75ce263, the book one true part): bodies per seed of the book, graph 1 on each of the eight seeds with a
+   model (ARI 1; eq. 12 alone: 3–4 per seed), svd 2 1 1 2 1 2 3 2 1 2 (the svd models' whole-grasp offsets,
+   median 2.3 mm and 90th percentile 7.7 mm, exceed (2) on those seeds); the drill, hammer, phone, bottle and
+   orange as without the rule, but one svd phone model with two lone mouthpiece grasps joined. On models built
+   from the true contacts with 1.5 mm noise (50 Hz, seeds 0–49) the drill, bottle and orange are unchanged, the
+   rule only joined lone grasps of one part on the hammer (its head, a box pinched across: 10 seeds) and the
+   phone (an end: 5 seeds), and the book was one body on 49. Limits: a plate whose touched regions are more
+   than 80 mm apart on every path stays split (a synthetic book with two grasps per edge: one body on 93 of
+   100 seeds; three per edge: 100); a thin plate pinched with the thumb off the finger row's perpendicular
+   tilts the squeeze axis by atan(offset / thickness) and may fail (1); and contact geometry alone cannot tell
+   a plate from a cylinder always held from the same side next to a box of about its thickness: a hammer
+   whose 30 mm shaft is always pinched thumb on top, beside its 25 mm head pinched top to bottom, passes
+   (1)–(3) (one body on 4 of 5 synthetic seeds, where eq. 12 keeps two; the simulator's hammer is held from
+   all round its shaft and is unchanged); ``merge_slabs=False`` is the way out. ``meta["features_slabs"]``
+   lists every body the rule made: its final id (``body``), the grasp ids of the groups it joined
+   (``groups``), the planes' ``normal``, ``thickness_m``, and the largest residual and angle of (1)–(2)
+   (``max_residual_m``, ``max_angle_deg``); its GOBBs lie in the plate (step 5).
 
    3b. **Partially observed grasps** (beyond the paper, :attr:`~FeatureParams.assign_partial`, default on;
    off gives the paper's step 3 exactly). A grasp whose thumb nail, or all but one of its finger nails,
@@ -152,6 +157,12 @@ The steps, and the exact reading of the paper this module implements:
    - ``v2``: perpendicular to ``v1``, along the line from the body's axis — the line through the mean of the
      body's grasp centers along ``v1`` — to the approach origin ``a_i`` (``v2`` points towards ``a_i``);
    - ``v3 = v1 x v2``.
+
+   A plate body (one step 3a made; beyond the paper) has its GOBBs in the plate: ``v1`` made perpendicular to
+   the fitted normal (its grasp directions run along every edge, so the combined axis is some in-plane
+   direction), and ``v2`` through the foot of ``a_i`` in the plate's mid-plane, so that ``v3`` is the normal.
+   The paper's rule would tilt ``v2`` out of the covers towards the back of the hand above them: on the
+   synthetic book the box axis nearest the normal was 9–44° off it and 62–159 mm long for a 30 mm book.
 
    The box is the tightest one in that frame (extents = max - min of the projections), so it contains
    every contact point of its body by construction; then, beyond the paper, it is widened to bound every
@@ -370,6 +381,8 @@ class FeatureParams:
                                                        self.assign_proximity_m, self.hand_model_max_deg,
                                                        self.hand_model_max_m)):
             raise FeatureError(f"FeatureParams: thresholds must be finite numbers; got {self!r}")
+        for k in ("merge_slabs", "assign_partial", "hand_model"):  # numpy bools as Python bools (JSON in meta)
+            object.__setattr__(self, k, bool(getattr(self, k)))
 
 
 # -- eqs. 10-11 ------------------------------------------------------------------------------------------
@@ -522,11 +535,13 @@ def squeeze_axis(contacts: np.ndarray, direction: np.ndarray) -> np.ndarray | No
     ``contacts`` ``[r, 3]`` are the grasp's contact points, thumb first (rows of the atom, FINGERS order);
     ``direction`` is its eq. 10 direction ``D`` (the finger row). ``n_i`` is ``mean_j f'_j - f'_thumb`` with
     its component along ``D`` removed: the thumb presses between the index and the middle finger, not
-    opposite the fingers' mean (on the simulated book, the raw thumb-to-mean line is 5–36° off the cover's
-    normal, the perpendicular 1–3°), and on a plate the part of that line along the row is only that offset.
-    None when the thumb lies on the line of the finger row.
+    opposite the fingers' mean (on the simulated book's graph models, the raw thumb-to-mean line is 6–36° off
+    the cover's normal, the perpendicular 0.2–3.2°), and on a plate the part of that line along the row is
+    only that offset. None when the thumb lies on the line of the finger row, or a point is not finite.
     """
     P = np.asarray(contacts, float)
+    if P.ndim != 2 or len(P) < 2 or not np.all(np.isfinite(P)) or not np.all(np.isfinite(direction)):
+        return None
     D = np.asarray(direction, float) / np.linalg.norm(direction)
     v = P[1:].mean(axis=0) - P[0]
     v = v - (v @ D) * D
@@ -657,18 +672,25 @@ def merge_slab_bodies(
         key = frozenset(a) | frozenset(b)
         if key not in tested:
             m = sorted(key)
-            s = slab_fit([contacts[i] for i in m], [axes[i] for i in m], p.slab_tolerance_m)
+            s = slab_fit([contacts[i] for i in m], [axes[i] for i in m])
             ok = s["max_angle_deg"] <= angle_ok and s["max_residual"] <= p.slab_tolerance_m + 1e-12
             tested[key] = s if ok else None
         return tested[key]
 
     fits: dict[tuple, dict] = {}
+    # the nearest contact points of every pair of groups; under single linkage a joined group's gap to another
+    # is the smaller of its two parts' gaps, so the gaps are computed once
+    gaps: dict[frozenset, float] = {}
+    for x in range(len(groups)):
+        for y in range(x + 1, len(groups)):
+            a, b = tuple(groups[x]), tuple(groups[y])
+            gaps[frozenset((a, b))] = float(np.min(np.linalg.norm(pts[a][:, None, :] - pts[b][None, :, :], axis=-1)))
     while True:
         best = None
         for x in range(len(groups)):
             for y in range(x + 1, len(groups)):
                 a, b = groups[x], groups[y]
-                gap = float(np.min(np.linalg.norm(pts[tuple(a)][:, None, :] - pts[tuple(b)][None, :, :], axis=-1)))
+                gap = gaps[frozenset((tuple(a), tuple(b)))]
                 if gap > p.distance_threshold_m + 1e-12 or (best is not None and gap >= best[0]):
                     continue
                 s = fit(a, b)
@@ -684,6 +706,10 @@ def merge_slab_bodies(
         fits.pop(tuple(a), None)
         fits.pop(tuple(b), None)
         fits[tuple(m)] = s
+        for c in groups:
+            if c is not a and c is not b:
+                gaps[frozenset((tuple(m), tuple(c)))] = min(gaps[frozenset((tuple(a), tuple(c)))],
+                                                            gaps[frozenset((tuple(b), tuple(c)))])
         groups = [g for k, g in enumerate(groups) if k not in (x, y)] + [m]
     merges = []
     for m in groups:
@@ -1040,6 +1066,19 @@ def _perp_unit(v: np.ndarray, axis: np.ndarray) -> np.ndarray | None:
     return None if n < 1e-7 else u / n
 
 
+def _in_plate(axis: np.ndarray, normal: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """A plate body's axis: ``axis`` with its component along the plate's ``normal`` removed; when that leaves
+    little (an axis along the normal), the centers' in-plane principal direction."""
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    u = _perp_unit(np.asarray(axis, float), n)
+    if u is not None and np.linalg.norm(np.asarray(axis, float) - (np.asarray(axis, float) @ n) * n) > 0.5:
+        return u
+    X = np.asarray(centers, float) - np.mean(centers, axis=0)
+    X = X - np.outer(X @ n, n)
+    _, _, vt = np.linalg.svd(X if len(X) > 1 else np.eye(3) - np.outer(n, n), full_matrices=False)
+    return _canonical_sign(_perp_unit(vt[0], n))
+
+
 def _second_axis(axis: np.ndarray, axis_point: np.ndarray, approach: Approach) -> np.ndarray:
     u = _perp_unit(np.asarray(approach.origin) - axis_point, axis)
     if u is None:
@@ -1181,6 +1220,8 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
     rng = np.random.default_rng(p.seed)
     gobbs: list[GOBB | None] = [None] * len(grasps)
     bodies = []
+    # the plate normal of every body step 3a made: its GOBBs lie in the plate (module docstring, step 5)
+    plate_normal = {int(labels[sl["groups"][0][0]]): np.asarray(sl["normal"], float) for sl in slabs}
     for b in range(int(labels.max()) + 1 if len(labels) else 0):
         members = [i for i in range(len(grasps)) if labels[i] == b]
         # the body's axis comes from its fully observed grasps (direction and center, eqs. 10-11); the partial
@@ -1191,6 +1232,9 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
         C = np.stack([centers[i] for i in full])
         Dm = np.stack([dirs[i] for i in full])
         axis, from_centers = body_axis(C, Dm, p.axis_min_spread_m, p.axis_max_roundness, p.axis_source)
+        nrm = plate_normal.get(b)
+        if nrm is not None:
+            axis = _in_plate(axis, nrm, C)
         bodies.append(Body(id=b, grasps=tuple(grasps[i].id for i in members), axis=axis))
         boxed = [i for i in members if approaches[i] is not None]
         if not boxed:
@@ -1213,7 +1257,10 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
         axis_point = C.mean(axis=0)
         covs = np.asarray(covs)
         for i in boxed:
-            gobbs[i] = build_gobb(pts, axis, axis_point, approaches[i], covs, p.margin_sigma, p.margin_m)
+            ap = approaches[i]
+            if nrm is not None:  # v2 through the approach origin's foot in the plate's mid-plane: v3 is the normal
+                ap = dataclasses.replace(ap, origin=ap.origin - ((ap.origin - axis_point) @ nrm) * nrm)
+            gobbs[i] = build_gobb(pts, axis, axis_point, ap, covs, p.margin_sigma, p.margin_m)
         if p.n_samples == 0 or not np.all(np.isfinite(covs)):
             continue
         # Monte Carlo propagation of the extents (module docstring, step 6)
@@ -1235,6 +1282,11 @@ def extract_features(model: ObjectModel, params: FeatureParams | None = None) ->
         adirs = np.stack([approaches[i].direction for i in boxed])
         v1_draws = _axis_draws(draws, W, [len(W_rows[r][1]) for r in range(len(full))],
                                [W_rows[r][0] for r in range(len(full))], axis, p)
+        if nrm is not None:  # the plate's GOBBs, as above (the normal held at its fit)
+            v1_draws = v1_draws - (v1_draws @ nrm)[:, None] * nrm
+            v1_draws /= np.maximum(np.linalg.norm(v1_draws, axis=1, keepdims=True), 1e-12)
+            v1_draws[np.linalg.norm(v1_draws, axis=1) < 0.5] = axis
+            origin_draws -= ((origin_draws - axis_point) @ nrm)[..., None] * nrm
         ext = _batched_extents(draws, W, origin_draws, adirs, v1_draws)
         std = ext.std(axis=0, ddof=1) if S > 1 else np.zeros((len(boxed), 3))
         for n, i in enumerate(boxed):

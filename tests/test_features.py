@@ -1069,3 +1069,25 @@ def test_sim_slab_rule_never_joins_two_parts(sim_truth_models, name):
         if name in ("drill", "hammer"):
             assert [g.body for g in fm.grasps] == [g.body for g in paper.grasps]
             assert fm.meta["features_slabs"] == []
+
+
+def test_a_plate_bodys_gobbs_lie_in_the_plate():
+    """The GOBBs of a body step 3a made have the plate's normal as an axis and bound the book's 30 mm thickness
+    (plus the margins), not a box tilted out of the covers by the approach origins above them."""
+    from ._truth_model import BOOK_HALF, synthetic_book
+
+    for seed in range(4):
+        m, truth, edges = synthetic_book(seed, per_edge=3)
+        fm = F.extract_features(m, F.FeatureParams(n_samples=32))
+        assert len(fm.bodies) == 1 and len(fm.meta["features_slabs"]) == 1
+        n = np.asarray(fm.meta["features_slabs"][0]["normal"])
+        assert abs(fm.bodies[0].axis @ n) < 1e-9
+        boxes = [g.gobb for g in fm.grasps if g.gobb is not None]
+        assert boxes
+        for box in boxes:
+            k = int(np.argmax(np.abs(box.axes @ n)))
+            assert np.degrees(np.arccos(min(1.0, abs(box.axes[k] @ n)))) < 1e-6
+            # the covers are 30 mm apart; the contacts' 1.5 mm noise and the 95 % margins add a few mm
+            assert box.extents[k] < 2 * BOOK_HALF[2] + 0.02, box.extents
+            assert box.extents_std is not None and np.all(np.isfinite(box.extents_std))
+        assert F.gobb_containment(fm) == 1.0
