@@ -132,7 +132,7 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
 
 _PLAUSIBLE = (0.002, 0.040)
 
-#: Presses per finger of the recommended table-touch protocol (README, "Calibration"): 12 rounds of
+#: Presses per finger of the recommended table-touch protocol (README, "Glove calibration"): 12 rounds of
 #: thumb-to-little presses, each held about half a second, both hands at once (about 100 s). A press's error
 #: (the pad's compression, the tracker's slowly varying error) is nearly constant through it and independent
 #: between presses, so the offset's error falls as 1/sqrt(presses); on the simulator's default profile 12
@@ -306,7 +306,7 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
         notes.append(
             f"{int(few.sum())} of {int((n_touch > 0).sum())} calibrated fingers have fewer than the recommended "
             f"{RECOMMENDED_PRESSES} touches ({int(n_touch[few].min())}-{int(n_touch[few].max())}){spread}; the "
-            "error falls as 1/sqrt(touches): record rounds of thumb-to-little presses (README, Calibration)")
+            "error falls as 1/sqrt(touches): record rounds of thumb-to-little presses (README, Glove calibration)")
     return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
 
 

@@ -121,7 +121,7 @@ class GraphWarning(UserWarning):
 
 
 #: Offset uncertainty [m] for calibrated offsets given without their session (``pipeline.reconstruct``
-#: passes the session's own pooled standard error instead): the front end's error on simulated sessions of
+#: passes the session's own per-finger standard errors instead): the front end's error on simulated sessions of
 #: 6 presses per finger, about 0.2 mm rms, rounded up (0.15 mm with the recommended 12 rounds; README).
 CALIBRATED_OFFSET_STD = 0.0003
 
