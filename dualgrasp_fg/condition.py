@@ -24,8 +24,10 @@ What it does to a recording
    rejections taken out, judges the sightings next to gaps. This is what catches reflections at low rates,
    where a hand moves centimetres between frames and no per-diode motion model can tell them from motion:
    at the paper's 25 Hz, on the simulator's default profile (drill, bottle, book, phone, seeds 0-2, 60 s;
-   ``benchmarks/bench_frontend.py --gate-survey``), SURVEY25. From 50 Hz up the Kalman gate alone rejects as
-   many outliers (SURVEYHI). It needs four diodes of a hand seen in three frames; elsewhere the Kalman gate
+   ``benchmarks/bench_frontend.py --gate-survey`` at 5a53a29), 99.2 % of the 2-6 cm outliers are rejected and
+   0.0097 % of the good sightings, against 53.5 % and 0.33 % with the Kalman gate alone. From 50 Hz up the
+   Kalman gate alone rejects as many outliers (50 Hz: 99.8 % either way, good sightings 0.0013 % with the check
+   against 0.022 % without; 120 and 240 Hz: 98.6 % and 100 %, good sightings the same to 0.0001 %). It needs four diodes of a hand seen in three frames; elsewhere the Kalman gate
    alone decides. Cost: about 0.6 s for 120 s of both gloves at 480 Hz.
 1. **Gate.** Two gated filters run over each track, one forward and one backward in time. Each keeps out of
    its own update the sightings whose squared Mahalanobis distance to its prediction
