@@ -801,18 +801,14 @@ def test_grasps_without_contacts_are_placed_by_the_hand_model():
     assert F.hand_models(list(m2.grasps), dirs, cents, F.FeatureParams(hand_model_min_grasps=6)) == {}
 
 
-def test_second_pass_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
+def _same_bodies_in_any_order_and_after_a_rigid_motion(grasps, a, params):
+    """``a`` = extract_features(grasps): the same partition for three permutations of the grasps, and the same
+    labels after a rigid motion of everything; returns the moved result and the rotation."""
     from scipy.spatial.transform import Rotation
 
-    m, truth, parts, axes = synthetic_drill(3)
-    hidden = {0: ["thumb"], 5: ["thumb", "ring"], 9: FINGERS, 11: ["middle", "ring", "little"]}
-    grasps = [(_hide(g, hidden[g.id]) if g.id in hidden else g) for g in m.grasps]
-    a = F.extract_features(model_of(grasps), F.FeatureParams(n_samples=0))
-    assert set(a.meta["features_assigned"]) == set(hidden)
     for seed in range(3):
         perm = np.random.default_rng(seed).permutation(len(grasps))
-        b = F.extract_features(model_of([dataclasses.replace(grasps[k], id=i) for i, k in enumerate(perm)]),
-                               F.FeatureParams(n_samples=0))
+        b = F.extract_features(model_of([dataclasses.replace(grasps[k], id=i) for i, k in enumerate(perm)]), params)
         labels_a = [a.grasps[k].body if a.grasps[k].body is not None else ("u", k) for k in perm]
         labels_b = [g.body if g.body is not None else ("u", int(perm[g.id])) for g in b.grasps]
         assert F.adjusted_rand_index(labels_a, labels_b) == 1.0
@@ -822,8 +818,19 @@ def test_second_pass_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
                                  diodes_object=np.asarray(g.diodes_object) @ Q.T + t,
                                  contact_cov=None if g.contact_cov is None else Q @ np.asarray(g.contact_cov) @ Q.T)
              for g in grasps]
-    c = F.extract_features(model_of(moved), F.FeatureParams(n_samples=0))
+    c = F.extract_features(model_of(moved), params)
     assert [g.body for g in c.grasps] == [g.body for g in a.grasps]
+    return c, Q
+
+
+def test_second_pass_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
+
+    m, truth, parts, axes = synthetic_drill(3)
+    hidden = {0: ["thumb"], 5: ["thumb", "ring"], 9: FINGERS, 11: ["middle", "ring", "little"]}
+    grasps = [(_hide(g, hidden[g.id]) if g.id in hidden else g) for g in m.grasps]
+    a = F.extract_features(model_of(grasps), F.FeatureParams(n_samples=0))
+    assert set(a.meta["features_assigned"]) == set(hidden)
+    c, Q = _same_bodies_in_any_order_and_after_a_rigid_motion(grasps, a, F.FeatureParams(n_samples=0))
     assert c.meta["features_assignment"] == a.meta["features_assignment"]
 
 
@@ -983,7 +990,6 @@ def test_faces_that_differ_by_more_than_twice_the_tolerance_are_not_joined():
 
 
 def test_slab_rule_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
-    from scipy.spatial.transform import Rotation
 
     from ._truth_model import synthetic_book
 
@@ -1001,20 +1007,7 @@ def test_slab_rule_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
     p = F.FeatureParams(n_samples=0)
     a = F.extract_features(model_of(grasps), p)
     assert a.meta["features_slabs"] and {a.grasps[-1].body, a.grasps[-2].body}.isdisjoint({a.grasps[0].body})
-    for seed in range(3):
-        perm = np.random.default_rng(seed).permutation(len(grasps))
-        b = F.extract_features(model_of([dataclasses.replace(grasps[k], id=i) for i, k in enumerate(perm)]), p)
-        labels_a = [a.grasps[k].body if a.grasps[k].body is not None else ("u", k) for k in perm]
-        labels_b = [g.body if g.body is not None else ("u", int(perm[g.id])) for g in b.grasps]
-        assert F.adjusted_rand_index(labels_a, labels_b) == 1.0
-    Q = Rotation.from_rotvec([0.4, 1.2, -0.3]).as_matrix()
-    t = np.array([0.3, -1.0, 0.5])
-    moved = [dataclasses.replace(g, contacts=np.asarray(g.contacts) @ Q.T + t,
-                                 diodes_object=np.asarray(g.diodes_object) @ Q.T + t,
-                                 contact_cov=None if g.contact_cov is None else Q @ np.asarray(g.contact_cov) @ Q.T)
-             for g in grasps]
-    c = F.extract_features(model_of(moved), p)
-    assert [g.body for g in c.grasps] == [g.body for g in a.grasps]
+    c, Q = _same_bodies_in_any_order_and_after_a_rigid_motion(grasps, a, p)
     assert [s["groups"] for s in c.meta["features_slabs"]] == [s["groups"] for s in a.meta["features_slabs"]]
     for s, s0 in zip(c.meta["features_slabs"], a.meta["features_slabs"]):
         assert angle_deg(s["normal"], Q @ np.asarray(s0["normal"])) < 1e-6
