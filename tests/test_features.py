@@ -824,7 +824,6 @@ def _same_bodies_in_any_order_and_after_a_rigid_motion(grasps, a, params):
 
 
 def test_second_pass_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
-
     m, truth, parts, axes = synthetic_drill(3)
     hidden = {0: ["thumb"], 5: ["thumb", "ring"], 9: FINGERS, 11: ["middle", "ring", "little"]}
     grasps = [(_hide(g, hidden[g.id]) if g.id in hidden else g) for g in m.grasps]
@@ -990,7 +989,6 @@ def test_faces_that_differ_by_more_than_twice_the_tolerance_are_not_joined():
 
 
 def test_slab_rule_does_not_depend_on_the_grasp_order_nor_on_a_rigid_motion():
-
     from ._truth_model import synthetic_book
 
     m, truth, edges = synthetic_book(5, per_edge=2)
