@@ -170,8 +170,7 @@ class GloveCalibration:
     @property
     def stderr(self) -> np.ndarray:
         """``[2, 5]`` metres: standard error of each offset, ``std / sqrt(n_touches)`` (NaN where defaulted)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(self.n_touches > 0, self.std / np.sqrt(np.maximum(self.n_touches, 1)), np.nan)
+        return _stderr(self.std, self.n_touches)
 
     def __post_init__(self) -> None:
         for k, dt in (("offsets", float), ("std", float), ("n_touches", np.int64), ("plane", float)):
@@ -300,7 +299,7 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
             n_touch[h, f] = n
     few = (n_touch > 0) & (n_touch < RECOMMENDED_PRESSES)
     if few.any():
-        se = np.where(few & (n_touch > 1), std / np.sqrt(np.maximum(n_touch, 1)), np.nan)
+        se = np.where(few, _stderr(std, n_touch), np.nan)
         spread = (f"; their offsets' standard errors are {1e3 * np.nanmin(se):.2f}-{1e3 * np.nanmax(se):.2f} mm"
                   if np.isfinite(se).any() else "")
         notes.append(
@@ -308,6 +307,12 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
             f"{RECOMMENDED_PRESSES} touches ({int(n_touch[few].min())}-{int(n_touch[few].max())}){spread}; the "
             "error falls as 1/sqrt(touches): record rounds of thumb-to-little presses (README, Glove calibration)")
     return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
+
+
+def _stderr(std: np.ndarray, n_touches: np.ndarray) -> np.ndarray:
+    """Standard error of each offset, ``std / sqrt(n_touches)`` (NaN where ``std`` is: fewer than two touches)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(n_touches > 0, std / np.sqrt(np.maximum(n_touches, 1)), np.nan)
 
 
 def _touch_mean(levels: np.ndarray) -> float:

@@ -977,6 +977,13 @@ def _shape_flags(r: np.ndarray, s: np.ndarray, thr: float) -> np.ndarray:
     return beyond & stands_out & judged.any(axis=0)
 
 
+def _shape_min(r: np.ndarray) -> np.ndarray:
+    """``[T, 2, 9]``: the smallest residual over the predictions, where the sighting has a verdict (else NaN)."""
+    with np.errstate(invalid="ignore"):
+        best = np.fmin.reduce(r, axis=0)
+    return np.where(_shape_verdict(r), best, np.nan)
+
+
 def shape_residuals(diodes: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Hand-shape residual ``[T, 2, 9]`` (metres) of every sighting: how far it breaks its hand's shape.
 
@@ -992,10 +999,7 @@ def shape_residuals(diodes: np.ndarray, t: np.ndarray) -> np.ndarray:
     verdict: fewer than four of the hand's diodes seen, or no two predictions sharing no frame (at the ends,
     and next to gaps).
     """
-    r, _ = _shape_terms(diodes, t)
-    with np.errstate(invalid="ignore"):
-        best = np.fmin.reduce(r, axis=0)
-    return np.where(_shape_verdict(r), best, np.nan)
+    return _shape_min(_shape_terms(diodes, t)[0])
 
 
 def shape_outliers(diodes: np.ndarray, t: np.ndarray, factor: float) -> tuple[np.ndarray, float]:
@@ -1016,9 +1020,8 @@ def shape_outliers(diodes: np.ndarray, t: np.ndarray, factor: float) -> tuple[np
     """
     D = np.asarray(diodes, float)
     r, s = _shape_terms(D, t)
-    verdict = _shape_verdict(r)
-    with np.errstate(invalid="ignore"):
-        best = np.fmin.reduce(r, axis=0)
+    best = _shape_min(r)
+    verdict = np.isfinite(best)
     judged = best[verdict]
     if judged.size < 100:
         return np.zeros(best.shape, bool), math.inf

@@ -677,7 +677,6 @@ def merge_slab_bodies(
             tested[key] = s if ok else None
         return tested[key]
 
-    fits: dict[tuple, dict] = {}
     # the nearest contact points of every pair of groups; under single linkage a joined group's gap to another
     # is the smaller of its two parts' gaps, so the gaps are computed once
     gaps: dict[frozenset, float] = {}
@@ -698,14 +697,11 @@ def merge_slab_bodies(
                     best = (gap, x, y, s)
         if best is None:
             break
-        _, x, y, s = best
+        _, x, y, _ = best
         a, b = groups[x], groups[y]
         m = sorted(a + b)
         parts[tuple(m)] = parts.pop(tuple(a)) + parts.pop(tuple(b))
         pts[tuple(m)] = np.concatenate([pts.pop(tuple(a)), pts.pop(tuple(b))])
-        fits.pop(tuple(a), None)
-        fits.pop(tuple(b), None)
-        fits[tuple(m)] = s
         for c in groups:
             if c is not a and c is not b:
                 gaps[frozenset((tuple(m), tuple(c)))] = min(gaps[frozenset((tuple(a), tuple(c)))],
@@ -722,7 +718,7 @@ def merge_slab_bodies(
         joined = np.isin(labels, [labels[g[0]] for g in parts[tuple(m)] if labels[g[0]] >= 0])
         joined[m] = True
         labels[joined] = G + len(merges)
-        s = fits[tuple(m)]
+        s = tested[frozenset(m)]  # the fit that joined its last two parts, of the whole body
         merges.append({"groups": sorted(parts[tuple(m)]), "normal": s["normal"], "thickness_m": s["thickness"],
                        "max_residual_m": s["max_residual"], "max_angle_deg": s["max_angle_deg"]})
     order = sorted(np.unique(labels[labels >= 0]), key=lambda b: int(np.flatnonzero(labels == b)[0]))
@@ -1070,9 +1066,10 @@ def _in_plate(axis: np.ndarray, normal: np.ndarray, centers: np.ndarray) -> np.n
     """A plate body's axis: ``axis`` with its component along the plate's ``normal`` removed; when that leaves
     little (an axis along the normal), the centers' in-plane principal direction."""
     n = np.asarray(normal, float) / np.linalg.norm(normal)
-    u = _perp_unit(np.asarray(axis, float), n)
-    if u is not None and np.linalg.norm(np.asarray(axis, float) - (np.asarray(axis, float) @ n) * n) > 0.5:
-        return u
+    a = np.asarray(axis, float)
+    r = a - (a @ n) * n
+    if np.linalg.norm(r) > 0.5:
+        return r / np.linalg.norm(r)
     X = np.asarray(centers, float) - np.mean(centers, axis=0)
     X = X - np.outer(X @ n, n)
     _, _, vt = np.linalg.svd(X if len(X) > 1 else np.eye(3) - np.outer(n, n), full_matrices=False)
