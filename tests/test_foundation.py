@@ -263,3 +263,12 @@ def test_writer_refuses_to_overwrite(tmp_path):
     w.append(np.arange(3) / 100.0, np.full((3, 2, 9, 3), 0.5), np.zeros((3, 2, 5)))
     w.close()
     assert load_recording(path).n_frames == 3
+
+
+def test_runs_are_the_maximal_true_ranges():
+    from dualgrasp_fg._arrays import runs
+
+    s, e = runs(np.array([1, 1, 0, 1, 0, 0, 1], bool))
+    assert s.tolist() == [0, 3, 6] and e.tolist() == [2, 4, 7]
+    s, e = runs(np.zeros(4, bool))
+    assert s.size == 0 and e.size == 0
