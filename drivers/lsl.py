@@ -42,6 +42,8 @@ import numpy as np
 from dualgrasp_fg.errors import StreamError
 from dualgrasp_fg.layout import DIODE_ROLES, FINGERS, GloveLayout, default_layout, fsr_name, role_name
 
+from ._common import UNITS
+
 __all__ = [
     "MOCAP_TYPE",
     "FSR_TYPE",
@@ -195,9 +197,9 @@ def _channels(info) -> list[dict]:
     return out
 
 
-_UNIT_SCALE = {"": 1.0, "m": 1.0, "meter": 1.0, "meters": 1.0, "metre": 1.0, "metres": 1.0,
-               "mm": 1e-3, "millimeter": 1e-3, "millimeters": 1e-3, "millimetre": 1e-3, "millimetres": 1e-3,
-               "cm": 1e-2, "centimeters": 1e-2, "centimetres": 1e-2}
+def _metres_per_unit(unit: str) -> float | None:
+    """Metres per channel unit (:data:`drivers._common.UNITS`); an empty unit means metres (the LSL default)."""
+    return 1.0 if unit == "" else UNITS.get(unit)
 
 
 def _mocap_mapping(info, layout: GloveLayout) -> tuple[np.ndarray, np.ndarray]:
@@ -246,12 +248,13 @@ def _mocap_mapping(info, layout: GloveLayout) -> tuple[np.ndarray, np.ndarray]:
         for a, ax in enumerate(AXES):
             c = axes[ax]
             unit = chans[c]["unit"].strip().lower()
-            if unit not in _UNIT_SCALE:
+            metres = _metres_per_unit(unit)
+            if metres is None:
                 raise StreamError(
                     f"{where}: channel {labels[c]!r} has unit {chans[c]['unit']!r}; expected meters or millimeters"
                 )
             index[h, r, a] = c
-            scale[h, r, a] = _UNIT_SCALE[unit]
+            scale[h, r, a] = metres
     return index, scale
 
 
