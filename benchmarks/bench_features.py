@@ -101,7 +101,7 @@ def _angle_deg(a, b) -> float:
 
 def _one(rec, fm, diagnose: bool, label: str) -> dict:
     from dualgrasp_fg.evaluate import evaluate, match_grasps
-    from dualgrasp_fg.features import _atom_rows
+    from dualgrasp_fg.features import atom_rows
 
     ev = evaluate(fm, rec)
     matches = match_grasps(fm, rec)
@@ -134,7 +134,7 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
     # ARI over the grasps that reached the features with at least one contact point
     from dualgrasp_fg.features import adjusted_rand_index, body_labels
 
-    seen = [g.id for g in fm.grasps if g.id in part and len(_atom_rows(g)) > 0]
+    seen = [g.id for g in fm.grasps if g.id in part and len(atom_rows(g)) > 0]
     labels = dict(zip([g.id for g in fm.grasps], body_labels(fm)))
     ari_seen = adjusted_rand_index([labels[i] for i in seen], [part[i] for i in seen]) if len(seen) >= 2 else None
     sizes = sorted((len([i for i in b.grasps if i in part]) for b in fm.bodies), reverse=True)
@@ -145,7 +145,7 @@ def _one(rec, fm, diagnose: bool, label: str) -> dict:
             if g.id not in part:
                 print(f"    grasp {g.id:2d} ({g.hand_name}) unmatched")
                 continue
-            n = len(_atom_rows(g))
+            n = len(atom_rows(g))
             mark = (f"* ({rules.get(g.id, '?')}{', WRONG' if g.id in wrong else ''})" if g.id in assigned else "")
             print(f"    grasp {g.id:2d} ({g.hand_name:5s}) part {part[g.id]:8s} contacts {n} "
                   f"dir {'y' if g.direction is not None else 'n'} body {'-' if g.body is None else g.body}{mark}")

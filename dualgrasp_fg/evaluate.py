@@ -406,7 +406,7 @@ def metrics_table(results: Mapping[str, Mapping[str, Any]], keys: Sequence[str] 
     return _text_table(rows)
 
 
-def _text_table(rows: Iterable[Sequence[str]]) -> str:
+def text_table(rows: Iterable[Sequence[str]]) -> str:
     rows = [list(map(str, r)) for r in rows]
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = []
@@ -415,3 +415,6 @@ def _text_table(rows: Iterable[Sequence[str]]) -> str:
         if n == 0:
             lines.append("  ".join("-" * x for x in w))
     return "\n".join(lines)
+
+
+_text_table = text_table  # the old name, still used inside this module

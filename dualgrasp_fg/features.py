@@ -388,10 +388,13 @@ class FeatureParams:
 # -- eqs. 10-11 ------------------------------------------------------------------------------------------
 
 
-def _atom_rows(grasp: GraspEstimate) -> list[int]:
+def atom_rows(grasp: GraspEstimate) -> list[int]:
     """Rows of ``grasp.contacts`` (FINGERS order) of the fingers in the atom that have a finite contact."""
     c = np.asarray(grasp.contacts, float)
     return [k for k, f in enumerate(FINGERS) if f in grasp.fingers and np.all(np.isfinite(c[k]))]
+
+
+_atom_rows = atom_rows  # the old name, still used inside this module
 
 
 def center_weights(rows: Sequence[int]) -> np.ndarray | None:

@@ -348,7 +348,7 @@ def _unnum(x):
     return float("nan") if x is None else float(x)
 
 
-def _jsonable(v):
+def jsonable(v):
     if isinstance(v, dict):
         return {str(k): _jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
@@ -360,6 +360,9 @@ def _jsonable(v):
     if isinstance(v, (float, np.floating)):
         return None if not np.isfinite(v) else float(v)
     return v
+
+
+_jsonable = jsonable  # the old name, still used inside this module
 
 
 def save_model(model: ObjectModel, path: str | Path) -> Path:

@@ -247,7 +247,7 @@ def _otsu(v: np.ndarray) -> float:
     return float(edges[int(np.argmax(between)) + 1])
 
 
-def _channel_name(layout, h: int, f: int) -> str:
+def channel_name(layout, h: int, f: int) -> str:
     try:
         names = layout.fsr[h][f]
         if names:
@@ -255,6 +255,9 @@ def _channel_name(layout, h: int, f: int) -> str:
     except (AttributeError, IndexError, TypeError):
         pass
     return f"{'LR'[h]}_FSR_{FINGERS[f].upper()}"
+
+
+_channel_name = channel_name  # the old name, still used inside this module
 
 
 def _smoothed(fsr: np.ndarray, rate: float, p: ContactParams) -> np.ndarray:

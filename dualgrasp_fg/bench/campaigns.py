@@ -1,4 +1,4 @@
-"""Benchmark campaigns: the experiments behind every figure the README quotes, run on Dask.
+"""Benchmark campaigns: their definitions, their trials, and the serial and Dask runners.
 
 A :class:`Campaign` is a list of independent *trials* (plain JSON-able dicts: object, seed, rate, ...) and the
 name of the module-level function that runs one trial and returns rows of results. Because every trial is
@@ -25,9 +25,11 @@ Campaigns (:func:`campaign`; ``quick=True`` gives a smaller version that finishe
     (``VmHWM`` of ``/proc/self/status``) is its own; the trials of this campaign run one at a time so that
     they do not share the CPU.
 
-Where the trials come from: simulated recordings, made by the function named by :data:`SIMULATOR`
-(``drivers.sim:simulate``), looked up by name when a trial runs — the library itself does not import the
-drivers.
+Where the trials come from: simulated recordings of ``drivers.sim.simulate``. The bench is not part of the
+library core (``import dualgrasp_fg`` does not import it), so it is the one module of ``dualgrasp_fg/`` that
+imports a driver: :func:`simulate_trial` imports ``drivers.sim`` explicitly when a trial runs (a trial's
+``"simulator"`` key, ``"module:function"``, names another simulator). Dask (``distributed``) is the
+``bench`` extra (``pip install 'dualgrasp_fg[bench]'``); only :func:`local_client` and :func:`connect` need it.
 """
 
 from __future__ import annotations
@@ -50,11 +52,11 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from .errors import DualgraspError
+from ..errors import DualgraspError
 
 __all__ = [
     "CAMPAIGNS",
-    "SIMULATOR",
+    "BenchError",
     "Campaign",
     "CampaignResult",
     "campaign",
@@ -63,19 +65,12 @@ __all__ = [
     "run_trials",
     "local_client",
     "connect",
-    "summarize",
-    "format_summary",
-    "write_outputs",
-    "plot_campaign",
     "machine_info",
     "accuracy_trial",
     "speed_trial",
     "simulate_trial",
     "TIMING_KEYS",
 ]
-
-#: the function that makes a trial's recording, as ``module:function``
-SIMULATOR = "drivers.sim:simulate"
 
 CAMPAIGNS: tuple[str, ...] = ("paper", "sweep", "nees", "speed")
 
@@ -85,8 +80,12 @@ TIMING_KEYS: frozenset[str] = frozenset({"seconds", "solver_seconds", "wall_s", 
 
 METHODS = ("svd", "graph")
 
+#: what to install for the Dask runners
+BENCH_EXTRA = "pip install 'dualgrasp_fg[bench]'"
+
+
 class BenchError(DualgraspError):
-    """A campaign that cannot run: unknown name, unreachable scheduler, no simulator."""
+    """A campaign that cannot run: unknown name, unreachable scheduler, no simulator, no Dask."""
 
 
 # -- campaign definitions ---------------------------------------------------------------------------------
@@ -207,25 +206,37 @@ NOISE_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _simulator(spec: Mapping[str, Any]) -> tuple[str, Callable, Mapping[str, Any] | None]:
+    """``(name, simulate, NOISE_PROFILES or None)`` of the trial's simulator: ``drivers.sim`` unless the
+    trial's ``"simulator"`` names another (``"module:function"``)."""
+    if "simulator" not in spec:
+        try:
+            import drivers.sim as sim
+        except ModuleNotFoundError as exc:
+            raise BenchError(f"cannot import the simulator drivers.sim ({exc}); is the project installed "
+                             "(`make install`)?") from None
+        return "drivers.sim:simulate", sim.simulate, getattr(sim, "NOISE_PROFILES", None)
+    sim_path = str(spec["simulator"])
+    simulate = _resolve(sim_path)
+    return sim_path, simulate, getattr(importlib.import_module(sim_path.partition(":")[0]), "NOISE_PROFILES", None)
+
+
 def simulate_trial(spec: Mapping[str, Any]):
     """The simulated recording of one trial.
 
     ``spec`` keys: ``object``, ``seed``, ``rate``, ``grasps``, ``duration`` (optional), ``noise`` (a profile
-    name of the simulator or of :data:`NOISE_PRESETS`) and ``noise_scale`` (optional: the diode noise — white
+    name of the simulator or of :data:`NOISE_PRESETS`), ``noise_scale`` (optional: the diode noise — white
     sigma and slowly varying bias — multiplied by it; occlusion, dropouts, outliers and the FSR stay as in the
-    profile).
+    profile) and ``simulator`` (optional, ``"module:function"``; default ``drivers.sim:simulate``).
     """
-    sim_path = spec.get("simulator", SIMULATOR)
-    simulate = _resolve(sim_path)
+    sim_path, simulate, profiles = _simulator(spec)
     noise = spec.get("noise", "default")
     over: dict[str, Any] = {}
-    sim_profiles = getattr(importlib.import_module(sim_path.partition(":")[0]), "NOISE_PROFILES", {})
-    if noise in NOISE_PRESETS and noise not in sim_profiles:  # the simulator's own profile wins
+    if noise in NOISE_PRESETS and noise not in (profiles or {}):  # the simulator's own profile wins
         over = {k: v for k, v in NOISE_PRESETS[noise].items() if k != "noise"}
         noise = NOISE_PRESETS[noise]["noise"]
     scale = spec.get("noise_scale")
     if scale is not None and float(scale) != 1.0:
-        profiles = getattr(importlib.import_module(sim_path.partition(":")[0]), "NOISE_PROFILES", None)
         if profiles is None or noise not in profiles:
             raise BenchError(f"{sim_path}: no noise profile {noise!r} to scale")
         p = profiles[noise]
@@ -255,8 +266,8 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
     A row is the flattened spec, ``method``, every metric of :func:`dualgrasp_fg.evaluate.evaluate`, the
     number of grasps estimated, and ``error`` (None, or the one-line reason the method failed).
     """
-    from .evaluate import METRIC_KEYS, evaluate
-    from .pipeline import method_and_params, reconstruct
+    from ..evaluate import METRIC_KEYS, evaluate
+    from ..pipeline import method_and_params, reconstruct
 
     base = _flat_spec(spec)
     rows = []
@@ -267,7 +278,7 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
                 for m in spec.get("methods", METHODS)]
     timeline = None
     if spec.get("timeline") == "truth":
-        from .timeline import timeline_from_truth
+        from ..timeline import timeline_from_truth
 
         timeline = timeline_from_truth(rec)
     for method in spec.get("methods", METHODS):
@@ -278,7 +289,7 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
                 base_method, est_params = method_and_params(method)
                 if base_method == "graph" and spec.get("graph_params"):
                     # the trial sets some of the graph's parameters (e.g. the noise it is told)
-                    from .estimate.graph import GraphParams
+                    from ..estimate.graph import GraphParams
 
                     est_params = dataclasses.replace(est_params or GraphParams(), **dict(spec["graph_params"]))
                 r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
@@ -337,9 +348,9 @@ def _child_main() -> int:
     peak RSS of this process, RSS just before the reconstruction, and the accuracy metrics.
     """
     job = json.loads(sys.stdin.read())
-    from .evaluate import evaluate
-    from .io import load_recording
-    from .pipeline import method_and_params, reconstruct
+    from ..evaluate import evaluate
+    from ..io import load_recording
+    from ..pipeline import method_and_params, reconstruct
 
     warnings.simplefilter("ignore")  # the parent reads stdout; warnings are counted by the accuracy campaigns
     rec = load_recording(job["path"])
@@ -360,15 +371,14 @@ def _child_main() -> int:
 
 
 #: environment variables a Dask nanny sets in its workers (``distributed.nanny.pre-spawn-environ``: one BLAS
-#: thread, an aggressive ``malloc`` trim) that would otherwise pass to the timed child process: with
-#: ``MALLOC_TRIM_THRESHOLD_=65536`` the graph solve of 120 s at 480 Hz measured 11.0 s instead of 9.5 s
+#: thread, an aggressive ``malloc`` trim) that would otherwise pass to the timed child process, where they
+#: slow the solve (fewer BLAS threads, memory handed back to the system and requested again)
 _NANNY_ENV = ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 #: the launching process's values of :data:`_NANNY_ENV`, taken when this module is first imported: a
-#: ``LocalCluster`` started in this process writes the nanny's values into ``os.environ`` of the *parent* too
-#: (measured with distributed 2025: ``MALLOC_TRIM_THRESHOLD_=65536`` and one-thread BLAS after the cluster
-#: starts), and ``dualgrasp bench`` defines its campaigns after starting the cluster
+#: ``LocalCluster`` started in this process writes the nanny's values into ``os.environ`` of the *parent* too,
+#: and ``dualgrasp bench`` defines its campaigns after starting the cluster
 _ENV_AT_IMPORT = {k: os.environ.get(k) for k in _NANNY_ENV}
 
 
@@ -396,7 +406,7 @@ def _child_env(spec: Mapping[str, Any]) -> dict[str, str]:
 def speed_trial(spec: Mapping[str, Any]) -> list[dict]:
     """Simulate one recording, save it, and time each method's reconstruction in a fresh process (whose
     environment is the launching shell's as far as threads and ``malloc`` go: :func:`_child_env`)."""
-    from .io import save_recording
+    from ..io import save_recording
 
     base = _flat_spec(spec)
     methods = spec.get("methods", METHODS)
@@ -427,13 +437,24 @@ def speed_trial(spec: Mapping[str, Any]) -> list[dict]:
 
 
 # -- running ------------------------------------------------------------------------------------------------
+def _distributed():
+    """The ``distributed`` module, or a :class:`BenchError` that says how to install it."""
+    try:
+        import distributed
+    except ImportError:
+        raise BenchError(f"the Dask runners need Dask, which is not installed: {BENCH_EXTRA} "
+                         "(or run the trials in this process with --serial)") from None
+    return distributed
+
+
 @contextlib.contextmanager
 def local_client(workers: int | None = None) -> Iterator[Any]:
     """A Dask ``Client`` on a fresh ``LocalCluster`` of ``workers`` single-threaded processes on 127.0.0.1.
 
     No dashboard is served; everything listens on loopback only.
     """
-    from distributed import Client, LocalCluster
+    dd = _distributed()
+    Client, LocalCluster = dd.Client, dd.LocalCluster
 
     n = workers or max(1, os.cpu_count() or 1)
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -444,8 +465,7 @@ def local_client(workers: int | None = None) -> Iterator[Any]:
 @contextlib.contextmanager
 def connect(address: str, timeout: float = 10.0) -> Iterator[Any]:
     """A Dask ``Client`` on an existing scheduler at ``address`` (``tcp://host:port``)."""
-    from distributed import Client
-
+    Client = _distributed().Client
     try:
         client = Client(address, timeout=timeout)
     except (OSError, TimeoutError) as exc:
@@ -538,7 +558,8 @@ def run_campaign(c: Campaign, *, client=None, progress: bool = False,
     ``partial``: a JSON-lines file to which each trial's rows are appended as it finishes, so that a long
     campaign that is stopped keeps what it measured.
     """
-    from .model import _jsonable
+    from ..model import jsonable
+    from .report import summarize
 
     t0 = time.perf_counter()
     on_result = None
@@ -550,7 +571,7 @@ def run_campaign(c: Campaign, *, client=None, progress: bool = False,
         def on_result(i, rows):
             with partial.open("a") as fh:
                 for r in rows:
-                    fh.write(json.dumps(_jsonable({"trial": i, **r})) + "\n")
+                    fh.write(json.dumps(jsonable({"trial": i, **r})) + "\n")
 
     nested = run_trials(c.trial, c.trials, client=client, progress=progress, exclusive=c.exclusive, desc=c.name,
                         on_result=on_result)
@@ -580,11 +601,11 @@ def machine_info() -> dict:
         from importlib.metadata import version
 
         vers["gtsam"] = version("gtsam")
-    from . import __version__
+    from .. import __version__
 
     commit = None
     with contextlib.suppress(Exception):
-        root = Path(__file__).resolve().parents[1]
+        root = Path(__file__).resolve().parents[2]
         commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
                                 text=True, timeout=5).stdout.strip() or None
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
@@ -593,243 +614,3 @@ def machine_info() -> dict:
             commit += " (with uncommitted changes)"
     return {"cpu": cpu, "git_commit": commit, "cores": os.cpu_count(), "memory_gib": mem, "python": platform.python_version(),
             "platform": platform.platform(), "dualgrasp_fg": __version__, **vers}
-
-
-# -- summaries --------------------------------------------------------------------------------------------
-def _vals(rows, key, scale=1.0):
-    v = [r.get(key) for r in rows if r.get(key) is not None and not r.get("error")]
-    return np.array(v, float) * scale
-
-
-def _stat(fn, a):
-    return None if a.size == 0 else float(fn(a))
-
-
-def _group(rows, *keys):
-    groups: dict[tuple, list] = {}
-    for r in rows:
-        groups.setdefault(tuple(r.get(k) for k in keys), []).append(r)
-    return groups
-
-
-def summarize(name: str, rows: Sequence[Mapping[str, Any]]) -> list[dict]:
-    """The summary table of campaign ``name`` from its rows (see the module docstring)."""
-    out = []
-    if name == "paper":
-        for (noise, method), rs in _group(rows, "noise", "method").items():
-            p, a = _vals(rs, "final_position_error_m", 1e3), _vals(rs, "final_rotation_error_deg")
-            out.append({"noise": noise, "method": method, "trials": len(rs), "failed": sum(bool(r.get("error")) for r in rs),
-                        "median_final_position_mm": _stat(np.median, p), "worst_final_position_mm": _stat(np.max, p),
-                        "median_final_rotation_deg": _stat(np.median, a), "worst_final_rotation_deg": _stat(np.max, a),
-                        "median_trajectory_rmse_mm": _stat(np.median, _vals(rs, "trajectory_rmse_position_m", 1e3)),
-                        "median_contact_rmse_mm": _stat(np.median, _vals(rs, "contact_rmse_m", 1e3)),
-                        "median_seconds": _stat(np.median, _vals(rs, "seconds"))})
-    elif name == "sweep":
-        for (axis, scale, rate, method), rs in sorted(
-                _group(rows, "axis", "noise_scale", "rate", "method").items(), key=lambda kv: tuple(map(str, kv[0]))):
-            out.append({"axis": axis, "noise_scale": scale, "rate": rate, "method": method, "trials": len(rs),
-                        "failed": sum(bool(r.get("error")) for r in rs),
-                        "median_final_position_mm": _stat(np.median, _vals(rs, "final_position_error_m", 1e3)),
-                        "median_final_rotation_deg": _stat(np.median, _vals(rs, "final_rotation_error_deg")),
-                        "median_trajectory_rmse_mm": _stat(np.median, _vals(rs, "trajectory_rmse_position_m", 1e3)),
-                        "median_contact_rmse_mm": _stat(np.median, _vals(rs, "contact_rmse_m", 1e3))})
-        out.sort(key=lambda d: (d["axis"], d["noise_scale"] if d["axis"] == "noise" else d["rate"], d["method"]))
-    elif name == "nees":
-        from scipy.stats import chi2
-
-        from .evaluate import nees_interval
-
-        for (noise, method), rs in _group(rows, "noise", "method").items():
-            e = _vals(rs, "final_pose_nees")
-            lo, hi = nees_interval(len(e)) if e.size else (None, None)
-            out.append({"noise": noise, "method": method, "trials": len(rs), "failed": sum(bool(r.get("error")) for r in rs),
-                        "with_covariance": int(e.size), "mean_nees": _stat(np.mean, e),
-                        "interval_low": lo, "interval_high": hi,
-                        "consistent": None if not e.size else bool(lo <= e.mean() <= hi),
-                        "median_nees": _stat(np.median, e),
-                        "fraction_above_chi2_95": None if not e.size else float(np.mean(e > chi2.ppf(0.95, 6))),
-                        "median_final_position_mm": _stat(np.median, _vals(rs, "final_position_error_m", 1e3))})
-    elif name == "speed":
-        for (dur, method), rs in sorted(_group(rows, "duration", "method").items(), key=lambda kv: (kv[0][0], kv[0][1])):
-            out.append({"duration_s": dur, "method": method, "frames": _stat(np.max, _vals(rs, "frames")),
-                        "failed": sum(bool(r.get("error")) for r in rs),
-                        "wall_s": _stat(np.median, _vals(rs, "wall_s")),
-                        "solver_s": _stat(np.median, _vals(rs, "solver_seconds")),
-                        "peak_rss_mb": _stat(np.max, _vals(rs, "peak_rss_mb")),
-                        "rss_increase_mb": _stat(np.max, _vals(rs, "rss_increase_mb")),
-                        "final_position_mm": _stat(np.median, _vals(rs, "final_position_error_m", 1e3))})
-    else:
-        raise BenchError(f"unknown campaign {name!r}; choose one of {', '.join(CAMPAIGNS)}")
-    return out
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        if v == int(v) and abs(v) >= 10:
-            return f"{v:.0f}"
-        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
-    return str(v)
-
-
-def format_summary(result: CampaignResult) -> str:
-    """The campaign's summary as a plain-text table, with its title, trial count and wall time."""
-    from .evaluate import _text_table
-
-    s = result.summary
-    head = f"{result.campaign.name}: {result.campaign.title}{' (quick)' if result.campaign.quick else ''}"
-    info = (f"{len(result.campaign.trials)} trials, {len(result.rows)} rows, {len(result.failures)} failed, "
-            f"{result.seconds:.1f} s on {result.executor}")
-    if not s:
-        return f"{head}\n{info}\n(no results)"
-    keys = list(s[0])
-    table = _text_table([keys] + [[_fmt(d.get(k)) for k in keys] for d in s])
-    lines = [head, info, table]
-    if result.campaign.name == "nees":
-        lines.append("consistent = the mean NEES lies in the 95 % chi-square interval of an honest 6-dof covariance")
-    errs = sorted({r["error"] for r in result.failures})
-    if errs:
-        lines.append("failures: " + "; ".join(errs[:3]) + (" ..." if len(errs) > 3 else ""))
-    return "\n".join(lines)
-
-
-def _write_csv(path: Path, rows: Sequence[Mapping]) -> None:
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in keys})
-
-
-def write_outputs(result: CampaignResult, out: str | Path, command: str | None = None) -> dict[str, Path]:
-    """Write ``<name>.csv`` (every row), ``<name>_summary.csv``, ``<name>.json`` and ``<name>.png`` in ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    n = result.campaign.name
-    paths = {"rows": out / f"{n}.csv", "summary": out / f"{n}_summary.csv", "json": out / f"{n}.json",
-             "plot": out / f"{n}.png"}
-    _write_csv(paths["rows"], result.rows)
-    _write_csv(paths["summary"], result.summary)
-    from .model import _jsonable
-
-    doc = {"campaign": n, "title": result.campaign.title, "quick": result.campaign.quick,
-           "command": command, "executor": result.executor, "seconds": result.seconds, "machine": result.machine,
-           "trials": list(result.campaign.trials), "summary": list(result.summary), "rows": list(result.rows)}
-    paths["json"].write_text(json.dumps(_jsonable(doc), indent=1))
-    plot_campaign(result, paths["plot"])
-    return paths
-
-
-# -- plots ------------------------------------------------------------------------------------------------
-def plot_campaign(result: CampaignResult, path: str | Path | None = None):
-    """The campaign's figure (matplotlib ``Figure``), saved as PNG when ``path`` is given."""
-    import matplotlib
-
-    if path is not None:
-        matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    name, rows = result.campaign.name, [r for r in result.rows if not r.get("error")]
-    methods = sorted({r["method"] for r in result.rows})
-    colors = {"svd": "tab:orange", "graph": "tab:blue", "graph+drift": "tab:green"}
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    if name == "paper":
-        rows = [r for r in rows if r.get("noise", "default") == "default"]
-        for ax, key, scale, label in ((axes[0], "final_position_error_m", 1e3, "final position error [mm]"),
-                                      (axes[1], "final_rotation_error_deg", 1.0, "final rotation error [deg]")):
-            data = [_vals([r for r in rows if r["method"] == m], key, scale) for m in methods]
-            for i, (m, d) in enumerate(zip(methods, data)):
-                if d.size:
-                    ax.boxplot([d], positions=[i], widths=0.5)
-                    ax.plot(np.full(d.size, i) + 0.08 * np.linspace(-1, 1, d.size), d, "o",
-                            color=colors.get(m, "k"), alpha=0.7)
-            ax.set_xticks(range(len(methods)), methods)
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-        fig.suptitle("Final pose error per seed (bottle, default noise)")
-    elif name == "sweep":
-        for ax, axis, xkey, xlabel in ((axes[0], "noise", "noise_scale", "diode noise [x default sigma]"),
-                                       (axes[1], "rate", "rate", "sample rate [Hz]")):
-            for m in methods:
-                pts = [d for d in result.summary if d["axis"] == axis and d["method"] == m
-                       and d["median_final_position_mm"] is not None]
-                if pts:
-                    ax.plot([d[xkey] for d in pts], [d["median_final_position_mm"] for d in pts], "o-",
-                            color=colors.get(m, "k"), label=m)
-            ax.set_xlabel(xlabel)
-            ax.set_ylabel("median final position error [mm]")
-            if ax.lines:
-                from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
-
-                xs = sorted({float(x) for line in ax.lines for x in line.get_xdata()})
-                ax.set_xscale("log")
-                ax.set_yscale("log")
-                ax.set_xticks(xs, [f"{x:g}" for x in xs])
-                ax.xaxis.set_minor_formatter(NullFormatter())
-                ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
-                ax.yaxis.set_major_formatter(ScalarFormatter())
-                ax.yaxis.set_minor_formatter(NullFormatter())
-                ax.grid(alpha=0.3, which="both")
-                ax.legend()
-            else:
-                ax.text(0.5, 0.5, "not in this run", ha="center", va="center", transform=ax.transAxes)
-        fig.suptitle("Accuracy against noise and sample rate (bottle, 10 grasps)")
-    elif name == "nees":
-        from scipy.stats import chi2
-
-        hist_noise = "gaussian" if any(r.get("noise") == "gaussian" for r in rows) else None
-        for m in methods:
-            e = _vals([r for r in rows if r["method"] == m and (hist_noise is None or r.get("noise") == hist_noise)],
-                      "final_pose_nees")
-            if e.size:
-                axes[0].hist(np.clip(e, 0, 60), bins=30, range=(0, 60), density=True, alpha=0.5,
-                             color=colors.get(m, "k"), label=f"{m} (mean {e.mean():.1f})")
-        x = np.linspace(0, 60, 300)
-        axes[0].plot(x, chi2.pdf(x, 6), "k-", label="chi-square, 6 dof")
-        axes[0].set_xlabel(f"final pose NEES ({hist_noise or 'all'} noise; clipped at 60)")
-        axes[0].legend()
-        labels = []
-        for i, d in enumerate([d for d in result.summary if d["mean_nees"] is not None]):
-            labels.append(f"{d['method']}\n{d.get('noise')}")
-            axes[1].errorbar([i], [6.0], yerr=[[6.0 - d["interval_low"]], [d["interval_high"] - 6.0]], fmt="none",
-                             ecolor="gray", capsize=8)
-            axes[1].plot([i], [d["mean_nees"]], "o", color=colors.get(d["method"], "k"), ms=9)
-        axes[1].set_xticks(range(len(labels)), labels)
-        axes[1].set_yscale("log")
-        from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
-
-        axes[1].yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
-        axes[1].yaxis.set_major_formatter(ScalarFormatter())
-        axes[1].yaxis.set_minor_formatter(NullFormatter())
-        axes[1].set_ylabel("mean NEES (gray: 95 % interval if honest)")
-        fig.suptitle("Covariance honesty of the final pose")
-    elif name == "speed":
-        for ax, key, label in ((axes[0], "wall_s", "reconstruction wall time [s]"),
-                               (axes[1], "peak_rss_mb", "peak resident memory [MiB]")):
-            for m in methods:
-                pts = [d for d in result.summary if d["method"] == m and d[key] is not None]
-                if pts:
-                    ax.plot([d["duration_s"] for d in pts], [d[key] for d in pts], "o-", color=colors.get(m, "k"), label=m)
-            ax.set_xlabel("recording length [s] at 480 Hz")
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-            if ax.lines:
-                ax.legend()
-        fig.suptitle("Speed against recording length")
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
-
-
-if __name__ == "__main__":  # pragma: no cover - the speed campaign's fresh worker process
-    if sys.argv[1:] == ["--child"]:
-        sys.exit(_child_main())
-    sys.exit("usage: python -m dualgrasp_fg.bench --child  (reads a job as JSON on stdin)")

@@ -55,7 +55,7 @@ def solver_table(results: dict) -> str:
     """Solver statistics and final pose of each method (for a recording without ground truth)."""
     import numpy as np
 
-    from ..evaluate import _text_table, rotation_angle_deg
+    from ..evaluate import text_table, rotation_angle_deg
 
     rows = [["", *results]]
 
@@ -74,7 +74,7 @@ def solver_table(results: dict) -> str:
         lambda r: f"{float(rotation_angle_deg(np.eye(3), r.model.final_world_T_object[:3, :3])):.2f}")
     row("contact points", lambda r: str(len(r.model.contact_cloud()[0])))
     row("bodies", lambda r: str(len(r.model.bodies)))
-    text = _text_table(rows)
+    text = text_table(rows)
     names = list(results)
     if len(names) >= 2:
         a, b = (results[n][0].model.final_world_T_object for n in names[:2])
@@ -94,9 +94,9 @@ def run(args) -> int:
         if rec.truth is not None:
             print(json.dumps({m: met for m, (_, met) in results.items()}))
         else:
-            from ..model import _jsonable
+            from ..model import jsonable
 
-            print(json.dumps({m: _jsonable(r.model.to_dict()["solver"]) for m, (r, _) in results.items()}))
+            print(json.dumps({m: jsonable(r.model.to_dict()["solver"]) for m, (r, _) in results.items()}))
         return 0
     if rec.truth is not None:
         print(f"{args.recording}: metrics against the ground truth")

@@ -36,7 +36,7 @@ def run(args) -> int:
     from ..errors import DualgraspError
     from ..evaluate import metrics_table
     from ..io import save_recording
-    from ..model import _jsonable, save_model
+    from ..model import jsonable, save_model
     from .compare import compare
 
     try:
@@ -75,7 +75,7 @@ def run(args) -> int:
             plt.close(fig)
             written.append(out / f"figure_{method}.png")
     metrics = {m: met for m, (_, met) in results.items()}
-    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=1))
+    (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=1))
     written.append(out / "metrics.json")
     print(f"{spec['object']} exploration, seed {spec['seed']}: {len(rec.truth.grasps)} grasps, "
           f"{rec.duration:.1f} s at {rec.rate:.0f} Hz; errors against the ground truth")

@@ -83,13 +83,14 @@ def summarise(rec, condition: bool = False) -> dict:
     else:
         th = contact_thresholds(rec)
         contacts = detect_contacts(rec, thresholds=th)
-        from ..timeline import _channel_name, _runs
+        from .._arrays import runs
+        from ..timeline import channel_name
 
         for h in range(2):
             for f, finger in enumerate(FINGERS):
                 x = rec.fsr[:, h, f]
-                s, _ = _runs(contacts[:, h, f])
-                fsr.append({"hand": HANDS[h], "finger": finger, "name": _channel_name(rec.layout, h, f),
+                s, _ = runs(contacts[:, h, f])
+                fsr.append({"hand": HANDS[h], "finger": finger, "name": channel_name(rec.layout, h, f),
                             "min": float(x.min()), "max": float(x.max()), "off": _num(th.off[h, f]),
                             "on": _num(th.on[h, f]), "contacts": int(s.size),
                             "contact_fraction": float(contacts[:, h, f].mean())})
