@@ -11,6 +11,7 @@ from .errors import *  # noqa: F401,F403  (the exception hierarchy)
 from .layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, load_layout
 from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
 from .io import RecordingFile, RecordingWriter, load_recording, save_recording
+from .readers import read_recording, reader_extensions, register_reader
 from .model import ObjectModel, load_model, save_model
 from .timeline import Timeline, timeline_from_truth
 from .pipeline import Reconstruction, reconstruct
@@ -47,6 +48,9 @@ __all__ = [
     "RecordingWriter",
     "load_recording",
     "save_recording",
+    "read_recording",
+    "reader_extensions",
+    "register_reader",
     "ObjectModel",
     "load_model",
     "save_model",

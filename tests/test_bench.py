@@ -202,7 +202,7 @@ def test_peak_memory_of_a_child_is_its_own_not_its_parents():
     """A child forked from a process with a big peak reports its own, small peak (ru_maxrss would not)."""
     big = np.ones(400 * 2**20 // 8)  # 400 MiB in this process
     big[::4096] = 2.0
-    code = "from dualgrasp_fg.bench import _peak_rss_mb; print(_peak_rss_mb())"
+    code = "from dualgrasp_fg.bench.campaigns import _peak_rss_mb; print(_peak_rss_mb())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     del big
     assert float(out) < 300
@@ -220,7 +220,7 @@ def test_partial_results_are_kept_as_trials_finish(tmp_path):
 def test_speed_child_gets_the_launching_shells_thread_and_malloc_settings(monkeypatch):
     """A Dask nanny sets MALLOC_TRIM_THRESHOLD_ and one-thread BLAS in its workers; the timed child must not
     inherit them (they slow the graph solve by ~15 %), but what the launching shell had."""
-    from dualgrasp_fg import bench
+    from dualgrasp_fg.bench import campaigns as bench
 
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
@@ -236,3 +236,28 @@ def test_speed_child_gets_the_launching_shells_thread_and_malloc_settings(monkey
     assert launch == bench._ENV_AT_IMPORT
     if bench._ENV_AT_IMPORT["OMP_NUM_THREADS"] != "1":
         assert launch["OMP_NUM_THREADS"] != "1"
+
+
+_NO_DASK = "import sys; sys.modules['dask'] = None; sys.modules['distributed'] = None\n"
+
+
+def test_the_core_and_every_other_command_work_without_dask(tmp_path):
+    """Dask is the ``bench`` extra: with it unimportable the library, the CLI's parser and a non-bench command
+    work, and ``dualgrasp bench`` says in one line what to install (exit 1)."""
+    code = _NO_DASK + (
+        "import dualgrasp_fg, dualgrasp_fg.bench\n"
+        "from dualgrasp_fg.cli import build_parser, main\n"
+        "build_parser()\n"
+        f"rc = main(['simulate', '--object', 'bottle', '--seed', '0', '--rate', '25', '--grasps', '4', "
+        f"'--out', {str(tmp_path / 'r.h5')!r}])\n"
+        f"rc += main(['info', {str(tmp_path / 'r.h5')!r}])\n"
+        "assert 'distributed' not in sys.modules or sys.modules['distributed'] is None\n"
+        "print('RC', rc)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "RC 0" in r.stdout
+    code = _NO_DASK + "from dualgrasp_fg.cli import main; sys.exit(main(['bench', '--campaign', 'paper', '--quick']))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert "pip install 'dualgrasp_fg[bench]'" in r.stderr

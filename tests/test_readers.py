@@ -615,7 +615,7 @@ def test_xdf_cut_short_keeps_the_complete_chunks(tmp_path):
 # -- dispatch, writers' inputs, the simulator ------------------------------------------------------------------
 
 def test_read_recording_dispatches_by_extension(tmp_path):
-    from dualgrasp_fg.cli._common import read_recording
+    from dualgrasp_fg import read_recording
 
     rec = glove_recording(T=40)
     dc3d.write(rec, tmp_path / "a.c3d")
@@ -623,6 +623,84 @@ def test_read_recording_dispatches_by_extension(tmp_path):
     for name in ("a.c3d", "a.csv"):
         back = read_recording(tmp_path / name)
         assert max_err(back.diodes, rec.diodes) < 1e-12 and back.meta["source"] == str(tmp_path / name)
+
+
+def test_read_recording_errors_name_the_file_and_the_supported_extensions(tmp_path):
+    from dualgrasp_fg import read_recording, reader_extensions
+
+    assert {".h5", ".hdf5", ".c3d", ".tsv", ".csv", ".xdf", ".xdfz"} <= set(reader_extensions())
+    with pytest.raises(ReaderError, match=r"x\.trc: unknown extension '\.trc'; supported: .*\.c3d.*\.h5"):
+        read_recording(tmp_path / "x.trc")
+    with pytest.raises(ReaderError, match=r"nope\.c3d: no such file"):
+        read_recording(tmp_path / "nope.c3d")
+    (tmp_path / "a.csv").write_text("t\n")
+    with pytest.raises(ReaderError, match="layout must be a path to a LAYOUT.toml or a GloveLayout"):
+        read_recording(tmp_path / "a.csv", layout=3)
+
+
+def test_read_recording_takes_a_layout_object_or_a_path(tmp_path):
+    from dualgrasp_fg import read_recording
+
+    rec = glove_recording(T=40)
+    dcsv.write(rec, tmp_path / "a.csv")
+    (tmp_path / "L.toml").write_text("")
+    assert read_recording(tmp_path / "a.csv", default_layout()).layout == default_layout()
+    assert read_recording(tmp_path / "a.csv", tmp_path / "L.toml").layout == load_layout(tmp_path / "L.toml")
+
+
+def _reader_of_the_test(path, layout):
+    return dataclasses.replace(glove_recording(T=20), meta={"source": str(path), "layout_given": "yes" if layout is not None else "no"})
+
+
+def test_register_reader_adds_a_format(tmp_path, monkeypatch):
+    from dualgrasp_fg import read_recording, readers, register_reader
+
+    monkeypatch.setattr(readers, "_REGISTERED", {})
+    (tmp_path / "a.TRC").write_text("whatever")
+    register_reader("trc", _reader_of_the_test)
+    back = read_recording(tmp_path / "a.TRC", default_layout())
+    assert dict(back.meta) == {"source": str(tmp_path / "a.TRC"), "layout_given": "yes"} and back.n_frames == 20
+    assert ".trc" in readers.reader_extensions()
+    with pytest.raises(ValueError, match="already known"):
+        register_reader(".c3d", _reader_of_the_test)
+    register_reader(".C3D", _reader_of_the_test, replace=True)
+    (tmp_path / "b.c3d").write_text("not a c3d")
+    assert read_recording(tmp_path / "b.c3d").meta["layout_given"] == "no"
+    with pytest.raises(TypeError, match="must be callable"):
+        register_reader(".x", "not a function")
+
+
+def test_installed_entry_points_give_readers_and_the_project_table_matches_pyproject(tmp_path, monkeypatch):
+    """The project's drivers are entry points (pyproject); the fallback table is the same, and an installed
+    entry point wins over it; a reader that cannot be imported is one clear error naming the file."""
+    import tomllib
+    from importlib.metadata import EntryPoint
+
+    from dualgrasp_fg import read_recording, readers
+
+    doc = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert doc["project"]["entry-points"][readers.ENTRY_POINT_GROUP] == readers.PROJECT_READERS
+    group = readers.ENTRY_POINT_GROUP
+    eps = [EntryPoint(name="trc", value="tests.test_readers:_reader_of_the_test", group=group),
+           EntryPoint(name="c3d", value="tests.test_readers:_reader_of_the_test", group=group),
+           EntryPoint(name="gone", value="no_such_module_anywhere:read", group=group)]
+    monkeypatch.setattr(readers, "entry_points", lambda group: [e for e in eps if e.group == group])
+    for name in ("a.trc", "a.c3d", "a.gone"):
+        (tmp_path / name).write_text("x")
+    assert read_recording(tmp_path / "a.trc").n_frames == 20
+    assert read_recording(tmp_path / "a.c3d").meta["layout_given"] == "no"
+    with pytest.raises(DualgraspError, match=r"a\.gone: the gone reader .* is not available in this installation"):
+        read_recording(tmp_path / "a.gone")
+
+
+def test_read_recording_of_hdf5_names_the_given_file_and_keeps_the_origin(tmp_path):
+    from dualgrasp_fg import read_recording, save_recording
+
+    rec = dataclasses.replace(glove_recording(T=30), meta={"source": "/elsewhere/orig.c3d"})
+    save_recording(rec, tmp_path / "r.h5")
+    back = read_recording(tmp_path / "r.h5")
+    assert back.meta["source"] == str(tmp_path / "r.h5") and back.meta["origin"] == "/elsewhere/orig.c3d"
+    assert read_recording(tmp_path / "r.h5", default_layout()).layout == default_layout()
 
 
 def test_writers_reject_non_recordings(tmp_path):

@@ -85,7 +85,7 @@ def solver_table(results: dict) -> str:
 
 def run(args) -> int:
     from ..evaluate import metrics_table
-    from ._common import read_recording
+    from ..readers import read_recording
 
     methods = parse_methods(args.methods)
     rec = read_recording(args.recording, args.layout)

@@ -26,7 +26,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..evaluate import evaluate, metrics_table
     from ..model import load_model
-    from ._common import read_recording
+    from ..readers import read_recording
 
     model = load_model(args.model)
     rec = read_recording(args.truth)

@@ -6,7 +6,8 @@ import json
 
 import numpy as np
 
-from ._common import add_quiet, read_recording
+from ..readers import read_recording
+from ._common import add_quiet
 
 
 def register(sub) -> None:

@@ -81,7 +81,7 @@ def run(args) -> int:
         over["graph"] = GraphParams(drift=True)
     params = dataclasses.replace(LiveParams(), **over)
     if args.fsr_from:
-        from ._common import read_recording
+        from ..readers import read_recording
 
         params = params.with_thresholds_of(read_recording(args.fsr_from, args.layout))
         if not args.quiet:

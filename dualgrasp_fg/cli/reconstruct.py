@@ -69,7 +69,7 @@ def register(sub) -> None:
 
 def _calibration_session(path: str, layout: str | None):
     from ..recording import CalibrationSession
-    from ._common import read_recording
+    from ..readers import read_recording
 
     cal = read_recording(path, layout)
     if cal.calibration is not None:
@@ -84,7 +84,7 @@ def run(args) -> int:
     from ..geometry import rotation_angle
     from ..model import save_model
     from ..pipeline import reconstruct
-    from ._common import read_recording
+    from ..readers import read_recording
 
     out = Path(args.out)
     if not out.parent.exists():

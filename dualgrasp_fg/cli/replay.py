@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from ._common import add_quiet, read_recording
+from ..readers import read_recording
+from ._common import add_quiet
 
 
 def register(sub) -> None:
