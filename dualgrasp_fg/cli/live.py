@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from ._common import add_quiet
 
 
@@ -46,13 +48,10 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import dataclasses
-    import json
-    from pathlib import Path
     import signal
     import sys
     import threading
-    import time
+    from pathlib import Path
 
     import numpy as np
 
@@ -64,7 +63,6 @@ def run(args) -> int:
         raise StreamError(f"{args.record}: already exists; choose another name or pass --force to overwrite it")
     from ..estimate.live import LiveParams, LiveReconstructor
     from ..layout import load_layout
-    from ..model import save_model
 
     lsl.configure(network=args.network)
     layout = load_layout(args.layout) if args.layout else None
@@ -94,37 +92,62 @@ def run(args) -> int:
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     src = lsl.LslSource(name=args.name, source_id=args.source_id, layout=layout, timeout=args.timeout)
     live = LiveReconstructor(rate=src.rate if src.rate > 0 else 480.0, params=params)
-    writer = None
-    t0 = None
-    lag_log: list[tuple[float, float]] = []  # (stream seconds, seconds the processed frames lag behind the clock)
-    last_png = last_log = time.monotonic()
-    png_seconds = []
-    latency = params.latency_frames / live.rate
     if not args.quiet:
-        print(f"live: receiving {src.mocap_info['name']!r} and {src.fsr_info['name']!r} at "
+        print(f"live: receiving {src.mocap_info['name']!r} and {(src.fsr_info or {}).get('name')!r} at "
               f"{src.rate:.0f} Hz", file=sys.stderr, flush=True)
+    log = _receive(args, src, live, viewer, stop, _Log(latency=params.latency_frames / live.rate))
+    model = _finish(args, live, viewer, log)
+    report = _report(live, model, log, params)
+    if args.report:
+        import json
+
+        with open(args.report, "w") as fh:
+            json.dump(report, fh, indent=1)
+    if not args.quiet:
+        _print_summary(args, live, model, report)
+    return 0
+
+
+@dataclasses.dataclass
+class _Log:
+    """What the receiving loop measured: the stream's first time stamp, the lag and the PNG rewrite times."""
+
+    latency: float  # [s] the front end's fixed latency (its look-ahead), not counted as lag
+    t0: float | None = None  # [s] LSL clock of the first frame
+    lag: list[tuple[float, float]] = dataclasses.field(default_factory=list)  # (stream s, s behind the clock)
+    png_seconds: list[float] = dataclasses.field(default_factory=list)
+
+
+def _receive(args, src, live, viewer, stop, log: _Log) -> _Log:
+    """Push every block of the streams into ``live`` (and ``--record``), logging the lag and showing snapshots."""
+    import time
+
+    from drivers import lsl
+
+    writer = None
+    last_png = last_log = time.monotonic()
     try:
         for b in src.blocks(duration=args.duration, idle=args.idle, stop=stop):
-            if t0 is None:
-                t0 = float(b.t[0])
+            if log.t0 is None:
+                log.t0 = float(b.t[0])
                 if args.record:
                     from ..io import RecordingWriter
 
-                    writer = RecordingWriter(args.record, meta={"source": "dualgrasp live", "lsl_t0": repr(t0)},
+                    writer = RecordingWriter(args.record, meta={"source": "dualgrasp live", "lsl_t0": repr(log.t0)},
                                              rate=src.rate, overwrite=True)  # checked before connecting
             if writer is not None:
-                writer.append(b.t - t0, b.diodes, b.fsr)
-            live.push(b.t - t0, b.diodes, b.fsr)
+                writer.append(b.t - log.t0, b.diodes, b.fsr)
+            live.push(b.t - log.t0, b.diodes, b.fsr)
             now = time.monotonic()
             if now - last_log >= 0.5 and live.stats.frames_processed:
                 # how far the processed frames are behind the stream, beyond the front end's fixed latency
-                behind = lsl.local_clock() - (t0 + live.processed_time) - latency
-                lag_log.append((live.processed_time, behind))
+                behind = lsl.local_clock() - (log.t0 + live.processed_time) - log.latency
+                log.lag.append((live.processed_time, behind))
                 last_log = now
             if (args.png or viewer) and now - last_png >= args.png_every:
                 snap = live.snapshot()
                 if args.png:
-                    png_seconds.append(_write_png(snap, args.png))
+                    log.png_seconds.append(_write_png(snap, args.png))
                 if viewer is not None:
                     viewer.show(snap)
                 last_png = time.monotonic()
@@ -132,7 +155,17 @@ def run(args) -> int:
         src.close()
         if writer is not None:
             writer.close()
-    if t0 is None:
+    return log
+
+
+def _finish(args, live, viewer, log: _Log):
+    """The final model (with its features where they can be extracted), shown and written."""
+    import sys
+
+    from ..errors import DualgraspError, StreamError
+    from ..model import save_model
+
+    if log.t0 is None:
         raise StreamError("live: no frame arrived from the streams")
     model = live.finish()
     try:
@@ -143,16 +176,23 @@ def run(args) -> int:
         if not args.quiet:
             print(f"live: features not extracted ({exc})", file=sys.stderr)
     if args.png:
-        png_seconds.append(_write_png(model, args.png))
+        log.png_seconds.append(_write_png(model, args.png))
     if viewer is not None:
         viewer.show(model)
     if args.out:
         save_model(model, args.out)
+    return model
+
+
+def _report(live, model, log: _Log, params) -> dict:
+    """The run's timing (``--report``): solve load, window sizes and the lag behind the stream over time."""
+    import numpy as np
+
     st = live.stats
-    lags = np.array([x[1] for x in lag_log]) if lag_log else np.zeros(1)
-    times = np.array([x[0] for x in lag_log]) if lag_log else np.zeros(1)
-    slope = float(np.polyfit(times, lags, 1)[0]) if len(lag_log) >= 3 else float("nan")
-    report = {
+    lags = np.array([x[1] for x in log.lag]) if log.lag else np.zeros(1)
+    times = np.array([x[0] for x in log.lag]) if log.lag else np.zeros(1)
+    slope = float(np.polyfit(times, lags, 1)[0]) if len(log.lag) >= 3 else float("nan")
+    return {
         "frames": st.frames_in, "held_frames": st.held_frames, "grasps": len(model.grasps),
         "stream_seconds": float(live.processed_time), "busy_seconds": st.busy_seconds,
         "busy_fraction": st.busy_seconds / max(float(live.processed_time), 1e-9),
@@ -162,20 +202,22 @@ def run(args) -> int:
         "batch_seconds": params.batch_seconds,
         "lag_seconds_max": float(lags.max()), "lag_seconds_median": float(np.median(lags)),
         "lag_seconds_last": float(lags[-1]), "lag_slope_s_per_s": slope,
-        "front_end_latency_s": latency, "png_seconds_mean": float(np.mean(png_seconds)) if png_seconds else None,
-        "lag_log": lag_log, "problems": list(st.problems),
+        "front_end_latency_s": log.latency,
+        "png_seconds_mean": float(np.mean(log.png_seconds)) if log.png_seconds else None,
+        "lag_log": log.lag, "problems": list(st.problems),
     }
-    if args.report:
-        with open(args.report, "w") as fh:
-            json.dump(report, fh, indent=1)
-    if not args.quiet:
-        print(f"live: {st.frames_in} frames, {len(model.grasps)} grasps, solve busy {report['busy_fraction']:.0%} of "
-              f"real time; behind the stream by {report['lag_seconds_median'] * 1e3:.0f} ms (median), "
-              f"{report['lag_seconds_max'] * 1e3:.0f} ms (max), trend {slope * 1e3:+.2f} ms/s"
-              + (f"; model {args.out}" if args.out else ""), file=sys.stderr)
-        for p in st.problems:
-            print(f"live: note: {p}", file=sys.stderr)
-    return 0
+
+
+def _print_summary(args, live, model, report: dict) -> None:
+    import sys
+
+    st = live.stats
+    print(f"live: {st.frames_in} frames, {len(model.grasps)} grasps, solve busy {report['busy_fraction']:.0%} of "
+          f"real time; behind the stream by {report['lag_seconds_median'] * 1e3:.0f} ms (median), "
+          f"{report['lag_seconds_max'] * 1e3:.0f} ms (max), trend {report['lag_slope_s_per_s'] * 1e3:+.2f} ms/s"
+          + (f"; model {args.out}" if args.out else ""), file=sys.stderr)
+    for p in st.problems:
+        print(f"live: note: {p}", file=sys.stderr)
 
 
 def _write_png(model, path) -> float:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from ._common import add_quiet
 
@@ -68,8 +69,8 @@ def register(sub) -> None:
 
 
 def _calibration_session(path: str, layout: str | None):
-    from ..recording import CalibrationSession
     from ..readers import read_recording
+    from ..recording import CalibrationSession
 
     cal = read_recording(path, layout)
     if cal.calibration is not None:
@@ -78,12 +79,8 @@ def _calibration_session(path: str, layout: str | None):
 
 
 def run(args) -> int:
-    import numpy as np
-
     from ..errors import DualgraspError
-    from ..geometry import rotation_angle
     from ..model import save_model
-    from ..pipeline import reconstruct
     from ..readers import read_recording
 
     out = Path(args.out)
@@ -92,7 +89,7 @@ def run(args) -> int:
     if args.figure and not Path(args.figure).parent.exists():
         raise DualgraspError(f"--figure {args.figure}: the folder {Path(args.figure).parent} does not exist")
     est_params = None
-    graph_fields = {}
+    graph_fields: dict[str, Any] = {}
     if args.drift:
         graph_fields["drift"] = True
     if args.weak_handover is not None:
@@ -116,6 +113,21 @@ def run(args) -> int:
     if not args.quiet:
         print(f"reconstructing {args.recording} ({rec.n_frames} frames, {rec.duration:.1f} s) with {args.method} ...",
               file=sys.stderr)
+    result = _reconstruct_with_progress(args, rec, session, est_params)
+    save_model(result.model, out)
+    if args.figure:
+        from ..plot import plot_model
+
+        plot_model(result.model, args.figure)
+    if not args.quiet:
+        print("\n".join(_summary_lines(args, out, result)))
+    return 0
+
+
+def _reconstruct_with_progress(args, rec, session, est_params):
+    """:func:`dualgrasp_fg.pipeline.reconstruct`, with a bar of its stages on a terminal."""
+    from ..pipeline import reconstruct
+
     bar = None
     if not args.quiet and sys.stderr.isatty():
         from tqdm import tqdm
@@ -128,37 +140,38 @@ def run(args) -> int:
             bar.update(1)
 
     try:
-        result = reconstruct(rec, args.method, condition=not args.no_condition, calibration_session=session,
-                             table_plane=args.table_plane, progress=on_stage, estimator_params=est_params)
+        return reconstruct(rec, args.method, condition=not args.no_condition, calibration_session=session,
+                           table_plane=args.table_plane, progress=on_stage, estimator_params=est_params)
     finally:
         if bar is not None:
             bar.close()
-    model = result.model
-    save_model(model, out)
-    if args.figure:
-        from ..plot import plot_model
 
-        plot_model(model, args.figure)
-    if not args.quiet:
-        T = model.final_world_T_object
-        n_contacts = len(model.contact_cloud()[0])
-        carried = model.solver.extra.get("carried_frames")
-        lines = [
-            f"{out}: {model.method} model, {len(model.grasps)} grasps, {n_contacts} contact points, "
-            f"{len(model.bodies)} bodies, {len(model.frames)} held frames",
-            f"final pose (t={model.t[-1]:.3f} s): position {np.array2string(T[:3, 3], precision=4)} m, "
-            f"rotation {np.degrees(float(rotation_angle(T[:3, :3]))):.2f} deg from the first held frame",
-            f"calibration: {'table-touch session' if result.calibration is not None else 'default offsets'}; "
-            f"estimator {model.solver.seconds:.2f} s, pipeline {float(model.meta.get('pipeline_seconds', float('nan'))):.2f} s"
-            + (f"; {carried} frames carried (too few diodes)" if carried else ""),
-        ]
-        for problem in result.timeline.problems:
-            lines.append(f"timeline: {problem}")
-        for note in (result.calibration.notes if result.calibration is not None else ()):
-            lines.append(f"calibration: {note}")
-        for note in model.solver.extra.get("notes") or ():
-            lines.append(f"{model.method}: {note}")
-        if args.figure:
-            lines.append(f"figure: {args.figure}")
-        print("\n".join(lines))
-    return 0
+
+def _summary_lines(args, out: Path, result) -> list[str]:
+    """What ``reconstruct`` prints: the model's size, its final pose, the calibration and every note."""
+    import numpy as np
+
+    from ..geometry import rotation_angle
+
+    model = result.model
+    T = model.final_world_T_object
+    n_contacts = len(model.contact_cloud()[0])
+    carried = model.solver.extra.get("carried_frames")
+    lines = [
+        f"{out}: {model.method} model, {len(model.grasps)} grasps, {n_contacts} contact points, "
+        f"{len(model.bodies)} bodies, {len(model.frames)} held frames",
+        f"final pose (t={model.t[-1]:.3f} s): position {np.array2string(T[:3, 3], precision=4)} m, "
+        f"rotation {np.degrees(float(rotation_angle(T[:3, :3]))):.2f} deg from the first held frame",
+        f"calibration: {'table-touch session' if result.calibration is not None else 'default offsets'}; "
+        f"estimator {model.solver.seconds:.2f} s, pipeline {float(model.meta.get('pipeline_seconds', float('nan'))):.2f} s"
+        + (f"; {carried} frames carried (too few diodes)" if carried else ""),
+    ]
+    for problem in result.timeline.problems:
+        lines.append(f"timeline: {problem}")
+    for note in (result.calibration.notes if result.calibration is not None else ()):
+        lines.append(f"calibration: {note}")
+    for note in model.solver.extra.get("notes") or ():
+        lines.append(f"{model.method}: {note}")
+    if args.figure:
+        lines.append(f"figure: {args.figure}")
+    return lines
