@@ -7,14 +7,14 @@ tangents are GTSAM's (rotation, then translation).
 
 __version__ = "0.1.0"
 
-from .errors import *  # noqa: F401,F403  (the exception hierarchy)
-from .layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, load_layout
-from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
+from .errors import *  # noqa: F403  (the exception hierarchy)
 from .io import RecordingFile, RecordingWriter, load_recording, save_recording
-from .readers import read_recording, reader_extensions, register_reader
+from .layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, load_layout
 from .model import ObjectModel, load_model, save_model
-from .timeline import Timeline, timeline_from_truth
 from .pipeline import Reconstruction, reconstruct
+from .readers import read_recording, reader_extensions, register_reader
+from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
+from .timeline import Timeline, timeline_from_truth
 
 
 def evaluate_model(result, truth_recording, **kwargs):

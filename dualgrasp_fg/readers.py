@@ -74,7 +74,7 @@ def read_hdf5(path: Path, layout: GloveLayout | None = None) -> Recording:
     meta = {**rec.meta, "source": str(path)}
     if rec.meta.get("source") and rec.meta.get("source") != str(path):
         meta["origin"] = rec.meta["source"]
-    return dataclasses.replace(rec, meta=meta, **({"layout": layout} if layout is not None else {}))
+    return dataclasses.replace(rec, meta=meta, layout=rec.layout if layout is None else layout)
 
 
 def _sources() -> dict[str, Reader | EntryPoint]:
@@ -118,7 +118,7 @@ def _layout(layout: str | os.PathLike | GloveLayout | None) -> GloveLayout | Non
     if layout is None or isinstance(layout, GloveLayout):
         return layout
     if isinstance(layout, (str, os.PathLike)):
-        return load_layout(layout) if str(layout) else None
+        return load_layout(Path(layout)) if str(layout) else None
     raise ReaderError(f"layout must be a path to a LAYOUT.toml or a GloveLayout, got {type(layout).__name__}")
 
 

@@ -1,4 +1,4 @@
-"""Simulated dual-hand demonstrations with ground truth (issue 3).
+"""Simulated dual-hand demonstrations with ground truth.
 
 >>> from drivers.sim import simulate
 >>> rec = simulate("drill", seed=0, rate=480.0, grasps=10, noise="default")   # doctest: +SKIP

@@ -35,7 +35,6 @@ imports a driver: :func:`simulate_trial` imports ``drivers.sim`` explicitly when
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import importlib
 import json
@@ -47,10 +46,9 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
-
-import numpy as np
+from typing import Any
 
 from ..errors import DualgraspError
 
@@ -493,36 +491,32 @@ def run_trials(fn: str | Callable, trials: Sequence[Mapping[str, Any]], *, clien
 
         bar = tqdm(total=len(trials), desc=desc or "trials", leave=False, file=sys.stderr)
     results: list[list[dict] | None] = [None] * len(trials)
+
+    def done(i: int, rows: list[dict]) -> None:
+        results[i] = rows
+        if on_result is not None:
+            on_result(i, rows)
+        if bar is not None:
+            bar.update(1)
+
     try:
         if client is None:
             for i, t in enumerate(trials):
-                results[i] = f(t)
-                if on_result is not None:
-                    on_result(i, results[i])
-                if bar is not None:
-                    bar.update(1)
+                done(i, f(t))
         else:
-            from distributed import as_completed
-
             import uuid
+
+            from distributed import as_completed
 
             run = uuid.uuid4().hex[:8]  # a fresh key per run: never a cached result of an earlier run
             keys = [f"{getattr(f, '__name__', 'trial')}-{desc}-{i}-{_spec_token(t)}-{run}" for i, t in enumerate(trials)]
             if exclusive:
                 for i, t in enumerate(trials):
-                    results[i] = client.submit(f, t, key=keys[i], pure=False).result()
-                    if on_result is not None:
-                        on_result(i, results[i])
-                    if bar is not None:
-                        bar.update(1)
+                    done(i, client.submit(f, t, key=keys[i], pure=False).result())
             else:
                 futs = {client.submit(f, t, key=keys[i], pure=False): i for i, t in enumerate(trials)}
                 for fut in as_completed(futs):
-                    results[futs[fut]] = fut.result()
-                    if on_result is not None:
-                        on_result(futs[fut], results[futs[fut]])
-                    if bar is not None:
-                        bar.update(1)
+                    done(futs[fut], fut.result())
     finally:
         if bar is not None:
             bar.close()
