@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -74,7 +74,7 @@ def reader_guard(path: Path, kind: str) -> Iterator[None]:
         raise
     except MemoryError:
         raise ReaderError(f"{path}: out of memory while reading it as {kind}; the file is corrupt or too large") from None
-    except Exception as exc:  # noqa: BLE001 - third-party parsers raise anything (AssertionError, struct.error, ...)
+    except Exception as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise ReaderError(
             f"{path}: cannot be read as {kind} ({type(exc).__name__}{': ' + msg if msg else ''}); "

@@ -181,11 +181,11 @@ def _read_c3d_package(path: Path) -> _Raw:
             r = c3d.Reader(fh)
             try:
                 labels = [str(x).strip() for x in r.point_labels]
-            except Exception:  # noqa: BLE001 - no POINT:LABELS parameter
+            except Exception:
                 labels = None
             try:
                 analog_labels = [str(x).strip() for x in r.analog_labels]
-            except Exception:  # noqa: BLE001
+            except Exception:
                 analog_labels = None
             unit_param = r.get("POINT:UNITS")
             units = unit_param.string_value.strip() if unit_param is not None else None
@@ -225,7 +225,7 @@ def _parse(path: Path) -> _Raw:
         if raw.points.shape[0] > 0 and raw.points.shape[1] > 0:
             return raw
         errors.append(f"ezc3d read {raw.points.shape[0]} frames of {raw.points.shape[1]} markers")
-    except Exception as exc:  # noqa: BLE001 - ezc3d raises RuntimeError/OSError/...; fall back
+    except Exception as exc:
         errors.append(f"ezc3d: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
     try:
         raw = _read_c3d_package(path)
@@ -233,7 +233,7 @@ def _parse(path: Path) -> _Raw:
         if raw.points.shape[0] > 0 and raw.points.shape[1] > 0:
             return raw
         errors.append(f"c3d read {raw.points.shape[0]} frames of {raw.points.shape[1]} markers")
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         errors.append(f"c3d: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
     raise ReaderError(
         f"{path}: cannot be read as C3D ({'; '.join(errors)}); the file is truncated, corrupt or not a C3D file"
@@ -322,7 +322,7 @@ def _to_recording(path: Path, raw: _Raw, layout: GloveLayout, units: str | None)
     fsr = None
     if fsr_map is not None and frames is not None:
         fsr = frames[:, fsr_cols]
-        for (h, f), c in list(fsr_map.items()):
+        for c in list(fsr_map.values()):
             lo = col.get(f"{LO_PREFIX}{fsr_labels[c]}")
             if lo is not None:
                 fsr[:, c] = fsr[:, c] + frames[:, lo]
@@ -425,7 +425,7 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
     try:
         c.write(str(tmp))
         tmp.replace(path)
-    except Exception as exc:  # noqa: BLE001 - ezc3d raises RuntimeError/OSError
+    except Exception as exc:
         tmp.unlink(missing_ok=True)
         raise ReaderError(f"{path}: cannot write the C3D file ({type(exc).__name__}: {exc})") from None
     return path

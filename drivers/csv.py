@@ -100,7 +100,6 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
             f"{path}: line {i + 1} should be the column row (t, <marker>_x, <marker>_y, <marker>_z, FSR names) but "
             f"holds numbers ({head[:40]!r}); add the column row (docs/formats.md)"
         )
-    first_data = i + 2
     body_lines = [ln for ln in lines[i + 1:] if ln.strip() and not ln.startswith("#")]
     time_col = next((k for k, c in enumerate(columns) if c.lower() in _TIME_NAMES), None)
     markers: dict[str, dict[str, int]] = {}

@@ -21,14 +21,14 @@ stream is being recorded, flushing so that a killed recorder leaves a readable f
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import h5py
 import numpy as np
 
 from . import __version__
-from .errors import FileFormatError, DualgraspError
+from .errors import DualgraspError, FileFormatError
 from .layout import GloveLayout, default_layout
 from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
 

@@ -42,8 +42,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import tomllib
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 from .errors import LayoutError
 
@@ -200,8 +200,8 @@ def _norm(label: str) -> str:
 
 
 def _match(labels: Sequence[str], table, n_roles: int) -> dict[tuple[int, int], int]:
-    exact = {}
-    lower = {}
+    exact: dict[str, int] = {}
+    lower: dict[str, int] = {}
     for i, lab in enumerate(labels):
         n = _norm(str(lab))
         exact.setdefault(n, i)

@@ -158,8 +158,8 @@ def plot_model(model: ObjectModel, path: str | Path | None = None, ax=None, titl
         raise PlotError(f"plot_model: expected an ObjectModel, got {type(model).__name__}")
     if not any(len(g.contact_points()) for g in model.grasps):
         raise PlotError(f"plot_model: the {model.method} model has no contact points to plot")
-    from matplotlib.figure import Figure
     import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
+    from matplotlib.figure import Figure
 
     n_un = sum(1 for g in model.grasps if g.body is None)
     default_title = (f"{model.method} model: {len(model.grasps)} grasps, {len(model.bodies)} bodies, "

@@ -16,8 +16,8 @@ Arrays are copied on construction and made read-only; ``dataclasses.replace`` gi
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from types import MappingProxyType
-from typing import Mapping
 
 import numpy as np
 

@@ -6,9 +6,8 @@ import sys
 
 import pytest
 
-import dualgrasp_fg as dg
-
 import drivers.sim as sim
+import dualgrasp_fg as dg
 
 
 def test_model_file_gives_front_end_metrics(tmp_path):

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from hypothesis.extra import numpy as hnp
 
 import dualgrasp_fg as dg
 from dualgrasp_fg.errors import DualgraspError, FileFormatError, LayoutError, RecordingError

@@ -3,7 +3,6 @@ recorder killed with SIGKILL."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -15,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers import lsl
 from dualgrasp_fg import Recording, load_recording, save_recording
 from dualgrasp_fg.errors import StreamError
 from dualgrasp_fg.layout import load_layout
 
-from drivers import lsl
 REPO = Path(__file__).resolve().parents[1]
 
 

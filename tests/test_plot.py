@@ -103,8 +103,9 @@ def test_bad_input_and_paths(tmp_path, drill):
 def test_grasps_placed_by_the_second_pass_are_hollow(tmp_path):
     """A grasp whose thumb was never seen joins its body by the features' second pass: drawn as a hollow
     square in its body's colour, and named in the legend."""
-    from dualgrasp_fg.layout import FINGERS
     from matplotlib.colors import to_rgba
+
+    from dualgrasp_fg.layout import FINGERS
 
     m, *_ = synthetic_drill(0)
     gs = list(m.grasps)

@@ -23,7 +23,7 @@ phone`` to their models. Sizes are those of common household objects (assumption
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 

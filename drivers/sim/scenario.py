@@ -430,7 +430,7 @@ def plan_demonstration(obj, K: int, prm: ScenarioParams, seed: int, duration: fl
         drift_seeds.append(int(r_drift.integers(2**63 - 1)))
     # wrist angles: smooth random processes over the whole demonstration
     wrist = []
-    for h in range(2):
+    for _hand in range(2):
         kt = np.arange(-0.5, total + 1.0, 0.4)
         vals = r_wrist.standard_normal((kt.size, 2)) * np.deg2rad([prm.wrist_flex_deg, prm.wrist_dev_deg])
         wrist.append(CubicSpline(kt, vals, axis=0))
@@ -648,7 +648,7 @@ def sample_frames(plan: Plan, rate: float, drift: float, drift_tau: float = 0.5,
         HD[:, h, :5] = rest_nails
         HN[:, h, :5] = rest_n
         prev_end_pose, prev_end_shape, prev_end_t = plan.rest_poses[h], (rest_nails, rest_n), None
-        for j, (k, g) in enumerate(mine):
+        for k, g in mine:
             t_down = float(np.min(g.down[np.isfinite(g.down)]))
             t_up = float(np.max(g.up[np.isfinite(g.up)]))
             a0 = t_down - prm.approach_time

@@ -6,7 +6,8 @@ Recordings are read with :func:`dualgrasp_fg.read_recording` (the reader registr
 from __future__ import annotations
 
 import sys
-from typing import Iterable, TypeVar
+from collections.abc import Iterable
+from typing import TypeVar
 
 T = TypeVar("T")
 

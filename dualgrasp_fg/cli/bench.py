@@ -1,10 +1,15 @@
-"""``dualgrasp bench``: the accuracy and speed campaigns behind the README's figures, on Dask."""
+"""``dualgrasp bench``: the accuracy and speed campaigns behind the README's figures, on Dask.
+
+Dask is the ``bench`` extra (``pip install 'dualgrasp_fg[bench]'``); without it every campaign still runs
+with ``--serial``, and the Dask runners stop with one line saying what to install.
+"""
 
 from __future__ import annotations
 
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 from ._common import add_quiet
 
@@ -18,7 +23,8 @@ def register(sub) -> None:
         description="Run the benchmark campaigns and write, per campaign, NAME.csv (every trial), "
         "NAME_summary.csv, NAME.json and NAME.png in --out (NAME.partial.jsonl keeps the finished trials "
         "while a campaign runs). Trials run on a local Dask cluster (processes on "
-        "127.0.0.1) unless --scheduler names an existing one, or serially with --serial.",
+        "127.0.0.1) unless --scheduler names an existing one, or serially with --serial. Dask is the bench "
+        "extra: pip install 'dualgrasp_fg[bench]'.",
     )
     p.add_argument("--quick", action="store_true", help="the small version of each campaign (a few minutes)")
     p.add_argument("--campaign", action="append", metavar="NAME",
@@ -58,6 +64,7 @@ def run(args) -> int:
         raise DualgraspError("--serial and --scheduler exclude each other; choose one")
     progress = not args.quiet and sys.stderr.isatty()
     command = "dualgrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else None
+    ctx: contextlib.AbstractContextManager[Any]
     if args.serial:
         ctx = contextlib.nullcontext(None)
     elif args.scheduler:

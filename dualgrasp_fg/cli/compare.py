@@ -55,7 +55,7 @@ def solver_table(results: dict) -> str:
     """Solver statistics and final pose of each method (for a recording without ground truth)."""
     import numpy as np
 
-    from ..evaluate import text_table, rotation_angle_deg
+    from ..evaluate import rotation_angle_deg, text_table
 
     rows = [["", *results]]
 

@@ -56,7 +56,8 @@ def run(args) -> int:
     rec = simulate(object_name=spec["object"], seed=spec["seed"], rate=spec["rate"], grasps=spec["grasps"],
                    noise=spec["noise"])
     rec_path = save_recording(rec, out / "demo.h5")
-    say(f"  {rec.n_frames} frames, {rec.duration:.1f} s, {len(rec.truth.grasps)} true grasps -> {rec_path}")
+    n_true = len(rec.truth.grasps) if rec.truth is not None else 0
+    say(f"  {rec.n_frames} frames, {rec.duration:.1f} s, {n_true} true grasps -> {rec_path}")
     results = compare(rec, ["svd", "graph"], quiet=args.quiet or not sys.stderr.isatty())
     written = [rec_path]
     for method, (r, _) in results.items():
@@ -77,7 +78,7 @@ def run(args) -> int:
     metrics = {m: met for m, (_, met) in results.items()}
     (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=1))
     written.append(out / "metrics.json")
-    print(f"{spec['object']} exploration, seed {spec['seed']}: {len(rec.truth.grasps)} grasps, "
+    print(f"{spec['object']} exploration, seed {spec['seed']}: {n_true} grasps, "
           f"{rec.duration:.1f} s at {rec.rate:.0f} Hz; errors against the ground truth")
     print(metrics_table(metrics))
     print(f"written to {out}/: {', '.join(p.name for p in written)} ({time.perf_counter() - t0:.1f} s)")

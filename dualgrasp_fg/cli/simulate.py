@@ -45,8 +45,8 @@ def run(args) -> int:
     rec = simulate(args.object, seed=args.seed, rate=args.rate, grasps=args.grasps, noise=args.noise,
                    duration=args.duration, calibration=not args.no_calibration)
     save_recording(rec, out)
-    if not args.quiet:
-        tr = rec.truth
+    tr = rec.truth
+    if not args.quiet and tr is not None:  # a simulated recording always has its truth
         parts = sorted({g.part for g in tr.grasps})
         print(f"{out}: {rec.n_frames} frames at {rec.rate:g} Hz ({rec.duration:.1f} s), object {tr.object_name}, "
               f"{len(tr.grasps)} grasps on {', '.join(parts)}, noise {rec.meta['noise']}, "
