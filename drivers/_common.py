@@ -325,20 +325,41 @@ def build_recording(
         raise ReaderError(f"{path}: marker data has shape {list(points.shape)}, expected [{T}, markers, 3]")
     if T < 2:
         raise ReaderError(f"{path}: the file holds {T} frame(s); a recording needs at least 2")
+    diodes = _place_diodes(points, marker_map, scale, layout)
+    out_meta = _marker_meta(path, t, diodes, marker_map, layout)
+    fsr_out = None
+    if fsr is not None and fsr_map:
+        fsr_out = _place_fsr(path, t, fsr, fsr_map, fsr_labels)
+        out_meta.update(_fsr_meta(fsr_map, fsr_labels))
+    else:
+        out_meta["fsr_channels"] = ""
+    out_meta.update({str(k): str(v) for k, v in (meta or {}).items()})
+    return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta)
+
+
+def _place_diodes(points: np.ndarray, marker_map: MarkerMap, scale: float, layout: GloveLayout) -> np.ndarray:
+    """``[T, 2, 9, 3]`` metres, +z up: each mapped marker scaled and rotated; a sample with a NaN is unseen."""
     R = up_rotation(layout.up_axis)
-    diodes = np.full((T, 2, len(DIODE_ROLES), 3), np.nan)
+    diodes = np.full((points.shape[0], 2, len(DIODE_ROLES), 3), np.nan)
     for (h, r), i in marker_map.index.items():
         p = points[:, i, :] * scale
         if layout.up_axis != "z":
             p = p @ R.T
         p[~np.isfinite(p).all(axis=1)] = np.nan
         diodes[:, h, r, :] = p
+    return diodes
+
+
+def _marker_meta(path: Path, t: np.ndarray, diodes: np.ndarray, marker_map: MarkerMap,
+                 layout: GloveLayout) -> dict[str, str]:
+    """The recording's provenance: file, rate, layout, and which diodes were found, missing or never seen."""
+    T = t.shape[0]
     seen = np.isfinite(diodes[..., 0])
     found = [(h, r) for h in range(2) for r in range(len(DIODE_ROLES)) if (h, r) in marker_map.index]
     missing = [role_name(h, r) for h in range(2) for r in range(len(DIODE_ROLES)) if (h, r) not in marker_map.index]
     never = [role_name(h, r) for (h, r) in found if not seen[:, h, r].any()]
     hands_present = [h for h in range(2) if seen[:, h].any()]
-    out_meta: dict[str, str] = {
+    return {
         "source": str(path),
         "rate_hz": _round_rate(float(1.0 / np.median(np.diff(t)))) if T > 1 else "nan",
         "up_axis": layout.up_axis,
@@ -349,33 +370,40 @@ def build_recording(
         "markers_never_seen": ",".join(never),
         "hands": ",".join(HANDS[h] for h in hands_present),
     }
-    fsr_out = None
-    if fsr is not None and fsr_map:
-        fsr = np.asarray(fsr, dtype=np.float64)
-        if fsr.ndim != 2 or fsr.shape[0] != T:
-            raise ReaderError(f"{path}: FSR data has shape {list(fsr.shape)}, expected [{T}, channels]")
-        fsr_out = np.zeros((T, 2, len(FINGERS)))
-        for (h, f), c in fsr_map.items():
-            col = fsr[:, c]
-            bad = ~np.isfinite(col)
-            if bad.any():
-                i = int(np.flatnonzero(bad)[0])
-                name = fsr_labels[c] if fsr_labels is not None else fsr_name(h, f)
-                raise ReaderError(
-                    f"{path}: FSR channel {name!r} ({HANDS[h]} {FINGERS[f]}) is {col[i]} at frame {i} (t={t[i]:.4f} s) "
-                    f"and in {int(bad.sum())} frame(s) in all; FSR readings must be finite"
-                )
-            fsr_out[:, h, f] = col
-        absent = [HANDS[h] for h in range(2) if not any((h, f) in fsr_map for f in range(len(FINGERS)))]
-        out_meta["fsr_channels"] = ",".join(
-            f"{fsr_name(h, f)}={fsr_labels[c] if fsr_labels is not None else c}" for (h, f), c in sorted(fsr_map.items())
-        )
-        if absent:
-            out_meta["fsr_absent_hands"] = ",".join(absent) + " (no glove in the file: zero force, no contact)"
-    else:
-        out_meta["fsr_channels"] = ""
-    out_meta.update({str(k): str(v) for k, v in (meta or {}).items()})
-    return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta)
+
+
+def _place_fsr(path: Path, t: np.ndarray, fsr: np.ndarray, fsr_map: Mapping[tuple[int, int], int],
+               fsr_labels: Sequence[str] | None) -> np.ndarray:
+    """``[T, 2, 5]``: each mapped channel in its finger's place, zero where a finger has none; a non-finite
+    reading is a ``ReaderError`` naming the channel and the first frame."""
+    T = t.shape[0]
+    fsr = np.asarray(fsr, dtype=np.float64)
+    if fsr.ndim != 2 or fsr.shape[0] != T:
+        raise ReaderError(f"{path}: FSR data has shape {list(fsr.shape)}, expected [{T}, channels]")
+    fsr_out = np.zeros((T, 2, len(FINGERS)))
+    for (h, f), c in fsr_map.items():
+        col = fsr[:, c]
+        bad = ~np.isfinite(col)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            name = fsr_labels[c] if fsr_labels is not None else fsr_name(h, f)
+            raise ReaderError(
+                f"{path}: FSR channel {name!r} ({HANDS[h]} {FINGERS[f]}) is {col[i]} at frame {i} (t={t[i]:.4f} s) "
+                f"and in {int(bad.sum())} frame(s) in all; FSR readings must be finite"
+            )
+        fsr_out[:, h, f] = col
+    return fsr_out
+
+
+def _fsr_meta(fsr_map: Mapping[tuple[int, int], int], fsr_labels: Sequence[str] | None) -> dict[str, str]:
+    """Which file channel feeds which finger, and the hands without a glove."""
+    out = {"fsr_channels": ",".join(
+        f"{fsr_name(h, f)}={fsr_labels[c] if fsr_labels is not None else c}" for (h, f), c in sorted(fsr_map.items())
+    )}
+    absent = [HANDS[h] for h in range(2) if not any((h, f) in fsr_map for f in range(len(FINGERS)))]
+    if absent:
+        out["fsr_absent_hands"] = ",".join(absent) + " (no glove in the file: zero force, no contact)"
+    return out
 
 
 def layout_or_default(layout: GloveLayout | None) -> GloveLayout:

@@ -380,30 +380,11 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
     hi = xyz.astype(np.float32).astype(np.float64)
     pts = np.ones((4, len(labels), T))
     pts[:3] = np.transpose(hi, (2, 1, 0))  # NaN stays NaN: ezc3d writes it as residual -1
-    analog_names: list[str] = []
-    analog_rows: list[np.ndarray] = []
-    if rec.fsr is not None:
-        f = rec.fsr.reshape(T, 2 * len(FINGERS))
-        fnames = [fsr_name(h, i) for h in range(2) for i in range(len(FINGERS))]
-        fhi = f.astype(np.float32).astype(np.float64)
-        analog_names += fnames
-        analog_rows += [fhi[:, j] for j in range(f.shape[1])]
-        if exact:
-            analog_names += [LO_PREFIX + n for n in fnames]
-            analog_rows += [f[:, j] - fhi[:, j] for j in range(f.shape[1])]
+    analog_names, analog_rows = _analog_channels(rec, labels, xyz, hi, exact)
     first0 = 0
     ff = float(rec.t[0]) * rate
     if abs(ff - round(ff)) < 1e-6 and 0 <= round(ff) < 65000:
         first0 = int(round(ff))
-    if exact:
-        lo = np.where(np.isnan(xyz), 0.0, xyz - hi)
-        for i, lab in enumerate(labels):
-            for a, ax in enumerate("XYZ"):
-                analog_names.append(f"{LO_PREFIX}{lab}_{ax}")
-                analog_rows.append(lo[:, i, a])
-        thi = rec.t.astype(np.float32).astype(np.float64)
-        analog_names += [T_HI, T_LO]
-        analog_rows += [thi, rec.t - thi]
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [rate]
     c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
@@ -429,6 +410,34 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
         tmp.unlink(missing_ok=True)
         raise ReaderError(f"{path}: cannot write the C3D file ({type(exc).__name__}: {exc})") from None
     return path
+
+
+def _analog_channels(rec: Recording, labels: list[str], xyz: np.ndarray, hi: np.ndarray,
+                     exact: bool) -> tuple[list[str], list[np.ndarray]]:
+    """The analog channels' names and ``[T]`` rows: the FSR (float32), and with ``exact`` the FSR's and the
+    markers' float32 rounding residuals and the float64 time stamps split in two float32 halves."""
+    T = rec.n_frames
+    names: list[str] = []
+    rows: list[np.ndarray] = []
+    if rec.fsr is not None:
+        f = rec.fsr.reshape(T, 2 * len(FINGERS))
+        fnames = [fsr_name(h, i) for h in range(2) for i in range(len(FINGERS))]
+        fhi = f.astype(np.float32).astype(np.float64)
+        names += fnames
+        rows += [fhi[:, j] for j in range(f.shape[1])]
+        if exact:
+            names += [LO_PREFIX + n for n in fnames]
+            rows += [f[:, j] - fhi[:, j] for j in range(f.shape[1])]
+    if exact:
+        lo = np.where(np.isnan(xyz), 0.0, xyz - hi)
+        for i, lab in enumerate(labels):
+            for a, ax in enumerate("XYZ"):
+                names.append(f"{LO_PREFIX}{lab}_{ax}")
+                rows.append(lo[:, i, a])
+        thi = rec.t.astype(np.float32).astype(np.float64)
+        names += [T_HI, T_LO]
+        rows += [thi, rec.t - thi]
+    return names, rows
 
 
 def _analog_unit(name: str) -> str:

@@ -76,88 +76,19 @@ def read(path: str | Path, layout: GloveLayout | None = None, *, units: str | No
 
 
 def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise ReaderError(f"{path}: is not UTF-8 text; it is not a CSV file (or was saved in another encoding)") from None
-    if "\x00" in text:
-        raise ReaderError(f"{path}: holds binary data (NUL bytes); it is not a CSV text file")
-    lines = text.splitlines()
-    settings: dict[str, str] = {}
-    i = 0
-    while i < len(lines) and (lines[i].startswith("#") or not lines[i].strip()):
-        m = re.match(r"#\s*([A-Za-z_][\w ]*?)\s*[:=]\s*(.*?)\s*$", lines[i])
-        if m:
-            settings[m.group(1).strip().lower().replace(" ", "_")] = m.group(2)
-        i += 1
-    if i >= len(lines):
-        raise ReaderError(f"{path}: no column row (t, <marker>_x, ...) after the comment lines; the file is empty or truncated")
-    head = lines[i]
+    lines, settings, head_row = _lines_and_settings(path)
+    head = lines[head_row]
     sep = "," if "," in head else (";" if ";" in head else ("\t" if "\t" in head else ","))
     columns = [c.strip().strip('"') for c in head.split(sep)]
     if any(_is_number(c) for c in columns if c):
         raise ReaderError(
-            f"{path}: line {i + 1} should be the column row (t, <marker>_x, <marker>_y, <marker>_z, FSR names) but "
-            f"holds numbers ({head[:40]!r}); add the column row (docs/formats.md)"
+            f"{path}: line {head_row + 1} should be the column row (t, <marker>_x, <marker>_y, <marker>_z, FSR names) "
+            f"but holds numbers ({head[:40]!r}); add the column row (docs/formats.md)"
         )
-    body_lines = [ln for ln in lines[i + 1:] if ln.strip() and not ln.startswith("#")]
-    time_col = next((k for k, c in enumerate(columns) if c.lower() in _TIME_NAMES), None)
-    markers: dict[str, dict[str, int]] = {}
-    other: list[int] = []
-    for k, c in enumerate(columns):
-        if k == time_col:
-            continue
-        m = _AXIS.match(c)
-        if m:
-            markers.setdefault(m.group(1), {})[m.group(2).lower()] = k
-        else:
-            other.append(k)
+    time_col, markers, other = _classify_columns(path, columns)
     names = list(markers)
-    for n in names:
-        if set(markers[n]) != {"x", "y", "z"}:
-            have = ", ".join(f"{n}_{a}" for a in sorted(markers[n]))
-            raise ReaderError(f"{path}: marker {n!r} has column(s) {have} but not all of {n}_x, {n}_y, {n}_z")
-    if not names:
-        raise ReaderError(
-            f"{path}: the column row names no marker columns (<name>_x, <name>_y, <name>_z); it has "
-            f"{', '.join(columns[:10])}{' ...' if len(columns) > 10 else ''}"
-        )
-    n_cols = len(columns)
-    if not body_lines:
-        raise ReaderError(f"{path}: no data rows after the column row (line {i + 1})")
-    for j, ln in enumerate(body_lines):
-        w = ln.count(sep) + 1
-        if w != n_cols:
-            raise ReaderError(
-                f"{path}: data row {j + 1} ({_line_of(lines, ln, i + 1)}) has {w} cells, the column row {n_cols}; "
-                "the file is truncated or corrupt"
-            )
-    empty = re.compile(rf"(?<={re.escape(sep)})(?={re.escape(sep)}|$)|^(?={re.escape(sep)})")
-    body = "\n".join(empty.sub("nan", ln.strip().replace('"', "")) for ln in body_lines)
-    try:
-        a = np.loadtxt(io.StringIO(body), delimiter=sep, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        m = re.search(r"row (\d+)", str(exc))
-        row = int(m.group(1)) if m else -1  # loadtxt counts rows from 0
-        where = f" in data row {row + 1} ({_line_of(lines, body_lines[row], i + 1)})" if 0 <= row < len(body_lines) else ""
-        raise ReaderError(f"{path}: a cell is not a number{where} ({exc})") from None
-    T = a.shape[0]
-    if time_col is not None:
-        t = a[:, time_col]
-        time_from = f"column {columns[time_col]!r}"
-    elif "rate_hz" in settings:
-        try:
-            rate = float(settings["rate_hz"])
-        except ValueError:
-            raise ReaderError(f"{path}: '# rate_hz: {settings['rate_hz']}' is not a number") from None
-        if not rate > 0:
-            raise ReaderError(f"{path}: '# rate_hz: {settings['rate_hz']}' must be positive")
-        t = np.arange(T, dtype=np.float64) / rate
-        time_from = "row number / rate_hz"
-    else:
-        raise ReaderError(
-            f"{path}: no time column ({', '.join(_TIME_NAMES)}) and no '# rate_hz: <Hz>' line; the frame times are unknown"
-        )
+    a = _numbers(path, lines, head_row, sep, len(columns))
+    t, time_from = _frame_times(path, a, columns, time_col, settings)
     points = np.stack([a[:, [markers[n]["x"], markers[n]["y"], markers[n]["z"]]] for n in names], axis=1)
     partial = np.isnan(points).any(axis=-1) & ~np.isnan(points).all(axis=-1)
     mm = map_markers(names, len(names), layout, path)
@@ -178,12 +109,100 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
         "units_from": unit_from,
         "time_from": time_from,
         "partial_samples": str(int(partial.sum())),
-        "csv_version": "1" if any(ln.strip() == FORMAT_LINE for ln in lines[:i]) else "unstated",
+        "csv_version": "1" if any(ln.strip() == FORMAT_LINE for ln in lines[:head_row]) else "unstated",
     }
     for k, v in settings.items():
         if k not in ("units", "rate_hz", "dualgrasp-csv"):
             meta[f"csv_{k}"] = v
     return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=other_labels, meta=meta)
+
+
+def _lines_and_settings(path: Path) -> tuple[list[str], dict[str, str], int]:
+    """The file's lines, its ``# key: value`` settings, and the index of the column row (after the comments)."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise ReaderError(f"{path}: is not UTF-8 text; it is not a CSV file (or was saved in another encoding)") from None
+    if "\x00" in text:
+        raise ReaderError(f"{path}: holds binary data (NUL bytes); it is not a CSV text file")
+    lines = text.splitlines()
+    settings: dict[str, str] = {}
+    i = 0
+    while i < len(lines) and (lines[i].startswith("#") or not lines[i].strip()):
+        m = re.match(r"#\s*([A-Za-z_][\w ]*?)\s*[:=]\s*(.*?)\s*$", lines[i])
+        if m:
+            settings[m.group(1).strip().lower().replace(" ", "_")] = m.group(2)
+        i += 1
+    if i >= len(lines):
+        raise ReaderError(f"{path}: no column row (t, <marker>_x, ...) after the comment lines; the file is empty or truncated")
+    return lines, settings, i
+
+
+def _classify_columns(path: Path, columns: list[str]) -> tuple[int | None, dict[str, dict[str, int]], list[int]]:
+    """``(time column or None, marker name -> {axis: column}, the other columns)``; every marker needs x, y, z."""
+    time_col = next((k for k, c in enumerate(columns) if c.lower() in _TIME_NAMES), None)
+    markers: dict[str, dict[str, int]] = {}
+    other: list[int] = []
+    for k, c in enumerate(columns):
+        if k == time_col:
+            continue
+        m = _AXIS.match(c)
+        if m:
+            markers.setdefault(m.group(1), {})[m.group(2).lower()] = k
+        else:
+            other.append(k)
+    for n in markers:
+        if set(markers[n]) != {"x", "y", "z"}:
+            have = ", ".join(f"{n}_{a}" for a in sorted(markers[n]))
+            raise ReaderError(f"{path}: marker {n!r} has column(s) {have} but not all of {n}_x, {n}_y, {n}_z")
+    if not markers:
+        raise ReaderError(
+            f"{path}: the column row names no marker columns (<name>_x, <name>_y, <name>_z); it has "
+            f"{', '.join(columns[:10])}{' ...' if len(columns) > 10 else ''}"
+        )
+    return time_col, markers, other
+
+
+def _numbers(path: Path, lines: list[str], head_row: int, sep: str, n_cols: int) -> np.ndarray:
+    """The data rows after the column row as ``[T, n_cols]`` float64 (an empty cell is NaN)."""
+    body_lines = [ln for ln in lines[head_row + 1:] if ln.strip() and not ln.startswith("#")]
+    if not body_lines:
+        raise ReaderError(f"{path}: no data rows after the column row (line {head_row + 1})")
+    for j, ln in enumerate(body_lines):
+        w = ln.count(sep) + 1
+        if w != n_cols:
+            raise ReaderError(
+                f"{path}: data row {j + 1} ({_line_of(lines, ln, head_row + 1)}) has {w} cells, the column row "
+                f"{n_cols}; the file is truncated or corrupt"
+            )
+    empty = re.compile(rf"(?<={re.escape(sep)})(?={re.escape(sep)}|$)|^(?={re.escape(sep)})")
+    body = "\n".join(empty.sub("nan", ln.strip().replace('"', "")) for ln in body_lines)
+    try:
+        return np.loadtxt(io.StringIO(body), delimiter=sep, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        m = re.search(r"row (\d+)", str(exc))
+        row = int(m.group(1)) if m else -1  # loadtxt counts rows from 0
+        where = (f" in data row {row + 1} ({_line_of(lines, body_lines[row], head_row + 1)})"
+                 if 0 <= row < len(body_lines) else "")
+        raise ReaderError(f"{path}: a cell is not a number{where} ({exc})") from None
+
+
+def _frame_times(path: Path, a: np.ndarray, columns: list[str], time_col: int | None,
+                 settings: dict[str, str]) -> tuple[np.ndarray, str]:
+    """``(t [T] seconds, where they came from)``: the time column, else the row number over ``# rate_hz``."""
+    if time_col is not None:
+        return a[:, time_col], f"column {columns[time_col]!r}"
+    if "rate_hz" in settings:
+        try:
+            rate = float(settings["rate_hz"])
+        except ValueError:
+            raise ReaderError(f"{path}: '# rate_hz: {settings['rate_hz']}' is not a number") from None
+        if not rate > 0:
+            raise ReaderError(f"{path}: '# rate_hz: {settings['rate_hz']}' must be positive")
+        return np.arange(a.shape[0], dtype=np.float64) / rate, "row number / rate_hz"
+    raise ReaderError(
+        f"{path}: no time column ({', '.join(_TIME_NAMES)}) and no '# rate_hz: <Hz>' line; the frame times are unknown"
+    )
 
 
 def _is_number(s: str) -> bool:

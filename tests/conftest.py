@@ -7,7 +7,8 @@ import pytest
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 REPO = Path(__file__).resolve().parents[1]
-REAL_DATA = REPO.parent / "shared" / "real-data"
+#: the real recordings: ../shared/real-data next to the repository, or $DUALGRASP_REAL_DATA (e.g. from a worktree)
+REAL_DATA = Path(os.environ.get("DUALGRASP_REAL_DATA") or REPO.parent / "shared" / "real-data")
 
 
 @pytest.fixture
