@@ -73,6 +73,45 @@ def read(path: str | Path, layout: GloveLayout | None = None, *, units: str | No
 
 
 def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
+    lines, header, i = _header(path)
+    names = [n.strip() for n in header.get("MARKER_NAMES", [])]
+    freq, n_frames_hdr = _header_numbers(path, header)
+    columns = None
+    if i < len(lines) and lines[i].startswith("Frame"):
+        columns = [c.strip() for c in lines[i].rstrip("\t").split("\t")]
+        i += 1
+    data_lines = [ln for ln in lines[i:] if ln.strip()]
+    if not data_lines:
+        raise ReaderError(f"{path}: no data rows after the header (line {i + 1}); the export is empty or truncated")
+    names, time_col, frame_col, starts, n_cols = _marker_columns(path, columns, names)
+    a = _numbers(path, data_lines, i + 1, n_cols, f"{'Frame, Time and ' if columns else ''}X, Y, Z of {len(names)} markers")
+    T = a.shape[0]
+    if n_frames_hdr is not None and T < n_frames_hdr:
+        raise ReaderError(
+            f"{path}: the file is truncated: NO_OF_FRAMES is {n_frames_hdr} but it holds {T} data rows; re-export it"
+        )
+    points = np.stack([a[:, k:k + 3] for k in starts], axis=1)  # [T, M, 3]
+    zero = np.all(points == 0.0, axis=-1)
+    points[zero] = np.nan
+    points[~np.isfinite(points).all(axis=-1)] = np.nan
+    t, time_from = _frame_times(path, a, time_col, frame_col, freq)
+    mm = map_markers(names, len(names), layout, path)
+    unit = units or "mm"
+    scale = unit_scale(unit, path, "the units argument" if units else "QTM TSV (always mm)")
+    meta = {
+        "format": "qualisys-tsv",
+        "reader": "drivers.tsv",
+        "units": unit,
+        "units_from": "argument" if units else "QTM TSV exports are in mm",
+        "time_from": time_from,
+        "zero_as_unseen": str(int(zero.sum())),
+        "frequency_hz": "" if freq is None else f"{freq:g}",
+    }
+    return build_recording(path, t, points, mm, scale, layout, meta=meta)
+
+
+def _header(path: Path) -> tuple[list[str], dict[str, list[str]], int]:
+    """The file's lines, its ``KEY<TAB>value...`` header, and the index of the first line after it."""
     try:
         text = path.read_text(encoding="utf-8-sig", errors="strict")
     except UnicodeDecodeError:
@@ -98,7 +137,11 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
         raise ReaderError(
             f"{path}: no MARKER_NAMES header line; export the TSV from QTM with 'Include TSV header' checked"
         )
-    names = [n.strip() for n in header.get("MARKER_NAMES", [])]
+    return lines, header, i
+
+
+def _header_numbers(path: Path, header: dict[str, list[str]]) -> tuple[float | None, int | None]:
+    """``(FREQUENCY in Hz or None, NO_OF_FRAMES or None)``; an export of other than 3D data is an error."""
     freq = None
     if "FREQUENCY" in header and header["FREQUENCY"]:
         try:
@@ -115,14 +158,15 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
         raise ReaderError(
             f"{path}: DATA_INCLUDED is {header['DATA_INCLUDED'][0]!r}; this reader reads 3D marker exports only"
         )
-    columns = None
-    if i < len(lines) and lines[i].startswith("Frame"):
-        columns = [c.strip() for c in lines[i].rstrip("\t").split("\t")]
-        i += 1
-    data_lines = [ln for ln in lines[i:] if ln.strip()]
-    first_line = i + 1
-    if not data_lines:
-        raise ReaderError(f"{path}: no data rows after the header (line {i + 1}); the export is empty or truncated")
+    return freq, n_frames_hdr
+
+
+def _marker_columns(path: Path, columns: list[str] | None,
+                    names: list[str]) -> tuple[list[str], int | None, int | None, list[int], int]:
+    """``(marker names, Time column, Frame column, first (X) column of each marker, columns per row)``.
+
+    Without a column row the rows are X, Y, Z of the MARKER_NAMES in order.
+    """
     if columns is not None:
         time_col = columns.index("Time") if "Time" in columns else None
         frame_col = columns.index("Frame") if "Frame" in columns else None
@@ -144,7 +188,11 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
         n_cols = 3 * len(names)
     if not names:
         raise ReaderError(f"{path}: the export names no markers (MARKER_NAMES is empty)")
-    # Empty cells and the spellings of NaN -> "nan", then one fast numeric parse.
+    return names, time_col, frame_col, starts, n_cols
+
+
+def _numbers(path: Path, data_lines: list[str], first_line: int, n_cols: int, expected: str) -> np.ndarray:
+    """The data rows as ``[T, n_cols]`` float64: empty cells and the spellings of NaN are NaN."""
     body = "\n".join(_EMPTY.sub("nan", ln.rstrip("\r")) for ln in data_lines)
     body = _NAN_WORDS.sub("nan", body)
     widths = {len(ln.rstrip("\r").split("\t")) for ln in data_lines}
@@ -154,42 +202,22 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
             if w not in (n_cols, n_cols + 1):
                 raise ReaderError(
                     f"{path}: data row at line {first_line + j} has {w} cells, expected {n_cols} "
-                    f"({'Frame, Time and ' if columns else ''}X, Y, Z of {len(names)} markers); the file is truncated or corrupt"
+                    f"({expected}); the file is truncated or corrupt"
                 )
     try:
-        a = np.loadtxt(io.StringIO(body), delimiter="\t", dtype=np.float64, ndmin=2, usecols=range(n_cols))
+        return np.loadtxt(io.StringIO(body), delimiter="\t", dtype=np.float64, ndmin=2, usecols=range(n_cols))
     except ValueError as exc:
         m = re.search(r"row (\d+)", str(exc))
         where = f" at line {first_line + int(m.group(1))}" if m else ""  # loadtxt counts rows from 0
         raise ReaderError(f"{path}: a data cell is not a number{where} ({exc}); the file is corrupt") from None
-    T = a.shape[0]
-    if n_frames_hdr is not None and T < n_frames_hdr:
-        raise ReaderError(
-            f"{path}: the file is truncated: NO_OF_FRAMES is {n_frames_hdr} but it holds {T} data rows; re-export it"
-        )
-    points = np.stack([a[:, k:k + 3] for k in starts], axis=1)  # [T, M, 3]
-    zero = np.all(points == 0.0, axis=-1)
-    points[zero] = np.nan
-    points[~np.isfinite(points).all(axis=-1)] = np.nan
+
+
+def _frame_times(path: Path, a: np.ndarray, time_col: int | None, frame_col: int | None,
+                 freq: float | None) -> tuple[np.ndarray, str]:
+    """``(t [T] seconds, where they came from)``: the Time column, else (Frame - 1) or the row over FREQUENCY."""
     if time_col is not None:
-        t = a[:, time_col]
-        time_from = "Time column"
-    elif freq is not None and freq > 0:
-        frame = a[:, frame_col] if frame_col is not None else np.arange(1, T + 1, dtype=np.float64)
-        t = (frame - 1.0) / freq
-        time_from = "Frame / FREQUENCY" if frame_col is not None else "row number / FREQUENCY"
-    else:
-        raise ReaderError(f"{path}: neither a Time column nor a numeric FREQUENCY header; the frame times are unknown")
-    mm = map_markers(names, len(names), layout, path)
-    unit = units or "mm"
-    scale = unit_scale(unit, path, "the units argument" if units else "QTM TSV (always mm)")
-    meta = {
-        "format": "qualisys-tsv",
-        "reader": "drivers.tsv",
-        "units": unit,
-        "units_from": "argument" if units else "QTM TSV exports are in mm",
-        "time_from": time_from,
-        "zero_as_unseen": str(int(zero.sum())),
-        "frequency_hz": "" if freq is None else f"{freq:g}",
-    }
-    return build_recording(path, t, points, mm, scale, layout, meta=meta)
+        return a[:, time_col], "Time column"
+    if freq is not None and freq > 0:
+        frame = a[:, frame_col] if frame_col is not None else np.arange(1, a.shape[0] + 1, dtype=np.float64)
+        return (frame - 1.0) / freq, "Frame / FREQUENCY" if frame_col is not None else "row number / FREQUENCY"
+    raise ReaderError(f"{path}: neither a Time column nor a numeric FREQUENCY header; the frame times are unknown")
