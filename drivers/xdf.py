@@ -151,45 +151,7 @@ def read(path: str | Path, layout: GloveLayout | None = None, *, units: str | No
 def _to_recording(path: Path, streams: list, layout: GloveLayout, units: str | None, fsr_snap: float) -> Recording:
     if not streams:
         raise ReaderError(f"{path}: the XDF file holds no streams")
-    # -- the mocap stream -------------------------------------------------------------------------------
-    best = None
-    for s in streams:
-        names, per, chans = _mocap_columns(s)
-        found = layout.find_markers(names) if names else {}
-        typ = str(_first(s.get("info", {}), "type", "")).lower()
-        score = (len(found), typ == "mocap")
-        if found and (best is None or score > best[0]):
-            best = (score, s, names, per, chans, found)
-    if best is None:
-        # No labels: a 54-channel Mocap stream in default order, or the layout's [index_order].
-        for s in streams:
-            typ = str(_first(s.get("info", {}), "type", "")).lower()
-            n = int(float(_first(s.get("info", {}), "channel_count", "0") or 0))
-            labelled = any(c["label"] for c in stream_channels(s))
-            if typ == "mocap" and not labelled and n % 3 == 0 and n > 0:
-                if layout.index_order is not None:
-                    mm = map_markers(None, n // 3, layout, path)
-                elif n == _N_DEFAULT:
-                    order = {(h, r): h * len(DIODE_ROLES) + r for h in range(2) for r in range(len(DIODE_ROLES))}
-                    mm = MarkerMap(index=order, labels={k: f"#{i}" for k, i in order.items()}, by="default order")
-                else:
-                    raise ReaderError(
-                        f"{path}: mocap stream {_name(s)} has {n} unlabelled channels; give a layout with "
-                        "[index_order] naming the role of each marker (three channels per marker)"
-                    )
-                per = {f"#{k}": {a: 3 * k + j for j, a in enumerate(_AXES)} for k in range(n // 3)}
-                names = list(per)
-                best = ((len(mm.index), True), s, names, per, [{"unit": ""}] * n, None)
-                break
-    if best is None:
-        listing = "; ".join(
-            f"{_name(s)}: {', '.join(c['label'] for c in stream_channels(s)[:6]) or 'no labels'}" for s in streams
-        )
-        raise ReaderError(
-            f"{path}: no stream carries the markers the layout {layout.name!r} names as <name>_x/_y/_z channels (streams: "
-            f"{listing}); write a LAYOUT.toml that maps the channel names and pass it with --layout"
-        )
-    _, mocap, names, per, chans, found = best
+    mocap, names, per, chans, found, mm = _mocap_stream(path, streams, layout)
     for n in names:
         if set(per[n]) != set(_AXES):
             if found is None or any(names[i] == n for i in found.values()):
@@ -198,13 +160,90 @@ def _to_recording(path: Path, streams: list, layout: GloveLayout, units: str | N
                 )
     if found is not None:
         mm = map_markers(names, len(names), layout, path)
+    t, points, unit_seen = _mocap_samples(path, mocap, names, per, chans, mm)
+    T = t.shape[0]
+    unit, unit_from = _mocap_unit(path, mocap, units, unit_seen)
+    scale = unit_scale(unit, path, "the units argument" if units is not None else f"stream {_name(mocap)} channel unit")
+    sel = np.arange(T)
+    if np.any(np.diff(t) <= 0):  # out-of-order or repeated stamps: sort, keep the first of equal stamps
+        sel = np.argsort(t, kind="stable")
+        sel = sel[np.concatenate([[True], np.diff(t[sel]) > 0])]
+        t, points = t[sel], points[sel]
+    fsr, fsr_map, fsr_labels, fsr_from = _fsr_at_frames(path, streams, layout, mm, mocap, sel, t, fsr_snap)
+    meta = {
+        "format": "xdf",
+        "reader": "drivers.xdf via pyxdf (clock sync + dejitter)",
+        "units": unit,
+        "units_from": unit_from,
+        "mocap_stream": _name(mocap),
+        "t0_lsl": f"{t[0]:.6f}",
+        "dropped_samples": str(T - t.shape[0]),
+        "fsr_resampling": fsr_from,
+        "streams": str(len(streams)),
+    }
+    return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=fsr_labels, meta=meta)
+
+
+def _mocap_stream(path: Path, streams: list, layout: GloveLayout):
+    """``(stream, marker names, name -> {axis: channel}, channels, found, MarkerMap or None)`` of the mocap
+    stream: the one with the most of the layout's markers among its labels (a Mocap type breaks ties), else an
+    unlabelled Mocap stream (``found`` None; its MarkerMap by the layout's ``[index_order]`` or the default
+    order)."""
+    best = None
+    for s in streams:
+        names, per, chans = _mocap_columns(s)
+        found = layout.find_markers(names) if names else {}
+        typ = str(_first(s.get("info", {}), "type", "")).lower()
+        score = (len(found), typ == "mocap")
+        if found and (best is None or score > best[0]):
+            best = (score, s, names, per, chans, found)
+    if best is not None:
+        return (*best[1:], None)
+    unlabelled = _unlabelled_mocap(path, streams, layout)
+    if unlabelled is not None:
+        return unlabelled
+    listing = "; ".join(
+        f"{_name(s)}: {', '.join(c['label'] for c in stream_channels(s)[:6]) or 'no labels'}" for s in streams
+    )
+    raise ReaderError(
+        f"{path}: no stream carries the markers the layout {layout.name!r} names as <name>_x/_y/_z channels (streams: "
+        f"{listing}); write a LAYOUT.toml that maps the channel names and pass it with --layout"
+    )
+
+
+def _unlabelled_mocap(path: Path, streams: list, layout: GloveLayout):
+    """The first Mocap stream without channel labels, as :func:`_mocap_stream` returns it; None if there is none.
+
+    Its markers are three channels each, in the layout's ``[index_order]`` or, with 54 channels, the default order.
+    """
+    for s in streams:
+        typ = str(_first(s.get("info", {}), "type", "")).lower()
+        n = int(float(_first(s.get("info", {}), "channel_count", "0") or 0))
+        labelled = any(c["label"] for c in stream_channels(s))
+        if typ == "mocap" and not labelled and n % 3 == 0 and n > 0:
+            if layout.index_order is not None:
+                mm = map_markers(None, n // 3, layout, path)
+            elif n == _N_DEFAULT:
+                order = {(h, r): h * len(DIODE_ROLES) + r for h in range(2) for r in range(len(DIODE_ROLES))}
+                mm = MarkerMap(index=order, labels={k: f"#{i}" for k, i in order.items()}, by="default order")
+            else:
+                raise ReaderError(
+                    f"{path}: mocap stream {_name(s)} has {n} unlabelled channels; give a layout with "
+                    "[index_order] naming the role of each marker (three channels per marker)"
+                )
+            per = {f"#{k}": {a: 3 * k + j for j, a in enumerate(_AXES)} for k in range(n // 3)}
+            return s, list(per), per, [{"unit": ""}] * n, None, mm
+    return None
+
+
+def _mocap_samples(path: Path, mocap, names: list[str], per, chans, mm: MarkerMap):
+    """``(t [T] LSL seconds, points [T, M, 3] in the stream's unit, the units of the channels used)``."""
     ts = np.asarray(mocap.get("time_series", []), dtype=np.float64)
     t = np.asarray(mocap.get("time_stamps", []), dtype=np.float64)
     if ts.ndim != 2 or ts.shape[0] == 0 or t.shape[0] != ts.shape[0]:
         raise ReaderError(f"{path}: mocap stream {_name(mocap)} holds no samples; the recording is empty or cut short")
-    T = ts.shape[0]
     used = {names[i] for i in mm.index.values()}
-    points = np.full((T, len(names), 3), np.nan)
+    points = np.full((ts.shape[0], len(names), 3), np.nan)
     unit_seen = set()
     for k, n in enumerate(names):
         if n not in used:
@@ -213,25 +252,28 @@ def _to_recording(path: Path, streams: list, layout: GloveLayout, units: str | N
         points[:, k, :] = ts[:, cols]
         for c in cols:
             unit_seen.add(chans[c].get("unit", "") if c < len(chans) else "")
+    return t, points, unit_seen
+
+
+def _mocap_unit(path: Path, mocap, units: str | None, unit_seen: set[str]) -> tuple[str, str]:
+    """``(unit, where it came from)``: the argument, else the channels' one unit, else metres."""
     if units is not None:
-        unit, unit_from = units, "argument"
-    else:
-        nonempty = sorted(u for u in unit_seen if u)
-        if len(nonempty) > 1:
-            scales = {unit_scale(u, path, "channel unit") for u in nonempty}
-            if len(scales) > 1:
-                raise ReaderError(
-                    f"{path}: stream {_name(mocap)}: the marker channels mix units {nonempty}; one unit per stream please"
-                )
-        unit = nonempty[0] if nonempty else "m"
-        unit_from = "channel unit" if nonempty else "default (no channel unit: metres, as drivers.lsl publishes)"
-    scale = unit_scale(unit, path, "the units argument" if units is not None else f"stream {_name(mocap)} channel unit")
-    sel = np.arange(T)
-    if np.any(np.diff(t) <= 0):  # out-of-order or repeated stamps: sort, keep the first of equal stamps
-        sel = np.argsort(t, kind="stable")
-        sel = sel[np.concatenate([[True], np.diff(t[sel]) > 0])]
-        t, points = t[sel], points[sel]
-    # -- FSR ---------------------------------------------------------------------------------------------
+        return units, "argument"
+    nonempty = sorted(u for u in unit_seen if u)
+    if len(nonempty) > 1:
+        scales = {unit_scale(u, path, "channel unit") for u in nonempty}
+        if len(scales) > 1:
+            raise ReaderError(
+                f"{path}: stream {_name(mocap)}: the marker channels mix units {nonempty}; one unit per stream please"
+            )
+    unit = nonempty[0] if nonempty else "m"
+    return unit, "channel unit" if nonempty else "default (no channel unit: metres, as drivers.lsl publishes)"
+
+
+def _fsr_at_frames(path: Path, streams: list, layout: GloveLayout, mm: MarkerMap, mocap, sel: np.ndarray,
+                   t: np.ndarray, fsr_snap: float):
+    """``(fsr [T, C] or None, fsr_map, labels, how it was resampled)``: the stream with the most of the layout's
+    FSR channels, at the mocap frames ``t`` (its own rows ``sel`` if it is the mocap stream)."""
     fsr = fsr_map = fsr_labels = None
     fsr_from = ""
     hands = sorted({h for h, _ in mm.index})
@@ -258,18 +300,7 @@ def _to_recording(path: Path, streams: list, layout: GloveLayout, units: str | N
             if outside:
                 fsr_from += f"; {outside} mocap frame(s) outside the FSR stream's span hold its first/last value"
         fsr_labels = labels
-    meta = {
-        "format": "xdf",
-        "reader": "drivers.xdf via pyxdf (clock sync + dejitter)",
-        "units": unit,
-        "units_from": unit_from,
-        "mocap_stream": _name(mocap),
-        "t0_lsl": f"{t[0]:.6f}",
-        "dropped_samples": str(T - t.shape[0]),
-        "fsr_resampling": fsr_from,
-        "streams": str(len(streams)),
-    }
-    return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=fsr_labels, meta=meta)
+    return fsr, fsr_map, fsr_labels, fsr_from
 
 
 def _resample(ft: np.ndarray, fv: np.ndarray, t: np.ndarray, snap: float) -> np.ndarray:
