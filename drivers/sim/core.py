@@ -78,24 +78,7 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         ``calibration`` and ``meta`` (``source = "sim:<object>:seed<N>"``, ``generator``, ``noise``,
         ``params`` as JSON).
     """
-    if object_name not in OBJECTS:
-        raise SimulationError(f"unknown object {object_name!r}; choose one of {', '.join(OBJECTS)}")
-    try:
-        seed = int(seed)
-    except (TypeError, ValueError):
-        raise SimulationError(f"seed must be a non-negative integer, got {seed!r}") from None
-    if seed < 0:
-        raise SimulationError(f"seed must be a non-negative integer, got {seed}")
-    try:
-        rate = float(rate)
-    except (TypeError, ValueError):
-        raise SimulationError(f"rate must be a number of frames per second, got {rate!r}") from None
-    if not (1.0 <= rate <= 2000.0):
-        raise SimulationError(f"rate {rate:g} Hz is outside 1..2000 Hz (a PhaseSpace system runs at 25..480 Hz)")
-    if duration is not None:
-        duration = float(duration)
-        if not np.isfinite(duration) or duration <= 0:
-            raise SimulationError(f"duration must be a positive number of seconds, got {duration}")
+    seed, rate, duration = _checked(object_name, seed, rate, duration)
     scen, noise_over = _split_overrides(overrides)
     try:
         prm = ScenarioParams(**scen)
@@ -104,47 +87,11 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
     profile = get_profile(noise)
     if noise_over:
         profile = dataclasses.replace(profile, name=profile.name + "+custom", **noise_over)
-    if grasps is None:
-        K = DEFAULT_GRASPS if duration is None else grasps_for_duration(duration, prm)
-    else:
-        try:
-            K = int(grasps)
-        except (TypeError, ValueError):
-            raise SimulationError(f"grasps must be a positive integer, got {grasps!r}") from None
-        if K < 1:
-            raise SimulationError(f"grasps must be at least 1, got {K}")
     obj = OBJECTS[object_name]
-    while True:
-        try:
-            plan = plan_demonstration(obj, K, prm, seed, duration)
-            break
-        except SimulationError:
-            if grasps is not None or duration is None or K <= 1:
-                raise
-            K -= 1  # the natural-pace estimate was a little optimistic for this seed
+    plan, K = _plan(obj, grasps, prm, seed, duration)
     fr = sample_frames(plan, rate, profile.hand_drift, profile.hand_drift_tau, profile.hand_drift_model)
-
-    ss = np.random.SeedSequence([seed, 5])
-    r_diode, r_fsr_shape, r_fsr_noise = [np.random.default_rng(s) for s in ss.spawn(3)]
-    t = fr.t
-    normals = np.einsum("thij,thkj->thki", fr.world_T_hand[..., :3, :3], fr.hand_normals)
-    work = np.array([prm.start_xy[0], prm.start_xy[1], prm.table_height + prm.work_height])
-    cams = camera_positions(profile.cameras, work)
-    seen = visibility(fr.world_diodes, normals, cams, profile, fr.world_T_object, obj)
-    diodes, _info = observe(t, fr.world_diodes, seen, profile, r_diode)
-    touches = [(g.hand, int(f), g.down[f], g.up[f]) for g in plan.grasps for f in np.flatnonzero(g.fingers)]
-    _clean, fsr = fsr_signals(t, touches, profile, r_fsr_shape, r_fsr_noise)
-
-    true_grasps = []
-    for g, (a, b) in zip(plan.grasps, fr.grasp_frames):
-        d_obj = apply(inv_pose(fr.world_T_object[a]), fr.world_diodes[a, g.hand])
-        true_grasps.append(TrueGrasp(hand=g.hand, start=a, end=b, fingers=tuple(bool(x) for x in g.fingers),
-                                     part=obj.true_part(g.part), contacts_object=g.contacts, diodes_object=d_obj))
-    truth = GroundTruth(
-        world_T_object=fr.world_T_object, world_T_hand=fr.world_T_hand, hand_diodes=fr.hand_diodes,
-        contact=fr.contact, grasps=tuple(true_grasps), diode_offsets=plan.offsets, object_name=object_name,
-        part_names=obj.truth_part_names,
-    )
+    diodes, fsr = _observe(plan, fr, obj, prm, profile, seed)
+    truth = _truth(plan, fr, obj, object_name)
     session = calibration_session(plan, rate, profile, seed, presses=int(prm.calibration_presses),
                                   interleaved=bool(prm.calibration_interleaved)) if calibration else None
     params = {
@@ -164,4 +111,77 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         "world_frame": "z up, metres; table top z = table_height; operator at -y",
         "params": json.dumps(params, sort_keys=True),
     }
-    return Recording(t=t, diodes=diodes, fsr=fsr, layout=default_layout(), calibration=session, truth=truth, meta=meta)
+    return Recording(t=fr.t, diodes=diodes, fsr=fsr, layout=default_layout(), calibration=session, truth=truth,
+                     meta=meta)
+
+
+def _checked(object_name: str, seed, rate, duration) -> tuple[int, float, float | None]:
+    """``(seed, rate, duration)`` as int, float and float or None; a ``SimulationError`` for a bad one."""
+    if object_name not in OBJECTS:
+        raise SimulationError(f"unknown object {object_name!r}; choose one of {', '.join(OBJECTS)}")
+    try:
+        seed = int(seed)
+    except (TypeError, ValueError):
+        raise SimulationError(f"seed must be a non-negative integer, got {seed!r}") from None
+    if seed < 0:
+        raise SimulationError(f"seed must be a non-negative integer, got {seed}")
+    try:
+        rate = float(rate)
+    except (TypeError, ValueError):
+        raise SimulationError(f"rate must be a number of frames per second, got {rate!r}") from None
+    if not (1.0 <= rate <= 2000.0):
+        raise SimulationError(f"rate {rate:g} Hz is outside 1..2000 Hz (a PhaseSpace system runs at 25..480 Hz)")
+    if duration is not None:
+        duration = float(duration)
+        if not np.isfinite(duration) or duration <= 0:
+            raise SimulationError(f"duration must be a positive number of seconds, got {duration}")
+    return seed, rate, duration
+
+
+def _plan(obj, grasps: int | None, prm: ScenarioParams, seed: int, duration: float | None):
+    """``(plan, K)``: the demonstration's plan of ``K`` grasps (``grasps``, or as many as fit in ``duration``)."""
+    if grasps is None:
+        K = DEFAULT_GRASPS if duration is None else grasps_for_duration(duration, prm)
+    else:
+        try:
+            K = int(grasps)
+        except (TypeError, ValueError):
+            raise SimulationError(f"grasps must be a positive integer, got {grasps!r}") from None
+        if K < 1:
+            raise SimulationError(f"grasps must be at least 1, got {K}")
+    while True:
+        try:
+            return plan_demonstration(obj, K, prm, seed, duration), K
+        except SimulationError:
+            if grasps is not None or duration is None or K <= 1:
+                raise
+            K -= 1  # the natural-pace estimate was a little optimistic for this seed
+
+
+def _observe(plan, fr, obj, prm: ScenarioParams, profile: NoiseProfile, seed: int):
+    """``(diodes [T, 2, 9, 3], fsr [T, 2, 5])``: what the cameras see of the true diodes, and the FSR signals."""
+    ss = np.random.SeedSequence([seed, 5])
+    r_diode, r_fsr_shape, r_fsr_noise = [np.random.default_rng(s) for s in ss.spawn(3)]
+    t = fr.t
+    normals = np.einsum("thij,thkj->thki", fr.world_T_hand[..., :3, :3], fr.hand_normals)
+    work = np.array([prm.start_xy[0], prm.start_xy[1], prm.table_height + prm.work_height])
+    cams = camera_positions(profile.cameras, work)
+    seen = visibility(fr.world_diodes, normals, cams, profile, fr.world_T_object, obj)
+    diodes, _info = observe(t, fr.world_diodes, seen, profile, r_diode)
+    touches = [(g.hand, int(f), g.down[f], g.up[f]) for g in plan.grasps for f in np.flatnonzero(g.fingers)]
+    _clean, fsr = fsr_signals(t, touches, profile, r_fsr_shape, r_fsr_noise)
+    return diodes, fsr
+
+
+def _truth(plan, fr, obj, object_name: str) -> GroundTruth:
+    """The ground truth of the demonstration: poses, hands, contacts, grasps (diodes in the object frame)."""
+    true_grasps = []
+    for g, (a, b) in zip(plan.grasps, fr.grasp_frames):
+        d_obj = apply(inv_pose(fr.world_T_object[a]), fr.world_diodes[a, g.hand])
+        true_grasps.append(TrueGrasp(hand=g.hand, start=a, end=b, fingers=tuple(bool(x) for x in g.fingers),
+                                     part=obj.true_part(g.part), contacts_object=g.contacts, diodes_object=d_obj))
+    return GroundTruth(
+        world_T_object=fr.world_T_object, world_T_hand=fr.world_T_hand, hand_diodes=fr.hand_diodes,
+        contact=fr.contact, grasps=tuple(true_grasps), diode_offsets=plan.offsets, object_name=object_name,
+        part_names=obj.truth_part_names,
+    )
