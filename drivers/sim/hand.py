@@ -93,6 +93,36 @@ def grasp_candidates(obj, site, model: HandModel, offsets: np.ndarray, rng: np.r
     ``nail_normals_A [n,5,3]`` (nail diodes and the way they face, in ``A``), ``centre [n,3]``,
     ``approach [n,3]``, ``squeeze [n,3]`` (``u``, thumb -> fingers).
     """
+    c, a, u, sc, fingers, lateral, side, origin, ray = _finger_rays(site, model, rng, n)
+    hit, contacts, normals, valid = _contacts_on_part(obj, site, c, u, fingers, origin, ray)
+    R, xA, yA, zA, origin_A = _hand_frame(model, rng, n, sc, a, u, fingers, contacts)
+    nails = contacts + np.asarray(offsets, float)[None, :, None] * normals
+    nail_n = normals.copy()
+    # a finger that does not touch: curled in over the part, its nail facing the back of the hand
+    kn_world = origin_A[:, None, :] + np.einsum("nij,kj->nki", R, model.knuckles)
+    free = ~fingers
+    target = np.where(hit[..., None], contacts, lateral + side[None, :, None] * site.half_width * u[:, None, :])
+    curled = kn_world[:, 3] + 0.75 * (target[:, 4] - kn_world[:, 3]) + 0.012 * zA
+    nails[:, 4] = np.where(free[:, 4, None], curled, nails[:, 4])
+    nail_n[:, 4] = np.where(free[:, 4, None], zA, nail_n[:, 4])
+    contacts = np.where(fingers[..., None], contacts, np.nan)
+    normals = np.where(fingers[..., None], normals, np.nan)
+    valid &= _reachable_and_outside(obj, model, R, origin_A, nails, kn_world, fingers)
+    object_T_hand = make_pose(R, origin_A)
+    Rt = np.swapaxes(R, -1, -2)
+    nails_A = np.einsum("nij,nkj->nki", Rt, nails - origin_A[:, None, :])
+    nail_normals_A = np.einsum("nij,nkj->nki", Rt, nail_n)
+    return dict(valid=valid, fingers=fingers, contacts=contacts, normals=normals, object_T_hand=object_T_hand,
+                nails_A=nails_A, nail_normals_A=nail_normals_A, centre=c, approach=a, squeeze=u)
+
+
+def _finger_rays(site, model: HandModel, rng: np.random.Generator, n: int):
+    """The grasp's sampled geometry and one ray per finger towards the surface (object frame).
+
+    Returns ``(centre [n,3], approach a [n,3], squeeze u [n,3], hand scale, fingers [n,5], lateral [n,5,3]
+    (each finger's place across the row), side [5] (-1 thumb, +1 fingers), ray origins [n,5,3], ray
+    directions [n,5,3])``.
+    """
     chi = model.chirality
     c, a, y = site.sample(rng, n, chi)
     a = unit(a)
@@ -119,6 +149,12 @@ def grasp_candidates(obj, site, model: HandModel, offsets: np.ndarray, rng: np.r
     else:
         origin = lateral + side[None, :, None] * _RAY * u[:, None, :]
         ray = -side[None, :, None] * np.broadcast_to(u[:, None, :], (n, 5, 3))
+    return c, a, u, sc, fingers, lateral, side, origin, ray
+
+
+def _contacts_on_part(obj, site, c, u, fingers, origin, ray):
+    """``(hit [n,5], contacts [n,5,3], normals [n,5,3], valid [n])``: where the rays meet the surface, and
+    whether every finger of a grasp presses on the site's part, near its centre, with a plausible width."""
     t = obj.raycast(origin, ray)
     hit = np.isfinite(t)
     contacts = origin + np.where(hit, t, 0.0)[..., None] * ray
@@ -134,8 +170,15 @@ def grasp_candidates(obj, site, model: HandModel, offsets: np.ndarray, rng: np.r
     valid = np.all(good | ~fingers, axis=1)
     width = np.einsum("ni,ni->n", contacts[:, 1:4].mean(axis=1) - contacts[:, 0], u)
     valid &= (width > 0.008) & (width < 0.11)
+    return hit, contacts, normals, valid
 
-    # the hand frame: distal axis tilted from u towards the part by beta, back of the hand away from it
+
+def _hand_frame(model: HandModel, rng: np.random.Generator, n: int, sc, a, u, fingers, contacts):
+    """``(R [n,3,3], xA, yA, zA, origin_A [n,3])``: the hand frame ``A`` in the object frame.
+
+    Its distal axis is tilted from ``u`` towards the part by a random angle, the back of the hand faces away
+    from the part, and across the row the knuckles sit over the fingers in contact.
+    """
     beta = rng.uniform(np.deg2rad(5), np.deg2rad(35), n)[:, None]
     xA = np.cos(beta) * u + np.sin(beta) * a
     zA = -np.cos(beta) * a + np.sin(beta) * u
@@ -145,43 +188,25 @@ def grasp_candidates(obj, site, model: HandModel, offsets: np.ndarray, rng: np.r
     Lz = rng.uniform(0.055, 0.075, n) * sc
     Lx = rng.uniform(-0.035, -0.005, n) * sc
     origin_A = centroid + Lz[:, None] * zA + Lx[:, None] * xA
-    # across the row, the knuckles sit over the fingers in contact
     fing = fingers.copy()
     fing[:, 0] = False
     row_c = np.where(fing[..., None], contacts, 0.0).sum(1) / fing.sum(1)[:, None]
     shift = np.einsum("ni,ni->n", row_c - origin_A, yA) - model.knuckles.mean(0)[1]
-    origin_A = origin_A + shift[:, None] * yA
-    d_f = np.asarray(offsets, float)
-    nails = contacts + d_f[None, :, None] * normals
-    nail_n = normals.copy()
-    # a finger that does not touch: curled in over the part, its nail facing the back of the hand
-    kn_world = origin_A[:, None, :] + np.einsum("nij,kj->nki", R, model.knuckles)
-    free = ~fingers
-    target = np.where(hit[..., None], contacts, lateral + side[None, :, None] * site.half_width * u[:, None, :])
-    curled = kn_world[:, 3] + 0.75 * (target[:, 4] - kn_world[:, 3]) + 0.012 * zA
-    nails[:, 4] = np.where(free[:, 4, None], curled, nails[:, 4])
-    nail_n[:, 4] = np.where(free[:, 4, None], zA, nail_n[:, 4])
-    contacts = np.where(fingers[..., None], contacts, np.nan)
-    normals = np.where(fingers[..., None], normals, np.nan)
+    return R, xA, yA, zA, origin_A + shift[:, None] * yA
 
-    # reach: fingertips 4-10 cm from their knuckles, thumb tip 3-11 cm from its base
+
+def _reachable_and_outside(obj, model: HandModel, R, origin_A, nails, kn_world, fingers) -> np.ndarray:
+    """``[n]``: the fingertips within reach of their knuckles (4-10 cm, thumb 3-11 cm from its base) and
+    nothing of the hand inside the object."""
     reach = np.linalg.norm(nails[:, 1:] - kn_world, axis=-1)
     lo = np.where(fingers[:, 1:], 0.035, 0.02)
-    valid &= np.all((reach > lo) & (reach < 0.105), axis=1)
+    valid = np.all((reach > lo) & (reach < 0.105), axis=1)
     th_base = origin_A + np.einsum("nij,j->ni", R, model.thumb_base)
     th = np.linalg.norm(nails[:, 0] - th_base, axis=-1)
     valid &= (th > 0.025) & (th < 0.11)
-    # nothing of the hand inside the object
-    body_A = body_points(model)
-    body = origin_A[:, None, :] + np.einsum("nij,kj->nki", R, body_A)
+    body = origin_A[:, None, :] + np.einsum("nij,kj->nki", R, body_points(model))
     mids = (kn_world + nails[:, 1:]) / 2
     valid &= np.all(obj.sdf(body) > 0.012, axis=1)
     valid &= np.all(obj.sdf(mids) > 0.004, axis=1)
     valid &= np.all(obj.sdf(nails) > 0.004, axis=1)
-
-    object_T_hand = make_pose(R, origin_A)
-    Rt = np.swapaxes(R, -1, -2)
-    nails_A = np.einsum("nij,nkj->nki", Rt, nails - origin_A[:, None, :])
-    nail_normals_A = np.einsum("nij,nkj->nki", Rt, nail_n)
-    return dict(valid=valid, fingers=fingers, contacts=contacts, normals=normals, object_T_hand=object_T_hand,
-                nails_A=nails_A, nail_normals_A=nail_normals_A, centre=c, approach=a, squeeze=u)
+    return valid
