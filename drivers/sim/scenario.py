@@ -455,30 +455,10 @@ def _choose_grasp(obj, part, model, offsets, prm, motion, t_start, other, other_
     t_end = t_start if t_end is None else max(float(t_end), t_start)
     ta, tb = t_start - prm.approach_time, t_end + prm.approach_time
     W_hold = motion.pose(np.linspace(ta, tb, max(3, int(np.ceil((tb - ta) / 0.1)) + 1)))  # [m, 4, 4]
-    shoulder = _shoulder(prm, model.hand)
-    # the free hand's transit from its previous grasp's retreat to this approach must be humanly fast
-    # (peak speed of a min-jerk move 1.875 x the mean; points of the hand under MAX_TRANSIT_SPEED)
-    transit = None
-    if previous_same is not None:
-        t_from = float(np.max(previous_same.up[np.isfinite(previous_same.up)])) + prm.approach_time
-        t_to = t_start - prm.touch_spread - prm.approach_time
-        back = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
-        P_from = motion.pose(np.array([t_from]))[0] @ previous_same.object_T_hand @ back
-        transit = (apply(P_from, body_points(model)), motion.pose(np.array([t_to]))[0], back,
-                   max(t_to - t_from, 1e-3))
-    # when the planned part cannot be reached, the parts still short of visits first (``prefer``)
-    others = [p for p in prefer if p != part] + [p for p in obj.grasped_parts if p != part and p not in prefer]
-    cone = np.cos(np.deg2rad(prm.forearm_cone_deg))
+    limits = _GraspLimits(W=W, W_hold=W_hold, shoulder=_shoulder(prm, model.hand),
+                          cone=np.cos(np.deg2rad(prm.forearm_cone_deg)),
+                          transit=_free_hand_move(previous_same, motion, prm, model, t_start))
     body_A = body_points(model)
-    # the planned part first: strictly, then reaching around (no forearm-direction check); a part still short
-    # of visits (``prefer``) then with the forearm turned further (the back of the hand down to -0.7 all
-    # through the hold, then to HARD_DORSAL_UP: the person twists the forearm to reach a part that faces
-    # away); then the other parts, the short ones first; only then the planned part with the forearm turned
-    # further (a person would rather take another part than hold the object with the palm turned up); as a
-    # last resort (rare: long recordings), any part with only the table and the object as limits
-    levels = {p: (0, 1, 2, 4) if p in prefer else (0, 1) for p in [part] + others}
-    tries = [(part, r) for r in levels[part]] + [(p, r) for p in others for r in levels[p]] + \
-        [(p, 2) for p in [part] + others if p not in prefer] + [(p, 3) for p in [part] + others]
     cache: dict[str, list] = {}
 
     def batches(p):
@@ -493,41 +473,9 @@ def _choose_grasp(obj, part, model, offsets, prm, motion, t_start, other, other_
                 got.append((c, pts_A))
             yield got[k]
 
-    for p, relax in tries:
+    for p, relax in _tries(obj, part, prefer):
         for c, pts_A in batches(p):
-            ok = c["valid"].copy()
-            if not ok.any():
-                continue
-            T = W @ c["object_T_hand"]
-            OH = c["object_T_hand"]
-            p_obj = np.einsum("nij,nkj->nki", OH[:, :3, :3], pts_A) + OH[:, None, :3, 3]  # [n, k, 3]
-            z_hold = np.einsum("mj,nkj->nmk", W_hold[:, 2, :3], p_obj) + W_hold[None, :, 2, 3, None]
-            ok &= np.all(z_hold > prm.table_height + 0.01, axis=(1, 2))
-            dorsal_up = np.einsum("mj,nj->nm", W_hold[:, 2, :3], OH[:, :3, 2])  # [n, m] z of the back's normal
-            if relax == 0:
-                joint = T[:, :3, :3] @ model.wrist_joint + T[:, :3, 3]
-                fore = -T[:, :3, 0]
-                to_sh = unit(shoulder - joint)
-                ok &= np.einsum("ni,ni->n", fore, to_sh) > cone
-            # the back of the hand does not face the floor (forearm pronation/supination limits)
-            if relax != 3:
-                lim = prm.min_dorsal_up if relax < 2 else -0.7 if relax == 2 else HARD_DORSAL_UP
-                ok &= np.all(dorsal_up > lim, axis=1)
-            if transit is not None and relax != 3 and ok.any():
-                p_from, W_to, back, dt = transit
-                idx = np.flatnonzero(ok)
-                P_to = W_to @ c["object_T_hand"][idx] @ back
-                p_to = np.einsum("nij,kj->nki", P_to[:, :3, :3], body_points(model)) + P_to[:, None, :3, 3]
-                peak = 1.875 * np.max(np.linalg.norm(p_to - p_from[None], axis=-1), axis=1) / dt
-                ok[idx] = peak < MAX_TRANSIT_SPEED
-            if other is not None and ok.any():
-                po = np.concatenate([apply(other.object_T_hand, body_points(other_model)),
-                                     apply(other.object_T_hand, other.nails_A)])
-                idx = np.flatnonzero(ok)
-                ch = c["object_T_hand"][idx]
-                pn = np.einsum("nij,nkj->nki", ch[:, :3, :3], pts_A[idx]) + ch[:, None, :3, 3]
-                dmin = np.min(np.linalg.norm(pn[:, :, None, :] - po[None, None, :, :], axis=-1), axis=(1, 2))
-                ok[idx] = dmin > (prm.min_hand_gap if relax != 3 else 0.005)
+            ok = _acceptable(c, pts_A, relax, limits, prm, model, other, other_model)
             if ok.any():
                 k = int(np.flatnonzero(ok)[0])
                 out = {key: v[k] for key, v in c.items()}
@@ -538,6 +486,89 @@ def _choose_grasp(obj, part, model, offsets, prm, motion, t_start, other, other_
         f"object {obj.name!r}: found no plausible grasp for the {('left', 'right')[model.hand]} hand at "
         f"t={t_start:.2f} s; try another seed"
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _GraspLimits:
+    """What a candidate grasp is checked against: the object's pose at the grasp (``W``) and every 0.1 s of
+    the hold (``W_hold [m, 4, 4]``), the shoulder the forearm points to, the cosine of the forearm cone, and
+    the free hand's transit from its previous grasp (:func:`_free_hand_move`) or None."""
+
+    W: np.ndarray
+    W_hold: np.ndarray
+    shoulder: np.ndarray
+    cone: float
+    transit: tuple | None
+
+
+def _free_hand_move(previous_same, motion, prm, model, t_start: float):
+    """The free hand's move from its previous grasp's retreat to this approach, or None for its first grasp:
+    ``(hand points at the start [k, 3], the object's pose at the end, the approach offset, seconds)``.
+
+    It must be humanly fast: the peak speed of a min-jerk move is 1.875 x the mean, and every point of the hand
+    stays under :data:`MAX_TRANSIT_SPEED`.
+    """
+    if previous_same is None:
+        return None
+    t_from = float(np.max(previous_same.up[np.isfinite(previous_same.up)])) + prm.approach_time
+    t_to = t_start - prm.touch_spread - prm.approach_time
+    back = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
+    P_from = motion.pose(np.array([t_from]))[0] @ previous_same.object_T_hand @ back
+    return (apply(P_from, body_points(model)), motion.pose(np.array([t_to]))[0], back, max(t_to - t_from, 1e-3))
+
+
+def _tries(obj, part, prefer) -> list[tuple[str, int]]:
+    """The ``(part, relax)`` pairs to try, in order.
+
+    The planned part first: strictly, then reaching around (no forearm-direction check); a part still short
+    of visits (``prefer``) then with the forearm turned further (the back of the hand down to -0.7 all
+    through the hold, then to HARD_DORSAL_UP: the person twists the forearm to reach a part that faces
+    away); then the other parts, the short ones first; only then the planned part with the forearm turned
+    further (a person would rather take another part than hold the object with the palm turned up); as a
+    last resort (rare: long recordings), any part with only the table and the object as limits.
+    """
+    others = [p for p in prefer if p != part] + [p for p in obj.grasped_parts if p != part and p not in prefer]
+    levels = {p: (0, 1, 2, 4) if p in prefer else (0, 1) for p in [part] + others}
+    return [(part, r) for r in levels[part]] + [(p, r) for p in others for r in levels[p]] + \
+        [(p, 2) for p in [part] + others if p not in prefer] + [(p, 3) for p in [part] + others]
+
+
+def _acceptable(c, pts_A, relax: int, lim: _GraspLimits, prm, model, other, other_model) -> np.ndarray:
+    """``[n]`` bool: the candidates ``c`` that pass the checks of level ``relax`` (see :func:`_tries`)."""
+    ok = c["valid"].copy()
+    if not ok.any():
+        return ok
+    T = lim.W @ c["object_T_hand"]
+    OH = c["object_T_hand"]
+    p_obj = np.einsum("nij,nkj->nki", OH[:, :3, :3], pts_A) + OH[:, None, :3, 3]  # [n, k, 3]
+    z_hold = np.einsum("mj,nkj->nmk", lim.W_hold[:, 2, :3], p_obj) + lim.W_hold[None, :, 2, 3, None]
+    ok &= np.all(z_hold > prm.table_height + 0.01, axis=(1, 2))
+    dorsal_up = np.einsum("mj,nj->nm", lim.W_hold[:, 2, :3], OH[:, :3, 2])  # [n, m] z of the back's normal
+    if relax == 0:
+        joint = T[:, :3, :3] @ model.wrist_joint + T[:, :3, 3]
+        fore = -T[:, :3, 0]
+        to_sh = unit(lim.shoulder - joint)
+        ok &= np.einsum("ni,ni->n", fore, to_sh) > lim.cone
+    # the back of the hand does not face the floor (forearm pronation/supination limits)
+    if relax != 3:
+        floor = prm.min_dorsal_up if relax < 2 else -0.7 if relax == 2 else HARD_DORSAL_UP
+        ok &= np.all(dorsal_up > floor, axis=1)
+    if lim.transit is not None and relax != 3 and ok.any():
+        p_from, W_to, back, dt = lim.transit
+        idx = np.flatnonzero(ok)
+        P_to = W_to @ c["object_T_hand"][idx] @ back
+        p_to = np.einsum("nij,kj->nki", P_to[:, :3, :3], body_points(model)) + P_to[:, None, :3, 3]
+        peak = 1.875 * np.max(np.linalg.norm(p_to - p_from[None], axis=-1), axis=1) / dt
+        ok[idx] = peak < MAX_TRANSIT_SPEED
+    if other is not None and ok.any():
+        po = np.concatenate([apply(other.object_T_hand, body_points(other_model)),
+                             apply(other.object_T_hand, other.nails_A)])
+        idx = np.flatnonzero(ok)
+        ch = c["object_T_hand"][idx]
+        pn = np.einsum("nij,nkj->nki", ch[:, :3, :3], pts_A[idx]) + ch[:, None, :3, 3]
+        dmin = np.min(np.linalg.norm(pn[:, :, None, :] - po[None, None, :, :], axis=-1), axis=(1, 2))
+        ok[idx] = dmin > (prm.min_hand_gap if relax != 3 else 0.005)
+    return ok
 
 
 # -----------------------------------------------------------------------------------------------------
