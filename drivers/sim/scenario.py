@@ -652,12 +652,40 @@ def sample_frames(plan: Plan, rate: float, drift: float, drift_tau: float = 0.5,
     T = int(round(plan.duration * rate))
     T = max(T, 2)
     t = np.arange(T) / rate
-    prm = plan.params
     W = plan.motion.pose(t)
     WH = np.zeros((T, 2, 4, 4))
     HD = np.zeros((T, 2, 9, 3))
     HN = np.zeros((T, 2, 9, 3))
-    contact = np.zeros((T, 2, 5), bool)
+    contact, grasp_frames = _contacts_and_grasp_frames(plan, t)
+    drift_args = (drift, drift_tau, drift_model, float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07)
+    for h in range(2):
+        model = plan.hands[h]
+        rest_nails, rest_n = _rest_shape(model)
+        # fill: rest everywhere first
+        WH[:, h] = plan.rest_poses[h]
+        HD[:, h, :5] = rest_nails
+        HN[:, h, :5] = rest_n
+        prev = (plan.rest_poses[h], (rest_nails, rest_n), None)  # the last retreat's pose, shape and time
+        for k, g in enumerate(plan.grasps):
+            if g.hand == h:
+                prev = _sample_grasp(plan, t, W, WH, HD, HN, k, g, grasp_frames[k][0], prev, drift_args)
+        prev_end_pose, prev_end_shape, prev_end_t = prev
+        if prev_end_t is not None:
+            _transit(t, WH, HD, HN, h, prev_end_t, prev_end_t + 0.9, prev_end_pose, plan.rest_poses[h], prev_end_shape,
+                     (rest_nails, rest_n), avoid=_avoid(plan, prev_end_t + 0.45), fill_tail=True)
+        HD[:, h, 5:8] = model.back
+        HN[:, h, 5:8] = np.tile([0.0, 0.0, 1.0], (3, 1))
+        fd = plan.wrist_splines[h](t)
+        HD[:, h, 8] = wrist_positions(model, fd[:, 0], fd[:, 1])
+        wn = exp_so3(np.stack([np.zeros(T), fd[:, 0], fd[:, 1]], -1)) @ np.array([0.0, 0.0, 1.0])
+        HN[:, h, 8] = wn
+    world = HD @ np.swapaxes(WH[..., :3, :3], -1, -2) + WH[:, :, None, :3, 3]
+    return Frames(t, W, WH, HD, HN, contact, grasp_frames, world)
+
+
+def _contacts_and_grasp_frames(plan: Plan, t: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """``(contact [T, 2, 5] bool, [(first, end) frame of each grasp's A5 period])``."""
+    contact = np.zeros((t.shape[0], 2, 5), bool)
     grasp_frames = []
     for g in plan.grasps:
         for f in np.flatnonzero(g.fingers):
@@ -668,72 +696,55 @@ def sample_frames(plan: Plan, rate: float, drift: float, drift_tau: float = 0.5,
         lo, hi = np.searchsorted(t, [g.start - 0.2, g.end + 0.2])
         idx = np.flatnonzero(a5[lo:hi]) + lo
         grasp_frames.append((int(idx[0]), int(idx[-1]) + 1))
-    back_r = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07  # lever of the back diodes
-    for h in range(2):
-        model = plan.hands[h]
-        mine = [(k, g) for k, g in enumerate(plan.grasps) if g.hand == h]
-        rest_nails, rest_n = _rest_shape(model)
-        back_n = np.tile([0.0, 0.0, 1.0], (3, 1))
-        # fill: rest everywhere first
-        WH[:, h] = plan.rest_poses[h]
-        HD[:, h, :5] = rest_nails
-        HN[:, h, :5] = rest_n
-        prev_end_pose, prev_end_shape, prev_end_t = plan.rest_poses[h], (rest_nails, rest_n), None
-        for k, g in mine:
-            t_down = float(np.min(g.down[np.isfinite(g.down)]))
-            t_up = float(np.max(g.up[np.isfinite(g.up)]))
-            a0 = t_down - prm.approach_time
-            r1 = t_up + prm.approach_time
-            sfr = grasp_frames[k][0]
-            # the drift, zero at the grasp's first A5 frame
-            theta = drift_angle(plan.drift_seeds[k], float(t[sfr]), a0 - 0.5, r1 + 0.5, drift, drift_tau,
-                                drift_model, back_r)
+    return contact, grasp_frames
 
-            open_n = g.nail_normals_A
-            backoff = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
-            # 1. transit from the previous pose (rest or the last retreat) to this approach's start
-            start_pose = plan.motion.pose(np.array([a0]))[0] @ g.object_T_hand @ _drift_pose(g, theta(np.array([a0])))[0] @ backoff
-            start_shape = (g.nails_A + prm.finger_opening * open_n, open_n)
-            tr0 = prev_end_t if prev_end_t is not None else max(0.0, a0 - 0.9)
-            _transit(t, WH, HD, HN, h, tr0, a0, prev_end_pose, start_pose, prev_end_shape, start_shape,
-                     avoid=_avoid(plan, 0.5 * (tr0 + a0)))
-            # 2. approach: backed off along the back of the hand, fingers open, moving with the object
-            j0, j1 = np.searchsorted(t, [a0, t_down])
-            if j1 > j0:
-                sj = 1.0 - min_jerk((t[j0:j1] - a0) / prm.approach_time)
-                off = make_pose(np.eye(3)[None].repeat(j1 - j0, 0), sj[:, None] * np.array([0, 0, prm.approach_distance]))
-                WH[j0:j1, h] = W[j0:j1] @ g.object_T_hand @ _drift_pose(g, theta(t[j0:j1])) @ off
-                HD[j0:j1, h, :5] = g.nails_A[None] + sj[:, None, None] * prm.finger_opening * open_n[None]
-                HN[j0:j1, h, :5] = open_n
-            # 3. the grasp: fixed to the object but for the drift (zero at the grasp's first A5 frame)
-            i0, i1 = np.searchsorted(t, [t_down, t_up])
-            if i1 > i0:
-                WH[i0:i1, h] = W[i0:i1] @ g.object_T_hand @ _drift_pose(g, theta(t[i0:i1]))
-                HD[i0:i1, h, :5] = g.nails_A
-                HN[i0:i1, h, :5] = open_n
-            # 4. retreat
-            q0, q1 = np.searchsorted(t, [t_up, r1])
-            end_drift = _drift_pose(g, theta(np.array([t_up])))[0]
-            if q1 > q0:
-                sq = min_jerk((t[q0:q1] - t_up) / prm.approach_time)
-                off = make_pose(np.eye(3)[None].repeat(q1 - q0, 0), sq[:, None] * np.array([0, 0, prm.approach_distance]))
-                WH[q0:q1, h] = W[q0:q1] @ g.object_T_hand @ end_drift @ off
-                HD[q0:q1, h, :5] = g.nails_A[None] + sq[:, None, None] * prm.finger_opening * open_n[None]
-                HN[q0:q1, h, :5] = open_n
-            prev_end_t = r1
-            prev_end_pose = plan.motion.pose(np.array([r1]))[0] @ g.object_T_hand @ end_drift @ backoff
-            prev_end_shape = (g.nails_A + prm.finger_opening * open_n, open_n)
-        if prev_end_t is not None:
-            _transit(t, WH, HD, HN, h, prev_end_t, prev_end_t + 0.9, prev_end_pose, plan.rest_poses[h], prev_end_shape,
-                     (rest_nails, rest_n), avoid=_avoid(plan, prev_end_t + 0.45), fill_tail=True)
-        HD[:, h, 5:8] = model.back
-        HN[:, h, 5:8] = back_n
-        fd = plan.wrist_splines[h](t)
-        HD[:, h, 8] = wrist_positions(model, fd[:, 0], fd[:, 1])
-        wn = exp_so3(np.stack([np.zeros(T), fd[:, 0], fd[:, 1]], -1)) @ np.array([0.0, 0.0, 1.0])
-        HN[:, h, 8] = wn
-    world = HD @ np.swapaxes(WH[..., :3, :3], -1, -2) + WH[:, :, None, :3, 3]
-    return Frames(t, W, WH, HD, HN, contact, grasp_frames, world)
+
+def _sample_grasp(plan: Plan, t, W, WH, HD, HN, k: int, g, sfr: int, prev, drift_args):
+    """Write grasp ``k`` of hand ``g.hand`` into ``WH``, ``HD``, ``HN``: the transit from ``prev`` (the last
+    retreat's pose, shape and time), the approach, the hold (with the drift, zero at frame ``sfr``, the
+    grasp's first A5 frame) and the retreat. Returns the retreat's end as the next ``prev``."""
+    prm = plan.params
+    h = g.hand
+    prev_end_pose, prev_end_shape, prev_end_t = prev
+    drift, drift_tau, drift_model, back_r = drift_args  # back_r: the lever of the back diodes
+    t_down = float(np.min(g.down[np.isfinite(g.down)]))
+    t_up = float(np.max(g.up[np.isfinite(g.up)]))
+    a0 = t_down - prm.approach_time
+    r1 = t_up + prm.approach_time
+    theta = drift_angle(plan.drift_seeds[k], float(t[sfr]), a0 - 0.5, r1 + 0.5, drift, drift_tau, drift_model, back_r)
+    open_n = g.nail_normals_A
+    backoff = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
+    # 1. transit from the previous pose (rest or the last retreat) to this approach's start
+    start_pose = plan.motion.pose(np.array([a0]))[0] @ g.object_T_hand @ _drift_pose(g, theta(np.array([a0])))[0] @ backoff
+    start_shape = (g.nails_A + prm.finger_opening * open_n, open_n)
+    tr0 = prev_end_t if prev_end_t is not None else max(0.0, a0 - 0.9)
+    _transit(t, WH, HD, HN, h, tr0, a0, prev_end_pose, start_pose, prev_end_shape, start_shape,
+             avoid=_avoid(plan, 0.5 * (tr0 + a0)))
+    # 2. approach: backed off along the back of the hand, fingers open, moving with the object
+    j0, j1 = np.searchsorted(t, [a0, t_down])
+    if j1 > j0:
+        sj = 1.0 - min_jerk((t[j0:j1] - a0) / prm.approach_time)
+        off = make_pose(np.eye(3)[None].repeat(j1 - j0, 0), sj[:, None] * np.array([0, 0, prm.approach_distance]))
+        WH[j0:j1, h] = W[j0:j1] @ g.object_T_hand @ _drift_pose(g, theta(t[j0:j1])) @ off
+        HD[j0:j1, h, :5] = g.nails_A[None] + sj[:, None, None] * prm.finger_opening * open_n[None]
+        HN[j0:j1, h, :5] = open_n
+    # 3. the grasp: fixed to the object but for the drift (zero at the grasp's first A5 frame)
+    i0, i1 = np.searchsorted(t, [t_down, t_up])
+    if i1 > i0:
+        WH[i0:i1, h] = W[i0:i1] @ g.object_T_hand @ _drift_pose(g, theta(t[i0:i1]))
+        HD[i0:i1, h, :5] = g.nails_A
+        HN[i0:i1, h, :5] = open_n
+    # 4. retreat
+    q0, q1 = np.searchsorted(t, [t_up, r1])
+    end_drift = _drift_pose(g, theta(np.array([t_up])))[0]
+    if q1 > q0:
+        sq = min_jerk((t[q0:q1] - t_up) / prm.approach_time)
+        off = make_pose(np.eye(3)[None].repeat(q1 - q0, 0), sq[:, None] * np.array([0, 0, prm.approach_distance]))
+        WH[q0:q1, h] = W[q0:q1] @ g.object_T_hand @ end_drift @ off
+        HD[q0:q1, h, :5] = g.nails_A[None] + sq[:, None, None] * prm.finger_opening * open_n[None]
+        HN[q0:q1, h, :5] = open_n
+    end_pose = plan.motion.pose(np.array([r1]))[0] @ g.object_T_hand @ end_drift @ backoff
+    return end_pose, (g.nails_A + prm.finger_opening * open_n, open_n), r1
 
 
 def _avoid(plan: Plan, tm: float):
