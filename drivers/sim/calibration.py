@@ -19,7 +19,7 @@ from scipy.interpolate import CubicSpline
 
 from dualgrasp_fg.recording import CalibrationSession
 
-from ._se3 import exp_so3, make_pose, min_jerk, rot_z
+from ._se3 import exp_so3, log_so3, make_pose, min_jerk, rot_z
 from .hand import wrist_positions
 from .noise import NoiseProfile, camera_positions, fsr_signals, observe, visibility
 
@@ -46,68 +46,14 @@ def calibration_session(plan, rate: float, profile: NoiseProfile, seed: int, pre
     r_plan, r_shape, r_noise, r_fsr = [np.random.default_rng(s) for s in ss.spawn(4)]
     prm = plan.params
     table = prm.table_height
-    n = np.array([0.0, 0.0, 1.0])
-    schedule = []  # per hand: list of (finger, t_down, t_up, R, touch point, d)
-    t_end = 0.0
-    for h in range(2):
-        model = plan.hands[h]
-        chi = model.chirality
-        tt = 0.4 + r_plan.uniform(0, 0.2)
-        items = []
-        order = [f for _ in range(presses) for f in range(5)] if interleaved else \
-            [f for f in range(5) for _ in range(presses)]
-        for f in order:
-            yaw = r_plan.uniform(-0.5, 0.5) + np.pi / 2 - 0.3 * chi
-            tilt = exp_so3(np.deg2rad(10.0) * np.sqrt(r_plan.random()) * np.append(
-                np.array([np.cos(a := r_plan.uniform(0, 2 * np.pi)), np.sin(a)]), 0.0))
-            R = tilt @ rot_z(yaw)
-            p = np.array([prm.start_xy[0] + chi * r_plan.uniform(0.12, 0.28),
-                          prm.start_xy[1] + r_plan.uniform(-0.08, 0.08), table])
-            d = plan.offsets[h, f] + profile.calib_press_sigma * r_plan.standard_normal()
-            down = tt + 0.35
-            up = down + r_plan.uniform(0.4, 0.7)
-            items.append((f, down, up, R, p, d))
-            tt = up + 0.3 + r_plan.uniform(0.3, 0.6)
-        schedule.append(items)
-        t_end = max(t_end, tt + 0.3)
+    schedule, t_end = _press_schedule(plan, profile, r_plan, presses, interleaved)
     T = int(round(t_end * rate))
     t = np.arange(T) / rate
     WH = np.zeros((T, 2, 4, 4))
     HD = np.zeros((T, 2, 9, 3))
     for h in range(2):
         model = plan.hands[h]
-        items = schedule[h]
-        # pose at each press's contact, and 3 cm above it before and after
-        keys_t, keys_P, keys_shape = [], [], []
-        for f, down, up, R, p, d in items:
-            nails = _shape(model, f)
-            target = p + d * n
-            o = target - R @ nails[f]
-            above = make_pose(R, o + 0.03 * n)
-            at = make_pose(R, o)
-            keys_t += [down - 0.35, down, up, up + 0.3]
-            keys_P += [above, at, at, above]
-            keys_shape += [nails] * 4
-        WH[:, h] = keys_P[0]
-        HD[:, h, :5] = keys_shape[0]
-        for k in range(len(keys_t) - 1):
-            a, b = np.searchsorted(t, [keys_t[k], keys_t[k + 1]])
-            if b <= a:
-                continue
-            s = min_jerk((t[a:b] - keys_t[k]) / (keys_t[k + 1] - keys_t[k]))
-            P0, P1 = keys_P[k], keys_P[k + 1]
-            # the rotation is the same at both ends within a press; between presses slerp-free blend is fine
-            # because consecutive keys of different presses are joined through the 'above' poses
-            if np.allclose(P0[:3, :3], P1[:3, :3]):
-                R = np.broadcast_to(P0[:3, :3], (b - a, 3, 3))
-            else:
-                from ._se3 import log_so3
-
-                R = P0[:3, :3] @ exp_so3(s[:, None] * log_so3(P0[:3, :3].T @ P1[:3, :3]))
-            WH[a:b, h] = make_pose(R, P0[:3, 3] + s[:, None] * (P1[:3, 3] - P0[:3, 3]))
-            HD[a:b, h, :5] = keys_shape[k] + s[:, None, None] * (keys_shape[k + 1] - keys_shape[k])
-            WH[b:, h] = P1
-            HD[b:, h, :5] = keys_shape[k + 1]
+        _press_motion(model, schedule[h], t, WH[:, h], HD[:, h])
         HD[:, h, 5:8] = model.back
         kt = np.arange(-0.5, t_end + 1.0, 0.4)
         ang = CubicSpline(kt, r_shape.standard_normal((kt.size, 2)) * np.deg2rad([prm.wrist_flex_deg, prm.wrist_dev_deg]), axis=0)(t)
@@ -121,3 +67,66 @@ def calibration_session(plan, rate: float, profile: NoiseProfile, seed: int, pre
     touches = [(h, f, down, up) for h in range(2) for f, down, up, *_ in schedule[h]]
     _, fsr = fsr_signals(t, touches, profile, r_shape, r_fsr)
     return CalibrationSession(t=t, diodes=diodes, fsr=fsr, plane=np.array([0.0, 0.0, 1.0, -table]))
+
+
+def _press_schedule(plan, profile: NoiseProfile, r_plan: np.random.Generator, presses: int, interleaved: bool):
+    """``(per hand: [(finger, t_down, t_up, R, touch point [3], offset d)], the session's end time)``: the
+    presses of each finger on the table, at random places and orientations in front of the operator."""
+    prm = plan.params
+    schedule = []
+    t_end = 0.0
+    for h in range(2):
+        chi = plan.hands[h].chirality
+        tt = 0.4 + r_plan.uniform(0, 0.2)
+        items = []
+        order = [f for _ in range(presses) for f in range(5)] if interleaved else \
+            [f for f in range(5) for _ in range(presses)]
+        for f in order:
+            yaw = r_plan.uniform(-0.5, 0.5) + np.pi / 2 - 0.3 * chi
+            tilt = exp_so3(np.deg2rad(10.0) * np.sqrt(r_plan.random()) * np.append(
+                np.array([np.cos(a := r_plan.uniform(0, 2 * np.pi)), np.sin(a)]), 0.0))
+            R = tilt @ rot_z(yaw)
+            p = np.array([prm.start_xy[0] + chi * r_plan.uniform(0.12, 0.28),
+                          prm.start_xy[1] + r_plan.uniform(-0.08, 0.08), prm.table_height])
+            d = plan.offsets[h, f] + profile.calib_press_sigma * r_plan.standard_normal()
+            down = tt + 0.35
+            up = down + r_plan.uniform(0.4, 0.7)
+            items.append((f, down, up, R, p, d))
+            tt = up + 0.3 + r_plan.uniform(0.3, 0.6)
+        schedule.append(items)
+        t_end = max(t_end, tt + 0.3)
+    return schedule, t_end
+
+
+def _press_motion(model, items, t: np.ndarray, WH: np.ndarray, HD: np.ndarray) -> None:
+    """Fill one hand's poses ``WH [T, 4, 4]`` and nail diodes ``HD [T, 9, 3]`` (``[:, :5]``) for its presses:
+    at each press's contact, and 3 cm above it before and after, joined by minimum-jerk moves."""
+    n = np.array([0.0, 0.0, 1.0])
+    keys_t, keys_P, keys_shape = [], [], []
+    for f, down, up, R, p, d in items:
+        nails = _shape(model, f)
+        target = p + d * n
+        o = target - R @ nails[f]
+        above = make_pose(R, o + 0.03 * n)
+        at = make_pose(R, o)
+        keys_t += [down - 0.35, down, up, up + 0.3]
+        keys_P += [above, at, at, above]
+        keys_shape += [nails] * 4
+    WH[:] = keys_P[0]
+    HD[:, :5] = keys_shape[0]
+    for k in range(len(keys_t) - 1):
+        a, b = np.searchsorted(t, [keys_t[k], keys_t[k + 1]])
+        if b <= a:
+            continue
+        s = min_jerk((t[a:b] - keys_t[k]) / (keys_t[k + 1] - keys_t[k]))
+        P0, P1 = keys_P[k], keys_P[k + 1]
+        # the rotation is the same at both ends within a press; between presses slerp-free blend is fine
+        # because consecutive keys of different presses are joined through the 'above' poses
+        if np.allclose(P0[:3, :3], P1[:3, :3]):
+            R = np.broadcast_to(P0[:3, :3], (b - a, 3, 3))
+        else:
+            R = P0[:3, :3] @ exp_so3(s[:, None] * log_so3(P0[:3, :3].T @ P1[:3, :3]))
+        WH[a:b] = make_pose(R, P0[:3, 3] + s[:, None] * (P1[:3, 3] - P0[:3, 3]))
+        HD[a:b, :5] = keys_shape[k] + s[:, None, None] * (keys_shape[k + 1] - keys_shape[k])
+        WH[b:] = P1
+        HD[b:, :5] = keys_shape[k + 1]
