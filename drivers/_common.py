@@ -34,6 +34,7 @@ __all__ = [
     "UNITS",
     "MarkerMap",
     "check_path",
+    "is_number",
     "reader_guard",
     "unit_scale",
     "infer_unit",
@@ -51,6 +52,15 @@ UNITS: Mapping[str, float] = {
     "cm": 1e-2, "centimeter": 1e-2, "centimeters": 1e-2, "centimetre": 1e-2, "centimetres": 1e-2,
     "mm": 1e-3, "millimeter": 1e-3, "millimeters": 1e-3, "millimetre": 1e-3, "millimetres": 1e-3,
 }
+
+
+def is_number(s: str) -> bool:
+    """Whether the text cell ``s`` parses as a float (a header cell that does is a data row)."""
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
 
 
 def check_path(path: str | Path, kind: str) -> Path:

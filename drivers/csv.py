@@ -37,6 +37,7 @@ from ._common import (
     UNITS,
     build_recording,
     check_path,
+    is_number,
     layout_or_default,
     map_fsr,
     map_markers,
@@ -80,7 +81,7 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
     head = lines[head_row]
     sep = "," if "," in head else (";" if ";" in head else ("\t" if "\t" in head else ","))
     columns = [c.strip().strip('"') for c in head.split(sep)]
-    if any(_is_number(c) for c in columns if c):
+    if any(is_number(c) for c in columns if c):
         raise ReaderError(
             f"{path}: line {head_row + 1} should be the column row (t, <marker>_x, <marker>_y, <marker>_z, FSR names) "
             f"but holds numbers ({head[:40]!r}); add the column row (docs/formats.md)"
@@ -203,14 +204,6 @@ def _frame_times(path: Path, a: np.ndarray, columns: list[str], time_col: int | 
     raise ReaderError(
         f"{path}: no time column ({', '.join(_TIME_NAMES)}) and no '# rate_hz: <Hz>' line; the frame times are unknown"
     )
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
 
 
 def _line_of(lines: list[str], line: str, start: int) -> str:

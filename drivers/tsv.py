@@ -27,20 +27,12 @@ from dualgrasp_fg.errors import ReaderError
 from dualgrasp_fg.layout import GloveLayout
 from dualgrasp_fg.recording import Recording
 
-from ._common import build_recording, check_path, layout_or_default, map_markers, reader_guard, unit_scale
+from ._common import build_recording, check_path, is_number, layout_or_default, map_markers, reader_guard, unit_scale
 
 __all__ = ["read"]
 
 _EMPTY = re.compile(r"(?<=\t)(?=\t|$)|^(?=\t)")
 _NAN_WORDS = re.compile(r"(?i)(?<![\w.])-?nan(?![\w.])")
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
 
 
 def read(path: str | Path, layout: GloveLayout | None = None, *, units: str | None = None) -> Recording:
@@ -124,7 +116,7 @@ def _header(path: Path) -> tuple[list[str], dict[str, list[str]], int]:
     while i < len(lines):
         cells = lines[i].rstrip("\t").split("\t")
         key = cells[0].strip()
-        if not key or _is_number(key) or key in ("Frame", "Time"):
+        if not key or is_number(key) or key in ("Frame", "Time"):
             break
         if re.fullmatch(r"[A-Z][A-Z0-9_]*", key) is None:
             raise ReaderError(
