@@ -3,6 +3,10 @@
 The pipeline (see README): ``Recording`` -> condition -> timeline -> estimate (``svd`` | ``graph`` | ``live``)
 -> ``ObjectModel`` -> features -> outputs. Everything is in SI units (metres, seconds, radians); Pose3
 tangents are GTSAM's (rotation, then translation).
+
+Recordings of any supported format are read with :func:`read_recording` (the reader chosen by the file's
+extension; :func:`register_reader` adds a format). The benchmark campaigns (:mod:`dualgrasp_fg.bench`) are not
+imported here; their Dask runners need the ``bench`` extra.
 """
 
 __version__ = "0.1.0"
