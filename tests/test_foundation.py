@@ -271,3 +271,24 @@ def test_runs_are_the_maximal_true_ranges():
     assert s.tolist() == [0, 3, 6] and e.tolist() == [2, 4, 7]
     s, e = runs(np.zeros(4, bool))
     assert s.size == 0 and e.size == 0
+
+
+def test_the_library_core_does_not_import_the_drivers():
+    """The layer rule: drivers build Recordings, the command line (and the bench, which is not core) wires
+    them; no other module of dualgrasp_fg imports ``drivers``, and ``import dualgrasp_fg`` loads none."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "dualgrasp_fg"
+    offenders = []
+    for f in root.rglob("*.py"):
+        if f.relative_to(root).parts[0] in ("cli", "bench"):
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+            offenders += [f"{f.relative_to(root)}: {n}" for n in names if n == "drivers" or n.startswith("drivers.")]
+    assert not offenders, offenders
+    code = "import sys, dualgrasp_fg; print(sorted(m for m in sys.modules if m.split('.')[0] == 'drivers'))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
