@@ -181,11 +181,11 @@ def _read_c3d_package(path: Path) -> _Raw:
             r = c3d.Reader(fh)
             try:
                 labels = [str(x).strip() for x in r.point_labels]
-            except Exception:  # noqa: BLE001 - no POINT:LABELS parameter
+            except Exception:
                 labels = None
             try:
                 analog_labels = [str(x).strip() for x in r.analog_labels]
-            except Exception:  # noqa: BLE001
+            except Exception:
                 analog_labels = None
             unit_param = r.get("POINT:UNITS")
             units = unit_param.string_value.strip() if unit_param is not None else None
@@ -225,7 +225,7 @@ def _parse(path: Path) -> _Raw:
         if raw.points.shape[0] > 0 and raw.points.shape[1] > 0:
             return raw
         errors.append(f"ezc3d read {raw.points.shape[0]} frames of {raw.points.shape[1]} markers")
-    except Exception as exc:  # noqa: BLE001 - ezc3d raises RuntimeError/OSError/...; fall back
+    except Exception as exc:
         errors.append(f"ezc3d: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
     try:
         raw = _read_c3d_package(path)
@@ -233,7 +233,7 @@ def _parse(path: Path) -> _Raw:
         if raw.points.shape[0] > 0 and raw.points.shape[1] > 0:
             return raw
         errors.append(f"c3d read {raw.points.shape[0]} frames of {raw.points.shape[1]} markers")
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         errors.append(f"c3d: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
     raise ReaderError(
         f"{path}: cannot be read as C3D ({'; '.join(errors)}); the file is truncated, corrupt or not a C3D file"
@@ -322,7 +322,7 @@ def _to_recording(path: Path, raw: _Raw, layout: GloveLayout, units: str | None)
     fsr = None
     if fsr_map is not None and frames is not None:
         fsr = frames[:, fsr_cols]
-        for (h, f), c in list(fsr_map.items()):
+        for c in list(fsr_map.values()):
             lo = col.get(f"{LO_PREFIX}{fsr_labels[c]}")
             if lo is not None:
                 fsr[:, c] = fsr[:, c] + frames[:, lo]
@@ -380,30 +380,11 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
     hi = xyz.astype(np.float32).astype(np.float64)
     pts = np.ones((4, len(labels), T))
     pts[:3] = np.transpose(hi, (2, 1, 0))  # NaN stays NaN: ezc3d writes it as residual -1
-    analog_names: list[str] = []
-    analog_rows: list[np.ndarray] = []
-    if rec.fsr is not None:
-        f = rec.fsr.reshape(T, 2 * len(FINGERS))
-        fnames = [fsr_name(h, i) for h in range(2) for i in range(len(FINGERS))]
-        fhi = f.astype(np.float32).astype(np.float64)
-        analog_names += fnames
-        analog_rows += [fhi[:, j] for j in range(f.shape[1])]
-        if exact:
-            analog_names += [LO_PREFIX + n for n in fnames]
-            analog_rows += [f[:, j] - fhi[:, j] for j in range(f.shape[1])]
+    analog_names, analog_rows = _analog_channels(rec, labels, xyz, hi, exact)
     first0 = 0
     ff = float(rec.t[0]) * rate
     if abs(ff - round(ff)) < 1e-6 and 0 <= round(ff) < 65000:
         first0 = int(round(ff))
-    if exact:
-        lo = np.where(np.isnan(xyz), 0.0, xyz - hi)
-        for i, lab in enumerate(labels):
-            for a, ax in enumerate("XYZ"):
-                analog_names.append(f"{LO_PREFIX}{lab}_{ax}")
-                analog_rows.append(lo[:, i, a])
-        thi = rec.t.astype(np.float32).astype(np.float64)
-        analog_names += [T_HI, T_LO]
-        analog_rows += [thi, rec.t - thi]
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [rate]
     c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
@@ -425,10 +406,38 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
     try:
         c.write(str(tmp))
         tmp.replace(path)
-    except Exception as exc:  # noqa: BLE001 - ezc3d raises RuntimeError/OSError
+    except Exception as exc:
         tmp.unlink(missing_ok=True)
         raise ReaderError(f"{path}: cannot write the C3D file ({type(exc).__name__}: {exc})") from None
     return path
+
+
+def _analog_channels(rec: Recording, labels: list[str], xyz: np.ndarray, hi: np.ndarray,
+                     exact: bool) -> tuple[list[str], list[np.ndarray]]:
+    """The analog channels' names and ``[T]`` rows: the FSR (float32), and with ``exact`` the FSR's and the
+    markers' float32 rounding residuals and the float64 time stamps split in two float32 halves."""
+    T = rec.n_frames
+    names: list[str] = []
+    rows: list[np.ndarray] = []
+    if rec.fsr is not None:
+        f = rec.fsr.reshape(T, 2 * len(FINGERS))
+        fnames = [fsr_name(h, i) for h in range(2) for i in range(len(FINGERS))]
+        fhi = f.astype(np.float32).astype(np.float64)
+        names += fnames
+        rows += [fhi[:, j] for j in range(f.shape[1])]
+        if exact:
+            names += [LO_PREFIX + n for n in fnames]
+            rows += [f[:, j] - fhi[:, j] for j in range(f.shape[1])]
+    if exact:
+        lo = np.where(np.isnan(xyz), 0.0, xyz - hi)
+        for i, lab in enumerate(labels):
+            for a, ax in enumerate("XYZ"):
+                names.append(f"{LO_PREFIX}{lab}_{ax}")
+                rows.append(lo[:, i, a])
+        thi = rec.t.astype(np.float32).astype(np.float64)
+        names += [T_HI, T_LO]
+        rows += [thi, rec.t - thi]
+    return names, rows
 
 
 def _analog_unit(name: str) -> str:

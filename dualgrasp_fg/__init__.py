@@ -3,17 +3,22 @@
 The pipeline (see README): ``Recording`` -> condition -> timeline -> estimate (``svd`` | ``graph`` | ``live``)
 -> ``ObjectModel`` -> features -> outputs. Everything is in SI units (metres, seconds, radians); Pose3
 tangents are GTSAM's (rotation, then translation).
+
+Recordings of any supported format are read with :func:`read_recording` (the reader chosen by the file's
+extension; :func:`register_reader` adds a format). The benchmark campaigns (:mod:`dualgrasp_fg.bench`) are not
+imported here; their Dask runners need the ``bench`` extra.
 """
 
 __version__ = "0.1.0"
 
-from .errors import *  # noqa: F401,F403  (the exception hierarchy)
-from .layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, load_layout
-from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
+from .errors import *  # noqa: F403  (the exception hierarchy)
 from .io import RecordingFile, RecordingWriter, load_recording, save_recording
+from .layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, load_layout
 from .model import ObjectModel, load_model, save_model
-from .timeline import Timeline, timeline_from_truth
 from .pipeline import Reconstruction, reconstruct
+from .readers import read_recording, reader_extensions, register_reader
+from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
+from .timeline import Timeline, timeline_from_truth
 
 
 def evaluate_model(result, truth_recording, **kwargs):
@@ -47,6 +52,9 @@ __all__ = [
     "RecordingWriter",
     "load_recording",
     "save_recording",
+    "read_recording",
+    "reader_extensions",
+    "register_reader",
     "ObjectModel",
     "load_model",
     "save_model",

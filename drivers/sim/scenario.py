@@ -430,7 +430,7 @@ def plan_demonstration(obj, K: int, prm: ScenarioParams, seed: int, duration: fl
         drift_seeds.append(int(r_drift.integers(2**63 - 1)))
     # wrist angles: smooth random processes over the whole demonstration
     wrist = []
-    for h in range(2):
+    for _hand in range(2):
         kt = np.arange(-0.5, total + 1.0, 0.4)
         vals = r_wrist.standard_normal((kt.size, 2)) * np.deg2rad([prm.wrist_flex_deg, prm.wrist_dev_deg])
         wrist.append(CubicSpline(kt, vals, axis=0))
@@ -455,30 +455,10 @@ def _choose_grasp(obj, part, model, offsets, prm, motion, t_start, other, other_
     t_end = t_start if t_end is None else max(float(t_end), t_start)
     ta, tb = t_start - prm.approach_time, t_end + prm.approach_time
     W_hold = motion.pose(np.linspace(ta, tb, max(3, int(np.ceil((tb - ta) / 0.1)) + 1)))  # [m, 4, 4]
-    shoulder = _shoulder(prm, model.hand)
-    # the free hand's transit from its previous grasp's retreat to this approach must be humanly fast
-    # (peak speed of a min-jerk move 1.875 x the mean; points of the hand under MAX_TRANSIT_SPEED)
-    transit = None
-    if previous_same is not None:
-        t_from = float(np.max(previous_same.up[np.isfinite(previous_same.up)])) + prm.approach_time
-        t_to = t_start - prm.touch_spread - prm.approach_time
-        back = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
-        P_from = motion.pose(np.array([t_from]))[0] @ previous_same.object_T_hand @ back
-        transit = (apply(P_from, body_points(model)), motion.pose(np.array([t_to]))[0], back,
-                   max(t_to - t_from, 1e-3))
-    # when the planned part cannot be reached, the parts still short of visits first (``prefer``)
-    others = [p for p in prefer if p != part] + [p for p in obj.grasped_parts if p != part and p not in prefer]
-    cone = np.cos(np.deg2rad(prm.forearm_cone_deg))
+    limits = _GraspLimits(W=W, W_hold=W_hold, shoulder=_shoulder(prm, model.hand),
+                          cone=np.cos(np.deg2rad(prm.forearm_cone_deg)),
+                          transit=_free_hand_move(previous_same, motion, prm, model, t_start))
     body_A = body_points(model)
-    # the planned part first: strictly, then reaching around (no forearm-direction check); a part still short
-    # of visits (``prefer``) then with the forearm turned further (the back of the hand down to -0.7 all
-    # through the hold, then to HARD_DORSAL_UP: the person twists the forearm to reach a part that faces
-    # away); then the other parts, the short ones first; only then the planned part with the forearm turned
-    # further (a person would rather take another part than hold the object with the palm turned up); as a
-    # last resort (rare: long recordings), any part with only the table and the object as limits
-    levels = {p: (0, 1, 2, 4) if p in prefer else (0, 1) for p in [part] + others}
-    tries = [(part, r) for r in levels[part]] + [(p, r) for p in others for r in levels[p]] + \
-        [(p, 2) for p in [part] + others if p not in prefer] + [(p, 3) for p in [part] + others]
     cache: dict[str, list] = {}
 
     def batches(p):
@@ -493,41 +473,9 @@ def _choose_grasp(obj, part, model, offsets, prm, motion, t_start, other, other_
                 got.append((c, pts_A))
             yield got[k]
 
-    for p, relax in tries:
+    for p, relax in _tries(obj, part, prefer):
         for c, pts_A in batches(p):
-            ok = c["valid"].copy()
-            if not ok.any():
-                continue
-            T = W @ c["object_T_hand"]
-            OH = c["object_T_hand"]
-            p_obj = np.einsum("nij,nkj->nki", OH[:, :3, :3], pts_A) + OH[:, None, :3, 3]  # [n, k, 3]
-            z_hold = np.einsum("mj,nkj->nmk", W_hold[:, 2, :3], p_obj) + W_hold[None, :, 2, 3, None]
-            ok &= np.all(z_hold > prm.table_height + 0.01, axis=(1, 2))
-            dorsal_up = np.einsum("mj,nj->nm", W_hold[:, 2, :3], OH[:, :3, 2])  # [n, m] z of the back's normal
-            if relax == 0:
-                joint = T[:, :3, :3] @ model.wrist_joint + T[:, :3, 3]
-                fore = -T[:, :3, 0]
-                to_sh = unit(shoulder - joint)
-                ok &= np.einsum("ni,ni->n", fore, to_sh) > cone
-            # the back of the hand does not face the floor (forearm pronation/supination limits)
-            if relax != 3:
-                lim = prm.min_dorsal_up if relax < 2 else -0.7 if relax == 2 else HARD_DORSAL_UP
-                ok &= np.all(dorsal_up > lim, axis=1)
-            if transit is not None and relax != 3 and ok.any():
-                p_from, W_to, back, dt = transit
-                idx = np.flatnonzero(ok)
-                P_to = W_to @ c["object_T_hand"][idx] @ back
-                p_to = np.einsum("nij,kj->nki", P_to[:, :3, :3], body_points(model)) + P_to[:, None, :3, 3]
-                peak = 1.875 * np.max(np.linalg.norm(p_to - p_from[None], axis=-1), axis=1) / dt
-                ok[idx] = peak < MAX_TRANSIT_SPEED
-            if other is not None and ok.any():
-                po = np.concatenate([apply(other.object_T_hand, body_points(other_model)),
-                                     apply(other.object_T_hand, other.nails_A)])
-                idx = np.flatnonzero(ok)
-                ch = c["object_T_hand"][idx]
-                pn = np.einsum("nij,nkj->nki", ch[:, :3, :3], pts_A[idx]) + ch[:, None, :3, 3]
-                dmin = np.min(np.linalg.norm(pn[:, :, None, :] - po[None, None, :, :], axis=-1), axis=(1, 2))
-                ok[idx] = dmin > (prm.min_hand_gap if relax != 3 else 0.005)
+            ok = _acceptable(c, pts_A, relax, limits, prm, model, other, other_model)
             if ok.any():
                 k = int(np.flatnonzero(ok)[0])
                 out = {key: v[k] for key, v in c.items()}
@@ -538,6 +486,89 @@ def _choose_grasp(obj, part, model, offsets, prm, motion, t_start, other, other_
         f"object {obj.name!r}: found no plausible grasp for the {('left', 'right')[model.hand]} hand at "
         f"t={t_start:.2f} s; try another seed"
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _GraspLimits:
+    """What a candidate grasp is checked against: the object's pose at the grasp (``W``) and every 0.1 s of
+    the hold (``W_hold [m, 4, 4]``), the shoulder the forearm points to, the cosine of the forearm cone, and
+    the free hand's transit from its previous grasp (:func:`_free_hand_move`) or None."""
+
+    W: np.ndarray
+    W_hold: np.ndarray
+    shoulder: np.ndarray
+    cone: float
+    transit: tuple | None
+
+
+def _free_hand_move(previous_same, motion, prm, model, t_start: float):
+    """The free hand's move from its previous grasp's retreat to this approach, or None for its first grasp:
+    ``(hand points at the start [k, 3], the object's pose at the end, the approach offset, seconds)``.
+
+    It must be humanly fast: the peak speed of a min-jerk move is 1.875 x the mean, and every point of the hand
+    stays under :data:`MAX_TRANSIT_SPEED`.
+    """
+    if previous_same is None:
+        return None
+    t_from = float(np.max(previous_same.up[np.isfinite(previous_same.up)])) + prm.approach_time
+    t_to = t_start - prm.touch_spread - prm.approach_time
+    back = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
+    P_from = motion.pose(np.array([t_from]))[0] @ previous_same.object_T_hand @ back
+    return (apply(P_from, body_points(model)), motion.pose(np.array([t_to]))[0], back, max(t_to - t_from, 1e-3))
+
+
+def _tries(obj, part, prefer) -> list[tuple[str, int]]:
+    """The ``(part, relax)`` pairs to try, in order.
+
+    The planned part first: strictly, then reaching around (no forearm-direction check); a part still short
+    of visits (``prefer``) then with the forearm turned further (the back of the hand down to -0.7 all
+    through the hold, then to HARD_DORSAL_UP: the person twists the forearm to reach a part that faces
+    away); then the other parts, the short ones first; only then the planned part with the forearm turned
+    further (a person would rather take another part than hold the object with the palm turned up); as a
+    last resort (rare: long recordings), any part with only the table and the object as limits.
+    """
+    others = [p for p in prefer if p != part] + [p for p in obj.grasped_parts if p != part and p not in prefer]
+    levels = {p: (0, 1, 2, 4) if p in prefer else (0, 1) for p in [part] + others}
+    return [(part, r) for r in levels[part]] + [(p, r) for p in others for r in levels[p]] + \
+        [(p, 2) for p in [part] + others if p not in prefer] + [(p, 3) for p in [part] + others]
+
+
+def _acceptable(c, pts_A, relax: int, lim: _GraspLimits, prm, model, other, other_model) -> np.ndarray:
+    """``[n]`` bool: the candidates ``c`` that pass the checks of level ``relax`` (see :func:`_tries`)."""
+    ok = c["valid"].copy()
+    if not ok.any():
+        return ok
+    T = lim.W @ c["object_T_hand"]
+    OH = c["object_T_hand"]
+    p_obj = np.einsum("nij,nkj->nki", OH[:, :3, :3], pts_A) + OH[:, None, :3, 3]  # [n, k, 3]
+    z_hold = np.einsum("mj,nkj->nmk", lim.W_hold[:, 2, :3], p_obj) + lim.W_hold[None, :, 2, 3, None]
+    ok &= np.all(z_hold > prm.table_height + 0.01, axis=(1, 2))
+    dorsal_up = np.einsum("mj,nj->nm", lim.W_hold[:, 2, :3], OH[:, :3, 2])  # [n, m] z of the back's normal
+    if relax == 0:
+        joint = T[:, :3, :3] @ model.wrist_joint + T[:, :3, 3]
+        fore = -T[:, :3, 0]
+        to_sh = unit(lim.shoulder - joint)
+        ok &= np.einsum("ni,ni->n", fore, to_sh) > lim.cone
+    # the back of the hand does not face the floor (forearm pronation/supination limits)
+    if relax != 3:
+        floor = prm.min_dorsal_up if relax < 2 else -0.7 if relax == 2 else HARD_DORSAL_UP
+        ok &= np.all(dorsal_up > floor, axis=1)
+    if lim.transit is not None and relax != 3 and ok.any():
+        p_from, W_to, back, dt = lim.transit
+        idx = np.flatnonzero(ok)
+        P_to = W_to @ c["object_T_hand"][idx] @ back
+        p_to = np.einsum("nij,kj->nki", P_to[:, :3, :3], body_points(model)) + P_to[:, None, :3, 3]
+        peak = 1.875 * np.max(np.linalg.norm(p_to - p_from[None], axis=-1), axis=1) / dt
+        ok[idx] = peak < MAX_TRANSIT_SPEED
+    if other is not None and ok.any():
+        po = np.concatenate([apply(other.object_T_hand, body_points(other_model)),
+                             apply(other.object_T_hand, other.nails_A)])
+        idx = np.flatnonzero(ok)
+        ch = c["object_T_hand"][idx]
+        pn = np.einsum("nij,nkj->nki", ch[:, :3, :3], pts_A[idx]) + ch[:, None, :3, 3]
+        dmin = np.min(np.linalg.norm(pn[:, :, None, :] - po[None, None, :, :], axis=-1), axis=(1, 2))
+        ok[idx] = dmin > (prm.min_hand_gap if relax != 3 else 0.005)
+    return ok
 
 
 # -----------------------------------------------------------------------------------------------------
@@ -621,12 +652,40 @@ def sample_frames(plan: Plan, rate: float, drift: float, drift_tau: float = 0.5,
     T = int(round(plan.duration * rate))
     T = max(T, 2)
     t = np.arange(T) / rate
-    prm = plan.params
     W = plan.motion.pose(t)
     WH = np.zeros((T, 2, 4, 4))
     HD = np.zeros((T, 2, 9, 3))
     HN = np.zeros((T, 2, 9, 3))
-    contact = np.zeros((T, 2, 5), bool)
+    contact, grasp_frames = _contacts_and_grasp_frames(plan, t)
+    drift_args = (drift, drift_tau, drift_model, float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07)
+    for h in range(2):
+        model = plan.hands[h]
+        rest_nails, rest_n = _rest_shape(model)
+        # fill: rest everywhere first
+        WH[:, h] = plan.rest_poses[h]
+        HD[:, h, :5] = rest_nails
+        HN[:, h, :5] = rest_n
+        prev = (plan.rest_poses[h], (rest_nails, rest_n), None)  # the last retreat's pose, shape and time
+        for k, g in enumerate(plan.grasps):
+            if g.hand == h:
+                prev = _sample_grasp(plan, t, W, WH, HD, HN, k, g, grasp_frames[k][0], prev, drift_args)
+        prev_end_pose, prev_end_shape, prev_end_t = prev
+        if prev_end_t is not None:
+            _transit(t, WH, HD, HN, h, prev_end_t, prev_end_t + 0.9, prev_end_pose, plan.rest_poses[h], prev_end_shape,
+                     (rest_nails, rest_n), avoid=_avoid(plan, prev_end_t + 0.45), fill_tail=True)
+        HD[:, h, 5:8] = model.back
+        HN[:, h, 5:8] = np.tile([0.0, 0.0, 1.0], (3, 1))
+        fd = plan.wrist_splines[h](t)
+        HD[:, h, 8] = wrist_positions(model, fd[:, 0], fd[:, 1])
+        wn = exp_so3(np.stack([np.zeros(T), fd[:, 0], fd[:, 1]], -1)) @ np.array([0.0, 0.0, 1.0])
+        HN[:, h, 8] = wn
+    world = HD @ np.swapaxes(WH[..., :3, :3], -1, -2) + WH[:, :, None, :3, 3]
+    return Frames(t, W, WH, HD, HN, contact, grasp_frames, world)
+
+
+def _contacts_and_grasp_frames(plan: Plan, t: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """``(contact [T, 2, 5] bool, [(first, end) frame of each grasp's A5 period])``."""
+    contact = np.zeros((t.shape[0], 2, 5), bool)
     grasp_frames = []
     for g in plan.grasps:
         for f in np.flatnonzero(g.fingers):
@@ -637,72 +696,55 @@ def sample_frames(plan: Plan, rate: float, drift: float, drift_tau: float = 0.5,
         lo, hi = np.searchsorted(t, [g.start - 0.2, g.end + 0.2])
         idx = np.flatnonzero(a5[lo:hi]) + lo
         grasp_frames.append((int(idx[0]), int(idx[-1]) + 1))
-    back_r = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07  # lever of the back diodes
-    for h in range(2):
-        model = plan.hands[h]
-        mine = [(k, g) for k, g in enumerate(plan.grasps) if g.hand == h]
-        rest_nails, rest_n = _rest_shape(model)
-        back_n = np.tile([0.0, 0.0, 1.0], (3, 1))
-        # fill: rest everywhere first
-        WH[:, h] = plan.rest_poses[h]
-        HD[:, h, :5] = rest_nails
-        HN[:, h, :5] = rest_n
-        prev_end_pose, prev_end_shape, prev_end_t = plan.rest_poses[h], (rest_nails, rest_n), None
-        for j, (k, g) in enumerate(mine):
-            t_down = float(np.min(g.down[np.isfinite(g.down)]))
-            t_up = float(np.max(g.up[np.isfinite(g.up)]))
-            a0 = t_down - prm.approach_time
-            r1 = t_up + prm.approach_time
-            sfr = grasp_frames[k][0]
-            # the drift, zero at the grasp's first A5 frame
-            theta = drift_angle(plan.drift_seeds[k], float(t[sfr]), a0 - 0.5, r1 + 0.5, drift, drift_tau,
-                                drift_model, back_r)
+    return contact, grasp_frames
 
-            open_n = g.nail_normals_A
-            backoff = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
-            # 1. transit from the previous pose (rest or the last retreat) to this approach's start
-            start_pose = plan.motion.pose(np.array([a0]))[0] @ g.object_T_hand @ _drift_pose(g, theta(np.array([a0])))[0] @ backoff
-            start_shape = (g.nails_A + prm.finger_opening * open_n, open_n)
-            tr0 = prev_end_t if prev_end_t is not None else max(0.0, a0 - 0.9)
-            _transit(t, WH, HD, HN, h, tr0, a0, prev_end_pose, start_pose, prev_end_shape, start_shape,
-                     avoid=_avoid(plan, 0.5 * (tr0 + a0)))
-            # 2. approach: backed off along the back of the hand, fingers open, moving with the object
-            j0, j1 = np.searchsorted(t, [a0, t_down])
-            if j1 > j0:
-                sj = 1.0 - min_jerk((t[j0:j1] - a0) / prm.approach_time)
-                off = make_pose(np.eye(3)[None].repeat(j1 - j0, 0), sj[:, None] * np.array([0, 0, prm.approach_distance]))
-                WH[j0:j1, h] = W[j0:j1] @ g.object_T_hand @ _drift_pose(g, theta(t[j0:j1])) @ off
-                HD[j0:j1, h, :5] = g.nails_A[None] + sj[:, None, None] * prm.finger_opening * open_n[None]
-                HN[j0:j1, h, :5] = open_n
-            # 3. the grasp: fixed to the object but for the drift (zero at the grasp's first A5 frame)
-            i0, i1 = np.searchsorted(t, [t_down, t_up])
-            if i1 > i0:
-                WH[i0:i1, h] = W[i0:i1] @ g.object_T_hand @ _drift_pose(g, theta(t[i0:i1]))
-                HD[i0:i1, h, :5] = g.nails_A
-                HN[i0:i1, h, :5] = open_n
-            # 4. retreat
-            q0, q1 = np.searchsorted(t, [t_up, r1])
-            end_drift = _drift_pose(g, theta(np.array([t_up])))[0]
-            if q1 > q0:
-                sq = min_jerk((t[q0:q1] - t_up) / prm.approach_time)
-                off = make_pose(np.eye(3)[None].repeat(q1 - q0, 0), sq[:, None] * np.array([0, 0, prm.approach_distance]))
-                WH[q0:q1, h] = W[q0:q1] @ g.object_T_hand @ end_drift @ off
-                HD[q0:q1, h, :5] = g.nails_A[None] + sq[:, None, None] * prm.finger_opening * open_n[None]
-                HN[q0:q1, h, :5] = open_n
-            prev_end_t = r1
-            prev_end_pose = plan.motion.pose(np.array([r1]))[0] @ g.object_T_hand @ end_drift @ backoff
-            prev_end_shape = (g.nails_A + prm.finger_opening * open_n, open_n)
-        if prev_end_t is not None:
-            _transit(t, WH, HD, HN, h, prev_end_t, prev_end_t + 0.9, prev_end_pose, plan.rest_poses[h], prev_end_shape,
-                     (rest_nails, rest_n), avoid=_avoid(plan, prev_end_t + 0.45), fill_tail=True)
-        HD[:, h, 5:8] = model.back
-        HN[:, h, 5:8] = back_n
-        fd = plan.wrist_splines[h](t)
-        HD[:, h, 8] = wrist_positions(model, fd[:, 0], fd[:, 1])
-        wn = exp_so3(np.stack([np.zeros(T), fd[:, 0], fd[:, 1]], -1)) @ np.array([0.0, 0.0, 1.0])
-        HN[:, h, 8] = wn
-    world = HD @ np.swapaxes(WH[..., :3, :3], -1, -2) + WH[:, :, None, :3, 3]
-    return Frames(t, W, WH, HD, HN, contact, grasp_frames, world)
+
+def _sample_grasp(plan: Plan, t, W, WH, HD, HN, k: int, g, sfr: int, prev, drift_args):
+    """Write grasp ``k`` of hand ``g.hand`` into ``WH``, ``HD``, ``HN``: the transit from ``prev`` (the last
+    retreat's pose, shape and time), the approach, the hold (with the drift, zero at frame ``sfr``, the
+    grasp's first A5 frame) and the retreat. Returns the retreat's end as the next ``prev``."""
+    prm = plan.params
+    h = g.hand
+    prev_end_pose, prev_end_shape, prev_end_t = prev
+    drift, drift_tau, drift_model, back_r = drift_args  # back_r: the lever of the back diodes
+    t_down = float(np.min(g.down[np.isfinite(g.down)]))
+    t_up = float(np.max(g.up[np.isfinite(g.up)]))
+    a0 = t_down - prm.approach_time
+    r1 = t_up + prm.approach_time
+    theta = drift_angle(plan.drift_seeds[k], float(t[sfr]), a0 - 0.5, r1 + 0.5, drift, drift_tau, drift_model, back_r)
+    open_n = g.nail_normals_A
+    backoff = make_pose(np.eye(3), np.array([0.0, 0.0, prm.approach_distance]))
+    # 1. transit from the previous pose (rest or the last retreat) to this approach's start
+    start_pose = plan.motion.pose(np.array([a0]))[0] @ g.object_T_hand @ _drift_pose(g, theta(np.array([a0])))[0] @ backoff
+    start_shape = (g.nails_A + prm.finger_opening * open_n, open_n)
+    tr0 = prev_end_t if prev_end_t is not None else max(0.0, a0 - 0.9)
+    _transit(t, WH, HD, HN, h, tr0, a0, prev_end_pose, start_pose, prev_end_shape, start_shape,
+             avoid=_avoid(plan, 0.5 * (tr0 + a0)))
+    # 2. approach: backed off along the back of the hand, fingers open, moving with the object
+    j0, j1 = np.searchsorted(t, [a0, t_down])
+    if j1 > j0:
+        sj = 1.0 - min_jerk((t[j0:j1] - a0) / prm.approach_time)
+        off = make_pose(np.eye(3)[None].repeat(j1 - j0, 0), sj[:, None] * np.array([0, 0, prm.approach_distance]))
+        WH[j0:j1, h] = W[j0:j1] @ g.object_T_hand @ _drift_pose(g, theta(t[j0:j1])) @ off
+        HD[j0:j1, h, :5] = g.nails_A[None] + sj[:, None, None] * prm.finger_opening * open_n[None]
+        HN[j0:j1, h, :5] = open_n
+    # 3. the grasp: fixed to the object but for the drift (zero at the grasp's first A5 frame)
+    i0, i1 = np.searchsorted(t, [t_down, t_up])
+    if i1 > i0:
+        WH[i0:i1, h] = W[i0:i1] @ g.object_T_hand @ _drift_pose(g, theta(t[i0:i1]))
+        HD[i0:i1, h, :5] = g.nails_A
+        HN[i0:i1, h, :5] = open_n
+    # 4. retreat
+    q0, q1 = np.searchsorted(t, [t_up, r1])
+    end_drift = _drift_pose(g, theta(np.array([t_up])))[0]
+    if q1 > q0:
+        sq = min_jerk((t[q0:q1] - t_up) / prm.approach_time)
+        off = make_pose(np.eye(3)[None].repeat(q1 - q0, 0), sq[:, None] * np.array([0, 0, prm.approach_distance]))
+        WH[q0:q1, h] = W[q0:q1] @ g.object_T_hand @ end_drift @ off
+        HD[q0:q1, h, :5] = g.nails_A[None] + sq[:, None, None] * prm.finger_opening * open_n[None]
+        HN[q0:q1, h, :5] = open_n
+    end_pose = plan.motion.pose(np.array([r1]))[0] @ g.object_T_hand @ end_drift @ backoff
+    return end_pose, (g.nails_A + prm.finger_opening * open_n, open_n), r1
 
 
 def _avoid(plan: Plan, tm: float):
