@@ -1,0 +1,406 @@
+"""Rigid marker sets: the reference shape, the per-frame fits, their residuals and projections, one set's
+figures, outliers, gaps and rigidity verdict (:func:`measure_set`). See the package docstring."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .._arrays import runs
+from ..errors import RecordingError
+from ..geometry import FIT_OK, inverse_pose, rigid_fit_batch, transform_points
+from .model import ErrorFigures, LagSums, NoiseParams, figures, lag_sums
+
+__all__ = ["GapStats", "MarkerNoise", "SetNoise", "SetResiduals", "fit_set", "gap_stats", "measure_set",
+           "set_lag_sums", "per_marker", "outlier_mask", "frame_interval", "AXES"]
+
+AXES = ("x", "y", "z")
+_MAD = 1.4826  # MAD -> standard deviation of a Gaussian
+
+
+def _num(x) -> float | None:
+    return float(x) if x is not None and np.isfinite(x) else None
+
+
+@dataclasses.dataclass(frozen=True)
+class GapStats:
+    """The runs of frames in which a marker is not seen, between its first and last sighting.
+
+    Attributes
+    ----------
+    count : int
+    median_s, longest_s : float
+        Seconds (frames times the median frame interval); 0 without gaps.
+    seen_fraction : float
+        Fraction of all frames in which the marker is seen.
+    """
+
+    count: int
+    median_s: float
+    longest_s: float
+    seen_fraction: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (_num(v) if isinstance(v, float) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerNoise:
+    """One marker of a set.
+
+    Attributes
+    ----------
+    name : str
+    axes : tuple of 3 ErrorFigures
+        Per world axis x, y, z.
+    pooled : ErrorFigures
+        The three axes together (an isotropic error's figures).
+    outlier_rate : float
+        Fraction of the marker's fitted samples that are outliers.
+    gaps : GapStats
+    """
+
+    name: str
+    axes: tuple[ErrorFigures, ...]
+    pooled: ErrorFigures
+    outlier_rate: float
+    gaps: GapStats
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "pooled": self.pooled.to_dict(),
+                "axes": {a: f.to_dict() for a, f in zip(AXES, self.axes)},
+                "outlier_rate": _num(self.outlier_rate), "gaps": self.gaps.to_dict()}
+
+
+@dataclasses.dataclass(frozen=True)
+class SetNoise:
+    """One rigid marker set (or one hand's still diodes in a calibration session).
+
+    Attributes
+    ----------
+    name : str
+    kind : {"glove", "cluster", "still"}
+    markers : tuple of MarkerNoise
+    figures : ErrorFigures or None
+        The set's pooled figures (every marker and axis); None when the set could not be measured.
+    frames_used : int
+        Frames fitted (or still frames used).
+    residual_dof : int
+        Residual degrees of freedom of a frame with every marker seen (``3k - 6``; ``3k - 3k/n`` still).
+    outlier_rate : float
+    rigid : bool or None
+        The verdict; None when not measured or for still frames (no shape was fitted).
+    reason : str
+        Why the verdict (or why the set was not measured), with the figures it rests on.
+    shape : (k, 3) ndarray or None
+        Metres, the reference shape in its own frame (centroid at the origin).
+    speed_correlation : float
+        Correlation between a frame's residual size and the set's speed (NaN where not measured): near 0
+        for a tracker's steady error, clearly positive where the error grows with motion (motion blur,
+        camera timing) or the set flexes as it is moved.
+    """
+
+    name: str
+    kind: str
+    markers: tuple[MarkerNoise, ...]
+    figures: ErrorFigures | None
+    frames_used: int
+    residual_dof: int
+    outlier_rate: float
+    rigid: bool | None
+    reason: str
+    shape: np.ndarray | None = None
+    speed_correlation: float = math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": self.kind, "frames_used": self.frames_used,
+                "residual_dof": self.residual_dof, "outlier_rate": _num(self.outlier_rate),
+                "figures": None if self.figures is None else self.figures.to_dict(),
+                "rigid": self.rigid, "reason": self.reason, "speed_correlation": _num(self.speed_correlation),
+                "shape_m": None if self.shape is None else np.round(self.shape, 7).tolist(),
+                "markers": [m.to_dict() for m in self.markers]}
+
+
+@dataclasses.dataclass(frozen=True)
+class SetResiduals:
+    """The residuals of a rigid set about its per-frame fit.
+
+    Attributes
+    ----------
+    shape : (k, 3) ndarray
+        Metres, the reference shape (centroid at the origin).
+    world_T_set : (T, 4, 4) ndarray
+        The per-frame fits (identity where a frame was not fitted).
+    residuals : (T, k, 3) ndarray
+        Metres, ``x - world_T_set · shape``; NaN where unseen, an outlier, or the frame not fitted.
+    kept : (T, k, 3) ndarray
+        ``1 - H_jj``: the fraction of a coordinate's error variance left in its residual; NaN as above.
+    proj : (T, 3k, 3k) ndarray
+        ``P = I - H``: the residual of frame ``t`` is ``P(t) e(t)`` to first order, coordinates in marker-major
+        order (``3 i + axis``); zero rows and columns for coordinates not in the fit.
+    used : (T,) bool
+        Frames fitted.
+    outlier : (T, k) bool
+        Samples called outliers (of the first fit, with every seen marker).
+    raw, raw_kept : (T, k, 3) ndarray
+        The same as ``residuals`` and ``kept`` for the first fit, which keeps every seen marker (outliers
+        too): what a shape that changes looks like, for the rigidity test.
+    """
+
+    shape: np.ndarray
+    world_T_set: np.ndarray
+    residuals: np.ndarray
+    kept: np.ndarray
+    proj: np.ndarray
+    used: np.ndarray
+    outlier: np.ndarray
+    raw: np.ndarray
+    raw_kept: np.ndarray
+
+
+# -- the rigid fit and its residuals ----------------------------------------------------------------------
+def _reference_shape(points: np.ndarray, full: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """A robust shape ``[k, 3]`` from the frames with every marker seen: repeatedly fit the shape to those
+    frames, bring them into the shape's frame and take the per-coordinate median (robust to outliers)."""
+    idx = np.flatnonzero(full)
+    if idx.size > 2000:
+        idx = idx[np.linspace(0, idx.size - 1, 2000).astype(int)]
+    frames = points[idx]
+    d = np.linalg.norm(frames[:, :, None] - frames[:, None, :], axis=-1).reshape(len(idx), -1)
+    start = int(np.argmin(np.abs(d - np.median(d, axis=0)).sum(axis=1)))
+    shape = frames[start] - frames[start].mean(axis=0)
+    for _ in range(iterations):
+        T, ok = rigid_fit_batch(shape, frames)
+        local = transform_points(inverse_pose(T[ok == FIT_OK]), frames[ok == FIT_OK])
+        shape = np.median(local, axis=0)
+        shape = shape - shape.mean(axis=0)
+    return shape
+
+
+def _projection(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The residual projection ``P = I - H`` ``[T, 3k, 3k]`` of the linearised rigid fit at the fitted
+    positions ``q`` ``[T, k, 3]``, with the markers of weight ``w > 0`` ``[T, k]`` in the fit (zero rows and
+    columns for the others), and its diagonal ``1 - H_jj`` as ``[T, k, 3]`` (NaN for the others).
+
+    ``J_i = [-[c_i]_x, I]`` (rotation columns first, GTSAM's order) with ``c_i`` the positions about their
+    centroid; ``H = J (J^T J)^+ J^T`` projects onto the fit's six rigid motions, so ``trace P = 3k - 6``."""
+    T, k, _ = q.shape
+    c = q - q.mean(axis=1, keepdims=True)
+    J = np.zeros((T, k, 3, 6))
+    J[..., 0, 1], J[..., 0, 2] = c[..., 2], -c[..., 1]  # -[c]_x, rotation columns first (GTSAM order)
+    J[..., 1, 0], J[..., 1, 2] = -c[..., 2], c[..., 0]
+    J[..., 2, 0], J[..., 2, 1] = c[..., 1], -c[..., 0]
+    J[..., 3:] = np.eye(3)
+    J = J * (w > 0)[..., None, None]
+    Jf = J.reshape(T, 3 * k, 6)
+    N = np.linalg.pinv(np.einsum("tji,tjl->til", Jf, Jf), hermitian=True)
+    inside = np.repeat(w > 0, 3, axis=1).astype(np.float64)  # [T, 3k]
+    P = (np.eye(3 * k) - np.einsum("tji,til,tml->tjm", Jf, N, Jf)) * inside[:, :, None] * inside[:, None, :]
+    diag = np.diagonal(P, axis1=1, axis2=2).reshape(T, k, 3)
+    return P, np.where((w > 0)[..., None], diag, np.nan)
+
+
+def outlier_mask(r: np.ndarray, n_mads: float) -> np.ndarray:
+    """``[T, k]`` bool: a coordinate beyond ``n_mads`` robust sigmas from its marker-axis median."""
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(r, axis=0)
+        sig = _MAD * np.nanmedian(np.abs(r - med), axis=0)
+        far = np.abs(r - med) > n_mads * np.where(sig > 0, sig, np.inf)
+    return np.any(far, axis=-1)
+
+
+def fit_set(points: np.ndarray, params: NoiseParams | None = None) -> SetResiduals:
+    """Fit a rigid set's reference shape to every frame and return the residuals (package docstring).
+
+    Parameters
+    ----------
+    points : (T, k, 3) array
+        Metres, the set's markers, NaN where unseen; ``k >= 3``.
+    params : NoiseParams, optional
+
+    Returns
+    -------
+    SetResiduals
+
+    Raises
+    ------
+    RecordingError
+        Fewer than 3 markers, or fewer than ``min_frames`` frames with every marker seen.
+    """
+    p = params or NoiseParams()
+    x = np.asarray(points, dtype=np.float64)
+    if x.ndim != 3 or x.shape[1] < 3 or x.shape[2] != 3:
+        raise RecordingError(f"a rigid set is [T, k >= 3, 3] marker positions, got {list(x.shape)}")
+    seen = np.all(np.isfinite(x), axis=-1)
+    full = seen.all(axis=1)
+    if full.sum() < p.min_frames:
+        raise RecordingError(f"only {int(full.sum())} frames see all {x.shape[1]} markers (at least "
+                             f"{p.min_frames} are needed for the reference shape)")
+    shape = _reference_shape(x, full)
+    w = seen.astype(np.float64)
+    T, status = rigid_fit_batch(shape, x, w)
+    q = transform_points(T, shape)
+    _, raw_kept = _projection(q, w * (status == FIT_OK)[:, None])
+    raw = np.where(np.isfinite(raw_kept), x - q, np.nan)
+    out = outlier_mask(raw, p.outlier_mads) & np.isfinite(raw_kept[..., 0])
+    w = np.where(out, 0.0, w)
+    T, status = rigid_fit_batch(shape, x, w)
+    used = status == FIT_OK
+    q = transform_points(T, shape)
+    proj, kept = _projection(q, w * used[:, None])
+    r = np.where(np.isfinite(kept), x - q, np.nan)
+    return SetResiduals(shape=shape, world_T_set=T, residuals=r, kept=kept, proj=proj, used=used, outlier=out,
+                        raw=raw, raw_kept=raw_kept)
+
+
+# -- gaps, rigidity, a whole set --------------------------------------------------------------------------
+def gap_stats(seen: np.ndarray, dt: float) -> GapStats:
+    """The gaps of one marker (``seen`` ``[T]`` bool) between its first and last sighting (:class:`GapStats`)."""
+    seen = np.asarray(seen, bool)
+    if not seen.any():
+        return GapStats(0, 0.0, 0.0, 0.0)
+    first, last = np.flatnonzero(seen)[[0, -1]]
+    s, e = runs(~seen[first: last + 1])
+    n = e - s
+    if n.size == 0:
+        return GapStats(0, 0.0, 0.0, float(seen.mean()))
+    return GapStats(int(n.size), float(np.median(n) * dt), float(n.max() * dt), float(seen.mean()))
+
+
+def _spread_ratio(r: np.ndarray, kept: np.ndarray, dt: float, params: NoiseParams) -> float:
+    """Worst over median of the windows' robust residual spread (1.4826 median ``|r|``, corrected by the kept
+    fraction; robust to a few outliers, not to a shape that changes for a while). Windows at least a quarter
+    filled count; NaN with fewer than two."""
+    T = r.shape[0]
+    n_win = max(4, int(T * dt / params.window_s))
+    edges = np.linspace(0, T, n_win + 1).astype(int)
+    spread = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        rr, kk = r[a:b], kept[a:b]
+        v = np.isfinite(rr) & np.isfinite(kk)
+        if v.sum() >= 0.25 * v.size and v.any():
+            spread.append(_MAD * float(np.median(np.abs(rr[v]))) / math.sqrt(float(np.mean(kk[v]))))
+    if len(spread) < 2 or np.median(spread) <= 0:
+        return math.nan
+    return float(max(spread) / np.median(spread))
+
+
+def _verdict(fig: ErrorFigures, ratio: float, outlier_rate: float, params: NoiseParams) -> tuple[bool, str]:
+    """``rigid`` and its reason: the error level, the steadiness of the spread, the outlier rate."""
+    sig = fig.sigma_m
+    why = []
+    if not sig <= params.max_sigma_m:
+        why.append(f"error {1e3 * sig:.2f} mm per axis exceeds {1e3 * params.max_sigma_m:.2f} mm")
+    if np.isfinite(ratio) and ratio > params.max_spread_ratio:
+        why.append(f"residual spread changes {ratio:.1f}x between {params.window_s:g} s windows "
+                   f"(more than {params.max_spread_ratio:g}x)")
+    if outlier_rate > params.max_outlier_rate:
+        why.append(f"{100 * outlier_rate:.1f}% of the samples lie beyond {params.outlier_mads:g} robust sigmas "
+                   f"(more than {100 * params.max_outlier_rate:g}%): the shape changes")
+    if why:
+        return False, "; ".join(why)
+    steady = f"{ratio:.1f}x" if np.isfinite(ratio) else "? (too few filled windows)"
+    return True, (f"error {1e3 * sig:.2f} mm per axis, spread steady within {steady} between "
+                  f"{params.window_s:g} s windows, {100 * outlier_rate:.1f}% outliers")
+
+
+def set_lag_sums(residuals: np.ndarray, proj: np.ndarray, dt: float, params: NoiseParams | None = None,
+                 segments: Sequence[tuple[int, int]] | None = None) -> LagSums:
+    """:func:`~dualgrasp_fg.noise.model.lag_sums` of a set's residuals ``[T, k, 3]`` and projections
+    ``[T, 3k, 3k]``, up to ``max_lag_s``."""
+    p = params or NoiseParams()
+    r = np.asarray(residuals, float)
+    max_lag = int(min(r.shape[0] - 1, max(2, round(p.max_lag_s / dt))))
+    return lag_sums(r.reshape(r.shape[0], -1), proj, max_lag, segments)
+
+
+def per_marker(names: Sequence[str], seen: np.ndarray, r: np.ndarray, kept: np.ndarray, sums: LagSums,
+               outlier: np.ndarray, fitted: np.ndarray, dt: float, p: NoiseParams) -> tuple[MarkerNoise, ...]:
+    """Per-marker records: ``seen``, ``outlier``, ``fitted`` ``[T, k]`` bool; ``r``, ``kept`` ``[T, k, 3]``;
+    ``sums`` of the ``3k`` coordinate series (marker-major)."""
+    T = r.shape[0]
+    rf, kf = r.reshape(T, -1), kept.reshape(T, -1)
+    out = []
+    for i, name in enumerate(names):
+        axes = tuple(figures(sums, rf, kf, dt, p, [3 * i + a]) for a in range(3))
+        n_fit = int(fitted[:, i].sum())
+        out.append(MarkerNoise(name=name, axes=axes, pooled=figures(sums, rf, kf, dt, p, slice(3 * i, 3 * i + 3)),
+                               outlier_rate=float(outlier[:, i].sum() / n_fit) if n_fit else math.nan,
+                               gaps=gap_stats(seen[:, i], dt)))
+    return tuple(out)
+
+
+def _speed_correlation(res: SetResiduals, dt: float) -> float:
+    """Correlation between a frame's residual size (RMS over the set, first fit) and the set's speed."""
+    flat = res.raw.reshape(len(res.raw), -1)
+    v = np.isfinite(flat)
+    size = np.sqrt(np.where(v, flat, 0.0) ** 2 @ np.ones(flat.shape[1]) / np.maximum(v.sum(axis=1), 1))
+    size = np.where(v.any(axis=1), size, np.nan)
+    centre = res.world_T_set[:, :3, 3]
+    speed = np.linalg.norm(np.gradient(centre, dt, axis=0), axis=1)
+    ok = np.isfinite(size) & res.used & np.r_[res.used[1:], False] & np.r_[False, res.used[:-1]]
+    if ok.sum() < 10 or np.std(size[ok]) == 0 or np.std(speed[ok]) == 0:
+        return math.nan
+    return float(np.corrcoef(size[ok], speed[ok])[0, 1])
+
+
+def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequence[str], kind: str = "cluster",
+                params: NoiseParams | None = None) -> SetNoise:
+    """Measure one rigid set: fit, residual figures per marker and axis and pooled, outliers, gaps, verdict.
+
+    Parameters
+    ----------
+    name : str
+    t : (T,) array
+        Seconds.
+    points : (T, k, 3) array
+        Metres, NaN where unseen.
+    marker_names : sequence of k str
+    kind : str
+        ``"glove"`` or ``"cluster"`` (carried into the record).
+    params : NoiseParams, optional
+
+    Returns
+    -------
+    SetNoise
+        With ``figures=None`` and the reason when the set cannot be fitted (too few full frames).
+    """
+    p = params or NoiseParams()
+    x = np.asarray(points, float)
+    dt = frame_interval(t)
+    seen = np.all(np.isfinite(x), axis=-1)
+    k = x.shape[1]
+    try:
+        res = fit_set(x, p)
+    except RecordingError as exc:
+        markers = tuple(MarkerNoise(n, (), ErrorFigures.empty(), math.nan, gap_stats(seen[:, i], dt))
+                        for i, n in enumerate(marker_names))
+        return SetNoise(name, kind, markers, None, 0, 3 * k - 6, math.nan, None, f"not measured: {exc}")
+    fitted = np.isfinite(res.raw_kept[..., 0])
+    sums = set_lag_sums(res.residuals, res.proj, dt, p)
+    markers = per_marker(marker_names, seen, res.residuals, res.kept, sums, res.outlier, fitted, dt, p)
+    fig = figures(sums, res.residuals.reshape(len(x), -1), res.kept.reshape(len(x), -1), dt, p)
+    ratio = _spread_ratio(res.raw, res.raw_kept, dt, p)
+    n_fit = int(fitted.sum())
+    rate = float(res.outlier.sum() / n_fit) if n_fit else math.nan
+    rigid, reason = _verdict(fig, ratio, rate, p)
+    return SetNoise(name=name, kind=kind, markers=markers, figures=fig, frames_used=int(res.used.sum()),
+                    residual_dof=3 * k - 6, outlier_rate=rate, rigid=rigid, reason=reason, shape=res.shape,
+                    speed_correlation=_speed_correlation(res, dt))
+
+
+def frame_interval(t: np.ndarray) -> float:
+    """Seconds: the median frame interval of timestamps ``t`` ``[T]`` (errors if fewer than 2 or not rising)."""
+    t = np.asarray(t, float)
+    if t.ndim != 1 or t.size < 2:
+        raise RecordingError(f"timestamps must be [T >= 2] seconds, got shape {list(t.shape)}")
+    dt = float(np.median(np.diff(t)))
+    if not dt > 0:
+        raise RecordingError("timestamps must increase (the median frame interval is not positive)")
+    return dt
+
+
