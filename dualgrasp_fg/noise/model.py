@@ -228,7 +228,7 @@ def _ar1_fit(acov: np.ndarray, dt: float, n_lags: int) -> tuple[float, float]:
         a = max(float(g @ y) / float(g @ g), 0.0)
         return float(np.sum((y - a * g) ** 2)), a
 
-    grid = np.linspace(math.log(0.25 * dt), math.log(n_lags * dt), 60)
+    grid = np.linspace(math.log(0.5 * dt), math.log(n_lags * dt), 60)  # below dt/2 an AR(1) part is white
     i = int(np.argmin([sse(v)[0] for v in grid]))
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
     best = float(minimize_scalar(lambda v: sse(v)[0], bounds=(lo, hi), method="bounded").x)
@@ -242,8 +242,9 @@ def fit_white_ar1(acov: np.ndarray, pairs: np.ndarray, dt: float, params: NoiseP
     The slow part's amplitude ``sigma_b^2`` and correlation time ``tau`` come from a least-squares fit of
     ``sigma_b^2 exp(-L dt / tau)`` to lags ``1..L_max``: first every lag up to ``max_lag_s``, then twice
     ``L_max`` = four fitted correlation times (at least 8 lags), where the slow part stands clear of the
-    estimate's noise. The white part is what remains at lag 0, ``sigma_w^2 = C(0) - sigma_b^2``. A slow part
-    below three standard errors of one lag's estimate (``C(0) / sqrt(pairs)``) is reported as none.
+    estimate's noise; ``tau`` is searched from half a frame (a shorter-lived part is white at this rate). The
+    white part is what remains at lag 0, ``sigma_w^2 = C(0) - sigma_b^2``. A slow part whose lag-1 value is
+    below three standard errors of one lag's estimate (``C(0) / sqrt(pairs x kept)``) is reported as none.
 
     Parameters
     ----------
@@ -267,7 +268,10 @@ def fit_white_ar1(acov: np.ndarray, pairs: np.ndarray, dt: float, params: NoiseP
         if not np.isfinite(tau):
             break
         n_lags = int(min(top, max(8, math.ceil(4.0 * tau / dt))))
-    if not (a > 3.0 * c0 / math.sqrt(n) and np.isfinite(tau)):
+    # the slow part must stand out at lag 1 by three standard errors of one lag's estimate; the residual
+    # coordinates of a frame share its errors, so a frame's series count for their kept degrees of freedom
+    n_eff = n * kept if np.isfinite(kept) and kept > 0 else n
+    if not (np.isfinite(tau) and a * math.exp(-dt / tau) > 3.0 * c0 / math.sqrt(n_eff)):
         return ErrorFigures(math.sqrt(max(c0, 0.0)), 0.0, math.nan, False, rms_m, kept, n)
     a = min(a, c0)
     limited = tau >= 0.95 * n_lags * dt and n_lags >= top
