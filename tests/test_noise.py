@@ -168,12 +168,13 @@ def test_simulated_back_of_hand_errors_recovered():
             assert f.slow_sigma_m == pytest.approx(slow, rel=0.2)
             assert tau / 1.8 < f.tau_s < tau * 1.8
             taus.append(f.tau_s)
-        # the still frames of the calibration session: the white part; the slow part only as far as it
-        # changes within a press (a lower bound)
+        # the still frames of the calibration session (about each press's mean, no fit): the same figures
         assert len(rep.calibration) == 2
         for c in rep.calibration:
-            assert c.figures.white_sigma_m == pytest.approx(white, rel=0.25)
-            assert c.figures.slow_sigma_m <= slow * 1.1
+            assert c.kind == "still" and c.rigid is None
+            assert c.figures.white_sigma_m == pytest.approx(white, rel=0.2)
+            assert c.figures.slow_sigma_m == pytest.approx(slow, rel=0.25)
+            assert tau / 1.8 < c.figures.tau_s < tau * 1.8
     assert np.mean(taus) == pytest.approx(tau, rel=0.3)
 
 

@@ -24,7 +24,9 @@ The estimator: a fit of this model to the residuals' autocovariance
 :func:`autocovariance` computes the autocovariance of the residuals from every pair of samples that are
 both seen (gaps and outliers simply drop pairs, no interpolation), :func:`fit_white_ar1` fits
 :math:`\\sigma_b^2 e^{-L\\Delta t/\\tau}` to lags ``1..L_max`` (``L_max`` about four correlation times) and
-takes :math:`\\sigma_w^2 = C(0) - \\sigma_b^2`. The autocovariance gives :math:`\\tau` directly and uses every
+takes :math:`\\sigma_w^2 = C(0) - \\sigma_b^2`. A slow part that does not stand out at lag 1 by three
+standard errors is reported as none (``slow_sigma_m = 0``); a correlation time as long as the longest lag
+fitted is a lower bound (``tau_limited``: the record is too short to see the slow part decorrelate). The autocovariance gives :math:`\\tau` directly and uses every
 pair across the recording's gaps; the Allan deviation (:func:`allan_deviation`, with the model's curve
 :func:`allan_model`) is computed as a check and for plots, not as the estimator, because its long averaging
 windows need long gap-free stretches, which real recordings with a fifth of their samples missing lack.
@@ -35,10 +37,11 @@ A rigid fit of ``k`` seen markers absorbs 6 of their ``3k`` coordinates (3 rotat
 first order the residual is ``r = (I - H) e`` with ``H = J (J^T J)^{-1} J^T`` the projection onto the rigid
 motions, ``J_i = [-[q_i]_x, I]`` (GTSAM order: rotation, then translation) at the fitted positions ``q_i``.
 For errors independent between coordinates with variance :math:`\\sigma^2`, ``E[r_j^2] = (1 - H_jj)
-\\sigma^2`` and :math:`\\sum_j (1 - H_{jj}) = 3k - 6` (the ``1 - 6/(3k)`` of the whole set). The same factor
-scales the autocovariance at every lag (``H`` changes slowly with the set's orientation). So every figure
-here is divided by the mean of ``1 - H_jj`` of its samples (``kept``): the figures are the *marker's*
-error, not the residual's. The reference shape, estimated from all frames, absorbs ``3k`` more numbers out
+\\sigma^2`` and :math:`\\sum_j (1 - H_{jj}) = \\operatorname{tr} P = 3k - 6`: the raw residual variance is
+``1 - 6/(3k)`` of the marker's (a third for ``k = 3``). At lag ``L`` the expectation is
+``E[r_j(t) r_j(t+L)] = C(L) [P(t) P(t+L)]_jj`` with ``P = I - H`` (:func:`lag_sums`), which stays right while
+the set turns. Every figure here is the ratio of the two sums: the *marker's* error, not the residual's;
+``kept`` (the mean of ``1 - H_jj``) says how much of it the residuals held. The reference shape, estimated from all frames, absorbs ``3k`` more numbers out
 of thousands of frames: neglected.
 
 A 3-marker set leaves ``9 - 6 = 3`` residual degrees of freedom per frame, and all three lie in the plane
@@ -51,16 +54,20 @@ Outliers, gaps, rigidity
 A sample is an outlier when a coordinate of its residual lies more than ``outlier_mads`` robust sigmas
 (1.4826 MAD) from the marker-axis median; outliers are left out of the refit and of the statistics. Gaps are
 the runs of frames in which a marker is not seen between its first and last sighting. A set is called not
-rigid when its error is far above what a tracker makes (``max_sigma_m``) or when its residual spread changes
-strongly through the recording (``max_spread_ratio`` between the windows' RMS): skin markers and deformable
-objects do both, a rigid set with changing camera coverage neither by that much.
+rigid when its error is far above what a tracker makes (``max_sigma_m``), when its residual spread changes
+strongly through the recording (``max_spread_ratio`` between windows' robust spreads), or when more than
+``max_outlier_rate`` of its samples are outliers: a tracker's reflections are rare, while a shape that
+changes (skin sliding over bone, a soft object squeezed) fails the robust test for as long as it stays
+changed. ``speed_correlation`` tells a set whose error grows with its speed (motion blur, camera timing, or
+a mount that flexes as it is swung).
 
 Still frames of a calibration session
 -------------------------------------
-While a finger presses on the table the hand is still: each diode's residual is its offset from its own
-mean over the press (one number per coordinate absorbed, ``kept = 1 - 1/n``). Presses last about half a
-second, so only the part of the slow error that changes within a press is seen there: the white figure is
-reliable, the slow one is a lower bound.
+While a finger presses on the table (its FSR says so) the hand is still: each diode's residual is its offset
+from its own mean over the press (trimmed at both ends), no fit needed. That mean removes the part of the
+slow error that is constant over a press, so the autocovariance is compared with what the model predicts
+*after* such a mean removal (:func:`~dualgrasp_fg.noise.model.fit_white_ar1_segments`); a slow part much
+longer-lived than a press (about half a second) cannot be seen there (``tau_limited``).
 
 Units: metres and seconds throughout; the axes are the recording's world axes.
 """

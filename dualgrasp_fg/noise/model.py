@@ -9,6 +9,7 @@ white-plus-AR(1) model (:func:`fit_white_ar1`), and the Allan deviation with the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -24,6 +25,7 @@ __all__ = [
     "lag_sums",
     "autocovariance",
     "fit_white_ar1",
+    "fit_white_ar1_segments",
     "figures",
     "allan_deviation",
     "allan_model",
@@ -279,9 +281,86 @@ def fit_white_ar1(acov: np.ndarray, pairs: np.ndarray, dt: float, params: NoiseP
                         tau_limited=bool(limited), rms_m=rms_m, kept=kept, samples=n)
 
 
+def _centred_lag_sums(n: int, phi: float, n_lags: int) -> tuple[np.ndarray, np.ndarray]:
+    """Expected lag sums ``sum_t E[(x_t - xbar)(x_{t+L} - xbar)]``, ``L = 0..n_lags``, over one segment of ``n``
+    samples about its own mean, for unit white noise and for a unit AR(1) process of coefficient ``phi``."""
+    idx = np.arange(n)
+    out = []
+    for C in (np.eye(n), phi ** np.abs(idx[:, None] - idx[None, :])):
+        M = C - C.mean(axis=0, keepdims=True) - C.mean(axis=1, keepdims=True) + C.mean()
+        out.append(np.array([np.trace(M, offset=L) if L < n else 0.0 for L in range(n_lags + 1)]))
+    return out[0], out[1]
+
+
+@functools.lru_cache(maxsize=8)
+def _segment_designs(lengths: tuple[int, ...], dt: float, n_lags: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The ``tau`` grid (seconds, half a frame to four median segments) and, per grid value, the ``[L + 1, 2]``
+    design of :func:`fit_white_ar1_segments` (columns: unit white noise, unit AR(1)); shared by every series
+    of one session."""
+    n_all = np.asarray(lengths, int)
+    lags = np.arange(n_lags + 1)
+    den = np.array([sum((n - L) * (1 - 1 / n) for n in n_all if n > L) for L in lags])
+    counts = {int(n): int(np.sum(n_all == n)) for n in np.unique(n_all)}
+    grid = np.exp(np.linspace(math.log(0.5 * dt), math.log(4.0 * float(np.median(n_all)) * dt), 40))
+    designs = []
+    for tau in grid:
+        G = np.zeros((n_lags + 1, 2))
+        for n, c in counts.items():
+            w, b = _centred_lag_sums(n, math.exp(-dt / tau), n_lags)
+            G[:, 0] += c * w
+            G[:, 1] += c * b
+        designs.append(G / den[:, None])
+    return grid, designs
+
+
+def fit_white_ar1_segments(acov: np.ndarray, pairs: np.ndarray, dt: float, lengths: Sequence[int],
+                           rms_m: float = math.nan, kept: float = math.nan) -> ErrorFigures:
+    """White and slow figures from the autocovariance of samples taken about their own mean in each segment.
+
+    Still stretches (a calibration session's presses) give residuals about each stretch's mean: that
+    removes the part of the slow error that is constant over a stretch and biases every lag. The model's
+    expected value of the computed autocovariance (:func:`autocovariance` with the ``kept = 1 - 1/n``
+    projections) is, for segments of ``n`` samples,
+    ``sum_seg sum_t E[(x_t - xbar)(x_{t+L} - xbar)] / sum_seg (n - L)(1 - 1/n)``, linear in ``sigma_w^2`` and
+    ``sigma_b^2`` for a given ``tau``; ``tau`` is searched on a log grid from half a frame to four times the
+    median segment (a slower part is invisible in such segments: ``tau_limited``). Lags up to half the median
+    segment are fitted.
+
+    Parameters
+    ----------
+    acov, pairs : (L + 1,) arrays
+    dt : float
+        Seconds per frame.
+    lengths : sequence of int
+        The segments' lengths in frames.
+    rms_m, kept : float
+        Carried into the figures.
+    """
+    n_all = np.asarray(lengths, int)
+    n_lags = int(min(len(acov) - 1, max(1, np.median(n_all) // 2)))
+    y = acov[: n_lags + 1]
+    if pairs.size == 0 or pairs[0] == 0 or n_all.size == 0 or not np.all(np.isfinite(y)):
+        return ErrorFigures(math.nan, math.nan, math.nan, False, rms_m, kept, int(pairs[0]) if pairs.size else 0)
+    grid, designs = _segment_designs(tuple(sorted(int(n) for n in n_all)), dt, n_lags)
+
+    def solve(i: int) -> tuple[float, np.ndarray]:
+        x, *_ = np.linalg.lstsq(designs[i], y, rcond=None)
+        x = np.maximum(x, 0.0)
+        return float(np.sum((y - designs[i] @ x) ** 2)), x
+
+    i = int(np.argmin([solve(j)[0] for j in range(len(grid))]))
+    sw2, sb2 = solve(i)[1]
+    tau = float(grid[i])
+    if sb2 <= 0:
+        return ErrorFigures(math.sqrt(sw2), 0.0, math.nan, False, rms_m, kept, int(pairs[0]))
+    return ErrorFigures(math.sqrt(sw2), math.sqrt(sb2), tau, i == len(grid) - 1, rms_m, kept, int(pairs[0]))
+
+
 def figures(sums: LagSums, residuals: np.ndarray, proj_diag: np.ndarray, dt: float,
-            params: NoiseParams | None = None, series: Sequence[int] | slice | None = None) -> ErrorFigures:
-    """:func:`fit_white_ar1` on the series ``series`` of ``sums``, with their raw RMS and mean kept fraction.
+            params: NoiseParams | None = None, series: Sequence[int] | slice | None = None,
+            segment_lengths: Sequence[int] | None = None) -> ErrorFigures:
+    """:func:`fit_white_ar1` on the series ``series`` of ``sums``, with their raw RMS and mean kept fraction
+    (:func:`fit_white_ar1_segments` when ``segment_lengths`` says the samples are about segment means).
 
     ``residuals`` and ``proj_diag`` are ``[T, n]`` (the residuals and the diagonals of their projections).
     """
@@ -292,7 +371,10 @@ def figures(sums: LagSums, residuals: np.ndarray, proj_diag: np.ndarray, dt: flo
     if not v.any():
         return ErrorFigures.empty()
     acov, pairs = autocovariance(sums, sel)
-    return fit_white_ar1(acov, pairs, dt, params, float(np.sqrt(np.mean(r[v] ** 2))), float(np.mean(k[v])))
+    rms, kbar = float(np.sqrt(np.mean(r[v] ** 2))), float(np.mean(k[v]))
+    if segment_lengths is not None:
+        return fit_white_ar1_segments(acov, pairs, dt, segment_lengths, rms, kbar)
+    return fit_white_ar1(acov, pairs, dt, params, rms, kbar)
 
 
 def allan_deviation(residuals: np.ndarray, kept: np.ndarray, dt: float,

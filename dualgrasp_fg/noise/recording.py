@@ -216,15 +216,17 @@ def measure_calibration(session, layout: GloveLayout, params: NoiseParams | None
         # that a pair's product is the kept fraction
         proj = np.sqrt(np.nan_to_num(kept.reshape(T, -1)))[:, :, None] * np.eye(3 * len(roles))
         sums = set_lag_sums(r, proj, dt, p, stretches)
-        markers = per_marker([_role_label(layout, h, q) for q in roles], seen, r, kept, sums, bad, fitted, dt, p)
-        fig = figures(sums, r.reshape(T, -1), kept.reshape(T, -1), dt, p)
+        lengths = [b - a for a, b in stretches]
+        markers = per_marker([_role_label(layout, h, q) for q in roles], seen, r, kept, sums, bad, fitted, dt, p,
+                             lengths)
+        fig = figures(sums, r.reshape(T, -1), kept.reshape(T, -1), dt, p, segment_lengths=lengths)
         frames = sum(b - a for a, b in stretches)
         dof = int(round(3 * len(roles) * (1 - len(stretches) / max(frames, 1))))
         out.append(SetNoise(name=f"{HANDS[h]} still", kind="still", markers=markers, figures=fig,
                             frames_used=frames, residual_dof=dof,
                             outlier_rate=float(bad.sum() / max(int(fitted.sum()), 1)), rigid=None,
-                            reason=f"{len(stretches)} presses; diodes about their mean in each press (the slow "
-                                   "part is seen only as far as it changes within a press)"))
+                            reason=f"{len(stretches)} presses of {min(lengths)}-{max(lengths)} frames; diodes about "
+                                   "their mean in each press, the model fitted to what that mean removal leaves"))
     return tuple(out), notes
 
 

@@ -319,16 +319,18 @@ def set_lag_sums(residuals: np.ndarray, proj: np.ndarray, dt: float, params: Noi
 
 
 def per_marker(names: Sequence[str], seen: np.ndarray, r: np.ndarray, kept: np.ndarray, sums: LagSums,
-               outlier: np.ndarray, fitted: np.ndarray, dt: float, p: NoiseParams) -> tuple[MarkerNoise, ...]:
+               outlier: np.ndarray, fitted: np.ndarray, dt: float, p: NoiseParams,
+               segment_lengths: Sequence[int] | None = None) -> tuple[MarkerNoise, ...]:
     """Per-marker records: ``seen``, ``outlier``, ``fitted`` ``[T, k]`` bool; ``r``, ``kept`` ``[T, k, 3]``;
-    ``sums`` of the ``3k`` coordinate series (marker-major)."""
+    ``sums`` of the ``3k`` coordinate series (marker-major); ``segment_lengths`` for still stretches."""
     T = r.shape[0]
     rf, kf = r.reshape(T, -1), kept.reshape(T, -1)
     out = []
     for i, name in enumerate(names):
-        axes = tuple(figures(sums, rf, kf, dt, p, [3 * i + a]) for a in range(3))
+        axes = tuple(figures(sums, rf, kf, dt, p, [3 * i + a], segment_lengths) for a in range(3))
+        pooled = figures(sums, rf, kf, dt, p, slice(3 * i, 3 * i + 3), segment_lengths)
         n_fit = int(fitted[:, i].sum())
-        out.append(MarkerNoise(name=name, axes=axes, pooled=figures(sums, rf, kf, dt, p, slice(3 * i, 3 * i + 3)),
+        out.append(MarkerNoise(name=name, axes=axes, pooled=pooled,
                                outlier_rate=float(outlier[:, i].sum() / n_fit) if n_fit else math.nan,
                                gaps=gap_stats(seen[:, i], dt)))
     return tuple(out)
