@@ -97,13 +97,13 @@ def _mm(x: float | None) -> str:
 def _tau(f) -> str:
     if not math.isfinite(f.tau_s):
         return "-"
-    return (">" if f.tau_limited else "") + f"{f.tau_s:.3f}"
+    return f">{f.tau_s:.2f}" if f.tau_limited else f"{f.tau_s:.3f}"
 
 
-def _row(label: str, frames: str, f, outliers: float, gaps: str, verdict: str) -> str:
+def _row(label: str, frames: str, f, outliers: float, gaps: str, verdict: str, speed: str = "") -> str:
     pct = "-" if not math.isfinite(outliers) else f"{100 * outliers:.1f}%"
     return (f"{label:<34}{frames:>7}{_mm(f.white_sigma_m):>9}{_mm(f.slow_sigma_m):>9}{_tau(f):>9}{pct:>9}"
-            f"  {gaps:<24}{verdict}")
+            f"  {gaps:<28}{speed:>7}  {verdict}").rstrip()
 
 
 def _print(report) -> None:
@@ -111,9 +111,10 @@ def _print(report) -> None:
     print(f"frames      {report.frames} at {report.rate_hz:.2f} Hz")
     print("units       white, slow: mm per axis (the marker's error, corrected for the fit); tau: s "
           "('>' = at least: longer than the lags fitted)")
+    print("            speed r: correlation of a frame's residual size with the set's speed")
     print()
     print(f"{'set / marker':<34}{'frames':>7}{'white':>9}{'slow':>9}{'tau':>9}{'outliers':>9}  "
-          f"{'gaps (n, median, longest)':<24}rigid")
+          f"{'gaps (n, median, longest)':<28}{'speed r':>7}  rigid")
     for s in (*report.sets, *report.calibration):
         verdict = {True: "yes", False: "NO", None: "-"}[s.rigid]
         n_gaps = sum(m.gaps.count for m in s.markers)
@@ -121,16 +122,17 @@ def _print(report) -> None:
         if s.figures is None:
             print(f"{s.name:<34}  {s.reason}")
             continue
+        speed = "" if not math.isfinite(s.speed_correlation) else f"{s.speed_correlation:+.2f}"
         print(_row(f"{s.name} ({s.kind}, {len(s.markers)} markers)", str(s.frames_used), s.figures, s.outlier_rate,
-                   f"{n_gaps}, longest {longest:.3f} s" if n_gaps else "none", verdict))
+                   f"{n_gaps}, longest {longest:.3f} s" if n_gaps else "none", verdict, speed))
         for m in s.markers:
             g = m.gaps
             print(_row(f"  {m.name}", "", m.pooled, m.outlier_rate,
                        f"{g.count}, {g.median_s:.3f}, {g.longest_s:.3f} s" if g.count else "none", ""))
         print(f"  {'verdict' if s.rigid is not None else 'note'}: {s.reason}")
-        if s.residual_dof == 3 and s.kind != "still":
-            print("  note: 3 markers leave 3 residual degrees of freedom per frame, all in the triangle's plane; "
-                  "the per-marker split assumes equal isotropic errors")
+    if any(s.residual_dof == 3 and s.kind != "still" for s in report.sets):
+        print("note: a 3-marker set leaves 3 residual degrees of freedom per frame, all in the triangle's plane; its "
+              "per-marker split assumes equal isotropic errors (its set figures are the reliable ones)")
     for n in report.notes:
         print(f"note: {n}")
 

@@ -289,8 +289,10 @@ def _spread_ratio(r: np.ndarray, kept: np.ndarray, dt: float, params: NoiseParam
     return float(max(spread) / np.median(spread))
 
 
-def _verdict(fig: ErrorFigures, ratio: float, outlier_rate: float, params: NoiseParams) -> tuple[bool, str]:
-    """``rigid`` and its reason: the error level, the steadiness of the spread, the outlier rate."""
+def _verdict(fig: ErrorFigures, ratio: float, outlier_rate: float, speed_corr: float,
+             params: NoiseParams) -> tuple[bool, str]:
+    """``rigid`` and its reason: the error level, the steadiness of the spread, the outlier rate (and, when
+    the residuals grow with the set's speed, that too: the shape changes or the error grows with motion)."""
     sig = fig.sigma_m
     why = []
     if not sig <= params.max_sigma_m:
@@ -299,8 +301,10 @@ def _verdict(fig: ErrorFigures, ratio: float, outlier_rate: float, params: Noise
         why.append(f"residual spread changes {ratio:.1f}x between {params.window_s:g} s windows "
                    f"(more than {params.max_spread_ratio:g}x)")
     if outlier_rate > params.max_outlier_rate:
+        moving = (f", or the error grows with motion (residual size vs speed r = {speed_corr:+.2f})"
+                  if speed_corr > 0.3 else "")
         why.append(f"{100 * outlier_rate:.1f}% of the samples lie beyond {params.outlier_mads:g} robust sigmas "
-                   f"(more than {100 * params.max_outlier_rate:g}%): the shape changes")
+                   f"(more than {100 * params.max_outlier_rate:g}%): the shape changes{moving}")
     if why:
         return False, "; ".join(why)
     steady = f"{ratio:.1f}x" if np.isfinite(ratio) else "? (too few filled windows)"
@@ -389,10 +393,11 @@ def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequ
     ratio = _spread_ratio(res.raw, res.raw_kept, dt, p)
     n_fit = int(fitted.sum())
     rate = float(res.outlier.sum() / n_fit) if n_fit else math.nan
-    rigid, reason = _verdict(fig, ratio, rate, p)
+    speed_corr = _speed_correlation(res, dt)
+    rigid, reason = _verdict(fig, ratio, rate, speed_corr, p)
     return SetNoise(name=name, kind=kind, markers=markers, figures=fig, frames_used=int(res.used.sum()),
                     residual_dof=3 * k - 6, outlier_rate=rate, rigid=rigid, reason=reason, shape=res.shape,
-                    speed_correlation=_speed_correlation(res, dt))
+                    speed_correlation=speed_corr)
 
 
 def frame_interval(t: np.ndarray) -> float:
