@@ -267,3 +267,21 @@ def test_real_hand_embodiment(real_dir):
     assert sets["right back"].rigid is True  # the back-of-hand triad holds together
     assert sets["pillow"].rigid is False  # the pillow does not
     assert 0 < sets["right back"].figures.sigma_m < 0.001
+
+
+def test_real_errors_notebook(real_dir, monkeypatch):
+    from .test_notebooks import _run
+
+    monkeypatch.setenv("DUALGRASP_REAL_DATA", str(real_dir))
+    text, images = _run("05_real_errors.ipynb")
+    assert "hand_embodiment_recording.tsv: 6000 frames" in text and "ktk_kinematics_racing_propulsion.c3d: 700" in text
+    assert "right back: holds together" in text and "pillow: does NOT hold together" in text
+    assert images >= 2
+
+
+def test_real_errors_notebook_skips_without_the_data(tmp_path, monkeypatch):
+    from .test_notebooks import _run
+
+    monkeypatch.setenv("DUALGRASP_REAL_DATA", str(tmp_path / "absent"))
+    text, images = _run("05_real_errors.ipynb")
+    assert "SKIPPED: the real recordings are not at" in text and images == 0

@@ -81,6 +81,7 @@ from .model import (
     figures,
     fit_white_ar1,
     lag_sums,
+    model_autocovariance,
 )
 from .recording import (
     NoiseReport,
@@ -108,6 +109,7 @@ __all__ = [
     "autocovariance",
     "fit_white_ar1",
     "figures",
+    "model_autocovariance",
     "allan_deviation",
     "allan_model",
     "gap_stats",

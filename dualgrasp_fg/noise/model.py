@@ -27,6 +27,7 @@ __all__ = [
     "fit_white_ar1",
     "fit_white_ar1_segments",
     "figures",
+    "model_autocovariance",
     "allan_deviation",
     "allan_model",
 ]
@@ -421,6 +422,14 @@ def allan_deviation(residuals: np.ndarray, kept: np.ndarray, dt: float,
         if ok.any():
             out[j] = math.sqrt(0.5 * float(np.mean(d[ok] ** 2)) / kbar)
     return windows * dt, out
+
+
+def model_autocovariance(fig: ErrorFigures, dt: float, lags: Sequence[int]) -> np.ndarray:
+    """The model's autocovariance ``[L]`` (m²) at ``lags`` frames: ``sigma_w^2 delta_L0 + sigma_b^2
+    exp(-|L| dt / tau)`` (compare :func:`autocovariance`)."""
+    L = np.abs(np.asarray(lags, float))
+    slow = fig.slow_sigma_m ** 2 * np.exp(-L * dt / fig.tau_s) if np.isfinite(fig.tau_s) else 0.0 * L
+    return np.where(L == 0, fig.white_sigma_m ** 2, 0.0) + slow
 
 
 def allan_model(fig: ErrorFigures, dt: float, m: Sequence[int]) -> np.ndarray:

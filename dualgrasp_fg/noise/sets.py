@@ -161,6 +161,14 @@ class SetResiduals:
     raw: np.ndarray
     raw_kept: np.ndarray
 
+    def frame_rms(self) -> np.ndarray:
+        """Metres ``[T]``: each frame's residual size, the RMS of the first fit's residual coordinates (NaN where
+        the frame was not fitted). A rigid set's is a steady band; a deforming set's follows what is done to it."""
+        flat = self.raw.reshape(len(self.raw), -1)
+        v = np.isfinite(flat)
+        size = np.sqrt(np.where(v, flat, 0.0) ** 2 @ np.ones(flat.shape[1]) / np.maximum(v.sum(axis=1), 1))
+        return np.where(v.any(axis=1), size, np.nan)
+
 
 # -- the rigid fit and its residuals ----------------------------------------------------------------------
 def _reference_shape(points: np.ndarray, full: np.ndarray, iterations: int = 5) -> np.ndarray:
@@ -342,10 +350,7 @@ def per_marker(names: Sequence[str], seen: np.ndarray, r: np.ndarray, kept: np.n
 
 def _speed_correlation(res: SetResiduals, dt: float) -> float:
     """Correlation between a frame's residual size (RMS over the set, first fit) and the set's speed."""
-    flat = res.raw.reshape(len(res.raw), -1)
-    v = np.isfinite(flat)
-    size = np.sqrt(np.where(v, flat, 0.0) ** 2 @ np.ones(flat.shape[1]) / np.maximum(v.sum(axis=1), 1))
-    size = np.where(v.any(axis=1), size, np.nan)
+    size = res.frame_rms()
     centre = res.world_T_set[:, :3, 3]
     speed = np.linalg.norm(np.gradient(centre, dt, axis=0), axis=1)
     ok = np.isfinite(size) & res.used & np.r_[res.used[1:], False] & np.r_[False, res.used[:-1]]
