@@ -285,3 +285,15 @@ def test_real_errors_notebook_skips_without_the_data(tmp_path, monkeypatch):
     monkeypatch.setenv("DUALGRASP_REAL_DATA", str(tmp_path / "absent"))
     text, images = _run("05_real_errors.ipynb")
     assert "SKIPPED: the real recordings are not at" in text and images == 0
+
+
+def test_cli_hdf5_with_calibration_session(tmp_path, capsys):
+    from drivers.sim import simulate
+    from dualgrasp_fg.io import save_recording
+
+    path = save_recording(simulate("bottle", seed=0, rate=120.0, grasps=2), tmp_path / "sim.h5")
+    assert main(["noise", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "left back (glove, 3 markers)" in out and "right back (glove, 3 markers)" in out
+    assert "left still (still, 8 markers)" in out and "presses" in out
+    assert out.count(" yes") >= 2  # the simulator's back-of-hand diodes are rigid (default profile)

@@ -15,7 +15,16 @@ from .._arrays import runs
 from ..errors import RecordingError
 from ..layout import BACK1, BACK2, BACK3, DIODE_ROLES, HAND_PREFIX, HANDS, RIGID_ROLES, GloveLayout, role_name
 from .model import NoiseParams, figures
-from .sets import SetNoise, _num, frame_interval, measure_set, outlier_mask, per_marker, set_lag_sums
+from .sets import (
+    SetNoise,
+    _num,
+    frame_interval,
+    measure_set,
+    outlier_mask,
+    per_marker,
+    set_lag_sums,
+    standardised,
+)
 
 __all__ = ["NoiseReport", "measure_tracks", "measure_recording", "measure_calibration", "glove_sets",
            "marker_tracks"]
@@ -173,7 +182,7 @@ def _still_residuals(x: np.ndarray, stretches: Sequence[tuple[int, int]], n_mads
             ok = v & (n >= 2)
             r[a:b] = np.where(ok, seg - mean, np.nan)
             kept[a:b] = np.where(ok, 1.0 - 1.0 / np.maximum(n, 1), np.nan)
-        bad |= outlier_mask(r, n_mads) & np.isfinite(r[..., 0])
+        bad |= outlier_mask(standardised(r, kept), n_mads) & np.isfinite(r[..., 0])
     return np.where(bad[..., None], np.nan, r), np.where(bad[..., None], np.nan, kept), bad
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -16,7 +17,7 @@ from ..geometry import FIT_OK, inverse_pose, rigid_fit_batch, transform_points
 from .model import ErrorFigures, LagSums, NoiseParams, figures, lag_sums
 
 __all__ = ["GapStats", "MarkerNoise", "SetNoise", "SetResiduals", "fit_set", "gap_stats", "measure_set",
-           "set_lag_sums", "per_marker", "outlier_mask", "frame_interval", "AXES"]
+           "set_lag_sums", "per_marker", "standardised", "outlier_mask", "frame_interval", "AXES"]
 
 AXES = ("x", "y", "z")
 _MAD = 1.4826  # MAD -> standard deviation of a Gaussian
@@ -212,12 +213,22 @@ def _projection(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return P, np.where((w > 0)[..., None], diag, np.nan)
 
 
-def outlier_mask(r: np.ndarray, n_mads: float) -> np.ndarray:
-    """``[T, k]`` bool: a coordinate beyond ``n_mads`` robust sigmas from its marker-axis median."""
+def standardised(r: np.ndarray, kept: np.ndarray, floor: float = 0.05) -> np.ndarray:
+    """``r / sqrt(kept)``: residual coordinates in units of the marker's error, whatever the set's orientation
+    (a triad's residual along a world axis shrinks to nothing as that axis turns normal to its plane). NaN where
+    less than ``floor`` of the error is left in the residual (nothing to judge it by)."""
     with np.errstate(all="ignore"):
-        med = np.nanmedian(r, axis=0)
-        sig = _MAD * np.nanmedian(np.abs(r - med), axis=0)
-        far = np.abs(r - med) > n_mads * np.where(sig > 0, sig, np.inf)
+        return np.where(kept > floor, r / np.sqrt(np.where(kept > floor, kept, 1.0)), np.nan)
+
+
+def outlier_mask(z: np.ndarray, n_mads: float) -> np.ndarray:
+    """``[T, k]`` bool: a coordinate of ``z`` ``[T, k, 3]`` (:func:`standardised` residuals) beyond ``n_mads``
+    robust sigmas (1.4826 MAD) from its marker-axis median."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a marker axis never judged: all NaN
+        med = np.nanmedian(z, axis=0)
+        sig = _MAD * np.nanmedian(np.abs(z - med), axis=0)
+        far = np.abs(z - med) > n_mads * np.where(sig > 0, sig, np.inf)
     return np.any(far, axis=-1)
 
 
@@ -254,7 +265,7 @@ def fit_set(points: np.ndarray, params: NoiseParams | None = None) -> SetResidua
     q = transform_points(T, shape)
     _, raw_kept = _projection(q, w * (status == FIT_OK)[:, None])
     raw = np.where(np.isfinite(raw_kept), x - q, np.nan)
-    out = outlier_mask(raw, p.outlier_mads) & np.isfinite(raw_kept[..., 0])
+    out = outlier_mask(standardised(raw, raw_kept), p.outlier_mads) & np.isfinite(raw_kept[..., 0])
     w = np.where(out, 0.0, w)
     T, status = rigid_fit_batch(shape, x, w)
     used = status == FIT_OK
@@ -280,18 +291,19 @@ def gap_stats(seen: np.ndarray, dt: float) -> GapStats:
 
 
 def _spread_ratio(r: np.ndarray, kept: np.ndarray, dt: float, params: NoiseParams) -> float:
-    """Worst over median of the windows' robust residual spread (1.4826 median ``|r|``, corrected by the kept
-    fraction; robust to a few outliers, not to a shape that changes for a while). Windows at least a quarter
+    """Worst over median of the windows' robust spread (1.4826 median ``|z|`` of the :func:`standardised`
+    residuals; robust to a few outliers, not to a shape that changes for a while). Windows at least a quarter
     filled count; NaN with fewer than two."""
+    z = standardised(r, kept)
     T = r.shape[0]
     n_win = max(4, int(T * dt / params.window_s))
     edges = np.linspace(0, T, n_win + 1).astype(int)
     spread = []
     for a, b in zip(edges[:-1], edges[1:]):
-        rr, kk = r[a:b], kept[a:b]
-        v = np.isfinite(rr) & np.isfinite(kk)
+        zz = z[a:b]
+        v = np.isfinite(zz)
         if v.sum() >= 0.25 * v.size and v.any():
-            spread.append(_MAD * float(np.median(np.abs(rr[v]))) / math.sqrt(float(np.mean(kk[v]))))
+            spread.append(_MAD * float(np.median(np.abs(zz[v]))))
     if len(spread) < 2 or np.median(spread) <= 0:
         return math.nan
     return float(max(spread) / np.median(spread))
