@@ -279,6 +279,6 @@ def marker_tracks(read: Callable[..., Any], path: str | Path, names: Sequence[st
         t = np.asarray(rec.t, float)
         found = dict(item.split("=", 1) for item in rec.meta.get("markers_found", "").split(",") if "=" in item)
         for (h, r), n in batch.items():
-            if role_name(h, r) in found:
+            if role_name(h, r) in found or (not found and rec.visible[:, h, r].any()):
                 tracks[n] = np.array(rec.diodes[:, h, r])
     return t, tracks
