@@ -297,3 +297,19 @@ def test_cli_hdf5_with_calibration_session(tmp_path, capsys):
     assert "left back (glove, 3 markers)" in out and "right back (glove, 3 markers)" in out
     assert "left still (still, 8 markers)" in out and "presses" in out
     assert out.count(" yes") >= 2  # the simulator's back-of-hand diodes are rigid (default profile)
+
+
+def test_set_figures_do_not_depend_on_the_world_frame():
+    """Moving the whole world by one rigid transform leaves a set's pooled figures as they were (the fit is
+    equivariant, the pooled sums are traces); per-axis figures turn with the axes."""
+    from scipy.spatial.transform import Rotation
+
+    t, x = rigid_track(3000, 0.01, 0.0003, 0.0004, 0.15, 11, k=4)
+    world_T_old = Rotation.from_rotvec([0.4, -1.1, 0.7]).as_matrix()
+    moved = x @ world_T_old.T + np.array([1.5, -2.0, 0.3])
+    a = noise.measure_set("s", t, x, list("abcd")).figures
+    b = noise.measure_set("s", t, moved, list("abcd")).figures
+    assert b.white_sigma_m == pytest.approx(a.white_sigma_m, rel=0.02)
+    assert b.slow_sigma_m == pytest.approx(a.slow_sigma_m, rel=0.02)
+    assert b.tau_s == pytest.approx(a.tau_s, rel=0.05)
+    assert b.kept == pytest.approx(a.kept, abs=1e-3)
