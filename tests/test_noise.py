@@ -160,8 +160,13 @@ def test_simulated_back_of_hand_errors_recovered():
         rec = simulate("bottle", seed=seed, rate=120.0, grasps=10, noise="default", diode_sigma=white,
                        diode_bias_sigma=slow, diode_bias_tau=tau)
         rep = noise.measure_recording(rec)
-        assert [s.name for s in rep.sets] == ["left back", "right back"]
-        for s in rep.sets:
+        assert [s.name for s in rep.sets] == ["left back", "right back", "left grasp", "right grasp"]
+        for s in rep.sets[2:]:
+            # each hand's 8 rigid diodes inside its grasps (assumption A2, which the simulator keeps): rigid,
+            # the white part as the back's; a shape per grasp absorbs each grasp's mean (modelled)
+            assert s.kind == "grasp" and s.rigid and len(s.markers) == 8, s.reason
+            assert s.figures.white_sigma_m == pytest.approx(white, rel=0.3)
+        for s in rep.sets[:2]:
             assert s.rigid, s.reason
             f = s.figures
             assert f.white_sigma_m == pytest.approx(white, rel=0.2)
@@ -295,6 +300,7 @@ def test_cli_hdf5_with_calibration_session(tmp_path, capsys):
     assert main(["noise", str(path)]) == 0
     out = capsys.readouterr().out
     assert "left back (glove, 3 markers)" in out and "right back (glove, 3 markers)" in out
+    assert "left grasp (grasp, 8 markers)" in out
     assert "left still (still, 8 markers)" in out and "presses" in out
     assert out.count(" yes") >= 2  # the simulator's back-of-hand diodes are rigid (default profile)
 
@@ -313,3 +319,14 @@ def test_set_figures_do_not_depend_on_the_world_frame():
     assert b.slow_sigma_m == pytest.approx(a.slow_sigma_m, rel=0.02)
     assert b.tau_s == pytest.approx(a.tau_s, rel=0.05)
     assert b.kept == pytest.approx(a.kept, abs=1e-3)
+
+
+def test_centred_lag_sums_closed_form_matches_the_matrix_sum():
+    from dualgrasp_fg.noise.model import _centred_lag_sums
+
+    for n, phi, n_lags in [(10, 0.5, 12), (37, 0.9, 20), (100, 0.0, 10), (5, 0.99, 3)]:
+        idx = np.arange(n)
+        for got, C in zip(_centred_lag_sums(n, phi, n_lags), (np.eye(n), phi ** np.abs(idx[:, None] - idx[None, :]))):
+            M = C - C.mean(axis=0, keepdims=True) - C.mean(axis=1, keepdims=True) + C.mean()
+            want = [np.trace(M, offset=L) if L < n else 0.0 for L in range(n_lags + 1)]
+            assert np.allclose(got, want, atol=1e-12)

@@ -86,12 +86,24 @@ from .model import (
 from .recording import (
     NoiseReport,
     glove_sets,
+    grasp_sets,
     marker_tracks,
     measure_calibration,
     measure_recording,
     measure_tracks,
 )
-from .sets import AXES, GapStats, MarkerNoise, SetNoise, SetResiduals, fit_set, gap_stats, measure_set, set_lag_sums
+from .sets import (
+    AXES,
+    GapStats,
+    MarkerNoise,
+    SetNoise,
+    SetResiduals,
+    fit_segments,
+    fit_set,
+    gap_stats,
+    measure_set,
+    set_lag_sums,
+)
 
 __all__ = [
     "AXES",
@@ -104,6 +116,7 @@ __all__ = [
     "SetResiduals",
     "NoiseReport",
     "fit_set",
+    "fit_segments",
     "lag_sums",
     "set_lag_sums",
     "autocovariance",
@@ -118,5 +131,6 @@ __all__ = [
     "measure_recording",
     "measure_calibration",
     "glove_sets",
+    "grasp_sets",
     "marker_tracks",
 ]

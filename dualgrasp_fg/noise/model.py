@@ -284,12 +284,19 @@ def fit_white_ar1(acov: np.ndarray, pairs: np.ndarray, dt: float, params: NoiseP
 
 def _centred_lag_sums(n: int, phi: float, n_lags: int) -> tuple[np.ndarray, np.ndarray]:
     """Expected lag sums ``sum_t E[(x_t - xbar)(x_{t+L} - xbar)]``, ``L = 0..n_lags``, over one segment of ``n``
-    samples about its own mean, for unit white noise and for a unit AR(1) process of coefficient ``phi``."""
-    idx = np.arange(n)
+    samples about its own mean, for unit white noise and for a unit AR(1) process of coefficient ``phi``.
+
+    With ``m_t = (1/n) sum_u C(t - u)`` and ``g`` the mean of ``m``, the sum is
+    ``(n - L) C(L) - sum_{t < n-L} m_t - sum_{t >= L} m_t + (n - L) g`` (zero for ``L >= n``)."""
+    L = np.arange(n_lags + 1)
+    Lc = np.minimum(L, n)
+    t = np.arange(n)
     out = []
-    for C in (np.eye(n), phi ** np.abs(idx[:, None] - idx[None, :])):
-        M = C - C.mean(axis=0, keepdims=True) - C.mean(axis=1, keepdims=True) + C.mean()
-        out.append(np.array([np.trace(M, offset=L) if L < n else 0.0 for L in range(n_lags + 1)]))
+    for C, m in ((np.where(L == 0, 1.0, 0.0), np.full(n, 1.0 / n)),
+                 (phi ** L, ((2.0 - phi ** (t + 1) - phi ** (n - t)) / (1.0 - phi) - 1.0) / n)):
+        cm = np.r_[0.0, np.cumsum(m)]
+        s = (n - Lc) * C - cm[n - Lc] - (cm[n] - cm[Lc]) + (n - Lc) * m.mean()
+        out.append(np.where(L < n, s, 0.0))
     return out[0], out[1]
 
 

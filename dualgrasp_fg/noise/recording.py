@@ -26,7 +26,7 @@ from .sets import (
     standardised,
 )
 
-__all__ = ["NoiseReport", "measure_tracks", "measure_recording", "measure_calibration", "glove_sets",
+__all__ = ["NoiseReport", "measure_tracks", "measure_recording", "measure_calibration", "glove_sets", "grasp_sets",
            "marker_tracks"]
 
 
@@ -140,6 +140,10 @@ def measure_recording(rec, clusters: Mapping[str, Sequence[str]] | None = None,
         pool = {**named, **dict(tracks or {})}
         sets += measure_tracks(rec.t, pool, clusters, p).sets
     notes = []
+    if rec.fsr is not None:
+        grasp, gnotes = grasp_sets(rec, p)
+        sets += grasp
+        notes += gnotes
     if not glove_sets(rec):
         notes.append("no glove has all three back-of-hand diodes (BACK1..3) seen: no glove set")
     calib: tuple[SetNoise, ...] = ()
@@ -148,6 +152,31 @@ def measure_recording(rec, clusters: Mapping[str, Sequence[str]] | None = None,
         notes += cnotes
     return NoiseReport(source=str(rec.meta.get("source", "")), frames=rec.n_frames, rate_hz=gloves.rate_hz,
                        sets=tuple(sets), calibration=calib, notes=tuple(notes))
+
+
+def grasp_sets(rec, params: NoiseParams | None = None) -> tuple[list[SetNoise], list[str]]:
+    """Each hand's rigid diodes (nails and back, not the wrist) while it grasps, one shape per grasp.
+
+    Assumption A2 (the paper): the hand is rigid while it grasps — its fingers hold their places on the
+    object. The grasps come from the FSR timeline (:func:`~dualgrasp_fg.timeline.build_timeline`); the verdict
+    tests A2 on the recording: a hand whose fingers shift inside its grasps is not rigid.
+    """
+    from ..errors import DualgraspError
+    from ..timeline import build_timeline, detect_contacts
+
+    try:
+        timeline = build_timeline(rec, detect_contacts(rec))
+    except DualgraspError as exc:
+        return [], [f"no grasp sets: the grasp timeline cannot be built ({exc})"]
+    out = []
+    for h in range(2):
+        segments = [(g.start, g.end) for g in timeline.grasps if g.hand == h]
+        roles = [r for r in RIGID_ROLES if rec.visible[:, h, r].any()]
+        if not segments or len(roles) < 3:
+            continue
+        out.append(measure_set(f"{HANDS[h]} grasp", rec.t, rec.diodes[:, h, roles],
+                               [_role_label(rec.layout, h, r) for r in roles], "grasp", params, segments))
+    return out, []
 
 
 # -- still frames of a calibration session ----------------------------------------------------------------

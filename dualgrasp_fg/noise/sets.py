@@ -17,7 +17,7 @@ from ..geometry import FIT_OK, inverse_pose, rigid_fit_batch, transform_points
 from .model import ErrorFigures, LagSums, NoiseParams, figures, lag_sums
 
 __all__ = ["GapStats", "MarkerNoise", "SetNoise", "SetResiduals", "fit_set", "gap_stats", "measure_set",
-           "set_lag_sums", "per_marker", "standardised", "outlier_mask", "frame_interval", "AXES"]
+           "set_lag_sums", "per_marker", "fit_segments", "standardised", "outlier_mask", "frame_interval", "AXES"]
 
 AXES = ("x", "y", "z")
 _MAD = 1.4826  # MAD -> standard deviation of a Gaussian
@@ -276,6 +276,46 @@ def fit_set(points: np.ndarray, params: NoiseParams | None = None) -> SetResidua
                         raw=raw, raw_kept=raw_kept)
 
 
+def fit_segments(points: np.ndarray, segments: Sequence[tuple[int, int]], params: NoiseParams | None = None
+                 ) -> tuple[SetResiduals, list[tuple[int, int]]]:
+    """:func:`fit_set` on each half-open frame range of ``segments`` separately (a shape of its own each: a
+    hand's diodes in each grasp), assembled into full-length arrays (frames outside: not used).
+
+    Returns
+    -------
+    residuals : SetResiduals
+        ``shape`` is the first fitted segment's.
+    fitted : list of (start, end)
+        The segments fitted (a segment with fewer than ``min_frames`` full frames is skipped).
+
+    Raises
+    ------
+    RecordingError
+        No segment could be fitted.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    T, k = x.shape[:2]
+    nan3 = np.full((T, k, 3), np.nan)
+    parts: dict[str, np.ndarray] = {"world_T_set": np.broadcast_to(np.eye(4), (T, 4, 4)).copy(),
+                                    "residuals": nan3.copy(), "kept": nan3.copy(), "raw": nan3.copy(),
+                                    "raw_kept": nan3.copy(), "proj": np.zeros((T, 3 * k, 3 * k)),
+                                    "used": np.zeros(T, bool), "outlier": np.zeros((T, k), bool)}
+    shape, fitted = None, []
+    for a, b in segments:
+        try:
+            res = fit_set(x[a:b], params)
+        except RecordingError:
+            continue
+        for key, arr in parts.items():
+            arr[a:b] = getattr(res, key)
+        shape = res.shape if shape is None else shape
+        fitted.append((a, b))
+    if shape is None:
+        raise RecordingError(f"none of the {len(segments)} segments has {(params or NoiseParams()).min_frames} "
+                             f"frames that see all {k} markers")
+    return SetResiduals(shape=shape, **parts), fitted
+
+
 # -- gaps, rigidity, a whole set --------------------------------------------------------------------------
 def gap_stats(seen: np.ndarray, dt: float) -> GapStats:
     """The gaps of one marker (``seen`` ``[T]`` bool) between its first and last sighting (:class:`GapStats`)."""
@@ -372,7 +412,7 @@ def _speed_correlation(res: SetResiduals, dt: float) -> float:
 
 
 def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequence[str], kind: str = "cluster",
-                params: NoiseParams | None = None) -> SetNoise:
+                params: NoiseParams | None = None, segments: Sequence[tuple[int, int]] | None = None) -> SetNoise:
     """Measure one rigid set: fit, residual figures per marker and axis and pooled, outliers, gaps, verdict.
 
     Parameters
@@ -384,8 +424,11 @@ def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequ
         Metres, NaN where unseen.
     marker_names : sequence of k str
     kind : str
-        ``"glove"`` or ``"cluster"`` (carried into the record).
+        ``"glove"``, ``"cluster"`` or ``"grasp"`` (carried into the record).
     params : NoiseParams, optional
+    segments : sequence of (start, end), optional
+        Frame ranges in which the set is rigid, each with its own shape (:func:`fit_segments`); default: the
+        whole recording, one shape.
 
     Returns
     -------
@@ -398,23 +441,26 @@ def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequ
     seen = np.all(np.isfinite(x), axis=-1)
     k = x.shape[1]
     try:
-        res = fit_set(x, p)
+        res, fitted_segments = (fit_set(x, p), None) if segments is None else fit_segments(x, segments, p)
     except RecordingError as exc:
         markers = tuple(MarkerNoise(n, (), ErrorFigures.empty(), math.nan, gap_stats(seen[:, i], dt))
                         for i, n in enumerate(marker_names))
         return SetNoise(name, kind, markers, None, 0, 3 * k - 6, math.nan, None, f"not measured: {exc}")
     fitted = np.isfinite(res.raw_kept[..., 0])
-    sums = set_lag_sums(res.residuals, res.proj, dt, p)
-    markers = per_marker(marker_names, seen, res.residuals, res.kept, sums, res.outlier, fitted, dt, p)
-    fig = figures(sums, res.residuals.reshape(len(x), -1), res.kept.reshape(len(x), -1), dt, p)
+    sums = set_lag_sums(res.residuals, res.proj, dt, p, fitted_segments)
+    # a shape per segment absorbs each segment's mean error: modelled as for still stretches
+    lengths = None if fitted_segments is None else [b - a for a, b in fitted_segments]
+    markers = per_marker(marker_names, seen, res.residuals, res.kept, sums, res.outlier, fitted, dt, p, lengths)
+    fig = figures(sums, res.residuals.reshape(len(x), -1), res.kept.reshape(len(x), -1), dt, p,
+                  segment_lengths=lengths)
     ratio = _spread_ratio(res.raw, res.raw_kept, dt, p)
     n_fit = int(fitted.sum())
     rate = float(res.outlier.sum() / n_fit) if n_fit else math.nan
     speed_corr = _speed_correlation(res, dt)
     rigid, reason = _verdict(fig, ratio, rate, speed_corr, p)
     return SetNoise(name=name, kind=kind, markers=markers, figures=fig, frames_used=int(res.used.sum()),
-                    residual_dof=3 * k - 6, outlier_rate=rate, rigid=rigid, reason=reason, shape=res.shape,
-                    speed_correlation=speed_corr)
+                    residual_dof=3 * k - 6, outlier_rate=rate, rigid=rigid, reason=reason,
+                    shape=res.shape if segments is None else None, speed_correlation=speed_corr)
 
 
 def frame_interval(t: np.ndarray) -> float:
