@@ -28,7 +28,8 @@ def register(sub) -> None:
         help="the recording's own error statistics (white and slow parts, correlation time, outliers, gaps) "
              "from its rigid marker sets",
         description="Measure the motion-capture errors of a recording from its rigid marker sets: the gloves' "
-        "back-of-hand diodes (BACK1..3) and any cluster named with --cluster. Each set's shape is fitted to every "
+        "back-of-hand diodes (BACK1..3), each hand's rigid diodes inside its grasps (with FSR), and any cluster "
+        "named with --cluster. Each set's shape is fitted to every "
         "frame; the residuals give, per set and marker, the white error, the slowly varying error and its "
         "correlation time (a white + AR(1) fit to the autocovariance, corrected for the degrees of freedom the "
         "fit absorbs), the outlier rate, the gaps, and whether the set holds together (rigid). A calibration "

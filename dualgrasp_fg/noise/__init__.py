@@ -3,8 +3,10 @@
 What it measures
 ----------------
 For every rigid marker set it is given — a glove's back-of-hand diodes (roles ``BACK1``, ``BACK2``,
-``BACK3``) and any named cluster of markers the caller knows to be rigid — a reference shape is fitted to
-every frame (the LS rigid fit of eq. 4, :func:`dualgrasp_fg.geometry.rigid_fit_batch`) and the residuals
+``BACK3``), each hand's eight rigid diodes (nails and back, not the wrist) inside its grasps (a shape per
+grasp: the paper's assumption A2 says the hand is rigid while it grasps, and the verdict tests it; between
+grasps the fingers move, so the nails are used nowhere else), and any named cluster of markers the caller
+knows to be rigid — a reference shape is fitted to every frame (the LS rigid fit of eq. 4, :func:`dualgrasp_fg.geometry.rigid_fit_batch`) and the residuals
 ``r = x - world_T_set · s`` are analysed per marker and world axis. The errors are modelled as white noise
 plus a slowly varying part, a first-order Gauss–Markov (Ornstein–Uhlenbeck, discrete AR(1)) process:
 
@@ -68,6 +70,10 @@ from its own mean over the press (trimmed at both ends), no fit needed. That mea
 slow error that is constant over a press, so the autocovariance is compared with what the model predicts
 *after* such a mean removal (:func:`~dualgrasp_fg.noise.model.fit_white_ar1_segments`); a slow part much
 longer-lived than a press (about half a second) cannot be seen there (``tau_limited``).
+
+A grasp set's shape per grasp absorbs each grasp's mean error in the same way; its figures use the same
+model of the mean removal (the normalisation differs from the still frames' by ``1 - 1/n``, under 2 % for
+grasps of at least 50 frames).
 
 Units: metres and seconds throughout; the axes are the recording's world axes.
 """
