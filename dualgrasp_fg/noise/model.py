@@ -27,6 +27,8 @@ __all__ = [
     "fit_white_ar1",
     "fit_white_ar1_segments",
     "figures",
+    "json_number",
+    "json_floats",
     "model_autocovariance",
     "allan_deviation",
     "allan_model",
@@ -124,11 +126,17 @@ class ErrorFigures:
 
     def to_dict(self) -> dict[str, Any]:
         d = {**dataclasses.asdict(self), "sigma_m": self.sigma_m}
-        return {k: (_num(v) if isinstance(v, float) else v) for k, v in d.items()}
+        return json_floats(d)
 
 
-def _num(x: float | None) -> float | None:
+def json_number(x: float | None) -> float | None:
+    """``x`` as a JSON number: a float, or None for NaN, infinity or None."""
     return float(x) if x is not None and np.isfinite(x) else None
+
+
+def json_floats(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` with its float values passed through :func:`json_number`."""
+    return {k: (json_number(v) if isinstance(v, float) else v) for k, v in d.items()}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,10 +14,9 @@ import numpy as np
 from .._arrays import runs
 from ..errors import RecordingError
 from ..layout import BACK1, BACK2, BACK3, DIODE_ROLES, HAND_PREFIX, HANDS, RIGID_ROLES, GloveLayout, role_name
-from .model import NoiseParams, figures
+from .model import NoiseParams, figures, json_number
 from .sets import (
     SetNoise,
-    _num,
     frame_interval,
     measure_set,
     outlier_mask,
@@ -55,7 +54,7 @@ class NoiseReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": "dualgrasp-noise", "version": 1, "units": "m, s", "source": self.source,
-                "frames": self.frames, "rate_hz": _num(self.rate_hz),
+                "frames": self.frames, "rate_hz": json_number(self.rate_hz),
                 "model": "white + first-order Gauss-Markov (AR(1)) per marker axis, fitted to the residual "
                          "autocovariance, corrected for the rigid fit's absorbed degrees of freedom",
                 "sets": [s.to_dict() for s in self.sets],

@@ -14,17 +14,13 @@ import numpy as np
 from .._arrays import runs
 from ..errors import RecordingError
 from ..geometry import FIT_OK, inverse_pose, rigid_fit_batch, transform_points
-from .model import ErrorFigures, LagSums, NoiseParams, figures, lag_sums
+from .model import ErrorFigures, LagSums, NoiseParams, figures, json_floats, json_number, lag_sums
 
 __all__ = ["GapStats", "MarkerNoise", "SetNoise", "SetResiduals", "fit_set", "gap_stats", "measure_set",
            "set_lag_sums", "per_marker", "fit_segments", "standardised", "outlier_mask", "frame_interval", "AXES"]
 
 AXES = ("x", "y", "z")
 _MAD = 1.4826  # MAD -> standard deviation of a Gaussian
-
-
-def _num(x) -> float | None:
-    return float(x) if x is not None and np.isfinite(x) else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +42,7 @@ class GapStats:
     seen_fraction: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (_num(v) if isinstance(v, float) else v) for k, v in dataclasses.asdict(self).items()}
+        return json_floats(dataclasses.asdict(self))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +70,7 @@ class MarkerNoise:
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "pooled": self.pooled.to_dict(),
                 "axes": {a: f.to_dict() for a, f in zip(AXES, self.axes)},
-                "outlier_rate": _num(self.outlier_rate), "gaps": self.gaps.to_dict()}
+                "outlier_rate": json_number(self.outlier_rate), "gaps": self.gaps.to_dict()}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,9 +115,9 @@ class SetNoise:
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "kind": self.kind, "frames_used": self.frames_used,
-                "residual_dof": self.residual_dof, "outlier_rate": _num(self.outlier_rate),
+                "residual_dof": self.residual_dof, "outlier_rate": json_number(self.outlier_rate),
                 "figures": None if self.figures is None else self.figures.to_dict(),
-                "rigid": self.rigid, "reason": self.reason, "speed_correlation": _num(self.speed_correlation),
+                "rigid": self.rigid, "reason": self.reason, "speed_correlation": json_number(self.speed_correlation),
                 "shape_m": None if self.shape is None else np.round(self.shape, 7).tolist(),
                 "markers": [m.to_dict() for m in self.markers]}
 
