@@ -33,7 +33,7 @@ from .layout import GloveLayout, load_layout
 if TYPE_CHECKING:
     from .recording import Recording
 
-__all__ = ["ENTRY_POINT_GROUP", "PROJECT_READERS", "Reader", "read_recording", "reader_extensions", "register_reader"]
+__all__ = ["ENTRY_POINT_GROUP", "PROJECT_READERS", "Reader", "read_recording", "reader_extensions", "reader_for", "register_reader"]
 
 #: a reader of one file format: ``fn(path, layout) -> Recording``
 Reader = Callable[[Path, "GloveLayout | None"], "Recording"]
@@ -148,17 +148,31 @@ def read_recording(path: str | os.PathLike, layout: str | os.PathLike | GloveLay
         The reader of that extension cannot be imported in this installation.
     """
     path = Path(path)
+    reader = reader_for(path)
+    if not path.exists():
+        raise ReaderError(f"{path}: no such file")
+    return reader(path, _layout(layout))
+
+
+def reader_for(path: str | os.PathLike) -> Reader:
+    """The reader :func:`read_recording` uses for ``path``'s extension (loaded if it is an entry point).
+
+    Raises
+    ------
+    ReaderError
+        An unknown extension (the message lists the supported ones).
+    DualgraspError
+        The reader of that extension cannot be imported in this installation.
+    """
+    path = Path(path)
     sources = _sources()
     reader = sources.get(path.suffix.lower())
     if reader is None:
         raise ReaderError(f"{path}: unknown extension {path.suffix!r}; supported: {', '.join(sorted(sources))}")
-    if not path.exists():
-        raise ReaderError(f"{path}: no such file")
-    glove = _layout(layout)
     if isinstance(reader, EntryPoint):
         try:
-            reader = reader.load()
+            return reader.load()
         except (ImportError, AttributeError) as exc:
             raise DualgraspError(f"{path}: the {reader.name} reader ({reader.value}) is not available in this "
                                  f"installation ({exc})") from None
-    return reader(path, glove)
+    return reader

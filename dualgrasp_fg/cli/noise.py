@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 from pathlib import Path
 
-from ._common import READERS, add_quiet, read_recording
+from ..readers import read_hdf5, read_recording, reader_extensions, reader_for
+from ._common import add_quiet
 
 
 def _cluster(text: str) -> tuple[str, list[str]]:
@@ -46,10 +46,10 @@ def register(sub) -> None:
 
 def _driver_read(path: Path):
     """The glove reader of the file's format (``read(path, layout=...)``); None for HDF5 (no marker names)."""
-    kind = READERS.get(path.suffix.lower())
-    if kind is None or kind == "hdf5":
+    if path.suffix.lower() not in reader_extensions():
         return None
-    return importlib.import_module(f"drivers.{kind}").read
+    read = reader_for(path)
+    return None if read is read_hdf5 else read
 
 
 def measure(path: str | Path, layout_path: str | Path | None = None,
@@ -65,7 +65,7 @@ def measure(path: str | Path, layout_path: str | Path | None = None,
     try:
         rec = read_recording(path, layout_path)
     except ReaderError:
-        if not clusters or not path.exists() or path.suffix.lower() not in READERS:
+        if not clusters or not path.exists() or path.suffix.lower() not in reader_extensions():
             raise
         rec = None  # no glove in the file: the clusters alone
     read = _driver_read(path)
