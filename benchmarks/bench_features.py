@@ -64,7 +64,7 @@ def _code_digest() -> str:
         h = hashlib.sha256()
         for root in (Path(dualgrasp_fg.__file__).parent, Path(drivers.sim.__file__).parent):
             for f in sorted(root.rglob("*.py")):
-                if f.name not in ("features.py", "plot.py", "evaluate.py"):
+                if f.name not in ("plot.py", "evaluate.py") and "features" not in f.relative_to(root).parts[:1]:
                     h.update(f.read_bytes())
         _CODE_DIGEST = h.hexdigest()[:12]
     return _CODE_DIGEST
