@@ -17,6 +17,7 @@ import dataclasses
 
 import numpy as np
 
+from ._arrays import runs
 from .errors import CalibrationError, DualgraspError
 from .layout import FINGERS, HANDS, NAIL
 
@@ -99,10 +100,9 @@ def contact_points(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray) 
 # ---------------------------------------------------------------------------------------------------------
 # table-touch calibration (Section III-B.3; issue 4, point 4)
 
-#: nail-diode distances to the table outside this range (metres) mean a wrong plane, unit or session
 #: Angular uncertainty (rad, 1 sigma) of :func:`offset_directions`: the pad direction is taken from the grasp's
-#: geometry, not measured. On the simulator's six shapes (true nails, noise-free) the rule's direction error had
-#: medians of 2–23 degrees by shape and reached ~35 degrees at worst; 0.25 rad (14 degrees) is a middle value.
+#: geometry, not measured; 0.25 rad (14 degrees) is a middle value of the rule's error over object shapes
+#: (docs/frontend-notes.md).
 CONTACT_DIRECTION_STD = 0.25
 #: Offset uncertainty (m, 1 sigma) when no calibration session gave the offsets: adult fingertips span
 #: 8–14 mm (uniform: sigma = 6 mm / sqrt(12)).
@@ -130,13 +130,14 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
     return out
 
 
+#: nail-diode distances to the table outside this range (metres) mean a wrong plane, unit or session
 _PLAUSIBLE = (0.002, 0.040)
 
 #: Presses per finger of the recommended table-touch protocol (README, "Glove calibration"): 12 rounds of
 #: thumb-to-little presses, each held about half a second, both hands at once (about 100 s). A press's error
 #: (the pad's compression, the tracker's slowly varying error) is nearly constant through it and independent
-#: between presses, so the offset's error falls as 1/sqrt(presses); on the simulator's default profile 12
-#: rounds keep every finger within 0.5 mm in nearly all sessions and 6 do not (README).
+#: between presses, so the offset's error falls as 1/sqrt(presses); 12 rounds keep every finger within about
+#: 0.5 mm (README; docs/frontend-notes.md).
 RECOMMENDED_PRESSES = 12
 
 
@@ -234,12 +235,43 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
         No plane; no FSR and no ``contacts``; contacts of the wrong shape; a finger whose nail sits
         implausibly far from (or on) the plane while touching (wrong plane, unit or session).
     """
-    from .timeline import _runs, detect_contacts
-
     P = _plane_of(session, plane)
-    t = np.asarray(getattr(session, "t"), float)
-    diodes = np.asarray(getattr(session, "diodes"), float)
-    T = t.size
+    t = np.asarray(session.t, float)
+    diodes = np.asarray(session.diodes, float)
+    contacts = _session_contacts(session, contacts, params, t.size)
+    if not 0 <= trim < 0.5:
+        raise CalibrationError(f"calibrate: trim must be in [0, 0.5), got {trim}")
+    offsets = np.array(DEFAULT_OFFSETS, float)
+    std = np.full((2, len(FINGERS)), np.nan)
+    n_touch = np.zeros((2, len(FINGERS)), np.int64)
+    notes = []
+    for h in range(2):
+        for f, finger in enumerate(FINGERS):
+            dist = np.abs(diodes[:, h, NAIL[f]] @ P[:3] + P[3])
+            starts, meds = _touch_levels(dist, contacts[:, h, f], trim)
+            n = len(meds)
+            name = f"{HANDS[h]} {finger}"
+            if not meds:
+                why = "never touches" if starts.size == 0 else "is never seen while touching"
+                notes.append(f"{name}: {why} in the calibration session; the default offset "
+                             f"{1e3 * DEFAULT_OFFSETS[h, f]:.1f} mm is used")
+                continue
+            offsets[h, f] = _checked_offset(_touch_mean(np.asarray(meds)), name, P, t, int(starts[0]))
+            # the spread of the touches' values (each touch one sample); one touch gives none (NaN, noted)
+            std[h, f] = float(np.std(meds, ddof=1)) if n >= 2 else float("nan")
+            if n == 1:
+                notes.append(f"{name}: one touch only, so its offset's error cannot be estimated (std is NaN)")
+            n_touch[h, f] = n
+    few = _few_touches_note(std, n_touch)
+    if few is not None:
+        notes.append(few)
+    return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
+
+
+def _session_contacts(session, contacts: np.ndarray | None, params, T: int) -> np.ndarray:
+    """``[T, 2, 5]`` bool: when each finger touches, as given or detected from the session's FSR."""
+    from .timeline import detect_contacts
+
     if contacts is None:
         if getattr(session, "fsr", None) is None:
             raise CalibrationError(
@@ -253,60 +285,51 @@ def calibrate(session, plane=None, contacts: np.ndarray | None = None, params=No
     contacts = np.asarray(contacts, bool)
     if contacts.shape != (T, 2, len(FINGERS)):
         raise CalibrationError(f"calibration session: contacts must have shape [{T}, 2, 5], got {list(contacts.shape)}")
-    if not 0 <= trim < 0.5:
-        raise CalibrationError(f"calibrate: trim must be in [0, 0.5), got {trim}")
-    offsets = np.array(DEFAULT_OFFSETS, float)
-    std = np.full((2, len(FINGERS)), np.nan)
-    n_touch = np.zeros((2, len(FINGERS)), np.int64)
-    notes = []
-    for h in range(2):
-        for f, finger in enumerate(FINGERS):
-            nail = diodes[:, h, NAIL[f]]
-            dist = np.abs(nail @ P[:3] + P[3])
-            starts, ends = _runs(contacts[:, h, f])
-            if starts.size:
-                # a deliberate press lasts about as long as the finger's other presses; a much shorter FSR
-                # run is a false touch, not a press
-                keep = (ends - starts) >= 0.5 * np.median(ends - starts)
-                starts, ends = starts[keep], ends[keep]
-            meds = []
-            for a, b in zip(starts, ends):
-                cut = int(np.floor(trim * (b - a)))
-                d = dist[a + cut : b - cut]
-                d = d[np.isfinite(d)]
-                if d.size:
-                    meds.append(float(np.median(d)))
-            n = len(meds)
-            name = f"{HANDS[h]} {finger}"
-            if not meds:
-                why = "never touches" if starts.size == 0 else "is never seen while touching"
-                notes.append(f"{name}: {why} in the calibration session; the default offset "
-                             f"{1e3 * DEFAULT_OFFSETS[h, f]:.1f} mm is used")
-                continue
-            med = _touch_mean(np.asarray(meds))
-            if not _PLAUSIBLE[0] <= med <= _PLAUSIBLE[1]:
-                raise CalibrationError(
-                    f"calibration session: the {name} nail diode is {1e3 * med:.1f} mm from the table plane "
-                    f"{np.round(P, 4).tolist()} while touching (t={t[starts[0]]:.3f} s, frame {starts[0]}); a nail sits "
-                    f"{1e3 * _PLAUSIBLE[0]:.0f}-{1e3 * _PLAUSIBLE[1]:.0f} mm above the pad: check the plane equation "
-                    "(metres, same world frame as the diodes) and that the session is a table-touch session"
-                )
-            offsets[h, f] = med
-            # the spread of the touches' values (each touch one sample); one touch gives none (NaN, noted)
-            std[h, f] = float(np.std(meds, ddof=1)) if n >= 2 else float("nan")
-            if n == 1:
-                notes.append(f"{name}: one touch only, so its offset's error cannot be estimated (std is NaN)")
-            n_touch[h, f] = n
+    return contacts
+
+
+def _touch_levels(dist: np.ndarray, touching: np.ndarray, trim: float) -> tuple[np.ndarray, list[float]]:
+    """One finger's presses and their values: the start frames ``[R]`` of its presses, and per press with a
+    sighting the median nail-to-plane distance ``dist`` ``[T]`` (metres) over its central ``1 - 2 trim``."""
+    starts, ends = runs(touching)
+    if starts.size:
+        # a deliberate press lasts about as long as the finger's other presses; a much shorter FSR run is a
+        # false touch, not a press
+        keep = (ends - starts) >= 0.5 * np.median(ends - starts)
+        starts, ends = starts[keep], ends[keep]
+    meds = []
+    for a, b in zip(starts, ends):
+        cut = int(np.floor(trim * (b - a)))
+        d = dist[a + cut : b - cut]
+        d = d[np.isfinite(d)]
+        if d.size:
+            meds.append(float(np.median(d)))
+    return starts, meds
+
+
+def _checked_offset(med: float, name: str, P: np.ndarray, t: np.ndarray, first: int) -> float:
+    """``med`` (metres), after checking that a nail sits a plausible distance above its pad."""
+    if not _PLAUSIBLE[0] <= med <= _PLAUSIBLE[1]:
+        raise CalibrationError(
+            f"calibration session: the {name} nail diode is {1e3 * med:.1f} mm from the table plane "
+            f"{np.round(P, 4).tolist()} while touching (t={t[first]:.3f} s, frame {first}); a nail sits "
+            f"{1e3 * _PLAUSIBLE[0]:.0f}-{1e3 * _PLAUSIBLE[1]:.0f} mm above the pad: check the plane equation "
+            "(metres, same world frame as the diodes) and that the session is a table-touch session"
+        )
+    return med
+
+
+def _few_touches_note(std: np.ndarray, n_touch: np.ndarray) -> str | None:
+    """The note for the calibrated fingers with fewer than :data:`RECOMMENDED_PRESSES` touches (None if none)."""
     few = (n_touch > 0) & (n_touch < RECOMMENDED_PRESSES)
-    if few.any():
-        se = np.where(few, _stderr(std, n_touch), np.nan)
-        spread = (f"; their offsets' standard errors are {1e3 * np.nanmin(se):.2f}-{1e3 * np.nanmax(se):.2f} mm"
-                  if np.isfinite(se).any() else "")
-        notes.append(
-            f"{int(few.sum())} of {int((n_touch > 0).sum())} calibrated fingers have fewer than the recommended "
+    if not few.any():
+        return None
+    se = np.where(few, _stderr(std, n_touch), np.nan)
+    spread = (f"; their offsets' standard errors are {1e3 * np.nanmin(se):.2f}-{1e3 * np.nanmax(se):.2f} mm"
+              if np.isfinite(se).any() else "")
+    return (f"{int(few.sum())} of {int((n_touch > 0).sum())} calibrated fingers have fewer than the recommended "
             f"{RECOMMENDED_PRESSES} touches ({int(n_touch[few].min())}-{int(n_touch[few].max())}){spread}; the "
             "error falls as 1/sqrt(touches): record rounds of thumb-to-little presses (README, Glove calibration)")
-    return GloveCalibration(offsets, std, n_touch, P, tuple(notes))
 
 
 def _stderr(std: np.ndarray, n_touches: np.ndarray) -> np.ndarray:
