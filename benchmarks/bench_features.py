@@ -47,7 +47,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 _CODE_DIGEST: str | None = None
 
 

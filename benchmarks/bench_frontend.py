@@ -39,7 +39,6 @@ def main(argv=None) -> int:
         return gate_survey(a.rates, a.seeds)
 
     from drivers.sim import simulate
-
     from dualgrasp_fg import Recording
     from dualgrasp_fg.calibration import calibrate, offset_error_m
     from dualgrasp_fg.condition import ConditionParams, condition_recording
@@ -109,7 +108,6 @@ def main(argv=None) -> int:
 
 def gate_survey(rates, seeds, objects=("drill", "bottle", "book", "phone"), duration=60.0) -> int:
     from drivers.sim import simulate
-
     from dualgrasp_fg.condition import ConditionParams, condition_recording
 
     print(f"objects {', '.join(objects)}; seeds {seeds}; {duration:g} s, default noise")

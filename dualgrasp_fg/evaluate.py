@@ -33,7 +33,8 @@ Errors
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -100,8 +101,9 @@ def truth_in_object_frame(truth: GroundTruth, t0: int) -> np.ndarray:
 
 
 def _true_contacts_body(truth: GroundTruth) -> np.ndarray:
-    pts = [g.contacts_object[np.array(g.fingers, bool)] for g in truth.grasps]
-    pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+    """``[N, 3]``: every finite true contact point of every true grasp, in the body frame (metres)."""
+    parts = [g.contacts_object[np.array(g.fingers, bool)] for g in truth.grasps]
+    pts = np.concatenate(parts) if parts else np.zeros((0, 3))
     return pts[np.all(np.isfinite(pts), axis=1)]
 
 
@@ -135,7 +137,7 @@ def match_grasps(model: ObjectModel, recording: Recording) -> dict[int, int]:
     cands.sort(key=lambda c: (-c[0], c[1], c[2]))
     out: dict[int, int] = {}
     used: set[int] = set()
-    for ov, gid, j in cands:
+    for _ov, gid, j in cands:
         if gid in out or j in used:
             continue
         out[gid] = j
@@ -261,12 +263,31 @@ def evaluate(
         The keys of :data:`METRIC_KEYS` (floats, or None where a metric does not apply) and ``method``.
         Units: metres, degrees, seconds.
     """
-    truth = truth_recording.truth
     src = truth_recording.meta.get("source", "") or "the truth recording"
+    truth = _checked_truth(model, truth_recording, src)
+    frames = np.asarray(model.frames, dtype=np.int64)
+    objframe_T_body = np.asarray(truth.world_T_object, dtype=float)[int(frames[0])]  # body points -> object frame
+    matches = match_grasps(model, truth_recording)
+    out: dict[str, Any] = {k: None for k in METRIC_KEYS}
+    out.update(_pose_metrics(model, truth, frames, src))
+    out["contact_rmse_m"] = _contact_rmse(model, truth, matches, objframe_T_body)
+    out.update(_frontend_metrics(model, truth_recording, truth, timeline, calibration_offsets, contacts))
+    out["clustering_ari"], out["gobb_containment"] = _features_metrics(model, truth, matches, objframe_T_body)
+    secs = model.meta.get("pipeline_seconds") if isinstance(model.meta, Mapping) else None
+    if secs is None:
+        secs = model.solver.seconds
+    out["seconds"] = _num(secs)
+    out["method"] = model.method
+    return out
+
+
+def _checked_truth(model: ObjectModel, rec: Recording, src: str) -> GroundTruth:
+    """``rec``'s ground truth, after checking that the model's held frames are frames of ``rec`` (same times)."""
+    truth = rec.truth
     if truth is None:
         raise EvaluationError(f"{src}: has no ground truth (only simulated recordings can be evaluated); "
                               "use `dualgrasp compare` for the solver statistics of a real recording")
-    T = truth_recording.n_frames
+    T = rec.n_frames
     frames = np.asarray(model.frames, dtype=np.int64)
     if frames.size == 0:
         raise EvaluationError(f"{src}: the {model.method} model has no held frames to compare")
@@ -275,75 +296,64 @@ def evaluate(
             f"{src}: the {model.method} model refers to frames {int(frames.min())}..{int(frames.max())} but the "
             f"recording has {T} frames; evaluate the model against the recording it was made from"
         )
-    if not np.allclose(truth_recording.t[frames], model.t, atol=1e-6, rtol=0):
-        i = int(np.flatnonzero(~np.isclose(truth_recording.t[frames], model.t, atol=1e-6, rtol=0))[0])
+    if not np.allclose(rec.t[frames], model.t, atol=1e-6, rtol=0):
+        i = int(np.flatnonzero(~np.isclose(rec.t[frames], model.t, atol=1e-6, rtol=0))[0])
         raise EvaluationError(
             f"{src}: model frame {int(frames[i])} is at t={model.t[i]:.6f} s but the recording has "
-            f"t={truth_recording.t[frames[i]]:.6f} s there; evaluate the model against the recording it was made from"
+            f"t={rec.t[frames[i]]:.6f} s there; evaluate the model against the recording it was made from"
         )
+    return truth
+
+
+def _pose_metrics(model: ObjectModel, truth: GroundTruth, frames: np.ndarray, src: str) -> dict[str, Any]:
+    """The pose errors (final and trajectory RMSE, at the true contacts' centroid) and the final pose's NEES."""
     t0 = int(frames[0])
     W_body = np.asarray(truth.world_T_object, dtype=float)
     objframe_T_body = W_body[t0]  # maps body-frame points into the object frame (world at t0)
     W_true = W_body[frames] @ _inv(W_body[t0])
     W_est = np.asarray(model.world_T_object, dtype=float)
-
     c_body = _true_contacts_body(truth)
     if len(c_body) == 0:
         raise EvaluationError(f"{src}: the ground truth has no contact points to place the object's centroid")
     c_obj = _apply(objframe_T_body, c_body.mean(axis=0))
     pos_err = np.linalg.norm(_apply(W_est, c_obj) - _apply(W_true, c_obj), axis=-1)
     rot_err = rotation_angle_deg(W_est[:, :3, :3], W_true[:, :3, :3])
-
-    nees = None
     P = model.final_covariance
-    if P is not None:
-        nees = _pose_nees(W_est[-1], W_true[-1], P)
-
-    matches = match_grasps(model, truth_recording)
-
-    out: dict[str, Any] = {k: None for k in METRIC_KEYS}
-    out.update(
+    return dict(
         final_position_error_m=float(pos_err[-1]),
         final_rotation_error_deg=float(rot_err[-1]),
         trajectory_rmse_position_m=_rms(pos_err),
         trajectory_rmse_rotation_deg=_rms(rot_err),
-        contact_rmse_m=_contact_rmse(model, truth, matches, objframe_T_body),
-        final_pose_nees=nees,
+        final_pose_nees=_pose_nees(W_est[-1], W_true[-1], P) if P is not None else None,
     )
 
-    # -- the front end's metrics (timeline, calibration) ------------------------------------------------
-    # A model read from MODEL.json has no timeline: its grasps' frame ranges are the timeline it used, the
-    # offsets it used are in its meta, and the contacts are those the front end detects on this recording
-    # with its default parameters (what the pipeline uses unless told otherwise).
+
+def _frontend_metrics(model: ObjectModel, rec: Recording, truth: GroundTruth, timeline, calibration_offsets,
+                      contacts) -> dict[str, float | None]:
+    """``contact_f1``, ``grasp_boundary_error_s`` and ``calibration_offset_error_m`` (None where not given).
+
+    A model read from MODEL.json has no timeline: its grasps' frame ranges are the timeline it used, the
+    offsets it used are in its meta, and the contacts are those the front end detects on this recording with
+    its default parameters (what the pipeline uses unless told otherwise).
+    """
+    out: dict[str, float | None] = {}
+    given = timeline is not None
     if timeline is None:
-        timeline = _timeline_of_model(model, truth_recording)
+        timeline = _timeline_of_model(model, rec)
     if calibration_offsets is None and isinstance(model.meta, Mapping) and model.meta.get("calibrated"):
         off = model.meta.get("offsets_m")
         calibration_offsets = None if off is None else np.asarray(off, dtype=float)
-    if contacts is None and timeline is not None:
+    if contacts is None and given:
         contacts = getattr(timeline, "contacts", None)
-    if contacts is None and truth_recording.fsr is not None:
-        detect = _optional("timeline", "detect_contacts")
-        if detect is not None:
-            contacts = detect(truth_recording)
-    f1 = _optional("timeline", "contact_f1")
-    if contacts is not None and f1 is not None:
-        out["contact_f1"] = _num(f1(np.asarray(contacts, bool), truth))
-    gbe = _optional("timeline", "grasp_boundary_error_s")
-    if timeline is not None and gbe is not None:
-        out["grasp_boundary_error_s"] = _num(gbe(timeline, truth_recording))
-    oe = _optional("calibration", "offset_error_m")
-    if calibration_offsets is not None and oe is not None:
+    if contacts is None and rec.fsr is not None:
+        contacts = _optional("timeline", "detect_contacts")(rec)
+    if contacts is not None:
+        out["contact_f1"] = _num(_optional("timeline", "contact_f1")(np.asarray(contacts, bool), truth))
+    if timeline is not None:
+        out["grasp_boundary_error_s"] = _num(_optional("timeline", "grasp_boundary_error_s")(timeline, rec))
+    if calibration_offsets is not None:
+        oe = _optional("calibration", "offset_error_m")
         out["calibration_offset_error_m"] = _num(oe(np.asarray(calibration_offsets, float), truth))
-
-    # -- the features' metrics ---------------------------------------------------------------------------
-    out["clustering_ari"], out["gobb_containment"] = _features_metrics(model, truth, matches, objframe_T_body)
-
-    secs = model.meta.get("pipeline_seconds") if isinstance(model.meta, Mapping) else None
-    if secs is None:
-        secs = model.solver.seconds
-    out["seconds"] = _num(secs)
-    out["method"] = model.method
     return out
 
 
@@ -360,7 +370,9 @@ def _timeline_of_model(model: ObjectModel, rec: Recording):
         return None
     held = np.zeros(rec.n_frames, bool)
     held[np.asarray(model.frames, dtype=np.int64)] = True
-    return Timeline(tuple(grasps), (), None, held, rec.t)
+    # a model keeps no per-finger contacts: all False here, never used for contact_f1 (_frontend_metrics)
+    no_contacts = np.zeros((rec.n_frames, 2, len(FINGERS)), bool)
+    return Timeline(tuple(grasps), (), no_contacts, held, rec.t)
 
 
 def _num(x) -> float | None:

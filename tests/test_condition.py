@@ -8,7 +8,6 @@ from dualgrasp_fg import Recording
 from dualgrasp_fg.condition import (
     ConditionParams,
     _q,
-    _q3,
     condition_recording,
     estimate_motion,
     estimate_noise,
@@ -258,7 +257,7 @@ def simulated():
 
 
 def test_simulated_gate(simulated):
-    for obj, rec, world, cond, rep in simulated:
+    for obj, rec, world, _cond, rep in simulated:
         vis = rec.visible
         off = np.linalg.norm(rec.diodes - world, axis=-1)
         out = vis & (off > 0.01)  # the simulator's outliers are 2-6 cm off; good sightings within ~3 mm

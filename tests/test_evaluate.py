@@ -24,7 +24,7 @@ from dualgrasp_fg.evaluate import (
     rotation_angle_deg,
     truth_in_object_frame,
 )
-from dualgrasp_fg.model import Body, GOBB, GraspEstimate, ObjectModel, load_model, save_model
+from dualgrasp_fg.model import GOBB, Body, GraspEstimate, ObjectModel, load_model, save_model
 
 
 def _pose(rng, rot_scale=1.0, trans_scale=0.3):

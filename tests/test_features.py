@@ -11,9 +11,9 @@ import pytest
 from dualgrasp_fg import features as F
 from dualgrasp_fg.errors import FeatureError
 from dualgrasp_fg.layout import FINGERS
-from dualgrasp_fg.model import Approach, ObjectModel
+from dualgrasp_fg.model import Approach
 
-from ._truth_model import DRILL_CORE, DRILL_HANDLE, Cylinder, cylinder_grasp, make_grasp, model_of, synthetic_drill
+from ._truth_model import DRILL_HANDLE, Cylinder, cylinder_grasp, make_grasp, model_of, synthetic_drill
 
 
 def angle_deg(a, b):
@@ -127,7 +127,7 @@ def drills():
 
 
 def test_drill_two_bodies_match_the_parts(drills):
-    for m, fm, truth, parts, axes in drills:
+    for _m, fm, _truth, parts, axes in drills:
         assert len(fm.bodies) == 2
         assert F.adjusted_rand_index(F.body_labels(fm), parts) == 1.0
         for b in fm.bodies:
@@ -139,7 +139,7 @@ def test_drill_two_bodies_match_the_parts(drills):
 
 def test_drill_approach_vectors_handle_consistent_core_spread(drills):
     """The paper, Section V: handle approach vectors consistent, core ones spread."""
-    for m, fm, truth, parts, axes in drills:
+    for _m, fm, _truth, parts, _axes in drills:
         spread = F.approach_spread_deg(fm)
         by_part = {parts[b.grasps[0]]: spread[b.id] for b in fm.bodies}
         assert by_part["handle"] < 15.0
@@ -151,7 +151,7 @@ def test_drill_approach_vectors_handle_consistent_core_spread(drills):
 
 
 def test_gobb_containment_own_and_true_points(drills):
-    for m, fm, truth, parts, axes in drills:
+    for m, fm, truth, _parts, _axes in drills:
         assert F.gobb_containment(fm) == 1.0
         # the paper's tight box holds the model's points only; the 2-sigma margin holds the true ones too
         assert F.gobb_containment(fm, truth) >= 0.95
@@ -389,6 +389,7 @@ SIM_RATE = 50.0
 def sim_truth_models():
     """object -> list of (recording, featured model from the truth with 1.5 mm contact noise)."""
     import drivers.sim as sim
+
     from ._truth_model import model_from_truth
 
     cache = {}
@@ -426,7 +427,7 @@ def test_sim_phone_parts_separate(sim_truth_models):
 
 
 def test_sim_orange_is_one_body(sim_truth_models):
-    for rec, fm in sim_truth_models("orange"):
+    for _rec, fm in sim_truth_models("orange"):
         sizes = sorted((len(b.grasps) for b in fm.bodies), reverse=True)
         assert len(sizes) == 1 and sizes[0] >= len(fm.grasps) - 1, sizes
 
@@ -859,7 +860,7 @@ def test_slab_fit_finds_the_two_faces_and_measures_each_grasp_against_them():
     rng = np.random.default_rng(1)
     z = np.array([0.0, 0.0, 1.0])
     pts, axes = [], []
-    for k, (row, side) in enumerate([([1, 0, 0], 1.0), ([0, 1, 0], -1.0), ([1, 1, 0], 1.0), ([0, 1, 0], 1.0)]):
+    for _k, (row, side) in enumerate([([1, 0, 0], 1.0), ([0, 1, 0], -1.0), ([1, 1, 0], 1.0), ([0, 1, 0], 1.0)]):
         c, _ = pinch_grasp(rng.uniform(-0.08, 0.08, 3) * [1, 1, 0], z, row, [0, -1, 0], 0.03, rng, thumb_side=side,
                            jitter=0.0)
         P = c[np.all(np.isfinite(c), axis=1)]
