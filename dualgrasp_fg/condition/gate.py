@@ -126,6 +126,15 @@ def _sandwich(rejected: np.ndarray, contested: np.ndarray, seen: np.ndarray) -> 
     return out
 
 
+def _settle(rejected: np.ndarray, contested: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """After the gate's verdicts ``[n, T]`` on the tracks ``Z`` ``[n, T, 3]``: the contested runs inside outlier
+    bursts rejected too (:func:`_sandwich`), the rest still contested, and the tracks with the rejected
+    sightings removed (NaN), from which the gaps are filled."""
+    rejected = _sandwich(rejected, contested, ~np.isnan(Z[..., 0]))
+    contested &= ~rejected
+    return rejected, contested, np.where(rejected[..., None], np.nan, Z)
+
+
 def _windows(T: int, chunk: int, overlap: int):
     """(window start, window end, emit start, emit end) covering [0, T)."""
     out = []
@@ -184,11 +193,7 @@ def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: 
         return _decide(d2, S, flagged, t, gated.r2, gated.thr, gated.scale_window)
 
     rejected, contested = gate_pass(Z)
-    seen = ~np.isnan(Z[..., 0])
-    rejected = _sandwich(rejected, contested, seen)
-    contested &= ~rejected
-
-    clean = np.where(rejected[..., None], np.nan, Z)
+    rejected, contested, clean = _settle(rejected, contested, Z)
     pos = np.full((n, T, 3), np.nan)
     var = np.full((n, T), np.nan)
     gaps = []  # (track, gap start, gap end)

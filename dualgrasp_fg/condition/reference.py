@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .gate import _combine, _decide, _sandwich
+from .gate import _combine, _decide, _settle
 from .kalman import _CONFIRM, _Model
 
 
@@ -123,6 +123,8 @@ def _filterpy_smooth(kf, segs: list[list], T: int, n: int) -> tuple[np.ndarray, 
 
 
 def _run_filterpy(Z, t, m, gated, fill_mask):
+    """The filterpy reference of :func:`~dualgrasp_fg.condition.gate._run_batched` (same arguments and results,
+    one track at a time and no chunks)."""
     n, T, _ = Z.shape
     rejected = np.zeros((n, T), bool)
     pos = np.full((n, T, 3), np.nan)
@@ -135,9 +137,7 @@ def _run_filterpy(Z, t, m, gated, fill_mask):
         d2, S, fl = _combine(Z[i][None], ff[None], fi[None], tuple(a[None] for a in fp), bf[None, ::-1],
                              bi[None, ::-1], tuple(a[None, ::-1] for a in bp), gated.r2)
         rejected[i], contested[i] = (a[0] for a in _decide(d2, S, fl, t, gated.r2, gated.thr, gated.scale_window))
-    rejected = _sandwich(rejected, contested, ~np.isnan(Z[..., 0]))
-    contested &= ~rejected
-    clean = np.where(rejected[..., None], np.nan, Z)
+    rejected, contested, clean = _settle(rejected, contested, Z)
     if fill_mask is not None:
         want = fill_mask(~np.isnan(clean[..., 0]), contested)
         for i in np.flatnonzero(want.any(axis=1)):
