@@ -147,8 +147,8 @@ def _windows(T: int, chunk: int, overlap: int):
 def _run_batched(Z: np.ndarray, t: np.ndarray, m: _Model, gated: _Model, chunk: int, overlap: int, fill_mask):
     """Gate and smooth tracks Z [n, T, 3]; returns rejected [n, T], smoothed pos [n, T, 3], var [n, T].
 
-    The gate runs on chunks of the tracks side by side (see the module docstring); the smoother runs on one
-    window per gap to fill, reaching ``overlap`` frames to either side of it.
+    The gate runs on chunks of the tracks side by side (:mod:`dualgrasp_fg.condition`, *Speed*); the smoother
+    runs on one window per gap to fill, reaching ``overlap`` frames to either side of it.
     """
     n, T, _ = Z.shape
     dt_full = np.r_[0.0, np.diff(t)]

@@ -46,14 +46,15 @@ class ConditionParams:
         A filter that has flagged every sighting for this long restarts from the current one.
     scale_window_s : float
         Half-width (s) of the window over which the gate measures the track's own robust innovation scale
-        (see the module docstring, *Gate*); 0 turns it off (the model's spread alone).
+        (:mod:`dualgrasp_fg.condition`, step 1); 0 turns it off (the model's spread alone).
     shape_gate : float
-        The hand-shape check (module docstring, step 0): a sighting is rejected before the Kalman gate when its
-        shape residual exceeds ``shape_gate`` times the 99th percentile of the recording's shape residuals.
+        The hand-shape check (:mod:`dualgrasp_fg.condition`, step 0): a sighting is rejected before the Kalman
+        gate when its shape residual exceeds ``shape_gate`` times the 99th percentile of the recording's shape
+        residuals.
         Default 4; 0 turns the check off (the Kalman gate alone).
     chunk_frames, chunk_overlap_frames : int
-        Batching of long tracks (see the module docstring); the overlap is raised to at least four times
-        the longest fillable gap.
+        Batching of long tracks (:mod:`dualgrasp_fg.condition`, *Speed*); the overlap is raised to at least four
+        times the longest fillable gap.
     backend : {"numpy", "filterpy"}
         ``"numpy"``: the batched implementation. ``"filterpy"``: the same algorithm, one diode at a time, with
         filterpy's ``KalmanFilter`` (all three axes, full covariance) and ``rts_smoother`` — slow, a reference.

@@ -35,6 +35,17 @@ def _finite_rows(contacts: np.ndarray, fingers: Sequence[str]) -> list[int]:
     return [k for k, f in enumerate(FINGERS) if f in fingers and np.all(np.isfinite(contacts[k]))]
 
 
+def _signed_pc1(X: np.ndarray, points: np.ndarray) -> np.ndarray | None:
+    """The first principal direction ``[3]`` (unit) of the centred rows ``X`` ``[k, 3]``, signed to point from
+    the first of ``points`` ``[k, 3]`` towards the last (thumb–index side to little finger); None when the
+    points coincide."""
+    _, s, vt = np.linalg.svd(X, full_matrices=False)
+    if s[0] < _EPS:
+        return None
+    D = vt[0] if vt[0] @ (points[-1] - points[0]) >= 0 else -vt[0]
+    return D / np.linalg.norm(D)
+
+
 def _atom_rows(grasp: GraspEstimate) -> list[int]:
     """Rows of ``grasp.contacts`` (FINGERS order) of the fingers in the atom that have a finite contact."""
     return _finite_rows(np.asarray(grasp.contacts, float), grasp.fingers)
@@ -80,14 +91,7 @@ def direction_and_center(contacts: np.ndarray, fingers: Sequence[str]) -> tuple[
     c = mids.mean(axis=0)  # eq. 11
     if len(mids) < 2:
         return None, c
-    X = mids - c
-    _, s, vt = np.linalg.svd(X, full_matrices=False)
-    if s[0] < _EPS:
-        return None, c
-    D = vt[0]
-    if D @ (mids[-1] - mids[0]) < 0:
-        D = -D
-    return D / np.linalg.norm(D), c
+    return _signed_pc1(mids - c, mids), c
 
 
 def partial_direction(contacts: np.ndarray, fingers: Sequence[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -113,11 +117,7 @@ def partial_direction(contacts: np.ndarray, fingers: Sequence[str]) -> tuple[np.
     loc = P.mean(axis=0)
     if len(P) < 2:
         return None, loc
-    _, s, vt = np.linalg.svd(P - loc, full_matrices=False)
-    if s[0] < _EPS:
-        return None, loc
-    D = vt[0] if vt[0] @ (P[-1] - P[0]) >= 0 else -vt[0]
-    return D / np.linalg.norm(D), loc
+    return _signed_pc1(P - loc, P), loc
 
 
 def _sqrtm_psd(C: np.ndarray) -> np.ndarray:
