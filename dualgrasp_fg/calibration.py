@@ -152,8 +152,8 @@ class GloveCalibration:
         :func:`contact_points`); :data:`DEFAULT_OFFSETS` for a finger that never touched.
     std : (2, 5) array, metres
         Standard deviation of the touches' values (each touch's median nail-to-plane distance) about their
-        mean — the press-to-press scatter; NaN for a finger with fewer than two touches. The offset's standard error is ``std / sqrt(n_touches)``
-        (:attr:`stderr`).
+        mean — the press-to-press scatter; NaN for a finger with fewer than two touches. The offset's standard
+        error is ``std / sqrt(n_touches)`` (:attr:`stderr`).
     n_touches : (2, 5) int
         Number of separate touches (FSR contact runs as long as at least half the finger's median one) used.
     plane : (4,) array

@@ -34,11 +34,11 @@ class FeatureParams:
         directions say how that place can be held (a sphere: any way), not that it is another part.
         0 gives the paper's step 1 exactly. Default 20 mm, under the hand's finger spacing.
     merge_slabs : bool
-        Beyond the paper (:mod:`~dualgrasp_fg.features.bodies`, the plate rule): after eq. 12, join the bodies (and the fully observed
-        grasps eq. 12 left alone) that pinch one plate — every grasp squeezing along one axis within
-        ``angle_threshold_deg``, every grasp within ``slab_tolerance_m`` of two planes perpendicular to it
-        (thumb on one, fingers on the other), and contact points of the two within ``distance_threshold_m`` of
-        each other. Default True; False gives eq. 12's bodies.
+        Beyond the paper (:mod:`~dualgrasp_fg.features.bodies`, the plate rule): after eq. 12, join the bodies
+        (and the fully observed grasps eq. 12 left alone) that pinch one plate — every grasp squeezing along
+        one axis within ``angle_threshold_deg``, every grasp within ``slab_tolerance_m`` of two planes
+        perpendicular to it (thumb on one, fingers on the other), and contact points of the two within
+        ``distance_threshold_m`` of each other. Default True; False gives eq. 12's bodies.
     slab_tolerance_m : float
         Step 3a: the largest distance (metres) of a grasp's thumb, or of its fingers' mean, from its plane.
         Default 5 mm: a few times the error of a contact point across a flat face, and under half the 12 mm
@@ -80,12 +80,14 @@ class FeatureParams:
         such grasps are unclustered.
     assign_proximity_m : float
         For a partial grasp that has no direction at all (one thumb–finger pair, or a single contact point), or
-        whose direction matched no fully observed grasp: the largest distance (metres) from one of its contact points to a contact point of a body for it to
-        join that body — touching the same place of the part. Default 20 mm, under the finger spacing (the
+        whose direction matched no fully observed grasp: the largest distance (metres) from one of its contact
+        points to a contact point of a body for it to join that body — touching the same place of the part.
+        Default 20 mm, under the finger spacing (the
         scale of ``colocation_m``); 0 leaves such grasps unclustered.
     hand_model : bool
-        Beyond the paper (:mod:`~dualgrasp_fg.features.partial`, the hand model; only with ``assign_partial``): a grasp with no direction
-        (no contact point, or one thumb–finger pair) is matched by the direction and center that the hand's
+        Beyond the paper (:mod:`~dualgrasp_fg.features.partial`, the hand model; only with ``assign_partial``): a
+        grasp with no direction (no contact point, or one thumb–finger pair) is matched by the direction and
+        center that the hand's
         back diodes (BACK1–3) predict, learned from the same hand's fully observed grasps in the model —
         when they show that relation to be stable (the three limits below). Default True.
     hand_model_min_grasps : int
