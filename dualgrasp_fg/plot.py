@@ -52,7 +52,7 @@ def box_corners(box: GOBB) -> np.ndarray:
 
 
 def _assigned(model: ObjectModel) -> set[int]:
-    """Ids of the grasps the features' second pass placed (features.py, steps 3b-3c), from the model's meta."""
+    """Ids of the grasps the features' second pass placed (:func:`dualgrasp_fg.features.assign_partial_grasps`), from the model's meta."""
     meta = model.meta if isinstance(model.meta, dict) else dict(model.meta or {})
     return {int(i) for i in meta.get("features_assigned", []) or []}
 

@@ -11,9 +11,9 @@ import pytest
 from dualgrasp_fg import features as F
 from dualgrasp_fg.errors import FeatureError
 from dualgrasp_fg.layout import FINGERS
-from dualgrasp_fg.model import Approach, ObjectModel
+from dualgrasp_fg.model import Approach
 
-from ._truth_model import DRILL_CORE, DRILL_HANDLE, Cylinder, cylinder_grasp, make_grasp, model_of, synthetic_drill
+from ._truth_model import DRILL_HANDLE, Cylinder, cylinder_grasp, make_grasp, model_of, synthetic_drill
 
 
 def angle_deg(a, b):
@@ -127,7 +127,7 @@ def drills():
 
 
 def test_drill_two_bodies_match_the_parts(drills):
-    for m, fm, truth, parts, axes in drills:
+    for _m, fm, _truth, parts, axes in drills:
         assert len(fm.bodies) == 2
         assert F.adjusted_rand_index(F.body_labels(fm), parts) == 1.0
         for b in fm.bodies:
@@ -139,7 +139,7 @@ def test_drill_two_bodies_match_the_parts(drills):
 
 def test_drill_approach_vectors_handle_consistent_core_spread(drills):
     """The paper, Section V: handle approach vectors consistent, core ones spread."""
-    for m, fm, truth, parts, axes in drills:
+    for _m, fm, _truth, parts, _axes in drills:
         spread = F.approach_spread_deg(fm)
         by_part = {parts[b.grasps[0]]: spread[b.id] for b in fm.bodies}
         assert by_part["handle"] < 15.0
@@ -151,7 +151,7 @@ def test_drill_approach_vectors_handle_consistent_core_spread(drills):
 
 
 def test_gobb_containment_own_and_true_points(drills):
-    for m, fm, truth, parts, axes in drills:
+    for m, fm, truth, _parts, _axes in drills:
         assert F.gobb_containment(fm) == 1.0
         # the paper's tight box holds the model's points only; the 2-sigma margin holds the true ones too
         assert F.gobb_containment(fm, truth) >= 0.95
@@ -389,6 +389,7 @@ SIM_RATE = 50.0
 def sim_truth_models():
     """object -> list of (recording, featured model from the truth with 1.5 mm contact noise)."""
     import drivers.sim as sim
+
     from ._truth_model import model_from_truth
 
     cache = {}
@@ -426,7 +427,7 @@ def test_sim_phone_parts_separate(sim_truth_models):
 
 
 def test_sim_orange_is_one_body(sim_truth_models):
-    for rec, fm in sim_truth_models("orange"):
+    for _rec, fm in sim_truth_models("orange"):
         sizes = sorted((len(b.grasps) for b in fm.bodies), reverse=True)
         assert len(sizes) == 1 and sizes[0] >= len(fm.grasps) - 1, sizes
 
@@ -495,7 +496,7 @@ def test_features_on_estimator_models(method):
         if g.body is not None and g.approach is not None:
             assert g.gobb is not None and g.gobb.contains(g.contact_points()).all()
         if g.center is not None:
-            rows = F._atom_rows(g)
+            rows = F.atom_rows(g)
             assert (g.center_cov is not None) == (g.contact_cov is not None and bool(np.isfinite(g.contact_cov[rows]).all()))
     if has_cov:
         assert any(g.gobb is not None and g.gobb.extents_std is not None for g in m.grasps)
@@ -859,7 +860,7 @@ def test_slab_fit_finds_the_two_faces_and_measures_each_grasp_against_them():
     rng = np.random.default_rng(1)
     z = np.array([0.0, 0.0, 1.0])
     pts, axes = [], []
-    for k, (row, side) in enumerate([([1, 0, 0], 1.0), ([0, 1, 0], -1.0), ([1, 1, 0], 1.0), ([0, 1, 0], 1.0)]):
+    for _k, (row, side) in enumerate([([1, 0, 0], 1.0), ([0, 1, 0], -1.0), ([1, 1, 0], 1.0), ([0, 1, 0], 1.0)]):
         c, _ = pinch_grasp(rng.uniform(-0.08, 0.08, 3) * [1, 1, 0], z, row, [0, -1, 0], 0.03, rng, thumb_side=side,
                            jitter=0.0)
         P = c[np.all(np.isfinite(c), axis=1)]
@@ -943,8 +944,8 @@ def test_two_plates_on_the_same_two_planes_stay_two_bodies():
             fm = F.extract_features(m, F.FeatureParams(n_samples=0))
             assert len(fm.bodies) == 2 and fm.meta["features_slabs"] == []
             assert F.adjusted_rand_index(F.body_labels(fm), parts) == 1.0
-            both = F.slab_fit([np.asarray(g.contacts)[F._atom_rows(g)] for g in fm.grasps],
-                              [F.squeeze_axis(np.asarray(g.contacts)[F._atom_rows(g)], g.direction) for g in fm.grasps])
+            both = F.slab_fit([np.asarray(g.contacts)[F.atom_rows(g)] for g in fm.grasps],
+                              [F.squeeze_axis(np.asarray(g.contacts)[F.atom_rows(g)], g.direction) for g in fm.grasps])
             assert both["max_angle_deg"] <= 20.0 and both["max_residual"] <= 0.005
             assert angle_deg(both["normal"], [0, 0, 1]) < 10.0 and both["thickness"] == pytest.approx(0.04, abs=0.003)
     # finger rows along the receiver, the two boxes 30 mm apart: their contact points come within 80 mm
@@ -979,8 +980,8 @@ def test_faces_that_differ_by_more_than_twice_the_tolerance_are_not_joined():
     assert [g.body for g in eq12.grasps] == [0] * 3 + [1] * 3
     fm = F.extract_features(m, p)
     assert [g.body for g in fm.grasps] == [0] * 3 + [1] * 3 and fm.meta["features_slabs"] == []
-    s = F.slab_fit([np.asarray(g.contacts)[F._atom_rows(g)] for g in fm.grasps],
-                   [F.squeeze_axis(np.asarray(g.contacts)[F._atom_rows(g)], g.direction) for g in fm.grasps])
+    s = F.slab_fit([np.asarray(g.contacts)[F.atom_rows(g)] for g in fm.grasps],
+                   [F.squeeze_axis(np.asarray(g.contacts)[F.atom_rows(g)], g.direction) for g in fm.grasps])
     assert 0.006 - 1e-9 <= s["max_residual"] < 0.01
     loose = F.extract_features(m, dataclasses.replace(p, slab_tolerance_m=s["max_residual"] + 0.0005))
     assert len(loose.bodies) == 1 and loose.meta["features_slabs"][0]["groups"] == [[0, 1, 2], [3, 4, 5]]
