@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import NOISE_PROFILES, simulate  # noqa: E402
 from dualgrasp_fg.errors import DualgraspError  # noqa: E402
-from dualgrasp_fg.estimate.graph import GraphParams, estimate_graph  # noqa: E402
+from dualgrasp_fg.estimate.graph import GraphParams, DriftParams, NoiseParams, estimate_graph  # noqa: E402
 from dualgrasp_fg.evaluate import evaluate, nees_interval  # noqa: E402
 from dualgrasp_fg.timeline import timeline_from_truth  # noqa: E402
 
@@ -67,7 +67,7 @@ def part_exact(args):
     worst = 0.0
     for seed in range(2):
         rec = simulate("bottle", seed=seed, rate=args.rate, grasps=10, noise="noise-free")
-        r = run_one(rec, GraphParams(sigma=1e-5, drift=False), svd=False)
+        r = run_one(rec, GraphParams(noise=NoiseParams(sigma=1e-5), drift=DriftParams(enabled=False)), svd=False)
         ev = r["graph"]
         worst = max(worst, ev["final_position_error_m"])
         print(f"seed {seed}: {fmt(ev)}  ({r['graph_s']:.1f} s)")
@@ -100,10 +100,9 @@ def part_nees(args):
     lo, hi = nees_interval(n)
     for label, noise, extra, params in (
         ("the simulator's 'gaussian' profile (white diode noise only; occlusion and dropouts as default); graph "
-         "told sigma = 0.4 mm, no drift, no gate", "gaussian", {}, GraphParams(sigma=0.4e-3, drift=False,
-                                                                              outlier_gate=None)),
+         "told sigma = 0.4 mm, no drift, no gate", "gaussian", {}, GraphParams(noise=NoiseParams(sigma=0.4e-3, outlier_gate=None), drift=DriftParams(enabled=False))),
         ("white noise + the simulator's hand drift (OU wobble); graph with its OU drift prior", "gaussian",
-         dict(hand_drift=NOISE_PROFILES["default"].hand_drift), GraphParams(sigma=0.4e-3, outlier_gate=None)),
+         dict(hand_drift=NOISE_PROFILES["default"].hand_drift), GraphParams(noise=NoiseParams(sigma=0.4e-3, outlier_gate=None))),
     ):
         vals = []
         for seed in range(n):

@@ -280,7 +280,7 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
                     # the trial sets some of the graph's parameters (e.g. the noise it is told)
                     from .estimate.graph import GraphParams
 
-                    est_params = dataclasses.replace(est_params or GraphParams(), **dict(spec["graph_params"]))
+                    est_params = (est_params or GraphParams()).with_(**dict(spec["graph_params"]))
                 r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
             row["warnings"] = len(caught)
             m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None,

@@ -16,17 +16,19 @@ from typing import Any
 import numpy as np
 
 from .errors import DualgraspError
+from .estimate._common import OFFSET_STD_FLOOR, calibrated_offset_std
 from .model import ObjectModel
 from .recording import Recording
 from .timeline import Timeline
 
-__all__ = ["Reconstruction", "reconstruct", "METHODS", "VARIANTS", "method_and_params"]
+__all__ = ["Reconstruction", "reconstruct", "METHODS", "VARIANTS", "method_and_params", "calibrated_offset_std",
+           "OFFSET_STD_FLOOR"]
 
 METHODS = ("svd", "graph")
 
 #: named estimator variants beside :data:`METHODS` (for ``dualgrasp compare --methods`` and the benchmark
 #: campaigns): name -> (method, fields of its params). ``graph+drift``: the graph with the hand-wobble knots
-#: (``GraphParams.drift``, off by default).
+#: (``GraphParams.drift``, off by default). The fields are :meth:`GraphParams.with_`'s flat names.
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True})}
 
 
@@ -36,7 +38,7 @@ def method_and_params(name: str):
         from .estimate.graph import GraphParams
 
         method, fields = VARIANTS[name]
-        return method, GraphParams(**fields)
+        return method, GraphParams().with_(**fields)
     if name not in METHODS:
         raise DualgraspError(f"unknown method {name!r}; choose one of {', '.join((*METHODS, *VARIANTS))}")
     return name, None
@@ -52,30 +54,6 @@ class Reconstruction:
     calibration: Any = None
     conditioning: Any = None
     recording: Recording | None = None
-
-
-#: Floor (metres) of a calibrated finger's offset uncertainty: the press-to-press scatter of a dozen presses can
-#: be small by chance, and it leaves out what is common to all presses (the plane's equation, the pad's
-#: compression at the session's pressing force).
-OFFSET_STD_FLOOR = 0.0001
-
-
-def calibrated_offset_std(calib) -> tuple:
-    """Per-finger offset uncertainty ``[2][5]`` (metres) for the graph from a :class:`GloveCalibration`.
-
-    A finger with two or more touches: the standard error of its offset (``std / sqrt(touches)``), at least
-    :data:`OFFSET_STD_FLOOR`; with one touch: ``estimate.graph.CALIBRATED_OFFSET_STD``; a finger that fell
-    back to the default offset: :data:`calibration.DEFAULT_OFFSET_STD`.
-    """
-    from .calibration import DEFAULT_OFFSET_STD
-    from .estimate.graph import CALIBRATED_OFFSET_STD
-
-    se = np.asarray(calib.stderr, float)
-    n = np.asarray(calib.n_touches)
-    out = np.where(n == 0, DEFAULT_OFFSET_STD,
-                   np.where(np.isfinite(se) & (n >= 2), np.maximum(np.nan_to_num(se), OFFSET_STD_FLOOR),
-                            CALIBRATED_OFFSET_STD))
-    return tuple(tuple(float(x) for x in row) for row in out)
 
 
 def reconstruct(
@@ -117,62 +95,75 @@ def reconstruct(
         if progress is not None:
             progress(name)
 
-    from . import calibration as cal
-    from . import timeline as tl
-
     if method not in METHODS:
         raise DualgraspError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
     conditioning = None
-    filled = None
     rec = recording
     if condition:
         from .condition import condition_recording
 
         stage("condition")
         rec, conditioning = condition_recording(recording, condition_params)
-        filled = conditioning.filled
     if timeline is None:
+        from . import timeline as tl
+
         stage("timeline")
-        contacts = tl.detect_contacts(rec, contact_params)
-        timeline = tl.build_timeline(rec, contacts, timeline_params)
-    calib = None
-    if offsets is None:
-        session = calibration_session if calibration_session is not None else recording.calibration
-        if session is not None:
-            stage("calibration")
-            calib = cal.calibrate(session, plane=table_plane)
-            offsets = calib.offsets
-        else:
-            offsets = cal.DEFAULT_OFFSETS
+        timeline = tl.build_timeline(rec, tl.detect_contacts(rec, contact_params), timeline_params)
+    calib, offsets = _offsets(recording, offsets, calibration_session, table_plane, stage)
     stage("estimate")
-    if method == "svd":
-        from .estimate.svd import estimate_svd
-
-        model = estimate_svd(rec, timeline, offsets, estimator_params, filled=filled)
-    else:
-        from .estimate.graph import GraphParams, estimate_graph
-
-        gp = estimator_params if estimator_params is not None else GraphParams()
-        if isinstance(gp, GraphParams) and gp.offset_std is None and calib is not None:
-            gp = dataclasses.replace(gp, offset_std=calibrated_offset_std(calib))
-        model = estimate_graph(rec, timeline, offsets, gp, filled=filled)
+    model = _estimate(rec, method, timeline, offsets, estimator_params, calib,
+                      conditioning.filled if conditioning is not None else None)
     if features:
         from .features import extract_features
 
         stage("features")
         model = extract_features(model, feature_params)
-    total = time.perf_counter() - t0
-    meta = {**dict(model.meta), "source": recording.meta.get("source", ""), "pipeline_seconds": total,
-            "conditioned": bool(condition), "calibrated": calib is not None,
-            "offsets_m": np.asarray(offsets, dtype=float).tolist()}
-    if calib is not None:
-        se = calib.stderr
-        meta["calibration"] = {
-            "touches": calib.n_touches.tolist(),
-            "stderr_m": [[float(x) if np.isfinite(x) else None for x in row] for row in se],
-            "notes": list(calib.notes),
-        }
+    meta = _meta(model, recording, time.perf_counter() - t0, condition, calib, offsets)
     model = dataclasses.replace(model, meta=meta)
     return Reconstruction(model=model, timeline=timeline, offsets=np.asarray(offsets), calibration=calib,
                           conditioning=conditioning, recording=rec)
+
+
+def _offsets(recording: Recording, offsets, session, table_plane, stage):
+    """``(calibration or None, offsets [2, 5] m)``: the given offsets, or the calibration session's (the
+    recording's own unless one is given), or :data:`calibration.DEFAULT_OFFSETS`."""
+    from . import calibration as cal
+
+    if offsets is not None:
+        return None, offsets
+    session = session if session is not None else recording.calibration
+    if session is None:
+        return None, cal.DEFAULT_OFFSETS
+    stage("calibration")
+    calib = cal.calibrate(session, plane=table_plane)
+    return calib, calib.offsets
+
+
+def _estimate(rec: Recording, method: str, timeline: Timeline, offsets, params, calib, filled) -> ObjectModel:
+    """The estimator's model; the graph takes the calibration's per-finger offset uncertainty unless told one."""
+    if method == "svd":
+        from .estimate.svd import estimate_svd
+
+        return estimate_svd(rec, timeline, offsets, params, filled=filled)
+    from .estimate.graph import GraphParams, estimate_graph
+
+    gp = params if params is not None else GraphParams()
+    if isinstance(gp, GraphParams) and gp.contacts.offset_std is None and calib is not None:
+        gp = dataclasses.replace(gp, contacts=dataclasses.replace(gp.contacts, offset_std=calibrated_offset_std(calib)))
+    return estimate_graph(rec, timeline, offsets, gp, filled=filled)
+
+
+def _meta(model: ObjectModel, recording: Recording, seconds: float, conditioned: bool, calib, offsets) -> dict:
+    """The model's provenance: the estimator's, plus the source, the pipeline's wall time [s], the offsets [m]
+    and the calibration's touches, standard errors [m] and notes."""
+    meta = {**dict(model.meta), "source": recording.meta.get("source", ""), "pipeline_seconds": seconds,
+            "conditioned": bool(conditioned), "calibrated": calib is not None,
+            "offsets_m": np.asarray(offsets, dtype=float).tolist()}
+    if calib is not None:
+        meta["calibration"] = {
+            "touches": calib.n_touches.tolist(),
+            "stderr_m": [[float(x) if np.isfinite(x) else None for x in row] for row in calib.stderr],
+            "notes": list(calib.notes),
+        }
+    return meta

@@ -103,9 +103,63 @@ class Timeline:
     problems: tuple[str, ...] = ()
     dropped: tuple[HandGrasp, ...] = ()
 
+    def __post_init__(self) -> None:
+        """Check what every estimator relies on: array lengths agree, grasps lie inside the recording in time
+        order, and each two-hand state joins grasps ``i`` and ``i + 1`` inside both. A chain that breaks is left
+        to :meth:`require_chain` (a model's grasps read back for evaluation need not form one)."""
+        from .errors import TimelineError
+
+        object.__setattr__(self, "grasps", tuple(self.grasps))
+        object.__setattr__(self, "overlaps", tuple(self.overlaps))
+        T = np.shape(self.times)[0] if np.ndim(self.times) == 1 else None
+        if T is None or np.shape(self.held) != (T,):
+            raise TimelineError(f"Timeline: times and held must be [T] arrays of one length, got "
+                                f"{list(np.shape(self.times))} and {list(np.shape(self.held))}")
+        if self.contacts is not None and np.shape(self.contacts) != (T, 2, len(FINGERS)):
+            raise TimelineError(f"Timeline: contacts must be [T, 2, 5] = [{T}, 2, 5], got {list(np.shape(self.contacts))}")
+        for i, g in enumerate(self.grasps):
+            if not (0 <= g.start < g.end <= T) or g.hand not in (0, 1):
+                raise TimelineError(f"Timeline: grasp {g.index} (hand {g.hand}, frames {g.start}..{g.end}) is outside "
+                                    f"the recording's {T} frames")
+            if i and g.start < self.grasps[i - 1].start:
+                raise TimelineError(f"Timeline: grasps {i - 1} and {i} are not in time order")
+        for i, o in enumerate(self.overlaps):
+            if (o.first, o.second) != (i, i + 1) or o.second >= len(self.grasps):
+                raise TimelineError(f"Timeline: two-hand state {i} joins grasps {o.first} and {o.second}, expected {i} "
+                                    f"and {i + 1} of the {len(self.grasps)} grasps")
+            a, b = self.grasps[i], self.grasps[i + 1]
+            if not (max(a.start, b.start) <= o.start < o.end <= min(a.end, b.end)):
+                raise TimelineError(f"Timeline: two-hand state {i} (frames {o.start}..{o.end}) is not inside both "
+                                    f"grasps {i} and {i + 1}")
+
     @property
     def held_frames(self) -> np.ndarray:
         return np.flatnonzero(self.held)
+
+    def require_chain(self, src: str, error: type[Exception], *, states: bool = False) -> None:
+        """Raise ``error`` unless consecutive grasps overlap (the object frame is carried across every handover).
+
+        With ``states``, also require one two-hand state per handover and consecutive grasps by different hands
+        (the SVD baseline's chain of eqs. 6-7 runs through them). ``src`` names the recording in the message.
+        """
+        t = self.times
+        for i in range(len(self.grasps) - 1):
+            a, b = self.grasps[i], self.grasps[i + 1]
+            if b.start >= a.end:
+                raise error(
+                    f"{src}: chain break: grasp {i} ({a.hand_name} hand) ends at t={t[a.end - 1]:.3f} s before grasp "
+                    f"{i + 1} ({b.hand_name} hand) starts at t={t[b.start]:.3f} s; no two-hand state joins them, so "
+                    "the object frame cannot be carried across (fix the timeline or split the recording)")
+        if not states:
+            return
+        if len(self.overlaps) != len(self.grasps) - 1:
+            raise error(f"{src}: the timeline has {len(self.grasps)} grasps but {len(self.overlaps)} two-hand states; "
+                        "consecutive grasps must overlap (the chain of eqs. 6-7 would break)")
+        for i in range(len(self.grasps) - 1):
+            a, b = self.grasps[i], self.grasps[i + 1]
+            if a.hand == b.hand:
+                raise error(f"{src}: grasps {i} and {i + 1} are both by the {HANDS[a.hand]} hand; a two-hand state "
+                            "needs both hands")
 
 
 def timeline_from_truth(recording) -> Timeline:

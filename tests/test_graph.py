@@ -19,8 +19,15 @@ from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
 from dualgrasp_fg.estimate import _graph_lie as lie
 from dualgrasp_fg.estimate.graph import (
+    D,
+    DriftParams,
     GraphParams,
     GraphWarning,
+    HandoverParams,
+    NoiseParams,
+    P,
+    SolverParams,
+    X,
     build_gtsam_graph,
     build_problem,
     constant_velocity_factor,
@@ -28,9 +35,6 @@ from dualgrasp_fg.estimate.graph import (
     estimate_graph,
     initial_guess,
     sighting_factor,
-    X,
-    P,
-    D,
 )
 from dualgrasp_fg.layout import FINGERS
 from dualgrasp_fg.timeline import HandGrasp, Timeline, TwoHandState
@@ -257,7 +261,7 @@ def test_constant_velocity_factor_jacobians_and_between_factor():
 def _small_problem(drift=True, seed=4):
     rec, tl, truth = synthetic(seed=seed, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3, drift=0.02,
                                outliers=0.02)
-    params = GraphParams(sigma=1e-3, drift=drift, drift_interval=0.6, max_piece=16)
+    params = GraphParams(noise=NoiseParams(sigma=1e-3), drift=DriftParams(enabled=drift, interval=0.6), solver=SolverParams(max_piece=16))
     T0, shapes = initial_guess(rec, tl, params)
     rng = np.random.default_rng(seed)
     # perturb so that the residuals are not tiny
@@ -382,17 +386,17 @@ def test_ou_drift_prior_is_the_exact_ar1_discretisation():
     its stationary variance is s^2 whatever the knot spacing; the random walk option keeps var w = q dt."""
     rec, tl, params, prob, st, shapes = _small_problem(True)
     pairs = core.drift_pairs(prob)
-    assert pairs and prob.drift_tau == params.drift_tau
-    s2 = params.drift_amplitude ** 2
+    assert pairs and prob.drift_tau == params.drift.tau
+    s2 = params.drift.amplitude ** 2
     kt = prob.knot_t[0]
     for (va, vb, a, var), dt in zip(pairs, np.diff(kt)):
-        assert a == pytest.approx(np.exp(-dt / params.drift_tau))
+        assert a == pytest.approx(np.exp(-dt / params.drift.tau))
         # a stationary state stays stationary: a^2 s^2 + var = s^2
         assert a * a * s2 + var == pytest.approx(s2)
-    rw = dataclasses.replace(params, drift_model="brownian")
+    rw = dataclasses.replace(params, drift=dataclasses.replace(params.drift, model="brownian"))
     prob_rw, _ = build_problem(rec, tl, rw, init_shapes=shapes)
     for (va, vb, a, var), dt in zip(core.drift_pairs(prob_rw), np.diff(kt)):
-        assert a == 1.0 and var == pytest.approx(rw.drift_rate ** 2 * dt)
+        assert a == 1.0 and var == pytest.approx(rw.drift.rate ** 2 * dt)
     # the gtsam factor of the same prior: error and Jacobians
     f = drift_factor(D(0, 1), D(0, 2), 0.8, 0.01)
     v = gtsam.Values()
@@ -402,7 +406,7 @@ def test_ou_drift_prior_is_the_exact_ar1_discretisation():
     J = f.linearize(v).jacobian()[0]
     np.testing.assert_allclose(J, np.array([[-0.8, 1.0]]) / 0.01)
     with pytest.raises(EstimationError, match="drift_model"):
-        GraphParams(drift_model="spline")
+        GraphParams(drift=DriftParams(model="spline"))
 
 
 def test_initial_guess_drops_spiking_fits():
@@ -435,7 +439,7 @@ def test_noise_free_is_exact():
     with warnings.catch_warnings():
         warnings.simplefilter("error", GraphWarning)
         # told that the noise is tiny and that the hands do not drift, the estimator reproduces the truth
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=1e-5, drift=False))
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=1e-5), drift=DriftParams(enabled=False)))
     xi = pose_errors(m, truth)
     assert np.abs(xi).max() < 1e-6
     W0 = truth["world_T_body"][0]
@@ -454,7 +458,7 @@ def test_matches_gtsam_optimizer_on_a_small_recording():
     from dualgrasp_fg.estimate.graph import _centre
 
     rec = rec.with_diodes(np.asarray(rec.diodes) - _centre(rec, tl))
-    params = GraphParams(sigma=1e-3, drift=True, drift_interval=1.0, outlier_gate=None, rel_tol=1e-12)
+    params = GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None), drift=DriftParams(enabled=True, interval=1.0), solver=SolverParams(rel_tol=1e-12))
     m = estimate_graph(rec, tl, OFFSETS, params)
     # same centroids as the batch solve: rebuild with those of its problem
     T0, shapes = initial_guess(rec, tl, params)
@@ -484,7 +488,7 @@ def test_frame_covariances_match_final_and_grow_in_gaps():
     gap = slice(100, 130)           # 0.5 s with no sighting of the holding hand
     d[gap] = np.nan
     rec = rec.with_diodes(d)
-    p_all = GraphParams(sigma=1e-3, frame_covariances=True, max_piece=20, max_bridge=0.2)
+    p_all = GraphParams(noise=NoiseParams(sigma=1e-3), solver=SolverParams(frame_covariances=True, max_piece=20), handover=HandoverParams(max_bridge=0.2))
     with pytest.warns(GraphWarning, match="fewer than three diodes"):
         m = estimate_graph(rec, tl, OFFSETS, p_all)
     m1 = estimate_graph(rec, tl, OFFSETS, dataclasses.replace(p_all, frame_covariances=False, max_bridge=5.0))
@@ -515,14 +519,14 @@ def test_outliers_do_not_pull():
     e0, e1 = err(m0), err(m1)
     assert m1.solver.extra["n_rejected"] > 0
     assert e1 < 1.5 * e0 + 2e-5
-    plain = estimate_graph(rec1, tl, OFFSETS, GraphParams(robust_k=None, outlier_gate=None))
+    plain = estimate_graph(rec1, tl, OFFSETS, GraphParams(noise=NoiseParams(robust_k=None, outlier_gate=None)))
     assert err(plain) > 1.5 * e1  # plain least squares is pulled by the outliers (1.7x here)
 
 
 def test_drift_is_modelled():
     kw = dict(seed=9, rate=100.0, duration=6.0, n_grasps=3, sigma=0.3e-3, drift=0.01)
     rec, tl, truth = synthetic(**kw)
-    m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=0.3e-3, drift=True, drift_rate=0.01))
+    m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=0.3e-3), drift=DriftParams(enabled=True, rate=0.01)))
     assert m.solver.extra["n_drift_knots"] > 0
     assert m.solver.converged
 
@@ -570,7 +574,7 @@ def test_weak_handovers_are_named_and_handled_as_asked():
     # longest: grasps 1..2 are solved, grasp 0 is left out and said so
     with pytest.warns(GraphWarning, match=r"timeline grasps 1\.\.2, .* are solved as the model's grasps 0\.\.1.*"
                                           r"timeline grasps 0 are left out"):
-        m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(on_weak_handover="longest"))
+        m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(handover=HandoverParams(on_weak_handover="longest")))
     assert len(m.grasps) == 2 and m.frames[0] == tl.grasps[1].start
     assert m.solver.extra["timeline_grasps"] == [1, 2] and "left out" in m.solver.extra["notes"][0]
     xi = pose_errors(m, truth)
@@ -580,18 +584,18 @@ def test_weak_handovers_are_named_and_handled_as_asked():
     o1, g1 = tl.overlaps[1], tl.grasps[1]
     d2 = np.array(rec.diodes)
     d2[o1.start - 12:g1.end, g1.hand, 1:8] = np.nan
-    m = estimate_graph(rec.with_diodes(d2), tl, OFFSETS, GraphParams(on_weak_handover="longest"))
+    m = estimate_graph(rec.with_diodes(d2), tl, OFFSETS, GraphParams(handover=HandoverParams(on_weak_handover="longest")))
     assert m.solver.extra["timeline_grasps"] == [0, 1]
     assert m.frames[-1] == o1.start - 13
     xi = pose_errors(m, truth)
     assert np.abs(xi[-1, :3]).max() < 0.02
     # bridge: solved across the gap, with the warning
     with pytest.warns(GraphWarning, match="bridged by the motion prior as asked"):
-        m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(on_weak_handover="bridge"))
+        m = estimate_graph(weak_rec, tl, OFFSETS, GraphParams(handover=HandoverParams(on_weak_handover="bridge")))
     assert len(m.grasps) == 3 and any("weak handover" in x for x in m.solver.extra["warnings"])
     # a gap within max_handover_gap is bridged with a warning
     with pytest.warns(GraphWarning, match=r"the motion prior bridges it \(within max_handover_gap=0\.3 s\)"):
-        estimate_graph(weak_rec, tl, OFFSETS, GraphParams(max_handover_gap=0.3))
+        estimate_graph(weak_rec, tl, OFFSETS, GraphParams(handover=HandoverParams(max_handover_gap=0.3)))
     # an intact recording gives no such warning
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -599,18 +603,18 @@ def test_weak_handovers_are_named_and_handled_as_asked():
     assert not [x for x in caught if "weak handover" in str(x.message)]
     # a solve cut short says so
     with pytest.warns(GraphWarning, match="stopped after 1 iterations without converging"):
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(max_iterations=1, gate_after=1, outlier_gate=None))
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(solver=SolverParams(max_iterations=1, gate_after=1), noise=NoiseParams(outlier_gate=None)))
     assert not m.solver.converged
 
 
 def test_noisier_sightings_than_sigma_are_reported():
     rec, tl, _ = synthetic(seed=13, rate=60.0, duration=4.0, n_grasps=2, sigma=2e-3)
-    with pytest.warns(GraphWarning, match=r"per-axis sigma of [12]\.\d\d mm, \d\.\d times GraphParams\.sigma=0\.50 mm"):
+    with pytest.warns(GraphWarning, match=r"per-axis sigma of [12]\.\d\d mm, \d\.\d times GraphParams\.noise\.sigma=0\.50 mm"):
         m = estimate_graph(rec, tl, OFFSETS)
     assert m.solver.extra["sigma_hat_m"] == pytest.approx(2e-3, rel=0.2)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=2e-3))
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=2e-3)))
     assert not [w for w in caught if "scatter" in str(w.message)]
     assert m.solver.extra["sigma_hat_m"] == pytest.approx(2e-3, rel=0.2)
 
@@ -663,7 +667,7 @@ def test_bad_input_errors():
     with pytest.raises(EstimationError, match="filled must be"):
         estimate_graph(rec, tl, OFFSETS, filled=np.zeros((3, 2, 9), bool))
     with pytest.raises(EstimationError, match="sigma"):
-        GraphParams(sigma=-1.0)
+        GraphParams(noise=NoiseParams(sigma=-1.0))
     with pytest.raises(EstimationError, match="Recording"):
         estimate_graph("nope", tl, OFFSETS)
 
@@ -700,7 +704,7 @@ def test_nees_is_honest_on_synthetic_trials():
     nees = []
     for s in range(50):
         rec, tl, truth = synthetic(seed=100 + s, rate=40.0, duration=2.5, n_grasps=2, sigma=1e-3, motion=0.5)
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(sigma=1e-3, outlier_gate=None, drift=False))
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None), drift=DriftParams(enabled=False)))
         e = pose_errors(m, truth)[-1]
         nees.append(float(e @ np.linalg.solve(m.final_covariance, e)))
     mean = float(np.mean(nees))
@@ -758,8 +762,8 @@ def test_outlier_gate_is_local_and_an_early_gate_that_breaks_the_graph_is_undone
     e, *_ = core.sighting_residuals(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sigma
     in_far = np.isin(prob.fg_i[prob.s_fg], far)
-    assert (u[in_far] > params.outlier_gate).mean() > 0.5           # a plain threshold would drop them
-    rej = graph_mod._outlier_gate(prob, st, params.outlier_gate)
+    assert (u[in_far] > params.noise.outlier_gate).mean() > 0.5           # a plain threshold would drop them
+    rej = graph_mod._outlier_gate(prob, st, params.noise.outlier_gate)
     assert rej[s_out] and not rej[in_far].any() and rej.sum() == 1
 
     # an early gate that rejects a whole grasp's sightings makes the graph singular: undone, gated again
@@ -772,9 +776,9 @@ def test_outlier_gate_is_local_and_an_early_gate_that_breaks_the_graph_is_undone
             return prob_.fg_g[prob_.s_fg] == 1
         return real_gate(prob_, st_, gate)
 
-    ref = estimate_graph(rec, tl, OFFSETS, GraphParams(gate_after=25, rel_tol=1e-9, gate_tol=1e-9))
+    ref = estimate_graph(rec, tl, OFFSETS, GraphParams(solver=SolverParams(gate_after=25, rel_tol=1e-9, gate_tol=1e-9)))
     monkeypatch.setattr(graph_mod, "_outlier_gate", bad_first_gate)
-    m = estimate_graph(rec, tl, OFFSETS, GraphParams(gate_after=1, rel_tol=1e-9, gate_tol=1e-9))
+    m = estimate_graph(rec, tl, OFFSETS, GraphParams(solver=SolverParams(gate_after=1, rel_tol=1e-9, gate_tol=1e-9)))
     assert len(calls) == 3  # the bad early gate, the one after convergence, the check at the solution
     assert any("undone" in str(entry.get("phase", "")) for entry in m.solver.extra["log"])
     np.testing.assert_allclose(m.world_T_object[-1], ref.world_T_object[-1], atol=1e-6)
@@ -786,7 +790,7 @@ def test_sightings_the_early_gate_rejected_wrongly_are_put_back(monkeypatch):
     from dualgrasp_fg.estimate import graph as graph_mod
 
     rec, tl, truth = synthetic(seed=13, rate=60.0, duration=3.0, n_grasps=2, sigma=0.5e-3)
-    params = GraphParams(rel_tol=1e-10, gate_tol=1e-10)
+    params = GraphParams(solver=SolverParams(rel_tol=1e-10, gate_tol=1e-10))
     ref = estimate_graph(rec, tl, OFFSETS, params)
     assert ref.solver.extra["n_rejected"] == 0
     real_gate = graph_mod._outlier_gate

@@ -309,15 +309,15 @@ def test_live_drift_prior_is_the_batch_graphs():
     from types import SimpleNamespace
 
     from dualgrasp_fg.estimate import _graph_core as core
-    from dualgrasp_fg.estimate.graph import GraphParams
+    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams
 
-    for gp in (GraphParams(), GraphParams(drift_model="brownian", drift_interval=0.4),
-               GraphParams(drift_tau=0.2, drift_amplitude=0.01)):
+    for gp in (GraphParams(), GraphParams(drift=DriftParams(model="brownian", interval=0.4)),
+               GraphParams(drift=DriftParams(tau=0.2, amplitude=0.01))):
         live = LiveReconstructor(rate=480.0, params=LiveParams(graph=gp))
         prob = SimpleNamespace(drift=True, n_grasps=1, knot_var=[np.array([-1, 0, 1])],
-                               knot_t=[np.array([0.0, 1.0, 2.0]) * gp.drift_interval],
-                               drift_sigma=gp.drift_amplitude if gp.drift_model == "ou" else gp.drift_rate,
-                               drift_tau=gp.drift_tau if gp.drift_model == "ou" else None)
+                               knot_t=[np.array([0.0, 1.0, 2.0]) * gp.drift.interval],
+                               drift_sigma=gp.drift.amplitude if gp.drift.model == "ou" else gp.drift.rate,
+                               drift_tau=gp.drift.tau if gp.drift.model == "ou" else None)
         for _, _, a, var in core.drift_pairs(prob):
             assert np.allclose(live._drift_coeffs(), (a, var), rtol=1e-12)
 
@@ -327,7 +327,7 @@ def test_window_gradient_is_the_cost_gradient_with_drift_knots_and_a_prior():
     carried pose, a diode and a knot: its gradient is the central-difference gradient of its cost (poses through
     the right retraction) and its information is symmetric positive definite."""
     from dualgrasp_fg.estimate._graph_lie import se3_exp
-    from dualgrasp_fg.estimate.graph import GraphParams
+    from dualgrasp_fg.estimate.graph import GraphParams, NoiseParams
     from dualgrasp_fg.estimate.live import _Drift, _Prior, _Window
 
     rng = np.random.default_rng(4)
@@ -349,7 +349,7 @@ def test_window_gradient_is_the_cost_gradient_with_drift_knots_and_a_prior():
     dr.u[:] = [0.0, 0.6, 0.8]
     dr.ia, dr.ib = np.array([-1, 0, 1]), np.array([0, 1, 2])
     dr.a, dr.var = np.full(3, 0.6), np.full(3, 1e-4)
-    gp = GraphParams(robust_k=None, outlier_gate=None)
+    gp = GraphParams(noise=NoiseParams(robust_k=None, outlier_gate=None))
     Hp = np.diag(rng.uniform(1e2, 1e4, 6 + 3 + 1))
     pr = _Prior(T0=T[:1] @ se3_exp(rng.normal(scale=0.01, size=6)), keys=[0], P0=P[:1] + 0.001,
                 H=Hp, g=rng.normal(size=10), kkeys=[(0, 1)], K0=K[:1] + 0.001)
@@ -423,7 +423,7 @@ def test_live_problem_stays_bounded(demo, live_model):
     # a window holds one batch of frames plus the two carried poses, and the diodes and drift knots of at most
     # two grasps (a grasp's knots in a window: the two carried ones and those its new frames reach)
     assert stats.window_poses_max <= batch + 2
-    knots = int(np.ceil(p.batch_seconds / p.graph.drift_interval)) + 2
+    knots = int(np.ceil(p.batch_seconds / p.graph.drift.interval)) + 2
     assert stats.window_dofs_max <= 6 * (batch + 2) + (3 * 8 + knots) * 2
     # (whether it keeps up in wall time is measured by benchmarks/bench_live.py, not asserted on a shared machine)
     assert stats.updates >= stats.held_frames // batch
@@ -449,7 +449,7 @@ def _batch(rec, **over):
     from dualgrasp_fg.timeline import build_timeline, detect_contacts
 
     tl = build_timeline(rec, detect_contacts(rec))
-    return estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams(**over))
+    return estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams().with_(**over))
 
 
 def _tangent(A, B):
@@ -492,10 +492,10 @@ def test_live_with_drift_knots_equals_the_batch_solve_with_them(demo):
     """With the hand's drift on (GraphParams(drift=True): knots with their OU prior, marginalised with the
     poses; knots every drift_interval from a grasp's start instead of evenly over it, the pivot from the grasp's
     first window) the live final pose is still the batch's to a fraction of its sigma. Measured: 0.02 sigma."""
-    from dualgrasp_fg.estimate.graph import GraphParams
+    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams
 
     rec, _ = demo
-    gp = GraphParams(drift=True)
+    gp = GraphParams(drift=DriftParams(enabled=True))
     model = estimate_live(rec, params=LiveParams(graph=gp))
     batch = _batch(rec, drift=True)
     sd = np.sqrt(np.diag(batch.final_covariance))
@@ -517,7 +517,7 @@ def test_live_model_does_not_depend_on_where_the_mocap_origin_is(demo, live_mode
     nothing else: poses ``G T G^-1``, object-frame points ``G p`` (the object frame is the world at the first
     held frame), as the centred batch graph (GraphParams.centre). Without centring the solve is not equivariant
     (the motion prior is on body twists, whose translation depends on the origin)."""
-    from dualgrasp_fg.estimate.graph import GraphParams
+    from dualgrasp_fg.estimate.graph import GraphParams, SolverParams
 
     rec, _ = demo
     model, _ = live_model
@@ -531,7 +531,7 @@ def test_live_model_does_not_depend_on_where_the_mocap_origin_is(demo, live_mode
     for a, b in zip(moved.grasps, model.grasps):
         assert np.allclose(a.diodes_object, b.diodes_object @ G[:3, :3].T + G[:3, 3], atol=1e-9, equal_nan=True)
         assert np.allclose(a.contacts, b.contacts @ G[:3, :3].T + G[:3, 3], atol=1e-9, equal_nan=True)
-    raw = LiveParams(graph=GraphParams(centre=False))
+    raw = LiveParams(graph=GraphParams(solver=SolverParams(centre=False)))
     m0, m1 = estimate_live(rec, params=raw), estimate_live(_moved(rec, G), params=raw)
     d = np.abs(m1.world_T_object[-1] - G @ m0.world_T_object[-1] @ np.linalg.inv(G)).max()
     assert d > 1e-4, d  # measured: 2.6e-2 without centring, 1.9e-13 with it
@@ -562,11 +562,11 @@ def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_no
     centred batch), and with drift knots on both sides within 1.5 sigma (measured 1.09 with the batch's knot
     spacing, which the given timeline allows, and the pivot once the contacting nails are seen)."""
     from dualgrasp_fg.calibration import DEFAULT_OFFSETS
-    from dualgrasp_fg.estimate.graph import GraphParams, estimate_graph
+    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams, estimate_graph
 
     rec, tl = sim20
     assert len(tl.grasps) >= 4
-    for gp, tol in ((GraphParams(), 0.3), (GraphParams(drift=True), 1.5)):
+    for gp, tol in ((GraphParams(), 0.3), (GraphParams(drift=DriftParams(enabled=True)), 1.5)):
         m = estimate_live(rec, params=LiveParams(graph=gp), timeline=tl)
         batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp)
         sd = np.sqrt(np.diag(batch.final_covariance))

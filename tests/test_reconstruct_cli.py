@@ -126,7 +126,7 @@ def test_method_variants():
 
     assert method_and_params("svd") == ("svd", None)
     m, p = method_and_params("graph+drift")
-    assert m == "graph" and isinstance(p, GraphParams) and p.drift and not GraphParams().drift
+    assert m == "graph" and isinstance(p, GraphParams) and p.drift.enabled and not GraphParams().drift.enabled
     with pytest.raises(DualgraspError, match="graph\\+drift"):
         method_and_params("kalman")
 

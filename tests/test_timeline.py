@@ -282,7 +282,7 @@ def test_boundary_error_and_matching():
     tl2 = build(NORMAL[:2] + [(0, 6.0, 6.5, FOUR)], params=TimelineParams())
     m2 = match_grasps(tl2, rec)
     assert m2.missed == () and len(m2.pairs) == 3
-    tl3 = dataclasses.replace(tl, grasps=tl.grasps[:2])
+    tl3 = dataclasses.replace(tl, grasps=tl.grasps[:2], overlaps=tl.overlaps[:1])
     m3 = match_grasps(tl3, rec)
     assert m3.missed == (2,) and len(m3.pairs) == 2
 

@@ -78,7 +78,7 @@ def run(args) -> int:
     if args.drift:
         from ..estimate.graph import GraphParams
 
-        over["graph"] = GraphParams(drift=True)
+        over["graph"] = GraphParams().with_(drift=True)
     params = dataclasses.replace(LiveParams(), **over)
     if args.fsr_from:
         from ._common import read_recording

@@ -105,7 +105,7 @@ def run(args) -> int:
                                  f"graph method, not of {args.method}; use --method graph {flags}")
         from ..estimate.graph import GraphParams
 
-        est_params = GraphParams(**graph_fields)
+        est_params = GraphParams().with_(**graph_fields)
     rec = read_recording(args.recording, args.layout)
     session = _calibration_session(args.calibration, args.layout) if args.calibration else None
     if args.table_plane is not None and session is None and rec.calibration is None:

@@ -90,7 +90,8 @@ from ..geometry import FIT_OK, rigid_fit_batch
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv, so3_exp
-from .graph import GraphParams, shift_model, pivots
+from ._common import contacts_with_covariance, offset_std, pivots, shift_model
+from .graph import GraphParams
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",
            "sighting_terms", "cv_terms"]
@@ -495,13 +496,13 @@ class _Window:
         Pj = None
         if jacobians and self.P_fej is not None:
             Pj = np.where(np.isfinite(self.P_fej), self.P_fej, P)
-        return drift_sighting_terms(T, P, self.si, self.sj, self.z, dr.theta(K), dr.c, dr.u, gp.sigma, gp.robust_k,
+        return drift_sighting_terms(T, P, self.si, self.sj, self.z, dr.theta(K), dr.c, dr.u, gp.noise.sigma, gp.noise.robust_k,
                                     gate, jacobians, Pj)
 
     def cost(self, T, P, K, gate) -> float:
         c = self._sightings(T, P, K, gate, jacobians=False)[5] if self.si.size else 0.0
         if self.ks.size:
-            c += cv_terms(T, self.t, self.ks, self.gp.accel_psd, jacobians=False)[2]
+            c += cv_terms(T, self.t, self.ks, self.gp.motion.accel_psd, jacobians=False)[2]
         c += self.drift.prior_terms(K)[1]
         if self.prior is not None:
             _, dx = self._prior_dx(T, P, K)
@@ -570,7 +571,7 @@ class _Window:
                 H[nk0:, nk0:] = hkk[:n_k, :n_k]
                 g[nk0:] = gk[:n_k]
         if self.ks.size:
-            r, Js, c = cv_terms(T, self.t, self.ks, gp.accel_psd)
+            r, Js, c = cv_terms(T, self.t, self.ks, gp.motion.accel_psd)
             cost += c
             for a in range(3):
                 ia = self.ks - 1 + a
@@ -638,11 +639,11 @@ class _Window:
                 Tn, Pn, Kn, c1 = T, P, K, c0
             T, P, K = Tn, Pn, Kn
             small = lam * np.max(np.abs(d), initial=0.0) < step_tol
-            flat = c0 - c1 <= self.gp.rel_tol * max(c0, 1e-300)
-            if (small or flat) and (gate is not None or self.gp.outlier_gate is None):
+            flat = c0 - c1 <= self.gp.solver.rel_tol * max(c0, 1e-300)
+            if (small or flat) and (gate is not None or self.gp.noise.outlier_gate is None):
                 # converged: the information of this last linearisation, its gradient moved to the solution
                 return T, P, K, H, g + lam * (H @ d), c1, it
-            gate = self.gp.outlier_gate
+            gate = self.gp.noise.outlier_gate
         H, g, cost = self.system(T, P, K, gate)
         return T, P, K, H, g, cost, it
 
@@ -939,7 +940,7 @@ class LiveReconstructor:
         """Seconds between a new grasp's knots: ``drift_interval``; where the front end knows the grasp's end in
         advance (:class:`GivenTimeline`), the batch graph's spacing ``duration / ceil(duration / drift_interval)``
         (its knots evenly over the grasp, the last one at its end)."""
-        ivl = float(self.gp.drift_interval)
+        ivl = float(self.gp.drift.interval)
         dur = getattr(self.front, "grasp_duration", lambda h, i: None)(hand, start)
         if dur is None or not dur > 0:
             return ivl
@@ -949,11 +950,11 @@ class LiveReconstructor:
         """``(a, var)`` of the drift prior between consecutive knots ``dt`` apart (default ``drift_interval``):
         ``theta_b = a theta_a + w``, ``w ~ N(0, var)`` (``_graph_core.drift_pairs``: OU AR(1) or random walk)."""
         gp = self.gp
-        dt = float(gp.drift_interval if dt is None else dt)
-        if gp.drift_model == "ou":
-            a = float(np.exp(-dt / gp.drift_tau))
-            return a, float(gp.drift_amplitude ** 2 * (1.0 - a * a))
-        return 1.0, float(gp.drift_rate ** 2 * dt)
+        dt = float(gp.drift.interval if dt is None else dt)
+        if gp.drift.model == "ou":
+            a = float(np.exp(-dt / gp.drift.tau))
+            return a, float(gp.drift.amplitude ** 2 * (1.0 - a * a))
+        return 1.0, float(gp.drift.rate ** 2 * dt)
 
     def _set_pivot(self, g: _Grasp, shape8: np.ndarray) -> None:
         """The grasp's drift pivot (``graph.pivots``: thumb nail -> mean of the other contacting nails, through
@@ -977,7 +978,7 @@ class LiveReconstructor:
         B = F.size
         tt = np.array([self._t[i] for i in F])
         if self._w0 is None:
-            self._w0 = self._centre(int(F[0])) if self.gp.centre else np.zeros(3)
+            self._w0 = self._centre(int(F[0])) if self.gp.solver.centre else np.zeros(3)
         D = np.array([self._d[i] for i in F]) - self._w0            # the solve's (centred) world
         pl, pslot, pg = [], [], []
         for b, (_, gids) in enumerate(pend):
@@ -1025,12 +1026,12 @@ class LiveReconstructor:
         pair_k = np.floor(pair_t / ivl + 1e-9).astype(np.int64)
         pair_al = np.clip(pair_t / ivl - pair_k, 0.0, 1.0)
         new_pivot = []
-        if self.gp.drift:
+        if self.gp.drift.enabled:
             new_pivot = sorted({int(g) for g in pg if self._grasps[g].pivot_c is None})
 
         def build(T, P, kval):
             """The window with drift for every grasp whose pivot is known."""
-            active = {int(g) for g in pg if self._grasps[g].pivot_c is not None} if self.gp.drift else set()
+            active = {int(g) for g in pg if self._grasps[g].pivot_c is not None} if self.gp.drift.enabled else set()
             kkeys = list(pr.kkeys) if pr is not None else []
             kpos = {k: j for j, k in enumerate(kkeys)}
             ia, ib, a_c, var_c = [], [], [], []
@@ -1145,13 +1146,13 @@ class LiveReconstructor:
         if not still:
             return
         for gid in sorted(ended):
-            n_ok = {h.id: sum(self._dcount.get(h.id * N_RIGID + j, 0) >= self.gp.min_sightings for j in range(N_RIGID))
+            n_ok = {h.id: sum(self._dcount.get(h.id * N_RIGID + j, 0) >= self.gp.solver.min_sightings for j in range(N_RIGID))
                     for h in still}
             if max(n_ok.values()) < 3:
                 g = self._grasps[gid]
                 self._problems.append(
                     f"handover from grasp {gid} ({HANDS[g.hand]}) at t={g.t_end:.3f} s: the hand that keeps the "
-                    f"object shows only {max(n_ok.values())} diodes seen at least {self.gp.min_sightings} times; "
+                    f"object shows only {max(n_ok.values())} diodes seen at least {self.gp.solver.min_sightings} times; "
                     "the object frame is carried across by the motion prior alone (its covariance says how well)")
 
     # -- output --------------------------------------------------------------------------------------------
@@ -1207,7 +1208,7 @@ class LiveReconstructor:
             dcov = np.full((9, 3, 3), np.nan)
             for j in range(N_RIGID):
                 k = g.id * N_RIGID + j
-                if k in self._dval and self._dcount.get(k, 0) >= self.gp.min_sightings:
+                if k in self._dval and self._dcount.get(k, 0) >= self.gp.solver.min_sightings:
                     dio[RIGID_ROLES[j]] = self._dval[k]
                     if k in self._dcov:
                         dcov[RIGID_ROLES[j]] = self._dcov[k]
@@ -1217,11 +1218,12 @@ class LiveReconstructor:
             fingers = tuple(f for f, on in zip(FINGERS, mask) if on)
             contacts = contact_points(dio[list(NAIL)], mask, self.offsets[g.hand])
             # the nails' covariance through contact_points, plus the contact rule's own error (as the batch graph)
-            ccov = _contact_covariance(dio[list(NAIL)], mask, self.offsets[g.hand], dcov[list(NAIL)],
-                                       self.gp.contact_direction_std,
-                                       None if self.gp.offset_std is None else
-                                       np.broadcast_to(np.asarray(self.gp.offset_std, float), (2, 5))[g.hand],
-                                       self.offsets)
+            nails, ncov = dio[list(NAIL)], dcov[list(NAIL)]
+            use = mask & np.all(np.isfinite(nails), axis=1) & np.all(np.isfinite(ncov.reshape(5, -1)), axis=1)
+            _, ccov = contacts_with_covariance(
+                nails, mask, self.offsets[g.hand], sla.block_diag(*ncov[use]), use,
+                offset_std_hand=offset_std(self.offsets, self.gp.contacts.offset_std)[g.hand],
+                direction_std=self.gp.contacts.direction_std)
             ccov[~mask] = np.nan
             end = g.end if g.end is not None else self._next
             t_end = g.t_end if g.end is not None else self.processed_time
@@ -1243,8 +1245,8 @@ class LiveReconstructor:
             "update_seconds_mean": st.update_seconds_mean, "update_seconds_max": st.update_seconds_max,
             "window_poses_max": st.window_poses_max, "window_dofs_max": st.window_dofs_max,
             "iterations_mean": st.iterations_mean, "frames_processed": st.frames_processed,
-            "drift": (f"knots every {self.gp.drift_interval} s from each grasp's start, {self.gp.drift_model} prior, "
-                      "marginalised with the poses") if self.gp.drift else "not modelled (each grasp's diode set is rigid)",
+            "drift": (f"knots every {self.gp.drift.interval} s from each grasp's start, {self.gp.drift.model} prior, "
+                      "marginalised with the poses") if self.gp.drift.enabled else "not modelled (each grasp's diode set is rigid)",
             "n_drift_knots": len(self._kval),
             "centre_m": None if self._w0 is None else [float(x) for x in self._w0],
             "poses": "each frame's pose as estimated in the window that solved it (not re-smoothed)",
@@ -1287,33 +1289,3 @@ def estimate_live(rec, offsets: np.ndarray | None = None, params: LiveParams | N
         e = min(s + chunk_frames, rec.n_frames)
         live.push(rec.t[s:e], rec.diodes[s:e], rec.fsr[s:e])
     return live.finish()
-
-
-def _contact_covariance(nails, mask, offsets_hand, nail_cov, direction_std, offset_std, offsets_all):
-    """``[5, 3, 3]``: the nails' covariances (taken independent) propagated through ``contact_points`` by a
-    central-difference Jacobian, plus :func:`dualgrasp_fg.calibration.contact_model_covariance` — the same
-    contact uncertainty model as the batch graph estimator."""
-    from ..calibration import DEFAULT_OFFSET_STD, DEFAULT_OFFSETS, contact_model_covariance
-    from .graph import CALIBRATED_OFFSET_STD
-
-    ok = mask & np.all(np.isfinite(nails), axis=1) & np.all(np.isfinite(nail_cov.reshape(5, -1)), axis=1)
-    out = np.full((5, 3, 3), np.nan)
-    if not ok.any():
-        return out
-    h = 1e-6
-    C = np.zeros((15, 15))
-    for n in np.flatnonzero(ok):
-        J = np.zeros((15, 3))
-        for c in range(3):
-            a, b = nails.copy(), nails.copy()
-            a[n, c] += h
-            b[n, c] -= h
-            J[:, c] = np.nan_to_num((contact_points(a, mask, offsets_hand) - contact_points(b, mask, offsets_hand)).ravel() / (2 * h))
-        C += J @ nail_cov[n] @ J.T
-    if offset_std is None:
-        offset_std = DEFAULT_OFFSET_STD if np.allclose(offsets_all, DEFAULT_OFFSETS) else CALIBRATED_OFFSET_STD
-    model = contact_model_covariance(nails, ok, offsets_hand, offset_std=offset_std, direction_std=direction_std)
-    for f in np.flatnonzero(ok):
-        blk = C[3 * f:3 * f + 3, 3 * f:3 * f + 3]
-        out[f] = 0.5 * (blk + blk.T) + model[f]
-    return out

@@ -84,15 +84,15 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
+from typing import TypedDict
 
 import numpy as np
 
-from ..calibration import contact_points
+from .._arrays import runs
 from ..errors import EstimationError
 from ..geometry import (
     COLLINEAR_TOL,
     FIT_OK,
-    FIT_STATUS,
     inverse_pose,
     pose_mean,
     rigid_fit_batch,
@@ -102,8 +102,9 @@ from ..layout import DIODE_ROLES, HANDS, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
+from ._common import grasp_estimate, source_of, validate_inputs, wrist_in_object
 
-__all__ = ["SVDParams", "SVDWarning", "estimate_svd"]
+__all__ = ["SVDParams", "SVDWarning", "SVDExtra", "estimate_svd"]
 
 #: a stillness the baseline assumes across a handover is warned about beyond this many seconds
 STILL_WARN_S = 0.1
@@ -327,50 +328,22 @@ def _relay(X, h, src_cfg, src_ref, dst_cfg, dst_ref, params, counter):
     return M, fitted, carried
 
 
-def _validate(rec: Recording, timeline: Timeline, offsets, filled):
-    if not isinstance(rec, Recording):
-        raise EstimationError(f"estimate_svd: expected a Recording, got {type(rec).__name__}")
-    T = rec.n_frames
-    src = rec.meta.get("source", "") or "recording"
-    if not timeline.grasps:
-        raise EstimationError(f"{src}: the timeline has no grasps; the SVD method needs at least one held period")
-    if np.shape(timeline.times) != (T,):
-        raise EstimationError(
-            f"{src}: the timeline was built for {np.shape(timeline.times)[0] if np.ndim(timeline.times) else '?'} "
-            f"frames but the recording has {T}; build the timeline from this recording"
-        )
-    for g in timeline.grasps:
-        if not (0 <= g.start < g.end <= T) or g.hand not in (0, 1):
-            raise EstimationError(f"{src}: grasp {g.index} (hand {g.hand}, frames {g.start}..{g.end}) is outside the "
-                                  f"recording's {T} frames")
-    if len(timeline.overlaps) != len(timeline.grasps) - 1:
-        raise EstimationError(
-            f"{src}: the timeline has {len(timeline.grasps)} grasps but {len(timeline.overlaps)} two-hand states; "
-            "consecutive grasps must overlap (the chain of eqs. 6-7 would break)"
-        )
-    for i, o in enumerate(timeline.overlaps):
-        a, b = timeline.grasps[i], timeline.grasps[i + 1]
-        if (o.first, o.second) != (i, i + 1):
-            raise EstimationError(f"{src}: two-hand state {i} joins grasps {o.first} and {o.second}, expected {i} and {i + 1}")
-        if a.hand == b.hand:
-            raise EstimationError(
-                f"{src}: grasps {i} and {i + 1} are both by the {HANDS[a.hand]} hand; a two-hand state needs both hands"
-            )
-        if not (max(a.start, b.start) <= o.start < o.end <= min(a.end, b.end)):
-            raise EstimationError(
-                f"{src}: two-hand state {i} (frames {o.start}..{o.end}) is not inside both grasps {i} and {i + 1}"
-            )
-    try:
-        off = np.asarray(offsets, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise EstimationError(f"{src}: offsets must be a [2, 5] array of metres, got {offsets!r}") from None
-    if off.shape != (2, 5) or not np.all(np.isfinite(off)):
-        raise EstimationError(f"{src}: offsets must be a finite [2, 5] array of metres (hand x finger), got shape {list(off.shape)}")
-    if filled is not None:
-        filled = np.asarray(filled, dtype=bool)
-        if filled.shape != (T, 2, len(DIODE_ROLES)):
-            raise EstimationError(f"{src}: filled must be [T, 2, 9] = [{T}, 2, 9] bool, got {list(filled.shape)}")
-    return off, filled
+class SVDExtra(TypedDict):
+    """``ObjectModel.solver.extra`` of the SVD baseline (the keys MODEL.json carries under ``solver``)."""
+
+    fits: int
+    final_error_is: str
+    carried_frames: int
+    frames_fitted_to_following_key: int
+    carried_ranges: list[list[int]]
+    anchor_frame: int
+    key_frames: list[int]
+    key_reference_frames: list[dict[str, int]]
+    key_configurations: list[dict[str, list[int]]]
+    intermediate_frames: list[list[int]]
+    relayed_transitions: list[dict[str, int]]
+    filled_samples_ignored: int
+    notes: list[str]
 
 
 def estimate_svd(
@@ -402,8 +375,8 @@ def estimate_svd(
         ``method="svd"``; ``world_T_object`` ``[N, 4, 4]`` for every frame from the first grasp's start to the
         last grasp's end, the identity at the first (the object frame); ``covariance=None``; one
         :class:`~dualgrasp_fg.model.GraspEstimate` per grasp with its configuration and contact points in the
-        object frame; ``solver.extra`` with the key, anchor and intermediate frames, the number of LS fits and
-        the frames whose pose was carried.
+        object frame; ``solver.extra`` (:class:`SVDExtra`) with the key, anchor and intermediate frames, the
+        number of LS fits and the frames whose pose was carried.
 
     Raises
     ------
@@ -416,26 +389,68 @@ def estimate_svd(
         params = SVDParams()
     elif not isinstance(params, SVDParams):
         raise EstimationError(f"estimate_svd: params must be SVDParams, got {type(params).__name__}")
-    offsets, filled = _validate(rec, timeline, offsets, filled)
+    offsets, filled = validate_inputs(rec, timeline, offsets, filled, estimator="estimate_svd",
+                                      needs="the SVD method")
+    timeline.require_chain(source_of(rec), EstimationError, states=True)
     counter = _Counter()
-    grasps = timeline.grasps
-    overlaps = timeline.overlaps
+    X, wrist, n_filled_masked = _tracks(rec, filled, params)
+    notes: list[str] = []
+    anchor, anchor_grasp_cfg = _anchor(rec, X, timeline, params, counter, notes)
+    keys = [_key_state(rec, X, timeline, i, params, counter, notes) for i in range(len(timeline.overlaps))]
+    intermediates, relays = _chain(rec, X, timeline, anchor, keys, params, counter, notes)
+    fp = _frame_poses(X, timeline, anchor, keys, params, counter)
+    estimates = _grasp_estimates(rec, timeline, wrist, anchor, anchor_grasp_cfg, keys, fp, offsets)
+    extra = SVDExtra(
+        fits=counter.fits,
+        final_error_is="0.5 * sum of squared per-frame LS fit residuals in m^2 (unweighted)",
+        carried_frames=int(fp.carried.size),
+        frames_fitted_to_following_key=fp.n_following,
+        carried_ranges=_ranges(fp.frames[fp.carried])[:50],
+        anchor_frame=anchor.ref,
+        key_frames=[k.ref for k in keys],
+        key_reference_frames=[{HANDS[h]: int(r) for h, r in (k.refs or {}).items()} for k in keys],
+        key_configurations=[{HANDS[h]: list(map(int, f)) for h, f in k.frames.items()} for k in keys],
+        intermediate_frames=intermediates,
+        relayed_transitions=relays,
+        filled_samples_ignored=n_filled_masked,
+        notes=notes,
+    )
+    meta = {
+        "estimator": "svd",
+        "object_frame": "world frame at the first held frame",
+        "params": dataclasses.asdict(params),
+        "uses_filled_samples": bool(params.use_filled),
+    }
+    return ObjectModel(
+        method="svd", frames=fp.frames, t=rec.t[fp.frames], world_T_object=fp.poses, covariance=None,
+        grasps=tuple(estimates),
+        solver=SolverReport(iterations=0, final_error=0.5 * fp.sq_sum, seconds=time.perf_counter() - t_start,
+                            converged=True, extra=extra),
+        meta=meta,
+    )
 
-    X = np.array(rec.diodes[:, :, list(RIGID_ROLES)], dtype=np.float64)  # [T, 2, 8, 3]
-    wrist = np.array(rec.diodes[:, :, WRIST], dtype=np.float64)  # [T, 2, 3]
+
+def _tracks(rec: Recording, filled, params: SVDParams):
+    """``(X [T, 2, 8, 3], wrist [T, 2, 3], filled samples masked)``: the hand configurations (eq. 3, rigid
+    diodes, m, world) and the wrist diode, NaN where unseen (and where filled, unless ``params.use_filled``)."""
+    X = np.array(rec.diodes[:, :, list(RIGID_ROLES)], dtype=np.float64)
+    wrist = np.array(rec.diodes[:, :, WRIST], dtype=np.float64)
     n_filled_masked = 0
     if filled is not None and not params.use_filled:
         fr = filled[:, :, list(RIGID_ROLES)]
         n_filled_masked = int(fr.sum())
         X[fr] = np.nan
         wrist[filled[:, :, WRIST]] = np.nan
+    return X, wrist, n_filled_masked
 
-    s0 = grasps[0].start
-    end = grasps[-1].end
+
+def _anchor(rec: Recording, X, timeline: Timeline, params: SVDParams, counter: _Counter, notes: list[str]):
+    """The chain's start (step 3 of the module docstring): grasp 0's hand at the first fittable frame from the
+    first held frame, the object frame there (``world_T_object = I``). A single grasp also gets its configuration
+    averaged over the whole grasp onto the anchor (eq. 8); otherwise that is None."""
+    grasps, overlaps = timeline.grasps, timeline.overlaps
     g0 = grasps[0]
-    notes: list[str] = []
-
-    # -- the anchor: grasp 0's hand at the first fittable frame from s0 -------------------------------------
+    s0 = g0.start
     first_window = np.arange(s0, overlaps[0].start if overlaps else g0.end)
     if first_window.size == 0:
         first_window = np.arange(s0, g0.end)
@@ -451,64 +466,80 @@ def estimate_svd(
         notes.append(f"anchor at frame {a0}, {a0 - s0} frames after the first held frame {s0}: the object is taken "
                      "as still before it")
     anchor = _Key("anchor", a0, {g0.hand: X[a0, g0.hand].copy()}, {g0.hand: [a0]}, np.eye(4))
-    if not overlaps:  # a single grasp: its configuration averaged over the whole grasp onto the anchor
-        cfg, used = _average_configuration(X, g0.hand, np.arange(g0.start, g0.end), a0, params.k, params, counter)
-        anchor_grasp_cfg = (cfg, used)
-    else:
-        anchor_grasp_cfg = None
+    if overlaps:
+        return anchor, None
+    return anchor, _average_configuration(X, g0.hand, np.arange(g0.start, g0.end), a0, params.k, params, counter)
 
-    # -- key configurations of every two-hand state (eq. 8) ------------------------------------------------
-    keys: list[_Key] = []
-    for i, o in enumerate(overlaps):
-        ha, hb = grasps[i].hand, grasps[i + 1].hand
-        window = np.arange(o.start, o.end)
-        ref = _choose_ref(X, (ha, hb), window, params, counter)
-        configs, frames, refs = {}, {}, {}
-        if ref is not None:
-            for h in (ha, hb):
-                refs[h] = ref
-                configs[h], frames[h] = _average_configuration(X, h, window, ref, params.k, params, counter)
-        else:
-            # No frame of the two-hand state shows both hands fittably: each hand gets its own reference (in the
-            # state if it can, else in the rest of its grasp), the two as close in time as possible, and the object
-            # is taken as still between them (what the paper's separate averaging assumes everywhere).
-            cands, windows = {}, {}
-            for h, g in ((ha, grasps[i]), (hb, grasps[i + 1])):
-                okw = _self_ok(X[window, h], params, counter)
-                if okw.any():
-                    cands[h], windows[h] = window[okw], window
-                    continue
-                gframes = np.arange(g.start, g.end)
-                okg = _self_ok(X[gframes, h], params, counter)
-                if not okg.any():
-                    raise EstimationError(
-                        f"two-hand state {i} (frames {o.start}..{o.end - 1}, t={rec.t[o.start]:.3f}.."
-                        f"{rec.t[o.end - 1]:.3f} s): the {HANDS[h]} hand of {_grasp_desc(rec, g)} never shows three "
-                        "non-collinear rigid diodes in the whole grasp, so its key configuration (eq. 8) cannot be "
-                        "formed; the SVD method cannot chain through this handover (try the graph method)"
-                    )
-                cands[h], windows[h] = gframes[okg], gframes
-            refs[ha], refs[hb] = _closest_pair(cands[ha], cands[hb])
-            for h in (ha, hb):
-                w = windows[h]
-                if w is not window:  # outside the state: average near the reference only
-                    w = w[np.abs(w - refs[h]) <= max(1, o.end - o.start)]
-                configs[h], frames[h] = _average_configuration(X, h, w, refs[h], params.k, params, counter)
-            ref = refs[ha]
-            notes.append(
-                f"two-hand state {i} (frames {o.start}..{o.end - 1}): no frame shows both hands with three diodes; "
-                f"references {refs[ha]} ({HANDS[ha]}) and {refs[hb]} ({HANDS[hb]}), the object taken as still between them"
+
+def _key_state(rec: Recording, X, timeline: Timeline, i: int, params: SVDParams, counter: _Counter,
+               notes: list[str]) -> _Key:
+    """Eq. 8 in two-hand state ``i``: both hands' k best-seen configurations averaged onto one reference frame
+    common to both (or, when no frame shows both, onto a reference of each, :func:`_split_references`)."""
+    o = timeline.overlaps[i]
+    ha, hb = timeline.grasps[i].hand, timeline.grasps[i + 1].hand
+    window = np.arange(o.start, o.end)
+    ref = _choose_ref(X, (ha, hb), window, params, counter)
+    if ref is None:
+        return _split_references(rec, X, timeline, i, params, counter, notes)
+    configs, frames, refs = {}, {}, {}
+    for h in (ha, hb):
+        refs[h] = ref
+        configs[h], frames[h] = _average_configuration(X, h, window, ref, params.k, params, counter)
+    return _Key(f"two-hand state {i}", ref, configs, frames, refs=refs)
+
+
+def _split_references(rec: Recording, X, timeline: Timeline, i: int, params: SVDParams, counter: _Counter,
+                      notes: list[str]) -> _Key:
+    """Eq. 8 when no frame of two-hand state ``i`` shows both hands fittably: each hand gets its own reference (in
+    the state if it can, else in the rest of its grasp), the two as close in time as possible, and the object is
+    taken as still between them (what the paper's separate averaging assumes everywhere)."""
+    o = timeline.overlaps[i]
+    ha, hb = timeline.grasps[i].hand, timeline.grasps[i + 1].hand
+    window = np.arange(o.start, o.end)
+    cands, windows = {}, {}
+    for h, g in ((ha, timeline.grasps[i]), (hb, timeline.grasps[i + 1])):
+        okw = _self_ok(X[window, h], params, counter)
+        if okw.any():
+            cands[h], windows[h] = window[okw], window
+            continue
+        gframes = np.arange(g.start, g.end)
+        okg = _self_ok(X[gframes, h], params, counter)
+        if not okg.any():
+            raise EstimationError(
+                f"two-hand state {i} (frames {o.start}..{o.end - 1}, t={rec.t[o.start]:.3f}.."
+                f"{rec.t[o.end - 1]:.3f} s): the {HANDS[h]} hand of {_grasp_desc(rec, g)} never shows three "
+                "non-collinear rigid diodes in the whole grasp, so its key configuration (eq. 8) cannot be "
+                "formed; the SVD method cannot chain through this handover (try the graph method)"
             )
-            still = abs(float(rec.t[refs[hb]] - rec.t[refs[ha]]))
-            if still > STILL_WARN_S:
-                warnings.warn(
-                    f"{rec.meta.get('source', '') or 'recording'}: two-hand state {i} (t={rec.t[o.start]:.3f}..{rec.t[o.end - 1]:.3f} s): no frame "
-                    f"shows three diodes of both hands, so the baseline takes the object as still for {still:.3f} s "
-                    f"(frames {min(refs[ha], refs[hb])}..{max(refs[ha], refs[hb])}); the poses after it carry whatever "
-                    "the object turned meanwhile", SVDWarning, stacklevel=3)
-        keys.append(_Key(f"two-hand state {i}", ref, configs, frames, refs=refs))
+        cands[h], windows[h] = gframes[okg], gframes
+    refs = dict(zip((ha, hb), _closest_pair(cands[ha], cands[hb])))
+    configs, frames = {}, {}
+    for h in (ha, hb):
+        w = windows[h]
+        if w is not window:  # outside the state: average near the reference only
+            w = w[np.abs(w - refs[h]) <= max(1, o.end - o.start)]
+        configs[h], frames[h] = _average_configuration(X, h, w, refs[h], params.k, params, counter)
+    notes.append(
+        f"two-hand state {i} (frames {o.start}..{o.end - 1}): no frame shows both hands with three diodes; "
+        f"references {refs[ha]} ({HANDS[ha]}) and {refs[hb]} ({HANDS[hb]}), the object taken as still between them"
+    )
+    still = abs(float(rec.t[refs[hb]] - rec.t[refs[ha]]))
+    if still > STILL_WARN_S:
+        warnings.warn(
+            f"{source_of(rec)}: two-hand state {i} (t={rec.t[o.start]:.3f}..{rec.t[o.end - 1]:.3f} s): no frame "
+            f"shows three diodes of both hands, so the baseline takes the object as still for {still:.3f} s "
+            f"(frames {min(refs[ha], refs[hb])}..{max(refs[ha], refs[hb])}); the poses after it carry whatever "
+            "the object turned meanwhile", SVDWarning, stacklevel=5)
+    return _Key(f"two-hand state {i}", refs[ha], configs, frames, refs=refs)
 
-    # -- chaining (eqs. 6-7) with inter-hand transformations (eq. 9) ----------------------------------------
+
+def _chain(rec: Recording, X, timeline: Timeline, anchor: _Key, keys: list[_Key], params: SVDParams,
+           counter: _Counter, notes: list[str]):
+    """Chaining (eqs. 6-7): ``world_T_object(r_i) = T_i · world_T_object(r_{i-1})`` with each ``T_i`` the motion
+    of grasp ``i``'s hand between consecutive key states, from intermediate configurations (eq. 9), the direct
+    fit (eq. 4), or (``params.relay``) the hand tracked frame to frame. Sets each key's ``world_T_object``;
+    returns the intermediate frames used per transition and the relayed transitions."""
+    grasps, overlaps = timeline.grasps, timeline.overlaps
     intermediates: list[list[int]] = []
     relays: list[dict] = []
     prev = anchor
@@ -518,12 +549,10 @@ def estimate_svd(
         src_cfg, dst_cfg = prev.configs[h], key.configs[h]
         src_ref, dst_ref = prev.refs[h], key.refs[h]
         lo = (src_ref + 1) if i == 0 else overlaps[i - 1].end
-        hi = overlaps[i].start
-        window = np.arange(max(lo, src_ref + 1), min(hi, dst_ref))
+        window = np.arange(max(lo, src_ref + 1), min(overlaps[i].start, dst_ref))
         if window.size == 0:  # no one-hand period: any frame strictly between the two references
             window = np.arange(src_ref + 1, dst_ref)
-        about = np.nanmean(src_cfg, axis=0)
-        T, used = _transition(X, h, src_cfg, dst_cfg, window, params.m, params, counter, about)
+        T, used = _transition(X, h, src_cfg, dst_cfg, window, params.m, params, counter, np.nanmean(src_cfg, axis=0))
         if T is None and params.relay:
             T, n_fit, n_carried = _relay(X, h, src_cfg, src_ref, dst_cfg, dst_ref, params, counter)
             relays.append({"transition": i, "grasp": g.index, "frames_fitted": n_fit, "frames_carried": n_carried})
@@ -543,43 +572,57 @@ def estimate_svd(
         key.world_T_object = T @ prev.world_T_object
         intermediates.append(used)
         prev = key
+    return intermediates, relays
 
-    # -- a pose for every held frame -------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class _FramePoses:
+    """A pose for every held frame (step 5 of the module docstring)."""
+
+    frames: np.ndarray       # [N] recording frames
+    poses: np.ndarray        # [N, 4, 4] world_T_object
+    valid: np.ndarray        # [N] bool: fitted (not carried)
+    carried: np.ndarray      # local indices of the frames that carry the last pose
+    sq_sum: float            # sum of squared fit residuals [m²]
+    n_following: int         # frames fitted onto the following key instead
+
+
+def _frame_poses(X, timeline: Timeline, anchor: _Key, keys: list[_Key], params: SVDParams,
+                 counter: _Counter) -> _FramePoses:
+    """Every held frame's pose: the LS fit (eq. 4) of the holding hand onto its key configuration, composed with
+    that key's chained pose (or the following key's where the preceding one shares too few diodes); frames
+    without a fit carry the last pose (the gauge before the first)."""
+    grasps, overlaps = timeline.grasps, timeline.overlaps
+    s0, end = grasps[0].start, grasps[-1].end
     frames = np.arange(s0, end)
     N = frames.size
     poses = np.tile(np.eye(4), (N, 1, 1))
     valid = np.zeros(N, bool)
     sq_sum = 0.0
-    segments = []  # (start, stop, hand, keys to fit onto: the preceding one, then the following one)
+    n_following = 0
     bounds = [s0] + [o.start for o in overlaps] + [end]
     seg_keys = [anchor] + keys
-    n_following = 0
     for j in range(len(seg_keys)):
         lo, hi = bounds[j], bounds[j + 1]
         if hi <= lo:
             continue
         h = grasps[j].hand
-        cands = [seg_keys[j]] + ([keys[j]] if j < len(keys) else [])
-        segments.append((lo, hi, h, cands))
-    for lo, hi, h, cands in segments:
         idx = np.arange(lo, hi) - s0
         todo = np.ones(hi - lo, bool)
-        for c, key in enumerate(cands):
+        for c, key in enumerate([seg_keys[j]] + ([keys[j]] if j < len(keys) else [])):
             if not todo.any():
                 break
             cfg = key.configs[h]
             rows = np.flatnonzero(todo)
             M, status = _fit(cfg[None], X[lo + rows, h], params, counter)
             ok = status == FIT_OK
-            P = M[ok] @ key.world_T_object
-            poses[idx[rows[ok]]] = P
+            poses[idx[rows[ok]]] = M[ok] @ key.world_T_object
             valid[idx[rows[ok]]] = True
             todo[rows[ok]] = False
             if c > 0:
                 n_following += int(ok.sum())
             r = transform_points(M[ok], np.broadcast_to(cfg, (int(ok.sum()),) + cfg.shape)) - X[lo + rows[ok], h]
             sq_sum += float(np.nansum(r * r))
-    # frames without a fit carry the last pose (the gauge before the first)
     carried = np.flatnonzero(~valid)
     if carried.size:
         last = np.maximum.accumulate(np.where(valid, np.arange(N), -1))
@@ -587,72 +630,37 @@ def estimate_svd(
         poses[has & ~valid] = poses[last[has & ~valid]]
         poses[~has] = np.eye(4)
     poses[0] = np.eye(4)  # the gauge: the object frame is the world frame at the first held frame
-    carried_ranges = _ranges(frames[carried])
+    return _FramePoses(frames, poses, valid, carried, sq_sum, n_following)
 
-    # -- grasps: configurations, atoms, contact points ----------------------------------------------------------
-    inv_poses = inverse_pose(poses)
+
+def _grasp_estimates(rec: Recording, timeline: Timeline, wrist, anchor: _Key, anchor_grasp_cfg, keys: list[_Key],
+                     fp: _FramePoses, offsets) -> list[GraspEstimate]:
+    """Each grasp's configuration in the object frame, its atom and contact points (eq. 5, Section III-B.3): the
+    configuration averaged in the grasp's closing two-hand state (the last grasp: its opening one) brought back by
+    that key's pose; the wrist row is the wrist's mean over the grasp in the object frame."""
+    s0 = timeline.grasps[0].start
+    inv_poses = inverse_pose(fp.poses)
     estimates = []
-    for gi, g in enumerate(grasps):
-        if not overlaps:
-            cfg, used = anchor_grasp_cfg
+    for gi, g in enumerate(timeline.grasps):
+        if not keys:
+            cfg, _ = anchor_grasp_cfg
             W = anchor.world_T_object
         else:
             key = keys[gi] if gi < len(keys) else keys[-1]
-            cfg, used = key.configs[g.hand], key.frames[g.hand]
-            W = key.world_T_object
+            cfg, W = key.configs[g.hand], key.world_T_object
         diodes_object = np.full((len(DIODE_ROLES), 3), np.nan)
         diodes_object[list(RIGID_ROLES)] = transform_points(inverse_pose(W), cfg)
         gframes = np.arange(g.start, g.end)
         wv = wrist[gframes, g.hand]
-        sel = np.isfinite(wv[:, 0]) & valid[gframes - s0]
+        sel = np.isfinite(wv[:, 0]) & fp.valid[gframes - s0]
         if sel.any():
-            wo = np.einsum("nij,nj->ni", inv_poses[gframes[sel] - s0, :3, :3], wv[sel]) + inv_poses[gframes[sel] - s0, :3, 3]
-            diodes_object[WRIST] = wo.mean(axis=0)
-        contacts = contact_points(diodes_object[:5], g.finger_mask, offsets[g.hand])
-        estimates.append(GraspEstimate(
-            id=gi, hand=g.hand, start=g.start, end=g.end, t_start=float(rec.t[g.start]), t_end=float(rec.t[g.end - 1]),
-            fingers=g.fingers, diodes_object=diodes_object, contacts=contacts,
-        ))
-
-    seconds = time.perf_counter() - t_start
-    extra = {
-        "fits": counter.fits,
-        "final_error_is": "0.5 * sum of squared per-frame LS fit residuals in m^2 (unweighted)",
-        "carried_frames": int(carried.size),
-        "frames_fitted_to_following_key": n_following,
-        "carried_ranges": carried_ranges[:50],
-        "anchor_frame": a0,
-        "key_frames": [k.ref for k in keys],
-        "key_reference_frames": [{HANDS[h]: int(r) for h, r in k.refs.items()} for k in keys],
-        "key_configurations": [{HANDS[h]: list(map(int, f)) for h, f in k.frames.items()} for k in keys],
-        "intermediate_frames": intermediates,
-        "relayed_transitions": relays,
-        "filled_samples_ignored": n_filled_masked,
-        "notes": notes,
-    }
-    meta = {
-        "estimator": "svd",
-        "object_frame": "world frame at the first held frame",
-        "params": dataclasses.asdict(params),
-        "uses_filled_samples": bool(params.use_filled),
-    }
-    return ObjectModel(
-        method="svd",
-        frames=frames,
-        t=rec.t[frames],
-        world_T_object=poses,
-        covariance=None,
-        grasps=tuple(estimates),
-        solver=SolverReport(iterations=0, final_error=0.5 * sq_sum, seconds=seconds, converged=True, extra=extra),
-        meta=meta,
-    )
+            diodes_object[WRIST] = wrist_in_object(inv_poses[gframes[sel] - s0], wv[sel])
+        estimates.append(grasp_estimate(rec, gi, g, diodes_object, offsets[g.hand]))
+    return estimates
 
 
 def _ranges(idx: np.ndarray) -> list[list[int]]:
     """Sorted frame indices as half-open ``[start, end)`` runs."""
-    if idx.size == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(idx) > 1)
-    starts = np.r_[idx[0], idx[breaks + 1]]
-    stops = np.r_[idx[breaks], idx[-1]] + 1
-    return [[int(a), int(b)] for a, b in zip(starts, stops)]
+    m = np.zeros(int(idx[-1]) + 2 if idx.size else 0, bool)
+    m[idx] = True
+    return [[int(a), int(b)] for a, b in zip(*runs(m))]

@@ -1,0 +1,342 @@
+"""The graph estimator's parameters, in groups (:class:`GraphParams`), and its warning class.
+
+Every group is a frozen dataclass that checks itself on construction (:class:`~dualgrasp_fg.errors.EstimationError`
+naming the field, what it must be and what came). SI units throughout: metres, seconds, radians.
+
+>>> GraphParams(noise=NoiseParams(sigma=4e-4))                      # doctest: +SKIP
+>>> GraphParams().with_(sigma=4e-4, drift=True)                     # the same by the flat names, doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal
+
+import numpy as np
+
+from ..calibration import CONTACT_DIRECTION_STD
+from ..errors import EstimationError
+
+__all__ = ["GraphWarning", "NoiseParams", "MotionParams", "DriftParams", "SolverParams", "HandoverParams",
+           "ContactUncertainty", "GraphParams"]
+
+DriftModel = Literal["ou", "brownian"]
+WeakHandoverPolicy = Literal["error", "longest", "bridge"]
+
+
+class GraphWarning(UserWarning):
+    """A part of the graph is only weakly constrained (frames bridged by the motion prior alone, ...)."""
+
+
+def _positive(group: str, name: str, v) -> None:
+    if not (np.isfinite(v) and v > 0):
+        raise EstimationError(f"{group}.{name} must be a positive number, got {v!r}")
+
+
+def _at_least(group: str, name: str, v, low: int) -> None:
+    if int(v) < low:
+        raise EstimationError(f"{group}.{name} must be >= {low}, got {v!r}")
+
+
+def _non_negative(group: str, name: str, v, unit: str) -> None:
+    if not (np.isfinite(v) and v >= 0):
+        raise EstimationError(f"{group}.{name} must be >= 0 {unit}, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseParams:
+    """The sightings' noise model.
+
+    Attributes
+    ----------
+    sigma : float
+        Standard deviation of a diode sighting per axis [m] (the mocap noise).
+    robust_k : float or None
+        Huber threshold on the whitened 3-D distance ``|z - ẑ| / sigma`` (None: plain least squares). 3.0 keeps
+        97 % of Gaussian sightings in the quadratic region (chi with 3 dof), so the covariances stay honest.
+    outlier_gate : float or None
+        After the first (loose) convergence, sightings farther than this many sigmas, and more than three times
+        the median distance of their hand's sightings in that frame, are rejected (None: never).
+    """
+
+    sigma: float = 0.5e-3
+    robust_k: float | None = 3.0
+    outlier_gate: float | None = 8.0
+
+    def __post_init__(self) -> None:
+        _positive("NoiseParams", "sigma", self.sigma)
+        if self.robust_k is not None:
+            _positive("NoiseParams", "robust_k", self.robust_k)
+        if self.outlier_gate is not None:
+            _positive("NoiseParams", "outlier_gate", self.outlier_gate)
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionParams:
+    """The constant-velocity (white-noise-on-acceleration) motion prior.
+
+    Attributes
+    ----------
+    accel_psd : (2,) floats
+        ``Qc``: power spectral densities of the white-noise angular acceleration [rad²/s³] and linear
+        acceleration [m²/s³] (GTSAM order: rotation, then translation). Larger is weaker.
+    """
+
+    accel_psd: tuple[float, float] = (400.0, 20.0)
+
+    def __post_init__(self) -> None:
+        if len(self.accel_psd) != 2:
+            raise EstimationError(f"MotionParams.accel_psd must be (rotation, translation), got {self.accel_psd!r}")
+        for v in self.accel_psd:
+            _positive("MotionParams", "accel_psd", v)
+        object.__setattr__(self, "accel_psd", tuple(float(v) for v in self.accel_psd))
+
+
+@dataclasses.dataclass(frozen=True)
+class DriftParams:
+    """The hand's slow drift inside a grasp (Section III-B): a wobble about the grasp's squeeze axis on knots.
+
+    Attributes
+    ----------
+    enabled : bool
+        Model the drift; False (default): each grasp's diode set is rigid (the paper's assumption A2). Off by
+        default because the knots also fit the slowly varying (time-correlated) mocap error, which the white
+        sighting model over-counts, and carry it through the handovers; it also doubles the solve time. Turn it
+        on where the hands visibly wobble and the mocap error is close to white.
+    interval : float
+        Seconds between drift knots.
+    model : {"ou", "brownian"}
+        The drift's prior between knots. ``"ou"`` (default): a bounded, mean-reverting wobble about the grasp's
+        start configuration (a firm grip has an elastic equilibrium), the Ornstein-Uhlenbeck process sampled at
+        the knots, AR(1): ``theta_{k+1} = a theta_k + w``, ``a = exp(-dt / tau)``,
+        ``var(w) = amplitude² (1 - a²)``, ``theta_0 = 0``. ``"brownian"``: the random walk
+        ``theta_{k+1} - theta_k ~ N(0, rate² dt)``.
+    amplitude : float
+        Stationary standard deviation of the OU drift angle [rad]. Default 0.0076: 0.8 mm at the back of the
+        hand over a lever of 0.105 m (the simulator's default ``hand_drift``).
+    tau : float
+        Time constant of the OU drift [s] (the simulator's default ``hand_drift_tau``).
+    rate : float
+        Random-walk intensity of the drift angle [rad/√s] (``model="brownian"``): 0.8 mm/√s at the back of the
+        hand over a lever of 0.105 m.
+    """
+
+    enabled: bool = False
+    interval: float = 0.25
+    model: DriftModel = "ou"
+    amplitude: float = 0.0076
+    tau: float = 0.5
+    rate: float = 0.0076
+
+    def __post_init__(self) -> None:
+        for name in ("rate", "amplitude", "tau"):
+            _positive("DriftParams", name, getattr(self, name))
+        if self.model not in ("ou", "brownian"):
+            raise EstimationError(f"DriftParams.model must be 'ou' or 'brownian', got {self.model!r}")
+        _positive("DriftParams", "interval", self.interval)
+
+    @property
+    def sigma(self) -> float:
+        """The prior's scale: ``amplitude`` [rad] for ``"ou"``, ``rate`` [rad/√s] for ``"brownian"``."""
+        return float(self.amplitude if self.model == "ou" else self.rate)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverParams:
+    """The Gauss-Newton solve and what it computes.
+
+    Attributes
+    ----------
+    max_iterations : int
+        Gauss-Newton iterations at most per phase (before the outlier gate: at most ``gate_after``; after it).
+        A well-linked recording converges in a few; a handover the motion prior alone bridges can take tens,
+        hence the default of 100. Stopping short is reported as a :class:`GraphWarning` and
+        ``solver.converged = False``.
+    rel_tol : float
+        Convergence: relative decrease of the cost below this (the decrease an accepted step achieved, or the
+        one the Gauss-Newton model predicts for the next step).
+    gate_tol : float
+        The outlier gate is applied once the relative decrease is below this (a loose first convergence: the
+        residuals are then within a fraction of a sigma of their final values); the solve then continues to
+        ``rel_tol`` without the rejected sightings.
+    gate_after : int
+        ... or after at most this many Gauss-Newton iterations, whichever comes first (the first steps carry the
+        poses to within a fraction of the gate of their final values; outliers are tens of sigmas off).
+    max_piece : int
+        Longest run of frames eliminated as one banded block (a separator pair is put every ``max_piece``).
+    min_sightings : int
+        A diode of a grasp becomes a variable when it is seen at least this often during the grasp.
+    frame_covariances : bool
+        Compute the marginal covariance of every frame's pose (slower); otherwise only the final pose's.
+    centre : bool
+        Solve in a world shifted to the object (the rigid diodes' centroid at the first held frame) and map the
+        result back, so that the model does not depend on where the mocap origin is (the motion prior is on
+        body twists, whose translational part depends on the frame origin). False solves in the recording's
+        world as it is (the live estimator's model).
+    """
+
+    max_iterations: int = 100
+    rel_tol: float = 1e-6
+    gate_tol: float = 1e-4
+    gate_after: int = 2
+    max_piece: int = 480
+    min_sightings: int = 3
+    frame_covariances: bool = False
+    centre: bool = True
+
+    def __post_init__(self) -> None:
+        _at_least("SolverParams", "min_sightings", self.min_sightings, 1)
+        _at_least("SolverParams", "max_piece", self.max_piece, 4)
+        _at_least("SolverParams", "max_iterations", self.max_iterations, 1)
+        _positive("SolverParams", "rel_tol", self.rel_tol)
+        _positive("SolverParams", "gate_tol", self.gate_tol)
+        _at_least("SolverParams", "gate_after", self.gate_after, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class HandoverParams:
+    """What the graph does where only the motion prior carries the object frame.
+
+    Attributes
+    ----------
+    max_bridge : float
+        Warn (:class:`GraphWarning`) when the motion prior alone carries the pose for longer than this [s].
+    min_spread : float
+        Metres: diodes spread less than this across the line that fits them best do not fix the rotation about
+        it (:func:`~dualgrasp_fg.estimate.graph.pinned_frames`); stretches without such a set longer than
+        ``max_bridge`` are warned about.
+    max_handover_gap : float
+        Seconds. A *weak handover* is one in which no frame shows three rigid diodes of both hands, so that only
+        the motion prior ties the new grasp's diode set to the object frame, across the time between the last
+        frame the old hand pins and the first the new hand shows
+        (:func:`~dualgrasp_fg.estimate.graph.weak_handovers`). Across a few tenths of a second the prior lets the
+        object turn tens of degrees at almost no cost while its linearised covariance claims a few. Up to this
+        gap the prior bridges it, with a warning; beyond it, ``on_weak_handover`` decides.
+    on_weak_handover : {"error", "longest", "bridge"}
+        ``"error"`` (default) raises an EstimationError naming the handover; ``"longest"`` solves the longest run
+        of grasps linked by sound handovers, cut at its ends where the hand there stops showing three diodes,
+        and warns which grasps were left out; ``"bridge"`` lets the prior bridge it anyway, with a warning.
+    """
+
+    max_bridge: float = 0.5
+    min_spread: float = 5e-3
+    max_handover_gap: float = 0.1
+    on_weak_handover: WeakHandoverPolicy = "error"
+
+    def __post_init__(self) -> None:
+        _positive("HandoverParams", "max_bridge", self.max_bridge)
+        _non_negative("HandoverParams", "min_spread", self.min_spread, "metres")
+        _non_negative("HandoverParams", "max_handover_gap", self.max_handover_gap, "seconds")
+        if self.on_weak_handover not in ("error", "longest", "bridge"):
+            raise EstimationError("HandoverParams.on_weak_handover must be 'error', 'longest' or 'bridge', got "
+                                  f"{self.on_weak_handover!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactUncertainty:
+    """The contact rule's own error (:func:`dualgrasp_fg.calibration.contact_model_covariance`), added to the
+    contact covariances propagated from the diode sets.
+
+    Attributes
+    ----------
+    direction_std : float
+        Angular uncertainty [rad] of the pad direction.
+    offset_std : float, [2, 5] nested sequences or None
+        Offset uncertainty [m]: one value, or one per finger (hand x thumb..little; ``pipeline.reconstruct``
+        passes the calibration session's own), or None: the rule of
+        :func:`dualgrasp_fg.estimate._common.offset_std` (the default offsets' uncertainty when the offsets are
+        the defaults, that of calibrated offsets otherwise). Stored as nested tuples (hashable, JSON-ready).
+    """
+
+    direction_std: float = CONTACT_DIRECTION_STD
+    offset_std: float | tuple | None = None
+
+    def __post_init__(self) -> None:
+        _non_negative("ContactUncertainty", "direction_std", self.direction_std, "radians")
+        if self.offset_std is None:
+            return
+        try:
+            a = np.broadcast_to(np.asarray(self.offset_std, float), (2, 5))
+        except (TypeError, ValueError):
+            raise EstimationError("ContactUncertainty.offset_std must be one number or [2, 5] (hand x finger) "
+                                  f"metres, got {self.offset_std!r}") from None
+        if not np.all(np.isfinite(a) & (a >= 0)):
+            raise EstimationError(f"ContactUncertainty.offset_std must be finite and >= 0 metres, got {self.offset_std!r}")
+        if isinstance(self.offset_std, (list, np.ndarray)):
+            object.__setattr__(self, "offset_std", tuple(tuple(float(x) for x in row) for row in np.asarray(a)))
+
+
+#: the flat names of :meth:`GraphParams.with_`: name -> (group, field)
+FLAT_NAMES: dict[str, tuple[str, str]] = {
+    "sigma": ("noise", "sigma"), "robust_k": ("noise", "robust_k"), "outlier_gate": ("noise", "outlier_gate"),
+    "accel_psd": ("motion", "accel_psd"),
+    "drift": ("drift", "enabled"), "drift_interval": ("drift", "interval"), "drift_model": ("drift", "model"),
+    "drift_amplitude": ("drift", "amplitude"), "drift_tau": ("drift", "tau"), "drift_rate": ("drift", "rate"),
+    **{k: ("solver", k) for k in ("max_iterations", "rel_tol", "gate_tol", "gate_after", "max_piece",
+                                  "min_sightings", "frame_covariances", "centre")},
+    **{k: ("handover", k) for k in ("max_bridge", "min_spread", "max_handover_gap", "on_weak_handover")},
+    "contact_direction_std": ("contacts", "direction_std"), "offset_std": ("contacts", "offset_std"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class GraphParams:
+    """Parameters of the graph estimator, in groups (SI units; each group documents its fields).
+
+    Attributes
+    ----------
+    noise : NoiseParams
+        The sightings' noise: ``sigma`` [m], the Huber ``robust_k`` and the ``outlier_gate`` [sigmas].
+    motion : MotionParams
+        The constant-velocity prior's ``accel_psd`` [rad²/s³, m²/s³].
+    drift : DriftParams
+        The hand's drift inside a grasp (off by default).
+    solver : SolverParams
+        Iterations, tolerances, the outlier gate's timing, the banded pieces, what is computed.
+    handover : HandoverParams
+        Warnings and the policy where only the motion prior carries the object frame.
+    contacts : ContactUncertainty
+        The contact rule's own error.
+    gauge_sigma : float
+        Standard deviation of the gauge prior in ``build_gtsam_graph`` [rad and m] (the batch solve fixes the
+        gauge exactly).
+
+    ``dataclasses.replace(params, noise=NoiseParams(sigma=1e-3))`` changes a group; :meth:`with_` changes fields
+    by their flat names (:data:`FLAT_NAMES`, e.g. ``sigma``, ``drift``, ``on_weak_handover``).
+    """
+
+    noise: NoiseParams = dataclasses.field(default_factory=NoiseParams)
+    motion: MotionParams = dataclasses.field(default_factory=MotionParams)
+    drift: DriftParams = dataclasses.field(default_factory=DriftParams)
+    solver: SolverParams = dataclasses.field(default_factory=SolverParams)
+    handover: HandoverParams = dataclasses.field(default_factory=HandoverParams)
+    contacts: ContactUncertainty = dataclasses.field(default_factory=ContactUncertainty)
+    gauge_sigma: float = 1e-9
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            want = f.default_factory if f.default_factory is not dataclasses.MISSING else None
+            if isinstance(want, type) and not isinstance(v, want):
+                raise EstimationError(f"GraphParams.{f.name} must be a {want.__name__}, got {v!r} (the fields are "
+                                      "grouped: e.g. GraphParams(noise=NoiseParams(sigma=4e-4)), or "
+                                      "GraphParams().with_(sigma=4e-4))")
+        _positive("GraphParams", "gauge_sigma", self.gauge_sigma)
+
+    def with_(self, **changes: Any) -> "GraphParams":
+        """A copy with fields changed by their flat names (:data:`FLAT_NAMES`; ``gauge_sigma`` and the group
+        names themselves too): ``GraphParams().with_(sigma=4e-4, drift=True)``."""
+        groups: dict[str, dict[str, Any]] = {}
+        top: dict[str, Any] = {}
+        for name, v in changes.items():
+            if name in FLAT_NAMES:
+                g, f = FLAT_NAMES[name]
+                groups.setdefault(g, {})[f] = v
+            elif name in {f.name for f in dataclasses.fields(self)}:
+                top[name] = v
+            else:
+                raise EstimationError(f"GraphParams has no parameter {name!r}; the flat names are "
+                                      f"{', '.join(sorted(FLAT_NAMES))}")
+        for g, fields in groups.items():
+            top[g] = dataclasses.replace(top.get(g, getattr(self, g)), **fields)
+        return dataclasses.replace(self, **top)
