@@ -405,14 +405,14 @@ def test_ou_drift_prior_is_the_exact_ar1_discretisation():
     assert f.error(v) == pytest.approx(0.5 * ((0.1 - 0.8 * 0.3) / 0.01) ** 2)
     J = f.linearize(v).jacobian()[0]
     np.testing.assert_allclose(J, np.array([[-0.8, 1.0]]) / 0.01)
-    with pytest.raises(EstimationError, match="drift_model"):
+    with pytest.raises(EstimationError, match="DriftParams.model must be"):
         GraphParams(drift=DriftParams(model="spline"))
 
 
 def test_initial_guess_drops_spiking_fits():
     """A few consecutive per-frame fits thrown far off (a swapped diode on a three-diode frame) are detected by
     the median of their neighbours and replaced by interpolation; a smooth fast motion is not flagged."""
-    from dualgrasp_fg.estimate.graph import _spikes
+    from dualgrasp_fg.estimate._graph_problem import _spikes
 
     n = 400
     t = np.arange(n) / 480.0
@@ -491,7 +491,7 @@ def test_frame_covariances_match_final_and_grow_in_gaps():
     p_all = GraphParams(noise=NoiseParams(sigma=1e-3), solver=SolverParams(frame_covariances=True, max_piece=20), handover=HandoverParams(max_bridge=0.2))
     with pytest.warns(GraphWarning, match="fewer than three diodes"):
         m = estimate_graph(rec, tl, OFFSETS, p_all)
-    m1 = estimate_graph(rec, tl, OFFSETS, dataclasses.replace(p_all, frame_covariances=False, max_bridge=5.0))
+    m1 = estimate_graph(rec, tl, OFFSETS, p_all.with_(frame_covariances=False, max_bridge=5.0))
     np.testing.assert_allclose(m.final_covariance, m1.final_covariance, rtol=1e-8)
     c = m.covariance
     assert np.all(np.isfinite(c))
