@@ -365,7 +365,7 @@ def contact_thresholds(rec_or_fsr, params: ContactParams | None = None, rate: fl
         off = on.copy()
     if off is not None and on is None:
         on = off.copy()
-    if on is not None:
+    if on is not None and off is not None:
         if np.any(off > on):
             h, f = np.argwhere(off > on)[0]
             raise TimelineError(f"{src}: FSR channel {_channel_name(layout, h, f)}: off_threshold {off[h, f]} is above "

@@ -70,7 +70,7 @@ def pinned_frames(rec: Recording, timeline: Timeline, filled=None, min_spread: f
     seen only beside a row (a thumb that appears once the back of the hand has gone out of view) has no place
     in the grasp but the one those same frames give it, so it cannot fix their rotation.
     """
-    return _pinned_by_hand(rec, timeline, filled, min_spread).any(axis=1)
+    return np.asarray(_pinned_by_hand(rec, timeline, filled, min_spread).any(axis=1))
 
 
 def _pinned_by_hand(rec: Recording, timeline: Timeline, filled, min_spread: float) -> np.ndarray:
@@ -200,13 +200,13 @@ def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, pinned: np.ndar
         g = grasps[-1]
         ok = np.flatnonzero(pinned[g.start:g.end, g.hand])
         grasps[-1] = dataclasses.replace(g, end=g.start + int(ok[-1]) + 1)
-    grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(grasps))
-    overlaps = overlaps_of(grasps)
+    renumbered = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(grasps))
+    overlaps = overlaps_of(renumbered)
     held = np.zeros_like(np.asarray(timeline.held))
-    held[grasps[0].start:max(g.end for g in grasps)] = True
+    held[renumbered[0].start:max(g.end for g in renumbered)] = True
     left = [dataclasses.replace(g, index=-1) for k, g in enumerate(timeline.grasps) if not a <= k < b]
     dropped = tuple(sorted((*timeline.dropped, *left), key=lambda g: (g.start, g.hand)))
-    return dataclasses.replace(timeline, grasps=grasps, overlaps=overlaps, held=held,
+    return dataclasses.replace(timeline, grasps=renumbered, overlaps=overlaps, held=held,
                                problems=(*timeline.problems, note), dropped=dropped)
 
 

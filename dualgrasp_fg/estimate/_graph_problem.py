@@ -117,7 +117,8 @@ def _shape_variables(counts: np.ndarray, min_sightings: int):
     """``(shape_index [G, 8], var_g, var_d)``: a variable for each diode of a grasp seen ``min_sightings`` times."""
     G = counts.shape[0]
     shape_index = np.full((G, 8), -1, dtype=np.int64)
-    var_g, var_d = [], []
+    var_g: list[int] = []
+    var_d: list[int] = []
     for gi in range(G):
         for d in range(8):
             if counts[gi, d] >= min_sightings:

@@ -82,29 +82,20 @@ import dataclasses
 import time
 import warnings
 from collections.abc import Sequence
-from typing import Any, TypedDict
+from typing import Any
 
 import numpy as np
 
 from ..errors import EstimationError
-from ..layout import RIGID_ROLES, WRIST
-from ..model import GraspEstimate, ObjectModel, SolverReport
+from ..layout import RIGID_ROLES
+from ..model import ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
 from . import _graph_core as core
-from ._common import (
-    CALIBRATED_OFFSET_STD,
-    contacts_with_covariance,
-    grasp_estimate,
-    offset_std,
-    pivots,
-    shift_model,
-    source_of,
-    validate_inputs,
-    wrist_in_object,
-)
+from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-exported (the offset_std rule)
+from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
+from ._common import shift_model, source_of, validate_inputs
 from ._graph_checks import bridge_warnings, pinned_frames, row_warnings, weak_handover_policy, weak_handovers
-from ._graph_lie import pose_inv
 from ._graph_params import (
     ContactUncertainty,
     DriftParams,
@@ -115,7 +106,16 @@ from ._graph_params import (
     NoiseParams,
     SolverParams,
 )
-from ._graph_problem import build_problem, check_diode_counts, diode_counts, held_diodes, initial_guess, robust_center
+from ._graph_problem import build_problem, check_diode_counts, diode_counts, initial_guess, robust_center
+from ._graph_report import (
+    SIGMA_WARN_RATIO,
+    GraphExtra,
+    covariances,
+    grasp_models,
+    noise_message,
+    report_extra,
+    sigma_hat,
+)
 
 __all__ = [
     "GraphParams",
@@ -137,12 +137,6 @@ __all__ = [
     "drift_factor",
 ]
 
-# re-exported for the callers that import them from here (the live estimator, the gtsam oracle below)
-_SHARED = (CALIBRATED_OFFSET_STD, pivots, shift_model, build_problem, initial_guess)
-
-_CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
-#: warn when the sightings' robust scale at the solution exceeds GraphParams.noise.sigma by this factor
-SIGMA_WARN_RATIO = 1.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,31 +187,6 @@ class _Checks:
     solved_as: tuple[list[int], str] | None = None
     pinned: np.ndarray | None = None    # [T, 2] frames each hand fixes the rotation in (None: recompute)
     t_begin: float | None = None
-
-
-class GraphExtra(TypedDict):
-    """``ObjectModel.solver.extra`` of the graph estimator (the keys MODEL.json carries under ``solver``)."""
-
-    final_error_is: str
-    n_frames: int
-    n_sightings: int
-    n_rejected: int
-    n_downweighted: int
-    n_shape_variables: int
-    n_drift_knots: int
-    n_separator_frames: int
-    n_pieces: int
-    iterations_before_gate: int
-    iterations_after_gate: int
-    cost_terms: dict
-    sigma_hat_m: float
-    rms_residual_m: float
-    drift_angle_at_end_rad: list[float]
-    log: list[dict]
-    timings: dict[str, float]
-    warnings: list[str]
-    notes: list[str]
-    timeline_grasps: list[int]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -487,15 +456,15 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
               f"{last[-1].get('step_scale', 1.0):g}): the model is not a minimum of the graph's cost; look for the weak "
               "handovers or bridged stretches named above, or raise GraphParams.solver.max_iterations", warn_list)
     t3 = time.perf_counter()
-    cov, sigs = _covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
-    grasps = _grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
+    cov, sigs = covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
+    grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e, *_ = core.sighting_residuals(prob, res.state)
-    sigma_hat = _sigma_hat(prob, e, solve.rejected)
-    if sigma_hat > SIGMA_WARN_RATIO * params.noise.sigma:
-        _warn(_noise_message(rec, prob, e, sigma_hat, params, solve.n_rejected), warn_list)
+    s_hat = sigma_hat(prob, e, solve.rejected)
+    if s_hat > SIGMA_WARN_RATIO * params.noise.sigma:
+        _warn(noise_message(rec, prob, e, s_hat, params, solve.n_rejected), warn_list)
     notes = [checks.solved_as[1]] if checks.solved_as is not None else []
-    extra = _extra(prob, res, solve, e, sigma_hat, log, timings, warn_list, notes,
+    extra = report_extra(prob, res, solve, e, s_hat, log, timings, warn_list, notes,
                    list(checks.solved_as[0]) if checks.solved_as is not None else list(range(len(timeline.grasps))))
     meta = {
         "estimator": "graph",
@@ -529,115 +498,6 @@ def _setup(rec: Recording, timeline: Timeline, params: GraphParams, filled, init
     st = core.State(T=T0, P=P0, K=np.zeros(prob.n_knot))
     timings["build"] = time.perf_counter() - t1
     return prob, st
-
-
-def _covariances(prob, res: SolveResult, n_grasps: int, frame_covariances: bool):
-    """``(pose covariances [N, 6, 6], marginals)`` from the information at the solution: the final pose's (every
-    frame's with ``frame_covariances``, the gauge frame 0), and ``marginals[1 + g]`` the joint covariance of grasp
-    ``g``'s diode variables (``3 n x 3 n``, in diode order)."""
-    fact = res.fact
-    if fact is None:  # the last accepted step was not followed by a factorisation at the new state
-        _, _, fact = core.solve_step(prob, res.lin, keep=frame_covariances)
-    N = prob.N
-    nS = 6 * int(prob.sep.sum())
-    cov = np.full((N, 6, 6), np.nan)
-    cov[0] = 0.0
-    groups = [fact.red_index[N - 1] + np.arange(6)]
-    for gi in range(n_grasps):
-        vars_g = prob.shape_index[gi]
-        groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
-    sigs = core.reduced_marginals(fact, groups)
-    if frame_covariances:
-        cov = core.interior_frame_covariances(prob, fact, nS, res.lin)
-    else:
-        cov[N - 1] = sigs[0]
-    return cov, sigs
-
-
-def _grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, params: GraphParams,
-                  filled) -> list[GraspEstimate]:
-    """Each grasp's diode set with covariances, its wrist mean and its contact points with covariances."""
-    off_std = offset_std(offsets, params.contacts.offset_std)
-    Zall = held_diodes(rec, filled)
-    out = []
-    for gi, g in enumerate(timeline.grasps):
-        vars_g = prob.shape_index[gi]
-        ok = vars_g >= 0
-        Sig = sigs[1 + gi]
-        diodes = np.full((9, 3), np.nan)
-        dcov = np.full((9, 3, 3), np.nan)
-        diodes[:8][ok] = st.P[vars_g[ok]]
-        for j, d in enumerate(np.flatnonzero(ok)):
-            dcov[d] = Sig[3 * j:3 * j + 3, 3 * j:3 * j + 3]
-        fr = np.arange(g.start, g.end)
-        wv = Zall[fr, g.hand, WRIST]
-        sel = np.isfinite(wv[:, 0])
-        if sel.any():
-            diodes[WRIST] = wrist_in_object(pose_inv(st.T[fr[sel] - prob.f0]), wv[sel])
-        # the nails' joint covariance: their rows of the grasp's marginal (over its variables, in diode order)
-        pos = np.cumsum(ok) - 1
-        dofs = (3 * pos[np.flatnonzero(ok[:5])][:, None] + np.arange(3)[None, :]).ravel()
-        contacts, ccov = contacts_with_covariance(
-            diodes[:5], g.finger_mask, offsets[g.hand], Sig[np.ix_(dofs, dofs)], ok[:5],
-            offset_std_hand=off_std[g.hand], direction_std=params.contacts.direction_std)
-        out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
-                                  contact_cov=ccov))
-    return out
-
-
-def _sigma_hat(prob, e: np.ndarray, rejected) -> float:
-    """The sightings' own scale [m]: the median 3-D distance of the kept sightings over that of a chi with 3 dof,
-    corrected for the diode sets fitted to them (residuals shrink by ``sqrt(1 - unknowns / residuals)``). The
-    poses are not counted: at high rates the motion prior takes most of their freedom (with free poses, at low
-    rates and many diodes per frame, the estimate is then somewhat low)."""
-    kept = e if rejected is None else e[~rejected]
-    n_res, n_unk = 3 * kept.shape[0], 3 * prob.n_shape
-    if n_res <= n_unk:
-        return float("nan")
-    return float(np.median(np.linalg.norm(kept, axis=1)) / _CHI3_MEDIAN / np.sqrt(1.0 - n_unk / n_res))
-
-
-def _noise_message(rec: Recording, prob, e: np.ndarray, sigma_hat: float, params: GraphParams, n_rej: int) -> str:
-    u = np.linalg.norm(e, axis=1) / prob.sigma
-    sigma = params.noise.sigma
-    return (f"{source_of(rec)}: the sightings scatter about the solution like a per-axis sigma of "
-            f"{1e3 * sigma_hat:.2f} mm, {sigma_hat / sigma:.1f} times GraphParams.noise.sigma={1e3 * sigma:.2f} mm: "
-            f"the Huber loss down-weights {np.mean(u > (params.noise.robust_k or np.inf)):.0%} of them, the gate "
-            f"rejected {n_rej}, and the covariances assume the smaller noise (too small by about that factor in "
-            f"standard deviation). Give the mocap's noise: GraphParams(noise=NoiseParams(sigma={sigma_hat:.2g}))")
-
-
-def _extra(prob, res: SolveResult, solve: _GatedSolve, e: np.ndarray, sigma_hat: float, log: list, timings: dict,
-           warn_list: list[str], notes: list[str], timeline_grasps: list[int]) -> GraphExtra:
-    """The solver report's ``extra`` (:class:`GraphExtra`)."""
-    rejected = solve.rejected
-    u = np.linalg.norm(e, axis=1) / prob.sigma
-    kept = e if rejected is None else e[~rejected]
-    rms = (float(np.sqrt(np.mean(np.sum(kept ** 2, axis=1)) / 3))
-           if e.size and (rejected is None or not rejected.all()) else float("nan"))
-    return GraphExtra(
-        final_error_is="0.5 * sum of whitened squared residuals (Huber loss for sightings), as gtsam's graph.error",
-        n_frames=int(prob.N),
-        n_sightings=int(prob.s_fg.size),
-        n_rejected=solve.n_rejected,
-        n_downweighted=int(np.sum(u > (prob.robust_k or np.inf))),
-        n_shape_variables=int(prob.n_shape),
-        n_drift_knots=int(prob.n_knot),
-        n_separator_frames=int(prob.sep.sum()),
-        n_pieces=len(prob.pieces),
-        iterations_before_gate=solve.iterations_before_gate,
-        iterations_after_gate=solve.iterations_after_gate,
-        cost_terms=core.total_cost(prob, res.state, rejected)[1],
-        sigma_hat_m=sigma_hat,
-        rms_residual_m=rms,
-        drift_angle_at_end_rad=[float(res.state.K[kv[-1]]) if kv[-1] >= 0 else 0.0 for kv in prob.knot_var],
-        log=log,
-        timings=timings,
-        warnings=warn_list,
-        notes=notes,
-        # the timeline's grasp index of each model grasp (they differ when on_weak_handover='longest' cut it)
-        timeline_grasps=timeline_grasps,
-    )
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -89,8 +89,8 @@ from ..errors import EstimationError
 from ..geometry import FIT_OK, rigid_fit_batch
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
-from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv, so3_exp
 from ._common import contacts_with_covariance, offset_std, pivots, shift_model
+from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv, so3_exp
 from .graph import GraphParams
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",

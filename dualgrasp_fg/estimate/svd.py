@@ -177,10 +177,10 @@ class _Key:
     configs: dict
     frames: dict
     world_T_object: np.ndarray | None = None
-    refs: dict | None = None  # per hand: the frame its configuration is expressed at (default: ``ref``)
+    refs: dict = dataclasses.field(default_factory=dict)  # per hand: the frame its configuration is at (default: ref)
 
     def __post_init__(self) -> None:
-        if self.refs is None:
+        if not self.refs:
             self.refs = {h: self.ref for h in self.configs}
 
 
@@ -253,12 +253,14 @@ def _choose_ref(X, hands, window, params, counter):
 def _closest_pair(a: np.ndarray, b: np.ndarray) -> tuple[int, int]:
     """The frames ``(x in a, y in b)`` closest in time (sorted inputs; ties: the earliest)."""
     j = np.clip(np.searchsorted(b, a), 1, max(1, b.size - 1)) if b.size > 1 else np.zeros(a.size, int)
-    best = None
+    best: tuple[int, int, int] | None = None
     for jj in (j - 1, j) if b.size > 1 else (j,):
         d = np.abs(b[jj] - a)
         k = int(np.argmin(d))
         if best is None or d[k] < best[0] or (d[k] == best[0] and a[k] < best[1]):
             best = (int(d[k]), int(a[k]), int(b[jj[k]]))
+    if best is None:
+        raise EstimationError("_closest_pair: no candidate frames")
     return best[1], best[2]
 
 
@@ -400,21 +402,7 @@ def estimate_svd(
     intermediates, relays = _chain(rec, X, timeline, anchor, keys, params, counter, notes)
     fp = _frame_poses(X, timeline, anchor, keys, params, counter)
     estimates = _grasp_estimates(rec, timeline, wrist, anchor, anchor_grasp_cfg, keys, fp, offsets)
-    extra = SVDExtra(
-        fits=counter.fits,
-        final_error_is="0.5 * sum of squared per-frame LS fit residuals in m^2 (unweighted)",
-        carried_frames=int(fp.carried.size),
-        frames_fitted_to_following_key=fp.n_following,
-        carried_ranges=_ranges(fp.frames[fp.carried])[:50],
-        anchor_frame=anchor.ref,
-        key_frames=[k.ref for k in keys],
-        key_reference_frames=[{HANDS[h]: int(r) for h, r in (k.refs or {}).items()} for k in keys],
-        key_configurations=[{HANDS[h]: list(map(int, f)) for h, f in k.frames.items()} for k in keys],
-        intermediate_frames=intermediates,
-        relayed_transitions=relays,
-        filled_samples_ignored=n_filled_masked,
-        notes=notes,
-    )
+    extra = _extra(counter, fp, anchor, keys, intermediates, relays, n_filled_masked, notes)
     meta = {
         "estimator": "svd",
         "object_frame": "world frame at the first held frame",
@@ -427,6 +415,26 @@ def estimate_svd(
         solver=SolverReport(iterations=0, final_error=0.5 * fp.sq_sum, seconds=time.perf_counter() - t_start,
                             converged=True, extra=extra),
         meta=meta,
+    )
+
+
+def _extra(counter: _Counter, fp: "_FramePoses", anchor: _Key, keys: list[_Key], intermediates, relays,
+           n_filled_masked: int, notes: list[str]) -> SVDExtra:
+    """The solver report's ``extra`` (:class:`SVDExtra`)."""
+    return SVDExtra(
+        fits=counter.fits,
+        final_error_is="0.5 * sum of squared per-frame LS fit residuals in m^2 (unweighted)",
+        carried_frames=int(fp.carried.size),
+        frames_fitted_to_following_key=fp.n_following,
+        carried_ranges=_ranges(fp.frames[fp.carried])[:50],
+        anchor_frame=anchor.ref,
+        key_frames=[k.ref for k in keys],
+        key_reference_frames=[{HANDS[h]: int(r) for h, r in k.refs.items()} for k in keys],
+        key_configurations=[{HANDS[h]: list(map(int, f)) for h, f in k.frames.items()} for k in keys],
+        intermediate_frames=intermediates,
+        relayed_transitions=relays,
+        filled_samples_ignored=n_filled_masked,
+        notes=notes,
     )
 
 
@@ -648,6 +656,8 @@ def _grasp_estimates(rec: Recording, timeline: Timeline, wrist, anchor: _Key, an
         else:
             key = keys[gi] if gi < len(keys) else keys[-1]
             cfg, W = key.configs[g.hand], key.world_T_object
+        if W is None:
+            raise EstimationError(f"{_grasp_desc(rec, g)}: its key state was never chained (an internal error)")
         diodes_object = np.full((len(DIODE_ROLES), 3), np.nan)
         diodes_object[list(RIGID_ROLES)] = transform_points(inverse_pose(W), cfg)
         gframes = np.arange(g.start, g.end)

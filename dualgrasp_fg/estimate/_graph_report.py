@@ -1,0 +1,163 @@
+"""The graph estimator's results at the solution: pose and diode-set covariances, the grasps with their contact
+points and covariances, the sightings' own noise scale, and the solver report's ``extra`` (:class:`GraphExtra`).
+
+Pose covariances are 6x6 in GTSAM's tangent order (rotation, then translation), body frame; point covariances in
+the object frame (m²).
+"""
+
+from __future__ import annotations
+
+from typing import TypedDict
+
+import numpy as np
+
+from ..layout import WRIST
+from ..model import GraspEstimate
+from ..recording import Recording
+from ..timeline import Timeline
+from . import _graph_core as core
+from ._common import contacts_with_covariance, grasp_estimate, offset_std, source_of, wrist_in_object
+from ._graph_lie import pose_inv
+from ._graph_params import GraphParams
+from ._graph_problem import held_diodes
+
+__all__ = ["GraphExtra", "covariances", "grasp_models", "sigma_hat", "noise_message", "report_extra",
+           "SIGMA_WARN_RATIO"]
+
+_CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
+#: warn when the sightings' robust scale at the solution exceeds GraphParams.noise.sigma by this factor
+SIGMA_WARN_RATIO = 1.5
+
+
+class GraphExtra(TypedDict):
+    """``ObjectModel.solver.extra`` of the graph estimator (the keys MODEL.json carries under ``solver``)."""
+
+    final_error_is: str
+    n_frames: int
+    n_sightings: int
+    n_rejected: int
+    n_downweighted: int
+    n_shape_variables: int
+    n_drift_knots: int
+    n_separator_frames: int
+    n_pieces: int
+    iterations_before_gate: int
+    iterations_after_gate: int
+    cost_terms: dict
+    sigma_hat_m: float
+    rms_residual_m: float
+    drift_angle_at_end_rad: list[float]
+    log: list[dict]
+    timings: dict[str, float]
+    warnings: list[str]
+    notes: list[str]
+    timeline_grasps: list[int]
+
+
+def covariances(prob, res, n_grasps: int, frame_covariances: bool):
+    """``(pose covariances [N, 6, 6], marginals)`` from the information at the solution: the final pose's (every
+    frame's with ``frame_covariances``, the gauge frame 0), and ``marginals[1 + g]`` the joint covariance of grasp
+    ``g``'s diode variables (``3 n x 3 n``, in diode order)."""
+    fact = res.fact
+    if fact is None:  # the last accepted step was not followed by a factorisation at the new state
+        _, _, fact = core.solve_step(prob, res.lin, keep=frame_covariances)
+    N = prob.N
+    nS = 6 * int(prob.sep.sum())
+    cov = np.full((N, 6, 6), np.nan)
+    cov[0] = 0.0
+    groups = [fact.red_index[N - 1] + np.arange(6)]
+    for gi in range(n_grasps):
+        vars_g = prob.shape_index[gi]
+        groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
+    sigs = core.reduced_marginals(fact, groups)
+    if frame_covariances:
+        cov = core.interior_frame_covariances(prob, fact, nS, res.lin)
+    else:
+        cov[N - 1] = sigs[0]
+    return cov, sigs
+
+
+def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, params: GraphParams,
+                  filled) -> list[GraspEstimate]:
+    """Each grasp's diode set with covariances, its wrist mean and its contact points with covariances."""
+    off_std = offset_std(offsets, params.contacts.offset_std)
+    Zall = held_diodes(rec, filled)
+    out = []
+    for gi, g in enumerate(timeline.grasps):
+        vars_g = prob.shape_index[gi]
+        ok = vars_g >= 0
+        Sig = sigs[1 + gi]
+        diodes = np.full((9, 3), np.nan)
+        dcov = np.full((9, 3, 3), np.nan)
+        diodes[:8][ok] = st.P[vars_g[ok]]
+        for j, d in enumerate(np.flatnonzero(ok)):
+            dcov[d] = Sig[3 * j:3 * j + 3, 3 * j:3 * j + 3]
+        fr = np.arange(g.start, g.end)
+        wv = Zall[fr, g.hand, WRIST]
+        sel = np.isfinite(wv[:, 0])
+        if sel.any():
+            diodes[WRIST] = wrist_in_object(pose_inv(st.T[fr[sel] - prob.f0]), wv[sel])
+        # the nails' joint covariance: their rows of the grasp's marginal (over its variables, in diode order)
+        pos = np.cumsum(ok) - 1
+        dofs = (3 * pos[np.flatnonzero(ok[:5])][:, None] + np.arange(3)[None, :]).ravel()
+        contacts, ccov = contacts_with_covariance(
+            diodes[:5], g.finger_mask, offsets[g.hand], Sig[np.ix_(dofs, dofs)], ok[:5],
+            offset_std_hand=off_std[g.hand], direction_std=params.contacts.direction_std)
+        out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
+                                  contact_cov=ccov))
+    return out
+
+
+def sigma_hat(prob, e: np.ndarray, rejected) -> float:
+    """The sightings' own scale [m]: the median 3-D distance of the kept sightings over that of a chi with 3 dof,
+    corrected for the diode sets fitted to them (residuals shrink by ``sqrt(1 - unknowns / residuals)``). The
+    poses are not counted: at high rates the motion prior takes most of their freedom (with free poses, at low
+    rates and many diodes per frame, the estimate is then somewhat low)."""
+    kept = e if rejected is None else e[~rejected]
+    n_res, n_unk = 3 * kept.shape[0], 3 * prob.n_shape
+    if n_res <= n_unk:
+        return float("nan")
+    return float(np.median(np.linalg.norm(kept, axis=1)) / _CHI3_MEDIAN / np.sqrt(1.0 - n_unk / n_res))
+
+
+def noise_message(rec: Recording, prob, e: np.ndarray, sigma_hat: float, params: GraphParams, n_rej: int) -> str:
+    u = np.linalg.norm(e, axis=1) / prob.sigma
+    sigma = params.noise.sigma
+    return (f"{source_of(rec)}: the sightings scatter about the solution like a per-axis sigma of "
+            f"{1e3 * sigma_hat:.2f} mm, {sigma_hat / sigma:.1f} times GraphParams.noise.sigma={1e3 * sigma:.2f} mm: "
+            f"the Huber loss down-weights {np.mean(u > (params.noise.robust_k or np.inf)):.0%} of them, the gate "
+            f"rejected {n_rej}, and the covariances assume the smaller noise (too small by about that factor in "
+            f"standard deviation). Give the mocap's noise: GraphParams(noise=NoiseParams(sigma={sigma_hat:.2g}))")
+
+
+def report_extra(prob, res, solve, e: np.ndarray, sigma_hat: float, log: list, timings: dict,
+           warn_list: list[str], notes: list[str], timeline_grasps: list[int]) -> GraphExtra:
+    """The solver report's ``extra`` (:class:`GraphExtra`)."""
+    rejected = solve.rejected
+    u = np.linalg.norm(e, axis=1) / prob.sigma
+    kept = e if rejected is None else e[~rejected]
+    rms = (float(np.sqrt(np.mean(np.sum(kept ** 2, axis=1)) / 3))
+           if e.size and (rejected is None or not rejected.all()) else float("nan"))
+    return GraphExtra(
+        final_error_is="0.5 * sum of whitened squared residuals (Huber loss for sightings), as gtsam's graph.error",
+        n_frames=int(prob.N),
+        n_sightings=int(prob.s_fg.size),
+        n_rejected=solve.n_rejected,
+        n_downweighted=int(np.sum(u > (prob.robust_k or np.inf))),
+        n_shape_variables=int(prob.n_shape),
+        n_drift_knots=int(prob.n_knot),
+        n_separator_frames=int(prob.sep.sum()),
+        n_pieces=len(prob.pieces),
+        iterations_before_gate=solve.iterations_before_gate,
+        iterations_after_gate=solve.iterations_after_gate,
+        cost_terms=core.total_cost(prob, res.state, rejected)[1],
+        sigma_hat_m=sigma_hat,
+        rms_residual_m=rms,
+        drift_angle_at_end_rad=[float(res.state.K[kv[-1]]) if kv[-1] >= 0 else 0.0 for kv in prob.knot_var],
+        log=log,
+        timings=timings,
+        warnings=warn_list,
+        notes=notes,
+        # the timeline's grasp index of each model grasp (they differ when on_weak_handover='longest' cut it)
+        timeline_grasps=timeline_grasps,
+    )
