@@ -18,24 +18,15 @@ import dataclasses
 
 import numpy as np
 
+from ._arrays import runs
+from .errors import TimelineError
 from .layout import FINGERS, HANDS
 
 __all__ = [
-    "HandGrasp",
-    "TwoHandState",
-    "overlaps_of",
-    "Timeline",
-    "timeline_from_truth",
-    "ContactParams",
-    "ContactThresholds",
-    "contact_thresholds",
-    "detect_contacts",
-    "TimelineParams",
-    "build_timeline",
-    "contact_f1",
-    "GraspMatch",
-    "match_grasps",
-    "grasp_boundary_error_s",
+    "HandGrasp", "TwoHandState", "overlaps_of", "Timeline", "timeline_from_truth",
+    "ContactParams", "ContactThresholds", "contact_thresholds", "detect_contacts",
+    "TimelineParams", "build_timeline",
+    "contact_f1", "GraspMatch", "match_grasps", "grasp_boundary_error_s",
 ]
 
 
@@ -107,10 +98,6 @@ class Timeline:
         """Check what every estimator relies on: array lengths agree, grasps lie inside the recording in time
         order, and each two-hand state joins grasps ``i`` and ``i + 1`` inside both. A chain that breaks is left
         to :meth:`require_chain` (a model's grasps read back for evaluation need not form one)."""
-        from .errors import TimelineError
-
-        object.__setattr__(self, "grasps", tuple(self.grasps))
-        object.__setattr__(self, "overlaps", tuple(self.overlaps))
         T = np.shape(self.times)[0] if np.ndim(self.times) == 1 else None
         if T is None or np.shape(self.held) != (T,):
             raise TimelineError(f"Timeline: times and held must be [T] arrays of one length, got "
@@ -168,8 +155,6 @@ def timeline_from_truth(recording) -> Timeline:
     Lets an estimator be measured with segmentation errors taken out. Raises ``TimelineError`` when the
     recording has no ground truth.
     """
-    from .errors import TimelineError
-
     truth = recording.truth
     if truth is None:
         raise TimelineError(f"recording {recording.meta.get('source', '')}: has no ground truth to take a timeline from")
@@ -194,11 +179,8 @@ def timeline_from_truth(recording) -> Timeline:
 # FSR -> per-finger contacts (issue 4, point 2)
 
 
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Half-open ``[start, end)`` ranges of the True runs of a 1-D bool array."""
-    m = np.r_[False, np.asarray(mask, bool), False].astype(np.int8)
-    d = np.diff(m)
-    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+#: the name calibration, cli.info and the tests import (one run-length helper: :func:`dualgrasp_fg._arrays.runs`)
+_runs = runs
 
 
 def _close_gaps(mask: np.ndarray, max_len: int) -> np.ndarray:
@@ -322,8 +304,6 @@ def _smoothed(fsr: np.ndarray, rate: float, p: ContactParams) -> np.ndarray:
 
 
 def _per_channel(value, name: str) -> np.ndarray | None:
-    from .errors import TimelineError
-
     if value is None:
         return None
     a = np.asarray(value, float)
@@ -351,8 +331,6 @@ def contact_thresholds(rec_or_fsr, params: ContactParams | None = None, rate: fl
     rate : float, optional
         Frame rate, Hz (needed with a bare array).
     """
-    from .errors import TimelineError
-
     p = params if params is not None else ContactParams()
     fsr, rate, layout, src = _fsr_of(rec_or_fsr, rate)
     v = _smoothed(fsr, rate, p)
@@ -399,8 +377,6 @@ def contact_thresholds(rec_or_fsr, params: ContactParams | None = None, rate: fl
 
 
 def _fsr_of(obj, rate):
-    from .errors import TimelineError
-
     fsr = getattr(obj, "fsr", obj)
     src = "recording"
     layout = getattr(obj, "layout", None)
@@ -550,8 +526,6 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
     Timeline
         ``fingers`` of a grasp are those touching during at least half of it.
     """
-    from .errors import TimelineError
-
     p = params if params is not None else TimelineParams()
     if p.on_break not in ("error", "longest"):
         raise TimelineError(f"TimelineParams.on_break must be 'error' or 'longest', got {p.on_break!r}")
@@ -563,74 +537,115 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
     contacts = np.asarray(contacts, bool)
     if contacts.shape != (T, 2, len(FINGERS)):
         raise TimelineError(f"{src}: contacts must have shape [{T}, 2, 5] (frames x hands x fingers), got {list(contacts.shape)}")
-    rate = float(1.0 / np.median(np.diff(times)))
-    bridge = _frames(p.bridge_s, rate, 0)
-    min_len = _frames(p.min_grasp_s, rate, 1)
-    min_ov = _frames(p.min_overlap_s, rate, 1)
-    put_down = p.put_down_s
-
-    cands: list[HandGrasp] = []
-    for h in range(2):
-        g = contacts[:, h, 0] & (contacts[:, h, 1:].sum(axis=1) >= p.min_fingers)
-        g = _close_gaps(g, bridge)
-        s, e = _runs(g)
-        for a, b in zip(s, e):
-            frac = contacts[a:b, h].mean(axis=0)
-            fingers = tuple(f for f, fr in zip(FINGERS, frac) if fr >= 0.5)
-            cands.append(HandGrasp(-1, h, int(a), int(b), fingers))
-    cands.sort(key=lambda g: (g.start, g.hand))
-    problems: list[str] = []
-    dropped: list[HandGrasp] = []
+    ctx = _Context(src, times, float(1.0 / np.median(np.diff(times))), p)
+    cands = _candidates(contacts, p.min_fingers, _frames(p.bridge_s, ctx.rate, 0))
     if not cands:
         raise TimelineError(
             f"{src}: no grasp found: in no frame do a hand's thumb and at least {p.min_fingers} other fingers touch "
             f"(assumption A5); check the FSR channels and contact thresholds (dualgrasp info shows them)"
         )
+    problems: list[str] = []
+    dropped: list[HandGrasp] = []
+    short, usable = _split_short(ctx, cands, problems, dropped)
+    best = _longest_chain(ctx, usable, short, problems, dropped)
+    grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(best))
+    if grasps[0].start == 0:
+        problems.append(f"{_describe(grasps[0], times)} starts at the first frame: it may have begun before the recording")
+    if grasps[-1].end == T:
+        problems.append(f"{_describe(grasps[-1], times)} ends at the last frame: it may have gone on after the recording")
+    if len(grasps) == 1:
+        problems.append(f"only one grasp ({_describe(grasps[0], times)}): there is no two-hand state to link grasps")
+    held = np.zeros(T, bool)
+    held[grasps[0].start : max(g.end for g in grasps)] = True
+    dropped_t = tuple(sorted((dataclasses.replace(g, index=-1) for g in dropped), key=lambda g: (g.start, g.hand)))
+    return Timeline(grasps, overlaps_of(grasps), contacts.copy(), held, times.copy(), tuple(problems), dropped_t)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Context:
+    """What the phases of :func:`build_timeline` share: the recording's name, its timestamps [s] and rate [Hz]."""
+
+    src: str
+    times: np.ndarray
+    rate: float
+    params: TimelineParams
+
+
+def _candidates(contacts: np.ndarray, min_fingers: int, bridge: int) -> list[HandGrasp]:
+    """Every hand's grasps (A5: thumb and ``min_fingers`` others touch; gaps up to ``bridge`` frames bridged),
+    ordered by start; ``fingers``: those touching during at least half of the grasp."""
+    cands: list[HandGrasp] = []
+    for h in range(2):
+        g = contacts[:, h, 0] & (contacts[:, h, 1:].sum(axis=1) >= min_fingers)
+        for a, b in zip(*runs(_close_gaps(g, bridge))):
+            frac = contacts[a:b, h].mean(axis=0)
+            fingers = tuple(f for f, fr in zip(FINGERS, frac) if fr >= 0.5)
+            cands.append(HandGrasp(-1, h, int(a), int(b), fingers))
+    cands.sort(key=lambda g: (g.start, g.hand))
+    return cands
+
+
+def _split_short(ctx: _Context, cands: list[HandGrasp], problems: list[str], dropped: list[HandGrasp]):
+    """``(short, usable)`` grasps by ``min_grasp_s``; the short ones are noted and dropped (none usable: an error)."""
+    p, rate = ctx.params, ctx.rate
+    min_len = _frames(p.min_grasp_s, rate, 1)
     short = [g for g in cands if g.end - g.start < min_len]
     usable = [g for g in cands if g.end - g.start >= min_len]
     for g in short:
-        problems.append(f"{_describe(g, times, 'a grasp')} lasts {(g.end - g.start) / rate:.3f} s, shorter than "
+        problems.append(f"{_describe(g, ctx.times, 'a grasp')} lasts {(g.end - g.start) / rate:.3f} s, shorter than "
                         f"min_grasp_s={p.min_grasp_s} s: too short to use, dropped")
         dropped.append(g)
     if not usable:
         g = max(short, key=lambda g: g.end - g.start)
         raise TimelineError(
-            f"{src}: no usable grasp: the longest, {_describe(g, times, 'a grasp')}, lasts only "
+            f"{ctx.src}: no usable grasp: the longest, {_describe(g, ctx.times, 'a grasp')}, lasts only "
             f"{(g.end - g.start) / rate:.3f} s (< min_grasp_s={p.min_grasp_s} s), too short to use; hold the object "
             f"longer, or lower TimelineParams.min_grasp_s"
         )
+    return short, usable
 
-    def short_between(a: int, b: int) -> str:
-        """The too-short grasps that started between frames a and b (the candidates for the missing link)."""
-        inside = [g for g in short if a < g.start < b]
-        if not inside:
-            return ""
-        return "; in between, " + ", ".join(_describe(g, times, "a grasp") for g in inside) + " was too short to use"
 
-    def break_message(prev: list[HandGrasp], g: HandGrasp, k_prev: int, k_next: int) -> str:
-        last = max(prev, key=lambda c: c.end)
-        t_end, t_start = _t_at(times, last.end), _t_at(times, g.start)
-        gap = t_start - t_end
-        what_a = f"grasp {k_prev} ({last.hand_name} hand, t={_t_at(times, last.start):.3f}-{t_end:.3f} s)"
-        what_b = f"grasp {k_next} ({g.hand_name} hand, from t={t_start:.3f} s, frame {g.start})"
-        if gap < 0:
-            ov = (last.end - g.start)
-            why = (f"handover with too short an overlap: both hands hold for only {ov} frame(s) ({ov / rate:.3f} s, "
-                   f"< min_overlap_s={p.min_overlap_s} s) from t={t_start:.3f} s (frame {g.start}), not enough for a "
-                   f"two-hand state (eq. 2)")
-        elif gap >= put_down:
-            why = (f"object put down and picked up again: no hand holds it from t={t_end:.3f} s (frame {last.end}) to "
-                   f"t={t_start:.3f} s (frame {g.start}), {gap:.2f} s")
-        elif g.hand != last.hand:
-            why = (f"handover without overlap: the {last.hand_name} hand let go at t={t_end:.3f} s (frame {last.end}), "
-                   f"{gap:.3f} s before the {g.hand_name} hand took the object, so no two-hand state (eq. 2) links them")
-        else:
-            why = (f"both hands let go: no hand holds the object from t={t_end:.3f} s (frame {last.end}) until the "
-                   f"{g.hand_name} hand grasps again at t={t_start:.3f} s (frame {g.start}), {gap:.3f} s")
-        return (f"{src}: the chain of grasps breaks between {what_a} and {what_b}: {why}{short_between(prev[-1].start, g.start)}; "
-                "the object's motion across the break is unknown")
+def _short_between(ctx: _Context, short: list[HandGrasp], a: int, b: int) -> str:
+    """The too-short grasps that started between frames a and b (the candidates for the missing link)."""
+    inside = [g for g in short if a < g.start < b]
+    if not inside:
+        return ""
+    return "; in between, " + ", ".join(_describe(g, ctx.times, "a grasp") for g in inside) + " was too short to use"
 
-    # build unbroken chains
+
+def _break_message(ctx: _Context, short: list[HandGrasp], prev: list[HandGrasp], g: HandGrasp, k_prev: int,
+                   k_next: int) -> str:
+    """Why the chain breaks between the grasps ``prev`` ends with and ``g`` (eq. 2 needs a two-hand state)."""
+    times, rate, p = ctx.times, ctx.rate, ctx.params
+    last = max(prev, key=lambda c: c.end)
+    t_end, t_start = _t_at(times, last.end), _t_at(times, g.start)
+    gap = t_start - t_end
+    what_a = f"grasp {k_prev} ({last.hand_name} hand, t={_t_at(times, last.start):.3f}-{t_end:.3f} s)"
+    what_b = f"grasp {k_next} ({g.hand_name} hand, from t={t_start:.3f} s, frame {g.start})"
+    if gap < 0:
+        ov = (last.end - g.start)
+        why = (f"handover with too short an overlap: both hands hold for only {ov} frame(s) ({ov / rate:.3f} s, "
+               f"< min_overlap_s={p.min_overlap_s} s) from t={t_start:.3f} s (frame {g.start}), not enough for a "
+               f"two-hand state (eq. 2)")
+    elif gap >= p.put_down_s:
+        why = (f"object put down and picked up again: no hand holds it from t={t_end:.3f} s (frame {last.end}) to "
+               f"t={t_start:.3f} s (frame {g.start}), {gap:.2f} s")
+    elif g.hand != last.hand:
+        why = (f"handover without overlap: the {last.hand_name} hand let go at t={t_end:.3f} s (frame {last.end}), "
+               f"{gap:.3f} s before the {g.hand_name} hand took the object, so no two-hand state (eq. 2) links them")
+    else:
+        why = (f"both hands let go: no hand holds the object from t={t_end:.3f} s (frame {last.end}) until the "
+               f"{g.hand_name} hand grasps again at t={t_start:.3f} s (frame {g.start}), {gap:.3f} s")
+    return (f"{ctx.src}: the chain of grasps breaks between {what_a} and {what_b}: {why}"
+            f"{_short_between(ctx, short, prev[-1].start, g.start)}; the object's motion across the break is unknown")
+
+
+def _longest_chain(ctx: _Context, usable: list[HandGrasp], short: list[HandGrasp], problems: list[str],
+                   dropped: list[HandGrasp]) -> list[HandGrasp]:
+    """Link the usable grasps into unbroken chains (each overlapping the next by ``min_overlap_s``; a same-hand
+    regrasp inside the other hand's grasp replaces the earlier one) and keep the longest (``on_break``)."""
+    p = ctx.params
+    min_ov = _frames(p.min_overlap_s, ctx.rate, 1)
     chains: list[list[HandGrasp]] = [[usable[0]]]
     breaks: list[str] = []
     order = {id(g): k for k, g in enumerate(usable)}
@@ -643,14 +658,15 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
             continue
         if g.hand == last.hand and len(chain) >= 2 and min(chain[-2].end, g.end) - g.start >= min_ov:
             problems.append(
-                f"{_describe(last, times, 'a grasp')} dropped: the {last.hand_name} hand let go and grasped again at "
-                f"t={_t_at(times, g.start):.3f} s (frame {g.start}) while the {chain[-2].hand_name} hand held throughout; "
-                "each grasp links only to the next one (eq. 2), so the later grasp is kept and this one's contacts are not used"
+                f"{_describe(last, ctx.times, 'a grasp')} dropped: the {last.hand_name} hand let go and grasped again "
+                f"at t={_t_at(ctx.times, g.start):.3f} s (frame {g.start}) while the {chain[-2].hand_name} hand held "
+                "throughout; each grasp links only to the next one (eq. 2), so the later grasp is kept and this one's "
+                "contacts are not used"
             )
             dropped.append(last)
             chain[-1] = g
             continue
-        msg = break_message(chain, g, order[id(last)], order[id(g)])
+        msg = _break_message(ctx, short, chain, g, order[id(last)], order[id(g)])
         if p.on_break == "error":
             raise TimelineError(msg + "; redo that part with both hands holding for a moment, or keep the longest "
                                 "unbroken part with TimelineParams(on_break='longest')")
@@ -662,22 +678,11 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
         for c in chains:
             if c is not best:
                 problems.append(
-                    f"{len(c)} grasp(s) from t={_t_at(times, c[0].start):.3f} s to t={_t_at(times, c[-1].end):.3f} s "
+                    f"{len(c)} grasp(s) from t={_t_at(ctx.times, c[0].start):.3f} s to t={_t_at(ctx.times, c[-1].end):.3f} s "
                     f"(frames {c[0].start}-{c[-1].end}) are not used: the longest unbroken part is kept (on_break='longest')"
                 )
                 dropped.extend(c)
-    grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(best))
-    overlaps = overlaps_of(grasps)
-    if grasps[0].start == 0:
-        problems.append(f"{_describe(grasps[0], times)} starts at the first frame: it may have begun before the recording")
-    if grasps[-1].end == T:
-        problems.append(f"{_describe(grasps[-1], times)} ends at the last frame: it may have gone on after the recording")
-    if len(grasps) == 1:
-        problems.append(f"only one grasp ({_describe(grasps[0], times)}): there is no two-hand state to link grasps")
-    held = np.zeros(T, bool)
-    held[grasps[0].start : max(g.end for g in grasps)] = True
-    dropped_t = tuple(sorted((dataclasses.replace(g, index=-1) for g in dropped), key=lambda g: (g.start, g.hand)))
-    return Timeline(grasps, overlaps, contacts.copy(), held, times.copy(), tuple(problems), dropped_t)
+    return best
 
 
 # =========================================================================================================
