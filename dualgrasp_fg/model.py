@@ -138,7 +138,12 @@ class Body:
 @dataclasses.dataclass(frozen=True)
 class SolverReport:
     """How the estimate went: ``iterations``, ``final_error`` (the solver's cost, 0.5 * sum of squared whitened
-    residuals for the graph), ``seconds`` of wall time, ``converged``, and anything else in ``extra``."""
+    residuals for the graph), ``seconds`` of wall time, ``converged``, and anything else in ``extra``.
+
+    ``extra`` is the estimator's own record, typed where the estimator declares it
+    (:class:`~dualgrasp_fg.estimate.graph.GraphExtra`, :class:`~dualgrasp_fg.estimate.svd.SVDExtra`); MODEL.json
+    writes its keys beside the fields above under ``solver`` and reads every other key back into ``extra`` as a
+    plain dict, so models written before load unchanged."""
 
     iterations: int = 0
     final_error: float = float("nan")

@@ -2,6 +2,8 @@
 
 What the paper does by hand — key-configuration averaging (eq. 8), inter-hand configurations (eq. 9) and
 chaining (eqs. 6–7) — is replaced by one Gauss-Newton solve of one factor graph over the whole held period.
+Its parameters are the groups of :class:`GraphParams` (``noise``, ``motion``, ``drift``, ``solver``, ``handover``,
+``contacts``); below, a field is named by its group where that helps (``drift.interval``).
 
 The factor graph
 ----------------
@@ -12,8 +14,8 @@ them, at the recording's full rate):
 - for every grasp ``g``, its rigid diode set (all but ``WRIST``, assumption A2) in the object frame at the
   grasp's start, ``p_{g,d}`` (Point3), for each diode seen at least ``min_sightings`` times;
 - with ``drift.enabled`` (off by default, see :class:`DriftParams`), for every grasp, the hand's slow drift
-  relative to the object (Section III-B, "the hand makes moves, imperceptible for a human"): angles ``theta_{g,k}`` every ``drift.interval`` seconds of a rotation of the hand
-  about the grasp's *pivot axis* — the thumb-to-fingers squeeze axis ``u_g`` through the grasp centre ``c_g``
+  relative to the object (Section III-B, "the hand makes moves, imperceptible for a human"): angles
+  ``theta_{g,k}`` every ``drift.interval`` seconds of a rotation of the hand about the grasp's *pivot axis* — the thumb-to-fingers squeeze axis ``u_g`` through the grasp centre ``c_g``
   (from the nails: ``c_g = (f_thumb + mean_j f_j) / 2``, eq. 11's centre of the middle points) — linearly
   interpolated between knots; ``theta_{g,0} = 0`` (the diode set is defined at the grasp's start). A precision
   grasp (A4) resists rotation about the line through its opposing contacts only by torsional friction at the

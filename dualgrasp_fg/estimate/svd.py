@@ -138,8 +138,8 @@ class SVDParams:
         Metres: a fit whose common diodes lie within this RMS distance of one line counts as collinear (too
         few diodes) — four nails of a precision grasp are nearly in a row, and with millimetre noise the
         rotation about that row is then unknown (:func:`dualgrasp_fg.geometry.rigid_fit_batch`). Not in the
-        paper; 5 mm by default, where a sweep of 0, 3, 5, 10, 15 mm on twelve simulated recordings (default
-        noise) was best (3–10 mm alike; 15 mm left one hand without any fittable frame); 0 turns it off.
+        paper; 5 mm by default, a few times the mocap noise (a wider gate leaves hands without a fittable
+        frame); 0 turns it off.
     relay : bool
         Where neither the direct fit nor any single intermediate configuration can give ``T_i`` (the hand
         shows disjoint diode sets at the two states), track the hand frame to frame instead, taking the object
