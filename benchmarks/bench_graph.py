@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import NOISE_PROFILES, simulate  # noqa: E402
 from dualgrasp_fg.errors import DualgraspError  # noqa: E402
-from dualgrasp_fg.estimate.graph import GraphParams, DriftParams, NoiseParams, estimate_graph  # noqa: E402
+from dualgrasp_fg.estimate.graph import DriftParams, GraphParams, NoiseParams, estimate_graph  # noqa: E402
 from dualgrasp_fg.evaluate import evaluate, nees_interval  # noqa: E402
 from dualgrasp_fg.timeline import timeline_from_truth  # noqa: E402
 
@@ -100,7 +100,8 @@ def part_nees(args):
     lo, hi = nees_interval(n)
     for label, noise, extra, params in (
         ("the simulator's 'gaussian' profile (white diode noise only; occlusion and dropouts as default); graph "
-         "told sigma = 0.4 mm, no drift, no gate", "gaussian", {}, GraphParams(noise=NoiseParams(sigma=0.4e-3, outlier_gate=None), drift=DriftParams(enabled=False))),
+         "told sigma = 0.4 mm, no drift, no gate", "gaussian", {},
+         GraphParams(noise=NoiseParams(sigma=0.4e-3, outlier_gate=None), drift=DriftParams(enabled=False))),
         ("white noise + the simulator's hand drift (OU wobble); graph with its OU drift prior", "gaussian",
          dict(hand_drift=NOISE_PROFILES["default"].hand_drift), GraphParams(noise=NoiseParams(sigma=0.4e-3, outlier_gate=None))),
     ):

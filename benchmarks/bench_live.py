@@ -47,7 +47,7 @@ def compare_with_batch(rec, live_model, drift: bool = False) -> dict:
     whether every component is within 3 sigma, the NEES of the difference; and the same against the other
     variant (``batch_other``: with drift knots when live ran without, and the other way round)."""
     from dualgrasp_fg.calibration import DEFAULT_OFFSETS
-    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams, estimate_graph
+    from dualgrasp_fg.estimate.graph import DriftParams, GraphParams, estimate_graph
     from dualgrasp_fg.timeline import build_timeline, detect_contacts
 
     tl = build_timeline(rec, detect_contacts(rec))

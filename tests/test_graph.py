@@ -261,7 +261,8 @@ def test_constant_velocity_factor_jacobians_and_between_factor():
 def _small_problem(drift=True, seed=4):
     rec, tl, truth = synthetic(seed=seed, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3, drift=0.02,
                                outliers=0.02)
-    params = GraphParams(noise=NoiseParams(sigma=1e-3), drift=DriftParams(enabled=drift, interval=0.6), solver=SolverParams(max_piece=16))
+    params = GraphParams(noise=NoiseParams(sigma=1e-3), drift=DriftParams(enabled=drift, interval=0.6),
+                         solver=SolverParams(max_piece=16))
     T0, shapes = initial_guess(rec, tl, params)
     rng = np.random.default_rng(seed)
     # perturb so that the residuals are not tiny
@@ -389,13 +390,13 @@ def test_ou_drift_prior_is_the_exact_ar1_discretisation():
     assert pairs and prob.drift_tau == params.drift.tau
     s2 = params.drift.amplitude ** 2
     kt = prob.knot_t[0]
-    for (va, vb, a, var), dt in zip(pairs, np.diff(kt)):
+    for (_va, _vb, a, var), dt in zip(pairs, np.diff(kt)):
         assert a == pytest.approx(np.exp(-dt / params.drift.tau))
         # a stationary state stays stationary: a^2 s^2 + var = s^2
         assert a * a * s2 + var == pytest.approx(s2)
     rw = dataclasses.replace(params, drift=dataclasses.replace(params.drift, model="brownian"))
     prob_rw, _ = build_problem(rec, tl, rw, init_shapes=shapes)
-    for (va, vb, a, var), dt in zip(core.drift_pairs(prob_rw), np.diff(kt)):
+    for (_va, _vb, a, var), dt in zip(core.drift_pairs(prob_rw), np.diff(kt)):
         assert a == 1.0 and var == pytest.approx(rw.drift.rate ** 2 * dt)
     # the gtsam factor of the same prior: error and Jacobians
     f = drift_factor(D(0, 1), D(0, 2), 0.8, 0.01)
@@ -458,7 +459,8 @@ def test_matches_gtsam_optimizer_on_a_small_recording():
     from dualgrasp_fg.estimate.graph import _centre
 
     rec = rec.with_diodes(np.asarray(rec.diodes) - _centre(rec, tl))
-    params = GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None), drift=DriftParams(enabled=True, interval=1.0), solver=SolverParams(rel_tol=1e-12))
+    params = GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None), drift=DriftParams(enabled=True, interval=1.0),
+                         solver=SolverParams(rel_tol=1e-12))
     m = estimate_graph(rec, tl, OFFSETS, params)
     # same centroids as the batch solve: rebuild with those of its problem
     T0, shapes = initial_guess(rec, tl, params)
@@ -488,7 +490,8 @@ def test_frame_covariances_match_final_and_grow_in_gaps():
     gap = slice(100, 130)           # 0.5 s with no sighting of the holding hand
     d[gap] = np.nan
     rec = rec.with_diodes(d)
-    p_all = GraphParams(noise=NoiseParams(sigma=1e-3), solver=SolverParams(frame_covariances=True, max_piece=20), handover=HandoverParams(max_bridge=0.2))
+    p_all = GraphParams(noise=NoiseParams(sigma=1e-3), solver=SolverParams(frame_covariances=True, max_piece=20),
+                        handover=HandoverParams(max_bridge=0.2))
     with pytest.warns(GraphWarning, match="fewer than three diodes"):
         m = estimate_graph(rec, tl, OFFSETS, p_all)
     m1 = estimate_graph(rec, tl, OFFSETS, p_all.with_(frame_covariances=False, max_bridge=5.0))
@@ -526,7 +529,8 @@ def test_outliers_do_not_pull():
 def test_drift_is_modelled():
     kw = dict(seed=9, rate=100.0, duration=6.0, n_grasps=3, sigma=0.3e-3, drift=0.01)
     rec, tl, truth = synthetic(**kw)
-    m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=0.3e-3), drift=DriftParams(enabled=True, rate=0.01)))
+    m = estimate_graph(rec, tl, OFFSETS,
+                       GraphParams(noise=NoiseParams(sigma=0.3e-3), drift=DriftParams(enabled=True, rate=0.01)))
     assert m.solver.extra["n_drift_knots"] > 0
     assert m.solver.converged
 
@@ -603,7 +607,8 @@ def test_weak_handovers_are_named_and_handled_as_asked():
     assert not [x for x in caught if "weak handover" in str(x.message)]
     # a solve cut short says so
     with pytest.warns(GraphWarning, match="stopped after 1 iterations without converging"):
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(solver=SolverParams(max_iterations=1, gate_after=1), noise=NoiseParams(outlier_gate=None)))
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(solver=SolverParams(max_iterations=1, gate_after=1),
+                                                         noise=NoiseParams(outlier_gate=None)))
     assert not m.solver.converged
 
 
@@ -704,7 +709,8 @@ def test_nees_is_honest_on_synthetic_trials():
     nees = []
     for s in range(50):
         rec, tl, truth = synthetic(seed=100 + s, rate=40.0, duration=2.5, n_grasps=2, sigma=1e-3, motion=0.5)
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None), drift=DriftParams(enabled=False)))
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None),
+                                                         drift=DriftParams(enabled=False)))
         e = pose_errors(m, truth)[-1]
         nees.append(float(e @ np.linalg.solve(m.final_covariance, e)))
     mean = float(np.mean(nees))
@@ -833,3 +839,31 @@ def test_the_graph_runs_in_a_forked_child_after_the_parent_used_its_threads():
     with mp.get_context("fork").Pool(1) as pool:
         there = pool.map_async(_solve_in_child, [0]).get(timeout=60)[0]
     assert there == pytest.approx(here, abs=1e-12)
+
+
+def test_graph_params_groups_check_themselves_and_build_conveniently():
+    """The nested groups validate themselves; the flat names of ``with_`` reach the same fields; a flat value where
+    a group belongs is refused with a hint; ``meta["params"]`` is the nested form and JSON-ready."""
+    import json
+
+    from dualgrasp_fg.estimate.graph import ContactUncertainty, MotionParams
+
+    p = GraphParams(noise=NoiseParams(sigma=4e-4), drift=DriftParams(enabled=True, interval=0.5))
+    assert p == GraphParams().with_(sigma=4e-4, drift=True, drift_interval=0.5)
+    assert dataclasses.replace(p, solver=SolverParams(max_iterations=7)).solver.max_iterations == 7
+    assert p.with_(on_weak_handover="longest").handover == HandoverParams(on_weak_handover="longest")
+    assert p.with_(offset_std=[[1e-4] * 5, [2e-4] * 5]).contacts.offset_std == ((1e-4,) * 5, (2e-4,) * 5)
+    with pytest.raises(EstimationError, match=r"GraphParams.drift must be a DriftParams.*with_\(sigma=4e-4\)"):
+        GraphParams(drift=True)
+    with pytest.raises(EstimationError, match="no parameter 'sigmaa'"):
+        GraphParams().with_(sigmaa=1.0)
+    for bad, match in ((lambda: NoiseParams(robust_k=0.0), "NoiseParams.robust_k"),
+                       (lambda: MotionParams(accel_psd=(1.0,)), "MotionParams.accel_psd"),
+                       (lambda: SolverParams(max_piece=2), "SolverParams.max_piece must be >= 4"),
+                       (lambda: HandoverParams(on_weak_handover="skip"), "on_weak_handover must be"),
+                       (lambda: ContactUncertainty(offset_std=-1.0), "offset_std must be finite and >= 0"),
+                       (lambda: GraphParams(gauge_sigma=0.0), "gauge_sigma")):
+        with pytest.raises(EstimationError, match=match):
+            bad()
+    meta = json.loads(json.dumps(dataclasses.asdict(p)))
+    assert meta["noise"]["sigma"] == 4e-4 and meta["drift"]["enabled"] is True

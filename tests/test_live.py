@@ -309,7 +309,7 @@ def test_live_drift_prior_is_the_batch_graphs():
     from types import SimpleNamespace
 
     from dualgrasp_fg.estimate import _graph_core as core
-    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams
+    from dualgrasp_fg.estimate.graph import DriftParams, GraphParams
 
     for gp in (GraphParams(), GraphParams(drift=DriftParams(model="brownian", interval=0.4)),
                GraphParams(drift=DriftParams(tau=0.2, amplitude=0.01))):
@@ -492,7 +492,7 @@ def test_live_with_drift_knots_equals_the_batch_solve_with_them(demo):
     """With the hand's drift on (GraphParams(drift=True): knots with their OU prior, marginalised with the
     poses; knots every drift_interval from a grasp's start instead of evenly over it, the pivot from the grasp's
     first window) the live final pose is still the batch's to a fraction of its sigma. Measured: 0.02 sigma."""
-    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams
+    from dualgrasp_fg.estimate.graph import DriftParams, GraphParams
 
     rec, _ = demo
     gp = GraphParams(drift=DriftParams(enabled=True))
@@ -562,7 +562,7 @@ def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_no
     centred batch), and with drift knots on both sides within 1.5 sigma (measured 1.09 with the batch's knot
     spacing, which the given timeline allows, and the pivot once the contacting nails are seen)."""
     from dualgrasp_fg.calibration import DEFAULT_OFFSETS
-    from dualgrasp_fg.estimate.graph import GraphParams, DriftParams, estimate_graph
+    from dualgrasp_fg.estimate.graph import DriftParams, GraphParams, estimate_graph
 
     rec, tl = sim20
     assert len(tl.grasps) >= 4

@@ -331,3 +331,39 @@ def test_contacts_are_symmetric_in_time_and_blind_to_gain_and_offset(seed, gain,
     np.testing.assert_array_equal(a, b)
     assert np.mean(a != c) < 1e-3  # the same up to rounding at a threshold
     assert contact_f1(a, truth) > 0.97
+
+
+def test_a_timeline_checks_its_own_structure():
+    """Grasps inside the recording in time order, two-hand states joining consecutive grasps inside both; a chain
+    that breaks is left to ``require_chain``, which names it (and, for the SVD chain, same-hand neighbours)."""
+    from dualgrasp_fg.errors import EstimationError, TimelineError
+    from dualgrasp_fg.timeline import HandGrasp, Timeline, TwoHandState
+
+    T = 100
+    t = np.arange(T) / 100.0
+    held = np.ones(T, bool)
+    g0, g1 = HandGrasp(0, 0, 0, 60, ("thumb",)), HandGrasp(1, 1, 50, 100, ("thumb",))
+    ok = Timeline((g0, g1), (TwoHandState(0, 0, 1, 50, 60),), np.zeros((T, 2, 5), bool), held, t)
+    ok.require_chain("rec", EstimationError, states=True)
+    with pytest.raises(TimelineError, match="outside the recording's 100 frames"):
+        Timeline((g0, dataclasses.replace(g1, end=120)), (), None, held, t)
+    with pytest.raises(TimelineError, match="not in time order"):
+        Timeline((g1, g0), (), None, held, t)
+    with pytest.raises(TimelineError, match="not inside both grasps 0 and 1"):
+        Timeline((g0, g1), (TwoHandState(0, 0, 1, 40, 60),), None, held, t)
+    with pytest.raises(TimelineError, match="joins grasps 0 and 2"):
+        Timeline((g0, g1), (TwoHandState(0, 0, 2, 50, 60),), None, held, t)
+    with pytest.raises(TimelineError, match=r"contacts must be \[T, 2, 5\]"):
+        Timeline((g0, g1), (), np.zeros((T, 2, 4), bool), held, t)
+    with pytest.raises(TimelineError, match="one length"):
+        Timeline((g0,), (), None, held[:50], t)
+    broken = Timeline((g0, dataclasses.replace(g1, start=70)), (), None, held, t)
+    with pytest.raises(EstimationError, match="rec: chain break: grasp 0"):
+        broken.require_chain("rec", EstimationError)
+    same = Timeline((g0, dataclasses.replace(g1, hand=0)), (TwoHandState(0, 0, 1, 50, 60),), None, held, t)
+    same.require_chain("rec", EstimationError)
+    with pytest.raises(EstimationError, match="both by the left hand"):
+        same.require_chain("rec", EstimationError, states=True)
+    with pytest.raises(EstimationError, match="1 two-hand states"):
+        Timeline((g0, g1, dataclasses.replace(g0, index=2, start=90, end=100)), (TwoHandState(0, 0, 1, 50, 60),),
+                 None, held, t).require_chain("rec", EstimationError, states=True)
