@@ -19,7 +19,8 @@ from ._common import source_of
 from ._graph_params import GraphParams
 from ._graph_problem import held_diodes
 
-__all__ = ["pinned_frames", "weak_handovers", "weak_handover_policy", "bridge_warnings", "row_warnings"]
+__all__ = ["pinned_frames", "weak_handovers", "weak_handover_policy", "HandoverDecision", "bridge_warnings",
+           "row_warnings"]
 
 
 def _best_count(prob) -> np.ndarray:
@@ -210,36 +211,61 @@ def _sub_timeline(timeline: Timeline, a: int, b: int, note: str, pinned: np.ndar
                                problems=(*timeline.problems, note), dropped=dropped)
 
 
-def weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams, filled):
-    """``(timeline, warnings, solved_as, pinned)`` after applying ``params.handover.on_weak_handover`` to the weak handovers
-    (GraphParams); ``solved_as`` is None, or (with ``"longest"``) the original indices of the grasps kept and the
-    note that says so; ``pinned`` the ``[T, 2]`` frames each hand fixes the rotation in (None when the timeline
-    was cut)."""
+@dataclasses.dataclass(frozen=True)
+class HandoverDecision:
+    """What :func:`weak_handover_policy` decided.
+
+    Attributes
+    ----------
+    timeline : Timeline
+        The timeline to solve (cut to the longest soundly linked run with ``on_weak_handover="longest"``).
+    warnings : tuple of str
+        The weak handovers bridged or cut, for :class:`~dualgrasp_fg.estimate.graph.GraphWarning`.
+    solved_as : (list of int, str) or None
+        With a cut timeline: the original indices of the grasps kept and the note that says so.
+    pinned : (T, 2) bool or None
+        Frames each hand fixes the rotation in (:func:`pinned_frames`; None when the timeline was cut).
+    """
+
+    timeline: Timeline
+    warnings: tuple[str, ...] = ()
+    solved_as: tuple[list[int], str] | None = None
+    pinned: np.ndarray | None = None
+
+
+def weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams, filled) -> HandoverDecision:
+    """Apply ``params.handover.on_weak_handover`` to the weak handovers (:func:`weak_handovers`): bridge those
+    within ``max_handover_gap`` with a warning; beyond it raise, bridge anyway, or keep the longest soundly linked
+    run of grasps."""
     pin = _pinned_by_hand(rec, timeline, filled, params.handover.min_spread)
     weak = weak_handovers(rec, timeline, filled, params.handover.min_spread, _pinned=pin)
-    if not weak:
-        return timeline, [], None, pin
     limit = params.handover.max_handover_gap
     bad = [w for w in weak if w["gap_s"] > limit]
-    notes = [w["message"] + (f"; the motion prior bridges it (within max_handover_gap={limit:g} s)"
-                             if w["gap_s"] <= limit else "") for w in weak if w["gap_s"] <= limit]
+    notes = [w["message"] + f"; the motion prior bridges it (within max_handover_gap={limit:g} s)"
+             for w in weak if w["gap_s"] <= limit]
     if not bad:
-        return timeline, notes, None, pin
+        return HandoverDecision(timeline, tuple(notes), None, pin)
     risk = ("across that long a gap the prior lets the object turn tens of degrees at almost no cost, and the "
             "linearised covariance does not show it")
     if params.handover.on_weak_handover == "bridge":
-        return timeline, notes + [w["message"] + f"; bridged by the motion prior as asked (on_weak_handover='bridge'): "
-                                  f"{risk}" for w in bad], None, pin
+        return HandoverDecision(timeline, (*notes, *(w["message"] + "; bridged by the motion prior as asked "
+                                                     f"(on_weak_handover='bridge'): {risk}" for w in bad)), None, pin)
     if params.handover.on_weak_handover == "error":
         w = bad[0]
         more = f" ({len(bad) - 1} more weak handover(s) after it)" if len(bad) > 1 else ""
         longer = "" if w["never"] is not None else f", longer than GraphParams.handover.max_handover_gap={limit:g} s"
         raise EstimationError(
-            w["message"] + f"{longer}; {risk}{more}. Keep the longest "
-            "soundly linked run of grasps with GraphParams(handover=HandoverParams(on_weak_handover='longest')) (command line: "
-            "--weak-handover longest), bridge it anyway with on_weak_handover='bridge', or record that handover "
-            "again with both hands in view for a moment")
-    # longest run of grasps linked by sound handovers (a grasp that never fixes the rotation is in none)
+            w["message"] + f"{longer}; {risk}{more}. Keep the longest soundly linked run of grasps with "
+            "GraphParams(handover=HandoverParams(on_weak_handover='longest')) (command line: --weak-handover "
+            "longest), bridge it anyway with on_weak_handover='bridge', or record that handover again with both "
+            "hands in view for a moment")
+    return _longest_sound_run(rec, timeline, weak, bad, pin, limit)
+
+
+def _longest_sound_run(rec: Recording, timeline: Timeline, weak: list[dict], bad: list[dict], pin: np.ndarray,
+                       limit: float) -> HandoverDecision:
+    """``on_weak_handover="longest"``: the longest run of grasps linked by sound handovers (a grasp that never
+    fixes the rotation is in none), cut where the hand at its ends stops fixing it."""
     gs = timeline.grasps
     never = {w["never"] for w in bad if w["never"] is not None}
     cuts = sorted(w["second"] for w in bad)
@@ -259,4 +285,4 @@ def weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams
     sub = dataclasses.replace(sub, problems=(*timeline.problems, note))
     kept = [w for w in weak if a <= w["first"] and w["second"] < b]
     notes = [w["message"] + f"; the motion prior bridges it (within max_handover_gap={limit:g} s)" for w in kept]
-    return sub, [*(w["message"] for w in bad), note, *notes], (list(range(a, b)), note), None
+    return HandoverDecision(sub, (*(w["message"] for w in bad), note, *notes), (list(range(a, b)), note), None)

@@ -395,10 +395,11 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
         raise EstimationError(f"estimate_graph: params must be GraphParams, got {type(params).__name__}")
     offsets, filled = validate_inputs(rec, timeline, offsets, filled, estimator="estimate_graph", needs="the graph")
     timeline.require_chain(source_of(rec), EstimationError)
-    timeline, notes, solved_as, pin = weak_handover_policy(rec, timeline, params, filled)
-    for w in notes:
+    decision = weak_handover_policy(rec, timeline, params, filled)
+    for w in decision.warnings:
         warnings.warn(w, GraphWarning, stacklevel=2)
-    checks = _Checks(tuple(notes), solved_as, pin if solved_as is None else None, t_begin)
+    timeline = decision.timeline
+    checks = _Checks(decision.warnings, decision.solved_as, decision.pinned, t_begin)
     # Solve in a world shifted to the diodes' centroid at the first held frame, so that the object frame's
     # origin sits at the object rather than wherever the mocap system put its origin: the motion prior is on
     # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
