@@ -15,11 +15,12 @@ Frame ranges are half-open ``[start, end)`` indices into the recording.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import numpy as np
 
 from ._arrays import runs
-from .errors import TimelineError
+from .errors import EvaluationError, TimelineError
 from .layout import FINGERS, HANDS
 
 __all__ = [
@@ -97,7 +98,8 @@ class Timeline:
     def __post_init__(self) -> None:
         """Check what every estimator relies on: array lengths agree, grasps lie inside the recording in time
         order, and each two-hand state joins grasps ``i`` and ``i + 1`` inside both. A chain that breaks is left
-        to :meth:`require_chain` (a model's grasps read back for evaluation need not form one)."""
+        to the estimators (``estimate._common.require_chain``): a model's grasps read back for evaluation need not form
+        one."""
         T = np.shape(self.times)[0] if np.ndim(self.times) == 1 else None
         if T is None or np.shape(self.held) != (T,):
             raise TimelineError(f"Timeline: times and held must be [T] arrays of one length, got "
@@ -122,31 +124,6 @@ class Timeline:
     @property
     def held_frames(self) -> np.ndarray:
         return np.flatnonzero(self.held)
-
-    def require_chain(self, src: str, error: type[Exception], *, states: bool = False) -> None:
-        """Raise ``error`` unless consecutive grasps overlap (the object frame is carried across every handover).
-
-        With ``states``, also require one two-hand state per handover and consecutive grasps by different hands
-        (the SVD baseline's chain of eqs. 6-7 runs through them). ``src`` names the recording in the message.
-        """
-        t = self.times
-        for i in range(len(self.grasps) - 1):
-            a, b = self.grasps[i], self.grasps[i + 1]
-            if b.start >= a.end:
-                raise error(
-                    f"{src}: chain break: grasp {i} ({a.hand_name} hand) ends at t={t[a.end - 1]:.3f} s before grasp "
-                    f"{i + 1} ({b.hand_name} hand) starts at t={t[b.start]:.3f} s; no two-hand state joins them, so "
-                    "the object frame cannot be carried across (fix the timeline or split the recording)")
-        if not states:
-            return
-        if len(self.overlaps) != len(self.grasps) - 1:
-            raise error(f"{src}: the timeline has {len(self.grasps)} grasps but {len(self.overlaps)} two-hand states; "
-                        "consecutive grasps must overlap (the chain of eqs. 6-7 would break)")
-        for i in range(len(self.grasps) - 1):
-            a, b = self.grasps[i], self.grasps[i + 1]
-            if a.hand == b.hand:
-                raise error(f"{src}: grasps {i} and {i + 1} are both by the {HANDS[a.hand]} hand; a two-hand state "
-                            "needs both hands")
 
 
 def timeline_from_truth(recording) -> Timeline:
@@ -211,6 +188,14 @@ def _frames(seconds: float, rate: float, minimum: int = 0) -> int:
     return max(minimum, int(round(seconds * rate)))
 
 
+def _non_negative(obj, names: tuple[str, ...], unit: str = "") -> None:
+    """Raise a TimelineError naming the first of ``obj``'s fields ``names`` that is not a finite number >= 0."""
+    for name in names:
+        v = getattr(obj, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise TimelineError(f"{type(obj).__name__}.{name} must be >= 0{unit}, got {v!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class ContactParams:
     """Parameters of :func:`detect_contacts`.
@@ -248,6 +233,13 @@ class ContactParams:
     median_s: float = 0.006
     min_on_s: float = 0.04
     min_off_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("on_fraction", "off_fraction"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 <= v <= 1.0):
+                raise TimelineError(f"ContactParams.{name} must be a fraction in [0, 1], got {v!r}")
+        _non_negative(self, ("noise_k", "min_contrast", "median_s", "min_on_s", "min_off_s"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -472,7 +464,14 @@ class TimelineParams:
     min_grasp_s: float = 0.1
     min_overlap_s: float = 0.04
     put_down_s: float = 1.0
-    on_break: str = "error"
+    on_break: Literal["error", "longest"] = "error"
+
+    def __post_init__(self) -> None:
+        if self.on_break not in ("error", "longest"):
+            raise TimelineError(f"TimelineParams.on_break must be 'error' or 'longest', got {self.on_break!r}")
+        if not 0 <= int(self.min_fingers) <= 4:
+            raise TimelineError(f"TimelineParams.min_fingers must be 0..4 (fingers besides the thumb), got {self.min_fingers!r}")
+        _non_negative(self, ("bridge_s", "min_grasp_s", "min_overlap_s", "put_down_s"), " seconds")
 
 
 def _t_at(times: np.ndarray, k: int) -> float:
@@ -527,8 +526,6 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
         ``fingers`` of a grasp are those touching during at least half of it.
     """
     p = params if params is not None else TimelineParams()
-    if p.on_break not in ("error", "longest"):
-        raise TimelineError(f"TimelineParams.on_break must be 'error' or 'longest', got {p.on_break!r}")
     src = f"recording {rec.meta.get('source', '')}".rstrip() if hasattr(rec, "meta") else "recording"
     times = np.asarray(rec.t, float)
     T = times.size
@@ -690,8 +687,6 @@ def _longest_chain(ctx: _Context, usable: list[HandGrasp], short: list[HandGrasp
 
 
 def _truth_of(truth):
-    from .errors import EvaluationError
-
     t = getattr(truth, "truth", None) if not hasattr(truth, "contact") else truth
     if t is None:
         raise EvaluationError("no ground truth to compare with (a simulated recording carries one)")
@@ -709,8 +704,6 @@ def contact_f1(contacts: np.ndarray, truth) -> float:
     contacts : (T, 2, 5) bool
     truth : GroundTruth, Recording with ``truth``, or (T, 2, 5) bool
     """
-    from .errors import EvaluationError
-
     c = np.asarray(contacts, bool)
     tr = np.asarray(truth, bool) if isinstance(truth, np.ndarray) else np.asarray(_truth_of(truth).contact, bool)
     if c.shape != tr.shape:

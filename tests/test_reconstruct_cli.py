@@ -88,10 +88,10 @@ def test_drift_is_a_graph_option(tmp_path, capsys):
     rc = main(["reconstruct", str(path), "--method", "graph", "--drift", "--no-condition", "--quiet", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     d = json.loads(out.read_text())
-    assert d["meta"]["params"]["drift"] is True and d["solver"]["n_drift_knots"] > 0
+    assert d["meta"]["params"]["drift"]["enabled"] is True and d["solver"]["n_drift_knots"] > 0
     rc = main(["reconstruct", str(path), "--method", "graph", "--no-condition", "--quiet", "--out", str(out)])
     d = json.loads(out.read_text())
-    assert rc == 0 and d["meta"]["params"]["drift"] is False and d["solver"]["n_drift_knots"] == 0
+    assert rc == 0 and d["meta"]["params"]["drift"]["enabled"] is False and d["solver"]["n_drift_knots"] == 0
 
 
 def test_weak_handover_is_a_graph_option(tmp_path, capsys):
@@ -103,7 +103,7 @@ def test_weak_handover_is_a_graph_option(tmp_path, capsys):
     rc = main(["reconstruct", str(path), "--method", "graph", "--weak-handover", "bridge", "--no-condition", "--quiet",
                "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
-    assert json.loads(out.read_text())["meta"]["params"]["on_weak_handover"] == "bridge"
+    assert json.loads(out.read_text())["meta"]["params"]["handover"]["on_weak_handover"] == "bridge"
 
 
 def test_the_summary_shows_the_estimators_notes(tmp_path, capsys):
@@ -150,7 +150,7 @@ def test_a_short_calibration_session_is_named_and_its_error_carried(tmp_path, ca
     se = np.array(meta["calibration"]["stderr_m"], float)
     assert se.shape == (2, 5) and np.all((se > 0) & (se < 1e-3))
     r = reconstruct(rec, "graph")
-    np.testing.assert_allclose(r.model.meta["params"]["offset_std"], np.maximum(se, 1e-4))
+    np.testing.assert_allclose(r.model.meta["params"]["contacts"]["offset_std"], np.maximum(se, 1e-4))
     assert r.model.meta["calibration"]["notes"] == list(r.calibration.notes)
     # a finger that never touched keeps the default offset, and with it the default's uncertainty
     from dualgrasp_fg.calibration import DEFAULT_OFFSET_STD
@@ -160,7 +160,7 @@ def test_a_short_calibration_session_is_named_and_its_error_carried(tmp_path, ca
     fsr[:, 1, 0] = 0.0  # the right thumb's sensor is dead
     cal_rec = dataclasses.replace(rec, calibration=dataclasses.replace(rec.calibration, fsr=fsr))
     r = reconstruct(cal_rec, "graph")
-    std = np.array(r.model.meta["params"]["offset_std"])
+    std = np.array(r.model.meta["params"]["contacts"]["offset_std"])
     assert std[1, 0] == DEFAULT_OFFSET_STD and np.all(std[0] < 1e-3)
     assert calibrated_offset_std(r.calibration)[1][0] == DEFAULT_OFFSET_STD
     assert any("right thumb: never touches" in n for n in r.model.meta["calibration"]["notes"])

@@ -335,16 +335,20 @@ def test_contacts_are_symmetric_in_time_and_blind_to_gain_and_offset(seed, gain,
 
 def test_a_timeline_checks_its_own_structure():
     """Grasps inside the recording in time order, two-hand states joining consecutive grasps inside both; a chain
-    that breaks is left to ``require_chain``, which names it (and, for the SVD chain, same-hand neighbours)."""
+    that breaks is left to the estimators' ``require_chain``, which names it (and, for the SVD chain, same-hand
+    neighbours)."""
     from dualgrasp_fg.errors import EstimationError, TimelineError
+    from dualgrasp_fg.estimate._common import require_chain
     from dualgrasp_fg.timeline import HandGrasp, Timeline, TwoHandState
+
+    rec = Recording(t=np.arange(100) / 100.0, diodes=np.zeros((100, 2, 9, 3)), fsr=None, meta={"source": "rec"})
 
     T = 100
     t = np.arange(T) / 100.0
     held = np.ones(T, bool)
     g0, g1 = HandGrasp(0, 0, 0, 60, ("thumb",)), HandGrasp(1, 1, 50, 100, ("thumb",))
     ok = Timeline((g0, g1), (TwoHandState(0, 0, 1, 50, 60),), np.zeros((T, 2, 5), bool), held, t)
-    ok.require_chain("rec", EstimationError, states=True)
+    require_chain(rec, ok, states=True)
     with pytest.raises(TimelineError, match="outside the recording's 100 frames"):
         Timeline((g0, dataclasses.replace(g1, end=120)), (), None, held, t)
     with pytest.raises(TimelineError, match="not in time order"):
@@ -359,11 +363,11 @@ def test_a_timeline_checks_its_own_structure():
         Timeline((g0,), (), None, held[:50], t)
     broken = Timeline((g0, dataclasses.replace(g1, start=70)), (), None, held, t)
     with pytest.raises(EstimationError, match="rec: chain break: grasp 0"):
-        broken.require_chain("rec", EstimationError)
+        require_chain(rec, broken)
     same = Timeline((g0, dataclasses.replace(g1, hand=0)), (TwoHandState(0, 0, 1, 50, 60),), None, held, t)
-    same.require_chain("rec", EstimationError)
+    require_chain(rec, same)
     with pytest.raises(EstimationError, match="both by the left hand"):
-        same.require_chain("rec", EstimationError, states=True)
+        require_chain(rec, same, states=True)
     with pytest.raises(EstimationError, match="1 two-hand states"):
-        Timeline((g0, g1, dataclasses.replace(g0, index=2, start=90, end=100)), (TwoHandState(0, 0, 1, 50, 60),),
-                 None, held, t).require_chain("rec", EstimationError, states=True)
+        require_chain(rec, Timeline((g0, g1, dataclasses.replace(g0, index=2, start=90, end=100)),
+                                    (TwoHandState(0, 0, 1, 50, 60),), None, held, t), states=True)

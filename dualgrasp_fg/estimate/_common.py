@@ -14,7 +14,7 @@ import numpy as np
 
 from ..calibration import DEFAULT_OFFSET_STD, DEFAULT_OFFSETS, contact_model_covariance, contact_points
 from ..errors import EstimationError
-from ..layout import DIODE_ROLES
+from ..layout import DIODE_ROLES, HANDS
 from ..model import GraspEstimate, ObjectModel
 from ..recording import Recording
 from ..timeline import HandGrasp, Timeline
@@ -24,6 +24,7 @@ __all__ = [
     "OFFSET_STD_FLOOR",
     "source_of",
     "validate_inputs",
+    "require_chain",
     "offset_std",
     "calibrated_offset_std",
     "contacts_with_covariance",
@@ -86,6 +87,30 @@ def validate_inputs(rec: Recording, timeline: Timeline, offsets, filled, *, esti
         if filled.shape != (T, 2, len(DIODE_ROLES)):
             raise EstimationError(f"{src}: filled must be [T, 2, 9] = [{T}, 2, 9] bool, got {list(filled.shape)}")
     return off, filled
+
+
+def require_chain(rec: Recording, timeline: Timeline, *, states: bool = False) -> None:
+    """Raise an EstimationError unless consecutive grasps overlap (the object frame is carried across every
+    handover). With ``states``, also require one two-hand state per handover and consecutive grasps by different
+    hands (the SVD baseline's chain of eqs. 6-7 runs through them). The timeline's own structure (grasps inside
+    the recording, in time order; states inside their grasps) is :class:`~dualgrasp_fg.timeline.Timeline`'s."""
+    src, t, gs = source_of(rec), timeline.times, timeline.grasps
+    for i in range(len(gs) - 1):
+        a, b = gs[i], gs[i + 1]
+        if b.start >= a.end:
+            raise EstimationError(
+                f"{src}: chain break: grasp {i} ({a.hand_name} hand) ends at t={t[a.end - 1]:.3f} s before grasp "
+                f"{i + 1} ({b.hand_name} hand) starts at t={t[b.start]:.3f} s; no two-hand state joins them, so "
+                "the object frame cannot be carried across (fix the timeline or split the recording)")
+    if not states:
+        return
+    if len(timeline.overlaps) != len(gs) - 1:
+        raise EstimationError(f"{src}: the timeline has {len(gs)} grasps but {len(timeline.overlaps)} two-hand "
+                              "states; consecutive grasps must overlap (the chain of eqs. 6-7 would break)")
+    for i in range(len(gs) - 1):
+        if gs[i].hand == gs[i + 1].hand:
+            raise EstimationError(f"{src}: grasps {i} and {i + 1} are both by the {HANDS[gs[i].hand]} hand; a "
+                                  "two-hand state needs both hands")
 
 
 def offset_std(offsets, given=None) -> np.ndarray:

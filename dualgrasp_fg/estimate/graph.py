@@ -96,7 +96,7 @@ from ..timeline import Timeline
 from . import _graph_core as core
 from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-exported (the offset_std rule)
 from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
-from ._common import shift_model, source_of, validate_inputs
+from ._common import require_chain, shift_model, source_of, validate_inputs
 from ._graph_checks import bridge_warnings, pinned_frames, row_warnings, weak_handover_policy, weak_handovers
 from ._graph_params import (
     ContactUncertainty,
@@ -394,7 +394,7 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     if not isinstance(params, GraphParams):
         raise EstimationError(f"estimate_graph: params must be GraphParams, got {type(params).__name__}")
     offsets, filled = validate_inputs(rec, timeline, offsets, filled, estimator="estimate_graph", needs="the graph")
-    timeline.require_chain(source_of(rec), EstimationError)
+    require_chain(rec, timeline)
     decision = weak_handover_policy(rec, timeline, params, filled)
     for w in decision.warnings:
         warnings.warn(w, GraphWarning, stacklevel=2)

@@ -102,7 +102,7 @@ from ..layout import DIODE_ROLES, HANDS, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
-from ._common import grasp_estimate, source_of, validate_inputs, wrist_in_object
+from ._common import grasp_estimate, require_chain, source_of, validate_inputs, wrist_in_object
 
 __all__ = ["SVDParams", "SVDWarning", "SVDExtra", "estimate_svd"]
 
@@ -393,7 +393,7 @@ def estimate_svd(
         raise EstimationError(f"estimate_svd: params must be SVDParams, got {type(params).__name__}")
     offsets, filled = validate_inputs(rec, timeline, offsets, filled, estimator="estimate_svd",
                                       needs="the SVD method")
-    timeline.require_chain(source_of(rec), EstimationError, states=True)
+    require_chain(rec, timeline, states=True)
     counter = _Counter()
     X, wrist, n_filled_masked = _tracks(rec, filled, params)
     notes: list[str] = []
