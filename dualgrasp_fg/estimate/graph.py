@@ -467,8 +467,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     if s_hat > SIGMA_WARN_RATIO * params.noise.sigma:
         _warn(noise_message(rec, prob, e, s_hat, params, solve.n_rejected), warn_list)
     notes = [checks.solved_as[1]] if checks.solved_as is not None else []
-    extra = report_extra(prob, res, solve, e, s_hat, log, timings, warn_list, notes,
-                   list(checks.solved_as[0]) if checks.solved_as is not None else list(range(len(timeline.grasps))))
+    kept = list(checks.solved_as[0]) if checks.solved_as is not None else list(range(len(timeline.grasps)))
+    extra = report_extra(prob, res, solve, e, s_hat, log, timings, warn_list, notes, kept)
     meta = {
         "estimator": "graph",
         "object_frame": "world frame at the first held frame",
