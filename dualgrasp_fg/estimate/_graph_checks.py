@@ -11,6 +11,7 @@ import dataclasses
 
 import numpy as np
 
+from .._arrays import runs
 from ..errors import EstimationError
 from ..layout import RIGID_ROLES
 from ..recording import Recording
@@ -32,10 +33,9 @@ def _best_count(prob) -> np.ndarray:
 
 def _long_stretches(rec, prob, params, weak: np.ndarray) -> list[str]:
     """``"<src>: held frames a..b (t=.. s, d s)"`` of each run of ``weak`` frames longer than ``max_bridge``."""
-    edges = np.diff(np.concatenate([[0], weak.astype(np.int8), [0]]))
     src = source_of(rec)
     out = []
-    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+    for a, b in zip(*runs(weak)):
         dur = prob.t[b - 1] - prob.t[a] if b - 1 > a else 0.0
         if dur > params.handover.max_bridge:
             out.append(f"{src}: held frames {prob.f0 + a}..{prob.f0 + b - 1} (t={prob.t[a]:.3f}..{prob.t[b - 1]:.3f} s, "
