@@ -5,7 +5,8 @@ Conventions
 - A pose is a ``[4, 4]`` homogeneous matrix named by its frames: ``dst_T_src`` maps points given in ``src``
   coordinates to ``dst`` coordinates, ``p_dst = dst_T_src @ p_src``. Batches are ``[..., 4, 4]``.
 - Tangent vectors of SE(3) follow GTSAM's Pose3: ``xi = [omega (3), v (3)]``, rotation first, then
-  translation (:func:`pose_log`, :func:`pose_exp` call ``gtsam.Pose3.Logmap``/``Expmap``).
+  translation (:func:`se3_log`, :func:`se3_exp` equal ``gtsam.Pose3.Logmap``/``Expmap``). Poses are perturbed
+  on the right, ``T ⊕ xi = T Exp(xi)`` (section "batched SO(3) / SE(3) maps" below).
 - Points are ``[N, 3]`` (or ``[..., N, 3]``) in metres; a NaN row is a point that was not seen.
 
 The LS rigid fit (eq. 4)
@@ -54,6 +55,17 @@ __all__ = [
     "transform_points",
     "pose_log",
     "pose_exp",
+    "hat",
+    "so3_exp",
+    "so3_log",
+    "so3_right_jacobian",
+    "se3_exp",
+    "se3_log",
+    "se3_ad",
+    "se3_right_jacobian_inv",
+    "se3_right_jacobian_inv_pm",
+    "pose_between",
+    "interp_poses",
     "rotation_angle",
     "rotation_distance",
     "pose_distance",
@@ -113,6 +125,31 @@ def rigid_fit_batch(
     status : (...) int array
         :data:`FIT_OK` or the reason of the failure (:data:`FIT_STATUS`).
     """
+    src, dst, w = _fit_inputs(src, dst, weights)
+    common = np.all(np.isfinite(src), axis=-1) & np.all(np.isfinite(dst), axis=-1) & (w > 0)
+    w = np.where(common, w, 0.0)
+    a = np.where(common[..., None], src, 0.0)
+    b = np.where(common[..., None], dst, 0.0)
+    wsum = w.sum(axis=-1)
+    safe = np.where(wsum > 0, wsum, 1.0)
+    ca = np.einsum("...n,...nk->...k", w, a) / safe[..., None]
+    cb = np.einsum("...n,...nk->...k", w, b) / safe[..., None]
+    sw = np.sqrt(w)[..., None]
+    A = (a - ca[..., None, :]) * sw
+    B = (b - cb[..., None, :]) * sw
+    R = _kabsch_rotation(A, B)
+    t = cb - np.einsum("...ij,...j->...i", R, ca)
+    status = _fit_status(A, B, ca, cb, safe, common.sum(axis=-1), collinear_tol, min_spread)
+    T = make_pose(R, t)
+    bad = status != FIT_OK
+    if np.any(bad):
+        T[bad] = np.eye(4)
+    return T, status
+
+
+def _fit_inputs(src, dst, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``src``, ``dst`` ``[..., N, 3]`` broadcast against each other and the weights ``[..., N]`` (default 1),
+    checked; raises :class:`~dualgrasp_fg.errors.EstimationError` with what was expected and what came."""
     src = _as_points(src, "src")
     dst = _as_points(dst, "dst")
     if src.shape[-1:] != (3,) or dst.shape[-1:] != (3,) or src.ndim < 2 or dst.ndim < 2:
@@ -126,29 +163,22 @@ def rigid_fit_batch(
             f"rigid fit: src {list(src.shape)} and dst {list(dst.shape)} do not correspond point for point"
         ) from None
     if weights is None:
-        w = np.ones(src.shape[:-1])
-    else:
-        w = _as_points(weights, "weights")
-        try:
-            w = np.broadcast_to(w, src.shape[:-1]).astype(np.float64, copy=True)
-        except ValueError:
-            raise EstimationError(
-                f"rigid fit: weights {list(np.shape(weights))} do not match the {src.shape[-2]} points"
-            ) from None
-        if np.any(~np.isfinite(w)) or np.any(w < 0):
-            raise EstimationError("rigid fit: weights must be finite and non-negative")
-    common = np.all(np.isfinite(src), axis=-1) & np.all(np.isfinite(dst), axis=-1) & (w > 0)
-    w = np.where(common, w, 0.0)
-    a = np.where(common[..., None], src, 0.0)
-    b = np.where(common[..., None], dst, 0.0)
-    n = common.sum(axis=-1)
-    wsum = w.sum(axis=-1)
-    safe = np.where(wsum > 0, wsum, 1.0)
-    ca = np.einsum("...n,...nk->...k", w, a) / safe[..., None]
-    cb = np.einsum("...n,...nk->...k", w, b) / safe[..., None]
-    sw = np.sqrt(w)[..., None]
-    A = (a - ca[..., None, :]) * sw
-    B = (b - cb[..., None, :]) * sw
+        return src, dst, np.ones(src.shape[:-1])
+    w = _as_points(weights, "weights")
+    try:
+        w = np.broadcast_to(w, src.shape[:-1]).astype(np.float64, copy=True)
+    except ValueError:
+        raise EstimationError(
+            f"rigid fit: weights {list(np.shape(weights))} do not match the {src.shape[-2]} points"
+        ) from None
+    if np.any(~np.isfinite(w)) or np.any(w < 0):
+        raise EstimationError("rigid fit: weights must be finite and non-negative")
+    return src, dst, w
+
+
+def _kabsch_rotation(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` the proper rotation ``R`` minimising ``|R A_i - B_i|^2`` for centred, weighted points
+    ``A``, ``B`` ``[..., N, 3]``: ``V diag(1, 1, det(V U^T)) U^T`` with ``A^T B = U S V^T`` (eq. 4)."""
     H = np.einsum("...ni,...nj->...ij", A, B)
     U, _, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
@@ -157,35 +187,28 @@ def rigid_fit_batch(
     D[..., 0, 0] = 1.0
     D[..., 1, 1] = 1.0
     D[..., 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    t = cb - np.einsum("...ij,...j->...i", R, ca)
+    return np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
 
-    # degeneracy: singular values of the centred, weighted point sets
-    status = np.full(src.shape[:-2], FIT_OK, dtype=np.int64)
+
+def _fit_status(A, B, ca, cb, wsum, n, collinear_tol: float, min_spread: float) -> np.ndarray:
+    """``[...]`` status codes of fits from the singular values of the centred, weighted point sets ``A``, ``B``
+    ``[..., N, 3]`` (centroids ``ca``, ``cb``, weight sums ``wsum`` > 0, ``n`` common points each)."""
+    status = np.full(A.shape[:-2], FIT_OK, dtype=np.int64)
     sa = np.linalg.svd(A, compute_uv=False) if A.shape[-2] >= 1 else np.zeros(A.shape[:-2] + (1,))
     sb = np.linalg.svd(B, compute_uv=False) if B.shape[-2] >= 1 else np.zeros(B.shape[:-2] + (1,))
     # the scale of the coordinates (for the "coincident" test): rounding errors are ~eps * |x|
-    scale_a = np.sqrt(safe) * (np.linalg.norm(ca, axis=-1) + 1e-300)
-    scale_b = np.sqrt(safe) * (np.linalg.norm(cb, axis=-1) + 1e-300)
+    scale_a = np.sqrt(wsum) * (np.linalg.norm(ca, axis=-1) + 1e-300)
+    scale_b = np.sqrt(wsum) * (np.linalg.norm(cb, axis=-1) + 1e-300)
     coincident = (sa[..., 0] <= 1e3 * _EPS * scale_a) | (sb[..., 0] <= 1e3 * _EPS * scale_b)
     s2a = sa[..., 1] if sa.shape[-1] > 1 else np.zeros(sa.shape[:-1])
     s2b = sb[..., 1] if sb.shape[-1] > 1 else np.zeros(sb.shape[:-1])
     collinear = (s2a <= collinear_tol * sa[..., 0]) | (s2b <= collinear_tol * sb[..., 0])
     if min_spread > 0:
-        root = np.sqrt(safe)
+        root = np.sqrt(wsum)
         collinear |= (s2a < min_spread * root) | (s2b < min_spread * root)
     status = np.where(collinear, FIT_COLLINEAR, status)
     status = np.where(coincident, FIT_COINCIDENT, status)
-    status = np.where(n < 3, FIT_TOO_FEW, status)
-
-    T = np.zeros(src.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    bad = status != FIT_OK
-    if np.any(bad):
-        T[bad] = np.eye(4)
-    return T, status
+    return np.where(n < 3, FIT_TOO_FEW, status)
 
 
 def rigid_fit(
@@ -265,18 +288,6 @@ def project_to_rotation(M: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_rotvec()
-
-
-def _rotmat(v: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(v).as_matrix()
-
-
 def rotation_mean(
     rotations: np.ndarray,
     weights: np.ndarray | None = None,
@@ -321,8 +332,8 @@ def rotation_mean(
     R = project_to_rotation(M)
     if method == "karcher":
         for _ in range(max_iterations):
-            v = np.einsum("n,nk->k", w, _rotvec(np.swapaxes(R, -1, -2)[None] @ Rs)) / w.sum()
-            R = R @ _rotmat(v)
+            v = np.einsum("n,nk->k", w, so3_log(np.swapaxes(R, -1, -2)[None] @ Rs)) / w.sum()
+            R = R @ so3_exp(v)
             if np.linalg.norm(v) < tol:
                 break
     return R
@@ -388,18 +399,179 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...nj->...ni", T[..., :3, :3], p) + T[..., None, :3, 3]
 
 
-def pose_log(T: np.ndarray) -> np.ndarray:
-    """``[6]`` Pose3 logarithm of ``T`` ``[4, 4]`` in GTSAM's tangent order (rotation, translation)."""
-    import gtsam
+# -- batched SO(3) / SE(3) maps (GTSAM's conventions) ----------------------------------------------------------
+#
+# Every function works on stacks ``[..., 3]`` / ``[..., 6]`` / ``[..., 3, 3]`` / ``[..., 4, 4]`` at once, so that
+# tens of thousands of poses are retracted or differenced without a Python loop per pose. The conventions are
+# GTSAM's Pose3 (the tests compare each function with ``gtsam.Pose3`` / ``gtsam.Rot3``):
+#
+# - tangent ``xi = [omega, v]`` (rotation first, then translation);
+# - ``se3_exp(xi) = [[Exp(omega), V(omega) v], [0, 1]]`` (``gtsam.Pose3.Expmap``; on this build also ``retract``);
+# - right perturbations: ``T ⊕ xi = T @ se3_exp(xi)``, so covariances live in the pose's own (body) frame;
+# - ``se3_ad(xi) = [[hat(omega), 0], [hat(v), hat(omega)]]`` (GTSAM's ``adjointMap``).
 
-    return np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(np.asarray(T, dtype=np.float64))), dtype=np.float64).reshape(6)
+_SMALL = 1e-5
 
 
-def pose_exp(xi: np.ndarray) -> np.ndarray:
-    """``[4, 4]`` Pose3 exponential of ``xi`` ``[6]`` = (rotation, translation), GTSAM's order."""
-    import gtsam
+def hat(w: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` skew matrix with ``hat(w) @ p == cross(w, p)``."""
+    w = np.asarray(w, dtype=np.float64)
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -w[..., 2]
+    out[..., 0, 2] = w[..., 1]
+    out[..., 1, 0] = w[..., 2]
+    out[..., 1, 2] = -w[..., 0]
+    out[..., 2, 0] = -w[..., 1]
+    out[..., 2, 1] = w[..., 0]
+    return out
 
-    return np.asarray(gtsam.Pose3.Expmap(np.asarray(xi, dtype=np.float64).reshape(6)).matrix())
+
+def _coeffs(theta2: np.ndarray):
+    """``A = sin t / t``, ``B = (1 - cos t) / t^2``, ``C = (t - sin t) / t^3`` with Taylor series near 0."""
+    theta = np.sqrt(theta2)
+    small = theta < _SMALL
+    ts = np.where(small, 1.0, theta)
+    A = np.where(small, 1 - theta2 / 6 + theta2**2 / 120, np.sin(ts) / ts)
+    B = np.where(small, 0.5 - theta2 / 24 + theta2**2 / 720, (1 - np.cos(ts)) / ts**2)
+    C = np.where(small, 1.0 / 6 - theta2 / 120 + theta2**2 / 5040, (ts - np.sin(ts)) / ts**3)
+    return A, B, C
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` rotation ``Exp(w)`` (Rodrigues)."""
+    w = np.asarray(w, dtype=np.float64)
+    th2 = np.sum(w * w, axis=-1)
+    A, B, _ = _coeffs(th2)
+    W = hat(w)
+    return np.eye(3) + A[..., None, None] * W + B[..., None, None] * (W @ W)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """``[..., 3]`` rotation vector of ``R`` ``[..., 3, 3]``, angle in ``[0, pi]``; accurate near 0 and near pi."""
+    R = np.asarray(R, dtype=np.float64)
+    s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    sn = np.linalg.norm(s, axis=-1)
+    theta = np.arctan2(sn, np.clip(c, -1.0, 1.0))
+    small = sn < 1e-12
+    factor = np.where(small, 1.0, theta / np.where(small, 1.0, sn))
+    out = s * factor[..., None]
+    # near pi the antisymmetric part vanishes: take the axis from the symmetric part
+    near_pi = (c < -0.99) & (theta > 3.0)
+    if np.any(near_pi):
+        Rp = R[near_pi]
+        th = theta[near_pi]
+        S = 0.5 * (Rp + np.swapaxes(Rp, -1, -2)) - np.eye(3) * c[near_pi][:, None, None]
+        # S = (1 - c) n n^T: largest diagonal gives a stable column
+        k = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
+        col = S[np.arange(len(k)), :, k]
+        n = col / np.linalg.norm(col, axis=-1, keepdims=True)
+        # sign from the antisymmetric part (sin theta * n)
+        sp = s[near_pi]
+        sign = np.where(np.sum(n * sp, axis=-1) < 0, -1.0, 1.0)
+        out[near_pi] = n * (sign * th)[:, None]
+    return out
+
+
+def so3_right_jacobian(w: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` right Jacobian of SO(3): ``Exp(w + d) ≈ Exp(w) Exp(Jr(w) d)``."""
+    w = np.asarray(w, dtype=np.float64)
+    th2 = np.sum(w * w, axis=-1)
+    _, B, C = _coeffs(th2)
+    W = hat(w)
+    return np.eye(3) - B[..., None, None] * W + C[..., None, None] * (W @ W)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """``[..., 4, 4]`` ``gtsam.Pose3.Expmap(xi)`` for ``xi`` ``[..., 6]`` = (rotation, translation)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    w, v = xi[..., :3], xi[..., 3:]
+    th2 = np.sum(w * w, axis=-1)
+    A, B, C = _coeffs(th2)
+    W = hat(w)
+    W2 = W @ W
+    R = np.eye(3) + A[..., None, None] * W + B[..., None, None] * W2
+    V = np.eye(3) + B[..., None, None] * W + C[..., None, None] * W2
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", V, v)
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """``[..., 6]`` ``gtsam.Pose3.Logmap(T)`` for ``T`` ``[..., 4, 4]``."""
+    T = np.asarray(T, dtype=np.float64)
+    w = so3_log(T[..., :3, :3])
+    th2 = np.sum(w * w, axis=-1)
+    theta = np.sqrt(th2)
+    small = theta < _SMALL
+    ts = np.where(small, 1.0, theta)
+    # V^-1 = I - W/2 + D W^2, D = (1 - A / (2 B)) / theta^2
+    A = np.sin(ts) / ts
+    B = (1 - np.cos(ts)) / ts**2
+    D = np.where(small, 1.0 / 12 + th2 / 720, (1 - A / (2 * np.where(small, 1.0, B))) / ts**2)
+    W = hat(w)
+    Vinv = np.eye(3) - 0.5 * W + D[..., None, None] * (W @ W)
+    v = np.einsum("...ij,...j->...i", Vinv, T[..., :3, 3])
+    return np.concatenate([w, v], axis=-1)
+
+
+def se3_ad(xi: np.ndarray) -> np.ndarray:
+    """``[..., 6, 6]`` adjoint map ``ad(xi) = [[hat(w), 0], [hat(v), hat(w)]]`` (``gtsam.Pose3.adjointMap``)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    Wh = hat(xi[..., :3])
+    out[..., :3, :3] = Wh
+    out[..., 3:, 3:] = Wh
+    out[..., 3:, :3] = hat(xi[..., 3:])
+    return out
+
+
+def se3_right_jacobian_inv(xi: np.ndarray) -> np.ndarray:
+    """``[..., 6, 6]`` inverse right Jacobian of SE(3): ``Log(Exp(xi) Exp(d)) ≈ xi + Jr^-1(xi) d``.
+
+    Series ``I + ad/2 + ad^2/12 - ad^4/720 + ad^6/30240`` (Bernoulli numbers); the next term is
+    ``O(|xi|^8) / 1.2e6``: below 1e-12 for the per-frame increments ``|xi| < 0.1`` it is used on (consecutive
+    frames of a recording). The tests compare it with ``gtsam.Pose3.LogmapDerivative``.
+    """
+    ad = se3_ad(xi)
+    ad2 = ad @ ad
+    ad4 = ad2 @ ad2
+    return np.eye(6) + 0.5 * ad + ad2 / 12.0 - ad4 / 720.0 + (ad4 @ ad2) / 30240.0
+
+
+def se3_right_jacobian_inv_pm(xi: np.ndarray):
+    """``(Jr^-1(xi), Jr^-1(-xi))`` from one series (``ad(-xi) = -ad(xi)``; as :func:`se3_right_jacobian_inv`)."""
+    ad = se3_ad(xi)
+    ad2 = ad @ ad
+    ad4 = ad2 @ ad2
+    even = np.eye(6) + ad2 / 12.0 - ad4 / 720.0 + (ad4 @ ad2) / 30240.0
+    return even + 0.5 * ad, even - 0.5 * ad
+
+
+def pose_between(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
+    """``inv(Ta) @ Tb`` for stacks of rigid transforms."""
+    Ta = np.asarray(Ta, dtype=np.float64)
+    Tb = np.asarray(Tb, dtype=np.float64)
+    Rt = np.swapaxes(Ta[..., :3, :3], -1, -2)
+    out = np.zeros(np.broadcast_shapes(Ta.shape, Tb.shape))
+    out[..., :3, :3] = Rt @ Tb[..., :3, :3]
+    out[..., :3, 3] = np.einsum("...ij,...j->...i", Rt, Tb[..., :3, 3] - Ta[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def interp_poses(Ta: np.ndarray, Tb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Geodesic interpolation ``Ta Exp(alpha Log(Ta^-1 Tb))``; ``alpha`` ``[...]`` in ``[0, 1]``."""
+    xi = se3_log(pose_between(Ta, Tb))
+    return np.asarray(Ta) @ se3_exp(np.asarray(alpha)[..., None] * xi)
+
+
+#: ``[..., 6]`` Pose3 logarithm (:func:`se3_log`) and ``[..., 4, 4]`` exponential (:func:`se3_exp`) under the
+#: names the rest of the library used first; tangent order (rotation, translation), as ``gtsam.Pose3``.
+pose_log = se3_log
+pose_exp = se3_exp
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ def scipy_rotation(src, dst, weights=None):
 def test_fit_matches_gtsam_and_scipy_at_every_magnitude(unit, n):
     """evo's habit: the same random problems at unit magnitudes 1, 1e-3 and 1e-6, noise-free and noisy."""
     rng = np.random.default_rng(n)
-    for trial in range(10):
+    for _trial in range(10):
         T = random_pose(rng, unit)
         src = unit * rng.standard_normal((n, 3))
         exact = geo.transform_points(T, src)

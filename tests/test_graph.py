@@ -15,12 +15,15 @@ import numpy as np
 import pytest
 
 from dualgrasp_fg import Recording
+from dualgrasp_fg import geometry as lie
 from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
-from dualgrasp_fg.estimate import _graph_lie as lie
 from dualgrasp_fg.estimate.graph import (
+    D,
     GraphParams,
     GraphWarning,
+    P,
+    X,
     build_gtsam_graph,
     build_problem,
     constant_velocity_factor,
@@ -28,9 +31,6 @@ from dualgrasp_fg.estimate.graph import (
     estimate_graph,
     initial_guess,
     sighting_factor,
-    X,
-    P,
-    D,
 )
 from dualgrasp_fg.layout import FINGERS
 from dualgrasp_fg.timeline import HandGrasp, Timeline, TwoHandState
@@ -109,7 +109,7 @@ def synthetic(seed=0, rate=120.0, duration=6.0, n_grasps=3, sigma=0.5e-3, drift=
 
 def truth_objframe(truth, f0=0):
     W = truth["world_T_body"]
-    return W @ lie.pose_inv(W[f0])[None]
+    return W @ lie.inverse_pose(W[f0])[None]
 
 
 def pose_errors(model, truth):

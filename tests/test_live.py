@@ -12,7 +12,14 @@ from scipy.spatial.transform import Rotation
 
 from dualgrasp_fg import Recording
 from dualgrasp_fg.errors import EstimationError
-from dualgrasp_fg.estimate.live import LiveParams, LiveReconstructor, OnlineTimeline, cv_terms, estimate_live, sighting_terms
+from dualgrasp_fg.estimate.live import (
+    LiveParams,
+    LiveReconstructor,
+    OnlineTimeline,
+    cv_terms,
+    estimate_live,
+    sighting_terms,
+)
 from dualgrasp_fg.layout import RIGID_ROLES
 
 
@@ -166,7 +173,7 @@ def test_params_are_checked():
 
 def _numerical_pose_jacobian(fun, T, eps=1e-7):
     """Central differences of ``fun(T)`` through the right retraction ``T Exp(d)``, Pose3 tangent order."""
-    from dualgrasp_fg.estimate._graph_lie import se3_exp
+    from dualgrasp_fg.geometry import se3_exp
 
     cols = []
     for c in range(6):
@@ -222,8 +229,8 @@ def test_sighting_terms_match_gtsam_and_numerical_derivatives_on_the_manifold():
 def test_cv_terms_match_the_batch_graph_factor_and_numerical_derivatives():
     import gtsam
 
-    from dualgrasp_fg.estimate._graph_lie import se3_exp
     from dualgrasp_fg.estimate.graph import constant_velocity_factor
+    from dualgrasp_fg.geometry import se3_exp
 
     rng = np.random.default_rng(5)
     T = np.stack([se3_exp(rng.normal(scale=0.3, size=6)) for _ in range(4)])
@@ -326,9 +333,9 @@ def test_window_gradient_is_the_cost_gradient_with_drift_knots_and_a_prior():
     """A window problem with drift knots (one fixed at 0), the drift prior, the motion prior and a prior on a
     carried pose, a diode and a knot: its gradient is the central-difference gradient of its cost (poses through
     the right retraction) and its information is symmetric positive definite."""
-    from dualgrasp_fg.estimate._graph_lie import se3_exp
     from dualgrasp_fg.estimate.graph import GraphParams
     from dualgrasp_fg.estimate.live import _Drift, _Prior, _Window
+    from dualgrasp_fg.geometry import se3_exp
 
     rng = np.random.default_rng(4)
     n_p, n_d, n_k = 5, 4, 3
@@ -586,6 +593,7 @@ def test_live_cli_over_lsl_equals_estimate_live_on_what_it_received(tmp_path):
     from pathlib import Path
 
     import pylsl  # noqa: F401
+
     from dualgrasp_fg import load_recording, save_recording
     from dualgrasp_fg.model import load_model
 

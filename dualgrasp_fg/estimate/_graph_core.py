@@ -32,10 +32,9 @@ import scipy.sparse.linalg as spla
 from scipy.linalg.blas import dsyrk
 
 from ..errors import EstimationError
-from ._graph_lie import (
+from ..geometry import (
     hat,
     pose_between,
-    pose_inv,
     se3_exp,
     se3_log,
     se3_right_jacobian_inv,

@@ -88,13 +88,13 @@ import numpy as np
 from ..calibration import (CONTACT_DIRECTION_STD, DEFAULT_OFFSET_STD, DEFAULT_OFFSETS, contact_model_covariance,
                            contact_points)
 from ..errors import EstimationError
-from ..geometry import FIT_OK, rigid_fit_batch
+from ..geometry import FIT_OK, interp_poses, rigid_fit_batch, se3_exp
+from ..geometry import inverse_pose as pose_inv
 from ..layout import DIODE_ROLES, FINGERS, HANDS, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline, overlaps_of
 from . import _graph_core as core
-from ._graph_lie import interp_poses, pose_inv, se3_exp
 
 __all__ = [
     "GraphParams",
@@ -763,7 +763,7 @@ def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, ra
 
 def _log_between(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     """``Log(Ta^-1 Tb)`` ``[n, 6]`` with the translation taken plainly (``R_a^T (t_b - t_a)``), robust at any angle."""
-    from ._graph_lie import pose_between, so3_log
+    from ..geometry import pose_between, so3_log
 
     E = pose_between(Ta, Tb)
     return np.concatenate([so3_log(E[:, :3, :3]), E[:, :3, 3]], axis=1)
@@ -1526,7 +1526,7 @@ def sighting_factor(pose_key: int, point_key: int, z: np.ndarray, sigma: float, 
     """
     import gtsam
 
-    from ._graph_lie import hat, so3_exp
+    from ..geometry import hat, so3_exp
 
     z = np.asarray(z, dtype=np.float64).reshape(3)
     base = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma))
@@ -1570,7 +1570,7 @@ def constant_velocity_factor(k0: int, k1: int, k2: int, dt_a: float, dt_b: float
     """
     import gtsam
 
-    from ._graph_lie import pose_between, se3_log, se3_right_jacobian_inv
+    from ..geometry import pose_between, se3_log, se3_right_jacobian_inv
 
     q = np.repeat(np.asarray(accel_psd, dtype=np.float64), 3)
     sig = np.sqrt(q * (dt_a + dt_b) / 3.0)

@@ -86,11 +86,20 @@ import scipy.linalg as sla
 
 from ..calibration import DEFAULT_OFFSETS, contact_points
 from ..errors import EstimationError
-from ..geometry import FIT_OK, rigid_fit_batch
+from ..geometry import (
+    FIT_OK,
+    hat,
+    inverse_pose,
+    pose_between,
+    rigid_fit_batch,
+    se3_exp,
+    se3_log,
+    se3_right_jacobian_inv,
+    so3_exp,
+)
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
-from ._graph_lie import hat, pose_between, pose_inv, se3_exp, se3_log, se3_right_jacobian_inv, so3_exp
-from .graph import GraphParams, shift_model, pivots
+from .graph import GraphParams, pivots, shift_model
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",
            "sighting_terms", "cv_terms"]
@@ -907,7 +916,7 @@ class LiveReconstructor:
         if new.any():
             uk, first = np.unique(keys[new], return_index=True)
             s = np.flatnonzero(new)[first]
-            Ti = pose_inv(T[pl[s]])
+            Ti = inverse_pose(T[pl[s]])
             pos = np.einsum("sij,sj->si", Ti[:, :3, :3], z[s]) + Ti[:, :3, 3]
             for k, p in zip(uk.tolist(), pos):
                 self._dval[k] = p
@@ -1100,7 +1109,7 @@ class LiveReconstructor:
         wr = D[pl, hands, WRIST]
         sel = np.isfinite(wr[:, 0])
         if sel.any():
-            Ti = pose_inv(T[n_carry + pl[sel]])
+            Ti = inverse_pose(T[n_carry + pl[sel]])
             wo = np.einsum("sij,sj->si", Ti[:, :3, :3], wr[sel]) + Ti[:, :3, 3]
             for gid, w in zip(pg[sel].tolist(), wo):
                 self._grasps[gid].wrist_sum += w
