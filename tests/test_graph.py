@@ -18,18 +18,14 @@ from dualgrasp_fg import Recording
 from dualgrasp_fg import geometry as lie
 from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
-from dualgrasp_fg.estimate.graph import (
+from dualgrasp_fg.estimate.graph import GraphParams, GraphWarning, build_problem, estimate_graph, initial_guess
+from dualgrasp_fg.estimate.gtsam_graph import (
     D,
-    GraphParams,
-    GraphWarning,
     P,
     X,
     build_gtsam_graph,
-    build_problem,
     constant_velocity_factor,
     drift_factor,
-    estimate_graph,
-    initial_guess,
     sighting_factor,
 )
 from dualgrasp_fg.layout import FINGERS

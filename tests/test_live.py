@@ -229,7 +229,7 @@ def test_sighting_terms_match_gtsam_and_numerical_derivatives_on_the_manifold():
 def test_cv_terms_match_the_batch_graph_factor_and_numerical_derivatives():
     import gtsam
 
-    from dualgrasp_fg.estimate.graph import constant_velocity_factor
+    from dualgrasp_fg.estimate.gtsam_graph import constant_velocity_factor
     from dualgrasp_fg.geometry import se3_exp
 
     rng = np.random.default_rng(5)
@@ -262,7 +262,7 @@ def test_drift_sighting_terms_match_the_batch_graphs_gtsam_factor_and_numerical_
     the manifold (pose), in R^3 (diode) and in the drift angle."""
     import gtsam
 
-    from dualgrasp_fg.estimate.graph import sighting_factor
+    from dualgrasp_fg.estimate.gtsam_graph import sighting_factor
     from dualgrasp_fg.estimate.live import drift_sighting_terms
 
     rng = np.random.default_rng(11)
