@@ -223,7 +223,7 @@ def drift_pairs(prob: Problem):
     is set (``prob.drift_sigma`` the stationary standard deviation, rad), else the random walk
     (``drift_sigma`` in rad/sqrt(s)). Knot 0 (``var_a = -1``) is 0.
     """
-    out = []
+    out: list[tuple[int, int, float, float]] = []
     if not prob.drift:
         return out
     tau = getattr(prob, "drift_tau", None)
@@ -487,12 +487,12 @@ def _rigid_part(prob: Problem, st: State, rejected, f_lo: int, f_hi: int, B: np.
     Wd[slot] = ws
     Qd = np.zeros((Fp * N_SLOTS, 3))
     Qd[slot] = wq
-    Wd = Wd.reshape(Fp, N_SLOTS)
-    Qd = Qd.reshape(Fp, N_SLOTS, 3)
-    Bv[:, 0, :, 1], Bv[:, 0, :, 2] = -Qd[..., 2], Qd[..., 1]
-    Bv[:, 1, :, 0], Bv[:, 1, :, 2] = Qd[..., 2], -Qd[..., 0]
-    Bv[:, 2, :, 0], Bv[:, 2, :, 1] = -Qd[..., 1], Qd[..., 0]
-    Bv[:, 3, :, 0] = Bv[:, 4, :, 1] = Bv[:, 5, :, 2] = Wd
+    W8 = Wd.reshape(Fp, N_SLOTS)
+    Q8 = Qd.reshape(Fp, N_SLOTS, 3)
+    Bv[:, 0, :, 1], Bv[:, 0, :, 2] = -Q8[..., 2], Q8[..., 1]
+    Bv[:, 1, :, 0], Bv[:, 1, :, 2] = Q8[..., 2], -Q8[..., 0]
+    Bv[:, 2, :, 0], Bv[:, 2, :, 1] = -Q8[..., 1], Q8[..., 0]
+    Bv[:, 3, :, 0] = Bv[:, 4, :, 1] = Bv[:, 5, :, 2] = W8
     wsum_var = np.bincount(svar, weights=ws, minlength=nvar)
     gv = np.stack([np.bincount(svar, weights=ws * e[:, c], minlength=nvar) for c in range(3)], axis=1)
     return Dfg, gfg, cost, wsum_var, gv
@@ -509,8 +509,8 @@ def _sighting_terms_rigid(prob: Problem, st: State, rejected):
     Dfg = np.concatenate([x[0] for x in parts]) if len(parts) > 1 else parts[0][0]
     gfg = np.concatenate([x[1] for x in parts]) if len(parts) > 1 else parts[0][1]
     cost = float(sum(x[2] for x in parts))
-    wsum_var = sum(x[3] for x in parts)
-    gv = sum(x[4] for x in parts)
+    wsum_var = np.sum([x[3] for x in parts], axis=0)
+    gv = np.sum([x[4] for x in parts], axis=0)
     D, gf = _frame_sums(prob, Dfg, gfg)
     gy = np.zeros(M)
     gy[:3 * prob.n_shape] = gv.ravel()

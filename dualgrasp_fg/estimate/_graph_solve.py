@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -121,7 +121,7 @@ def make_plan(prob: Problem, cols: np.ndarray) -> Plan:
     # local column of every (fg, j) entry
     loc_all = np.full(cflat.size, -1, dtype=np.int64)
     loc_all[ok] = 12 + rank[np.searchsorted(ukey, key)]
-    loc_all = loc_all.reshape(-1, cols.shape[1])
+    loc_all2 = loc_all.reshape(-1, cols.shape[1])
     # batches: pieces sorted by size so that padding stays small
     order = np.lexsort((n_all, n_glob))
     batches = []
@@ -158,7 +158,7 @@ def make_plan(prob: Problem, cols: np.ndarray) -> Plan:
         bpos[ps] = np.arange(P)
         rows = np.flatnonzero(bpos[fgp[fsel]] >= 0)
         f_ids = fsel[rows]
-        lc = loc_all[rows]
+        lc = loc_all2[rows]
         ii, kk = np.nonzero(lc >= 0)
         f = f_ids[ii]
         batches.append(PieceBatch(
@@ -172,7 +172,7 @@ def _plan(prob: Problem, cols: np.ndarray) -> Plan:
     plan = getattr(prob, "_plan", None)
     if plan is None:
         plan = make_plan(prob, cols)
-        prob._plan = plan
+        prob._plan = plan  # type: ignore[attr-defined]  # cached on the problem, computed once
     return plan
 
 
@@ -314,7 +314,7 @@ class Factorization:
     """What the covariance computations need from the last linear solve."""
 
     red_index: np.ndarray      # [N] first reduced dof of a separator frame, or -1
-    lu: object                 # SuperLU of the reduced system
+    lu: Any                    # SuperLU of the reduced system
     n_red: int
     plan: Plan
     factors: list              # per batch: PieceFactor
@@ -493,7 +493,7 @@ def reduced_marginal(fact: Factorization, dofs: np.ndarray) -> np.ndarray:
 
 def reduced_marginals(fact: Factorization, groups: list, chunk: int = 1024) -> list:
     """Joint marginal covariances ``(S^-1)[g, g]`` of several groups of reduced dofs, in few solves."""
-    out = [None] * len(groups)
+    out: list[Any] = [None] * len(groups)
     i = 0
     while i < len(groups):
         j, n = i, 0

@@ -339,7 +339,7 @@ def drift_prior(theta_a: np.ndarray, theta_b: np.ndarray, a: np.ndarray, var: np
     s = 1.0 / np.sqrt(np.asarray(var, dtype=np.float64))
     a = np.asarray(a, dtype=np.float64)
     r = (np.asarray(theta_b, dtype=np.float64) - a * theta_a) * s
-    return DriftPriorBlocks(r=r, ja=-a * s, jb=np.broadcast_to(s, r.shape).copy())
+    return DriftPriorBlocks(r=r, ja=np.broadcast_to(-a * s, r.shape).copy(), jb=np.broadcast_to(s, r.shape).copy())
 
 
 def drift_prior_coefficients(dt: float, sigma: float, tau: float | None) -> tuple[float, float]:

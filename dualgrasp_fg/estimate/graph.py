@@ -88,7 +88,7 @@ import numpy as np
 from ..calibration import (CONTACT_DIRECTION_STD, DEFAULT_OFFSET_STD, DEFAULT_OFFSETS, contact_model_covariance,
                            contact_points)
 from ..errors import EstimationError
-from ..geometry import FIT_OK, interp_poses, rigid_fit_batch, se3_exp
+from ..geometry import FIT_OK, interp_poses, rigid_fit_batch
 from ..geometry import inverse_pose as pose_inv
 from ..layout import DIODE_ROLES, FINGERS, HANDS, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport

@@ -125,7 +125,7 @@ def drift_factor(ka: int, kb: int, a: float, sigma: float):
     def error(this, values, jacobians):
         blk = fx.drift_prior(values.atVector(this.keys()[0]), values.atVector(this.keys()[1]), a, 1.0)
         if jacobians is not None:
-            jacobians[0] = np.array([[float(blk.ja)]])
+            jacobians[0] = np.array([[float(blk.ja[0])]])
             jacobians[1] = np.array([[float(blk.jb[0])]])
         return blk.r
 
@@ -175,7 +175,7 @@ def build_gtsam_graph(rec: Recording, timeline: Timeline, params: GraphParams | 
     inblock[list(range(prob.N) if frames is None else frames)] = True
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    for i in np.flatnonzero(inblock):
+    for i in np.flatnonzero(inblock).tolist():
         values.insert(X(i), gtsam.Pose3(np.asarray(world_T_object[i])))
     used_d = _add_sightings(graph, values, prob, params, inblock, shapes)
     dts = np.diff(prob.t)
@@ -193,7 +193,8 @@ def build_gtsam_graph(rec: Recording, timeline: Timeline, params: GraphParams | 
 def _add_sightings(graph, values, prob, params, inblock: np.ndarray, shapes) -> set:
     """The sighting factors of the frames in the block and the initial values of their diodes; returns the
     drift knots ``(g, k)`` they touch."""
-    used_p, used_d = set(), set()
+    used_p: set[tuple[int, int]] = set()
+    used_d: set[tuple[int, int]] = set()
     for s in range(prob.s_fg.size):
         f = prob.s_fg[s]
         i = int(prob.fg_i[f])
@@ -201,11 +202,11 @@ def _add_sightings(graph, values, prob, params, inblock: np.ndarray, shapes) -> 
             continue
         g = int(prob.fg_g[f])
         d = int(prob.s_slot[s])
-        dkeys = None
+        dkeys: tuple[int | None, int | None] | None = None
         if prob.drift:
             kv = prob.knot_var[g]
             k = int(prob.fg_k[f])
-            dkeys = tuple(D(g, kk) if kv[kk] >= 0 else None for kk in (k, k + 1))
+            dkeys = (D(g, k) if kv[k] >= 0 else None, D(g, k + 1) if kv[k + 1] >= 0 else None)
             used_d.update((g, kk) for kk in (k, k + 1) if kv[kk] >= 0)
         graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.sigma, params.robust_k, drift_keys=dkeys,
                                   alpha=float(prob.fg_alpha[f]), centroid=prob.centroid[g], axis=prob.axis[g]))

@@ -30,13 +30,9 @@ with a :class:`GivenTimeline`, which knows the ends (then the batch's spacing). 
 thumb and contacting nails have been seen (``LiveParams.pivot_wait``; that window is solved once without the
 grasp's drift to find them, then again with it); the batch takes it from its initial guess over the whole grasp.
 
-Measured (``benchmarks/bench_live.py --seconds 60``, README): against the default batch solve (centred, rigid)
-the live final pose (its own causal front end) is within 0.6 sigma on bottle seed 0 (within 3 sigma per
-component; without centring the live window was 11.7 sigma off the centred batch with drift); on 20 s with the
-batch front end's grasp periods 0.06 sigma. With drift knots on both sides it agrees within about a sigma on
-20 s (1.1 sigma with the batch front end's grasp periods) but not over 60 s (3-5 sigma on bottle seed 0: the
-chain of 22 grasps carries the small differences in knot placement, pivots and linearisation, and the drift is
-weakly separable from the object's rotation while one hand holds it).
+How close the live estimate comes to the batch solve on simulated recordings is measured by
+``benchmarks/bench_live.py`` (README). With drift knots the two drift apart over long chains of grasps: the drift
+is weakly separable from the object's rotation while one hand holds it, and knot placement and pivots differ.
 
 How it stays bounded (a sliding-window filter/smoother, the information form of a fixed-lag smoother):
 
@@ -74,38 +70,43 @@ with a fixed latency of a few frames; frames are processed once their state is f
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import dataclasses
 import time
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 
 from ..calibration import DEFAULT_OFFSETS, contact_points
 from ..errors import EstimationError
 from ..geometry import (
     FIT_OK,
-    hat,
     inverse_pose,
-    pose_between,
     rigid_fit_batch,
-    se3_exp,
-    se3_log,
-    se3_right_jacobian_inv,
-    so3_exp,
 )
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
+from . import factors as fx
+from ._live_front import THUMB, GivenTimeline, OnlineTimeline
+from ._live_window import (
+    _cov_blocks,
+    _Drift,
+    _Grasp,
+    _marginalise,
+    _Prior,
+    _Window,
+    _WindowInput,
+    cv_terms,
+    drift_sighting_terms,
+    sighting_terms,
+    single_threaded_blas,
+)
 from .graph import GraphParams, pivots, shift_model
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",
-           "sighting_terms", "cv_terms"]
+           "sighting_terms", "drift_sighting_terms", "cv_terms"]
 
 N_RIGID = len(RIGID_ROLES)
-THUMB = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,557 +197,7 @@ class LiveParams:
         return (self.contact_min_frames - 1) + (self.grasp_min_frames - 1)
 
 
-# -- the causal front end -------------------------------------------------------------------------------------
-
-class _Debounce:
-    """Boolean channels whose confirmed state changes only after the raw state held ``m`` frames; the change
-    is dated back to the start of that run, so frame ``i`` is final once frame ``i + m - 1`` is seen."""
-
-    def __init__(self, n: int, m: int):
-        self.m = m
-        self.state = np.zeros(n, bool)
-        self.run_start = np.full(n, -1, np.int64)
-        self.out: list[np.ndarray] = []  # confirmed states of every frame seen so far
-        self.n = 0
-
-    def step(self, raw: np.ndarray) -> None:
-        i = self.n
-        self.out.append(self.state.copy())
-        diff = raw != self.state
-        self.run_start[~diff] = -1
-        new = diff & (self.run_start < 0)
-        self.run_start[new] = i
-        flip = diff & (i - self.run_start + 1 >= self.m)
-        for c in np.flatnonzero(flip):
-            s = int(self.run_start[c])
-            for j in range(s, i + 1):
-                self.out[j][c] = raw[c]
-            self.state[c] = raw[c]
-            self.run_start[c] = -1
-        self.n += 1
-
-    def final_upto(self) -> int:
-        """Frames ``[0, final_upto)`` have their final state."""
-        pending = self.run_start[self.run_start >= 0]
-        return int(pending.min()) if pending.size else self.n
-
-
-class OnlineTimeline:
-    """Causal contacts and grasp states (eqs. 1–2, assumption A5) as FSR frames arrive.
-
-    :meth:`push` takes ``[k, 2, 5]`` readings; :attr:`final` is the number of frames whose per-finger contact
-    and per-hand grasp states (:meth:`contact`, :meth:`grasping`) are final.
-    """
-
-    def __init__(self, params: LiveParams):
-        self.p = params
-        on, off = params.thresholds()
-        self._on, self._off = on.ravel(), off.ravel()
-        self._raw = np.zeros(2 * len(FINGERS), bool)
-        self.contacts = _Debounce(2 * len(FINGERS), params.contact_min_frames)
-        self.grasps = _Debounce(2, params.grasp_min_frames)
-        self._n_grasp_in = 0
-
-    def push(self, fsr: np.ndarray) -> None:
-        fsr = np.asarray(fsr, float).reshape(-1, 2 * len(FINGERS))
-        for row in fsr:
-            self._raw = np.where(row > self._on, True, np.where(row < self._off, False, self._raw))
-            self.contacts.step(self._raw)
-        # grasp states are computed from final contact states only
-        upto = self.contacts.final_upto()
-        while self._n_grasp_in < upto:
-            c = self.contacts.out[self._n_grasp_in].reshape(2, len(FINGERS))
-            self.grasps.step(c[:, THUMB] & (c[:, 1:].sum(axis=1) >= 3))
-            self._n_grasp_in += 1
-
-    @property
-    def final(self) -> int:
-        return min(self.grasps.final_upto(), self._n_grasp_in)
-
-    def contact(self, i: int) -> np.ndarray:
-        return self.contacts.out[i].reshape(2, len(FINGERS))
-
-    def grasping(self, i: int) -> np.ndarray:
-        return self.grasps.out[i]
-
-    def flush(self) -> None:
-        """At the end of a stream: take pending changes as they are (frames after the last one are unknown)."""
-        self.contacts.run_start[:] = -1
-        upto = self.contacts.n
-        while self._n_grasp_in < upto:
-            c = self.contacts.out[self._n_grasp_in].reshape(2, len(FINGERS))
-            self.grasps.step(c[:, THUMB] & (c[:, 1:].sum(axis=1) >= 3))
-            self._n_grasp_in += 1
-        self.grasps.run_start[:] = -1
-
-
-class GivenTimeline:
-    """A front end that replays a known :class:`~dualgrasp_fg.timeline.Timeline` (e.g. the batch front end's
-    on the same recording) instead of deciding contacts causally: for comparing the live estimator with the
-    batch solve on the same grasp periods, and for recordings whose timeline was checked by hand."""
-
-    def __init__(self, timeline):
-        contacts = np.asarray(timeline.contacts, bool)
-        self._contacts = contacts
-        self._grasping = np.zeros((contacts.shape[0], 2), bool)
-        for g in timeline.grasps:
-            self._grasping[g.start:g.end, g.hand] = True
-        t = np.asarray(timeline.times, float)
-        self._durations = {(g.hand, g.start): float(t[g.end - 1] - t[g.start]) for g in timeline.grasps}
-        self._n = 0
-
-    def grasp_duration(self, hand: int, start: int) -> float | None:
-        """Seconds from the first to the last frame of the grasp of ``hand`` that starts at frame ``start``
-        (known in advance), or None."""
-        return self._durations.get((hand, start))
-
-    def push(self, fsr: np.ndarray) -> None:
-        self._n = min(self._n + np.asarray(fsr).shape[0], self._contacts.shape[0])
-
-    @property
-    def final(self) -> int:
-        return self._n
-
-    def contact(self, i: int) -> np.ndarray:
-        return self._contacts[i]
-
-    def grasping(self, i: int) -> np.ndarray:
-        return self._grasping[i]
-
-    def flush(self) -> None:
-        pass
-
-
-# -- the factors, vectorised ------------------------------------------------------------------------------------
-
-def drift_sighting_terms(T: np.ndarray, P: np.ndarray, si: np.ndarray, sj: np.ndarray, z: np.ndarray,
-                         theta: np.ndarray, centroid: np.ndarray, axis: np.ndarray, sigma: float,
-                         robust_k: float | None, gate: float | None = None, jacobians: bool = True,
-                         P_jac: np.ndarray | None = None):
-    """The sighting factors of a window with the hand's drift (the batch graph's model), whitened.
-
-    A sighting ``z`` of diode ``p`` (object frame at the grasp's start) predicts
-    ``T (c + Exp(theta u) (p - c))``: the hand turned by the drift angle ``theta`` about its pivot axis ``u``
-    through ``c`` (:mod:`dualgrasp_fg.estimate.graph`, ``graph.sighting_factor``).
-
-    Parameters
-    ----------
-    T : (n_p, 4, 4) poses ``world_T_object``; P : (n_d, 3) diode positions (object frame, m).
-    si, sj : (S,) int, the pose and the diode of each sighting; z : (S, 3) its world position (m).
-    theta : (S,) drift angle of each sighting (rad; interpolated between its grasp's knots by the caller).
-    centroid, axis : (S, 3) the pivot ``c`` (m, object frame) and unit axis ``u`` of each sighting's grasp.
-    sigma : mocap noise (m); robust_k : Huber threshold on the whitened distance (None: least squares);
-    gate : sightings farther than this many sigmas get weight 0 (None: none).
-    P_jac : (n_d, 3), optional: the diode positions at which the lever arms of the pose and drift Jacobians are
-    taken (the first-estimate Jacobians of the live window; default ``P``).
-
-    Returns
-    -------
-    e : (S, 3) whitened residuals; w : (S,) IRLS weights (Huber, 0 when gated);
-    Jx : (S, 3, 6) ``∂e/∂xi`` for ``T <- T Exp(xi)``, Pose3 tangent order (rotation, translation):
-    ``[-R hat(q), R] / sigma`` with ``q = c + Exp(theta u)(p - c)``; Jp : (S, 3, 3) ``∂e/∂p = R Exp(theta u) / sigma``;
-    Jt : (S, 3) ``∂e/∂theta = R Exp(theta u) (u x (p - c)) / sigma``; cost : 0.5 Σ whitened² with the Huber loss
-    in place of the square (the value of gtsam's ``noiseModel.Robust`` factors).
-    """
-    R = T[si, :3, :3]
-    p = P[sj]
-    Ra = so3_exp(theta[:, None] * axis)
-    q = centroid + np.einsum("sij,sj->si", Ra, p - centroid)
-    e = (np.einsum("sij,sj->si", R, q) + T[si, :3, 3] - z) / sigma
-    n = np.linalg.norm(e, axis=1)
-    if robust_k is None:
-        w = np.ones_like(n)
-        rho = 0.5 * n * n
-    else:
-        k = float(robust_k)
-        inside = n <= k
-        w = np.where(inside, 1.0, k / np.maximum(n, 1e-300))
-        rho = np.where(inside, 0.5 * n * n, k * n - 0.5 * k * k)
-    if gate is not None:
-        out = n > gate
-        w = np.where(out, 0.0, w)
-        rho = np.where(out, 0.0, rho)
-    if not jacobians:
-        return e, w, None, None, None, float(rho.sum())
-    pj = p if P_jac is None else P_jac[sj]
-    RRa = R @ Ra
-    qj = centroid + np.einsum("sij,sj->si", Ra, pj - centroid)
-    Jx = np.concatenate([-R @ hat(qj), R], axis=2) / sigma
-    Jp = RRa / sigma
-    Jt = np.einsum("sij,sj->si", RRa, np.cross(axis, pj - centroid)) / sigma
-    return e, w, Jx, Jp, Jt, float(rho.sum())
-
-
-def sighting_terms(T: np.ndarray, P: np.ndarray, si: np.ndarray, sj: np.ndarray, z: np.ndarray, sigma: float,
-                   robust_k: float | None, gate: float | None = None, jacobians: bool = True,
-                   P_jac: np.ndarray | None = None):
-    """The sighting factors (eq. 4's correspondences) without drift, ``z = T p + N(0, sigma² I)``, whitened.
-
-    The arguments and the returns ``(e, w, Jx, Jp, cost)`` are those of :func:`drift_sighting_terms` with
-    ``theta = 0`` (``Jx = [-R hat(p), R] / sigma``, ``Jp = R / sigma``).
-    """
-    S = np.shape(si)[0]
-    e, w, Jx, Jp, _, cost = drift_sighting_terms(T, P, si, sj, z, np.zeros(S), np.zeros((S, 3)),
-                                                 np.tile([0.0, 0.0, 1.0], (S, 1)), sigma, robust_k, gate,
-                                                 jacobians, P_jac)
-    return e, w, Jx, Jp, cost
-
-
-def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians: bool = True):
-    """The constant-velocity (WNOA) prior on the triples ``(k-1, k, k+1)``, ``k`` in ``ks``, whitened.
-
-    ``r = Log(T_k^-1 T_{k+1}) / dt_b - Log(T_{k-1}^-1 T_k) / dt_a``, ``~ N(0, Qc (dt_a + dt_b) / 3)`` with
-    ``Qc = diag(accel_psd)`` (rotation, translation; the batch graph's factor, ``graph.constant_velocity_factor``).
-    Returns ``r (m, 6)`` and the Jacobians ``J0, J1, J2 (m, 6, 6)`` with respect to the three poses' right
-    retractions, all whitened, and the cost ``0.5 Σ r²``.
-    """
-    q = np.repeat(np.asarray(accel_psd, dtype=np.float64), 3)
-    dta = t[ks] - t[ks - 1]
-    dtb = t[ks + 1] - t[ks]
-    pa = se3_log(pose_between(T[ks - 1], T[ks]))
-    pb = se3_log(pose_between(T[ks], T[ks + 1]))
-    inv_sig = 1.0 / np.sqrt(q[None, :] * (dta + dtb)[:, None] / 3.0)
-    r = (pb / dtb[:, None] - pa / dta[:, None]) * inv_sig
-    if not jacobians:
-        return r, None, float(0.5 * np.sum(r * r))
-    Ja = se3_right_jacobian_inv(pa)
-    Jna = se3_right_jacobian_inv(-pa)
-    Jb = se3_right_jacobian_inv(pb)
-    Jnb = se3_right_jacobian_inv(-pb)
-    s = inv_sig[:, :, None]
-    J0 = Jna / dta[:, None, None] * s
-    J1 = (-Jnb / dtb[:, None, None] - Ja / dta[:, None, None]) * s
-    J2 = Jb / dtb[:, None, None] * s
-    return r, (J0, J1, J2), float(0.5 * np.sum(r * r))
-
-
-@dataclasses.dataclass
-class _Prior:
-    """A Gaussian prior in information form on the carried poses (the first ``n_pose`` window poses), the
-    diodes ``keys`` and the drift knots ``kkeys``: cost ``g·dx + 0.5 dx·H·dx`` with
-    ``dx = (Log(T0^-1 T) per pose, p - p0 per diode, theta - theta0 per knot)``."""
-
-    T0: np.ndarray          # (n_pose, 4, 4)
-    keys: list              # diode keys, in dof order after the poses
-    P0: np.ndarray          # (len(keys), 3)
-    H: np.ndarray
-    g: np.ndarray
-    kkeys: list = dataclasses.field(default_factory=list)   # knot keys (grasp id, knot), after the diodes
-    K0: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
-
-
-@dataclasses.dataclass
-class _Drift:
-    """The drift model of one window: each sighting's two knots (window knot index, -1 for a knot fixed at 0 —
-    knot 0 of a grasp — or a grasp without drift), its interpolation weight ``alpha`` and its grasp's pivot
-    ``c, u``; and the drift prior's pairs ``theta_b - a theta_a ~ N(0, var)`` (``ia = -1``: ``theta_a = 0``)."""
-
-    ka: np.ndarray      # (S,)
-    kb: np.ndarray      # (S,)
-    alpha: np.ndarray   # (S,)
-    c: np.ndarray       # (S, 3)
-    u: np.ndarray       # (S, 3)
-    ia: np.ndarray      # (m,)
-    ib: np.ndarray      # (m,)
-    a: np.ndarray       # (m,)
-    var: np.ndarray     # (m,)
-
-    @staticmethod
-    def none(S: int) -> "_Drift":
-        e = np.zeros(0, np.int64)
-        return _Drift(np.full(S, -1, np.int64), np.full(S, -1, np.int64), np.zeros(S), np.zeros((S, 3)),
-                      np.tile([0.0, 0.0, 1.0], (S, 1)), e, e, np.zeros(0), np.zeros(0))
-
-    def theta(self, K: np.ndarray) -> np.ndarray:
-        Kx = np.append(K, 0.0)  # index -1 -> 0
-        return (1.0 - self.alpha) * Kx[self.ka] + self.alpha * Kx[self.kb]
-
-    def prior_terms(self, K: np.ndarray):
-        """Residuals ``r = theta_b - a theta_a`` ``(m,)`` and the cost ``0.5 Σ r² / var``."""
-        Kx = np.append(K, 0.0)
-        r = Kx[self.ib] - self.a * Kx[self.ia]
-        return r, float(0.5 * np.sum(r * r / self.var)) if r.size else 0.0
-
-
-class _Window:
-    """One window problem: poses ``T (n_p)`` at times ``t``, diodes ``P (n_d)``, drift knots ``K (n_k)``,
-    sightings, the prior on the first ``n_carry`` poses and some diodes and knots, the constant-velocity triples
-    whose last pose is new, the drift prior's new pairs, and poses ``fixed`` exactly (the gauge). Unknowns in
-    the order poses (6 each), diodes (3 each), knots (1 each)."""
-
-    def __init__(self, T, t, P, K, si, sj, z, drift: _Drift, prior: _Prior | None, prior_dofs, n_carry, fixed,
-                 gp: GraphParams, P_fej: np.ndarray | None = None):
-        self.T, self.t, self.P, self.K = T, t, P, K
-        self.P_fej = P_fej  # (n_d, 3) with NaN rows: diodes without a first estimate yet
-        self.si, self.sj, self.z = si, sj, z
-        self.drift = drift
-        self.prior, self.prior_dofs = prior, prior_dofs
-        self.n_p, self.n_d, self.n_k = T.shape[0], P.shape[0], K.shape[0]
-        self.ks = np.arange(max(1, n_carry - 1), self.n_p - 1)
-        self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
-        self.gp = gp
-
-    @property
-    def n(self) -> int:
-        return 6 * self.n_p + 3 * self.n_d + self.n_k
-
-    def _prior_dx(self, T, P, K):
-        pr = self.prior
-        npose = pr.T0.shape[0]
-        dxp = se3_log(pose_between(pr.T0, T[:npose])) if npose else np.zeros((0, 6))
-        nd = len(pr.keys)
-        dxd = P[:nd] - pr.P0               # the prior's diodes and knots come first in the window's order
-        dxk = K[:len(pr.kkeys)] - pr.K0
-        return dxp, np.concatenate([dxp.ravel(), dxd.ravel(), dxk])
-
-    def _sightings(self, T, P, K, gate, jacobians=True):
-        gp, dr = self.gp, self.drift
-        Pj = None
-        if jacobians and self.P_fej is not None:
-            Pj = np.where(np.isfinite(self.P_fej), self.P_fej, P)
-        return drift_sighting_terms(T, P, self.si, self.sj, self.z, dr.theta(K), dr.c, dr.u, gp.sigma, gp.robust_k,
-                                    gate, jacobians, Pj)
-
-    def cost(self, T, P, K, gate) -> float:
-        c = self._sightings(T, P, K, gate, jacobians=False)[5] if self.si.size else 0.0
-        if self.ks.size:
-            c += cv_terms(T, self.t, self.ks, self.gp.accel_psd, jacobians=False)[2]
-        c += self.drift.prior_terms(K)[1]
-        if self.prior is not None:
-            _, dx = self._prior_dx(T, P, K)
-            c += float(self.prior.g @ dx + 0.5 * dx @ self.prior.H @ dx)
-        return c
-
-    def system(self, T, P, K, gate):
-        """Gauss-Newton information ``H (n, n)`` and gradient ``g (n)`` at ``(T, P, K)``, and the cost."""
-        gp, dr = self.gp, self.drift
-        n_p, n_d, n_k = self.n_p, self.n_d, self.n_k
-        nx = 6 * n_p
-        nk0 = nx + 3 * n_d                 # first knot dof
-        H = np.zeros((self.n, self.n))
-        g = np.zeros(self.n)
-        H4 = np.zeros((n_p, 6, n_p, 6))
-        gx = np.zeros((n_p, 6))
-        cost = 0.0
-        if self.si.size:
-            e, w, Jx, Jp, Jt, c = self._sightings(T, P, K, gate)
-            cost += c
-            wJx = Jx * w[:, None, None]
-            wJp = Jp * w[:, None, None]
-            hxx = np.zeros((n_p, 6, 6))
-            np.add.at(hxx, self.si, np.swapaxes(wJx, 1, 2) @ Jx)
-            ar = np.arange(n_p)
-            H4[ar, :, ar, :] += hxx
-            np.add.at(gx, self.si, np.einsum("sai,sa->si", wJx, e))
-            hpp = np.zeros((n_d, 3, 3))
-            np.add.at(hpp, self.sj, np.swapaxes(wJp, 1, 2) @ Jp)
-            gpd = np.zeros((n_d, 3))
-            np.add.at(gpd, self.sj, np.einsum("sai,sa->si", wJp, e))
-            hxp = np.zeros((n_p * n_d, 6, 3))
-            np.add.at(hxp, self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp)
-            B = hxp.reshape(n_p, n_d, 6, 3).transpose(0, 2, 1, 3).reshape(nx, 3 * n_d)
-            H[:nx, nx:nk0] = B
-            H[nx:nk0, :nx] = B.T
-            dd = nx + 3 * np.arange(n_d)
-            for a in range(3):
-                for b in range(3):
-                    H[dd + a, dd + b] = hpp[:, a, b]
-            g[nx:nk0] = gpd.ravel()
-            if n_k:
-                # the drift knots: theta = (1 - alpha) theta_a + alpha theta_b
-                xt = np.einsum("sai,sa->si", wJx, Jt)           # (S, 6) J_x^T J_theta
-                pt = np.einsum("sai,sa->si", wJp, Jt)           # (S, 3) J_p^T J_theta
-                tt = w * np.sum(Jt * Jt, axis=1)                # (S,)
-                te = w * np.sum(Jt * e, axis=1)                 # (S,)
-                hxk = np.zeros((n_p, n_k + 1, 6))
-                hpk = np.zeros((n_d, n_k + 1, 3))
-                hkk = np.zeros((n_k + 1, n_k + 1))
-                gk = np.zeros(n_k + 1)
-                kk = (dr.ka, dr.kb)
-                bb = (1.0 - dr.alpha, dr.alpha)
-                for j in range(2):
-                    np.add.at(hxk, (self.si, kk[j]), bb[j][:, None] * xt)
-                    np.add.at(hpk, (self.sj, kk[j]), bb[j][:, None] * pt)
-                    np.add.at(gk, kk[j], bb[j] * te)
-                    for l in range(2):
-                        np.add.at(hkk, (kk[j], kk[l]), bb[j] * bb[l] * tt)
-                Bxk = hxk[:, :n_k].transpose(0, 2, 1).reshape(nx, n_k)
-                Bpk = hpk[:, :n_k].transpose(0, 2, 1).reshape(3 * n_d, n_k)
-                H[:nx, nk0:] = Bxk
-                H[nk0:, :nx] = Bxk.T
-                H[nx:nk0, nk0:] = Bpk
-                H[nk0:, nx:nk0] = Bpk.T
-                H[nk0:, nk0:] = hkk[:n_k, :n_k]
-                g[nk0:] = gk[:n_k]
-        if self.ks.size:
-            r, Js, c = cv_terms(T, self.t, self.ks, gp.accel_psd)
-            cost += c
-            for a in range(3):
-                ia = self.ks - 1 + a
-                gx[ia] += np.einsum("mri,mr->mi", Js[a], r)
-                for b in range(3):
-                    H4[ia, :, self.ks - 1 + b, :] += np.swapaxes(Js[a], 1, 2) @ Js[b]
-        H[:nx, :nx] = H4.reshape(nx, nx)
-        g[:nx] = gx.ravel()
-        if dr.ib.size:
-            # the drift prior (OU AR(1) or random walk between knots): r = theta_b - a theta_a ~ N(0, var)
-            r, c = dr.prior_terms(K)
-            cost += c
-            L = 1.0 / dr.var
-            hk = np.zeros((n_k + 1, n_k + 1))
-            gk = np.zeros(n_k + 1)
-            np.add.at(gk, dr.ib, L * r)
-            np.add.at(gk, dr.ia, -dr.a * L * r)
-            np.add.at(hk, (dr.ib, dr.ib), L)
-            np.add.at(hk, (dr.ia, dr.ia), dr.a ** 2 * L)
-            np.add.at(hk, (dr.ia, dr.ib), -dr.a * L)
-            np.add.at(hk, (dr.ib, dr.ia), -dr.a * L)
-            H[nk0:, nk0:] += hk[:n_k, :n_k]
-            g[nk0:] += gk[:n_k]
-        if self.prior is not None:
-            pr = self.prior
-            dxp, dx = self._prior_dx(T, P, K)
-            J = np.eye(dx.size)
-            for k in range(dxp.shape[0]):
-                J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
-            Hd = J.T @ pr.H @ J
-            idx = self.prior_dofs
-            H[np.ix_(idx, idx)] += Hd
-            g[idx] += J.T @ (pr.g + pr.H @ dx)
-            cost += float(pr.g @ dx + 0.5 * dx @ pr.H @ dx)
-        f = self.fixed_dofs
-        if f.size:
-            H[f, :] = 0.0
-            H[:, f] = 0.0
-            H[f, f] = 1.0
-            g[f] = 0.0
-        return H, g, cost
-
-    def _step(self, T, P, K, d, lam):
-        nx, nk0 = 6 * self.n_p, 6 * self.n_p + 3 * self.n_d
-        return (T @ se3_exp(lam * d[:nx].reshape(-1, 6)), P + lam * d[nx:nk0].reshape(-1, 3),
-                K + lam * d[nk0:])
-
-    def solve(self, iterations: int, step_tol: float):
-        """Gauss-Newton with IRLS weights and step halving; the outlier gate from the second iteration on.
-        Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
-        T, P, K = self.T, self.P, self.K
-        gate = None
-        it = 0
-        for it in range(1, iterations + 1):
-            H, g, c0 = self.system(T, P, K, gate)
-            d = _spd_solve(H, -g)
-            lam = 1.0
-            for _ in range(6):
-                Tn, Pn, Kn = self._step(T, P, K, d, lam)
-                c1 = self.cost(Tn, Pn, Kn, gate)
-                if c1 <= c0 + 1e-12 * abs(c0):
-                    break
-                lam *= 0.5
-            else:
-                Tn, Pn, Kn, c1 = T, P, K, c0
-            T, P, K = Tn, Pn, Kn
-            small = lam * np.max(np.abs(d), initial=0.0) < step_tol
-            flat = c0 - c1 <= self.gp.rel_tol * max(c0, 1e-300)
-            if (small or flat) and (gate is not None or self.gp.outlier_gate is None):
-                # converged: the information of this last linearisation, its gradient moved to the solution
-                return T, P, K, H, g + lam * (H @ d), c1, it
-            gate = self.gp.outlier_gate
-        H, g, cost = self.system(T, P, K, gate)
-        return T, P, K, H, g, cost, it
-
-
-_BLAS_SETTERS: list | None = None
-
-
-def _blas_thread_setters() -> list:
-    """``openblas_set_num_threads_local`` of every OpenBLAS loaded in this process (numpy's and scipy's)."""
-    global _BLAS_SETTERS
-    if _BLAS_SETTERS is None:
-        found = []
-        try:
-            with open("/proc/self/maps") as fh:
-                paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
-        except OSError:
-            paths = []
-        for path in paths:
-            try:
-                f = ctypes.CDLL(path).openblas_set_num_threads_local
-            except (OSError, AttributeError):
-                continue
-            f.argtypes = [ctypes.c_int]
-            f.restype = ctypes.c_int
-            found.append(f)
-        _BLAS_SETTERS = found
-    return _BLAS_SETTERS
-
-
-@contextlib.contextmanager
-def single_threaded_blas():
-    """Run the block with OpenBLAS single-threaded in this thread (restored afterwards).
-
-    The window problems are small (a few hundred unknowns); on this project's 2-core machine under load,
-    OpenBLAS's threads wait on each other: a 348 x 348 Cholesky took 350-520 ms with its default threads and
-    2-5 ms single-threaded (measured with the load at 5). A no-op where OpenBLAS is not found.
-    """
-    setters = _blas_thread_setters()
-    old = [f(1) for f in setters]
-    try:
-        yield
-    finally:
-        for f, o in zip(setters, old):
-            f(o)
-
-
-def _spd_solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
-    try:
-        return sla.cho_solve(sla.cho_factor(H, check_finite=False), b, check_finite=False)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(H, b, rcond=None)[0]
-
-
-def _marginalise(H: np.ndarray, g: np.ndarray, keep: np.ndarray):
-    """Schur complement: the information ``(H_kk - H_km H_mm^-1 H_mk, g_k - H_km H_mm^-1 g_m)`` on ``keep``."""
-    m = np.setdiff1d(np.arange(H.shape[0]), keep)
-    Hkk = H[np.ix_(keep, keep)]
-    if m.size == 0:
-        return Hkk, g[keep]
-    Hkm = H[np.ix_(keep, m)]
-    try:
-        fac = sla.cho_factor(H[np.ix_(m, m)], check_finite=False)
-        X = sla.cho_solve(fac, np.column_stack([Hkm.T, g[m]]), check_finite=False)
-    except np.linalg.LinAlgError:
-        X = np.linalg.lstsq(H[np.ix_(m, m)], np.column_stack([Hkm.T, g[m]]), rcond=None)[0]
-    Hk = Hkk - Hkm @ X[:, :-1]
-    gk = g[keep] - Hkm @ X[:, -1]
-    return 0.5 * (Hk + Hk.T), gk
-
-
-def _cov_blocks(H: np.ndarray, dofs: np.ndarray) -> np.ndarray:
-    """Rows/columns ``dofs`` of ``H^-1``."""
-    E = np.zeros((H.shape[0], dofs.size))
-    E[dofs, np.arange(dofs.size)] = 1.0
-    return _spd_solve(H, E)[dofs]
-
-
 # -- the reconstructor ----------------------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class _Grasp:
-    id: int
-    hand: int
-    start: int
-    end: int | None = None
-    t_start: float = float("nan")
-    t_end: float = float("nan")
-    contact_counts: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(len(FINGERS), np.int64))
-    frames: int = 0
-    wrist_sum: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    wrist_n: int = 0
-    knot_dt: float = float("nan")       # seconds between the grasp's drift knots
-    pivot_c: np.ndarray | None = None   # drift pivot centre (object frame of the solve) and unit axis
-    pivot_u: np.ndarray | None = None
-
 
 @dataclasses.dataclass(frozen=True)
 class LiveStats:
@@ -960,9 +411,8 @@ class LiveReconstructor:
         gp = self.gp
         dt = float(gp.drift_interval if dt is None else dt)
         if gp.drift_model == "ou":
-            a = float(np.exp(-dt / gp.drift_tau))
-            return a, float(gp.drift_amplitude ** 2 * (1.0 - a * a))
-        return 1.0, float(gp.drift_rate ** 2 * dt)
+            return fx.drift_prior_coefficients(dt, gp.drift_amplitude, gp.drift_tau)
+        return fx.drift_prior_coefficients(dt, gp.drift_rate, None)
 
     def _set_pivot(self, g: _Grasp, shape8: np.ndarray) -> None:
         """The grasp's drift pivot (``graph.pivots``: thumb nail -> mean of the other contacting nails, through
@@ -976,25 +426,36 @@ class LiveReconstructor:
         if known.sum() < 2 or (not complete and g.frames < self.p.pivot_wait * self.rate):
             return
         tl = SimpleNamespace(grasps=[SimpleNamespace(finger_mask=mask)])
-        C, U = pivots(tl, [shape8])
+        C, U = pivots(tl, [shape8])  # type: ignore[arg-type]  # pivots reads grasps[].finger_mask only
         g.pivot_c, g.pivot_u = C[0], U[0]
 
     def _solve_window(self) -> None:
         t0 = time.perf_counter()
         pend, self._pending = self._pending, []
+        wi = self._window_input(pend)
+        T, P, K, H, g, kkeys, win, it = self._solve_with_pivots(wi)
+        self._store_window(wi, T, P, K, kkeys)
+        self._marginalise_window(wi, T, P, K, H, g, kkeys)
+        self._update_times.append(time.perf_counter() - t0)
+        self._iters.append(it)
+        self._window_max = max(self._window_max, wi.n_p)
+        self._dofs_max = max(self._dofs_max, win.n)
+
+    def _window_input(self, pend) -> _WindowInput:
+        """The window's frames, (frame, grasp) pairs and sightings (in the centred world), its unknowns' initial
+        values (carried poses, per-frame LS fits, known diodes) and each pair's drift knot interval."""
         F = np.array([i for i, _ in pend], np.int64)
-        B = F.size
         tt = np.array([self._t[i] for i in F])
         if self._w0 is None:
             self._w0 = self._centre(int(F[0])) if self.gp.centre else np.zeros(3)
         D = np.array([self._d[i] for i in F]) - self._w0            # the solve's (centred) world
-        pl, pslot, pg = [], [], []
+        pl_, pslot_, pg_ = [], [], []
         for b, (_, gids) in enumerate(pend):
             for s, gid in enumerate(gids):
-                pl.append(b)
-                pslot.append(s)
-                pg.append(gid)
-        pl, pslot, pg = np.array(pl), np.array(pslot), np.array(pg)
+                pl_.append(b)
+                pslot_.append(s)
+                pg_.append(gid)
+        pl, pslot, pg = np.array(pl_), np.array(pslot_), np.array(pg_)
         hands = np.array([self._grasps[g].hand for g in pg])
         Z = D[pl, hands, :N_RIGID]                                  # [pairs, 8, 3]
         pair, slot = np.nonzero(np.isfinite(Z[..., 0]))
@@ -1003,7 +464,6 @@ class LiveReconstructor:
         uk, cnt = np.unique(keys, return_counts=True)
         for k, c in zip(uk.tolist(), cnt.tolist()):
             self._dcount[k] = self._dcount.get(k, 0) + c
-
         pr = self._prior
         n_carry = pr.T0.shape[0] if pr is not None else 0
         prev = self._poses[-1] if self._poses else np.eye(4)
@@ -1015,119 +475,132 @@ class LiveReconstructor:
                 wkeys.append(k)
                 have.add(k)
         kidx = {k: j for j, k in enumerate(wkeys)}
-        n_p = n_carry + B
-        T = np.concatenate([np.array(self._poses[len(self._poses) - n_carry:]).reshape(n_carry, 4, 4), Tnew])
-        tw = np.concatenate([np.array(self._pose_t[len(self._pose_t) - n_carry:]), tt])
-        P = np.array([self._dval[k] for k in wkeys]).reshape(-1, 3)
-        si = n_carry + pl[pair]
-        sj = np.array([kidx[k] for k in keys.tolist()], np.int64)
+        n_p = n_carry + F.size
         base = len(self._poses) - n_carry          # global index of window pose 0
-        fixed = [0 - base] if base <= 0 < base + n_p else []
         P_fej = None
         if self.p.first_estimate_jacobians:
             P_fej = np.array([self._pfej.get(k, (np.nan,) * 3) for k in wkeys], float).reshape(-1, 3)
-
-        # the drift: each (frame, grasp) pair's knot interval and weight (knots every drift_interval from the
-        # grasp's start; knot 0 is 0)
+        # the drift: each pair's knot interval and weight (knots every knot_dt from the grasp's start; knot 0 is 0)
         ivl = np.array([self._grasps[g].knot_dt for g in pg])
         pair_t = tt[pl] - np.array([self._grasps[g].t_start for g in pg])
         pair_k = np.floor(pair_t / ivl + 1e-9).astype(np.int64)
-        pair_al = np.clip(pair_t / ivl - pair_k, 0.0, 1.0)
-        new_pivot = []
-        if self.gp.drift:
-            new_pivot = sorted({int(g) for g in pg if self._grasps[g].pivot_c is None})
+        return _WindowInput(
+            F=F, tt=tt, D=D, pl=pl, pg=pg, hands=hands, pair=pair, z=z, pr=pr, n_carry=n_carry, n_p=n_p, base=base,
+            T=np.concatenate([np.array(self._poses[len(self._poses) - n_carry:]).reshape(n_carry, 4, 4), Tnew]),
+            tw=np.concatenate([np.array(self._pose_t[len(self._pose_t) - n_carry:]), tt]),
+            P=np.array([self._dval[k] for k in wkeys]).reshape(-1, 3), si=n_carry + pl[pair],
+            sj=np.array([kidx[k] for k in keys.tolist()], np.int64), wkeys=wkeys,
+            fixed=[0 - base] if base <= 0 < base + n_p else [], P_fej=P_fej, pair_k=pair_k,
+            pair_al=np.clip(pair_t / ivl - pair_k, 0.0, 1.0))
 
-        def build(T, P, kval):
-            """The window with drift for every grasp whose pivot is known."""
-            active = {int(g) for g in pg if self._grasps[g].pivot_c is not None} if self.gp.drift else set()
-            kkeys = list(pr.kkeys) if pr is not None else []
-            kpos = {k: j for j, k in enumerate(kkeys)}
-            ia, ib, a_c, var_c = [], [], [], []
-            for gid in sorted(active):
-                ac, vc = self._drift_coeffs(self._grasps[gid].knot_dt)
-                sel = pg == gid
-                lo = min([m for (h, m) in kkeys if h == gid], default=1)
-                for m in range(max(lo, 1), int(pair_k[sel].max()) + 2):
-                    if (gid, m) in kpos:
-                        continue
-                    kpos[(gid, m)] = len(kkeys)
-                    kkeys.append((gid, m))
-                    ia.append(kpos.get((gid, m - 1), -1))
-                    ib.append(kpos[(gid, m)])
-                    a_c.append(ac)
-                    var_c.append(vc)
-            K = np.array([kval.get(k, 0.0) for k in kkeys], float)
-            act = np.array([int(g) in active for g in pg[pair]], bool)
-            ka = np.array([kpos.get((int(g), int(m)), -1) for g, m in zip(pg[pair], pair_k[pair])], np.int64)
-            kb = np.array([kpos.get((int(g), int(m) + 1), -1) for g, m in zip(pg[pair], pair_k[pair])], np.int64)
-            ka[~act] = -1
-            kb[~act] = -1
-            dr = _Drift.none(pair.size)
-            dr.ka, dr.kb, dr.alpha = ka, kb, np.where(act, pair_al[pair], 0.0)
-            for gid in active:
-                m = pg[pair] == gid
-                dr.c[m] = self._grasps[gid].pivot_c
-                dr.u[m] = self._grasps[gid].pivot_u
-            dr.ia, dr.ib = np.array(ia, np.int64), np.array(ib, np.int64)
-            dr.a, dr.var = np.array(a_c, float), np.array(var_c, float)
-            if pr is not None:
-                prior_dofs = np.concatenate([np.arange(6 * n_carry), 6 * n_p + np.arange(3 * len(pr.keys)),
-                                             6 * n_p + 3 * len(wkeys) + np.arange(len(pr.kkeys))])
-            else:
-                prior_dofs = np.zeros(0, np.int64)
-            win = _Window(T, tw, P, K, si, sj, z, dr, pr, prior_dofs, n_carry, fixed, self.gp, P_fej)
-            return win, kkeys
+    def _window_drift(self, wi: _WindowInput, kkeys: list, kpos: dict, active: set) -> _Drift:
+        """The window's drift model: new knots of the ``active`` grasps (appended to ``kkeys``/``kpos``), the
+        drift prior between consecutive knots, and each sighting's knots and interpolation weight."""
+        ia, ib, a_c, var_c = [], [], [], []
+        for gid in sorted(active):
+            ac, vc = self._drift_coeffs(self._grasps[gid].knot_dt)
+            sel = wi.pg == gid
+            lo = min([m for (h, m) in kkeys if h == gid], default=1)
+            for m in range(max(lo, 1), int(wi.pair_k[sel].max()) + 2):
+                if (gid, m) in kpos:
+                    continue
+                kpos[(gid, m)] = len(kkeys)
+                kkeys.append((gid, m))
+                ia.append(kpos.get((gid, m - 1), -1))
+                ib.append(kpos[(gid, m)])
+                a_c.append(ac)
+                var_c.append(vc)
+        sg, sk = wi.pg[wi.pair], wi.pair_k[wi.pair]
+        act = np.array([int(g) in active for g in sg], bool)
+        ka = np.array([kpos.get((int(g), int(m)), -1) for g, m in zip(sg, sk)], np.int64)
+        kb = np.array([kpos.get((int(g), int(m) + 1), -1) for g, m in zip(sg, sk)], np.int64)
+        ka[~act] = -1
+        kb[~act] = -1
+        dr = _Drift.none(wi.pair.size)
+        dr.ka, dr.kb, dr.alpha = ka, kb, np.where(act, wi.pair_al[wi.pair], 0.0)
+        for gid in active:
+            m = sg == gid
+            dr.c[m] = self._grasps[gid].pivot_c
+            dr.u[m] = self._grasps[gid].pivot_u
+        dr.ia, dr.ib = np.array(ia, np.int64), np.array(ib, np.int64)
+        dr.a, dr.var = np.array(a_c, float), np.array(var_c, float)
+        return dr
 
+    def _build_window(self, wi: _WindowInput, T, P, kval: dict):
+        """The window problem with drift for every grasp whose pivot is known, and its knots' keys."""
+        active = {int(g) for g in wi.pg if self._grasps[g].pivot_c is not None} if self.gp.drift else set()
+        pr = wi.pr
+        kkeys = list(pr.kkeys) if pr is not None else []
+        kpos = {k: j for j, k in enumerate(kkeys)}
+        dr = self._window_drift(wi, kkeys, kpos, active)
+        K = np.array([kval.get(k, 0.0) for k in kkeys], float)
+        if pr is not None:
+            n_p, n_d = wi.n_p, len(wi.wkeys)
+            prior_dofs = np.concatenate([np.arange(6 * wi.n_carry), 6 * n_p + np.arange(3 * len(pr.keys)),
+                                         6 * n_p + 3 * n_d + np.arange(len(pr.kkeys))])
+        else:
+            prior_dofs = np.zeros(0, np.int64)
+        win = _Window(T, wi.tw, P, K, wi.si, wi.sj, wi.z, dr, pr, prior_dofs, wi.n_carry, wi.fixed, self.gp,
+                      wi.P_fej)
+        return win, kkeys
+
+    def _solve_with_pivots(self, wi: _WindowInput):
+        """Solve the window; a grasp's first window(s) find its drift pivot from the solution without its drift,
+        and the window is solved again with the drift of the grasps whose pivot is now known."""
+        new_pivot = sorted({int(g) for g in wi.pg if self._grasps[g].pivot_c is None}) if self.gp.drift else []
         kval = dict(self._kval)
-        win, kkeys = build(T, P, kval)
+        win, kkeys = self._build_window(wi, wi.T, wi.P, kval)
         T, P, K, H, g, cost, it = win.solve(self.p.iterations, self.p.step_tol)
         for gid in new_pivot:
-            # a grasp's first window(s): its pivot from the solution without its drift
             sh = np.full((N_RIGID, 3), np.nan)
-            for j, k in enumerate(wkeys):
+            for j, k in enumerate(wi.wkeys):
                 if k // N_RIGID == gid:
                     sh[k % N_RIGID] = P[j]
             self._set_pivot(self._grasps[gid], sh)
         if any(self._grasps[gid].pivot_c is not None for gid in new_pivot):
-            # then the window again with the drift of the grasps whose pivot is now known
             kval.update(zip(kkeys, K.tolist()))
-            win, kkeys = build(T, P, kval)
+            win, kkeys = self._build_window(wi, T, P, kval)
             T, P, K, H, g, cost, it2 = win.solve(self.p.iterations, self.p.step_tol)
             it += it2
         self._cost = cost
+        return T, P, K, H, g, kkeys, win, it
 
-        # store the window's estimates
-        for w in range(n_carry):
-            self._poses[base + w] = T[w]
-        self._poses.extend(T[n_carry:])
-        self._pose_frames.extend(F.tolist())
-        self._pose_t.extend(tt.tolist())
-        for j, k in enumerate(wkeys):
+    def _store_window(self, wi: _WindowInput, T, P, K, kkeys) -> None:
+        """Keep the window's poses, diodes and knots, and the wrist diodes' object-frame positions."""
+        for w in range(wi.n_carry):
+            self._poses[wi.base + w] = T[w]
+        self._poses.extend(T[wi.n_carry:])
+        self._pose_frames.extend(wi.F.tolist())
+        self._pose_t.extend(wi.tt.tolist())
+        for j, k in enumerate(wi.wkeys):
             self._dval[k] = P[j]
         for k, v in zip(kkeys, K.tolist()):
             self._kval[k] = v
-        wr = D[pl, hands, WRIST]
+        wr = wi.D[wi.pl, wi.hands, WRIST]
         sel = np.isfinite(wr[:, 0])
         if sel.any():
-            Ti = inverse_pose(T[n_carry + pl[sel]])
+            Ti = inverse_pose(T[wi.n_carry + wi.pl[sel]])
             wo = np.einsum("sij,sj->si", Ti[:, :3, :3], wr[sel]) + Ti[:, :3, 3]
-            for gid, w in zip(pg[sel].tolist(), wo):
+            for gid, w in zip(wi.pg[sel].tolist(), wo):
                 self._grasps[gid].wrist_sum += w
                 self._grasps[gid].wrist_n += 1
 
-        # marginalise every pose but the last two, the diodes of grasps that have ended, and every knot but the
-        # open grasps' current ones (the knot that starts the interval of their last frame, and the next)
+    def _marginalise_window(self, wi: _WindowInput, T, P, K, H, g, kkeys) -> None:
+        """The next prior: marginalise every pose but the last two, the diodes of grasps that have ended, and
+        every knot but the open grasps' current ones (the knot that starts the interval of their last frame, and
+        the next); an ended grasp's diodes keep their marginal covariance."""
+        wkeys, n_p = wi.wkeys, wi.n_p
         nk = min(2, n_p)
         keep_d = [j for j, k in enumerate(wkeys) if self._grasps[k // N_RIGID].end is None]
         drop_d = [j for j, k in enumerate(wkeys) if self._grasps[k // N_RIGID].end is not None]
         k_last = {}
-        for gid, kq in zip(pg.tolist(), pair_k.tolist()):
+        for gid, kq in zip(wi.pg.tolist(), wi.pair_k.tolist()):
             k_last[gid] = kq                       # pairs are in frame order: the last one wins
         keep_k = [j for j, (gid, m) in enumerate(kkeys) if self._grasps[gid].end is None and m >= k_last.get(gid, 0)]
         nx = 6 * n_p
         nk0 = nx + 3 * len(wkeys)
         if drop_d:
-            self._check_handovers({wkeys[j] // N_RIGID for j in drop_d}, tt[-1])
+            self._check_handovers({wkeys[j] // N_RIGID for j in drop_d}, wi.tt[-1])
             dofs = (nx + 3 * np.array(drop_d)[:, None] + np.arange(3)).ravel()
             S = _cov_blocks(H, dofs)
             for a, j in enumerate(drop_d):
@@ -1141,11 +614,6 @@ class LiveReconstructor:
         self._prior = _Prior(T0=T[n_p - nk:].copy(), keys=[wkeys[j] for j in keep_d],
                              P0=P[keep_d].copy().reshape(-1, 3), H=Hk, g=gk,
                              kkeys=[kkeys[j] for j in keep_k], K0=K[keep_k].copy())
-        dt = time.perf_counter() - t0
-        self._update_times.append(dt)
-        self._iters.append(it)
-        self._window_max = max(self._window_max, n_p)
-        self._dofs_max = max(self._dofs_max, win.n)
 
     def _check_handovers(self, ended: set, t: float) -> None:
         """A grasp that ended hands the object frame on to the grasps still open: note it when none of them
