@@ -446,11 +446,17 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + A[..., None, None] * W + B[..., None, None] * (W @ W)
 
 
+def _sin_cos(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(sin(theta) n, cos(theta))`` of rotations ``R`` ``[..., 3, 3]`` (angle ``theta``, unit axis ``n``): the
+    axial vector of the antisymmetric part and ``(trace R - 1) / 2``."""
+    s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return s, 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """``[..., 3]`` rotation vector of ``R`` ``[..., 3, 3]``, angle in ``[0, pi]``; accurate near 0 and near pi."""
     R = np.asarray(R, dtype=np.float64)
-    s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    s, c = _sin_cos(R)
     sn = np.linalg.norm(s, axis=-1)
     theta = np.arctan2(sn, np.clip(c, -1.0, 1.0))
     small = sn < 1e-12
@@ -579,9 +585,7 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
 
     ``atan2(|vee(R - R^T)| / 2, (trace R - 1) / 2)``: accurate near 0 and near pi, unlike ``arccos``.
     """
-    R = np.asarray(R, dtype=np.float64)
-    s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    s, c = _sin_cos(np.asarray(R, dtype=np.float64))
     return np.arctan2(np.linalg.norm(s, axis=-1), c)
 
 

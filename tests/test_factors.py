@@ -54,37 +54,37 @@ KINDS = ["ordinary", "identity", "pi"]
 @pytest.mark.parametrize("kind", KINDS)
 def test_rigid_sighting_is_transformFrom(kind):
     rng = np.random.default_rng(KINDS.index(kind))
-    sigma = 0.002
     for _ in range(4):
         T = _pose(kind, rng)
         p = rng.normal(scale=0.1, size=3)
-        z = gtsam.Pose3(T).transformFrom(p) + rng.normal(scale=0.003, size=3)
-        blk = fx.sighting(T[None], p[None], z[None], sigma)
-        r, Jx, Jp, Jt = blk.world(T[None])
-        assert Jt is None
-        H1 = np.zeros((3, 6), order="F")
-        H2 = np.zeros((3, 3), order="F")
-        w = gtsam.Pose3(T).transformFrom(p, H1, H2)
-        np.testing.assert_allclose(r[0] * sigma, w - z, atol=1e-12)
-        np.testing.assert_allclose(Jx[0] * sigma, H1, atol=1e-12)
-        np.testing.assert_allclose(Jp[0] * sigma, H2, atol=1e-12)
-        # the object-axes residual: the world residual turned by the pose's (fixed) rotation, the same norm
-        R = T[:3, :3]
-        np.testing.assert_allclose(R @ blk.e[0], r[0], atol=1e-9)
-        np.testing.assert_allclose(blk.e[0] * sigma, p - (inverse_pose(T) @ np.r_[z, 1.0])[:3], atol=1e-12)
-        np.testing.assert_allclose(R @ blk.pose_jacobian()[0], Jx[0], atol=1e-9)
-        # and against central differences on the manifold
-        world = lambda TT: fx.sighting(TT[None], p[None], z[None], sigma).world(TT[None])[0][0]  # noqa: E731
-        num = _num_pose(world, T)
-        np.testing.assert_allclose(Jx[0], num, atol=1e-5 * np.abs(num).max())
-        nump = _num_vec(lambda pp: fx.sighting(T[None], pp[None], z[None], sigma).world(T[None])[0][0], p)
-        np.testing.assert_allclose(Jp[0], nump, atol=1e-5 * np.abs(nump).max())
+        _check_rigid(T, p, gtsam.Pose3(T).transformFrom(p) + rng.normal(scale=0.003, size=3), 0.002)
+
+
+def _check_rigid(T, p, z, sigma):
+    blk = fx.sighting(T[None], p[None], z[None], sigma)
+    r, Jx, Jp, Jt = blk.world(T[None])
+    assert Jt is None
+    H1 = np.zeros((3, 6), order="F")
+    H2 = np.zeros((3, 3), order="F")
+    w = gtsam.Pose3(T).transformFrom(p, H1, H2)
+    np.testing.assert_allclose(r[0] * sigma, w - z, atol=1e-12)
+    np.testing.assert_allclose(Jx[0] * sigma, H1, atol=1e-12)
+    np.testing.assert_allclose(Jp[0] * sigma, H2, atol=1e-12)
+    # the object-axes residual: the world residual turned by the pose's (fixed) rotation, the same norm
+    R = T[:3, :3]
+    np.testing.assert_allclose(R @ blk.e[0], r[0], atol=1e-9)
+    np.testing.assert_allclose(blk.e[0] * sigma, p - (inverse_pose(T) @ np.r_[z, 1.0])[:3], atol=1e-12)
+    np.testing.assert_allclose(R @ blk.pose_jacobian()[0], Jx[0], atol=1e-9)
+    # and against central differences on the manifold
+    num = _num_pose(lambda TT: fx.sighting(TT[None], p[None], z[None], sigma).world(TT[None])[0][0], T)
+    np.testing.assert_allclose(Jx[0], num, atol=1e-5 * np.abs(num).max())
+    nump = _num_vec(lambda pp: fx.sighting(T[None], pp[None], z[None], sigma).world(T[None])[0][0], p)
+    np.testing.assert_allclose(Jp[0], nump, atol=1e-5 * np.abs(nump).max())
 
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_drift_sighting_jacobians_on_the_manifold(kind):
     rng = np.random.default_rng(10 + KINDS.index(kind))
-    sigma = 0.0005
     for _ in range(4):
         T = _pose(kind, rng)
         p = rng.normal(scale=0.05, size=3)
@@ -92,23 +92,25 @@ def test_drift_sighting_jacobians_on_the_manifold(kind):
         u = rng.normal(size=3)
         u /= np.linalg.norm(u)
         th = float(_rotation(kind, rng)[0]) if kind != "pi" else np.pi - 1e-6
-        z = rng.normal(size=3)
+        _check_drift(T, p, c, u, th, rng.normal(size=3), 0.0005)
 
-        def world(TT, pp, tt):
-            drift = fx.HandDrift(rotation=fx.drift_rotation(np.atleast_1d(tt), u[None]), centre=c[None],
-                                 axis=u[None])
-            return fx.sighting(TT[None], pp[None], z[None], sigma, drift=drift).world(TT[None])
 
-        r, Jx, Jp, Jt = world(T, p, th)
-        numx = _num_pose(lambda TT: world(TT, p, th)[0][0], T)
-        nump = _num_vec(lambda pp: world(T, pp, th)[0][0], p)
-        numt = _num_vec(lambda tt: world(T, p, tt[0])[0][0], np.array([th]))[:, 0]
-        np.testing.assert_allclose(Jx[0], numx, atol=1e-5 * np.abs(numx).max())
-        np.testing.assert_allclose(Jp[0], nump, atol=1e-5 * np.abs(nump).max())
-        np.testing.assert_allclose(Jt[0], numt, atol=1e-5 * np.abs(numt).max())
-        # theta = 0 is the rigid sighting
-        r0 = world(T, p, 0.0)[0]
-        np.testing.assert_allclose(r0, fx.sighting(T[None], p[None], z[None], sigma).world(T[None])[0], atol=1e-9)
+def _check_drift(T, p, c, u, th, z, sigma):
+    def world(TT, pp, tt):
+        drift = fx.HandDrift(rotation=fx.drift_rotation(np.atleast_1d(tt), u[None]), centre=c[None],
+                             axis=u[None])
+        return fx.sighting(TT[None], pp[None], z[None], sigma, drift=drift).world(TT[None])
+
+    r, Jx, Jp, Jt = world(T, p, th)
+    numx = _num_pose(lambda TT: world(TT, p, th)[0][0], T)
+    nump = _num_vec(lambda pp: world(T, pp, th)[0][0], p)
+    numt = _num_vec(lambda tt: world(T, p, tt[0])[0][0], np.array([th]))[:, 0]
+    np.testing.assert_allclose(Jx[0], numx, atol=1e-5 * np.abs(numx).max())
+    np.testing.assert_allclose(Jp[0], nump, atol=1e-5 * np.abs(nump).max())
+    np.testing.assert_allclose(Jt[0], numt, atol=1e-5 * np.abs(numt).max())
+    # theta = 0 is the rigid sighting
+    r0 = world(T, p, 0.0)[0]
+    np.testing.assert_allclose(r0, fx.sighting(T[None], p[None], z[None], sigma).world(T[None])[0], atol=1e-9)
 
 
 def test_first_estimate_jacobians_take_the_lever_arm_at_p_lin():
@@ -132,32 +134,35 @@ def test_constant_velocity_jacobians_and_between_factor(kind):
         T0 = _pose(kind, rng)
         T1 = T0 @ gtsam.Pose3.Expmap(0.05 * rng.normal(size=6)).matrix()
         T2 = T1 @ gtsam.Pose3.Expmap(0.05 * rng.normal(size=6)).matrix()
-        T = np.stack([T0, T1, T2])
-        cv = fx.constant_velocity(T, dt, psd)
-        for a in range(3):
-            def fun(TT, a=a):
-                Ts = T.copy()
-                Ts[a] = TT
-                return fx.constant_velocity(Ts, dt, psd, jacobians=False).r[0]
-            num = _num_pose(fun, T[a])
-            np.testing.assert_allclose(cv.J[a][0], num, atol=1e-5 * np.abs(num).max())
-        # unwhitened, the velocity terms are gtsam's BetweenFactorPose3 (identity measurement) over dt
-        raw = fx.constant_velocity(T, dt, None)
-        v = gtsam.Values()
-        for k in range(3):
-            v.insert(k, gtsam.Pose3(T[k]))
-        unit = gtsam.noiseModel.Unit.Create(6)
-        b01 = gtsam.BetweenFactorPose3(0, 1, gtsam.Pose3(), unit)
-        b12 = gtsam.BetweenFactorPose3(1, 2, gtsam.Pose3(), unit)
-        np.testing.assert_allclose(raw.r[0], b12.unwhitenedError(v) / dt[1] - b01.unwhitenedError(v) / dt[0],
-                                   atol=1e-9)
-        A12, _ = b12.linearize(v).jacobian()            # columns T1, T2
-        np.testing.assert_allclose(raw.J[2][0], A12[:, 6:] / dt[1], atol=1e-8)
-        A01, _ = b01.linearize(v).jacobian()            # columns T0, T1
-        np.testing.assert_allclose(raw.J[0][0], -A01[:, :6] / dt[0], atol=1e-8)
-        # whitened by sqrt(3 / (Qc (dt_a + dt_b)))
-        s = 1.0 / np.sqrt(np.repeat(psd, 3) * dt.sum() / 3.0)
-        np.testing.assert_allclose(cv.r[0], raw.r[0] * s, rtol=1e-12)
+        _check_cv(np.stack([T0, T1, T2]), dt, psd)
+
+
+def _check_cv(T, dt, psd):
+    cv = fx.constant_velocity(T, dt, psd)
+    for a in range(3):
+        def fun(TT, a=a, T=T):
+            Ts = T.copy()
+            Ts[a] = TT
+            return fx.constant_velocity(Ts, dt, psd, jacobians=False).r[0]
+        num = _num_pose(fun, T[a])
+        np.testing.assert_allclose(cv.J[a][0], num, atol=1e-5 * np.abs(num).max())
+    # unwhitened, the velocity terms are gtsam's BetweenFactorPose3 (identity measurement) over dt
+    raw = fx.constant_velocity(T, dt, None)
+    v = gtsam.Values()
+    for k in range(3):
+        v.insert(k, gtsam.Pose3(T[k]))
+    unit = gtsam.noiseModel.Unit.Create(6)
+    b01 = gtsam.BetweenFactorPose3(0, 1, gtsam.Pose3(), unit)
+    b12 = gtsam.BetweenFactorPose3(1, 2, gtsam.Pose3(), unit)
+    np.testing.assert_allclose(raw.r[0], b12.unwhitenedError(v) / dt[1] - b01.unwhitenedError(v) / dt[0],
+                               atol=1e-9)
+    A12, _ = b12.linearize(v).jacobian()            # columns T1, T2
+    np.testing.assert_allclose(raw.J[2][0], A12[:, 6:] / dt[1], atol=1e-8)
+    A01, _ = b01.linearize(v).jacobian()            # columns T0, T1
+    np.testing.assert_allclose(raw.J[0][0], -A01[:, :6] / dt[0], atol=1e-8)
+    # whitened by sqrt(3 / (Qc (dt_a + dt_b)))
+    s = 1.0 / np.sqrt(np.repeat(psd, 3) * dt.sum() / 3.0)
+    np.testing.assert_allclose(cv.r[0], raw.r[0] * s, rtol=1e-12)
 
 
 def test_constant_velocity_chain_is_the_triples():
@@ -180,8 +185,8 @@ def test_drift_prior_and_between_factor():
         a, var = fx.drift_prior_coefficients(0.3, 0.02, tau)
         th_a, th_b = rng.normal(scale=0.01, size=2)
         blk = fx.drift_prior(np.array([th_a]), np.array([th_b]), a, var)
-        num_a = _num_vec(lambda x: fx.drift_prior(x, np.array([th_b]), a, var).r, np.array([th_a]))
-        num_b = _num_vec(lambda x: fx.drift_prior(np.array([th_a]), x, a, var).r, np.array([th_b]))
+        num_a = _num_vec(lambda x, b=th_b, a=a, v=var: fx.drift_prior(x, np.array([b]), a, v).r, np.array([th_a]))
+        num_b = _num_vec(lambda x, b=th_a, a=a, v=var: fx.drift_prior(np.array([b]), x, a, v).r, np.array([th_b]))
         np.testing.assert_allclose(blk.ja, num_a[:, 0], rtol=1e-7)
         np.testing.assert_allclose(blk.jb, num_b[:, 0], rtol=1e-7)
         if tau is None:

@@ -211,8 +211,8 @@ def test_sighting_terms_match_gtsam_and_numerical_derivatives_on_the_manifold():
     assert np.all(w[np.linalg.norm(e, axis=1) <= 3.0] == 1.0) and np.any(w < 1.0)
     # Jacobians: central differences on the manifold (pose) and in R^3 (diodes)
     for j in range(3):
-        num = _numerical_pose_jacobian(lambda TT: sighting_terms(TT[None], P[j:j + 1], si[:1], sj[:1], z[j:j + 1],
-                                                                 sigma, None)[0][0], T[0])
+        num = _numerical_pose_jacobian(lambda TT, j=j: sighting_terms(TT[None], P[j:j + 1], si[:1], sj[:1],
+                                                                      z[j:j + 1], sigma, None)[0][0], T[0])
         assert np.allclose(Jx[j], num, atol=1e-5 * np.abs(num).max())
         nump = np.zeros((3, 3))
         for c in range(3):
@@ -257,7 +257,7 @@ def test_cv_terms_match_the_batch_graph_factor_and_numerical_derivatives():
 
 
 def test_drift_sighting_terms_match_the_batch_graphs_gtsam_factor_and_numerical_derivatives():
-    """The live sighting with the hand's drift is the batch graph's factor (``graph.sighting_factor`` with drift
+    """The live sighting with the hand's drift is the batch graph's factor (``gtsam_graph.sighting_factor`` with drift
     keys, a gtsam CustomFactor): same whitened error and Jacobians; and those Jacobians are central differences on
     the manifold (pose), in R^3 (diode) and in the drift angle."""
     import gtsam
