@@ -139,7 +139,7 @@ class SightingBlocks:
         """``(S, 3, 3)`` ``∂e/∂p = Exp(theta u) / sigma`` (``I / sigma`` when rigid)."""
         if self.rotation is None:
             return np.broadcast_to(np.eye(3) / self.sigma, (self.e.shape[0], 3, 3)).copy()
-        return self.rotation / self.sigma
+        return _whiten(self.rotation, self.sigma)
 
     def world(self, T: np.ndarray):
         """The same blocks in the world's axes (``T`` ``(S, 4, 4)`` the poses at the linearisation point):
@@ -210,9 +210,14 @@ def sighting(T: np.ndarray, p: np.ndarray, z: np.ndarray, sigma: float, *, drift
             pj = p if p_lin is None else p_lin
             if p_lin is not None:
                 lever = c + np.einsum("sij,sj->si", Ra, pj - c)
-            jt = np.einsum("sij,sj->si", Ra, np.cross(drift.axis, pj - c)) / sigma
-    e = (q - to_object_frame(T, z)) / sigma
+            jt = _whiten(np.einsum("sij,sj->si", Ra, np.cross(drift.axis, pj - c)), sigma)
+    e = _whiten(q - to_object_frame(T, z), sigma)
     return SightingBlocks(e=e, q=q, lever=lever, rotation=Ra, jt=jt, sigma=float(sigma))
+
+
+def _whiten(x: np.ndarray, sigma: float) -> np.ndarray:
+    """``x / sigma``; ``x`` itself for ``sigma = 1`` (the batch solve's hundreds of thousands of sightings)."""
+    return x if sigma == 1.0 else x / sigma
 
 
 # -- robust weighting ----------------------------------------------------------------------------------------------
