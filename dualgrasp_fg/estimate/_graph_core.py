@@ -1,4 +1,4 @@
-"""The graph estimator's machinery: the factor model, its linearisation and the structured Gauss-Newton solve.
+"""The graph estimator's machinery: the problem layout, the cost and the Gauss-Newton linearisation.
 
 Private to :mod:`dualgrasp_fg.estimate.graph` (which documents the model); the live estimator uses the public
 functions there. Layout of the unknowns:
@@ -17,8 +17,8 @@ assembles them into the normal equations' blocks. The normal equations are solve
 two-level Schur complement: the frames between *separator* pairs
 (where the set of holding hands changes, and every ``max_piece`` frames) form pieces whose matrices are
 pentadiagonal in 6x6 blocks (the 3-frame motion prior); all pieces are factored together by a block Cholesky
-along their frames (numpy stacks over pieces; see "the structured linear solve" below); what is left (separator
-frames and every global unknown) is a small sparse system (SuperLU).
+along their frames (numpy stacks over pieces); what is left (separator frames and every global unknown) is a
+small sparse system (SuperLU).
 """
 
 from __future__ import annotations
