@@ -361,3 +361,30 @@ def test_property_rotation_angle_near_zero_pi_and_uniform(seed, where):
     assert geo.rotation_angle(R) == pytest.approx(angle, rel=1e-6, abs=1e-12)
     Q = Rotation.random(random_state=rng).as_matrix()
     assert geo.rotation_distance(Q, Q @ R) == pytest.approx(angle, rel=1e-6, abs=1e-12)
+
+
+@SETTINGS
+@given(seed=seeds, where=st.sampled_from(["zero", "pi", "uniform"]))
+def test_property_lie_maps_are_gtsams_near_zero_pi_and_uniform(seed, where):
+    """The batched SO(3)/SE(3) maps against gtsam.Rot3/Pose3, tangent (rotation, translation), near the identity,
+    near pi and uniformly."""
+    rng = np.random.default_rng(seed)
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    angle = {"zero": 10 ** rng.uniform(-9, -2), "pi": np.pi - 10 ** rng.uniform(-6, -2),
+             "uniform": rng.uniform(0, np.pi)}[where]
+    w = angle * axis
+    R = gtsam.Rot3.Expmap(w)
+    np.testing.assert_allclose(geo.so3_exp(w), R.matrix(), atol=1e-12)
+    np.testing.assert_allclose(geo.so3_log(R.matrix()), gtsam.Rot3.Logmap(R), atol=1e-9)
+    xi = np.r_[w, rng.standard_normal(3)]
+    T = gtsam.Pose3.Expmap(xi)
+    np.testing.assert_allclose(geo.se3_exp(xi), T.matrix(), atol=1e-12)
+    np.testing.assert_allclose(geo.se3_log(T.matrix()), gtsam.Pose3.Logmap(T), atol=1e-8)
+    assert geo.pose_log is geo.se3_log and geo.pose_exp is geo.se3_exp
+    U = gtsam.Pose3(random_pose(rng))
+    np.testing.assert_allclose(geo.pose_between(U.matrix(), T.matrix()), U.between(T).matrix(), atol=1e-12)
+    np.testing.assert_allclose(geo.hat(w) @ xi[3:], np.cross(w, xi[3:]), atol=1e-15)
+    mid = geo.interp_poses(U.matrix(), T.matrix(), 0.5)
+    np.testing.assert_allclose(mid, U.compose(gtsam.Pose3.Expmap(0.5 * gtsam.Pose3.Logmap(U.between(T)))).matrix(),
+                               atol=1e-9)
