@@ -22,11 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.sim import NOISE_PROFILES, simulate  # noqa: E402
-from dualgrasp_fg.errors import DualgraspError  # noqa: E402
-from dualgrasp_fg.estimate.graph import DriftParams, GraphParams, NoiseParams, estimate_graph  # noqa: E402
-from dualgrasp_fg.evaluate import evaluate, nees_interval  # noqa: E402
-from dualgrasp_fg.timeline import timeline_from_truth  # noqa: E402
+from drivers.sim import NOISE_PROFILES, simulate
+from dualgrasp_fg.errors import DualgraspError
+from dualgrasp_fg.estimate.graph import DriftParams, GraphParams, NoiseParams, estimate_graph
+from dualgrasp_fg.evaluate import evaluate, nees_interval
+from dualgrasp_fg.timeline import timeline_from_truth
 
 
 def run_one(rec, params, svd=True):

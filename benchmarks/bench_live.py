@@ -87,9 +87,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="folder for the recording, model, PNG and report (default: a temp folder)")
     args = ap.parse_args(argv)
 
+    from drivers.sim import simulate
     from dualgrasp_fg import save_recording
     from dualgrasp_fg.model import load_model
-    from drivers.sim import simulate
 
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_live_"))
     out.mkdir(parents=True, exist_ok=True)

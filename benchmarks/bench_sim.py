@@ -46,9 +46,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from drivers.sim import FSR_THRESHOLD, simulate  # noqa: E402
+from drivers.sim import FSR_THRESHOLD, simulate
 
 
 def stats(noise: str, rate: float = 120.0, seeds=range(5)) -> None:
@@ -99,7 +99,7 @@ def paper(rate: float, seeds, method: str, noise: str, overrides: dict, obj: str
         rec = simulate(obj, seed=seed, rate=rate, grasps=10, noise=noise, **overrides)
         try:
             m = evaluate(reconstruct(rec, method, features=False).model, rec)
-        except Exception as exc:  # noqa: BLE001 - a benchmark reports failures and goes on
+        except Exception as exc:
             print(f"  seed {seed:3d}: failed: {type(exc).__name__}: {exc}")
             continue
         pos.append(m["final_position_error_m"] * 1e3)

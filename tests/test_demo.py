@@ -24,7 +24,7 @@ def demo_dir(tmp_path_factory):
 
 def test_demo_prints_both_methods_and_writes_models_and_figures(demo_dir):
     out, r = demo_dir
-    head = [l for l in r.stdout.splitlines() if l.startswith("metric")][0]
+    head = [line for line in r.stdout.splitlines() if line.startswith("metric")][0]
     assert head.split()[-2:] == ["svd", "graph"]
     assert "final position error [mm]" in r.stdout
     for name in ("demo.h5", "MODEL_svd.json", "MODEL_graph.json", "figure_svd.png", "figure_graph.png",

@@ -15,25 +15,26 @@ import numpy as np
 import pytest
 
 from dualgrasp_fg import Recording
+from dualgrasp_fg import geometry as lie
 from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
-from dualgrasp_fg.estimate import _graph_lie as lie
+from dualgrasp_fg.estimate._graph_problem import build_problem, initial_guess
 from dualgrasp_fg.estimate.graph import (
-    D,
     DriftParams,
     GraphParams,
     GraphWarning,
     HandoverParams,
     NoiseParams,
-    P,
     SolverParams,
+    estimate_graph,
+)
+from dualgrasp_fg.estimate.gtsam_graph import (
+    D,
+    P,
     X,
     build_gtsam_graph,
-    build_problem,
     constant_velocity_factor,
     drift_factor,
-    estimate_graph,
-    initial_guess,
     sighting_factor,
 )
 from dualgrasp_fg.layout import FINGERS
@@ -113,7 +114,7 @@ def synthetic(seed=0, rate=120.0, duration=6.0, n_grasps=3, sigma=0.5e-3, drift=
 
 def truth_objframe(truth, f0=0):
     W = truth["world_T_body"]
-    return W @ lie.pose_inv(W[f0])[None]
+    return W @ lie.inverse_pose(W[f0])[None]
 
 
 def pose_errors(model, truth):
@@ -168,7 +169,7 @@ def _custom_jacobians(factor, values):
 
 def test_sighting_factor_jacobians_numerical_and_transformFrom():
     rng = np.random.default_rng(2)
-    for trial in range(5):
+    for _trial in range(5):
         T = gtsam.Pose3.Expmap(rng.normal(size=6))
         p = rng.normal(size=3) * 0.1
         z = T.transformFrom(p) + rng.normal(size=3) * 1e-3
@@ -186,7 +187,7 @@ def test_sighting_factor_jacobians_numerical_and_transformFrom():
         vals.insert(D(0, 1), dv2)
         A, _ = _custom_jacobians(f, vals)
 
-        def err(v):
+        def err(v, f=f):
             return f.unwhitenedError(v)
 
         def retract_key(key, kind):
@@ -243,7 +244,9 @@ def test_constant_velocity_factor_jacobians_and_between_factor():
                 return out
             return r
 
-        err = lambda vals: f.unwhitenedError(vals)
+        def err(vals, f=f):
+            return f.unwhitenedError(vals)
+
         Jn = np.hstack([_num_jac(err, v, rk(X(k)), 6) for k in range(3)])
         np.testing.assert_allclose(A, Jn, atol=1e-6)
         # the velocity terms are gtsam's BetweenFactorPose3 (identity measurement) scaled by 1/dt

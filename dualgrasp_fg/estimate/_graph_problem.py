@@ -16,14 +16,14 @@ import numpy as np
 
 from .._arrays import runs
 from ..errors import EstimationError
-from ..geometry import FIT_OK, rigid_fit_batch
+from ..geometry import FIT_OK, interp_poses, rigid_fit_batch
+from ..geometry import inverse_pose as pose_inv
 from ..layout import DIODE_ROLES
 from ..model import ObjectModel
 from ..recording import Recording
 from ..timeline import HandGrasp, Timeline
 from . import _graph_core as core
 from ._common import pivots, source_of
-from ._graph_lie import interp_poses, pose_inv
 from ._graph_params import DriftParams, GraphParams, GraphWarning
 
 __all__ = ["build_problem", "initial_guess", "held_diodes", "diode_counts", "check_diode_counts", "robust_center"]
@@ -433,7 +433,7 @@ def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, ra
 
 def _log_between(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     """``Log(Ta^-1 Tb)`` ``[n, 6]`` with the translation taken plainly (``R_a^T (t_b - t_a)``), robust at any angle."""
-    from ._graph_lie import pose_between, so3_log
+    from ..geometry import pose_between, so3_log
 
     E = pose_between(Ta, Tb)
     return np.concatenate([so3_log(E[:, :3, :3]), E[:, :3, 3]], axis=1)

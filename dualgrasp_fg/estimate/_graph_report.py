@@ -11,13 +11,13 @@ from typing import TypedDict
 
 import numpy as np
 
+from ..geometry import inverse_pose as pose_inv
 from ..layout import WRIST
 from ..model import GraspEstimate
 from ..recording import Recording
 from ..timeline import Timeline
 from . import _graph_core as core
 from ._common import contacts_with_covariance, grasp_estimate, offset_std, source_of, wrist_in_object
-from ._graph_lie import pose_inv
 from ._graph_params import GraphParams
 from ._graph_problem import held_diodes
 
