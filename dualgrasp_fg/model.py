@@ -275,9 +275,9 @@ class ObjectModel:
             "solver": {
                 "iterations": int(self.solver.iterations), "final_error": _num(self.solver.final_error),
                 "seconds": _num(self.solver.seconds), "converged": bool(self.solver.converged),
-                "initial_error": _num(self.solver.initial_error), **_jsonable(dict(self.solver.extra)),
+                "initial_error": _num(self.solver.initial_error), **jsonable(dict(self.solver.extra)),
             },
-            "meta": _jsonable(dict(self.meta)),
+            "meta": jsonable(dict(self.meta)),
         }
 
     @classmethod
@@ -356,11 +356,11 @@ def _unnum(x):
 
 def jsonable(v):
     if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
+        return jsonable(v.tolist())
     if isinstance(v, (np.integer,)):
         return int(v)
     if isinstance(v, (float, np.floating)):
@@ -368,7 +368,6 @@ def jsonable(v):
     return v
 
 
-_jsonable = jsonable  # the old name, still used inside this module
 
 
 def save_model(model: ObjectModel, path: str | Path) -> Path:

@@ -157,7 +157,6 @@ def timeline_from_truth(recording) -> Timeline:
 
 
 #: the name calibration, cli.info and the tests import (one run-length helper: :func:`dualgrasp_fg._arrays.runs`)
-_runs = runs
 
 
 def _close_gaps(mask: np.ndarray, max_len: int) -> np.ndarray:
@@ -165,7 +164,7 @@ def _close_gaps(mask: np.ndarray, max_len: int) -> np.ndarray:
     if max_len < 1:
         return mask
     out = mask.copy()
-    s, e = _runs(~mask)
+    s, e = runs(~mask)
     for a, b in zip(s, e):
         if a > 0 and b < mask.size and b - a <= max_len:
             out[a:b] = True
@@ -177,7 +176,7 @@ def _drop_short(mask: np.ndarray, min_len: int) -> np.ndarray:
     if min_len <= 1:
         return mask
     out = mask.copy()
-    s, e = _runs(mask)
+    s, e = runs(mask)
     for a, b in zip(s, e):
         if b - a < min_len:
             out[a:b] = False
@@ -285,7 +284,6 @@ def channel_name(layout, h: int, f: int) -> str:
     return f"{'LR'[h]}_FSR_{FINGERS[f].upper()}"
 
 
-_channel_name = channel_name  # the old name, still used inside this module
 
 
 def _smoothed(fsr: np.ndarray, rate: float, p: ContactParams) -> np.ndarray:
@@ -341,7 +339,7 @@ def contact_thresholds(rec_or_fsr, params: ContactParams | None = None, rate: fl
     if on is not None and off is not None:
         if np.any(off > on):
             h, f = np.argwhere(off > on)[0]
-            raise TimelineError(f"{src}: FSR channel {_channel_name(layout, h, f)}: off_threshold {off[h, f]} is above "
+            raise TimelineError(f"{src}: FSR channel {channel_name(layout, h, f)}: off_threshold {off[h, f]} is above "
                                 f"on_threshold {on[h, f]}; the hysteresis needs off <= on")
         return ContactThresholds(on, off, base, pressed, noise, ())
     on, off = nan.copy(), nan.copy()
@@ -351,7 +349,7 @@ def contact_thresholds(rec_or_fsr, params: ContactParams | None = None, rate: fl
             x = v[:, h, f]
             tau = _otsu(x)
             lo_mode, hi_mode = x[x < tau], x[x >= tau]
-            name = _channel_name(layout, h, f)
+            name = channel_name(layout, h, f)
             if lo_mode.size == 0 or hi_mode.size < min_on:
                 on[h, f] = off[h, f] = np.inf
                 notes.append(f"{src}: FSR channel {name} ({HANDS[h]} {FINGERS[f]}) never reads high for {min_on} "
@@ -422,7 +420,7 @@ def detect_contacts(rec, params: ContactParams | None = None, *, rate: float | N
             x = v[:, h, f]
             above_off = x > th.off[h, f]
             above_on = x >= th.on[h, f]
-            s, e = _runs(above_off)
+            s, e = runs(above_off)
             c = np.zeros(x.size, bool)
             if s.size:
                 cs = np.r_[0, np.cumsum(above_on)]

@@ -169,7 +169,8 @@ def test_the_simulated_session_presses_in_rounds():
     """The recommended protocol (and the simulator's default): rounds of thumb-to-little presses, so that a
     finger's presses are a round apart; ``calibration_interleaved=False`` gives the finger-by-finger order."""
     import drivers.sim as sim
-    from dualgrasp_fg.timeline import _runs, detect_contacts
+    from dualgrasp_fg._arrays import runs as _runs
+    from dualgrasp_fg.timeline import detect_contacts
 
     def order(rec):
         c = detect_contacts(rec.calibration)

@@ -75,7 +75,7 @@ def test_contacts_from_noisy_fsr_with_spikes_and_dropouts():
     assert c.shape == (T, 2, 5) and c.dtype == bool
     assert contact_f1(c, truth) >= 0.99
     # every spike is gone: no contact run shorter than the minimum duration
-    from dualgrasp_fg.timeline import _runs
+    from dualgrasp_fg._arrays import runs as _runs
 
     for h in range(2):
         for f in range(5):
