@@ -64,6 +64,7 @@ def reconstruct(
     calibration_session=None,
     table_plane=None,
     timeline: Timeline | None = None,
+    grasps=None,
     offsets: np.ndarray | None = None,
     features: bool = True,
     condition_params=None,
@@ -87,6 +88,9 @@ def reconstruct(
     timeline, offsets
         Give these to skip the corresponding stage (e.g. ``timeline_from_truth`` to take segmentation
         errors out of a comparison).
+    grasps : str, Path or rows, optional
+        A grasps file (or its rows) to take the timeline from instead of the FSR channels
+        (:func:`~dualgrasp_fg.timeline_file.timeline_from_grasps`, with ``timeline_params``).
     progress : callable(stage: str), optional
         Called as each stage starts (``"condition"``, ``"timeline"``, ``"calibration"``, ``"estimate"``,
         ``"features"``): the command line shows it as a progress bar.
@@ -105,6 +109,11 @@ def reconstruct(
 
         stage("condition")
         rec, conditioning = condition_recording(recording, condition_params)
+    if timeline is None and grasps is not None:
+        from .timeline_file import timeline_from_grasps
+
+        stage("timeline")
+        timeline = timeline_from_grasps(rec, grasps, timeline_params)
     if timeline is None:
         from . import timeline as tl
 

@@ -17,7 +17,7 @@ from .. import __version__
 from ..errors import DualgraspError
 
 #: subcommands in the order ``--help`` lists them (each a module of this package)
-COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "compare", "bench", "record", "replay", "live")
+COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "export", "compare", "bench", "record", "replay", "live")
 
 
 def build_parser() -> argparse.ArgumentParser:

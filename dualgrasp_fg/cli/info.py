@@ -23,6 +23,8 @@ def register(sub) -> None:
     p.add_argument("--condition", action="store_true",
                    help="also run track conditioning and show what the outlier gate and the gap filling did")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text summary")
+    p.add_argument("--grasps", metavar="GRASPS.csv",
+                   help="also show the timeline of a grasps file (CSV hand,start_s,end_s,fingers; docs/formats.md)")
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -40,7 +42,32 @@ def _num(x) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-def summarise(rec, condition: bool = False) -> dict:
+def _timeline_dict(rec, timeline) -> dict:
+    """A timeline's grasps, two-hand states, held time [s] and problems, as ``dualgrasp info`` shows them."""
+    rate = rec.rate
+    return {
+        "grasps": [{"id": g.index, "hand": g.hand_name, "start": g.start, "end": g.end,
+                    "t_start": float(rec.t[g.start]), "t_end": float(rec.t[g.end - 1] + 1 / rate),
+                    "fingers": list(g.fingers)} for g in timeline.grasps],
+        "two_hand": [{"first": o.first, "second": o.second, "start": o.start, "end": o.end,
+                      "duration_s": (o.end - o.start) / rate} for o in timeline.overlaps],
+        "held_s": float(timeline.held.sum() / rate),
+        "problems": list(timeline.problems),
+    }
+
+
+def _file_timeline(rec, grasps: str) -> dict:
+    """``--grasps``: the timeline from the file (or why it cannot be built), with its source."""
+    from ..errors import DualgraspError
+    from ..timeline_file import timeline_from_grasps
+
+    try:
+        return {"source": str(grasps), **_timeline_dict(rec, timeline_from_grasps(rec, grasps))}
+    except DualgraspError as exc:
+        return {"source": str(grasps), "error": str(exc)}
+
+
+def summarise(rec, condition: bool = False, grasps: str | None = None) -> dict:
     """The facts ``dualgrasp info`` prints, as a JSON-able dict."""
     from ..errors import DualgraspError
     from ..layout import DIODE_ROLES, FINGERS, HAND_PREFIX, HANDS
@@ -79,7 +106,7 @@ def summarise(rec, condition: bool = False) -> dict:
     timeline = None
     if rec.fsr is None:
         out["fsr"] = None
-        out["timeline"] = {"error": "the recording has no FSR channels: no contacts, no grasps"}
+        out["timeline"] = {"error": "the recording has no FSR channels: no contacts, no grasps (give them with --grasps GRASPS.csv)"}
         out["contacts"] = None
     else:
         th = contact_thresholds(rec)
@@ -102,15 +129,9 @@ def summarise(rec, condition: bool = False) -> dict:
         except DualgraspError as exc:
             out["timeline"] = {"error": str(exc)}
         else:
-            out["timeline"] = {
-                "grasps": [{"id": g.index, "hand": g.hand_name, "start": g.start, "end": g.end,
-                            "t_start": float(rec.t[g.start]), "t_end": float(rec.t[g.end - 1] + 1 / rate),
-                            "fingers": list(g.fingers)} for g in timeline.grasps],
-                "two_hand": [{"first": o.first, "second": o.second, "start": o.start, "end": o.end,
-                              "duration_s": (o.end - o.start) / rate} for o in timeline.overlaps],
-                "held_s": float(timeline.held.sum() / rate),
-                "problems": list(timeline.problems),
-            }
+            out["timeline"] = _timeline_dict(rec, timeline)
+    if grasps is not None:
+        out["timeline_file"] = _file_timeline(rec, grasps)
     if condition:
         from ..condition import condition_recording
 
@@ -164,11 +185,20 @@ def _print(s: dict) -> None:
         for n in s.get("fsr_notes", []):
             print(f"  note: {n}")
     print()
-    tl = s["timeline"]
+    _print_timeline("timeline   ", s["timeline"], ms)
+    if "timeline_file" in s:
+        print()
+        _print_timeline(f"timeline from {s['timeline_file']['source']}:", s["timeline_file"], ms)
+    if "conditioning" in s:
+        print()
+        print(f"conditioning {s['conditioning']['summary']} ({s['conditioning']['seconds']:.2f} s)")
+
+
+def _print_timeline(label: str, tl: dict, ms) -> None:
     if "error" in tl:
-        print(f"timeline    cannot be built: {tl['error']}")
+        print(f"{label} cannot be built: {tl['error']}")
     else:
-        print(f"timeline    {len(tl['grasps'])} grasps, {len(tl['two_hand'])} two-hand states, object held {tl['held_s']:.2f} s")
+        print(f"{label} {len(tl['grasps'])} grasps, {len(tl['two_hand'])} two-hand states, object held {tl['held_s']:.2f} s")
         for g in tl["grasps"]:
             print(f"  G{g['id']:<3} {g['hand']:<6} t={g['t_start']:8.3f}-{g['t_end']:8.3f} s  frames {g['start']}-{g['end']}"
                   f"  {','.join(g['fingers'])}")
@@ -176,14 +206,11 @@ def _print(s: dict) -> None:
             print(f"  G{o['first']}^G{o['second']:<3}     frames {o['start']}-{o['end']} ({ms(o['duration_s'])})")
         for pr in tl["problems"]:
             print(f"  problem: {pr}")
-    if "conditioning" in s:
-        print()
-        print(f"conditioning {s['conditioning']['summary']} ({s['conditioning']['seconds']:.2f} s)")
 
 
 def run(args) -> int:
     rec = read_recording(args.recording, args.layout)
-    s = summarise(rec, condition=args.condition)
+    s = summarise(rec, condition=args.condition, grasps=args.grasps)
     if not s["source"]:
         s["source"] = str(args.recording)
     if args.json:

@@ -64,8 +64,33 @@ def register(sub) -> None:
                         "when the motion prior would have to bridge more than 0.1 s (GraphParams.on_weak_handover): "
                         "stop with an error (default), solve the longest soundly linked run of grasps, or let the "
                         "motion prior bridge it")
+    # the grasp timeline's source (issue 17); `kinematic` (diodes alone) is not built yet
+    p.add_argument("--timeline", choices=("fsr", "file"), default=None,
+                   help="where the grasps come from: fsr (the FSR channels; the default where REC has them) or "
+                        "file (--grasps GRASPS.csv; implied by --grasps). A kinematic timeline (diodes alone) is "
+                        "not available yet")
+    p.add_argument("--grasps", metavar="GRASPS.csv",
+                   help="a grasps file: CSV with the header hand,start_s,end_s,fingers (docs/formats.md)")
     add_quiet(p)
     p.set_defaults(func=run)
+
+
+def _timeline_usage(args) -> str | None:
+    """Why ``--timeline``/``--grasps`` do not go together (a usage error), or None."""
+    if args.timeline == "file" and not args.grasps:
+        return "--timeline file needs --grasps GRASPS.csv (the file to take the grasps from)"
+    if args.timeline == "fsr" and args.grasps:
+        return "--grasps is the timeline of --timeline file; leave out --timeline fsr (or --grasps)"
+    return None
+
+
+def _require_fsr(args, rec) -> None:
+    """A recording without FSR channels needs its grasps from a file."""
+    from ..errors import DualgraspError
+
+    if not args.grasps and rec.fsr is None:
+        raise DualgraspError(f"{args.recording}: has no FSR channels to find the grasps from; pass --timeline file "
+                             "--grasps GRASPS.csv (CSV hand,start_s,end_s,fingers; docs/formats.md)")
 
 
 def _calibration_session(path: str, layout: str | None):
@@ -83,6 +108,10 @@ def run(args) -> int:
     from ..model import save_model
     from ..readers import read_recording
 
+    usage = _timeline_usage(args)
+    if usage:
+        print(f"dualgrasp reconstruct: error: {usage}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     if not out.parent.exists():
         raise DualgraspError(f"--out {out}: the folder {out.parent} does not exist; create it first")
@@ -104,6 +133,7 @@ def run(args) -> int:
 
         est_params = GraphParams().with_(**graph_fields)
     rec = read_recording(args.recording, args.layout)
+    _require_fsr(args, rec)
     session = _calibration_session(args.calibration, args.layout) if args.calibration else None
     if args.table_plane is not None and session is None and rec.calibration is None:
         raise DualgraspError(
@@ -141,7 +171,8 @@ def _reconstruct_with_progress(args, rec, session, est_params):
 
     try:
         return reconstruct(rec, args.method, condition=not args.no_condition, calibration_session=session,
-                           table_plane=args.table_plane, progress=on_stage, estimator_params=est_params)
+                           table_plane=args.table_plane, progress=on_stage, estimator_params=est_params,
+                           grasps=args.grasps)
     finally:
         if bar is not None:
             bar.close()
