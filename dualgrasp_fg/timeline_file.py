@@ -202,7 +202,8 @@ def timeline_from_grasps(rec, rows_or_path, params: TimelineParams | None = None
     contacts = np.zeros((times.size, 2, len(FINGERS)), bool)
     for g in cands:
         contacts[g.start:g.end, g.hand] |= g.finger_mask
-    ctx = _Context(src, times, float(1.0 / np.median(np.diff(times))), p)
+    label = str(rows_or_path) if isinstance(rows_or_path, (str, Path)) else "grasps"
+    ctx = _Context(f"{label} ({src})", times, float(1.0 / np.median(np.diff(times))), p)
     problems: list[str] = []
     dropped: list[HandGrasp] = []
     short, usable = _split_short(ctx, cands, problems, dropped)
