@@ -25,7 +25,7 @@ def _run(name: str):
 
 def test_every_notebook_is_tested():
     assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == sorted(
-        ["01_quick_start.ipynb", "02_graph_vs_svd.ipynb", "03_features_gallery.ipynb", "04_real_data.ipynb", "05_real_errors.ipynb"])  # 05: tests/test_noise.py
+        ["01_quick_start.ipynb", "02_graph_vs_svd.ipynb", "03_features_gallery.ipynb", "04_real_data.ipynb", "05_real_errors.ipynb", "06_export.ipynb"])  # 05: tests/test_noise.py, 06: tests/test_export.py
 
 
 def test_quick_start():
