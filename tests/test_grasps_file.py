@@ -155,6 +155,8 @@ def test_info_shows_the_file_timeline_next_to_the_fsr_one(sim, tmp_path, capsys)
     out = capsys.readouterr().out
     assert out.startswith(plain.rstrip("\n"))
     assert f"timeline from {grasps}: {len(sim.truth.grasps)} grasps, {len(sim.truth.grasps) - 1} two-hand states" in out
+    n = len(sim.truth.grasps)
+    assert f"against the FSR timeline: {n} of its {n} grasps match one of the file's" in out
     assert main(["info", str(path), "--json", "--grasps", str(tmp_path / "nope.csv")]) == 0
     s = json.loads(capsys.readouterr().out)
     assert "no such grasps file" in s["timeline_file"]["error"] and "grasps" in s["timeline"]

@@ -56,15 +56,26 @@ def _timeline_dict(rec, timeline) -> dict:
     }
 
 
-def _file_timeline(rec, grasps: str) -> dict:
-    """``--grasps``: the timeline from the file (or why it cannot be built), with its source."""
+def _file_timeline(rec, grasps: str, fsr_timeline) -> dict:
+    """``--grasps``: the timeline from the file (or why it cannot be built), with its source, and how the FSR
+    timeline's grasps match it (same hand, overlapping; mean boundary difference in seconds)."""
+    from types import SimpleNamespace
+
     from ..errors import DualgraspError
+    from ..timeline import grasp_boundary_error_s, match_grasps
     from ..timeline_file import timeline_from_grasps
 
     try:
-        return {"source": str(grasps), **_timeline_dict(rec, timeline_from_grasps(rec, grasps))}
+        tl = timeline_from_grasps(rec, grasps)
     except DualgraspError as exc:
         return {"source": str(grasps), "error": str(exc)}
+    out = {"source": str(grasps), **_timeline_dict(rec, tl), "against_fsr": None}
+    if fsr_timeline is not None:
+        ref = SimpleNamespace(contact=tl.contacts, grasps=tl.grasps, t=rec.t)  # the file's grasps as the reference
+        m = match_grasps(fsr_timeline, ref)
+        out["against_fsr"] = {"matched": len(m.pairs), "fsr_grasps": len(fsr_timeline.grasps),
+                              "boundary_error_s": _num(grasp_boundary_error_s(fsr_timeline, ref))}
+    return out
 
 
 def summarise(rec, condition: bool = False, grasps: str | None = None) -> dict:
@@ -131,7 +142,7 @@ def summarise(rec, condition: bool = False, grasps: str | None = None) -> dict:
         else:
             out["timeline"] = _timeline_dict(rec, timeline)
     if grasps is not None:
-        out["timeline_file"] = _file_timeline(rec, grasps)
+        out["timeline_file"] = _file_timeline(rec, grasps, timeline)
     if condition:
         from ..condition import condition_recording
 
@@ -189,6 +200,11 @@ def _print(s: dict) -> None:
     if "timeline_file" in s:
         print()
         _print_timeline(f"timeline from {s['timeline_file']['source']}:", s["timeline_file"], ms)
+        vs = s["timeline_file"].get("against_fsr")
+        if vs:
+            err = vs["boundary_error_s"]
+            print(f"  against the FSR timeline: {vs['matched']} of its {vs['fsr_grasps']} grasps match one of the "
+                  f"file's (same hand, overlapping)" + ("" if err is None else f", boundaries {ms(err)} apart on average"))
     if "conditioning" in s:
         print()
         print(f"conditioning {s['conditioning']['summary']} ({s['conditioning']['seconds']:.2f} s)")
