@@ -155,6 +155,12 @@ def _hypothesis(g, p: ExportParams) -> dict[str, Any]:
     }
 
 
+def _why_no_approach(g) -> str:
+    if g.center is None:
+        return "no features: the model was saved before feature extraction (dualgrasp_fg.features)"
+    return "no approach vector: its BACK1, BACK2 or WRIST diode was never seen (eq. 13)"
+
+
 def grasps_yaml(model: ObjectModel, params: ExportParams | None = None) -> dict[str, Any]:
     """The model's pre-grasp hypotheses as a plain dict (what :func:`export_model` writes as YAML).
 
@@ -164,8 +170,7 @@ def grasps_yaml(model: ObjectModel, params: ExportParams | None = None) -> dict[
     """
     p = params if params is not None else ExportParams()
     hyps = [_hypothesis(g, p) for g in model.grasps if g.approach is not None]
-    skipped = [{"id": int(g.id), "why": "no approach vector (its BACK1, BACK2 or WRIST diode was never seen)"}
-               for g in model.grasps if g.approach is None]
+    skipped = [{"id": int(g.id), "why": _why_no_approach(g)} for g in model.grasps if g.approach is None]
     return {
         "format": GRASPS_FORMAT, "version": 1, "units": "m", "quaternion_order": "xyzw",
         "frame_id": p.frame_id, "object_frame": "world frame at the first held frame",

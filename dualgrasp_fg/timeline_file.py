@@ -221,7 +221,8 @@ def _rows_of(rows_or_path) -> tuple[GraspRow, ...]:
     if isinstance(rows_or_path, (str, Path)):
         return read_grasps(rows_or_path)
     rows = list(rows_or_path)
-    if all(isinstance(r, GraspRow) for r in rows):
+    if rows and all(isinstance(r, GraspRow) for r in rows):
+        _check_hand_overlaps(rows)
         return tuple(rows)
     return parse_grasps(rows)
 

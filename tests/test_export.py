@@ -136,3 +136,13 @@ def test_export_notebook():
     text, images = _run("06_export.ipynb")
     assert "one box per GOBB: True" in text and "grasp_pose" in text
     assert images >= 1
+
+
+def test_a_model_without_features_lists_every_grasp_as_skipped(model):
+    import dataclasses
+
+    bare = dataclasses.replace(model, grasps=tuple(dataclasses.replace(g, approach=None, center=None, gobb=None)
+                                                   for g in model.grasps))
+    d = grasps_yaml(bare)
+    assert d["grasps"] == [] and len(d["skipped"]) == len(model.grasps)
+    assert all("feature extraction" in s["why"] for s in d["skipped"])

@@ -160,3 +160,15 @@ def test_info_shows_the_file_timeline_next_to_the_fsr_one(sim, tmp_path, capsys)
     assert main(["info", str(path), "--json", "--grasps", str(tmp_path / "nope.csv")]) == 0
     s = json.loads(capsys.readouterr().out)
     assert "no such grasps file" in s["timeline_file"]["error"] and "grasps" in s["timeline"]
+
+
+def test_rows_given_in_code_are_checked_alike():
+    from dualgrasp_fg.timeline_file import GraspRow
+
+    rows = [GraspRow(0, 1.0, 4.5, ("thumb",), "mine: row 1"), GraspRow(0, 4.0, 6.0, ("thumb",), "mine: row 2")]
+    with pytest.raises(TimelineError, match="mine: row 2: this left grasp .* overlaps the left grasp of row 1"):
+        timeline_from_grasps(clock(), rows)
+    with pytest.raises(TimelineError, match="grasps: row 1: unknown hand 'up'"):
+        timeline_from_grasps(clock(), [{"hand": "up", "start_s": 1, "end_s": 2, "fingers": "thumb"}])
+    with pytest.raises(TimelineError, match="have no rows"):
+        timeline_from_grasps(clock(), [])
