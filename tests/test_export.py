@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import trimesh  # a dependency of the project, not an optional one: a missing install fails here
 import yaml
 from scipy.spatial.transform import Rotation
 
@@ -10,8 +11,6 @@ from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.export import ExportParams, export_model, grasp_frame, grasps_yaml, scene
 from dualgrasp_fg.layout import FINGERS
 from dualgrasp_fg.model import load_model, save_model
-
-trimesh = pytest.importorskip("trimesh")
 
 
 @pytest.fixture(scope="module")
