@@ -28,6 +28,7 @@ import h5py
 import numpy as np
 
 from . import __version__
+from ._output import atomic_write
 from .errors import DualgraspError, FileFormatError
 from .layout import GloveLayout, default_layout
 from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
@@ -52,31 +53,35 @@ def _put(group: h5py.Group, name: str, data: np.ndarray, time_axis: bool = True)
 
 
 def save_recording(rec: Recording, path: str | Path) -> Path:
-    """Write ``rec`` to ``path`` (HDF5); every field round-trips bit for bit, NaNs included."""
+    """Write ``rec`` to ``path`` (HDF5); every field round-trips bit for bit, NaNs included.
+
+    Written by :func:`dualgrasp_fg._output.atomic_write`: a killed process or a full disk leaves the previous
+    file (if any) untouched, and a write error is one :class:`~dualgrasp_fg._output.OutputError` naming
+    ``path``.
+    """
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:
+    with atomic_write(path, "the recording") as tmp:
         with h5py.File(tmp, "w") as f:
-            _write_header(f, rec.layout, rec.meta, rec.rate)
-            _put(f, "t", rec.t)
-            _put(f, "diodes", rec.diodes)
-            if rec.fsr is not None:
-                _put(f, "fsr", rec.fsr)
-            if rec.calibration is not None:
-                c = f.create_group("calibration")
-                _put(c, "t", rec.calibration.t)
-                _put(c, "diodes", rec.calibration.diodes)
-                if rec.calibration.fsr is not None:
-                    _put(c, "fsr", rec.calibration.fsr)
-                if rec.calibration.plane is not None:
-                    _put(c, "plane", rec.calibration.plane, time_axis=False)
-            if rec.truth is not None:
-                _write_truth(f.create_group("truth"), rec.truth)
-        tmp.replace(path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise FileFormatError(f"{path}: cannot write the recording ({exc})") from None
+            _write_body(f, rec)
     return path
+
+
+def _write_body(f: h5py.File, rec: Recording) -> None:
+    _write_header(f, rec.layout, rec.meta, rec.rate)
+    _put(f, "t", rec.t)
+    _put(f, "diodes", rec.diodes)
+    if rec.fsr is not None:
+        _put(f, "fsr", rec.fsr)
+    if rec.calibration is not None:
+        c = f.create_group("calibration")
+        _put(c, "t", rec.calibration.t)
+        _put(c, "diodes", rec.calibration.diodes)
+        if rec.calibration.fsr is not None:
+            _put(c, "fsr", rec.calibration.fsr)
+        if rec.calibration.plane is not None:
+            _put(c, "plane", rec.calibration.plane, time_axis=False)
+    if rec.truth is not None:
+        _write_truth(f.create_group("truth"), rec.truth)
 
 
 def _write_header(f: h5py.File, layout: GloveLayout, meta, rate: float) -> None:

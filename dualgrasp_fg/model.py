@@ -372,9 +372,15 @@ _jsonable = jsonable  # the old name, still used inside this module
 
 
 def save_model(model: ObjectModel, path: str | Path) -> Path:
-    path = Path(path)
-    path.write_text(json.dumps(model.to_dict(), indent=1))
-    return path
+    """Write ``model`` as MODEL.json (format ``dualgrasp-model``, version 1) at ``path``.
+
+    The JSON is made in memory first, then written by :func:`dualgrasp_fg._output.write_text` (a temporary
+    file, fsynced, renamed over ``path``): a killed process or a full disk leaves the previous model intact.
+    """
+    from ._output import write_text
+
+    text = json.dumps(model.to_dict(), indent=1)
+    return write_text(path, text, "the model")
 
 
 def load_model(path: str | Path) -> ObjectModel:

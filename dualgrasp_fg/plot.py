@@ -192,13 +192,17 @@ def plot_model(model: ObjectModel, path: str | Path | None = None, ax=None, titl
     return fig
 
 
+#: the figure formats :func:`plot_model` writes (by the file's extension)
+FIGURE_EXTS = (".png", ".pdf", ".svg")
+
+
 def _save(fig, path: Path) -> None:
     if not path.parent.exists():
         raise PlotError(f"{path}: the folder {path.parent} does not exist; create it or choose another path")
     fmt = path.suffix.lower().lstrip(".") or "png"
     if fmt not in ("png", "pdf", "svg"):
         raise PlotError(f"{path}: unknown figure format {path.suffix!r}; use .png, .pdf or .svg")
-    try:  # a bare Figure renders PNG with Agg; a pyplot figure keeps its own canvas
-        fig.savefig(path, format=fmt)
-    except OSError as exc:
-        raise PlotError(f"{path}: cannot write the figure ({exc})") from None
+    from ._output import atomic_write
+
+    with atomic_write(path, "the figure") as tmp:  # a bare Figure renders with Agg; a pyplot one keeps its canvas
+        fig.savefig(tmp, format=fmt)

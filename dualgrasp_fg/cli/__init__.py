@@ -15,6 +15,7 @@ import sys
 
 from .. import __version__
 from ..errors import DualgraspError
+from ._common import Terminated, raise_on_sigterm
 
 #: subcommands in the order ``--help`` lists them (each a module of this package)
 COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "compare", "bench", "record", "replay", "live")
@@ -34,12 +35,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM unwinds like Ctrl-C (``finally`` blocks close files); exit 143. Only the main thread may."""
+    import signal
+
+    try:
+        signal.signal(signal.SIGTERM, raise_on_sigterm)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    except ValueError:  # not the main thread (an embedding program keeps its own handlers)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    check = getattr(args, "check", None)
+    if check is not None:  # the command's options together and its outputs, before any work (exit 2)
+        check(args)
+    _stop_on_sigterm()
     try:
         rc = args.func(args)
         return 0 if rc is None else int(rc)
@@ -48,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"dualgrasp {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except Terminated:
+        print(f"dualgrasp {args.command}: stopped by SIGTERM", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"dualgrasp {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -1,19 +1,40 @@
-"""Helpers shared by the subcommands: progress bars and the quiet flag.
+"""Helpers shared by the subcommands: option validators, output checks, signals, progress bars, --quiet.
 
 Recordings are read with :func:`dualgrasp_fg.read_recording` (the reader registry of :mod:`dualgrasp_fg.readers`).
+
+Every option value is checked by argparse before any work starts (a bad value is a usage error, exit 2,
+whose message names the option and its range): the ``type=`` validators below for single values, and a
+command's ``check`` hook (set with ``p.set_defaults(check=...)``, called by :func:`dualgrasp_fg.cli.main`
+with the parser) for what relates several options or outputs. Outputs are checked by :func:`outputs`
+(folder, extension, existing file unless ``--force``, never an input) in that same hook.
 """
 
 from __future__ import annotations
 
+import argparse
+import math
+import signal
 import sys
-from collections.abc import Iterable
+import threading
+from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import TypeVar
 
 T = TypeVar("T")
 
+#: the extensions of the outputs the commands write
+H5_EXTS = (".h5", ".hdf5")
+JSON_EXTS = (".json",)
+FIGURE_EXTS = (".png", ".pdf", ".svg")  # as dualgrasp_fg.plot.FIGURE_EXTS (not imported: matplotlib is slow)
+
 
 def add_quiet(p) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars or chatter")
+
+
+def add_force(p, what: str = "the outputs") -> None:
+    p.add_argument("--force", action="store_true",
+                   help=f"replace {what} if they exist (an input of the command is never overwritten)")
 
 
 def progress(it: Iterable[T], total: int | None = None, desc: str = "", quiet: bool = False) -> Iterable[T]:
@@ -23,3 +44,108 @@ def progress(it: Iterable[T], total: int | None = None, desc: str = "", quiet: b
     from tqdm import tqdm
 
     return tqdm(it, total=total, desc=desc, leave=False)
+
+
+# -- option validators (argparse ``type=``: a bad value is a usage error naming the option) --------------
+def _number(kind: Callable[[str], float], test: Callable[[float], bool], rng: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number; expected {rng}") from None
+        if not math.isfinite(v) or not test(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is out of range; expected {rng}")
+        return v
+
+    parse.__name__ = rng  # argparse names the type in its own "invalid ... value" message
+    return parse
+
+
+#: a finite number > 0
+positive_float = _number(float, lambda v: v > 0, "a finite number > 0")
+#: a finite number >= 0
+non_negative_float = _number(float, lambda v: v >= 0, "a finite number >= 0")
+#: any finite number
+finite = _number(float, lambda v: True, "a finite number")
+#: an integer >= 1
+positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
+#: an integer >= 0
+non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+
+
+def unit_interval(text: str) -> float:
+    """A threshold in [0, 1] (FSR readings normalised to full scale)."""
+    return _number(float, lambda v: 0 <= v <= 1, "a number in [0, 1]")(text)
+
+
+def choice_of(names: Iterable[str], what: str) -> Callable[[str], str]:
+    """A validator accepting one of ``names`` (for names known only at run time, e.g. the simulator's objects)."""
+    allowed = tuple(names)
+
+    def parse(text: str) -> str:
+        if text not in allowed:
+            raise argparse.ArgumentTypeError(f"unknown {what} {text!r}; choose from {', '.join(allowed)}")
+        return text
+
+    parse.__name__ = what
+    return parse
+
+
+def outputs(parser: argparse.ArgumentParser, args, specs: Iterable[tuple[str, Iterable[str] | None]],
+            inputs: Iterable[str | None]) -> None:
+    """Check every output option of ``args`` before work starts; a refusal is ``parser.error`` (exit 2).
+
+    ``specs`` are ``(attribute, extensions)`` pairs (``None``: any extension); unset outputs are skipped.
+    """
+    from .._output import OutputError, check_output
+
+    ins = [i for i in inputs if i]
+    for attr, exts in specs:
+        value = getattr(args, attr, None)
+        if not value:
+            continue
+        try:
+            check_output(value, exts=exts, force=getattr(args, "force", False), inputs=ins,
+                         option="--" + attr.replace("_", "-"))
+        except OutputError as exc:
+            parser.error(str(exc))
+
+
+# -- signals ----------------------------------------------------------------------------------------------
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, delivered like Ctrl-C so that ``finally`` blocks close files; the command exits 143."""
+
+
+def raise_on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+class StopOnSignal:
+    """SIGINT/SIGTERM for a streaming command: before :meth:`streaming`, a signal stops at once (raising
+    :class:`KeyboardInterrupt` / :class:`Terminated`); afterwards it sets :attr:`event`, which the
+    receiving loop checks, so the data so far are written and closed properly. :attr:`signum` records it."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self._armed = False
+        signal.signal(signal.SIGINT, self._on)
+        signal.signal(signal.SIGTERM, self._on)
+
+    def streaming(self) -> None:
+        self._armed = True
+
+    def _on(self, signum, frame) -> None:
+        self.signum = signum
+        if not self._armed or self.event.is_set():  # still waiting for streams, or a second signal
+            raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+        self.event.set()
+
+    def exit_status(self, command: str, path: str | Path | None = None) -> int:
+        """0, or 130/143 (with one line) when a signal ended the command."""
+        if self.signum is None:
+            return 0
+        name = "SIGTERM" if self.signum == signal.SIGTERM else "SIGINT"
+        kept = f"; {path} is complete up to the signal" if path else ""
+        print(f"dualgrasp {command}: stopped by {name}{kept}", file=sys.stderr)
+        return 128 + int(self.signum)
