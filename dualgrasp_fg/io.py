@@ -33,7 +33,7 @@ from .errors import DualgraspError, FileFormatError
 from .layout import GloveLayout, default_layout
 from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "save_recording", "load_recording", "RecordingFile", "RecordingWriter"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "save_recording", "recording_fingerprint", "load_recording", "RecordingFile", "RecordingWriter"]
 
 FORMAT = "dualgrasp-recording"
 FORMAT_VERSION = 1
@@ -64,6 +64,20 @@ def save_recording(rec: Recording, path: str | Path) -> Path:
         with h5py.File(tmp, "w") as f:
             _write_body(f, rec)
     return path
+
+
+def recording_fingerprint(rec: Recording) -> str:
+    """A content fingerprint of a recording: SHA-256 over its frame times and diode positions (hex, 16 chars).
+
+    The same data give the same fingerprint whatever the file is called or where it lies, so a model made from
+    a recording (``meta["recording_fingerprint"]``) can be matched to its truth file (``dualgrasp evaluate``).
+    """
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(rec.t, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(rec.diodes, dtype="<f8").tobytes())
+    return h.hexdigest()[:16]
 
 
 def _write_body(f: h5py.File, rec: Recording) -> None:

@@ -64,8 +64,8 @@ def test_cli_failures_are_one_line(tmp_path):
     assert r.stderr.strip().count("\n") == 0
     r = _cli("evaluate", "m.json")  # --truth is required
     assert r.returncode == 2
-    r = _cli("compare", str(tmp_path / "x.h5"), "--methods", "svd,magic")
-    assert r.returncode == 1 and "--methods 'svd,magic'" in r.stderr and r.stderr.strip().count("\n") == 0
+    r = _cli("compare", str(tmp_path / "x.h5"), "--methods", "svd,magic")  # bad usage: exit 2, still one line
+    assert r.returncode == 2 and "--methods 'svd,magic'" in r.stderr and r.stderr.strip().count("\n") == 0
     r = _cli("compare", str(tmp_path / "x.h5"))
     assert r.returncode == 1 and "no such file" in r.stderr
     (tmp_path / "afile").write_text("a file, not a folder")

@@ -81,24 +81,27 @@ def test_reconstruct_writes_a_model(tmp_path, capsys):
 
 def test_drift_is_a_graph_option(tmp_path, capsys):
     path, rec, tl, truth = scene_file(tmp_path)
-    rc = main(["reconstruct", str(path), "--method", "svd", "--drift", "--out", str(tmp_path / "m.json")])
+    with pytest.raises(SystemExit) as exit_:  # bad usage (exit 2), before the recording is read
+        main(["reconstruct", str(path), "--method", "svd", "--drift", "--out", str(tmp_path / "m.json")])
     err = capsys.readouterr().err
-    assert rc == 1 and "--drift is a parameter of the graph method" in err
+    assert exit_.value.code == 2 and "--drift is a parameter of the graph method" in err
     out = tmp_path / "g.json"
     rc = main(["reconstruct", str(path), "--method", "graph", "--drift", "--no-condition", "--quiet", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     d = json.loads(out.read_text())
     assert d["meta"]["params"]["drift"]["enabled"] is True and d["solver"]["n_drift_knots"] > 0
-    rc = main(["reconstruct", str(path), "--method", "graph", "--no-condition", "--quiet", "--out", str(out)])
+    rc = main(["reconstruct", str(path), "--method", "graph", "--no-condition", "--quiet", "--out", str(out),
+               "--force"])
     d = json.loads(out.read_text())
     assert rc == 0 and d["meta"]["params"]["drift"]["enabled"] is False and d["solver"]["n_drift_knots"] == 0
 
 
 def test_weak_handover_is_a_graph_option(tmp_path, capsys):
     path, rec, tl, truth = scene_file(tmp_path)
-    rc = main(["reconstruct", str(path), "--method", "svd", "--weak-handover", "longest", "--out", str(tmp_path / "m.json")])
+    with pytest.raises(SystemExit) as exit_:
+        main(["reconstruct", str(path), "--method", "svd", "--weak-handover", "longest", "--out", str(tmp_path / "m.json")])
     err = capsys.readouterr().err
-    assert rc == 1 and "--weak-handover longest is a parameter of the graph method, not of svd" in err
+    assert exit_.value.code == 2 and "--weak-handover longest is a parameter of the graph method, not of svd" in err
     out = tmp_path / "g.json"
     rc = main(["reconstruct", str(path), "--method", "graph", "--weak-handover", "bridge", "--no-condition", "--quiet",
                "--out", str(out)])

@@ -21,15 +21,22 @@ from ._common import Terminated, raise_on_sigterm
 COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "compare", "bench", "record", "replay", "live")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr (``dualgrasp CMD: error: ... (see --help)``), exit 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="dualgrasp",
         description="Object models from human dual-hand exploration with motion-capture gloves "
         "(the paper's SVD method and a GTSAM factor-graph solve).",
     )
     parser.add_argument("--version", action="version", version=f"dualgrasp_fg {__version__}")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of a failure")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     for name in COMMANDS:
         importlib.import_module(f"{__name__}.{name}").register(sub)
     return parser
@@ -52,11 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    check = getattr(args, "check", None)
-    if check is not None:  # the command's options together and its outputs, before any work (exit 2)
-        check(args)
     _stop_on_sigterm()
     try:
+        check = getattr(args, "check", None)
+        if check is not None:  # the command's options together and its outputs, before any work
+            check(args)
         rc = args.func(args)
         return 0 if rc is None else int(rc)
     except DualgraspError as exc:

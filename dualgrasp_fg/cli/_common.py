@@ -93,22 +93,24 @@ def choice_of(names: Iterable[str], what: str) -> Callable[[str], str]:
 
 def outputs(parser: argparse.ArgumentParser, args, specs: Iterable[tuple[str, Iterable[str] | None]],
             inputs: Iterable[str | None]) -> None:
-    """Check every output option of ``args`` before work starts; a refusal is ``parser.error`` (exit 2).
+    """Check every output option of ``args`` before work starts.
 
-    ``specs`` are ``(attribute, extensions)`` pairs (``None``: any extension); unset outputs are skipped.
+    ``specs`` are ``(attribute, extensions)`` pairs (``None``: any extension); unset outputs are skipped. A
+    wrong extension is bad usage (``parser.error``, exit 2); a missing or read-only folder, an existing file
+    without ``--force`` or an input named as output is an :class:`~dualgrasp_fg._output.OutputError` (exit 1).
     """
-    from .._output import OutputError, check_output
+    from .._output import check_output
 
     ins = [i for i in inputs if i]
     for attr, exts in specs:
         value = getattr(args, attr, None)
         if not value:
             continue
-        try:
-            check_output(value, exts=exts, force=getattr(args, "force", False), inputs=ins,
-                         option="--" + attr.replace("_", "-"))
-        except OutputError as exc:
-            parser.error(str(exc))
+        option = "--" + attr.replace("_", "-")
+        if exts is not None and Path(value).suffix.lower() not in exts:
+            parser.error(f"{option} {value}: the file name must end in {' or '.join(exts)}, "
+                         f"got {Path(value).suffix or 'none'!r}")
+        check_output(value, exts=exts, force=getattr(args, "force", False), inputs=ins, option=option)
 
 
 # -- signals ----------------------------------------------------------------------------------------------

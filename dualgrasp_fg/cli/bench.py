@@ -11,12 +11,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ._common import add_quiet
+from ..bench import CAMPAIGNS, BenchError
+from ._common import add_force, add_quiet, positive_float, positive_int
 
 
 def register(sub) -> None:
-    from ..bench import CAMPAIGNS
-
     p = sub.add_parser(
         "bench",
         help="run the benchmark campaigns (paper, sweep, nees, speed) on a Dask cluster",
@@ -30,18 +29,17 @@ def register(sub) -> None:
     p.add_argument("--campaign", action="append", metavar="NAME",
                    help=f"campaign to run, repeatable or comma-separated: {', '.join(CAMPAIGNS)} (default: all)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="use the Dask scheduler at ADDRESS (tcp://host:port)")
-    p.add_argument("--scheduler-timeout", type=float, default=10.0, metavar="S",
+    p.add_argument("--scheduler-timeout", type=positive_float, default=10.0, metavar="S",
                    help="seconds to wait for --scheduler to answer (default: 10)")
-    p.add_argument("--workers", type=int, metavar="N", help="worker processes of the local cluster (default: cores)")
+    p.add_argument("--workers", type=positive_int, metavar="N", help="worker processes of the local cluster (default: cores)")
     p.add_argument("--serial", action="store_true", help="run the trials in this process, without Dask")
     p.add_argument("--out", default="dualgrasp-bench", help="output folder (default: dualgrasp-bench/)")
+    add_force(p, "a campaign's earlier files in --out")
     add_quiet(p)
     p.set_defaults(func=run)
 
 
 def _names(args) -> list[str]:
-    from ..bench import CAMPAIGNS, BenchError
-
     names = []
     for item in args.campaign or [",".join(CAMPAIGNS)]:
         names += [n.strip() for n in item.split(",") if n.strip()]
@@ -51,6 +49,20 @@ def _names(args) -> list[str]:
     return names
 
 
+def _check_outputs(args, names: list[str]) -> None:
+    """Before any trial runs: each campaign's files in ``--out`` are kept unless ``--force``."""
+    from .._output import check_output
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise BenchError(f"--out {out}: is a file, not a folder; choose another --out")
+    if not out.is_dir():
+        return  # made by the first campaign's writer
+    for name in names:
+        for file in (f"{name}.csv", f"{name}_summary.csv", f"{name}.json", f"{name}.png"):
+            check_output(out / file, force=args.force)
+
+
 def run(args) -> int:
     import contextlib
 
@@ -58,8 +70,7 @@ def run(args) -> int:
     from ..errors import DualgraspError
 
     names = _names(args)
-    if args.workers is not None and args.workers < 1:
-        raise DualgraspError(f"--workers must be at least 1, got {args.workers}")
+    _check_outputs(args, names)
     if args.serial and args.scheduler:
         raise DualgraspError("--serial and --scheduler exclude each other; choose one")
     progress = not args.quiet and sys.stderr.isatty()

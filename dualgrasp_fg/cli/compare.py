@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -15,12 +16,22 @@ def register(sub) -> None:
         "metric side by side; without it, the solver statistics and the final object pose of each method.",
     )
     p.add_argument("recording", metavar="REC", help="recording (HDF5, C3D, TSV, CSV, XDF by extension)")
-    p.add_argument("--methods", default="svd,graph",
+    p.add_argument("--methods", default="svd,graph", type=_methods_option,
                    help="comma-separated methods or variants: svd, graph, graph+drift (default: svd,graph)")
     p.add_argument("--layout", metavar="LAYOUT.toml", help="marker/FSR names of the gloves")
     p.add_argument("--json", action="store_true", help="print one JSON object {method: metrics}")
     add_quiet(p)
     p.set_defaults(func=run)
+
+
+def _methods_option(text: str) -> list[str]:
+    """``--methods``' argparse type: an unknown method is a usage error (exit 2)."""
+    from ..errors import DualgraspError
+
+    try:
+        return parse_methods(text)
+    except DualgraspError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def parse_methods(text: str) -> list[str]:
@@ -87,7 +98,7 @@ def run(args) -> int:
     from ..evaluate import metrics_table
     from ..readers import read_recording
 
-    methods = parse_methods(args.methods)
+    methods = parse_methods(args.methods) if isinstance(args.methods, str) else args.methods
     rec = read_recording(args.recording, args.layout)
     results = compare(rec, methods, quiet=args.quiet or not sys.stderr.isatty())
     if args.json:

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ._common import add_quiet
+from ._common import FIGURE_EXTS, JSON_EXTS, add_force, add_quiet, outputs
 
 
 def table_plane(text: str):
@@ -64,8 +64,22 @@ def register(sub) -> None:
                         "when the motion prior would have to bridge more than 0.1 s (GraphParams.on_weak_handover): "
                         "stop with an error (default), solve the longest soundly linked run of grasps, or let the "
                         "motion prior bridge it")
+    add_force(p, "MODEL.json and the figure")
     add_quiet(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, check=lambda a: check(p, a))
+
+
+def check(p: argparse.ArgumentParser, args) -> None:
+    """Options that go together and the outputs, before anything is read (a refusal exits 2)."""
+    if args.method != "graph" and (args.drift or args.weak_handover is not None):
+        flags = " ".join(([] if not args.drift else ["--drift"])
+                         + ([] if args.weak_handover is None else [f"--weak-handover {args.weak_handover}"]))
+        p.error(f"{flags} {'is a parameter' if ' --' not in flags else 'are parameters'} of the graph method, "
+                f"not of {args.method}; use --method graph {flags}")
+    outputs(p, args, [("out", JSON_EXTS), ("figure", FIGURE_EXTS)],
+            [args.recording, args.calibration, args.layout])
+    if args.figure and Path(args.figure).resolve() == Path(args.out).resolve():
+        p.error(f"--figure {args.figure}: is the same file as --out; choose another name")
 
 
 def _calibration_session(path: str, layout: str | None):
@@ -84,10 +98,6 @@ def run(args) -> int:
     from ..readers import read_recording
 
     out = Path(args.out)
-    if not out.parent.exists():
-        raise DualgraspError(f"--out {out}: the folder {out.parent} does not exist; create it first")
-    if args.figure and not Path(args.figure).parent.exists():
-        raise DualgraspError(f"--figure {args.figure}: the folder {Path(args.figure).parent} does not exist")
     est_params = None
     graph_fields: dict[str, Any] = {}
     if args.drift:
@@ -95,11 +105,6 @@ def run(args) -> int:
     if args.weak_handover is not None:
         graph_fields["on_weak_handover"] = args.weak_handover
     if graph_fields:
-        if args.method != "graph":
-            flags = " ".join(([] if not args.drift else ["--drift"])
-                             + ([] if args.weak_handover is None else [f"--weak-handover {args.weak_handover}"]))
-            raise DualgraspError(f"{flags} {'is a parameter' if ' --' not in flags else 'are parameters'} of the "
-                                 f"graph method, not of {args.method}; use --method graph {flags}")
         from ..estimate.graph import GraphParams
 
         est_params = GraphParams().with_(**graph_fields)
@@ -114,7 +119,7 @@ def run(args) -> int:
         print(f"reconstructing {args.recording} ({rec.n_frames} frames, {rec.duration:.1f} s) with {args.method} ...",
               file=sys.stderr)
     result = _reconstruct_with_progress(args, rec, session, est_params)
-    save_model(result.model, out)
+    save_model(with_fingerprint(result.model, rec), out)
     if args.figure:
         from ..plot import plot_model
 
@@ -122,6 +127,15 @@ def run(args) -> int:
     if not args.quiet:
         print("\n".join(_summary_lines(args, out, result)))
     return 0
+
+
+def with_fingerprint(model, rec):
+    """``model`` with ``meta["recording_fingerprint"]`` of the recording it was made from (for ``evaluate``)."""
+    import dataclasses
+
+    from ..io import recording_fingerprint
+
+    return dataclasses.replace(model, meta={**dict(model.meta), "recording_fingerprint": recording_fingerprint(rec)})
 
 
 def _reconstruct_with_progress(args, rec, session, est_params):
