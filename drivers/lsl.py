@@ -30,6 +30,7 @@ first — or set ``DUALGRASP_LSL_NETWORK=1`` — to use liblsl's own configurati
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import threading
 import time
@@ -432,10 +433,22 @@ def _predicate(stype: str, name: str | None, source_id: str | None, suffix: str)
     return " and ".join(parts)
 
 
+#: [s] the longest one resolve call blocks in liblsl: between calls Python runs its signal handlers, so that
+#: Ctrl-C / SIGTERM stop a wait for streams at once rather than at the end of the timeout
+RESOLVE_SLICE = 0.25
+
+
 def _resolve_one(stype: str, name, source_id, suffix: str, timeout: float):
     pylsl = _lsl()
+    if not (math.isfinite(timeout) and timeout > 0):  # liblsl waits forever for a negative timeout
+        raise StreamError(f"the stream timeout must be a positive number of seconds, got {timeout}")
     pred = _predicate(stype, name, source_id, suffix)
-    found = pylsl.resolve_bypred(pred, 1, timeout)
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        found = pylsl.resolve_bypred(pred, 1, max(0.0, min(RESOLVE_SLICE, left)))
+        if found or left <= RESOLVE_SLICE:
+            break
     if not found:
         raise StreamError(
             f"no LSL stream of type {stype!r}"

@@ -257,4 +257,6 @@ def test_replay_record_cli_60s_at_480hz_no_frame_lost(tmp_path):
 def test_record_cli_bad_duration(tmp_path):
     from dualgrasp_fg.cli import main
 
-    assert main(["record", "--out", str(tmp_path / "x.h5"), "--duration", "-1"]) == 1
+    with pytest.raises(SystemExit) as exit_:  # bad usage (exit 2), before any stream is looked for
+        main(["record", "--out", str(tmp_path / "x.h5"), "--duration", "-1"])
+    assert exit_.value.code == 2

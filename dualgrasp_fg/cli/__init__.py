@@ -15,7 +15,7 @@ import sys
 
 from .. import __version__
 from ..errors import DualgraspError
-from ._common import Terminated, raise_on_sigterm
+from ._common import Terminated, install_handlers, raise_on_sigterm, restore_handlers
 
 #: subcommands in the order ``--help`` lists them (each a module of this package)
 COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "compare", "bench", "record", "replay", "live")
@@ -24,7 +24,7 @@ COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "com
 class OneLineParser(argparse.ArgumentParser):
     """Usage errors as one line on stderr (``dualgrasp CMD: error: ... (see --help)``), exit 2."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
@@ -42,24 +42,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _stop_on_sigterm() -> None:
-    """SIGTERM unwinds like Ctrl-C (``finally`` blocks close files); exit 143. Only the main thread may."""
+def main(argv: list[str] | None = None) -> int:
+    """Run one command; SIGTERM unwinds like Ctrl-C (``finally`` blocks close files), exit 143 / 130."""
     import signal
 
+    previous = install_handlers(signal.default_int_handler, raise_on_sigterm)
     try:
-        signal.signal(signal.SIGTERM, raise_on_sigterm)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    except ValueError:  # not the main thread (an embedding program keeps its own handlers)
-        pass
+        return _main(argv)
+    finally:
+        restore_handlers(previous)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    _stop_on_sigterm()
     try:
         check = getattr(args, "check", None)
         if check is not None:  # the command's options together and its outputs, before any work

@@ -102,11 +102,15 @@ def outputs(parser: argparse.ArgumentParser, args, specs: Iterable[tuple[str, It
     from .._output import check_output
 
     ins = [i for i in inputs if i]
+    seen: dict[Path, str] = {}
     for attr, exts in specs:
         value = getattr(args, attr, None)
         if not value:
             continue
         option = "--" + attr.replace("_", "-")
+        if Path(value).resolve() in seen:
+            parser.error(f"{option} {value}: is the same file as {seen[Path(value).resolve()]}; choose another name")
+        seen[Path(value).resolve()] = option
         if exts is not None and Path(value).suffix.lower() not in exts:
             parser.error(f"{option} {value}: the file name must end in {' or '.join(exts)}, "
                          f"got {Path(value).suffix or 'none'!r}")
@@ -122,6 +126,20 @@ def raise_on_sigterm(signum, frame) -> None:
     raise Terminated()
 
 
+def install_handlers(on_int, on_term) -> dict:
+    """Set the SIGINT and SIGTERM handlers; returns the previous ones (``{}`` off the main thread)."""
+    try:
+        return {signal.SIGINT: signal.signal(signal.SIGINT, on_int),
+                signal.SIGTERM: signal.signal(signal.SIGTERM, on_term)}
+    except ValueError:  # not the main thread: an embedding program keeps its own handlers
+        return {}
+
+
+def restore_handlers(previous: dict) -> None:
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
+
+
 class StopOnSignal:
     """SIGINT/SIGTERM for a streaming command: before :meth:`streaming`, a signal stops at once (raising
     :class:`KeyboardInterrupt` / :class:`Terminated`); afterwards it sets :attr:`event`, which the
@@ -131,8 +149,7 @@ class StopOnSignal:
         self.event = threading.Event()
         self.signum: int | None = None
         self._armed = False
-        signal.signal(signal.SIGINT, self._on)
-        signal.signal(signal.SIGTERM, self._on)
+        install_handlers(self._on, self._on)
 
     def streaming(self) -> None:
         self._armed = True

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 
-from ._common import add_quiet
+from ._common import (
+    FIGURE_EXTS,
+    H5_EXTS,
+    JSON_EXTS,
+    StopOnSignal,
+    add_force,
+    add_quiet,
+    non_negative_float,
+    outputs,
+    positive_float,
+)
 
 
 def register(sub) -> None:
@@ -23,20 +33,20 @@ def register(sub) -> None:
     p.add_argument("--layout", help="LAYOUT.toml naming the lab's marker and FSR channels")
     p.add_argument("--out", metavar="MODEL.json", help="write the final model here")
     p.add_argument("--record", metavar="FILE.h5", help="also write the received frames to this recording")
-    p.add_argument("--force", action="store_true", help="overwrite the --record file if it exists")
+    add_force(p, "--out, --record, --png and --report")
     p.add_argument("--png", metavar="FILE.png", help="rewrite this figure of the growing model periodically")
-    p.add_argument("--png-every", type=float, default=5.0,
+    p.add_argument("--png-every", type=positive_float, default=5.0,
                    help="seconds between PNG rewrites (default 5; a rewrite takes ~0.7 s of the same thread)")
     p.add_argument("--rerun", action="store_true", help="show the point cloud in rerun (needs rerun-sdk)")
-    p.add_argument("--duration", type=float, help="seconds of stream to process (default: until it ends)")
-    p.add_argument("--idle", type=float, default=5.0, help="stop after this many seconds without data (default 5)")
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the streams (default 30)")
-    p.add_argument("--batch", type=float, default=0.1,
+    p.add_argument("--duration", type=positive_float, help="seconds of stream to process (default: until it ends)")
+    p.add_argument("--idle", type=non_negative_float, default=5.0, help="stop after this many seconds without data (default 5)")
+    p.add_argument("--timeout", type=positive_float, default=30.0, help="seconds to wait for the streams (default 30)")
+    p.add_argument("--batch", type=positive_float, default=0.1,
                    help="seconds of stream per window solve (default 0.1; longer: less overhead, more latency)")
     p.add_argument("--drift", action="store_true",
                    help="model the hand's drift inside a grasp (drift knots, as the batch graph with its drift on)")
-    p.add_argument("--fsr-on", type=float, help="FSR contact threshold (default 0.3)")
-    p.add_argument("--fsr-off", type=float, help="FSR release threshold (default 0.15)")
+    p.add_argument("--fsr-on", type=positive_float, help="FSR contact threshold (default 0.3)")
+    p.add_argument("--fsr-off", type=non_negative_float, help="FSR release threshold (default 0.15)")
     p.add_argument("--fsr-from", metavar="REC",
                    help="derive per-channel FSR thresholds from an earlier recording of the same gloves, by the batch "
                    "front end's rule (for gloves that report raw counts); overrides --fsr-on/--fsr-off")
@@ -44,30 +54,33 @@ def register(sub) -> None:
     p.add_argument("--network", action="store_true",
                    help="use liblsl's own network configuration instead of loopback only")
     add_quiet(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, check=lambda a: check(p, a))
+
+
+def check(p, args) -> None:
+    """The FSR thresholds together and the outputs, before any stream is looked for (bad usage exits 2)."""
+    from ..estimate.live import LiveParams
+
+    on = LiveParams.fsr_on if args.fsr_on is None else args.fsr_on
+    off = LiveParams.fsr_off if args.fsr_off is None else args.fsr_off
+    if not on > off:
+        p.error(f"--fsr-on {on:g} must be above --fsr-off {off:g} (the contact threshold above the release one)")
+    outputs(p, args, [("out", JSON_EXTS), ("record", H5_EXTS), ("png", FIGURE_EXTS), ("report", JSON_EXTS)],
+            [args.layout, args.fsr_from])
 
 
 def run(args) -> int:
-    import signal
     import sys
-    import threading
-    from pathlib import Path
 
     import numpy as np
 
     from drivers import lsl
 
-    from ..errors import DualgraspError, StreamError
-
-    if args.record and Path(args.record).exists() and not args.force:
-        raise StreamError(f"{args.record}: already exists; choose another name or pass --force to overwrite it")
     from ..estimate.live import LiveParams, LiveReconstructor
     from ..layout import load_layout
 
     lsl.configure(network=args.network)
     layout = load_layout(args.layout) if args.layout else None
-    if not (args.batch > 0):
-        raise DualgraspError(f"live: --batch must be a positive number of seconds, got {args.batch}")
     over = {"batch_seconds": args.batch}
     if args.fsr_on is not None:
         over["fsr_on"] = args.fsr_on
@@ -87,25 +100,25 @@ def run(args) -> int:
             print(f"FSR thresholds from {args.fsr_from}: on {np.array2string(on, precision=3)}, "
                   f"off {np.array2string(off, precision=3)}", file=sys.stderr)
     viewer = _Rerun() if args.rerun else None
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signals = StopOnSignal()  # a signal while waiting for the streams stops at once; later, after the last block
     src = lsl.LslSource(name=args.name, source_id=args.source_id, layout=layout, timeout=args.timeout)
     live = LiveReconstructor(rate=src.rate if src.rate > 0 else 480.0, params=params)
     if not args.quiet:
         print(f"live: receiving {src.mocap_info['name']!r} and {(src.fsr_info or {}).get('name')!r} at "
               f"{src.rate:.0f} Hz", file=sys.stderr, flush=True)
-    log = _receive(args, src, live, viewer, stop, _Log(latency=params.latency_frames / live.rate))
+    log = _receive(args, src, live, viewer, signals, _Log(latency=params.latency_frames / live.rate))
     model = _finish(args, live, viewer, log)
     report = _report(live, model, log, params)
     if args.report:
         import json
 
-        with open(args.report, "w") as fh:
-            json.dump(report, fh, indent=1)
+        from .._output import write_text
+        from ..model import jsonable
+
+        write_text(args.report, json.dumps(jsonable(report), indent=1), "the timing report")
     if not args.quiet:
         _print_summary(args, live, model, report)
-    return 0
+    return signals.exit_status("live", args.record)
 
 
 @dataclasses.dataclass
@@ -118,7 +131,7 @@ class _Log:
     png_seconds: list[float] = dataclasses.field(default_factory=list)
 
 
-def _receive(args, src, live, viewer, stop, log: _Log) -> _Log:
+def _receive(args, src, live, viewer, signals: StopOnSignal, log: _Log) -> _Log:
     """Push every block of the streams into ``live`` (and ``--record``), logging the lag and showing snapshots."""
     import time
 
@@ -127,7 +140,8 @@ def _receive(args, src, live, viewer, stop, log: _Log) -> _Log:
     writer = None
     last_png = last_log = time.monotonic()
     try:
-        for b in src.blocks(duration=args.duration, idle=args.idle, stop=stop):
+        for b in src.blocks(duration=args.duration, idle=args.idle, stop=signals.event):
+            signals.streaming()
             if log.t0 is None:
                 log.t0 = float(b.t[0])
                 if args.record:
@@ -222,7 +236,6 @@ def _print_summary(args, live, model, report: dict) -> None:
 
 def _write_png(model, path) -> float:
     """Rewrite ``path`` atomically (a viewer never sees half a file); returns the seconds it took."""
-    import os
     import time
 
     t = time.perf_counter()
@@ -230,10 +243,8 @@ def _write_png(model, path) -> float:
         from ..plot import plot_model
     except ImportError:
         return float("nan")
-    tmp = f"{path}.tmp.png"
-    fig = plot_model(model, tmp, title=f"live: {len(model.grasps)} grasps, t = {model.t[-1] if len(model.t) else 0:.1f} s")
+    fig = plot_model(model, path, title=f"live: {len(model.grasps)} grasps, t = {model.t[-1] if len(model.t) else 0:.1f} s")
     del fig
-    os.replace(tmp, path)
     return time.perf_counter() - t
 
 

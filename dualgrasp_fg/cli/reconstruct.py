@@ -78,8 +78,6 @@ def check(p: argparse.ArgumentParser, args) -> None:
                 f"not of {args.method}; use --method graph {flags}")
     outputs(p, args, [("out", JSON_EXTS), ("figure", FIGURE_EXTS)],
             [args.recording, args.calibration, args.layout])
-    if args.figure and Path(args.figure).resolve() == Path(args.out).resolve():
-        p.error(f"--figure {args.figure}: is the same file as --out; choose another name")
 
 
 def _calibration_session(path: str, layout: str | None):

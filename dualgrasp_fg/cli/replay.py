@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..readers import read_recording
-from ._common import add_quiet
+from ._common import add_quiet, non_negative_float, positive_float
 
 
 def register(sub) -> None:
@@ -18,9 +18,9 @@ def register(sub) -> None:
     p.add_argument("--layout", help="LAYOUT.toml for reading REC")
     p.add_argument("--name", default="dualgrasp", help="stream name prefix (streams NAME_mocap, NAME_fsr)")
     p.add_argument("--source-id", help="LSL source id prefix (default: a random one)")
-    p.add_argument("--speed", type=float, default=1.0, help="time scale, 2 = twice as fast (default 1)")
-    p.add_argument("--chunk", type=float, default=0.02, help="seconds between pushed chunks (default 0.02)")
-    p.add_argument("--wait", type=float, default=60.0,
+    p.add_argument("--speed", type=positive_float, default=1.0, help="time scale, 2 = twice as fast (default 1)")
+    p.add_argument("--chunk", type=positive_float, default=0.02, help="seconds between pushed chunks (default 0.02)")
+    p.add_argument("--wait", type=non_negative_float, default=60.0,
                    help="seconds to wait for a receiver before starting (default 60; 0 = start at once)")
     p.add_argument("--network", action="store_true",
                    help="use liblsl's own network configuration instead of loopback only")
