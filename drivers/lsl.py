@@ -433,9 +433,9 @@ def _predicate(stype: str, name: str | None, source_id: str | None, suffix: str)
     return " and ".join(parts)
 
 
-#: [s] the longest one resolve call blocks in liblsl: between calls Python runs its signal handlers, so that
-#: Ctrl-C / SIGTERM stop a wait for streams at once rather than at the end of the timeout
-RESOLVE_SLICE = 0.25
+#: [s] how often a wait for streams looks at what liblsl's background resolver found: between looks Python
+#: runs its signal handlers, so that Ctrl-C / SIGTERM stop a wait for streams at once, not at its timeout
+RESOLVE_POLL = 0.05
 
 
 def _resolve_one(stype: str, name, source_id, suffix: str, timeout: float):
@@ -443,12 +443,18 @@ def _resolve_one(stype: str, name, source_id, suffix: str, timeout: float):
     if not (math.isfinite(timeout) and timeout > 0):  # liblsl waits forever for a negative timeout
         raise StreamError(f"the stream timeout must be a positive number of seconds, got {timeout}")
     pred = _predicate(stype, name, source_id, suffix)
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        found = pylsl.resolve_bypred(pred, 1, max(0.0, min(RESOLVE_SLICE, left)))
-        if found or left <= RESOLVE_SLICE:
-            break
+    resolver = pylsl.ContinuousResolver(pred=pred, forget_after=2.0)
+    try:
+        deadline = time.monotonic() + timeout
+        found = resolver.results()
+        while not found and time.monotonic() < deadline:
+            time.sleep(RESOLVE_POLL)
+            found = resolver.results()
+        if found:  # one more look: a second stream of the same kind answers within the same wave
+            time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
+            found = resolver.results() or found
+    finally:
+        del resolver
     if not found:
         raise StreamError(
             f"no LSL stream of type {stype!r}"
