@@ -335,6 +335,12 @@ def build_recording(
         raise ReaderError(f"{path}: marker data has shape {list(points.shape)}, expected [{T}, markers, 3]")
     if T < 2:
         raise ReaderError(f"{path}: the file holds {T} frame(s); a recording needs at least 2")
+    time_name = str((meta or {}).get("time_from", "the time column"))
+    check_times(path, t, time_name)
+    check_infinite(path, points, _column_labels(marker_map, points.shape[1]), "marker", axes=True)
+    if fsr is not None and fsr_map:
+        channels = list(fsr_labels) if fsr_labels else [f"#{c}" for c in range(np.shape(fsr)[-1])]
+        check_infinite(path, np.asarray(fsr, dtype=np.float64), channels, "FSR channel")
     diodes = _place_diodes(points, marker_map, scale, layout)
     out_meta = _marker_meta(path, t, diodes, marker_map, layout)
     fsr_out = None
@@ -345,6 +351,63 @@ def build_recording(
         out_meta["fsr_channels"] = ""
     out_meta.update({str(k): str(v) for k, v in (meta or {}).items()})
     return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta)
+
+
+#: [Hz] the frame rates a motion-capture recording can have; outside, the time column is in another unit
+RATE_RANGE = (1.0, 10_000.0)
+#: seconds per unit of the time units a file may hold by mistake, for the suggestion in the message
+_TIME_UNITS = (("milliseconds", 1e-3), ("microseconds", 1e-6), ("nanoseconds", 1e-9), ("minutes", 60.0),
+               ("hours", 3600.0))
+
+
+def check_times(path: Path, t: np.ndarray, where: str) -> None:
+    """The frame times must be finite seconds at a plausible rate (:data:`RATE_RANGE`).
+
+    A median frame interval that gives a rate outside 1 Hz – 10 kHz is an error naming the time column and
+    the unit the values look like (e.g. milliseconds: a 480 Hz recording in ms reads as 0.48 Hz).
+    """
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ReaderError(f"{path}: {where}: frame {i} (data row {i + 1}) has time {t[i]}; every frame needs a "
+                          "finite time in seconds")
+    dt = np.diff(t)
+    step = float(np.median(dt)) if dt.size else 0.0
+    if not step > 0:
+        return  # not increasing: Recording names the first frame that goes back
+    rate = 1.0 / step
+    lo, hi = RATE_RANGE
+    if lo <= rate <= hi:
+        return
+    guess = next((name for name, s in _TIME_UNITS if lo <= rate / s <= hi), None)
+    hint = (f"it looks like {guess}; convert it to seconds" if guess
+            else "check its unit (seconds are expected)")
+    raise ReaderError(f"{path}: {where}: the frame times give {rate:.4g} Hz (median step {step:.4g}), outside "
+                      f"{lo:g} Hz - {hi:g} Hz; {hint}")
+
+
+def check_infinite(path: Path, values: np.ndarray, labels: Sequence[str], kind: str, axes: bool = False) -> None:
+    """An infinite cell is an error naming the file, the frame and the column (NaN/empty stays "unseen").
+
+    ``values`` is ``[T, C]`` (or ``[T, C, 3]`` with ``axes``: x, y, z of each of C markers).
+    """
+    where = np.argwhere(np.isinf(values))
+    if where.size == 0:
+        return
+    i, c = int(where[0][0]), int(where[0][1])
+    label = labels[c] if c < len(labels) else f"#{c}"
+    column = f"{label}_{'xyz'[int(where[0][2])]}" if axes and where.shape[1] > 2 else label
+    raise ReaderError(f"{path}: frame {i} (data row {i + 1}), {kind} {column}: the value is {values[tuple(where[0])]}; "
+                      "an unseen sample must be empty or NaN, not infinite; fix or blank that cell")
+
+
+def _column_labels(marker_map: MarkerMap, n_markers: int) -> list[str]:
+    """The file's label of each marker column (``#k`` for a column the layout does not map)."""
+    names = [f"#{k}" for k in range(n_markers)]
+    for key, col in marker_map.index.items():
+        if col < n_markers:
+            names[col] = str(marker_map.labels.get(key, names[col]))
+    return names
 
 
 def _place_diodes(points: np.ndarray, marker_map: MarkerMap, scale: float, layout: GloveLayout) -> np.ndarray:
