@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 
 from ._arrays import runs
+from ._fsr_state import fsr_stuck, no_contact_cause
 from .errors import EvaluationError, TimelineError
 from .layout import FINGERS, HANDS
 
@@ -352,10 +353,11 @@ def contact_thresholds(rec_or_fsr, params: ContactParams | None = None, rate: fl
             tau = _otsu(x)
             lo_mode, hi_mode = x[x < tau], x[x >= tau]
             name = _channel_name(layout, h, f)
-            if lo_mode.size == 0 or hi_mode.size < min_on:
+            stuck = fsr_stuck(fsr[:, h, f], fsr)
+            if stuck is not None or lo_mode.size == 0 or hi_mode.size < min_on:
                 on[h, f] = off[h, f] = np.inf
-                notes.append(f"{src}: FSR channel {name} ({HANDS[h]} {FINGERS[f]}) never reads high for {min_on} "
-                             f"frames: no contacts")
+                what = stuck or f"never reads high for {min_on} frames"
+                notes.append(f"{src}: FSR channel {name} ({HANDS[h]} {FINGERS[f]}) {what}: no contacts")
                 continue
             b = float(np.median(lo_mode))
             s = max(1.4826 * float(np.median(np.abs(lo_mode - b))), 1e-12 * max(1.0, abs(b)))
@@ -540,10 +542,11 @@ def build_timeline(rec, contacts: np.ndarray | None = None, params: TimelinePara
     ctx = _Context(src, times, float(1.0 / np.median(np.diff(times))), p)
     cands = _candidates(contacts, p.min_fingers, _frames(p.bridge_s, ctx.rate, 0))
     if not cands:
-        raise TimelineError(
-            f"{src}: no grasp found: in no frame do a hand's thumb and at least {p.min_fingers} other fingers touch "
-            f"(assumption A5); check the FSR channels and contact thresholds (dualgrasp info shows them)"
-        )
+        diag = no_contact_cause(rec)  # stuck or silent sensors, named as the data show them
+        raise TimelineError(f"{src}: no grasp found: " + (
+            f"{diag}; check the gloves' FSR wiring and channel names (dualgrasp info shows each channel)" if diag
+            else f"in no frame do a hand's thumb and at least {p.min_fingers} other fingers touch (assumption A5); "
+            "check the FSR channels and contact thresholds (dualgrasp info shows them)"))
     problems: list[str] = []
     dropped: list[HandGrasp] = []
     short, usable = _split_short(ctx, cands, problems, dropped)

@@ -85,6 +85,7 @@ def summarise(rec, condition: bool = False) -> dict:
         th = contact_thresholds(rec)
         contacts = detect_contacts(rec, thresholds=th)
         from .._arrays import runs
+        from .._fsr_state import fsr_stuck
         from ..timeline import channel_name
 
         for h in range(2):
@@ -94,7 +95,8 @@ def summarise(rec, condition: bool = False) -> dict:
                 fsr.append({"hand": HANDS[h], "finger": finger, "name": channel_name(rec.layout, h, f),
                             "min": float(x.min()), "max": float(x.max()), "off": _num(th.off[h, f]),
                             "on": _num(th.on[h, f]), "contacts": int(s.size),
-                            "contact_fraction": float(contacts[:, h, f].mean())})
+                            "contact_fraction": float(contacts[:, h, f].mean()),
+                            "stuck": fsr_stuck(x, rec.fsr)})
         out["fsr"] = fsr
         out["fsr_notes"] = list(th.notes)
         try:
@@ -158,6 +160,8 @@ def _print(s: dict) -> None:
         print(f"{'FSR':<15}{'channel':<17}{'range':<22}{'off / on thresholds':<24}{'contacts':>8}{'in contact':>12}")
         for c in s["fsr"]:
             th = "never touches" if c["on"] is None else f"{c['off']:.4g} / {c['on']:.4g}"
+            if c.get("stuck"):  # "is stuck high (reads ...)" -> "stuck high"
+                th = c["stuck"].split(" (")[0].removeprefix("is ")
             rng = f"[{c['min']:.4g}, {c['max']:.4g}]"
             print(f"  {c['hand']:<6}{c['finger']:<7}{c['name'][:16]:<17}{rng:<22}{th:<24}{c['contacts']:>8}"
                   f"{100 * c['contact_fraction']:>11.1f}%")
