@@ -318,6 +318,15 @@ class RecordingWriter:
         self.flush_seconds = flush_seconds
 
     def append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None = None) -> None:
+        """Add frames ``t`` ``[k]`` (s), ``diodes`` ``[k, 2, 9, 3]`` (m), ``fsr`` ``[k, 2, 5]``; a write error
+        (a full disk) is one :class:`FileFormatError` naming the file, which keeps every frame flushed before."""
+        try:
+            self._append(t, diodes, fsr)
+        except OSError as exc:
+            raise FileFormatError(f"{self.path}: cannot write more frames ({exc}); the {self._n} frames up to the "
+                                  "last flush are kept; free some disk space and record again") from None
+
+    def _append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None) -> None:
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         k = t.shape[0]
         if k == 0:
