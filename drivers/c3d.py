@@ -31,6 +31,7 @@ themselves are standard float32 C3D points in metres. ``exact=False`` writes the
 
 from __future__ import annotations
 
+import errno
 import struct
 import warnings
 from dataclasses import dataclass
@@ -38,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dualgrasp_fg._output import atomic_write
 from dualgrasp_fg.errors import ReaderError
 from dualgrasp_fg.layout import DIODE_ROLES, FINGERS, GloveLayout, fsr_name, role_name
 from dualgrasp_fg.recording import Recording
@@ -402,13 +404,11 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
     c["header"]["points"]["first_frame"] = first0
     c.add_parameter("DUALGRASP", "FORMAT", _FORMAT)
     c.add_parameter("DUALGRASP", "SOURCE", str(rec.meta.get("source", ""))[:200] or "-")
-    tmp = path.with_name(path.name + ".part.c3d")  # ezc3d appends .c3d to a name without it
-    try:
-        c.write(str(tmp))
-        tmp.replace(path)
-    except Exception as exc:
-        tmp.unlink(missing_ok=True)
-        raise ReaderError(f"{path}: cannot write the C3D file ({type(exc).__name__}: {exc})") from None
+    with atomic_write(path, "the C3D file") as tmp:  # the temporary name ends in .c3d, as ezc3d wants
+        try:
+            c.write(str(tmp))
+        except Exception as exc:  # ezc3d raises RuntimeError for what is an I/O failure here
+            raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}") from None
     return path
 
 

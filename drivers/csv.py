@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dualgrasp_fg._output import atomic_write
 from dualgrasp_fg.errors import ReaderError
 from dualgrasp_fg.layout import DIODE_ROLES, FINGERS, GloveLayout, fsr_name, role_name
 from dualgrasp_fg.recording import Recording
@@ -250,14 +251,8 @@ def write(rec: Recording, path: str | Path, *, units: str = "m") -> Path:
     src = str(rec.meta.get("source", "")).replace("\n", " ")
     if src:
         header.append(f"# source: {src}")
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write("\n".join(header) + "\n" + ",".join(cols) + "\n")
-            for row in table.tolist():
-                fh.write(",".join(map(_cell, row)) + "\n")
-        tmp.replace(path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise ReaderError(f"{path}: cannot write the CSV file ({exc})") from None
+    with atomic_write(path, "the CSV file") as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write("\n".join(header) + "\n" + ",".join(cols) + "\n")
+        for row in table.tolist():
+            fh.write(",".join(map(_cell, row)) + "\n")
     return path

@@ -438,8 +438,9 @@ def test_cli_simulate_is_deterministic(tmp_path, capsys):
     assert np.array_equal(a.diodes, b.diodes, equal_nan=True) and np.array_equal(a.fsr, b.fsr)
     assert recordings_equal(a, b)
     assert a.truth.object_name == "hammer" and a.calibration is not None
-    assert main(["simulate", "--object", "cup", "--seed", "1", "--out", str(tmp_path / "c.h5")]) == 1
-    assert "unknown object 'cup'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # bad usage: exit 2, before anything is simulated
+        main(["simulate", "--object", "cup", "--seed", "1", "--out", str(tmp_path / "c.h5")])
+    assert exit_.value.code == 2 and "unknown object 'cup'" in capsys.readouterr().err
 
 
 # -- exploration like a person's ------------------------------------------------------------------------------
