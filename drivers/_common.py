@@ -28,6 +28,7 @@ import numpy as np
 
 from dualgrasp_fg.errors import DualgraspError, ReaderError
 from dualgrasp_fg.layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, fsr_name, role_name
+from dualgrasp_fg.readers import check_times
 from dualgrasp_fg.recording import Recording
 
 __all__ = [
@@ -335,7 +336,7 @@ def build_recording(
         raise ReaderError(f"{path}: marker data has shape {list(points.shape)}, expected [{T}, markers, 3]")
     if T < 2:
         raise ReaderError(f"{path}: the file holds {T} frame(s); a recording needs at least 2")
-    time_name = str((meta or {}).get("time_from", "the time column"))
+    time_name = str((meta or {}).get("time_from", "the frame times (from the file's frame rate)"))
     check_times(path, t, time_name)
     check_infinite(path, points, _column_labels(marker_map, points.shape[1]), "marker", axes=True)
     if fsr is not None and fsr_map:
@@ -351,39 +352,6 @@ def build_recording(
         out_meta["fsr_channels"] = ""
     out_meta.update({str(k): str(v) for k, v in (meta or {}).items()})
     return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta)
-
-
-#: [Hz] the frame rates a motion-capture recording can have; outside, the time column is in another unit
-RATE_RANGE = (1.0, 10_000.0)
-#: seconds per unit of the time units a file may hold by mistake, for the suggestion in the message
-_TIME_UNITS = (("milliseconds", 1e-3), ("microseconds", 1e-6), ("nanoseconds", 1e-9), ("minutes", 60.0),
-               ("hours", 3600.0))
-
-
-def check_times(path: Path, t: np.ndarray, where: str) -> None:
-    """The frame times must be finite seconds at a plausible rate (:data:`RATE_RANGE`).
-
-    A median frame interval that gives a rate outside 1 Hz – 10 kHz is an error naming the time column and
-    the unit the values look like (e.g. milliseconds: a 480 Hz recording in ms reads as 0.48 Hz).
-    """
-    bad = ~np.isfinite(t)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ReaderError(f"{path}: {where}: frame {i} (data row {i + 1}) has time {t[i]}; every frame needs a "
-                          "finite time in seconds")
-    dt = np.diff(t)
-    step = float(np.median(dt)) if dt.size else 0.0
-    if not step > 0:
-        return  # not increasing: Recording names the first frame that goes back
-    rate = 1.0 / step
-    lo, hi = RATE_RANGE
-    if lo <= rate <= hi:
-        return
-    guess = next((name for name, s in _TIME_UNITS if lo <= rate / s <= hi), None)
-    hint = (f"it looks like {guess}; convert it to seconds" if guess
-            else "check its unit (seconds are expected)")
-    raise ReaderError(f"{path}: {where}: the frame times give {rate:.4g} Hz (median step {step:.4g}), outside "
-                      f"{lo:g} Hz - {hi:g} Hz; {hint}")
 
 
 def check_infinite(path: Path, values: np.ndarray, labels: Sequence[str], kind: str, axes: bool = False) -> None:

@@ -27,13 +27,15 @@ from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from .errors import DualgraspError, ReaderError
 from .layout import GloveLayout, load_layout
 
 if TYPE_CHECKING:
     from .recording import Recording
 
-__all__ = ["ENTRY_POINT_GROUP", "PROJECT_READERS", "Reader", "read_recording", "reader_extensions", "reader_for", "register_reader"]
+__all__ = ["ENTRY_POINT_GROUP", "PROJECT_READERS", "RATE_RANGE", "Reader", "check_times", "read_recording", "reader_extensions", "reader_for", "register_reader"]
 
 #: a reader of one file format: ``fn(path, layout) -> Recording``
 Reader = Callable[[Path, "GloveLayout | None"], "Recording"]
@@ -63,6 +65,39 @@ def _ext(ext: str) -> str:
     return e if e.startswith(".") else "." + e
 
 
+#: [Hz] the frame rates a motion-capture recording can have; outside, the time column is in another unit
+RATE_RANGE = (1.0, 10_000.0)
+#: seconds per unit of the time units a file may hold by mistake, for the suggestion in the message
+_TIME_UNITS = (("milliseconds", 1e-3), ("microseconds", 1e-6), ("nanoseconds", 1e-9), ("minutes", 60.0),
+               ("hours", 3600.0))
+
+
+def check_times(path: Path, t: np.ndarray, where: str) -> None:
+    """The frame times must be finite seconds at a plausible rate (:data:`RATE_RANGE`).
+
+    A median frame interval that gives a rate outside 1 Hz – 10 kHz is an error naming the time column and
+    the unit the values look like (e.g. milliseconds: a 480 Hz recording in ms reads as 0.48 Hz).
+    """
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ReaderError(f"{path}: {where}: frame {i} (data row {i + 1}) has time {t[i]}; every frame needs a "
+                          "finite time in seconds")
+    dt = np.diff(t)
+    step = float(np.median(dt)) if dt.size else 0.0
+    if not step > 0:
+        return  # not increasing: Recording names the first frame that goes back
+    rate = 1.0 / step
+    lo, hi = RATE_RANGE
+    if lo <= rate <= hi:
+        return
+    guess = next((name for name, s in _TIME_UNITS if lo <= rate / s <= hi), None)
+    hint = (f"it looks like {guess}; convert it to seconds" if guess
+            else "check its unit (seconds are expected)")
+    raise ReaderError(f"{path}: {where}: the frame times give {rate:.4g} Hz (median step {step:.4g}), outside "
+                      f"{lo:g} Hz - {hi:g} Hz; {hint}")
+
+
 def read_hdf5(path: Path, layout: GloveLayout | None = None) -> Recording:
     """A native HDF5 recording; its ``meta["source"]`` becomes ``path`` (the stored one is kept as ``"origin"``).
 
@@ -71,6 +106,7 @@ def read_hdf5(path: Path, layout: GloveLayout | None = None) -> Recording:
     from .io import load_recording
 
     rec = load_recording(path)
+    check_times(Path(path), rec.t, "/t")
     meta = {**rec.meta, "source": str(path)}
     if rec.meta.get("source") and rec.meta.get("source") != str(path):
         meta["origin"] = rec.meta["source"]

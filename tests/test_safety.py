@@ -316,7 +316,7 @@ def test_an_infinite_cell_is_refused_by_frame_and_column(tmp_path, sim_rec):
 
 
 def test_check_times_suggests_the_unit():
-    from drivers._common import check_times
+    from dualgrasp_fg.readers import check_times
 
     check_times(Path("a.csv"), np.arange(10) / 480.0, "column 't'")
     for scale, unit in ((1e3, "milliseconds"), (1e6, "microseconds"), (1 / 60, "minutes")):
