@@ -122,6 +122,7 @@ def atomic_write(path: str | Path, what: str = "the output") -> Iterator[Path]:
     os.close(fd)
     tmp = Path(name)
     try:
+        os.chmod(tmp, _mode_for(target))  # mkstemp makes 0600; an output gets the mode a plain open() would give
         yield tmp
         _fsync(tmp)
         os.replace(tmp, target)
@@ -134,6 +135,16 @@ def atomic_write(path: str | Path, what: str = "the output") -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _mode_for(target: Path) -> int:
+    """The permission bits of the file being replaced, else those of a new file under the process umask."""
+    try:
+        return target.stat().st_mode & 0o777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def _fsync(path: Path) -> None:

@@ -373,3 +373,15 @@ def test_stuck_fsr_is_named_as_such(tmp_path, sim_rec, capsys, level, cause):
 
 def test_errors_are_dualgrasp_errors():
     assert issubclass(OutputError, DualgraspError)
+
+
+def test_a_written_file_has_the_usual_permissions(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        assert write_text(tmp_path / "new.json", "{}").stat().st_mode & 0o777 == 0o644
+        old = tmp_path / "old.json"
+        old.write_text("{}")
+        old.chmod(0o640)
+        assert write_text(old, "[]").stat().st_mode & 0o777 == 0o640  # a replaced file keeps its mode
+    finally:
+        os.umask(umask)
