@@ -29,7 +29,7 @@ import numpy as np
 
 from . import __version__
 from ._output import atomic_write
-from .errors import DualgraspError, FileFormatError
+from .errors import DualgraspError, FileFormatError, RecordingError
 from .layout import GloveLayout, default_layout
 from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
 
@@ -247,7 +247,11 @@ class RecordingFile:
             )
         truth = self._read_truth() if self.has_truth else None
         meta = dict(self.meta)
-        return Recording(t=t, diodes=diodes, fsr=fsr, layout=self.layout, calibration=calibration, truth=truth, meta=meta)
+        try:
+            return Recording(t=t, diodes=diodes, fsr=fsr, layout=self.layout, calibration=calibration, truth=truth,
+                             meta=meta)
+        except RecordingError as exc:  # name the file, not only the source stored inside it
+            raise RecordingError(f"{self.path}: {exc}") from None
 
     def _read_truth(self) -> GroundTruth:
         g = "truth/"

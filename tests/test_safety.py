@@ -385,3 +385,18 @@ def test_a_written_file_has_the_usual_permissions(tmp_path):
         assert write_text(old, "[]").stat().st_mode & 0o777 == 0o640  # a replaced file keeps its mode
     finally:
         os.umask(umask)
+
+
+def test_an_infinite_value_in_hdf5_names_the_file_and_frame(tmp_path, sim_rec):
+    import h5py
+
+    from dualgrasp_fg.errors import RecordingError
+    from dualgrasp_fg.readers import read_recording
+
+    path = save_recording(sim_rec, tmp_path / "r.h5")
+    with h5py.File(path, "r+") as f:
+        frame = f["diodes"][5]
+        frame[0, 1, 1] = np.inf
+        f["diodes"][5] = frame
+    with pytest.raises(RecordingError, match=r"r\.h5: .*frame 5, hand 0, diode INDEX is infinite"):
+        read_recording(path)
