@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 install: $(STAMP)
 
 demo: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/dualgrasp demo
+	MPLBACKEND=Agg $(BIN)/dualgrasp demo --force
 
 # `make test` lints first (ruff over the project, mypy over the library; both configured in pyproject.toml)
 lint: $(STAMP)
