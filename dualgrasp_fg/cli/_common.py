@@ -2,11 +2,13 @@
 
 Recordings are read with :func:`dualgrasp_fg.read_recording` (the reader registry of :mod:`dualgrasp_fg.readers`).
 
-Every option value is checked by argparse before any work starts (a bad value is a usage error, exit 2,
-whose message names the option and its range): the ``type=`` validators below for single values, and a
-command's ``check`` hook (set with ``p.set_defaults(check=...)``, called by :func:`dualgrasp_fg.cli.main`
-with the parser) for what relates several options or outputs. Outputs are checked by :func:`outputs`
-(folder, extension, existing file unless ``--force``, never an input) in that same hook.
+Every option value is checked before any work starts, by one mechanism for every command: the ``type=``
+validators below for single values (a bad value is a usage error, exit 2, one line naming the option and
+its range), and a command's ``check`` hook (``p.set_defaults(check=lambda a: ...)``, called by
+:func:`dualgrasp_fg.cli.main` before ``func``) for what relates several options (``parser.error``, exit 2)
+and for the outputs, checked by :func:`outputs` (extension: exit 2; folder, existing file unless
+``--force``, an input named as output: exit 1). Long-running streaming commands take SIGINT/SIGTERM through
+:class:`StopOnSignal`; every other command gets them as :class:`KeyboardInterrupt` / :class:`Terminated`.
 """
 
 from __future__ import annotations
@@ -57,7 +59,6 @@ def _number(kind: Callable[[str], float], test: Callable[[float], bool], rng: st
             raise argparse.ArgumentTypeError(f"{text!r} is out of range; expected {rng}")
         return v
 
-    parse.__name__ = rng  # argparse names the type in its own "invalid ... value" message
     return parse
 
 
@@ -73,11 +74,6 @@ positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
 non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
 
 
-def unit_interval(text: str) -> float:
-    """A threshold in [0, 1] (FSR readings normalised to full scale)."""
-    return _number(float, lambda v: 0 <= v <= 1, "a number in [0, 1]")(text)
-
-
 def choice_of(names: Iterable[str], what: str) -> Callable[[str], str]:
     """A validator accepting one of ``names`` (for names known only at run time, e.g. the simulator's objects)."""
     allowed = tuple(names)
@@ -87,7 +83,6 @@ def choice_of(names: Iterable[str], what: str) -> Callable[[str], str]:
             raise argparse.ArgumentTypeError(f"unknown {what} {text!r}; choose from {', '.join(allowed)}")
         return text
 
-    parse.__name__ = what
     return parse
 
 
