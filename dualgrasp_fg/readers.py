@@ -205,7 +205,9 @@ def reader_for(path: str | os.PathLike) -> Reader:
     reader = sources.get(path.suffix.lower())
     if reader is None:
         raise ReaderError(f"{path}: unknown extension {path.suffix!r}; supported: {', '.join(sorted(sources))}")
-    if isinstance(reader, EntryPoint):
+    # an entry point, told by duck type: once dask is imported, entry_points() may hand out another
+    # EntryPoint class (the importlib_metadata backport's), which isinstance would not recognise
+    if not callable(reader):
         try:
             return reader.load()
         except (ImportError, AttributeError) as exc:
