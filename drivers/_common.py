@@ -28,6 +28,7 @@ import numpy as np
 
 from dualgrasp_fg.errors import DualgraspError, ReaderError
 from dualgrasp_fg.layout import DIODE_ROLES, FINGERS, HANDS, GloveLayout, default_layout, fsr_name, role_name
+from dualgrasp_fg.readers import check_times
 from dualgrasp_fg.recording import Recording
 
 __all__ = [
@@ -335,6 +336,12 @@ def build_recording(
         raise ReaderError(f"{path}: marker data has shape {list(points.shape)}, expected [{T}, markers, 3]")
     if T < 2:
         raise ReaderError(f"{path}: the file holds {T} frame(s); a recording needs at least 2")
+    time_name = str((meta or {}).get("time_from", "the frame times (from the file's frame rate)"))
+    check_times(path, t, time_name)
+    check_infinite(path, points, _column_labels(marker_map, points.shape[1]), "marker", axes=True)
+    if fsr is not None and fsr_map:
+        channels = list(fsr_labels) if fsr_labels else [f"#{c}" for c in range(np.shape(fsr)[-1])]
+        check_infinite(path, np.asarray(fsr, dtype=np.float64), channels, "FSR channel")
     diodes = _place_diodes(points, marker_map, scale, layout)
     out_meta = _marker_meta(path, t, diodes, marker_map, layout)
     fsr_out = None
@@ -345,6 +352,30 @@ def build_recording(
         out_meta["fsr_channels"] = ""
     out_meta.update({str(k): str(v) for k, v in (meta or {}).items()})
     return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta)
+
+
+def check_infinite(path: Path, values: np.ndarray, labels: Sequence[str], kind: str, axes: bool = False) -> None:
+    """An infinite cell is an error naming the file, the frame and the column (NaN/empty stays "unseen").
+
+    ``values`` is ``[T, C]`` (or ``[T, C, 3]`` with ``axes``: x, y, z of each of C markers).
+    """
+    where = np.argwhere(np.isinf(values))
+    if where.size == 0:
+        return
+    i, c = int(where[0][0]), int(where[0][1])
+    label = labels[c] if c < len(labels) else f"#{c}"
+    column = f"{label}_{'xyz'[int(where[0][2])]}" if axes and where.shape[1] > 2 else label
+    raise ReaderError(f"{path}: frame {i} (data row {i + 1}), {kind} {column}: the value is {values[tuple(where[0])]}; "
+                      "an unseen sample must be empty or NaN, not infinite; fix or blank that cell")
+
+
+def _column_labels(marker_map: MarkerMap, n_markers: int) -> list[str]:
+    """The file's label of each marker column (``#k`` for a column the layout does not map)."""
+    names = [f"#{k}" for k in range(n_markers)]
+    for key, col in marker_map.index.items():
+        if col < n_markers:
+            names[col] = str(marker_map.labels.get(key, names[col]))
+    return names
 
 
 def _place_diodes(points: np.ndarray, marker_map: MarkerMap, scale: float, layout: GloveLayout) -> np.ndarray:

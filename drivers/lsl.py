@@ -30,6 +30,7 @@ first — or set ``DUALGRASP_LSL_NETWORK=1`` — to use liblsl's own configurati
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import threading
 import time
@@ -432,10 +433,28 @@ def _predicate(stype: str, name: str | None, source_id: str | None, suffix: str)
     return " and ".join(parts)
 
 
+#: [s] how often a wait for streams looks at what liblsl's background resolver found: between looks Python
+#: runs its signal handlers, so that Ctrl-C / SIGTERM stop a wait for streams at once, not at its timeout
+RESOLVE_POLL = 0.05
+
+
 def _resolve_one(stype: str, name, source_id, suffix: str, timeout: float):
     pylsl = _lsl()
+    if not (math.isfinite(timeout) and timeout > 0):  # liblsl waits forever for a negative timeout
+        raise StreamError(f"the stream timeout must be a positive number of seconds, got {timeout}")
     pred = _predicate(stype, name, source_id, suffix)
-    found = pylsl.resolve_bypred(pred, 1, timeout)
+    resolver = pylsl.ContinuousResolver(pred=pred, forget_after=2.0)
+    try:
+        deadline = time.monotonic() + timeout
+        found = resolver.results()
+        while not found and time.monotonic() < deadline:
+            time.sleep(RESOLVE_POLL)
+            found = resolver.results()
+        if found:  # one more look: a second stream of the same kind answers within the same wave
+            time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
+            found = resolver.results() or found
+    finally:
+        del resolver
     if not found:
         raise StreamError(
             f"no LSL stream of type {stype!r}"

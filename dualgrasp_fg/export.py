@@ -6,8 +6,8 @@
   ``x, y, z, w`` as ROS ``geometry_msgs/Quaternion``; every position in the object frame (the world frame at
   the first held frame), named by ``frame_id``. The format is documented in docs/formats.md.
 - :func:`scene` — a ``trimesh.Scene``: contacts as small spheres, GOBBs as boxes, approach vectors as arrows.
-- :func:`export_model` — either one written to a file, through a temporary file and ``os.replace`` so that
-  a failed export leaves no half-written file.
+- :func:`export_model` — either one written to a file the project's one safe way (a failed export leaves no
+  half-written file).
 
 The grasp frame (``object_T_grasp``) is gripper-agnostic: its origin is the grasp center ``c_i`` (eq. 11, the
 point the fingers close around), its z axis the approach direction (the hand moves along +z onto the
@@ -18,13 +18,12 @@ object), its y axis the grasp direction ``D_i`` (eq. 10, the row of the fingers)
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._output import atomic_write
 from .errors import DualgraspError
 from .layout import FINGERS
 from .model import ObjectModel
@@ -273,18 +272,12 @@ def export_model(model: ObjectModel, path: str | Path, format: str | None = None
                  params: ExportParams | None = None) -> Path:
     """Write ``model`` as ``format`` (:data:`FORMATS`; default: from the extension) to ``path``.
 
-    The file is written next to ``path`` under a temporary name and moved into place (``os.replace``), so a
-    failure leaves any earlier file as it was. Whether an existing ``path`` may be replaced is the caller's
+    Written through :func:`dualgrasp_fg._output.atomic_write` (a temporary file next to ``path``, fsynced, then
+    moved into place), so a failure leaves any earlier file as it was. Whether an existing ``path`` may be replaced is the caller's
     decision (``dualgrasp export`` asks for ``--force``).
     """
     path = Path(path)
     data = _encode(model, format_of(path, format), params)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "the export") as tmp:
+        tmp.write_bytes(data)
     return path

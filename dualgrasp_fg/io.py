@@ -28,11 +28,12 @@ import h5py
 import numpy as np
 
 from . import __version__
-from .errors import DualgraspError, FileFormatError
+from ._output import atomic_write
+from .errors import DualgraspError, FileFormatError, RecordingError
 from .layout import GloveLayout, default_layout
 from .recording import CalibrationSession, GroundTruth, Recording, TrueGrasp
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "save_recording", "load_recording", "RecordingFile", "RecordingWriter"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "save_recording", "recording_fingerprint", "load_recording", "RecordingFile", "RecordingWriter"]
 
 FORMAT = "dualgrasp-recording"
 FORMAT_VERSION = 1
@@ -52,31 +53,49 @@ def _put(group: h5py.Group, name: str, data: np.ndarray, time_axis: bool = True)
 
 
 def save_recording(rec: Recording, path: str | Path) -> Path:
-    """Write ``rec`` to ``path`` (HDF5); every field round-trips bit for bit, NaNs included."""
+    """Write ``rec`` to ``path`` (HDF5); every field round-trips bit for bit, NaNs included.
+
+    Written by :func:`dualgrasp_fg._output.atomic_write`: a killed process or a full disk leaves the previous
+    file (if any) untouched, and a write error is one :class:`~dualgrasp_fg._output.OutputError` naming
+    ``path``.
+    """
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:
+    with atomic_write(path, "the recording") as tmp:
         with h5py.File(tmp, "w") as f:
-            _write_header(f, rec.layout, rec.meta, rec.rate)
-            _put(f, "t", rec.t)
-            _put(f, "diodes", rec.diodes)
-            if rec.fsr is not None:
-                _put(f, "fsr", rec.fsr)
-            if rec.calibration is not None:
-                c = f.create_group("calibration")
-                _put(c, "t", rec.calibration.t)
-                _put(c, "diodes", rec.calibration.diodes)
-                if rec.calibration.fsr is not None:
-                    _put(c, "fsr", rec.calibration.fsr)
-                if rec.calibration.plane is not None:
-                    _put(c, "plane", rec.calibration.plane, time_axis=False)
-            if rec.truth is not None:
-                _write_truth(f.create_group("truth"), rec.truth)
-        tmp.replace(path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise FileFormatError(f"{path}: cannot write the recording ({exc})") from None
+            _write_body(f, rec)
     return path
+
+
+def recording_fingerprint(rec: Recording) -> str:
+    """A content fingerprint of a recording: SHA-256 over its frame times and diode positions (hex, 16 chars).
+
+    The same data give the same fingerprint whatever the file is called or where it lies, so a model made from
+    a recording (``meta["recording_fingerprint"]``) can be matched to its truth file (``dualgrasp evaluate``).
+    """
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(rec.t, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(rec.diodes, dtype="<f8").tobytes())
+    return h.hexdigest()[:16]
+
+
+def _write_body(f: h5py.File, rec: Recording) -> None:
+    _write_header(f, rec.layout, rec.meta, rec.rate)
+    _put(f, "t", rec.t)
+    _put(f, "diodes", rec.diodes)
+    if rec.fsr is not None:
+        _put(f, "fsr", rec.fsr)
+    if rec.calibration is not None:
+        c = f.create_group("calibration")
+        _put(c, "t", rec.calibration.t)
+        _put(c, "diodes", rec.calibration.diodes)
+        if rec.calibration.fsr is not None:
+            _put(c, "fsr", rec.calibration.fsr)
+        if rec.calibration.plane is not None:
+            _put(c, "plane", rec.calibration.plane, time_axis=False)
+    if rec.truth is not None:
+        _write_truth(f.create_group("truth"), rec.truth)
 
 
 def _write_header(f: h5py.File, layout: GloveLayout, meta, rate: float) -> None:
@@ -228,7 +247,11 @@ class RecordingFile:
             )
         truth = self._read_truth() if self.has_truth else None
         meta = dict(self.meta)
-        return Recording(t=t, diodes=diodes, fsr=fsr, layout=self.layout, calibration=calibration, truth=truth, meta=meta)
+        try:
+            return Recording(t=t, diodes=diodes, fsr=fsr, layout=self.layout, calibration=calibration, truth=truth,
+                             meta=meta)
+        except RecordingError as exc:  # name the file, not only the source stored inside it
+            raise RecordingError(f"{self.path}: {exc}") from None
 
     def _read_truth(self) -> GroundTruth:
         g = "truth/"
@@ -299,6 +322,15 @@ class RecordingWriter:
         self.flush_seconds = flush_seconds
 
     def append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None = None) -> None:
+        """Add frames ``t`` ``[k]`` (s), ``diodes`` ``[k, 2, 9, 3]`` (m), ``fsr`` ``[k, 2, 5]``; a write error
+        (a full disk) is one :class:`FileFormatError` naming the file, which keeps every frame flushed before."""
+        try:
+            self._append(t, diodes, fsr)
+        except OSError as exc:
+            raise FileFormatError(f"{self.path}: cannot write more frames ({exc}); the {self._n} frames up to the "
+                                  "last flush are kept; free some disk space and record again") from None
+
+    def _append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None) -> None:
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         k = t.shape[0]
         if k == 0:

@@ -113,20 +113,23 @@ def test_export_command(model_file, tmp_path, capsys):
     out.write_text("keep me")
     rc = main(["export", str(model_file), "--format", "grasps-yaml", "--out", str(out)])
     err = capsys.readouterr().err
-    assert rc == 1 and "exists; pass --force" in err and len(err.strip().splitlines()) == 1
+    assert rc == 1 and "already exists" in err and "--force" in err and len(err.strip().splitlines()) == 1
     assert out.read_text() == "keep me"
     assert main(["export", str(model_file), "--format", "grasps-yaml", "--out", str(out), "--force", "-q"]) == 0
     assert out.read_bytes() == first
-    rc = main(["export", str(model_file), "--out", str(model_file), "--format", "glb", "--force"])
-    assert rc == 1 and "never overwritten" in capsys.readouterr().err
+    # the model itself as --out: a .json is no export's extension (bad usage, exit 2), and the model is kept
+    with pytest.raises(SystemExit) as e:
+        main(["export", str(model_file), "--out", str(model_file), "--format", "glb", "--force"])
+    assert e.value.code == 2 and "must end in .glb" in capsys.readouterr().err
     assert load_model(model_file).method == "svd"
     assert main(["export", str(model_file), "--out", str(tmp_path / "s.glb"), "-q"]) == 0  # format from .glb
-    assert main(["export", str(model_file), "--out", str(tmp_path / "s.obj")]) == 1
-    assert "names no export format" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["export", str(model_file), "--out", str(tmp_path / "s.obj")])
+    assert e.value.code == 2 and "s.obj" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         main(["export", str(model_file), "--format", "stl", "--out", str(tmp_path / "s.stl")])
     assert e.value.code == 2
-    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
 
 
 def test_export_notebook():

@@ -129,7 +129,7 @@ def test_reconstruct_from_a_grasps_file(sim, tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     model = json.loads(out.read_text())
     assert len(model["grasps"]) == len(sim.truth.grasps)
-    rc = main(["reconstruct", str(path), "--method", "svd", "--out", str(out), "--quiet", "--grasps", str(grasps)])
+    rc = main(["reconstruct", str(path), "--method", "svd", "--out", str(out), "--quiet", "--grasps", str(grasps), "--force"])
     assert rc == 0 and json.loads(out.read_text())["final"] == model["final"]
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ._common import add_quiet
+from ._common import add_force, add_quiet, outputs
 
 
 def register(sub) -> None:
@@ -24,24 +24,25 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="where to write it")
     p.add_argument("--frame-id", default="object", metavar="NAME",
                    help="grasps-yaml: the object frame's name in header.frame_id (default: object)")
-    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    add_force(p, "--out")
     add_quiet(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, check=lambda a: check(p, a))
+
+
+def check(p, args) -> None:
+    """The output, before the model is read: its extension (exit 2), folder, existence and the input (exit 1)."""
+    from ..export import FORMATS
+
+    exts = FORMATS[args.format] if args.format else tuple(e for v in FORMATS.values() for e in v)
+    outputs(p, args, [("out", exts)], [args.model])
 
 
 def run(args) -> int:
-    from ..errors import DualgraspError
     from ..export import ExportParams, export_model, format_of
     from ..model import load_model
 
     out = Path(args.out)
     fmt = format_of(out, args.format)
-    if out.resolve() == Path(args.model).resolve():
-        raise DualgraspError(f"--out {out} is the model being exported; an input is never overwritten")
-    if not out.parent.exists():
-        raise DualgraspError(f"--out {out}: the folder {out.parent} does not exist; create it first")
-    if out.exists() and not args.force:
-        raise DualgraspError(f"--out {out} exists; pass --force to replace it, or choose another name")
     model = load_model(args.model)
     export_model(model, out, fmt, ExportParams(frame_id=args.frame_id))
     if not args.quiet:
