@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .._output import atomic_write, write_text
 from .campaigns import CAMPAIGNS, BenchError
 
 if TYPE_CHECKING:
@@ -125,7 +126,7 @@ def _write_csv(path: Path, rows: Sequence[Mapping]) -> None:
     keys: list[str] = []
     for r in rows:
         keys += [k for k in r if k not in keys]
-    with path.open("w", newline="") as f:
+    with atomic_write(path, "the campaign's table") as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         for r in rows:
@@ -133,7 +134,8 @@ def _write_csv(path: Path, rows: Sequence[Mapping]) -> None:
 
 
 def write_outputs(result: CampaignResult, out: str | Path, command: str | None = None) -> dict[str, Path]:
-    """Write ``<name>.csv`` (every row), ``<name>_summary.csv``, ``<name>.json`` and ``<name>.png`` in ``out``."""
+    """Write ``<name>.csv`` (every row), ``<name>_summary.csv``, ``<name>.json`` and ``<name>.png`` in ``out``,
+    each through :func:`dualgrasp_fg._output.atomic_write` (an earlier campaign's file is replaced whole or kept)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = result.campaign.name
@@ -146,7 +148,7 @@ def write_outputs(result: CampaignResult, out: str | Path, command: str | None =
     doc = {"campaign": n, "title": result.campaign.title, "quick": result.campaign.quick,
            "command": command, "executor": result.executor, "seconds": result.seconds, "machine": result.machine,
            "trials": list(result.campaign.trials), "summary": list(result.summary), "rows": list(result.rows)}
-    paths["json"].write_text(json.dumps(jsonable(doc), indent=1))
+    write_text(paths["json"], json.dumps(jsonable(doc), indent=1), "the campaign's results")
     plot_campaign(result, paths["plot"])
     return paths
 
@@ -168,7 +170,8 @@ def plot_campaign(result: CampaignResult, path: str | Path | None = None):
         fig.suptitle(draw(axes, result, rows, methods))
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
+        with atomic_write(path, "the campaign's figure") as tmp:
+            fig.savefig(tmp, dpi=110, format=Path(path).suffix.lstrip(".") or "png")
         plt.close(fig)
     return fig
 
