@@ -194,11 +194,6 @@ def sighting_residuals(prob: Problem, st: State, jacobians: bool = False):
     return blocks.e, blocks
 
 
-def robust_weights(u: np.ndarray, k: float | None, rejected: np.ndarray | None):
-    """Huber weights and losses of whitened distances ``u`` (:func:`.factors.huber`); rejected: 0, 0."""
-    return fx.huber(u, k, rejected)
-
-
 def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> fx.ConstantVelocityBlocks:
     """The constant-velocity prior of the whole chain of held frames (:func:`.factors.constant_velocity`),
     whitened: ``r`` ``[N-2, 6]`` and, with ``jacobians``, its three ``[N-2, 6, 6]`` blocks."""

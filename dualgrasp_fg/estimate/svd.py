@@ -195,10 +195,6 @@ def _fit(src, dst, params: SVDParams, counter: _Counter):
     return T, status
 
 
-def _frame_desc(rec: Recording, t: int) -> str:
-    return f"frame {t} (t={rec.t[t]:.3f} s)"
-
-
 def _grasp_desc(rec: Recording, g) -> str:
     return (f"grasp {g.index} ({HANDS[g.hand]} hand, frames {g.start}..{g.end - 1}, "
             f"t={rec.t[g.start]:.3f}..{rec.t[g.end - 1]:.3f} s)")
