@@ -87,13 +87,16 @@ def offset_directions(nails: np.ndarray, fingers: np.ndarray) -> np.ndarray:
     return out
 
 
-def contact_points(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def contact_points(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray,
+                   directions: np.ndarray | None = None) -> np.ndarray:
     """Estimated contact points f' ``[5, 3]`` of one grasp (NaN for fingers not in contact or unseen).
 
-    ``f'_j = f_j + d_j u_j`` with ``u_j`` from :func:`offset_directions` and ``d_j = offsets[j]`` (metres).
-    Works in any frame (object or world): it uses only the relative positions of the nails.
+    ``f'_j = f_j + d_j u_j`` with ``d_j = offsets[j]`` (metres) and ``u_j`` the given unit pad ``directions``
+    ``[5, 3]`` (e.g. from the object's surface, :func:`dualgrasp_fg.contact_surface.surface_directions`) or, by
+    default, the paper's rule :func:`offset_directions`. The rule works in any frame (object or world): it uses
+    only the relative positions of the nails.
     """
-    u = offset_directions(nails, fingers)
+    u = offset_directions(nails, fingers) if directions is None else np.asarray(directions, float)
     return np.asarray(nails, float) + np.asarray(offsets, float)[:, None] * u
 
 
@@ -111,22 +114,25 @@ DEFAULT_OFFSET_STD = 0.0017
 
 def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray,
                              offset_std: float | np.ndarray = DEFAULT_OFFSET_STD,
-                             direction_std: float = CONTACT_DIRECTION_STD) -> np.ndarray:
+                             direction_std: float | np.ndarray = CONTACT_DIRECTION_STD,
+                             directions: np.ndarray | None = None) -> np.ndarray:
     """Covariance ``[5, 3, 3]`` of the error of :func:`contact_points` itself, beyond that of the nails.
 
     ``f' = f + d u``: an offset error ``delta d ~ N(0, offset_std²)`` moves the contact along ``u``, a direction
-    error of ``direction_std`` radians moves it by ``d * direction_std`` across ``u``:
-    ``Sigma = offset_std² u uᵀ + (d direction_std)² (I - u uᵀ)`` (first order). Add it to the propagated nail
-    covariance to get an honest contact covariance. NaN rows where there is no contact.
+    error of ``direction_std`` radians (one value, or one per finger) moves it by ``d * direction_std`` across
+    ``u``: ``Sigma = offset_std² u uᵀ + (d direction_std)² (I - u uᵀ)`` (first order). ``directions`` as in
+    :func:`contact_points`. Add it to the propagated nail covariance to get an honest contact covariance. NaN
+    rows where there is no contact.
     """
-    u = offset_directions(nails, fingers)
+    u = offset_directions(nails, fingers) if directions is None else np.asarray(directions, float)
     d = np.asarray(offsets, float).reshape(5)
     so = np.broadcast_to(np.asarray(offset_std, float), (5,))
+    sd = np.broadcast_to(np.asarray(direction_std, float), (5,))
     out = np.full((5, 3, 3), np.nan)
     for j in range(5):
-        if np.all(np.isfinite(u[j])):
+        if np.all(np.isfinite(u[j])) and np.isfinite(sd[j]):
             P = np.outer(u[j], u[j])
-            out[j] = so[j] ** 2 * P + (d[j] * direction_std) ** 2 * (np.eye(3) - P)
+            out[j] = so[j] ** 2 * P + (d[j] * sd[j]) ** 2 * (np.eye(3) - P)
     return out
 
 

@@ -141,13 +141,16 @@ def calibrated_offset_std(calib) -> tuple:
 
 
 def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets_hand: np.ndarray,
-                             nail_cov: np.ndarray, use: np.ndarray, *, offset_std_hand, direction_std: float):
+                             nail_cov: np.ndarray, use: np.ndarray, *, offset_std_hand, direction_std,
+                             directions: np.ndarray | None = None):
     """Contact points ``[5, 3]`` (m) and their covariances ``[5, 3, 3]`` (m², NaN where unknown).
 
     The nails' covariance is propagated to first order through
     :func:`~dualgrasp_fg.calibration.contact_points` by a central-difference Jacobian, and the contact rule's own
     error (:func:`~dualgrasp_fg.calibration.contact_model_covariance`: the offset along the pad direction, the
-    direction across it) is added.
+    direction across it) is added. With given ``directions`` (from the object's surface) the direction is not a
+    function of this grasp's nails: each contact moves with its nail, and the direction's own error is that of
+    the fit (``direction_std`` per finger).
 
     Parameters
     ----------
@@ -164,10 +167,13 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         The nails whose uncertainty counts (those with a covariance).
     offset_std_hand : float or (5,) float
         Offset uncertainty [m] per finger (:func:`offset_std`).
-    direction_std : float
+    direction_std : float or (5,) float
         Angular uncertainty [rad] of the pad direction.
+    directions : (5, 3) float, optional
+        Unit pad directions; default: the paper's rule
+        (:func:`~dualgrasp_fg.calibration.offset_directions`).
     """
-    contacts = contact_points(nails, finger_mask, offsets_hand)
+    contacts = contact_points(nails, finger_mask, offsets_hand, directions)
     ccov = np.full((5, 3, 3), np.nan)
     idx = np.flatnonzero(use)
     if idx.size == 0 or np.size(nail_cov) == 0:
@@ -180,13 +186,13 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         b = nails.copy()
         a[n_idx, c] += h
         b[n_idx, c] -= h
-        ca = contact_points(a, finger_mask, offsets_hand)
-        cb = contact_points(b, finger_mask, offsets_hand)
+        ca = contact_points(a, finger_mask, offsets_hand, directions)
+        cb = contact_points(b, finger_mask, offsets_hand, directions)
         J[:, j] = np.nan_to_num((ca - cb).ravel() / (2 * h))
     C = J @ nail_cov @ J.T
     rule = contact_model_covariance(nails, finger_mask & use, offsets_hand, offset_std=offset_std_hand,
-                                    direction_std=direction_std)
-    for f in np.flatnonzero(np.all(np.isfinite(contacts), axis=1) & use):
+                                    direction_std=direction_std, directions=directions)
+    for f in np.flatnonzero(np.all(np.isfinite(contacts), axis=1) & use & np.isfinite(rule[:, 0, 0])):
         blk = C[3 * f:3 * f + 3, 3 * f:3 * f + 3]
         ccov[f] = 0.5 * (blk + blk.T) + rule[f]
     return contacts, ccov

@@ -15,6 +15,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..calibration import CONTACT_DIRECTION_STD
+from ..contact_surface import DIRECTIONS
 from ..errors import EstimationError
 
 __all__ = ["GraphWarning", "NoiseParams", "MotionParams", "DriftParams", "SolverParams", "HandoverParams",
@@ -240,7 +241,13 @@ class ContactUncertainty:
     Attributes
     ----------
     direction_std : float
-        Angular uncertainty [rad] of the pad direction.
+        Angular uncertainty [rad] of the paper's pad direction (with ``direction="surface"``: where no surface
+        fit takes a contact; a fitted direction carries the fit's own).
+    direction : {"surface", "paper"}
+        Where the pad direction comes from: the object's surface as every grasp's nails sample it
+        (:mod:`dualgrasp_fg.contact_surface`; the default: noise-free contact RMSE below 0.1 mm where the
+        paper's rule gives 2-5 mm, docs/results.md), or the paper's rule from the grasp's own geometry
+        (:func:`dualgrasp_fg.calibration.offset_directions`).
     offset_std : float, [2, 5] nested sequences or None
         Offset uncertainty [m]: one value, or one per finger (hand x thumb..little; ``pipeline.reconstruct``
         passes the calibration session's own), or None: the rule of
@@ -250,9 +257,13 @@ class ContactUncertainty:
 
     direction_std: float = CONTACT_DIRECTION_STD
     offset_std: float | tuple | None = None
+    direction: str = "surface"
 
     def __post_init__(self) -> None:
         _non_negative("ContactUncertainty", "direction_std", self.direction_std, "radians")
+        if self.direction not in DIRECTIONS:
+            raise EstimationError(f"ContactUncertainty.direction must be one of {', '.join(DIRECTIONS)}, got "
+                                  f"{self.direction!r}")
         if self.offset_std is None:
             return
         try:
@@ -275,7 +286,8 @@ FLAT_NAMES: dict[str, tuple[str, str]] = {
     **{k: ("solver", k) for k in ("max_iterations", "rel_tol", "gate_tol", "gate_after", "max_piece",
                                   "min_sightings", "frame_covariances", "centre")},
     **{k: ("handover", k) for k in ("max_bridge", "min_spread", "max_handover_gap", "on_weak_handover")},
-    "contact_direction_std": ("contacts", "direction_std"), "offset_std": ("contacts", "offset_std"),
+    "contact_direction_std": ("contacts", "direction_std"),
+    "contact_direction": ("contacts", "direction"), "offset_std": ("contacts", "offset_std"),
 }
 
 

@@ -11,6 +11,7 @@ from typing import TypedDict
 
 import numpy as np
 
+from ..contact_surface import surface_directions
 from ..geometry import inverse_pose as pose_inv
 from ..layout import WRIST
 from ..model import GraspEstimate
@@ -82,7 +83,7 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
     """Each grasp's diode set with covariances, its wrist mean and its contact points with covariances."""
     off_std = offset_std(offsets, params.contacts.offset_std)
     Zall = held_diodes(rec, filled)
-    out = []
+    sets = []
     for gi, g in enumerate(timeline.grasps):
         vars_g = prob.shape_index[gi]
         ok = vars_g >= 0
@@ -97,15 +98,34 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         sel = np.isfinite(wv[:, 0])
         if sel.any():
             diodes[WRIST] = wrist_in_object(pose_inv(st.T[fr[sel] - prob.f0]), wv[sel])
+        sets.append((diodes, dcov, ok))
+    dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts)
+    out = []
+    for gi, g in enumerate(timeline.grasps):
+        diodes, dcov, ok = sets[gi]
+        Sig = sigs[1 + gi]
         # the nails' joint covariance: their rows of the grasp's marginal (over its variables, in diode order)
         pos = np.cumsum(ok) - 1
         dofs = (3 * pos[np.flatnonzero(ok[:5])][:, None] + np.arange(3)[None, :]).ravel()
         contacts, ccov = contacts_with_covariance(
             diodes[:5], g.finger_mask, offsets[g.hand], Sig[np.ix_(dofs, dofs)], ok[:5],
-            offset_std_hand=off_std[g.hand], direction_std=params.contacts.direction_std)
+            offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi])
         out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
                                   contact_cov=ccov))
     return out
+
+
+def pad_directions(timeline: Timeline, diode_sets, offsets, contacts) -> tuple[list, list]:
+    """Per grasp, the pad directions ``[5, 3]`` (None: the paper's rule) and their angular uncertainty [rad]
+    (one value or ``[5]``), as ``ContactUncertainty.direction`` says (:mod:`dualgrasp_fg.contact_surface`)."""
+    G = len(timeline.grasps)
+    if contacts.direction == "paper" or G == 0:
+        return [None] * G, [contacts.direction_std] * G
+    nails = np.stack([np.asarray(d)[:5] for d in diode_sets])
+    fingers = np.stack([g.finger_mask for g in timeline.grasps])
+    offs = np.stack([np.asarray(offsets)[g.hand] for g in timeline.grasps])
+    sd = surface_directions(nails, fingers, offs, contacts.direction_std)
+    return list(sd.directions), list(sd.direction_std)
 
 
 def sigma_hat(prob, e: np.ndarray, rejected) -> float:

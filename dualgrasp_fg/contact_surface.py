@@ -1,0 +1,421 @@
+"""The pad direction from the object's own surface, as all grasps of one demonstration sample it.
+
+A nail diode sits an offset ``d`` (the calibrated nail-to-pad distance) outside the object along the surface's
+outward normal ``n`` at the contact, so the contact is ``f' = f - d n`` and every nail of every grasp lies on
+the surface dilated by its own finger's ``d``. The paper takes the direction from one grasp's geometry
+(:func:`dualgrasp_fg.calibration.offset_directions`), which is right only where the squeeze passes through the
+part's axis. Here the direction is the normal of a small surface fitted, in the object frame, to the nails of
+*every* grasp near the contact: each nail ``x_i`` must lie at the distance ``d_i`` of its own finger from the
+surface, so the fit needs no guess of the contact points and no iteration between them and the surface.
+
+Three local shapes are fitted, all of them the second-order patches of household objects (the paper's bottle,
+orange, book, hammer, drill, phone: flat faces, barrels, balls):
+
+- a plane ``n . x_i - b = d_i`` (3 dof), to the neighbours whose rule direction is within 60° of the contact's
+  (the opposite face of a thin part is another plane);
+- a sphere ``|x_i - p| = r + d_i`` (4 dof);
+- a cylinder ``dist(x_i, axis) = r + d_i`` (5 dof).
+
+Each is fitted by robust least squares (soft-L1 loss at :attr:`SurfaceParams.scale`) to the neighbours within
+:attr:`SurfaceParams.radius`; the shape that fits the contact's own nail and the most neighbours (within three
+scales) wins, the simpler shape on a tie. Its normal at the nail is the pad direction's opposite. The
+direction's uncertainty is the fit's own (the parameters' covariance from the residuals, at least the scale's)
+plus :data:`SURFACE_DIRECTION_FLOOR`; where no shape fits (too few neighbours, or a normal more than
+:attr:`SurfaceParams.max_deviation` from the rule's) the paper's rule and its uncertainty stand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .errors import EstimationError
+
+__all__ = ["SurfaceParams", "SurfaceDirections", "surface_directions", "SURFACE_DIRECTION_FLOOR", "DIRECTIONS"]
+
+#: The pad-direction rules: the paper's (one grasp's geometry) and the object's surface (this module).
+DIRECTIONS = ("paper", "surface")
+
+#: Angular uncertainty [rad] added to every surface-fitted direction: what the fit's own covariance leaves out
+#: (a patch that is not exactly a plane, a ball or a barrel; a neighbour on the next part).
+SURFACE_DIRECTION_FLOOR = 0.02
+
+_SHAPES = ("plane", "sphere", "cylinder")
+_MIN_POINTS = {"plane": 3, "sphere": 5, "cylinder": 6}
+_N_PARAMS = {"plane": 3, "sphere": 4, "cylinder": 5}
+#: fewest nails a shape must explain to be taken (fewer stay with the rule)
+_MIN_SUPPORT = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceParams:
+    """How the local surfaces are fitted.
+
+    Attributes
+    ----------
+    radius : float
+        Neighbourhood [m]: the nails within this distance of the contact's nail take part in its fit.
+    scale : float
+        Residual scale [m] of the robust loss (soft L1); a nail within three scales of the surface supports it.
+        About the nails' own error: the fit then trusts a neighbour as much as the data deserve.
+    max_deviation : float
+        Largest angle [rad] between the fitted and the rule's direction for a fit to be taken (a larger one
+        means a patch of another part).
+    floor : float
+        Angular uncertainty [rad] added to the fit's own (:data:`SURFACE_DIRECTION_FLOOR`).
+    max_std : float
+        Largest angular uncertainty [rad] of a fitted normal for the fit to be taken (a larger one means
+        neighbours that do not fix the shape, e.g. one finger row on a barrel).
+    """
+
+    radius: float = 0.05
+    scale: float = 0.0005
+    max_deviation: float = np.deg2rad(50.0)
+    floor: float = SURFACE_DIRECTION_FLOOR
+    max_std: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("radius", "scale", "max_deviation", "max_std"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise EstimationError(f"SurfaceParams.{name} must be a finite number > 0, got {v!r}")
+        if not (np.isfinite(self.floor) and self.floor >= 0):
+            raise EstimationError(f"SurfaceParams.floor must be a finite number >= 0 radians, got {self.floor!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceDirections:
+    """Pad directions of every grasp's contacts from the fitted surface.
+
+    Attributes
+    ----------
+    directions : (G, 5, 3) array
+        Unit pad directions (nail -> pad, into the object), NaN where there is no contact.
+    direction_std : (G, 5) array
+        Their angular uncertainty [rad, 1 sigma] (the rule's where the rule stands).
+    shape : (G, 5) array of str
+        ``"plane"``, ``"sphere"``, ``"cylinder"``, ``"rule"`` (no fit taken) or ``""`` (no contact).
+    """
+
+    directions: np.ndarray
+    direction_std: np.ndarray
+    shape: np.ndarray
+
+
+def surface_directions(nails: Sequence[np.ndarray], fingers: np.ndarray, offsets: np.ndarray,
+                       rule_std: float, params: SurfaceParams | None = None) -> SurfaceDirections:
+    """Pad directions from the surface all grasps' nails sample (module docstring).
+
+    Parameters
+    ----------
+    nails : (G, 5, 3) array-like
+        Each grasp's nail diodes, thumb..little, in one frame (the object frame), metres; NaN where unseen.
+    fingers : (G, 5) bool
+        The fingers in contact.
+    offsets : (G, 5) array
+        Each finger's nail-to-pad distance [m] (its hand's calibrated offsets).
+    rule_std : float
+        Angular uncertainty [rad] of the paper's rule, for the contacts where the rule stands.
+    params : SurfaceParams, optional
+    """
+    from .calibration import offset_directions
+
+    p = params if params is not None else SurfaceParams()
+    N = np.asarray(nails, float).reshape(-1, 5, 3)
+    F = np.asarray(fingers, bool).reshape(-1, 5) & np.all(np.isfinite(N), axis=2)
+    D = np.asarray(offsets, float).reshape(-1, 5)
+    G = N.shape[0]
+    rule = np.stack([offset_directions(N[g], F[g]) for g in range(G)]) if G else np.zeros((0, 5, 3))
+    F &= np.all(np.isfinite(rule), axis=2)
+    out = np.where(F[..., None], rule, np.nan)
+    std = np.where(F, float(rule_std), np.nan)
+    shape = np.where(F, "rule", "").astype(object)
+    gi, fi = np.nonzero(F)
+    X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
+    for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, p):
+        for k in idx:
+            sd = _normal_std(shape_, geo, cov, X[k])
+            out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
+            std[gi[k], fi[k]] = float(np.hypot(sd, p.floor))
+            shape[gi[k], fi[k]] = shape_
+    return SurfaceDirections(out, std, shape)
+
+
+def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, p: SurfaceParams) -> list:
+    """The segments, each nail no shape took given to the shape it lies on (within three scales, the nearest;
+    its normal fixed there): a nail whose rule direction is far off, or a shape's last few nails."""
+    taken = np.zeros(len(X), bool)
+    for seg in segments:
+        taken[seg[3]] = True
+    extra: list[list[int]] = [[] for _ in segments]
+    for k in np.flatnonzero(~taken):
+        r = [abs(_residual(sh, geo, X[k][None], L[k:k + 1])[0]) for sh, geo, _, _ in segments]
+        if r and min(r) < 3 * p.scale:
+            j = int(np.argmin(r))
+            sh, geo, cov, _ = segments[j]
+            if _normal_std(sh, geo, cov, X[k]) < p.max_std:
+                extra[j].append(int(k))
+    return [(sh, geo, cov, list(idx) + extra[j]) for j, (sh, geo, cov, idx) in enumerate(segments)]
+
+
+def _candidates(X: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParams):
+    """``(shape, nail indices)`` to fit: every grasp alone and with every grasp whose nails come within the
+    radius of its own; spheres and cylinders to all their nails, planes to the nails facing one way (a thin
+    part's two faces are two planes)."""
+    gs = np.unique(grasp)
+    sets = [grasp == g for g in gs]
+    for i, g in enumerate(gs):
+        for h in gs[i + 1:]:
+            dmin = np.min(np.linalg.norm(X[grasp == g][:, None] - X[grasp == h][None], axis=2))
+            if dmin < p.radius:
+                sets.append((grasp == g) | (grasp == h))
+    out = []
+    for m in sets:
+        idx = np.flatnonzero(m)
+        out += [("sphere", idx), ("cylinder", idx)]
+        for k in idx:
+            side = idx[U[idx] @ U[k] > np.cos(np.deg2rad(45.0))]
+            out.append(("plane", side))
+    return out
+
+
+def _segment(X: np.ndarray, L: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParams) -> list:
+    """The object's surface as shapes, each with the nails it explains: ``[(shape, geometry, covariance,
+    nail indices)]``. Greedy, as in RANSAC shape detection: of the candidate fits (:func:`_candidates`) the one
+    that explains the most free nails (a soft count: ``1 - (r / 3 scale)²`` per nail within three scales whose
+    rule direction the normal agrees with) is refitted to them and takes those whose normal it fixes; repeated
+    while a shape explains :data:`_MIN_SUPPORT` nails or more."""
+    fits = []
+    seen = set()
+    for shape, idx in _candidates(X, U, grasp, p):
+        key = (shape, tuple(idx))
+        if key in seen or idx.size < _MIN_POINTS[shape]:
+            continue
+        seen.add(key)
+        f = _fit(shape, X[idx], L[idx], U[idx], _unit(-U[idx].mean(axis=0)), p.scale)
+        if f is not None:
+            fits.append((shape, f[0]))
+    free = np.ones(len(X), bool)
+    out = []
+    while fits:
+        scores = [_support(sh, geo, X, L, U, free, p)[0] - 0.1 * _N_PARAMS[sh] for sh, geo in fits]
+        i = int(np.argmax(scores))
+        shape, geo = fits.pop(i)
+        if scores[i] < _MIN_SUPPORT:
+            break
+        inl = np.flatnonzero(_support(shape, geo, X, L, U, free, p)[1])
+        f = _fit(shape, X[inl], L[inl], U[inl], None, p.scale, start=_start_of(shape, geo))
+        if f is None:
+            continue
+        geo, _, cov = f
+        inl = np.flatnonzero(_support(shape, geo, X, L, U, free, p)[1])
+        pieces = _as_planes(shape, geo, X, L, inl, p) if shape != "plane" else None
+        for shape_, geo_, cov_, idx in pieces or [(shape, geo, cov, inl)]:
+            keep = [k for k in idx if _normal_std(shape_, geo_, cov_, X[k]) < p.max_std]
+            if len(keep) >= _MIN_SUPPORT or (pieces and keep):
+                out.append((shape_, geo_, cov_, keep))
+                free[keep] = False
+    return out
+
+
+def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
+    """The nails ``inl`` a sphere or cylinder explains as planes instead, one per group facing one way, when
+    that is the better model by the Bayesian information criterion: a slab's two faces also lie near a barrel. None when the planes are not better or not fixed by their nails."""
+    nrm = np.stack([_normal(shape, geo, x) for x in X[inl]])
+    groups, left = [], np.ones(len(inl), bool)
+    while left.any():
+        k = int(np.flatnonzero(left)[0])
+        g = left & (nrm @ nrm[k] > np.cos(np.deg2rad(30.0)))
+        groups.append(inl[g])
+        left &= ~g
+    pieces, rss = [], 0.0
+    for idx in groups:
+        if idx.size < _MIN_POINTS["plane"]:
+            return None
+        n0 = _unit(np.mean([_normal(shape, geo, x) for x in X[idx]], axis=0))
+        f = _fit("plane", X[idx], L[idx], None, n0, p.scale)
+        if f is None:
+            return None
+        rss += float(np.sum(f[1] ** 2))
+        pieces.append(("plane", f[0], f[2], idx))
+    n = inl.size
+    own = float(np.sum(_residual(shape, geo, X[inl], L[inl]) ** 2))
+
+    def bic(rss_: float, k: int) -> float:  # Gaussian residuals of unknown scale (floored at 10 µm)
+        return n * np.log(rss_ / n + 1e-10) + k * np.log(n)
+
+    if bic(rss, _N_PARAMS["plane"] * len(pieces)) < bic(own, _N_PARAMS[shape]):
+        return pieces
+    return None
+
+
+def _support(shape: str, geo, X, L, U, free, p: SurfaceParams):
+    """``(soft count, inlier mask [n])`` of the free nails a fitted shape explains."""
+    r = _residual(shape, geo, X, L) / (3 * p.scale)
+    nrm = np.stack([_normal(shape, geo, x) for x in X])
+    agree = np.einsum("ij,ij->i", -nrm, U) > np.cos(p.max_deviation)
+    inl = free & agree & (np.abs(r) < 1)
+    return float(np.sum(1 - r[inl] ** 2)), inl
+
+
+def _start_of(shape: str, geo) -> list:
+    """The fit's starting point ``[(q0, base)]`` at a given geometry (to refit a shape to its inliers)."""
+    if shape == "plane":
+        return [(np.array([0.0, 0.0, geo[1]]), {"n0": geo[0], "t": _basis(geo[0])})]
+    if shape == "sphere":
+        return [(np.r_[geo[0], geo[1]], {})]
+    a, o, r = geo
+    t = _basis(a)
+    return [(np.r_[0.0, 0.0, t @ (o - (o @ a) * a), r], {"a0": a, "t": t, "o": np.zeros(3)})]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _basis(e: np.ndarray) -> np.ndarray:
+    """Two unit vectors ``[2, 3]`` orthogonal to the unit ``e`` and to each other."""
+    t = np.eye(3)[int(np.argmin(np.abs(e)))]
+    a = _unit(np.cross(e, t))
+    return np.stack([a, np.cross(e, a)])
+
+
+# Each shape is a parameter vector with a base frame kept in the closure of the fit: plane (n0 + tangent
+# step, offset b), sphere (centre, radius), cylinder (axis a0 + tangent step, a point of the axis in the
+# plane across a0 as two coordinates, radius). ``_unpack`` turns the vector into the geometric quantities.
+
+def _unpack(shape: str, q: np.ndarray, base: dict):
+    if shape == "plane":
+        return _unit(base["n0"] + q[:2] @ base["t"]), q[2]
+    if shape == "sphere":
+        return q[:3], q[3]
+    a = _unit(base["a0"] + q[:2] @ base["t"])
+    return a, base["o"] + q[2:4] @ base["t"], q[4]
+
+
+def _residual(shape: str, geo, X: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Level residuals ``[n]`` [m]: each nail's distance from the surface minus its own offset."""
+    if shape == "plane":
+        n, b = geo
+        return X @ n - b - L
+    if shape == "sphere":
+        c, r = geo
+        return np.linalg.norm(X - c, axis=1) - r - L
+    a, o, r = geo
+    v = X - o
+    return np.linalg.norm(v - np.outer(v @ a, a), axis=1) - r - L
+
+
+def _normal(shape: str, geo, x: np.ndarray) -> np.ndarray:
+    """Outward unit normal ``[3]`` of the fitted shape at (the nail) ``x``."""
+    if shape == "plane":
+        return geo[0]
+    if shape == "sphere":
+        return _unit(x - geo[0])
+    a, o, _ = geo
+    v = x - o
+    return _unit(v - (v @ a) * a)
+
+
+def _fit(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray, n0, scale: float, start=None):
+    """``(geometry, residuals [n], covariance of the geometry's normal-relevant vector)`` of the robust fit of
+    ``shape`` to nails ``X`` at levels ``L`` (rule directions ``U``), started from the outward normal guess ``n0``
+    at the contact; None when
+    the fit fails or is degenerate."""
+    best = None
+    for q0, base in (start if start is not None else _starts(shape, X, L, U, n0)):
+        try:
+            r = least_squares(lambda q, b=base: _residual(shape, _unpack(shape, q, b), X, L), q0,
+                              loss="soft_l1", f_scale=scale, method="trf", max_nfev=60)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if not np.all(np.isfinite(r.x)) or (best is not None and r.cost >= best[0].cost):
+            continue
+        best = (r, base)
+    if best is None:
+        return None
+    r, base = best
+    geo = _unpack(shape, r.x, base)
+    if shape != "plane" and not (0 < geo[-1] < 1.0):
+        return None  # a shape of no plausible size
+    return geo, r.fun, _geo_cov(r, scale, (shape, base))
+
+
+def _starts(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray, n0: np.ndarray):
+    """Starting points ``(q0, base)`` of a fit."""
+    if shape == "plane":
+        return [(np.array([0.0, 0.0, float(np.median(X @ n0 - L))]), {"n0": n0, "t": _basis(n0)})]
+    if shape == "sphere":
+        c, r = _algebraic_circle(X, L)
+        if c is None:
+            return []
+        return [(np.r_[c, r], {})]
+    starts = []
+    for a0 in _axis_guesses(X, n0, U):
+        t = _basis(a0)
+        c, r = _algebraic_circle(X @ t.T, L)
+        if c is None:
+            continue
+        starts.append((np.r_[0.0, 0.0, c, r], {"a0": a0, "t": t, "o": np.zeros(3)}))
+    return starts
+
+
+def _axis_guesses(X: np.ndarray, n0: np.ndarray, U: np.ndarray) -> list[np.ndarray]:
+    """Candidate cylinder axes: the direction across the neighbours' rule directions ``U`` (a barrel's normals
+    are all across its axis, and the rule keeps each grasp's direction across its finger row), and the nails'
+    principal directions roughly across the contact's normal (a grasp's finger row runs along a barrel)."""
+    _, _, vt = np.linalg.svd(U, full_matrices=False)
+    C = X - X.mean(axis=0)
+    _, _, vx = np.linalg.svd(C, full_matrices=False)
+    cands = [vt[-1]] + [v for v in vx if abs(v @ n0) < 0.9]
+    return [_unit(v - (v @ n0) * n0) for v in cands]
+
+
+def _algebraic_circle(X: np.ndarray, L: np.ndarray):
+    """Centre and radius of the sphere (3-D ``X``) or circle (2-D) ``|x - c| = r + l``: the algebraic fit
+    ``|x|² = 2 c.x + k`` to the nails, less their mean level; ``(None, None)`` when degenerate or of no positive
+    radius."""
+    A = np.column_stack([2 * X, np.ones(len(X))])
+    if len(X) < A.shape[1] + 1 or np.linalg.matrix_rank(A, tol=1e-9) < A.shape[1]:
+        return None, None
+    sol, *_ = np.linalg.lstsq(A, np.sum(X**2, axis=1), rcond=None)
+    c = sol[:-1]
+    R2 = sol[-1] + c @ c
+    r = np.sqrt(R2) - float(np.mean(L)) if R2 > 0 else -1.0
+    if not np.isfinite(r) or r <= 0:
+        return None, None
+    return c, float(r)
+
+
+def _geo_cov(r, scale: float, spec) -> np.ndarray:
+    """Covariance of the fit's parameter vector: ``(JᵀJ)⁻¹ σ²`` with ``σ`` the residuals' RMS (at least
+    ``scale``)."""
+    J = r.jac
+    dof = max(len(r.fun) - J.shape[1], 1)
+    s2 = max(float(np.sum(r.fun**2)) / dof, scale**2)
+    H = J.T @ J
+    if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
+        cov = np.full((J.shape[1], J.shape[1]), np.inf)  # a direction the neighbours do not fix
+    else:
+        cov = np.linalg.inv(H) * s2
+    return (cov, r.x, spec)
+
+
+def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:
+    """Angular standard deviation [rad] of the fitted normal at ``x``: the parameters' covariance through a
+    central-difference Jacobian of the normal (per tangent axis)."""
+    C, q, (shape_, base) = cov
+    h = 1e-6
+    J = np.zeros((3, len(q)))
+    for i in range(len(q)):
+        a, b = q.copy(), q.copy()
+        a[i] += h
+        b[i] -= h
+        J[:, i] = (_normal(shape, _unpack(shape_, a, base), x) - _normal(shape, _unpack(shape_, b, base), x)) / (2 * h)
+    Cn = J @ C @ J.T
+    v = float(np.trace(Cn)) / 2
+    return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else np.inf
