@@ -31,11 +31,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.sim import simulate  # noqa: E402
-from dualgrasp_fg import evaluate as ev  # noqa: E402
-from dualgrasp_fg.estimate.graph import GraphParams  # noqa: E402
-from dualgrasp_fg.layout import FINGERS  # noqa: E402
-from dualgrasp_fg.pipeline import reconstruct  # noqa: E402
+from drivers.sim import simulate
+from dualgrasp_fg import evaluate as ev
+from dualgrasp_fg.estimate.graph import GraphParams
+from dualgrasp_fg.layout import FINGERS
+from dualgrasp_fg.pipeline import reconstruct
 
 OBJECTS = ("bottle", "orange", "book", "hammer", "drill", "phone")
 CAMPAIGNS = {"noise-free": ("noise-free", tuple(range(5))), "default": ("default", tuple(range(20, 30)))}

@@ -105,7 +105,7 @@ class SurfaceDirections:
     shape: np.ndarray
 
 
-def surface_directions(nails: Sequence[np.ndarray], fingers: np.ndarray, offsets: np.ndarray,
+def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.ndarray, offsets: np.ndarray,
                        rule_std: float, params: SurfaceParams | None = None) -> SurfaceDirections:
     """Pad directions from the surface all grasps' nails sample (module docstring).
 
@@ -163,8 +163,8 @@ def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, p: SurfaceParams)
 
 def _candidates(X: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParams):
     """``(shape, nail indices)`` to fit: every grasp alone and with every grasp whose nails come within the
-    radius of its own; spheres and cylinders to all their nails, planes to the nails facing one way (a thin
-    part's two faces are two planes)."""
+    radius of its own, spheres and cylinders to all their nails, planes to the nails facing one way (a thin
+    part's two faces are two planes); and planes to the nails within the radius of each nail facing its way."""
     gs = np.unique(grasp)
     sets = [grasp == g for g in gs]
     for i, g in enumerate(gs):
@@ -179,6 +179,9 @@ def _candidates(X: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParam
         for k in idx:
             side = idx[U[idx] @ U[k] > np.cos(np.deg2rad(45.0))]
             out.append(("plane", side))
+    for kk in range(len(X)):  # and the nails near each one facing its way, whichever grasp (a slab's thumb side)
+        near = (np.linalg.norm(X - X[kk], axis=1) < p.radius) & (U @ U[kk] > np.cos(np.deg2rad(45.0)))
+        out.append(("plane", np.flatnonzero(near)))
     return out
 
 
@@ -321,7 +324,7 @@ def _normal(shape: str, geo, x: np.ndarray) -> np.ndarray:
     return _unit(v - (v @ a) * a)
 
 
-def _fit(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray, n0, scale: float, start=None):
+def _fit(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray | None, n0, scale: float, start=None):
     """``(geometry, residuals [n], covariance of the geometry's normal-relevant vector)`` of the robust fit of
     ``shape`` to nails ``X`` at levels ``L`` (rule directions ``U``), started from the outward normal guess ``n0``
     at the contact; None when
@@ -345,7 +348,7 @@ def _fit(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray, n0, scale: flo
     return geo, r.fun, _geo_cov(r, scale, (shape, base))
 
 
-def _starts(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray, n0: np.ndarray):
+def _starts(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray | None, n0: np.ndarray):
     """Starting points ``(q0, base)`` of a fit."""
     if shape == "plane":
         return [(np.array([0.0, 0.0, float(np.median(X @ n0 - L))]), {"n0": n0, "t": _basis(n0)})]
@@ -355,7 +358,7 @@ def _starts(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray, n0: np.ndar
             return []
         return [(np.r_[c, r], {})]
     starts = []
-    for a0 in _axis_guesses(X, n0, U):
+    for a0 in _axis_guesses(X, n0, U if U is not None else np.zeros((0, 3))):
         t = _basis(a0)
         c, r = _algebraic_circle(X @ t.T, L)
         if c is None:
@@ -391,7 +394,7 @@ def _algebraic_circle(X: np.ndarray, L: np.ndarray):
     return c, float(r)
 
 
-def _geo_cov(r, scale: float, spec) -> np.ndarray:
+def _geo_cov(r, scale: float, spec) -> tuple:
     """Covariance of the fit's parameter vector: ``(JᵀJ)⁻¹ σ²`` with ``σ`` the residuals' RMS (at least
     ``scale``)."""
     J = r.jac

@@ -1,0 +1,172 @@
+"""The pad direction from the object's surface (dualgrasp_fg.contact_surface) on synthetic shapes of known
+normals: a ball, a barrel, a slab, and a barrel next to a slab; and the option on the graph's parameters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dualgrasp_fg.calibration import contact_model_covariance, contact_points, offset_directions
+from dualgrasp_fg.contact_surface import SurfaceParams, surface_directions
+from dualgrasp_fg.errors import EstimationError
+from dualgrasp_fg.estimate._common import contacts_with_covariance
+from dualgrasp_fg.estimate._graph_params import ContactUncertainty, GraphParams
+
+OFFS = np.array([0.0125, 0.0112, 0.0115, 0.0106, 0.0095])
+
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _sphere_grasps(rng, n=8, r=0.04):
+    """Thumb-opposing-four grasps on a ball whose squeeze misses the centre (the rule is off by 10-30°)."""
+    nails, normals = [], []
+    for _ in range(n):
+        a = _unit(rng.standard_normal(3))
+        y = _unit(np.cross(a, rng.standard_normal(3)))
+        u = np.cross(a, y)
+        pts = [-u + 0.35 * a + 0.2 * y] + [u + 0.35 * a + k * 0.45 * y for k in (1.5, 0.5, -0.5, -1.5)]
+        n_ = _unit(np.array(pts))
+        normals.append(n_)
+        nails.append(r * n_ + OFFS[:, None] * n_)
+    return np.array(nails), np.array(normals)
+
+
+def _cylinder_grasps(rng, n=8, r=0.02, axis=(0.0, 0.0, 1.0), centre=(0.0, 0.0, 0.0), wrap=0.5):
+    axis, centre = np.asarray(axis, float), np.asarray(centre, float)
+    """Grasps across a barrel, the finger row along its axis, fingers wrapped towards its far side."""
+    e1 = _unit(np.cross(axis, [1.0, 0.3, 0.1]))
+    e2 = np.cross(axis, e1)
+    nails, normals = [], []
+    for _ in range(n):
+        phi = rng.uniform(0, 2 * np.pi)
+        z = rng.uniform(-0.03, 0.03)
+        angs = [phi + np.pi - wrap * 0.6] + [phi + wrap + rng.uniform(-0.1, 0.1) for _ in range(4)]
+        zs = [z + 0.019] + [z + k * 0.019 for k in (1.5, 0.5, -0.5, -1.5)]
+        n_ = np.array([np.cos(t) * e1 + np.sin(t) * e2 for t in angs])
+        normals.append(n_)
+        nails.append(centre + np.outer(zs, axis) + (r + OFFS)[:, None] * n_)
+    return np.array(nails), np.array(normals)
+
+
+def _slab_grasps(rng, n=6, half=0.015, spread=0.06):
+    """Pinches across a slab (faces z = +-half), the finger rows at random angles in the faces."""
+    nails, normals = [], []
+    for _ in range(n):
+        c = rng.uniform(-spread, spread, 2)
+        th = rng.uniform(0, np.pi)
+        row = np.array([np.cos(th), np.sin(th), 0.0])
+        pos = [np.r_[c, 0] + 0.019 * row + np.array([0.004, -0.003, 0.0])]
+        pos += [np.r_[c, 0] + k * 0.019 * row for k in (1.5, 0.5, -0.5, -1.5)]
+        n_ = np.array([[0, 0, -1.0]] + [[0, 0, 1.0]] * 4)
+        nails.append(np.array(pos) + (half + OFFS)[:, None] * n_)
+        normals.append(n_)
+    return np.array(nails), np.array(normals)
+
+
+def _angles_deg(est_dirs, normals, fingers):
+    cos = np.einsum("gfi,gfi->gf", est_dirs, -normals)
+    return np.degrees(np.arccos(np.clip(cos[fingers], -1, 1)))
+
+
+def _rule_angles(nails, normals, fingers):
+    rule = np.stack([offset_directions(nails[g], fingers[g]) for g in range(len(nails))])
+    return _angles_deg(rule, normals, fingers)
+
+
+@pytest.mark.parametrize("make", [_sphere_grasps, _cylinder_grasps, _slab_grasps])
+def test_directions_on_known_shapes_within_a_degree(make):
+    rng = np.random.default_rng(3)
+    nails, normals = make(rng)
+    fingers = np.ones(nails.shape[:2], bool)
+    offs = np.tile(OFFS, (len(nails), 1))
+    sd = surface_directions(nails, fingers, offs, 0.25)
+    ang = _angles_deg(sd.directions, normals, fingers)
+    assert ang.max() < 1.0, (ang.max(), sd.shape)
+    assert np.all(sd.shape[fingers] != "rule")
+    assert np.all(sd.direction_std[fingers] < 0.1)
+    if make is not _slab_grasps:
+        assert np.median(_rule_angles(nails, normals, fingers)) > 5.0  # where the paper's rule is off
+
+
+def test_noisy_ball_few_degrees_and_honest_spread():
+    rng = np.random.default_rng(5)
+    nails, normals = _sphere_grasps(rng, n=10)
+    nails = nails + rng.normal(0, 0.0003, nails.shape)
+    fingers = np.ones(nails.shape[:2], bool)
+    sd = surface_directions(nails, fingers, np.tile(OFFS, (10, 1)), 0.25)
+    ang = _angles_deg(sd.directions, normals, fingers)
+    assert np.median(ang) < 3.0 and ang.max() < 8.0
+    # the stated uncertainty is of the size of the errors (not a hundredth of them, not a hundred times)
+    ratio = np.sqrt(np.mean(np.radians(ang) ** 2)) / np.sqrt(np.mean(sd.direction_std[fingers] ** 2))
+    assert 0.2 < ratio < 3.0
+
+
+def test_barrel_beside_slab_each_part_its_own_shape():
+    rng = np.random.default_rng(7)
+    cn, cnrm = _cylinder_grasps(rng, n=6, r=0.015, axis=np.array([1.0, 0, 0]), centre=np.array([-0.1, 0, 0]))
+    sn, snrm = _slab_grasps(rng, n=5, spread=0.03)
+    sn = sn + np.array([0.1, 0.0, 0.05])  # not coplanar with the barrel's top or bottom
+    nails, normals = np.concatenate([cn, sn]), np.concatenate([cnrm, snrm])
+    fingers = np.ones(nails.shape[:2], bool)
+    sd = surface_directions(nails, fingers, np.tile(OFFS, (len(nails), 1)), 0.25)
+    assert set(sd.shape[:6].ravel()) == {"cylinder"}
+    assert set(sd.shape[6:, 1:].ravel()) == {"plane"}  # the finger side; a thumb may be too lonely to fit
+    fitted = fingers & (sd.shape != "rule")
+    assert fitted.sum() >= 50
+    assert _angles_deg(sd.directions, normals, fitted).max() < 1.0
+
+
+def test_lonely_grasp_keeps_the_rule_and_its_uncertainty():
+    rng = np.random.default_rng(1)
+    nails, _ = _cylinder_grasps(rng, n=1)
+    fingers = np.ones((1, 5), bool)
+    fingers[0, 4] = False
+    sd = surface_directions(nails, fingers, OFFS[None], 0.25)
+    rule = offset_directions(nails[0], fingers[0])
+    assert list(sd.shape[0]) == ["rule"] * 4 + [""]
+    np.testing.assert_allclose(sd.directions[0, :4], rule[:4])
+    np.testing.assert_allclose(sd.direction_std[0, :4], 0.25)
+    assert np.all(np.isnan(sd.directions[0, 4]))
+
+
+def test_given_directions_through_contacts_and_covariance():
+    nails = np.array([[0.0, 0, 0], [0.05, 0, 0], [0.05, 0.02, 0], [0.05, -0.02, 0], [np.nan] * 3])
+    fingers = np.array([True, True, True, True, False])
+    dirs = np.tile([0.0, 0.0, -1.0], (5, 1))
+    c = contact_points(nails, fingers, OFFS, dirs)
+    np.testing.assert_allclose(c[:4], nails[:4] - OFFS[:4, None] * [0, 0, 1])
+    std = np.array([0.01, 0.02, 0.03, 0.04, np.nan])
+    cov = contact_model_covariance(nails, fingers, OFFS, offset_std=0.0003, direction_std=std, directions=dirs)
+    np.testing.assert_allclose(cov[2, 0, 0], (OFFS[2] * 0.03) ** 2)
+    np.testing.assert_allclose(cov[2, 2, 2], 0.0003 ** 2)
+    # the nails' own covariance goes through one to one (a fixed direction), the direction's error is added
+    use = fingers.copy()
+    ncov = np.eye(12) * 1e-8
+    cc, ccov = contacts_with_covariance(nails, fingers, OFFS, ncov, use, offset_std_hand=0.0003,
+                                        direction_std=std, directions=dirs)
+    np.testing.assert_allclose(cc, c)
+    np.testing.assert_allclose(ccov[1], np.eye(3) * 1e-8 + cov[1], rtol=1e-6)
+
+
+def test_direction_option_checked_and_flat_name():
+    assert ContactUncertainty().direction == "surface"
+    assert GraphParams().with_(contact_direction="paper").contacts.direction == "paper"
+    with pytest.raises(EstimationError, match="direction must be one of"):
+        ContactUncertainty(direction="normal")
+    with pytest.raises(EstimationError, match="radius"):
+        SurfaceParams(radius=0.0)
+
+
+def test_graph_surface_beats_paper_rule_noise_free():
+    from drivers.sim import simulate
+    from dualgrasp_fg.evaluate import evaluate
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = simulate("orange", seed=3, rate=30.0, noise="noise-free")
+    got = {}
+    for rule in ("surface", "paper"):
+        res = reconstruct(rec, "graph", estimator_params=GraphParams().with_(contact_direction=rule))
+        got[rule] = evaluate(res.model, rec)["contact_rmse_m"]
+    assert got["surface"] < 1e-4 < 2e-3 < got["paper"]
