@@ -68,14 +68,15 @@ class SurfaceParams:
         Angular uncertainty [rad] added to the fit's own (:data:`SURFACE_DIRECTION_FLOOR`).
     max_std : float
         Largest angular uncertainty [rad] of a fitted normal for the fit to be taken (a larger one means
-        neighbours that do not fix the shape, e.g. one finger row on a barrel).
+        neighbours that do not fix the shape, e.g. one finger row on a barrel); below the paper rule's own
+        (0.25 rad), so that a fit is taken only where it is the better estimate.
     """
 
     radius: float = 0.05
     scale: float = 0.0005
     max_deviation: float = np.deg2rad(50.0)
     floor: float = SURFACE_DIRECTION_FLOOR
-    max_std: float = 0.1
+    max_std: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("radius", "scale", "max_deviation", "max_std"):
