@@ -136,7 +136,7 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     shape = np.where(F, "rule", "").astype(object)
     gi, fi = np.nonzero(F)
     X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
-    for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, p):
+    for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
         for k in idx:
             sd = _normal_std(shape_, geo, cov, X[k])
             out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
@@ -145,15 +145,16 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     return SurfaceDirections(out, std, shape)
 
 
-def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, p: SurfaceParams) -> list:
+def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p: SurfaceParams) -> list:
     """The segments, each nail no shape took given to the shape it lies on (within three scales, the nearest;
-    its normal fixed there): a nail whose rule direction is far off, or a shape's last few nails."""
+    its normal fixed there and within the largest deviation of the rule's): a shape's last few nails."""
     taken = np.zeros(len(X), bool)
     for seg in segments:
         taken[seg[3]] = True
     extra: list[list[int]] = [[] for _ in segments]
     for k in np.flatnonzero(~taken):
-        r = [abs(_residual(sh, geo, X[k][None], L[k:k + 1])[0]) for sh, geo, _, _ in segments]
+        r = [abs(_residual(sh, geo, X[k][None], L[k:k + 1])[0])
+             if -_normal(sh, geo, X[k]) @ U[k] > np.cos(p.max_deviation) else np.inf for sh, geo, _, _ in segments]
         if r and min(r) < 3 * p.scale:
             j = int(np.argmin(r))
             sh, geo, cov, _ = segments[j]
@@ -227,7 +228,8 @@ def _segment(X: np.ndarray, L: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: 
 
 def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
     """The nails ``inl`` a sphere or cylinder explains as planes instead, one per group facing one way, when
-    that is the better model by the Bayesian information criterion: a slab's two faces also lie near a barrel. None when the planes are not better or not fixed by their nails."""
+    that is the better model by the Bayesian information criterion (on the nails of the groups of three or more):
+    a slab's two faces also lie near a barrel. None when the planes are not better or not fixed by their nails."""
     nrm = np.stack([_normal(shape, geo, x) for x in X[inl]])
     groups, left = [], np.ones(len(inl), bool)
     while left.any():
@@ -238,15 +240,18 @@ def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
     pieces, rss = [], 0.0
     for idx in groups:
         if idx.size < _MIN_POINTS["plane"]:
-            return None
+            continue  # too few for a plane: these nails are compared on neither side, and stay free
         n0 = _unit(np.mean([_normal(shape, geo, x) for x in X[idx]], axis=0))
         f = _fit("plane", X[idx], L[idx], None, n0, p.scale)
         if f is None:
             return None
         rss += float(np.sum(f[1] ** 2))
         pieces.append(("plane", f[0], f[2], idx))
-    n = inl.size
-    own = float(np.sum(_residual(shape, geo, X[inl], L[inl]) ** 2))
+    if not pieces:
+        return None
+    covered = np.concatenate([pc[3] for pc in pieces])
+    n = covered.size
+    own = float(np.sum(_residual(shape, geo, X[covered], L[covered]) ** 2))
 
     def bic(rss_: float, k: int) -> float:  # Gaussian residuals of unknown scale (floored at 10 µm)
         return n * np.log(rss_ / n + 1e-10) + k * np.log(n)
