@@ -228,7 +228,7 @@ def _segment(X: np.ndarray, L: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: 
 
 def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
     """The nails ``inl`` a sphere or cylinder explains as planes instead, one per group facing one way, when
-    that is the better model by the Bayesian information criterion (on the nails of the groups of three or more):
+    that is the better model by the Bayesian information criterion (on the nails of the groups of four or more):
     a slab's two faces also lie near a barrel. None when the planes are not better or not fixed by their nails."""
     nrm = np.stack([_normal(shape, geo, x) for x in X[inl]])
     groups, left = [], np.ones(len(inl), bool)
@@ -239,8 +239,8 @@ def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
         left &= ~g
     pieces, rss = [], 0.0
     for idx in groups:
-        if idx.size < _MIN_POINTS["plane"]:
-            continue  # too few for a plane: these nails are compared on neither side, and stay free
+        if idx.size < _MIN_POINTS["plane"] + 1:
+            continue  # too few to test a plane (three fit any): compared on neither side, these stay free
         n0 = _unit(np.mean([_normal(shape, geo, x) for x in X[idx]], axis=0))
         f = _fit("plane", X[idx], L[idx], None, n0, p.scale)
         if f is None:
