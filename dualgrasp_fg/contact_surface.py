@@ -41,7 +41,7 @@ DIRECTIONS = ("paper", "surface")
 
 #: Angular uncertainty [rad] added to every surface-fitted direction: what the fit's own covariance leaves out
 #: (a patch that is not exactly a plane, a ball or a barrel; a neighbour on the next part).
-SURFACE_DIRECTION_FLOOR = 0.02
+SURFACE_DIRECTION_FLOOR = 0.005
 
 _SHAPES = ("plane", "sphere", "cylinder")
 _MIN_POINTS = {"plane": 3, "sphere": 5, "cylinder": 6}
@@ -401,11 +401,11 @@ def _algebraic_circle(X: np.ndarray, L: np.ndarray):
 
 
 def _geo_cov(r, scale: float, spec) -> tuple:
-    """Covariance of the fit's parameter vector: ``(JᵀJ)⁻¹ σ²`` with ``σ`` the residuals' RMS (at least
-    ``scale``)."""
+    """Covariance of the fit's parameter vector: ``(JᵀJ)⁻¹ σ²`` with ``σ²`` the residuals' variance (per degree
+    of freedom; at least a tenth of ``scale``, squared)."""
     J = r.jac
     dof = max(len(r.fun) - J.shape[1], 1)
-    s2 = max(float(np.sum(r.fun**2)) / dof, scale**2)
+    s2 = max(float(np.sum(r.fun**2)) / dof, (0.1 * scale)**2)
     H = J.T @ J
     if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
         cov = np.full((J.shape[1], J.shape[1]), np.inf)  # a direction the neighbours do not fix
