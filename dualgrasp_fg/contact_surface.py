@@ -8,20 +8,28 @@ part's axis. Here the direction is the normal of a small surface fitted, in the 
 *every* grasp near the contact: each nail ``x_i`` must lie at the distance ``d_i`` of its own finger from the
 surface, so the fit needs no guess of the contact points and no iteration between them and the surface.
 
-Three local shapes are fitted, all of them the second-order patches of household objects (the paper's bottle,
-orange, book, hammer, drill, phone: flat faces, barrels, balls):
+Three shapes are fitted, the second-order patches of household objects (the paper's bottle, orange, book,
+hammer, drill, phone: flat faces, balls, barrels):
 
-- a plane ``n . x_i - b = d_i`` (3 dof), to the neighbours whose rule direction is within 60° of the contact's
-  (the opposite face of a thin part is another plane);
+- a plane ``n . x_i - b = d_i`` (3 dof), to nails facing one way (a thin part's two faces are two planes);
 - a sphere ``|x_i - p| = r + d_i`` (4 dof);
 - a cylinder ``dist(x_i, axis) = r + d_i`` (5 dof).
 
-Each is fitted by robust least squares (soft-L1 loss at :attr:`SurfaceParams.scale`) to the neighbours within
-:attr:`SurfaceParams.radius`; the shape that fits the contact's own nail and the most neighbours (within three
-scales) wins, the simpler shape on a tie. Its normal at the nail is the pad direction's opposite. The
-direction's uncertainty is the fit's own (the parameters' covariance from the residuals, at least the scale's)
-plus :data:`SURFACE_DIRECTION_FLOOR`; where no shape fits (too few neighbours, or a normal more than
-:attr:`SurfaceParams.max_deviation` from the rule's) the paper's rule and its uncertainty stand.
+The object is cut into such shapes greedily, as RANSAC shape detection does (:func:`_segment`): candidate fits
+(robust least squares, soft-L1 loss at :attr:`SurfaceParams.scale`) to every grasp's nails, to every pair of
+grasps that come within :attr:`SurfaceParams.radius` of each other, and to the nails near each nail facing its
+way; the candidate that explains the most free nails (within three scales, its normal within
+:attr:`SurfaceParams.max_deviation` of the rule's direction) is refitted to them and takes them, and again,
+while a shape explains five nails or more. A barrel that a slab's two faces also fit gives way to planes where
+the Bayesian information criterion prefers them. One grasp holds one part, and its thumb across the part is what
+fixes a barrel that its finger row alone does not. Each taken nail's pad direction is the opposite of its
+shape's normal there; its uncertainty is the fit's own (the parameters' covariance from the residuals, through
+the normal) plus :data:`SURFACE_DIRECTION_FLOOR`. A nail no shape takes (a part held once, a normal the
+neighbours do not fix to :attr:`SurfaceParams.max_std`) keeps the paper's rule and its uncertainty.
+
+Measured (``benchmarks/bench_contacts.py``, docs/results.md): noise-free, the six objects' contact RMSE falls
+from the rule's 2-5 mm to below 0.1 mm on most recordings; with white diode noise the directions err by
+0.2-0.4° median, so the contact error is the nails' own.
 """
 
 from __future__ import annotations
