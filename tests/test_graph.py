@@ -462,8 +462,9 @@ def test_matches_gtsam_optimizer_on_a_small_recording():
     from dualgrasp_fg.estimate.graph import _centre
 
     rec = rec.with_diodes(np.asarray(rec.diodes) - _centre(rec, tl))
-    params = GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None), drift=DriftParams(enabled=True, interval=1.0),
-                         solver=SolverParams(rel_tol=1e-12))
+    # the covariance compared is the graph's own inverse information (covariance="white"), which gtsam computes
+    params = GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None, covariance="white"),
+                         drift=DriftParams(enabled=True, interval=1.0), solver=SolverParams(rel_tol=1e-12))
     m = estimate_graph(rec, tl, OFFSETS, params)
     # same centroids as the batch solve: rebuild with those of its problem
     T0, shapes = initial_guess(rec, tl, params)
@@ -712,7 +713,8 @@ def test_nees_is_honest_on_synthetic_trials():
     nees = []
     for s in range(50):
         rec, tl, truth = synthetic(seed=100 + s, rate=40.0, duration=2.5, n_grasps=2, sigma=1e-3, motion=0.5)
-        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None),
+        m = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None,
+                                                                           covariance="white"),
                                                          drift=DriftParams(enabled=False)))
         e = pose_errors(m, truth)[-1]
         nees.append(float(e @ np.linalg.solve(m.final_covariance, e)))

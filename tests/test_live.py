@@ -456,7 +456,8 @@ def _batch(rec, **over):
     from dualgrasp_fg.timeline import build_timeline, detect_contacts
 
     tl = build_timeline(rec, detect_contacts(rec))
-    return estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams().with_(**over))
+    # live's final covariance is the graph's own inverse information: compare with the batch's
+    return estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams().with_(**{"covariance": "white", **over}))
 
 
 def _tangent(A, B):
@@ -575,7 +576,7 @@ def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_no
     assert len(tl.grasps) >= 4
     for gp, tol in ((GraphParams(), 0.3), (GraphParams(drift=DriftParams(enabled=True)), 1.5)):
         m = estimate_live(rec, params=LiveParams(graph=gp), timeline=tl)
-        batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp)
+        batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp.with_(covariance="white"))
         sd = np.sqrt(np.diag(batch.final_covariance))
         xi = _tangent(batch.world_T_object[-1], m.world_T_object[-1])
         assert np.all(np.abs(xi) <= tol * sd), (gp.drift, xi / sd)

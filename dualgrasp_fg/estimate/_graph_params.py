@@ -17,10 +17,11 @@ import numpy as np
 from ..calibration import CONTACT_DIRECTION_STD
 from ..errors import EstimationError
 
-__all__ = ["GraphWarning", "NoiseParams", "MotionParams", "DriftParams", "SolverParams", "HandoverParams",
+__all__ = ["GraphWarning", "ErrorModel", "NoiseParams", "MotionParams", "DriftParams", "SolverParams", "HandoverParams",
            "ContactUncertainty", "GraphParams"]
 
 DriftModel = Literal["ou", "brownian"]
+CovarianceModel = Literal["correlated", "white"]
 WeakHandoverPolicy = Literal["error", "longest", "bridge"]
 
 
@@ -44,6 +45,43 @@ def _non_negative(group: str, name: str, v, unit: str) -> None:
 
 
 @dataclasses.dataclass(frozen=True)
+class ErrorModel:
+    """What the sightings' errors are, for the final pose's covariance (SI units).
+
+    A diode's error is white noise plus a slowly varying part, a first-order Gauss-Markov process (what
+    ``dualgrasp noise`` measures on real recordings); a holding hand wobbles about its grasp, an Ornstein-Uhlenbeck
+    rotation about the grasp's pivot axis that moves all its diodes together.
+
+    Attributes
+    ----------
+    white : float
+        White part of a diode's error per axis [m].
+    slow : float
+        Stationary standard deviation of the slowly varying part per axis [m] (0: none).
+    tau : float
+        Its correlation time [s].
+    wobble : float
+        Stationary standard deviation of a holding hand's rotation about its grasp's pivot axis [rad] (0: none).
+        Left out of the covariance where the graph models the wobble itself (``DriftParams.enabled``).
+    wobble_tau : float
+        Its time constant [s].
+    """
+
+    white: float
+    slow: float = 0.0
+    tau: float = 1.0
+    wobble: float = 0.0
+    wobble_tau: float = 0.5
+
+    def __post_init__(self) -> None:
+        _positive("ErrorModel", "white", self.white)
+        _non_negative("ErrorModel", "slow", self.slow, "m")
+        _non_negative("ErrorModel", "wobble", self.wobble, "rad")
+        _positive("ErrorModel", "tau", self.tau)
+        _positive("ErrorModel", "wobble_tau", self.wobble_tau)
+
+
+@dataclasses.dataclass(frozen=True)
 class NoiseParams:
     """The sightings' noise model.
 
@@ -57,11 +95,22 @@ class NoiseParams:
     outlier_gate : float or None
         After the first (loose) convergence, sightings farther than this many sigmas, and more than three times
         the median distance of their hand's sightings in that frame, are rejected (None: never).
+    covariance : {"correlated", "white"}
+        The final pose's covariance. ``"correlated"`` (default): under the errors as they are — time-correlated
+        diode errors and the hands' wobble (:class:`ErrorModel`) — the sandwich ``H^-1 J^T W Σ W J H^-1`` of the
+        solve (``_graph_sandwich``); ``"white"``: the inverse information of the graph's own model (every sighting
+        an independent measurement of ``sigma``), over-confident wherever the errors are correlated in time.
+    errors : ErrorModel or None
+        The errors' model for ``"correlated"``; None (default): measured from the recording being solved (the
+        gloves' back-of-hand diodes or the grasps' rigid diodes for the diodes' error, the handovers for the
+        wobble; ``_graph_errors``), recorded in the model's ``meta["error_model"]``.
     """
 
     sigma: float = 0.5e-3
     robust_k: float | None = 3.0
     outlier_gate: float | None = 8.0
+    covariance: CovarianceModel = "correlated"
+    errors: ErrorModel | None = None
 
     def __post_init__(self) -> None:
         _positive("NoiseParams", "sigma", self.sigma)
@@ -69,6 +118,12 @@ class NoiseParams:
             _positive("NoiseParams", "robust_k", self.robust_k)
         if self.outlier_gate is not None:
             _positive("NoiseParams", "outlier_gate", self.outlier_gate)
+        if self.covariance not in ("correlated", "white"):
+            raise EstimationError(f"NoiseParams.covariance must be 'correlated' or 'white', got {self.covariance!r}")
+        if isinstance(self.errors, dict):
+            object.__setattr__(self, "errors", ErrorModel(**self.errors))
+        if self.errors is not None and not isinstance(self.errors, ErrorModel):
+            raise EstimationError(f"NoiseParams.errors must be an ErrorModel or None, got {self.errors!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,6 +324,7 @@ class ContactUncertainty:
 #: the flat names of :meth:`GraphParams.with_`: name -> (group, field)
 FLAT_NAMES: dict[str, tuple[str, str]] = {
     "sigma": ("noise", "sigma"), "robust_k": ("noise", "robust_k"), "outlier_gate": ("noise", "outlier_gate"),
+    "covariance": ("noise", "covariance"), "errors": ("noise", "errors"),
     "accel_psd": ("motion", "accel_psd"),
     "drift": ("drift", "enabled"), "drift_interval": ("drift", "interval"), "drift_model": ("drift", "model"),
     "drift_amplitude": ("drift", "amplitude"), "drift_tau": ("drift", "tau"), "drift_rate": ("drift", "rate"),

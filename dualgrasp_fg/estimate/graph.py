@@ -66,6 +66,14 @@ with central differences on the manifold and with gtsam's built-in factors and `
 
 Uncertainty
 -----------
+The final pose's covariance (default ``NoiseParams.covariance="correlated"``) is the solve's sandwich under the
+errors as they are: each diode's error white plus slowly varying (Gauss-Markov), the holding hands' wobble about
+their grasps (:class:`ErrorModel`, measured from the recording itself unless told; ``meta["error_model"]``). The
+solve counts every sighting as an independent measurement; where the errors are correlated in time that
+information overstates what the data know, by about the number of frames in one correlation time, and grows
+with the frame rate. ``covariance="white"`` gives the graph's own inverse information instead, as do every
+other covariance below.
+
 The inverse of the Gauss-Newton information at the solution: marginal covariance of the final pose, of every
 frame's pose where ``frame_covariances`` is set (otherwise NaN except the gauge frame, 0, and the final frame),
 (interior frames by the block Takahashi recursion on the piece factors, O(N)), of every grasp's diode set,
@@ -97,9 +105,11 @@ from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-export
 from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
 from ._common import require_chain, shift_model, source_of, validate_inputs
 from ._graph_checks import bridge_warnings, pinned_frames, row_warnings, weak_handover_policy, weak_handovers
+from ._graph_errors import correlated_final_covariance
 from ._graph_params import (
     ContactUncertainty,
     DriftParams,
+    ErrorModel,
     GraphParams,
     GraphWarning,
     HandoverParams,
@@ -122,6 +132,7 @@ from .gtsam_graph import build_gtsam_graph, constant_velocity_factor, drift_fact
 __all__ = [
     "GraphParams",
     "NoiseParams",
+    "ErrorModel",
     "MotionParams",
     "DriftParams",
     "SolverParams",
@@ -460,6 +471,9 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
               "handovers or bridged stretches named above, or raise GraphParams.solver.max_iterations", warn_list)
     t3 = time.perf_counter()
     cov, sigs = covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
+    error_model = None
+    if params.noise.covariance == "correlated":
+        cov[-1], error_model = correlated_final_covariance(rec, timeline, prob, res, solve.rejected, params, filled)
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e, *_ = core.sighting_residuals(prob, res.state)
@@ -475,6 +489,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         "covariance_convention": "Pose3 tangent (rotation, translation), body frame; diode/contact covariances in the object frame",
         "params": dataclasses.asdict(params),
     }
+    if error_model is not None:
+        meta["error_model"] = error_model
     frames = np.arange(prob.f0, prob.f0 + prob.N)
     return ObjectModel(
         method="graph", frames=frames, t=rec.t[frames], world_T_object=res.state.T, covariance=cov,

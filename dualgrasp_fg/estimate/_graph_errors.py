@@ -1,0 +1,186 @@
+"""The sightings' error model estimated from the recording itself (:class:`ErrorModel` for the sandwich covariance).
+
+Two measurements, both of the recording being solved:
+
+- **The diodes' own error** (white part, slowly varying part, its correlation time): each hand's eight rigid
+  diodes fitted inside its grasps, one shape per grasp (:func:`dualgrasp_fg.noise.measure_set`, the figures of
+  ``dualgrasp noise``). A hand that holds is rigid (assumption A2), so what the fit leaves is the tracker's error.
+- **The hands' wobble relative to the object**: invisible while one hand holds (it moves the object's estimate
+  and nothing else), visible in each handover, where both hands hold the same object: the rotation between the
+  object poses the two hands' diode sets give, frame by frame (``log(T_A^-1 T_B)``), varies by the difference of
+  the two hands' wobbles. Its autocovariance over the handovers, about each handover's mean (the landmarks absorb
+  that mean; modelled as for still frames), gives a slow part whose variance is the two wobbles' sum (``2 A^2``)
+  plus what the diodes' own slow error puts into the two fits (predicted from the fits' geometry and removed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..geometry import FIT_OK, rigid_fit_batch, so3_log
+from ..layout import BACK1, BACK2, BACK3, RIGID_ROLES
+from ..noise.model import autocovariance, fit_white_ar1_segments
+from ..noise.sets import frame_interval, measure_set, set_lag_sums
+from . import _graph_core as core
+from ._graph_params import ErrorModel
+from ._graph_sandwich import sandwich_final_covariance
+
+__all__ = ["diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance"]
+
+
+def _trimmed(a: int, b: int, t: np.ndarray, trim_s: float) -> tuple[int, int]:
+    """A grasp's frames without ``trim_s`` at either end (the fingers still settle or already let go there)."""
+    ta, tb = t[a] + trim_s, t[b - 1] - trim_s
+    return int(np.searchsorted(t, ta)), int(np.searchsorted(t, tb, side="right"))
+
+
+def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3):
+    """``(white, slow, tau, notes)`` [m, m, s] of the diodes' own error, pooled over both hands: from the gloves'
+    back-of-hand sets (rigid on the glove whatever the fingers do) where the layout has them and they hold
+    together, else from each hand's rigid diodes inside its grasps (trimmed by ``trim_s`` at both ends, where the
+    fingers still settle). NaN where neither can be measured."""
+    x_all = np.array(rec.diodes, dtype=float)
+    if filled is not None:
+        x_all[np.asarray(filled, bool)] = np.nan
+    notes: list[str] = []
+    acc = []
+    for h, roles in _back_roles(rec):
+        s = measure_set(f"hand {h} back", rec.t, x_all[:, h, roles], [str(r) for r in roles], "glove")
+        if s.figures is not None and s.rigid and np.isfinite(s.figures.white_sigma_m):
+            acc.append(s.figures)
+    if not acc:
+        for h in range(2):
+            segments = [_trimmed(g.start, g.end, rec.t, trim_s) for g in timeline.grasps if g.hand == h]
+            segments = [sg for sg in segments if sg[1] - sg[0] >= 10]
+            roles = [r for r in RIGID_ROLES if np.isfinite(x_all[:, h, r, 0]).any()]
+            if not segments or len(roles) < 3:
+                continue
+            s = measure_set(f"hand {h} grasps", rec.t, x_all[:, h, roles], [str(r) for r in roles], "grasp",
+                            segments=segments)
+            if s.figures is not None and np.isfinite(s.figures.white_sigma_m):
+                acc.append(s.figures)
+            else:
+                notes.append(f"hand {h}: its grasp set could not be measured ({s.reason})")
+    if not acc:
+        return math.nan, math.nan, math.nan, notes
+    n = np.array([f.samples for f in acc], dtype=float)
+    white = float(np.sqrt(np.sum(n * np.array([f.white_sigma_m for f in acc]) ** 2) / n.sum()))
+    slow = float(np.sqrt(np.sum(n * np.array([f.slow_sigma_m for f in acc]) ** 2) / n.sum()))
+    taus = np.array([f.tau_s if f.slow_sigma_m > 0 else np.nan for f in acc])
+    ok = np.isfinite(taus)
+    tau = float(np.sum(n[ok] * taus[ok]) / n[ok].sum()) if ok.any() else math.nan
+    return white, slow, tau, notes
+
+
+def _back_roles(rec):
+    """``[(hand, roles)]`` of the hands whose three back-of-hand diodes are all seen somewhere."""
+    roles = [BACK1, BACK2, BACK3]
+    return [(h, roles) for h in range(2) if all(np.asarray(rec.visible)[:, h, r].any() for r in roles)]
+
+
+def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None):
+    """Object poses ``[n, 4, 4]`` from grasp ``g``'s sightings alone at local ``frames`` (rigid fits of its
+    diodes' world sightings to their solved object-frame positions), and ``tr((sum [q]x^T [q]x)^-1)`` per frame
+    (the fit's rotation variance per unit diode variance)."""
+    n = frames.size
+    src = np.full((n, core.N_SLOTS, 3), np.nan)
+    dst = np.full((n, core.N_SLOTS, 3), np.nan)
+    pos = {int(f): i for i, f in enumerate(frames)}
+    sel = np.flatnonzero((prob.fg_g[prob.s_fg] == g) & (True if rejected is None else ~rejected))
+    fr = prob.fg_i[prob.s_fg[sel]]
+    keep = np.isin(fr, frames)
+    sel, fr = sel[keep], fr[keep]
+    rows = np.array([pos[int(f)] for f in fr], dtype=np.int64)
+    src[rows, prob.s_slot[sel]] = st.P[prob.s_var[sel]]
+    dst[rows, prob.s_slot[sel]] = prob.s_z[sel]
+    T, ok = rigid_fit_batch(src, dst)
+    q = src - np.nanmean(src, axis=1, keepdims=True)
+    q = np.nan_to_num(q)
+    M = np.einsum("nki,nkj->nij", q, q)
+    M = np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - M
+    with np.errstate(all="ignore"):
+        tr = np.trace(np.linalg.pinv(M), axis1=1, axis2=2)
+    return T, np.asarray(ok) == FIT_OK, tr
+
+
+def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frames: int = 8):
+    """``(amplitude [rad], tau [s], notes)`` of the hands' wobble from the handovers (module docstring)."""
+    windows = []
+    for ga in range(prob.n_grasps):
+        for gb in range(ga + 1, prob.n_grasps):
+            if prob.grasp_hand[ga] == prob.grasp_hand[gb]:
+                continue
+            fa = np.unique(prob.fg_i[prob.fg_g == ga])
+            fb = np.unique(prob.fg_i[prob.fg_g == gb])
+            both = np.intersect1d(fa, fb)
+            if both.size >= min_frames:
+                windows.append((ga, gb, both))
+    if not windows:
+        return math.nan, math.nan, [f"no handover of at least {min_frames} frames: the wobble cannot be measured"]
+    series, lengths, diode_var = [], [], []
+    for ga, gb, both in windows:
+        Ta, oka, tra = _hand_fits(prob, st, ga, both, rejected)
+        Tb, okb, trb = _hand_fits(prob, st, gb, both, rejected)
+        rel = np.linalg.inv(Ta) @ Tb
+        w = so3_log(rel[:, :3, :3])
+        w[~(oka & okb)] = np.nan
+        series.append(w)
+        lengths.append(both.size)
+        diode_var.append(np.nanmean(tra + trb))
+    r = np.concatenate([s - np.nanmean(s, axis=0) for s in series])
+    starts = np.cumsum([0] + lengths)
+    segs = list(zip(starts[:-1], starts[1:]))
+    kept = np.concatenate([np.full((n, 3), 1.0 - 1.0 / n) for n in lengths])
+    proj = np.sqrt(kept)[:, :, None] * np.eye(3)
+    dt = frame_interval(prob.t)
+    sums = set_lag_sums(r[:, None, :], proj, dt, None, segs)
+    acov, pairs = autocovariance(sums)
+    fig = fit_white_ar1_segments(acov, pairs, dt, lengths)
+    if not np.isfinite(fig.slow_sigma_m):
+        return math.nan, math.nan, ["the handovers' relative rotation could not be fitted"]
+    # a slow part must stand out at lag 1 by three standard errors, and last longer than two frames; else what
+    # varies between the hands is the diodes' white error alone
+    if (fig.slow_sigma_m <= 0 or not np.isfinite(fig.tau_s) or fig.tau_s < 2 * dt or pairs.size < 2
+            or acov[1] < 3.0 * acov[0] / math.sqrt(max(pairs[1], 1))):
+        return 0.0, math.nan, []
+    # per component; the wobble puts 2 A^2 into the sum of the three components, the diodes' slow error
+    # slow^2 tr((sum [q]x^T [q]x)^-1) per hand
+    total = 3.0 * fig.slow_sigma_m**2 - (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var))
+    amp = math.sqrt(max(total, 0.0) / 2.0)
+    return amp, float(fig.tau_s) if np.isfinite(fig.tau_s) else math.nan, []
+
+
+def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fallback_sigma: float = 4e-4):
+    """:class:`ErrorModel` of this recording and notes on what could not be measured."""
+    white, slow, tau, notes = diode_figures(rec, timeline, filled)
+    if not np.isfinite(white):
+        notes.append(f"the diodes' error could not be measured: white {fallback_sigma * 1e3:g} mm assumed")
+        white, slow, tau = fallback_sigma, 0.0, 1.0
+    if not np.isfinite(tau):
+        slow, tau = 0.0, 1.0
+    amp, tau_w, n2 = wobble_figures(prob, st, slow, tau, rejected)
+    notes += n2
+    if not np.isfinite(amp):
+        amp, tau_w = 0.0, 0.5
+    if not np.isfinite(tau_w):
+        tau_w = 0.5
+    return ErrorModel(white=white, slow=slow, tau=tau, wobble=amp, wobble_tau=tau_w), notes
+
+
+def correlated_final_covariance(rec, timeline, prob, res, rejected, params, filled=None):
+    """``(cov [6, 6], record)``: the final pose's covariance under the told or measured :class:`ErrorModel`
+    (:func:`~._graph_sandwich.sandwich_final_covariance`) and what ``meta["error_model"]`` records of it."""
+    told = params.noise.errors
+    if told is not None:
+        em, notes, source = told, [], "told"
+    else:
+        em, notes = estimate_error_model(rec, timeline, prob, res.state, filled, rejected, params.noise.sigma)
+        source = "measured"
+    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
+    cov = sandwich_final_covariance(prob, res.state, res.lin, fact, rejected, em)
+    record = {"source": source, "white_m": em.white, "slow_m": em.slow, "tau_s": em.tau, "wobble_rad": em.wobble,
+              "wobble_tau_s": em.wobble_tau, "wobble_in_covariance": bool(em.wobble > 0 and not prob.drift),
+              "notes": list(notes)}
+    return cov, record

@@ -1,0 +1,113 @@
+"""The final pose's covariance under time-correlated errors: the sandwich ``H^-1 (J^T W Σ W J) H^-1``.
+
+The solve weighs every sighting as an independent measurement (white noise of ``sigma``). Real mocap errors are
+not independent: each diode's error has a slowly varying part (a first-order Gauss-Markov process of standard
+deviation ``slow`` and correlation time ``tau``) on top of a white part, and a holding hand wobbles about its grasp
+(an Ornstein-Uhlenbeck rotation about the grasp's pivot axis, ``wobble`` rad, ``wobble_tau`` s), which moves all of
+its diodes together. The information ``H`` then overstates what the data know: at 120 Hz and ``tau = 1 s`` a diode's
+slow error is counted 240 times over. The estimate itself stays unbiased; its covariance is
+
+    Cov = G^T (J^T W Σ W J + H_prior) G,      G = H^-1 E_final,
+
+with ``Σ`` the errors' true covariance (block Toeplitz in time per diode track and per grasp) and ``W`` the solve's
+own (IRLS) weights. With ``Σ = sigma^2 I`` it is the model's marginal ``(H^-1)_final``. Everything is linear in the
+data's size: ``G`` comes from one solve with six right-hand sides on the factorisation the solve already has, the
+Toeplitz sums from first-order recursions along each track (``sum_ij phi^|i-j| X_i X_j^T`` from the forward filter
+``F_i = phi F_{i-1} + X_i``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import lfilter
+
+from ..geometry import hat
+from . import _graph_core as core
+from ._graph_params import ErrorModel
+from ._graph_solve import _backward, _forward, _offpiece_product
+
+__all__ = ["final_influence", "sandwich_final_covariance"]
+
+
+def final_influence(prob, lin, fact) -> tuple[np.ndarray, np.ndarray]:
+    """``G = H^-1 E_final``: ``(Gx [N, 6, 6], Gy [M, 6])``, the response of every frame's pose and every global
+    unknown to a unit gradient on each of the final pose's six dofs (the final frame is a separator, so the
+    reduced system gives it directly and the pieces' interiors follow by one forward and backward pass)."""
+    N = prob.N
+    plan = fact.plan
+    dofs = fact.red_index[N - 1] + np.arange(6)
+    E = np.zeros((fact.n_red, 6))
+    E[dofs, np.arange(6)] = 1.0
+    d_red = fact.lu.solve(E)
+    nS = plan.nS
+    Gx = np.zeros((N, 6, 6))
+    Gx[plan.sep_frames] = d_red[:nS].reshape(-1, 6, 6)
+    Gy = d_red[nS:]
+    v = np.stack([_offpiece_product(prob, lin, Gx[:, :, k], Gy[:, k]) for k in range(6)], axis=-1)  # [N, 6, 6]
+    for bt, fac in zip(plan.batches, fact.factors):
+        rhs = np.where(bt.valid[..., None, None], v[bt.fr], 0.0)
+        x = _backward(fac, _forward(fac, rhs))
+        Gx[bt.fr[bt.valid]] = -x[bt.valid]
+    return Gx, Gy
+
+
+def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected):
+    """Per sighting: ``u = J G`` ``[S, 3, 6]`` (the whitened residual's response, sigma = 1 blocks), the solve's
+    weights ``w`` ``[S]`` (``1 / sigma^2`` times the robust weight) and the blocks."""
+    e, blk = core.sighting_residuals(prob, st, jacobians=True)
+    w = core._irls(prob, e, rejected)[0]
+    fr = prob.fg_i[prob.s_fg]
+    g = Gx[fr]                                                    # [S, 6, 6]
+    u = -hat(blk.lever) @ g[:, :3, :] + g[:, 3:, :]
+    Gp = Gy[:3 * prob.n_shape].reshape(prob.n_shape, 3, 6)
+    u += blk.point_jacobian() @ Gp[prob.s_var]
+    if prob.drift and prob.n_knot and blk.jt is not None:
+        kv = prob.knot_slots()[prob.s_fg]
+        al = prob.fg_alpha[prob.s_fg]
+        off = 3 * prob.n_shape
+        Gk = np.vstack([Gy[off:], np.zeros((1, 6))])              # row -1: the fixed knot 0
+        dk = (1 - al)[:, None] * Gk[kv[:, 0]] + al[:, None] * Gk[kv[:, 1]]
+        u += blk.jt[:, :, None] * dk[:, None, :]
+    return u, w, blk
+
+
+def _toeplitz_sum(X: np.ndarray, phi: float) -> np.ndarray:
+    """``sum_ij phi^|i-j| X_i X_j^T`` over axis 0 of ``X`` ``[n, ..., 6, a]`` (summed over the rest and ``a``)."""
+    X = X.reshape(X.shape[0], -1, *X.shape[-2:])
+    F = lfilter([1.0], [1.0, -phi], X, axis=0)
+    A = np.einsum("nkia,nkja->ij", X, F)
+    return A + A.T - np.einsum("nkia,nkja->ij", X, X)
+
+
+def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) -> np.ndarray:
+    """The final pose's ``6 x 6`` covariance (Pose3 tangent, body frame) under ``model`` (module docstring)."""
+    N = prob.N
+    Gx, Gy = final_influence(prob, lin, fact)
+    P_model = Gx[N - 1]
+    u, w, blk = _responses(prob, st, Gx, Gy, rejected)
+    # the model's own sightings term G^T H_sight G, replaced by the errors' true one
+    cov = P_model - np.einsum("s,sai,saj->ij", w, u, u)
+    fr = prob.fg_i[prob.s_fg]
+    R = st.T[fr, :3, :3]
+    X = w[:, None, None] * np.einsum("sai,sba->sib", u, R)       # [S, 6, 3]: world error -> final pose
+    cov += model.white**2 * np.einsum("sia,sja->ij", X, X)
+    dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
+    if model.slow > 0:
+        track = prob.grasp_hand[prob.fg_g[prob.s_fg]] * core.N_SLOTS + prob.s_slot
+        Xt = np.zeros((N, 2 * core.N_SLOTS, 6, 3))
+        Xt[fr, track] = X
+        cov += model.slow**2 * _toeplitz_sum(Xt, float(np.exp(-dt / model.tau)))
+    if model.wobble > 0 and not prob.drift:
+        g = prob.fg_g[prob.s_fg]
+        j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
+        v = w[:, None] * np.einsum("sai,sa->si", u, j)            # [S, 6]
+        phi = float(np.exp(-dt / model.wobble_tau))
+        for gi in range(prob.n_grasps):
+            a, b = (int(x) for x in prob.grasp_range[gi])
+            V = np.zeros((b - a, 6))
+            m = g == gi
+            np.add.at(V, fr[m] - a, v[m])
+            V = V[:, :, None]
+            start = np.sum(phi ** np.arange(b - a)[:, None] * V[:, :, 0], axis=0)  # the OU starts at 0
+            cov += model.wobble**2 * (_toeplitz_sum(V, phi) - np.outer(start, start))
+    return 0.5 * (cov + cov.T)
