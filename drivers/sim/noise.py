@@ -1,7 +1,9 @@
 """What the capture system does to the truth: noise profiles, cameras and occlusion, FSR signals.
 
 :class:`NoiseProfile` holds every imperfection, each configurable; :data:`NOISE_PROFILES` has the named
-profiles ``default``, ``low``, ``high``, ``gaussian`` (white Gaussian diode noise as the only sensor error, for NEES; the hand's wobble as default) and ``noise-free``. The README section *Simulator and noise profiles*
+profiles ``default``, ``low``, ``high``, ``measured`` (the default with the diodes' error of real motion-capture
+recordings, below), ``gaussian`` (white Gaussian diode noise as the only sensor error, for NEES; the hand's wobble
+as default) and ``noise-free``. The README section *Simulator and noise profiles*
 lists each parameter with its default and where that default comes from.
 
 The pipeline of a sighting (all vectorised over frames, hands and diodes):
@@ -127,6 +129,15 @@ NOISE_PROFILES: dict[str, NoiseProfile] = {
         fsr_baseline=0.0, fsr_timing_jitter=0.0, fsr_false_touch_rate=0.0, fsr_dropout_rate=0.0,
         calib_press_sigma=0.0,
     ),
+    # the diodes' error as real recordings show it (docs/real-errors.md, `dualgrasp noise`): mostly the slowly
+    # varying part. white 0.05 mm: the rigid sets of ../shared/real-data measure 0.008 mm (Qualisys back-of-hand
+    # triad, 100 Hz), 0.011 mm (C3D head cluster, 70 Hz) and 0.047 mm (C3D right-arm cluster), taken at the
+    # upper end; slow 0.15 mm: 0.072 mm (Qualisys triad), 0.012-0.085 mm (the C3D clusters) and 0.15-0.30 mm RMS
+    # on a rigid 8-marker Vicon object at 100 Hz (issue "Errors as real mocap makes them"), between the two;
+    # tau 0.35 s: 0.34 s (Qualisys triad), 0.53 s (C3D head), 0.08-0.32 s (Vicon). Everything else (occlusion,
+    # dropouts, outliers, the hand's wobble, FSR) as the default profile: no real recording here measures them.
+    "measured": dataclasses.replace(_DEFAULT, name="measured", diode_sigma=0.00005, diode_bias_sigma=0.00015,
+                                    diode_bias_tau=0.35),
     "noise-free": NoiseProfile(
         name="noise-free", diode_sigma=0.0, diode_bias_sigma=0.0, cameras=0, object_occludes=False, dropout_rate=0.0,
         outlier_rate=0.0, hand_drift=0.0, fsr_sigma=0.0, fsr_baseline=0.0, fsr_timing_jitter=0.0,

@@ -19,6 +19,11 @@ Campaigns (:func:`campaign`; ``quick=True`` gives a smaller version that finishe
     (:func:`dualgrasp_fg.evaluate.nees_interval`), with the graph told the simulated noise (``sigma`` 0.4 mm):
     white Gaussian diode noise only ("white"), and the same plus the hand's wobble ("gaussian"), each with
     and without the wobble knots; the realistic default profile with default parameters for contrast.
+``honesty``
+    The graph with nothing told: its final-pose covariance under the error model it measures from each recording
+    (``NoiseParams.covariance="correlated"``), against the graph's own white-noise covariance on the same solves
+    and the SVD baseline's accuracy: the default profile and the ``measured`` one (real mocap's diode errors), at
+    120 Hz (50 seeds from 2000) and 480 Hz (25 seeds).
 ``speed``
     Wall time and peak memory against recording length (30 s to 600 s at 480 Hz). Each reconstruction runs in
     a fresh Python process (``python -m dualgrasp_fg.bench --child``) so that its peak resident memory
@@ -70,7 +75,7 @@ __all__ = [
     "TIMING_KEYS",
 ]
 
-CAMPAIGNS: tuple[str, ...] = ("paper", "sweep", "nees", "speed")
+CAMPAIGNS: tuple[str, ...] = ("paper", "sweep", "nees", "honesty", "speed")
 
 #: row keys that measure the machine rather than the method: they differ between runs, all else must not
 TIMING_KEYS: frozenset[str] = frozenset({"seconds", "solver_seconds", "wall_s", "peak_rss_mb", "rss_before_mb",
@@ -155,6 +160,17 @@ def campaign(name: str, quick: bool = False) -> Campaign:
         trials += _trials(dict(campaign="nees", object="bottle", grasps=10, rate=rate, noise="default",
                                methods=methods + ["graph+drift"]), seed=list(range(1000, 1000 + (4 if quick else 20))))
         return Campaign("nees", "Covariance honesty: mean NEES of the final pose, Gaussian noise only",
+                        tuple(trials), quick=quick)
+    if name == "honesty":
+        n = 4 if quick else 50
+        rates = (30.0,) if quick else (120.0, 480.0)
+        n480 = n if quick else 25
+        trials = []
+        for noise in ("default", "measured"):
+            for rate in rates:
+                base = dict(campaign="honesty", object="bottle", grasps=10, rate=rate, noise=noise, methods=methods)
+                trials += _trials(base, seed=list(range(2000, 2000 + (n if rate <= 120 else n480))))
+        return Campaign("honesty", "Covariance honesty and accuracy under the errors measured from each recording",
                         tuple(trials), quick=quick)
     if name == "speed":
         durations = (15.0, 30.0) if quick else (30.0, 60.0, 120.0, 300.0, 600.0)
@@ -296,6 +312,7 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
                          contacts=r.timeline.contacts)
             m.pop("method", None)
             row.update(m)
+            row.update(_error_model_columns(r.model, rec, r.timeline))
             row.update(n_grasps=len(r.model.grasps), n_true_grasps=len(rec.truth.grasps),
                        iterations=int(r.model.solver.iterations), solver_seconds=_fin(r.model.solver.seconds),
                        error=None)
@@ -304,6 +321,27 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
             row["error"] = _error_text(exc)
         rows.append(row)
     return rows
+
+
+def _error_model_columns(model, rec, timeline) -> dict:
+    """A graph model's measured error model (``meta["error_model"]``) and the final pose's NEES under the graph's
+    own white-noise covariance beside the default correlated one (empty for other models)."""
+    import numpy as np
+
+    from ..evaluate import evaluate
+
+    em = (model.meta or {}).get("error_model")
+    if not em:
+        return {}
+    out = {"em_white_mm": em["white_m"] * 1e3, "em_slow_mm": em["slow_m"] * 1e3, "em_tau_s": em["tau_s"],
+           "em_wobble_mrad": em["wobble_rad"] * 1e3, "em_wobble_tau_s": em["wobble_tau_s"]}
+    white = em.get("white_final_covariance")
+    if white is not None:
+        cov = np.array(model.covariance, copy=True)
+        cov[-1] = np.asarray(white, float)
+        out["final_pose_nees_white"] = evaluate(dataclasses.replace(model, covariance=cov), rec,
+                                                timeline=timeline)["final_pose_nees"]
+    return out
 
 
 def _fin(x):

@@ -75,6 +75,8 @@ def summarize(name: str, rows: Sequence[Mapping[str, Any]]) -> list[dict]:
                         "median_nees": _stat(np.median, e),
                         "fraction_above_chi2_95": None if not e.size else float(np.mean(e > chi2.ppf(0.95, 6))),
                         "median_final_position_mm": _stat(np.median, _vals(rs, "final_position_error_m", 1e3))})
+    elif name == "honesty":
+        out = _honesty_summary(rows)
     elif name == "speed":
         for (dur, method), rs in sorted(_group(rows, "duration", "method").items(), key=lambda kv: (kv[0][0], kv[0][1])):
             out.append({"duration_s": dur, "method": method, "frames": _stat(np.max, _vals(rs, "frames")),
@@ -86,6 +88,30 @@ def summarize(name: str, rows: Sequence[Mapping[str, Any]]) -> list[dict]:
                         "final_position_mm": _stat(np.median, _vals(rs, "final_position_error_m", 1e3))})
     else:
         raise BenchError(f"unknown campaign {name!r}; choose one of {', '.join(CAMPAIGNS)}")
+    return out
+
+
+def _honesty_summary(rows) -> list[dict]:
+    """Per (profile, rate, method): mean NEES (correlated and white) against the 95 % interval, and the final
+    position errors with the graph's median as a fraction of the SVD baseline's on the same trials."""
+    from ..evaluate import nees_interval
+
+    out = []
+    groups = _group(rows, "noise", "rate", "method")
+    for (noise, rate, method), rs in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        e, w = _vals(rs, "final_pose_nees"), _vals(rs, "final_pose_nees_white")
+        p = _vals(rs, "final_position_error_m", 1e3)
+        svd = _vals(groups.get((noise, rate, "svd"), []), "final_position_error_m", 1e3)
+        lo, hi = nees_interval(len(e)) if e.size else (None, None)
+        out.append({"noise": noise, "rate": rate, "method": method, "trials": len(rs),
+                    "failed": sum(bool(r.get("error")) for r in rs), "mean_nees": _stat(np.mean, e),
+                    "interval_low": lo, "interval_high": hi,
+                    "consistent": None if not e.size else bool(lo <= e.mean() <= hi),
+                    "mean_nees_white": _stat(np.mean, w),
+                    "median_final_position_mm": _stat(np.median, p), "worst_final_position_mm": _stat(np.max, p),
+                    "median_vs_svd": None if not (p.size and svd.size) else float(np.median(p) / np.median(svd)),
+                    "median_em_slow_mm": _stat(np.median, _vals(rs, "em_slow_mm")),
+                    "median_em_wobble_mrad": _stat(np.median, _vals(rs, "em_wobble_mrad"))})
     return out
 
 
@@ -257,6 +283,33 @@ def _plot_nees(axes, result: CampaignResult, rows: list[dict], methods: list[str
     return "Covariance honesty of the final pose"
 
 
+def _plot_honesty(axes, result: CampaignResult, rows: list[dict], methods: list[str]) -> str:
+    """Each group's mean NEES, correlated and white, in its 95 % interval; and the final position errors."""
+    graph = [d for d in result.summary if d["mean_nees"] is not None]
+    labels = []
+    for i, d in enumerate(graph):
+        labels.append(f"{d['noise']}\n{d['rate']:g} Hz")
+        axes[0].errorbar([i], [6.0], yerr=[[6.0 - d["interval_low"]], [d["interval_high"] - 6.0]], fmt="none",
+                         ecolor="gray", capsize=8)
+        axes[0].plot([i], [d["mean_nees"]], "o", color=COLORS.get("graph", "k"), ms=9,
+                     label="correlated (default)" if i == 0 else None)
+        if d.get("mean_nees_white") is not None:
+            axes[0].plot([i], [d["mean_nees_white"]], "x", color="k", ms=9, label="white" if i == 0 else None)
+    axes[0].set_xticks(range(len(labels)), labels)
+    _log_y(axes[0])
+    axes[0].set_ylabel("graph: mean final-pose NEES (gray: 95 % interval)")
+    axes[0].legend()
+    groups = sorted({(r.get("noise"), r.get("rate")) for r in rows}, key=lambda k: tuple(map(str, k)))
+    for m in methods:
+        meds = [np.median(_vals([r for r in rows if (r.get("noise"), r.get("rate")) == g and r["method"] == m],
+                                "final_position_error_m", 1e3) if g else np.nan) for g in groups]
+        axes[1].plot(range(len(groups)), meds, "o-", color=COLORS.get(m, "k"), label=m)
+    axes[1].set_xticks(range(len(groups)), [f"{n}\n{r:g} Hz" for n, r in groups])
+    axes[1].set_ylabel("median final position error [mm]")
+    axes[1].legend()
+    return "Covariance honesty under the measured error model, and accuracy"
+
+
 def _plot_speed(axes, result: CampaignResult, rows: list[dict], methods: list[str]) -> str:
     """Wall time and peak memory against the recording's length."""
     for ax, key, label in ((axes[0], "wall_s", "reconstruction wall time [s]"),
@@ -274,4 +327,5 @@ def _plot_speed(axes, result: CampaignResult, rows: list[dict], methods: list[st
 
 
 #: the figure of each campaign: ``draw(axes, result, rows, methods) -> title``
-_PLOTS = {"paper": _plot_paper, "sweep": _plot_sweep, "nees": _plot_nees, "speed": _plot_speed}
+_PLOTS = {"paper": _plot_paper, "sweep": _plot_sweep, "nees": _plot_nees, "honesty": _plot_honesty,
+          "speed": _plot_speed}

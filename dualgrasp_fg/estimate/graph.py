@@ -473,7 +473,9 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     cov, sigs = covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
     error_model = None
     if params.noise.covariance == "correlated":
+        white = cov[-1].copy()
         cov[-1], error_model = correlated_final_covariance(rec, timeline, prob, res, solve.rejected, params, filled)
+        error_model["white_final_covariance"] = white.tolist()
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e, *_ = core.sighting_residuals(prob, res.state)
