@@ -163,11 +163,11 @@ def campaign(name: str, quick: bool = False) -> Campaign:
                         tuple(trials), quick=quick)
     if name == "honesty":
         n = 4 if quick else 50
-        rates = (30.0,) if quick else (120.0, 480.0)
+        h_rates: tuple[float, ...] = (30.0,) if quick else (120.0, 480.0)
         n480 = n if quick else 25
         trials = []
         for noise in ("default", "measured"):
-            for rate in rates:
+            for rate in h_rates:
                 base = dict(campaign="honesty", object="bottle", grasps=10, rate=rate, noise=noise, methods=methods)
                 trials += _trials(base, seed=list(range(2000, 2000 + (n if rate <= 120 else n480))))
         return Campaign("honesty", "Covariance honesty and accuracy under the errors measured from each recording",
