@@ -95,14 +95,32 @@ def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None):
     rows = np.array([pos[int(f)] for f in fr], dtype=np.int64)
     src[rows, prob.s_slot[sel]] = st.P[prob.s_var[sel]]
     dst[rows, prob.s_slot[sel]] = prob.s_z[sel]
-    T, ok = rigid_fit_batch(src, dst)
+    T, status = rigid_fit_batch(src, dst)
+    # a fit of three diodes turns freely about their plane's in-plane axes at the diodes' noise: four or more
+    ok = (np.asarray(status) == FIT_OK) & (np.isfinite(src[..., 0]).sum(axis=1) >= 4)
     q = src - np.nanmean(src, axis=1, keepdims=True)
     q = np.nan_to_num(q)
     M = np.einsum("nki,nkj->nij", q, q)
     M = np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - M
     with np.errstate(all="ignore"):
         tr = np.trace(np.linalg.pinv(M), axis1=1, axis2=2)
-    return T, np.asarray(ok) == FIT_OK, tr
+    return T, ok, tr
+
+
+def _robust_centred(series: list[np.ndarray], n_mads: float = 5.0) -> np.ndarray:
+    """The handovers' relative rotations ``[n_k, 3]`` about each handover's own mean, concatenated, with samples
+    beyond ``n_mads`` robust sigmas (1.4826 MAD, per component over all handovers) left out (NaN): a fit thrown
+    by a mislabelled or reflected diode is not the hands' wobble."""
+    r = np.concatenate([x - np.nanmedian(x, axis=0) for x in series])
+    mad = 1.4826 * np.nanmedian(np.abs(r - np.nanmedian(r, axis=0)), axis=0)
+    bad = np.any(np.abs(r - np.nanmedian(r, axis=0)) > n_mads * np.maximum(mad, 1e-12), axis=1)
+    out = []
+    start = 0
+    for x in series:
+        y = np.where(bad[start:start + len(x), None], np.nan, x)
+        out.append(y - np.nanmean(y, axis=0))
+        start += len(x)
+    return np.concatenate(out)
 
 
 def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frames: int = 8):
@@ -125,11 +143,17 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
         Tb, okb, trb = _hand_fits(prob, st, gb, both, rejected)
         rel = np.linalg.inv(Ta) @ Tb
         w = so3_log(rel[:, :3, :3])
-        w[~(oka & okb)] = np.nan
+        ok = oka & okb
+        if ok.sum() < min_frames:
+            continue
+        w[~ok] = np.nan
         series.append(w)
         lengths.append(both.size)
-        diode_var.append(np.nanmean(tra + trb))
-    r = np.concatenate([s - np.nanmean(s, axis=0) for s in series])
+        diode_var.append(float(np.mean((tra + trb)[ok])))
+    if not series:
+        return math.nan, math.nan, ["no handover with four diodes of each hand in enough frames: the wobble cannot "
+                                    "be measured"]
+    r = _robust_centred(series)
     starts = np.cumsum([0] + lengths)
     segs = list(zip(starts[:-1], starts[1:]))
     kept = np.concatenate([np.full((n, 3), 1.0 - 1.0 / n) for n in lengths])

@@ -1,0 +1,131 @@
+"""The final pose's covariance under correlated errors (estimate/_graph_sandwich.py) and the error model measured
+from the recording (estimate/_graph_errors.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from dualgrasp_fg import geometry as lie
+from dualgrasp_fg.errors import EstimationError
+from dualgrasp_fg.estimate import _graph_core as core
+from dualgrasp_fg.estimate import graph as graph_mod
+from dualgrasp_fg.estimate._graph_sandwich import _responses, _toeplitz_sum, final_influence
+from dualgrasp_fg.estimate.graph import ErrorModel, GraphParams, NoiseParams, estimate_graph
+
+from .test_graph import OFFSETS, synthetic
+
+
+def test_toeplitz_sum_is_the_double_sum():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(40, 2, 6, 3))
+    X[5:9] = 0.0  # a gap: unseen frames contribute nothing but keep their place in time
+    phi = 0.8
+    n = X.shape[0]
+    K = phi ** np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
+    brute = np.einsum("ij,ikpa,jkqa->pq", K, X, X)
+    np.testing.assert_allclose(_toeplitz_sum(X, phi), brute, rtol=1e-10, atol=1e-10)
+
+
+def _solved(seed=3, sigma=1e-3):
+    rec, tl, truth = synthetic(seed=seed, rate=40.0, duration=3.0, n_grasps=2, sigma=sigma)
+    params = GraphParams(noise=NoiseParams(sigma=sigma, outlier_gate=None, robust_k=None, covariance="white"))
+    prob, st = graph_mod._setup(rec, tl, params, None, None, {})
+    res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
+    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
+    return rec, tl, truth, params, prob, res, fact
+
+
+def test_influence_predicts_how_the_final_pose_moves_with_the_sightings():
+    """``X_s = w u_s^T R_s^T`` is the linear response of the final pose to each sighting's error: re-solving with
+    every sighting moved by a small random ``n`` moves the final pose by ``sum_s X_s n_s``. (Exactly so where the
+    residuals are small: the Gauss-Newton information leaves out the residuals' second-order terms, which at 1 mm
+    of noise change the response by several per cent.)"""
+    rec, tl, truth, params, prob, res, fact = _solved(sigma=1e-6)
+    Gx, Gy = final_influence(prob, res.lin, fact)
+    u, w, _ = _responses(prob, res.state, Gx, Gy, None)
+    R = res.state.T[prob.fg_i[prob.s_fg], :3, :3]
+    X = w[:, None, None] * np.einsum("sai,sba->sib", u, R)
+    n = np.random.default_rng(1).normal(size=prob.s_z.shape) * 1e-7
+    prob2 = dataclasses.replace(prob, s_z=prob.s_z + n)
+    res2 = graph_mod._gauss_newton(prob2, res.state, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
+    moved = lie.se3_log(lie.pose_between(res.state.T[-1], res2.state.T[-1]))
+    predicted = np.einsum("sia,sa->i", X, n)
+    assert np.linalg.norm(moved) > 1e-8
+    np.testing.assert_allclose(moved, predicted, rtol=2e-3, atol=1e-11)
+    # and G's final block is the white model's marginal covariance
+    np.testing.assert_allclose(Gx[-1], core.reduced_marginal(fact, fact.red_index[prob.N - 1] + np.arange(6)),
+                               rtol=1e-9, atol=1e-15)
+
+
+def test_white_errors_give_back_the_graphs_own_covariance():
+    rec, tl, truth = synthetic(seed=4, rate=40.0, duration=3.0, n_grasps=3, sigma=1e-3)
+    base = NoiseParams(sigma=1e-3, outlier_gate=None, robust_k=None)
+    m_white = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, covariance="white")))
+    told = dataclasses.replace(base, errors=ErrorModel(white=1e-3))
+    m_told = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=told))
+    np.testing.assert_allclose(m_told.final_covariance, m_white.final_covariance, rtol=1e-6, atol=1e-16)
+    assert m_told.meta["error_model"]["source"] == "told"
+    # a slow part and a wobble only add uncertainty
+    slow = dataclasses.replace(base, errors=ErrorModel(white=1e-3, slow=1e-3, tau=1.0, wobble=0.01, wobble_tau=0.5))
+    m_slow = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=slow))
+    assert np.all(np.linalg.eigvalsh(m_slow.final_covariance - m_white.final_covariance) > -1e-14)
+    assert np.trace(m_slow.final_covariance) > 3 * np.trace(m_white.final_covariance)
+
+
+def test_parameters_are_checked():
+    with pytest.raises(EstimationError, match="covariance"):
+        NoiseParams(covariance="diagonal")
+    with pytest.raises(EstimationError, match="ErrorModel.white"):
+        ErrorModel(white=0.0)
+    with pytest.raises(EstimationError, match="ErrorModel.tau"):
+        ErrorModel(white=1e-4, slow=1e-4, tau=-1.0)
+    assert NoiseParams(errors={"white": 1e-4}).errors == ErrorModel(white=1e-4)
+    assert GraphParams().with_(covariance="white").noise.covariance == "white"
+
+
+@pytest.fixture(scope="module")
+def default_trials():
+    """Five simulated demonstrations with the default profile's errors (white + slowly varying diode error, the
+    hands' wobble, outliers, FSR noise): the graph with nothing told, both covariances of each solve."""
+    from drivers.sim import simulate
+    from dualgrasp_fg.evaluate import evaluate
+    from dualgrasp_fg.pipeline import reconstruct
+
+    out = []
+    for seed in range(3000, 3005):
+        rec = simulate("bottle", seed=seed, rate=60.0, grasps=8, noise="default")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = reconstruct(rec, "graph", features=False)
+        m = evaluate(r.model, rec, timeline=r.timeline)
+        em = r.model.meta["error_model"]
+        cov = np.array(r.model.covariance, copy=True)
+        cov[-1] = em["white_final_covariance"]
+        white = evaluate(dataclasses.replace(r.model, covariance=cov), rec, timeline=r.timeline)["final_pose_nees"]
+        out.append((m["final_pose_nees"], white, em))
+    return out
+
+
+def test_the_measured_error_model_is_the_simulated_one(default_trials):
+    """The default profile: diodes 0.4 mm white and 0.4 mm slow (tau 1 s), wobble 0.8 mm at the back of the hand
+    (about 7.6 mrad). Measured from each recording alone: within 25 % (diodes) and a factor 2 (wobble)."""
+    white = np.median([em["white_m"] for _, _, em in default_trials])
+    slow = np.median([em["slow_m"] for _, _, em in default_trials])
+    wobble = np.median([em["wobble_rad"] for _, _, em in default_trials])
+    assert white == pytest.approx(4e-4, rel=0.25)
+    assert slow == pytest.approx(4e-4, rel=0.25)
+    assert 0.0038 < wobble < 0.0152
+    assert all(em["source"] == "measured" and em["wobble_in_covariance"] for _, _, em in default_trials)
+
+
+def test_the_correlated_covariance_is_honest_where_the_white_one_is_not(default_trials):
+    """Five trials cannot pin a mean NEES down (its 95 % interval for 5 honest trials is 3.3-9.6); they do show the
+    difference: the white model's NEES is several times the chi-square's, the correlated one's is not."""
+    corr = np.array([c for c, _, _ in default_trials])
+    white = np.array([w for _, w, _ in default_trials])
+    assert corr.mean() < 12.0, corr
+    assert white.mean() > 3 * corr.mean(), (white, corr)
