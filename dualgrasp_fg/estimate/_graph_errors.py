@@ -21,7 +21,7 @@ import numpy as np
 
 from ..geometry import FIT_OK, rigid_fit_batch, so3_log
 from ..layout import BACK1, BACK2, BACK3, RIGID_ROLES
-from ..noise.model import autocovariance, fit_white_ar1_segments
+from ..noise.model import _segment_designs, autocovariance
 from ..noise.sets import frame_interval, measure_set, set_lag_sums
 from . import _graph_core as core
 from ._graph_params import ErrorModel
@@ -161,19 +161,41 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     dt = frame_interval(prob.t)
     sums = set_lag_sums(r[:, None, :], proj, dt, None, segs)
     acov, pairs = autocovariance(sums)
-    fig = fit_white_ar1_segments(acov, pairs, dt, lengths)
-    if not np.isfinite(fig.slow_sigma_m):
+    if pairs.size < 2 or pairs[1] == 0 or not np.all(np.isfinite(acov[:2])):
         return math.nan, math.nan, ["the handovers' relative rotation could not be fitted"]
-    # a slow part must stand out at lag 1 by three standard errors, and last longer than two frames; else what
-    # varies between the hands is the diodes' white error alone
-    if (fig.slow_sigma_m <= 0 or not np.isfinite(fig.tau_s) or fig.tau_s < 2 * dt or pairs.size < 2
-            or acov[1] < 3.0 * acov[0] / math.sqrt(max(pairs[1], 1))):
+    # the diodes' slow error puts slow^2 tr((sum [q]x^T [q]x)^-1) per hand into the three components' sum
+    diode = (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var)) / 3.0
+    a2, tau_w = _fit_wobble(acov, dt, lengths, diode, tau_b if np.isfinite(tau_b) else 1.0)
+    # a slow part must stand out at lag 1 by three standard errors; else what varies between the hands is the
+    # diodes' error alone
+    if a2 <= 0 or acov[1] < 3.0 * acov[0] / math.sqrt(pairs[1]):
         return 0.0, math.nan, []
-    # per component; the wobble puts 2 A^2 into the sum of the three components, the diodes' slow error
-    # slow^2 tr((sum [q]x^T [q]x)^-1) per hand
-    total = 3.0 * fig.slow_sigma_m**2 - (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var))
-    amp = math.sqrt(max(total, 0.0) / 2.0)
-    return amp, float(fig.tau_s) if np.isfinite(fig.tau_s) else math.nan, []
+    # the wobble of both hands: 2 A^2 in the three components' sum
+    return math.sqrt(3.0 * a2 / 2.0), tau_w, []
+
+
+def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> tuple[float, float]:
+    """``(A_c^2, tau)``: per component, the variance and time constant of the slow part the diodes' own slow error
+    (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
+    autocovariance about each handover's mean (the mean removal modelled, :func:`_segment_designs`); ``tau`` is
+    searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
+    extrapolated from too little)."""
+    n_lags = int(min(len(acov) - 1, max(1, np.median(lengths) // 2)))
+    y = acov[: n_lags + 1]
+    _, designs = _segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
+    grid_b, _ = _segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
+    ib = int(np.argmin(np.abs(np.log(grid_b / tau_b))))
+    y = y - diode * designs[ib][:, 1]
+    best = (np.inf, 0.0, math.nan)
+    for tau, G in zip(grid_b, designs):
+        if tau < 2 * dt or tau > max(lengths) * dt:
+            continue
+        x, *_ = np.linalg.lstsq(G, y, rcond=None)
+        x = np.maximum(x, 0.0)
+        cost = float(np.sum((y - G @ x) ** 2))
+        if cost < best[0]:
+            best = (cost, float(x[1]), float(tau))
+    return best[1], best[2]
 
 
 def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fallback_sigma: float = 4e-4):
