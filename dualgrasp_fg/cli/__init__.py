@@ -18,7 +18,7 @@ from ..errors import DualgraspError
 from ._common import Terminated, install_handlers, raise_on_sigterm, restore_handlers
 
 #: subcommands in the order ``--help`` lists them (each a module of this package)
-COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "export", "compare", "bench", "record", "replay", "live")
+COMMANDS = ("demo", "simulate", "reconstruct", "info", "noise", "evaluate", "export", "compare", "bench", "batch", "record", "replay", "live")
 
 
 class OneLineParser(argparse.ArgumentParser):
