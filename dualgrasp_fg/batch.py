@@ -20,7 +20,8 @@ Where the work runs: ``client=None`` runs the recordings one after the other in 
 the core is needed); a ``distributed.Client`` (Dask, the ``bench`` extra: ``pip install
 'dualgrasp_fg[bench]'``) spreads them over its workers, which must see the same files (paths are resolved to
 absolute ones first). A worker process that dies (e.g. out of memory on a long graph solve) fails only its
-recording.
+recording. The warnings count needs Python's warnings machinery, which is one per process: threads of one
+process (a ``processes=False`` cluster) take turns reconstructing, so use worker processes for speed.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ import numpy as np
 from .errors import DualgraspError
 
 __all__ = ["BATCH_EXTRA", "MODEL_NAME", "SUMMARY_NAME", "SUMMARY_COLUMNS", "STATUSES", "BatchError",
-           "BatchResult", "find_recordings", "output_folders", "reconstruct_one", "reconstruct_many",
+           "BatchResult", "find_recordings", "output_folders", "prepare_out_folder", "reconstruct_one", "reconstruct_many",
            "summary_text", "count_statuses", "local_client", "connect"]
 
 #: what to install for the Dask runners
@@ -147,6 +148,7 @@ def find_recordings(sources: str | Path | Iterable[str | Path], *, exclude: str 
     known = set(reader_extensions())
     skip = Path(exclude).resolve() if exclude is not None else None
     found: dict[Path, None] = {}
+    inside = 0
     for item in items:
         p = Path(item)
         if p.is_dir():
@@ -162,6 +164,11 @@ def find_recordings(sources: str | Path | Iterable[str | Path], *, exclude: str 
             r = f.resolve()
             if skip is None or not r.is_relative_to(skip):
                 found[r] = None
+            else:
+                inside += 1
+    if not found and inside:
+        raise BatchError(f"every file found in {', '.join(str(i) for i in items)} lies inside the output folder "
+                         f"{skip}; choose an --out outside the recordings' folder")
     if not found:
         raise BatchError(f"no recordings in {', '.join(str(i) for i in items)} (extensions read: "
                          f"{', '.join(sorted(known))}); give a folder of recordings or a glob")
@@ -328,10 +335,12 @@ def reconstruct_one(recording: str | Path, folder: str | Path, method: str = "gr
 
 
 # -- many recordings --------------------------------------------------------------------------------------
-def _prepare_out(out: Path) -> None:
-    """``out`` as a writable folder (created if missing; its parent must exist)."""
+def prepare_out_folder(out: str | Path) -> Path:
+    """``out`` as a writable folder (created if missing; its parent must exist); a :class:`BatchError` if it
+    cannot be one."""
     import os
 
+    out = Path(out)
     if out.exists() and not out.is_dir():
         raise BatchError(f"--out {out}: is a file, not a folder; choose another --out")
     if not out.exists():
@@ -344,6 +353,7 @@ def _prepare_out(out: Path) -> None:
             raise BatchError(f"--out {out}: cannot create the folder ({exc.strerror}); choose another --out") from None
     if not os.access(out, os.W_OK | os.X_OK):
         raise BatchError(f"--out {out}: the folder is not writable; choose another --out")
+    return out
 
 
 def _run(tasks: list[tuple[Path, Path]], run_one: Callable[[Path, Path], BatchResult], client,
@@ -414,7 +424,7 @@ def reconstruct_many(recordings: str | Path | Iterable[str | Path], out: str | P
     out = Path(out).resolve()
     found = find_recordings(recordings, exclude=out)
     folders = output_folders(found, out)
-    _prepare_out(out)
+    prepare_out_folder(out)
     tasks = list(folders.items())
     run_one = partial(_task, method=method, layout=None if layout is None else str(Path(layout).resolve()),
                       force=force, estimator_params=estimator_params)

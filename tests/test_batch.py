@@ -167,8 +167,11 @@ def test_finding_recordings(lab, tmp_path):
     assert find_recordings([str(lab / "bottle_0*.h5"), lab / "bottle_01.h5"]) == [
         (lab / f"bottle_{s:02d}.h5").resolve() for s in range(10)]  # each once
     assert find_recordings(str(lab / "*.txt")) == [(lab / "notes.txt").resolve()]  # a pattern takes what it names
-    with pytest.raises(BatchError, match="no recordings in"):
+    with pytest.raises(BatchError, match="lies inside the output folder"):
         find_recordings(lab, exclude=lab)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BatchError, match="no recordings in .*empty"):
+        find_recordings(tmp_path / "empty")
     with pytest.raises(BatchError, match="no such folder or file, and no file matches"):
         find_recordings(tmp_path / "nowhere*.c3d")
     (tmp_path / "a").mkdir()
@@ -229,3 +232,24 @@ def test_without_dask_batch_says_what_to_install_and_serial_still_works(lab, tmp
     assert r.stderr.strip().count("\n") == 0 and "pip install 'dualgrasp_fg[bench]'" in r.stderr, r.stderr
     assert (tmp_path / "out" / "bottle_09" / "MODEL.json").is_file()
     assert batch.count_statuses([]) == {"ok": 0, "skipped": 0, "failed": 0}
+
+
+def _dying_task(recording, folder, **kw):
+    if Path(recording).stem == "bottle_11":
+        raise MemoryError("the worker ran out of memory")  # stands for a worker that died with the task
+    return batch.reconstruct_one(recording, folder, kw["method"])
+
+
+def test_a_task_that_dies_on_its_worker_fails_only_its_recording(lab, tmp_path, monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    src = tmp_path / "recs"
+    src.mkdir()
+    for s in (10, 11):
+        shutil.copy(lab / f"bottle_{s:02d}.h5", src)
+    monkeypatch.setattr(batch, "_task", _dying_task)
+    with distributed.Client(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                            silence_logs=40) as client:
+        ok, dead = reconstruct_many(src, tmp_path / "out", method="svd", client=client)
+    assert ok.status == "ok" and dead.status == "failed" and dead.recording.endswith("bottle_11.h5")
+    assert dead.error.startswith("the Dask task failed: internal error: MemoryError: the worker ran out of memory")
+    assert [r["status"] for r in _summary(tmp_path / "out")] == ["ok", "failed"]

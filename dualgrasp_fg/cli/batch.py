@@ -77,6 +77,7 @@ def run(args) -> int:
     out = Path(args.out)
     found = batch.find_recordings(args.sources, exclude=out.resolve())  # before the cluster starts
     batch.output_folders(found, out)
+    batch.prepare_out_folder(out)
     show = not args.quiet and sys.stderr.isatty()
 
     def report(r: batch.BatchResult) -> None:
