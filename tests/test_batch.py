@@ -192,7 +192,8 @@ def test_the_command_line(lab, tmp_path, capsys):
     shutil.copy(lab / "bottle_08.h5", src)
     shutil.copy(lab / "broken.h5", src)
     out = tmp_path / "out"
-    assert main(["batch", str(src), "--method", "svd", "--out", str(out), "--serial", "--quiet"]) == 1
+    # the command's own local cluster: two worker processes (the recordings' paths and the task travel to them)
+    assert main(["batch", str(src), "--method", "svd", "--out", str(out), "--workers", "2", "--quiet"]) == 1
     cap = capsys.readouterr()
     failed = [line for line in cap.err.splitlines() if line.startswith("failed: ")]
     assert len(failed) == 1 and "broken.h5: not a readable HDF5 file" in failed[0]
