@@ -201,6 +201,12 @@ def test_the_command_line(lab, tmp_path, capsys):
     assert "2 recordings: 1 reconstructed, 0 skipped (finished earlier), 1 failed" in cap.out
     assert main(["batch", str(src / "bottle_*.h5"), "--method", "svd", "--out", str(out), "--serial"]) == 0
     assert "1 recordings: 0 reconstructed, 1 skipped" in capsys.readouterr().out
+    # the same model as `dualgrasp reconstruct` writes (one pipeline), with the batch's warnings beside
+    single = tmp_path / "single.json"
+    assert main(["reconstruct", str(src / "bottle_08.h5"), "--method", "svd", "--out", str(single), "--quiet"]) == 0
+    a, b = load_model(single), load_model(out / "bottle_08" / "MODEL.json")
+    assert (a.world_T_object == b.world_T_object).all() and len(a.grasps) == len(b.grasps)
+    assert a.meta["recording_fingerprint"] == b.meta["recording_fingerprint"] and "batch_warnings" in b.meta
     for argv in (["--serial", "--scheduler", "tcp://127.0.0.1:1"], ["--serial", "--workers", "2"],
                  ["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"]):
         with pytest.raises(SystemExit) as e:
