@@ -37,11 +37,14 @@ import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .errors import DualgraspError
+
+if TYPE_CHECKING:
+    from .layout import GloveLayout
 
 __all__ = ["BATCH_EXTRA", "MODEL_NAME", "SUMMARY_NAME", "SUMMARY_COLUMNS", "STATUSES", "BatchError",
            "BatchResult", "find_recordings", "output_folders", "prepare_out_folder", "reconstruct_one", "reconstruct_many",
@@ -282,7 +285,7 @@ def _num(x) -> float | None:
 
 
 def reconstruct_one(recording: str | Path, folder: str | Path, method: str = "graph", *,
-                    layout: str | Path | None = None, force: bool = False,
+                    layout: str | Path | GloveLayout | None = None, force: bool = False,
                     estimator_params=None) -> BatchResult:
     """Reconstruct one recording into ``folder/MODEL.json`` unless a finished model is there; never raises.
 
@@ -298,8 +301,8 @@ def reconstruct_one(recording: str | Path, folder: str | Path, method: str = "gr
         The recording's own output folder (created if missing; its parent must exist).
     method : str
         ``"svd"`` or ``"graph"``.
-    layout : path, optional
-        A LAYOUT.toml for every recording.
+    layout : path or GloveLayout, optional
+        A LAYOUT.toml (or a loaded layout) for every recording.
     force : bool
         Reconstruct (and replace the model) even where a model is there.
     estimator_params : optional
@@ -382,7 +385,7 @@ def _run(tasks: list[tuple[Path, Path]], run_one: Callable[[Path, Path], BatchRe
 
 
 def reconstruct_many(recordings: str | Path | Iterable[str | Path], out: str | Path, method: str = "graph",
-                     client=None, *, layout: str | Path | None = None, force: bool = False,
+                     client=None, *, layout: str | Path | GloveLayout | None = None, force: bool = False,
                      estimator_params=None, progress: bool = False,
                      on_result: Callable[[BatchResult], None] | None = None) -> list[BatchResult]:
     """Reconstruct every recording into ``out/<stem>/MODEL.json`` and write ``out/summary.csv``.
@@ -414,6 +417,8 @@ def reconstruct_many(recordings: str | Path | Iterable[str | Path], out: str | P
     BatchError
         Before any work: an unknown method, no recordings, two recordings for one folder, an output folder
         that cannot be used. A recording's own failure is its result, never an exception.
+    LayoutError
+        Before any work: a ``layout`` file that cannot be read.
     """
     from functools import partial
 
@@ -426,7 +431,11 @@ def reconstruct_many(recordings: str | Path | Iterable[str | Path], out: str | P
     folders = output_folders(found, out)
     prepare_out_folder(out)
     tasks = list(folders.items())
-    run_one = partial(_task, method=method, layout=None if layout is None else str(Path(layout).resolve()),
+    if isinstance(layout, (str, Path)):  # read once, before any work: a bad file is one error, not one per recording
+        from .layout import load_layout
+
+        layout = load_layout(Path(layout))
+    run_one = partial(_task, method=method, layout=layout,
                       force=force, estimator_params=estimator_params)
     results: list[BatchResult | None] = [None] * len(tasks)
     with _bar(len(tasks), method, progress) as bar:

@@ -214,6 +214,9 @@ def test_the_command_line(lab, tmp_path, capsys):
         assert e.value.code == 2
     assert main(["batch", str(tmp_path / "none*.h5"), "--method", "svd", "--out", str(out), "--serial"]) == 1
     assert "no file matches it" in capsys.readouterr().err
+    assert main(["batch", str(src), "--method", "svd", "--out", str(out), "--layout", str(tmp_path / "L.toml")]) == 1
+    err = capsys.readouterr().err
+    assert "L.toml: layout file not found" in err and "dask:" not in err  # before any cluster or work
 
 
 _NO_DASK = "import sys; sys.modules['dask'] = None; sys.modules['distributed'] = None\n"

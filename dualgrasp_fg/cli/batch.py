@@ -78,6 +78,11 @@ def run(args) -> int:
     found = batch.find_recordings(args.sources, exclude=out.resolve())  # before the cluster starts
     batch.output_folders(found, out)
     batch.prepare_out_folder(out)
+    layout = None
+    if args.layout:  # read once, before the cluster starts
+        from ..layout import load_layout
+
+        layout = load_layout(args.layout)
     show = not args.quiet and sys.stderr.isatty()
 
     def report(r: batch.BatchResult) -> None:
@@ -89,7 +94,7 @@ def run(args) -> int:
         if client is not None and not args.quiet:
             print(f"dask: {client.scheduler.address}, {len(client.scheduler_info().get('workers', {}))} workers; "
                   f"{len(found)} recordings", file=sys.stderr)
-        results = batch.reconstruct_many(found, out, args.method, client, layout=args.layout, force=args.force,
+        results = batch.reconstruct_many(found, out, args.method, client, layout=layout, force=args.force,
                                          progress=show, on_result=report)
     n = batch.count_statuses(results)
     print(f"{len(results)} recordings: {n['ok']} reconstructed, {n['skipped']} skipped (finished earlier), "
