@@ -69,6 +69,9 @@ def test_white_errors_give_back_the_graphs_own_covariance():
     m_told = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=told))
     np.testing.assert_allclose(m_told.final_covariance, m_white.final_covariance, rtol=1e-6, atol=1e-16)
     assert m_told.meta["error_model"]["source"] == "told"
+    # the white covariance the correlated one replaced is kept, in the model's own (unshifted) object frame
+    np.testing.assert_allclose(m_told.meta["error_model"]["white_final_covariance"], m_white.final_covariance,
+                               rtol=1e-9, atol=1e-18)
     # a slow part and a wobble only add uncertainty
     slow = dataclasses.replace(base, errors=ErrorModel(white=1e-3, slow=1e-3, tau=1.0, wobble=0.01, wobble_tau=0.5))
     m_slow = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=slow))

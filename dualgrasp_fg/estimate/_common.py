@@ -268,6 +268,12 @@ def shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
         A = np.eye(6)
         A[3:, :3] = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
         cov = A @ np.asarray(cov) @ A.T
+    meta = model.meta
+    em = (meta or {}).get("error_model")
+    if cov is not None and em and em.get("white_final_covariance") is not None:
+        # the white-noise final covariance the correlated one replaced moves with it
+        white = A @ np.asarray(em["white_final_covariance"], dtype=float) @ A.T
+        meta = {**meta, "error_model": {**em, "white_final_covariance": white.tolist()}}
     grasps = tuple(dataclasses.replace(g, diodes_object=np.asarray(g.diodes_object) + w,
                                        contacts=np.asarray(g.contacts) + w) for g in model.grasps)
-    return dataclasses.replace(model, world_T_object=poses, covariance=cov, grasps=grasps)
+    return dataclasses.replace(model, world_T_object=poses, covariance=cov, grasps=grasps, meta=meta)
