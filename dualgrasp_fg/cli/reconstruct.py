@@ -208,6 +208,12 @@ def _summary_lines(args, out: Path, result) -> list[str]:
         f"estimator {model.solver.seconds:.2f} s, pipeline {float(model.meta.get('pipeline_seconds', float('nan'))):.2f} s"
         + (f"; {carried} frames carried (too few diodes)" if carried else ""),
     ]
+    em = (model.meta or {}).get("error_model")
+    if em:
+        lines.append(f"errors ({em['source']}): diodes white {1e3 * em['white_m']:.3f} mm, slow "
+                     f"{1e3 * em['slow_m']:.3f} mm (tau {em['tau_s']:.2f} s), hand wobble {1e3 * em['wobble_rad']:.1f} "
+                     f"mrad (tau {em['wobble_tau_s']:.2f} s), in the final pose's covariance")
+        lines += [f"errors: {n}" for n in em.get("notes") or ()]
     for problem in result.timeline.problems:
         lines.append(f"timeline: {problem}")
     for note in (result.calibration.notes if result.calibration is not None else ()):
