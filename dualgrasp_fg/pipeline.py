@@ -28,8 +28,11 @@ METHODS = ("svd", "graph")
 
 #: named estimator variants beside :data:`METHODS` (for ``dualgrasp compare --methods`` and the benchmark
 #: campaigns): name -> (method, fields of its params). ``graph+drift``: the graph with the hand-wobble knots
-#: (``GraphParams.drift``, off by default). The fields are :meth:`GraphParams.with_`'s flat names.
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True})}
+#: (``GraphParams.drift``, off by default); ``graph+white``: the graph whose final covariance is its own inverse
+#: information (every sighting independent) rather than the one under the measured, correlated errors. The
+#: fields are :meth:`GraphParams.with_`'s flat names.
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True}),
+                                                   "graph+white": ("graph", {"covariance": "white"})}
 
 
 def method_and_params(name: str):
