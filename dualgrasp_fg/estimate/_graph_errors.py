@@ -36,28 +36,35 @@ def _trimmed(a: int, b: int, t: np.ndarray, trim_s: float) -> tuple[int, int]:
     return int(np.searchsorted(t, ta)), int(np.searchsorted(t, tb, side="right"))
 
 
-def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3):
+def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: float = 120.0):
     """``(white, slow, tau, notes)`` [m, m, s] of the diodes' own error, pooled over both hands: from the gloves'
     back-of-hand sets (rigid on the glove whatever the fingers do) where the layout has them and they hold
     together, else from each hand's rigid diodes inside its grasps (trimmed by ``trim_s`` at both ends, where the
-    fingers still settle). NaN where neither can be measured."""
+    fingers still settle). NaN where neither can be measured.
+
+    Above ``max_rate`` Hz every k-th frame is used: the figures are per sample and per second, the same at any
+    sampling of a white plus Gauss-Markov process, and a fifth of a second of correlation time is still many
+    samples at 120 Hz."""
+    stride = max(1, int(round(1.0 / (frame_interval(rec.t) * max_rate))))
     x_all = np.array(rec.diodes, dtype=float)
     if filled is not None:
         x_all[np.asarray(filled, bool)] = np.nan
+    x_all, t = x_all[::stride], np.asarray(rec.t)[::stride]
     notes: list[str] = []
     acc = []
     for h, roles in _back_roles(rec):
-        s = measure_set(f"hand {h} back", rec.t, x_all[:, h, roles], [str(r) for r in roles], "glove")
+        s = measure_set(f"hand {h} back", t, x_all[:, h, roles], [str(r) for r in roles], "glove")
         if s.figures is not None and s.rigid and np.isfinite(s.figures.white_sigma_m):
             acc.append(s.figures)
     if not acc:
         for h in range(2):
-            segments = [_trimmed(g.start, g.end, rec.t, trim_s) for g in timeline.grasps if g.hand == h]
+            segments = [_trimmed(-(-g.start // stride), -(-g.end // stride), t, trim_s)
+                        for g in timeline.grasps if g.hand == h]
             segments = [sg for sg in segments if sg[1] - sg[0] >= 10]
             roles = [r for r in RIGID_ROLES if np.isfinite(x_all[:, h, r, 0]).any()]
             if not segments or len(roles) < 3:
                 continue
-            s = measure_set(f"hand {h} grasps", rec.t, x_all[:, h, roles], [str(r) for r in roles], "grasp",
+            s = measure_set(f"hand {h} grasps", t, x_all[:, h, roles], [str(r) for r in roles], "grasp",
                             segments=segments)
             if s.figures is not None and np.isfinite(s.figures.white_sigma_m):
                 acc.append(s.figures)

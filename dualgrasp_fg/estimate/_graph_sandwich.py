@@ -73,10 +73,15 @@ def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected):
 
 def _toeplitz_sum(X: np.ndarray, phi: float) -> np.ndarray:
     """``sum_ij phi^|i-j| X_i X_j^T`` over axis 0 of ``X`` ``[n, ..., 6, a]`` (summed over the rest and ``a``)."""
-    X = X.reshape(X.shape[0], -1, *X.shape[-2:])
     F = lfilter([1.0], [1.0, -phi], X, axis=0)
-    A = np.einsum("nkia,nkja->ij", X, F)
-    return A + A.T - np.einsum("nkia,nkja->ij", X, X)
+    Xm, Fm = _rows(X), _rows(F)
+    A = Xm @ Fm.T
+    return A + A.T - Xm @ Xm.T
+
+
+def _rows(X: np.ndarray) -> np.ndarray:
+    """``[6, rest]``: the 6-row axis of ``X`` ``[..., 6, a]`` first, everything else flattened (sums by BLAS)."""
+    return np.moveaxis(X, -2, 0).reshape(X.shape[-2], -1)
 
 
 def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) -> np.ndarray:
@@ -86,11 +91,13 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
     P_model = Gx[N - 1]
     u, w, blk = _responses(prob, st, Gx, Gy, rejected)
     # the model's own sightings term G^T H_sight G, replaced by the errors' true one
-    cov = P_model - np.einsum("s,sai,saj->ij", w, u, u)
+    Um = _rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2))
+    cov = P_model - Um @ Um.T
     fr = prob.fg_i[prob.s_fg]
     R = st.T[fr, :3, :3]
     X = w[:, None, None] * np.einsum("sai,sba->sib", u, R)       # [S, 6, 3]: world error -> final pose
-    cov += model.white**2 * np.einsum("sia,sja->ij", X, X)
+    Xm = _rows(X)
+    cov += model.white**2 * (Xm @ Xm.T)
     dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
     if model.slow > 0:
         track = prob.grasp_hand[prob.fg_g[prob.s_fg]] * core.N_SLOTS + prob.s_slot
