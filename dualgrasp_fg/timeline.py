@@ -34,13 +34,15 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class HandGrasp:
-    """One G^One state. ``fingers``: fingers in contact for most of the grasp (the atom, eq. 5)."""
+    """One G^One state. ``fingers``: fingers in contact for most of the grasp (the atom, eq. 5); ``confidence``:
+    in [0, 1] where the source grades its grasps (the kinematic timeline), else None (FSR, file, truth)."""
 
     index: int
     hand: int
     start: int
     end: int
     fingers: tuple[str, ...]
+    confidence: float | None = None
 
     @property
     def hand_name(self) -> str:
