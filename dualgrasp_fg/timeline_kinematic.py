@@ -447,7 +447,6 @@ def kinematic_timeline(rec, params: KinematicParams | None = None) -> Timeline:
         raise TimelineError(f"kinematic_timeline: expected a Recording, got {type(rec).__name__}")
     src = f"recording {rec.meta.get('source', '')}".rstrip() if hasattr(rec, "meta") else "recording"
     _require_diodes(rec, src)
-    times = np.asarray(rec.t, float)
     rate = rec.rate
     sig = kinematic_signals(rec, p)
     carried = _carried_runs(rec, sig, p)
