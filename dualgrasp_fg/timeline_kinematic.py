@@ -345,17 +345,16 @@ def _rigid_fraction(sig: KinematicSignals, a: _Run, b: _Run, p: KinematicParams,
 
 
 def _linked(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: float):
-    """``(kept runs, their rigidity scores, notes)``: a run that overlaps runs of the other hand but is rigid
-    with none of them is a free hand, dropped; the score of a kept run is its best rigid fraction with the
+    """``(kept runs, their rigidity scores, notes)``: a run that overlaps runs of the other hand (for
+    ``min_rigid_s`` or longer) but is rigid with none of them is a free hand, dropped; the score of a kept run is its best rigid fraction with the
     runs it overlaps (0.5 where it overlaps none)."""
     kept, scores, notes = [], [], []
     for r in runs_:
-        fr = [_rigid_fraction(sig, r, o, p, rate) for o in runs_ if o.hand != r.hand]
-        fr = [f for f in fr if f is not None]
+        fr = [f for o in runs_ if o.hand != r.hand and (f := _rigid_fraction(sig, r, o, p, rate)) is not None]
         good = [f for f in fr if f > 0]
         if fr and not good:
             notes.append(f"a still, carried run of the {HANDS[r.hand]} hand (frames {r.start}-{r.end}) moves against "
-                         "the other hand throughout their overlap: a free hand with a fixed shape, not a grasp")
+                         "the other hand wherever they overlap: a free hand with a fixed shape, not a grasp")
             continue
         kept.append(r)
         scores.append(max(good) if good else 0.5)
