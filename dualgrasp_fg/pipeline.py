@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -63,7 +64,7 @@ def reconstruct(
     condition: bool = True,
     calibration_session=None,
     table_plane=None,
-    timeline: Timeline | None = None,
+    timeline: Timeline | Callable[[Recording], Timeline] | None = None,
     grasps=None,
     offsets: np.ndarray | None = None,
     features: bool = True,
@@ -87,7 +88,9 @@ def reconstruct(
         (:func:`calibrated_offset_std`), recorded in ``meta["params"]``.
     timeline, offsets
         Give these to skip the corresponding stage (e.g. ``timeline_from_truth`` to take segmentation
-        errors out of a comparison).
+        errors out of a comparison). ``timeline`` may also be a function of the conditioned recording that
+        returns the timeline (e.g. :func:`~dualgrasp_fg.timeline_kinematic.kinematic_timeline`, the grasps
+        from the diodes alone).
     grasps : str, Path or rows, optional
         A grasps file (or its rows) to take the timeline from instead of the FSR channels
         (:func:`~dualgrasp_fg.timeline_file.timeline_from_grasps`, with ``timeline_params``).
@@ -109,6 +112,9 @@ def reconstruct(
 
         stage("condition")
         rec, conditioning = condition_recording(recording, condition_params)
+    if callable(timeline):  # a timeline source of the conditioned recording, e.g. kinematic_timeline
+        stage("timeline")
+        timeline = timeline(rec)
     if timeline is None and grasps is not None:
         from .timeline_file import timeline_from_grasps
 

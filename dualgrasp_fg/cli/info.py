@@ -78,8 +78,40 @@ def _file_timeline(rec, grasps: str, fsr_timeline) -> dict:
     return out
 
 
-def summarise(rec, condition: bool = False, grasps: str | None = None) -> dict:
-    """The facts ``dualgrasp info`` prints, as a JSON-able dict."""
+def _kinematic_timeline(rec, conditioned, fsr_timeline) -> dict:
+    """The timeline from the diodes alone (or why it cannot be built), on the conditioned tracks, each grasp
+    with its confidence, and how it agrees with the FSR timeline where there is one (the FSR grasps as the
+    reference: same hand, overlapping; F1 of the grasps, mean boundary difference in seconds)."""
+    from types import SimpleNamespace
+
+    from ..errors import DualgraspError
+    from ..timeline import grasp_boundary_error_s, match_grasps
+    from ..timeline_kinematic import kinematic_timeline
+
+    try:
+        if conditioned is None:
+            from ..condition import condition_recording
+
+            conditioned, _ = condition_recording(rec)
+        tl = kinematic_timeline(conditioned)
+    except DualgraspError as exc:
+        return {"source": "kinematic", "error": str(exc)}
+    out = {"source": "kinematic", **_timeline_dict(rec, tl), "against_fsr": None}
+    for g, d in zip(tl.grasps, out["grasps"]):
+        d["confidence"] = g.confidence
+    if fsr_timeline is not None:
+        ref = SimpleNamespace(contact=fsr_timeline.contacts, grasps=fsr_timeline.grasps, t=rec.t)
+        m = match_grasps(tl, ref)
+        n = len(fsr_timeline.grasps) + len(tl.grasps)
+        out["against_fsr"] = {"matched": len(m.pairs), "fsr_grasps": len(fsr_timeline.grasps),
+                              "kinematic_grasps": len(tl.grasps), "f1": 2 * len(m.pairs) / n if n else None,
+                              "boundary_error_s": _num(grasp_boundary_error_s(tl, ref))}
+    return out
+
+
+def summarise(rec, condition: bool = False, grasps: str | None = None, kinematic: bool = True) -> dict:
+    """The facts ``dualgrasp info`` prints, as a JSON-able dict (``kinematic``: also the timeline from the
+    diodes alone, which conditions the tracks first)."""
     from ..errors import DualgraspError
     from ..layout import DIODE_ROLES, FINGERS, HAND_PREFIX, HANDS
     from ..timeline import build_timeline, contact_thresholds, detect_contacts
@@ -145,10 +177,14 @@ def summarise(rec, condition: bool = False, grasps: str | None = None) -> dict:
             out["timeline"] = _timeline_dict(rec, timeline)
     if grasps is not None:
         out["timeline_file"] = _file_timeline(rec, grasps, timeline)
+    conditioned = rep = None
     if condition:
         from ..condition import condition_recording
 
-        _, rep = condition_recording(rec)
+        conditioned, rep = condition_recording(rec)
+    if kinematic:
+        out["timeline_kinematic"] = _kinematic_timeline(rec, conditioned, timeline)
+    if condition and rep is not None:
         out["conditioning"] = {"summary": rep.summary(), "rejected": rep.n_rejected, "filled": rep.n_filled,
                                "noise_m": rep.noise_m, "seconds": rep.seconds}
     return out
@@ -209,9 +245,28 @@ def _print(s: dict) -> None:
             err = vs["boundary_error_s"]
             print(f"  against the FSR timeline: {vs['matched']} of its {vs['fsr_grasps']} grasps match one of the "
                   f"file's (same hand, overlapping)" + ("" if err is None else f", boundaries {ms(err)} apart on average"))
+    if "timeline_kinematic" in s:
+        print()
+        _print_kinematic(s["timeline_kinematic"], ms)
     if "conditioning" in s:
         print()
         print(f"conditioning {s['conditioning']['summary']} ({s['conditioning']['seconds']:.2f} s)")
+
+
+def _print_kinematic(tl: dict, ms) -> None:
+    """The kinematic timeline's section: the grasps with their confidence, and the agreement with the FSR one."""
+    _print_timeline("timeline from the diodes alone (kinematic):", tl, ms)
+    if "error" in tl:
+        return
+    conf = [g["confidence"] for g in tl["grasps"]]
+    if conf:
+        print("  confidence " + " ".join(f"G{g['id']}={g['confidence']:.2f}" for g in tl["grasps"]))
+    vs = tl.get("against_fsr")
+    if vs:
+        err = vs["boundary_error_s"]
+        print(f"  against the FSR timeline: {vs['matched']} of its {vs['fsr_grasps']} grasps match one of the "
+              f"{vs['kinematic_grasps']} kinematic ones (same hand, overlapping; F1 {vs['f1']:.2f})"
+              + ("" if err is None else f", boundaries {ms(err)} apart on average"))
 
 
 def _print_timeline(label: str, tl: dict, ms) -> None:

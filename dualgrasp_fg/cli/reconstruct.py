@@ -64,11 +64,12 @@ def register(sub) -> None:
                         "when the motion prior would have to bridge more than 0.1 s (GraphParams.on_weak_handover): "
                         "stop with an error (default), solve the longest soundly linked run of grasps, or let the "
                         "motion prior bridge it")
-    # the grasp timeline's source (issue 17); `kinematic` (diodes alone) is not built yet
-    p.add_argument("--timeline", choices=("fsr", "file"), default=None,
-                   help="where the grasps come from: fsr (the FSR channels; the default where REC has them) or "
-                        "file (--grasps GRASPS.csv; implied by --grasps). A kinematic timeline (diodes alone) is "
-                        "not available yet")
+    # the grasp timeline's source (issue 17)
+    p.add_argument("--timeline", choices=("fsr", "file", "kinematic"), default=None,
+                   help="where the grasps come from: fsr (the FSR channels; the default where REC has them), "
+                        "file (--grasps GRASPS.csv; implied by --grasps) or kinematic (the diodes alone: a holding "
+                        "hand keeps its shape and carries the object, both hands move as one in a handover; the "
+                        "default where REC has no FSR channels)"),
     p.add_argument("--grasps", metavar="GRASPS.csv",
                    help="a grasps file: CSV with the header hand,start_s,end_s,fingers (docs/formats.md)")
     add_force(p, "MODEL.json and the figure")
@@ -94,18 +95,30 @@ def _timeline_usage(args) -> str | None:
     """Why ``--timeline``/``--grasps`` do not go together (a usage error), or None."""
     if args.timeline == "file" and not args.grasps:
         return "--timeline file needs --grasps GRASPS.csv (the file to take the grasps from)"
-    if args.timeline == "fsr" and args.grasps:
-        return "--grasps is the timeline of --timeline file; leave out --timeline fsr (or --grasps)"
+    if args.timeline in ("fsr", "kinematic") and args.grasps:
+        return (f"--grasps is the timeline of --timeline file; leave out --timeline {args.timeline} (or --grasps)")
     return None
 
 
-def _require_fsr(args, rec) -> None:
-    """A recording without FSR channels needs its grasps from a file."""
+def _timeline_source(args, rec) -> str:
+    """``"fsr"``, ``"file"`` or ``"kinematic"``: as asked, else the file with --grasps, else the FSR channels where
+    REC has them, else the diodes alone (with a note on stderr)."""
     from ..errors import DualgraspError
 
-    if not args.grasps and rec.fsr is None:
-        raise DualgraspError(f"{args.recording}: has no FSR channels to find the grasps from; pass --timeline file "
-                             "--grasps GRASPS.csv (CSV hand,start_s,end_s,fingers; docs/formats.md)")
+    if args.timeline == "fsr" and rec.fsr is None:
+        raise DualgraspError(f"{args.recording}: has no FSR channels to find the grasps from; pass --timeline "
+                             "kinematic (the diodes alone) or --timeline file --grasps GRASPS.csv (CSV hand,start_s,"
+                             "end_s,fingers; docs/formats.md)")
+    if args.timeline is not None:
+        return args.timeline
+    if args.grasps:
+        return "file"
+    if rec.fsr is not None:
+        return "fsr"
+    if not args.quiet:
+        print(f"note: {args.recording} has no FSR channels: the grasps are found from the diodes alone "
+              "(--timeline kinematic; give them with --grasps GRASPS.csv instead)", file=sys.stderr)
+    return "kinematic"
 
 
 def _calibration_session(path: str, layout: str | None):
@@ -135,7 +148,7 @@ def run(args) -> int:
 
         est_params = GraphParams().with_(**graph_fields)
     rec = read_recording(args.recording, args.layout)
-    _require_fsr(args, rec)
+    args.timeline = _timeline_source(args, rec)
     session = _calibration_session(args.calibration, args.layout) if args.calibration else None
     if args.table_plane is not None and session is None and rec.calibration is None:
         raise DualgraspError(
@@ -146,7 +159,7 @@ def run(args) -> int:
         print(f"reconstructing {args.recording} ({rec.n_frames} frames, {rec.duration:.1f} s) with {args.method} ...",
               file=sys.stderr)
     result = _reconstruct_with_progress(args, rec, session, est_params)
-    save_model(with_fingerprint(result.model, rec), out)
+    save_model(_with_timeline(with_fingerprint(result.model, rec), args.timeline, result.timeline), out)
     if args.figure:
         from ..plot import plot_model
 
@@ -165,6 +178,17 @@ def with_fingerprint(model, rec):
     return dataclasses.replace(model, meta={**dict(model.meta), "recording_fingerprint": recording_fingerprint(rec)})
 
 
+def _with_timeline(model, source: str, timeline):
+    """``model``; from a kinematic timeline, with ``meta["timeline"]`` saying so and each grasp's confidence."""
+    import dataclasses
+
+    if source != "kinematic":
+        return model
+    conf = [g.confidence for g in timeline.grasps]
+    return dataclasses.replace(model, meta={**dict(model.meta), "timeline": {"source": "kinematic",
+                                                                              "confidence": conf}})
+
+
 def _reconstruct_with_progress(args, rec, session, est_params):
     """:func:`dualgrasp_fg.pipeline.reconstruct`, with a bar of its stages on a terminal."""
     from ..pipeline import reconstruct
@@ -180,10 +204,15 @@ def _reconstruct_with_progress(args, rec, session, est_params):
             bar.set_description(f"{args.method}: {name}")
             bar.update(1)
 
+    timeline = None
+    if args.timeline == "kinematic":
+        from ..timeline_kinematic import kinematic_timeline
+
+        timeline = kinematic_timeline
     try:
         return reconstruct(rec, args.method, condition=not args.no_condition, calibration_session=session,
                            table_plane=args.table_plane, progress=on_stage, estimator_params=est_params,
-                           grasps=args.grasps)
+                           grasps=args.grasps, timeline=timeline)
     finally:
         if bar is not None:
             bar.close()
@@ -208,6 +237,10 @@ def _summary_lines(args, out: Path, result) -> list[str]:
         f"estimator {model.solver.seconds:.2f} s, pipeline {float(model.meta.get('pipeline_seconds', float('nan'))):.2f} s"
         + (f"; {carried} frames carried (too few diodes)" if carried else ""),
     ]
+    if args.timeline == "kinematic":
+        conf = [g.confidence for g in result.timeline.grasps if g.confidence is not None]
+        lines.append(f"timeline: kinematic (the diodes alone), {len(result.timeline.grasps)} grasps"
+                     + (f", confidence {min(conf):.2f}-{max(conf):.2f}" if conf else ""))
     for problem in result.timeline.problems:
         lines.append(f"timeline: {problem}")
     for note in (result.calibration.notes if result.calibration is not None else ()):
