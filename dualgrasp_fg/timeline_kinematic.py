@@ -467,8 +467,11 @@ def _chain(rec, cands: list[HandGrasp], problems: list[str], p: KinematicParams,
     tp = TimelineParams(min_grasp_s=p.min_grasp_s, min_overlap_s=p.min_overlap_s, on_break=p.on_break)
     ctx = _Context(f"{src} (kinematic timeline)", times, float(rec.rate), tp)
     dropped: list[HandGrasp] = []
-    short, usable = _split_short(ctx, cands, problems, dropped)
-    best = _longest_chain(ctx, usable, short, problems, dropped)
+    try:
+        short, usable = _split_short(ctx, cands, problems, dropped)
+        best = _longest_chain(ctx, usable, short, problems, dropped)
+    except TimelineError as exc:  # the chain rules' advice, in this function's parameters
+        raise TimelineError(str(exc).replace("TimelineParams(", "KinematicParams(")) from None
     grasps = tuple(dataclasses.replace(g, index=i) for i, g in enumerate(best))
     if len(grasps) == 1:
         problems.append("only one grasp: there is no two-hand state to link grasps")
