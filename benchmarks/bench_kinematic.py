@@ -76,7 +76,7 @@ def _fmt(x, spec: str) -> str:
 def print_row(r: dict) -> None:
     print(f"{r['object']:7s} {r['seed']:3d}  grasps {r['grasps']:2d}/{r['true_grasps']:2d}  F1 {r['f1']:.3f}  "
           f"boundary median {_fmt(1e3 * r['median_boundary_error_s'], '5.1f')} ms  "
-          f"max {_fmt(1e3 * float(np.max(r['boundary_errors_s'], initial=np.nan)), '5.0f')} ms  "
+          f"max {_fmt(1e3 * float(np.max(r['boundary_errors_s'])) if r['boundary_errors_s'].size else None, '5.0f')} ms  "
           f"conf>={r['min_confidence']:.2f}  "
           + (f"final kin {_fmt(r.get('kin_pos_mm'), '.2f')} mm {_fmt(r.get('kin_rot_deg'), '.2f')} deg  "
              f"fsr {_fmt(r.get('fsr_pos_mm'), '.2f')} mm {_fmt(r.get('fsr_rot_deg'), '.2f')} deg"

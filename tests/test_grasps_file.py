@@ -119,7 +119,7 @@ def test_reconstruct_from_a_grasps_file(sim, tmp_path, capsys):
     rec = dataclasses.replace(sim, fsr=None)
     path = save_recording(rec, tmp_path / "nofsr.h5")
     out = tmp_path / "m.json"
-    rc = main(["reconstruct", str(path), "--method", "svd", "--out", str(out), "--quiet"])
+    rc = main(["reconstruct", str(path), "--method", "svd", "--out", str(out), "--quiet", "--timeline", "fsr"])
     err = capsys.readouterr().err
     assert rc == 1 and "has no FSR channels" in err and "--timeline file --grasps" in err
     assert len(err.strip().splitlines()) == 1
@@ -135,7 +135,8 @@ def test_reconstruct_from_a_grasps_file(sim, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, why", [(["--timeline", "file"], "--timeline file needs --grasps"),
                                        (["--timeline", "fsr", "--grasps", "g.csv"], "leave out --timeline fsr"),
-                                       (["--timeline", "kinematic"], "invalid choice")])
+                                       (["--timeline", "kinematic", "--grasps", "g.csv"],
+                                        "leave out --timeline kinematic")])
 def test_timeline_usage_errors(tmp_path, capsys, argv, why):
     argv = ["reconstruct", "rec.h5", "--method", "svd", "--out", str(tmp_path / "m.json"), *argv]
     try:

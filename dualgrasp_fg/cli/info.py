@@ -237,6 +237,9 @@ def _print(s: dict) -> None:
             print(f"  note: {n}")
     print()
     _print_timeline("timeline   ", s["timeline"], ms)
+    if "timeline_kinematic" in s:
+        print()
+        _print_kinematic(s["timeline_kinematic"], ms)
     if "timeline_file" in s:
         print()
         _print_timeline(f"timeline from {s['timeline_file']['source']}:", s["timeline_file"], ms)
@@ -245,9 +248,6 @@ def _print(s: dict) -> None:
             err = vs["boundary_error_s"]
             print(f"  against the FSR timeline: {vs['matched']} of its {vs['fsr_grasps']} grasps match one of the "
                   f"file's (same hand, overlapping)" + ("" if err is None else f", boundaries {ms(err)} apart on average"))
-    if "timeline_kinematic" in s:
-        print()
-        _print_kinematic(s["timeline_kinematic"], ms)
     if "conditioning" in s:
         print()
         print(f"conditioning {s['conditioning']['summary']} ({s['conditioning']['seconds']:.2f} s)")
@@ -255,7 +255,7 @@ def _print(s: dict) -> None:
 
 def _print_kinematic(tl: dict, ms) -> None:
     """The kinematic timeline's section: the grasps with their confidence, and the agreement with the FSR one."""
-    _print_timeline("timeline from the diodes alone (kinematic):", tl, ms)
+    _print_timeline("kinematic timeline (the diodes alone):", tl, ms)
     if "error" in tl:
         return
     conf = [g["confidence"] for g in tl["grasps"]]

@@ -1,0 +1,232 @@
+"""The kinematic grasp timeline (the diodes alone): on a hand-built two-hand recording whose physics the test
+states itself, on a short simulated recording with its FSR channels dropped, bad input, the command line, and
+the real recordings."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from dualgrasp_fg import Recording, save_recording
+from dualgrasp_fg.cli import main
+from dualgrasp_fg.errors import TimelineError
+from dualgrasp_fg.geometry import interp_poses, make_pose, so3_exp, transform_points
+from dualgrasp_fg.timeline import Timeline, grasp_boundary_error_s, match_grasps
+from dualgrasp_fg.timeline_kinematic import KinematicParams, kinematic_signals, kinematic_timeline
+
+# a hand: five nails, three back diodes, the wrist (hand frame, m); the nails open 2 cm off the object
+BACK = np.array([[0.02, 0.03, 0.0], [0.02, -0.03, 0.0], [-0.03, 0.0, 0.0]])
+CLOSED = np.array([[0.06, -0.04, -0.05], [0.09, 0.025, -0.04], [0.095, 0.005, -0.04], [0.09, -0.015, -0.04],
+                   [0.08, -0.03, -0.04]])
+OPEN = CLOSED + np.array([[0.0, -0.02, 0.0], [0.0, 0.0, 0.02], [0.0, 0.0, 0.02], [0.0, 0.0, 0.02], [0.0, 0.0, 0.02]])
+WRIST = np.array([-0.07, 0.0, 0.01])
+
+
+def _step(x):
+    """A smooth step from 0 (x <= 0) to 1 (x >= 1)."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def _bump(t, s, e, ramp):
+    """1 on [s, e), ramping over ``ramp`` s before s and after e."""
+    return _step((t - (s - ramp)) / ramp) * (1 - _step((t - e) / ramp))
+
+
+def _object(t):
+    """The object: still until 1.2 s, then carried along a curve and turned, still again from 5.2 s."""
+    u = _step((t - 1.2) / 4.0)
+    p = np.stack([0.25 * u, 0.1 * np.sin(np.pi * u), 0.8 + 0.15 * np.sin(np.pi * u)], -1)
+    R = so3_exp(np.stack([0.6 * u, 0.3 * u, np.zeros_like(u)], -1))
+    return make_pose(R, p)
+
+
+def synthetic(free_hand=False, rate=100.0, noise=0.0003, seed=0) -> Recording:
+    """Two hands take turns holding an object (left 1.0-3.5 s, right 3.0-5.5 s, a 0.5 s handover). A holding
+    hand is fixed to the object with its nails closed; outside its grasp it opens while it backs 10 cm off
+    (0.6 s), then stays still. With ``free_hand`` the right hand also closes while away (1.5-2.4 s) and moves 20 cm with that fixed
+    shape, against the holding left hand: a free hand, not a grasp."""
+    t = np.arange(0.0, 6.0, 1.0 / rate)
+    W = _object(t)
+    grips = [make_pose(so3_exp(np.array([np.pi / 2, 0, 0])), [0.0, 0.06, 0.0]),
+             make_pose(so3_exp(np.array([-np.pi / 2, 0, 0])), [0.0, -0.06, 0.0])]
+    spans = [(1.0, 3.5), (3.0, 5.5)]
+    back = make_pose(np.eye(3), [0.0, 0.0, 0.10])
+    diodes = np.empty((t.size, 2, 9, 3))
+    for h, (s, e) in enumerate(spans):
+        attach = _bump(t, s, e, 0.6)
+        close = attach  # the fingers close as the hand reaches the object, and open as it backs off
+        away = _object(np.clip(t, s - 0.6, e)) @ grips[h] @ back
+        pose = interp_poses(away, W @ grips[h], attach)
+        if free_hand and h == 1:
+            close = np.maximum(close, _bump(t, 1.5, 2.4, 0.2))
+            slide = 0.2 * _step((t - 1.5) / 0.9)
+            pose = pose.copy()
+            pose[:, :3, 3] += slide[:, None] * np.array([1.0, 0.0, 0.0])
+        nails = OPEN[None] + close[:, None, None] * (CLOSED - OPEN)[None]
+        local = np.concatenate([nails, np.broadcast_to(BACK, (t.size, 3, 3)),
+                                np.broadcast_to(WRIST, (t.size, 1, 3))], axis=1)
+        diodes[:, h] = transform_points(pose, local)
+    rng = np.random.default_rng(seed)
+    diodes = diodes + noise * rng.standard_normal(diodes.shape)
+    return Recording(t=t, diodes=diodes, fsr=None, meta={"source": "synthetic", "generator": "tests"})
+
+
+def test_two_hands_taking_turns():
+    rec = synthetic()
+    tl = kinematic_timeline(rec)
+    assert isinstance(tl, Timeline)
+    assert [(g.hand_name, round(rec.t[g.start], 1), round(rec.t[g.end - 1], 1)) for g in tl.grasps] == \
+        [("left", 1.0, 3.5), ("right", 3.0, 5.5)]
+    for g, (s, e) in zip(tl.grasps, [(1.0, 3.5), (3.0, 5.5)]):
+        assert abs(rec.t[g.start] - s) <= 0.05 and abs(rec.t[g.end - 1] - e) <= 0.05
+        assert 0.9 <= g.confidence <= 1.0
+        assert g.fingers == ("thumb", "index", "middle", "ring", "little")
+    assert len(tl.overlaps) == 1 and 0.4 <= (tl.overlaps[0].end - tl.overlaps[0].start) / rec.rate <= 0.65
+    assert tl.contacts[tl.grasps[0].start + 10, 0].all() and not tl.contacts[tl.grasps[0].start - 10, 0].any()
+
+
+def test_a_free_hand_with_a_fixed_shape_is_not_a_grasp():
+    """The right hand closed and moving while the left one holds: still and carried, but not rigid with it."""
+    rec = synthetic(free_hand=True)
+    tl = kinematic_timeline(rec)
+    assert [(g.hand_name, round(rec.t[g.start], 1)) for g in tl.grasps] == [("left", 1.0), ("right", 3.0)]
+    assert any("right hand" in p and "free hand" in p for p in tl.problems)
+    sig = kinematic_signals(rec)
+    free = (rec.t > 1.6) & (rec.t < 2.3)
+    assert np.nanmax(sig.shape_speed[1, free]) < 2 * sig.noise_floor[1]  # its shape holds ...
+    assert np.nanmedian(sig.cross_speed[free]) > 10 * np.nanmean(sig.noise_floor)  # ... but not with the other hand
+
+
+def test_hands_that_never_carry_anything_hold_nothing():
+    rec = synthetic()
+    still = np.broadcast_to(rec.diodes[:1], rec.diodes.shape) + 0.0003 * np.random.default_rng(1).standard_normal(
+        rec.diodes.shape)
+    with pytest.raises(TimelineError, match=r"synthetic: no grasp found from the diodes: .* keep its shape .* while "
+                       r"it moves by 3 cm"):
+        kinematic_timeline(rec.with_diodes(still))
+
+
+@pytest.fixture(scope="module")
+def sim_nofsr():
+    from drivers.sim import simulate
+    from dualgrasp_fg.condition import condition_recording
+
+    rec = simulate("bottle", seed=20, rate=120.0, grasps=4)
+    cond, _ = condition_recording(dataclasses.replace(rec, fsr=None))
+    return rec, cond
+
+
+def test_simulated_recording_without_fsr(sim_nofsr):
+    rec, cond = sim_nofsr
+    tl = kinematic_timeline(cond)
+    m = match_grasps(tl, rec)
+    f1 = 2 * len(m.pairs) / (len(tl.grasps) + len(rec.truth.grasps))
+    assert f1 >= 0.95 and len(m.pairs) == len(rec.truth.grasps) == 4
+    errors = np.abs(np.r_[m.start_error_s, m.end_error_s])
+    assert np.median(errors) <= 0.05 and errors.max() <= 0.1
+    assert grasp_boundary_error_s(tl, rec) <= 0.05
+    assert all(0.8 <= g.confidence <= 1.0 for g in tl.grasps)
+    for i, j in m.pairs:  # fingers: the thumb always, the little finger as measured
+        assert tl.grasps[i].finger_mask.tolist() == list(rec.truth.grasps[j].fingers)
+
+
+@pytest.mark.parametrize("field, value, why", [
+    ("still_k", 0.5, "still_k must be a finite number > 1"),
+    ("window_s", 0.0, "window_s must be a finite number > 0"),
+    ("carry_m", float("nan"), "carry_m must be a finite number > 0"),
+    ("reach_fraction", 1.5, "reach_fraction must be a fraction"),
+    ("min_pairs", 0, "min_pairs must be an integer 1..25"),
+    ("on_break", "ignore", "on_break must be 'error' or 'longest'"),
+])
+def test_bad_parameters(field, value, why):
+    with pytest.raises(TimelineError, match=f"KinematicParams.{why}"):
+        KinematicParams(**{field: value})
+
+
+def test_bad_input():
+    rec = synthetic()
+    with pytest.raises(TimelineError, match="params must be KinematicParams"):
+        kinematic_timeline(rec, {"still_k": 3})
+    with pytest.raises(TimelineError, match="expected a Recording"):
+        kinematic_timeline(np.zeros((10, 2, 9, 3)))
+    no_nails = rec.diodes.copy()
+    no_nails[:, :, :5] = np.nan  # back clusters only (as the wheelchair recording's gloves)
+    with pytest.raises(TimelineError, match=r"needs a glove's back diodes \(BACK1-3\) and at least two nail diodes "
+                       r".* left hand never shows THUMB, INDEX, MIDDLE, RING, LITTLE"):
+        kinematic_timeline(rec.with_diodes(no_nails))
+
+
+def test_a_chain_break_names_the_kinematic_parameters():
+    rec = synthetic()
+    cut = rec.diodes.copy()
+    cut[(rec.t > 2.9) & (rec.t < 3.6), 1] = np.nan  # the right hand unseen through the handover
+    with pytest.raises(TimelineError, match=r"kinematic timeline\): the chain of grasps breaks .*"
+                       r"KinematicParams\(on_break='longest'\)"):
+        kinematic_timeline(rec.with_diodes(cut))
+    tl = kinematic_timeline(rec.with_diodes(cut), KinematicParams(on_break="longest"))
+    assert len(tl.grasps) == 1 and any("chain of grasps breaks" in p for p in tl.problems)
+
+
+def test_cli_reconstruct_and_info_without_fsr(sim_nofsr, tmp_path, capsys):
+    rec, _ = sim_nofsr
+    path = save_recording(dataclasses.replace(rec, fsr=None), tmp_path / "nofsr.h5")
+    out = tmp_path / "m.json"
+    assert main(["reconstruct", str(path), "--method", "svd", "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "has no FSR channels: the grasps are found from the diodes alone" in cap.err
+    assert "timeline: kinematic (the diodes alone), 4 grasps, confidence" in cap.out
+    model = json.loads(out.read_text())
+    assert len(model["grasps"]) == 4 and model["meta"]["timeline"]["source"] == "kinematic"
+    assert all(0.8 <= c <= 1.0 for c in model["meta"]["timeline"]["confidence"])
+    out2 = tmp_path / "m2.json"
+    assert main(["reconstruct", str(path), "--method", "svd", "--out", str(out2), "--timeline", "kinematic",
+                 "--quiet"]) == 0
+    assert json.loads(out2.read_text())["final"] == model["final"] and capsys.readouterr().err == ""
+    assert main(["reconstruct", str(path), "--method", "svd", "--out", str(out2), "--timeline", "fsr", "--force"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no FSR channels" in err[0] and "--timeline kinematic" in err[0]
+    # info: the kinematic timeline, and against the FSR one where the recording has FSR channels
+    with_fsr = save_recording(rec, tmp_path / "fsr.h5")
+    assert main(["info", str(with_fsr), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    kin = s["timeline_kinematic"]
+    assert len(kin["grasps"]) == 4 and all(0.8 <= g["confidence"] <= 1 for g in kin["grasps"])
+    assert kin["against_fsr"]["f1"] == 1.0 and kin["against_fsr"]["boundary_error_s"] < 0.06
+    assert main(["info", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "kinematic timeline (the diodes alone): 4 grasps" in text and "confidence G0=" in text
+
+
+def test_cli_usage(tmp_path, capsys):
+    try:
+        rc = main(["reconstruct", "rec.h5", "--method", "svd", "--out", str(tmp_path / "m.json"),
+                   "--timeline", "kinematic", "--grasps", "g.csv"])
+    except SystemExit as e:
+        rc = e.code
+    assert rc == 2 and "leave out --timeline kinematic" in capsys.readouterr().err
+
+
+def test_real_recordings(real_data, capsys):
+    """What the diodes alone give on the two public recordings (docs/limits.md says what it means)."""
+    from pathlib import Path
+
+    layouts = Path(__file__).resolve().parents[1] / "examples" / "layouts"
+    assert main(["info", str(real_data / "ktk_kinematics_racing_propulsion.c3d"), "--layout",
+                 str(layouts / "kineticstoolkit_wheelchair_c3d.toml"), "--json"]) == 0
+    kin = json.loads(capsys.readouterr().out)["timeline_kinematic"]
+    assert "never shows THUMB, INDEX, MIDDLE, RING, LITTLE" in kin["error"]
+    import dualgrasp_fg as dg
+    from dualgrasp_fg.condition import condition_recording
+
+    rec = dg.read_recording(real_data / "hand_embodiment_recording.tsv",
+                            layout=layouts / "hand_embodiment_qualisys.toml")
+    cond, _ = condition_recording(rec)
+    with pytest.raises(TimelineError, match="object put down and picked up again"):
+        kinematic_timeline(cond)  # one hand: every grasp it finds stands alone
+    tl = kinematic_timeline(cond, KinematicParams(on_break="longest"))
+    assert len(tl.grasps) == 1 and tl.grasps[0].hand_name == "right"
+    assert sum("chain of grasps breaks" in p for p in tl.problems) >= 10
