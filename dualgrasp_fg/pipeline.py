@@ -112,19 +112,9 @@ def reconstruct(
 
         stage("condition")
         rec, conditioning = condition_recording(recording, condition_params)
-    if callable(timeline):  # a timeline source of the conditioned recording, e.g. kinematic_timeline
+    if not isinstance(timeline, Timeline):
         stage("timeline")
-        timeline = timeline(rec)
-    if timeline is None and grasps is not None:
-        from .timeline_file import timeline_from_grasps
-
-        stage("timeline")
-        timeline = timeline_from_grasps(rec, grasps, timeline_params)
-    if timeline is None:
-        from . import timeline as tl
-
-        stage("timeline")
-        timeline = tl.build_timeline(rec, tl.detect_contacts(rec, contact_params), timeline_params)
+        timeline = _timeline(rec, timeline, grasps, contact_params, timeline_params)
     calib, offsets = _offsets(recording, offsets, calibration_session, table_plane, stage)
     stage("estimate")
     model = _estimate(rec, method, timeline, offsets, estimator_params, calib,
@@ -138,6 +128,20 @@ def reconstruct(
     model = dataclasses.replace(model, meta=meta)
     return Reconstruction(model=model, timeline=timeline, offsets=np.asarray(offsets), calibration=calib,
                           conditioning=conditioning, recording=rec)
+
+
+def _timeline(rec: Recording, source, grasps, contact_params, timeline_params) -> Timeline:
+    """The timeline of the (conditioned) ``rec``: from ``source(rec)`` when it is a function, else from the
+    grasps file when one is given, else from the FSR channels."""
+    if callable(source):  # e.g. kinematic_timeline: the grasps from the diodes alone
+        return source(rec)
+    if grasps is not None:
+        from .timeline_file import timeline_from_grasps
+
+        return timeline_from_grasps(rec, grasps, timeline_params)
+    from . import timeline as tl
+
+    return tl.build_timeline(rec, tl.detect_contacts(rec, contact_params), timeline_params)
 
 
 def _offsets(recording: Recording, offsets, session, table_plane, stage):
