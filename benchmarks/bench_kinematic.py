@@ -6,8 +6,8 @@
 For every object and seed: a simulated recording (default noise profile, 10 grasps) with its FSR channels
 removed; :func:`dualgrasp_fg.timeline_kinematic.kinematic_timeline` on its conditioned tracks (as
 ``reconstruct --timeline kinematic`` runs it) against the true grasps — grasp F1 (:func:`~dualgrasp_fg.timeline.
-match_grasps`: same hand, overlapping, one to one), the boundary errors (start and end of every matched grasp)
-— and, unless ``--no-solve``, the graph's final-pose error from the kinematic timeline and from the FSR
+match_grasps`: same hand, overlapping, one to one), the boundary errors (start and end of every matched grasp),
+the share of (matched grasp, finger) whose contact state agrees with the truth — and, unless ``--no-solve``, the graph's final-pose error from the kinematic timeline and from the FSR
 timeline of the same recording (with its FSR channels), and their ratio. The issue's targets: F1 >= 0.95,
 median boundary error <= 50 ms, final pose within 1.5 x of the FSR timeline's. Prints one row per recording
 and a summary per object and over all; ``--csv`` also writes the rows. Not a test: the times depend on the
@@ -54,6 +54,8 @@ def one(obj: str, seed: int, rate: float, solve: bool) -> dict:
     row["boundary_errors_s"] = np.abs(np.r_[m.start_error_s, m.end_error_s])
     row["median_boundary_error_s"] = float(np.median(row["boundary_errors_s"])) if m.pairs else float("nan")
     row["min_confidence"] = min(g.confidence for g in tl.grasps)
+    agree = [tl.grasps[i].finger_mask == np.array(rec.truth.grasps[j].fingers) for i, j in m.pairs]
+    row["finger_agreement"] = float(np.mean(agree)) if agree else float("nan")
     if solve:
         from dualgrasp_fg.timeline_kinematic import kinematic_timeline as source
 
@@ -77,7 +79,7 @@ def print_row(r: dict) -> None:
     print(f"{r['object']:7s} {r['seed']:3d}  grasps {r['grasps']:2d}/{r['true_grasps']:2d}  F1 {r['f1']:.3f}  "
           f"boundary median {_fmt(1e3 * r['median_boundary_error_s'], '5.1f')} ms  "
           f"max {_fmt(1e3 * float(np.max(r['boundary_errors_s'])) if r['boundary_errors_s'].size else None, '5.0f')} ms  "
-          f"conf>={r['min_confidence']:.2f}  "
+          f"conf>={r['min_confidence']:.2f}  fingers {r['finger_agreement']:.3f}  "
           + (f"final kin {_fmt(r.get('kin_pos_mm'), '.2f')} mm {_fmt(r.get('kin_rot_deg'), '.2f')} deg  "
              f"fsr {_fmt(r.get('fsr_pos_mm'), '.2f')} mm {_fmt(r.get('fsr_rot_deg'), '.2f')} deg"
              if "kin_pos_mm" in r else "")
@@ -89,8 +91,10 @@ def summary(rows: list[dict], label: str, solve: bool) -> str:
     of each timeline) and the ratios kinematic / FSR of the medians and of the worsts."""
     be = np.concatenate([r["boundary_errors_s"] for r in rows])
     f1 = np.array([r["f1"] for r in rows])
+    fa = np.mean([r["finger_agreement"] for r in rows])
     s = (f"{label:7s} n={len(rows):2d}  F1 min {f1.min():.3f} mean {f1.mean():.3f}  boundary median "
-         f"{1e3 * np.median(be):.1f} ms, p90 {1e3 * np.percentile(be, 90):.0f} ms, max {1e3 * be.max():.0f} ms")
+         f"{1e3 * np.median(be):.1f} ms, p90 {1e3 * np.percentile(be, 90):.0f} ms, max {1e3 * be.max():.0f} ms  "
+         f"fingers {fa:.3f}")
     if solve:
         out = []
         for q in ("pos_mm", "rot_deg"):
