@@ -1,7 +1,7 @@
 """The kinematic grasp timeline (the diodes alone) against the true grasps, and the graph's pose from it.
 
     .venv/bin/python benchmarks/bench_kinematic.py [--objects bottle,orange,book,hammer,drill,phone]
-        [--seeds 20 21 22 23 24] [--rate 120] [--no-solve] [--csv FILE]
+        [--seeds 20 21 22 23 24] [--rate 120] [--noise default] [--no-solve] [--csv FILE]
 
 For every object and seed: a simulated recording (default noise profile, 10 grasps) with its FSR channels
 removed; :func:`dualgrasp_fg.timeline_kinematic.kinematic_timeline` on its conditioned tracks (as
@@ -27,7 +27,7 @@ import numpy as np
 OBJECTS = ("bottle", "orange", "book", "hammer", "drill", "phone")
 
 
-def one(obj: str, seed: int, rate: float, solve: bool) -> dict:
+def one(obj: str, seed: int, rate: float, solve: bool, noise: str = "default") -> dict:
     """The figures of one recording (module docstring)."""
     from drivers.sim import simulate
     from dualgrasp_fg.condition import condition_recording
@@ -37,7 +37,7 @@ def one(obj: str, seed: int, rate: float, solve: bool) -> dict:
     from dualgrasp_fg.timeline import match_grasps
     from dualgrasp_fg.timeline_kinematic import KinematicParams, kinematic_timeline
 
-    rec = simulate(obj, seed=seed, rate=rate, noise="default")
+    rec = simulate(obj, seed=seed, rate=rate, noise=noise)
     nofsr = dataclasses.replace(rec, fsr=None)
     cond, _ = condition_recording(nofsr)
     row: dict = {"object": obj, "seed": seed, "true_grasps": len(rec.truth.grasps)}
@@ -117,13 +117,14 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", default=",".join(OBJECTS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[20, 21, 22, 23, 24])
     ap.add_argument("--rate", type=float, default=120.0)
+    ap.add_argument("--noise", default="default", help="the simulator's noise profile")
     ap.add_argument("--no-solve", action="store_true", help="the timelines only, no graph solves")
     ap.add_argument("--csv", help="also write one row per recording to this CSV file")
     a = ap.parse_args(argv)
     rows = []
     for obj in a.objects.split(","):
         for seed in a.seeds:
-            r = one(obj, seed, a.rate, not a.no_solve)
+            r = one(obj, seed, a.rate, not a.no_solve, a.noise)
             print_row(r)
             rows.append(r)
     print()
