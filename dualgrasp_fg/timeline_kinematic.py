@@ -14,7 +14,8 @@ The physics is the paper's assumption A2 and what follows from it:
 - **In a handover both hands move as one rigid body.** While both hold the object the distances between the
   two hands' rigid diodes stay constant too (the *cross speed* is low). A still, carried run of one hand that
   overlaps a run of the other hand but is rigid with none of them (never for ``min_rigid_s`` on end) is a
-  free hand moving with a fixed shape, and is dropped.
+  free hand moving with a fixed shape, and is dropped; so is one that overlaps no run of the other hand at all
+  (where both hands have runs): no handover can link it into the chain of grasps.
 
 Where too few diodes of a hand are seen to measure its shape (fewer than ``min_pairs`` pairs with a nail in them),
 the shape is *unknown*, not moving: a still run goes on across such a stretch when the shape on both sides
@@ -346,11 +347,19 @@ def _rigid_fraction(sig: KinematicSignals, a: _Run, b: _Run, p: KinematicParams,
 
 def _linked(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: float):
     """``(kept runs, their rigidity scores, notes)``: a run that overlaps runs of the other hand (for
-    ``min_rigid_s`` or longer) but is rigid with none of them is a free hand, dropped; the score of a kept run is its best rigid fraction with the
+    ``min_rigid_s`` or longer) but is rigid with none of them is a free hand, dropped; so is, where both hands
+    have runs, a run that overlaps none of the other hand's (no handover could link it into the chain); the score of a kept run is its best rigid fraction with the
     runs it overlaps (0.5 where it overlaps none)."""
     kept, scores, notes = [], [], []
+    both_hands = len({r.hand for r in runs_}) == 2
     for r in runs_:
-        fr = [f for o in runs_ if o.hand != r.hand and (f := _rigid_fraction(sig, r, o, p, rate)) is not None]
+        others = [o for o in runs_ if o.hand != r.hand]
+        if both_hands and not any(min(r.end, o.end) > max(r.start, o.start) for o in others):
+            notes.append(f"a still, carried run of the {HANDS[r.hand]} hand (frames {r.start}-{r.end}) overlaps no run "
+                         "of the other hand: no handover links it to the others (a free hand moving with a fixed "
+                         "shape, e.g. on its way back to rest), not a grasp")
+            continue
+        fr = [f for o in others if (f := _rigid_fraction(sig, r, o, p, rate)) is not None]
         good = [f for f in fr if f > 0]
         if fr and not good:
             notes.append(f"a still, carried run of the {HANDS[r.hand]} hand (frames {r.start}-{r.end}) moves against "
