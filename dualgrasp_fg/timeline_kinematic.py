@@ -15,7 +15,7 @@ The physics is the paper's assumption A2 and what follows from it:
   two hands' rigid diodes stay constant too (the *cross speed* is low). A still, carried run of one hand that
   overlaps a run of the other hand but is rigid with none of them (never for ``min_rigid_s`` on end) is a
   free hand moving with a fixed shape, and is dropped; so is one that overlaps no run of the other hand at all
-  (where both hands have runs): no handover can link it into the chain of grasps.
+  (where other runs are linked by handovers): no handover can link it into the chain of grasps.
 
 Where too few diodes of a hand are seen to measure its shape (fewer than ``min_pairs`` pairs with a nail in them),
 the shape is *unknown*, not moving: a still run goes on across such a stretch when the shape on both sides
@@ -100,6 +100,8 @@ class KinematicParams:
         Two overlapping runs of different hands are a handover when the hands move as one body for at least
         this long on end (s). On the simulator the free hand's brief matches of the object's motion last up to
         0.11 s, true handovers (0.2 s or longer) are rigid for 0.24 s or more.
+    rigid_move_m : float
+        ... while they move together by at least this much (m; two hands at rest are trivially rigid).
     min_overlap_s : float
         The chain's ``min_overlap_s`` (:class:`~dualgrasp_fg.timeline.TimelineParams`).
     min_pairs : int
@@ -124,6 +126,7 @@ class KinematicParams:
     min_grasp_s: float = 0.25
     carry_m: float = 0.03
     min_rigid_s: float = 0.15
+    rigid_move_m: float = 0.01
     min_overlap_s: float = 0.04
     min_pairs: int = 3
     shape_tol_m: float = 0.002
@@ -138,7 +141,7 @@ class KinematicParams:
             v = getattr(self, name)
             return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
 
-        for name in ("window_s", "blip_s", "min_grasp_s", "carry_m", "min_rigid_s", "min_overlap_s", "shape_tol_m"):
+        for name in ("window_s", "blip_s", "min_grasp_s", "carry_m", "min_rigid_s", "rigid_move_m", "min_overlap_s", "shape_tol_m"):
             if not (finite(name) and getattr(self, name) > 0):
                 raise bad(name, "a finite number > 0")
         if not (finite("bridge_s") and self.bridge_s >= 0):
@@ -160,13 +163,15 @@ class KinematicSignals:
 
     ``shape_speed [2, T]`` m/s (NaN where the shape is not measured), ``noise_floor [2]`` m/s (NaN for a hand
     never measured), ``cross_speed [T]`` m/s (NaN where too few diodes of both hands are seen), ``distances
-    [2, T, 28]`` m (the rigid diodes' pair distances, NaN where unseen; the three back-to-back pairs last).
+    [2, T, 28]`` m (the rigid diodes' pair distances, NaN where unseen; the three back-to-back pairs last),
+    ``positions [T, 2, 8, 3]`` m (the rigid diodes in the world frame).
     """
 
     shape_speed: np.ndarray
     noise_floor: np.ndarray
     cross_speed: np.ndarray
     distances: np.ndarray
+    positions: np.ndarray
 
 
 def _window(p: KinematicParams, rate: float) -> int:
@@ -228,7 +233,7 @@ def kinematic_signals(rec, params: KinematicParams | None = None) -> KinematicSi
     C = np.linalg.norm(P[:, 0, :, None, :] - P[:, 1, None, :, :], axis=-1).reshape(t.size, -1)
     sc = _local_slopes(C, t, w)
     cross = _rms_rows(sc, np.isfinite(sc).sum(axis=1) >= p.min_pairs)
-    return KinematicSignals(speed, floor, cross, np.moveaxis(D, 1, 0))
+    return KinematicSignals(speed, floor, cross, np.moveaxis(D, 1, 0), P)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -327,7 +332,8 @@ def _carried_runs(rec, sig: KinematicSignals, p: KinematicParams) -> list[_Run]:
 
 def _rigid_fraction(sig: KinematicSignals, a: _Run, b: _Run, p: KinematicParams, rate: float) -> float | None:
     """How rigid runs ``a`` and ``b`` (of different hands) are over their overlap: the fraction of its
-    measured frames in which the cross speed is low, 0 when no rigid stretch lasts ``min_rigid_s``; None
+    measured frames in which the cross speed is low, 0 when no rigid stretch lasts ``min_rigid_s`` while the
+    hands move together by ``rigid_move_m``; None
     when they overlap for less than ``min_rigid_s``."""
     s, e = max(a.start, b.start), min(a.end, b.end)
     need = max(1, int(round(p.min_rigid_s * rate)))
@@ -339,31 +345,33 @@ def _rigid_fraction(sig: KinematicSignals, a: _Run, b: _Run, p: KinematicParams,
     if not known.any():
         return 0.0
     rigid = known & (x < p.rigid_k * floor)
-    rs, re = runs(rigid)
-    if not rs.size or (re - rs).max() < need:
+    P = sig.positions[s:e, a.hand]
+    moved = [_extent(P[i:j]) >= p.rigid_move_m for i, j in zip(*runs(rigid)) if j - i >= need]
+    if not any(moved):  # two hands at rest are trivially "rigid": they must move together
         return 0.0
     return float(rigid.sum() / known.sum())
 
 
 def _linked(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: float):
     """``(kept runs, their rigidity scores, notes)``: a run that overlaps runs of the other hand (for
-    ``min_rigid_s`` or longer) but is rigid with none of them is a free hand, dropped; so is, where both hands
-    have runs, a run that overlaps none of the other hand's (no handover could link it into the chain); the score of a kept run is its best rigid fraction with the
+    ``min_rigid_s`` or longer) but is rigid with none of them is a free hand, dropped; so is, where some runs
+    are linked by a handover, a run that overlaps none of the other hand's (no handover could link it); the score of a kept run is its best rigid fraction with the
     runs it overlaps (0.5 where it overlaps none)."""
     kept, scores, notes = [], [], []
-    both_hands = len({r.hand for r in runs_}) == 2
-    for r in runs_:
-        others = [o for o in runs_ if o.hand != r.hand]
-        if both_hands and not any(min(r.end, o.end) > max(r.start, o.start) for o in others):
-            notes.append(f"a still, carried run of the {HANDS[r.hand]} hand (frames {r.start}-{r.end}) overlaps no run "
-                         "of the other hand: no handover links it to the others (a free hand moving with a fixed "
-                         "shape, e.g. on its way back to rest), not a grasp")
-            continue
-        fr = [f for o in others if (f := _rigid_fraction(sig, r, o, p, rate)) is not None]
+    fractions = [[f for o in runs_ if o.hand != r.hand and (f := _rigid_fraction(sig, r, o, p, rate)) is not None]
+                 for r in runs_]
+    any_handover = any(f > 0 for fr in fractions for f in fr)
+    for r, fr in zip(runs_, fractions):
         good = [f for f in fr if f > 0]
         if fr and not good:
             notes.append(f"a still, carried run of the {HANDS[r.hand]} hand (frames {r.start}-{r.end}) moves against "
                          "the other hand wherever they overlap: a free hand with a fixed shape, not a grasp")
+            continue
+        alone = not any(min(r.end, o.end) > max(r.start, o.start) for o in runs_ if o.hand != r.hand)
+        if any_handover and alone:
+            notes.append(f"a still, carried run of the {HANDS[r.hand]} hand (frames {r.start}-{r.end}) overlaps no run "
+                         "of the other hand: no handover links it to the others (a free hand moving with a fixed "
+                         "shape, e.g. on its way back to rest), not a grasp")
             continue
         kept.append(r)
         scores.append(max(good) if good else 0.5)
@@ -465,6 +473,9 @@ def kinematic_timeline(rec, params: KinematicParams | None = None) -> Timeline:
             "more; check that the nail and back diodes are mapped (dualgrasp info), or give the grasps with "
             "--timeline file --grasps GRASPS.csv")
     kept, rigid, problems = _linked(carried, sig, p, rate)
+    if not kept:
+        raise TimelineError(f"{src}: no grasp found from the diodes: every stretch in which a hand keeps its shape "
+                            "while it moves is a free hand (" + "; ".join(problems) + ")")
     cands = [HandGrasp(-1, r.hand, r.start, r.end, _fingers(rec, r, sig, p), _confidence(r, s, p))
              for r, s in zip(kept, rigid)]
     return _chain(rec, cands, problems, p, src)

@@ -44,12 +44,13 @@ def _object(t):
     return make_pose(R, p)
 
 
-def synthetic(free_hand=False, rate=100.0, noise=0.0003, seed=0) -> Recording:
+def synthetic(free_hand=False, tail_slide=False, rate=100.0, noise=0.0003, seed=0) -> Recording:
     """Two hands take turns holding an object (left 1.0-3.5 s, right 3.0-5.5 s, a 0.5 s handover). A holding
     hand is fixed to the object with its nails closed; outside its grasp it opens while it backs 10 cm off
     (0.6 s), then stays still. With ``free_hand`` the right hand also closes while away (1.5-2.4 s) and moves 20 cm with that fixed
-    shape, against the holding left hand: a free hand, not a grasp."""
-    t = np.arange(0.0, 6.0, 1.0 / rate)
+    shape, against the holding left hand: a free hand, not a grasp. With ``tail_slide`` the recording lasts 7 s
+    and the left hand, away and open, slides 20 cm with that fixed shape from 5.8 to 6.6 s."""
+    t = np.arange(0.0, 7.0 if tail_slide else 6.0, 1.0 / rate)
     W = _object(t)
     grips = [make_pose(so3_exp(np.array([np.pi / 2, 0, 0])), [0.0, 0.06, 0.0]),
              make_pose(so3_exp(np.array([-np.pi / 2, 0, 0])), [0.0, -0.06, 0.0])]
@@ -66,6 +67,9 @@ def synthetic(free_hand=False, rate=100.0, noise=0.0003, seed=0) -> Recording:
             slide = 0.2 * _step((t - 1.5) / 0.9)
             pose = pose.copy()
             pose[:, :3, 3] += slide[:, None] * np.array([1.0, 0.0, 0.0])
+        if tail_slide and h == 0:
+            pose = pose.copy()
+            pose[:, :3, 3] += 0.2 * _step((t - 5.8) / 0.8)[:, None] * np.array([0.0, 1.0, 0.0])
         nails = OPEN[None] + close[:, None, None] * (CLOSED - OPEN)[None]
         local = np.concatenate([nails, np.broadcast_to(BACK, (t.size, 3, 3)),
                                 np.broadcast_to(WRIST, (t.size, 1, 3))], axis=1)
@@ -160,12 +164,21 @@ def test_bad_input():
         kinematic_timeline(rec.with_diodes(no_nails))
 
 
+def test_hands_at_rest_together_are_not_a_handover():
+    """The left hand, let go and open, rests (its still run overlaps the right hand's grasp while both are at
+    rest, 5.2-5.5 s) and then slides 20 cm with that fixed shape: not a grasp."""
+    rec = synthetic(tail_slide=True)
+    tl = kinematic_timeline(rec)
+    assert [(g.hand_name, round(rec.t[g.start], 1)) for g in tl.grasps] == [("left", 1.0), ("right", 3.0)]
+    assert any("left hand" in p and "free hand" in p for p in tl.problems)
+
+
 def test_a_chain_break_names_the_kinematic_parameters():
     rec = synthetic()
     cut = rec.diodes.copy()
     cut[(rec.t > 2.9) & (rec.t < 3.6), 1] = np.nan  # the right hand unseen through the handover
-    with pytest.raises(TimelineError, match=r"kinematic timeline\): the chain of grasps breaks .*"
-                       r"KinematicParams\(on_break='longest'\)"):
+    with pytest.raises(TimelineError, match=r"synthetic \(kinematic timeline\): the chain of grasps breaks .*"
+                       r"handover without overlap.*KinematicParams\(on_break='longest'\)"):
         kinematic_timeline(rec.with_diodes(cut))
     tl = kinematic_timeline(rec.with_diodes(cut), KinematicParams(on_break="longest"))
     assert len(tl.grasps) == 1 and any("chain of grasps breaks" in p for p in tl.problems)
@@ -225,7 +238,7 @@ def test_real_recordings(real_data, capsys):
     rec = dg.read_recording(real_data / "hand_embodiment_recording.tsv",
                             layout=layouts / "hand_embodiment_qualisys.toml")
     cond, _ = condition_recording(rec)
-    with pytest.raises(TimelineError, match="object put down and picked up again"):
+    with pytest.raises(TimelineError, match="object put down and picked up again.*KinematicParams"):
         kinematic_timeline(cond)  # one hand: every grasp it finds stands alone
     tl = kinematic_timeline(cond, KinematicParams(on_break="longest"))
     assert len(tl.grasps) == 1 and tl.grasps[0].hand_name == "right"
