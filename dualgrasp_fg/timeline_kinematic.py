@@ -21,10 +21,11 @@ Where too few diodes of a hand are seen to measure its shape (fewer than ``min_p
 the shape is *unknown*, not moving: a still run goes on across such a stretch when the shape on both sides
 agrees within ``shape_tol_m`` (a hand hidden behind the object keeps holding it), and is cut there otherwise.
 
-**Which fingers touch** (chosen by measurement on the simulator, see :func:`_fingers`): a finger whose nail
-is fixed relative to the back through the grasp and reaches as far from the back of the hand as the other
-fingers do touches; a finger curled in towards the palm (its reach below ``reach_fraction`` of the median
-reach of the other fingers) or whose nail moves does not. The thumb always counts (A5).
+**Which fingers touch** (chosen by measurement on the simulator, see :func:`_fingers`): every nail is fixed
+relative to the back during a still run (the shape speed is taken over all of them), so the choice is by how
+far each nail reaches: a finger that reaches from the back of the hand about as far as the other fingers do
+touches; a finger curled in towards the palm (its reach below ``reach_fraction`` of the median reach of the
+other fingers) does not. The thumb always counts (A5).
 
 **Confidence** of each grasp, in [0, 1]: the geometric mean of the fraction of its frames in which its
 shape was measured, how far it was carried (``min(1, extent / (2 carry_m))``) and how rigid it was with the
@@ -384,12 +385,12 @@ def _linked(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: 
 
 def _fingers(rec, r: _Run, sig: KinematicSignals, p: KinematicParams) -> tuple[str, ...]:
     """The fingers in contact during run ``r``: the thumb (A5), and each other finger whose nail reaches from
-    the back of the hand at least ``reach_fraction`` of the median reach of the other fingers and whose
-    distances to the back diodes hold (their median rate of change below the still threshold).
+    the back of the hand (the centroid of the back diodes; median over the run) at least ``reach_fraction`` of
+    the median reach of the other three fingers.
 
-    Measured on the simulator (six objects, 180 grasps, noise-free shapes): a finger that does not touch is
-    curled in towards the palm, its nail 0.70-0.87 of its neighbours' reach from the back centroid; a touching
-    finger reaches 0.95-1.18 of it. If fewer than three fingers besides the thumb pass, the three that reach
+    Measured on the simulator (six objects, 180 grasps, noise-free shapes; only the little finger is ever left
+    out there): a little finger that does not touch is curled in towards the palm, its nail 0.70-0.87 of the
+    ring finger's reach from the back centroid; a touching one reaches 0.95-1.18 of it. If fewer than three fingers besides the thumb pass, the three that reach
     furthest are taken (a hand that holds has the thumb and three others on the object, A5)."""
     P = np.asarray(rec.diodes, float)[r.start:r.end, r.hand, :_RIGID]
     with warnings.catch_warnings():
