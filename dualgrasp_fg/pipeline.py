@@ -112,7 +112,7 @@ def reconstruct(
 
         stage("condition")
         rec, conditioning = condition_recording(recording, condition_params)
-    if not isinstance(timeline, Timeline):
+    if timeline is None or callable(timeline):
         stage("timeline")
         timeline = _timeline(rec, timeline, grasps, contact_params, timeline_params)
     calib, offsets = _offsets(recording, offsets, calibration_session, table_plane, stage)
