@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -28,8 +29,11 @@ METHODS = ("svd", "graph")
 
 #: named estimator variants beside :data:`METHODS` (for ``dualgrasp compare --methods`` and the benchmark
 #: campaigns): name -> (method, fields of its params). ``graph+drift``: the graph with the hand-wobble knots
-#: (``GraphParams.drift``, off by default). The fields are :meth:`GraphParams.with_`'s flat names.
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True})}
+#: (``GraphParams.drift``, off by default); ``graph+white``: the graph whose final covariance is its own inverse
+#: information (every sighting independent) rather than the one under the measured, correlated errors. The
+#: fields are :meth:`GraphParams.with_`'s flat names.
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True}),
+                                                   "graph+white": ("graph", {"covariance": "white"})}
 
 
 def method_and_params(name: str):
@@ -63,7 +67,7 @@ def reconstruct(
     condition: bool = True,
     calibration_session=None,
     table_plane=None,
-    timeline: Timeline | None = None,
+    timeline: Timeline | Callable[[Recording], Timeline] | None = None,
     grasps=None,
     offsets: np.ndarray | None = None,
     features: bool = True,
@@ -87,7 +91,9 @@ def reconstruct(
         (:func:`calibrated_offset_std`), recorded in ``meta["params"]``.
     timeline, offsets
         Give these to skip the corresponding stage (e.g. ``timeline_from_truth`` to take segmentation
-        errors out of a comparison).
+        errors out of a comparison). ``timeline`` may also be a function of the conditioned recording that
+        returns the timeline (e.g. :func:`~dualgrasp_fg.timeline_kinematic.kinematic_timeline`, the grasps
+        from the diodes alone).
     grasps : str, Path or rows, optional
         A grasps file (or its rows) to take the timeline from instead of the FSR channels
         (:func:`~dualgrasp_fg.timeline_file.timeline_from_grasps`, with ``timeline_params``).
@@ -109,16 +115,9 @@ def reconstruct(
 
         stage("condition")
         rec, conditioning = condition_recording(recording, condition_params)
-    if timeline is None and grasps is not None:
-        from .timeline_file import timeline_from_grasps
-
+    if timeline is None or callable(timeline):
         stage("timeline")
-        timeline = timeline_from_grasps(rec, grasps, timeline_params)
-    if timeline is None:
-        from . import timeline as tl
-
-        stage("timeline")
-        timeline = tl.build_timeline(rec, tl.detect_contacts(rec, contact_params), timeline_params)
+        timeline = _timeline(rec, timeline, grasps, contact_params, timeline_params)
     calib, offsets = _offsets(recording, offsets, calibration_session, table_plane, stage)
     stage("estimate")
     model = _estimate(rec, method, timeline, offsets, estimator_params, calib,
@@ -132,6 +131,20 @@ def reconstruct(
     model = dataclasses.replace(model, meta=meta)
     return Reconstruction(model=model, timeline=timeline, offsets=np.asarray(offsets), calibration=calib,
                           conditioning=conditioning, recording=rec)
+
+
+def _timeline(rec: Recording, source, grasps, contact_params, timeline_params) -> Timeline:
+    """The timeline of the (conditioned) ``rec``: from ``source(rec)`` when it is a function, else from the
+    grasps file when one is given, else from the FSR channels."""
+    if callable(source):  # e.g. kinematic_timeline: the grasps from the diodes alone
+        return source(rec)
+    if grasps is not None:
+        from .timeline_file import timeline_from_grasps
+
+        return timeline_from_grasps(rec, grasps, timeline_params)
+    from . import timeline as tl
+
+    return tl.build_timeline(rec, tl.detect_contacts(rec, contact_params), timeline_params)
 
 
 def _offsets(recording: Recording, offsets, session, table_plane, stage):

@@ -151,8 +151,8 @@ def test_given_directions_through_contacts_and_covariance():
 
 
 def test_direction_option_checked_and_flat_name():
-    assert ContactUncertainty().direction == "surface"
-    assert GraphParams().with_(contact_direction="paper").contacts.direction == "paper"
+    assert ContactUncertainty().direction == "paper"
+    assert GraphParams().with_(contact_direction="surface").contacts.direction == "surface"
     with pytest.raises(EstimationError, match="direction must be one of"):
         ContactUncertainty(direction="normal")
     with pytest.raises(EstimationError, match="radius"):

@@ -1,0 +1,239 @@
+"""The sightings' error model estimated from the recording itself (:class:`ErrorModel` for the sandwich covariance).
+
+Two measurements, both of the recording being solved:
+
+- **The diodes' own error** (white part, slowly varying part, its correlation time): each hand's eight rigid
+  diodes fitted inside its grasps, one shape per grasp (:func:`dualgrasp_fg.noise.measure_set`, the figures of
+  ``dualgrasp noise``). A hand that holds is rigid (assumption A2), so what the fit leaves is the tracker's error.
+- **The hands' wobble relative to the object**: invisible while one hand holds (it moves the object's estimate
+  and nothing else), visible in each handover, where both hands hold the same object: the rotation between the
+  object poses the two hands' diode sets give, frame by frame (``log(T_A^-1 T_B)``), varies by the difference of
+  the two hands' wobbles. Its autocovariance over the handovers, about each handover's mean (the landmarks absorb
+  that mean; modelled as for still frames), gives a slow part whose variance is the two wobbles' sum (``2 A^2``)
+  plus what the diodes' own slow error puts into the two fits (predicted from the fits' geometry and removed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..geometry import FIT_OK, rigid_fit_batch, so3_log
+from ..layout import BACK1, BACK2, BACK3, RIGID_ROLES
+from ..noise.model import _segment_designs, autocovariance
+from ..noise.sets import frame_interval, measure_set, set_lag_sums
+from . import _graph_core as core
+from ._graph_params import ErrorModel
+from ._graph_sandwich import sandwich_final_covariance
+
+__all__ = ["diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance"]
+
+
+def _trimmed(a: int, b: int, t: np.ndarray, trim_s: float) -> tuple[int, int]:
+    """A grasp's frames without ``trim_s`` at either end (the fingers still settle or already let go there)."""
+    ta, tb = t[a] + trim_s, t[b - 1] - trim_s
+    return int(np.searchsorted(t, ta)), int(np.searchsorted(t, tb, side="right"))
+
+
+def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: float = 120.0):
+    """``(white, slow, tau, notes)`` [m, m, s] of the diodes' own error, pooled over both hands: from the gloves'
+    back-of-hand sets (rigid on the glove whatever the fingers do) where the layout has them and they hold
+    together, else from each hand's rigid diodes inside its grasps (trimmed by ``trim_s`` at both ends, where the
+    fingers still settle). NaN where neither can be measured.
+
+    Above ``max_rate`` Hz every k-th frame is used: the figures are per sample and per second, the same at any
+    sampling of a white plus Gauss-Markov process, and a fifth of a second of correlation time is still many
+    samples at 120 Hz."""
+    stride = max(1, int(round(1.0 / (frame_interval(rec.t) * max_rate))))
+    x_all = np.array(rec.diodes, dtype=float)
+    if filled is not None:
+        x_all[np.asarray(filled, bool)] = np.nan
+    x_all, t = x_all[::stride], np.asarray(rec.t)[::stride]
+    notes: list[str] = []
+    acc = []
+    for h, roles in _back_roles(rec):
+        s = measure_set(f"hand {h} back", t, x_all[:, h, roles], [str(r) for r in roles], "glove")
+        if s.figures is not None and s.rigid and np.isfinite(s.figures.white_sigma_m):
+            acc.append(s.figures)
+    if not acc:
+        for h in range(2):
+            segments = [_trimmed(-(-g.start // stride), -(-g.end // stride), t, trim_s)
+                        for g in timeline.grasps if g.hand == h]
+            segments = [sg for sg in segments if sg[1] - sg[0] >= 10]
+            roles = [r for r in RIGID_ROLES if np.isfinite(x_all[:, h, r, 0]).any()]
+            if not segments or len(roles) < 3:
+                continue
+            s = measure_set(f"hand {h} grasps", t, x_all[:, h, roles], [str(r) for r in roles], "grasp",
+                            segments=segments)
+            if s.figures is not None and np.isfinite(s.figures.white_sigma_m):
+                acc.append(s.figures)
+            else:
+                notes.append(f"hand {h}: its grasp set could not be measured ({s.reason})")
+    if not acc:
+        return math.nan, math.nan, math.nan, notes
+    n = np.array([f.samples for f in acc], dtype=float)
+    white = float(np.sqrt(np.sum(n * np.array([f.white_sigma_m for f in acc]) ** 2) / n.sum()))
+    slow = float(np.sqrt(np.sum(n * np.array([f.slow_sigma_m for f in acc]) ** 2) / n.sum()))
+    taus = np.array([f.tau_s if f.slow_sigma_m > 0 else np.nan for f in acc])
+    ok = np.isfinite(taus)
+    tau = float(np.sum(n[ok] * taus[ok]) / n[ok].sum()) if ok.any() else math.nan
+    return white, slow, tau, notes
+
+
+def _back_roles(rec):
+    """``[(hand, roles)]`` of the hands whose three back-of-hand diodes are all seen somewhere."""
+    roles = [BACK1, BACK2, BACK3]
+    return [(h, roles) for h in range(2) if all(np.asarray(rec.visible)[:, h, r].any() for r in roles)]
+
+
+def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None):
+    """Object poses ``[n, 4, 4]`` from grasp ``g``'s sightings alone at local ``frames`` (rigid fits of its
+    diodes' world sightings to their solved object-frame positions), and ``tr((sum [q]x^T [q]x)^-1)`` per frame
+    (the fit's rotation variance per unit diode variance)."""
+    n = frames.size
+    src = np.full((n, core.N_SLOTS, 3), np.nan)
+    dst = np.full((n, core.N_SLOTS, 3), np.nan)
+    pos = {int(f): i for i, f in enumerate(frames)}
+    sel = np.flatnonzero((prob.fg_g[prob.s_fg] == g) & (True if rejected is None else ~rejected))
+    fr = prob.fg_i[prob.s_fg[sel]]
+    keep = np.isin(fr, frames)
+    sel, fr = sel[keep], fr[keep]
+    rows = np.array([pos[int(f)] for f in fr], dtype=np.int64)
+    src[rows, prob.s_slot[sel]] = st.P[prob.s_var[sel]]
+    dst[rows, prob.s_slot[sel]] = prob.s_z[sel]
+    T, status = rigid_fit_batch(src, dst)
+    # a fit of three diodes turns freely about their plane's in-plane axes at the diodes' noise: four or more
+    ok = (np.asarray(status) == FIT_OK) & (np.isfinite(src[..., 0]).sum(axis=1) >= 4)
+    q = src - np.nanmean(src, axis=1, keepdims=True)
+    q = np.nan_to_num(q)
+    M = np.einsum("nki,nkj->nij", q, q)
+    M = np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - M
+    with np.errstate(all="ignore"):
+        tr = np.trace(np.linalg.pinv(M), axis1=1, axis2=2)
+    return T, ok, tr
+
+
+def _robust_centred(series: list[np.ndarray], n_mads: float = 5.0) -> np.ndarray:
+    """The handovers' relative rotations ``[n_k, 3]`` about each handover's own mean, concatenated, with samples
+    beyond ``n_mads`` robust sigmas (1.4826 MAD, per component over all handovers) left out (NaN): a fit thrown
+    by a mislabelled or reflected diode is not the hands' wobble."""
+    r = np.concatenate([x - np.nanmedian(x, axis=0) for x in series])
+    mad = 1.4826 * np.nanmedian(np.abs(r - np.nanmedian(r, axis=0)), axis=0)
+    bad = np.any(np.abs(r - np.nanmedian(r, axis=0)) > n_mads * np.maximum(mad, 1e-12), axis=1)
+    out = []
+    start = 0
+    for x in series:
+        y = np.where(bad[start:start + len(x), None], np.nan, x)
+        out.append(y - np.nanmean(y, axis=0))
+        start += len(x)
+    return np.concatenate(out)
+
+
+def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frames: int = 8):
+    """``(amplitude [rad], tau [s], notes)`` of the hands' wobble from the handovers (module docstring)."""
+    windows = []
+    for ga in range(prob.n_grasps):
+        for gb in range(ga + 1, prob.n_grasps):
+            if prob.grasp_hand[ga] == prob.grasp_hand[gb]:
+                continue
+            fa = np.unique(prob.fg_i[prob.fg_g == ga])
+            fb = np.unique(prob.fg_i[prob.fg_g == gb])
+            both = np.intersect1d(fa, fb)
+            if both.size >= min_frames:
+                windows.append((ga, gb, both))
+    if not windows:
+        return math.nan, math.nan, [f"no handover of at least {min_frames} frames: the wobble cannot be measured"]
+    series, lengths, diode_var = [], [], []
+    for ga, gb, both in windows:
+        Ta, oka, tra = _hand_fits(prob, st, ga, both, rejected)
+        Tb, okb, trb = _hand_fits(prob, st, gb, both, rejected)
+        rel = np.linalg.inv(Ta) @ Tb
+        w = so3_log(rel[:, :3, :3])
+        ok = oka & okb
+        if ok.sum() < min_frames:
+            continue
+        w[~ok] = np.nan
+        series.append(w)
+        lengths.append(both.size)
+        diode_var.append(float(np.mean((tra + trb)[ok])))
+    if not series:
+        return math.nan, math.nan, ["no handover with four diodes of each hand in enough frames: the wobble cannot "
+                                    "be measured"]
+    r = _robust_centred(series)
+    starts = np.cumsum([0] + lengths)
+    segs = list(zip(starts[:-1], starts[1:]))
+    kept = np.concatenate([np.full((n, 3), 1.0 - 1.0 / n) for n in lengths])
+    proj = np.sqrt(kept)[:, :, None] * np.eye(3)
+    dt = frame_interval(prob.t)
+    sums = set_lag_sums(r[:, None, :], proj, dt, None, segs)
+    acov, pairs = autocovariance(sums)
+    if pairs.size < 2 or pairs[1] == 0 or not np.all(np.isfinite(acov[:2])):
+        return math.nan, math.nan, ["the handovers' relative rotation could not be fitted"]
+    # the diodes' slow error puts slow^2 tr((sum [q]x^T [q]x)^-1) per hand into the three components' sum
+    diode = (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var)) / 3.0
+    a2, tau_w = _fit_wobble(acov, dt, lengths, diode, tau_b if np.isfinite(tau_b) else 1.0)
+    # a slow part must stand out at lag 1 by three standard errors; else what varies between the hands is the
+    # diodes' error alone
+    if a2 <= 0 or acov[1] < 3.0 * acov[0] / math.sqrt(pairs[1]):
+        return 0.0, math.nan, []
+    # the wobble of both hands: 2 A^2 in the three components' sum
+    return math.sqrt(3.0 * a2 / 2.0), tau_w, []
+
+
+def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> tuple[float, float]:
+    """``(A_c^2, tau)``: per component, the variance and time constant of the slow part the diodes' own slow error
+    (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
+    autocovariance about each handover's mean (the mean removal modelled, :func:`_segment_designs`); ``tau`` is
+    searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
+    extrapolated from too little)."""
+    n_lags = int(min(len(acov) - 1, max(1, np.median(lengths) // 2)))
+    y = acov[: n_lags + 1]
+    _, designs = _segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
+    grid_b, _ = _segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
+    ib = int(np.argmin(np.abs(np.log(grid_b / tau_b))))
+    y = y - diode * designs[ib][:, 1]
+    best = (np.inf, 0.0, math.nan)
+    for tau, G in zip(grid_b, designs):
+        if tau < 2 * dt or tau > max(lengths) * dt:
+            continue
+        x, *_ = np.linalg.lstsq(G, y, rcond=None)
+        x = np.maximum(x, 0.0)
+        cost = float(np.sum((y - G @ x) ** 2))
+        if cost < best[0]:
+            best = (cost, float(x[1]), float(tau))
+    return best[1], best[2]
+
+
+def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fallback_sigma: float = 4e-4):
+    """:class:`ErrorModel` of this recording and notes on what could not be measured."""
+    white, slow, tau, notes = diode_figures(rec, timeline, filled)
+    if not np.isfinite(white):
+        notes.append(f"the diodes' error could not be measured: white {fallback_sigma * 1e3:g} mm assumed")
+        white, slow, tau = fallback_sigma, 0.0, 1.0
+    if not np.isfinite(tau):
+        slow, tau = 0.0, 1.0
+    amp, tau_w, n2 = wobble_figures(prob, st, slow, tau, rejected)
+    notes += n2
+    if not np.isfinite(amp):
+        amp, tau_w = 0.0, 0.5
+    if not np.isfinite(tau_w):
+        tau_w = 0.5
+    return ErrorModel(white=white, slow=slow, tau=tau, wobble=amp, wobble_tau=tau_w), notes
+
+
+def correlated_final_covariance(rec, timeline, prob, res, rejected, params, filled=None):
+    """``(cov [6, 6], record)``: the final pose's covariance under the told or measured :class:`ErrorModel`
+    (:func:`~._graph_sandwich.sandwich_final_covariance`) and what ``meta["error_model"]`` records of it."""
+    told = params.noise.errors
+    if told is not None:
+        em, notes, source = told, [], "told"
+    else:
+        em, notes = estimate_error_model(rec, timeline, prob, res.state, filled, rejected, params.noise.sigma)
+        source = "measured"
+    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
+    cov = sandwich_final_covariance(prob, res.state, res.lin, fact, rejected, em)
+    record = {"source": source, "white_m": em.white, "slow_m": em.slow, "tau_s": em.tau, "wobble_rad": em.wobble,
+              "wobble_tau_s": em.wobble_tau, "wobble_in_covariance": bool(em.wobble > 0 and not prob.drift),
+              "notes": list(notes)}
+    return cov, record
