@@ -2,9 +2,10 @@
 
 Two measurements, both of the recording being solved:
 
-- **The diodes' own error** (white part, slowly varying part, its correlation time): each hand's eight rigid
-  diodes fitted inside its grasps, one shape per grasp (:func:`dualgrasp_fg.noise.measure_set`, the figures of
-  ``dualgrasp noise``). A hand that holds is rigid (assumption A2), so what the fit leaves is the tracker's error.
+- **The diodes' own error** (white part, slowly varying part, its correlation time): the gloves' back-of-hand
+  triads, rigid on the glove whatever the fingers do (:func:`dualgrasp_fg.noise.measure_set`, the figures of
+  ``dualgrasp noise``); where a triad is missing or does not hold together, each hand's eight rigid diodes
+  inside its grasps, one shape per grasp (a hand that holds is rigid, assumption A2).
 - **The hands' wobble relative to the object**: invisible while one hand holds (it moves the object's estimate
   and nothing else), visible in each handover, where both hands hold the same object: the rotation between the
   object poses the two hands' diode sets give, frame by frame (``log(T_A^-1 T_B)``), varies by the difference of
@@ -21,13 +22,16 @@ import numpy as np
 
 from ..geometry import FIT_OK, rigid_fit_batch, so3_log
 from ..layout import BACK1, BACK2, BACK3, RIGID_ROLES
-from ..noise.model import _segment_designs, autocovariance
+from ..noise.model import autocovariance, segment_designs
 from ..noise.sets import frame_interval, measure_set, set_lag_sums
 from . import _graph_core as core
 from ._graph_params import ErrorModel
 from ._graph_sandwich import sandwich_final_covariance
 
-__all__ = ["diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance"]
+__all__ = ["WHITE_FLOOR", "diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance"]
+
+#: metres: the smallest white part an error model gets (a measured 0 is a smoothed or noise-free record)
+WHITE_FLOOR = 1e-7
 
 
 def _trimmed(a: int, b: int, t: np.ndarray, trim_s: float) -> tuple[int, int]:
@@ -184,13 +188,12 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
 def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> tuple[float, float]:
     """``(A_c^2, tau)``: per component, the variance and time constant of the slow part the diodes' own slow error
     (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
-    autocovariance about each handover's mean (the mean removal modelled, :func:`_segment_designs`); ``tau`` is
+    autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`); ``tau`` is
     searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
     extrapolated from too little)."""
     n_lags = int(min(len(acov) - 1, max(1, np.median(lengths) // 2)))
     y = acov[: n_lags + 1]
-    _, designs = _segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
-    grid_b, _ = _segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
+    grid_b, designs = segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
     ib = int(np.argmin(np.abs(np.log(grid_b / tau_b))))
     y = y - diode * designs[ib][:, 1]
     best = (np.inf, 0.0, math.nan)
@@ -213,6 +216,8 @@ def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fa
         white, slow, tau = fallback_sigma, 0.0, 1.0
     if not np.isfinite(tau):
         slow, tau = 0.0, 1.0
+    # a smoothed or noise-free record can measure no white part at all: a floor far below any tracker's
+    white = max(white, WHITE_FLOOR)
     amp, tau_w, n2 = wobble_figures(prob, st, slow, tau, rejected)
     notes += n2
     if not np.isfinite(amp):

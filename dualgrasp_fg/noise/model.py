@@ -26,6 +26,7 @@ __all__ = [
     "autocovariance",
     "fit_white_ar1",
     "fit_white_ar1_segments",
+    "segment_designs",
     "figures",
     "json_number",
     "json_floats",
@@ -309,7 +310,7 @@ def _centred_lag_sums(n: int, phi: float, n_lags: int) -> tuple[np.ndarray, np.n
 
 
 @functools.lru_cache(maxsize=8)
-def _segment_designs(lengths: tuple[int, ...], dt: float, n_lags: int) -> tuple[np.ndarray, list[np.ndarray]]:
+def segment_designs(lengths: tuple[int, ...], dt: float, n_lags: int) -> tuple[np.ndarray, list[np.ndarray]]:
     """The ``tau`` grid (seconds, half a frame to four median segments) and, per grid value, the ``[L + 1, 2]``
     design of :func:`fit_white_ar1_segments` (columns: unit white noise, unit AR(1)); shared by every series
     of one session."""
@@ -357,7 +358,7 @@ def fit_white_ar1_segments(acov: np.ndarray, pairs: np.ndarray, dt: float, lengt
     y = acov[: n_lags + 1]
     if pairs.size == 0 or pairs[0] == 0 or n_all.size == 0 or not np.all(np.isfinite(y)):
         return ErrorFigures(math.nan, math.nan, math.nan, False, rms_m, kept, int(pairs[0]) if pairs.size else 0)
-    grid, designs = _segment_designs(tuple(sorted(int(n) for n in n_all)), dt, n_lags)
+    grid, designs = segment_designs(tuple(sorted(int(n) for n in n_all)), dt, n_lags)
 
     def solve(i: int) -> tuple[float, np.ndarray]:
         x, *_ = np.linalg.lstsq(designs[i], y, rcond=None)
