@@ -227,16 +227,16 @@ def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fa
     return ErrorModel(white=white, slow=slow, tau=tau, wobble=amp, wobble_tau=tau_w), notes
 
 
-def correlated_final_covariance(rec, timeline, prob, res, rejected, params, filled=None):
+def correlated_final_covariance(rec, timeline, prob, res, fact, rejected, params, filled=None):
     """``(cov [6, 6], record)``: the final pose's covariance under the told or measured :class:`ErrorModel`
-    (:func:`~._graph_sandwich.sandwich_final_covariance`) and what ``meta["error_model"]`` records of it."""
+    (:func:`~._graph_sandwich.sandwich_final_covariance`, on ``fact``, the factorisation at the solution) and what
+    ``meta["error_model"]`` records of it."""
     told = params.noise.errors
     if told is not None:
         em, notes, source = told, [], "told"
     else:
         em, notes = estimate_error_model(rec, timeline, prob, res.state, filled, rejected, params.noise.sigma)
         source = "measured"
-    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
     cov = sandwich_final_covariance(prob, res.state, res.lin, fact, rejected, em)
     record = {"source": source, "white_m": em.white, "slow_m": em.slow, "tau_s": em.tau, "wobble_rad": em.wobble,
               "wobble_tau_s": em.wobble_tau, "wobble_in_covariance": bool(em.wobble > 0 and not prob.drift),

@@ -56,9 +56,10 @@ class GraphExtra(TypedDict):
 
 
 def covariances(prob, res, n_grasps: int, frame_covariances: bool):
-    """``(pose covariances [N, 6, 6], marginals)`` from the information at the solution: the final pose's (every
-    frame's with ``frame_covariances``, the gauge frame 0), and ``marginals[1 + g]`` the joint covariance of grasp
-    ``g``'s diode variables (``3 n x 3 n``, in diode order)."""
+    """``(pose covariances [N, 6, 6], marginals, factorisation)`` from the information at the solution: the final
+    pose's (every frame's with ``frame_covariances``, the gauge frame 0), ``marginals[1 + g]`` the joint covariance
+    of grasp ``g``'s diode variables (``3 n x 3 n``, in diode order), and the factorisation they came from (for the
+    correlated final covariance, which needs it again)."""
     fact = res.fact
     if fact is None:  # the last accepted step was not followed by a factorisation at the new state
         _, _, fact = core.solve_step(prob, res.lin, keep=frame_covariances)
@@ -75,7 +76,7 @@ def covariances(prob, res, n_grasps: int, frame_covariances: bool):
         cov = core.interior_frame_covariances(prob, fact, nS, res.lin)
     else:
         cov[N - 1] = sigs[0]
-    return cov, sigs
+    return cov, sigs, fact
 
 
 def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, params: GraphParams,

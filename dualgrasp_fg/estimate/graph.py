@@ -470,11 +470,12 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
               f"{last[-1].get('step_scale', 1.0):g}): the model is not a minimum of the graph's cost; look for the weak "
               "handovers or bridged stretches named above, or raise GraphParams.solver.max_iterations", warn_list)
     t3 = time.perf_counter()
-    cov, sigs = covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
+    cov, sigs, fact = covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
     error_model = None
     if params.noise.covariance == "correlated":
         white = cov[-1].copy()
-        cov[-1], error_model = correlated_final_covariance(rec, timeline, prob, res, solve.rejected, params, filled)
+        cov[-1], error_model = correlated_final_covariance(rec, timeline, prob, res, fact, solve.rejected, params,
+                                                           filled)
         error_model["white_final_covariance"] = white.tolist()
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
