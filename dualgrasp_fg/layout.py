@@ -33,6 +33,8 @@ other names writes a ``LAYOUT.toml``::
     up = "y"                # the file is Y-up; the library is Z-up (default "z")
     [index_order]           # for files without labels: marker index -> "L_THUMB" style role names
     markers = ["L_THUMB", "L_INDEX", ...]
+    [object]                # optional: markers fixed on the object itself, in a chosen order
+    markers = ["Obj1", "Obj2", ["Obj3", "Bottle3"]]   # each a name or a list of accepted names
 
 Roles not listed keep their default names. A role may be mapped to ``""`` to say the glove has no such diode.
 """
@@ -94,6 +96,9 @@ class GloveLayout:
         (``""`` for a marker to ignore).
     name : str
         Where the layout came from (``"default"`` or the TOML path).
+    object_markers : tuple of tuples of str
+        ``object_markers[j]``: the names accepted for the object's ``j``-th marker (first is canonical); empty
+        (the default) when the object carries no markers. ``Recording.object_markers[:, j]`` is that marker.
     """
 
     markers: tuple[tuple[tuple[str, ...], ...], ...]
@@ -101,6 +106,7 @@ class GloveLayout:
     up_axis: str = "z"
     index_order: tuple[str, ...] | None = None
     name: str = "default"
+    object_markers: tuple[tuple[str, ...], ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.markers) != 2 or any(len(m) != len(DIODE_ROLES) for m in self.markers):
@@ -122,6 +128,16 @@ class GloveLayout:
                             "each name may stand for one diode only"
                         )
                     seen[n] = where
+        for j, names in enumerate(self.object_markers):
+            if not names:
+                raise LayoutError(f"layout {self.name!r}: [object] markers[{j}] has no name; give each object marker one")
+            for n in names:
+                if n in seen and seen[n] != f"object marker {j}":
+                    raise LayoutError(
+                        f"layout {self.name!r}: marker name {n!r} is given to both {seen[n]} and object marker {j}; "
+                        "each name may stand for one marker only"
+                    )
+                seen[n] = f"object marker {j}"
         if self.index_order is not None:
             valid = {role_name(h, r) for h in range(2) for r in range(len(DIODE_ROLES))}
             for i, n in enumerate(self.index_order):
@@ -147,6 +163,14 @@ class GloveLayout:
         """Map ``(hand, finger)`` to the index of its FSR channel in ``labels``."""
         return _match(labels, self.fsr, len(FINGERS))
 
+    def object_marker_names(self) -> tuple[str, ...]:
+        """The canonical name of each object marker, in ``Recording.object_markers`` order."""
+        return tuple(names[0] for names in self.object_markers)
+
+    def find_object_markers(self, labels: Sequence[str]) -> dict[int, int]:
+        """Map each object marker's index ``j`` to the index of its marker in ``labels`` (matched as markers)."""
+        return _match_names(labels, self.object_markers)
+
     # -- serialisation --------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         return {
@@ -155,6 +179,7 @@ class GloveLayout:
             "markers": [[list(n) for n in hand] for hand in self.markers],
             "fsr": [[list(n) for n in hand] for hand in self.fsr],
             "index_order": None if self.index_order is None else list(self.index_order),
+            "object_markers": [list(n) for n in self.object_markers],
         }
 
     @classmethod
@@ -166,6 +191,7 @@ class GloveLayout:
                 up_axis=d.get("up_axis", "z"),
                 index_order=None if d.get("index_order") is None else tuple(d["index_order"]),
                 name=d.get("name", "stored"),
+                object_markers=tuple(tuple(n) for n in d.get("object_markers", ())),
             )
         except (KeyError, TypeError) as exc:
             raise LayoutError(f"stored layout is malformed ({exc}); expected keys markers, fsr") from None
@@ -199,24 +225,28 @@ def _norm(label: str) -> str:
     return s
 
 
-def _match(labels: Sequence[str], table, n_roles: int) -> dict[tuple[int, int], int]:
+def _match_names(labels: Sequence[str], accepted: Sequence[Sequence[str]]) -> dict[int, int]:
+    """Map ``k`` to the index in ``labels`` of the first of ``accepted[k]`` found (exact, then case-insensitive)."""
     exact: dict[str, int] = {}
     lower: dict[str, int] = {}
     for i, lab in enumerate(labels):
         n = _norm(str(lab))
         exact.setdefault(n, i)
         lower.setdefault(n.lower(), i)
-    found: dict[tuple[int, int], int] = {}
-    for h in range(2):
-        for r in range(n_roles):
-            for name in table[h][r]:
-                if name in exact:
-                    found[(h, r)] = exact[name]
-                    break
-                if name.lower() in lower:
-                    found[(h, r)] = lower[name.lower()]
-                    break
+    found: dict[int, int] = {}
+    for k, names in enumerate(accepted):
+        for name in names:
+            if name in exact:
+                found[k] = exact[name]
+                break
+            if name.lower() in lower:
+                found[k] = lower[name.lower()]
+                break
     return found
+
+
+def _match(labels: Sequence[str], table, n_roles: int) -> dict[tuple[int, int], int]:
+    return {(h, r): i for h in range(2) for r, i in _match_names(labels, table[h][:n_roles]).items()}
 
 
 def load_layout(path: str | Path) -> GloveLayout:
@@ -232,7 +262,7 @@ def load_layout(path: str | Path) -> GloveLayout:
     base = default_layout()
     markers = [list(hand) for hand in base.markers]
     fsr = [list(hand) for hand in base.fsr]
-    known = {"markers", "fsr", "axes", "index_order", "name"}
+    known = {"markers", "fsr", "axes", "index_order", "name", "object"}
     for key in doc:
         if key not in known:
             raise LayoutError(f"{path}: unknown section [{key}]; expected one of {sorted(known)}")
@@ -261,10 +291,17 @@ def load_layout(path: str | Path) -> GloveLayout:
                 table[h][roles.index(key)] = names(value, f"[{section}.{hand_name}] {role}")
     up = doc.get("axes", {}).get("up", "z")
     order = doc.get("index_order", {}).get("markers")
+    obj = doc.get("object", {})
+    if not isinstance(obj, dict) or set(obj) - {"markers"}:
+        raise LayoutError(f"{path}: [object] takes one key, markers = [names...]; got {obj!r}")
+    obj_markers = obj.get("markers", [])
+    if not isinstance(obj_markers, list):
+        raise LayoutError(f"{path}: [object] markers must be a list of names, not {obj_markers!r}")
     return GloveLayout(
         markers=tuple(tuple(h) for h in markers),
         fsr=tuple(tuple(h) for h in fsr),
         up_axis=str(up).lower(),
         index_order=None if order is None else tuple(order),
         name=str(doc.get("name", path)),
+        object_markers=tuple(names(v, f"[object] markers[{j}]") for j, v in enumerate(obj_markers)),
     )

@@ -8,6 +8,8 @@ Shapes (``T`` frames, hand 0 = left, 1 = right, roles and fingers in :mod:`dualg
 - ``layout`` — the :class:`~dualgrasp_fg.layout.GloveLayout` the data was read with.
 - ``calibration`` — an optional :class:`CalibrationSession` (table touches, Section III-B.3).
 - ``truth`` — an optional :class:`GroundTruth` (simulated recordings).
+- ``object_markers`` — ``[T, M, 3]`` metres, markers fixed on the object (named by ``layout.object_markers``),
+  NaN where unseen; ``None`` (the default) when the object carries none.
 - ``meta`` — provenance: where the data came from (``source``, ``generator``, ...), all strings.
 
 Arrays are copied on construction and made read-only; ``dataclasses.replace`` gives a modified copy.
@@ -187,6 +189,7 @@ class GroundTruth:
     - ``contact_normals``: not stored; contacts lie on the surface of ``object_name``.
     - ``object_name``, ``part_names``: the simulated object and its parts.
     - ``calibration_offsets``: same as ``diode_offsets`` (what a table-touch calibration should recover).
+    - ``object_markers`` ``[M, 3]``: where the object's markers sit in its body frame, or ``None``.
     """
 
     world_T_object: np.ndarray
@@ -197,9 +200,13 @@ class GroundTruth:
     diode_offsets: np.ndarray
     object_name: str
     part_names: tuple[str, ...]
+    object_markers: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         where = "ground truth"
+        if self.object_markers is not None:
+            object.__setattr__(self, "object_markers", frozen_array(self.object_markers, name=f"{where} object_markers"))
+            _shape(self.object_markers, (None, 3), "object_markers", where)
         for name in ("world_T_object", "world_T_hand", "hand_diodes", "diode_offsets"):
             object.__setattr__(self, name, frozen_array(getattr(self, name), name=f"{where} {name}"))
         object.__setattr__(self, "contact", frozen_array(self.contact, dtype=bool, name=f"{where} contact"))
@@ -229,6 +236,7 @@ class Recording:
     calibration: CalibrationSession | None = None
     truth: GroundTruth | None = None
     meta: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    object_markers: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         where = f"recording {self.meta.get('source', '')}".rstrip()
@@ -263,11 +271,32 @@ class Recording:
                 )
         if not isinstance(self.layout, GloveLayout):
             raise RecordingError(f"{where}: layout must be a GloveLayout, got {type(self.layout).__name__}")
+        if self.object_markers is not None:
+            self._check_object_markers(T, where)
         if self.truth is not None and self.truth.world_T_object.shape[0] != T:
             raise RecordingError(
                 f"{where}: ground truth has {self.truth.world_T_object.shape[0]} frames, the recording {T}"
             )
         object.__setattr__(self, "meta", MappingProxyType({str(k): str(v) for k, v in dict(self.meta).items()}))
+
+    def _check_object_markers(self, T: int, where: str) -> None:
+        m = frozen_array(self.object_markers, name=f"{where}: object_markers")
+        object.__setattr__(self, "object_markers", m)
+        _shape(m, (T, None, 3), "object_markers", where)
+        names = self.layout.object_marker_names()
+        if m.shape[1] != len(names):
+            raise RecordingError(
+                f"{where}: object_markers has {m.shape[1]} markers but the layout {self.layout.name!r} names "
+                f"{len(names)} ({', '.join(names) or 'none'}); name each object marker in the layout's [object] section"
+            )
+        nan = np.isnan(m)
+        partial = nan.any(axis=-1) & ~nan.all(axis=-1)
+        if partial.any() or np.isinf(m).any():
+            i, j = np.argwhere(partial | np.isinf(m).any(axis=-1))[0]
+            raise RecordingError(
+                f"{where}: object marker {names[j]} at frame {i} is {m[i, j].tolist()}; an unseen marker must be "
+                "NaN in x, y and z, a seen one finite"
+            )
 
     # -- derived ----------------------------------------------------------------------------------------
     @property

@@ -292,3 +292,35 @@ def test_the_library_core_does_not_import_the_drivers():
     code = "import sys, dualgrasp_fg; print(sorted(m for m in sys.modules if m.split('.')[0] == 'drivers'))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_layout_object_markers_round_trip_and_match(tmp_path):
+    from dualgrasp_fg.layout import GloveLayout, load_layout
+
+    p = tmp_path / "LAYOUT.toml"
+    p.write_text('[object]\nmarkers = ["Obj1", ["Obj2", "Bottle2"]]\n')
+    lay = load_layout(p)
+    assert lay.object_markers == (("Obj1",), ("Obj2", "Bottle2"))
+    assert lay.object_marker_names() == ("Obj1", "Obj2")
+    assert lay.find_object_markers(["x", "subject:bottle2", "OBJ1"]) == {0: 2, 1: 1}
+    assert GloveLayout.from_dict(lay.to_dict()) == lay
+    p.write_text('[object]\nmarkers = ["L_THUMB"]\n')
+    with pytest.raises(LayoutError, match="L_THUMB"):
+        load_layout(p)
+    p.write_text('[object]\nnames = ["Obj1"]\n')
+    with pytest.raises(LayoutError, match=r"\[object\]"):
+        load_layout(p)
+
+
+def test_recording_object_markers_checked_against_layout():
+    rec = tiny_recording()
+    lay = dataclasses.replace(rec.layout, object_markers=(("O1",), ("O2",)))
+    m = np.zeros((rec.n_frames, 2, 3))
+    m[3, 1] = np.nan
+    ok = dataclasses.replace(rec, layout=lay, object_markers=m)
+    assert ok.object_markers.shape == (rec.n_frames, 2, 3) and not ok.object_markers.flags.writeable
+    with pytest.raises(RecordingError, match="names 0"):
+        dataclasses.replace(rec, object_markers=m)
+    m[4, 0, 1] = np.nan
+    with pytest.raises(RecordingError, match="O1 at frame 4"):
+        dataclasses.replace(rec, layout=lay, object_markers=m)
