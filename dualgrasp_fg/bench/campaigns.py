@@ -23,7 +23,7 @@ Campaigns (:func:`campaign`; ``quick=True`` gives a smaller version that finishe
     The graph with nothing told: its final-pose covariance under the error model it measures from each recording
     (``NoiseParams.covariance="correlated"``), against the graph's own white-noise covariance on the same solves
     and the SVD baseline's accuracy: the default profile and the ``measured`` one (real mocap's diode errors), at
-    120 Hz (50 seeds from 2000) and 480 Hz (25 seeds).
+    120 Hz and 480 Hz (50 seeds from 2000 each).
 ``speed``
     Wall time and peak memory against recording length (30 s to 600 s at 480 Hz). Each reconstruction runs in
     a fresh Python process (``python -m dualgrasp_fg.bench --child``) so that its peak resident memory
@@ -164,12 +164,11 @@ def campaign(name: str, quick: bool = False) -> Campaign:
     if name == "honesty":
         n = 4 if quick else 50
         h_rates: tuple[float, ...] = (30.0,) if quick else (120.0, 480.0)
-        n480 = n if quick else 25
         trials = []
         for noise in ("default", "measured"):
             for rate in h_rates:
                 base = dict(campaign="honesty", object="bottle", grasps=10, rate=rate, noise=noise, methods=methods)
-                trials += _trials(base, seed=list(range(2000, 2000 + (n if rate <= 120 else n480))))
+                trials += _trials(base, seed=list(range(2000, 2000 + n)))
         return Campaign("honesty", "Covariance honesty and accuracy under the errors measured from each recording",
                         tuple(trials), quick=quick)
     if name == "speed":
