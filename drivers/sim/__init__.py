@@ -10,6 +10,7 @@
   part labels, grasp sites (:mod:`drivers.sim.objects`).
 - :data:`NOISE_PROFILES`, :class:`NoiseProfile` — the capture's imperfections (:mod:`drivers.sim.noise`).
 - :class:`ScenarioParams` — how the simulated person behaves (:mod:`drivers.sim.scenario`).
+- Object markers (``simulate(..., object_markers=N)``): placement and sightings in :mod:`drivers.sim.markers`.
 
 World frame: z up, metres, table top ``z = 0.75`` (``ScenarioParams.table_height``), operator at ``-y``.
 """

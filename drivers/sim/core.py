@@ -13,6 +13,7 @@ from dualgrasp_fg.recording import GroundTruth, Recording, TrueGrasp
 
 from ._se3 import apply, inv_pose
 from .calibration import calibration_session
+from .markers import checked_count, marker_names, observe_markers, place_markers
 from .noise import NoiseProfile, camera_positions, fsr_signals, get_profile, observe, visibility
 from .objects import OBJECTS
 from .scenario import ScenarioParams, SimulationError, grasps_for_duration, plan_demonstration, sample_frames
@@ -42,7 +43,7 @@ def _split_overrides(overrides: dict):
 
 def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, grasps: int | None = None,
              noise: str | NoiseProfile = "default", duration: float | None = None, calibration: bool = True,
-             **overrides) -> Recording:
+             object_markers: int = 0, **overrides) -> Recording:
     """Simulate a two-hand exploration of an object, with its ground truth.
 
     Parameters
@@ -66,6 +67,11 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         compressed to fill it.
     calibration : bool
         Add a table-touch calibration session (``Recording.calibration``, with its plane).
+    object_markers : int
+        Markers fixed on the object (0..32, default 0 = none): ``Recording.object_markers [T, N, 3]``, named
+        ``OBJ1..OBJN`` in the layout's ``[object]`` section, their body-frame positions in
+        ``truth.object_markers`` (:mod:`drivers.sim.markers`). They come from random streams of their own: the
+        diodes, FSR, calibration and truth of a seed are the same with or without them.
     **overrides
         Any field of :class:`~drivers.sim.scenario.ScenarioParams` (e.g. ``table_height=0.72``) or of
         :class:`~drivers.sim.noise.NoiseProfile` (e.g. ``diode_sigma=0.001``, applied on top of ``noise``).
@@ -79,6 +85,7 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         ``params`` as JSON).
     """
     seed, rate, duration = _checked(object_name, seed, rate, duration)
+    n_markers = checked_count(object_markers)
     scen, noise_over = _split_overrides(overrides)
     try:
         prm = ScenarioParams(**scen)
@@ -92,12 +99,18 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
     fr = sample_frames(plan, rate, profile.hand_drift, profile.hand_drift_tau, profile.hand_drift_model)
     diodes, fsr = _observe(plan, fr, obj, prm, profile, seed)
     truth = _truth(plan, fr, obj, object_name)
+    layout, markers_seen = default_layout(), None
+    if n_markers:
+        layout = dataclasses.replace(layout, object_markers=tuple((n,) for n in marker_names(n_markers)))
+        truth, markers_seen = _object_markers(fr, obj, prm, profile, seed, n_markers, truth)
     session = calibration_session(plan, rate, profile, seed, presses=int(prm.calibration_presses),
                                   interleaved=bool(prm.calibration_interleaved)) if calibration else None
     params = {
         "object": object_name, "seed": seed, "rate": rate, "grasps": K, "duration": duration,
         "calibration": bool(calibration), "scenario": dataclasses.asdict(prm), "noise": dataclasses.asdict(profile),
     }
+    if n_markers:  # (absent without markers: such a recording's meta stays as it was)
+        params["object_markers"] = n_markers
     meta = {
         "source": f"sim:{object_name}:seed{seed}",
         "generator": GENERATOR,
@@ -111,8 +124,8 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         "world_frame": "z up, metres; table top z = table_height; operator at -y",
         "params": json.dumps(params, sort_keys=True),
     }
-    return Recording(t=fr.t, diodes=diodes, fsr=fsr, layout=default_layout(), calibration=session, truth=truth,
-                     meta=meta)
+    return Recording(t=fr.t, diodes=diodes, fsr=fsr, layout=layout, calibration=session, truth=truth,
+                     meta=meta, object_markers=markers_seen)
 
 
 def _checked(object_name: str, seed, rate, duration) -> tuple[int, float, float | None]:
@@ -171,6 +184,15 @@ def _observe(plan, fr, obj, prm: ScenarioParams, profile: NoiseProfile, seed: in
     touches = [(g.hand, int(f), g.down[f], g.up[f]) for g in plan.grasps for f in np.flatnonzero(g.fingers)]
     _clean, fsr = fsr_signals(t, touches, profile, r_fsr_shape, r_fsr_noise)
     return diodes, fsr
+
+
+def _object_markers(fr, obj, prm: ScenarioParams, profile: NoiseProfile, seed: int, n: int, truth: GroundTruth):
+    """``(truth with object_markers [n, 3], sightings [T, n, 3])``: markers placed and seen from their own streams."""
+    r_place, r_seen = (np.random.default_rng(np.random.SeedSequence([seed, k])) for k in (11, 12))
+    m_body, n_body = place_markers(obj, n, r_place)
+    work = np.array([prm.start_xy[0], prm.start_xy[1], prm.table_height + prm.work_height])
+    seen = observe_markers(fr.t, fr.world_T_object, m_body, n_body, obj, profile, work, r_seen)
+    return dataclasses.replace(truth, object_markers=m_body), seen
 
 
 def _truth(plan, fr, obj, object_name: str) -> GroundTruth:
