@@ -302,6 +302,7 @@ def build_recording(
     fsr_map: Mapping[tuple[int, int], int] | None = None,
     fsr_labels: Sequence[str] | None = None,
     meta: Mapping[str, str] | None = None,
+    labels: Sequence[str] | None = None,
 ) -> Recording:
     """Assemble the validated :class:`Recording` from what a reader parsed.
 
@@ -328,6 +329,10 @@ def build_recording(
         The channel labels (for ``meta``).
     meta : dict, optional
         Reader-specific provenance (``reader``, ``units``, ...), merged into the recording's ``meta``.
+    labels : sequence of str, optional
+        The file's marker labels (column order of ``points``): the markers among them that the layout's
+        ``[object]`` section names become ``Recording.object_markers`` (scaled and rotated as the diodes, NaN
+        for one the file lacks); the other unmapped markers stay ignored.
     """
     t = np.asarray(t, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
@@ -338,12 +343,20 @@ def build_recording(
         raise ReaderError(f"{path}: the file holds {T} frame(s); a recording needs at least 2")
     time_name = str((meta or {}).get("time_from", "the frame times (from the file's frame rate)"))
     check_times(path, t, time_name)
-    check_infinite(path, points, _column_labels(marker_map, points.shape[1]), "marker", axes=True)
+    object_map = layout.find_object_markers([str(x).strip() for x in labels]) if labels and layout.object_markers else {}
+    column_labels = _column_labels(marker_map, points.shape[1])
+    for col in object_map.values():
+        column_labels[col] = str(labels[col]) if labels else column_labels[col]
+    check_infinite(path, points, column_labels, "marker", axes=True)
     if fsr is not None and fsr_map:
         channels = list(fsr_labels) if fsr_labels else [f"#{c}" for c in range(np.shape(fsr)[-1])]
         check_infinite(path, np.asarray(fsr, dtype=np.float64), channels, "FSR channel")
     diodes = _place_diodes(points, marker_map, scale, layout)
     out_meta = _marker_meta(path, t, diodes, marker_map, layout)
+    object_markers = None
+    if layout.object_markers:
+        object_markers = _place_object_markers(points, object_map, scale, layout)
+        out_meta.update(_object_marker_meta(object_markers, object_map, labels or [], layout))
     fsr_out = None
     if fsr is not None and fsr_map:
         fsr_out = _place_fsr(path, t, fsr, fsr_map, fsr_labels)
@@ -351,7 +364,7 @@ def build_recording(
     else:
         out_meta["fsr_channels"] = ""
     out_meta.update({str(k): str(v) for k, v in (meta or {}).items()})
-    return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta)
+    return Recording(t=t, diodes=diodes, fsr=fsr_out, layout=layout, meta=out_meta, object_markers=object_markers)
 
 
 def check_infinite(path: Path, values: np.ndarray, labels: Sequence[str], kind: str, axes: bool = False) -> None:
@@ -389,6 +402,32 @@ def _place_diodes(points: np.ndarray, marker_map: MarkerMap, scale: float, layou
         p[~np.isfinite(p).all(axis=1)] = np.nan
         diodes[:, h, r, :] = p
     return diodes
+
+
+def _place_object_markers(points: np.ndarray, object_map: Mapping[int, int], scale: float,
+                          layout: GloveLayout) -> np.ndarray:
+    """``[T, M, 3]`` metres, +z up: the object markers the layout names, NaN for one the file lacks."""
+    R = up_rotation(layout.up_axis)
+    out = np.full((points.shape[0], len(layout.object_markers), 3), np.nan)
+    for j, i in object_map.items():
+        p = points[:, i, :] * scale
+        if layout.up_axis != "z":
+            p = p @ R.T
+        p[~np.isfinite(p).all(axis=1)] = np.nan
+        out[:, j] = p
+    return out
+
+
+def _object_marker_meta(markers: np.ndarray, object_map: Mapping[int, int], labels: Sequence[str],
+                        layout: GloveLayout) -> dict[str, str]:
+    """Which of the layout's object markers the file has (``name=label``), lacks, or has but never sees."""
+    names = layout.object_marker_names()
+    seen = np.isfinite(markers[..., 0]).any(axis=0)
+    return {
+        "object_markers_found": ",".join(f"{names[j]}={labels[i]}" for j, i in sorted(object_map.items())),
+        "object_markers_missing": ",".join(n for j, n in enumerate(names) if j not in object_map),
+        "object_markers_never_seen": ",".join(n for j, n in enumerate(names) if j in object_map and not seen[j]),
+    }
 
 
 def _marker_meta(path: Path, t: np.ndarray, diodes: np.ndarray, marker_map: MarkerMap,

@@ -8,6 +8,8 @@ Reading (:func:`read`)
 - ``POINT:UNITS`` (``m``, ``cm`` or ``mm``) is honoured; another unit is a ``ReaderError``; a file without
   units gets them from the ``units=`` argument or, failing that, inferred from the size of the gloves
   (``meta["units_from"]`` says which).
+- Markers the layout's ``[object]`` section names are read into ``Recording.object_markers`` (same units and
+  axes as the diodes); markers the layout names nowhere are ignored.
 - A negative residual means "not seen": that sample is NaN in x, y and z.
 - Timestamps are ``t = (first_frame - 1 + i) / POINT:RATE`` with ``first_frame`` the header's 1-based first
   frame, so a trimmed file keeps its time.
@@ -339,14 +341,16 @@ def _to_recording(path: Path, raw: _Raw, layout: GloveLayout, units: str | None)
         "analog_per_frame": str(k),
         "fsr_resampling": f"mean of the {k} analog samples of each frame" if fsr_map else "",
     }
-    return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=fsr_labels, meta=meta)
+    return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=fsr_labels, meta=meta,
+                           labels=labels)
 
 
 def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_frame: int = 1) -> Path:
     """Write ``rec`` as C3D (ezc3d): markers in metres, Z-up, FSR as analog channels.
 
-    Markers are named by the default layout (``L_THUMB`` ... ``R_WRIST``), FSR channels ``L_FSR_THUMB`` ...;
-    unseen samples get residual -1. The marker rate is ``rec.rate``; ``first_frame`` is ``t[0] * rate + 1`` when
+    Markers are named by the default layout (``L_THUMB`` ... ``R_WRIST``), then the object markers by their
+    canonical names in ``rec.layout`` (read them back with a layout that names them), FSR channels
+    ``L_FSR_THUMB`` ...; unseen samples get residual -1. The marker rate is ``rec.rate``; ``first_frame`` is ``t[0] * rate + 1`` when
     that is a whole number.
 
     Parameters
@@ -379,6 +383,9 @@ def write(rec: Recording, path: str | Path, *, exact: bool = True, analog_per_fr
     rate = float(np.float32(rec.rate))
     labels = [role_name(h, r) for h in range(2) for r in range(len(DIODE_ROLES))]
     xyz = rec.diodes.reshape(T, 2 * len(DIODE_ROLES), 3)  # [T, 18, 3] metres
+    if rec.object_markers is not None:
+        labels += list(rec.layout.object_marker_names())
+        xyz = np.concatenate([xyz, rec.object_markers], axis=1)  # [T, 18 + M, 3]
     hi = xyz.astype(np.float32).astype(np.float64)
     pts = np.ones((4, len(labels), T))
     pts[:3] = np.transpose(hi, (2, 1, 0))  # NaN stays NaN: ezc3d writes it as residual -1

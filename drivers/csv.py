@@ -16,6 +16,7 @@ The format is specified in ``docs/formats.md``; in short::
 - An empty cell (or ``nan``) is an unseen coordinate; a marker with any coordinate unseen is unseen in that
   frame. FSR cells must be numbers.
 - Marker and channel names are mapped onto glove roles through the layout, as for every reader.
+  Markers the layout's ``[object]`` section names become ``Recording.object_markers``.
 
 :func:`write` produces this form from a Recording, with the default names, in metres, every float written
 with Python's shortest round-trip representation, so that :func:`read` gives the same float64 values back.
@@ -116,7 +117,8 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
     for k, v in settings.items():
         if k not in ("units", "rate_hz", "dualgrasp-csv"):
             meta[f"csv_{k}"] = v
-    return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=other_labels, meta=meta)
+    return build_recording(path, t, points, mm, scale, layout, fsr=fsr, fsr_map=fsr_map, fsr_labels=other_labels, meta=meta,
+                           labels=names)
 
 
 def _lines_and_settings(path: Path) -> tuple[list[str], dict[str, str], int]:
@@ -221,6 +223,9 @@ def _cell(v: float) -> str:
 def write(rec: Recording, path: str | Path, *, units: str = "m") -> Path:
     """Write ``rec`` in the dualgrasp CSV form (default names, one row per frame).
 
+    The object markers, if any, follow the diodes as ``<name>_x, <name>_y, <name>_z`` columns named by their
+    canonical names in ``rec.layout`` (read them back with a layout that names them).
+
     Parameters
     ----------
     rec : Recording
@@ -243,6 +248,9 @@ def write(rec: Recording, path: str | Path, *, units: str = "m") -> Path:
     T = rec.n_frames
     cols = ["t"] + [f"{role_name(h, r)}_{a}" for h in range(2) for r in range(len(DIODE_ROLES)) for a in "xyz"]
     parts = [rec.t[:, None], (rec.diodes * factor if factor != 1.0 else rec.diodes).reshape(T, -1)]
+    if rec.object_markers is not None:
+        cols += [f"{n}_{a}" for n in rec.layout.object_marker_names() for a in "xyz"]
+        parts.append((rec.object_markers * factor if factor != 1.0 else rec.object_markers).reshape(T, -1))
     if rec.fsr is not None:
         cols += [fsr_name(h, f) for h in range(2) for f in range(len(FINGERS))]
         parts.append(rec.fsr.reshape(T, -1))

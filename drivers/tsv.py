@@ -6,6 +6,8 @@ with the "Frame/Time" option, a column row ``Frame  Time  <name> X  <name> Y  <n
 trailing tab after it), then one row per frame. Older exports and exports without that option have no column
 row: the rows hold only ``X Y Z`` per marker, in ``MARKER_NAMES`` order.
 
+- Markers the layout's ``[object]`` section names become ``Recording.object_markers``; others the layout
+  does not name are ignored.
 - Units: QTM writes millimetres; ``units=`` overrides.
 - Unseen samples: an empty cell, ``nan``/``NaN``/``-nan`` (what QTM writes depends on its version and the
   export options), or a marker whose X, Y and Z are all exactly ``0.000`` (older exports' "no data") —
@@ -99,7 +101,7 @@ def _read(path: Path, layout: GloveLayout, units: str | None) -> Recording:
         "zero_as_unseen": str(int(zero.sum())),
         "frequency_hz": "" if freq is None else f"{freq:g}",
     }
-    return build_recording(path, t, points, mm, scale, layout, meta=meta)
+    return build_recording(path, t, points, mm, scale, layout, meta=meta, labels=names)
 
 
 def _header(path: Path) -> tuple[list[str], dict[str, list[str]], int]:

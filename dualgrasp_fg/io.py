@@ -7,9 +7,12 @@ Layout of a file (format ``dualgrasp-recording``, version :data:`FORMAT_VERSION`
     /t                     [T]          float64, seconds, strictly increasing
     /diodes                [T, 2, 9, 3] float64, metres, NaN = not seen (chunked along T)
     /fsr                   [T, 2, 5]    float64 (absent when the recording has no FSR)
+    /object_markers        [T, M, 3]    float64, metres, NaN = not seen; the markers the layout's [object]
+                                        section names, in its order (absent when the object carries none)
     /calibration/          t, diodes, fsr (optional), plane (optional)      — table-touch session
     /truth/                world_T_object [T,4,4], world_T_hand [T,2,4,4], hand_diodes [T,2,9,3],
-                           contact [T,2,5] bool, diode_offsets [2,5]; attrs object_name, part_names (JSON)
+                           contact [T,2,5] bool, diode_offsets [2,5], object_markers [M,3] (optional: the
+                           object markers in the body frame); attrs object_name, part_names (JSON)
     /truth/grasps/         hand [G], start [G], end [G], fingers [G,5] bool, part [G] (index into part_names),
                            contacts_object [G,5,3], diodes_object [G,9,3]
 
@@ -86,6 +89,8 @@ def _write_body(f: h5py.File, rec: Recording) -> None:
     _put(f, "diodes", rec.diodes)
     if rec.fsr is not None:
         _put(f, "fsr", rec.fsr)
+    if rec.object_markers is not None:
+        _put(f, "object_markers", rec.object_markers)
     if rec.calibration is not None:
         c = f.create_group("calibration")
         _put(c, "t", rec.calibration.t)
@@ -118,6 +123,8 @@ def _write_truth(g: h5py.Group, truth: GroundTruth) -> None:
     _put(g, "hand_diodes", truth.hand_diodes)
     _put(g, "contact", truth.contact)
     _put(g, "diode_offsets", truth.diode_offsets, time_axis=False)
+    if truth.object_markers is not None:
+        _put(g, "object_markers", truth.object_markers, time_axis=False)
     gg = g.create_group("grasps")
     G = len(truth.grasps)
     gg.create_dataset("hand", data=np.array([x.hand for x in truth.grasps], dtype=np.int64).reshape(G))
@@ -198,7 +205,7 @@ class RecordingFile:
             if name not in self._f:
                 raise FileFormatError(f"{self.path}: dataset /{name} is missing; the file is incomplete")
         self.n_frames = int(self._f["t"].shape[0])
-        for name in ("diodes", "fsr"):
+        for name in ("diodes", "fsr", "object_markers"):
             # /t is extended last by RecordingWriter: a longer /diodes is a recorder stopped mid-append.
             if name in self._f and self._f[name].shape[0] < self.n_frames:
                 raise FileFormatError(
@@ -212,6 +219,7 @@ class RecordingFile:
             raise FileFormatError(f"{self.path}: header attributes are corrupt ({exc})") from None
         self.rate = float(a.get("rate_hz", np.nan))
         self.has_fsr = "fsr" in self._f
+        self.has_object_markers = "object_markers" in self._f
         self.has_truth = "truth" in self._f
         self.has_calibration = "calibration" in self._f
 
@@ -247,9 +255,10 @@ class RecordingFile:
             )
         truth = self._read_truth() if self.has_truth else None
         meta = dict(self.meta)
+        markers = self._read("object_markers", frames) if self.has_object_markers else None
         try:
             return Recording(t=t, diodes=diodes, fsr=fsr, layout=self.layout, calibration=calibration, truth=truth,
-                             meta=meta)
+                             meta=meta, object_markers=markers)
         except RecordingError as exc:  # name the file, not only the source stored inside it
             raise RecordingError(f"{self.path}: {exc}") from None
 
@@ -280,6 +289,7 @@ class RecordingFile:
             diode_offsets=self._read(g + "diode_offsets"),
             object_name=object_name,
             part_names=part_names,
+            object_markers=self._read(g + "object_markers") if "object_markers" in self._f["truth"] else None,
         )
 
 
@@ -295,7 +305,8 @@ class RecordingWriter:
     Each :meth:`append` extends the datasets; :meth:`flush` (called by ``append`` at least every
     ``flush_seconds`` of data) writes HDF5's metadata so that a process killed afterwards leaves a file
     that reads back with every frame up to the last flush. Frame count is the length of ``/t``, which is
-    extended last.
+    extended last. A ``layout`` whose ``[object]`` section names markers gets an ``/object_markers`` dataset
+    too, fed by :meth:`append`'s ``object_markers`` (NaN, unseen, where a call gives none).
     """
 
     def __init__(self, path: str | Path, layout: GloveLayout | None = None, meta: dict | None = None,
@@ -313,6 +324,10 @@ class RecordingWriter:
         self._ds = {
             "diodes": self._f.create_dataset("diodes", shape=(0, 2, 9, 3), maxshape=(None, 2, 9, 3), dtype="f8", chunks=(256, 2, 9, 3)),
         }
+        m = len(self.layout.object_markers)
+        if m:
+            self._ds["object_markers"] = self._f.create_dataset(
+                "object_markers", shape=(0, m, 3), maxshape=(None, m, 3), dtype="f8", chunks=(256, m, 3))
         if with_fsr:
             self._ds["fsr"] = self._f.create_dataset("fsr", shape=(0, 2, 5), maxshape=(None, 2, 5), dtype="f8", chunks=(256, 2, 5))
         self._ds["t"] = self._f.create_dataset("t", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
@@ -321,16 +336,22 @@ class RecordingWriter:
         self._last_flush_t: float | None = None
         self.flush_seconds = flush_seconds
 
-    def append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None = None) -> None:
-        """Add frames ``t`` ``[k]`` (s), ``diodes`` ``[k, 2, 9, 3]`` (m), ``fsr`` ``[k, 2, 5]``; a write error
-        (a full disk) is one :class:`FileFormatError` naming the file, which keeps every frame flushed before."""
+    def append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None = None,
+               object_markers: np.ndarray | None = None) -> None:
+        """Add frames ``t`` ``[k]`` (s), ``diodes`` ``[k, 2, 9, 3]`` (m), ``fsr`` ``[k, 2, 5]``,
+        ``object_markers`` ``[k, M, 3]`` (m; only with a layout naming ``M`` object markers); a write error (a
+        full disk) is one :class:`FileFormatError` naming the file, which keeps every frame flushed before."""
+        if object_markers is not None and "object_markers" not in self._ds:
+            raise FileFormatError(f"{self.path}: object markers given but the layout {self.layout.name!r} names none; "
+                                  "name them in the layout's [object] section")
         try:
-            self._append(t, diodes, fsr)
+            self._append(t, diodes, fsr, object_markers)
         except OSError as exc:
             raise FileFormatError(f"{self.path}: cannot write more frames ({exc}); the {self._n} frames up to the "
                                   "last flush are kept; free some disk space and record again") from None
 
-    def _append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None) -> None:
+    def _append(self, t: np.ndarray, diodes: np.ndarray, fsr: np.ndarray | None,
+                object_markers: np.ndarray | None) -> None:
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         k = t.shape[0]
         if k == 0:
@@ -341,6 +362,11 @@ class RecordingWriter:
         if "fsr" in self._ds:
             self._ds["fsr"].resize(n + k, axis=0)
             self._ds["fsr"][n:] = np.asarray(fsr, dtype=np.float64).reshape(k, 2, 5)
+        if "object_markers" in self._ds:
+            om = self._ds["object_markers"]
+            om.resize(n + k, axis=0)
+            om[n:] = (np.full((k,) + om.shape[1:], np.nan) if object_markers is None
+                      else np.asarray(object_markers, dtype=np.float64).reshape((k,) + om.shape[1:]))
         self._ds["t"].resize(n + k, axis=0)
         self._ds["t"][n:] = t
         self._n = n + k

@@ -110,7 +110,32 @@ def read_hdf5(path: Path, layout: GloveLayout | None = None) -> Recording:
     meta = {**rec.meta, "source": str(path)}
     if rec.meta.get("source") and rec.meta.get("source") != str(path):
         meta["origin"] = rec.meta["source"]
-    return dataclasses.replace(rec, meta=meta, layout=rec.layout if layout is None else layout)
+    if layout is None:
+        return dataclasses.replace(rec, meta=meta)
+    markers, truth = _object_markers_by_name(rec, layout)
+    return dataclasses.replace(rec, meta=meta, layout=layout, object_markers=markers, truth=truth)
+
+
+def _object_markers_by_name(rec: Recording, layout: GloveLayout):
+    """``(object_markers, truth)`` of ``rec`` for another ``layout``: its markers in the order ``layout`` names
+    them, matched by their stored names (a marker the file lacks is NaN throughout; ``None`` when the layout names
+    none), and the truth with its body-frame markers in that order (``None`` there unless the file has them all)."""
+    if rec.layout.object_markers == layout.object_markers:
+        return rec.object_markers, rec.truth
+    src = rec.object_markers
+    found = layout.find_object_markers(rec.layout.object_marker_names()) if src is not None else {}
+    truth = rec.truth
+    if truth is not None and truth.object_markers is not None:
+        whole = len(found) == len(layout.object_markers) > 0
+        order = [found[j] for j in range(len(layout.object_markers))] if whole else []
+        truth = dataclasses.replace(truth, object_markers=truth.object_markers[order] if whole else None)
+    if not layout.object_markers:
+        return None, truth
+    out = np.full((rec.n_frames, len(layout.object_markers), 3), np.nan)
+    if src is not None:
+        for j, i in found.items():
+            out[:, j] = src[:, i]
+    return out, truth
 
 
 def _sources() -> dict[str, Reader | EntryPoint]:
