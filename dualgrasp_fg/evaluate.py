@@ -51,6 +51,8 @@ __all__ = [
     "rotation_angle_deg",
     "metrics_table",
     "nees_interval",
+    "checked_frames",
+    "model_seconds",
 ]
 
 #: Every metric key of CONTRACT.md, in the order tables print them.
@@ -273,12 +275,17 @@ def evaluate(
     out["contact_rmse_m"] = _contact_rmse(model, truth, matches, objframe_T_body)
     out.update(_frontend_metrics(model, truth_recording, truth, timeline, calibration_offsets, contacts))
     out["clustering_ari"], out["gobb_containment"] = _features_metrics(model, truth, matches, objframe_T_body)
+    out["seconds"] = model_seconds(model)
+    out["method"] = model.method
+    return out
+
+
+def model_seconds(model: ObjectModel) -> float | None:
+    """The reconstruction's wall time: the whole pipeline's where the model records it, else the solver's."""
     secs = model.meta.get("pipeline_seconds") if isinstance(model.meta, Mapping) else None
     if secs is None:
         secs = model.solver.seconds
-    out["seconds"] = _num(secs)
-    out["method"] = model.method
-    return out
+    return _num(secs)
 
 
 def _checked_truth(model: ObjectModel, rec: Recording, src: str) -> GroundTruth:
@@ -286,7 +293,15 @@ def _checked_truth(model: ObjectModel, rec: Recording, src: str) -> GroundTruth:
     truth = rec.truth
     if truth is None:
         raise EvaluationError(f"{src}: has no ground truth (only simulated recordings can be evaluated); "
-                              "use `dualgrasp compare` for the solver statistics of a real recording")
+                              "use `dualgrasp compare` for the solver statistics of a real recording, or "
+                              "`dualgrasp evaluate --truth-markers` if the object carries markers")
+    checked_frames(model, rec, src)
+    return truth
+
+
+def checked_frames(model: ObjectModel, rec: Recording, src: str) -> np.ndarray:
+    """The model's held frames ``[K]`` (int), after checking that they are frames of ``rec`` at the same times;
+    an :class:`EvaluationError` naming ``src`` and the first frame that differs otherwise."""
     T = rec.n_frames
     frames = np.asarray(model.frames, dtype=np.int64)
     if frames.size == 0:
@@ -302,7 +317,7 @@ def _checked_truth(model: ObjectModel, rec: Recording, src: str) -> GroundTruth:
             f"{src}: model frame {int(frames[i])} is at t={model.t[i]:.6f} s but the recording has "
             f"t={rec.t[frames[i]]:.6f} s there; evaluate the model against the recording it was made from"
         )
-    return truth
+    return frames
 
 
 def _pose_metrics(model: ObjectModel, truth: GroundTruth, frames: np.ndarray, src: str) -> dict[str, Any]:

@@ -1,4 +1,6 @@
-"""``dualgrasp evaluate MODEL.json --truth REC.h5``: a model's metrics against simulated ground truth."""
+"""``dualgrasp evaluate MODEL.json --truth REC.h5``: a model's metrics against simulated ground truth;
+``--truth-markers REC``: against the object markers of a recording (real ground truth,
+:mod:`dualgrasp_fg.evaluate_markers`)."""
 
 from __future__ import annotations
 
@@ -17,10 +19,18 @@ def register(sub) -> None:
         "does not apply). The front-end metrics come from the model file (its grasps' frame ranges, the "
         "calibration offsets it used) and, for contact F1, the front end's default contact detection on REC. "
         "REC must be the model's own recording (by content fingerprint where the model stores one, else by "
-        "its meta source); --any-truth scores against another one with a warning.",
+        "its meta source); --any-truth scores against another one with a warning. --truth-markers REC instead "
+        "scores the pose metrics against the markers fixed on the object in REC (named by the layout's [object] "
+        "section; a model whose solve did not use them), with the reference's own noise.",
     )
     p.add_argument("model", metavar="MODEL.json")
-    p.add_argument("--truth", required=True, metavar="REC.h5", help="the simulated recording, with its ground truth")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--truth", metavar="REC.h5", help="the simulated recording, with its ground truth")
+    which.add_argument("--truth-markers", metavar="REC",
+                       help="a recording (any format) whose object carries markers: the object's motion from them is "
+                       "the reference of the pose metrics")
+    p.add_argument("--layout", metavar="LAYOUT.toml",
+                   help="marker names for REC (its [object] section names the object's markers)")
     p.add_argument("--any-truth", action="store_true",
                    help="score against REC even if it is not the recording the model was made from (a warning)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -59,18 +69,32 @@ def run(args) -> int:
     from ..readers import read_recording
 
     model = load_model(args.model)
-    rec = read_recording(args.truth)
-    problem = provenance_problem(model, rec, args.truth)
+    by_markers = args.truth_markers is not None
+    truth_path = args.truth_markers if by_markers else args.truth
+    option = "--truth-markers" if by_markers else "--truth"
+    rec = read_recording(truth_path, args.layout)
+    problem = provenance_problem(model, rec, truth_path)
     if problem is not None:
         if not args.any_truth:
-            raise EvaluationError(f"--truth {args.truth}: {problem}; give the model's own recording, or pass "
+            raise EvaluationError(f"{option} {truth_path}: {problem}; give the model's own recording, or pass "
                                   "--any-truth to score it anyway")
-        print(f"dualgrasp evaluate: warning: --truth {args.truth}: {problem} (scored anyway: --any-truth)",
+        print(f"dualgrasp evaluate: warning: {option} {truth_path}: {problem} (scored anyway: --any-truth)",
               file=sys.stderr)
-    m = evaluate(model, rec)
+    if by_markers:
+        from ..evaluate_markers import evaluate_against_markers
+
+        m = evaluate_against_markers(model, rec)
+    else:
+        m = evaluate(model, rec)
     if args.json:
         print(json.dumps(m))
-    else:
-        print(f"{args.model} ({model.method}) against {args.truth}")
-        print(metrics_table({model.method: m}))
+        return 0
+    print(f"{args.model} ({model.method}) against {'the object markers of ' if by_markers else ''}{truth_path}")
+    print(metrics_table({model.method: m}))
+    if by_markers:
+        print(f"reference: {m['truth_markers']} object markers, fit residual RMS {1e3 * m['truth_markers_fit_rms_m']:.3f} mm "
+              f"(noise {1e3 * m['truth_markers_sigma_m']:.3f} mm per axis), expected reference error "
+              f"{1e3 * m['truth_markers_reference_position_m']:.3f} mm / {m['truth_markers_reference_rotation_deg']:.3f} deg; "
+              f"{100 * m['truth_markers_frames_fraction']:.1f} % of the held frames, {m['truth_markers_rejected']} "
+              f"sightings rejected as outliers, final pose at t={m['truth_markers_final_t']:.3f} s")
     return 0

@@ -13,9 +13,10 @@ from ._common import add_quiet
 def register(sub) -> None:
     p = sub.add_parser(
         "info",
-        help="summary of a recording: duration, rate, diodes by role, gaps, FSR channels, grasps detected",
+        help="summary of a recording: duration, rate, diodes by role, gaps, object markers, FSR channels, grasps detected",
         description="Print a summary of a recording (HDF5, C3D, Qualisys TSV, CSV, XDF — chosen by extension): "
-        "duration and rate, the diodes found per hand and role with their gaps, the FSR channels with their "
+        "duration and rate, the diodes found per hand and role with their gaps, the markers on the object (the "
+        "layout's [object] section) with theirs, the FSR channels with their "
         "contact thresholds, and the grasp timeline (or why it cannot be built).",
     )
     p.add_argument("recording", metavar="REC", help="recording file")
@@ -109,6 +110,19 @@ def _kinematic_timeline(rec, conditioned, fsr_timeline) -> dict:
     return out
 
 
+def _object_markers(rec) -> list[dict] | None:
+    """The markers fixed on the object (the layout's ``[object]`` names), each with how often it is seen and
+    its gaps; ``None`` when the recording has none."""
+    if rec.object_markers is None:
+        return None
+    out = []
+    for j, name in enumerate(rec.layout.object_marker_names()):
+        v = np.isfinite(rec.object_markers[:, j, 0])
+        n, longest = _gap_stats(v, rec.rate)
+        out.append({"name": name, "seen_fraction": float(v.mean()), "gaps": n, "longest_gap_s": longest})
+    return out
+
+
 def summarise(rec, condition: bool = False, grasps: str | None = None, kinematic: bool = True) -> dict:
     """The facts ``dualgrasp info`` prints, as a JSON-able dict (``kinematic``: also the timeline from the
     diodes alone, which conditions the tracks first)."""
@@ -145,6 +159,7 @@ def summarise(rec, condition: bool = False, grasps: str | None = None, kinematic
             diodes.append({"hand": HANDS[h], "role": role, "name": names[0] if names else f"{HAND_PREFIX[h]}_{role}",
                            "seen_fraction": float(v.mean()), "gaps": n, "longest_gap_s": longest})
     out["diodes"] = diodes
+    out["object_markers"] = _object_markers(rec)
     fsr = []
     timeline = None
     if rec.fsr is None:
@@ -222,6 +237,15 @@ def _print(s: dict) -> None:
                              f"{ms(d['longest_gap_s']) if d['gaps'] else '-':>11}")
         print(f"  {role:<10}" + "    ".join(cells))
     print()
+    om = s.get("object_markers")
+    if om:
+        print(f"object      {len(om)} markers on the object")
+        for d in om:
+            seen = "never seen" if d["seen_fraction"] == 0 else (
+                f"{100 * d['seen_fraction']:.1f}% seen, {d['gaps']} gaps"
+                + (f", longest {ms(d['longest_gap_s'])}" if d["gaps"] else ""))
+            print(f"  {d['name']:<{w}}{seen}")
+        print()
     if s["fsr"] is None:
         print("FSR         none")
     else:
