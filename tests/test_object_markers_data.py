@@ -3,18 +3,22 @@ keeps them, ``evaluate --truth-markers`` scores a model against them, ``info`` l
 
 import dataclasses
 import hashlib
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import dualgrasp_fg as dg
 from drivers import c3d, csv, tsv
-from drivers.sim import OBJECTS, simulate
+from drivers.sim import NOISE_PROFILES, OBJECTS, simulate
 from drivers.sim.markers import MARKER_STANDOFF
+from dualgrasp_fg.cli import main
+from dualgrasp_fg.evaluate import evaluate, truth_in_object_frame
+from dualgrasp_fg.evaluate_markers import evaluate_against_markers, marker_reference, reference_noise
+from dualgrasp_fg.geometry import se3_exp
 from dualgrasp_fg.io import RecordingWriter, load_recording, recording_fingerprint, save_recording
 from dualgrasp_fg.layout import default_layout
+
+from ._truth_model import model_from_truth
 
 SIM = dict(seed=2, rate=60.0, grasps=2)
 
@@ -157,14 +161,148 @@ def test_recording_writer_appends_object_markers(marked, tmp_path):
         w.append(marked.t[:2], marked.diodes[:2], marked.fsr[:2], object_markers=marked.object_markers[:2])
 
 
-def test_cli_simulate_object_markers(tmp_path):
+def test_cli_simulate_object_markers(tmp_path, capsys):
     out = tmp_path / "s.h5"
-    cmd = [sys.executable, "-m", "dualgrasp_fg.cli", "simulate", "--object", "bottle", "--seed", "2", "--rate", "60",
-           "--grasps", "2", "--object-markers", "3", "--out", str(out)]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "3 object markers" in r.stdout
+    argv = ["simulate", "--object", "bottle", "--seed", "2", "--rate", "60", "--grasps", "2", "--object-markers", "3",
+            "--out", str(out)]
+    assert main(argv) == 0
+    assert "3 object markers" in capsys.readouterr().out
     assert load_recording(out).object_markers.shape[1:] == (3, 3)
-    r = subprocess.run(cmd[:-4] + ["--object-markers", "40", "--out", str(tmp_path / "t.h5")], capture_output=True,
-                       text=True)
-    assert r.returncode == 2 and "--object-markers" in r.stderr and "0..32" in r.stderr
+    with pytest.raises(SystemExit) as exc:
+        main(argv[:-4] + ["--object-markers", "40", "--out", str(tmp_path / "t.h5")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "--object-markers" in err and "0..32" in err
+
+
+# -- evaluate --truth-markers ---------------------------------------------------------------------------------
+POSE_KEYS = ("final_position_error_m", "final_rotation_error_deg", "trajectory_rmse_position_m",
+             "trajectory_rmse_rotation_deg")
+HELD_OUT = dict(object_markers=6, **SIM)  # six markers the model never saw
+
+
+def _drifting(model, final_xi):
+    """``model`` with a pose error growing linearly from none at its first frame to ``Exp(final_xi)``."""
+    a = np.linspace(0.0, 1.0, len(model.frames))[:, None]
+    W = model.world_T_object @ se3_exp(a * np.asarray(final_xi))
+    return dataclasses.replace(model, world_T_object=W)
+
+
+def _off(model, xi):
+    """``model`` with one constant pose error ``Exp(xi)`` in every frame (its object frame is off)."""
+    return dataclasses.replace(model, world_T_object=model.world_T_object @ se3_exp(np.asarray(xi)))
+
+
+def test_noise_free_markers_score_as_the_simulators_truth():
+    rec = simulate("bottle", noise="noise-free", **HELD_OUT)
+    exact = model_from_truth(rec)
+    for model in (exact, _drifting(exact, [0.02, -0.01, 0.03, 0.004, -0.002, 0.001]),
+                  _off(exact, [0.01, 0.0, -0.02, 0.003, 0.0, 0.002])):
+        a, b = evaluate_against_markers(model, rec), evaluate(model, rec)
+        for k in POSE_KEYS:
+            assert abs(a[k] - b[k]) < 1e-6, k
+        assert a["contact_rmse_m"] is None and a["final_pose_nees"] is None and a["truth_markers"] == 6
+        assert a["truth_markers_fit_rms_m"] < 1e-9 and a["truth_markers_frames_fraction"] == 1.0
+    # a model that is consistently off scores as off (a constellation fitted through the model's own poses
+    # would absorb the constant error and call it right)
+    assert evaluate_against_markers(_off(exact, [0.0, 0.0, 0.02, 0.0, 0.0, 0.0]), rec)["final_rotation_error_deg"] > 1.0
+
+
+def test_default_noise_markers_agree_with_the_truth_within_their_noise():
+    rec = simulate("bottle", **HELD_OUT)
+    model = _drifting(model_from_truth(rec), [0.03, 0.05, -0.03, 0.002, 0.003, -0.001])
+    a, b = evaluate_against_markers(model, rec), evaluate(model, rec)
+    # the noise the simulator put on each marker, per axis: white and slowly varying parts
+    p = NOISE_PROFILES["default"]
+    sigma = float(np.hypot(p.diode_sigma, p.diode_bias_sigma))
+    assert 0.8 * sigma < a["truth_markers_sigma_m"] < 1.2 * sigma  # measured from the fit residuals
+    ref = marker_reference(rec)
+    c = np.concatenate([g.contacts[np.isfinite(g.contacts[:, 0])] for g in model.grasps]).mean(axis=0)
+    B0 = ref.world_T_marker[model.frames[0]]
+    pos_sd, rot_sd = reference_noise(ref.constellation, sigma, np.linalg.inv(B0)[:3, :3] @ c + np.linalg.inv(B0)[:3, 3])
+    assert abs(pos_sd - a["truth_markers_reference_position_m"]) < 0.25 * pos_sd
+    # the reference itself against the simulator's truth: its RMS error is the propagated marker noise
+    W_ref = ref.world_T_marker[model.frames] @ np.linalg.inv(B0)
+    W_true = truth_in_object_frame(rec.truth, int(model.frames[0]))[model.frames]
+    ok = ref.ok[model.frames]
+    err = np.linalg.norm(np.einsum("tij,j->ti", W_ref[ok, :3, :3] - W_true[ok, :3, :3], c)
+                         + W_ref[ok, :3, 3] - W_true[ok, :3, 3], axis=1)
+    assert 0.4 * pos_sd < np.sqrt(np.mean(err**2)) < 2.0 * pos_sd
+    # hence the metrics: the final pose's within 3 sd of one reference frame, the RMSEs within 2 sd
+    assert abs(a["final_position_error_m"] - b["final_position_error_m"]) < 3 * pos_sd
+    assert abs(a["final_rotation_error_deg"] - b["final_rotation_error_deg"]) < 3 * rot_sd
+    assert abs(a["trajectory_rmse_position_m"] - b["trajectory_rmse_position_m"]) < 2 * pos_sd
+    assert abs(a["trajectory_rmse_rotation_deg"] - b["trajectory_rmse_rotation_deg"]) < 2 * rot_sd
+    assert b["final_rotation_error_deg"] > 5 * rot_sd  # (the drift is well above the reference's noise)
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_a_reconstructed_model_scores_alike_against_markers_and_truth(seed):
+    rec = simulate("bottle", **{**HELD_OUT, "seed": seed, "grasps": 4})
+    model = dg.reconstruct(rec, method="svd").model
+    a, b = evaluate_against_markers(model, rec), evaluate(model, rec)
+    pos_sd, rot_sd = a["truth_markers_reference_position_m"], a["truth_markers_reference_rotation_deg"]
+    assert abs(a["final_position_error_m"] - b["final_position_error_m"]) < 3 * pos_sd
+    assert abs(a["final_rotation_error_deg"] - b["final_rotation_error_deg"]) < 3 * rot_sd
+    assert abs(a["trajectory_rmse_position_m"] - b["trajectory_rmse_position_m"]) < 2 * pos_sd
+    assert abs(a["trajectory_rmse_rotation_deg"] - b["trajectory_rmse_rotation_deg"]) < 2 * rot_sd
+
+
+def test_outliers_are_rejected():
+    rec = simulate("bottle", outlier_rate=2.0, **HELD_OUT)  # 40 times the default: every marker, every few s
+    ref = marker_reference(rec)
+    assert ref.rejected > 20 and ref.ok.mean() > 0.95
+    assert ref.fit_rms_m < 1.5e-3  # the outliers are 20-60 mm off: none left in the fits
+
+
+def test_truth_markers_bad_input_is_one_clear_error(plain, marked):
+    model = model_from_truth(plain)
+    with pytest.raises(dg.DualgraspError, match="has no object markers.*--layout"):
+        evaluate_against_markers(model, plain)
+    absent = dataclasses.replace(plain, layout=_layout("A", "B", "C"),
+                                 object_markers=np.full((plain.n_frames, 3, 3), np.nan))
+    with pytest.raises(dg.DualgraspError, match=r"never seen 3 at a time \(seen: A 0 %"):
+        evaluate_against_markers(model, absent)
+    two = dataclasses.replace(marked, layout=_layout("OBJ1", "OBJ2"), object_markers=marked.object_markers[:, :2])
+    with pytest.raises(dg.DualgraspError, match="at least 3"):
+        evaluate_against_markers(model, two)
+    m = np.array(marked.object_markers)
+    f0 = int(model.frames[0])
+    m[max(0, f0 - 30):f0 + 30] = np.nan
+    with pytest.raises(dg.DualgraspError, match=f"first held frame {f0}"):
+        evaluate_against_markers(model, dataclasses.replace(marked, object_markers=m))
+    other = simulate("bottle", seed=3, rate=60.0, grasps=2, object_markers=3)
+    with pytest.raises(dg.DualgraspError, match="recording it was made from"):
+        evaluate_against_markers(dataclasses.replace(model, t=model.t + 0.5), other)
+
+
+def test_cli_evaluate_truth_markers_and_info(tmp_path, capsys):
+    import json
+
+    rec = simulate("bottle", **HELD_OUT)
+    save_recording(rec, tmp_path / "r.h5")
+    csv.write(rec, tmp_path / "r.csv")
+    (tmp_path / "LAYOUT.toml").write_text('[object]\nmarkers = ["OBJ1", "OBJ2", "OBJ3", "OBJ4", "OBJ5", "OBJ6"]\n')
+    model = _drifting(model_from_truth(rec), [0.0, 0.0, 0.02, 0.0, 0.0, 0.0])
+    dg.save_model(model, tmp_path / "m.json")
+    ev = ["evaluate", str(tmp_path / "m.json")]
+    assert main(ev + ["--truth-markers", str(tmp_path / "r.csv"), "--layout", str(tmp_path / "LAYOUT.toml"),
+                      "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    want = evaluate_against_markers(model, rec)
+    assert got["truth_markers"] == 6 and abs(got["final_rotation_error_deg"] - want["final_rotation_error_deg"]) < 1e-9
+    assert main(ev + ["--truth-markers", str(tmp_path / "r.h5")]) == 0
+    out = capsys.readouterr().out
+    assert "against the object markers of" in out and "reference: 6 object markers, fit residual RMS" in out
+    assert main(ev + ["--truth-markers", str(tmp_path / "r.csv")]) == 1  # read without a layout naming them
+    err = capsys.readouterr().err
+    assert "has no object markers" in err and err.strip().count("\n") == 0
+    with pytest.raises(SystemExit) as exc:
+        main(ev + ["--truth", str(tmp_path / "r.h5"), "--truth-markers", str(tmp_path / "r.h5")])
+    assert exc.value.code == 2 and "not allowed with" in capsys.readouterr().err
+    assert main(["info", str(tmp_path / "r.h5"), "--json"]) == 0
+    om = json.loads(capsys.readouterr().out)["object_markers"]
+    assert [d["name"] for d in om] == ["OBJ1", "OBJ2", "OBJ3", "OBJ4", "OBJ5", "OBJ6"]
+    assert om[0]["seen_fraction"] == pytest.approx(np.isfinite(rec.object_markers[:, 0, 0]).mean())
+    assert main(["info", str(tmp_path / "r.h5")]) == 0
+    out = capsys.readouterr().out
+    assert "6 markers on the object" in out and f"OBJ1      {100 * om[0]['seen_fraction']:.1f}% seen" in out
