@@ -55,7 +55,7 @@ from .model import ObjectModel
 from .recording import Recording
 
 __all__ = ["MIN_MARKERS", "OUTLIER_GATE_M", "MAX_BRIDGE_S", "MARKER_KEYS", "MarkerReference", "marker_reference",
-           "reference_noise", "evaluate_against_markers"]
+           "reference_noise", "reference_poses", "error_point", "evaluate_against_markers"]
 
 #: markers a rigid fit needs
 MIN_MARKERS = 3
@@ -202,13 +202,32 @@ def _bridged(ref: MarkerReference, frames: np.ndarray, t: np.ndarray, max_bridge
     return B, ok
 
 
-def _error_point(model: ObjectModel, ref: MarkerReference, B0: np.ndarray) -> np.ndarray:
+def error_point(model: ObjectModel, ref: MarkerReference, B0: np.ndarray) -> np.ndarray:
     """Where the position errors are taken (object frame): the model's contacts' centroid, else the markers'."""
     pts = [g.contacts[np.all(np.isfinite(g.contacts), axis=1)] for g in model.grasps]
     pts = [p for p in pts if len(p)]
     if pts:
         return np.concatenate(pts).mean(axis=0)
     return _apply(B0, np.nanmean(ref.constellation, axis=0))
+
+
+def reference_poses(model: ObjectModel, rec: Recording, *, gate: float = OUTLIER_GATE_M,
+                    max_bridge_s: float = MAX_BRIDGE_S) -> tuple[np.ndarray, np.ndarray, MarkerReference, np.ndarray]:
+    """``(world_T_objframe_ref [K, 4, 4], ok [K], reference, B(t0))`` at the model's ``K`` held frames: the
+    markers' reference in the model's convention (NaN where ``ok`` is False), with the fits behind it and the
+    anchor pose ``B(t0) = world_T_C`` at the model's first held frame (module docstring)."""
+    src = rec.meta.get("source", "") or "the recording"
+    frames = checked_frames(model, rec, src)
+    ref = marker_reference(rec, gate)
+    B, ok = _bridged(ref, frames, rec.t, max_bridge_s)
+    if not ok[0]:
+        f0 = int(frames[0])
+        raise EvaluationError(
+            f"{src}: at the model's first held frame {f0} (t={rec.t[f0]:.3f} s) fewer than {MIN_MARKERS} object "
+            f"markers are seen and no fitted frames within {max_bridge_s:g} s bridge it; the reference frame cannot "
+            "be fixed there")
+    W = np.where(ok[:, None, None], B @ inverse_pose(B[0]), np.nan)
+    return W, ok, ref, B[0]
 
 
 def evaluate_against_markers(model: ObjectModel, rec: Recording, *, gate: float = OUTLIER_GATE_M,
@@ -234,22 +253,14 @@ def evaluate_against_markers(model: ObjectModel, rec: Recording, *, gate: float 
         the others), ``method``, and :data:`MARKER_KEYS`. The "final" pose is the model's last held frame, or
         the last one with a reference (``truth_markers_final_t`` says which).
     """
-    src = rec.meta.get("source", "") or "the recording"
-    frames = checked_frames(model, rec, src)
-    ref = marker_reference(rec, gate)
-    B, ok = _bridged(ref, frames, rec.t, max_bridge_s)
-    if not ok[0]:
-        f0 = int(frames[0])
-        raise EvaluationError(
-            f"{src}: at the model's first held frame {f0} (t={rec.t[f0]:.3f} s) fewer than {MIN_MARKERS} object "
-            f"markers are seen and no fitted frames within {max_bridge_s:g} s bridge it; the reference frame cannot "
-            "be fixed there")
-    W_ref = B[ok] @ inverse_pose(B[0])
+    W_ref, ok, ref, B0 = reference_poses(model, rec, gate=gate, max_bridge_s=max_bridge_s)
+    frames = np.asarray(model.frames, dtype=np.int64)
+    W_ref = W_ref[ok]
     W_est = np.asarray(model.world_T_object, dtype=float)[ok]
-    c = _error_point(model, ref, B[0])
+    c = error_point(model, ref, B0)
     pos = np.linalg.norm(_apply(W_est, c) - _apply(W_ref, c), axis=-1)
     rot = rotation_angle_deg(W_est[:, :3, :3], W_ref[:, :3, :3])
-    ref_pos, ref_rot = reference_noise(ref.constellation, ref.sigma_m, _apply(inverse_pose(B[0]), c))
+    ref_pos, ref_rot = reference_noise(ref.constellation, ref.sigma_m, _apply(inverse_pose(B0), c))
     out: dict[str, Any] = {k: None for k in METRIC_KEYS}
     out.update(
         final_position_error_m=float(pos[-1]), final_rotation_error_deg=float(rot[-1]),

@@ -13,7 +13,13 @@ from drivers.sim import NOISE_PROFILES, OBJECTS, simulate
 from drivers.sim.markers import MARKER_STANDOFF
 from dualgrasp_fg.cli import main
 from dualgrasp_fg.evaluate import evaluate, truth_in_object_frame
-from dualgrasp_fg.evaluate_markers import evaluate_against_markers, marker_reference, reference_noise
+from dualgrasp_fg.evaluate_markers import (
+    error_point,
+    evaluate_against_markers,
+    marker_reference,
+    reference_noise,
+    reference_poses,
+)
 from dualgrasp_fg.geometry import se3_exp
 from dualgrasp_fg.io import RecordingWriter, load_recording, recording_fingerprint, save_recording
 from dualgrasp_fg.layout import default_layout
@@ -215,18 +221,16 @@ def test_default_noise_markers_agree_with_the_truth_within_their_noise():
     p = NOISE_PROFILES["default"]
     sigma = float(np.hypot(p.diode_sigma, p.diode_bias_sigma))
     assert 0.8 * sigma < a["truth_markers_sigma_m"] < 1.2 * sigma  # measured from the fit residuals
-    ref = marker_reference(rec)
-    c = np.concatenate([g.contacts[np.isfinite(g.contacts[:, 0])] for g in model.grasps]).mean(axis=0)
-    B0 = ref.world_T_marker[model.frames[0]]
+    W_ref, ok, ref, B0 = reference_poses(model, rec)
+    c = error_point(model, ref, B0)
+    assert np.allclose(c, np.concatenate([g.contacts[np.isfinite(g.contacts[:, 0])] for g in model.grasps]).mean(axis=0))
     pos_sd, rot_sd = reference_noise(ref.constellation, sigma, np.linalg.inv(B0)[:3, :3] @ c + np.linalg.inv(B0)[:3, 3])
     assert abs(pos_sd - a["truth_markers_reference_position_m"]) < 0.25 * pos_sd
     # the reference itself against the simulator's truth: its RMS error is the propagated marker noise
-    W_ref = ref.world_T_marker[model.frames] @ np.linalg.inv(B0)
     W_true = truth_in_object_frame(rec.truth, int(model.frames[0]))[model.frames]
-    ok = ref.ok[model.frames]
     err = np.linalg.norm(np.einsum("tij,j->ti", W_ref[ok, :3, :3] - W_true[ok, :3, :3], c)
                          + W_ref[ok, :3, 3] - W_true[ok, :3, 3], axis=1)
-    assert 0.4 * pos_sd < np.sqrt(np.mean(err**2)) < 2.0 * pos_sd
+    assert ok.mean() > 0.95 and 0.4 * pos_sd < np.sqrt(np.mean(err**2)) < 2.0 * pos_sd
     # hence the metrics: the final pose's within 3 sd of one reference frame, the RMSEs within 2 sd
     assert abs(a["final_position_error_m"] - b["final_position_error_m"]) < 3 * pos_sd
     assert abs(a["final_rotation_error_deg"] - b["final_rotation_error_deg"]) < 3 * rot_sd
