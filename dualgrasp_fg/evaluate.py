@@ -52,6 +52,7 @@ __all__ = [
     "metrics_table",
     "nees_interval",
     "checked_frames",
+    "true_contact_centroid",
     "model_seconds",
 ]
 
@@ -107,6 +108,15 @@ def _true_contacts_body(truth: GroundTruth) -> np.ndarray:
     parts = [g.contacts_object[np.array(g.fingers, bool)] for g in truth.grasps]
     pts = np.concatenate(parts) if parts else np.zeros((0, 3))
     return pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def true_contact_centroid(truth: GroundTruth) -> np.ndarray:
+    """``[3]``: the centroid of every true contact point, in the body frame — where :func:`evaluate` takes the
+    position errors (mapped into the object frame by ``world_T_body(t0)``)."""
+    c = _true_contacts_body(truth)
+    if len(c) == 0:
+        raise EvaluationError("the ground truth has no contact points to place the object's centroid")
+    return c.mean(axis=0)
 
 
 def _grasp_frames(g, t: np.ndarray) -> tuple[int, int]:

@@ -231,7 +231,7 @@ def reference_poses(model: ObjectModel, rec: Recording, *, gate: float = OUTLIER
 
 
 def evaluate_against_markers(model: ObjectModel, rec: Recording, *, gate: float = OUTLIER_GATE_M,
-                             max_bridge_s: float = MAX_BRIDGE_S) -> dict[str, Any]:
+                             max_bridge_s: float = MAX_BRIDGE_S, point: np.ndarray | None = None) -> dict[str, Any]:
     """The pose metrics of ``model`` against the object-marker reference of ``rec`` (module docstring).
 
     Parameters
@@ -245,6 +245,9 @@ def evaluate_against_markers(model: ObjectModel, rec: Recording, *, gate: float 
         Metres: the outlier gate of the fits.
     max_bridge_s : float
         Seconds: the longest span of frames without a fit that is bridged by interpolation.
+    point : (3,) array, optional
+        Where the position errors are taken, in the object frame (metres); default :func:`error_point`. (With
+        a simulated recording, the true contacts' centroid gives the point ``evaluate`` uses.)
 
     Returns
     -------
@@ -257,7 +260,7 @@ def evaluate_against_markers(model: ObjectModel, rec: Recording, *, gate: float 
     frames = np.asarray(model.frames, dtype=np.int64)
     W_ref = W_ref[ok]
     W_est = np.asarray(model.world_T_object, dtype=float)[ok]
-    c = error_point(model, ref, B0)
+    c = error_point(model, ref, B0) if point is None else np.asarray(point, dtype=float).reshape(3)
     pos = np.linalg.norm(_apply(W_est, c) - _apply(W_ref, c), axis=-1)
     rot = rotation_angle_deg(W_est[:, :3, :3], W_ref[:, :3, :3])
     ref_pos, ref_rot = reference_noise(ref.constellation, ref.sigma_m, _apply(inverse_pose(B0), c))

@@ -12,7 +12,7 @@ from drivers import c3d, csv, tsv
 from drivers.sim import NOISE_PROFILES, OBJECTS, simulate
 from drivers.sim.markers import MARKER_STANDOFF
 from dualgrasp_fg.cli import main
-from dualgrasp_fg.evaluate import evaluate, truth_in_object_frame
+from dualgrasp_fg.evaluate import evaluate, true_contact_centroid, truth_in_object_frame
 from dualgrasp_fg.evaluate_markers import (
     error_point,
     evaluate_against_markers,
@@ -20,7 +20,7 @@ from dualgrasp_fg.evaluate_markers import (
     reference_noise,
     reference_poses,
 )
-from dualgrasp_fg.geometry import se3_exp
+from dualgrasp_fg.geometry import se3_exp, transform_points
 from dualgrasp_fg.io import RecordingWriter, load_recording, recording_fingerprint, save_recording
 from dualgrasp_fg.layout import default_layout
 
@@ -243,7 +243,8 @@ def test_default_noise_markers_agree_with_the_truth_within_their_noise():
 def test_a_reconstructed_model_scores_alike_against_markers_and_truth(seed):
     rec = simulate("bottle", **{**HELD_OUT, "seed": seed, "grasps": 4})
     model = dg.reconstruct(rec, method="svd").model
-    a, b = evaluate_against_markers(model, rec), evaluate(model, rec)
+    c = transform_points(rec.truth.world_T_object[model.frames[0]], true_contact_centroid(rec.truth))
+    a, b = evaluate_against_markers(model, rec, point=c), evaluate(model, rec)  # errors taken at the same point
     pos_sd, rot_sd = a["truth_markers_reference_position_m"], a["truth_markers_reference_rotation_deg"]
     assert abs(a["final_position_error_m"] - b["final_position_error_m"]) < 3 * pos_sd
     assert abs(a["final_rotation_error_deg"] - b["final_rotation_error_deg"]) < 3 * rot_sd
