@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from .errors import EvaluationError
-from .evaluate import METRIC_KEYS, _apply, _rms, checked_frames, model_seconds, rotation_angle_deg
+from .evaluate import METRIC_KEYS, _apply, _num, _rms, checked_frames, model_seconds, rotation_angle_deg
 from .geometry import FIT_OK, fit_residuals, hat, interp_poses, inverse_pose, rigid_fit_batch, transform_points
 from .model import ObjectModel
 from .recording import Recording
@@ -269,9 +269,9 @@ def evaluate_against_markers(model: ObjectModel, rec: Recording, *, gate: float 
         final_position_error_m=float(pos[-1]), final_rotation_error_deg=float(rot[-1]),
         trajectory_rmse_position_m=_rms(pos), trajectory_rmse_rotation_deg=_rms(rot),
         seconds=model_seconds(model), method=model.method,
-        truth_markers=len(rec.layout.object_markers), truth_markers_fit_rms_m=ref.fit_rms_m,
-        truth_markers_sigma_m=ref.sigma_m, truth_markers_reference_position_m=ref_pos,
-        truth_markers_reference_rotation_deg=ref_rot, truth_markers_frames_fraction=float(ok.mean()),
+        truth_markers=len(rec.layout.object_markers), truth_markers_fit_rms_m=_num(ref.fit_rms_m),
+        truth_markers_sigma_m=_num(ref.sigma_m), truth_markers_reference_position_m=_num(ref_pos),
+        truth_markers_reference_rotation_deg=_num(ref_rot), truth_markers_frames_fraction=float(ok.mean()),
         truth_markers_rejected=ref.rejected, truth_markers_final_t=float(rec.t[frames[np.flatnonzero(ok)[-1]]]),
     )
     return out

@@ -92,9 +92,13 @@ def run(args) -> int:
     print(f"{args.model} ({model.method}) against {'the object markers of ' if by_markers else ''}{truth_path}")
     print(metrics_table({model.method: m}))
     if by_markers:
-        print(f"reference: {m['truth_markers']} object markers, fit residual RMS {1e3 * m['truth_markers_fit_rms_m']:.3f} mm "
-              f"(noise {1e3 * m['truth_markers_sigma_m']:.3f} mm per axis), expected reference error "
-              f"{1e3 * m['truth_markers_reference_position_m']:.3f} mm / {m['truth_markers_reference_rotation_deg']:.3f} deg; "
+        def mm(key: str) -> str:
+            return "-" if m[key] is None else f"{1e3 * m[key]:.3f} mm"
+
+        rot = m["truth_markers_reference_rotation_deg"]
+        print(f"reference: {m['truth_markers']} object markers, fit residual RMS {mm('truth_markers_fit_rms_m')} "
+              f"(noise {mm('truth_markers_sigma_m')} per axis), expected reference error "
+              f"{mm('truth_markers_reference_position_m')} / {'-' if rot is None else f'{rot:.3f}'} deg; "
               f"{100 * m['truth_markers_frames_fraction']:.1f} % of the held frames, {m['truth_markers_rejected']} "
               f"sightings rejected as outliers, final pose at t={m['truth_markers_final_t']:.3f} s")
     return 0
