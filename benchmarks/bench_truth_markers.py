@@ -1,8 +1,8 @@
 """Markers on the object as ground truth (issue 17): ``evaluate --truth-markers`` against the simulator's truth.
 
-    .venv/bin/python benchmarks/bench_object_markers.py                                  # the defaults below
-    .venv/bin/python benchmarks/bench_object_markers.py --objects bottle drill --seeds 0 1 --markers 3 6
-    .venv/bin/python benchmarks/bench_object_markers.py --json out.json                  # every row
+    .venv/bin/python benchmarks/bench_truth_markers.py                                  # the defaults below
+    .venv/bin/python benchmarks/bench_truth_markers.py --objects bottle drill --seeds 0 1 --markers 3 6
+    .venv/bin/python benchmarks/bench_truth_markers.py --json out.json                  # every row
 
 For each object x seed x noise profile x marker count: ``simulate(object, seed, rate, grasps,
 noise=profile, object_markers=M)``, an SVD reconstruction (made without the markers: held out), then the pose
