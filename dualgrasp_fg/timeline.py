@@ -383,8 +383,9 @@ def _fsr_of(obj, rate):
     elif hasattr(obj, "fsr"):
         src = "calibration session"
     if fsr is None:
-        raise TimelineError(f"{src}: has no FSR readings, so contacts (and grasps) cannot be detected; "
-                            "read the file with a layout that names the FSR channels")
+        raise TimelineError(f"{src}: has no FSR readings, so contacts (and grasps) cannot be detected from them; "
+                            "read the file with a layout that names the FSR channels, or find the grasps from the "
+                            "diodes (timeline=kinematic_timeline, --timeline kinematic) or give them (grasps=...)")
     fsr = np.asarray(fsr, float)
     if fsr.ndim != 3 or fsr.shape[1:] != (2, len(FINGERS)):
         raise TimelineError(f"{src}: FSR readings must have shape [T, 2, 5], got {list(fsr.shape)}")

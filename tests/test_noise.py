@@ -274,6 +274,25 @@ def test_real_hand_embodiment(real_dir):
     assert 0 < sets["right back"].figures.sigma_m < 0.001
 
 
+def test_object_markers_measured_as_a_set():
+    """The layout's object markers are one more set: rigid on a simulated (rigid) object, its figures the
+    simulated ones; the gloves' sets are unchanged by them."""
+    from drivers.sim import simulate
+
+    white, slow, tau = 0.0003, 0.0004, 0.2
+    kw = dict(seed=0, rate=120.0, grasps=4, noise="default", diode_sigma=white, diode_bias_sigma=slow,
+              diode_bias_tau=tau)
+    rep = noise.measure_recording(simulate("bottle", object_markers=4, **kw))
+    sets = {s.name: s for s in rep.sets}
+    obj = sets["object"]
+    assert obj.rigid and [m.name for m in obj.markers] == ["OBJ1", "OBJ2", "OBJ3", "OBJ4"], obj.reason
+    assert obj.figures.white_sigma_m == pytest.approx(white, rel=0.3)
+    assert obj.figures.slow_sigma_m == pytest.approx(slow, rel=0.35)
+    plain = {s.name: s for s in noise.measure_recording(simulate("bottle", **kw)).sets}
+    assert "object" not in plain
+    assert plain["left back"].figures == sets["left back"].figures
+
+
 def test_real_errors_notebook(real_dir, monkeypatch):
     from .test_notebooks import _run
 

@@ -51,4 +51,7 @@ def test_real_data(real_data):
     text, images = _run("04_real_data.ipynb")
     assert "hand_embodiment_recording.tsv: 6000 frames" in text
     assert "ktk_kinematics_racing_propulsion.c3d: 700 frames" in text
-    assert images >= 1
+    # the kinematic timeline: what it finds on the one-glove recording, checked against the pillow's markers
+    assert "still, carried stretches of the right hand; kept: 1" in text
+    assert "pillow markers as a rigid set: does not hold together" in text
+    assert images >= 2

@@ -119,7 +119,8 @@ def _role_label(layout: GloveLayout, h: int, r: int) -> str:
 def measure_recording(rec, clusters: Mapping[str, Sequence[str]] | None = None,
                       tracks: Mapping[str, np.ndarray] | None = None,
                       params: NoiseParams | None = None) -> NoiseReport:
-    """Measure a Recording: its gloves' back-of-hand sets, the named clusters, its calibration's still frames.
+    """Measure a Recording: its gloves' back-of-hand sets, the object's markers (the layout's ``[object]`` section)
+    as one set, the named clusters, its calibration's still frames.
 
     Parameters
     ----------
@@ -135,8 +136,13 @@ def measure_recording(rec, clusters: Mapping[str, Sequence[str]] | None = None,
     named = {_role_label(rec.layout, h, r): rec.diodes[:, h, r] for h in range(2) for r in range(len(DIODE_ROLES))}
     gloves = measure_tracks(rec.t, named, glove_sets(rec), p, kind="glove")
     sets = list(gloves.sets)
+    objects = {}
+    if rec.object_markers is not None:
+        objects = dict(zip(rec.layout.object_marker_names(), np.moveaxis(rec.object_markers, 1, 0)))
+        if len(objects) >= 3:  # the object's own markers: a rigid set if the object is rigid
+            sets += measure_tracks(rec.t, objects, {"object": list(objects)}, p).sets
     if clusters:
-        pool = {**named, **dict(tracks or {})}
+        pool = {**named, **objects, **dict(tracks or {})}
         sets += measure_tracks(rec.t, pool, clusters, p).sets
     notes = []
     if rec.fsr is not None:
