@@ -98,10 +98,34 @@ class Problem:
     sep: np.ndarray            # [N] bool
     pieces: list               # [(a, b)] interior runs
     drift_tau: float | None = None  # OU time constant [s]; None: random walk
+    # object markers: the last n_marker_sets point sets ("grasps" G - n_marker_sets .. G - 1) are the markers
+    # fixed on the object, up to N_SLOTS each, over every held frame, no drift; grasp_hand 2 + set index
+    n_marker_sets: int = 0
+    marker_sigma: float | None = None  # their sighting noise [m]; None: sigma
 
     @property
     def N(self) -> int:
         return int(self.t.shape[0])
+
+    @property
+    def n_hand_grasps(self) -> int:
+        """The timeline's grasps (the point sets before the object markers')."""
+        return int(self.n_grasps - self.n_marker_sets)
+
+    def is_marker(self) -> np.ndarray:
+        """``[S]`` bool: the sightings of object markers (cached)."""
+        cached = getattr(self, "_is_marker", None)
+        if cached is None:
+            cached = self.fg_g[self.s_fg] >= self.n_hand_grasps
+            self._is_marker = cached
+        return cached
+
+    def sighting_sigma(self):
+        """Each sighting's noise [m]: ``sigma`` (a float) when the markers share it or there are none, else an
+        ``[S]`` array (the markers' ``marker_sigma``)."""
+        if not self.n_marker_sets or self.marker_sigma is None or self.marker_sigma == self.sigma:
+            return self.sigma
+        return np.where(self.is_marker(), self.marker_sigma, self.sigma)
 
     @property
     def n_shape(self) -> int:
@@ -202,7 +226,7 @@ def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> f
 
 def total_cost(prob: Problem, st: State, rejected) -> tuple[float, dict]:
     e, _ = sighting_residuals(prob, st)
-    u = np.linalg.norm(e, axis=1) / prob.sigma
+    u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     _, rho = fx.huber(u, prob.robust_k, rejected)
     c_s = float(rho.sum())
     r = motion_residuals(prob, st.T).r
@@ -216,13 +240,13 @@ def drift_pairs(prob: Problem):
 
     ``a``, ``var_w`` from :func:`.factors.drift_prior_coefficients`: Ornstein-Uhlenbeck when ``prob.drift_tau``
     is set (``prob.drift_sigma`` the stationary standard deviation, rad), else the random walk
-    (``drift_sigma`` in rad/sqrt(s)). Knot 0 (``var_a = -1``) is 0.
+    (``drift_sigma`` in rad/sqrt(s)). Knot 0 (``var_a = -1``) is 0. The object markers' sets have no drift.
     """
     out: list[tuple[int, int, float, float]] = []
     if not prob.drift:
         return out
     tau = getattr(prob, "drift_tau", None)
-    for g in range(prob.n_grasps):
+    for g in range(prob.n_hand_grasps):
         kv, kt = prob.knot_var[g], prob.knot_t[g]
         for k in range(len(kv) - 1):
             a, var = fx.drift_prior_coefficients(kt[k + 1] - kt[k], prob.drift_sigma, tau)
@@ -367,11 +391,14 @@ class _Entries:
                              shape=(M, M))
 
 
-def _irls(prob: Problem, e: np.ndarray, rejected):
-    """Per-sighting weights ``w / sigma^2`` and the robust cost of object-frame residuals ``e`` (m)."""
-    u = np.linalg.norm(e, axis=1) / prob.sigma
+def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice = slice(None)):
+    """Per-sighting weights ``w / sigma^2`` and the robust cost of object-frame residuals ``e`` (m) of the
+    sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`)."""
+    sig = prob.sighting_sigma()
+    sig = sig if np.ndim(sig) == 0 else sig[sl]
+    u = np.linalg.norm(e, axis=1) / sig
     w, rho = fx.huber(u, prob.robust_k, rejected)
-    return w / prob.sigma**2, float(rho.sum())
+    return w / sig**2, float(rho.sum())
 
 
 def _sighting_terms_general(prob: Problem, st: State, rejected):
@@ -471,7 +498,7 @@ def _rigid_part(prob: Problem, st: State, rejected, f_lo: int, f_hi: int, B: np.
     svar = prob.s_var[sl]
     blk = fx.sighting(st.T[prob.fg_i[prob.s_fg[sl]]], st.P[svar], prob.s_z[sl], 1.0)
     e, q = blk.e, blk.lever
-    ws, cost = _irls(prob, e, None if rejected is None else rejected[sl])
+    ws, cost = _irls(prob, e, None if rejected is None else rejected[sl], sl)
     fgsum = _pair_summer(prob.fg_start[f_lo:f_hi] - s_lo, prob.fg_start[f_lo + 1:f_hi + 1] - s_lo)
     Dfg, gfg, wq = _pair_blocks(ws, q, e, fgsum)
     # B: J_xi^T J_p = [[q]x; I] (J_p = I), weighted; each (pair, diode) slot has at most one sighting, so gather

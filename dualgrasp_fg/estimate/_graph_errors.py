@@ -137,8 +137,8 @@ def _robust_centred(series: list[np.ndarray], n_mads: float = 5.0) -> np.ndarray
 def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frames: int = 8):
     """``(amplitude [rad], tau [s], notes)`` of the hands' wobble from the handovers (module docstring)."""
     windows = []
-    for ga in range(prob.n_grasps):
-        for gb in range(ga + 1, prob.n_grasps):
+    for ga in range(prob.n_hand_grasps):
+        for gb in range(ga + 1, prob.n_hand_grasps):
             if prob.grasp_hand[ga] == prob.grasp_hand[gb]:
                 continue
             fa = np.unique(prob.fg_i[prob.fg_g == ga])

@@ -105,6 +105,13 @@ class NoiseParams:
         The errors' model for ``"correlated"``; None (default): measured from the recording being solved (the
         gloves' back-of-hand diodes or the grasps' rigid diodes for the diodes' error, the handovers for the
         wobble; ``_graph_errors``), recorded in the model's ``meta["error_model"]``.
+    object_markers : bool
+        Where the recording has markers fixed on the object (``Recording.object_markers``), their sightings join
+        the solve (True, default): one more rigid point set, seen in every held frame, robustly weighted and
+        gated as the diodes are. False leaves them out (to score the model against them).
+    object_marker_sigma : float or None
+        Standard deviation of an object marker's sighting per axis [m]; None (default): ``sigma`` (the same
+        capture system sees diodes and markers).
     """
 
     sigma: float = 0.5e-3
@@ -112,6 +119,8 @@ class NoiseParams:
     outlier_gate: float | None = 8.0
     covariance: CovarianceModel = "correlated"
     errors: ErrorModel | None = None
+    object_markers: bool = True
+    object_marker_sigma: float | None = None
 
     def __post_init__(self) -> None:
         _positive("NoiseParams", "sigma", self.sigma)
@@ -125,6 +134,15 @@ class NoiseParams:
             object.__setattr__(self, "errors", ErrorModel(**self.errors))
         if self.errors is not None and not isinstance(self.errors, ErrorModel):
             raise EstimationError(f"NoiseParams.errors must be an ErrorModel or None, got {self.errors!r}")
+        if not isinstance(self.object_markers, (bool, np.bool_)):
+            raise EstimationError(f"NoiseParams.object_markers must be True or False, got {self.object_markers!r}")
+        if self.object_marker_sigma is not None:
+            _positive("NoiseParams", "object_marker_sigma", self.object_marker_sigma)
+
+    @property
+    def marker_sigma(self) -> float:
+        """The object markers' sighting noise [m]: ``object_marker_sigma``, else ``sigma``."""
+        return float(self.sigma if self.object_marker_sigma is None else self.object_marker_sigma)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -338,6 +356,7 @@ class ContactUncertainty:
 FLAT_NAMES: dict[str, tuple[str, str]] = {
     "sigma": ("noise", "sigma"), "robust_k": ("noise", "robust_k"), "outlier_gate": ("noise", "outlier_gate"),
     "covariance": ("noise", "covariance"), "errors": ("noise", "errors"),
+    "object_markers": ("noise", "object_markers"), "object_marker_sigma": ("noise", "object_marker_sigma"),
     "accel_psd": ("motion", "accel_psd"),
     "drift": ("drift", "enabled"), "drift_interval": ("drift", "interval"), "drift_model": ("drift", "model"),
     "drift_amplitude": ("drift", "amplitude"), "drift_tau": ("drift", "tau"), "drift_rate": ("drift", "rate"),

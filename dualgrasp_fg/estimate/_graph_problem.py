@@ -23,6 +23,7 @@ from ..model import ObjectModel
 from ..recording import Recording
 from ..timeline import HandGrasp, Timeline
 from . import _graph_core as core
+from . import _graph_markers as mk
 from ._common import pivots, source_of
 from ._graph_params import DriftParams, GraphParams, GraphWarning
 
@@ -79,12 +80,20 @@ class _Pairs:
     n_knot: int
 
 
-def _frame_grasp_pairs(grasps: Sequence[HandGrasp], t: np.ndarray, f0: int, drift: DriftParams) -> _Pairs:
+def _frame_grasp_pairs(grasps: Sequence[HandGrasp], t: np.ndarray, f0: int, drift: DriftParams,
+                       n_marker_sets: int = 0) -> _Pairs:
     """Every held frame of every grasp, with its drift knot interval (knots every ``drift.interval`` seconds from
-    the grasp's start when the drift is modelled)."""
+    the grasp's start when the drift is modelled); then every held frame of each object-marker set (point set
+    ``len(grasps) + s``, no drift)."""
     fg_i, fg_g, fg_k, fg_al = [], [], [], []
     knot_t, knot_var = [], []
     nk = 0
+    N = t.shape[0]
+    for s in range(n_marker_sets):
+        fg_i.append(np.arange(N))
+        fg_g.append(np.full(N, len(grasps) + s))
+        fg_k.append(np.zeros(N, dtype=np.int64))
+        fg_al.append(np.zeros(N))
     for gi, g in enumerate(grasps):
         fr = np.arange(g.start, g.end)
         i_loc = fr - f0
@@ -107,6 +116,9 @@ def _frame_grasp_pairs(grasps: Sequence[HandGrasp], t: np.ndarray, f0: int, drif
         fg_g.append(np.full(fr.size, gi))
         fg_k.append(k)
         fg_al.append(al)
+    for _ in range(n_marker_sets):
+        knot_t.append(np.array([t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0]))
+        knot_var.append(np.array([-1, -1]))
     i_all, g_all = np.concatenate(fg_i), np.concatenate(fg_g)
     order = np.lexsort((g_all, i_all))
     return _Pairs(i=i_all[order], g=g_all[order], k=np.concatenate(fg_k)[order], alpha=np.concatenate(fg_al)[order],
@@ -158,26 +170,34 @@ def build_problem(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
     ``centroids`` and ``axes`` are given. Returns ``(problem, notes)``.
     """
     grasps = timeline.grasps
+    G = len(grasps)
     f0, f1 = grasps[0].start, grasps[-1].end
     t = np.asarray(rec.t[f0:f1], dtype=np.float64)
     Z = held_diodes(rec, filled)
-    pairs = _frame_grasp_pairs(grasps, t, f0, params.drift)
+    n_sets = mk.n_marker_sets(rec, params)
+    pairs = _frame_grasp_pairs(grasps, t, f0, params.drift, n_sets)
     counts = diode_counts(rec, timeline, filled)
     check_diode_counts(rec, timeline, params, counts)
+    counts = np.concatenate([counts, mk.marker_counts(mk.marker_sightings(rec, params, f0, f1))])
     shape_index, var_g, var_d = _shape_variables(counts, params.solver.min_sightings)
-    # sightings, sorted by (frame, grasp) pair
-    hands = np.asarray([grasps[g].hand for g in pairs.g])
-    Zf = Z[pairs.i + f0, hands][:, :8]                        # [F, 8, 3]
+    # sightings, sorted by (frame, grasp) pair; the object markers' sets after the grasps
+    hand_pair = pairs.g < G
+    Zf = np.full((pairs.i.size, 8, 3), np.nan)                # [F, 8, 3]
+    hands = np.asarray([grasps[g].hand for g in pairs.g[hand_pair]], dtype=np.int64)
+    Zf[hand_pair] = Z[pairs.i[hand_pair] + f0, hands][:, :8]
+    Zf = mk.with_markers(rec, Zf, pairs.g, pairs.i, G, params, f0, f1)
     s_fg, s_slot = np.nonzero(np.isfinite(Zf[..., 0]) & (shape_index[pairs.g] >= 0))
     if centroids is None or axes is None:
-        c_auto, u_auto = pivots(timeline, init_shapes)
+        c_auto, u_auto = pivots(timeline, None if init_shapes is None else init_shapes[:G])
         centroids = c_auto if centroids is None else centroids
         axes = u_auto if axes is None else axes
+    centroids, axes = _marker_pivots(centroids, axes, G, n_sets, init_shapes)
     sep, pieces = _separators(grasps, f0, f1 - f0, params.solver.max_piece)
     drift, noise = params.drift, params.noise
     prob = core.Problem(
-        f0=f0, t=t, n_grasps=len(grasps), grasp_hand=np.array([g.hand for g in grasps]),
-        grasp_range=np.array([[g.start - f0, g.end - f0] for g in grasps]),
+        f0=f0, t=t, n_grasps=G + n_sets, grasp_hand=np.array([g.hand for g in grasps] + [2 + s for s in range(n_sets)]),
+        grasp_range=np.array([[g.start - f0, g.end - f0] for g in grasps] + [[0, f1 - f0]] * n_sets),
+        n_marker_sets=n_sets, marker_sigma=noise.marker_sigma,
         s_fg=s_fg, s_slot=s_slot, s_var=shape_index[pairs.g[s_fg], s_slot], s_z=Zf[s_fg, s_slot],
         fg_i=pairs.i, fg_g=pairs.g, fg_k=pairs.k, fg_alpha=pairs.alpha,
         fg_start=np.searchsorted(s_fg, np.arange(pairs.i.size + 1)),
@@ -191,6 +211,22 @@ def build_problem(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
         sep=sep, pieces=pieces,
     )
     return prob, []
+
+
+def _marker_pivots(centroids, axes, G: int, n_sets: int, init_shapes):
+    """The drift pivots ``[G + n_sets, 3]`` with the object markers' sets appended: their centroid and a zero
+    axis (no drift: the rotation about it is the identity and its Jacobian 0)."""
+    C = np.asarray(centroids, dtype=np.float64)[:G]
+    U = np.asarray(axes, dtype=np.float64)[:G]
+    if not n_sets:
+        return C, U
+    cm = np.zeros((n_sets, 3))
+    if init_shapes is not None and len(init_shapes) >= G + n_sets:
+        for s in range(n_sets):
+            sh = np.asarray(init_shapes[G + s], dtype=np.float64)
+            ok = np.isfinite(sh[:, 0])
+            cm[s] = sh[ok].mean(axis=0) if ok.any() else 0.0
+    return np.concatenate([C, cm]), np.concatenate([U, np.zeros((n_sets, 3))])
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -364,7 +400,8 @@ def _refine(rec: Recording, grasps: Sequence[HandGrasp], Z: np.ndarray, f0: int,
 
 def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, filled=None,
                   initial: ObjectModel | None = None):
-    """Initial poses ``[N, 4, 4]`` (``T[0] = I``) and diode sets (``G`` arrays ``[8, 3]``, object frame).
+    """Initial poses ``[N, 4, 4]`` (``T[0] = I``) and diode sets (``G`` arrays ``[8, 3]``, object frame), then
+    the object markers' sets where the recording has them (:mod:`._graph_markers`).
 
     Per-frame LS fits (eq. 4) of each hand's diodes onto its diode set, chained through the handovers; or the
     poses and diode sets of ``initial`` (an ObjectModel over the same held frames) where it has them.
@@ -387,7 +424,8 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
     T[0] = np.eye(4)
     Ginv = pose_inv(G0)  # object_new_T_object_old = T_old[0]
     shapes = [np.einsum("ij,kj->ki", Ginv[:3, :3], s) + Ginv[:3, 3] for s in guess.shapes]
-    return T, shapes
+    # the object markers' sets (when the recording has them and they are used), placed by these poses
+    return T, shapes + mk.marker_shapes(mk.marker_sightings(rec, params, f0, f0 + N), T)
 
 
 def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, rate_rot: float = 1.5,

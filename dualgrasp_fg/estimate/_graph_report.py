@@ -36,6 +36,7 @@ class GraphExtra(TypedDict):
     final_error_is: str
     n_frames: int
     n_sightings: int
+    n_object_marker_sightings: int
     n_rejected: int
     n_downweighted: int
     n_shape_variables: int
@@ -142,7 +143,7 @@ def sigma_hat(prob, e: np.ndarray, rejected) -> float:
 
 
 def noise_message(rec: Recording, prob, e: np.ndarray, sigma_hat: float, params: GraphParams, n_rej: int) -> str:
-    u = np.linalg.norm(e, axis=1) / prob.sigma
+    u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     sigma = params.noise.sigma
     return (f"{source_of(rec)}: the sightings scatter about the solution like a per-axis sigma of "
             f"{1e3 * sigma_hat:.2f} mm, {sigma_hat / sigma:.1f} times GraphParams.noise.sigma={1e3 * sigma:.2f} mm: "
@@ -155,7 +156,7 @@ def report_extra(prob, res, solve, e: np.ndarray, sigma_hat: float, log: list, t
            warn_list: list[str], notes: list[str], timeline_grasps: list[int]) -> GraphExtra:
     """The solver report's ``extra`` (:class:`GraphExtra`)."""
     rejected = solve.rejected
-    u = np.linalg.norm(e, axis=1) / prob.sigma
+    u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     kept = e if rejected is None else e[~rejected]
     rms = (float(np.sqrt(np.mean(np.sum(kept ** 2, axis=1)) / 3))
            if e.size and (rejected is None or not rejected.all()) else float("nan"))
@@ -163,6 +164,7 @@ def report_extra(prob, res, solve, e: np.ndarray, sigma_hat: float, log: list, t
         final_error_is="0.5 * sum of whitened squared residuals (Huber loss for sightings), as gtsam's graph.error",
         n_frames=int(prob.N),
         n_sightings=int(prob.s_fg.size),
+        n_object_marker_sightings=int(prob.is_marker().sum()),
         n_rejected=solve.n_rejected,
         n_downweighted=int(np.sum(u > (prob.robust_k or np.inf))),
         n_shape_variables=int(prob.n_shape),
@@ -174,7 +176,8 @@ def report_extra(prob, res, solve, e: np.ndarray, sigma_hat: float, log: list, t
         cost_terms=core.total_cost(prob, res.state, rejected)[1],
         sigma_hat_m=sigma_hat,
         rms_residual_m=rms,
-        drift_angle_at_end_rad=[float(res.state.K[kv[-1]]) if kv[-1] >= 0 else 0.0 for kv in prob.knot_var],
+        drift_angle_at_end_rad=[float(res.state.K[kv[-1]]) if kv[-1] >= 0 else 0.0
+                                for kv in prob.knot_var[:prob.n_hand_grasps]],
         log=log,
         timings=timings,
         warnings=warn_list,

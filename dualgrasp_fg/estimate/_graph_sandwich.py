@@ -100,8 +100,10 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
     cov += model.white**2 * (Xm @ Xm.T)
     dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
     if model.slow > 0:
+        # a track per diode of each hand and per object marker (grasp_hand 2 + set), whose errors are the same
+        # capture system's
         track = prob.grasp_hand[prob.fg_g[prob.s_fg]] * core.N_SLOTS + prob.s_slot
-        Xt = np.zeros((N, 2 * core.N_SLOTS, 6, 3))
+        Xt = np.zeros((N, (2 + prob.n_marker_sets) * core.N_SLOTS, 6, 3))
         Xt[fr, track] = X
         cov += model.slow**2 * _toeplitz_sum(Xt, float(np.exp(-dt / model.tau)))
     if model.wobble > 0 and not prob.drift:
@@ -109,7 +111,7 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
         j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
         v = w[:, None] * np.einsum("sai,sa->si", u, j)            # [S, 6]
         phi = float(np.exp(-dt / model.wobble_tau))
-        for gi in range(prob.n_grasps):
+        for gi in range(prob.n_hand_grasps):           # the object markers' sets have no hand to wobble
             a, b = (int(x) for x in prob.grasp_range[gi])
             V = np.zeros((b - a, 6))
             m = g == gi

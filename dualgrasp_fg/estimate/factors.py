@@ -25,11 +25,18 @@ The factor types:
 factor                    variables                            kernel
 ========================  ===================================  =============================================
 sighting (rigid)          pose ``T``, diode ``p``              :func:`sighting` without ``drift``
+object-marker sighting    pose ``T``, marker ``m``             :func:`object_marker` (the rigid sighting)
 drift sighting            ``T``, ``p``, two drift knots        :func:`sighting` with a :class:`HandDrift`
 constant velocity prior   three consecutive poses              :func:`constant_velocity`
 drift prior               two consecutive drift knots          :func:`drift_prior`
 robust (Huber) weighting  (the whitened distance of a factor)  :func:`huber`
 ========================  ===================================  =============================================
+
+The object-marker sighting is a marker fixed on the object, at an unknown place ``m`` in the object frame, seen
+in every frame: ``z = T m + N(0, sigma_m^2 I)``. That is the rigid sighting's equation with the marker in the
+diode's place, so :func:`object_marker` is :func:`sighting` without drift (one residual and Jacobian in the
+code); it is a factor type of its own in the graph's model: its own noise (``NoiseParams.object_marker_sigma``),
+no hand (no drift, no wobble), and one point set for the whole recording rather than one per grasp.
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ __all__ = [
     "drift_rotation",
     "SightingBlocks",
     "sighting",
+    "object_marker",
     "huber",
     "ConstantVelocityBlocks",
     "constant_velocity",
@@ -213,6 +221,35 @@ def sighting(T: np.ndarray, p: np.ndarray, z: np.ndarray, sigma: float, *, drift
             jt = _whiten(np.einsum("sij,sj->si", Ra, np.cross(drift.axis, pj - c)), sigma)
     e = _whiten(q - to_object_frame(T, z), sigma)
     return SightingBlocks(e=e, q=q, lever=lever, rotation=Ra, jt=jt, sigma=float(sigma))
+
+
+def object_marker(T: np.ndarray, m: np.ndarray, z: np.ndarray, sigma: float, *,
+                  jacobians: bool = True) -> SightingBlocks:
+    """The object-marker sighting: a marker fixed on the object at ``m`` (object frame), seen at ``z``.
+
+    .. math::
+
+        z = T m + N(0, \\sigma^2 I), \\qquad e = (m - T^{-1} z) / \\sigma, \\qquad
+        \\partial e / \\partial \\xi = [-[m]_\\times, I] / \\sigma, \\quad \\partial e / \\partial m = I / \\sigma
+
+    the rigid :func:`sighting` with the marker in the diode's place (no hand, so no drift): the same residual,
+    in the object's axes, and the same Jacobian blocks (:meth:`SightingBlocks.pose_jacobian`,
+    :meth:`SightingBlocks.point_jacobian`, :meth:`SightingBlocks.world` for gtsam's ``transformFrom``).
+
+    Parameters
+    ----------
+    T : (S, 4, 4) array
+        ``world_T_object`` of each sighting's frame (tangent (rotation, translation), right perturbation).
+    m : (S, 3) array
+        The marker in the object frame (m), an unknown of the graph.
+    z : (S, 3) array
+        The sighting, world frame (m).
+    sigma : float
+        The markers' noise (m, isotropic; ``NoiseParams.object_marker_sigma``); 1 gives metres, unwhitened.
+    jacobians : bool
+        False: only ``e`` and ``q`` (= ``m``) are meaningful.
+    """
+    return sighting(T, m, z, sigma, jacobians=jacobians)
 
 
 def _whiten(x: np.ndarray, sigma: float) -> np.ndarray:

@@ -292,7 +292,7 @@ def _outlier_gate(prob, st, gate: float) -> np.ndarray:
     never gated (nothing to compare with).
     """
     e, *_ = core.sighting_residuals(prob, st)
-    u = np.linalg.norm(e, axis=1) / prob.sigma
+    u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     F = prob.fg_i.shape[0]
     U = np.full((F, 8), np.nan)
     U[prob.s_fg, prob.s_slot] = u
@@ -419,6 +419,8 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
         return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
     w0 = _centre(rec, timeline)
     shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
+    if rec.object_markers is not None:
+        shifted = dataclasses.replace(shifted, object_markers=np.asarray(rec.object_markers) - w0)
     if initial is not None:
         initial = shift_model(initial, -w0)
     model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)

@@ -209,8 +209,12 @@ def _add_sightings(graph, values, prob, params, inblock: np.ndarray, shapes) -> 
             k = int(prob.fg_k[f])
             dkeys = (D(g, k) if kv[k] >= 0 else None, D(g, k + 1) if kv[k + 1] >= 0 else None)
             used_d.update((g, kk) for kk in (k, k + 1) if kv[kk] >= 0)
-        graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma, params.noise.robust_k, drift_keys=dkeys,
-                                  alpha=float(prob.fg_alpha[f]), centroid=prob.centroid[g], axis=prob.axis[g]))
+        if g >= prob.n_hand_grasps:   # an object marker: the rigid sighting of its own noise, no drift
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma, params.noise.robust_k))
+        else:
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma, params.noise.robust_k,
+                                      drift_keys=dkeys, alpha=float(prob.fg_alpha[f]), centroid=prob.centroid[g],
+                                      axis=prob.axis[g]))
         used_p.add((g, d))
     for (g, d) in sorted(used_p):
         values.insert(P(g, d), np.asarray(shapes[g][d], dtype=np.float64))
@@ -228,7 +232,7 @@ def _add_drift_priors(graph, values, prob, used_d: set) -> None:
         values.insert(D(g, k), np.zeros(1))
     kset = set(knots)
     pairs = iter(core.drift_pairs(prob))
-    for g in range(prob.n_grasps):
+    for g in range(prob.n_hand_grasps):
         kv = prob.knot_var[g]
         for k in range(len(kv) - 1):
             _, _, a, var = next(pairs)

@@ -1,0 +1,79 @@
+"""Markers fixed on the object in the graph estimator: their sightings as point sets of the problem.
+
+A recording may carry markers fixed on the object itself (``Recording.object_markers`` ``[T, M, 3]``, metres,
+world frame, NaN unseen; named by ``layout.object_markers``). Each marker sits at an unknown, fixed place ``m_j``
+in the object frame and is seen in every frame: ``z = world_T_object · m_j + n`` (the object-marker sighting of
+:func:`.factors.object_marker`, the rigid sighting's equation). The batch problem holds them as *point sets*
+after the timeline's grasps: set ``s`` is markers ``8 s .. 8 s + 7`` (a (frame, grasp) pair has eight point
+slots), spanning every held frame, with no drift and no wobble (no hand), ``grasp_hand = 2 + s`` (so that each
+marker is a track of its own in the correlated covariance), and the markers' own noise
+(``NoiseParams.object_marker_sigma``). Everything else — the robust loss, the outlier gate, the structured solve,
+the covariances — treats them as it treats a grasp's diodes.
+
+The solved span stays the held period (``ObjectModel.frames``, the MODEL.json contract): the markers' sightings
+outside it are not used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import inverse_pose
+from ..recording import Recording
+from ._graph_params import GraphParams
+
+__all__ = ["MARKERS_PER_SET", "n_marker_sets", "marker_sightings", "marker_counts", "marker_shapes", "with_markers"]
+
+#: markers per point set (the point slots of a (frame, grasp) pair, ``_graph_core.N_SLOTS``)
+MARKERS_PER_SET = 8
+
+
+def n_marker_sets(rec: Recording, params: GraphParams) -> int:
+    """How many point sets the object markers take in the problem (0: none, or ``noise.object_markers`` off)."""
+    m = rec.object_markers
+    if not params.noise.object_markers or m is None or m.shape[1] == 0:
+        return 0
+    return -(-int(m.shape[1]) // MARKERS_PER_SET)
+
+
+def marker_sightings(rec: Recording, params: GraphParams, f0: int, f1: int) -> np.ndarray:
+    """``[N, n_sets, 8, 3]`` the object markers' sightings over the held frames ``f0:f1`` (m, world), NaN where
+    unseen and in the unused slots of the last set."""
+    n = n_marker_sets(rec, params)
+    out = np.full((f1 - f0, n * MARKERS_PER_SET, 3), np.nan)
+    if n:
+        m = np.asarray(rec.object_markers, dtype=np.float64)[f0:f1]
+        out[:, :m.shape[1]] = m
+    return out.reshape(f1 - f0, n, MARKERS_PER_SET, 3)
+
+
+def marker_counts(Zm: np.ndarray) -> np.ndarray:
+    """``[n_sets, 8]`` sightings of each marker over the held frames (of :func:`marker_sightings`)."""
+    return np.isfinite(Zm[..., 0]).sum(axis=0)
+
+
+def marker_shapes(Zm: np.ndarray, T: np.ndarray) -> list[np.ndarray]:
+    """Initial marker positions, one ``[8, 3]`` per set (object frame, m): the median over the held frames of
+    each sighting brought into the object frame by the initial poses ``T`` ``[N, 4, 4]`` (robust to the frames
+    the hands' fits got wrong); NaN for a marker never seen."""
+    Ti = inverse_pose(T)
+    out = []
+    for s in range(Zm.shape[1]):
+        Zo = np.einsum("nij,nkj->nki", Ti[:, :3, :3], Zm[:, s]) + Ti[:, None, :3, 3]
+        seen = np.isfinite(Zo[..., 0]).any(axis=0)
+        sh = np.full((MARKERS_PER_SET, 3), np.nan)
+        if seen.any():
+            sh[seen] = np.nanmedian(Zo[:, seen], axis=0)
+        out.append(sh)
+    return out
+
+
+def with_markers(rec: Recording, Zf: np.ndarray, pair_g: np.ndarray, pair_i: np.ndarray, n_grasps: int,
+                 params: GraphParams, f0: int, f1: int) -> np.ndarray:
+    """``Zf`` ``[F, 8, 3]`` (the pairs' sightings) with the marker sets' pairs (``pair_g >= n_grasps``) filled
+    from :func:`marker_sightings` of the held frames ``f0:f1``."""
+    mp = pair_g >= n_grasps
+    if mp.any():
+        Zm = marker_sightings(rec, params, f0, f1)
+        Zf[mp] = Zm[pair_i[mp], pair_g[mp] - n_grasps]
+    return Zf
