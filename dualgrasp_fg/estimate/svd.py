@@ -103,6 +103,7 @@ from ..model import GraspEstimate, ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
 from ._common import grasp_estimate, require_chain, source_of, validate_inputs, wrist_in_object
+from ._svd_markers import marker_poses, marker_reference
 
 __all__ = ["SVDParams", "SVDWarning", "SVDExtra", "estimate_svd"]
 
@@ -145,6 +146,10 @@ class SVDParams:
         shows disjoint diode sets at the two states), track the hand frame to frame instead, taking the object
         as still across frames without three common diodes (noted in ``solver.extra``). False: raise, as
         the paper's method, which has no such case, would fail.
+    object_markers : bool
+        Where the recording has markers fixed on the object, use them as one more rigid set (beyond the paper):
+        every held frame showing three of them is fitted onto their configuration at the first frame that does
+        (:mod:`._svd_markers`), the key states too. False: the gloves only, as the paper.
     """
 
     k: int = 5
@@ -154,6 +159,7 @@ class SVDParams:
     collinear_tol: float = COLLINEAR_TOL
     min_spread: float = 0.005
     relay: bool = True
+    object_markers: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, (int, np.integer)) or self.k < 1:
@@ -397,6 +403,8 @@ def estimate_svd(
     keys = [_key_state(rec, X, timeline, i, params, counter, notes) for i in range(len(timeline.overlaps))]
     intermediates, relays = _chain(rec, X, timeline, anchor, keys, params, counter, notes)
     fp = _frame_poses(X, timeline, anchor, keys, params, counter)
+    if params.object_markers and rec.object_markers is not None and rec.object_markers.shape[1] >= 3:
+        fp = _with_markers(rec, X, timeline, anchor, keys, fp, params, counter, notes)
     estimates = _grasp_estimates(rec, timeline, wrist, anchor, anchor_grasp_cfg, keys, fp, offsets)
     extra = _extra(counter, fp, anchor, keys, intermediates, relays, n_filled_masked, notes)
     meta = {
@@ -412,6 +420,28 @@ def estimate_svd(
                             converged=True, extra=extra),
         meta=meta,
     )
+
+
+def _with_markers(rec: Recording, X, timeline: Timeline, anchor: _Key, keys: list[_Key], fp: "_FramePoses",
+                  params: SVDParams, counter: _Counter, notes: list[str]) -> "_FramePoses":
+    """The frame poses with the object markers' LS fits where a frame shows three of them, the key states' poses
+    from those fits at their reference frames (:mod:`._svd_markers`)."""
+    ref = marker_reference(rec, fp.frames, fp.poses, params.collinear_tol, params.min_spread)
+    if ref is None:
+        notes.append("the object markers never show three (not in a row) in one held frame: not used")
+        return fp
+    T, ok = marker_poses(rec, fp.frames, ref[0], params.collinear_tol, params.min_spread)
+    counter.fits += int(ok.size)
+    s0 = int(fp.frames[0])
+    for key in keys:
+        if ok[key.ref - s0]:
+            key.world_T_object = T[key.ref - s0]
+    out = _frame_poses(X, timeline, anchor, keys, params, counter)
+    poses = np.where(ok[:, None, None], T, out.poses)
+    poses[0] = np.eye(4)
+    notes.append(f"object markers: {int(ok.sum())} of {ok.size} held frames fitted on them (reference frame "
+                 f"{s0 + ref[1]})")
+    return dataclasses.replace(out, poses=poses, valid=out.valid | ok, carried=np.flatnonzero(~(out.valid | ok)))
 
 
 def _extra(counter: _Counter, fp: "_FramePoses", anchor: _Key, keys: list[_Key], intermediates, relays,
