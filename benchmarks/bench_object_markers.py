@@ -14,7 +14,7 @@ Every recording is reconstructed by the whole pipeline (conditioning, FSR timeli
 four times: graph and svd, each with the markers (``NoiseParams.object_markers`` / ``SVDParams.object_markers``
 on) and without (off). Printed per seed and summarised (median and worst over the seeds): the final pose's
 position error (mm, at the contact centroid) and rotation error (deg), and the graph's final-pose NEES (6 dof;
-an honest covariance gives 6 on average). Target (issue 17): graph worst <= 0.5 mm and <= 0.3 deg with 3 markers.
+an honest covariance gives 6 on average) with the rotation standard deviation its covariance expects. Target (issue 17): graph worst <= 0.5 mm and <= 0.3 deg with 3 markers.
 Not a test: 40 reconstructions take a few minutes.
 """
 
@@ -96,9 +96,11 @@ def run_one(rec, method: str, use_markers: bool) -> dict:
     t0 = time.perf_counter()
     r = reconstruct(rec, method, features=False, estimator_params=params)
     m = ev.evaluate(r.model, rec)
+    cov = r.model.covariance
+    rot_sd = (float(np.degrees(np.sqrt(np.trace(np.asarray(cov[-1])[:3, :3])))) if cov is not None else None)
     return {"method": method, "markers": use_markers, "seconds": time.perf_counter() - t0,
             "pos_mm": 1e3 * m["final_position_error_m"], "rot_deg": m["final_rotation_error_deg"],
-            "nees": m.get("final_pose_nees")}
+            "nees": m.get("final_pose_nees"), "rot_sd_deg": rot_sd}
 
 
 def summary(rows: list[dict]) -> list[str]:
@@ -114,7 +116,9 @@ def summary(rows: list[dict]) -> list[str]:
                     f"{p.max():.3f} mm, rotation median {np.median(a):.3f} worst {a.max():.3f} deg")
             nees = [r["nees"] for r in sel if r["nees"] is not None]
             if nees:
-                line += f", NEES mean {np.mean(nees):.2f} median {np.median(nees):.2f} (6 dof)"
+                sd = np.median([r["rot_sd_deg"] for r in sel])
+                line += (f", NEES mean {np.mean(nees):.2f} median {np.median(nees):.2f} (6 dof); the covariance's "
+                         f"rotation sd (sqrt of its trace) median {sd:.3f} deg")
             out.append(line + f"  [{len(sel)} seeds]")
     return out
 
@@ -137,7 +141,7 @@ def main(argv=None) -> int:
             for use in (True, False):
                 row = {"seed": seed, "source": src, **run_one(rec, method, use)}
                 rows.append(row)
-                nees = "" if row["nees"] is None else f" NEES {row['nees']:.2f}"
+                nees = "" if row["nees"] is None else f" NEES {row['nees']:.2f} rot sd {row['rot_sd_deg']:.3f} deg"
                 print(f"seed {seed} ({src}) {method:5s} markers {'on ' if use else 'off'}: {row['pos_mm']:.3f} mm "
                       f"{row['rot_deg']:.3f} deg{nees} ({row['seconds']:.1f} s)", flush=True)
     print()
