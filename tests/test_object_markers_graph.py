@@ -196,3 +196,16 @@ def test_svd_uses_the_markers_behind_its_switch(demo):
     rot0, pos0 = final_error(plain, truth)
     rot1, pos1 = final_error(on, truth)
     assert rot1 < 0.5 * rot0 and pos1 < pos0
+
+
+def test_live_estimator_says_it_leaves_the_markers_out():
+    from dualgrasp_fg.estimate.live import estimate_live
+
+    rec, tl, truth = synthetic(seed=4, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = estimate_live(rec, OFFSETS, timeline=tl)
+        model = estimate_live(with_markers(rec, truth, n=3, sigma=1e-3), OFFSETS, timeline=tl)
+    assert any("object markers are not used by the live estimator" in p for p in model.meta["problems"])
+    assert not any("object markers" in p for p in plain.meta["problems"])
+    np.testing.assert_array_equal(model.world_T_object, plain.world_T_object)

@@ -9,7 +9,8 @@ slow error is counted 240 times over. The estimate itself stays unbiased; its co
 
     Cov = G^T (J^T W Σ W J + H_prior) G,      G = H^-1 E_final,
 
-with ``Σ`` the errors' true covariance (block Toeplitz in time per diode track and per grasp) and ``W`` the solve's
+with ``Σ`` the errors' true covariance (block Toeplitz in time per diode track and per grasp; an object marker
+is a track of its own with the diodes' white and slow parts — the same capture system — and no wobble) and ``W`` the solve's
 own (IRLS) weights. With ``Σ = sigma^2 I`` it is the model's marginal ``(H^-1)_final``. Everything is linear in the
 data's size: ``G`` comes from one solve with six right-hand sides on the factorisation the solve already has, the
 Toeplitz sums from first-order recursions along each track (``sum_ij phi^|i-j| X_i X_j^T`` from the forward filter

@@ -33,6 +33,12 @@ Factors:
   end the gate is evaluated again and a sighting it no longer rejects is put back (the solve then continues
   once more). Samples marked
   ``filled`` by conditioning are interpolations, not measurements: they are left out.
+- **one per object-marker sighting** where the recording has markers fixed on the object
+  (``Recording.object_markers``; ``NoiseParams.object_markers``, on by default): marker ``j`` sits at an unknown
+  ``m_j`` in the object frame, one rigid point set for the whole held period, seen in every frame,
+  ``z = world_T_object(i) · m_j + n``, ``n ~ N(0, sigma_m² I)`` (``object_marker_sigma``, default ``sigma``): the
+  rigid sighting's kernel (:func:`.factors.object_marker`), with the same Huber loss and outlier gate, no drift;
+  laid out as point sets after the grasps (:mod:`._graph_markers`). The solved span stays the held period.
 - **a constant-velocity motion prior** on every three consecutive poses: the object's body velocity
   ``v_i = Log(T_i^-1 T_{i+1}) / dt_i`` changes by white-noise acceleration of power spectral density ``Qc``
   (``accel_psd``, rotation then translation), so

@@ -748,7 +748,18 @@ def estimate_live(rec, offsets: np.ndarray | None = None, params: LiveParams | N
     """Run the live estimator over a whole recording, ``chunk_frames`` at a time, as a stream would feed it
     (for tests and benchmarks: the same code path as ``dualgrasp live``). With ``timeline`` (a
     :class:`~dualgrasp_fg.timeline.Timeline` of ``rec``) its grasp periods replace the causal front end's
-    (:class:`GivenTimeline`)."""
+    (:class:`GivenTimeline`). Markers fixed on the object (``rec.object_markers``) are not used by the live
+    window (a stream carries the gloves only): the model's ``meta["problems"]`` says so."""
+    model = _estimate_live(rec, offsets, params, chunk_frames, timeline)
+    if rec.object_markers is None or not rec.object_markers.shape[1]:
+        return model
+    note = (f"recording {rec.meta.get('source', '')}: its {rec.object_markers.shape[1]} object markers are not used "
+            "by the live estimator (the gloves' diodes only); estimate_graph uses them")
+    return dataclasses.replace(model, meta={**model.meta, "problems": list(model.meta.get("problems", [])) + [note]})
+
+
+def _estimate_live(rec, offsets, params, chunk_frames: int, timeline) -> ObjectModel:
+    """:func:`estimate_live` without the object markers' note."""
     if timeline is not None:
         if np.shape(timeline.contacts)[0] != rec.n_frames:
             raise EstimationError(f"recording {rec.meta.get('source', '')}: the timeline has "
