@@ -30,9 +30,11 @@ from .test_graph import OFFSETS, _dense_information, pose_errors, synthetic
 MARKERS_BODY = np.array([[0.06, 0.0, 0.02], [-0.03, 0.05, -0.02], [-0.03, -0.05, 0.03], [0.0, 0.0, -0.06]])
 
 
-def with_markers(rec, truth, n: int = 3, sigma: float = 0.5e-3, slow: float = 0.0, seed: int = 0, unseen=0.0):
+def with_markers(rec, truth, n: int = 3, sigma: float = 0.5e-3, slow: float = 0.0, seed: int = 0, unseen=0.0,
+                 outliers=0.0):
     """``rec`` with ``n`` markers fixed on the object (``MARKERS_BODY``): ``world_T_body @ m`` plus white noise
-    ``sigma`` and a first-order Gauss-Markov part ``slow`` (1 s), a fraction ``unseen`` of sightings lost."""
+    ``sigma`` and a first-order Gauss-Markov part ``slow`` (1 s), a fraction ``unseen`` of sightings lost and a
+    fraction ``outliers`` moved 2-5 cm (reflections)."""
     rng = np.random.default_rng([seed, 5])
     W = truth["world_T_body"]
     m = MARKERS_BODY[:n]
@@ -46,6 +48,10 @@ def with_markers(rec, truth, n: int = 3, sigma: float = 0.5e-3, slow: float = 0.
             b[k] = phi * b[k - 1] + e[k]
         z = z + b
     z = z + sigma * rng.normal(size=z.shape)
+    if outliers:
+        bad = rng.random(z.shape[:2]) < outliers
+        d = rng.normal(size=(int(bad.sum()), 3))
+        z[bad] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.02, 0.05, size=(int(bad.sum()), 1))
     if unseen:
         z[rng.random(z.shape[:2]) < unseen] = np.nan
     layout = dataclasses.replace(rec.layout, object_markers=tuple((f"OBJ{j + 1}",) for j in range(n)))
@@ -157,6 +163,19 @@ def test_markers_lower_the_final_pose_error(demo):
     # the markers tie the last frame to the first directly: the hands' drift no longer accumulates
     assert rot1 < 0.2 * rot0 and pos1 < 0.2 * pos0
     assert np.degrees(rot1) < 1.0 and pos1 < 1e-3
+
+
+def test_marker_outliers_are_rejected_as_the_diodes_are(demo):
+    rec, tl, truth, recm = demo
+    params = GraphParams(noise=NoiseParams(sigma=0.5e-3))
+    clean = _solve(recm, tl, params)
+    dirty = _solve(with_markers(rec, truth, n=3, sigma=0.4e-3, slow=0.2e-3, seed=7, unseen=0.05, outliers=0.02),
+                   tl, params)
+    n_bad = int(0.02 * 3 * rec.n_frames)
+    assert dirty.solver.extra["n_rejected"] >= 0.5 * n_bad
+    rot0, pos0 = final_error(clean, truth)
+    rot1, pos1 = final_error(dirty, truth)
+    assert np.degrees(rot1) < np.degrees(rot0) + 0.1 and pos1 < pos0 + 0.2e-3
 
 
 def test_switched_off_markers_give_the_solve_without_them(demo):
