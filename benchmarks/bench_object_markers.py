@@ -8,7 +8,8 @@ markers fixed on the object. Where the simulator can place them itself (``simula
 is used; otherwise (``--source helper``, or a simulator without the option) :func:`add_object_markers` puts them
 on the object's surface the way the simulator does (farthest-point sampling of the surface, 5 mm off it) and
 sees them with the default profile's diode errors (white ``diode_sigma`` plus the Gauss-Markov slow part
-``diode_bias_sigma``, ``diode_bias_tau``), every frame, without occlusion, dropouts or outliers.
+``diode_bias_sigma``, ``diode_bias_tau``; ``--marker-noise white``: the white part only), every frame, without
+occlusion, dropouts or outliers.
 
 Every recording is reconstructed by the whole pipeline (conditioning, FSR timeline, calibration; features off)
 four times: graph and svd, each with the markers (``NoiseParams.object_markers`` / ``SVDParams.object_markers``
@@ -62,11 +63,14 @@ def place_on_surface(object_name: str, n: int, seed: int) -> np.ndarray:
     return pts[chosen] + STANDOFF * nrm[chosen]
 
 
-def add_object_markers(rec, markers_body: np.ndarray, seed: int, noise: str = "default"):
+def add_object_markers(rec, markers_body: np.ndarray, seed: int, noise: str = "default", slow: bool = True):
     """``rec`` with markers fixed on the object at ``markers_body`` ``[M, 3]`` (body frame): seen every frame at
     ``world_T_object @ m`` plus the profile's diode errors (white and first-order Gauss-Markov, stationary from
-    the first frame), named ``OBJ1..OBJ<M>`` in the layout, their places in ``truth.object_markers``."""
+    the first frame; ``slow=False``: the white part only), named ``OBJ1..OBJ<M>`` in the layout, their places in
+    ``truth.object_markers``."""
     prof = get_profile(noise)
+    if not slow:
+        prof = dataclasses.replace(prof, diode_bias_sigma=0.0)
     rng = np.random.default_rng([seed, 12])
     T = np.asarray(rec.truth.world_T_object, dtype=np.float64)
     z = np.einsum("tij,mj->tmi", T[:, :3, :3], markers_body) + T[:, None, :3, 3]
@@ -81,13 +85,14 @@ def add_object_markers(rec, markers_body: np.ndarray, seed: int, noise: str = "d
                                truth=dataclasses.replace(rec.truth, object_markers=np.asarray(markers_body)))
 
 
-def recording(object_name: str, seed: int, rate: float, grasps: int, n_markers: int, source: str):
+def recording(object_name: str, seed: int, rate: float, grasps: int, n_markers: int, source: str,
+              slow: bool = True):
     """The simulated recording with its object markers, and where they came from (``"sim"`` or ``"helper"``)."""
     has_option = "object_markers" in inspect.signature(simulate).parameters
     if source == "sim" or (source == "auto" and has_option):
         return simulate(object_name, seed=seed, rate=rate, grasps=grasps, object_markers=n_markers), "sim"
     rec = simulate(object_name, seed=seed, rate=rate, grasps=grasps)
-    return add_object_markers(rec, place_on_surface(object_name, n_markers, seed), seed), "helper"
+    return add_object_markers(rec, place_on_surface(object_name, n_markers, seed), seed, slow=slow), "helper"
 
 
 def run_one(rec, method: str, use_markers: bool) -> dict:
@@ -132,11 +137,13 @@ def main(argv=None) -> int:
     ap.add_argument("--markers", type=int, default=3)
     ap.add_argument("--source", choices=("auto", "sim", "helper"), default="auto")
     ap.add_argument("--methods", default="graph,svd")
+    ap.add_argument("--marker-noise", choices=("default", "white"), default="default",
+                    help="the helper's marker errors: the profile's white and slow parts, or the white part only")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     rows = []
     for seed in a.seeds:
-        rec, src = recording(a.object, seed, a.rate, a.grasps, a.markers, a.source)
+        rec, src = recording(a.object, seed, a.rate, a.grasps, a.markers, a.source, a.marker_noise == "default")
         for method in a.methods.split(","):
             for use in (True, False):
                 row = {"seed": seed, "source": src, **run_one(rec, method, use)}
