@@ -203,6 +203,24 @@ def test_markers_with_the_drift_model_and_moved_world(demo):
     assert np.degrees(final_error(a, truth)[0]) < 1.0          # 5 degrees without the markers
 
 
+def test_markers_carry_a_handover_the_gloves_leave_weak():
+    rec, tl, truth = synthetic(seed=12, rate=60.0, duration=6.0, n_grasps=3)
+    o, g0 = tl.overlaps[0], tl.grasps[0]
+    d = np.array(rec.diodes)
+    d[o.start - 12:g0.end, g0.hand, 1:8] = np.nan      # the old hand shows one diode through the handover
+    weak = rec.with_diodes(d)
+    with pytest.raises(EstimationError, match="weak handover from grasp 0"):
+        estimate_graph(weak, tl, OFFSETS)
+    recm = with_markers(weak, truth, n=3, sigma=0.5e-3)
+    with pytest.raises(EstimationError, match="weak handover from grasp 0"):
+        estimate_graph(recm, tl, OFFSETS, GraphParams().with_(object_markers=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=UserWarning)           # no weak-handover or row warning either
+        model = estimate_graph(recm, tl, OFFSETS)
+    assert len(model.grasps) == 3
+    assert np.degrees(final_error(model, truth)[0]) < 0.5
+
+
 def test_svd_uses_the_markers_behind_its_switch(demo):
     rec, tl, truth, recm = demo
     with warnings.catch_warnings():

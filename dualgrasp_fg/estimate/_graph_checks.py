@@ -17,6 +17,7 @@ from ..layout import RIGID_ROLES
 from ..recording import Recording
 from ..timeline import Timeline, overlaps_of
 from ._common import source_of
+from ._graph_markers import pinned_by_markers
 from ._graph_params import GraphParams
 from ._graph_problem import held_diodes
 
@@ -236,8 +237,15 @@ class HandoverDecision:
 def weak_handover_policy(rec: Recording, timeline: Timeline, params: GraphParams, filled) -> HandoverDecision:
     """Apply ``params.handover.on_weak_handover`` to the weak handovers (:func:`weak_handovers`): bridge those
     within ``max_handover_gap`` with a warning; beyond it raise, bridge anyway, or keep the longest soundly linked
-    run of grasps."""
+    run of grasps. Where the solve uses object markers and every grasp's hand fixes the object in some frame in
+    which the markers do too, no handover is weak (the markers tie each grasp to the object frame), and the
+    markers' frames count as pinned for the row warnings."""
     pin = _pinned_by_hand(rec, timeline, filled, params.handover.min_spread)
+    mpin = pinned_by_markers(rec, params)
+    if mpin is not None and all(np.any(pin[g.start:g.end, g.hand] & mpin[g.start:g.end]) for g in timeline.grasps):
+        # every grasp's hand fixes the object together with the object markers in some frame: each diode set is
+        # tied to the object frame by the markers directly, whatever the handovers show
+        return HandoverDecision(timeline, (), None, pin | mpin[:, None])
     weak = weak_handovers(rec, timeline, filled, params.handover.min_spread, _pinned=pin)
     limit = params.handover.max_handover_gap
     bad = [w for w in weak if w["gap_s"] > limit]

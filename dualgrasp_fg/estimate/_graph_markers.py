@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import inverse_pose
+from ..geometry import FIT_OK, inverse_pose, rigid_fit_batch
 from ..recording import Recording
 from ._graph_params import GraphParams
 
-__all__ = ["MARKERS_PER_SET", "n_marker_sets", "marker_sightings", "marker_counts", "marker_shapes", "with_markers"]
+__all__ = ["MARKERS_PER_SET", "n_marker_sets", "marker_sightings", "marker_counts", "marker_shapes", "with_markers",
+           "pinned_by_markers"]
 
 #: markers per point set (the point slots of a (frame, grasp) pair, ``_graph_core.N_SLOTS``)
 MARKERS_PER_SET = 8
@@ -77,3 +78,18 @@ def with_markers(rec: Recording, Zf: np.ndarray, pair_g: np.ndarray, pair_i: np.
         Zm = marker_sightings(rec, params, f0, f1)
         Zf[mp] = Zm[pair_i[mp], pair_g[mp] - n_grasps]
     return Zf
+
+
+def pinned_by_markers(rec: Recording, params: GraphParams) -> np.ndarray | None:
+    """``[T]`` bool: frames in which the object markers fix the object's pose by themselves (three or more seen,
+    spread more than ``handover.min_spread`` across the line that fits them best, as a hand must be,
+    :func:`._graph_checks.pinned_frames`); None when the solve does not use markers."""
+    if not n_marker_sets(rec, params):
+        return None
+    Z = np.asarray(rec.object_markers, dtype=np.float64)
+    out = np.isfinite(Z[..., 0]).sum(axis=1) >= 3
+    rows = np.flatnonzero(out)
+    if rows.size:
+        _, status = rigid_fit_batch(Z[rows], Z[rows], min_spread=params.handover.min_spread)
+        out[rows] = np.asarray(status) == FIT_OK
+    return out

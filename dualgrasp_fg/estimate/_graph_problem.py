@@ -418,6 +418,8 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
     if not guess.have.any():
         raise EstimationError(f"{src}: no held frame shows three rigid diodes of a holding hand")
     T = _fill_poses(guess.T, guess.have)
+    if initial is None:
+        T, guess.shapes = _marker_refit(rec, grasps, Z, f0, T, guess, params, gate)
     # the gauge: re-express everything so that T[0] = I
     G0 = pose_inv(T[0])
     T = T @ G0[None]
@@ -426,6 +428,38 @@ def initial_guess(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
     shapes = [np.einsum("ij,kj->ki", Ginv[:3, :3], s) + Ginv[:3, 3] for s in guess.shapes]
     # the object markers' sets (when the recording has them and they are used), placed by these poses
     return T, shapes + mk.marker_shapes(mk.marker_sightings(rec, params, f0, f0 + N), T)
+
+
+def _marker_refit(rec: Recording, grasps: Sequence[HandGrasp], Z: np.ndarray, f0: int, T: np.ndarray, guess: _Guess,
+                  params: GraphParams, gate: float) -> tuple[np.ndarray, list]:
+    """Poses and diode sets refitted on the object markers, where the solve uses them: their configuration in
+    the object frame from grasp 0's fitted frames (where the object frame is anchored), the LS fit of it onto every
+    frame whose markers fix the pose (:func:`._graph_markers.pinned_by_markers`), then each grasp's diode set
+    again from those poses. The hands' chain can be far off after a handover they leave weak; the markers are not.
+    Unchanged without markers, or when grasp 0 has no frame with both."""
+    pin = mk.pinned_by_markers(rec, params)
+    if pin is None:
+        return T, guess.shapes
+    N = T.shape[0]
+    Zm = np.asarray(rec.object_markers, dtype=np.float64)[f0:f0 + N]
+    pin = pin[f0:f0 + N]
+    g0 = grasps[0]
+    sel = np.flatnonzero(guess.have[:g0.end - f0] & pin[:g0.end - f0])
+    if sel.size == 0:
+        return T, guess.shapes
+    config = robust_center(_to_object(T[sel], Zm[sel]))                  # [M, 3], object frame
+    Tm, ok = _fit(config, Zm, gate)
+    ok &= pin
+    T = T.copy()
+    T[ok] = Tm[ok]
+    shapes = list(guess.shapes)
+    for gi, g in enumerate(grasps):
+        fr = np.arange(g.start, g.end)
+        use = ok[fr - f0] | guess.have[fr - f0]
+        if use.any():
+            r = robust_center(_to_object(T[fr[use] - f0], Z[fr[use], g.hand, :8]))
+            shapes[gi] = np.where(np.isfinite(r), r, shapes[gi])
+    return T, shapes
 
 
 def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, rate_rot: float = 1.5,
