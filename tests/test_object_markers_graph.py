@@ -246,3 +246,33 @@ def test_live_estimator_says_it_leaves_the_markers_out():
     assert any("object markers are not used by the live estimator" in p for p in model.meta["problems"])
     assert not any("object markers" in p for p in plain.meta["problems"])
     np.testing.assert_array_equal(model.world_T_object, plain.world_T_object)
+
+
+def test_reconstruct_command_leaves_the_markers_out_when_told(tmp_path, monkeypatch):
+    import json
+
+    import dualgrasp_fg.readers as readers
+    from dualgrasp_fg.cli import main
+    from dualgrasp_fg.timeline_file import write_grasps
+
+    rec, tl, truth = synthetic(seed=4, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3)
+    recm = with_markers(rec, truth, n=3, sigma=1e-3)
+    monkeypatch.setattr(readers, "read_recording", lambda path, layout=None: recm)
+    src = tmp_path / "rec.h5"
+    src.write_bytes(b"")                                  # the reader above stands in for the file
+    grasps = write_grasps(tl, tmp_path / "GRASPS.csv")
+    counts = {}
+    for method in ("graph", "svd"):
+        for flag in ([], ["--no-object-markers"]):
+            out = tmp_path / f"{method}{len(flag)}.json"
+            argv = ["reconstruct", str(src), "--method", method, "--out", str(out), "--grasps", str(grasps),
+                    "--quiet", *flag]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                assert main(argv) == 0
+            solver = json.loads(out.read_text())["solver"]
+            counts[method, bool(flag)] = (solver.get("n_object_marker_sightings"),
+                                          any("object markers" in n for n in solver.get("notes", [])))
+    assert counts["graph", False][0] == np.isfinite(recm.object_markers[..., 0]).sum()
+    assert counts["graph", True][0] == 0
+    assert counts["svd", False][1] and not counts["svd", True][1]

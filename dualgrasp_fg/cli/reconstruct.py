@@ -64,6 +64,9 @@ def register(sub) -> None:
                         "when the motion prior would have to bridge more than 0.1 s (GraphParams.on_weak_handover): "
                         "stop with an error (default), solve the longest soundly linked run of grasps, or let the "
                         "motion prior bridge it")
+    p.add_argument("--no-object-markers", action="store_true",
+                   help="leave the markers fixed on the object out of the solve (NoiseParams.object_markers, "
+                        "SVDParams.object_markers), e.g. to score the model against them")
     # the grasp timeline's source (issue 17)
     p.add_argument("--timeline", choices=("fsr", "file", "kinematic"), default=None,
                    help="where the grasps come from: fsr (the FSR channels; the default where REC has them), "
@@ -143,6 +146,12 @@ def run(args) -> int:
         graph_fields["drift"] = True
     if args.weak_handover is not None:
         graph_fields["on_weak_handover"] = args.weak_handover
+    if args.no_object_markers and args.method == "graph":
+        graph_fields["object_markers"] = False
+    elif args.no_object_markers:
+        from ..estimate.svd import SVDParams
+
+        est_params = SVDParams(object_markers=False)
     if graph_fields:
         from ..estimate.graph import GraphParams
 
