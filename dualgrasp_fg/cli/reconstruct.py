@@ -140,7 +140,7 @@ def run(args) -> int:
     from ..readers import read_recording
 
     out = Path(args.out)
-    est_params = None
+    est_params: Any = None
     graph_fields: dict[str, Any] = {}
     if args.drift:
         graph_fields["drift"] = True
