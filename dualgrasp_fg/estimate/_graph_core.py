@@ -246,7 +246,7 @@ def drift_pairs(prob: Problem):
     if not prob.drift:
         return out
     tau = getattr(prob, "drift_tau", None)
-    for g in range(prob.n_hand_grasps):
+    for g in range(prob.n_grasps - getattr(prob, "n_marker_sets", 0)):   # (a duck-typed problem may have none)
         kv, kt = prob.knot_var[g], prob.knot_t[g]
         for k in range(len(kv) - 1):
             a, var = fx.drift_prior_coefficients(kt[k + 1] - kt[k], prob.drift_sigma, tau)
