@@ -9,7 +9,8 @@ slow error is counted 240 times over. The estimate itself stays unbiased; its co
 
     Cov = G^T (J^T W Σ W J + H_prior) G,      G = H^-1 E_final,
 
-with ``Σ`` the errors' true covariance (block Toeplitz in time per diode track and per grasp) and ``W`` the solve's
+with ``Σ`` the errors' true covariance (block Toeplitz in time per diode track and per grasp; an object marker
+is a track of its own with the diodes' white and slow parts — the same capture system — and no wobble) and ``W`` the solve's
 own (IRLS) weights. With ``Σ = sigma^2 I`` it is the model's marginal ``(H^-1)_final``. Everything is linear in the
 data's size: ``G`` comes from one solve with six right-hand sides on the factorisation the solve already has, the
 Toeplitz sums from first-order recursions along each track (``sum_ij phi^|i-j| X_i X_j^T`` from the forward filter
@@ -100,8 +101,10 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
     cov += model.white**2 * (Xm @ Xm.T)
     dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
     if model.slow > 0:
+        # a track per diode of each hand and per object marker (grasp_hand 2 + set), whose errors are the same
+        # capture system's
         track = prob.grasp_hand[prob.fg_g[prob.s_fg]] * core.N_SLOTS + prob.s_slot
-        Xt = np.zeros((N, 2 * core.N_SLOTS, 6, 3))
+        Xt = np.zeros((N, (2 + prob.n_marker_sets) * core.N_SLOTS, 6, 3))
         Xt[fr, track] = X
         cov += model.slow**2 * _toeplitz_sum(Xt, float(np.exp(-dt / model.tau)))
     if model.wobble > 0 and not prob.drift:
@@ -109,7 +112,7 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
         j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
         v = w[:, None] * np.einsum("sai,sa->si", u, j)            # [S, 6]
         phi = float(np.exp(-dt / model.wobble_tau))
-        for gi in range(prob.n_grasps):
+        for gi in range(prob.n_hand_grasps):           # the object markers' sets have no hand to wobble
             a, b = (int(x) for x in prob.grasp_range[gi])
             V = np.zeros((b - a, 6))
             m = g == gi

@@ -33,6 +33,12 @@ Factors:
   end the gate is evaluated again and a sighting it no longer rejects is put back (the solve then continues
   once more). Samples marked
   ``filled`` by conditioning are interpolations, not measurements: they are left out.
+- **one per object-marker sighting** where the recording has markers fixed on the object
+  (``Recording.object_markers``; ``NoiseParams.object_markers``, on by default): marker ``j`` sits at an unknown
+  ``m_j`` in the object frame, one rigid point set for the whole held period, seen in every frame,
+  ``z = world_T_object(i) · m_j + n``, ``n ~ N(0, sigma_m² I)`` (``object_marker_sigma``, default ``sigma``): the
+  rigid sighting's kernel (:func:`.factors.object_marker`), with the same Huber loss and outlier gate, no drift;
+  laid out as point sets after the grasps (:mod:`._graph_markers`). The solved span stays the held period.
 - **a constant-velocity motion prior** on every three consecutive poses: the object's body velocity
   ``v_i = Log(T_i^-1 T_{i+1}) / dt_i`` changes by white-noise acceleration of power spectral density ``Qc``
   (``accel_psd``, rotation then translation), so
@@ -292,7 +298,7 @@ def _outlier_gate(prob, st, gate: float) -> np.ndarray:
     never gated (nothing to compare with).
     """
     e, *_ = core.sighting_residuals(prob, st)
-    u = np.linalg.norm(e, axis=1) / prob.sigma
+    u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     F = prob.fg_i.shape[0]
     U = np.full((F, 8), np.nan)
     U[prob.s_fg, prob.s_slot] = u
@@ -419,6 +425,8 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
         return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
     w0 = _centre(rec, timeline)
     shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
+    if rec.object_markers is not None:
+        shifted = dataclasses.replace(shifted, object_markers=np.asarray(rec.object_markers) - w0)
     if initial is not None:
         initial = shift_model(initial, -w0)
     model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)
