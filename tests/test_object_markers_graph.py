@@ -248,18 +248,17 @@ def test_live_estimator_says_it_leaves_the_markers_out():
     np.testing.assert_array_equal(model.world_T_object, plain.world_T_object)
 
 
-def test_reconstruct_command_leaves_the_markers_out_when_told(tmp_path, monkeypatch):
+def test_reconstruct_command_leaves_the_markers_out_when_told(tmp_path):
     import json
 
-    import dualgrasp_fg.readers as readers
     from dualgrasp_fg.cli import main
+    from dualgrasp_fg.io import save_recording
     from dualgrasp_fg.timeline_file import write_grasps
 
     rec, tl, truth = synthetic(seed=4, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3)
-    recm = with_markers(rec, truth, n=3, sigma=1e-3)
-    monkeypatch.setattr(readers, "read_recording", lambda path, layout=None: recm)
     src = tmp_path / "rec.h5"
-    src.write_bytes(b"")                                  # the reader above stands in for the file
+    recm = with_markers(rec, truth, n=3, sigma=1e-3)
+    save_recording(recm, src)
     grasps = write_grasps(tl, tmp_path / "GRASPS.csv")
     counts = {}
     for method in ("graph", "svd"):
