@@ -4,8 +4,8 @@
     .venv/bin/python benchmarks/bench_object_markers.py --seeds 20 21 --markers 3 --json out.json
 
 Each recording is ``drivers.sim.simulate(object, seed, rate, grasps=10)`` (default noise) with ``--markers``
-markers fixed on the object. Where the simulator can place them itself (``simulate(..., object_markers=N)``) that
-is used; otherwise (``--source helper``, or a simulator without the option) :func:`add_object_markers` puts them
+markers fixed on the object, placed and seen by the simulator (``simulate(..., object_markers=N)``); with
+``--source helper`` (implied by ``--marker-noise white``) :func:`add_object_markers` instead puts them
 on the object's surface the way the simulator does (farthest-point sampling of the surface, 5 mm off it) and
 sees them with the default profile's diode errors (white ``diode_sigma`` plus the Gauss-Markov slow part
 ``diode_bias_sigma``, ``diode_bias_tau``; ``--marker-noise white``: the white part only), every frame, without
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import sys
 import time
@@ -87,9 +86,11 @@ def add_object_markers(rec, markers_body: np.ndarray, seed: int, noise: str = "d
 
 def recording(object_name: str, seed: int, rate: float, grasps: int, n_markers: int, source: str,
               slow: bool = True):
-    """The simulated recording with its object markers, and where they came from (``"sim"`` or ``"helper"``)."""
-    has_option = "object_markers" in inspect.signature(simulate).parameters
-    if source == "sim" or (source == "auto" and has_option):
+    """The simulated recording with its object markers, and where they came from (``"sim"`` or ``"helper"``):
+    the simulator's own unless asked otherwise or for white-only marker errors, which only the helper makes."""
+    if source == "sim" and not slow:
+        raise SystemExit("--marker-noise white needs --source helper (the simulator's markers have the slow part)")
+    if source == "sim" or (source == "auto" and slow):
         return simulate(object_name, seed=seed, rate=rate, grasps=grasps, object_markers=n_markers), "sim"
     rec = simulate(object_name, seed=seed, rate=rate, grasps=grasps)
     return add_object_markers(rec, place_on_surface(object_name, n_markers, seed), seed, slow=slow), "helper"
