@@ -1,0 +1,427 @@
+"""The Cramér–Rao bound (CRB) of the final object pose under the simulator's true error model.
+
+What the ``bound`` campaign measures the estimators against: the smallest covariance any unbiased estimator of the
+final pose can have, given the sightings a simulated recording actually holds and the errors the simulator
+actually made them with (:mod:`drivers.sim.noise`, :mod:`drivers.sim.scenario`).
+
+The error quantity
+------------------
+Exactly that of :func:`dualgrasp_fg.evaluate.evaluate`: the object frame is the world frame at the model's first
+held frame ``t0`` (the gauge: the pose there is the identity, no unknown), the final pose is
+``world_T_object(tN)`` at the model's last held frame, and its error is ``e = Log(T_est^-1 T_true)`` in GTSAM's
+Pose3 tangent order (rotation, then translation), in the pose's own frame. Each pose is parameterised as
+``T = T_true Exp(xi)``; the bound is the ``6 x 6`` covariance of ``xi`` at ``tN``.
+
+The model (linearised at the true trajectory)
+---------------------------------------------
+A sighting of rigid diode ``j`` of the hand holding grasp ``k`` (its eight rigid diodes; the wrist diode, which the
+estimators do not use, is left out) at frame ``t`` of the span ``[t0, tN]``, inside the grasp's true hold (its A5
+frames), is::
+
+    z = T_t (c_k + Rot(theta_k(t) u_k) (d_kj - c_k)) + b_j(t) + w
+
+- deterministic unknowns (no prior: the true motion is not random): the pose ``T_t`` of every frame of the span
+  but ``t0``, and each grasp's diode set ``d_kj`` (object frame, at the grasp's first A5 frame where the wobble is
+  zero — the simulator's ``TrueGrasp.diodes_object``);
+- ``w``: white noise, ``diode_sigma`` per axis, independent between sightings;
+- ``b_j``: the diode track's slowly varying error, per axis a first-order Gauss–Markov process over the whole
+  recording (stationary standard deviation ``diode_bias_sigma``, ``phi = exp(-dt / diode_bias_tau)`` per frame,
+  ``phi^n`` across ``n`` frames without a sighting): it runs on through gaps and from one grasp of a hand to its
+  next;
+- ``theta_k``: the hand's wobble, a rotation about the grasp's squeeze axis ``u_k`` through its centre ``c_k``
+  (:func:`drivers.sim.scenario.drift_angle`): a cubic spline (not-a-knot) through knots every ``dk`` s whose values
+  are an Ornstein–Uhlenbeck chain started at zero at the grasp's first A5 frame (forwards and backwards). The knot
+  values are the nuisance states, so the angle at every frame is exactly the simulator's ``B x``. The axis, centre
+  and knot times are taken as known (the bound of an estimator told them: a lower bound still, any estimator
+  that is not told them can only do worse).
+
+Sightings are the recording's own (only those that exist); the simulator's outliers are left out (a sighting more
+than :data:`OUTLIER_SIGMAS` times ``sqrt(diode_sigma^2 + diode_bias_sigma^2)`` from its true position: outliers are
+20–60 mm off, the noise below 1 mm).
+
+The bound
+---------
+The Fisher information of the deterministic unknowns with the Gaussian nuisances (``b``, ``x``) integrated out
+equals that of the augmented linear system — the nuisances as states, their priors as factors — after eliminating
+them (a Schur complement), so its inverse's final-pose block is the final-pose block of the augmented information's
+inverse. :func:`crb_sparse` builds that information sparse (``A^T A`` of the whitened rows: one sighting row per
+axis, one AR(1) row per bias state, one OU row per knot) and solves it for the final pose's six columns by a sparse
+LU with a fill-reducing ordering; :func:`crb_dense` builds ``(J^T Sigma^-1 J)^-1`` with ``Sigma`` explicit (white +
+per-track AR(1) Toeplitz blocks + ``G P_x G^T`` of the wobble) for small problems, the test's reference. A weak
+prior (:data:`POSE_PRIOR`, 1 m and 1 rad) on every pose keeps frames with fewer than three diodes seen regular; it
+changes the final pose's bound by about ``CRB / POSE_PRIOR^2``, below 1e-5 relative.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.interpolate import CubicSpline
+from scipy.sparse.linalg import splu
+
+from ..errors import DualgraspError
+from ..geometry import hat, inverse_pose, so3_exp, so3_log
+from ..layout import RIGID_ROLES
+
+__all__ = ["BoundProblem", "FinalPoseBound", "crb_sparse", "crb_dense", "bound_problem", "final_pose_bound",
+           "OUTLIER_SIGMAS", "POSE_PRIOR"]
+
+#: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
+OUTLIER_SIGMAS = 10.0
+#: m and rad: the weak prior on every pose (see the module docstring)
+POSE_PRIOR = 1.0
+
+
+class BoundError(DualgraspError):
+    """A recording the bound cannot be computed for (no simulator truth, too few sightings of the final frame)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BoundProblem:
+    """The linearised sightings and nuisance priors of one span (SI units; ``S`` sightings, ``K`` knots).
+
+    Attributes
+    ----------
+    n_pose : int
+        Poses that are unknowns (the span's frames but the gauge frame ``t0``); ``final`` is the last one's index.
+    pose : (S,) int
+        Each sighting's pose index, ``-1`` at the gauge frame.
+    j_pose : (S, 3, 6) array
+        d(sighting)/d(xi) of its frame's pose (rotation, translation; ``T = T_true Exp(xi)``).
+    shape, j_shape : (S,) int, (S, 3, 3) array
+        The diode-set point each sighting sees (``n_shape`` of them) and d(sighting)/d(point).
+    track, tick : (S,) int
+        The diode track (its slow error's process) and the absolute frame number (its AR(1) steps).
+    j_wobble : (S, 3) array
+        d(sighting)/d(wobble angle) of the sighting's grasp.
+    basis : (S, K) sparse
+        The wobble angle at each sighting's frame from the knot values (the spline's basis).
+    knot_prev, knot_phi, knot_step : (K,) arrays
+        Each knot's OU step: ``x_i = phi_i x_prev + step_i e`` (``prev = -1``: from the anchor, zero).
+    white, slow, phi : float
+        The white noise and the slow error's stationary std per axis [m], its AR(1) coefficient per frame.
+    pose_prior : float
+        Std of the weak prior on every pose (m, rad).
+    """
+
+    n_pose: int
+    final: int
+    pose: np.ndarray
+    j_pose: np.ndarray
+    n_shape: int
+    shape: np.ndarray
+    j_shape: np.ndarray
+    track: np.ndarray
+    tick: np.ndarray
+    j_wobble: np.ndarray
+    basis: sp.csr_matrix
+    knot_prev: np.ndarray
+    knot_phi: np.ndarray
+    knot_step: np.ndarray
+    white: float
+    slow: float
+    phi: float
+    pose_prior: float = POSE_PRIOR
+
+    @property
+    def n_sightings(self) -> int:
+        return int(self.pose.size)
+
+    @property
+    def n_knots(self) -> int:
+        return int(self.knot_prev.size)
+
+
+# -- the bound from a problem --------------------------------------------------------------------------------
+def _bias_chain(prob: BoundProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per sighting: the previous sighting of its track (``-1``: the first), the AR(1) coefficient across the gap,
+    and the std of the step (``slow`` for a first sighting: the stationary prior)."""
+    S = prob.n_sightings
+    order = np.lexsort((prob.tick, prob.track))
+    prev = np.full(S, -1)
+    same = prob.track[order[1:]] == prob.track[order[:-1]]
+    prev[order[1:][same]] = order[:-1][same]
+    gap = np.where(prev >= 0, prob.tick - prob.tick[np.maximum(prev, 0)], 0)
+    if np.any((prev >= 0) & (gap <= 0)):
+        raise BoundError("two sightings of one diode track in the same frame")
+    a = np.where(prev >= 0, prob.phi ** gap.astype(float), 0.0)
+    step = prob.slow * np.sqrt(np.maximum(1.0 - a * a, 1e-300))
+    return prev, a, step
+
+
+def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
+    """The augmented information ``A^T A`` (unknowns: poses, diode points, bias states, knots) and the columns of
+    the final pose."""
+    S, K = prob.n_sightings, prob.n_knots
+    o_shape = 6 * prob.n_pose
+    o_bias = o_shape + 3 * prob.n_shape
+    has_bias = prob.slow > 0
+    o_knot = o_bias + (3 * S if has_bias else 0)
+    n = o_knot + K
+    rows, cols, vals = [], [], []
+    r_s = 3 * np.arange(S)[:, None] + np.arange(3)[None, :]                       # [S, 3]
+    iw = 1.0 / prob.white
+    seen = prob.pose >= 0
+    r6 = np.broadcast_to(r_s[seen][:, :, None], (int(seen.sum()), 3, 6))
+    c6 = np.broadcast_to((6 * prob.pose[seen])[:, None, None] + np.arange(6)[None, None, :], r6.shape)
+    rows.append(r6.ravel()), cols.append(c6.ravel()), vals.append(iw * prob.j_pose[seen].ravel())
+    r3 = np.broadcast_to(r_s[:, :, None], (S, 3, 3))
+    c3 = np.broadcast_to((o_shape + 3 * prob.shape)[:, None, None] + np.arange(3)[None, None, :], r3.shape)
+    rows.append(r3.ravel()), cols.append(c3.ravel()), vals.append(iw * prob.j_shape.ravel())
+    if has_bias:
+        rows.append(r_s.ravel()), cols.append(o_bias + r_s.ravel()), vals.append(np.full(3 * S, iw))
+    if K:
+        B = prob.basis.tocoo()
+        rows.append((3 * B.row[:, None] + np.arange(3)).ravel())
+        cols.append(np.repeat(o_knot + B.col, 3))
+        vals.append(iw * (B.data[:, None] * prob.j_wobble[B.row]).ravel())
+    r0 = 3 * S
+    if has_bias:
+        prev, a, step = _bias_chain(prob)
+        rb = r0 + r_s.ravel()
+        rows.append(rb), cols.append(o_bias + r_s.ravel()), vals.append(np.repeat(1.0 / step, 3))
+        k = np.flatnonzero(prev >= 0)
+        rp = r0 + (3 * k[:, None] + np.arange(3)).ravel()
+        rows.append(rp), cols.append(o_bias + (3 * prev[k][:, None] + np.arange(3)).ravel())
+        vals.append(np.repeat(-a[k] / step[k], 3))
+        r0 += 3 * S
+    if K:
+        rk = r0 + np.arange(K)
+        rows.append(rk), cols.append(o_knot + np.arange(K)), vals.append(1.0 / prob.knot_step)
+        k = np.flatnonzero(prob.knot_prev >= 0)
+        rows.append(r0 + k), cols.append(o_knot + prob.knot_prev[k]), vals.append(-prob.knot_phi[k] / prob.knot_step[k])
+        r0 += K
+    rp = r0 + np.arange(6 * prob.n_pose)
+    rows.append(rp), cols.append(np.arange(6 * prob.n_pose)), vals.append(np.full(rp.size, 1.0 / prob.pose_prior))
+    r0 += rp.size
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
+    return (A.T @ A).tocsc(), 6 * prob.final + np.arange(6)
+
+
+def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
+    """The elimination order of the augmented unknowns: by time (each frame's bias states, then its pose), a
+    grasp's diode points and knots right after the last sighting that sees them, the final pose last. What stays
+    coupled while the order runs through the data is then one or two grasps' points and knots and the current
+    frame's states: the factor's size is linear in the recording's length."""
+    S = prob.n_sightings
+    tick = (prob.tick - prob.tick.min()).astype(float)
+    key = np.empty(n)
+    o_shape = 6 * prob.n_pose
+    o_bias = o_shape + 3 * prob.n_shape
+    key[:o_shape] = np.repeat(np.arange(prob.n_pose) + 1.6, 6)      # pose p is at tick p + 1 (p = -1: the gauge)
+    last = np.zeros(prob.n_shape)
+    np.maximum.at(last, prob.shape, tick)
+    key[o_shape:o_bias] = np.repeat(last + 0.9, 3)
+    o_knot = n - prob.n_knots
+    if o_knot > o_bias:
+        key[o_bias:o_knot] = np.repeat(tick + 0.5, 3)
+    if prob.n_knots:
+        B = prob.basis.tocoo()
+        lk = np.zeros(prob.n_knots)
+        np.maximum.at(lk, B.col, tick[B.row])
+        key[o_knot:] = lk + 0.9
+    key[final] = np.inf
+    return np.argsort(key, kind="stable")
+
+
+def crb_sparse(prob: BoundProblem) -> np.ndarray:
+    """The final pose's ``6 x 6`` CRB: six columns of the augmented information's inverse, from a sparse LU of it
+    (symmetric mode, no pivoting: it is positive definite) in the order of :func:`_time_order`."""
+    H, cols = _information(prob)
+    perm = _time_order(prob, H.shape[0], cols)
+    where = np.empty_like(perm)
+    where[perm] = np.arange(perm.size)
+    E = np.zeros((H.shape[0], 6))
+    E[where[cols], np.arange(6)] = 1.0
+    lu = splu(H[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    X = lu.solve(E)[where[cols]]
+    return 0.5 * (X + X.T)
+
+
+def _knot_covariance(prob: BoundProblem) -> np.ndarray:
+    """``P_x``: the knots' prior covariance, propagated along each chain (every knot's ``prev`` precedes it)."""
+    K = prob.n_knots
+    P = np.zeros((K, K))
+    for i in range(K):
+        p = int(prob.knot_prev[i])
+        if p >= i:
+            raise BoundError("knots must follow the knot they step from")
+        if p >= 0:
+            P[i, :i] = prob.knot_phi[i] * P[p, :i]
+            P[:i, i] = P[i, :i]
+            P[i, i] = prob.knot_phi[i] ** 2 * P[p, p] + prob.knot_step[i] ** 2
+        else:
+            P[i, i] = prob.knot_step[i] ** 2
+    return P
+
+
+def crb_dense(prob: BoundProblem) -> np.ndarray:
+    """The same bound as :func:`crb_sparse` the textbook way, ``(J^T Sigma^-1 J + prior)^-1``, with ``Sigma`` built
+    explicitly: white ``I``, ``slow^2 phi^|i - j|`` between sightings of one track (per axis), and the wobble's
+    ``G P_x G^T``. Cubic in the number of sightings: for small problems (the tests' reference)."""
+    S = prob.n_sightings
+    m, n = 3 * S, 6 * prob.n_pose + 3 * prob.n_shape
+    J = np.zeros((S, 3, n))
+    for s in range(S):
+        if prob.pose[s] >= 0:
+            J[s, :, 6 * prob.pose[s]:6 * prob.pose[s] + 6] = prob.j_pose[s]
+        c = 6 * prob.n_pose + 3 * prob.shape[s]
+        J[s, :, c:c + 3] = prob.j_shape[s]
+    J = J.reshape(m, n)
+    same = (prob.track[:, None] == prob.track[None, :]).astype(float)
+    toe = same * prob.phi ** np.abs(prob.tick[:, None] - prob.tick[None, :]).astype(float)
+    Sigma = prob.white**2 * np.eye(m) + prob.slow**2 * np.kron(toe, np.eye(3))
+    if prob.n_knots:
+        G = (prob.basis.toarray()[:, None, :] * prob.j_wobble[:, :, None]).reshape(m, prob.n_knots)
+        Sigma += G @ _knot_covariance(prob) @ G.T
+    info = J.T @ np.linalg.solve(Sigma, J)
+    info[: 6 * prob.n_pose, : 6 * prob.n_pose] += np.eye(6 * prob.n_pose) / prob.pose_prior**2
+    X = np.linalg.inv(info)[6 * prob.final:6 * prob.final + 6, 6 * prob.final:6 * prob.final + 6]
+    return 0.5 * (X + X.T)
+
+
+# -- the problem of a simulated recording ------------------------------------------------------------------
+def _simulation(rec):
+    """``(params, plan)``: the simulator's parameters (``meta["params"]``) and its demonstration plan, made again
+    from them (deterministic in the seed: the same grasps, squeeze axes and touch times as the recording's)."""
+    from drivers.sim.objects import OBJECTS
+    from drivers.sim.scenario import ScenarioParams, plan_demonstration
+
+    src = rec.meta.get("source", "the recording")
+    if rec.truth is None or "params" not in rec.meta:
+        raise BoundError(f"{src}: the bound needs a recording of drivers.sim (its truth and meta['params'])")
+    p = json.loads(rec.meta["params"])
+    plan = plan_demonstration(OBJECTS[p["object"]], int(p["grasps"]), ScenarioParams(**p["scenario"]), int(p["seed"]),
+                              p["duration"])
+    if len(plan.grasps) != len(rec.truth.grasps):
+        raise BoundError(f"{src}: the simulator's plan has {len(plan.grasps)} grasps, the truth "
+                         f"{len(rec.truth.grasps)}; was it made by another version of drivers.sim?")
+    return p, plan
+
+
+def _wobble_knots(g, t_anchor: float, noise: dict, approach_time: float, lever: float):
+    """``(kt, anchor, phi, step)``: the knot times of one grasp's wobble and its OU chain, as
+    :func:`drivers.sim.scenario.drift_angle` draws it (``anchor``: the index of the knot held at zero)."""
+    tau, model = float(noise["hand_drift_tau"]), noise["hand_drift_model"]
+    if model == "ou":
+        dk = min(0.1, tau / 5.0)
+        phi = math.exp(-dk / tau)
+        c = math.sqrt(1.0 - phi * phi)
+    else:
+        dk, phi, c = 0.1, 1.0, math.sqrt(0.1)
+    s = float(noise["hand_drift"]) / lever
+    t_lo = float(np.min(g.down[np.isfinite(g.down)])) - approach_time - 0.5
+    t_hi = float(np.max(g.up[np.isfinite(g.up)])) + approach_time + 0.5
+    n_f = max(int(np.ceil((t_hi - t_anchor) / dk)) + 2, 2)
+    n_b = max(int(np.ceil((t_anchor - t_lo) / dk)) + 2, 2)
+    return t_anchor + dk * np.arange(-n_b, n_f + 1), n_b, phi, s * c
+
+
+def _grasp_knots(g, t_anchor: float, frame_t: np.ndarray, noise: dict, approach_time: float, lever: float,
+                 offset: int):
+    """``(B [n, k], prev, phi, step)`` of one grasp's knots, numbered from ``offset``: forwards from the anchor,
+    then backwards (each after the knot it steps from); ``B`` gives the angle at ``frame_t``."""
+    kt, a, phi, step = _wobble_knots(g, t_anchor, noise, approach_time, lever)
+    full = CubicSpline(kt, np.eye(kt.size))(frame_t)                 # [n, len(kt)]: the spline is linear in x
+    order = np.concatenate([np.arange(a + 1, kt.size), np.arange(a - 1, -1, -1)])
+    where = np.full(kt.size, -1)
+    where[order] = offset + np.arange(order.size)
+    prev_knot = np.concatenate([np.arange(a, kt.size - 1), np.arange(a, 0, -1)])
+    prev = np.where(prev_knot == a, -1, where[prev_knot])
+    return full[:, order], prev, np.full(order.size, phi), np.full(order.size, step)
+
+
+def _hold_sightings(rec, k: int, first: int, last: int, world: np.ndarray, limit: float):
+    """Frames and roles of grasp ``k``'s usable sightings in ``[first, last]`` and how many outliers were left
+    out: rigid diodes of its hand, inside its true A5 frames, seen, within ``limit`` of the truth."""
+    tg = rec.truth.grasps[k]
+    a, b = max(tg.start, first), min(tg.end, last + 1)
+    if b <= a:
+        return np.zeros(0, int), np.zeros(0, int), 0
+    roles = np.array(RIGID_ROLES)
+    z = np.asarray(rec.diodes[a:b, tg.hand][:, roles], float)
+    err = np.linalg.norm(z - world[a:b, tg.hand][:, roles], axis=-1)
+    seen = np.isfinite(err)
+    ok = seen & (np.where(seen, err, 0.0) <= limit)
+    f, j = np.nonzero(ok)
+    return a + f, roles[j], int(seen.sum() - ok.sum())
+
+
+def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR) -> tuple[BoundProblem, dict]:
+    """The linearised problem of frames ``first..last`` of a simulated recording (the model's held frames) and
+    ``{"sightings", "outliers", "knots"}``: see the module docstring for the model."""
+    src = rec.meta.get("source", "the recording")
+    p, plan = _simulation(rec)
+    noise, truth = p["noise"], rec.truth
+    if not 0 <= first < last < rec.n_frames:
+        raise BoundError(f"{src}: the span {first}..{last} is not inside the recording's {rec.n_frames} frames")
+    W = np.asarray(truth.world_T_object, float)
+    T = W[first:last + 1] @ inverse_pose(W[first])                   # world_T_objframe of the span
+    WH, HD = np.asarray(truth.world_T_hand, float), np.asarray(truth.hand_diodes, float)
+    world = np.einsum("thij,thkj->thki", WH[..., :3, :3], HD) + WH[:, :, None, :3, 3]
+    limit = OUTLIER_SIGMAS * math.hypot(float(noise["diode_sigma"]), float(noise["diode_bias_sigma"]))
+    lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
+    wobble = float(noise["hand_drift"]) > 0
+    parts: list[dict] = []
+    knots: list[tuple] = []
+    n_knot = outliers = 0
+    for k, (g, tg) in enumerate(zip(plan.grasps, truth.grasps)):
+        f, j, dropped = _hold_sightings(rec, k, first, last, world, limit)
+        outliers += dropped
+        if f.size == 0:
+            continue
+        Tf = T[f - first]
+        q = np.einsum("sji,sj->si", Tf[:, :3, :3], world[f, tg.hand, j] - Tf[:, :3, 3])   # object frame
+        oTh = np.asarray(g.object_T_hand, float)
+        u = W[first, :3, :3] @ oTh[:3, :3] @ g.squeeze_A
+        c = W[first, :3, :3] @ (oTh[:3, :3] @ g.centre_A + oTh[:3, 3]) + W[first, :3, 3]
+        D = inverse_pose(oTh) @ inverse_pose(W[f]) @ WH[f, tg.hand]                        # the wobble, in A
+        theta = so3_log(D[:, :3, :3]) @ g.squeeze_A
+        Rf = Tf[:, :3, :3]
+        part = dict(f=f, track=tg.hand * 9 + j, slot=8 * k + j,
+                    j_pose=np.concatenate([-Rf @ hat(q), Rf], axis=-1),
+                    j_shape=Rf @ so3_exp(theta[:, None] * u), j_wobble=np.einsum("sij,sj->si", Rf, np.cross(u, q - c)))
+        if wobble:
+            B, prev, phi, step = _grasp_knots(g, float(rec.t[tg.start]), rec.t[f], noise,
+                                              float(p["scenario"]["approach_time"]), lever, n_knot)
+            part["basis"] = (B, n_knot)
+            knots.append((prev, phi, step))
+            n_knot += prev.size
+        parts.append(part)
+    return _assemble(parts, knots, n_knot, noise, rec, first, last, pose_prior, src), \
+        {"sightings": int(sum(pt["f"].size for pt in parts)), "outliers": outliers, "knots": n_knot}
+
+
+def _assemble(parts, knots, n_knot: int, noise: dict, rec, first: int, last: int, pose_prior: float, src: str):
+    """The :class:`BoundProblem` from the grasps' pieces of :func:`bound_problem`."""
+    if not parts:
+        raise BoundError(f"{src}: no sightings inside the true grasps of frames {first}..{last}")
+    cat = {key: np.concatenate([pt[key] for pt in parts]) for key in ("f", "track", "slot", "j_pose", "j_shape",
+                                                                       "j_wobble")}
+    if not np.any(cat["f"] == last):
+        raise BoundError(f"{src}: frame {last} (the final pose) has no sightings; its bound is unbounded")
+    slots, shape = np.unique(cat["slot"], return_inverse=True)
+    S = cat["f"].size
+    if n_knot:
+        blocks, r0 = [], 0
+        for pt in parts:
+            B, off = pt["basis"]
+            Bc = sp.coo_matrix(np.where(np.abs(B) > 1e-14 * np.abs(B).max(), B, 0.0))
+            blocks.append(sp.coo_matrix((Bc.data, (Bc.row + r0, Bc.col + off)), shape=(S, n_knot)))
+            r0 += B.shape[0]
+        basis = sp.csr_matrix(sum(blocks[1:], blocks[0]))
+        prev, phi, step = (np.concatenate([kn[i] for kn in knots]) for i in range(3))
+    else:
+        basis, prev, phi, step = sp.csr_matrix((S, 0)), np.zeros(0, int), np.zeros(0), np.zeros(0)
+    dt = float(np.median(np.diff(rec.t)))
+    return BoundProblem(
+        n_pose=last - first, final=last - first - 1, pose=cat["f"] - first - 1, j_pose=cat["j_pose"],
+        n_shape=int(slots.size), shape=shape, j_shape=cat["j_shape"], track=cat["track"], tick=cat["f"],
+        j_wobble=cat["j_wobble"], basis=basis, knot_prev=prev, knot_phi=phi, knot_step=step,
+        white=float(noise["diode_sigma"]), slow=float(noise["diode_bias_sigma"]),
+        phi=math.exp(-dt / float(noise["diode_bias_tau"])), pose_prior=pose_prior)
