@@ -425,3 +425,113 @@ def _assemble(parts, knots, n_knot: int, noise: dict, rec, first: int, last: int
         j_wobble=cat["j_wobble"], basis=basis, knot_prev=prev, knot_phi=phi, knot_step=step,
         white=float(noise["diode_sigma"]), slow=float(noise["diode_bias_sigma"]),
         phi=math.exp(-dt / float(noise["diode_bias_tau"])), pose_prior=pose_prior)
+
+
+# -- the bound of a recording, and the campaign's trial ----------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class FinalPoseBound:
+    """The final pose's CRB over one span of a simulated recording.
+
+    ``covariance``: ``6 x 6``, Pose3 tangent (rotation, translation) in the final pose's frame, what
+    ``final_pose_nees`` compares the error with; ``position_std_m``: ``sqrt(trace)`` of the bound of the final
+    world position of the true contacts' centroid (where ``final_position_error_m`` is taken);
+    ``rotation_std_deg``: ``sqrt(trace)`` of the rotation block (the RMS rotation error's bound), in degrees.
+    """
+
+    first: int
+    last: int
+    covariance: np.ndarray
+    position_std_m: float
+    rotation_std_deg: float
+    seconds: float
+    sightings: int
+    outliers: int
+    knots: int
+
+
+def final_pose_bound(rec, first: int, last: int) -> FinalPoseBound:
+    """The CRB of the final pose of frames ``first..last`` (a model's ``frames[0]`` and ``frames[-1]``) of a
+    recording of ``drivers.sim`` (module docstring)."""
+    from ..evaluate import _true_contacts_body
+
+    t0 = time.perf_counter()
+    prob, info = bound_problem(rec, first, last)
+    P = crb_sparse(prob)
+    W0 = np.asarray(rec.truth.world_T_object, float)[first]
+    c = W0[:3, :3] @ _true_contacts_body(rec.truth).mean(axis=0) + W0[:3, 3]        # object frame
+    A = np.hstack([-hat(c), np.eye(3)])                                           # xi -> the centroid's motion
+    return FinalPoseBound(first, last, P, float(np.sqrt(np.trace(A @ P @ A.T))),
+                          float(np.degrees(np.sqrt(np.trace(P[:3, :3])))), time.perf_counter() - t0,
+                          info["sightings"], info["outliers"], info["knots"])
+
+
+#: the bound's diagonal std columns: rotation [rad], translation [m] in the final pose's frame
+_STD_KEYS = ("crb_std_rx", "crb_std_ry", "crb_std_rz", "crb_std_tx", "crb_std_ty", "crb_std_tz")
+
+
+def _bound_columns(b: FinalPoseBound, model, rec, row: dict) -> dict:
+    """A row's bound columns and its method's error against the bound: ``crb_whitened`` (``e^T CRB^-1 e``, 6 on
+    average for an efficient estimator), the final position and rotation error over the bound's std, and, where
+    the model has a final covariance, its generalised eigenvalues against the bound (all >= 1 for a covariance
+    no smaller than the bound)."""
+    from ..evaluate import _pose_nees
+
+    P = b.covariance
+    out = {"crb_position_std_m": b.position_std_m, "crb_rotation_std_deg": b.rotation_std_deg,
+           "crb_seconds": b.seconds, "crb_sightings": b.sightings, "crb_outliers": b.outliers,
+           "crb_knots": b.knots, "crb": json.dumps(np.round(P, 15).tolist()),
+           **dict(zip(_STD_KEYS, np.sqrt(np.diag(P)).tolist()))}
+    W = np.asarray(rec.truth.world_T_object, float)
+    T_true = W[b.last] @ inverse_pose(W[b.first])
+    out["crb_whitened"] = _pose_nees(np.asarray(model.world_T_object, float)[-1], T_true, P)
+    if row.get("final_position_error_m") is not None:
+        out["position_error_over_crb"] = row["final_position_error_m"] / b.position_std_m
+        out["rotation_error_over_crb"] = row["final_rotation_error_deg"] / b.rotation_std_deg
+    C = model.final_covariance
+    if C is not None and np.all(np.isfinite(C)):
+        L = np.linalg.cholesky(P)
+        M = np.linalg.solve(L, np.linalg.solve(L, np.asarray(C, float)).T)
+        ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+        out.update(cov_over_crb_min=float(ev[0]), cov_over_crb_max=float(ev[-1]))
+    return out
+
+
+def bound_trial(spec) -> list[dict]:
+    """One trial of the ``bound`` campaign: the honesty campaign's trial (every method of ``spec["methods"]``
+    reconstructs the simulated recording, evaluated, with the graph's error-model columns) and the CRB of each
+    model's final pose, timed (``crb_seconds``), with each method's error against it (:func:`_bound_columns`)."""
+    import warnings
+
+    from ..evaluate import METRIC_KEYS, evaluate
+    from ..pipeline import method_and_params, reconstruct
+    from .campaigns import METHODS, _error_model_columns, _error_text, _fin, _flat_spec, simulate_trial
+
+    base = _flat_spec(spec)
+    try:
+        rec = simulate_trial(spec)
+    except Exception as exc:
+        return [{**base, "method": m, **{k: None for k in METRIC_KEYS}, "error": "simulate: " + _error_text(exc)}
+                for m in spec.get("methods", METHODS)]
+    rows, spans = [], {}
+    for method in spec.get("methods", METHODS):
+        row = {**base, "method": method, "frames": rec.n_frames}
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                base_method, est_params = method_and_params(method)
+                r = reconstruct(rec, base_method, estimator_params=est_params)
+            row["warnings"] = len(caught)
+            m = evaluate(r.model, rec, timeline=r.timeline, contacts=r.timeline.contacts)
+            m.pop("method", None)
+            row.update(m)
+            row.update(_error_model_columns(r.model, rec, r.timeline))
+            row.update(n_grasps=len(r.model.grasps), solver_seconds=_fin(r.model.solver.seconds), error=None)
+            span = (int(r.model.frames[0]), int(r.model.frames[-1]))
+            if span not in spans:
+                spans[span] = final_pose_bound(rec, *span)
+            row.update(_bound_columns(spans[span], r.model, rec, row))
+        except Exception as exc:
+            row.update({k: row.get(k) for k in METRIC_KEYS})
+            row["error"] = _error_text(exc)
+        rows.append(row)
+    return rows
