@@ -24,6 +24,11 @@ Campaigns (:func:`campaign`; ``quick=True`` gives a smaller version that finishe
     (``NoiseParams.covariance="correlated"``), against the graph's own white-noise covariance on the same solves
     and the SVD baseline's accuracy: the default profile and the ``measured`` one (real mocap's diode errors), at
     120 Hz (50 seeds from 2000) and 480 Hz (25 seeds).
+``bound``
+    The honesty campaign's trials (same seeds, profiles and rates) against the Cramér–Rao bound of the final pose
+    under the simulator's true error model (:mod:`dualgrasp_fg.bench.bound`): each row gains the bound (its
+    diagonal std, the centroid's position std, the rotation std), ``e^T CRB^-1 e`` of the method's final pose
+    error and its final position and rotation errors over the bound's std; the bound's own time per trial.
 ``speed``
     Wall time and peak memory against recording length (30 s to 600 s at 480 Hz). Each reconstruction runs in
     a fresh Python process (``python -m dualgrasp_fg.bench --child``) so that its peak resident memory
@@ -75,11 +80,11 @@ __all__ = [
     "TIMING_KEYS",
 ]
 
-CAMPAIGNS: tuple[str, ...] = ("paper", "sweep", "nees", "honesty", "speed")
+CAMPAIGNS: tuple[str, ...] = ("paper", "sweep", "nees", "honesty", "bound", "speed")
 
 #: row keys that measure the machine rather than the method: they differ between runs, all else must not
 TIMING_KEYS: frozenset[str] = frozenset({"seconds", "solver_seconds", "wall_s", "peak_rss_mb", "rss_before_mb",
-                                         "rss_increase_mb", "worker"})
+                                         "rss_increase_mb", "worker", "crb_seconds"})
 
 METHODS = ("svd", "graph")
 
@@ -172,6 +177,14 @@ def campaign(name: str, quick: bool = False) -> Campaign:
                 trials += _trials(base, seed=list(range(2000, 2000 + (n if rate <= 120 else n480))))
         return Campaign("honesty", "Covariance honesty and accuracy under the errors measured from each recording",
                         tuple(trials), quick=quick)
+    if name == "bound":
+        if quick:  # a few short trials: four grasps at 30 Hz
+            trials = [dict(t, grasps=4) for t in campaign("honesty", quick=True).trials if t["seed"] < 2002]
+        else:
+            trials = [dict(t) for t in campaign("honesty").trials]
+        trials = [{**t, "campaign": "bound"} for t in trials]
+        return Campaign("bound", "The final pose against the Cramér–Rao bound of the simulator's true error model",
+                        tuple(trials), trial="dualgrasp_fg.bench.bound:bound_trial", quick=quick)
     if name == "speed":
         durations = (15.0, 30.0) if quick else (30.0, 60.0, 120.0, 300.0, 600.0)
         base = dict(campaign="speed", object="bottle", noise="default", rate=480.0, seed=0, methods=methods,

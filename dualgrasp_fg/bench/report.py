@@ -77,6 +77,8 @@ def summarize(name: str, rows: Sequence[Mapping[str, Any]]) -> list[dict]:
                         "median_final_position_mm": _stat(np.median, _vals(rs, "final_position_error_m", 1e3))})
     elif name == "honesty":
         out = _honesty_summary(rows)
+    elif name == "bound":
+        out = _bound_summary(rows)
     elif name == "speed":
         for (dur, method), rs in sorted(_group(rows, "duration", "method").items(), key=lambda kv: (kv[0][0], kv[0][1])):
             out.append({"duration_s": dur, "method": method, "frames": _stat(np.max, _vals(rs, "frames")),
@@ -112,6 +114,46 @@ def _honesty_summary(rows) -> list[dict]:
                     "median_vs_svd": None if not (p.size and svd.size) else float(np.median(p) / np.median(svd)),
                     "median_em_slow_mm": _stat(np.median, _vals(rs, "em_slow_mm")),
                     "median_em_wobble_mrad": _stat(np.median, _vals(rs, "em_wobble_mrad"))})
+    return out
+
+
+def _rms(a: np.ndarray) -> float | None:
+    return None if a.size == 0 else float(np.sqrt(np.mean(a * a)))
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or not b else a / b
+
+
+def _bound_summary(rows) -> list[dict]:
+    """Per (profile, rate, method): the final pose's error against the Cramér–Rao bound — the mean of
+    ``e^T CRB^-1 e`` (6 for an efficient estimator; its 95 % interval over the trials if so), the RMS final position
+    and rotation errors over the RMS of the bound's std (1 for an efficient estimator), whether both are within
+    1.3, how the method's own final covariance compares with the bound (its smallest generalised eigenvalue
+    against it: below 1 claims more than any unbiased estimator can know), and the bound's time per trial."""
+    from ..evaluate import nees_interval
+
+    out = []
+    for (noise, rate, method), rs in sorted(_group(rows, "noise", "rate", "method").items(),
+                                            key=lambda kv: tuple(map(str, kv[0]))):
+        ok = [r for r in rs if not r.get("error") and r.get("crb_whitened") is not None]
+        e = _vals(ok, "crb_whitened")
+        lo, hi = nees_interval(len(e)) if e.size else (None, None)
+        p_ratio = _ratio(_rms(_vals(ok, "final_position_error_m", 1e3)), _rms(_vals(ok, "crb_position_std_m", 1e3)))
+        a_ratio = _ratio(_rms(_vals(ok, "final_rotation_error_deg")), _rms(_vals(ok, "crb_rotation_std_deg")))
+        cmin = _vals(ok, "cov_over_crb_min")
+        out.append({"noise": noise, "rate": rate, "method": method, "trials": len(rs),
+                    "failed": sum(bool(r.get("error")) for r in rs), "with_bound": len(ok),
+                    "mean_whitened": _stat(np.mean, e), "interval_low": lo, "interval_high": hi,
+                    "rms_position_mm": _rms(_vals(ok, "final_position_error_m", 1e3)),
+                    "rms_crb_position_mm": _rms(_vals(ok, "crb_position_std_m", 1e3)), "position_ratio": p_ratio,
+                    "rms_rotation_deg": _rms(_vals(ok, "final_rotation_error_deg")),
+                    "rms_crb_rotation_deg": _rms(_vals(ok, "crb_rotation_std_deg")), "rotation_ratio": a_ratio,
+                    "within_1_3": None if p_ratio is None or a_ratio is None else bool(max(p_ratio, a_ratio) <= 1.3),
+                    "median_cov_over_crb_min": _stat(np.median, cmin),
+                    "cov_below_crb": None if not cmin.size else float(np.mean(cmin < 1.0)),
+                    "median_crb_seconds": _stat(np.median, _vals(ok, "crb_seconds")),
+                    "median_seconds": _stat(np.median, _vals(ok, "seconds"))})
     return out
 
 
@@ -310,6 +352,36 @@ def _plot_honesty(axes, result: CampaignResult, rows: list[dict], methods: list[
     return "Covariance honesty under the measured error model, and accuracy"
 
 
+def _plot_bound(axes, result: CampaignResult, rows: list[dict], methods: list[str]) -> str:
+    """Each group's RMS final position and rotation error over the bound's RMS std (1: efficient; 1.3: the
+    target), and every trial's final position error against the bound's std."""
+    groups = sorted({(d["noise"], d["rate"]) for d in result.summary}, key=lambda k: tuple(map(str, k)))
+    for k, m in enumerate(methods):
+        for key, mark in (("position_ratio", "o"), ("rotation_ratio", "s")):
+            ys = [next((d[key] for d in result.summary if (d["noise"], d["rate"]) == g and d["method"] == m), None)
+                  for g in groups]
+            xs = [i + 0.1 * (k - 0.5) for i, y in enumerate(ys) if y is not None]
+            axes[0].plot(xs, [y for y in ys if y is not None], mark, color=COLORS.get(m, "k"), ms=8,
+                         label=f"{m} {key.split('_')[0]}")
+    for y, style in ((1.0, "-"), (1.3, "--")):
+        axes[0].axhline(y, color="gray", ls=style, lw=1)
+    axes[0].set_xticks(range(len(groups)), [f"{n}\n{r:g} Hz" for n, r in groups])
+    axes[0].set_ylabel("RMS final error / RMS bound std")
+    axes[0].legend(fontsize=8)
+    for m in methods:
+        rs = [r for r in rows if r["method"] == m and r.get("crb_position_std_m") is not None
+              and r.get("final_position_error_m") is not None]
+        axes[1].loglog([r["crb_position_std_m"] * 1e3 for r in rs], [r["final_position_error_m"] * 1e3 for r in rs],
+                       "o", color=COLORS.get(m, "k"), alpha=0.6, label=m)
+    lim = axes[1].get_xlim()
+    axes[1].plot(lim, lim, "k-", lw=1)
+    axes[1].set_xlabel("bound's position std at the object [mm]")
+    axes[1].set_ylabel("final position error [mm]")
+    if axes[1].lines:
+        axes[1].legend()
+    return "The final pose against the Cramér–Rao bound"
+
+
 def _plot_speed(axes, result: CampaignResult, rows: list[dict], methods: list[str]) -> str:
     """Wall time and peak memory against the recording's length."""
     for ax, key, label in ((axes[0], "wall_s", "reconstruction wall time [s]"),
@@ -328,4 +400,4 @@ def _plot_speed(axes, result: CampaignResult, rows: list[dict], methods: list[st
 
 #: the figure of each campaign: ``draw(axes, result, rows, methods) -> title``
 _PLOTS = {"paper": _plot_paper, "sweep": _plot_sweep, "nees": _plot_nees, "honesty": _plot_honesty,
-          "speed": _plot_speed}
+          "bound": _plot_bound, "speed": _plot_speed}
