@@ -68,8 +68,8 @@ from ..errors import DualgraspError
 from ..geometry import hat, inverse_pose, so3_exp, so3_log
 from ..layout import RIGID_ROLES
 
-__all__ = ["BoundProblem", "FinalPoseBound", "crb_sparse", "crb_dense", "bound_problem", "final_pose_bound",
-           "OUTLIER_SIGMAS", "POSE_PRIOR"]
+__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "bound_problem",
+           "final_pose_bound", "bound_trial", "wobble_axis", "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR"]
 
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
@@ -162,44 +162,44 @@ def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
     o_bias = o_shape + 3 * prob.n_shape
     has_bias = prob.slow > 0
     o_knot = o_bias + (3 * S if has_bias else 0)
-    n = o_knot + K
-    rows, cols, vals = [], [], []
-    r_s = 3 * np.arange(S)[:, None] + np.arange(3)[None, :]                       # [S, 3]
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+
+    def add(r, c, v) -> None:
+        rows.append(np.ravel(r))
+        cols.append(np.ravel(c))
+        vals.append(np.ravel(v))
+
+    r_s = 3 * np.arange(S)[:, None] + np.arange(3)[None, :]                       # [S, 3]: the sighting rows
     iw = 1.0 / prob.white
     seen = prob.pose >= 0
     r6 = np.broadcast_to(r_s[seen][:, :, None], (int(seen.sum()), 3, 6))
-    c6 = np.broadcast_to((6 * prob.pose[seen])[:, None, None] + np.arange(6)[None, None, :], r6.shape)
-    rows.append(r6.ravel()), cols.append(c6.ravel()), vals.append(iw * prob.j_pose[seen].ravel())
+    add(r6, (6 * prob.pose[seen])[:, None, None] + np.arange(6) + 0 * r6, iw * prob.j_pose[seen])
     r3 = np.broadcast_to(r_s[:, :, None], (S, 3, 3))
-    c3 = np.broadcast_to((o_shape + 3 * prob.shape)[:, None, None] + np.arange(3)[None, None, :], r3.shape)
-    rows.append(r3.ravel()), cols.append(c3.ravel()), vals.append(iw * prob.j_shape.ravel())
+    add(r3, (o_shape + 3 * prob.shape)[:, None, None] + np.arange(3) + 0 * r3, iw * prob.j_shape)
     if has_bias:
-        rows.append(r_s.ravel()), cols.append(o_bias + r_s.ravel()), vals.append(np.full(3 * S, iw))
+        add(r_s, o_bias + r_s, np.full(3 * S, iw))
     if K:
         B = prob.basis.tocoo()
-        rows.append((3 * B.row[:, None] + np.arange(3)).ravel())
-        cols.append(np.repeat(o_knot + B.col, 3))
-        vals.append(iw * (B.data[:, None] * prob.j_wobble[B.row]).ravel())
+        add(3 * B.row[:, None] + np.arange(3), np.repeat(o_knot + B.col, 3), iw * B.data[:, None] * prob.j_wobble[B.row])
     r0 = 3 * S
-    if has_bias:
+    if has_bias:                       # the AR(1) rows: the first sighting of a track stationary, then each step
         prev, a, step = _bias_chain(prob)
-        rb = r0 + r_s.ravel()
-        rows.append(rb), cols.append(o_bias + r_s.ravel()), vals.append(np.repeat(1.0 / step, 3))
+        add(r0 + r_s, o_bias + r_s, np.repeat(1.0 / step, 3))
         k = np.flatnonzero(prev >= 0)
-        rp = r0 + (3 * k[:, None] + np.arange(3)).ravel()
-        rows.append(rp), cols.append(o_bias + (3 * prev[k][:, None] + np.arange(3)).ravel())
-        vals.append(np.repeat(-a[k] / step[k], 3))
+        add(r0 + 3 * k[:, None] + np.arange(3), o_bias + 3 * prev[k][:, None] + np.arange(3),
+            np.repeat(-a[k] / step[k], 3))
         r0 += 3 * S
-    if K:
-        rk = r0 + np.arange(K)
-        rows.append(rk), cols.append(o_knot + np.arange(K)), vals.append(1.0 / prob.knot_step)
+    if K:                              # the knots' OU rows
+        add(r0 + np.arange(K), o_knot + np.arange(K), 1.0 / prob.knot_step)
         k = np.flatnonzero(prob.knot_prev >= 0)
-        rows.append(r0 + k), cols.append(o_knot + prob.knot_prev[k]), vals.append(-prob.knot_phi[k] / prob.knot_step[k])
+        add(r0 + k, o_knot + prob.knot_prev[k], -prob.knot_phi[k] / prob.knot_step[k])
         r0 += K
-    rp = r0 + np.arange(6 * prob.n_pose)
-    rows.append(rp), cols.append(np.arange(6 * prob.n_pose)), vals.append(np.full(rp.size, 1.0 / prob.pose_prior))
-    r0 += rp.size
-    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
+    add(r0 + np.arange(o_shape), np.arange(o_shape), np.full(o_shape, 1.0 / prob.pose_prior))
+    r0 += o_shape
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(r0, o_knot + K))
     return (A.T @ A).tocsc(), 6 * prob.final + np.arange(6)
 
 
@@ -208,12 +208,11 @@ def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
     grasp's diode points and knots right after the last sighting that sees them, the final pose last. What stays
     coupled while the order runs through the data is then one or two grasps' points and knots and the current
     frame's states: the factor's size is linear in the recording's length."""
-    S = prob.n_sightings
-    tick = (prob.tick - prob.tick.min()).astype(float)
+    tick = (prob.tick - (prob.tick[0] - prob.pose[0] - 1)).astype(float)      # frames from the gauge frame
     key = np.empty(n)
     o_shape = 6 * prob.n_pose
     o_bias = o_shape + 3 * prob.n_shape
-    key[:o_shape] = np.repeat(np.arange(prob.n_pose) + 1.6, 6)      # pose p is at tick p + 1 (p = -1: the gauge)
+    key[:o_shape] = np.repeat(np.arange(prob.n_pose) + 1.6, 6)      # pose p is at frame p + 1
     last = np.zeros(prob.n_shape)
     np.maximum.at(last, prob.shape, tick)
     key[o_shape:o_bias] = np.repeat(last + 0.9, 3)
@@ -266,13 +265,13 @@ def crb_dense(prob: BoundProblem) -> np.ndarray:
     ``G P_x G^T``. Cubic in the number of sightings: for small problems (the tests' reference)."""
     S = prob.n_sightings
     m, n = 3 * S, 6 * prob.n_pose + 3 * prob.n_shape
-    J = np.zeros((S, 3, n))
+    J3 = np.zeros((S, 3, n))
     for s in range(S):
         if prob.pose[s] >= 0:
-            J[s, :, 6 * prob.pose[s]:6 * prob.pose[s] + 6] = prob.j_pose[s]
+            J3[s, :, 6 * prob.pose[s]:6 * prob.pose[s] + 6] = prob.j_pose[s]
         c = 6 * prob.n_pose + 3 * prob.shape[s]
-        J[s, :, c:c + 3] = prob.j_shape[s]
-    J = J.reshape(m, n)
+        J3[s, :, c:c + 3] = prob.j_shape[s]
+    J = J3.reshape(m, n)
     same = (prob.track[:, None] == prob.track[None, :]).astype(float)
     toe = same * prob.phi ** np.abs(prob.tick[:, None] - prob.tick[None, :]).astype(float)
     Sigma = prob.white**2 * np.eye(m) + prob.slow**2 * np.kron(toe, np.eye(3))
@@ -336,6 +335,20 @@ def _grasp_knots(g, t_anchor: float, frame_t: np.ndarray, noise: dict, approach_
     return full[:, order], prev, np.full(order.size, phi), np.full(order.size, step)
 
 
+def wobble_axis(g, objframe_T_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(u, c)``: a planned grasp's squeeze axis (unit) and the centre it turns about, in the object frame."""
+    oTh = np.asarray(g.object_T_hand, float)
+    R0 = objframe_T_body[:3, :3]
+    return R0 @ oTh[:3, :3] @ g.squeeze_A, R0 @ (oTh[:3, :3] @ g.centre_A + oTh[:3, 3]) + objframe_T_body[:3, 3]
+
+
+def wobble_angle(g, world_T_body: np.ndarray, world_T_hand: np.ndarray) -> np.ndarray:
+    """``[n]``: the true wobble angle of a planned grasp's hand at frames with object poses ``world_T_body``
+    ``[n, 4, 4]`` and hand poses ``world_T_hand`` ``[n, 4, 4]`` (the simulator's ``D(theta)`` about ``squeeze_A``)."""
+    D = inverse_pose(np.asarray(g.object_T_hand, float)) @ inverse_pose(world_T_body) @ world_T_hand
+    return so3_log(D[:, :3, :3]) @ g.squeeze_A
+
+
 def _hold_sightings(rec, k: int, first: int, last: int, world: np.ndarray, limit: float):
     """Frames and roles of grasp ``k``'s usable sightings in ``[first, last]`` and how many outliers were left
     out: rigid diodes of its hand, inside its true A5 frames, seen, within ``limit`` of the truth."""
@@ -377,11 +390,8 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR)
             continue
         Tf = T[f - first]
         q = np.einsum("sji,sj->si", Tf[:, :3, :3], world[f, tg.hand, j] - Tf[:, :3, 3])   # object frame
-        oTh = np.asarray(g.object_T_hand, float)
-        u = W[first, :3, :3] @ oTh[:3, :3] @ g.squeeze_A
-        c = W[first, :3, :3] @ (oTh[:3, :3] @ g.centre_A + oTh[:3, 3]) + W[first, :3, 3]
-        D = inverse_pose(oTh) @ inverse_pose(W[f]) @ WH[f, tg.hand]                        # the wobble, in A
-        theta = so3_log(D[:, :3, :3]) @ g.squeeze_A
+        u, c = wobble_axis(g, W[first])
+        theta = wobble_angle(g, W[f], WH[f, tg.hand])
         Rf = Tf[:, :3, :3]
         part = dict(f=f, track=tg.hand * 9 + j, slot=8 * k + j,
                     j_pose=np.concatenate([-Rf @ hat(q), Rf], axis=-1),

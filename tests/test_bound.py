@@ -1,0 +1,148 @@
+"""bench.bound: the Cramér–Rao bound of the final pose under the simulator's true error model."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from dualgrasp_fg.bench import bound as bd
+from dualgrasp_fg.bench import campaign, run_campaign, summarize
+from dualgrasp_fg.geometry import inverse_pose, se3_exp, so3_exp
+
+pytest.importorskip("drivers.sim")
+from drivers.sim import simulate
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """A few dozen frames, two grasps with a handover (10 Hz): small enough for the dense reference."""
+    rec = simulate("bottle", seed=2001, rate=10.0, grasps=2, noise="default", calibration=False)
+    g = rec.truth.grasps
+    return rec, g[0].start, g[-1].end - 1
+
+
+def _rel(a, b):
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+@pytest.mark.parametrize("change", [{}, {"slow": 0.0}, {"basis": "none"}, {"white": 5e-5, "slow": 1.5e-4}])
+def test_sparse_bound_equals_the_dense_textbook_one(tiny, change):
+    rec, first, last = tiny
+    prob, info = bd.bound_problem(rec, first, last)
+    assert 30 <= prob.n_pose <= 80 and info["knots"] > 0 and prob.n_shape == 16
+    if change.get("basis") == "none":  # no wobble: no knots at all
+        change = dict(basis=sp.csr_matrix((prob.n_sightings, 0)), knot_prev=np.zeros(0, int), knot_phi=np.zeros(0),
+                      knot_step=np.zeros(0))
+    prob = dataclasses.replace(prob, **change)
+    dense = bd.crb_dense(prob)
+    assert _rel(bd.crb_sparse(prob), dense) < 1e-8
+    assert np.all(np.linalg.eigvalsh(dense) > 0)
+
+
+def test_the_bound_grows_with_each_error_and_is_below_an_unbiased_estimators_covariance(tiny):
+    rec, first, last = tiny
+    prob, _ = bd.bound_problem(rec, first, last)
+    full = bd.crb_sparse(prob)
+    white = bd.crb_sparse(dataclasses.replace(prob, slow=0.0, basis=sp.csr_matrix((prob.n_sightings, 0)),
+                                              knot_prev=np.zeros(0, int), knot_phi=np.zeros(0), knot_step=np.zeros(0)))
+    assert np.linalg.eigvalsh(full - white).min() > -1e-12 * np.abs(full).max()
+    assert np.trace(full) > 2 * np.trace(white)
+    # the white-noise least squares (unbiased; prior as weak as the bound's) under the true errors: never below
+    p = dataclasses.replace(prob, pose_prior=1e3)
+    crb = bd.crb_dense(p)
+    S, n = p.n_sightings, 6 * p.n_pose + 3 * p.n_shape
+    J = np.zeros((S, 3, n))
+    for s in range(S):
+        if p.pose[s] >= 0:
+            J[s, :, 6 * p.pose[s]:6 * p.pose[s] + 6] = p.j_pose[s]
+        J[s, :, 6 * p.n_pose + 3 * p.shape[s]:6 * p.n_pose + 3 * p.shape[s] + 3] = p.j_shape[s]
+    J = J.reshape(3 * S, n)
+    same = (p.track[:, None] == p.track[None, :]) * p.phi ** np.abs(p.tick[:, None] - p.tick[None, :]).astype(float)
+    G = (p.basis.toarray()[:, None, :] * p.j_wobble[:, :, None]).reshape(3 * S, p.n_knots)
+    Sigma = p.white**2 * np.eye(3 * S) + p.slow**2 * np.kron(same, np.eye(3)) + G @ bd._knot_covariance(p) @ G.T
+    M = np.linalg.solve(J.T @ J, J.T)
+    f = slice(6 * p.final, 6 * p.final + 6)
+    cov_ls = (M @ Sigma @ M.T)[f, f]
+    gap = np.linalg.eigvalsh(np.linalg.solve(np.linalg.cholesky(crb), np.linalg.solve(np.linalg.cholesky(crb), cov_ls).T))
+    assert gap.min() > 1.0 - 1e-6 and gap.max() > 1.05   # above the bound, and not by accident equal to it
+
+
+def test_the_wobble_model_is_the_simulators():
+    """Every true diode position inside a grasp is ``T_t (c + Rot(theta_t u)(d - c))`` with the truth's diode set
+    ``d`` and the angles of the spline through the knots (anchored at zero), as :mod:`drivers.sim` draws them
+    (at 60 Hz: six frames per knot, so that another knot grid could not fit the angles)."""
+    rec = simulate("bottle", seed=2001, rate=60.0, grasps=2, noise="default", calibration=False)
+    first = rec.truth.grasps[0].start
+    p, plan = bd._simulation(rec)
+    W, WH, HD = rec.truth.world_T_object, rec.truth.world_T_hand, rec.truth.hand_diodes
+    for g, tg in zip(plan.grasps, rec.truth.grasps):
+        f = np.arange(tg.start, tg.end)
+        u, c = bd.wobble_axis(g, W[first])
+        theta = bd.wobble_angle(g, W[f], WH[f, tg.hand])
+        assert theta[0] == pytest.approx(0.0, abs=1e-12) and np.abs(theta).max() > 1e-4
+        d = W[first, :3, :3] @ tg.diodes_object[:8].T + W[first, :3, 3:4]                # [3, 8] object frame
+        T = W[f] @ inverse_pose(W[first])
+        p_obj = c[None, :, None] + so3_exp(theta[:, None] * u) @ (d - c[:, None])[None]
+        world = np.einsum("tij,tjk->tki", T[:, :3, :3], p_obj) + T[:, None, :3, 3]
+        true = np.einsum("tij,tkj->tki", WH[f, tg.hand, :3, :3], HD[f, tg.hand, :8]) + WH[f, tg.hand, None, :3, 3]
+        assert np.abs(world - true).max() < 1e-9
+        B, prev, phi, step = bd._grasp_knots(g, float(rec.t[tg.start]), rec.t[f], p["noise"],
+                                             p["scenario"]["approach_time"], 0.1, 0)
+        x, *_ = np.linalg.lstsq(B, theta, rcond=None)
+        assert np.abs(B @ x - theta).max() < 1e-9 * np.abs(theta).max()
+        assert np.all(prev < np.arange(prev.size)) and np.all((phi > 0) & (phi < 1)) and np.all(step > 0)
+
+
+def test_the_sighting_jacobians_match_central_differences(tiny):
+    rec, first, last = tiny
+    prob, _ = bd.bound_problem(rec, first, last)
+    W, WH, HD = rec.truth.world_T_object, rec.truth.world_T_hand, rec.truth.hand_diodes
+    rng = np.random.default_rng(0)
+    for s in rng.choice(np.flatnonzero(prob.pose >= 0), 5, replace=False):
+        t, h, j = int(prob.tick[s]), int(prob.track[s]) // 9, int(prob.track[s]) % 9
+        T = W[t] @ inverse_pose(W[first])
+        world = WH[t, h, :3, :3] @ HD[t, h, j] + WH[t, h, :3, 3]
+        q = inverse_pose(T)[:3, :3] @ world + inverse_pose(T)[:3, 3]
+        num = np.zeros((3, 6))
+        for i in range(6):
+            dx = np.zeros(6)
+            dx[i] = 1e-6
+            Tp, Tm = T @ se3_exp(dx), T @ se3_exp(-dx)
+            num[:, i] = ((Tp[:3, :3] @ q + Tp[:3, 3]) - (Tm[:3, :3] @ q + Tm[:3, 3])) / 2e-6
+        assert np.abs(num - prob.j_pose[s]).max() < 1e-7
+
+
+def test_the_bound_campaign_runs_one_trial_end_to_end():
+    c = campaign("bound", quick=True)
+    assert c.trial == "dualgrasp_fg.bench.bound:bound_trial" and all(t["campaign"] == "bound" for t in c.trials)
+    full = campaign("bound")
+    honesty = campaign("honesty")
+    assert [(t["seed"], t["noise"], t["rate"]) for t in full.trials] == \
+        [(t["seed"], t["noise"], t["rate"]) for t in honesty.trials]
+    one = dataclasses.replace(c, trials=c.trials[:1])
+    res = run_campaign(one)
+    assert not res.failures and {r["method"] for r in res.rows} == {"svd", "graph"}
+    for r in res.rows:
+        P = np.array(json.loads(r["crb"]))
+        assert P.shape == (6, 6) and np.all(np.linalg.eigvalsh(P) > 0)
+        assert r["crb_std_rx"] == pytest.approx(np.sqrt(P[0, 0]))
+        assert 0 < r["crb_position_std_m"] < 0.02 and 0 < r["crb_rotation_std_deg"] < 10
+        assert r["crb_whitened"] > 0 and r["position_error_over_crb"] == pytest.approx(
+            r["final_position_error_m"] / r["crb_position_std_m"])
+    graph = next(r for r in res.rows if r["method"] == "graph")
+    assert graph["cov_over_crb_min"] <= graph["cov_over_crb_max"]
+    s = summarize("bound", res.rows)
+    assert {d["method"] for d in s} == {"svd", "graph"} and all(d["with_bound"] == 1 for d in s)
+    g = next(d for d in s if d["method"] == "graph")
+    assert g["position_ratio"] == pytest.approx(graph["position_error_over_crb"])
+
+
+def test_a_recording_without_simulator_truth_is_refused(tiny):
+    rec, first, last = tiny
+    with pytest.raises(bd.BoundError, match="drivers.sim"):
+        bd.bound_problem(dataclasses.replace(rec, meta={k: v for k, v in rec.meta.items() if k != "params"}),
+                         first, last)
+    with pytest.raises(bd.BoundError, match="span"):
+        bd.bound_problem(rec, last, first)
