@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from scipy.interpolate import CubicSpline
 
 from dualgrasp_fg.bench import bound as bd
 from dualgrasp_fg.bench import campaign, run_campaign, summarize
@@ -33,8 +34,7 @@ def test_sparse_bound_equals_the_dense_textbook_one(tiny, change):
     prob, info = bd.bound_problem(rec, first, last)
     assert 30 <= prob.n_pose <= 80 and info["knots"] > 0 and prob.n_shape == 16
     if change.get("basis") == "none":  # no wobble: no knots at all
-        change = dict(basis=sp.csr_matrix((prob.n_sightings, 0)), knot_prev=np.zeros(0, int), knot_phi=np.zeros(0),
-                      knot_step=np.zeros(0))
+        change = dict(basis=sp.csr_matrix((prob.n_sightings, 0)), knot_prior=sp.csr_matrix((0, 0)))
     prob = dataclasses.replace(prob, **change)
     dense = bd.crb_dense(prob)
     assert _rel(bd.crb_sparse(prob), dense) < 1e-8
@@ -46,7 +46,7 @@ def test_the_bound_grows_with_each_error_and_is_below_an_unbiased_estimators_cov
     prob, _ = bd.bound_problem(rec, first, last)
     full = bd.crb_sparse(prob)
     white = bd.crb_sparse(dataclasses.replace(prob, slow=0.0, basis=sp.csr_matrix((prob.n_sightings, 0)),
-                                              knot_prev=np.zeros(0, int), knot_phi=np.zeros(0), knot_step=np.zeros(0)))
+                                              knot_prior=sp.csr_matrix((0, 0))))
     assert np.linalg.eigvalsh(full - white).min() > -1e-12 * np.abs(full).max()
     assert np.trace(full) > 2 * np.trace(white)
     # the white-noise least squares (unbiased; prior as weak as the bound's) under the true errors: never below
@@ -88,11 +88,38 @@ def test_the_wobble_model_is_the_simulators():
         world = np.einsum("tij,tjk->tki", T[:, :3, :3], p_obj) + T[:, None, :3, 3]
         true = np.einsum("tij,tkj->tki", WH[f, tg.hand, :3, :3], HD[f, tg.hand, :8]) + WH[f, tg.hand, None, :3, 3]
         assert np.abs(world - true).max() < 1e-9
-        B, prev, phi, step = bd._grasp_knots(g, float(rec.t[tg.start]), rec.t[f], p["noise"],
-                                             p["scenario"]["approach_time"], 0.1, 0)
-        x, *_ = np.linalg.lstsq(B, theta, rcond=None)
-        assert np.abs(B @ x - theta).max() < 1e-9 * np.abs(theta).max()
-        assert np.all(prev < np.arange(prev.size)) and np.all((phi > 0) & (phi < 1)) and np.all(step > 0)
+        # the angles lie on the simulator's spline: the knots (anchor at zero) fit them exactly
+        kt, anchor, phi, step = bd._wobble_knots(g, float(rec.t[tg.start]), p["noise"], p["scenario"]["approach_time"],
+                                                 0.1)
+        Bcs = np.delete(CubicSpline(kt, np.eye(kt.size))(rec.t[f]), anchor, axis=1)
+        x, *_ = np.linalg.lstsq(Bcs, theta, rcond=None)
+        assert np.abs(Bcs @ x - theta).max() < 1e-9 * np.abs(theta).max()
+
+
+def _ou_knot_covariance(n_b: int, n_f: int, phi: float, step: float) -> np.ndarray:
+    """The knots' covariance written out: two OU chains from zero at the anchor (index ``n_b``), independent."""
+    m = np.abs(np.arange(n_b + n_f + 1) - n_b)                           # steps from the anchor
+    side = np.sign(np.arange(n_b + n_f + 1) - n_b)
+    lo = np.minimum(m[:, None], m[None, :])
+    geo = np.array([np.sum(phi ** (2 * np.arange(k))) for k in range(m.max() + 1)])
+    return np.where(side[:, None] * side[None, :] > 0, step**2 * phi ** np.abs(m[:, None] - m[None, :]) * geo[lo], 0.0)
+
+
+def test_the_local_wobble_states_give_the_simulators_angle_covariance():
+    """``E (L^T L)^-1 E^T`` of the B-spline states equals the not-a-knot spline's basis times the OU knots'
+    covariance (written out), at every frame of a grasp."""
+    rec = simulate("bottle", seed=2001, rate=60.0, grasps=2, noise="default", calibration=False)
+    p, plan = bd._simulation(rec)
+    g, tg = plan.grasps[1], rec.truth.grasps[1]
+    t = rec.t[tg.start:tg.end]
+    E, L = bd._grasp_knots(g, float(rec.t[tg.start]), t, p["noise"], p["scenario"]["approach_time"], 0.1)
+    assert E.shape[0] == t.size and max(np.diff(E.indptr)) <= 4       # local: four states per frame
+    ours = E.toarray() @ np.linalg.inv((L.T @ L).toarray()) @ E.toarray().T
+    kt, anchor, phi, step = bd._wobble_knots(g, float(rec.t[tg.start]), p["noise"], p["scenario"]["approach_time"], 0.1)
+    Bcs = CubicSpline(kt, np.eye(kt.size))(t)
+    ref = Bcs @ _ou_knot_covariance(anchor, kt.size - anchor - 1, phi, step) @ Bcs.T
+    assert _rel(ours, ref) < 1e-9
+    assert ref[0, 0] < 1e-6 * ref.max()                               # zero at the grasp's first A5 frame
 
 
 def test_the_sighting_jacobians_match_central_differences(tiny):

@@ -100,9 +100,10 @@ class BoundProblem:
     j_wobble : (S, 3) array
         d(sighting)/d(wobble angle) of the sighting's grasp.
     basis : (S, K) sparse
-        The wobble angle at each sighting's frame from the knot values (the spline's basis).
-    knot_prev, knot_phi, knot_step : (K,) arrays
-        Each knot's OU step: ``x_i = phi_i x_prev + step_i e`` (``prev = -1``: from the anchor, zero).
+        The wobble angle at each sighting's frame from the wobble states (B-spline coefficients, see
+        :func:`_grasp_knots`).
+    knot_prior : (K, K) sparse
+        The wobble states' prior as whitened rows: ``knot_prior @ c ~ N(0, I)`` (the knots' OU steps).
     white, slow, phi : float
         The white noise and the slow error's stationary std per axis [m], its AR(1) coefficient per frame.
     pose_prior : float
@@ -120,9 +121,7 @@ class BoundProblem:
     tick: np.ndarray
     j_wobble: np.ndarray
     basis: sp.csr_matrix
-    knot_prev: np.ndarray
-    knot_phi: np.ndarray
-    knot_step: np.ndarray
+    knot_prior: sp.csr_matrix
     white: float
     slow: float
     phi: float
@@ -134,7 +133,7 @@ class BoundProblem:
 
     @property
     def n_knots(self) -> int:
-        return int(self.knot_prev.size)
+        return int(self.basis.shape[1])
 
 
 # -- the bound from a problem --------------------------------------------------------------------------------
@@ -192,10 +191,9 @@ def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
             np.repeat(-a[k] / step[k], 3))
         r0 += 3 * S
     if K:                              # the knots' OU rows
-        add(r0 + np.arange(K), o_knot + np.arange(K), 1.0 / prob.knot_step)
-        k = np.flatnonzero(prob.knot_prev >= 0)
-        add(r0 + k, o_knot + prob.knot_prev[k], -prob.knot_phi[k] / prob.knot_step[k])
-        r0 += K
+        L = prob.knot_prior.tocoo()
+        add(r0 + L.row, o_knot + L.col, L.data)
+        r0 += L.shape[0]
     add(r0 + np.arange(o_shape), np.arange(o_shape), np.full(o_shape, 1.0 / prob.pose_prior))
     r0 += o_shape
     A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
@@ -243,20 +241,9 @@ def crb_sparse(prob: BoundProblem) -> np.ndarray:
 
 
 def _knot_covariance(prob: BoundProblem) -> np.ndarray:
-    """``P_x``: the knots' prior covariance, propagated along each chain (every knot's ``prev`` precedes it)."""
-    K = prob.n_knots
-    P = np.zeros((K, K))
-    for i in range(K):
-        p = int(prob.knot_prev[i])
-        if p >= i:
-            raise BoundError("knots must follow the knot they step from")
-        if p >= 0:
-            P[i, :i] = prob.knot_phi[i] * P[p, :i]
-            P[:i, i] = P[i, :i]
-            P[i, i] = prob.knot_phi[i] ** 2 * P[p, p] + prob.knot_step[i] ** 2
-        else:
-            P[i, i] = prob.knot_step[i] ** 2
-    return P
+    """``P_c``: the wobble states' prior covariance, the inverse of ``knot_prior^T knot_prior``."""
+    L = prob.knot_prior.toarray()
+    return np.linalg.inv(L.T @ L)
 
 
 def crb_dense(prob: BoundProblem) -> np.ndarray:
@@ -321,18 +308,35 @@ def _wobble_knots(g, t_anchor: float, noise: dict, approach_time: float, lever: 
     return t_anchor + dk * np.arange(-n_b, n_f + 1), n_b, phi, s * c
 
 
-def _grasp_knots(g, t_anchor: float, frame_t: np.ndarray, noise: dict, approach_time: float, lever: float,
-                 offset: int):
-    """``(B [n, k], prev, phi, step)`` of one grasp's knots, numbered from ``offset``: forwards from the anchor,
-    then backwards (each after the knot it steps from); ``B`` gives the angle at ``frame_t``."""
+def _grasp_knots(g, t_anchor: float, frame_t: np.ndarray, noise: dict, approach_time: float, lever: float):
+    """``(E [n, k], L [k, k])``: one grasp's wobble as ``k`` local states — the angle at ``frame_t`` is ``E c``, the
+    states' prior ``L c ~ N(0, I)``, both sparse.
+
+    The simulator's angle is the not-a-knot cubic spline through the knot values ``x`` (an OU chain from zero at
+    the anchor). That spline is the cubic B-spline with knot vector ``kt[0] x4, kt[2:-2], kt[-1] x4`` whose
+    coefficients ``c`` interpolate ``x``: ``x = N c`` with ``N`` banded, so the angle at any time takes four
+    coefficients (exactly the same spline, local instead of the interpolant's global basis). The anchor's
+    ``x_a = 0`` removes one coefficient (``c = Z c'``); the OU steps ``(x_i - phi x_prev) / step`` become
+    ``L = D N Z``, banded too."""
+    from scipy.interpolate import BSpline
+
     kt, a, phi, step = _wobble_knots(g, t_anchor, noise, approach_time, lever)
-    full = CubicSpline(kt, np.eye(kt.size))(frame_t)                 # [n, len(kt)]: the spline is linear in x
-    order = np.concatenate([np.arange(a + 1, kt.size), np.arange(a - 1, -1, -1)])
-    where = np.full(kt.size, -1)
-    where[order] = offset + np.arange(order.size)
-    prev_knot = np.concatenate([np.arange(a, kt.size - 1), np.arange(a, 0, -1)])
-    prev = np.where(prev_knot == a, -1, where[prev_knot])
-    return full[:, order], prev, np.full(order.size, phi), np.full(order.size, step)
+    nk = kt.size
+    knots = np.concatenate([np.full(4, kt[0]), kt[2:-2], np.full(4, kt[-1])])
+    N = BSpline.design_matrix(kt, knots, 3).toarray()                       # [nk, nk], 4 per row
+    E = BSpline.design_matrix(np.clip(frame_t, kt[0], kt[-1]), knots, 3)
+    j = int(np.argmax(np.abs(N[a])))
+    keep = np.delete(np.arange(nk), j)
+    Z = np.zeros((nk, nk - 1))
+    Z[keep, np.arange(nk - 1)] = 1.0
+    Z[j] = -N[a, keep] / N[a, j]                                            # (N Z c')_a = 0: the anchor
+    D = np.zeros((nk - 1, nk))                                              # the OU steps, anchor's x = 0
+    rows = np.delete(np.arange(nk), a)
+    D[np.arange(nk - 1), rows] = 1.0 / step
+    prev = np.where(rows > a, rows - 1, rows + 1)
+    D[np.arange(nk - 1), prev] -= np.where(prev == a, 0.0, phi / step)
+    L = D @ N @ Z
+    return sp.csr_matrix(E @ Z), sp.csr_matrix(np.where(np.abs(L) > 1e-14 * np.abs(L).max(), L, 0.0))
 
 
 def wobble_axis(g, objframe_T_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -397,11 +401,11 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR)
                     j_pose=np.concatenate([-Rf @ hat(q), Rf], axis=-1),
                     j_shape=Rf @ so3_exp(theta[:, None] * u), j_wobble=np.einsum("sij,sj->si", Rf, np.cross(u, q - c)))
         if wobble:
-            B, prev, phi, step = _grasp_knots(g, float(rec.t[tg.start]), rec.t[f], noise,
-                                              float(p["scenario"]["approach_time"]), lever, n_knot)
+            B, L = _grasp_knots(g, float(rec.t[tg.start]), rec.t[f], noise, float(p["scenario"]["approach_time"]),
+                                lever)
             part["basis"] = (B, n_knot)
-            knots.append((prev, phi, step))
-            n_knot += prev.size
+            knots.append(L)
+            n_knot += L.shape[1]
         parts.append(part)
     return _assemble(parts, knots, n_knot, noise, rec, first, last, pose_prior, src), \
         {"sightings": int(sum(pt["f"].size for pt in parts)), "outliers": outliers, "knots": n_knot}
@@ -421,18 +425,18 @@ def _assemble(parts, knots, n_knot: int, noise: dict, rec, first: int, last: int
         blocks, r0 = [], 0
         for pt in parts:
             B, off = pt["basis"]
-            Bc = sp.coo_matrix(np.where(np.abs(B) > 1e-14 * np.abs(B).max(), B, 0.0))
+            Bc = B.tocoo()
             blocks.append(sp.coo_matrix((Bc.data, (Bc.row + r0, Bc.col + off)), shape=(S, n_knot)))
             r0 += B.shape[0]
         basis = sp.csr_matrix(sum(blocks[1:], blocks[0]))
-        prev, phi, step = (np.concatenate([kn[i] for kn in knots]) for i in range(3))
+        prior = sp.csr_matrix(sp.block_diag(knots))
     else:
-        basis, prev, phi, step = sp.csr_matrix((S, 0)), np.zeros(0, int), np.zeros(0), np.zeros(0)
+        basis, prior = sp.csr_matrix((S, 0)), sp.csr_matrix((0, 0))
     dt = float(np.median(np.diff(rec.t)))
     return BoundProblem(
         n_pose=last - first, final=last - first - 1, pose=cat["f"] - first - 1, j_pose=cat["j_pose"],
         n_shape=int(slots.size), shape=shape, j_shape=cat["j_shape"], track=cat["track"], tick=cat["f"],
-        j_wobble=cat["j_wobble"], basis=basis, knot_prev=prev, knot_phi=phi, knot_step=step,
+        j_wobble=cat["j_wobble"], basis=basis, knot_prior=prior,
         white=float(noise["diode_sigma"]), slow=float(noise["diode_bias_sigma"]),
         phi=math.exp(-dt / float(noise["diode_bias_tau"])), pose_prior=pose_prior)
 
