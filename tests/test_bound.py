@@ -173,3 +173,28 @@ def test_a_recording_without_simulator_truth_is_refused(tiny):
                          first, last)
     with pytest.raises(bd.BoundError, match="span"):
         bd.bound_problem(rec, last, first)
+
+
+def test_with_white_noise_only_the_bound_is_the_graphs_own_covariance():
+    """(c): white diode noise only, no wobble, the graph told the noise and its motion prior made negligible: its
+    white marginal covariance of the final pose (linearised at its solution) is the bound on the same frames (each
+    grasp's A5 frames, what its FSR timeline holds) within a few per cent in every direction, and above the bound
+    on every frame the hand is held fixed in (more sightings)."""
+    import dualgrasp_fg as dg
+    from dualgrasp_fg.bench.campaigns import simulate_trial
+    from dualgrasp_fg.estimate.graph import GraphParams
+
+    rec = simulate_trial(dict(object="bottle", seed=2000, rate=30.0, grasps=4, noise="white"))
+    prm = GraphParams().with_(sigma=0.0004, covariance="white", accel_psd=(1e8, 1e8))
+    r = dg.reconstruct(rec, "graph", estimator_params=prm)
+    span = int(r.model.frames[0]), int(r.model.frames[-1])
+
+    def gen_eig(P):
+        L = np.linalg.cholesky(P)
+        M = np.linalg.solve(L, np.linalg.solve(L, r.model.final_covariance).T)
+        return np.linalg.eigvalsh(0.5 * (M + M.T))
+
+    a5 = gen_eig(bd.crb_sparse(bd.bound_problem(rec, *span, hold="a5")[0]))
+    assert 0.95 < a5.min() and a5.max() < 1.06
+    touch = gen_eig(bd.final_pose_bound(rec, *span).covariance)
+    assert touch.min() > 0.99 and touch.max() > a5.max()

@@ -15,8 +15,8 @@ Pose3 tangent order (rotation, then translation), in the pose's own frame. Each 
 The model (linearised at the true trajectory)
 ---------------------------------------------
 A sighting of rigid diode ``j`` of the hand holding grasp ``k`` (its eight rigid diodes; the wrist diode, which the
-estimators do not use, is left out) at frame ``t`` of the span ``[t0, tN]``, inside the grasp's true hold (its A5
-frames), is::
+estimators do not use, is left out) at frame ``t`` of the span ``[t0, tN]``, inside the grasp's true hold (from the first finger's touch-down
+to the last one's lift-off, where the simulator keeps the hand fixed to the object but for the wobble), is::
 
     z = T_t (c_k + Rot(theta_k(t) u_k) (d_kj - c_k)) + b_j(t) + w
 
@@ -49,7 +49,9 @@ axis, one AR(1) row per bias state, one OU row per knot) and solves it for the f
 LU with a fill-reducing ordering; :func:`crb_dense` builds ``(J^T Sigma^-1 J)^-1`` with ``Sigma`` explicit (white +
 per-track AR(1) Toeplitz blocks + ``G P_x G^T`` of the wobble) for small problems, the test's reference. A weak
 prior (:data:`POSE_PRIOR`, 1 m and 1 rad) on every pose keeps frames with fewer than three diodes seen regular; it
-changes the final pose's bound by about ``CRB / POSE_PRIOR^2``, below 1e-5 relative.
+adds at most ``N / POSE_PRIOR^2`` of information in any direction over ``N`` frames, below 1e-6 of the bound's
+own (a prior of 1 m and 1 rad, summed over the thousands of frames of a span, would lower the bound by some 15 % in
+the directions the slow errors and the wobble leave weakly observed).
 """
 
 from __future__ import annotations
@@ -61,7 +63,6 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.interpolate import CubicSpline
 from scipy.sparse.linalg import splu
 
 from ..errors import DualgraspError
@@ -74,7 +75,7 @@ __all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_de
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
 #: m and rad: the weak prior on every pose (see the module docstring)
-POSE_PRIOR = 1.0
+POSE_PRIOR = 1e3
 
 
 class BoundError(DualgraspError):
@@ -353,11 +354,11 @@ def wobble_angle(g, world_T_body: np.ndarray, world_T_hand: np.ndarray) -> np.nd
     return so3_log(D[:, :3, :3]) @ g.squeeze_A
 
 
-def _hold_sightings(rec, k: int, first: int, last: int, world: np.ndarray, limit: float):
+def _hold_sightings(rec, k: int, hold: tuple[int, int], first: int, last: int, world: np.ndarray, limit: float):
     """Frames and roles of grasp ``k``'s usable sightings in ``[first, last]`` and how many outliers were left
-    out: rigid diodes of its hand, inside its true A5 frames, seen, within ``limit`` of the truth."""
+    out: rigid diodes of its hand, inside its true hold (``hold``: frames), seen, within ``limit`` of the truth."""
     tg = rec.truth.grasps[k]
-    a, b = max(tg.start, first), min(tg.end, last + 1)
+    a, b = max(hold[0], first), min(hold[1], last + 1)
     if b <= a:
         return np.zeros(0, int), np.zeros(0, int), 0
     roles = np.array(RIGID_ROLES)
@@ -369,10 +370,15 @@ def _hold_sightings(rec, k: int, first: int, last: int, world: np.ndarray, limit
     return a + f, roles[j], int(seen.sum() - ok.sum())
 
 
-def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR) -> tuple[BoundProblem, dict]:
+def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR,
+                  hold: str = "touch") -> tuple[BoundProblem, dict]:
     """The linearised problem of frames ``first..last`` of a simulated recording (the model's held frames) and
-    ``{"sightings", "outliers", "knots"}``: see the module docstring for the model."""
+    ``{"sightings", "outliers", "knots"}``: see the module docstring for the model. ``hold``: the frames of a grasp
+    whose sightings count — ``"touch"`` (default) all the simulator holds the hand fixed in, ``"a5"`` only its A5
+    frames (``TrueGrasp.start..end``, what an FSR timeline finds: a bound for an estimator limited to them)."""
     src = rec.meta.get("source", "the recording")
+    if hold not in ("touch", "a5"):
+        raise BoundError(f"hold must be 'touch' or 'a5', got {hold!r}")
     p, plan = _simulation(rec)
     noise, truth = p["noise"], rec.truth
     if not 0 <= first < last < rec.n_frames:
@@ -388,7 +394,10 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR)
     knots: list[tuple] = []
     n_knot = outliers = 0
     for k, (g, tg) in enumerate(zip(plan.grasps, truth.grasps)):
-        f, j, dropped = _hold_sightings(rec, k, first, last, world, limit)
+        # the frames the simulator holds the hand fixed to the object (scenario._sample_grasp, step 3)
+        i0, i1 = np.searchsorted(rec.t, [np.min(g.down[np.isfinite(g.down)]), np.max(g.up[np.isfinite(g.up)])])
+        span = (int(i0), int(i1)) if hold == "touch" else (int(tg.start), int(tg.end))
+        f, j, dropped = _hold_sightings(rec, k, span, first, last, world, limit)
         outliers += dropped
         if f.size == 0:
             continue
@@ -417,8 +426,10 @@ def _assemble(parts, knots, n_knot: int, noise: dict, rec, first: int, last: int
         raise BoundError(f"{src}: no sightings inside the true grasps of frames {first}..{last}")
     cat = {key: np.concatenate([pt[key] for pt in parts]) for key in ("f", "track", "slot", "j_pose", "j_shape",
                                                                        "j_wobble")}
-    if not np.any(cat["f"] == last):
-        raise BoundError(f"{src}: frame {last} (the final pose) has no sightings; its bound is unbounded")
+    for f, what in ((first, "the object frame's"), (last, "the final pose's")):
+        if not np.any(cat["f"] == f):
+            raise BoundError(f"{src}: frame {f} ({what}) has no sightings inside a true hold: the final pose's "
+                             "bound is unbounded there")
     slots, shape = np.unique(cat["slot"], return_inverse=True)
     S = cat["f"].size
     if n_knot:
@@ -510,6 +521,18 @@ def _bound_columns(b: FinalPoseBound, model, rec, row: dict) -> dict:
     return out
 
 
+def _sandwich_columns(b: FinalPoseBound, rec, r) -> dict:
+    """The graph's own sandwich at the truth (:func:`graph_sandwich_at_truth`) against the bound: its smallest and
+    largest generalised eigenvalues (``sandwich_truth_over_crb_min/max``) and its time."""
+    t0 = time.perf_counter()
+    C = graph_sandwich_at_truth(rec, r)
+    L = np.linalg.cholesky(b.covariance)
+    M = np.linalg.solve(L, np.linalg.solve(L, C).T)
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    return {"sandwich_truth_over_crb_min": float(ev[0]), "sandwich_truth_over_crb_max": float(ev[-1]),
+            "sandwich_truth_seconds": time.perf_counter() - t0}
+
+
 def bound_trial(spec) -> list[dict]:
     """One trial of the ``bound`` campaign: the honesty campaign's trial (every method of ``spec["methods"]``
     reconstructs the simulated recording, evaluated, with the graph's error-model columns) and the CRB of each
@@ -544,8 +567,48 @@ def bound_trial(spec) -> list[dict]:
             if span not in spans:
                 spans[span] = final_pose_bound(rec, *span)
             row.update(_bound_columns(spans[span], r.model, rec, row))
+            if base_method == "graph" and est_params is None:
+                row.update(_sandwich_columns(spans[span], rec, r))
         except Exception as exc:
             row.update({k: row.get(k) for k in METRIC_KEYS})
             row["error"] = _error_text(exc)
         rows.append(row)
     return rows
+
+
+def graph_sandwich_at_truth(rec, r, params=None) -> np.ndarray:
+    """The graph's own correlated covariance of the final pose (:mod:`dualgrasp_fg.estimate._graph_sandwich`)
+    linearised at the truth instead of its solution, with the simulator's error figures told (white, slow part and
+    its time, the wobble's stationary angle and time) — its own model of the errors (an OU wobble per frame about
+    its own pivot axis, rigid grasps, its motion prior), so not bound to lie above the CRB by any theorem; the
+    ``bound`` campaign reports how far it lies. ``r``: the graph's :class:`~dualgrasp_fg.pipeline.Reconstruction`
+    of ``rec``; ``params``: the :class:`~dualgrasp_fg.estimate.graph.GraphParams` to build the graph with
+    (default: the defaults)."""
+    from ..estimate import _graph_core as core
+    from ..estimate._graph_params import ErrorModel
+    from ..estimate._graph_sandwich import sandwich_final_covariance
+    from ..estimate.graph import GraphParams, _outlier_gate, _setup
+
+    p, plan = _simulation(rec)
+    noise, truth = p["noise"], rec.truth
+    params = params or GraphParams()
+    filled = r.conditioning.filled if r.conditioning is not None else None
+    prob, st0 = _setup(r.recording if r.recording is not None else rec, r.timeline, params, filled, None, {})
+    W = np.asarray(truth.world_T_object, float)
+    f0 = int(prob.f0)
+    P = np.array(st0.P, copy=True)
+    for gi, g in enumerate(r.timeline.grasps):                      # each grasp's true diodes, object frame
+        k = max((k for k, tg in enumerate(truth.grasps) if tg.hand == g.hand),
+                key=lambda k: min(truth.grasps[k].end, g.end) - max(truth.grasps[k].start, g.start))
+        m = prob.var_g == gi
+        d = truth.grasps[k].diodes_object[prob.var_d[m]]
+        P[m] = d @ W[f0, :3, :3].T + W[f0, :3, 3]
+    st = core.State(T=W[f0:f0 + prob.N] @ inverse_pose(W[f0]), P=P, K=np.zeros(prob.n_knot))
+    rejected = _outlier_gate(prob, st, float(params.noise.outlier_gate or np.inf))
+    lin = core.linearize(prob, st, rejected, prob.fg_columns())
+    _, _, fact = core.solve_step(prob, lin)
+    lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
+    em = ErrorModel(white=max(float(noise["diode_sigma"]), 1e-7), slow=float(noise["diode_bias_sigma"]),
+                    tau=float(noise["diode_bias_tau"]), wobble=float(noise["hand_drift"]) / lever,
+                    wobble_tau=float(noise["hand_drift_tau"]))
+    return sandwich_final_covariance(prob, st, lin, fact, rejected, em)

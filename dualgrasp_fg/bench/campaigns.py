@@ -84,7 +84,8 @@ CAMPAIGNS: tuple[str, ...] = ("paper", "sweep", "nees", "honesty", "bound", "spe
 
 #: row keys that measure the machine rather than the method: they differ between runs, all else must not
 TIMING_KEYS: frozenset[str] = frozenset({"seconds", "solver_seconds", "wall_s", "peak_rss_mb", "rss_before_mb",
-                                         "rss_increase_mb", "worker", "crb_seconds"})
+                                         "rss_increase_mb", "worker", "crb_seconds",
+                                         "sandwich_truth_seconds"})
 
 METHODS = ("svd", "graph")
 
