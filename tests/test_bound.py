@@ -160,6 +160,9 @@ def test_the_bound_campaign_runs_one_trial_end_to_end():
             r["final_position_error_m"] / r["crb_position_std_m"])
     graph = next(r for r in res.rows if r["method"] == "graph")
     assert graph["cov_over_crb_min"] <= graph["cov_over_crb_max"]
+    # (b): the graph linearised at the truth — its true covariance (Cramér–Rao: above the bound) and its own sandwich
+    assert 0.95 < graph["true_cov_over_crb_min"] <= graph["true_cov_over_crb_max"] < 10
+    assert graph["sandwich_truth_over_crb_min"] <= graph["sandwich_truth_over_crb_max"]
     s = summarize("bound", res.rows)
     assert {d["method"] for d in s} == {"svd", "graph"} and all(d["with_bound"] == 1 for d in s)
     g = next(d for d in s if d["method"] == "graph")

@@ -522,15 +522,21 @@ def _bound_columns(b: FinalPoseBound, model, rec, row: dict) -> dict:
 
 
 def _sandwich_columns(b: FinalPoseBound, rec, r) -> dict:
-    """The graph's own sandwich at the truth (:func:`graph_sandwich_at_truth`) against the bound: its smallest and
-    largest generalised eigenvalues (``sandwich_truth_over_crb_min/max``) and its time."""
+    """The graph at the truth against the bound: the smallest and largest generalised eigenvalues of its own
+    sandwich covariance (:func:`graph_sandwich_at_truth`: ``sandwich_truth_over_crb_min/max``) and of its true
+    covariance (:func:`graph_true_covariance_at_truth`: ``true_cov_over_crb_min/max``; all >= 1 if the bound is
+    right and the motion prior negligible), and their time."""
     t0 = time.perf_counter()
-    C = graph_sandwich_at_truth(rec, r)
+    at = _graph_at_truth(rec, r)
     L = np.linalg.cholesky(b.covariance)
-    M = np.linalg.solve(L, np.linalg.solve(L, C).T)
-    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
-    return {"sandwich_truth_over_crb_min": float(ev[0]), "sandwich_truth_over_crb_max": float(ev[-1]),
-            "sandwich_truth_seconds": time.perf_counter() - t0}
+    out: dict = {}
+    true_cov, out["true_cov_outside_holds"] = graph_true_covariance_at_truth(rec, r, at=at)
+    for name, C in (("sandwich_truth", graph_sandwich_at_truth(rec, r, at=at)), ("true_cov", true_cov)):
+        M = np.linalg.solve(L, np.linalg.solve(L, C).T)
+        ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+        out.update({f"{name}_over_crb_min": float(ev[0]), f"{name}_over_crb_max": float(ev[-1])})
+    out["sandwich_truth_seconds"] = time.perf_counter() - t0
+    return out
 
 
 def bound_trial(spec) -> list[dict]:
@@ -576,21 +582,15 @@ def bound_trial(spec) -> list[dict]:
     return rows
 
 
-def graph_sandwich_at_truth(rec, r, params=None) -> np.ndarray:
-    """The graph's own correlated covariance of the final pose (:mod:`dualgrasp_fg.estimate._graph_sandwich`)
-    linearised at the truth instead of its solution, with the simulator's error figures told (white, slow part and
-    its time, the wobble's stationary angle and time) — its own model of the errors (an OU wobble per frame about
-    its own pivot axis, rigid grasps, its motion prior), so not bound to lie above the CRB by any theorem; the
-    ``bound`` campaign reports how far it lies. ``r``: the graph's :class:`~dualgrasp_fg.pipeline.Reconstruction`
-    of ``rec``; ``params``: the :class:`~dualgrasp_fg.estimate.graph.GraphParams` to build the graph with
-    (default: the defaults)."""
+def _graph_at_truth(rec, r, params=None):
+    """``(prob, st, lin, fact, rejected, plan, noise)``: the graph's problem of ``r`` (its reconstruction of
+    ``rec``) linearised and factorised at the truth: the true poses, each grasp's true diodes (object frame, at its
+    first A5 frame), no wobble knots, the graph's own outlier gate at the truth."""
     from ..estimate import _graph_core as core
-    from ..estimate._graph_params import ErrorModel
-    from ..estimate._graph_sandwich import sandwich_final_covariance
     from ..estimate.graph import GraphParams, _outlier_gate, _setup
 
     p, plan = _simulation(rec)
-    noise, truth = p["noise"], rec.truth
+    truth = rec.truth
     params = params or GraphParams()
     filled = r.conditioning.filled if r.conditioning is not None else None
     prob, st0 = _setup(r.recording if r.recording is not None else rec, r.timeline, params, filled, None, {})
@@ -607,8 +607,80 @@ def graph_sandwich_at_truth(rec, r, params=None) -> np.ndarray:
     rejected = _outlier_gate(prob, st, float(params.noise.outlier_gate or np.inf))
     lin = core.linearize(prob, st, rejected, prob.fg_columns())
     _, _, fact = core.solve_step(prob, lin)
+    return prob, st, lin, fact, rejected, plan, p
+
+
+def graph_sandwich_at_truth(rec, r, params=None, at=None) -> np.ndarray:
+    """The graph's own correlated covariance of the final pose (:mod:`dualgrasp_fg.estimate._graph_sandwich`)
+    linearised at the truth instead of its solution, with the simulator's error figures told (white, slow part and
+    its time, the wobble's stationary angle and time) — its own model of the errors (an OU wobble per frame about
+    its own pivot axis, rigid grasps, its motion prior), so not bound to lie above the CRB by any theorem; the
+    ``bound`` campaign reports how far it lies. ``r``: the graph's :class:`~dualgrasp_fg.pipeline.Reconstruction`
+    of ``rec``; ``params``: the :class:`~dualgrasp_fg.estimate.graph.GraphParams` to build the graph with
+    (default: the defaults); ``at``: :func:`_graph_at_truth`'s result, when already computed."""
+    from ..estimate._graph_params import ErrorModel
+    from ..estimate._graph_sandwich import sandwich_final_covariance
+
+    prob, st, lin, fact, rejected, plan, p = at or _graph_at_truth(rec, r, params)
+    noise = p["noise"]
     lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
     em = ErrorModel(white=max(float(noise["diode_sigma"]), 1e-7), slow=float(noise["diode_bias_sigma"]),
                     tau=float(noise["diode_bias_tau"]), wobble=float(noise["hand_drift"]) / lever,
                     wobble_tau=float(noise["hand_drift_tau"]))
     return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
+
+
+def graph_true_covariance_at_truth(rec, r, params=None, at=None) -> tuple[np.ndarray, int]:
+    """``(cov, n)``: the true covariance of the graph's final pose, linearised at the truth — its response to each
+    sighting (``G = H^-1 E_final``, the graph's own weights) under the simulator's true errors (the white part,
+    each track's AR(1) across the real frame gaps, the true wobble about each squeeze axis as the spline of OU
+    knots), plus the graph's motion-prior term (``G^T H_prior G``, as its sandwich counts it). For an unbiased
+    linear estimator (motion prior switched off) it lies above the CRB by the Cramér–Rao theorem: the check of
+    the bound against an estimator it does not share code with. ``n``: the graph's sightings outside every true
+    hold, left out of the wobble term. Sightings farther than :data:`OUTLIER_SIGMAS` from the truth (the
+    simulator's outliers) count in no error term. ``at``: as for :func:`graph_sandwich_at_truth`."""
+    from ..estimate._graph_sandwich import _responses, _rows, _toeplitz_sum, final_influence
+
+    prob, st, lin, fact, rejected, plan, p = at or _graph_at_truth(rec, r, params)
+    noise, truth, N, f0 = p["noise"], rec.truth, prob.N, int(prob.f0)
+    Gx, Gy = final_influence(prob, lin, fact)
+    u, w, _ = _responses(prob, st, Gx, Gy, rejected)
+    Um = _rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2))
+    cov = Gx[N - 1] - Um @ Um.T                                   # the motion prior's term
+    fr = prob.fg_i[prob.s_fg]
+    hand = prob.grasp_hand[prob.fg_g[prob.s_fg]]
+    role = prob.s_slot
+    WH, HD = np.asarray(truth.world_T_hand, float), np.asarray(truth.hand_diodes, float)
+    world = np.einsum("sij,sj->si", WH[f0 + fr, hand, :3, :3], HD[f0 + fr, hand, role]) + WH[f0 + fr, hand, :3, 3]
+    limit = OUTLIER_SIGMAS * math.hypot(float(noise["diode_sigma"]), float(noise["diode_bias_sigma"]))
+    ok = np.linalg.norm(np.asarray(rec.diodes, float)[f0 + fr, hand, role] - world, axis=1) <= limit
+    X = (w * ok)[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr, :3, :3])    # world error -> final pose
+    Xm = _rows(X)
+    cov += float(noise["diode_sigma"]) ** 2 * (Xm @ Xm.T)
+    if float(noise["diode_bias_sigma"]) > 0:
+        Xt = np.zeros((N, 18, 6, 3))
+        np.add.at(Xt, (fr, hand * 9 + role), X)
+        phi = math.exp(-float(np.median(np.diff(rec.t))) / float(noise["diode_bias_tau"]))
+        cov += float(noise["diode_bias_sigma"]) ** 2 * _toeplitz_sum(Xt, phi)
+    outside = 0
+    if float(noise["hand_drift"]) > 0:
+        lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
+        W = np.asarray(truth.world_T_object, float)
+        for g, tg in zip(plan.grasps, truth.grasps):
+            i0, i1 = np.searchsorted(rec.t, [np.min(g.down[np.isfinite(g.down)]), np.max(g.up[np.isfinite(g.up)])])
+            m = (hand == tg.hand) & (f0 + fr >= i0) & (f0 + fr < i1) & ok
+            if not m.any():
+                continue
+            E, L = _grasp_knots(g, float(rec.t[tg.start]), rec.t[f0 + fr[m]], noise,
+                                float(p["scenario"]["approach_time"]), lever)
+            ax, c = wobble_axis(g, W[f0])
+            q = np.einsum("sji,sj->si", st.T[fr[m], :3, :3], world[m] - st.T[fr[m], :3, 3])
+            jt = np.einsum("sij,sj->si", st.T[fr[m], :3, :3], np.cross(ax, q - c))       # d world / d angle
+            Y = (E.T @ np.einsum("sib,sb->si", X[m], jt)).T                             # [6, k]
+            cov += Y @ np.linalg.solve((L.T @ L).toarray(), Y.T)
+        inside = np.zeros(fr.size, bool)
+        for g, tg in zip(plan.grasps, truth.grasps):
+            i0, i1 = np.searchsorted(rec.t, [np.min(g.down[np.isfinite(g.down)]), np.max(g.up[np.isfinite(g.up)])])
+            inside |= (hand == tg.hand) & (f0 + fr >= i0) & (f0 + fr < i1)
+        outside = int(np.sum(~inside))
+    return 0.5 * (cov + cov.T), outside
