@@ -130,7 +130,9 @@ def _bound_summary(rows) -> list[dict]:
     ``e^T CRB^-1 e`` (6 for an efficient estimator; its 95 % interval over the trials if so), the RMS final position
     and rotation errors over the RMS of the bound's std (1 for an efficient estimator), whether both are within
     1.3, how the method's own final covariance compares with the bound (its smallest generalised eigenvalue
-    against it: below 1 claims more than any unbiased estimator can know), and the bound's time per trial."""
+    against it: below 1 claims more than any unbiased estimator can know), the same for the graph linearised at
+    the truth (its own sandwich, and its true covariance under the simulator's errors, which the Cramér–Rao
+    theorem puts above the bound), and the bound's time per trial."""
     from ..evaluate import nees_interval
 
     out = []
@@ -141,7 +143,7 @@ def _bound_summary(rows) -> list[dict]:
         lo, hi = nees_interval(len(e)) if e.size else (None, None)
         p_ratio = _ratio(_rms(_vals(ok, "final_position_error_m", 1e3)), _rms(_vals(ok, "crb_position_std_m", 1e3)))
         a_ratio = _ratio(_rms(_vals(ok, "final_rotation_error_deg")), _rms(_vals(ok, "crb_rotation_std_deg")))
-        cmin = _vals(ok, "cov_over_crb_min")
+        cmin, tmin = _vals(ok, "cov_over_crb_min"), _vals(ok, "true_cov_over_crb_min")
         out.append({"noise": noise, "rate": rate, "method": method, "trials": len(rs),
                     "failed": sum(bool(r.get("error")) for r in rs), "with_bound": len(ok),
                     "mean_whitened": _stat(np.mean, e), "interval_low": lo, "interval_high": hi,
@@ -152,6 +154,9 @@ def _bound_summary(rows) -> list[dict]:
                     "within_1_3": None if p_ratio is None or a_ratio is None else bool(max(p_ratio, a_ratio) <= 1.3),
                     "median_cov_over_crb_min": _stat(np.median, cmin),
                     "cov_below_crb": None if not cmin.size else float(np.mean(cmin < 1.0)),
+                    "median_sandwich_truth_over_crb_min": _stat(np.median, _vals(ok, "sandwich_truth_over_crb_min")),
+                    "median_true_cov_over_crb_min": _stat(np.median, tmin),
+                    "true_cov_below_crb": None if not tmin.size else float(np.mean(tmin < 1.0)),
                     "median_crb_seconds": _stat(np.median, _vals(ok, "crb_seconds")),
                     "median_seconds": _stat(np.median, _vals(ok, "seconds"))})
     return out
