@@ -201,3 +201,22 @@ def test_with_white_noise_only_the_bound_is_the_graphs_own_covariance():
     assert 0.95 < a5.min() and a5.max() < 1.06
     touch = gen_eig(bd.final_pose_bound(rec, *span).covariance)
     assert touch.min() > 0.99 and touch.max() > a5.max()
+
+
+def test_the_bound_is_of_the_error_evaluate_measures(tiny):
+    """Final poses drawn as ``T_true Exp(xi)``, ``xi ~ N(0, CRB)``: evaluate's own error measures (position at the
+    true contacts' centroid, rotation angle, ``e^T P^-1 e``) have the RMS the bound's std columns say."""
+    from dualgrasp_fg.evaluate import _pose_nees, _true_contacts_body, rotation_angle_deg
+
+    rec, first, last = tiny
+    b = bd.final_pose_bound(rec, first, last)
+    W = rec.truth.world_T_object
+    T = W[last] @ inverse_pose(W[first])
+    c = W[first, :3, :3] @ _true_contacts_body(rec.truth).mean(axis=0) + W[first, :3, 3]
+    xi = np.random.default_rng(0).standard_normal((4000, 6)) @ np.linalg.cholesky(b.covariance).T
+    Te = T @ se3_exp(xi)
+    pos = np.linalg.norm(Te[:, :3, :3] @ c + Te[:, :3, 3] - (T[:3, :3] @ c + T[:3, 3]), axis=1)
+    rot = rotation_angle_deg(Te[:, :3, :3], T[:3, :3])
+    assert np.sqrt(np.mean(pos**2)) == pytest.approx(b.position_std_m, rel=0.03)
+    assert np.sqrt(np.mean(rot**2)) == pytest.approx(b.rotation_std_deg, rel=0.03)
+    assert np.mean([_pose_nees(x, T, b.covariance) for x in Te[:500]]) == pytest.approx(6.0, rel=0.1)
