@@ -78,10 +78,13 @@ def test_the_wobble_model_is_the_simulators():
     p, plan = bd._simulation(rec)
     W, WH, HD = rec.truth.world_T_object, rec.truth.world_T_hand, rec.truth.hand_diodes
     for g, tg in zip(plan.grasps, rec.truth.grasps):
-        f = np.arange(tg.start, tg.end)
+        # the hold: from the first finger's touch-down to the last one's lift-off (A5 lies inside it)
+        i0, i1 = np.searchsorted(rec.t, [np.min(g.down[np.isfinite(g.down)]), np.max(g.up[np.isfinite(g.up)])])
+        assert i0 <= tg.start < tg.end <= i1
+        f = np.arange(i0, i1)
         u, c = bd.wobble_axis(g, W[first])
         theta = bd.wobble_angle(g, W[f], WH[f, tg.hand])
-        assert theta[0] == pytest.approx(0.0, abs=1e-12) and np.abs(theta).max() > 1e-4
+        assert theta[tg.start - i0] == pytest.approx(0.0, abs=1e-12) and np.abs(theta).max() > 1e-4
         d = W[first, :3, :3] @ tg.diodes_object[:8].T + W[first, :3, 3:4]                # [3, 8] object frame
         T = W[f] @ inverse_pose(W[first])
         p_obj = c[None, :, None] + so3_exp(theta[:, None] * u) @ (d - c[:, None])[None]
