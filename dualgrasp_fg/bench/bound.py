@@ -30,8 +30,9 @@ to the last one's lift-off, where the simulator keeps the hand fixed to the obje
   next;
 - ``theta_k``: the hand's wobble, a rotation about the grasp's squeeze axis ``u_k`` through its centre ``c_k``
   (:func:`drivers.sim.scenario.drift_angle`): a cubic spline (not-a-knot) through knots every ``dk`` s whose values
-  are an Ornstein–Uhlenbeck chain started at zero at the grasp's first A5 frame (forwards and backwards). The knot
-  values are the nuisance states, so the angle at every frame is exactly the simulator's ``B x``. The axis, centre
+  are an Ornstein–Uhlenbeck chain started at zero at the grasp's first A5 frame (forwards and backwards). The
+  nuisance states are that spline's B-spline coefficients (:func:`_grasp_knots`: the same spline, four states per
+  frame), their prior the knots' OU steps, so the angle at every frame is exactly the simulator's. The axis, centre
   and knot times are taken as known (the bound of an estimator told them: a lower bound still, any estimator
   that is not told them can only do worse).
 
@@ -45,10 +46,11 @@ The Fisher information of the deterministic unknowns with the Gaussian nuisances
 equals that of the augmented linear system — the nuisances as states, their priors as factors — after eliminating
 them (a Schur complement), so its inverse's final-pose block is the final-pose block of the augmented information's
 inverse. :func:`crb_sparse` builds that information sparse (``A^T A`` of the whitened rows: one sighting row per
-axis, one AR(1) row per bias state, one OU row per knot) and solves it for the final pose's six columns by a sparse
-LU with a fill-reducing ordering; :func:`crb_dense` builds ``(J^T Sigma^-1 J)^-1`` with ``Sigma`` explicit (white +
-per-track AR(1) Toeplitz blocks + ``G P_x G^T`` of the wobble) for small problems, the test's reference. A weak
-prior (:data:`POSE_PRIOR`, 1 m and 1 rad) on every pose keeps frames with fewer than three diodes seen regular; it
+axis, one AR(1) row per bias state, one OU row per knot step) and solves it for the final pose's six columns by a
+sparse LU in time order (:func:`_time_order`: the factor grows linearly with the recording); :func:`crb_dense`
+builds ``(J^T Sigma^-1 J)^-1`` with ``Sigma`` explicit (white + per-track AR(1) Toeplitz blocks + ``G P G^T`` of
+the wobble) for small problems, the test's reference. A weak prior (:data:`POSE_PRIOR`, 1000 m and rad) on every
+pose keeps frames with fewer than three diodes seen regular; it
 adds at most ``N / POSE_PRIOR^2`` of information in any direction over ``N`` frames, below 1e-6 of the bound's
 own (a prior of 1 m and 1 rad, summed over the thousands of frames of a span, would lower the bound by some 15 % in
 the directions the slow errors and the wobble leave weakly observed).
