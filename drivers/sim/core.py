@@ -105,13 +105,21 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         truth, markers_seen = _object_markers(fr, obj, prm, profile, seed, n_markers, truth)
     session = calibration_session(plan, rate, profile, seed, presses=int(prm.calibration_presses),
                                   interleaved=bool(prm.calibration_interleaved)) if calibration else None
+    meta = _meta(object_name, seed, rate, K, duration, calibration, prm, profile, n_markers)
+    return Recording(t=fr.t, diodes=diodes, fsr=fsr, layout=layout, calibration=session, truth=truth,
+                     meta=meta, object_markers=markers_seen)
+
+
+def _meta(object_name: str, seed: int, rate: float, K: int, duration, calibration: bool, prm: ScenarioParams,
+          profile: NoiseProfile, n_markers: int) -> dict[str, str]:
+    """A simulated recording's provenance (``Recording.meta``), its parameters as JSON in ``params``."""
     params = {
         "object": object_name, "seed": seed, "rate": rate, "grasps": K, "duration": duration,
         "calibration": bool(calibration), "scenario": dataclasses.asdict(prm), "noise": dataclasses.asdict(profile),
     }
     if n_markers:  # (absent without markers: such a recording's meta stays as it was)
         params["object_markers"] = n_markers
-    meta = {
+    return {
         "source": f"sim:{object_name}:seed{seed}",
         "generator": GENERATOR,
         "library_version": dualgrasp_fg.__version__,
@@ -124,8 +132,6 @@ def simulate(object_name: str = "drill", seed: int = 0, rate: float = 480.0, gra
         "world_frame": "z up, metres; table top z = table_height; operator at -y",
         "params": json.dumps(params, sort_keys=True),
     }
-    return Recording(t=fr.t, diodes=diodes, fsr=fsr, layout=layout, calibration=session, truth=truth,
-                     meta=meta, object_markers=markers_seen)
 
 
 def _checked(object_name: str, seed, rate, duration) -> tuple[int, float, float | None]:
