@@ -275,3 +275,19 @@ def test_reconstruct_command_leaves_the_markers_out_when_told(tmp_path):
     assert counts["graph", False][0] == np.isfinite(recm.object_markers[..., 0]).sum()
     assert counts["graph", True][0] == 0
     assert counts["svd", False][1] and not counts["svd", True][1]
+
+
+def test_a_marker_that_slides_on_the_object_is_named():
+    from drivers.sim import simulate
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = simulate("bottle", seed=21, rate=60.0, grasps=4, object_markers=3)
+    m = np.array(rec.object_markers)
+    m[:, 2, 0] += 0.005 * np.sin(2 * np.pi * 0.3 * rec.t)  # OBJ3 slides by 5 mm: a soft object
+    for r, expect in ((rec, False), (dataclasses.replace(rec, object_markers=m), True)):
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            reconstruct(r, method="graph", features=False)
+        named = [str(x.message) for x in w if "object marker OBJ3" in str(x.message)]
+        assert bool(named) == expect, named
+        assert not any("object marker OBJ1" in str(x.message) or "object marker OBJ2" in str(x.message) for x in w)

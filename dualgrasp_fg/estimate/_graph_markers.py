@@ -93,3 +93,36 @@ def pinned_by_markers(rec: Recording, params: GraphParams) -> np.ndarray | None:
         _, status = rigid_fit_batch(Z[rows], Z[rows], min_spread=params.handover.min_spread)
         out[rows] = np.asarray(status) == FIT_OK
     return out
+
+
+#: an object marker whose scatter about its place in the object frame exceeds this many times the sightings'
+#: own scatter (``sigma_hat``) does not move with the object
+RIGIDITY_RATIO = 3.0
+
+
+def rigidity_problems(rec: Recording, params: GraphParams, T: np.ndarray, f0: int, sigma_hat: float) -> list[str]:
+    """Warnings for object markers that do not hold still in the object frame of the solved poses ``T``
+    ``[N, 4, 4]`` (frames ``f0 ..``): a soft object, or a marker that slid or was swapped. The robust loss would
+    otherwise down-weight such a marker's sightings silently and let it bend the poses where it is the only
+    one seen. The scatter of a marker is the median over its sightings of its distance from its median place
+    (robust to the outliers the solve rejects), against that of 3-D noise of ``sigma_hat`` per axis (1.54 sigma)."""
+    if not n_marker_sets(rec, params):
+        return []
+    names = rec.layout.object_marker_names()
+    m = np.asarray(rec.object_markers, dtype=np.float64)[f0:f0 + T.shape[0]]
+    Ti = inverse_pose(T)
+    Zo = np.einsum("nij,nkj->nki", Ti[:, :3, :3], m) + Ti[:, None, :3, 3]
+    typical = 1.54 * max(float(sigma_hat), 1e-6)  # median distance of 3-D Gaussian noise of sigma per axis
+    out = []
+    for j, name in enumerate(names):
+        z = Zo[np.isfinite(Zo[:, j, 0]), j]
+        if z.shape[0] < 3:
+            continue
+        d = float(np.median(np.linalg.norm(z - np.median(z, axis=0), axis=1)))
+        if d > RIGIDITY_RATIO * typical:
+            out.append(f"{rec.meta.get('source', 'recording')}: object marker {name} lies {1e3 * d:.2f} mm (median) "
+                       f"from its place on the object, {d / typical:.1f} times what the sightings' own scatter gives: "
+                       "the object is not rigid there or the marker slid; leave it out of the layout's "
+                       "[object] markers, or all of them (NoiseParams(object_markers=False), "
+                       "reconstruct --no-object-markers)")
+    return out

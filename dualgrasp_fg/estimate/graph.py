@@ -112,6 +112,7 @@ from ._common import pivots as pivots  # re-exported (the live estimator's drift
 from ._common import require_chain, shift_model, source_of, validate_inputs
 from ._graph_checks import bridge_warnings, pinned_frames, row_warnings, weak_handover_policy, weak_handovers
 from ._graph_errors import correlated_final_covariance
+from ._graph_markers import rigidity_problems as marker_rigidity_problems
 from ._graph_params import (
     ContactUncertainty,
     DriftParams,
@@ -491,6 +492,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     s_hat = sigma_hat(prob, e, solve.rejected)
     if s_hat > SIGMA_WARN_RATIO * params.noise.sigma:
         _warn(noise_message(rec, prob, e, s_hat, params, solve.n_rejected), warn_list)
+    for msg in marker_rigidity_problems(rec, params, res.state.T, prob.f0, s_hat):
+        _warn(msg, warn_list)
     notes = [checks.solved_as[1]] if checks.solved_as is not None else []
     kept = list(checks.solved_as[0]) if checks.solved_as is not None else list(range(len(timeline.grasps)))
     extra = report_extra(prob, res, solve, e, s_hat, log, timings, warn_list, notes, kept)
