@@ -1,7 +1,7 @@
 """The kinematic grasp timeline (the diodes alone) against the true grasps, and the graph's pose from it.
 
     .venv/bin/python benchmarks/bench_kinematic.py [--objects bottle,orange,book,hammer,drill,phone]
-        [--seeds 20 21 22 23 24] [--rate 120] [--noise default] [--no-solve] [--csv FILE]
+        [--seeds 20 21 22 23 24] [--rate 120] [--noise default] [--object-markers N] [--no-solve] [--csv FILE]
 
 For every object and seed: a simulated recording (default noise profile, 10 grasps) with its FSR channels
 removed; :func:`dualgrasp_fg.timeline_kinematic.kinematic_timeline` on its conditioned tracks (as
@@ -11,7 +11,9 @@ the share of (matched grasp, finger) whose contact state agrees with the truth â
 timeline of the same recording (with its FSR channels), and their ratio. The issue's targets: F1 >= 0.95,
 median boundary error <= 50 ms, final pose within 1.5 x of the FSR timeline's. Prints one row per recording
 and a summary per object and over all; ``--csv`` also writes the rows. Not a test: the times depend on the
-machine's load.
+machine's load. ``--object-markers N`` gives the simulated object N markers (:func:`drivers.sim.simulate`'s
+``object_markers``): with 3 or more the timeline is decided by them (:mod:`dualgrasp_fg.timeline_objects`); the
+FSR timeline's graph solve then uses them too.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 OBJECTS = ("bottle", "orange", "book", "hammer", "drill", "phone")
 
 
-def one(obj: str, seed: int, rate: float, solve: bool, noise: str = "default") -> dict:
+def one(obj: str, seed: int, rate: float, solve: bool, noise: str = "default", object_markers: int = 0) -> dict:
     """The figures of one recording (module docstring)."""
     from drivers.sim import simulate
     from dualgrasp_fg.condition import condition_recording
@@ -37,7 +39,7 @@ def one(obj: str, seed: int, rate: float, solve: bool, noise: str = "default") -
     from dualgrasp_fg.timeline import match_grasps
     from dualgrasp_fg.timeline_kinematic import KinematicParams, kinematic_timeline
 
-    rec = simulate(obj, seed=seed, rate=rate, noise=noise)
+    rec = simulate(obj, seed=seed, rate=rate, noise=noise, object_markers=object_markers)
     nofsr = dataclasses.replace(rec, fsr=None)
     cond, _ = condition_recording(nofsr)
     row: dict = {"object": obj, "seed": seed, "true_grasps": len(rec.truth.grasps)}
@@ -118,13 +120,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[20, 21, 22, 23, 24])
     ap.add_argument("--rate", type=float, default=120.0)
     ap.add_argument("--noise", default="default", help="the simulator's noise profile")
+    ap.add_argument("--object-markers", type=int, default=0, metavar="N",
+                    help="markers fixed on the simulated object (default 0; 3 or more decide the timeline)")
     ap.add_argument("--no-solve", action="store_true", help="the timelines only, no graph solves")
     ap.add_argument("--csv", help="also write one row per recording to this CSV file")
     a = ap.parse_args(argv)
     rows = []
     for obj in a.objects.split(","):
         for seed in a.seeds:
-            r = one(obj, seed, a.rate, not a.no_solve, a.noise)
+            r = one(obj, seed, a.rate, not a.no_solve, a.noise, a.object_markers)
             print_row(r)
             rows.append(r)
     print()

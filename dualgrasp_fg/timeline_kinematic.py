@@ -116,6 +116,9 @@ class KinematicParams:
         median reach of the other (non-thumb) fingers.
     on_break : {"error", "longest"}
         What to do when the chain of grasps breaks (as :class:`~dualgrasp_fg.timeline.TimelineParams`).
+    object_markers : bool
+        Where the recording has at least three markers fixed on the object, seen together in at least half its
+        frames, they decide the timeline (:mod:`dualgrasp_fg.timeline_objects`); False ignores them.
     """
 
     window_s: float = 0.1
@@ -133,6 +136,7 @@ class KinematicParams:
     shape_tol_m: float = 0.002
     reach_fraction: float = 0.9
     on_break: Literal["error", "longest"] = "error"
+    object_markers: bool = True
 
     def __post_init__(self) -> None:
         def bad(name: str, want: str) -> TimelineError:
@@ -156,6 +160,8 @@ class KinematicParams:
             raise bad("min_pairs", "an integer 1..25 (pairs of diodes with a nail in them)")
         if self.on_break not in ("error", "longest"):
             raise bad("on_break", "'error' or 'longest'")
+        if not isinstance(self.object_markers, bool):
+            raise bad("object_markers", "True or False")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -466,6 +472,12 @@ def kinematic_timeline(rec, params: KinematicParams | None = None) -> Timeline:
     _require_diodes(rec, src)
     rate = rec.rate
     sig = kinematic_signals(rec, p)
+    if p.object_markers:
+        from .timeline_objects import by_object_markers
+
+        decided = by_object_markers(rec, sig, p, src)
+        if decided is not None:
+            return _chain(rec, *decided, p, src)
     carried = _carried_runs(rec, sig, p)
     if not carried:
         raise TimelineError(

@@ -1,0 +1,174 @@
+"""The kinematic timeline decided by markers fixed on the object (issue 17: "object markers decide it outright").
+
+Where a recording has at least three object markers (``Recording.object_markers``, named by the layout's
+``[object]`` section) seen together, :func:`~dualgrasp_fg.timeline_kinematic.kinematic_timeline` calls
+:func:`object_candidates` instead of its diode-only rule (switch it off with ``KinematicParams(object_markers=
+False)``). The physics:
+
+- **The object's frame per frame** is the rigid fit of the markers' constellation to their sightings
+  (:func:`~dualgrasp_fg.evaluate_markers.marker_reference`: generalised Procrustes with
+  :func:`~dualgrasp_fg.geometry.rigid_fit_batch`, sightings beyond its 5 mm gate rejected; a frame without an
+  inlier fit has no object frame).
+- **A holding hand is fixed in the object's frame.** Its eight rigid diodes (five nails, three back diodes)
+  mapped into that frame keep still. The *relative speed* of a hand is the RMS, over its rigid diodes seen, of
+  the speed of the diode in the object frame (a local linear fit over ``window_s``); the hand is *fixed* where
+  it is below ``still_k`` times its noise floor (measured on the recording as the diode-only rule does: the
+  median of the lower Otsu mode of its logarithm). The same bridging as the diode-only rule's still runs
+  applies, with the diodes' object-frame positions as the "shape" compared across a stretch where they are
+  unknown (a hand or the object hidden for a moment keeps holding).
+- **A held object moves.** A fixed run is a grasp when the object moves during it by at least ``carry_m``
+  (the spread of its markers' positions); a hand fixed to a still object that nobody moves is resting, not
+  holding. A hand moving with a fixed shape while the object rests moves in the object's frame: not a grasp,
+  whatever its shape does (the diode-only rule cannot tell it from a carrying hand where the other hand holds
+  nothing).
+- **A handover** is both hands fixed in the object frame at once: the two runs overlap.
+
+Boundaries are the run's ends: where the hand stops, and starts again, moving relative to the object.
+**Confidence** in [0, 1]: the geometric mean of the fraction of the run's frames in which the relative speed is
+measured, the fraction of those in which the hand is fixed (below ``still_k`` x the floor: how well it stays
+fixed in the object frame), and the carry score ``min(1, extent / (2 carry_m))`` of the object's motion.
+The fingers in contact come from the diode-only rule's reach test. The candidates then go through the same
+chain rules (the caller's :func:`~dualgrasp_fg.timeline_kinematic._chain`): an object put down and picked up
+again is a break in the chain, as on the FSR path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from .evaluate_markers import MIN_MARKERS, marker_reference
+from .geometry import inverse_pose, transform_points
+from .layout import HANDS
+from .timeline import HandGrasp
+
+__all__ = ["ObjectSignals", "by_object_markers", "fitted_fraction", "has_object_markers", "object_candidates",
+           "object_signals"]
+
+#: rigid diodes of a hand seen (in a frame with an object frame) for its relative speed to count as measured
+MIN_DIODES = 2
+#: at least this fraction of the frames must have an object frame for the markers to decide the timeline
+MIN_FITTED_FRACTION = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectSignals:
+    """What the object-marker rule decides on (hand 0 left, 1 right).
+
+    ``relative_speed [2, T]`` m/s (NaN where not measured), ``noise_floor [2]`` m/s (NaN for a hand never
+    measured), ``in_object [2, T, 8, 3]`` m (the rigid diodes in the object's frame, NaN where unknown),
+    ``fitted [T]`` (the object frame is known), ``markers [T, M, 3]`` m (the sightings, world frame).
+    """
+
+    relative_speed: np.ndarray
+    noise_floor: np.ndarray
+    in_object: np.ndarray
+    fitted: np.ndarray
+    markers: np.ndarray
+
+
+def has_object_markers(rec) -> bool:
+    """The recording's layout names at least three object markers and some frame sees three of them at once."""
+    om = getattr(rec, "object_markers", None)
+    layout = getattr(rec, "layout", None)
+    if om is None or layout is None or len(layout.object_markers) < MIN_MARKERS:
+        return False
+    seen = np.isfinite(np.asarray(om, float)[..., 0]).sum(axis=1)
+    return bool(seen.size and seen.max() >= MIN_MARKERS)
+
+
+def object_signals(rec, p) -> ObjectSignals:
+    """The relative speed of each hand in the object's frame and its noise floor (module docstring); ``p`` a
+    :class:`~dualgrasp_fg.timeline_kinematic.KinematicParams`."""
+    from .timeline_kinematic import _RIGID, _local_slopes, _noise_floor, _rms_rows, _window
+
+    ref = marker_reference(rec)
+    C_T_world = inverse_pose(ref.world_T_marker)  # NaN where there is no fit
+    t = np.asarray(rec.t, float)
+    P = np.asarray(rec.diodes, float)[:, :, :_RIGID]
+    w = _window(p, rec.rate)
+    speed = np.full((2, t.size), np.nan)
+    floor = np.full(2, np.nan)
+    rel = np.full((2, t.size, _RIGID, 3), np.nan)
+    for h in range(2):
+        q = transform_points(C_T_world, P[:, h])  # [T, 8, 3]
+        q[~ref.ok] = np.nan
+        rel[h] = q
+        s = _local_slopes(q.reshape(t.size, -1), t, w).reshape(t.size, _RIGID, 3)
+        v = np.linalg.norm(s, axis=-1)  # NaN where a coordinate's slope is
+        speed[h] = _rms_rows(v, np.isfinite(v).sum(axis=1) >= MIN_DIODES)
+        floor[h] = _noise_floor(speed[h])
+    return ObjectSignals(speed, floor, rel, ref.ok.copy(), np.asarray(rec.object_markers, float))
+
+
+def _run_grasp(rec, sig: ObjectSignals, h: int, a: int, b: int, p) -> tuple[float, float, float]:
+    """``(seen, fixed, extent)`` of hand ``h``'s run ``[a, b)``: the fraction of frames measured, the fraction of
+    those in which the hand is fixed in the object frame, and how far the object moved (m)."""
+    from .timeline_kinematic import _extent
+
+    v = sig.relative_speed[h, a:b]
+    known = np.isfinite(v)
+    seen = float(known.mean())
+    fixed = float((v[known] < p.still_k * sig.noise_floor[h]).mean()) if known.any() else 0.0
+    return seen, fixed, _extent(sig.markers[a:b])
+
+
+def object_candidates(rec, p, kin_sig) -> tuple[list[HandGrasp], list[str]]:
+    """``(candidate grasps, notes)`` of ``rec`` decided by its object markers (module docstring); ``p`` the
+    :class:`~dualgrasp_fg.timeline_kinematic.KinematicParams`, ``kin_sig`` the diode-only signals (for the
+    finger rule). No candidates (an empty list) when no hand is fixed in the object frame while it moves."""
+    from .timeline_kinematic import _fingers, _Run, _still_runs
+
+    sig = object_signals(rec, p)
+    rate = rec.rate
+    cands: list[HandGrasp] = []
+    notes: list[str] = []
+    for h in range(2):
+        if not np.isfinite(sig.noise_floor[h]):
+            continue
+        flat = sig.in_object[h].reshape(sig.in_object.shape[1], -1)
+        for a, b in _still_runs(sig.relative_speed[h], flat, float(sig.noise_floor[h]), p, rate):
+            if b - a < p.min_grasp_s * rate:
+                continue
+            seen, fixed, ext = _run_grasp(rec, sig, h, a, b, p)
+            if ext < p.carry_m:
+                if ext < 0.5 * p.carry_m and (b - a) >= 2 * p.min_grasp_s * rate:
+                    notes.append(f"the {HANDS[h]} hand is fixed in the object's frame over frames {a}-{b} while the "
+                                 "object rests (its markers move by "
+                                 f"{ext * 1e3:.0f} mm): resting, not a grasp")
+                continue
+            run = _Run(h, a, b, seen, ext)
+            carry = min(1.0, ext / (2.0 * p.carry_m))
+            conf = float(np.clip((max(seen, 0.0) * fixed * carry) ** (1.0 / 3.0), 0.0, 1.0))
+            cands.append(HandGrasp(-1, h, a, b, _fingers(rec, run, kin_sig, p), conf))
+    cands.sort(key=lambda g: (g.start, g.hand))
+    return cands, notes
+
+
+def fitted_fraction(rec) -> float:
+    """The fraction of frames in which at least three object markers are seen together (before the fit)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        seen = np.isfinite(np.asarray(rec.object_markers, float)[..., 0]).sum(axis=1)
+    return float((seen >= MIN_MARKERS).mean()) if seen.size else 0.0
+
+
+def by_object_markers(rec, kin_sig, p, src: str) -> tuple[list[HandGrasp], list[str]] | None:
+    """``(candidates, notes)`` for the chain rules where the object markers decide the timeline, None where they
+    cannot (fewer than three named, or three seen together in less than :data:`MIN_FITTED_FRACTION` of the
+    frames: the diode-only rule decides); a :class:`~dualgrasp_fg.errors.TimelineError` when they decide that
+    nobody holds the object."""
+    from .errors import TimelineError
+
+    if not has_object_markers(rec) or fitted_fraction(rec) < MIN_FITTED_FRACTION:
+        return None
+    cands, notes = object_candidates(rec, p, kin_sig)
+    if not cands:
+        raise TimelineError(
+            f"{src}: no grasp found from the object markers: in no stretch of at least {p.min_grasp_s} s is a hand "
+            f"fixed in the object's frame while the object moves by {p.carry_m * 100:.0f} cm or more; check the "
+            "layout's [object] markers (a rigid set on the object), or decide from the diodes alone with "
+            "KinematicParams(object_markers=False)")
+    return cands, notes
