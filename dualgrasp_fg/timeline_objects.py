@@ -15,8 +15,11 @@ False)``). The physics:
   it is below ``still_k`` times its noise floor (measured on the recording as the diode-only rule does: the
   median of the lower Otsu mode of its logarithm). The same bridging as the diode-only rule's still runs
   applies, with the diodes' object-frame positions as the "shape" compared across a stretch where they are
-  unknown (a hand or the object hidden for a moment keeps holding).
-- **A held object moves.** A fixed run is a grasp when the object moves during it by at least ``carry_m``
+  unknown (a hand or the object hidden for a moment keeps holding). Where the object's frame is unknown (fewer
+  than three markers seen: the object turned them away, often during a handover), the hand's shape speed in
+  units of its own floor (the diode-only rule's evidence) stands in for the relative speed.
+- **A held object moves.** A fixed run is a grasp when the hand's relative speed is measured in at least
+  :data:`MIN_SEEN_FRACTION` of its frames and the object moves during it by at least ``carry_m``
   (the spread of its markers' positions); a hand fixed to a still object that nobody moves is resting, not
   holding. A hand moving with a fixed shape while the object rests moves in the object's frame: not a grasp,
   whatever its shape does (the diode-only rule cannot tell it from a carrying hand where the other hand holds
@@ -49,6 +52,8 @@ __all__ = ["ObjectSignals", "by_object_markers", "fitted_fraction", "has_object_
 
 #: rigid diodes of a hand seen (in a frame with an object frame) for its relative speed to count as measured
 MIN_DIODES = 2
+#: a run with the hand's relative speed measured in fewer of its frames than this is not a grasp
+MIN_SEEN_FRACTION = 0.2
 #: at least this fraction of the frames must have an object frame for the markers to decide the timeline
 MIN_FITTED_FRACTION = 0.5
 
@@ -103,15 +108,25 @@ def object_signals(rec, p) -> ObjectSignals:
     return ObjectSignals(speed, floor, rel, ref.ok.copy(), np.asarray(rec.object_markers, float))
 
 
-def _run_grasp(rec, sig: ObjectSignals, h: int, a: int, b: int, p) -> tuple[float, float, float]:
-    """``(seen, fixed, extent)`` of hand ``h``'s run ``[a, b)``: the fraction of frames measured, the fraction of
-    those in which the hand is fixed in the object frame, and how far the object moved (m)."""
+def stillness(sig: ObjectSignals, kin_sig, h: int) -> np.ndarray:
+    """``[T]`` hand ``h``'s speed in units of its noise floor: relative to the object where the object's frame
+    and the hand are seen, else its shape speed (the diode-only rule's evidence; NaN where neither is known)."""
+    z = sig.relative_speed[h] / sig.noise_floor[h]
+    if np.isfinite(kin_sig.noise_floor[h]):
+        z = np.where(np.isfinite(z), z, kin_sig.shape_speed[h] / kin_sig.noise_floor[h])
+    return z
+
+
+def _run_grasp(sig: ObjectSignals, z: np.ndarray, h: int, a: int, b: int, p) -> tuple[float, float, float]:
+    """``(seen, fixed, extent)`` of hand ``h``'s run ``[a, b)``: the fraction of its frames with a relative speed
+    (the object's frame known), the fraction of the frames with any evidence (``z`` finite) in which the hand is
+    still, and how far the object moved (m)."""
     from .timeline_kinematic import _extent
 
-    v = sig.relative_speed[h, a:b]
-    known = np.isfinite(v)
-    seen = float(known.mean())
-    fixed = float((v[known] < p.still_k * sig.noise_floor[h]).mean()) if known.any() else 0.0
+    seen = float(np.isfinite(sig.relative_speed[h, a:b]).mean())
+    zz = z[a:b]
+    known = np.isfinite(zz)
+    fixed = float((zz[known] < p.still_k).mean()) if known.any() else 0.0
     return seen, fixed, _extent(sig.markers[a:b])
 
 
@@ -129,15 +144,20 @@ def object_candidates(rec, p, kin_sig) -> tuple[list[HandGrasp], list[str]]:
         if not np.isfinite(sig.noise_floor[h]):
             continue
         flat = sig.in_object[h].reshape(sig.in_object.shape[1], -1)
-        for a, b in _still_runs(sig.relative_speed[h], flat, float(sig.noise_floor[h]), p, rate):
+        z = stillness(sig, kin_sig, h)
+        for a, b in _still_runs(z, flat, 1.0, p, rate):
             if b - a < p.min_grasp_s * rate:
                 continue
-            seen, fixed, ext = _run_grasp(rec, sig, h, a, b, p)
+            seen, fixed, ext = _run_grasp(sig, z, h, a, b, p)
             if ext < p.carry_m:
                 if ext < 0.5 * p.carry_m and (b - a) >= 2 * p.min_grasp_s * rate:
                     notes.append(f"the {HANDS[h]} hand is fixed in the object's frame over frames {a}-{b} while the "
                                  "object rests (its markers move by "
                                  f"{ext * 1e3:.0f} mm): resting, not a grasp")
+                continue
+            if seen < MIN_SEEN_FRACTION:
+                notes.append(f"a still run of the {HANDS[h]} hand (frames {a}-{b}) has the object's frame in "
+                             f"{100 * seen:.0f} % of its frames: no evidence that it holds the object, dropped")
                 continue
             run = _Run(h, a, b, seen, ext)
             carry = min(1.0, ext / (2.0 * p.carry_m))

@@ -243,3 +243,96 @@ def test_real_recordings(real_data, capsys):
     tl = kinematic_timeline(cond, KinematicParams(on_break="longest"))
     assert len(tl.grasps) == 1 and tl.grasps[0].hand_name == "right"
     assert sum("chain of grasps breaks" in p for p in tl.problems) >= 10
+
+
+# ---------------------------------------------------------------------------------------------------------
+# object markers decide it (dualgrasp_fg.timeline_objects)
+
+#: three markers on the synthetic object (its frame, m)
+MARKERS = np.array([[0.04, 0.0, 0.05], [-0.03, 0.04, 0.0], [0.0, -0.05, -0.04]])
+
+
+def with_markers(rec: Recording, still=False, noise=0.0003, seed=5) -> Recording:
+    """``rec`` (a :func:`synthetic` one) with three markers on its object; ``still``: the object never moves (it
+    rests where it starts, whatever the hands do)."""
+    from dualgrasp_fg.layout import default_layout
+
+    W = _object(np.zeros_like(rec.t) if still else rec.t)
+    om = transform_points(W, np.broadcast_to(MARKERS, (rec.t.size, 3, 3)))
+    om = om + noise * np.random.default_rng(seed).standard_normal(om.shape)
+    layout = dataclasses.replace(default_layout(), object_markers=(("OBJ1",), ("OBJ2",), ("OBJ3",)))
+    return dataclasses.replace(rec, layout=layout, object_markers=om)
+
+
+def test_object_markers_decide_the_synthetic_recording():
+    rec = with_markers(synthetic())
+    tl = kinematic_timeline(rec)
+    assert [g.hand_name for g in tl.grasps] == ["left", "right"] and len(tl.overlaps) == 1
+    for g, (s, e) in zip(tl.grasps, [(1.0, 3.5), (3.0, 5.5)]):
+        assert abs(rec.t[g.start] - s) <= 0.05 and abs(rec.t[g.end - 1] - e) <= 0.05
+        assert 0.9 <= g.confidence <= 1.0
+    # the free hand (closed, moving 20 cm while the other one holds) moves in the object's frame: no grasp then
+    # (synthetic() leaves that hand 20 cm off its grip afterwards, so during its grasp it creeps in the object's
+    # frame as the object turns; the markers split that grasp at 3.4 s and the chain rules keep its later part)
+    tl = kinematic_timeline(with_markers(synthetic(free_hand=True)))
+    assert [g.hand_name for g in tl.grasps] == ["left", "right"]
+    assert round(rec.t[tl.grasps[0].start], 1) == 1.0 and rec.t[tl.grasps[1].start] >= 3.0
+
+
+def test_hands_carrying_nothing_the_markers_see_are_not_grasps():
+    """Both hands move with a fixed shape as if they carried it, but the object rests: the diodes alone take
+    them for grasps, the object markers do not; the switch brings the diode-only rule back, bit for bit."""
+    rec = synthetic()
+    moved = with_markers(rec)
+    resting = with_markers(rec, still=True)
+    assert len(kinematic_timeline(rec).grasps) == 2  # diodes alone: two grasps
+    with pytest.raises(TimelineError, match=r"synthetic: no grasp found from the object markers: .* fixed in the "
+                       r"object's frame while the object moves by 3 cm .*KinematicParams\(object_markers=False\)"):
+        kinematic_timeline(resting)
+    off = KinematicParams(object_markers=False)
+    base = kinematic_timeline(rec)
+    for r in (moved, resting):
+        tl = kinematic_timeline(r, off)
+        assert tl.grasps == base.grasps and np.array_equal(tl.contacts, base.contacts) and tl.problems == base.problems
+    with pytest.raises(TimelineError, match="KinematicParams.object_markers must be True or False"):
+        KinematicParams(object_markers=1)
+
+
+def test_too_few_object_markers_leave_it_to_the_diodes():
+    rec = with_markers(synthetic())
+    hidden = rec.object_markers.copy()
+    hidden[rec.t > 2.0, 2] = np.nan  # two of three seen in most frames: no object frame there
+    tl = kinematic_timeline(dataclasses.replace(rec, object_markers=hidden))
+    assert tl.grasps == kinematic_timeline(synthetic()).grasps
+
+
+@pytest.fixture(scope="module")
+def sim_markers():
+    from drivers.sim import simulate
+    from dualgrasp_fg.condition import condition_recording
+
+    rec = simulate("bottle", seed=20, rate=120.0, grasps=4, object_markers=3)
+    cond, _ = condition_recording(dataclasses.replace(rec, fsr=None))
+    return rec, cond
+
+
+def test_simulated_recording_with_object_markers(sim_markers):
+    from dualgrasp_fg.timeline_objects import object_signals
+
+    rec, cond = sim_markers
+    tl = kinematic_timeline(cond)
+    m = match_grasps(tl, rec)
+    f1 = 2 * len(m.pairs) / (len(tl.grasps) + len(rec.truth.grasps))
+    assert f1 >= 0.95 and len(m.pairs) == 4
+    errors = np.abs(np.r_[m.start_error_s, m.end_error_s])
+    assert np.median(errors) <= 0.05 and errors.max() <= 0.1
+    assert all(0.8 <= g.confidence <= 1.0 for g in tl.grasps)
+    for i, j in m.pairs:
+        assert tl.grasps[i].finger_mask.tolist() == list(rec.truth.grasps[j].fingers)
+    assert any("while the object rests" in p for p in tl.problems)  # the hands at rest by the resting object
+    sig = object_signals(cond, KinematicParams())
+    g = tl.grasps[0]
+    inside = slice(g.start + 20, g.end - 20)
+    assert np.nanmedian(sig.relative_speed[g.hand, inside]) < 2 * sig.noise_floor[g.hand]
+    before = slice(max(0, g.start - 40), g.start - 15)  # reaching for the object: moving in its frame
+    assert np.nanmedian(sig.relative_speed[g.hand, before]) > 5 * sig.noise_floor[g.hand]
