@@ -52,6 +52,8 @@ __all__ = ["ObjectSignals", "by_object_markers", "fitted_fraction", "has_object_
 
 #: rigid diodes of a hand seen (in a frame with an object frame) for its relative speed to count as measured
 MIN_DIODES = 2
+#: object markers seen for the diode-to-marker distances to stand in where there is no object frame
+MIN_PAIR_MARKERS = 2
 #: a run with the hand's relative speed measured in fewer of its frames than this is not a grasp
 MIN_SEEN_FRACTION = 0.2
 #: at least this fraction of the frames must have an object frame for the markers to decide the timeline
@@ -64,7 +66,8 @@ class ObjectSignals:
 
     ``relative_speed [2, T]`` m/s (NaN where not measured), ``noise_floor [2]`` m/s (NaN for a hand never
     measured), ``in_object [2, T, 8, 3]`` m (the rigid diodes in the object's frame, NaN where unknown),
-    ``fitted [T]`` (the object frame is known), ``markers [T, M, 3]`` m (the sightings, world frame).
+    ``fitted [T]`` (the object frame is known), ``markers [T, M, 3]`` m (the sightings, world frame),
+    ``pair_speed [2, T]`` m/s and ``pair_floor [2]`` m/s (the diode-to-marker distances' rate, :func:`_pair_speeds`).
     """
 
     relative_speed: np.ndarray
@@ -72,6 +75,8 @@ class ObjectSignals:
     in_object: np.ndarray
     fitted: np.ndarray
     markers: np.ndarray
+    pair_speed: np.ndarray
+    pair_floor: np.ndarray
 
 
 def has_object_markers(rec) -> bool:
@@ -105,13 +110,52 @@ def object_signals(rec, p) -> ObjectSignals:
         v = np.linalg.norm(s, axis=-1)  # NaN where a coordinate's slope is
         speed[h] = _rms_rows(v, np.isfinite(v).sum(axis=1) >= MIN_DIODES)
         floor[h] = _noise_floor(speed[h])
-    return ObjectSignals(speed, floor, rel, ref.ok.copy(), np.asarray(rec.object_markers, float))
+    M = _gated_markers(ref, np.asarray(rec.object_markers, float))
+    pair, pair_floor = _pair_speeds(P, M, t, w)
+    return ObjectSignals(speed, floor, rel, ref.ok.copy(), M, pair, pair_floor)
+
+
+def _gated_markers(ref, M: np.ndarray) -> np.ndarray:
+    """``M [T, M, 3]`` with the outliers NaN: the fit's inliers where it has a fit, elsewhere the sightings whose
+    distance to every other one seen matches the constellation within the fit's gate (an outlier burst of one
+    of two markers seen drops both)."""
+    from .evaluate_markers import OUTLIER_GATE_M
+
+    C = ref.constellation
+    cd = np.linalg.norm(C[:, None] - C[None], axis=-1)
+    d = np.linalg.norm(M[:, :, None] - M[:, None, :], axis=-1)
+    with np.errstate(invalid="ignore"):
+        bad = np.abs(d - cd) > OUTLIER_GATE_M  # NaN (unseen) compares False
+    keep = np.isfinite(M[..., 0]) & ~bad.any(axis=2)
+    keep[ref.ok] = ref.inlier[ref.ok]
+    return np.where(keep[..., None], M, np.nan)
+
+
+def _pair_speeds(P: np.ndarray, M: np.ndarray, t: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(pair_speed [2, T], pair_floor [2])``: the RMS rate of change of the distances between each hand's
+    rigid diodes ``P [T, 2, 8, 3]`` and the object markers ``M [T, M, 3]`` seen, where at least
+    :data:`MIN_PAIR_MARKERS` markers and :data:`MIN_DIODES` diodes are seen (a hand fixed to the object keeps them
+    constant, with no rigid fit needed), and its noise floor."""
+    from .timeline_kinematic import _local_slopes, _noise_floor, _rms_rows
+
+    speed = np.full((2, t.size), np.nan)
+    floor = np.full(2, np.nan)
+    n_markers = np.isfinite(M[..., 0]).sum(axis=1)
+    for h in range(2):
+        D = np.linalg.norm(P[:, h, :, None, :] - M[:, None, :, :], axis=-1).reshape(t.size, -1)
+        s = _local_slopes(D, t, w)
+        ok = (np.isfinite(s).sum(axis=1) >= MIN_DIODES * MIN_PAIR_MARKERS) & (n_markers >= MIN_PAIR_MARKERS)
+        speed[h] = _rms_rows(s, ok)
+        floor[h] = _noise_floor(speed[h])
+    return speed, floor
 
 
 def stillness(sig: ObjectSignals, kin_sig, h: int) -> np.ndarray:
     """``[T]`` hand ``h``'s speed in units of its noise floor: relative to the object where the object's frame
     and the hand are seen, else its shape speed (the diode-only rule's evidence; NaN where neither is known)."""
     z = sig.relative_speed[h] / sig.noise_floor[h]
+    if np.isfinite(sig.pair_floor[h]):
+        z = np.where(np.isfinite(z), z, sig.pair_speed[h] / sig.pair_floor[h])
     if np.isfinite(kin_sig.noise_floor[h]):
         z = np.where(np.isfinite(z), z, kin_sig.shape_speed[h] / kin_sig.noise_floor[h])
     return z
@@ -123,7 +167,7 @@ def _run_grasp(sig: ObjectSignals, z: np.ndarray, h: int, a: int, b: int, p) -> 
     still, and how far the object moved (m)."""
     from .timeline_kinematic import _extent
 
-    seen = float(np.isfinite(sig.relative_speed[h, a:b]).mean())
+    seen = float((np.isfinite(sig.relative_speed[h, a:b]) | np.isfinite(sig.pair_speed[h, a:b])).mean())
     zz = z[a:b]
     known = np.isfinite(zz)
     fixed = float((zz[known] < p.still_k).mean()) if known.any() else 0.0
