@@ -31,6 +31,10 @@ other fingers) does not. The thumb always counts (A5).
 shape was measured, how far it was carried (``min(1, extent / (2 carry_m))``) and how rigid it was with the
 other hand over its handovers (0.5 where it has none: a one-hand recording, or an isolated grasp).
 
+**Markers fixed on the object**, where a recording has three or more (seen together in at least half its
+frames), decide it instead (:mod:`dualgrasp_fg.timeline_objects`: a hand holds while it stays fixed in the
+object's frame and the object moves); ``KinematicParams(object_markers=False)`` ignores them.
+
 The candidates then go through the same chain rules as the FSR path
 (:func:`~dualgrasp_fg.timeline.build_timeline`: too-short grasps dropped, a same-hand regrasp inside the other
 hand's grasp replacing the earlier one, breaks an error or, with ``on_break="longest"``, the longest unbroken

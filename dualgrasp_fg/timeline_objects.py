@@ -1,7 +1,8 @@
 """The kinematic timeline decided by markers fixed on the object (issue 17: "object markers decide it outright").
 
 Where a recording has at least three object markers (``Recording.object_markers``, named by the layout's
-``[object]`` section) seen together, :func:`~dualgrasp_fg.timeline_kinematic.kinematic_timeline` calls
+``[object]`` section) seen together in at least :data:`MIN_FITTED_FRACTION` of its frames (else the diode-only
+rule decides), :func:`~dualgrasp_fg.timeline_kinematic.kinematic_timeline` calls
 :func:`object_candidates` instead of its diode-only rule (switch it off with ``KinematicParams(object_markers=
 False)``). The physics:
 
@@ -15,11 +16,15 @@ False)``). The physics:
   it is below ``still_k`` times its noise floor (measured on the recording as the diode-only rule does: the
   median of the lower Otsu mode of its logarithm). The same bridging as the diode-only rule's still runs
   applies, with the diodes' object-frame positions as the "shape" compared across a stretch where they are
-  unknown (a hand or the object hidden for a moment keeps holding). Where the object's frame is unknown (fewer
-  than three markers seen: the object turned them away, often during a handover), the hand's shape speed in
-  units of its own floor (the diode-only rule's evidence) stands in for the relative speed.
-- **A held object moves.** A fixed run is a grasp when the hand's relative speed is measured in at least
-  :data:`MIN_SEEN_FRACTION` of its frames and the object moves during it by at least ``carry_m``
+  unknown (a hand or the object hidden for a moment keeps holding).
+- **Where the object's frame is unknown** (fewer than three markers seen: with three markers, one turned away
+  from the cameras is enough, often for a whole grasp or handover), the next evidence stands in, each in units
+  of its own noise floor (:func:`stillness`): with :data:`MIN_PAIR_MARKERS` markers seen (outliers gated
+  against the constellation's distances, :func:`_gated_markers`), the *pair speed* — the RMS rate of change of
+  the distances between the hand's rigid diodes and those markers, constant for a hand fixed to the object and
+  needing no fit; with fewer, the hand's shape speed (the diode-only rule's evidence).
+- **A held object moves.** A fixed run is a grasp when the object markers give evidence (relative or pair speed)
+  in at least :data:`MIN_SEEN_FRACTION` of its frames and the object moves during it by at least ``carry_m``
   (the spread of its markers' positions); a hand fixed to a still object that nobody moves is resting, not
   holding. A hand moving with a fixed shape while the object rests moves in the object's frame: not a grasp,
   whatever its shape does (the diode-only rule cannot tell it from a carrying hand where the other hand holds
@@ -27,9 +32,9 @@ False)``). The physics:
 - **A handover** is both hands fixed in the object frame at once: the two runs overlap.
 
 Boundaries are the run's ends: where the hand stops, and starts again, moving relative to the object.
-**Confidence** in [0, 1]: the geometric mean of the fraction of the run's frames in which the relative speed is
-measured, the fraction of those in which the hand is fixed (below ``still_k`` x the floor: how well it stays
-fixed in the object frame), and the carry score ``min(1, extent / (2 carry_m))`` of the object's motion.
+**Confidence** in [0, 1]: the geometric mean of the fraction of the run's frames with evidence from the object
+markers (relative or pair speed), the fraction of the frames with any evidence in which the hand is fixed (below
+``still_k`` x the floor: how well it stays fixed in the object frame), and the carry score ``min(1, extent / (2 carry_m))`` of the object's motion.
 The fingers in contact come from the diode-only rule's reach test. The candidates then go through the same
 chain rules (the caller's :func:`~dualgrasp_fg.timeline_kinematic._chain`): an object put down and picked up
 again is a break in the chain, as on the FSR path.
@@ -152,7 +157,8 @@ def _pair_speeds(P: np.ndarray, M: np.ndarray, t: np.ndarray, w: int) -> tuple[n
 
 def stillness(sig: ObjectSignals, kin_sig, h: int) -> np.ndarray:
     """``[T]`` hand ``h``'s speed in units of its noise floor: relative to the object where the object's frame
-    and the hand are seen, else its shape speed (the diode-only rule's evidence; NaN where neither is known)."""
+    and the hand are seen, else its pair speed (diodes to the markers seen), else its shape speed (the diode-only
+    rule's evidence); NaN where none is known."""
     z = sig.relative_speed[h] / sig.noise_floor[h]
     if np.isfinite(sig.pair_floor[h]):
         z = np.where(np.isfinite(z), z, sig.pair_speed[h] / sig.pair_floor[h])
@@ -162,8 +168,8 @@ def stillness(sig: ObjectSignals, kin_sig, h: int) -> np.ndarray:
 
 
 def _run_grasp(sig: ObjectSignals, z: np.ndarray, h: int, a: int, b: int, p) -> tuple[float, float, float]:
-    """``(seen, fixed, extent)`` of hand ``h``'s run ``[a, b)``: the fraction of its frames with a relative speed
-    (the object's frame known), the fraction of the frames with any evidence (``z`` finite) in which the hand is
+    """``(seen, fixed, extent)`` of hand ``h``'s run ``[a, b)``: the fraction of its frames with evidence from the
+    object markers (a relative or pair speed), the fraction of the frames with any evidence (``z`` finite) in which the hand is
     still, and how far the object moved (m)."""
     from .timeline_kinematic import _extent
 

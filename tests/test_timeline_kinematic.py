@@ -336,3 +336,27 @@ def test_simulated_recording_with_object_markers(sim_markers):
     assert np.nanmedian(sig.relative_speed[g.hand, inside]) < 2 * sig.noise_floor[g.hand]
     before = slice(max(0, g.start - 40), g.start - 15)  # reaching for the object: moving in its frame
     assert np.nanmedian(sig.relative_speed[g.hand, before]) > 5 * sig.noise_floor[g.hand]
+
+
+def test_real_recording_with_the_pillows_markers(real_data, tmp_path):
+    """The Qualisys recording with the pillow's three markers as object markers: the pillow never moves (it is
+    not rigid, but nobody squeezes it: the fit's residual stays below 1 mm), so the 21 still, carried runs the
+    diodes alone find are a hand moving in the pillow's frame, and nobody holds it."""
+    from pathlib import Path
+
+    import dualgrasp_fg as dg
+    from dualgrasp_fg.condition import condition_recording
+    from dualgrasp_fg.evaluate_markers import marker_reference
+
+    layouts = Path(__file__).resolve().parents[1] / "examples" / "layouts"
+    layout = tmp_path / "pillow.toml"
+    layout.write_text((layouts / "hand_embodiment_qualisys.toml").read_text()
+                      + '\n[object]\nmarkers = ["pillow_top", "pillow_left", "pillow_right"]\n')
+    rec = dg.read_recording(real_data / "hand_embodiment_recording.tsv", layout=layout)
+    cond, _ = condition_recording(rec)
+    ref = marker_reference(cond)
+    assert ref.ok.mean() > 0.99 and ref.fit_rms_m < 0.001
+    with pytest.raises(TimelineError, match="no grasp found from the object markers"):
+        kinematic_timeline(cond, KinematicParams(on_break="longest"))
+    tl = kinematic_timeline(cond, KinematicParams(on_break="longest", object_markers=False))
+    assert len(tl.grasps) == 1  # the diodes alone: a grasp (the longest of the chain's broken parts)
