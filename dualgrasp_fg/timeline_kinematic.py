@@ -31,8 +31,8 @@ other fingers) does not. The thumb always counts (A5).
 shape was measured, how far it was carried (``min(1, extent / (2 carry_m))``) and how rigid it was with the
 other hand over its handovers (0.5 where it has none: a one-hand recording, or an isolated grasp).
 
-**Markers fixed on the object**, where a recording has three or more (seen together in at least half its
-frames), decide it instead (:mod:`dualgrasp_fg.timeline_objects`: a hand holds while it stays fixed in the
+**Markers fixed on the object**, where a recording has three or more (seen together in at least a quarter
+of its frames), decide it instead (:mod:`dualgrasp_fg.timeline_objects`: a hand holds while it stays fixed in the
 object's frame and the object moves); ``KinematicParams(object_markers=False)`` ignores them.
 
 The candidates then go through the same chain rules as the FSR path
@@ -121,8 +121,8 @@ class KinematicParams:
     on_break : {"error", "longest"}
         What to do when the chain of grasps breaks (as :class:`~dualgrasp_fg.timeline.TimelineParams`).
     object_markers : bool
-        Where the recording has at least three markers fixed on the object, seen together in at least half its
-        frames, they decide the timeline (:mod:`dualgrasp_fg.timeline_objects`); False ignores them.
+        Where the recording has at least three markers fixed on the object, seen together in at least a
+        quarter of its frames, they decide the timeline (:mod:`dualgrasp_fg.timeline_objects`); False ignores them.
     """
 
     window_s: float = 0.1

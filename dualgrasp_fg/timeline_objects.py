@@ -62,7 +62,7 @@ MIN_PAIR_MARKERS = 2
 #: a run with the hand's relative speed measured in fewer of its frames than this is not a grasp
 MIN_SEEN_FRACTION = 0.2
 #: at least this fraction of the frames must have an object frame for the markers to decide the timeline
-MIN_FITTED_FRACTION = 0.5
+MIN_FITTED_FRACTION = 0.25
 
 
 @dataclasses.dataclass(frozen=True)

@@ -301,7 +301,7 @@ def test_hands_carrying_nothing_the_markers_see_are_not_grasps():
 def test_too_few_object_markers_leave_it_to_the_diodes():
     rec = with_markers(synthetic())
     hidden = rec.object_markers.copy()
-    hidden[rec.t > 2.0, 2] = np.nan  # two of three seen in most frames: no object frame there
+    hidden[rec.t > 1.0, 2] = np.nan  # two of three seen in 5/6 of the frames: no object frame there
     tl = kinematic_timeline(dataclasses.replace(rec, object_markers=hidden))
     assert tl.grasps == kinematic_timeline(synthetic()).grasps
 
