@@ -57,6 +57,8 @@ __all__ = ["ObjectSignals", "by_object_markers", "fitted_fraction", "has_object_
 
 #: rigid diodes of a hand seen (in a frame with an object frame) for its relative speed to count as measured
 MIN_DIODES = 2
+#: a hand's largest per-diode speed is left out of its relative speed where this many diodes are seen
+TRIM_FROM = 4
 #: object markers seen for the diode-to-marker distances to stand in where there is no object frame
 MIN_PAIR_MARKERS = 2
 #: a run with the hand's relative speed measured in fewer of its frames than this is not a grasp
@@ -113,11 +115,22 @@ def object_signals(rec, p) -> ObjectSignals:
         rel[h] = q
         s = _local_slopes(q.reshape(t.size, -1), t, w).reshape(t.size, _RIGID, 3)
         v = np.linalg.norm(s, axis=-1)  # NaN where a coordinate's slope is
-        speed[h] = _rms_rows(v, np.isfinite(v).sum(axis=1) >= MIN_DIODES)
+        speed[h] = _rms_rows(_trimmed(v), np.isfinite(v).sum(axis=1) >= MIN_DIODES)
         floor[h] = _noise_floor(speed[h])
     M = _gated_markers(ref, np.asarray(rec.object_markers, float))
     pair, pair_floor = _pair_speeds(P, M, t, w)
     return ObjectSignals(speed, floor, rel, ref.ok.copy(), M, pair, pair_floor)
+
+
+def _trimmed(v: np.ndarray) -> np.ndarray:
+    """Per-diode speeds ``v [T, K]`` with each row's largest left out (NaN) where at least :data:`TRIM_FROM` are
+    seen: a one-diode outlier the conditioning let through is not the hand moving (a hand that moves against
+    the object moves several diodes: the whole hand, or its nails as the fingers open)."""
+    out = v.copy()
+    n = np.isfinite(v).sum(axis=1)
+    rows = np.flatnonzero(n >= TRIM_FROM)
+    out[rows, np.argmax(np.where(np.isfinite(v[rows]), v[rows], -np.inf), axis=1)] = np.nan
+    return out
 
 
 def _gated_markers(ref, M: np.ndarray) -> np.ndarray:
