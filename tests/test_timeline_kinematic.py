@@ -360,3 +360,20 @@ def test_real_recording_with_the_pillows_markers(real_data, tmp_path):
         kinematic_timeline(cond, KinematicParams(on_break="longest"))
     tl = kinematic_timeline(cond, KinematicParams(on_break="longest", object_markers=False))
     assert len(tl.grasps) == 1  # the diodes alone: a grasp (the longest of the chain's broken parts)
+
+
+def test_cli_no_object_markers_leaves_them_out_of_the_timeline(tmp_path, capsys):
+    """``reconstruct --no-object-markers`` with a kinematic timeline: the diode-only rule decides (the grasps
+    differ from the markers' ones only in their boundaries here)."""
+    rec = with_markers(synthetic())
+    path = save_recording(rec, tmp_path / "markers.h5")
+    ranges = {}
+    for flag in ([], ["--no-object-markers"]):
+        out = tmp_path / f"m{len(flag)}.json"
+        assert main(["reconstruct", str(path), "--method", "svd", "--out", str(out), "--quiet", *flag]) == 0
+        ranges[bool(flag)] = [(g["frame_start"], g["frame_end"]) for g in json.loads(out.read_text())["grasps"]]
+    capsys.readouterr()
+    with_m = [(g.start, g.end) for g in kinematic_timeline(rec).grasps]
+    without = [(g.start, g.end) for g in kinematic_timeline(rec, KinematicParams(object_markers=False)).grasps]
+    assert with_m != without and len(with_m) == len(without) == 2
+    assert with_m == ranges[False] and without == ranges[True]  # the model keeps the timeline's [start, end)

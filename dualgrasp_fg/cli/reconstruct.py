@@ -66,7 +66,8 @@ def register(sub) -> None:
                         "motion prior bridge it")
     p.add_argument("--no-object-markers", action="store_true",
                    help="leave the markers fixed on the object out of the solve (NoiseParams.object_markers, "
-                        "SVDParams.object_markers), e.g. to score the model against them")
+                        "SVDParams.object_markers) and out of a kinematic timeline (KinematicParams.object_markers), "
+                        "e.g. to score the model against them")
     # the grasp timeline's source (issue 17)
     p.add_argument("--timeline", choices=("fsr", "file", "kinematic"), default=None,
                    help="where the grasps come from: fsr (the FSR channels; the default where REC has them), "
@@ -215,9 +216,10 @@ def _reconstruct_with_progress(args, rec, session, est_params):
 
     timeline = None
     if args.timeline == "kinematic":
-        from ..timeline_kinematic import kinematic_timeline
+        from ..timeline_kinematic import KinematicParams, kinematic_timeline
 
-        timeline = kinematic_timeline
+        kp = KinematicParams(object_markers=not args.no_object_markers)
+        timeline = lambda r: kinematic_timeline(r, kp)  # noqa: E731
     try:
         return reconstruct(rec, args.method, condition=not args.no_condition, calibration_session=session,
                            table_plane=args.table_plane, progress=on_stage, estimator_params=est_params,
