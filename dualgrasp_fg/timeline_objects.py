@@ -204,10 +204,10 @@ def object_candidates(rec, p, kin_sig) -> tuple[list[HandGrasp], list[str]]:
     cands: list[HandGrasp] = []
     notes: list[str] = []
     for h in range(2):
-        if not np.isfinite(sig.noise_floor[h]):
+        z = stillness(sig, kin_sig, h)
+        if not np.isfinite(z).any():  # a hand never seen (a one-glove recording)
             continue
         flat = sig.in_object[h].reshape(sig.in_object.shape[1], -1)
-        z = stillness(sig, kin_sig, h)
         for a, b in _still_runs(z, flat, 1.0, p, rate):
             if b - a < p.min_grasp_s * rate:
                 continue
