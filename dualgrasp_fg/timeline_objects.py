@@ -15,8 +15,10 @@ False)``). The physics:
   the speed of the diode in the object frame (a local linear fit over ``window_s``); the hand is *fixed* where
   it is below ``still_k`` times its noise floor (measured on the recording as the diode-only rule does: the
   median of the lower Otsu mode of its logarithm). The same bridging as the diode-only rule's still runs
-  applies, with the diodes' object-frame positions as the "shape" compared across a stretch where they are
-  unknown (a hand or the object hidden for a moment keeps holding).
+  applies, with the same comparison of the hand's shape (its diodes' pair distances) on both sides of a
+  stretch where the hand is unknown (a hand hidden for a moment keeps holding; the diodes' positions in the
+  object frame were tried there too, but with the ``high`` noise profile the object frame's own error splits
+  grasps at the 2 mm ``shape_tol_m``).
 - **Where the object's frame is unknown** (fewer than three markers seen: with three markers, one turned away
   from the cameras is enough, often for a whole grasp or handover), the next evidence stands in, each in units
   of its own noise floor (:func:`stillness`): with :data:`MIN_PAIR_MARKERS` markers seen (outliers gated
@@ -207,7 +209,7 @@ def object_candidates(rec, p, kin_sig) -> tuple[list[HandGrasp], list[str]]:
         z = stillness(sig, kin_sig, h)
         if not np.isfinite(z).any():  # a hand never seen (a one-glove recording)
             continue
-        flat = sig.in_object[h].reshape(sig.in_object.shape[1], -1)
+        flat = kin_sig.distances[h]  # the hand's shape, compared across a stretch where it is unknown
         for a, b in _still_runs(z, flat, 1.0, p, rate):
             if b - a < p.min_grasp_s * rate:
                 continue
