@@ -63,9 +63,10 @@ MIN_DIODES = 2
 TRIM_FROM = 4
 #: object markers seen for the diode-to-marker distances to stand in where there is no object frame
 MIN_PAIR_MARKERS = 2
-#: a run with the hand's relative speed measured in fewer of its frames than this is not a grasp
+#: a run with evidence from the object markers (a relative or pair speed) in fewer of its frames than this is
+#: not a grasp
 MIN_SEEN_FRACTION = 0.2
-#: at least this fraction of the frames must have an object frame for the markers to decide the timeline
+#: at least this fraction of the frames must see three object markers together for them to decide the timeline
 MIN_FITTED_FRACTION = 0.25
 
 
@@ -221,8 +222,8 @@ def object_candidates(rec, p, kin_sig) -> tuple[list[HandGrasp], list[str]]:
                                  f"{ext * 1e3:.0f} mm): resting, not a grasp")
                 continue
             if seen < MIN_SEEN_FRACTION:
-                notes.append(f"a still run of the {HANDS[h]} hand (frames {a}-{b}) has the object's frame in "
-                             f"{100 * seen:.0f} % of its frames: no evidence that it holds the object, dropped")
+                notes.append(f"a still run of the {HANDS[h]} hand (frames {a}-{b}) has evidence from the object "
+                             f"markers in {100 * seen:.0f} % of its frames: no evidence that it holds the object, dropped")
                 continue
             run = _Run(h, a, b, seen, ext)
             carry = min(1.0, ext / (2.0 * p.carry_m))
