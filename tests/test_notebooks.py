@@ -54,4 +54,5 @@ def test_real_data(real_data):
     # the kinematic timeline: what it finds on the one-glove recording, checked against the pillow's markers
     assert "still, carried stretches of the right hand; kept: 1" in text
     assert "pillow markers as a rigid set: does not hold together" in text
+    assert "with the pillow's markers deciding: TimelineError" in text and "no grasp found from the object markers" in text
     assert images >= 2
