@@ -190,8 +190,8 @@ def test_cli_reconstruct_and_info_without_fsr(sim_nofsr, tmp_path, capsys):
     out = tmp_path / "m.json"
     assert main(["reconstruct", str(path), "--method", "svd", "--out", str(out)]) == 0
     cap = capsys.readouterr()
-    assert "has no FSR channels: the grasps are found from the diodes alone" in cap.err
-    assert "timeline: kinematic (the diodes alone), 4 grasps, confidence" in cap.out
+    assert "has no FSR channels: the grasps are found from the markers' motion" in cap.err
+    assert "timeline: kinematic (from the markers' motion), 4 grasps, confidence" in cap.out
     model = json.loads(out.read_text())
     assert len(model["grasps"]) == 4 and model["meta"]["timeline"]["source"] == "kinematic"
     assert all(0.8 <= c <= 1.0 for c in model["meta"]["timeline"]["confidence"])
@@ -211,7 +211,7 @@ def test_cli_reconstruct_and_info_without_fsr(sim_nofsr, tmp_path, capsys):
     assert kin["against_fsr"]["f1"] == 1.0 and kin["against_fsr"]["boundary_error_s"] < 0.06
     assert main(["info", str(path)]) == 0
     text = capsys.readouterr().out
-    assert "kinematic timeline (the diodes alone): 4 grasps" in text and "confidence G0=" in text
+    assert "kinematic timeline (from the markers' motion: the gloves', and the object's where present): 4 grasps" in text and "confidence G0=" in text
 
 
 def test_cli_usage(tmp_path, capsys):

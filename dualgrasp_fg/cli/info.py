@@ -279,7 +279,7 @@ def _print(s: dict) -> None:
 
 def _print_kinematic(tl: dict, ms) -> None:
     """The kinematic timeline's section: the grasps with their confidence, and the agreement with the FSR one."""
-    _print_timeline("kinematic timeline (the diodes alone):", tl, ms)
+    _print_timeline("kinematic timeline (from the markers' motion: the gloves', and the object's where present):", tl, ms)
     if "error" in tl:
         return
     conf = [g["confidence"] for g in tl["grasps"]]

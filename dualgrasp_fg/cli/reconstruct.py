@@ -120,7 +120,7 @@ def _timeline_source(args, rec) -> str:
     if rec.fsr is not None:
         return "fsr"
     if not args.quiet:
-        print(f"note: {args.recording} has no FSR channels: the grasps are found from the diodes alone "
+        print(f"note: {args.recording} has no FSR channels: the grasps are found from the markers' motion "
               "(--timeline kinematic; give them with --grasps GRASPS.csv instead)", file=sys.stderr)
     return "kinematic"
 
@@ -256,7 +256,7 @@ def _summary_lines(args, out: Path, result) -> list[str]:
         lines += [f"errors: {n}" for n in em.get("notes") or ()]
     if args.timeline == "kinematic":
         conf = [g.confidence for g in result.timeline.grasps if g.confidence is not None]
-        lines.append(f"timeline: kinematic (the diodes alone), {len(result.timeline.grasps)} grasps"
+        lines.append(f"timeline: kinematic (from the markers' motion), {len(result.timeline.grasps)} grasps"
                      + (f", confidence {min(conf):.2f}-{max(conf):.2f}" if conf else ""))
     for problem in result.timeline.problems:
         lines.append(f"timeline: {problem}")
