@@ -18,7 +18,7 @@ from ._common import add_force, add_quiet, positive_float, positive_int
 def register(sub) -> None:
     p = sub.add_parser(
         "bench",
-        help="run the benchmark campaigns (paper, sweep, nees, speed) on a Dask cluster",
+        help="run the benchmark campaigns (paper, sweep, nees, honesty, bound, speed) on a Dask cluster",
         description="Run the benchmark campaigns and write, per campaign, NAME.csv (every trial), "
         "NAME_summary.csv, NAME.json and NAME.png in --out (NAME.partial.jsonl keeps the finished trials "
         "while a campaign runs). Trials run on a local Dask cluster (processes on "
