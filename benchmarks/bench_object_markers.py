@@ -34,6 +34,7 @@ from scipy.signal import lfilter
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
+from drivers.sim.markers import place_markers
 from drivers.sim.noise import get_profile
 from drivers.sim.objects import OBJECTS
 from dualgrasp_fg import evaluate as ev
@@ -41,25 +42,11 @@ from dualgrasp_fg.estimate.graph import GraphParams
 from dualgrasp_fg.estimate.svd import SVDParams
 from dualgrasp_fg.pipeline import reconstruct
 
-#: m, a marker's centre above the surface (as the simulator's)
-STANDOFF = 0.005
-
 
 def place_on_surface(object_name: str, n: int, seed: int) -> np.ndarray:
-    """``[n, 3]`` well-spread markers on the object's surface (body frame, m): farthest-point sampling of 3000
-    area-uniform surface samples, starting from the one farthest from the centroid, leaving out the faces that
-    look down at rest; each point ``STANDOFF`` out along its normal."""
-    obj = OBJECTS[object_name]
-    pts, nrm, _ = obj.sample_surface(3000, np.random.default_rng([seed, 11]))
-    keep = (nrm @ obj.rest_rotation.T)[:, 2] >= -0.5
-    pts, nrm = pts[keep], nrm[keep]
-    chosen = [int(np.argmax(np.linalg.norm(pts - obj.centroid, axis=1)))]
-    d = np.linalg.norm(pts - pts[chosen[0]], axis=1)
-    for _ in range(1, n):
-        k = int(np.argmax(d))
-        chosen.append(k)
-        d = np.minimum(d, np.linalg.norm(pts - pts[k], axis=1))
-    return pts[chosen] + STANDOFF * nrm[chosen]
+    """``[n, 3]`` well-spread markers on the object's surface (body frame, m), placed as the simulator places
+    them (:func:`drivers.sim.markers.place_markers`) from the bench's own random stream."""
+    return place_markers(OBJECTS[object_name], n, np.random.default_rng([seed, 11]))[0]
 
 
 def add_object_markers(rec, markers_body: np.ndarray, seed: int, noise: str = "default", slow: bool = True):
