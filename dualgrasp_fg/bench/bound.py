@@ -111,6 +111,11 @@ class BoundProblem:
         The white noise and the slow error's stationary std per axis [m], its AR(1) coefficient per frame.
     pose_prior : float
         Std of the weak prior on every pose (m, rad).
+    sigma_white, sigma_slow : (S,) array or None
+        Per sighting, its own white and slow std per axis [m] (None: ``white`` / ``slow`` for every sighting):
+        for tracks whose errors differ from the diodes' (the object markers of a what-if bound, see
+        :func:`bound_problem`). One track keeps one ``sigma_slow``; a sighting with ``sigma_slow == 0`` has no
+        slow error (no bias state).
     """
 
     n_pose: int
@@ -129,10 +134,20 @@ class BoundProblem:
     slow: float
     phi: float
     pose_prior: float = POSE_PRIOR
+    sigma_white: np.ndarray | None = None
+    sigma_slow: np.ndarray | None = None
 
     @property
     def n_sightings(self) -> int:
         return int(self.pose.size)
+
+    def white_std(self) -> np.ndarray:
+        """``(S,)``: each sighting's white std per axis [m]."""
+        return np.full(self.n_sightings, self.white) if self.sigma_white is None else np.asarray(self.sigma_white)
+
+    def slow_std(self) -> np.ndarray:
+        """``(S,)``: each sighting's slow (AR(1)) stationary std per axis [m]."""
+        return np.full(self.n_sightings, self.slow) if self.sigma_slow is None else np.asarray(self.sigma_slow)
 
     @property
     def n_knots(self) -> int:
@@ -140,19 +155,26 @@ class BoundProblem:
 
 
 # -- the bound from a problem --------------------------------------------------------------------------------
+def _biased(prob: BoundProblem) -> np.ndarray:
+    """The sightings with a slow error (each has three bias states, in this order)."""
+    return np.flatnonzero(prob.slow_std() > 0)
+
+
 def _bias_chain(prob: BoundProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per sighting: the previous sighting of its track (``-1``: the first), the AR(1) coefficient across the gap,
-    and the std of the step (``slow`` for a first sighting: the stationary prior)."""
-    S = prob.n_sightings
-    order = np.lexsort((prob.tick, prob.track))
-    prev = np.full(S, -1)
-    same = prob.track[order[1:]] == prob.track[order[:-1]]
+    """Per sighting with a slow error (:func:`_biased`, positions in that list): the previous one of its track
+    (``-1``: the first), the AR(1) coefficient across the gap, and the std of the step (its ``slow`` for a first
+    sighting: the stationary prior)."""
+    b = _biased(prob)
+    track, tick = prob.track[b], prob.tick[b]
+    order = np.lexsort((tick, track))
+    prev = np.full(b.size, -1)
+    same = track[order[1:]] == track[order[:-1]]
     prev[order[1:][same]] = order[:-1][same]
-    gap = np.where(prev >= 0, prob.tick - prob.tick[np.maximum(prev, 0)], 0)
+    gap = np.where(prev >= 0, tick - tick[np.maximum(prev, 0)], 0)
     if np.any((prev >= 0) & (gap <= 0)):
         raise BoundError("two sightings of one diode track in the same frame")
     a = np.where(prev >= 0, prob.phi ** gap.astype(float), 0.0)
-    step = prob.slow * np.sqrt(np.maximum(1.0 - a * a, 1e-300))
+    step = prob.slow_std()[b] * np.sqrt(np.maximum(1.0 - a * a, 1e-300))
     return prev, a, step
 
 
@@ -162,8 +184,8 @@ def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
     S, K = prob.n_sightings, prob.n_knots
     o_shape = 6 * prob.n_pose
     o_bias = o_shape + 3 * prob.n_shape
-    has_bias = prob.slow > 0
-    o_knot = o_bias + (3 * S if has_bias else 0)
+    b = _biased(prob)
+    o_knot = o_bias + 3 * b.size
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
     vals: list[np.ndarray] = []
@@ -174,25 +196,27 @@ def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
         vals.append(np.ravel(v))
 
     r_s = 3 * np.arange(S)[:, None] + np.arange(3)[None, :]                       # [S, 3]: the sighting rows
-    iw = 1.0 / prob.white
+    r_b = 3 * np.arange(b.size)[:, None] + np.arange(3)[None, :]                  # [B, 3]: the bias states
+    iw = 1.0 / prob.white_std()
     seen = prob.pose >= 0
     r6 = np.broadcast_to(r_s[seen][:, :, None], (int(seen.sum()), 3, 6))
-    add(r6, (6 * prob.pose[seen])[:, None, None] + np.arange(6) + 0 * r6, iw * prob.j_pose[seen])
+    add(r6, (6 * prob.pose[seen])[:, None, None] + np.arange(6) + 0 * r6, iw[seen, None, None] * prob.j_pose[seen])
     r3 = np.broadcast_to(r_s[:, :, None], (S, 3, 3))
-    add(r3, (o_shape + 3 * prob.shape)[:, None, None] + np.arange(3) + 0 * r3, iw * prob.j_shape)
-    if has_bias:
-        add(r_s, o_bias + r_s, np.full(3 * S, iw))
+    add(r3, (o_shape + 3 * prob.shape)[:, None, None] + np.arange(3) + 0 * r3, iw[:, None, None] * prob.j_shape)
+    if b.size:
+        add(r_s[b], o_bias + r_b, np.repeat(iw[b], 3))
     if K:
         B = prob.basis.tocoo()
-        add(3 * B.row[:, None] + np.arange(3), np.repeat(o_knot + B.col, 3), iw * B.data[:, None] * prob.j_wobble[B.row])
+        add(3 * B.row[:, None] + np.arange(3), np.repeat(o_knot + B.col, 3),
+            iw[B.row, None] * B.data[:, None] * prob.j_wobble[B.row])
     r0 = 3 * S
-    if has_bias:                       # the AR(1) rows: the first sighting of a track stationary, then each step
+    if b.size:                         # the AR(1) rows: the first sighting of a track stationary, then each step
         prev, a, step = _bias_chain(prob)
-        add(r0 + r_s, o_bias + r_s, np.repeat(1.0 / step, 3))
+        add(r0 + r_b, o_bias + r_b, np.repeat(1.0 / step, 3))
         k = np.flatnonzero(prev >= 0)
         add(r0 + 3 * k[:, None] + np.arange(3), o_bias + 3 * prev[k][:, None] + np.arange(3),
             np.repeat(-a[k] / step[k], 3))
-        r0 += 3 * S
+        r0 += 3 * b.size
     if K:                              # the knots' OU rows
         L = prob.knot_prior.tocoo()
         add(r0 + L.row, o_knot + L.col, L.data)
@@ -219,7 +243,7 @@ def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
     key[o_shape:o_bias] = np.repeat(last + 0.9, 3)
     o_knot = n - prob.n_knots
     if o_knot > o_bias:
-        key[o_bias:o_knot] = np.repeat(tick + 0.5, 3)
+        key[o_bias:o_knot] = np.repeat(tick[_biased(prob)] + 0.5, 3)
     if prob.n_knots:
         B = prob.basis.tocoo()
         lk = np.zeros(prob.n_knots)
@@ -251,7 +275,8 @@ def _knot_covariance(prob: BoundProblem) -> np.ndarray:
 
 def crb_dense(prob: BoundProblem) -> np.ndarray:
     """The same bound as :func:`crb_sparse` the textbook way, ``(J^T Sigma^-1 J + prior)^-1``, with ``Sigma`` built
-    explicitly: white ``I``, ``slow^2 phi^|i - j|`` between sightings of one track (per axis), and the wobble's
+    explicitly: white ``I`` (or each sighting's ``sigma_white^2``), ``slow^2 phi^|i - j|`` between sightings of one
+    track (per axis; its ``sigma_slow^2`` where given), and the wobble's
     ``G P_x G^T``. Cubic in the number of sightings: for small problems (the tests' reference)."""
     S = prob.n_sightings
     m, n = 3 * S, 6 * prob.n_pose + 3 * prob.n_shape
@@ -264,7 +289,11 @@ def crb_dense(prob: BoundProblem) -> np.ndarray:
     J = J3.reshape(m, n)
     same = (prob.track[:, None] == prob.track[None, :]).astype(float)
     toe = same * prob.phi ** np.abs(prob.tick[:, None] - prob.tick[None, :]).astype(float)
-    Sigma = prob.white**2 * np.eye(m) + prob.slow**2 * np.kron(toe, np.eye(3))
+    if prob.sigma_white is None and prob.sigma_slow is None:
+        Sigma = prob.white**2 * np.eye(m) + prob.slow**2 * np.kron(toe, np.eye(3))
+    else:                              # per-sighting errors (one slow std per track)
+        w, sl = prob.white_std(), prob.slow_std()
+        Sigma = np.diag(np.repeat(w * w, 3)) + np.kron(sl[:, None] * sl[None, :] * toe, np.eye(3))
     if prob.n_knots:
         G = (prob.basis.toarray()[:, None, :] * prob.j_wobble[:, :, None]).reshape(m, prob.n_knots)
         Sigma += G @ _knot_covariance(prob) @ G.T
@@ -372,12 +401,15 @@ def _hold_sightings(rec, k: int, hold: tuple[int, int], first: int, last: int, w
     return a + f, roles[j], int(seen.sum() - ok.sum())
 
 
-def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR,
-                  hold: str = "touch") -> tuple[BoundProblem, dict]:
+def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR, hold: str = "touch",
+                  markers: bool = True, marker_noise: tuple[float, float] | None = None) -> tuple[BoundProblem, dict]:
     """The linearised problem of frames ``first..last`` of a simulated recording (the model's held frames) and
-    ``{"sightings", "outliers", "knots"}``: see the module docstring for the model. ``hold``: the frames of a grasp
-    whose sightings count — ``"touch"`` (default) all the simulator holds the hand fixed in, ``"a5"`` only its A5
-    frames (``TrueGrasp.start..end``, what an FSR timeline finds: a bound for an estimator limited to them)."""
+    ``{"sightings", "outliers", "knots", "marker_sightings", "marker_outliers"}``: see the module docstring for
+    the model. ``hold``: the frames of a grasp whose sightings count — ``"touch"`` (default) all the simulator
+    holds the hand fixed in, ``"a5"`` only its A5 frames (``TrueGrasp.start..end``, what an FSR timeline finds: a
+    bound for an estimator limited to them). ``markers``: the recording's object markers join (where it has
+    them, :func:`_marker_part`); ``marker_noise``: ``(white, slow)`` std per axis [m] to give the markers instead
+    of the simulator's (a what-if bound: the same sightings under another error model)."""
     src = rec.meta.get("source", "the recording")
     if hold not in ("touch", "a5"):
         raise BoundError(f"hold must be 'touch' or 'a5', got {hold!r}")
@@ -417,9 +449,53 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR,
             part["basis"] = (B, n_knot)
             knots.append(L)
             n_knot += L.shape[1]
+        part["marker"] = np.zeros(f.size, bool)
         parts.append(part)
-    return _assemble(parts, knots, n_knot, noise, rec, first, last, pose_prior, src), \
-        {"sightings": int(sum(pt["f"].size for pt in parts)), "outliers": outliers, "knots": n_knot}
+    mk, m_out = _marker_part(rec, first, T, limit, 8 * len(plan.grasps)) if markers else (None, 0)
+    n_mk = 0 if mk is None else int(mk["f"].size)
+    if n_mk:
+        parts.append(mk)
+    prob = _assemble(parts, knots, n_knot, noise, rec, first, last, pose_prior, src)
+    if marker_noise is not None and n_mk:
+        mw, ms = (float(x) for x in marker_noise)
+        is_m = np.concatenate([pt["marker"] for pt in parts])
+        prob = dataclasses.replace(prob, sigma_white=np.where(is_m, mw, prob.white),
+                                   sigma_slow=np.where(is_m, ms, prob.slow))
+    return prob, {"sightings": int(sum(pt["f"].size for pt in parts)), "outliers": outliers + m_out,
+                  "knots": n_knot, "marker_sightings": n_mk, "marker_outliers": m_out}
+
+
+#: the diode tracks (two hands of nine): an object marker ``j``'s slow error is track ``N_DIODE_TRACKS + j``
+N_DIODE_TRACKS = 18
+
+
+def _marker_part(rec, first: int, T: np.ndarray, limit: float, slot0: int) -> tuple[dict | None, int]:
+    """The object markers' sightings of the span (``T``: its true ``world_T_objframe``, from frame ``first``) as a
+    part of :func:`bound_problem` and how many outliers were left out; ``(None, 0)`` without markers.
+
+    A marker ``j`` of ``truth.object_markers`` (body frame) sits at the deterministic unknown point ``slot0 + j``
+    (object frame, one for the whole span), seen as ``z = T_t m_j + b_j(t) + w``: the diodes' sighting with no
+    wobble, its slow error ``b_j`` a track of its own (:data:`N_DIODE_TRACKS` ``+ j``), the same AR(1) as a
+    diode's (:func:`drivers.sim.markers.observe_markers` sees them through the diodes' capture model). Every
+    seen sighting of the span counts but the outliers (farther than ``limit`` from the truth)."""
+    m, mb = rec.object_markers, rec.truth.object_markers
+    if m is None or mb is None or np.asarray(m).shape[1] == 0:
+        return None, 0
+    mb = np.asarray(mb, float)
+    W = np.asarray(rec.truth.world_T_object, float)
+    n = T.shape[0]
+    Z = np.asarray(m, float)[first:first + n]
+    world = np.einsum("tij,mj->tmi", W[first:first + n, :3, :3], mb) + W[first:first + n, None, :3, 3]
+    err = np.linalg.norm(Z - world, axis=-1)
+    seen = np.isfinite(err)
+    ok = seen & (np.where(seen, err, 0.0) <= limit)
+    f, j = np.nonzero(ok)
+    q = (mb @ W[first, :3, :3].T + W[first, :3, 3])[j]                              # object frame
+    Rf = T[f, :3, :3]
+    part = dict(f=first + f, track=N_DIODE_TRACKS + j, slot=slot0 + j,
+                j_pose=np.concatenate([-Rf @ hat(q), Rf], axis=-1), j_shape=np.array(Rf),
+                j_wobble=np.zeros((f.size, 3)), basis=(sp.csr_matrix((f.size, 0)), 0), marker=np.ones(f.size, bool))
+    return part, int(seen.sum() - ok.sum())
 
 
 def _assemble(parts, knots, n_knot: int, noise: dict, rec, first: int, last: int, pose_prior: float, src: str):
@@ -474,22 +550,25 @@ class FinalPoseBound:
     sightings: int
     outliers: int
     knots: int
+    marker_sightings: int = 0
 
 
-def final_pose_bound(rec, first: int, last: int) -> FinalPoseBound:
+def final_pose_bound(rec, first: int, last: int, *, markers: bool = True,
+                     marker_noise: tuple[float, float] | None = None) -> FinalPoseBound:
     """The CRB of the final pose of frames ``first..last`` (a model's ``frames[0]`` and ``frames[-1]``) of a
-    recording of ``drivers.sim`` (module docstring)."""
+    recording of ``drivers.sim`` (module docstring); ``markers``, ``marker_noise``: the object markers' part, as
+    for :func:`bound_problem` (``sightings`` then counts theirs too, ``marker_sightings`` theirs alone)."""
     from ..evaluate import _true_contacts_body
 
     t0 = time.perf_counter()
-    prob, info = bound_problem(rec, first, last)
+    prob, info = bound_problem(rec, first, last, markers=markers, marker_noise=marker_noise)
     P = crb_sparse(prob)
     W0 = np.asarray(rec.truth.world_T_object, float)[first]
     c = W0[:3, :3] @ _true_contacts_body(rec.truth).mean(axis=0) + W0[:3, 3]        # object frame
     A = np.hstack([-hat(c), np.eye(3)])                                           # xi -> the centroid's motion
     return FinalPoseBound(first, last, P, float(np.sqrt(np.trace(A @ P @ A.T))),
                           float(np.degrees(np.sqrt(np.trace(P[:3, :3])))), time.perf_counter() - t0,
-                          info["sightings"], info["outliers"], info["knots"])
+                          info["sightings"], info["outliers"], info["knots"], info["marker_sightings"])
 
 
 #: the bound's diagonal std columns: rotation [rad], translation [m] in the final pose's frame
