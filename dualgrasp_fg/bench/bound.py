@@ -453,7 +453,7 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR,
         parts.append(part)
     mk, m_out = _marker_part(rec, first, T, limit, 8 * len(plan.grasps)) if markers else (None, 0)
     n_mk = 0 if mk is None else int(mk["f"].size)
-    if n_mk:
+    if mk is not None and n_mk:
         parts.append(mk)
     prob = _assemble(parts, knots, n_knot, noise, rec, first, last, pose_prior, src)
     if marker_noise is not None and n_mk:
