@@ -223,3 +223,70 @@ def test_the_bound_is_of_the_error_evaluate_measures(tiny):
     assert np.sqrt(np.mean(pos**2)) == pytest.approx(b.position_std_m, rel=0.03)
     assert np.sqrt(np.mean(rot**2)) == pytest.approx(b.rotation_std_deg, rel=0.03)
     assert np.mean([_pose_nees(x, T, b.covariance) for x in Te[:500]]) == pytest.approx(6.0, rel=0.1)
+
+
+# -- the object markers ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_markers(tiny):
+    """``tiny`` with three markers on the object (their own random streams: the same diodes, bit for bit)."""
+    rec0, first, last = tiny
+    rec = simulate("bottle", seed=2001, rate=10.0, grasps=2, noise="default", calibration=False, object_markers=3)
+    assert np.array_equal(rec.diodes, rec0.diodes, equal_nan=True)
+    return rec, first, last
+
+
+@pytest.mark.parametrize("marker_noise", [None, (4e-4, 0.0), (1e-4, 2e-4)])
+def test_with_object_markers_the_sparse_bound_equals_the_dense_one(tiny_markers, marker_noise):
+    rec, first, last = tiny_markers
+    prob, info = bd.bound_problem(rec, first, last, marker_noise=marker_noise)
+    is_m = prob.track >= bd.N_DIODE_TRACKS
+    assert info["marker_sightings"] == is_m.sum() > 2 * (last - first) and prob.n_shape == 16 + 3
+    assert set(prob.track[is_m]) == {18, 19, 20} and np.all(prob.j_wobble[is_m] == 0)
+    assert prob.basis[np.flatnonzero(is_m)].nnz == 0                       # no wobble on the object's own markers
+    if marker_noise is not None:
+        assert np.all(prob.white_std()[is_m] == marker_noise[0]) and np.all(prob.white_std()[~is_m] == prob.white)
+    dense = bd.crb_dense(prob)
+    assert _rel(bd.crb_sparse(prob), dense) < 1e-8
+    assert np.all(np.linalg.eigvalsh(dense) > 0)
+
+
+def test_object_markers_only_add_information(tiny, tiny_markers):
+    """The bound with markers lies below the bound without, in every direction (information only grows), and well
+    below (three markers seen in most frames); left out, the markers' recording gives the plain one bit for bit."""
+    rec0, first, last = tiny
+    rec, _, _ = tiny_markers
+    plain = bd.crb_sparse(bd.bound_problem(rec0, first, last)[0])
+    assert np.array_equal(bd.crb_sparse(bd.bound_problem(rec, first, last, markers=False)[0]), plain)
+    with_m = bd.crb_sparse(bd.bound_problem(rec, first, last)[0])
+    assert np.linalg.eigvalsh(plain - with_m).min() > -1e-12 * np.abs(plain).max()
+    assert np.trace(with_m[:3, :3]) < 0.5 * np.trace(plain[:3, :3])
+    # quieter markers, a lower bound again; their noise told as the simulator's own, the scalar bound
+    quiet = bd.crb_sparse(bd.bound_problem(rec, first, last, marker_noise=(4e-4, 0.0))[0])
+    assert np.linalg.eigvalsh(with_m - quiet).min() > -1e-12 * np.abs(with_m).max()
+    assert np.trace(quiet) < np.trace(with_m)
+    p = json.loads(rec.meta["params"])["noise"]
+    same = bd.crb_sparse(bd.bound_problem(rec, first, last, marker_noise=(p["diode_sigma"], p["diode_bias_sigma"]))[0])
+    assert _rel(same, with_m) < 1e-9
+    b = bd.final_pose_bound(rec, first, last)
+    assert b.marker_sightings > 0 and b.position_std_m < bd.final_pose_bound(rec0, first, last).position_std_m
+
+
+def test_the_marker_sightings_are_the_simulators_and_their_jacobians_match(tiny_markers):
+    """Each marker sighting kept lies within the noise of ``T_t m_j`` (the truth's marker, object frame), and its
+    pose Jacobian is the central difference of ``T Exp(xi) m_j``."""
+    rec, first, last = tiny_markers
+    prob, _ = bd.bound_problem(rec, first, last)
+    W = rec.truth.world_T_object
+    m_obj = rec.truth.object_markers @ W[first, :3, :3].T + W[first, :3, 3]
+    for s in np.flatnonzero((prob.track >= bd.N_DIODE_TRACKS) & (prob.pose >= 0))[::37]:
+        t, j = int(prob.tick[s]), int(prob.track[s]) - bd.N_DIODE_TRACKS
+        T = W[t] @ inverse_pose(W[first])
+        assert np.linalg.norm(rec.object_markers[t, j] - (T[:3, :3] @ m_obj[j] + T[:3, 3])) < 0.004
+        assert np.allclose(prob.j_shape[s], T[:3, :3])
+        num = np.zeros((3, 6))
+        for i in range(6):
+            dx = np.zeros(6)
+            dx[i] = 1e-6
+            Tp, Tm = T @ se3_exp(dx), T @ se3_exp(-dx)
+            num[:, i] = ((Tp[:3, :3] @ m_obj[j] + Tp[:3, 3]) - (Tm[:3, :3] @ m_obj[j] + Tm[:3, 3])) / 2e-6
+        assert np.abs(num - prob.j_pose[s]).max() < 1e-7
