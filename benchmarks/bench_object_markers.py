@@ -17,6 +17,21 @@ on) and without (off). Printed per seed and summarised (median and worst over th
 position error (mm, at the contact centroid) and rotation error (deg), and the graph's final-pose NEES (6 dof;
 an honest covariance gives 6 on average) with the rotation standard deviation its covariance expects. Target (issue 17): graph worst <= 0.5 mm and <= 0.3 deg with 3 markers.
 Not a test: 40 reconstructions take a few minutes.
+
+The Cramér–Rao bound (``--bound``, :mod:`dualgrasp_fg.bench.bound`): every row also gets the bound of its final
+pose under the simulator's true error model — with the markers where the row's solve used them (each marker a
+deterministic point in the object frame and a track of its own with the diodes' white and AR(1) slow error), without
+them where not — over the model's own held frames: its position and rotation std (``crb_pos_mm``, ``crb_rot_deg``:
+the RMS error an efficient unbiased estimator would make), the row's errors over them, and ``crb_whitened``
+(``e^T CRB^-1 e``: 6 on average for an efficient estimator). Summarised per method: RMS error over RMS bound std,
+the mean of ``crb_whitened``, and the bound's own worst over the seeds (``xi ~ N(0, CRB)`` per seed, drawn
+:data:`DRAWS` times: its expected worst and the chance that all seeds meet the target). ``--bound-only``: the bound
+alone, no reconstruction, over each recording's true held frames (the truth's first grasp start to last grasp end,
+:func:`dualgrasp_fg.timeline.timeline_from_truth`); with ``--bound-marker-noise W,S`` (mm) the bound gives the
+markers white ``W`` and slow ``S`` std per axis instead of the simulator's (the same sightings: a what-if)::
+
+    .venv/bin/python benchmarks/bench_object_markers.py --seeds 20 21 ... --use on --bound
+    .venv/bin/python benchmarks/bench_object_markers.py --bound-only --markers 6 --bound-marker-noise 0.4,0
 """
 
 from __future__ import annotations
@@ -38,8 +53,10 @@ from drivers.sim.markers import place_markers
 from drivers.sim.noise import get_profile
 from drivers.sim.objects import OBJECTS
 from dualgrasp_fg import evaluate as ev
+from dualgrasp_fg.bench import bound as bd
 from dualgrasp_fg.estimate.graph import GraphParams
 from dualgrasp_fg.estimate.svd import SVDParams
+from dualgrasp_fg.geometry import hat, inverse_pose
 from dualgrasp_fg.pipeline import reconstruct
 
 
@@ -83,7 +100,14 @@ def recording(object_name: str, seed: int, rate: float, grasps: int, n_markers: 
     return add_object_markers(rec, place_on_surface(object_name, n_markers, seed), seed, slow=slow), "helper"
 
 
-def run_one(rec, method: str, use_markers: bool) -> dict:
+#: draws of the bound's worst over the seeds
+DRAWS = 4000
+#: issue 17's target for the graph's worst final-pose error with 3 markers: mm, deg
+TARGET = (0.5, 0.3)
+
+
+def run_one(rec, method: str, use_markers: bool):
+    """``(row, reconstruction)`` of one method on one recording, markers on or off."""
     params = (GraphParams().with_(object_markers=use_markers) if method == "graph"
               else SVDParams(object_markers=use_markers))
     t0 = time.perf_counter()
@@ -93,7 +117,69 @@ def run_one(rec, method: str, use_markers: bool) -> dict:
     rot_sd = (float(np.degrees(np.sqrt(np.trace(np.asarray(cov[-1])[:3, :3])))) if cov is not None else None)
     return {"method": method, "markers": use_markers, "seconds": time.perf_counter() - t0,
             "pos_mm": 1e3 * m["final_position_error_m"], "rot_deg": m["final_rotation_error_deg"],
-            "nees": m.get("final_pose_nees"), "rot_sd_deg": rot_sd}
+            "nees": m.get("final_pose_nees"), "rot_sd_deg": rot_sd}, r
+
+
+def bound_of(rec, first: int, last: int, markers: bool, marker_noise=None) -> dict:
+    """The CRB columns of the final pose of frames ``first..last``: ``crb_pos_mm``, ``crb_rot_deg`` (the bound's
+    RMS errors), the 6x6 bound ``crb`` and ``crb_map`` (the 3x6 map from the pose error to the position error at
+    the true contacts' centroid, where ``pos_mm`` is taken)."""
+    b = bd.final_pose_bound(rec, first, last, markers=markers, marker_noise=marker_noise)
+    W0 = np.asarray(rec.truth.world_T_object, float)[first]
+    c = W0[:3, :3] @ ev.true_contact_centroid(rec.truth) + W0[:3, 3]
+    A = np.hstack([-hat(c), np.eye(3)])
+    return {"crb_pos_mm": 1e3 * b.position_std_m, "crb_rot_deg": b.rotation_std_deg, "crb_seconds": b.seconds,
+            "crb_marker_sightings": b.marker_sightings, "crb": b.covariance.tolist(), "crb_map": A.tolist()}
+
+
+def against_bound(row: dict, crb: dict, model, rec) -> dict:
+    """The row's errors over the bound's std and ``crb_whitened`` (``e^T CRB^-1 e`` of its final pose)."""
+    W = np.asarray(rec.truth.world_T_object, float)
+    first, last = int(model.frames[0]), int(model.frames[-1])
+    T_true = W[last] @ inverse_pose(W[first])
+    P = np.asarray(crb["crb"])
+    return {**crb, "pos_over_crb": row["pos_mm"] / crb["crb_pos_mm"], "rot_over_crb": row["rot_deg"] / crb["crb_rot_deg"],
+            "crb_whitened": ev._pose_nees(np.asarray(model.world_T_object, float)[-1], T_true, P)}
+
+
+def bound_worst(rows: list[dict], draws: int = DRAWS, seed: int = 0) -> dict:
+    """The bound's worst final-pose error over the rows' seeds: per draw, each seed's error ``xi ~ N(0, CRB)``
+    (its position error at the contacts' centroid, its rotation angle), the largest over the seeds; the mean of
+    that worst over the draws and the fraction of draws in which every seed meets :data:`TARGET`."""
+    rng = np.random.default_rng(seed)
+    pos, rot = [], []
+    for r in rows:
+        xi = rng.standard_normal((draws, 6)) @ np.linalg.cholesky(np.asarray(r["crb"])).T
+        pos.append(1e3 * np.linalg.norm(xi @ np.asarray(r["crb_map"]).T, axis=1))
+        rot.append(np.degrees(np.linalg.norm(xi[:, :3], axis=1)))
+    wp, wr = np.max(pos, axis=0), np.max(rot, axis=0)
+    return {"worst_pos_mm": float(wp.mean()), "worst_rot_deg": float(wr.mean()),
+            "p_pos": float(np.mean(wp <= TARGET[0])), "p_rot": float(np.mean(wr <= TARGET[1])),
+            "p_both": float(np.mean((wp <= TARGET[0]) & (wr <= TARGET[1])))}
+
+
+def _rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(np.asarray(x, float)))))
+
+
+def bound_summary(rows: list[dict]) -> list[str]:
+    """Per method and markers on/off with bound columns: RMS error over RMS bound std, mean ``crb_whitened``, and
+    the bound's own worst over the seeds (:func:`bound_worst`)."""
+    out = []
+    keys = sorted({(r["method"], r["markers"]) for r in rows if "crb_pos_mm" in r}, key=str)
+    for method, use in keys:
+        sel = [r for r in rows if r["method"] == method and r["markers"] == use and "crb_pos_mm" in r]
+        w = bound_worst(sel)
+        line = (f"{method:5s} markers {'on ' if use else 'off'}: bound RMS {_rms([r['crb_pos_mm'] for r in sel]):.3f} mm "
+                f"{_rms([r['crb_rot_deg'] for r in sel]):.3f} deg; bound's worst of {len(sel)} seeds {w['worst_pos_mm']:.3f} "
+                f"mm {w['worst_rot_deg']:.3f} deg, P(worst <= {TARGET[0]} mm) {w['p_pos']:.3f}, P(<= {TARGET[1]} deg) "
+                f"{w['p_rot']:.3f}, both {w['p_both']:.3f}")
+        if "pos_mm" in sel[0]:
+            line += (f"; RMS error / RMS bound: position {_rms([r['pos_mm'] for r in sel]) / _rms([r['crb_pos_mm'] for r in sel]):.2f}"
+                     f" rotation {_rms([r['rot_deg'] for r in sel]) / _rms([r['crb_rot_deg'] for r in sel]):.2f}, "
+                     f"mean e^T CRB^-1 e {np.mean([r['crb_whitened'] for r in sel]):.2f} (6: efficient)")
+        out.append(line)
+    return out
 
 
 def summary(rows: list[dict]) -> list[str]:
@@ -116,6 +202,57 @@ def summary(rows: list[dict]) -> list[str]:
     return out
 
 
+def _noise_mm(text: str):
+    try:
+        w, sl = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WHITE,SLOW in mm (e.g. 0.4,0), got {text!r}") from None
+    if w <= 0 or sl < 0:
+        raise argparse.ArgumentTypeError(f"the white std must be > 0 and the slow one >= 0 mm, got {text!r}")
+    return 1e-3 * w, 1e-3 * sl
+
+
+def _print_row(row: dict) -> None:
+    text = f"seed {row['seed']} ({row['source']}) {row['method']:5s} markers {'on ' if row['markers'] else 'off'}:"
+    if "pos_mm" in row:
+        text += f" {row['pos_mm']:.3f} mm {row['rot_deg']:.3f} deg"
+        if row["nees"] is not None:
+            text += f" NEES {row['nees']:.2f} rot sd {row['rot_sd_deg']:.3f} deg"
+    if "crb_pos_mm" in row:
+        text += f"; bound {row['crb_pos_mm']:.3f} mm {row['crb_rot_deg']:.3f} deg"
+        if "pos_over_crb" in row:
+            text += (f", error/bound {row['pos_over_crb']:.2f} {row['rot_over_crb']:.2f}, "
+                     f"e^T CRB^-1 e {row['crb_whitened']:.2f}")
+    print(text + (f" ({row['seconds']:.1f} s)" if "seconds" in row else ""), flush=True)
+
+
+def seed_rows(a, seed: int) -> list[dict]:
+    """The rows of one seed: each method with markers on and/or off (with the bound's columns if asked), or the
+    bound alone (``--bound-only``)."""
+    from dualgrasp_fg.timeline import timeline_from_truth
+
+    rec, src = recording(a.object, seed, a.rate, a.grasps, a.markers, a.source, a.marker_noise == "default")
+    uses = {"both": (True, False), "on": (True,), "off": (False,)}[a.use]
+    rows = []
+    if a.bound_only:
+        g = timeline_from_truth(rec).grasps
+        for use in uses:
+            rows.append({"seed": seed, "source": src, "method": "bound", "markers": use,
+                         **bound_of(rec, g[0].start, g[-1].end - 1, use, a.bound_marker_noise)})
+            _print_row(rows[-1])
+        return rows
+    for method in a.methods.split(","):
+        for use in uses:
+            row, r = run_one(rec, method, use)
+            row = {"seed": seed, "source": src, **row}
+            if a.bound:
+                crb = bound_of(rec, int(r.model.frames[0]), int(r.model.frames[-1]), use, a.bound_marker_noise)
+                row.update(against_bound(row, crb, r.model, rec))
+            rows.append(row)
+            _print_row(row)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--object", default="bottle")
@@ -125,22 +262,19 @@ def main(argv=None) -> int:
     ap.add_argument("--markers", type=int, default=3)
     ap.add_argument("--source", choices=("auto", "sim", "helper"), default="auto")
     ap.add_argument("--methods", default="graph,svd")
+    ap.add_argument("--use", choices=("both", "on", "off"), default="both",
+                    help="solve with the markers, without, or both (default)")
     ap.add_argument("--marker-noise", choices=("default", "white"), default="default",
                     help="the helper's marker errors: the profile's white and slow parts, or the white part only")
+    ap.add_argument("--bound", action="store_true", help="each row's Cramér–Rao bound and its error against it")
+    ap.add_argument("--bound-only", action="store_true", help="the bound alone over the true held frames")
+    ap.add_argument("--bound-marker-noise", type=_noise_mm, metavar="WHITE,SLOW",
+                    help="mm: the markers' white and slow std per axis the bound assumes (default: the simulator's)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    rows = []
-    for seed in a.seeds:
-        rec, src = recording(a.object, seed, a.rate, a.grasps, a.markers, a.source, a.marker_noise == "default")
-        for method in a.methods.split(","):
-            for use in (True, False):
-                row = {"seed": seed, "source": src, **run_one(rec, method, use)}
-                rows.append(row)
-                nees = "" if row["nees"] is None else f" NEES {row['nees']:.2f} rot sd {row['rot_sd_deg']:.3f} deg"
-                print(f"seed {seed} ({src}) {method:5s} markers {'on ' if use else 'off'}: {row['pos_mm']:.3f} mm "
-                      f"{row['rot_deg']:.3f} deg{nees} ({row['seconds']:.1f} s)", flush=True)
+    rows = [row for seed in a.seeds for row in seed_rows(a, seed)]
     print()
-    for line in summary(rows):
+    for line in summary([r for r in rows if "pos_mm" in r]) + bound_summary(rows):
         print(line)
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
