@@ -271,12 +271,17 @@ def main(argv=None) -> int:
     ap.add_argument("--bound-marker-noise", type=_noise_mm, metavar="WHITE,SLOW",
                     help="mm: the markers' white and slow std per axis the bound assumes (default: the simulator's)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--from-json", type=Path, metavar="FILE",
+                    help="summarise the rows an earlier --json wrote (those of --seeds) instead of running")
     a = ap.parse_args(argv)
-    rows = [row for seed in a.seeds for row in seed_rows(a, seed)]
+    if a.from_json:
+        rows = [r for r in json.loads(a.from_json.read_text()) if r["seed"] in set(a.seeds)]
+    else:
+        rows = [row for seed in a.seeds for row in seed_rows(a, seed)]
     print()
     for line in summary([r for r in rows if "pos_mm" in r]) + bound_summary(rows):
         print(line)
-    if a.json:
+    if a.json and not a.from_json:
         a.json.write_text(json.dumps(rows, indent=1))
     return 0
 

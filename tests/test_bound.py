@@ -290,3 +290,26 @@ def test_the_marker_sightings_are_the_simulators_and_their_jacobians_match(tiny_
             Tp, Tm = T @ se3_exp(dx), T @ se3_exp(-dx)
             num[:, i] = ((Tp[:3, :3] @ m_obj[j] + Tp[:3, 3]) - (Tm[:3, :3] @ m_obj[j] + Tm[:3, 3])) / 2e-6
         assert np.abs(num - prob.j_pose[s]).max() < 1e-7
+
+
+def test_with_object_markers_an_unbiased_estimators_covariance_lies_above_the_bound(tiny_markers):
+    """The white-noise least squares of diodes and markers together (unbiased) under the true errors, among them
+    each marker's own AR(1) track: never below the bound, and above it somewhere."""
+    rec, first, last = tiny_markers
+    p, _ = bd.bound_problem(rec, first, last)
+    S, n = p.n_sightings, 6 * p.n_pose + 3 * p.n_shape
+    J = np.zeros((S, 3, n))
+    for s in range(S):
+        if p.pose[s] >= 0:
+            J[s, :, 6 * p.pose[s]:6 * p.pose[s] + 6] = p.j_pose[s]
+        J[s, :, 6 * p.n_pose + 3 * p.shape[s]:6 * p.n_pose + 3 * p.shape[s] + 3] = p.j_shape[s]
+    J = J.reshape(3 * S, n)
+    same = (p.track[:, None] == p.track[None, :]) * p.phi ** np.abs(p.tick[:, None] - p.tick[None, :]).astype(float)
+    G = (p.basis.toarray()[:, None, :] * p.j_wobble[:, :, None]).reshape(3 * S, p.n_knots)
+    Sigma = p.white**2 * np.eye(3 * S) + p.slow**2 * np.kron(same, np.eye(3)) + G @ bd._knot_covariance(p) @ G.T
+    M = np.linalg.solve(J.T @ J, J.T)
+    f = slice(6 * p.final, 6 * p.final + 6)
+    cov_ls = (M @ Sigma @ M.T)[f, f]
+    L = np.linalg.cholesky(bd.crb_sparse(p))
+    gap = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, cov_ls).T))
+    assert gap.min() > 1.0 - 1e-6 and gap.max() > 1.05
