@@ -28,7 +28,8 @@ the mean of ``crb_whitened``, and the bound's own worst over the seeds (``xi ~ N
 :data:`DRAWS` times: its expected worst and the chance that all seeds meet the target). ``--bound-only``: the bound
 alone, no reconstruction, over each recording's true held frames (the truth's first grasp start to last grasp end,
 :func:`dualgrasp_fg.timeline.timeline_from_truth`); with ``--bound-marker-noise W,S`` (mm) the bound gives the
-markers white ``W`` and slow ``S`` std per axis instead of the simulator's (the same sightings: a what-if)::
+markers white ``W`` and slow ``S`` std per axis instead of the simulator's (the same sightings: a what-if);
+``--bound-static``: the bound of an oracle told the frames in which the object rests (:func:`tie_static`)::
 
     .venv/bin/python benchmarks/bench_object_markers.py --seeds 20 21 ... --use on --bound
     .venv/bin/python benchmarks/bench_object_markers.py --bound-only --markers 6 --bound-marker-noise 0.4,0
@@ -120,16 +121,35 @@ def run_one(rec, method: str, use_markers: bool):
             "nees": m.get("final_pose_nees"), "rot_sd_deg": rot_sd}, r
 
 
-def bound_of(rec, first: int, last: int, markers: bool, marker_noise=None) -> dict:
+def tie_static(prob: bd.BoundProblem, rec, first: int, last: int) -> tuple[bd.BoundProblem, int]:
+    """``(problem, n)``: ``prob`` with one pose unknown for each run of frames over which the true object does not
+    move (``n`` frames join their predecessor's pose): the bound of an estimator told where the object rests
+    (on the table before the first lift and after the last put-down), which may then average those frames'
+    sightings. An oracle's bound, below the per-frame one; not a bound for an estimator not told it."""
+    W = np.asarray(rec.truth.world_T_object, float)[first:last + 1]
+    moved = np.r_[0, np.any(np.diff(W, axis=0) != 0, axis=(1, 2)).astype(int)]
+    g = np.cumsum(moved)
+    return dataclasses.replace(prob, pose=g[prob.tick - first] - 1, n_pose=int(g[-1]), final=int(g[-1]) - 1), \
+        int(np.sum(moved[1:] == 0))
+
+
+def bound_of(rec, first: int, last: int, markers: bool, marker_noise=None, static: bool = False) -> dict:
     """The CRB columns of the final pose of frames ``first..last``: ``crb_pos_mm``, ``crb_rot_deg`` (the bound's
     RMS errors), the 6x6 bound ``crb`` and ``crb_map`` (the 3x6 map from the pose error to the position error at
-    the true contacts' centroid, where ``pos_mm`` is taken)."""
-    b = bd.final_pose_bound(rec, first, last, markers=markers, marker_noise=marker_noise)
+    the true contacts' centroid, where ``pos_mm`` is taken). ``static``: the oracle bound of :func:`tie_static`."""
     W0 = np.asarray(rec.truth.world_T_object, float)[first]
     c = W0[:3, :3] @ ev.true_contact_centroid(rec.truth) + W0[:3, 3]
     A = np.hstack([-hat(c), np.eye(3)])
-    return {"crb_pos_mm": 1e3 * b.position_std_m, "crb_rot_deg": b.rotation_std_deg, "crb_seconds": b.seconds,
-            "crb_marker_sightings": b.marker_sightings, "crb": b.covariance.tolist(), "crb_map": A.tolist()}
+    t0 = time.perf_counter()
+    prob, info = bd.bound_problem(rec, first, last, markers=markers, marker_noise=marker_noise)
+    tied = 0
+    if static:
+        prob, tied = tie_static(prob, rec, first, last)
+    P = bd.crb_sparse(prob)
+    return {"crb_pos_mm": 1e3 * float(np.sqrt(np.trace(A @ P @ A.T))),
+            "crb_rot_deg": float(np.degrees(np.sqrt(np.trace(P[:3, :3])))), "crb_seconds": time.perf_counter() - t0,
+            "crb_marker_sightings": info["marker_sightings"], "crb_static_frames": tied, "crb": P.tolist(),
+            "crb_map": A.tolist()}
 
 
 def against_bound(row: dict, crb: dict, model, rec) -> dict:
@@ -238,7 +258,7 @@ def seed_rows(a, seed: int) -> list[dict]:
         g = timeline_from_truth(rec).grasps
         for use in uses:
             rows.append({"seed": seed, "source": src, "method": "bound", "markers": use,
-                         **bound_of(rec, g[0].start, g[-1].end - 1, use, a.bound_marker_noise)})
+                         **bound_of(rec, g[0].start, g[-1].end - 1, use, a.bound_marker_noise, a.bound_static)})
             _print_row(rows[-1])
         return rows
     for method in a.methods.split(","):
@@ -246,7 +266,8 @@ def seed_rows(a, seed: int) -> list[dict]:
             row, r = run_one(rec, method, use)
             row = {"seed": seed, "source": src, **row}
             if a.bound:
-                crb = bound_of(rec, int(r.model.frames[0]), int(r.model.frames[-1]), use, a.bound_marker_noise)
+                crb = bound_of(rec, int(r.model.frames[0]), int(r.model.frames[-1]), use, a.bound_marker_noise,
+                               a.bound_static)
                 row.update(against_bound(row, crb, r.model, rec))
             rows.append(row)
             _print_row(row)
@@ -270,6 +291,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bound-only", action="store_true", help="the bound alone over the true held frames")
     ap.add_argument("--bound-marker-noise", type=_noise_mm, metavar="WHITE,SLOW",
                     help="mm: the markers' white and slow std per axis the bound assumes (default: the simulator's)")
+    ap.add_argument("--bound-static", action="store_true",
+                    help="the oracle bound of an estimator told the frames the object rests in (tie_static)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--from-json", type=Path, metavar="FILE",
                     help="summarise the rows an earlier --json wrote (those of --seeds) instead of running")
