@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
 from drivers.sim.markers import place_markers
-from drivers.sim.noise import get_profile
+from drivers.sim.noise import NOISE_PROFILES, get_profile
 from drivers.sim.objects import OBJECTS
 from dualgrasp_fg import evaluate as ev
 from dualgrasp_fg.bench import bound as bd
@@ -90,14 +90,15 @@ def add_object_markers(rec, markers_body: np.ndarray, seed: int, noise: str = "d
 
 
 def recording(object_name: str, seed: int, rate: float, grasps: int, n_markers: int, source: str,
-              slow: bool = True):
+              slow: bool = True, noise: str = "default"):
     """The simulated recording with its object markers, and where they came from (``"sim"`` or ``"helper"``):
-    the simulator's own unless asked otherwise or for white-only marker errors, which only the helper makes."""
+    the simulator's own unless asked otherwise or for white-only marker errors, which only the helper makes.
+    ``noise``: the simulator's profile (diodes and the simulator's markers alike)."""
     if source == "sim" and not slow:
         raise SystemExit("--marker-noise white needs --source helper (the simulator's markers have the slow part)")
     if source == "sim" or (source == "auto" and slow):
-        return simulate(object_name, seed=seed, rate=rate, grasps=grasps, object_markers=n_markers), "sim"
-    rec = simulate(object_name, seed=seed, rate=rate, grasps=grasps)
+        return simulate(object_name, seed=seed, rate=rate, grasps=grasps, noise=noise, object_markers=n_markers), "sim"
+    rec = simulate(object_name, seed=seed, rate=rate, grasps=grasps, noise=noise)
     return add_object_markers(rec, place_on_surface(object_name, n_markers, seed), seed, slow=slow), "helper"
 
 
@@ -251,7 +252,8 @@ def seed_rows(a, seed: int) -> list[dict]:
     bound alone (``--bound-only``)."""
     from dualgrasp_fg.timeline import timeline_from_truth
 
-    rec, src = recording(a.object, seed, a.rate, a.grasps, a.markers, a.source, a.marker_noise == "default")
+    rec, src = recording(a.object, seed, a.rate, a.grasps, a.markers, a.source, a.marker_noise == "default",
+                         a.noise)
     uses = {"both": (True, False), "on": (True,), "off": (False,)}[a.use]
     rows = []
     if a.bound_only:
@@ -282,6 +284,8 @@ def main(argv=None) -> int:
     ap.add_argument("--grasps", type=int, default=10)
     ap.add_argument("--markers", type=int, default=3)
     ap.add_argument("--source", choices=("auto", "sim", "helper"), default="auto")
+    ap.add_argument("--noise", choices=sorted(NOISE_PROFILES), default="default",
+                    help="the simulator's noise profile (default: default)")
     ap.add_argument("--methods", default="graph,svd")
     ap.add_argument("--use", choices=("both", "on", "off"), default="both",
                     help="solve with the markers, without, or both (default)")
