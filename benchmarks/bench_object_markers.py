@@ -55,6 +55,7 @@ from drivers.sim.noise import NOISE_PROFILES, get_profile
 from drivers.sim.objects import OBJECTS
 from dualgrasp_fg import evaluate as ev
 from dualgrasp_fg.bench import bound as bd
+from dualgrasp_fg.estimate._graph_markers import measured_marker_sigma
 from dualgrasp_fg.estimate.graph import GraphParams
 from dualgrasp_fg.estimate.svd import SVDParams
 from dualgrasp_fg.geometry import hat, inverse_pose
@@ -108,9 +109,10 @@ DRAWS = 4000
 TARGET = (0.5, 0.3)
 
 
-def run_one(rec, method: str, use_markers: bool):
-    """``(row, reconstruction)`` of one method on one recording, markers on or off."""
-    params = (GraphParams().with_(object_markers=use_markers) if method == "graph"
+def run_one(rec, method: str, use_markers: bool, marker_sigma=None):
+    """``(row, reconstruction)`` of one method on one recording, markers on or off; ``marker_sigma``: the graph's
+    ``object_marker_sigma`` (m; None: its default)."""
+    params = (GraphParams().with_(object_markers=use_markers, object_marker_sigma=marker_sigma) if method == "graph"
               else SVDParams(object_markers=use_markers))
     t0 = time.perf_counter()
     r = reconstruct(rec, method, features=False, estimator_params=params)
@@ -265,7 +267,11 @@ def seed_rows(a, seed: int) -> list[dict]:
         return rows
     for method in a.methods.split(","):
         for use in uses:
-            row, r = run_one(rec, method, use)
+            sm = a.marker_sigma
+            if sm == "measured":                 # the markers' own error, over the whole recording
+                sm = measured_marker_sigma(rec, GraphParams(), 0, rec.n_frames)
+            row, r = run_one(rec, method, use, sm)
+            row["marker_sigma_mm"] = None if sm is None else 1e3 * sm
             row = {"seed": seed, "source": src, **row}
             if a.bound:
                 crb = bound_of(rec, int(r.model.frames[0]), int(r.model.frames[-1]), use, a.bound_marker_noise,
@@ -297,6 +303,9 @@ def main(argv=None) -> int:
                     help="mm: the markers' white and slow std per axis the bound assumes (default: the simulator's)")
     ap.add_argument("--bound-static", action="store_true",
                     help="the oracle bound of an estimator told the frames the object rests in (tie_static)")
+    ap.add_argument("--marker-sigma", type=lambda x: x if x == "measured" else 1e-3 * float(x), metavar="MM",
+                    help="the graph's object_marker_sigma in mm, or 'measured': the markers' own error "
+                         "(measured_marker_sigma; default: the graph's default, the diodes' sigma)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--from-json", type=Path, metavar="FILE",
                     help="summarise the rows an earlier --json wrote (those of --seeds) instead of running")

@@ -23,7 +23,7 @@ from ..recording import Recording
 from ._graph_params import GraphParams
 
 __all__ = ["MARKERS_PER_SET", "n_marker_sets", "marker_sightings", "marker_counts", "marker_shapes", "with_markers",
-           "pinned_by_markers"]
+           "pinned_by_markers", "measured_marker_sigma"]
 
 #: markers per point set (the point slots of a (frame, grasp) pair, ``_graph_core.N_SLOTS``)
 MARKERS_PER_SET = 8
@@ -126,3 +126,48 @@ def rigidity_problems(rec: Recording, params: GraphParams, T: np.ndarray, f0: in
                        "[object] markers, or all of them (NoiseParams(object_markers=False), "
                        "reconstruct --no-object-markers)")
     return out
+
+
+#: frames with every object marker seen that :func:`measured_marker_sigma` needs
+MIN_SIGMA_FRAMES = 20
+#: a frame whose largest marker residual is this many rough sigmas holds an outlier (:func:`measured_marker_sigma`)
+OUTLIER_SIGMAS = 6.0
+
+
+def measured_marker_sigma(rec: Recording, params: GraphParams, f0: int, f1: int) -> float | None:
+    """The object markers' own sighting error per axis [m] over the held frames ``f0:f1``, from their rigid set
+    alone; None where it cannot be measured (markers not used, fewer than three, fewer than
+    :data:`MIN_SIGMA_FRAMES` frames with all of them seen).
+
+    Why: the markers and the gloves' diodes are seen by one capture system, but a diode of a holding hand also
+    carries the hand's wobble in the grasp, which the markers on the object do not; weighted with the diodes'
+    ``sigma`` the markers count for less than they know wherever their own error is smaller (under the
+    ``measured`` profile's errors: 0.16 mm per axis against the diodes' 0.5 mm ``sigma``), and the graph's final
+    pose lies well above the Cramér–Rao bound (``benchmarks/bench_object_markers.py --bound``, docs/results.md).
+    Pass it as ``NoiseParams.object_marker_sigma``.
+
+    How: every frame with all markers seen is fitted rigidly (eq. 4) to their configuration (the median over
+    those frames of the sightings brought into the first such frame, refined once); the frames whose largest
+    residual exceeds :data:`OUTLIER_SIGMAS` times a rough scale (``sqrt(median(r^2) / 0.455)``) are left out
+    (they hold an outlier); the mean square residual of the others, corrected for the six degrees of freedom each
+    fit takes (``3 M / (3 M - 6)``), is the per-frame error: white and slowly varying parts together, as each
+    frame's pose sees them."""
+    if not n_marker_sets(rec, params):
+        return None
+    Z = np.asarray(rec.object_markers, dtype=np.float64)[f0:f1]
+    M = Z.shape[1]
+    full = Z[np.isfinite(Z[..., 0]).all(axis=1)]
+    if M < 3 or full.shape[0] < MIN_SIGMA_FRAMES:
+        return None
+    ref = full[0]
+    for _ in range(2):
+        T, status = rigid_fit_batch(full, ref)                       # ref_T_frame
+        ok = np.asarray(status) == FIT_OK
+        if ok.sum() < MIN_SIGMA_FRAMES:
+            return None
+        moved = np.einsum("nij,nkj->nki", T[ok, :3, :3], full[ok]) + T[ok, None, :3, 3]
+        ref = np.median(moved, axis=0)
+    r = moved - ref
+    rough = np.sqrt(np.median(r * r) / 0.4549)
+    clean = np.abs(r).max(axis=(1, 2)) <= OUTLIER_SIGMAS * rough        # frames without an outlier
+    return float(np.sqrt(np.mean(r[clean] ** 2) * (3 * M) / (3 * M - 6)))
