@@ -36,6 +36,11 @@ to the last one's lift-off, where the simulator keeps the hand fixed to the obje
   and knot times are taken as known (the bound of an estimator told them: a lower bound still, any estimator
   that is not told them can only do worse).
 
+Markers on the object (``Recording.object_markers``, where the recording has them; :func:`_marker_part`): marker
+``j``'s sighting at any frame of the span is ``z = T_t m_j + b_j(t) + w``, its place ``m_j`` (object frame) one more
+deterministic unknown, ``b_j`` its own AR(1) track with the diodes' figures (the simulator sees them through the
+diodes' capture model), no wobble. Without markers the bound is what it was, bit for bit.
+
 Sightings are the recording's own (only those that exist); the simulator's outliers are left out (a sighting more
 than :data:`OUTLIER_SIGMAS` times ``sqrt(diode_sigma^2 + diode_bias_sigma^2)`` from its true position: outliers are
 20–60 mm off, the noise below 1 mm).
