@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_object_markers.py                          # bottle, 10 grasps, 120 Hz, seeds 20-29
     .venv/bin/python benchmarks/bench_object_markers.py --seeds 20 21 --markers 3 --json out.json
 
-Each recording is ``drivers.sim.simulate(object, seed, rate, grasps=10)`` (default noise) with ``--markers``
+Each recording is ``drivers.sim.simulate(object, seed, rate, grasps=10)`` (default noise; ``--noise`` another
+profile, for the diodes and the simulator's markers alike) with ``--markers``
 markers fixed on the object, placed and seen by the simulator (``simulate(..., object_markers=N)``); with
 ``--source helper`` (implied by ``--marker-noise white``) :func:`add_object_markers` instead puts them
 on the object's surface the way the simulator does (farthest-point sampling of the surface, 5 mm off it) and
@@ -13,7 +14,9 @@ occlusion, dropouts or outliers.
 
 Every recording is reconstructed by the whole pipeline (conditioning, FSR timeline, calibration; features off)
 four times: graph and svd, each with the markers (``NoiseParams.object_markers`` / ``SVDParams.object_markers``
-on) and without (off). Printed per seed and summarised (median and worst over the seeds): the final pose's
+on) and without (off; ``--use on`` / ``off``: one of them only; ``--marker-sigma MM`` or ``measured``: the graph's
+``object_marker_sigma``, fixed or :func:`dualgrasp_fg.estimate._graph_markers.measured_marker_sigma` of the
+recording). Printed per seed and summarised (median and worst over the seeds): the final pose's
 position error (mm, at the contact centroid) and rotation error (deg), and the graph's final-pose NEES (6 dof;
 an honest covariance gives 6 on average) with the rotation standard deviation its covariance expects. Target (issue 17): graph worst <= 0.5 mm and <= 0.3 deg with 3 markers.
 Not a test: 40 reconstructions take a few minutes.
@@ -29,7 +32,8 @@ the mean of ``crb_whitened``, and the bound's own worst over the seeds (``xi ~ N
 alone, no reconstruction, over each recording's true held frames (the truth's first grasp start to last grasp end,
 :func:`dualgrasp_fg.timeline.timeline_from_truth`); with ``--bound-marker-noise W,S`` (mm) the bound gives the
 markers white ``W`` and slow ``S`` std per axis instead of the simulator's (the same sightings: a what-if);
-``--bound-static``: the bound of an oracle told the frames in which the object rests (:func:`tie_static`)::
+``--bound-static``: the bound of an oracle told the frames in which the object rests (:func:`tie_static`);
+``--from-json FILE``: the summary of an earlier run's rows (those of ``--seeds``) without running::
 
     .venv/bin/python benchmarks/bench_object_markers.py --seeds 20 21 ... --use on --bound
     .venv/bin/python benchmarks/bench_object_markers.py --bound-only --markers 6 --bound-marker-noise 0.4,0
