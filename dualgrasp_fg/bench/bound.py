@@ -77,7 +77,8 @@ from ..geometry import hat, inverse_pose, so3_exp, so3_log
 from ..layout import RIGID_ROLES
 
 __all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "bound_problem",
-           "final_pose_bound", "bound_trial", "wobble_axis", "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR"]
+           "final_pose_bound", "bound_trial", "wobble_axis", "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR",
+           "N_DIODE_TRACKS"]
 
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
