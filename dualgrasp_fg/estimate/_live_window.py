@@ -181,6 +181,7 @@ class _Window:
         self.ks = np.arange(max(1, n_carry - 1), self.n_p - 1)
         self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
         self.gp = gp
+        self.lin: tuple | None = None   # (T, P, K, gate) of the last system built
 
     @property
     def n(self) -> int:
@@ -213,7 +214,9 @@ class _Window:
         return c
 
     def system(self, T, P, K, gate):
-        """Gauss-Newton information ``H (n, n)`` and gradient ``g (n)`` at ``(T, P, K)``, and the cost."""
+        """Gauss-Newton information ``H (n, n)`` and gradient ``g (n)`` at ``(T, P, K)``, and the cost; the point
+        and gate are kept in ``lin`` (the last system built is the one :meth:`solve` returns)."""
+        self.lin = (T, P, K, gate)
         nx = 6 * self.n_p
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
@@ -327,14 +330,20 @@ class _Window:
         """The carried Gaussian prior, its poses' deviations through ``Jr^-1`` of ``Log(T0^-1 T)``."""
         pr = self.prior
         assert pr is not None
-        dxp, dx = self._prior_dx(T, P, K)
-        J = np.eye(dx.size)
-        for k in range(dxp.shape[0]):
-            J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
+        dx, J = self.prior_jacobian(T, P, K)
         idx = self.prior_dofs
         H[np.ix_(idx, idx)] += J.T @ pr.H @ J
         g[idx] += J.T @ (pr.g + pr.H @ dx)
         return float(pr.g @ dx + 0.5 * dx @ pr.H @ dx)
+
+    def prior_jacobian(self, T, P, K):
+        """``(dx, J)``: the prior's deviation at ``(T, P, K)`` and its Jacobian with respect to the window's
+        retractions of the prior's unknowns (``Jr^-1`` of ``Log(T0^-1 T)`` per pose, the identity otherwise)."""
+        dxp, dx = self._prior_dx(T, P, K)
+        J = np.eye(dx.size)
+        for k in range(dxp.shape[0]):
+            J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
+        return dx, J
 
     def _step(self, T, P, K, d, lam):
         nx, nk0 = 6 * self.n_p, 6 * self.n_p + 3 * self.n_d

@@ -89,8 +89,9 @@ from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from . import factors as fx
 from ._common import contacts_with_covariance, offset_std, pivots, shift_model
-from ._graph_params import GraphParams
+from ._live_errors import ErrorPropagation
 from ._live_front import THUMB, GivenTimeline, OnlineTimeline
+from ._live_params import LiveParams, LiveStats
 from ._live_window import (
     _cov_blocks,
     _Drift,
@@ -111,116 +112,7 @@ __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor",
 N_RIGID = len(RIGID_ROLES)
 
 
-@dataclasses.dataclass(frozen=True)
-class LiveParams:
-    """Parameters of the live estimator (SI units).
-
-    - ``graph``: the model's parameters, shared with the batch graph solve (``sigma``, ``robust_k``,
-      ``outlier_gate``, ``accel_psd``, ``drift`` and its prior, ``centre``, ``min_sightings``, the contact
-      covariance settings); the default is the batch's default model (module docstring).
-    - ``batch_seconds``: stream seconds per window solve (latency vs. Python overhead per frame).
-    - ``first_estimate_jacobians``: the lever arms of the sighting Jacobians of a diode that is already in the
-      prior are taken at its estimate when it entered the prior (first-estimate Jacobians), so that new frames
-      add no spurious information along the object-frame gauge that the prior alone carries.
-    - ``iterations``: Gauss-Newton iterations per window at most; ``step_tol``: stop when the largest step
-      component is below this (rad or m).
-    - front end: ``fsr_on`` / ``fsr_off`` hysteresis thresholds (FSR units; one number for every channel, or
-      ``[2, 5]`` per hand and finger, e.g. the ones :func:`~dualgrasp_fg.timeline.contact_thresholds` derives
-      from an earlier recording of the same gloves — :meth:`with_thresholds_of`; ``inf``: a channel that never
-      touches), ``contact_min_frames`` (a contact change must last that long), ``grasp_min_frames`` (same for
-      a hand's grasp state).
-    - ``pivot_wait``: with drift knots, a grasp's drift pivot is taken once its thumb and every contacting nail
-      have been seen, or after this many seconds with what has been seen (its drift is off until then).
-    """
-
-    graph: GraphParams = dataclasses.field(default_factory=GraphParams)
-    batch_seconds: float = 0.1
-    iterations: int = 5
-    first_estimate_jacobians: bool = True
-    step_tol: float = 1e-7
-    fsr_on: Any = 0.3
-    fsr_off: Any = 0.15
-    contact_min_frames: int = 5
-    grasp_min_frames: int = 24
-    pivot_wait: float = 0.5
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.graph, GraphParams):
-            raise EstimationError(f"LiveParams.graph must be a GraphParams, got {type(self.graph).__name__}")
-        for name in ("batch_seconds", "step_tol"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise EstimationError(f"LiveParams.{name} must be a positive number, got {v}")
-        if not (np.isfinite(self.pivot_wait) and self.pivot_wait >= 0):
-            raise EstimationError(f"LiveParams.pivot_wait must be a number of seconds >= 0, got {self.pivot_wait}")
-        on, off = self.thresholds()
-        if np.any(np.isnan(on)) or np.any(np.isnan(off)):
-            raise EstimationError("LiveParams: fsr_on/fsr_off must be numbers (inf for a channel that never touches)")
-        if np.any(off > on):
-            h, f = np.argwhere(off > on)[0]
-            raise EstimationError(f"LiveParams: fsr_off ({off[h, f]}) must not exceed fsr_on ({on[h, f]}) "
-                                  f"({HANDS[h]} {FINGERS[f]})")
-        for name in ("iterations", "contact_min_frames", "grasp_min_frames"):
-            if int(getattr(self, name)) < 1:
-                raise EstimationError(f"LiveParams.{name} must be at least 1")
-
-    def thresholds(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(on, off)`` ``[2, 5]`` per hand and finger."""
-        try:
-            on = np.broadcast_to(np.asarray(self.fsr_on, dtype=float), (2, len(FINGERS))).copy()
-            off = np.broadcast_to(np.asarray(self.fsr_off, dtype=float), (2, len(FINGERS))).copy()
-        except (TypeError, ValueError):
-            raise EstimationError(f"LiveParams: fsr_on/fsr_off must be numbers or [2, 5] arrays (hand, finger), got "
-                                  f"{np.shape(self.fsr_on)} and {np.shape(self.fsr_off)}") from None
-        return on, off
-
-    def with_thresholds_of(self, rec_or_session, contact_params=None) -> "LiveParams":
-        """These parameters with the FSR thresholds the batch front end derives from ``rec_or_session`` (a
-        Recording or CalibrationSession of the same gloves; :func:`dualgrasp_fg.timeline.contact_thresholds`:
-        Otsu's split of each channel into rest and pressed, so raw-count gloves need no hand-set numbers). A
-        channel that never touched in that recording gets the median thresholds of the channels that did."""
-        from ..timeline import contact_thresholds
-
-        th = contact_thresholds(rec_or_session, contact_params)
-        on, off = np.array(th.on, float), np.array(th.off, float)
-        seen = np.isfinite(on) & np.isfinite(off)
-        if not seen.any():
-            raise EstimationError("LiveParams.with_thresholds_of: no FSR channel of that recording ever touches; "
-                                  "derive the thresholds from a recording with contacts, or give --fsr-on/--fsr-off")
-        # a channel that never touched there: the median thresholds of those that did (same gloves, similar
-        # sensors) rather than "never touches", which would hide every contact of that finger here
-        on[~seen], off[~seen] = np.median(on[seen]), np.median(off[seen])
-        as_rows = lambda a: tuple(tuple(float(x) for x in row) for row in a)  # noqa: E731
-        return dataclasses.replace(self, fsr_on=as_rows(on), fsr_off=as_rows(off))
-
-    @property
-    def latency_frames(self) -> int:
-        """Frames between a frame's arrival and its processing (the front end's decisions are final then)."""
-        return (self.contact_min_frames - 1) + (self.grasp_min_frames - 1)
-
-
 # -- the reconstructor ----------------------------------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class LiveStats:
-    """How the live solve went: ``frames_in`` received, ``frames_processed``, ``held_frames`` (poses),
-    ``updates`` (window solves) and their wall times (``update_seconds_mean``/``_max``, ``busy_seconds`` in
-    total: everything :meth:`LiveReconstructor.push` spends after the front end), ``window_poses_max`` and
-    ``window_dofs_max`` (the bounded problem), ``iterations_mean`` (Gauss-Newton per window), ``problems``."""
-
-    frames_in: int
-    frames_processed: int
-    held_frames: int
-    updates: int
-    busy_seconds: float
-    update_seconds_mean: float
-    update_seconds_max: float
-    window_poses_max: int
-    window_dofs_max: int
-    iterations_mean: float
-    grasps: int
-    problems: tuple[str, ...]
-
 
 class LiveReconstructor:
     """Incremental reconstruction of a stream (module docstring).
@@ -264,6 +156,8 @@ class LiveReconstructor:
         self._w0: np.ndarray | None = None       # the solve's world = the recording's world shifted by -w0
         self._prior: _Prior | None = None
         self._final_cov: np.ndarray | None = None
+        self._errors = ErrorPropagation(self.gp) if self.gp.noise.covariance == "correlated" else None
+        self._error_record: dict | None = None
         self._problems: list[str] = []
         self._busy = 0.0
         self._update_times: list[float] = []
@@ -437,7 +331,9 @@ class LiveReconstructor:
         wi = self._window_input(pend)
         T, P, K, H, g, kkeys, win, it = self._solve_with_pivots(wi)
         self._store_window(wi, T, P, K, kkeys)
-        self._marginalise_window(wi, T, P, K, H, g, kkeys)
+        keep = self._marginalise_window(wi, T, P, K, H, g, kkeys)
+        if self._errors is not None:
+            self._errors.window(self, wi, win, H, keep)
         self._update_times.append(time.perf_counter() - t0)
         self._iters.append(it)
         self._window_max = max(self._window_max, wi.n_p)
@@ -587,7 +483,7 @@ class LiveReconstructor:
                 self._grasps[gid].wrist_sum += w
                 self._grasps[gid].wrist_n += 1
 
-    def _marginalise_window(self, wi: _WindowInput, T, P, K, H, g, kkeys) -> None:
+    def _marginalise_window(self, wi: _WindowInput, T, P, K, H, g, kkeys) -> np.ndarray:
         """The next prior: marginalise every pose but the last two, the diodes of grasps that have ended, and
         every knot but the open grasps' current ones (the knot that starts the interval of their last frame, and
         the next); an ended grasp's diodes keep their marginal covariance."""
@@ -616,6 +512,7 @@ class LiveReconstructor:
         self._prior = _Prior(T0=T[n_p - nk:].copy(), keys=[wkeys[j] for j in keep_d],
                              P0=P[keep_d].copy().reshape(-1, 3), H=Hk, g=gk,
                              kkeys=[kkeys[j] for j in keep_k], K0=K[keep_k].copy())
+        return keep
 
     def _check_handovers(self, ended: set, t: float) -> None:
         """A grasp that ended hands the object frame on to the grasps still open: note it when none of them
@@ -653,6 +550,9 @@ class LiveReconstructor:
                                          + S[6 * (n_pose - 1):6 * n_pose, 6 * (n_pose - 1):6 * n_pose].T)
                 if len(self._poses) == 1:
                     self._final_cov = np.zeros((6, 6))
+                elif self._errors is not None:   # under the errors as they are (_live_errors); the white one kept
+                    white, (self._final_cov, self._error_record) = self._final_cov, self._errors.final_covariance(self)
+                    self._error_record["white_final_covariance"] = white.tolist()
                 for j, k in enumerate(pr.keys):
                     o = 6 * n_pose + 3 * j
                     self._dcov[k] = S[o:o + 3, o:o + 3]
@@ -739,6 +639,8 @@ class LiveReconstructor:
                   "covariance_convention": "Pose3 tangent (rotation, translation), body frame; diode/contact "
                                            "covariances in the object frame"},
         )
+        if self._error_record is not None:
+            model = dataclasses.replace(model, meta={**model.meta, "error_model": self._error_record})
         # the solve's world is the recording's shifted by -w0 (GraphParams.centre): map the model back exactly
         return shift_model(model, self._w0) if self._w0 is not None and np.any(self._w0) else model
 

@@ -1,0 +1,328 @@
+"""The live estimator's final-pose covariance under the errors as they are (``NoiseParams.covariance="correlated"``).
+
+The live window, like the batch solve, weighs every sighting as an independent measurement of ``sigma``; the
+inverse of its prior's information is that white model's covariance, over-confident wherever the errors are
+correlated in time (:mod:`._graph_sandwich`). For a linear-Gaussian problem with exact marginalisation the live
+final estimate is the batch's, a linear function of every sighting, and its true covariance is the batch's
+sandwich. Here it is built as the stream goes, a Schmidt (consider) propagation beside the window's information:
+the true covariance ``C`` of the carried unknowns' error (the prior's: the last two poses, the open grasps' diodes
+and knots), and its cross-covariances with the error processes that reach into the next window (each diode
+track's slowly varying part ``b_d``, one per hand and rigid diode; each open grasp's wobble ``w_g``), go through
+each window's solve and marginalisation. Linearised at the window's solution, the kept unknowns' error is
+
+    e_k = A e_p + sum_s Y_s eps_s + sum_s y_s w_g(s)(t_s) + (the motion and drift priors' terms),
+
+    M = (H^-1)[kept, :],   A = M_prior J^T H_p,   Y_s = w_s M J_s^T R_s^T / sigma,   y_s = w_s M J_s^T j_s / sigma,
+
+with ``H`` the window's information (the solve's IRLS weights ``w_s``, whitened sighting Jacobians ``J_s``), ``H_p``
+the carried prior's (``J`` its retraction Jacobian), ``e_p`` the prior's error, ``eps_s`` a sighting's world error
+(``R_s`` its pose's rotation) and ``j_s = u_g x (p_s - c_g)`` the diode's displacement per radian of its grasp's
+wobble about the pivot axis (the batch sandwich's). The priors' terms keep their model covariance
+``M (H - H_p - H_sightings) M^T``. So ``C' = A C A^T + cross terms + the window's own terms``, where a diode track's
+slow part is first-order Gauss-Markov (``E[b(t) b(t')] = exp(-|t - t'| / tau)``): its correlation with ``e_p`` reaches
+the window's sightings through ``X_d = Cov[e_p, b_d(t_prev)]`` times ``exp(-(t_s - t_prev) / tau)``, and within the
+window it is the Toeplitz sum along each track (the forward filter ``F_k = phi F_{k-1} + Y_k``). A grasp's wobble
+starts at 0 at its first frame (the batch's Ornstein-Uhlenbeck model); with drift knots in the graph the wobble is
+left out, as the batch does.
+
+The covariance is linear in the errors' variances (white^2, slow^2, wobble^2) for fixed correlation times: each part
+is propagated per unit variance, the slow part and the wobble for a grid of correlation times (:data:`TAU_GRID`,
+:data:`WOBBLE_TAU_GRID`; a told :class:`~._graph_params.ErrorModel` propagates its own times alone). At
+:meth:`ErrorPropagation.final_covariance` the error model is measured from the frames received, by the batch's own
+function (:func:`~._graph_errors.estimate_error_model`: the gloves' back-of-hand triads; the hands' wobble from the
+handovers at the live diode estimates), and the parts are summed, each grid part interpolated in ``log tau``
+between neighbours with each variance following the local power law. At a white error of ``sigma`` and no Huber
+down-weighting the sum is the white model's covariance exactly (tested).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from ..layout import RIGID_ROLES
+from ._common import pivots
+from ._graph_errors import estimate_error_model
+from ._graph_params import ErrorModel, GraphParams
+from ._live_window import _spd_solve
+
+__all__ = ["TAU_GRID", "WOBBLE_TAU_GRID", "ErrorPropagation"]
+
+N_RIGID = len(RIGID_ROLES)
+N_TRACKS = 2 * N_RIGID
+
+#: seconds: the correlation times of the diodes' slow part propagated when the error model is measured (a factor 2
+#: apart; a measured time outside is taken at the nearest end, with a note)
+TAU_GRID = 0.025 * 2.0 ** np.arange(8)
+#: seconds: the same for the hands' wobble
+WOBBLE_TAU_GRID = 0.0625 * 2.0 ** np.arange(6)
+
+
+@dataclasses.dataclass
+class _Terms:
+    """One window's linearised error map (module docstring), in the kept unknowns' order."""
+
+    A: np.ndarray           # (n_k, n_c) the carried prior's error -> the kept error
+    model: np.ndarray       # (n_k, n_k) the motion and drift priors' model covariance
+    Y: np.ndarray           # (S, n_k, 3) a sighting's world error (m) -> the kept error
+    yw: np.ndarray          # (S, n_k) its grasp's wobble (rad) -> the kept error
+    frame: np.ndarray       # (S,) the window's new frame of each sighting
+    track: np.ndarray       # (S,) its diode track (hand * 8 + rigid diode)
+    gid: np.ndarray         # (S,) its grasp
+    t: np.ndarray           # (B,) the window's new frames' times (s)
+
+
+def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray, YY: np.ndarray) -> np.ndarray:
+    """``[grid, n_k, n_k]``: ``sum_kl exp(-|t_k - t_l| / tau) Y_k Y_l^T`` over the frames ``k`` (times ``t`` ``[B]``)
+    of ``Y`` ``[n_k, B, L]`` (summed over ``L``), for each ``tau`` of ``taus`` ``[grid, 1]``: the lower triangle
+    ``F_k = sum_{l <= k} exp(-(t_k - t_l) / tau) Y_l`` (the batch sandwich's forward filter, as one product), then
+    ``Q + Q^T - YY`` with ``Q = sum_k Y_k F_k^T`` and ``YY = sum_k Y_k Y_k^T``."""
+    d = t[:, None] - t[None, :]
+    Lo = np.where(d >= 0, np.exp(-np.maximum(d, 0.0)[None] / taus[:, :, None]), 0.0)     # (grid, B, B)
+    F = np.matmul(Lo[:, None], Y[None])                                                  # (grid, n_k, B, L)
+    nk = Y.shape[0]
+    Q = F.reshape(taus.shape[0], nk, -1) @ Y.reshape(nk, -1).T
+    return Q + Q.transpose(0, 2, 1) - YY
+
+
+def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
+    """``(MJ [S, n_k, 3], w [S], blocks)``: ``M J_s^T`` of every sighting at the window's last linearisation (the
+    information ``H`` was built there) and the solve's IRLS weights."""
+    T, P, K, gate = win.lin
+    blk, w, _ = win._sightings(T, P, K, gate)
+    nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
+    Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]             # (S, n_k, 6)
+    MJ = Mx @ blk.pose_jacobian().transpose(0, 2, 1)
+    MJ += M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 0, 2)[win.sj] @ blk.point_jacobian().transpose(0, 2, 1)
+    if win.n_k and blk.jt is not None:
+        Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
+        dr = win.drift
+        mk = (1.0 - dr.alpha) * Mk[:, dr.ka] + dr.alpha * Mk[:, dr.kb]    # (n_k, S)
+        MJ += mk.T[:, :, None] * blk.jt[:, None, :]
+    return MJ, w, blk
+
+
+def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.ndarray, gids: np.ndarray,
+                 wobble_dir, sigma: float) -> _Terms:
+    """The window's error map (:class:`_Terms`): ``M``, the kept rows of ``H^-1`` (the gauge's rows and columns
+    0: it has no error), through the sightings' and the prior's Jacobians at the window's last linearisation.
+    ``tracks``, ``gids`` ``[S]``: each sighting's diode track and grasp; ``wobble_dir(blocks)``: ``j_s`` ``[S, 3]``
+    (object frame, m per rad) or None (no wobble)."""
+    E = np.zeros((H.shape[0], keep.size))
+    E[keep, np.arange(keep.size)] = 1.0
+    M = _spd_solve(H, E).T
+    f = win.fixed_dofs
+    M[:, f] = 0.0
+    M[np.isin(keep, f)] = 0.0
+    MJ, w, blk = _sighting_maps(win, M)
+    R = win.lin[0][win.si, :3, :3]
+    Y = (w / sigma)[:, None, None] * (MJ @ R.transpose(0, 2, 1))
+    j = wobble_dir(blk)
+    yw = (w / sigma)[:, None] * (MJ @ j[:, :, None])[:, :, 0] if j is not None else np.zeros(MJ.shape[:2])
+    Mk = M[:, keep]
+    Z = (np.sqrt(w)[:, None, None] * MJ).transpose(1, 0, 2).reshape(M.shape[0], -1)
+    model = 0.5 * (Mk + Mk.T) - Z @ Z.T
+    A = np.zeros((keep.size, 0))
+    if win.prior is not None:
+        _, J = win.prior_jacobian(*win.lin[:3])
+        Mp = M[:, win.prior_dofs]
+        A = Mp @ (J.T @ win.prior.H)
+        model -= A @ J @ Mp.T
+    return _Terms(A=A, model=model, Y=Y, yw=yw, frame=win.si - n_carry, track=tracks, gid=gids, t=win.t[n_carry:])
+
+
+def _interpolate(grid: np.ndarray, blocks: list[np.ndarray], tau: float, what: str, notes: list[str]) -> np.ndarray:
+    """The part at correlation time ``tau`` from its values on ``grid``: linear in ``log tau`` between the two
+    neighbours, each variance (the diagonal, by a congruence that keeps the matrix positive semi-definite) following
+    the power law through them. Outside the grid: the nearest end, with a note."""
+    if len(grid) == 1:
+        return blocks[0]
+    if not grid[0] <= tau <= grid[-1]:
+        end = float(np.clip(tau, grid[0], grid[-1]))
+        notes.append(f"{what} {tau:.3g} s is outside the correlation times live propagates ({grid[0]:g}-{grid[-1]:g} "
+                     f"s): its covariance is taken at {end:g} s")
+        tau = end
+    lg = np.log(grid)
+    i = int(np.clip(np.searchsorted(lg, np.log(tau)) - 1, 0, len(grid) - 2))
+    lam = (np.log(tau) - lg[i]) / (lg[i + 1] - lg[i])
+    a, b = blocks[i], blocks[i + 1]
+    out = (1.0 - lam) * a + lam * b
+    da, db, do = np.diag(a), np.diag(b), np.diag(out)
+    ok = (da > 0) & (db > 0) & (do > 0)
+    s = np.ones(len(do))
+    s[ok] = np.sqrt(da[ok] ** (1.0 - lam) * db[ok] ** lam / do[ok])
+    return out * np.outer(s, s)
+
+
+def _sym(C: np.ndarray) -> np.ndarray:
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+class ErrorPropagation:
+    """The true covariance of the live estimate under correlated errors, propagated window by window (module
+    docstring). :meth:`window` after each window's marginalisation; :meth:`final_covariance` at the end.
+
+    Parameters
+    ----------
+    gp : GraphParams
+        The live model's parameters: ``noise.errors`` (told, or None: measured at the end), ``noise.sigma``,
+        ``drift.enabled`` (then the wobble is the graph's own and not added).
+    """
+
+    def __init__(self, gp: GraphParams):
+        self.gp, self.told = gp, gp.noise.errors
+        told, none = self.told, np.zeros(0)
+        self.taus = TAU_GRID if told is None else (np.array([told.tau]) if told.slow > 0 else none)
+        self.wtaus = none if gp.drift.enabled else (
+            WOBBLE_TAU_GRID if told is None else (np.array([told.wobble_tau]) if told.wobble > 0 else none))
+        z = np.zeros((0, 0))
+        self.C_mot, self.C_white = z, z
+        self.C_slow = np.zeros((self.taus.size, 0, 0))
+        self.X = np.zeros((self.taus.size, 0, 3 * N_TRACKS))   # Cov[carried error, b_d(t_prev)] per grid time
+        self.C_wob = np.zeros((self.wtaus.size, 0, 0))
+        self.V: dict[int, np.ndarray] = {}                      # grasp -> Cov[carried error, w_g(t_prev)] per grid time
+        self.t0: dict[int, float] = {}
+        self.t_prev = float("nan")
+        self.handovers: list[tuple[np.ndarray, np.ndarray]] = []   # (frames, grasps) held by both hands
+        self.seconds = 0.0
+
+    # -- one window ----------------------------------------------------------------------------------------
+    def window(self, live, wi, win, H: np.ndarray, keep: np.ndarray) -> None:
+        """Propagate through one window's solve (``win``, its information ``H`` at the solution) and its
+        marginalisation onto ``keep`` (the next prior's dofs, in their order)."""
+        t0 = time.perf_counter()
+        two = np.bincount(wi.pl)[wi.pl] == 2
+        if two.any():
+            self.handovers.append((wi.F[wi.pl[two]], wi.pg[two]))
+        keys = np.asarray(wi.wkeys, np.int64)[win.sj]
+        gids, slots = keys // N_RIGID, keys % N_RIGID
+        hands = np.array([g.hand for g in live._grasps], np.int64)
+        for g in np.unique(gids).tolist():
+            self.t0.setdefault(g, live._grasps[g].t_start)
+        tm = window_terms(win, H, keep, wi.n_carry, hands[gids] * N_RIGID + slots, gids,
+                          self._wobble_dir(live, win, wi.wkeys, gids), self.gp.noise.sigma)
+        t_prev = self.t_prev if np.isfinite(self.t_prev) else float(tm.t[0])
+        A = tm.A
+        Ym = tm.Y.transpose(1, 0, 2).reshape(A.shape[0], -1)
+        YY = Ym @ Ym.T
+        self.C_mot = _sym(A @ self.C_mot @ A.T + tm.model)
+        self.C_white = _sym(A @ self.C_white @ A.T + YY)
+        if self.taus.size:
+            self._slow(tm, t_prev, YY)
+        if self.wtaus.size:
+            self._wobble(tm, t_prev)
+        ended = [g for g in self.t0 if live._grasps[g].end is not None]
+        for g in ended:
+            del self.t0[g]
+            self.V.pop(g, None)
+        self.t_prev = float(tm.t[-1])
+        self.seconds += time.perf_counter() - t0
+
+    def _slow(self, tm: _Terms, t_prev: float, YY: np.ndarray) -> None:
+        """The diodes' slow parts, all grid times at once: each track's Toeplitz sum in the window and its
+        correlation with the carried error (``X`` ``[grid, n_c, 3 * tracks]``, track-major)."""
+        A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.taus[:, None]
+        utr, ti = np.unique(tm.track, return_inverse=True)
+        Y4 = np.zeros((nk, tm.t.size, utr.size, 3))
+        Y4[:, tm.frame, ti] = tm.Y.transpose(1, 0, 2)
+        Yt = Y4.reshape(nk, tm.t.size, -1)                            # (n_k, B, 3 * tracks seen)
+        cols = (3 * utr[:, None] + np.arange(3)).ravel()
+        a = np.exp(-(tm.t - t_prev) / taus)                            # b(t_k) = a_k b(t_prev) + innovation
+        cross = A @ (self.X[:, :, cols] @ np.tensordot(a, Yt, axes=([1], [1])).transpose(0, 2, 1))
+        self.C_slow = _sym(A @ self.C_slow @ A.T + cross + cross.transpose(0, 2, 1) + _toeplitz(Yt, tm.t, taus, YY))
+        X = (A @ self.X) * np.exp(-(t_end - t_prev) / taus)[:, :, None]
+        X[:, :, cols] += np.tensordot(np.exp(-(t_end - tm.t) / taus), Yt, axes=([1], [1]))
+        self.X = X
+
+    def _wobble(self, tm: _Terms, t_prev: float) -> None:
+        """The hands' wobble, all grid times at once: each grasp's Ornstein-Uhlenbeck rotation from 0 at its first
+        frame (``V[g]`` ``[grid, n_c]``: its covariance with the carried error)."""
+        A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.wtaus[:, None]
+        C = A @ self.C_wob @ A.T
+        V = {g: (v @ A.T) * np.exp(-(t_end - t_prev) / taus) for g, v in self.V.items()}
+        for g in np.unique(tm.gid).tolist():
+            t0 = self.t0[g]
+            tr = max(t_prev, t0)
+            y = np.zeros((tm.t.size, nk))
+            sel = tm.gid == g
+            np.add.at(y, tm.frame[sel], tm.yw[sel])
+            start = np.exp(-(tm.t - tr) / taus) @ y                    # (grid, n_k)
+            own = _toeplitz(y.T[:, :, None], tm.t, taus, y.T @ y)
+            own += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
+            if g in self.V:
+                cr = (self.V[g] @ A.T)[:, :, None] * start[:, None, :]
+                own += cr + cr.transpose(0, 2, 1)
+            C += own
+            var = -np.expm1(-2.0 * np.maximum(tm.t - t0, 0.0) / taus)
+            V[g] = V.get(g, np.zeros((taus.size, nk))) + (np.exp(-(t_end - tm.t) / taus) * var) @ y
+        self.C_wob, self.V = _sym(C), V
+
+    def _wobble_dir(self, live, win, wkeys, gids: np.ndarray):
+        """``blocks -> j_s`` ``[S, 3]``: the diode's displacement per radian of its grasp's wobble about the pivot
+        axis (``_common.pivots`` of the grasp's current diode estimates and contacts), or None without wobble."""
+        if not self.wtaus.size:
+            return lambda blk: None
+        P = win.lin[1]
+        keys = np.asarray(wkeys, np.int64)
+        C, U = np.zeros((gids.size, 3)), np.zeros((gids.size, 3))
+        for g in np.unique(gids).tolist():
+            sh = np.full((N_RIGID, 3), np.nan)
+            mine = keys // N_RIGID == g
+            sh[keys[mine] % N_RIGID] = P[mine]
+            gr = live._grasps[g]
+            mask = gr.contact_counts * 2 > max(gr.frames, 1)
+            c, u = pivots(SimpleNamespace(grasps=[SimpleNamespace(finger_mask=mask)]), [sh])  # type: ignore[arg-type]
+            C[gids == g], U[gids == g] = c[0], u[0]
+        return lambda blk: np.cross(U, blk.q - C)
+
+    # -- the end ---------------------------------------------------------------------------------------------
+    def final_covariance(self, live) -> tuple[np.ndarray, dict]:
+        """``(cov [6, 6], record)``: the final pose's covariance under the told or measured error model, and what
+        the model's ``meta["error_model"]`` records of it (the batch's keys, and ``propagation_seconds``)."""
+        t0 = time.perf_counter()
+        notes: list[str] = []
+        if self.told is not None:
+            em, source = self.told, "told"
+        else:
+            (em, notes), source = self.measure(live), "measured"
+        n_pose = live._prior.T0.shape[0]
+        sl = slice(6 * (n_pose - 1), 6 * n_pose)
+        cov = self.C_mot[sl, sl] + em.white ** 2 * self.C_white[sl, sl]
+        if em.slow > 0 and self.taus.size:
+            cov = cov + em.slow ** 2 * _interpolate(self.taus, [C[sl, sl] for C in self.C_slow], em.tau,
+                                                    "the diodes' correlation time", notes)
+        wob = bool(em.wobble > 0 and self.wtaus.size)
+        if wob:
+            cov = cov + em.wobble ** 2 * _interpolate(self.wtaus, [C[sl, sl] for C in self.C_wob], em.wobble_tau,
+                                                      "the wobble's time constant", notes)
+        record = {"source": source, "white_m": em.white, "slow_m": em.slow, "tau_s": em.tau,
+                  "wobble_rad": em.wobble, "wobble_tau_s": em.wobble_tau, "wobble_in_covariance": wob,
+                  "notes": list(notes), "propagation_seconds": self.seconds,
+                  "finish_seconds": time.perf_counter() - t0}
+        return _sym(cov), record
+
+    def measure(self, live) -> tuple[ErrorModel, list[str]]:
+        """The error model of the frames received, by the batch's :func:`~._graph_errors.estimate_error_model`:
+        the diodes' error from the back-of-hand triads (else the grasps' rigid diodes), the wobble from the
+        handovers' relative rotations between the two hands' fits at the live diode estimates."""
+        D = np.array(live._d, dtype=float).reshape(-1, 2, 9, 3)
+        t = np.asarray(live._t, dtype=float)
+        rec = SimpleNamespace(t=t, diodes=D, visible=np.isfinite(D[..., 0]))
+        timeline = SimpleNamespace(grasps=[g for g in live._grasps if g.end is not None and g.frames])
+        hands = np.array([g.hand for g in live._grasps], np.int64)
+        fr = np.concatenate([h[0] for h in self.handovers]) if self.handovers else np.zeros(0, np.int64)
+        gid = np.concatenate([h[1] for h in self.handovers]) if self.handovers else np.zeros(0, np.int64)
+        Z = D[fr, hands[gid] if gid.size else gid, :N_RIGID]
+        pair, slot = np.nonzero(np.isfinite(Z[..., 0]))
+        keys = gid[pair] * N_RIGID + slot
+        ok = np.array([k in live._dval for k in keys.tolist()], bool)
+        pair, slot, keys = pair[ok], slot[ok], keys[ok]
+        uk, var = np.unique(keys, return_inverse=True)
+        prob = SimpleNamespace(n_hand_grasps=len(live._grasps), grasp_hand=hands, fg_i=fr, fg_g=gid, s_fg=pair,
+                               s_slot=slot, s_var=var, s_z=Z[pair, slot], t=t)
+        st = SimpleNamespace(P=np.array([live._dval[k] for k in uk.tolist()], float).reshape(-1, 3))
+        return estimate_error_model(rec, timeline, prob, st, None, None, self.gp.noise.sigma)
