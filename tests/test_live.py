@@ -575,7 +575,7 @@ def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_no
     rec, tl = sim20
     assert len(tl.grasps) >= 4
     for gp, tol in ((GraphParams(), 0.3), (GraphParams(drift=DriftParams(enabled=True)), 1.5)):
-        m = estimate_live(rec, params=LiveParams(graph=gp), timeline=tl)
+        m = estimate_live(rec, params=LiveParams(graph=gp.with_(covariance="white")), timeline=tl)  # as the batch's
         batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp.with_(covariance="white"))
         sd = np.sqrt(np.diag(batch.final_covariance))
         xi = _tangent(batch.world_T_object[-1], m.world_T_object[-1])
