@@ -45,6 +45,9 @@ def register(sub) -> None:
                    help="seconds of stream per window solve (default 0.1; longer: less overhead, more latency)")
     p.add_argument("--drift", action="store_true",
                    help="model the hand's drift inside a grasp (drift knots, as the batch graph with its drift on)")
+    p.add_argument("--covariance", choices=("correlated", "white"), default="correlated",
+                   help="the final pose's covariance: under the errors measured from the stream (time-correlated "
+                   "diode errors, the hands' wobble; default, as the batch graph) or the white model's (cheaper)")
     p.add_argument("--fsr-on", type=positive_float, help="FSR contact threshold (default 0.3)")
     p.add_argument("--fsr-off", type=non_negative_float, help="FSR release threshold (default 0.15)")
     p.add_argument("--fsr-from", metavar="REC",
@@ -86,10 +89,9 @@ def run(args) -> int:
         over["fsr_on"] = args.fsr_on
     if args.fsr_off is not None:
         over["fsr_off"] = args.fsr_off
-    if args.drift:
-        from ..estimate.graph import GraphParams
+    from ..estimate.graph import GraphParams
 
-        over["graph"] = GraphParams().with_(drift=True)
+    over["graph"] = GraphParams().with_(drift=bool(args.drift), covariance=args.covariance)
     params = dataclasses.replace(LiveParams(), **over)
     if args.fsr_from:
         from ..readers import read_recording
@@ -230,6 +232,13 @@ def _print_summary(args, live, model, report: dict) -> None:
           f"real time; behind the stream by {report['lag_seconds_median'] * 1e3:.0f} ms (median), "
           f"{report['lag_seconds_max'] * 1e3:.0f} ms (max), trend {report['lag_slope_s_per_s'] * 1e3:+.2f} ms/s"
           + (f"; model {args.out}" if args.out else ""), file=sys.stderr)
+    em = (model.meta or {}).get("error_model")
+    if em:
+        print(f"live: errors ({em['source']}): diodes white {1e3 * em['white_m']:.3f} mm, slow {1e3 * em['slow_m']:.3f} "
+              f"mm (tau {em['tau_s']:.2f} s), hand wobble {1e3 * em['wobble_rad']:.1f} mrad (tau "
+              f"{em['wobble_tau_s']:.2f} s), in the final pose's covariance", file=sys.stderr)
+        for n in em.get("notes") or ():
+            print(f"live: errors: {n}", file=sys.stderr)
     for p in st.problems:
         print(f"live: note: {p}", file=sys.stderr)
 

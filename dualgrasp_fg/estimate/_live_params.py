@@ -22,7 +22,9 @@ class LiveParams:
 
     - ``graph``: the model's parameters, shared with the batch graph solve (``sigma``, ``robust_k``,
       ``outlier_gate``, ``accel_psd``, ``drift`` and its prior, ``centre``, ``min_sightings``, the contact
-      covariance settings); the default is the batch's default model (module docstring).
+      covariance settings; ``noise.covariance``, ``"correlated"`` by default as the batch's, and ``noise.errors``:
+      the final pose's covariance under the errors measured from the stream, or told — :mod:`._live_errors`);
+      the default is the batch's default model (:mod:`.live`).
     - ``batch_seconds``: stream seconds per window solve (latency vs. Python overhead per frame).
     - ``first_estimate_jacobians``: the lever arms of the sighting Jacobians of a diode that is already in the
       prior are taken at its estimate when it entered the prior (first-estimate Jacobians), so that new frames

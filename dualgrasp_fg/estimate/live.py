@@ -54,6 +54,17 @@ grasps (a filter beyond the window), and marginalised factors keep their lineari
 covariance (the inverse of the prior's information, relative to the gauge) are those of the full problem up to
 those linearisations.
 
+**The final pose's covariance** follows the batch's ``NoiseParams.covariance`` (``LiveParams.graph.noise``), with
+the same default. ``"correlated"`` (default): under the errors as they are — each diode's slowly varying error
+(first-order Gauss-Markov), the hands' wobble about their grasps — the covariance the batch's sandwich gives, built
+as the stream goes (:mod:`._live_errors`): beside each window's information, the true covariance of the carried
+unknowns' error and its correlation with the error processes that reach into the next window are propagated
+through the window's solve and marginalisation (a Schmidt / consider propagation), per unit variance and for a grid
+of correlation times; :meth:`LiveReconstructor.finish` measures the error model from the frames received with the
+batch's own function (or takes ``NoiseParams.errors`` as told) and sums the parts (``meta["error_model"]`` as the
+batch's, with the white one in ``white_final_covariance``). ``"white"``: the inverse of the prior's information,
+the graph's own white-noise model (as before; over-confident wherever the errors are correlated in time).
+
 **Poses in the model**: each frame's pose is its estimate in the window that solved it (its own batch; the
 last two frames of a batch are re-estimated by the next batch), not re-smoothed afterwards. Only the final
 frame has a covariance.
