@@ -41,6 +41,16 @@ def test_a_white_error_of_sigma_gives_the_white_models_covariance_exactly(white_
     assert np.all(np.diag(R) > 1.5 * np.diag(P))
 
 
+def test_with_drift_knots_a_white_error_of_sigma_gives_the_white_models_covariance_exactly(white_demo):
+    """The same identity with the hand's drift knots in the window (their columns of the sighting Jacobians)."""
+    gp = GraphParams().with_(robust_k=None, outlier_gate=None, drift=True)
+    white = estimate_live(white_demo, params=LiveParams(graph=gp.with_(covariance="white")))
+    told = estimate_live(white_demo, params=LiveParams(graph=gp.with_(errors=ErrorModel(white=gp.noise.sigma))))
+    assert white.solver.extra["n_drift_knots"] > 0
+    P = white.final_covariance
+    assert np.max(np.abs(told.final_covariance - P)) < 1e-9 * np.max(np.abs(P))
+
+
 def test_measured_on_white_errors_the_covariance_stays_the_white_one(white_demo):
     """Nothing told, on a recording whose errors are white: live measures them (the batch's functions, on the
     frames it received) and its covariance stays within a few percent of the white model's."""
