@@ -76,17 +76,27 @@ class _Terms:
     t: np.ndarray           # (B,) the window's new frames' times (s)
 
 
-def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray, YY: np.ndarray) -> np.ndarray:
+def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     """``[grid, n_k, n_k]``: ``sum_kl exp(-|t_k - t_l| / tau) Y_k Y_l^T`` over the frames ``k`` (times ``t`` ``[B]``)
-    of ``Y`` ``[n_k, B, L]`` (summed over ``L``), for each ``tau`` of ``taus`` ``[grid, 1]``: the lower triangle
-    ``F_k = sum_{l <= k} exp(-(t_k - t_l) / tau) Y_l`` (the batch sandwich's forward filter, as one product), then
-    ``Q + Q^T - YY`` with ``Q = sum_k Y_k F_k^T`` and ``YY = sum_k Y_k Y_k^T``."""
-    d = t[:, None] - t[None, :]
-    Lo = np.where(d >= 0, np.exp(-np.maximum(d, 0.0)[None] / taus[:, :, None]), 0.0)     # (grid, B, B)
-    F = np.matmul(Lo[:, None], Y[None])                                                  # (grid, n_k, B, L)
-    nk = Y.shape[0]
-    Q = F.reshape(taus.shape[0], nk, -1) @ Y.reshape(nk, -1).T
-    return Q + Q.transpose(0, 2, 1) - YY
+    of ``Y`` ``[n_k, B, L]`` (summed over ``L``), for each ``tau`` of ``taus`` ``[grid, 1]``.
+
+    The correlation matrix is ``U U^T`` with ``U`` the first-order Gauss-Markov recursion's own factor,
+    ``U_kl = exp(-(t_k - t_l) / tau) c_l`` (``l <= k``; ``c_0 = 1``, ``c_l = sqrt(1 - exp(-2 (t_l - t_{l-1}) / tau))``),
+    so the sum is ``W W^T`` with ``W_j = c_j S_j``, ``S_j = Y_j + exp(-(t_{j+1} - t_j) / tau) S_{j+1}`` (a backward
+    pass along the frames, then one symmetric product per ``tau``)."""
+    nk, B = Y.shape[:2]
+    G = taus.shape[0]
+    dt = (np.diff(t)[None] / taus).T                                                    # (B - 1, grid)
+    a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt))[:, :, None]
+    Yf = np.ascontiguousarray(np.swapaxes(Y, 0, 1)).reshape(B, 1, -1)                 # frames first
+    W = np.empty((B, G, Yf.shape[2]))
+    W[B - 1] = Yf[B - 1]
+    for j in range(B - 2, -1, -1):
+        np.multiply(a[j], W[j + 1], out=W[j])
+        W[j] += Yf[j]
+    W[1:] *= c
+    W = np.ascontiguousarray(W.reshape(B, G, nk, -1).transpose(1, 2, 0, 3)).reshape(G, nk, -1)
+    return np.stack([w @ w.T for w in W])
 
 
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
@@ -96,8 +106,11 @@ def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
     blk, w, _ = win._sightings(T, P, K, gate)
     nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
     Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]             # (S, n_k, 6)
-    MJ = Mx @ blk.pose_jacobian().transpose(0, 2, 1)
-    MJ += M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 0, 2)[win.sj] @ blk.point_jacobian().transpose(0, 2, 1)
+    Mp = M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 0, 2)[win.sj]           # (S, n_k, 3)
+    if blk.rotation is None:   # rigid: J = [-[lever]x, I] / sigma and I / sigma, so M J^T row by row r x lever
+        MJ = (np.cross(Mx[:, :, :3], blk.lever[:, None, :]) + Mx[:, :, 3:] + Mp) / blk.sigma
+    else:
+        MJ = Mx @ blk.pose_jacobian().transpose(0, 2, 1) + Mp @ blk.point_jacobian().transpose(0, 2, 1)
     if win.n_k and blk.jt is not None:
         Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
         dr = win.drift
@@ -212,7 +225,7 @@ class ErrorPropagation:
         self.C_mot = _sym(A @ self.C_mot @ A.T + tm.model)
         self.C_white = _sym(A @ self.C_white @ A.T + YY)
         if self.taus.size:
-            self._slow(tm, t_prev, YY)
+            self._slow(tm, t_prev)
         if self.wtaus.size:
             self._wobble(tm, t_prev)
         ended = [g for g in self.t0 if live._grasps[g].end is not None]
@@ -222,7 +235,7 @@ class ErrorPropagation:
         self.t_prev = float(tm.t[-1])
         self.seconds += time.perf_counter() - t0
 
-    def _slow(self, tm: _Terms, t_prev: float, YY: np.ndarray) -> None:
+    def _slow(self, tm: _Terms, t_prev: float) -> None:
         """The diodes' slow parts, all grid times at once: each track's Toeplitz sum in the window and its
         correlation with the carried error (``X`` ``[grid, n_c, 3 * tracks]``, track-major)."""
         A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.taus[:, None]
@@ -233,7 +246,7 @@ class ErrorPropagation:
         cols = (3 * utr[:, None] + np.arange(3)).ravel()
         a = np.exp(-(tm.t - t_prev) / taus)                            # b(t_k) = a_k b(t_prev) + innovation
         cross = A @ (self.X[:, :, cols] @ np.tensordot(a, Yt, axes=([1], [1])).transpose(0, 2, 1))
-        self.C_slow = _sym(A @ self.C_slow @ A.T + cross + cross.transpose(0, 2, 1) + _toeplitz(Yt, tm.t, taus, YY))
+        self.C_slow = _sym(A @ self.C_slow @ A.T + cross + cross.transpose(0, 2, 1) + _toeplitz(Yt, tm.t, taus))
         X = (A @ self.X) * np.exp(-(t_end - t_prev) / taus)[:, :, None]
         X[:, :, cols] += np.tensordot(np.exp(-(t_end - tm.t) / taus), Yt, axes=([1], [1]))
         self.X = X
@@ -251,7 +264,7 @@ class ErrorPropagation:
             sel = tm.gid == g
             np.add.at(y, tm.frame[sel], tm.yw[sel])
             start = np.exp(-(tm.t - tr) / taus) @ y                    # (grid, n_k)
-            own = _toeplitz(y.T[:, :, None], tm.t, taus, y.T @ y)
+            own = _toeplitz(y.T[:, :, None], tm.t, taus)
             own += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
             if g in self.V:
                 cr = (self.V[g] @ A.T)[:, :, None] * start[:, None, :]
