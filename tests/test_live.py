@@ -383,8 +383,11 @@ def demo():
 
 @pytest.fixture(scope="module")
 def live_model(demo):
+    from dualgrasp_fg.estimate.graph import GraphParams
+
     rec, _ = demo
-    live = LiveReconstructor(rate=rec.rate)
+    # the white model's covariance, as the batch solves these tests compare with (test_live_errors: the correlated)
+    live = LiveReconstructor(rate=rec.rate, params=LiveParams(graph=GraphParams().with_(covariance="white")))
     for s in range(0, rec.n_frames, 48):
         live.push(rec.t[s:s + 48], rec.diodes[s:s + 48], rec.fsr[s:s + 48])
     return live.finish(), live.stats
