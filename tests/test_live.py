@@ -383,8 +383,11 @@ def demo():
 
 @pytest.fixture(scope="module")
 def live_model(demo):
+    from dualgrasp_fg.estimate.graph import GraphParams
+
     rec, _ = demo
-    live = LiveReconstructor(rate=rec.rate)
+    # the white model's covariance, as the batch solves these tests compare with (test_live_errors: the correlated)
+    live = LiveReconstructor(rate=rec.rate, params=LiveParams(graph=GraphParams().with_(covariance="white")))
     for s in range(0, rec.n_frames, 48):
         live.push(rec.t[s:s + 48], rec.diodes[s:s + 48], rec.fsr[s:s + 48])
     return live.finish(), live.stats
@@ -575,7 +578,7 @@ def test_live_matches_the_default_batch_on_a_simulated_recording_with_default_no
     rec, tl = sim20
     assert len(tl.grasps) >= 4
     for gp, tol in ((GraphParams(), 0.3), (GraphParams(drift=DriftParams(enabled=True)), 1.5)):
-        m = estimate_live(rec, params=LiveParams(graph=gp), timeline=tl)
+        m = estimate_live(rec, params=LiveParams(graph=gp.with_(covariance="white")), timeline=tl)  # as the batch's
         batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp.with_(covariance="white"))
         sd = np.sqrt(np.diag(batch.final_covariance))
         xi = _tangent(batch.world_T_object[-1], m.world_T_object[-1])
