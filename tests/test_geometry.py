@@ -380,7 +380,10 @@ def test_property_lie_maps_are_gtsams_near_zero_pi_and_uniform(seed, where):
     xi = np.r_[w, rng.standard_normal(3)]
     T = gtsam.Pose3.Expmap(xi)
     np.testing.assert_allclose(geo.se3_exp(xi), T.matrix(), atol=1e-12)
-    np.testing.assert_allclose(geo.se3_log(T.matrix()), gtsam.Pose3.Logmap(T), atol=1e-8)
+    # the log undoes the exp exactly (|w| < pi: one tangent); gtsam's Pose3.Logmap itself loses digits of the
+    # translation within ~1e-3 rad of pi (4e-8 at seed 373, where its exp no longer gives T back to 2e-8)
+    np.testing.assert_allclose(geo.se3_log(T.matrix()), xi, atol=1e-9)
+    np.testing.assert_allclose(geo.se3_log(T.matrix()), gtsam.Pose3.Logmap(T), atol=1e-8 if where != "pi" else 1e-6)
     assert geo.pose_log is geo.se3_log and geo.pose_exp is geo.se3_exp
     U = gtsam.Pose3(random_pose(rng))
     np.testing.assert_allclose(geo.pose_between(U.matrix(), T.matrix()), U.between(T).matrix(), atol=1e-12)
