@@ -23,7 +23,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.linalg.blas import dsyrk
 
 from ..errors import EstimationError
 
@@ -406,24 +405,45 @@ def _reduced_direct(prob: Problem, lin: Linear, plan: Plan) -> tuple[_Coo, np.nd
     return coo, g_red
 
 
+def _forward_gram(fac: PieceFactor, R: np.ndarray, n: np.ndarray):
+    """``Y = L^-1 R`` for ``R`` ``[P, m, 6, k]`` reduced on the fly: ``(Y^T Y [P, k, k], Y at positions n-2, n-1
+    [P, 2, 6, k])``, without keeping ``Y`` (what the Schur complement needs of it).
+
+    The Gram matrix is summed one frame position at a time (``[P, k, 6] @ [P, 6, k]``): small products that BLAS
+    runs on the calling thread, where one large ``Y^T Y`` per piece (``dsyrk``) wakes BLAS's own threads, which
+    then compete with the solve's worker threads for the cores (ten times slower on a loaded two-core machine).
+    Padding positions of shorter pieces have ``Y = 0`` and add nothing.
+    """
+    P, m, _, k = R.shape
+    G = np.zeros((P, k, k))
+    at = np.zeros((P, 2, 6, k))
+    j_lo = np.maximum(n - 2, 0)
+    y1 = y2 = None   # Y[:, j-1], Y[:, j-2]
+    for j in range(m):
+        r = R[:, j]
+        if j >= 1:
+            r = r - fac.L1[:, j] @ y1
+        if j >= 2:
+            r = r - fac.L2[:, j] @ y2
+        y = fac.Li[:, j] @ r
+        G += _T(y) @ y
+        for slot, jj in ((0, j_lo), (1, n - 1)):
+            hit = np.flatnonzero(jj == j)
+            if hit.size:
+                at[hit, slot] = y[hit]
+        y2, y1 = y1, y
+    return G, at
+
+
 def _eliminate(prob: Problem, lin: Linear, bt: PieceBatch):
     """Factor one batch of pieces and its Schur-complement contributions (independent of the others):
     the factor, ``Y^T Y`` ``[P, nc + 1, nc + 1]`` of the dense columns and gradient, and the right separators'
     products ``[P, 12, nc + 1]``, ``[P, 12, 12]``."""
     fac = _factor_batch(prob, lin, bt)
     Rd, Rr = _coupling(lin, bt)
-    Y = _forward(fac, Rd)
+    SS, Yd_at = _forward_gram(fac, Rd, bt.n)
+    del Rd
     Yright = _forward_right(fac, bt, Rr)
-    P, m = bt.fr.shape
-    nc = bt.nc
-    Yf = Y.reshape(P, 6 * m, nc + 1)
-    SS = np.empty((P, nc + 1, nc + 1))
-    for q in range(P):
-        U = dsyrk(1.0, Yf[q].T)                             # Y^T Y (upper triangle), no copy of Y
-        SS[q] = U + np.triu(U, 1).T
-    qs = np.arange(P)
-    pos = np.stack([np.maximum(bt.n - 2, 0), bt.n - 1], axis=1)   # [P, 2]
-    Yd_at = Y[qs[:, None], pos]                             # [P, 2, 6, nc + 1]
     Xrd = np.einsum("pjki,pjkl->pil", Yright, Yd_at)        # [P, 12, nc + 1]
     Xrr = np.einsum("pjki,pjkl->pil", Yright, Yright)       # [P, 12, 12]
     return fac, SS, Xrd, Xrr
