@@ -91,19 +91,22 @@ def _back_roles(rec):
     return [(h, roles) for h in range(2) if all(np.asarray(rec.visible)[:, h, r].any() for r in roles)]
 
 
-def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None):
-    """Object poses ``[n, 4, 4]`` from grasp ``g``'s sightings alone at local ``frames`` (rigid fits of its
+def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None, sel=None):
+    """Object poses ``[n, 4, 4]`` from grasp ``g``'s sightings alone at local ``frames`` (sorted; rigid fits of its
     diodes' world sightings to their solved object-frame positions), and ``tr((sum [q]x^T [q]x)^-1)`` per frame
-    (the fit's rotation variance per unit diode variance)."""
+    (the fit's rotation variance per unit diode variance). ``sel``: grasp ``g``'s sightings, if known (cheaper
+    than looking for them among all)."""
     n = frames.size
     src = np.full((n, core.N_SLOTS, 3), np.nan)
     dst = np.full((n, core.N_SLOTS, 3), np.nan)
-    pos = {int(f): i for i, f in enumerate(frames)}
-    sel = np.flatnonzero((prob.fg_g[prob.s_fg] == g) & (True if rejected is None else ~rejected))
+    if sel is None:
+        sel = np.flatnonzero(prob.fg_g[prob.s_fg] == g)
+    if rejected is not None:
+        sel = sel[~rejected[sel]]
     fr = prob.fg_i[prob.s_fg[sel]]
-    keep = np.isin(fr, frames)
-    sel, fr = sel[keep], fr[keep]
-    rows = np.array([pos[int(f)] for f in fr], dtype=np.int64)
+    rows = np.searchsorted(frames, fr)
+    keep = (rows < n) & (frames[np.minimum(rows, n - 1)] == fr) if n else np.zeros(fr.size, bool)
+    sel, rows = sel[keep], rows[keep]
     src[rows, prob.s_slot[sel]] = st.P[prob.s_var[sel]]
     dst[rows, prob.s_slot[sel]] = prob.s_z[sel]
     T, status = rigid_fit_batch(src, dst)
@@ -137,21 +140,29 @@ def _robust_centred(series: list[np.ndarray], n_mads: float = 5.0) -> np.ndarray
 def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frames: int = 8):
     """``(amplitude [rad], tau [s], notes)`` of the hands' wobble from the handovers (module docstring)."""
     windows = []
-    for ga in range(prob.n_hand_grasps):
-        for gb in range(ga + 1, prob.n_hand_grasps):
-            if prob.grasp_hand[ga] == prob.grasp_hand[gb]:
+    G = prob.n_hand_grasps
+    # each grasp's frames and sightings, found once (a pair of grasps overlaps only where their ranges do)
+    fg_order = np.argsort(prob.fg_g, kind="stable")     # pairs are sorted by frame: so is each grasp's run
+    fg_cuts = np.searchsorted(prob.fg_g[fg_order], np.arange(G + 1))
+    frames_of = [prob.fg_i[fg_order[fg_cuts[g]:fg_cuts[g + 1]]] for g in range(G)]
+    s_g = prob.fg_g[prob.s_fg]
+    order = np.argsort(s_g, kind="stable")
+    cuts = np.searchsorted(s_g[order], np.arange(G + 1))
+    sights = [order[cuts[g]:cuts[g + 1]] for g in range(G)]
+    rng = np.asarray(prob.grasp_range)
+    for ga in range(G):
+        for gb in range(ga + 1, G):
+            if prob.grasp_hand[ga] == prob.grasp_hand[gb] or rng[gb, 0] >= rng[ga, 1] or rng[ga, 0] >= rng[gb, 1]:
                 continue
-            fa = np.unique(prob.fg_i[prob.fg_g == ga])
-            fb = np.unique(prob.fg_i[prob.fg_g == gb])
-            both = np.intersect1d(fa, fb)
+            both = np.intersect1d(frames_of[ga], frames_of[gb])
             if both.size >= min_frames:
                 windows.append((ga, gb, both))
     if not windows:
         return math.nan, math.nan, [f"no handover of at least {min_frames} frames: the wobble cannot be measured"]
     series, lengths, diode_var = [], [], []
     for ga, gb, both in windows:
-        Ta, oka, tra = _hand_fits(prob, st, ga, both, rejected)
-        Tb, okb, trb = _hand_fits(prob, st, gb, both, rejected)
+        Ta, oka, tra = _hand_fits(prob, st, ga, both, rejected, sights[ga])
+        Tb, okb, trb = _hand_fits(prob, st, gb, both, rejected, sights[gb])
         rel = np.linalg.inv(Ta) @ Tb
         w = so3_log(rel[:, :3, :3])
         ok = oka & okb

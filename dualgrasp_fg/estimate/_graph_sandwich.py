@@ -80,6 +80,14 @@ def _toeplitz_sum(X: np.ndarray, phi: float) -> np.ndarray:
     return A + A.T - Xm @ Xm.T
 
 
+def _groups(labels: np.ndarray, n: int):
+    """``(label, indices)`` of each label ``0 .. n-1`` that occurs, indices ascending (one sort, not one scan
+    of all sightings per label)."""
+    order = np.argsort(labels, kind="stable")
+    cuts = np.searchsorted(labels[order], np.arange(n + 1))
+    return [(k, order[cuts[k]:cuts[k + 1]]) for k in range(n) if cuts[k + 1] > cuts[k]]
+
+
 def _rows(X: np.ndarray) -> np.ndarray:
     """``[6, rest]``: the 6-row axis of ``X`` ``[..., 6, a]`` first, everything else flattened (sums by BLAS)."""
     return np.moveaxis(X, -2, 0).reshape(X.shape[-2], -1)
@@ -103,19 +111,21 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
     if model.slow > 0:
         # a track per diode of each hand and per object marker (grasp_hand 2 + set), whose errors are the same
         # capture system's
+        # (one track at a time: the sum has no cross-track terms, and one [N, 6, 3] array at a time is small)
         track = prob.grasp_hand[prob.fg_g[prob.s_fg]] * core.N_SLOTS + prob.s_slot
-        Xt = np.zeros((N, (2 + prob.n_marker_sets) * core.N_SLOTS, 6, 3))
-        Xt[fr, track] = X
-        cov += model.slow**2 * _toeplitz_sum(Xt, float(np.exp(-dt / model.tau)))
+        phi_b = float(np.exp(-dt / model.tau))
+        for _k, idx in _groups(track, (2 + prob.n_marker_sets) * core.N_SLOTS):
+            Xt = np.zeros((N, 6, 3))
+            Xt[fr[idx]] = X[idx]
+            cov += model.slow**2 * _toeplitz_sum(Xt, phi_b)
     if model.wobble > 0 and not prob.drift:
         g = prob.fg_g[prob.s_fg]
         j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
         v = w[:, None] * np.einsum("sai,sa->si", u, j)            # [S, 6]
         phi = float(np.exp(-dt / model.wobble_tau))
-        for gi in range(prob.n_hand_grasps):           # the object markers' sets have no hand to wobble
+        for gi, m in _groups(g, prob.n_hand_grasps):   # the object markers' sets have no hand to wobble
             a, b = (int(x) for x in prob.grasp_range[gi])
             V = np.zeros((b - a, 6))
-            m = g == gi
             np.add.at(V, fr[m] - a, v[m])
             V = V[:, :, None]
             start = np.sum(phi ** np.arange(b - a)[:, None] * V[:, :, 0], axis=0)  # the OU starts at 0

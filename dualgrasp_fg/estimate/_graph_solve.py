@@ -25,6 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import EstimationError
+from ._graph_band import band_factor, band_marginals
 
 if TYPE_CHECKING:
     from ._graph_core import Linear, Problem
@@ -317,6 +318,8 @@ class Factorization:
     n_red: int
     plan: Plan
     factors: list              # per batch: PieceFactor
+    S: Any = None              # the reduced system (CSC) ``lu`` factors, for the band marginals
+    band: Any = None           # its :class:`._graph_band.BandFactor` (computed on first use; False: none)
 
 
 class _Coo:
@@ -356,7 +359,8 @@ def solve_step(prob: Problem, lin: Linear, keep: bool = False):
         factors.append(fac)
         _add_schur(coo, g_red, bt, SS, Xrd, Xrr)
     del results
-    d_red, lu = _solve_reduced(coo.matrix(plan.n_red), g_red)
+    S = coo.matrix(plan.n_red)
+    d_red, lu = _solve_reduced(S, g_red)
     dxi = np.zeros((prob.N, 6))
     dxi[plan.sep_frames] = d_red[:plan.nS].reshape(-1, 6)
     dy = d_red[plan.nS:]
@@ -366,7 +370,7 @@ def solve_step(prob: Problem, lin: Linear, keep: bool = False):
         rhs = np.where(bt.valid[..., None], v[bt.fr], 0.0)[..., None]
         x = _backward(fac, _forward(fac, rhs))[..., 0]
         dxi[bt.fr[bt.valid]] = -x[bt.valid]
-    return dxi, dy, Factorization(plan.red_index, lu, plan.n_red, plan, factors)
+    return dxi, dy, Factorization(plan.red_index, lu, plan.n_red, plan, factors, S)
 
 
 def _reduced_direct(prob: Problem, lin: Linear, plan: Plan) -> tuple[_Coo, np.ndarray]:
@@ -512,7 +516,25 @@ def reduced_marginal(fact: Factorization, dofs: np.ndarray) -> np.ndarray:
 
 
 def reduced_marginals(fact: Factorization, groups: list, chunk: int = 1024) -> list:
-    """Joint marginal covariances ``(S^-1)[g, g]`` of several groups of reduced dofs, in few solves."""
+    """Joint marginal covariances ``(S^-1)[g, g]`` of several groups of reduced dofs.
+
+    From the band factor of ``S`` (:mod:`._graph_band`, linear in the system's size) where it has one; the groups
+    it cannot give, or every group without one, from SuperLU solves with the groups' unit columns, ``chunk`` at a
+    time.
+    """
+    out: list[Any] = [None] * len(groups)
+    if fact.S is not None and fact.band is None:
+        fact.band = band_factor(fact.S) or False
+    if fact.band:
+        out = band_marginals(fact.band, groups)
+    rest = [k for k in range(len(groups)) if out[k] is None]
+    for k, Sig in zip(rest, _lu_marginals(fact, [groups[k] for k in rest], chunk)):
+        out[k] = Sig
+    return out
+
+
+def _lu_marginals(fact: Factorization, groups: list, chunk: int) -> list:
+    """:func:`reduced_marginals` by SuperLU solves (each costs the whole factor)."""
     out: list[Any] = [None] * len(groups)
     i = 0
     while i < len(groups):

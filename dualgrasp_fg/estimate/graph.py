@@ -107,6 +107,7 @@ from ..model import ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
 from . import _graph_core as core
+from ._blas import single_blas_thread
 from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-exported (the offset_std rule)
 from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
 from ._common import require_chain, shift_model, source_of, validate_inputs
@@ -423,14 +424,16 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
     # result is then the same whatever the world origin (tested), and is mapped back exactly below.
     if not params.solver.centre:
-        return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
+        with single_blas_thread():
+            return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
     w0 = _centre(rec, timeline)
     shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
     if rec.object_markers is not None:
         shifted = dataclasses.replace(shifted, object_markers=np.asarray(rec.object_markers) - w0)
     if initial is not None:
         initial = shift_model(initial, -w0)
-    model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)
+    with single_blas_thread():   # the solve's own worker threads do the parallel work (._blas)
+        model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)
     return shift_model(model, w0)
 
 
