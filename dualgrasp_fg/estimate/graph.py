@@ -214,8 +214,12 @@ class _Checks:
 # Gauss-Newton
 # ----------------------------------------------------------------------------------------------------------------
 def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray) -> dict:
+    """One log entry of a step: the cost reached, the step's scale, the decrease predicted for it, its largest
+    rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves)."""
+    rot = np.abs(dxi[:, :3]).max(axis=1) if dxi.size else np.zeros(1)
     return {"cost": float(cost), "step_scale": scale, "predicted_decrease": predicted,
-            "max_rot": float(np.abs(dxi[:, :3]).max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0))}
+            "max_rot": float(rot.max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)),
+            "max_rot_frame": int(np.argmax(rot))}
 
 
 def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7):
@@ -272,16 +276,23 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             return SolveResult(st, None, cost, iters + 1, converged, None)
         scale = 1.0
         cand = core.apply_step(prob, st, dxi, dy, scale)
+        # the old linearisation and factorisation are freed while the candidate's is built (the largest arrays
+        # of the solve); a step that raises the cost after halving, which is rare, linearises the old state again
+        fact = None
+        del lin
         lin_c = core.linearize(prob, cand, rejected, cols)
         if not (lin_c.cost <= cost or not np.isfinite(cost)):
+            del lin_c
             cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6)
             lin_c = core.linearize(prob, cand, rejected, cols)
         iters += 1
         dec = cost - lin_c.cost
         log.append(_step_entry(lin_c.cost, scale, predicted, dxi))
-        fact = None
         if lin_c.cost <= cost:
             st, lin = cand, lin_c
+        else:
+            del lin_c
+            lin = core.linearize(prob, st, rejected, cols)
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
