@@ -1,0 +1,147 @@
+"""The graph solve's cost against length: the pieces that make it linear give the same numbers as the direct
+ways, and the Gauss-Newton iterations do not grow with the recording's length.
+
+Timings are not asserted (they depend on the machine and its load); what is asserted is what keeps the cost
+linear: the band marginals equal the dense inverse whatever the length, the fused Schur Gram matrix equals
+``Y^T Y``, the error model's per-grasp lookups equal the scans they replace, and the iteration count is flat.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from dualgrasp_fg.estimate import _graph_core as core
+from dualgrasp_fg.estimate import _graph_errors as gerr
+from dualgrasp_fg.estimate import _graph_solve as gsolve
+from dualgrasp_fg.estimate._blas import openblas_handles, single_blas_thread
+from dualgrasp_fg.estimate._graph_band import band_factor, band_marginals
+from dualgrasp_fg.estimate.graph import GraphParams, NoiseParams, estimate_graph
+
+from .test_graph import OFFSETS, _small_problem, synthetic
+
+
+def _chain_spd(n_blocks: int, b: int, rng, explicit_zeros: bool = True) -> sp.csc_matrix:
+    """A symmetric positive definite matrix coupling each block of ``b`` unknowns to the next (a chain in
+    time, like the reduced system), shuffled, with explicit zeros tying the first unknown to every other (as the
+    assembly's padding does)."""
+    n = n_blocks * b
+    A = np.zeros((n, n))
+    for k in range(n_blocks):
+        lo = k * b
+        hi = min(n, lo + 2 * b)
+        X = rng.normal(size=(hi - lo, hi - lo))
+        A[lo:hi, lo:hi] += X @ X.T / (hi - lo)
+    A += 0.1 * np.eye(n)
+    p = rng.permutation(n)
+    A = A[np.ix_(p, p)]
+    S = sp.coo_matrix(A)
+    rows, cols, vals = [S.row], [S.col], [S.data]
+    if explicit_zeros:
+        rows.append(np.zeros(n, dtype=np.int64))
+        cols.append(np.arange(n))
+        vals.append(np.zeros(n))
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)), A
+
+
+@pytest.mark.parametrize("n_blocks", [3, 12, 40])
+def test_band_marginals_equal_the_dense_inverse(n_blocks):
+    rng = np.random.default_rng(n_blocks)
+    S, A = _chain_spd(n_blocks, 7, rng)
+    bf = band_factor(S)
+    assert bf is not None
+    # the explicit zeros are dropped: the band stays that of the chain, whatever its length
+    assert bf.bs <= 3 * 7 * 2
+    inv = np.linalg.inv(A)
+    # groups of unknowns that are coupled (one chain block each, in the shuffled numbering) and single dofs
+    p_inv = np.argsort(rng.permutation(A.shape[0]))   # any order: groups are given in original dofs
+    groups = [np.flatnonzero(np.abs(A[k]) > 0)[:5] for k in range(0, A.shape[0], 11)] + [p_inv[:1]]
+    out = band_marginals(bf, groups)
+    for g, Sig in zip(groups, out):
+        if Sig is None:   # spread over more than two blocks: the caller solves for it
+            continue
+        np.testing.assert_allclose(Sig, inv[np.ix_(g, g)], rtol=1e-9, atol=1e-12)
+    assert sum(s is not None for s in out) >= len(groups) - 1
+
+
+def test_band_marginals_leave_far_apart_groups_to_the_caller_and_reduced_marginals_solves_them():
+    rng = np.random.default_rng(1)
+    S, A = _chain_spd(30, 5, rng, explicit_zeros=False)
+    bf = band_factor(S)
+    assert bf is not None
+    far = np.array([bf.perm[0], bf.perm[-1]])          # the two ends of the band
+    (sig,) = band_marginals(bf, [far])
+    assert sig is None
+    lu = sp.linalg.splu(S.tocsc())
+    fact = gsolve.Factorization(red_index=np.zeros(0, np.int64), lu=lu, n_red=S.shape[0], plan=None, factors=[],
+                                S=S)
+    (sig2,) = gsolve.reduced_marginals(fact, [far])
+    np.testing.assert_allclose(sig2, np.linalg.inv(A)[np.ix_(far, far)], rtol=1e-9)
+    assert fact.band  # computed once and kept with the factorisation
+
+
+def test_a_matrix_that_is_not_positive_definite_has_no_band_factor():
+    S = sp.csc_matrix(np.diag([1.0, -1.0, 2.0]))
+    assert band_factor(S) is None
+
+
+def test_the_fused_gram_matrix_equals_y_transpose_y():
+    _, _, _, prob, st, _ = _small_problem(True)
+    lin = core.linearize(prob, st, None, prob.fg_columns())
+    plan = gsolve._plan(prob, lin.Bcols)
+    for bt in plan.batches:
+        fac = gsolve._factor_batch(prob, lin, bt)
+        Rd, _ = gsolve._coupling(lin, bt)
+        Y = gsolve._forward(fac, Rd)
+        G, at = gsolve._forward_gram(fac, Rd, bt.n)
+        P, m = bt.fr.shape
+        Yf = Y.reshape(P, 6 * m, -1)
+        np.testing.assert_allclose(G, np.swapaxes(Yf, 1, 2) @ Yf, rtol=1e-12, atol=1e-12 * np.abs(G).max())
+        q = np.arange(P)
+        np.testing.assert_array_equal(at[:, 1], Y[q, bt.n - 1])
+        np.testing.assert_array_equal(at[:, 0], Y[q, np.maximum(bt.n - 2, 0)])
+
+
+def test_hand_fits_with_the_grasps_sightings_given_equal_the_scan():
+    _, _, _, prob, st, _ = _small_problem(False)
+    rng = np.random.default_rng(0)
+    rejected = rng.random(prob.s_fg.size) < 0.1
+    for g in range(prob.n_hand_grasps):
+        frames = np.unique(prob.fg_i[prob.fg_g == g])[::3]
+        sel = np.flatnonzero(prob.fg_g[prob.s_fg] == g)
+        a = gerr._hand_fits(prob, st, g, frames, rejected)
+        b = gerr._hand_fits(prob, st, g, frames, rejected, sel)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+
+
+def _iterations(duration: float) -> int:
+    # noisy, with outliers (the gate runs) and a third of the sightings lost
+    rec, tl, _ = synthetic(seed=3, rate=60.0, duration=duration, n_grasps=int(duration // 2), sigma=2e-3,
+                           outliers=0.02, dropout=0.3)
+    params = GraphParams(noise=NoiseParams(sigma=2e-3, covariance="white"))
+    m = estimate_graph(rec, tl, OFFSETS, params)
+    assert m.solver.converged
+    return int(m.solver.iterations)
+
+
+def test_iterations_do_not_grow_with_length():
+    """Four times the recording (and the grasps), the same Gauss-Newton iterations: the convergence test is
+    relative to the whole cost, and the initial guess's error does not accumulate along the chain."""
+    short, long = _iterations(8.0), _iterations(32.0)
+    assert short >= 3                  # a solve with work to do (the gate, steps after it)
+    assert long <= short + 1, (short, long)
+
+
+def test_blas_is_single_threaded_inside_and_restored_after():
+    handles = openblas_handles()
+    if not handles:
+        pytest.skip("no OpenBLAS mapped into this process")
+    before = [get() for get, _ in handles]
+    with single_blas_thread():
+        assert all(get() == 1 for get, _ in handles)
+        with single_blas_thread():   # nested: still one, and the inner block does not restore
+            pass
+        assert all(get() == 1 for get, _ in handles)
+    assert [get() for get, _ in handles] == before
