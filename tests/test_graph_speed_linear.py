@@ -145,3 +145,27 @@ def test_blas_is_single_threaded_inside_and_restored_after():
             pass
         assert all(get() == 1 for get, _ in handles)
     assert [get() for get, _ in handles] == before
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_the_sandwich_in_chunks_equals_the_sandwich_at_once(monkeypatch, drift):
+    from dualgrasp_fg.estimate import _graph_sandwich as sw
+    from dualgrasp_fg.estimate._graph_params import ErrorModel
+
+    _, _, _, prob, st, _ = _small_problem(drift)
+    lin = core.linearize(prob, st, None, prob.fg_columns())
+    _, _, fact = core.solve_step(prob, lin)
+    em = ErrorModel(white=4e-4, slow=3e-4, tau=0.5, wobble=2e-3, wobble_tau=0.3)
+    rejected = np.random.default_rng(2).random(prob.s_fg.size) < 0.05
+    monkeypatch.setattr(sw, "SIGHTING_CHUNK", 10**9)
+    whole = sw.sandwich_final_covariance(prob, st, lin, fact, rejected, em)
+    monkeypatch.setattr(sw, "SIGHTING_CHUNK", 37)
+    chunked = sw.sandwich_final_covariance(prob, st, lin, fact, rejected, em)
+    assert prob.s_fg.size > 10 * 37
+    np.testing.assert_allclose(chunked, whole, rtol=1e-10, atol=1e-12 * np.abs(whole).max())
+    # and the chunks' responses are the rows of the responses of all sightings
+    Gx, Gy = sw.final_influence(prob, lin, fact)
+    u, w, _ = sw._responses(prob, st, Gx, Gy, rejected)
+    u2, w2, _ = sw._responses(prob, st, Gx, Gy, rejected, slice(40, 90))
+    np.testing.assert_allclose(u2, u[40:90], rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(w2, w[40:90])

@@ -24,10 +24,15 @@ from scipy.signal import lfilter
 
 from ..geometry import hat
 from . import _graph_core as core
+from . import factors as fx
 from ._graph_params import ErrorModel
 from ._graph_solve import _backward, _forward, _offpiece_product
 
 __all__ = ["final_influence", "sandwich_final_covariance"]
+
+#: sightings whose responses are formed at a time (their ``[n, 3, 6]`` blocks and temporaries are the sandwich's
+#: largest arrays; all at once they would be several hundred MiB at 120 s and 480 Hz)
+SIGHTING_CHUNK = 100_000
 
 
 def final_influence(prob, lin, fact) -> tuple[np.ndarray, np.ndarray]:
@@ -52,24 +57,43 @@ def final_influence(prob, lin, fact) -> tuple[np.ndarray, np.ndarray]:
     return Gx, Gy
 
 
-def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected):
+def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected, sl: slice | None = None):
     """Per sighting: ``u = J G`` ``[S, 3, 6]`` (the whitened residual's response, sigma = 1 blocks), the solve's
-    weights ``w`` ``[S]`` (``1 / sigma^2`` times the robust weight) and the blocks."""
-    e, blk = core.sighting_residuals(prob, st, jacobians=True)
-    w = core._irls(prob, e, rejected)[0]
-    fr = prob.fg_i[prob.s_fg]
+    weights ``w`` ``[S]`` (``1 / sigma^2`` times the robust weight) and the blocks; of the sightings ``sl`` only
+    where given (the sandwich takes them in chunks, which bounds its memory)."""
+    if sl is None:
+        sl = slice(0, prob.s_fg.shape[0])
+        e, blk = core.sighting_residuals(prob, st, jacobians=True)
+    else:
+        e, blk = _sighting_blocks(prob, st, sl)
+    s_fg = prob.s_fg[sl]
+    w = core._irls(prob, e, None if rejected is None else rejected[sl], sl)[0]
+    fr = prob.fg_i[s_fg]
     g = Gx[fr]                                                    # [S, 6, 6]
     u = -hat(blk.lever) @ g[:, :3, :] + g[:, 3:, :]
     Gp = Gy[:3 * prob.n_shape].reshape(prob.n_shape, 3, 6)
-    u += blk.point_jacobian() @ Gp[prob.s_var]
+    u += blk.point_jacobian() @ Gp[prob.s_var[sl]]
     if prob.drift and prob.n_knot and blk.jt is not None:
-        kv = prob.knot_slots()[prob.s_fg]
-        al = prob.fg_alpha[prob.s_fg]
+        kv = prob.knot_slots()[s_fg]
+        al = prob.fg_alpha[s_fg]
         off = 3 * prob.n_shape
         Gk = np.vstack([Gy[off:], np.zeros((1, 6))])              # row -1: the fixed knot 0
         dk = (1 - al)[:, None] * Gk[kv[:, 0]] + al[:, None] * Gk[kv[:, 1]]
         u += blk.jt[:, :, None] * dk[:, None, :]
     return u, w, blk
+
+
+def _sighting_blocks(prob, st, sl: slice):
+    """:func:`._graph_core.sighting_residuals` (with Jacobians) of the sightings ``sl`` only."""
+    s_fg = prob.s_fg[sl]
+    drift = None
+    if prob.drift and prob.n_knot:
+        pairs = np.unique(s_fg)
+        Ra = fx.drift_rotation(core.drift_at(prob, st.K)[pairs], prob.axis[prob.fg_g[pairs]])
+        g = prob.fg_g[s_fg]
+        drift = fx.HandDrift(rotation=Ra[np.searchsorted(pairs, s_fg)], centre=prob.centroid[g], axis=prob.axis[g])
+    blk = fx.sighting(st.T[prob.fg_i[s_fg]], st.P[prob.s_var[sl]], prob.s_z[sl], 1.0, drift=drift, jacobians=True)
+    return blk.e, blk
 
 
 def _toeplitz_sum(X: np.ndarray, phi: float) -> np.ndarray:
@@ -97,16 +121,28 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
     """The final pose's ``6 x 6`` covariance (Pose3 tangent, body frame) under ``model`` (module docstring)."""
     N = prob.N
     Gx, Gy = final_influence(prob, lin, fact)
-    P_model = Gx[N - 1]
-    u, w, blk = _responses(prob, st, Gx, Gy, rejected)
-    # the model's own sightings term G^T H_sight G, replaced by the errors' true one
-    Um = _rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2))
-    cov = P_model - Um @ Um.T
+    cov = Gx[N - 1].copy()
     fr = prob.fg_i[prob.s_fg]
-    R = st.T[fr, :3, :3]
-    X = w[:, None, None] * np.einsum("sai,sba->sib", u, R)       # [S, 6, 3]: world error -> final pose
-    Xm = _rows(X)
-    cov += model.white**2 * (Xm @ Xm.T)
+    S = fr.shape[0]
+    X = np.empty((S, 6, 3))                                      # world error -> final pose, per sighting
+    wob = model.wobble > 0 and not prob.drift
+    v = np.empty((S, 6)) if wob else None
+    white = np.zeros((6, 6))
+    for lo in range(0, S, SIGHTING_CHUNK):
+        sl = slice(lo, min(S, lo + SIGHTING_CHUNK))
+        u, w, blk = _responses(prob, st, Gx, Gy, rejected, sl)
+        # the model's own sightings term G^T H_sight G, replaced by the errors' true one
+        Um = _rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2))
+        cov -= Um @ Um.T
+        X[sl] = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr[sl], :3, :3])
+        Xm = _rows(X[sl])
+        white += Xm @ Xm.T
+        if v is not None:
+            g = prob.fg_g[prob.s_fg[sl]]
+            j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
+            v[sl] = w[:, None] * np.einsum("sai,sa->si", u, j)
+        del u, w, blk
+    cov += model.white**2 * white
     dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
     if model.slow > 0:
         # a track per diode of each hand and per object marker (grasp_hand 2 + set), whose errors are the same
@@ -118,10 +154,8 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
             Xt = np.zeros((N, 6, 3))
             Xt[fr[idx]] = X[idx]
             cov += model.slow**2 * _toeplitz_sum(Xt, phi_b)
-    if model.wobble > 0 and not prob.drift:
+    if v is not None:
         g = prob.fg_g[prob.s_fg]
-        j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
-        v = w[:, None] * np.einsum("sai,sa->si", u, j)            # [S, 6]
         phi = float(np.exp(-dt / model.wobble_tau))
         for gi, m in _groups(g, prob.n_hand_grasps):   # the object markers' sets have no hand to wobble
             a, b = (int(x) for x in prob.grasp_range[gi])
