@@ -169,3 +169,20 @@ def test_the_sandwich_in_chunks_equals_the_sandwich_at_once(monkeypatch, drift):
     u2, w2, _ = sw._responses(prob, st, Gx, Gy, rejected, slice(40, 90))
     np.testing.assert_allclose(u2, u[40:90], rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(w2, w[40:90])
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_residuals_and_linearisation_in_parts_equal_them_at_once(monkeypatch, drift):
+    _, _, _, prob, st, _ = _small_problem(drift)
+    cols = prob.fg_columns()
+    e_all = core.sighting_residuals(prob, st)[0]
+    lin_all = core.linearize(prob, st, None, cols)
+    monkeypatch.setattr(core, "RESIDUAL_CHUNK", 23)
+    monkeypatch.setattr(core, "PAIR_CHUNK", 17)
+    assert prob.s_fg.size > 10 * 23 and prob.fg_i.size > 4 * 17
+    np.testing.assert_array_equal(core.sighting_errors(prob, st), e_all)
+    lin = core.linearize(prob, st, None, cols)
+    for name in ("D", "O1", "O2", "gf", "B", "gy"):
+        a, b = getattr(lin, name), getattr(lin_all, name)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=name)
+    assert lin.cost == pytest.approx(lin_all.cost, rel=1e-13)

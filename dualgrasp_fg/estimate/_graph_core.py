@@ -52,6 +52,11 @@ N_SLOTS = len(RIGID_ROLES)
 NCOL = N_SLOTS * fx.POINT_DIM + fx.KNOTS_PER_SIGHTING * fx.KNOT_DIM
 #: half bandwidth of the interior frames' matrices: the motion prior couples 3 consecutive poses
 KD = fx.CV_POSES * fx.POSE_DIM - 1
+#: sightings formed at a time where the whole set is not needed at once (:func:`sighting_errors`)
+RESIDUAL_CHUNK = 200_000
+#: (frame, grasp) pairs per part of the rigid linearisation (:func:`_sighting_terms_rigid`): bounds the
+#: per-sighting temporaries of each part
+PAIR_CHUNK = 40_000
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -218,6 +223,29 @@ def sighting_residuals(prob: Problem, st: State, jacobians: bool = False):
     return blocks.e, blocks
 
 
+def sighting_errors(prob: Problem, st: State) -> np.ndarray:
+    """The residuals ``e`` ``[S, 3]`` of :func:`sighting_residuals` alone, formed :data:`RESIDUAL_CHUNK` sightings
+    at a time: the kernel's temporaries (each sighting's pose gathered, 128 bytes, and its intermediates) then stay
+    small whatever the recording's length. The same numbers (each residual is its own sighting's)."""
+    S = prob.s_fg.shape[0]
+    if S <= RESIDUAL_CHUNK:
+        return sighting_residuals(prob, st)[0]
+    out = np.empty((S, 3))
+    Ra = None
+    if prob.drift and prob.n_knot:
+        Ra = fx.drift_rotation(drift_at(prob, st.K), prob.axis[prob.fg_g])       # [F, 3, 3]
+    for lo in range(0, S, RESIDUAL_CHUNK):
+        sl = slice(lo, min(S, lo + RESIDUAL_CHUNK))
+        fgs = prob.s_fg[sl]
+        drift = None
+        if Ra is not None:
+            g = prob.fg_g[fgs]
+            drift = fx.HandDrift(rotation=Ra[fgs], centre=prob.centroid[g], axis=prob.axis[g])
+        out[sl] = fx.sighting(st.T[prob.fg_i[fgs]], st.P[prob.s_var[sl]], prob.s_z[sl], 1.0, drift=drift,
+                              jacobians=False).e
+    return out
+
+
 def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> fx.ConstantVelocityBlocks:
     """The constant-velocity prior of the whole chain of held frames (:func:`.factors.constant_velocity`),
     whitened: ``r`` ``[N-2, 6]`` and, with ``jacobians``, its three ``[N-2, 6, 6]`` blocks."""
@@ -225,7 +253,7 @@ def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> f
 
 
 def total_cost(prob: Problem, st: State, rejected) -> tuple[float, dict]:
-    e, _ = sighting_residuals(prob, st)
+    e = sighting_errors(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     _, rho = fx.huber(u, prob.robust_k, rejected)
     c_s = float(rho.sum())
@@ -524,10 +552,15 @@ def _sighting_terms_rigid(prob: Problem, st: State, rejected):
     """:func:`_sighting_terms_general` for rigid grasps (no drift knots), the pairs in two threads."""
     M, F = prob.M, prob.fg_i.shape[0]
     B = np.zeros((F, 6, NCOL))
-    cuts = [0, F] if _THREADS < 2 or F < 4000 else [0, F // 2, F]
+    # parts of at most PAIR_CHUNK pairs (their temporaries are the linearisation's largest arrays), two at a
+    # time where there are threads
+    n_parts = max(1 if _THREADS < 2 or F < 4000 else 2, -(-F // PAIR_CHUNK))
+    cuts = [F * k // n_parts for k in range(n_parts + 1)]
     ranges = list(zip(cuts[:-1], cuts[1:]))
-    futures = [_pool().submit(_rigid_part, prob, st, rejected, lo, hi, B) for lo, hi in ranges[1:]]
-    parts = [_rigid_part(prob, st, rejected, *ranges[0], B)] + [f.result() for f in futures]
+    if len(ranges) > 1:
+        parts = list(_pool().map(lambda r: _rigid_part(prob, st, rejected, r[0], r[1], B), ranges))
+    else:
+        parts = [_rigid_part(prob, st, rejected, *ranges[0], B)]
     Dfg = np.concatenate([x[0] for x in parts]) if len(parts) > 1 else parts[0][0]
     gfg = np.concatenate([x[1] for x in parts]) if len(parts) > 1 else parts[0][1]
     cost = float(sum(x[2] for x in parts))

@@ -310,7 +310,7 @@ def _outlier_gate(prob, st, gate: float) -> np.ndarray:
     motion prior carries), whose sightings are needed. A hand with fewer than three sightings in a frame is
     never gated (nothing to compare with).
     """
-    e, *_ = core.sighting_residuals(prob, st)
+    e = core.sighting_errors(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     F = prob.fg_i.shape[0]
     U = np.full((F, 8), np.nan)
@@ -502,7 +502,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         error_model["white_final_covariance"] = white.tolist()
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
-    e, *_ = core.sighting_residuals(prob, res.state)
+    e = core.sighting_errors(prob, res.state)
     s_hat = sigma_hat(prob, e, solve.rejected)
     if s_hat > SIGMA_WARN_RATIO * params.noise.sigma:
         _warn(noise_message(rec, prob, e, s_hat, params, solve.n_rejected), warn_list)
