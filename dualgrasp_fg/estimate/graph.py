@@ -63,8 +63,8 @@ place of the square for sightings — the value ``gtsam.NonlinearFactorGraph.err
 wall time). The linear algebra is done by hand rather than by ``gtsam``'s optimizers (which grow
 quadratically with Python factors, ../DESIGN.md): frames between *separator* frames form
 pentadiagonal (in 6x6 blocks) pieces eliminated first — a block Cholesky along the frames run on all pieces at
-once as numpy stacks, forward solves only, the Schur complement as one symmetric product (BLAS ``dsyrk``) per
-piece — which leaves a small sparse system in the separator frames (at every change of the holding hands and
+once as numpy stacks, forward solves only, the Schur complement's Gram matrix summed frame by frame during the
+forward solve — which leaves a small sparse system in the separator frames (at every change of the holding hands and
 every ``max_piece`` frames) and the diode sets/drift knots (SuperLU). The initial guess drops per-frame fits
 that disagree with the median of their neighbours (a flipped three-diode fit would make the first steps far
 from linear). Every Jacobian is the analytic one; the tests compare them
@@ -82,7 +82,8 @@ other covariance below.
 
 The inverse of the Gauss-Newton information at the solution: marginal covariance of the final pose, of every
 frame's pose where ``frame_covariances`` is set (otherwise NaN except the gauge frame, 0, and the final frame),
-(interior frames by the block Takahashi recursion on the piece factors, O(N)), of every grasp's diode set,
+(interior frames by the block Takahashi recursion on the piece factors, O(N)), of every grasp's diode set
+(from the reduced system reordered into a band, by the block Takahashi recursion again, :mod:`._graph_band`),
 and of the contact points (``calibration.contact_points`` propagated to first
 order through its numerical Jacobian, plus the rule's own error, ``calibration.contact_model_covariance``). Pose covariances are 6x6 in GTSAM's tangent order (rotation, then
 translation), in the pose's own frame (``T_true = T_est Exp(xi)``, CONTRACT); all relative to the gauge.
