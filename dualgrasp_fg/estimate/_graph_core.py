@@ -419,7 +419,7 @@ class _Entries:
                              shape=(M, M))
 
 
-def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice = slice(None)):
+def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice | np.ndarray = slice(None)):
     """Per-sighting weights ``w / sigma^2`` and the robust cost of object-frame residuals ``e`` (m) of the
     sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`)."""
     sig = prob.sighting_sigma()

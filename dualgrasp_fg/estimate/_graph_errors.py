@@ -50,10 +50,11 @@ def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: flo
     sampling of a white plus Gauss-Markov process, and a fifth of a second of correlation time is still many
     samples at 120 Hz."""
     stride = max(1, int(round(1.0 / (frame_interval(rec.t) * max_rate))))
-    x_all = np.array(rec.diodes, dtype=float)
+    # every k-th frame first, then the copy (a copy of the whole recording would be its largest array here)
+    x_all = np.array(np.asarray(rec.diodes)[::stride], dtype=float)
     if filled is not None:
-        x_all[np.asarray(filled, bool)] = np.nan
-    x_all, t = x_all[::stride], np.asarray(rec.t)[::stride]
+        x_all[np.asarray(filled, bool)[::stride]] = np.nan
+    t = np.asarray(rec.t)[::stride]
     notes: list[str] = []
     acc = []
     for h, roles in _back_roles(rec):

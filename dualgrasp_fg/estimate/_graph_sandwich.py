@@ -57,10 +57,10 @@ def final_influence(prob, lin, fact) -> tuple[np.ndarray, np.ndarray]:
     return Gx, Gy
 
 
-def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected, sl: slice | None = None):
+def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected, sl: slice | np.ndarray | None = None):
     """Per sighting: ``u = J G`` ``[S, 3, 6]`` (the whitened residual's response, sigma = 1 blocks), the solve's
-    weights ``w`` ``[S]`` (``1 / sigma^2`` times the robust weight) and the blocks; of the sightings ``sl`` only
-    where given (the sandwich takes them in chunks, which bounds its memory)."""
+    weights ``w`` ``[S]`` (``1 / sigma^2`` times the robust weight) and the blocks; of the sightings ``sl`` (a
+    slice or indices) only where given (the sandwich takes them in chunks, which bounds its memory)."""
     if sl is None:
         sl = slice(0, prob.s_fg.shape[0])
         e, blk = core.sighting_residuals(prob, st, jacobians=True)
@@ -83,7 +83,7 @@ def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected, sl: slice | N
     return u, w, blk
 
 
-def _sighting_blocks(prob, st, sl: slice):
+def _sighting_blocks(prob, st, sl: slice | np.ndarray):
     """:func:`._graph_core.sighting_residuals` (with Jacobians) of the sightings ``sl`` only."""
     s_fg = prob.s_fg[sl]
     drift = None
@@ -118,50 +118,51 @@ def _rows(X: np.ndarray) -> np.ndarray:
 
 
 def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) -> np.ndarray:
-    """The final pose's ``6 x 6`` covariance (Pose3 tangent, body frame) under ``model`` (module docstring)."""
+    """The final pose's ``6 x 6`` covariance (Pose3 tangent, body frame) under ``model`` (module docstring).
+
+    The sightings are taken one track (a diode of a hand, or an object marker) at a time, in chunks of
+    :data:`SIGHTING_CHUNK`: the slow part has no cross-track terms, the wobble's sums are kept per grasp, so no
+    per-sighting array of the whole recording is formed."""
     N = prob.N
     Gx, Gy = final_influence(prob, lin, fact)
     cov = Gx[N - 1].copy()
     fr = prob.fg_i[prob.s_fg]
-    S = fr.shape[0]
-    X = np.empty((S, 6, 3))                                      # world error -> final pose, per sighting
-    wob = model.wobble > 0 and not prob.drift
-    v = np.empty((S, 6)) if wob else None
-    white = np.zeros((6, 6))
-    for lo in range(0, S, SIGHTING_CHUNK):
-        sl = slice(lo, min(S, lo + SIGHTING_CHUNK))
-        u, w, blk = _responses(prob, st, Gx, Gy, rejected, sl)
-        # the model's own sightings term G^T H_sight G, replaced by the errors' true one
-        Um = _rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2))
-        cov -= Um @ Um.T
-        X[sl] = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr[sl], :3, :3])
-        Xm = _rows(X[sl])
-        white += Xm @ Xm.T
-        if v is not None:
-            g = prob.fg_g[prob.s_fg[sl]]
-            j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
-            v[sl] = w[:, None] * np.einsum("sai,sa->si", u, j)
-        del u, w, blk
-    cov += model.white**2 * white
+    g_all = prob.fg_g[prob.s_fg]
     dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
-    if model.slow > 0:
-        # a track per diode of each hand and per object marker (grasp_hand 2 + set), whose errors are the same
-        # capture system's
-        # (one track at a time: the sum has no cross-track terms, and one [N, 6, 3] array at a time is small)
-        track = prob.grasp_hand[prob.fg_g[prob.s_fg]] * core.N_SLOTS + prob.s_slot
-        phi_b = float(np.exp(-dt / model.tau))
-        for _k, idx in _groups(track, (2 + prob.n_marker_sets) * core.N_SLOTS):
-            Xt = np.zeros((N, 6, 3))
-            Xt[fr[idx]] = X[idx]
-            cov += model.slow**2 * _toeplitz_sum(Xt, phi_b)
-    if v is not None:
-        g = prob.fg_g[prob.s_fg]
+    phi_b = float(np.exp(-dt / model.tau)) if model.slow > 0 else 0.0
+    wob = model.wobble > 0 and not prob.drift
+    V = {gi: np.zeros((int(b) - int(a), 6)) for gi, (a, b) in enumerate(prob.grasp_range[:prob.n_hand_grasps])}
+    white, slow = np.zeros((6, 6)), np.zeros((6, 6))
+    # a track per diode of each hand and per object marker (grasp_hand 2 + set): the same capture system's errors
+    track = prob.grasp_hand[g_all] * core.N_SLOTS + prob.s_slot
+    for _k, idx in _groups(track, (2 + prob.n_marker_sets) * core.N_SLOTS):
+        Xt = np.zeros((N, 6, 3)) if model.slow > 0 else None
+        for lo in range(0, idx.size, SIGHTING_CHUNK):
+            sel = idx[lo:lo + SIGHTING_CHUNK]
+            u, w, blk = _responses(prob, st, Gx, Gy, rejected, sel)
+            # the model's own sightings term G^T H_sight G, replaced by the errors' true one
+            Um = _rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2))
+            cov -= Um @ Um.T
+            X = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr[sel], :3, :3])  # world error -> final pose
+            Xm = _rows(X)
+            white += Xm @ Xm.T
+            if Xt is not None:
+                Xt[fr[sel]] = X
+            if wob:
+                g = g_all[sel]
+                j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
+                v = w[:, None] * np.einsum("sai,sa->si", u, j)
+                for gi, m in _groups(g, prob.n_hand_grasps):   # the object markers' sets have no hand to wobble
+                    np.add.at(V[gi], fr[sel[m]] - int(prob.grasp_range[gi, 0]), v[m])
+            del u, w, blk, X
+        if Xt is not None:
+            slow += _toeplitz_sum(Xt, phi_b)
+    cov += model.white**2 * white + model.slow**2 * slow
+    if wob:
         phi = float(np.exp(-dt / model.wobble_tau))
-        for gi, m in _groups(g, prob.n_hand_grasps):   # the object markers' sets have no hand to wobble
-            a, b = (int(x) for x in prob.grasp_range[gi])
-            V = np.zeros((b - a, 6))
-            np.add.at(V, fr[m] - a, v[m])
-            V = V[:, :, None]
-            start = np.sum(phi ** np.arange(b - a)[:, None] * V[:, :, 0], axis=0)  # the OU starts at 0
-            cov += model.wobble**2 * (_toeplitz_sum(V, phi) - np.outer(start, start))
+        for Vg in V.values():
+            if not Vg.any():
+                continue
+            start = np.sum(phi ** np.arange(Vg.shape[0])[:, None] * Vg, axis=0)  # the OU starts at 0
+            cov += model.wobble**2 * (_toeplitz_sum(Vg[:, :, None], phi) - np.outer(start, start))
     return 0.5 * (cov + cov.T)
