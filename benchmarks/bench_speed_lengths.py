@@ -1,0 +1,48 @@
+"""Speed and memory against recording length (issue 19): the speed campaign's trial for chosen lengths.
+
+    .venv/bin/python benchmarks/bench_speed_lengths.py --durations 120 600 300 --jsonl rows.jsonl
+
+Each length is one trial of ``dualgrasp_fg.bench.campaign("speed")`` (bottle, default noise, 480 Hz, seed 0)
+run by its trial function, :func:`dualgrasp_fg.bench.campaigns.speed_trial`: the recording is simulated and
+saved, then each method's whole pipeline runs alone in a fresh process, which reports its wall time, the
+estimator's own time, the iterations, its peak memory (``VmHWM``) and the final-pose error. The same as
+``dualgrasp bench --campaign speed`` for those lengths, without Dask. Printed: one line per (length, method)
+and the machine's ``uptime`` after each length (compare ratios within one run on a shared machine); with
+``--jsonl``, every row appended to that file. Not a test: 600 s takes minutes and several GiB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+from dualgrasp_fg.bench import campaign
+from dualgrasp_fg.bench.campaigns import speed_trial
+
+KEYS = ("wall_s", "solver_seconds", "iterations", "peak_rss_mb", "final_position_error_m", "error")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--durations", type=float, nargs="+", default=[120.0, 600.0],
+                    help="recording lengths [s], each one of the speed campaign's (30 60 120 300 600)")
+    ap.add_argument("--jsonl", help="append every row to this file")
+    args = ap.parse_args(argv)
+    trials = {float(t["duration"]): t for t in campaign("speed").trials}
+    missing = [d for d in args.durations if d not in trials]
+    if missing:
+        ap.error(f"no speed trial of {missing} s; choose from {sorted(trials)}")
+    for d in args.durations:
+        for row in speed_trial(trials[d]):
+            row = {k: v for k, v in row.items() if k != "launch_env"}
+            print(f"{d:g} s {row['method']}: " + ", ".join(f"{k}={row.get(k)}" for k in KEYS), flush=True)
+            if args.jsonl:
+                with open(args.jsonl, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+        print(os.popen("uptime").read().strip(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
