@@ -179,7 +179,8 @@ def test_residuals_and_linearisation_in_parts_equal_them_at_once(monkeypatch, dr
     lin_all = core.linearize(prob, st, None, cols)
     monkeypatch.setattr(core, "RESIDUAL_CHUNK", 23)
     monkeypatch.setattr(core, "PAIR_CHUNK", 17)
-    assert prob.s_fg.size > 10 * 23 and prob.fg_i.size > 4 * 17
+    monkeypatch.setattr(core, "MOTION_CHUNK", 7)
+    assert prob.s_fg.size > 10 * 23 and prob.fg_i.size > 4 * 17 and prob.N > 4 * 7
     np.testing.assert_array_equal(core.sighting_errors(prob, st), e_all)
     lin = core.linearize(prob, st, None, cols)
     for name in ("D", "O1", "O2", "gf", "B", "gy"):

@@ -57,6 +57,8 @@ RESIDUAL_CHUNK = 200_000
 #: (frame, grasp) pairs per part of the rigid linearisation (:func:`_sighting_terms_rigid`): bounds the
 #: per-sighting temporaries of each part
 PAIR_CHUNK = 40_000
+#: motion-prior factors linearised at a time (:func:`_motion_terms`)
+MOTION_CHUNK = 50_000
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -320,7 +322,10 @@ class Linear:
 
 def _motion_terms(prob: Problem, T: np.ndarray):
     """The constant-velocity prior's normal-equation terms: frame blocks ``D`` ``[N, 6, 6]``, gradient
-    ``[N, 6]``, off-diagonal blocks ``O1`` ``[N-1, 6, 6]`` (``H[i, i+1]``), ``O2`` ``[N-2, 6, 6]``, and cost."""
+    ``[N, 6]``, off-diagonal blocks ``O1`` ``[N-1, 6, 6]`` (``H[i, i+1]``), ``O2`` ``[N-2, 6, 6]``, and cost.
+
+    The factors are taken :data:`MOTION_CHUNK` at a time (each factor's blocks are its own; the kernel's
+    Jacobians and their products for the whole chain would be several ``[N, 6, 6]`` arrays at once)."""
     N = prob.N
     D = np.zeros((N, 6, 6))
     gf = np.zeros((N, 6))
@@ -329,22 +334,27 @@ def _motion_terms(prob: Problem, T: np.ndarray):
     cost = 0.0
     if N < fx.CV_POSES:
         return D, gf, O1, O2, cost
-    cv = motion_residuals(prob, T, jacobians=True)
-    r, Js = cv.r, cv.J
-    assert Js is not None
-    cost = 0.5 * float(np.sum(r * r))
-    n = r.shape[0]
-    for r_ in range(3):
-        gf[r_:r_ + n] += np.einsum("nji,nj->ni", Js[r_], r)
-        JrT = np.swapaxes(Js[r_], 1, 2)
-        for c_ in range(r_, 3):
-            blkm = JrT @ Js[c_]
-            if c_ == r_:
-                D[r_:r_ + n] += blkm
-            elif c_ - r_ == 1:
-                O1[r_:r_ + n] += blkm
-            else:
-                O2[r_:r_ + n] += blkm
+    dt = np.diff(prob.t)
+    n_all = N - 2
+    for lo in range(0, n_all, MOTION_CHUNK):
+        hi = min(n_all, lo + MOTION_CHUNK)      # factors lo..hi-1 on poses lo..hi+1
+        cv = fx.constant_velocity(T[lo:hi + 2], dt[lo:hi + 1], prob.accel_psd, jacobians=True)
+        r, Js = cv.r, cv.J
+        assert Js is not None
+        cost += 0.5 * float(np.sum(r * r))
+        n = r.shape[0]
+        for r_ in range(3):
+            gf[lo + r_:lo + r_ + n] += np.einsum("nji,nj->ni", Js[r_], r)
+            JrT = np.swapaxes(Js[r_], 1, 2)
+            for c_ in range(r_, 3):
+                blkm = JrT @ Js[c_]
+                if c_ == r_:
+                    D[lo + r_:lo + r_ + n] += blkm
+                elif c_ - r_ == 1:
+                    O1[lo + r_:lo + r_ + n] += blkm
+                else:
+                    O2[lo + r_:lo + r_ + n] += blkm
+        del cv, r, Js
     return D, gf, O1, O2, cost
 
 
