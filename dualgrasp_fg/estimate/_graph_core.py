@@ -52,6 +52,13 @@ N_SLOTS = len(RIGID_ROLES)
 NCOL = N_SLOTS * fx.POINT_DIM + fx.KNOTS_PER_SIGHTING * fx.KNOT_DIM
 #: half bandwidth of the interior frames' matrices: the motion prior couples 3 consecutive poses
 KD = fx.CV_POSES * fx.POSE_DIM - 1
+#: sightings formed at a time where the whole set is not needed at once (:func:`sighting_errors`)
+RESIDUAL_CHUNK = 200_000
+#: (frame, grasp) pairs per part of the rigid linearisation (:func:`_sighting_terms_rigid`): bounds the
+#: per-sighting temporaries of each part
+PAIR_CHUNK = 40_000
+#: motion-prior factors linearised at a time (:func:`_motion_terms`)
+MOTION_CHUNK = 50_000
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -218,6 +225,29 @@ def sighting_residuals(prob: Problem, st: State, jacobians: bool = False):
     return blocks.e, blocks
 
 
+def sighting_errors(prob: Problem, st: State) -> np.ndarray:
+    """The residuals ``e`` ``[S, 3]`` of :func:`sighting_residuals` alone, formed :data:`RESIDUAL_CHUNK` sightings
+    at a time: the kernel's temporaries (each sighting's pose gathered, 128 bytes, and its intermediates) then stay
+    small whatever the recording's length. The same numbers (each residual is its own sighting's)."""
+    S = prob.s_fg.shape[0]
+    if S <= RESIDUAL_CHUNK:
+        return sighting_residuals(prob, st)[0]
+    out = np.empty((S, 3))
+    Ra = None
+    if prob.drift and prob.n_knot:
+        Ra = fx.drift_rotation(drift_at(prob, st.K), prob.axis[prob.fg_g])       # [F, 3, 3]
+    for lo in range(0, S, RESIDUAL_CHUNK):
+        sl = slice(lo, min(S, lo + RESIDUAL_CHUNK))
+        fgs = prob.s_fg[sl]
+        drift = None
+        if Ra is not None:
+            g = prob.fg_g[fgs]
+            drift = fx.HandDrift(rotation=Ra[fgs], centre=prob.centroid[g], axis=prob.axis[g])
+        out[sl] = fx.sighting(st.T[prob.fg_i[fgs]], st.P[prob.s_var[sl]], prob.s_z[sl], 1.0, drift=drift,
+                              jacobians=False).e
+    return out
+
+
 def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> fx.ConstantVelocityBlocks:
     """The constant-velocity prior of the whole chain of held frames (:func:`.factors.constant_velocity`),
     whitened: ``r`` ``[N-2, 6]`` and, with ``jacobians``, its three ``[N-2, 6, 6]`` blocks."""
@@ -225,7 +255,7 @@ def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> f
 
 
 def total_cost(prob: Problem, st: State, rejected) -> tuple[float, dict]:
-    e, _ = sighting_residuals(prob, st)
+    e = sighting_errors(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     _, rho = fx.huber(u, prob.robust_k, rejected)
     c_s = float(rho.sum())
@@ -292,7 +322,10 @@ class Linear:
 
 def _motion_terms(prob: Problem, T: np.ndarray):
     """The constant-velocity prior's normal-equation terms: frame blocks ``D`` ``[N, 6, 6]``, gradient
-    ``[N, 6]``, off-diagonal blocks ``O1`` ``[N-1, 6, 6]`` (``H[i, i+1]``), ``O2`` ``[N-2, 6, 6]``, and cost."""
+    ``[N, 6]``, off-diagonal blocks ``O1`` ``[N-1, 6, 6]`` (``H[i, i+1]``), ``O2`` ``[N-2, 6, 6]``, and cost.
+
+    The factors are taken :data:`MOTION_CHUNK` at a time (each factor's blocks are its own; the kernel's
+    Jacobians and their products for the whole chain would be several ``[N, 6, 6]`` arrays at once)."""
     N = prob.N
     D = np.zeros((N, 6, 6))
     gf = np.zeros((N, 6))
@@ -301,22 +334,27 @@ def _motion_terms(prob: Problem, T: np.ndarray):
     cost = 0.0
     if N < fx.CV_POSES:
         return D, gf, O1, O2, cost
-    cv = motion_residuals(prob, T, jacobians=True)
-    r, Js = cv.r, cv.J
-    assert Js is not None
-    cost = 0.5 * float(np.sum(r * r))
-    n = r.shape[0]
-    for r_ in range(3):
-        gf[r_:r_ + n] += np.einsum("nji,nj->ni", Js[r_], r)
-        JrT = np.swapaxes(Js[r_], 1, 2)
-        for c_ in range(r_, 3):
-            blkm = JrT @ Js[c_]
-            if c_ == r_:
-                D[r_:r_ + n] += blkm
-            elif c_ - r_ == 1:
-                O1[r_:r_ + n] += blkm
-            else:
-                O2[r_:r_ + n] += blkm
+    dt = np.diff(prob.t)
+    n_all = N - 2
+    for lo in range(0, n_all, MOTION_CHUNK):
+        hi = min(n_all, lo + MOTION_CHUNK)      # factors lo..hi-1 on poses lo..hi+1
+        cv = fx.constant_velocity(T[lo:hi + 2], dt[lo:hi + 1], prob.accel_psd, jacobians=True)
+        r, Js = cv.r, cv.J
+        assert Js is not None
+        cost += 0.5 * float(np.sum(r * r))
+        n = r.shape[0]
+        for r_ in range(3):
+            gf[lo + r_:lo + r_ + n] += np.einsum("nji,nj->ni", Js[r_], r)
+            JrT = np.swapaxes(Js[r_], 1, 2)
+            for c_ in range(r_, 3):
+                blkm = JrT @ Js[c_]
+                if c_ == r_:
+                    D[lo + r_:lo + r_ + n] += blkm
+                elif c_ - r_ == 1:
+                    O1[lo + r_:lo + r_ + n] += blkm
+                else:
+                    O2[lo + r_:lo + r_ + n] += blkm
+        del cv, r, Js
     return D, gf, O1, O2, cost
 
 
@@ -391,7 +429,7 @@ class _Entries:
                              shape=(M, M))
 
 
-def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice = slice(None)):
+def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice | np.ndarray = slice(None)):
     """Per-sighting weights ``w / sigma^2`` and the robust cost of object-frame residuals ``e`` (m) of the
     sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`)."""
     sig = prob.sighting_sigma()
@@ -524,10 +562,15 @@ def _sighting_terms_rigid(prob: Problem, st: State, rejected):
     """:func:`_sighting_terms_general` for rigid grasps (no drift knots), the pairs in two threads."""
     M, F = prob.M, prob.fg_i.shape[0]
     B = np.zeros((F, 6, NCOL))
-    cuts = [0, F] if _THREADS < 2 or F < 4000 else [0, F // 2, F]
+    # parts of at most PAIR_CHUNK pairs (their temporaries are the linearisation's largest arrays), two at a
+    # time where there are threads
+    n_parts = max(1 if _THREADS < 2 or F < 4000 else 2, -(-F // PAIR_CHUNK))
+    cuts = [F * k // n_parts for k in range(n_parts + 1)]
     ranges = list(zip(cuts[:-1], cuts[1:]))
-    futures = [_pool().submit(_rigid_part, prob, st, rejected, lo, hi, B) for lo, hi in ranges[1:]]
-    parts = [_rigid_part(prob, st, rejected, *ranges[0], B)] + [f.result() for f in futures]
+    if len(ranges) > 1:
+        parts = list(_pool().map(lambda r: _rigid_part(prob, st, rejected, r[0], r[1], B), ranges))
+    else:
+        parts = [_rigid_part(prob, st, rejected, *ranges[0], B)]
     Dfg = np.concatenate([x[0] for x in parts]) if len(parts) > 1 else parts[0][0]
     gfg = np.concatenate([x[1] for x in parts]) if len(parts) > 1 else parts[0][1]
     cost = float(sum(x[2] for x in parts))

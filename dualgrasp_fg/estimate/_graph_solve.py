@@ -23,9 +23,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.linalg.blas import dsyrk
 
 from ..errors import EstimationError
+from ._graph_band import band_factor, band_marginals
 
 if TYPE_CHECKING:
     from ._graph_core import Linear, Problem
@@ -318,6 +318,8 @@ class Factorization:
     n_red: int
     plan: Plan
     factors: list              # per batch: PieceFactor
+    S: Any = None              # the reduced system (CSC) ``lu`` factors, for the band marginals
+    band: Any = None           # its :class:`._graph_band.BandFactor` (computed on first use; False: none)
 
 
 class _Coo:
@@ -357,7 +359,8 @@ def solve_step(prob: Problem, lin: Linear, keep: bool = False):
         factors.append(fac)
         _add_schur(coo, g_red, bt, SS, Xrd, Xrr)
     del results
-    d_red, lu = _solve_reduced(coo.matrix(plan.n_red), g_red)
+    S = coo.matrix(plan.n_red)
+    d_red, lu = _solve_reduced(S, g_red)
     dxi = np.zeros((prob.N, 6))
     dxi[plan.sep_frames] = d_red[:plan.nS].reshape(-1, 6)
     dy = d_red[plan.nS:]
@@ -367,7 +370,7 @@ def solve_step(prob: Problem, lin: Linear, keep: bool = False):
         rhs = np.where(bt.valid[..., None], v[bt.fr], 0.0)[..., None]
         x = _backward(fac, _forward(fac, rhs))[..., 0]
         dxi[bt.fr[bt.valid]] = -x[bt.valid]
-    return dxi, dy, Factorization(plan.red_index, lu, plan.n_red, plan, factors)
+    return dxi, dy, Factorization(plan.red_index, lu, plan.n_red, plan, factors, S)
 
 
 def _reduced_direct(prob: Problem, lin: Linear, plan: Plan) -> tuple[_Coo, np.ndarray]:
@@ -406,24 +409,45 @@ def _reduced_direct(prob: Problem, lin: Linear, plan: Plan) -> tuple[_Coo, np.nd
     return coo, g_red
 
 
+def _forward_gram(fac: PieceFactor, R: np.ndarray, n: np.ndarray):
+    """``Y = L^-1 R`` for ``R`` ``[P, m, 6, k]`` reduced on the fly: ``(Y^T Y [P, k, k], Y at positions n-2, n-1
+    [P, 2, 6, k])``, without keeping ``Y`` (what the Schur complement needs of it).
+
+    The Gram matrix is summed one frame position at a time (``[P, k, 6] @ [P, 6, k]``): small products that BLAS
+    runs on the calling thread, where one large ``Y^T Y`` per piece (``dsyrk``) wakes BLAS's own threads, which
+    then compete with the solve's worker threads for the cores (ten times slower on a loaded two-core machine).
+    Padding positions of shorter pieces have ``Y = 0`` and add nothing.
+    """
+    P, m, _, k = R.shape
+    G = np.zeros((P, k, k))
+    at = np.zeros((P, 2, 6, k))
+    j_lo = np.maximum(n - 2, 0)
+    y1 = y2 = None   # Y[:, j-1], Y[:, j-2]
+    for j in range(m):
+        r = R[:, j]
+        if j >= 1:
+            r = r - fac.L1[:, j] @ y1
+        if j >= 2:
+            r = r - fac.L2[:, j] @ y2
+        y = fac.Li[:, j] @ r
+        G += _T(y) @ y
+        for slot, jj in ((0, j_lo), (1, n - 1)):
+            hit = np.flatnonzero(jj == j)
+            if hit.size:
+                at[hit, slot] = y[hit]
+        y2, y1 = y1, y
+    return G, at
+
+
 def _eliminate(prob: Problem, lin: Linear, bt: PieceBatch):
     """Factor one batch of pieces and its Schur-complement contributions (independent of the others):
     the factor, ``Y^T Y`` ``[P, nc + 1, nc + 1]`` of the dense columns and gradient, and the right separators'
     products ``[P, 12, nc + 1]``, ``[P, 12, 12]``."""
     fac = _factor_batch(prob, lin, bt)
     Rd, Rr = _coupling(lin, bt)
-    Y = _forward(fac, Rd)
+    SS, Yd_at = _forward_gram(fac, Rd, bt.n)
+    del Rd
     Yright = _forward_right(fac, bt, Rr)
-    P, m = bt.fr.shape
-    nc = bt.nc
-    Yf = Y.reshape(P, 6 * m, nc + 1)
-    SS = np.empty((P, nc + 1, nc + 1))
-    for q in range(P):
-        U = dsyrk(1.0, Yf[q].T)                             # Y^T Y (upper triangle), no copy of Y
-        SS[q] = U + np.triu(U, 1).T
-    qs = np.arange(P)
-    pos = np.stack([np.maximum(bt.n - 2, 0), bt.n - 1], axis=1)   # [P, 2]
-    Yd_at = Y[qs[:, None], pos]                             # [P, 2, 6, nc + 1]
     Xrd = np.einsum("pjki,pjkl->pil", Yright, Yd_at)        # [P, 12, nc + 1]
     Xrr = np.einsum("pjki,pjkl->pil", Yright, Yright)       # [P, 12, 12]
     return fac, SS, Xrd, Xrr
@@ -492,7 +516,25 @@ def reduced_marginal(fact: Factorization, dofs: np.ndarray) -> np.ndarray:
 
 
 def reduced_marginals(fact: Factorization, groups: list, chunk: int = 1024) -> list:
-    """Joint marginal covariances ``(S^-1)[g, g]`` of several groups of reduced dofs, in few solves."""
+    """Joint marginal covariances ``(S^-1)[g, g]`` of several groups of reduced dofs.
+
+    From the band factor of ``S`` (:mod:`._graph_band`, linear in the system's size) where it has one; the groups
+    it cannot give, or every group without one, from SuperLU solves with the groups' unit columns, ``chunk`` at a
+    time.
+    """
+    out: list[Any] = [None] * len(groups)
+    if fact.S is not None and fact.band is None:
+        fact.band = band_factor(fact.S) or False
+    if fact.band:
+        out = band_marginals(fact.band, groups)
+    rest = [k for k in range(len(groups)) if out[k] is None]
+    for k, Sig in zip(rest, _lu_marginals(fact, [groups[k] for k in rest], chunk)):
+        out[k] = Sig
+    return out
+
+
+def _lu_marginals(fact: Factorization, groups: list, chunk: int) -> list:
+    """:func:`reduced_marginals` by SuperLU solves (each costs the whole factor)."""
     out: list[Any] = [None] * len(groups)
     i = 0
     while i < len(groups):

@@ -63,8 +63,8 @@ place of the square for sightings — the value ``gtsam.NonlinearFactorGraph.err
 wall time). The linear algebra is done by hand rather than by ``gtsam``'s optimizers (which grow
 quadratically with Python factors, ../DESIGN.md): frames between *separator* frames form
 pentadiagonal (in 6x6 blocks) pieces eliminated first — a block Cholesky along the frames run on all pieces at
-once as numpy stacks, forward solves only, the Schur complement as one symmetric product (BLAS ``dsyrk``) per
-piece — which leaves a small sparse system in the separator frames (at every change of the holding hands and
+once as numpy stacks, forward solves only, the Schur complement's Gram matrix summed frame by frame during the
+forward solve — which leaves a small sparse system in the separator frames (at every change of the holding hands and
 every ``max_piece`` frames) and the diode sets/drift knots (SuperLU). The initial guess drops per-frame fits
 that disagree with the median of their neighbours (a flipped three-diode fit would make the first steps far
 from linear). Every Jacobian is the analytic one; the tests compare them
@@ -82,7 +82,8 @@ other covariance below.
 
 The inverse of the Gauss-Newton information at the solution: marginal covariance of the final pose, of every
 frame's pose where ``frame_covariances`` is set (otherwise NaN except the gauge frame, 0, and the final frame),
-(interior frames by the block Takahashi recursion on the piece factors, O(N)), of every grasp's diode set,
+(interior frames by the block Takahashi recursion on the piece factors, O(N)), of every grasp's diode set
+(from the reduced system reordered into a band, by the block Takahashi recursion again, :mod:`._graph_band`),
 and of the contact points (``calibration.contact_points`` propagated to first
 order through its numerical Jacobian, plus the rule's own error, ``calibration.contact_model_covariance``). Pose covariances are 6x6 in GTSAM's tangent order (rotation, then
 translation), in the pose's own frame (``T_true = T_est Exp(xi)``, CONTRACT); all relative to the gauge.
@@ -107,6 +108,7 @@ from ..model import ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
 from . import _graph_core as core
+from ._blas import single_blas_thread
 from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-exported (the offset_std rule)
 from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
 from ._common import require_chain, shift_model, source_of, validate_inputs
@@ -213,8 +215,12 @@ class _Checks:
 # Gauss-Newton
 # ----------------------------------------------------------------------------------------------------------------
 def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray) -> dict:
+    """One log entry of a step: the cost reached, the step's scale, the decrease predicted for it, its largest
+    rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves)."""
+    rot = np.abs(dxi[:, :3]).max(axis=1) if dxi.size else np.zeros(1)
     return {"cost": float(cost), "step_scale": scale, "predicted_decrease": predicted,
-            "max_rot": float(np.abs(dxi[:, :3]).max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0))}
+            "max_rot": float(rot.max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)),
+            "max_rot_frame": int(np.argmax(rot))}
 
 
 def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7):
@@ -271,16 +277,23 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             return SolveResult(st, None, cost, iters + 1, converged, None)
         scale = 1.0
         cand = core.apply_step(prob, st, dxi, dy, scale)
+        # the old linearisation and factorisation are freed while the candidate's is built (the largest arrays
+        # of the solve); a step that raises the cost after halving, which is rare, linearises the old state again
+        fact = None
+        del lin
         lin_c = core.linearize(prob, cand, rejected, cols)
         if not (lin_c.cost <= cost or not np.isfinite(cost)):
+            del lin_c
             cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6)
             lin_c = core.linearize(prob, cand, rejected, cols)
         iters += 1
         dec = cost - lin_c.cost
         log.append(_step_entry(lin_c.cost, scale, predicted, dxi))
-        fact = None
         if lin_c.cost <= cost:
             st, lin = cand, lin_c
+        else:
+            del lin_c
+            lin = core.linearize(prob, st, rejected, cols)
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
@@ -298,7 +311,7 @@ def _outlier_gate(prob, st, gate: float) -> np.ndarray:
     motion prior carries), whose sightings are needed. A hand with fewer than three sightings in a frame is
     never gated (nothing to compare with).
     """
-    e, *_ = core.sighting_residuals(prob, st)
+    e = core.sighting_errors(prob, st)
     u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
     F = prob.fg_i.shape[0]
     U = np.full((F, 8), np.nan)
@@ -423,14 +436,16 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
     # result is then the same whatever the world origin (tested), and is mapped back exactly below.
     if not params.solver.centre:
-        return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
+        with single_blas_thread():
+            return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
     w0 = _centre(rec, timeline)
     shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
     if rec.object_markers is not None:
         shifted = dataclasses.replace(shifted, object_markers=np.asarray(rec.object_markers) - w0)
     if initial is not None:
         initial = shift_model(initial, -w0)
-    model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)
+    with single_blas_thread():   # the solve's own worker threads do the parallel work (._blas)
+        model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)
     return shift_model(model, w0)
 
 
@@ -488,7 +503,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         error_model["white_final_covariance"] = white.tolist()
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
-    e, *_ = core.sighting_residuals(prob, res.state)
+    e = core.sighting_errors(prob, res.state)
     s_hat = sigma_hat(prob, e, solve.rejected)
     if s_hat > SIGMA_WARN_RATIO * params.noise.sigma:
         _warn(noise_message(rec, prob, e, s_hat, params, solve.n_rejected), warn_list)
