@@ -113,7 +113,9 @@ def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None, sel=None):
     T, status = rigid_fit_batch(src, dst)
     # a fit of three diodes turns freely about their plane's in-plane axes at the diodes' noise: four or more
     ok = (np.asarray(status) == FIT_OK) & (np.isfinite(src[..., 0]).sum(axis=1) >= 4)
-    q = src - np.nanmean(src, axis=1, keepdims=True)
+    n_seen = np.isfinite(src[..., 0]).sum(axis=1)[:, None, None]
+    # a frame in which the grasp shows no diode has no centroid (its fit is not ok above): 0 instead of NaN
+    q = src - np.nansum(src, axis=1, keepdims=True) / np.maximum(n_seen, 1)
     q = np.nan_to_num(q)
     M = np.einsum("nki,nkj->nij", q, q)
     M = np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - M
