@@ -52,6 +52,18 @@ from ._live_window import _spd_solve
 
 __all__ = ["TAU_GRID", "WOBBLE_TAU_GRID", "ErrorPropagation"]
 
+
+def _frame_ranges(frames: np.ndarray, grasp: np.ndarray, n: int) -> np.ndarray:
+    """``[n, 2]``: each grasp's span ``[first, last + 1)`` of the given (frame, grasp) pairs (``[0, 0]``: none) —
+    the batch problem's ``grasp_range``, which the error model uses to pair only grasps that overlap."""
+    out = np.zeros((n, 2), np.int64)
+    if frames.size:
+        first = np.full(n, np.iinfo(np.int64).max)
+        np.minimum.at(first, grasp, frames)
+        np.maximum.at(out[:, 1], grasp, frames + 1)
+        out[:, 0] = np.where(out[:, 1] > 0, first, 0)
+    return out
+
 N_RIGID = len(RIGID_ROLES)
 N_TRACKS = 2 * N_RIGID
 
@@ -335,7 +347,9 @@ class ErrorPropagation:
         ok = np.array([k in live._dval for k in keys.tolist()], bool)
         pair, slot, keys = pair[ok], slot[ok], keys[ok]
         uk, var = np.unique(keys, return_inverse=True)
-        prob = SimpleNamespace(n_hand_grasps=len(live._grasps), grasp_hand=hands, fg_i=fr, fg_g=gid, s_fg=pair,
+        G = len(live._grasps)
+        prob = SimpleNamespace(n_hand_grasps=G, grasp_hand=hands, grasp_range=_frame_ranges(fr, gid, G), fg_i=fr,
+                               fg_g=gid, s_fg=pair,
                                s_slot=slot, s_var=var, s_z=Z[pair, slot], t=t)
         st = SimpleNamespace(P=np.array([live._dval[k] for k in uk.tolist()], float).reshape(-1, 3))
         return estimate_error_model(rec, timeline, prob, st, None, None, self.gp.noise.sigma)
