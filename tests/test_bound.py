@@ -28,6 +28,25 @@ def _rel(a, b):
     return float(np.abs(a - b).max() / np.abs(b).max())
 
 
+def _white_ls_final_covariance(p) -> np.ndarray:
+    """The final pose's covariance of the white-noise least squares (unbiased) of a bound problem under its true
+    errors (white, each track's AR(1) slow part, the wobble), built densely: ``M Sigma M^T``."""
+    S, n = p.n_sightings, 6 * p.n_pose + 3 * p.n_shape
+    J = np.zeros((S, 3, n))
+    for s in range(S):
+        if p.pose[s] >= 0:
+            J[s, :, 6 * p.pose[s]:6 * p.pose[s] + 6] = p.j_pose[s]
+        J[s, :, 6 * p.n_pose + 3 * p.shape[s]:6 * p.n_pose + 3 * p.shape[s] + 3] = p.j_shape[s]
+    J = J.reshape(3 * S, n)
+    same = (p.track[:, None] == p.track[None, :]) * p.phi ** np.abs(p.tick[:, None] - p.tick[None, :]).astype(float)
+    G = (p.basis.toarray()[:, None, :] * p.j_wobble[:, :, None]).reshape(3 * S, p.n_knots)
+    Sigma = p.white**2 * np.eye(3 * S) + p.slow**2 * np.kron(same, np.eye(3)) + G @ bd._knot_covariance(p) @ G.T
+    M = np.linalg.solve(J.T @ J, J.T)
+    f = slice(6 * p.final, 6 * p.final + 6)
+    cov_ls = (M @ Sigma @ M.T)[f, f]
+    return cov_ls
+
+
 @pytest.mark.parametrize("change", [{}, {"slow": 0.0}, {"basis": "none"}, {"white": 5e-5, "slow": 1.5e-4}])
 def test_sparse_bound_equals_the_dense_textbook_one(tiny, change):
     rec, first, last = tiny
@@ -52,19 +71,7 @@ def test_the_bound_grows_with_each_error_and_is_below_an_unbiased_estimators_cov
     # the white-noise least squares (unbiased; prior as weak as the bound's) under the true errors: never below
     p = dataclasses.replace(prob, pose_prior=1e3)
     crb = bd.crb_dense(p)
-    S, n = p.n_sightings, 6 * p.n_pose + 3 * p.n_shape
-    J = np.zeros((S, 3, n))
-    for s in range(S):
-        if p.pose[s] >= 0:
-            J[s, :, 6 * p.pose[s]:6 * p.pose[s] + 6] = p.j_pose[s]
-        J[s, :, 6 * p.n_pose + 3 * p.shape[s]:6 * p.n_pose + 3 * p.shape[s] + 3] = p.j_shape[s]
-    J = J.reshape(3 * S, n)
-    same = (p.track[:, None] == p.track[None, :]) * p.phi ** np.abs(p.tick[:, None] - p.tick[None, :]).astype(float)
-    G = (p.basis.toarray()[:, None, :] * p.j_wobble[:, :, None]).reshape(3 * S, p.n_knots)
-    Sigma = p.white**2 * np.eye(3 * S) + p.slow**2 * np.kron(same, np.eye(3)) + G @ bd._knot_covariance(p) @ G.T
-    M = np.linalg.solve(J.T @ J, J.T)
-    f = slice(6 * p.final, 6 * p.final + 6)
-    cov_ls = (M @ Sigma @ M.T)[f, f]
+    cov_ls = _white_ls_final_covariance(p)
     gap = np.linalg.eigvalsh(np.linalg.solve(np.linalg.cholesky(crb), np.linalg.solve(np.linalg.cholesky(crb), cov_ls).T))
     assert gap.min() > 1.0 - 1e-6 and gap.max() > 1.05   # above the bound, and not by accident equal to it
 
@@ -297,19 +304,7 @@ def test_with_object_markers_an_unbiased_estimators_covariance_lies_above_the_bo
     each marker's own AR(1) track: never below the bound, and above it somewhere."""
     rec, first, last = tiny_markers
     p, _ = bd.bound_problem(rec, first, last)
-    S, n = p.n_sightings, 6 * p.n_pose + 3 * p.n_shape
-    J = np.zeros((S, 3, n))
-    for s in range(S):
-        if p.pose[s] >= 0:
-            J[s, :, 6 * p.pose[s]:6 * p.pose[s] + 6] = p.j_pose[s]
-        J[s, :, 6 * p.n_pose + 3 * p.shape[s]:6 * p.n_pose + 3 * p.shape[s] + 3] = p.j_shape[s]
-    J = J.reshape(3 * S, n)
-    same = (p.track[:, None] == p.track[None, :]) * p.phi ** np.abs(p.tick[:, None] - p.tick[None, :]).astype(float)
-    G = (p.basis.toarray()[:, None, :] * p.j_wobble[:, :, None]).reshape(3 * S, p.n_knots)
-    Sigma = p.white**2 * np.eye(3 * S) + p.slow**2 * np.kron(same, np.eye(3)) + G @ bd._knot_covariance(p) @ G.T
-    M = np.linalg.solve(J.T @ J, J.T)
-    f = slice(6 * p.final, 6 * p.final + 6)
-    cov_ls = (M @ Sigma @ M.T)[f, f]
+    cov_ls = _white_ls_final_covariance(p)
     L = np.linalg.cholesky(bd.crb_sparse(p))
     gap = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, cov_ls).T))
     assert gap.min() > 1.0 - 1e-6 and gap.max() > 1.05
