@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from dualgrasp_fg.estimate import _graph_core as core
 from dualgrasp_fg.estimate import _graph_errors as gerr
 from dualgrasp_fg.estimate import _graph_solve as gsolve
-from dualgrasp_fg.estimate._blas import openblas_handles, single_blas_thread
+from dualgrasp_fg.estimate._blas import single_blas_thread
 from dualgrasp_fg.estimate._graph_band import band_factor, band_marginals
 from dualgrasp_fg.estimate.graph import GraphParams, NoiseParams, estimate_graph
 
@@ -134,17 +134,22 @@ def test_iterations_do_not_grow_with_length():
     assert long <= short + 1, (short, long)
 
 
-def test_blas_is_single_threaded_inside_and_restored_after():
-    handles = openblas_handles()
-    if not handles:
-        pytest.skip("no OpenBLAS mapped into this process")
-    before = [get() for get, _ in handles]
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+    return [d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"]
+
+
+def test_blas_is_single_threaded_inside_and_restored_after(monkeypatch):
+    monkeypatch.delenv("DUALGRASP_BLAS_THREADS", raising=False)
+    before = _blas_threads()
+    if not before:
+        pytest.skip("no BLAS that threadpoolctl can control in this process")
     with single_blas_thread():
-        assert all(get() == 1 for get, _ in handles)
+        assert _blas_threads() == [1] * len(before)
         with single_blas_thread():   # nested: still one, and the inner block does not restore
             pass
-        assert all(get() == 1 for get, _ in handles)
-    assert [get() for get, _ in handles] == before
+        assert _blas_threads() == [1] * len(before)
+    assert _blas_threads() == before
 
 
 @pytest.mark.parametrize("drift", [False, True])

@@ -9,8 +9,6 @@ users and tests; the window assembles the sighting kernel in the object's axes (
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import dataclasses
 from typing import TYPE_CHECKING
 
@@ -24,7 +22,7 @@ from . import factors as fx
 if TYPE_CHECKING:
     from .graph import GraphParams
 
-__all__ = ["sighting_terms", "drift_sighting_terms", "cv_terms", "single_threaded_blas"]
+__all__ = ["sighting_terms", "drift_sighting_terms", "cv_terms"]
 
 
 # -- the factors: the kernels of .factors, and their world-frame views ------------------------------------------
@@ -422,48 +420,6 @@ class _Grasp:
     knot_dt: float = float("nan")       # seconds between the grasp's drift knots
     pivot_c: np.ndarray | None = None   # drift pivot centre (object frame of the solve) and unit axis
     pivot_u: np.ndarray | None = None
-
-
-_BLAS_SETTERS: list | None = None
-
-
-def _blas_thread_setters() -> list:
-    """``openblas_set_num_threads_local`` of every OpenBLAS loaded in this process (numpy's and scipy's)."""
-    global _BLAS_SETTERS
-    if _BLAS_SETTERS is None:
-        found = []
-        try:
-            with open("/proc/self/maps") as fh:
-                paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
-        except OSError:
-            paths = []
-        for path in paths:
-            try:
-                f = ctypes.CDLL(path).openblas_set_num_threads_local
-            except (OSError, AttributeError):
-                continue
-            f.argtypes = [ctypes.c_int]
-            f.restype = ctypes.c_int
-            found.append(f)
-        _BLAS_SETTERS = found
-    return _BLAS_SETTERS
-
-
-@contextlib.contextmanager
-def single_threaded_blas():
-    """Run the block with OpenBLAS single-threaded in this thread (restored afterwards).
-
-    The window problems are small (a few hundred unknowns); on this project's 2-core machine under load,
-    OpenBLAS's threads wait on each other: a 348 x 348 Cholesky took 350-520 ms with its default threads and
-    2-5 ms single-threaded (measured with the load at 5). A no-op where OpenBLAS is not found.
-    """
-    setters = _blas_thread_setters()
-    old = [f(1) for f in setters]
-    try:
-        yield
-    finally:
-        for f, o in zip(setters, old):
-            f(o)
 
 
 def _spd_solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:

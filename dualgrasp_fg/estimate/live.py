@@ -99,6 +99,7 @@ from ..geometry import (
 from ..layout import FINGERS, HANDS, NAIL, RIGID_ROLES, WRIST
 from ..model import GraspEstimate, ObjectModel, SolverReport
 from . import factors as fx
+from ._blas import single_blas_thread
 from ._common import contacts_with_covariance, offset_std, pivots, shift_model
 from ._live_errors import ErrorPropagation
 from ._live_front import THUMB, GivenTimeline, OnlineTimeline
@@ -114,7 +115,6 @@ from ._live_window import (
     cv_terms,
     drift_sighting_terms,
     sighting_terms,
-    single_threaded_blas,
 )
 
 __all__ = ["LiveParams", "OnlineTimeline", "GivenTimeline", "LiveReconstructor", "LiveStats", "estimate_live",
@@ -287,7 +287,7 @@ class LiveReconstructor:
     def _solve(self) -> None:
         if not self._pending:
             return
-        with single_threaded_blas():
+        with single_blas_thread():
             self._solve_window()
 
     def _centre(self, first: int) -> np.ndarray:
