@@ -261,3 +261,26 @@ def test_the_core_and_every_other_command_work_without_dask(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and r.stderr.strip().count("\n") == 0, r.stderr
     assert "pip install 'dualgrasp_fg[bench]'" in r.stderr
+
+
+def test_a_campaigns_extra_columns_join_each_row_and_their_failure_keeps_the_metrics():
+    from dualgrasp_fg.bench.campaigns import method_rows
+
+    spec = {"campaign": "t", "object": "bottle", "seed": 1, "rate": 60.0, "grasps": 4, "noise": "default",
+            "methods": ["svd"]}
+    seen = []
+
+    def extra(rec, r, row):
+        seen.append((rec.n_frames, len(r.model.grasps), row["method"]))
+        return {"extra_frames": rec.n_frames}
+
+    (row,) = method_rows(spec, extra)
+    assert row["error"] is None and row["extra_frames"] == row["frames"] == seen[0][0]
+    assert seen == [(row["frames"], row["n_grasps"], "svd")]
+
+    def broken(rec, r, row):
+        raise ValueError("no bound here")
+
+    (bad,) = method_rows(spec, broken)
+    assert "no bound here" in bad["error"]
+    assert bad["final_position_error_m"] == pytest.approx(row["final_position_error_m"], rel=1e-12)

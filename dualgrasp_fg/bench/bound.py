@@ -630,43 +630,22 @@ def bound_trial(spec) -> list[dict]:
     """One trial of the ``bound`` campaign: the honesty campaign's trial (every method of ``spec["methods"]``
     reconstructs the simulated recording, evaluated, with the graph's error-model columns) and the CRB of each
     model's final pose, timed (``crb_seconds``), with each method's error against it (:func:`_bound_columns`)."""
-    import warnings
+    from ..pipeline import method_and_params
+    from .campaigns import method_rows
 
-    from ..evaluate import METRIC_KEYS, evaluate
-    from ..pipeline import method_and_params, reconstruct
-    from .campaigns import METHODS, _error_model_columns, _error_text, _fin, _flat_spec, simulate_trial
+    spans: dict = {}
 
-    base = _flat_spec(spec)
-    try:
-        rec = simulate_trial(spec)
-    except Exception as exc:
-        return [{**base, "method": m, **{k: None for k in METRIC_KEYS}, "error": "simulate: " + _error_text(exc)}
-                for m in spec.get("methods", METHODS)]
-    rows, spans = [], {}
-    for method in spec.get("methods", METHODS):
-        row = {**base, "method": method, "frames": rec.n_frames}
-        try:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                base_method, est_params = method_and_params(method)
-                r = reconstruct(rec, base_method, estimator_params=est_params)
-            row["warnings"] = len(caught)
-            m = evaluate(r.model, rec, timeline=r.timeline, contacts=r.timeline.contacts)
-            m.pop("method", None)
-            row.update(m)
-            row.update(_error_model_columns(r.model, rec, r.timeline))
-            row.update(n_grasps=len(r.model.grasps), solver_seconds=_fin(r.model.solver.seconds), error=None)
-            span = (int(r.model.frames[0]), int(r.model.frames[-1]))
-            if span not in spans:
-                spans[span] = final_pose_bound(rec, *span)
-            row.update(_bound_columns(spans[span], r.model, rec, row))
-            if base_method == "graph" and est_params is None:
-                row.update(_sandwich_columns(spans[span], rec, r))
-        except Exception as exc:
-            row.update({k: row.get(k) for k in METRIC_KEYS})
-            row["error"] = _error_text(exc)
-        rows.append(row)
-    return rows
+    def bound_columns(rec, r, row: dict) -> dict:
+        span = (int(r.model.frames[0]), int(r.model.frames[-1]))
+        if span not in spans:                      # the methods that solved the same frames share one bound
+            spans[span] = final_pose_bound(rec, *span)
+        out = _bound_columns(spans[span], r.model, rec, row)
+        base_method, est_params = method_and_params(row["method"])
+        if base_method == "graph" and est_params is None:
+            out.update(_sandwich_columns(spans[span], rec, r))
+        return out
+
+    return method_rows(spec, bound_columns)
 
 
 def _graph_at_truth(rec, r, params=None):

@@ -75,6 +75,7 @@ __all__ = [
     "connect",
     "machine_info",
     "accuracy_trial",
+    "method_rows",
     "speed_trial",
     "simulate_trial",
     "TIMING_KEYS",
@@ -293,8 +294,14 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
     A row is the flattened spec, ``method``, every metric of :func:`dualgrasp_fg.evaluate.evaluate`, the
     number of grasps estimated, and ``error`` (None, or the one-line reason the method failed).
     """
-    from ..evaluate import METRIC_KEYS, evaluate
-    from ..pipeline import method_and_params, reconstruct
+    return method_rows(spec)
+
+
+def method_rows(spec: Mapping[str, Any], extra: Callable[[Any, Any, dict], dict] | None = None) -> list[dict]:
+    """:func:`accuracy_trial`'s rows, each with ``extra(rec, reconstruction, row)``'s columns added where given (a
+    campaign's own figures of each model, e.g. the ``bound`` campaign's). A failure of ``extra`` keeps the row's
+    metrics and names itself in ``error``."""
+    from ..evaluate import METRIC_KEYS
 
     base = _flat_spec(spec)
     rows = []
@@ -311,29 +318,45 @@ def accuracy_trial(spec: Mapping[str, Any]) -> list[dict]:
     for method in spec.get("methods", METHODS):
         row = {**base, "method": method, "frames": rec.n_frames}
         try:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                base_method, est_params = method_and_params(method)
-                if base_method == "graph" and spec.get("graph_params"):
-                    # the trial sets some of the graph's parameters (e.g. the noise it is told)
-                    from ..estimate.graph import GraphParams
-
-                    est_params = (est_params or GraphParams()).with_(**dict(spec["graph_params"]))
-                r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
-            row["warnings"] = len(caught)
-            m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None,
-                         contacts=r.timeline.contacts)
-            m.pop("method", None)
-            row.update(m)
-            row.update(_error_model_columns(r.model, rec, r.timeline))
-            row.update(n_grasps=len(r.model.grasps), n_true_grasps=len(rec.truth.grasps),
-                       iterations=int(r.model.solver.iterations), solver_seconds=_fin(r.model.solver.seconds),
-                       error=None)
+            r = _method_row(spec, rec, method, timeline, row)
         except Exception as exc:
             row.update({k: None for k in METRIC_KEYS})
             row["error"] = _error_text(exc)
+            rows.append(row)
+            continue
+        if extra is not None:
+            try:
+                row.update(extra(rec, r, row))
+            except Exception as exc:
+                row["error"] = _error_text(exc)
         rows.append(row)
     return rows
+
+
+def _method_row(spec, rec, method: str, timeline, row: dict):
+    """Reconstruct ``rec`` with ``method`` and fill ``row`` with its metrics; the reconstruction."""
+    from ..evaluate import evaluate
+    from ..pipeline import method_and_params, reconstruct
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        base_method, est_params = method_and_params(method)
+        if base_method == "graph" and spec.get("graph_params"):
+            # the trial sets some of the graph's parameters (e.g. the noise it is told)
+            from ..estimate.graph import GraphParams
+
+            est_params = (est_params or GraphParams()).with_(**dict(spec["graph_params"]))
+        r = reconstruct(rec, base_method, timeline=timeline, estimator_params=est_params)
+    row["warnings"] = len(caught)
+    m = evaluate(r.model, rec, timeline=r.timeline, calibration_offsets=r.offsets if r.calibration is not None else None,
+                 contacts=r.timeline.contacts)
+    m.pop("method", None)
+    row.update(m)
+    row.update(_error_model_columns(r.model, rec, r.timeline))
+    row.update(n_grasps=len(r.model.grasps), n_true_grasps=len(rec.truth.grasps),
+               iterations=int(r.model.solver.iterations), solver_seconds=_fin(r.model.solver.seconds),
+               error=None)
+    return r
 
 
 def _error_model_columns(model, rec, timeline) -> dict:
