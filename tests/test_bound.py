@@ -308,3 +308,14 @@ def test_with_object_markers_an_unbiased_estimators_covariance_lies_above_the_bo
     L = np.linalg.cholesky(bd.crb_sparse(p))
     gap = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, cov_ls).T))
     assert gap.min() > 1.0 - 1e-6 and gap.max() > 1.05
+
+
+def test_the_graphs_true_covariance_refuses_a_solve_with_object_markers():
+    """It covers the gloves' diodes only: with the markers in the solve it says so instead of indexing past the
+    hands."""
+    import dualgrasp_fg as dg
+
+    rec = simulate("bottle", seed=2001, rate=20.0, grasps=2, noise="default", object_markers=3)
+    r = dg.reconstruct(rec, "graph")
+    with pytest.raises(bd.BoundError, match="object markers"):
+        bd.graph_true_covariance_at_truth(rec, r)

@@ -708,6 +708,10 @@ def graph_true_covariance_at_truth(rec, r, params=None, at=None) -> tuple[np.nda
     from ..estimate._graph_sandwich import _responses, _rows, _toeplitz_sum, final_influence
 
     prob, st, lin, fact, rejected, plan, p = at or _graph_at_truth(rec, r, params)
+    if prob.n_marker_sets:
+        raise BoundError("graph_true_covariance_at_truth: the graph solved with object markers; the true "
+                         "covariance at the truth covers the gloves' diodes only (reconstruct without "
+                         "NoiseParams.object_markers, or simulate without --object-markers)")
     noise, truth, N, f0 = p["noise"], rec.truth, prob.N, int(prob.f0)
     Gx, Gy = final_influence(prob, lin, fact)
     u, w, _ = _responses(prob, st, Gx, Gy, rejected)
