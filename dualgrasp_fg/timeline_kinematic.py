@@ -60,11 +60,11 @@ from .timeline import (
     TimelineParams,
     _Context,
     _longest_chain,
-    _otsu,
     _split_short,
     _t_at,
     overlaps_of,
 )
+from .timeline_fsr import _otsu
 
 __all__ = ["KinematicParams", "KinematicSignals", "kinematic_signals", "kinematic_timeline"]
 

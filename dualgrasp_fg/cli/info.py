@@ -171,7 +171,7 @@ def summarise(rec, condition: bool = False, grasps: str | None = None, kinematic
         contacts = detect_contacts(rec, thresholds=th)
         from .._arrays import runs
         from .._fsr_state import fsr_stuck
-        from ..timeline import channel_name
+        from ..timeline_fsr import channel_name
 
         for h in range(2):
             for f, finger in enumerate(FINGERS):
