@@ -48,7 +48,6 @@ from ..layout import RIGID_ROLES
 from ._common import pivots
 from ._graph_errors import estimate_error_model
 from ._graph_params import ErrorModel, GraphParams
-from ._live_window import _spd_solve
 
 __all__ = ["TAU_GRID", "WOBBLE_TAU_GRID", "ErrorPropagation"]
 
@@ -137,9 +136,7 @@ def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.
     0: it has no error), through the sightings' and the prior's Jacobians at the window's last linearisation.
     ``tracks``, ``gids`` ``[S]``: each sighting's diode track and grasp; ``wobble_dir(blocks)``: ``j_s`` ``[S, 3]``
     (object frame, m per rad) or None (no wobble)."""
-    E = np.zeros((H.shape[0], keep.size))
-    E[keep, np.arange(keep.size)] = 1.0
-    M = _spd_solve(H, E).T
+    M = win.inverse_rows(H, keep)
     f = win.fixed_dofs
     M[:, f] = 0.0
     M[np.isin(keep, f)] = 0.0

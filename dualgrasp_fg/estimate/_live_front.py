@@ -24,30 +24,63 @@ THUMB = 0
 
 class _Debounce:
     """Boolean channels whose confirmed state changes only after the raw state held ``m`` frames; the change
-    is dated back to the start of that run, so frame ``i`` is final once frame ``i + m - 1`` is seen."""
+    is dated back to the start of that run, so frame ``i`` is final once frame ``i + m - 1`` is seen.
+
+    Blocks of frames are taken at once (:meth:`push`): each channel's block is walked run by run of its raw
+    state, not frame by frame (the same states as one frame at a time, :meth:`step`)."""
 
     def __init__(self, n: int, m: int):
         self.m = m
         self.state = np.zeros(n, bool)
         self.run_start = np.full(n, -1, np.int64)
-        self.out: list[np.ndarray] = []  # confirmed states of every frame seen so far
+        self._buf = np.zeros((1024, n), bool)   # confirmed states of every frame seen so far (first self.n rows)
         self.n = 0
 
+    @property
+    def out(self) -> np.ndarray:
+        """``[frames seen, channels]`` the confirmed states (final up to :meth:`final_upto`)."""
+        return self._buf[:self.n]
+
     def step(self, raw: np.ndarray) -> None:
-        i = self.n
-        self.out.append(self.state.copy())
-        diff = raw != self.state
-        self.run_start[~diff] = -1
-        new = diff & (self.run_start < 0)
-        self.run_start[new] = i
-        flip = diff & (i - self.run_start + 1 >= self.m)
-        for c in np.flatnonzero(flip):
-            s = int(self.run_start[c])
-            for j in range(s, i + 1):
-                self.out[j][c] = raw[c]
-            self.state[c] = raw[c]
-            self.run_start[c] = -1
-        self.n += 1
+        self.push(np.asarray(raw, bool)[None])
+
+    def push(self, raw: np.ndarray) -> None:
+        """Frames ``raw`` ``[k, channels]``."""
+        raw = np.asarray(raw, bool)
+        i0, k = self.n, raw.shape[0]
+        if i0 + k > self._buf.shape[0]:
+            buf = np.zeros((max(2 * self._buf.shape[0], i0 + k), self._buf.shape[1]), bool)
+            buf[:i0] = self._buf[:i0]
+            self._buf = buf
+        for c in range(raw.shape[1]):
+            self._channel(c, raw[:, c], i0)
+        self.n = i0 + k
+
+    def _channel(self, c: int, r: np.ndarray, i0: int) -> None:
+        """One channel's block ``r`` (frames ``i0 ..``): alternately the next frame where the raw state differs
+        (a run starts) and where it returns (the run ends), a flip once a run lasts ``m`` frames."""
+        k, col = r.shape[0], self._buf[:, c]
+        st, rs, pos = bool(self.state[c]), int(self.run_start[c]), 0
+        while pos < k:
+            if rs < 0:
+                nz = np.flatnonzero(r[pos:] != st)
+                j = pos + int(nz[0]) if nz.size else k
+                col[i0 + pos:i0 + j] = st
+                if j == k:
+                    break
+                rs, pos = i0 + j, j
+            nz = np.flatnonzero(r[pos:] == st)
+            j_end = pos + int(nz[0]) if nz.size else k
+            f = rs + self.m - 1                     # the frame at which the run has lasted m frames
+            if f < i0 + j_end:
+                col[rs:f + 1] = not st              # dated back to the run's start
+                st, rs, pos = not st, -1, f - i0 + 1
+            else:
+                col[i0 + pos:i0 + j_end] = st
+                pos = j_end
+                if j_end < k:
+                    rs = -1
+        self.state[c], self.run_start[c] = st, rs
 
     def final_upto(self) -> int:
         """Frames ``[0, final_upto)`` have their final state."""
@@ -73,18 +106,22 @@ class OnlineTimeline:
 
     def push(self, fsr: np.ndarray) -> None:
         fsr = np.asarray(fsr, float).reshape(-1, 2 * len(FINGERS))
-        for row in fsr:
-            self._raw = np.where(row > self._on, True, np.where(row < self._off, False, self._raw))
-            self.contacts.step(self._raw)
+        if fsr.shape[0]:
+            # hysteresis: each frame's raw state is that of the last reading above fsr_on or below fsr_off
+            on, off = fsr > self._on, fsr < self._off
+            last = np.maximum.accumulate(np.where(on | off, np.arange(fsr.shape[0])[:, None], -1), axis=0)
+            raw = np.where(last >= 0, np.take_along_axis(on, np.maximum(last, 0), axis=0), self._raw)
+            self._raw = raw[-1].copy()
+            self.contacts.push(raw)
         # grasp states are computed from final contact states only
         self._feed_grasps(self.contacts.final_upto())
 
     def _feed_grasps(self, upto: int) -> None:
         """The hands' raw grasp states (A5: thumb and at least three other fingers) of frames up to ``upto``."""
-        while self._n_grasp_in < upto:
-            c = self.contacts.out[self._n_grasp_in].reshape(2, len(FINGERS))
-            self.grasps.step(c[:, THUMB] & (c[:, 1:].sum(axis=1) >= 3))
-            self._n_grasp_in += 1
+        if self._n_grasp_in < upto:
+            c = self.contacts.out[self._n_grasp_in:upto].reshape(-1, 2, len(FINGERS))
+            self.grasps.push(c[:, :, THUMB] & (c[:, :, 1:].sum(axis=2) >= 3))
+            self._n_grasp_in = upto
 
     @property
     def final(self) -> int:

@@ -18,6 +18,7 @@ import scipy.linalg as sla
 from ..geometry import pose_between, se3_exp, se3_log, se3_right_jacobian_inv
 from ..layout import FINGERS
 from . import factors as fx
+from ._live_banded import WindowFactor
 
 if TYPE_CHECKING:
     from .graph import GraphParams
@@ -150,8 +151,11 @@ class _Drift:
         Kx = np.append(K, 0.0)  # index -1 -> 0
         return (1.0 - self.alpha) * Kx[self.ka] + self.alpha * Kx[self.kb]
 
-    def hand(self, K: np.ndarray) -> fx.HandDrift:
-        """The sightings' drift rotations at knots ``K``."""
+    def hand(self, K: np.ndarray) -> fx.HandDrift | None:
+        """The sightings' drift rotations at knots ``K``; None (a rigid hand: the same blocks, without the
+        identity rotations) when no sighting has a free knot."""
+        if not (np.any(self.ka >= 0) or np.any(self.kb >= 0)):
+            return None
         return fx.HandDrift(rotation=fx.drift_rotation(self.theta(K), self.u), centre=self.c, axis=self.u)
 
     def prior_terms(self, K: np.ndarray):
@@ -180,6 +184,11 @@ class _Window:
         self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
         self.gp = gp
         self.lin: tuple | None = None   # (T, P, K, gate) of the last system built
+        self._fac: WindowFactor | None = None   # the factor of the last information matrix factored
+
+    #: solve with dense Cholesky factorisations of the whole window (the reference path) instead of the banded
+    #: pose block and dense border (:mod:`._live_banded`); the two agree to rounding
+    dense = False
 
     @property
     def n(self) -> int:
@@ -343,6 +352,43 @@ class _Window:
             J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
         return dx, J
 
+    def factor(self, H: np.ndarray) -> WindowFactor | None:
+        """``H``'s banded-and-border factor (:mod:`._live_banded`), cached for the last ``H``; None on the dense
+        path or where it fails."""
+        if self.dense:
+            return None
+        if self._fac is None or self._fac.H is not H:
+            self._fac = WindowFactor.of(H, self.n_p)
+        return self._fac
+
+    def _border(self, H: np.ndarray, dofs: np.ndarray) -> WindowFactor | None:
+        fac = self.factor(H)
+        return fac if fac is not None and (dofs.size == 0 or int(dofs.min()) >= fac.nb) else None
+
+    def spd_solve(self, H: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``H^-1 b``."""
+        fac = self.factor(H)
+        return fac.solve(b) if fac is not None else _spd_solve(H, b)
+
+    def marginalise(self, H: np.ndarray, g: np.ndarray, keep: np.ndarray):
+        """The information on ``keep`` with every other unknown marginalised (:func:`_marginalise`)."""
+        fac = self._border(H, keep)
+        return fac.marginal_information(g, keep) if fac is not None else _marginalise(H, g, keep)
+
+    def cov_blocks(self, H: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+        """Rows/columns ``dofs`` of ``H^-1`` (:func:`_cov_blocks`)."""
+        fac = self._border(H, dofs)
+        return fac.border_inverse(dofs) if fac is not None else _cov_blocks(H, dofs)
+
+    def inverse_rows(self, H: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+        """Rows ``dofs`` of ``H^-1``, ``(len(dofs), n)``."""
+        fac = self._border(H, dofs)
+        if fac is not None:
+            return fac.inverse_rows(dofs)
+        E = np.zeros((H.shape[0], dofs.size))
+        E[dofs, np.arange(dofs.size)] = 1.0
+        return _spd_solve(H, E).T
+
     def _step(self, T, P, K, d, lam):
         nx, nk0 = 6 * self.n_p, 6 * self.n_p + 3 * self.n_d
         return (T @ se3_exp(lam * d[:nx].reshape(-1, 6)), P + lam * d[nx:nk0].reshape(-1, 3),
@@ -356,7 +402,7 @@ class _Window:
         it = 0
         for it in range(1, iterations + 1):
             H, g, c0 = self.system(T, P, K, gate)
-            d = _spd_solve(H, -g)
+            d = self.spd_solve(H, -g)
             lam = 1.0
             for _ in range(6):
                 Tn, Pn, Kn = self._step(T, P, K, d, lam)

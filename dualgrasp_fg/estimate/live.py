@@ -105,10 +105,8 @@ from ._live_errors import ErrorPropagation
 from ._live_front import THUMB, GivenTimeline, OnlineTimeline
 from ._live_params import LiveParams, LiveStats
 from ._live_window import (
-    _cov_blocks,
     _Drift,
     _Grasp,
-    _marginalise,
     _Prior,
     _Window,
     _WindowInput,
@@ -342,7 +340,7 @@ class LiveReconstructor:
         wi = self._window_input(pend)
         T, P, K, H, g, kkeys, win, it = self._solve_with_pivots(wi)
         self._store_window(wi, T, P, K, kkeys)
-        keep = self._marginalise_window(wi, T, P, K, H, g, kkeys)
+        keep = self._marginalise_window(wi, win, T, P, K, H, g, kkeys)
         if self._errors is not None:
             self._errors.window(self, wi, win, H, keep)
         self._update_times.append(time.perf_counter() - t0)
@@ -494,7 +492,7 @@ class LiveReconstructor:
                 self._grasps[gid].wrist_sum += w
                 self._grasps[gid].wrist_n += 1
 
-    def _marginalise_window(self, wi: _WindowInput, T, P, K, H, g, kkeys) -> np.ndarray:
+    def _marginalise_window(self, wi: _WindowInput, win: _Window, T, P, K, H, g, kkeys) -> np.ndarray:
         """The next prior: marginalise every pose but the last two, the diodes of grasps that have ended, and
         every knot but the open grasps' current ones (the knot that starts the interval of their last frame, and
         the next); an ended grasp's diodes keep their marginal covariance."""
@@ -511,13 +509,13 @@ class LiveReconstructor:
         if drop_d:
             self._check_handovers({wkeys[j] // N_RIGID for j in drop_d}, wi.tt[-1])
             dofs = (nx + 3 * np.array(drop_d)[:, None] + np.arange(3)).ravel()
-            S = _cov_blocks(H, dofs)
+            S = win.cov_blocks(H, dofs)
             for a, j in enumerate(drop_d):
                 self._dcov[wkeys[j]] = S[3 * a:3 * a + 3, 3 * a:3 * a + 3]
         keep = np.concatenate([np.arange(6 * (n_p - nk), nx),
                                (nx + 3 * np.array(keep_d, np.int64)[:, None] + np.arange(3)).ravel(),
                                nk0 + np.array(keep_k, np.int64)])
-        Hk, gk = _marginalise(H, g, keep)
+        Hk, gk = win.marginalise(H, g, keep)
         for j in keep_d:
             self._pfej.setdefault(wkeys[j], P[j].copy())
         self._prior = _Prior(T0=T[n_p - nk:].copy(), keys=[wkeys[j] for j in keep_d],

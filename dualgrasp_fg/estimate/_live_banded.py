@@ -1,0 +1,108 @@
+"""The live window's information matrix factored by its structure: a banded pose block and a dense border.
+
+The window's unknowns are ordered poses (6 each, in time order), diodes (3 each), drift knots (1 each)
+(:class:`._live_window._Window`). The poses couple only through the constant-velocity prior on three consecutive
+poses and the carried prior on the first two, so the pose-pose block of the information ``H`` is banded: pose
+``k`` meets poses ``k - 2 .. k + 2``, a half-bandwidth of ``6 * 2 + 5 = 17`` (:data:`POSE_BAND`). The diodes and
+knots meet every pose that sees them: a dense border of a few tens of unknowns, whatever the frame rate.
+
+:class:`WindowFactor` splits ``H`` as
+
+    H = [[A, B], [B^T, D]],   A: every pose but the last two (banded),   [B; D]: the last two poses, diodes, knots,
+
+factors ``A`` banded (LAPACK ``pbtrf`` through :func:`scipy.linalg.cholesky_banded`), forms ``X = A^-1 B`` and the
+Schur complement ``S = D - B^T X`` (the border's information with the earlier poses marginalised), and factors
+``S`` densely. Every operation of the window then costs ``O(n u^2 + n m u + n m^2)`` for ``n`` unknowns, border ``m``
+and bandwidth ``u``: linear in the window's length, where a dense Cholesky of ``H`` is cubic (eight times the work
+per window at twice the frame rate). The algebra is exact: the same Gauss-Newton step, the same Schur complement
+onto the kept unknowns (everything the next prior keeps lies in the border), the same rows of ``H^-1``, up to
+rounding. Where ``A`` or ``S`` is not numerically positive definite the caller falls back to the dense path
+(:func:`._live_window._spd_solve`, with its least-squares fallback).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+__all__ = ["POSE_BAND", "WindowFactor"]
+
+#: the pose block's half-bandwidth (scalar rows): the constant-velocity prior couples poses two apart
+POSE_BAND = 6 * 2 + 5
+
+
+class WindowFactor:
+    """The window information ``H`` (n, n) factored as a banded block of its first ``nb`` unknowns and a dense
+    border (module docstring). Build with :meth:`of`, which returns None where the factorisation fails.
+
+    Attributes
+    ----------
+    H : the matrix factored (kept to tell which matrix a cached factor belongs to).
+    nb : unknowns in the banded block (``6 * (n_poses - 2)``, at least 0).
+    X : (nb, m) ``A^-1 B``; S : (m, m) the border's Schur complement ``D - B^T X``.
+    """
+
+    def __init__(self, H: np.ndarray, nb: int, cb: np.ndarray | None, X: np.ndarray, S: np.ndarray, cs):
+        self.H, self.nb, self._cb, self.X, self.S, self._cs = H, nb, cb, X, S, cs
+
+    @staticmethod
+    def of(H: np.ndarray, n_poses: int, band: int = POSE_BAND) -> "WindowFactor | None":
+        """Factor ``H`` with the banded block on poses ``0 .. n_poses - 3``; None if ``A`` or ``S`` is not
+        positive definite (the caller then takes the dense path)."""
+        nb = 6 * max(n_poses - 2, 0)
+        try:
+            cb = None
+            if nb:
+                A = H[:nb, :nb]
+                u = min(band, nb - 1)
+                ab = np.zeros((u + 1, nb))            # LAPACK lower band storage: ab[k, j] = A[j + k, j]
+                for k in range(u + 1):
+                    ab[k, :nb - k] = np.diagonal(A, -k)
+                cb = sla.cholesky_banded(ab, lower=True, check_finite=False)
+                B = H[:nb, nb:]
+                X = sla.cho_solve_banded((cb, True), B, check_finite=False)
+                S = H[nb:, nb:] - B.T @ X
+            else:
+                X = np.zeros((0, H.shape[0]))
+                S = H
+            S = 0.5 * (S + S.T)
+            cs = sla.cho_factor(S, check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
+            return None
+        return WindowFactor(H, nb, cb, X, S, cs)
+
+    def _a_solve(self, b: np.ndarray) -> np.ndarray:
+        return sla.cho_solve_banded((self._cb, True), b, check_finite=False) if self.nb else b[:0]
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``H^-1 b`` (``b`` (n,) or (n, k)): the border by its Schur complement, then the banded block."""
+        nb = self.nb
+        b1, b2 = b[:nb], b[nb:]
+        x2 = sla.cho_solve(self._cs, b2 - self.X.T @ b1, check_finite=False)
+        x1 = self._a_solve(b1) - self.X @ x2 if nb else b1
+        return np.concatenate([x1, x2])
+
+    def border_inverse(self, dofs: np.ndarray) -> np.ndarray:
+        """``(H^-1)[dofs, dofs]`` for border unknowns ``dofs`` (the border's block of ``H^-1`` is ``S^-1``)."""
+        r = np.asarray(dofs, np.int64) - self.nb
+        E = np.zeros((self.S.shape[0], r.size))
+        E[r, np.arange(r.size)] = 1.0
+        return sla.cho_solve(self._cs, E, check_finite=False)[r]
+
+    def inverse_rows(self, dofs: np.ndarray) -> np.ndarray:
+        """``(H^-1)[dofs, :]`` (k, n) for border unknowns ``dofs``: ``[-S^-1 X^T, S^-1]`` on those rows."""
+        r = np.asarray(dofs, np.int64) - self.nb
+        E = np.zeros((self.S.shape[0], r.size))
+        E[r, np.arange(r.size)] = 1.0
+        Si = sla.cho_solve(self._cs, E, check_finite=False).T   # (k, m) rows r of S^-1 (symmetric)
+        return np.concatenate([-(Si @ self.X.T), Si], axis=1)
+
+    def marginal_information(self, g: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The information on the border unknowns ``keep`` with every other unknown marginalised (the Schur
+        complement of :func:`._live_window._marginalise`): first the banded block (``S``, ``g_2 - X^T g_1``),
+        then the border's own unknowns outside ``keep``."""
+        from ._live_window import _marginalise
+
+        nb = self.nb
+        gs = g[nb:] - self.X.T @ g[:nb] if nb else g
+        return _marginalise(self.S, gs, np.asarray(keep, np.int64) - nb)
