@@ -227,8 +227,10 @@ class _Window:
         nx = 6 * self.n_p
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
-        H4 = np.zeros((self.n_p, 6, self.n_p, 6))   # the pose-pose blocks
-        gx = np.zeros((self.n_p, 6))
+        H4 = H[:nx, :nx].view()             # the pose-pose blocks, in place (setting the shape never copies)
+        H4.shape = (self.n_p, 6, self.n_p, 6)
+        gx = g[:nx].view()
+        gx.shape = (self.n_p, 6)
         cost = 0.0
         if self.si.size:
             cost += self._add_sightings(H, g, H4, gx, T, P, K, gate)
@@ -240,8 +242,6 @@ class _Window:
                 gx[ia] += np.einsum("mri,mr->mi", Js[a], r)
                 for b in range(3):
                     H4[ia, :, self.ks - 1 + b, :] += np.swapaxes(Js[a], 1, 2) @ Js[b]
-        H[:nx, :nx] = H4.reshape(nx, nx)
-        g[:nx] = gx.ravel()
         if self.drift.ib.size:
             cost += self._add_drift_prior(H, g, K)
         if self.prior is not None:

@@ -244,13 +244,15 @@ class LiveReconstructor:
         """Per-frame LS fits (eq. 4) of the known diode estimates onto the sightings; frames without three
         known diodes take the previous pose; new diodes are placed by the first frame that sees them."""
         B = D.shape[0]
-        known = np.array([k in self._dval for k in keys], bool)
+        uk, inv = np.unique(keys, return_inverse=True)       # per diode, not per sighting
+        known = np.array([k in self._dval for k in uk.tolist()], bool)[inv]
 
         def fit(sel_frames, use):
             src = np.full((B, 16, 3), np.nan)
             dst = np.full((B, 16, 3), np.nan)
             col = pslot * 8 + keys % 8
-            src[pl[use], col[use]] = np.array([self._dval[k] for k in keys[use]]).reshape(-1, 3)
+            Pu = np.array([self._dval.get(k, (np.nan,) * 3) for k in uk.tolist()], float).reshape(-1, 3)
+            src[pl[use], col[use]] = Pu[inv[use]]
             dst[pl[use], col[use]] = z[use]
             Tf, st = rigid_fit_batch(src[sel_frames], dst[sel_frames])
             return Tf, np.asarray(st) == FIT_OK
@@ -396,7 +398,7 @@ class LiveReconstructor:
             T=np.concatenate([np.array(self._poses[len(self._poses) - n_carry:]).reshape(n_carry, 4, 4), Tnew]),
             tw=np.concatenate([np.array(self._pose_t[len(self._pose_t) - n_carry:]), tt]),
             P=np.array([self._dval[k] for k in wkeys]).reshape(-1, 3), si=n_carry + pl[pair],
-            sj=np.array([kidx[k] for k in keys.tolist()], np.int64), wkeys=wkeys,
+            sj=np.array([kidx[k] for k in uk.tolist()], np.int64)[np.searchsorted(uk, keys)], wkeys=wkeys,
             fixed=[0 - base] if base <= 0 < base + n_p else [], P_fej=P_fej, pair_k=pair_k,
             pair_al=np.clip(pair_t / ivl - pair_k, 0.0, 1.0))
 
@@ -417,12 +419,15 @@ class LiveReconstructor:
                 ib.append(kpos[(gid, m)])
                 a_c.append(ac)
                 var_c.append(vc)
-        sg, sk = wi.pg[wi.pair], wi.pair_k[wi.pair]
-        act = np.array([int(g) in active for g in sg], bool)
-        ka = np.array([kpos.get((int(g), int(m)), -1) for g, m in zip(sg, sk)], np.int64)
-        kb = np.array([kpos.get((int(g), int(m) + 1), -1) for g, m in zip(sg, sk)], np.int64)
+        sg = wi.pg[wi.pair]
+        # per (frame, grasp) pair, then per sighting
+        pg, pk = wi.pg.tolist(), wi.pair_k.tolist()
+        act = np.array([g in active for g in pg], bool)
+        ka = np.array([kpos.get((g, m), -1) for g, m in zip(pg, pk)], np.int64)
+        kb = np.array([kpos.get((g, m + 1), -1) for g, m in zip(pg, pk)], np.int64)
         ka[~act] = -1
         kb[~act] = -1
+        act, ka, kb = act[wi.pair], ka[wi.pair], kb[wi.pair]
         dr = _Drift.none(wi.pair.size)
         dr.ka, dr.kb, dr.alpha = ka, kb, np.where(act, wi.pair_al[wi.pair], 0.0)
         for gid in active:
