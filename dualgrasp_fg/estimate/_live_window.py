@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import scipy.linalg as sla
 
-from ..geometry import pose_between, se3_exp, se3_log, se3_right_jacobian_inv
+from ..geometry import hat, pose_between, se3_exp, se3_log, se3_right_jacobian_inv
 from ..layout import FINGERS
 from . import factors as fx
 from ._live_banded import WindowFactor
@@ -108,6 +108,43 @@ def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians:
     r = cv.r[sel]
     Js = None if cv.J is None else (cv.J[0][sel], cv.J[1][sel], cv.J[2][sel])
     return r, Js, float(0.5 * np.sum(r * r))
+
+
+def _sum_rows(idx: np.ndarray, V: np.ndarray, n: int) -> np.ndarray:
+    """``out[i] = sum of V[s] over idx[s] == i``, ``(n, ...)`` (``np.add.at``, by sorted segments: the same
+    sums in the same order)."""
+    out = np.zeros((n,) + V.shape[1:])
+    if idx.size:
+        order = np.argsort(idx, kind="stable")
+        i = idx[order]
+        starts = np.flatnonzero(np.concatenate([[True], i[1:] != i[:-1]]))
+        out[i[starts]] = np.add.reduceat(V[order], starts, axis=0)
+    return out
+
+
+def _rigid_blocks(blk: fx.SightingBlocks, w: np.ndarray, si: np.ndarray, sj: np.ndarray, n_p: int, n_d: int):
+    """The rigid sightings' normal-equation blocks from per-pose moments of the lever arms ``l`` (no per-sighting
+    6 x 6 products): with ``J_x = [-[l]x, I] / sigma`` and ``J_p = I / sigma``,
+    ``J_x^T J_x = [[|l|^2 I - l l^T, [l]x], [-[l]x, I]] / sigma^2``, ``J_x^T e = [l x e, e] / sigma``,
+    ``J_x^T J_p = [[l]x; I] / sigma^2``, ``J_p^T J_p = I / sigma^2``, each weighted by the IRLS weight ``w``.
+    Returns ``hxx (n_p, 6, 6), gx (n_p, 6), hpp (n_d, 3, 3), gp (n_d, 3), hxp (n_p * n_d, 6, 3)``."""
+    s2 = blk.sigma ** -2
+    l, e = blk.lever, blk.e
+    wl = w[:, None] * l
+    we = w[:, None] * e
+    mom = _sum_rows(si, np.concatenate([w[:, None], wl, (wl[:, :, None] * l[:, None, :]).reshape(-1, 9),
+                                        np.cross(wl, e), we], axis=1), n_p)
+    m0, m1, m2 = mom[:, 0], mom[:, 1:4], mom[:, 4:13].reshape(n_p, 3, 3)
+    hxx = np.zeros((n_p, 6, 6))
+    hxx[:, :3, :3] = (np.trace(m2, axis1=1, axis2=2)[:, None, None] * np.eye(3) - m2) * s2
+    hxx[:, :3, 3:] = hat(m1) * s2
+    hxx[:, 3:, :3] = -hxx[:, :3, 3:]
+    hxx[:, 3:, 3:] = (m0 * s2)[:, None, None] * np.eye(3)
+    gx = mom[:, 13:19] / blk.sigma
+    dm = _sum_rows(sj, np.concatenate([w[:, None], we], axis=1), n_d)
+    hpp = (dm[:, 0] * s2)[:, None, None] * np.eye(3)
+    hxp = np.concatenate([hat(wl), w[:, None, None] * np.eye(3)], axis=1) * s2
+    return hxx, gx, hpp, dm[:, 1:] / blk.sigma, _sum_rows(si * n_d + sj, hxp, n_p * n_d)
 
 
 @dataclasses.dataclass
@@ -260,20 +297,21 @@ class _Window:
         nx = 6 * n_p
         nk0 = nx + 3 * n_d                 # first knot dof
         blk, w, cost = self._sightings(T, P, K, gate)
-        e, Jx, Jp = blk.e, blk.pose_jacobian(), blk.point_jacobian()
-        wJx = Jx * w[:, None, None]
-        wJp = Jp * w[:, None, None]
-        hxx = np.zeros((n_p, 6, 6))
-        np.add.at(hxx, self.si, np.swapaxes(wJx, 1, 2) @ Jx)
+        if blk.rotation is None:
+            hxx, gxs, hpp, gpd, hxp = _rigid_blocks(blk, w, self.si, self.sj, n_p, n_d)
+            wJx = wJp = None
+        else:
+            e, Jx, Jp = blk.e, blk.pose_jacobian(), blk.point_jacobian()
+            wJx = Jx * w[:, None, None]
+            wJp = Jp * w[:, None, None]
+            hxx = _sum_rows(self.si, np.swapaxes(wJx, 1, 2) @ Jx, n_p)
+            gxs = _sum_rows(self.si, np.einsum("sai,sa->si", wJx, e), n_p)
+            hpp = _sum_rows(self.sj, np.swapaxes(wJp, 1, 2) @ Jp, n_d)
+            gpd = _sum_rows(self.sj, np.einsum("sai,sa->si", wJp, e), n_d)
+            hxp = _sum_rows(self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp, n_p * n_d)
         ar = np.arange(n_p)
         H4[ar, :, ar, :] += hxx
-        np.add.at(gx, self.si, np.einsum("sai,sa->si", wJx, e))
-        hpp = np.zeros((n_d, 3, 3))
-        np.add.at(hpp, self.sj, np.swapaxes(wJp, 1, 2) @ Jp)
-        gpd = np.zeros((n_d, 3))
-        np.add.at(gpd, self.sj, np.einsum("sai,sa->si", wJp, e))
-        hxp = np.zeros((n_p * n_d, 6, 3))
-        np.add.at(hxp, self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp)
+        gx += gxs
         B = hxp.reshape(n_p, n_d, 6, 3).transpose(0, 2, 1, 3).reshape(nx, 3 * n_d)
         H[:nx, nx:nk0] = B
         H[nx:nk0, :nx] = B.T
@@ -283,7 +321,7 @@ class _Window:
                 H[dd + a, dd + b] = hpp[:, a, b]
         g[nx:nk0] = gpd.ravel()
         if self.n_k and blk.jt is not None:
-            self._add_knot_terms(H, g, e, w, wJx, wJp, blk.jt)
+            self._add_knot_terms(H, g, blk.e, w, wJx, wJp, blk.jt)
         return cost
 
     def _add_knot_terms(self, H, g, e, w, wJx, wJp, Jt) -> None:
