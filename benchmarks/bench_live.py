@@ -1,17 +1,21 @@
-"""Does ``dualgrasp live`` keep up with a 480 Hz stream, and does its final model match the batch graph solve?
+"""Does ``dualgrasp live`` keep up with a 480 Hz (or ``--rate``) stream, and does its final model match the batch
+graph solve?
 
-    .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--object bottle] [--seed 0] [--json]
+    .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--rate 480] [--object bottle] [--seed 0] [--json] \
+        [--no-contrast]
 
-1. Simulates a recording (``drivers.sim.simulate``) of ``--seconds`` at 480 Hz and saves it.
+1. Simulates a recording (``drivers.sim.simulate``) of ``--seconds`` at ``--rate`` Hz and saves it.
 2. Starts ``dualgrasp live`` (a separate process) and ``dualgrasp replay`` of the recording (another one), both
    on loopback, and waits for both.
 3. Reads live's report: how far the processed frames lag behind the stream clock over time (beyond the
-   front end's fixed latency), the solver's busy fraction, the window size.
+   front end's fixed latency), the solver's busy fraction, the window size, and the window solves' CPU time
+   (the solving thread's ``time.thread_time``; less affected by other processes than the wall times).
 4. Runs the batch graph solve on the same recording (default GraphParams — centred, rigid grasps — the model
    the live window solves by default; and, for contrast, with the hand's drift knots, GraphParams(drift=True))
    and checks the live pose of the batch's final frame within the batch model's 3 sigma (per tangent component,
    Pose3 order rotation, translation), and reports the NEES of the difference. ``--drift`` runs live with the
-   drift knots too (then the first comparison is against the batch with them).
+   drift knots too (then the first comparison is against the batch with them); ``--no-contrast`` skips the
+   second batch solve (the other drift variant).
 5. Records the load average before and after (the machine is shared).
 
 Prints one JSON object with ``--json``.
@@ -41,7 +45,7 @@ def _log_se3(D: np.ndarray) -> np.ndarray:
     return pose_log(D)
 
 
-def compare_with_batch(rec, live_model, drift: bool = False) -> dict:
+def compare_with_batch(rec, live_model, drift: bool = False, contrast: bool = True) -> dict:
     """The live final pose against the batch graph solve on ``rec`` (``batch``: the live model's, GraphParams()
     or with ``drift`` GraphParams(drift=True)): the difference in the batch final pose's tangent, its sigmas,
     whether every component is within 3 sigma, the NEES of the difference; and the same against the other
@@ -54,7 +58,7 @@ def compare_with_batch(rec, live_model, drift: bool = False) -> dict:
     out = {"live_grasps": len(live_model.grasps), "final_frame_live": int(live_model.frames[-1])}
     same, other = GraphParams(drift=DriftParams(enabled=drift)), GraphParams(drift=DriftParams(enabled=not drift))
     out["live_drift"] = bool(drift)
-    for key, gp in (("batch", same), ("batch_other", other)):
+    for key, gp in (("batch", same), ("batch_other", other))[:2 if contrast else 1]:
         t = time.perf_counter()
         batch = estimate_graph(rec, tl, DEFAULT_OFFSETS, gp)
         secs = time.perf_counter() - t
@@ -80,6 +84,8 @@ def compare_with_batch(rec, live_model, drift: bool = False) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=480.0, help="frame rate of the simulated stream (Hz; default 480)")
+    ap.add_argument("--no-contrast", action="store_true", help="skip the batch solve of the other drift variant")
     ap.add_argument("--object", default="bottle")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
@@ -93,7 +99,9 @@ def main(argv=None) -> int:
 
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_live_"))
     out.mkdir(parents=True, exist_ok=True)
-    rec = simulate(args.object, seed=args.seed, duration=args.seconds)
+    if not (args.rate > 0 and args.seconds > 0):
+        ap.error("--rate and --seconds must be positive")
+    rec = simulate(args.object, seed=args.seed, duration=args.seconds, rate=args.rate)
     src = out / "stream.h5"
     save_recording(rec, src)
     name = f"bench{uuid.uuid4().hex[:8]}"
@@ -125,7 +133,7 @@ def main(argv=None) -> int:
     from dualgrasp_fg.errors import DualgraspError
 
     try:
-        summary["vs_batch"] = compare_with_batch(rec, model, drift=args.drift)
+        summary["vs_batch"] = compare_with_batch(rec, model, drift=args.drift, contrast=not args.no_contrast)
     except (ImportError, DualgraspError) as exc:
         summary["vs_batch"] = f"not run: {exc}"
     if args.json:
@@ -136,9 +144,15 @@ def main(argv=None) -> int:
               f"lag behind the stream median {lv['lag_seconds_median'] * 1e3:.0f} ms, max {lv['lag_seconds_max'] * 1e3:.0f} ms, "
               f"trend {lv['lag_slope_s_per_s'] * 1e3:+.2f} ms/s; max lag per 10 s: "
               f"{[round(x * 1e3) for x in summary['lag_by_10s']]} ms")
+        print(f"window solves (per {lv['batch_seconds']:g} s of data): wall mean {lv['update_seconds_mean'] * 1e3:.1f} ms, "
+              f"max {lv['update_seconds_max'] * 1e3:.1f} ms; CPU mean {lv.get('update_cpu_seconds_mean', float('nan')) * 1e3:.1f} ms, "
+              f"max {lv.get('update_cpu_seconds_max', float('nan')) * 1e3:.1f} ms; busy CPU "
+              f"{lv.get('busy_cpu_seconds', float('nan')) / max(lv['stream_seconds'], 1e-9):.0%} of real time; "
+              f"{lv['updates']} windows, {lv['iterations_mean']:.2f} Gauss-Newton iterations, "
+              f"at most {lv['window_dofs_max']} unknowns")
         vb = summary["vs_batch"]
         if isinstance(vb, dict):
-            for key in ("batch", "batch_other"):
+            for key in [k for k in ("batch", "batch_other") if k in vb]:
                 b = vb[key]
                 label = f"{key} ({'with' if vb['live_drift'] != (key == 'batch_other') else 'without'} drift knots)"
                 print(f"vs {label}: final frame {b['final_frame']} (live {vb['final_frame_live']}); difference in its "

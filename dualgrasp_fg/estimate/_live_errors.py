@@ -98,16 +98,16 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     nk, B = Y.shape[:2]
     G = taus.shape[0]
     dt = (np.diff(t)[None] / taus).T                                                    # (B - 1, grid)
-    c = np.sqrt(-np.expm1(-2.0 * dt)).T[:, None, :, None]                              # (grid, 1, B - 1, 1)
-    a = np.exp(-dt)[:, :, None, None]
-    W = np.empty((G, nk, B, Y.shape[2]))          # in the order of the products below: no transposed copies
-    W[:, :, B - 1] = Y[:, B - 1]
+    a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt))[:, :, None]
+    Yf = np.ascontiguousarray(np.swapaxes(Y, 0, 1)).reshape(B, 1, -1)                 # frames first: each step
+    W = np.empty((B, G, Yf.shape[2]))                                                  # of the pass contiguous
+    W[B - 1] = Yf[B - 1]
     for j in range(B - 2, -1, -1):
-        np.multiply(a[j], W[:, :, j + 1], out=W[:, :, j])
-        W[:, :, j] += Y[:, j]
-    W[:, :, 1:] *= c
-    W = W.reshape(G, nk, -1)
-    return W @ np.swapaxes(W, 1, 2)
+        np.multiply(a[j], W[j + 1], out=W[j])
+        W[j] += Yf[j]
+    W[1:] *= c
+    Wf = np.ascontiguousarray(W.reshape(B, G, nk, -1).transpose(1, 2, 0, 3)).reshape(G, nk, -1)
+    return Wf @ np.swapaxes(Wf, 1, 2)
 
 
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:

@@ -111,7 +111,9 @@ class LiveStats:
     """How the live solve went: ``frames_in`` received, ``frames_processed``, ``held_frames`` (poses),
     ``updates`` (window solves) and their wall times (``update_seconds_mean``/``_max``, ``busy_seconds`` in
     total: everything :meth:`LiveReconstructor.push` spends after the front end), ``window_poses_max`` and
-    ``window_dofs_max`` (the bounded problem), ``iterations_mean`` (Gauss-Newton per window), ``problems``."""
+    ``window_dofs_max`` (the bounded problem), ``iterations_mean`` (Gauss-Newton per window), ``problems``;
+    ``busy_cpu_seconds`` and ``update_cpu_seconds_mean``/``_max``: the same in the solving thread's CPU time
+    (``time.thread_time``), which other processes on the machine affect less than the wall times."""
 
     frames_in: int
     frames_processed: int
@@ -125,3 +127,6 @@ class LiveStats:
     iterations_mean: float
     grasps: int
     problems: tuple[str, ...]
+    busy_cpu_seconds: float = float("nan")
+    update_cpu_seconds_mean: float = float("nan")
+    update_cpu_seconds_max: float = float("nan")

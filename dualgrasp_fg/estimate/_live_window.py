@@ -129,10 +129,10 @@ def _rigid_blocks(blk: fx.SightingBlocks, w: np.ndarray, si: np.ndarray, sj: np.
     ``J_x^T J_p = [[l]x; I] / sigma^2``, ``J_p^T J_p = I / sigma^2``, each weighted by the IRLS weight ``w``.
     Returns ``hxx (n_p, 6, 6), gx (n_p, 6), hpp (n_d, 3, 3), gp (n_d, 3), hxp (n_p * n_d, 6, 3)``."""
     s2 = blk.sigma ** -2
-    l, e = blk.lever, blk.e
-    wl = w[:, None] * l
+    lev, e = blk.lever, blk.e
+    wl = w[:, None] * lev
     we = w[:, None] * e
-    mom = _sum_rows(si, np.concatenate([w[:, None], wl, (wl[:, :, None] * l[:, None, :]).reshape(-1, 9),
+    mom = _sum_rows(si, np.concatenate([w[:, None], wl, (wl[:, :, None] * lev[:, None, :]).reshape(-1, 9),
                                         np.cross(wl, e), we], axis=1), n_p)
     m0, m1, m2 = mom[:, 0], mom[:, 1:4], mom[:, 4:13].reshape(n_p, 3, 3)
     hxx = np.zeros((n_p, 6, 6))

@@ -169,7 +169,9 @@ class LiveReconstructor:
         self._error_record: dict | None = None
         self._problems: list[str] = []
         self._busy = 0.0
+        self._busy_cpu = 0.0                     # the same in this thread's CPU time (less affected by load)
         self._update_times: list[float] = []
+        self._update_cpu: list[float] = []
         self._iters: list[int] = []
         self._window_max = 0
         self._dofs_max = 0
@@ -205,13 +207,14 @@ class LiveReconstructor:
         return self._next
 
     def _process(self, upto: int) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         while self._next < upto:
             self._frame(self._next)
             self._next += 1
             if len(self._pending) >= self.batch_frames:
                 self._solve()
         self._busy += time.perf_counter() - t0
+        self._busy_cpu += time.thread_time() - c0
 
     # -- one frame: grasp bookkeeping (eqs. 1-2) ---------------------------------------------------------
     def _frame(self, i: int) -> None:
@@ -337,7 +340,7 @@ class LiveReconstructor:
         g.pivot_c, g.pivot_u = C[0], U[0]
 
     def _solve_window(self) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pend, self._pending = self._pending, []
         wi = self._window_input(pend)
         T, P, K, H, g, kkeys, win, it = self._solve_with_pivots(wi)
@@ -346,6 +349,7 @@ class LiveReconstructor:
         if self._errors is not None:
             self._errors.window(self, wi, win, H, keep)
         self._update_times.append(time.perf_counter() - t0)
+        self._update_cpu.append(time.thread_time() - c0)
         self._iters.append(it)
         self._window_max = max(self._window_max, wi.n_p)
         self._dofs_max = max(self._dofs_max, win.n)
@@ -549,7 +553,7 @@ class LiveReconstructor:
         """Process every remaining frame (the front end takes pending changes as they are), solve the last
         window and return the final :class:`ObjectModel` (with the final pose's covariance and every diode's)."""
         if not self._finished:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             self.front.flush()
             self._process(self.front.final)
             self._solve()
@@ -571,18 +575,21 @@ class LiveReconstructor:
                     o = 6 * n_pose + 3 * j
                     self._dcov[k] = S[o:o + 3, o:o + 3]
             self._busy += time.perf_counter() - t0
+            self._busy_cpu += time.thread_time() - c0
             self._finished = True
         return self.snapshot()
 
     @property
     def stats(self) -> LiveStats:
         ut = np.array(self._update_times) if self._update_times else np.zeros(1)
+        uc = np.array(self._update_cpu) if self._update_cpu else np.zeros(1)
         return LiveStats(frames_in=len(self._t), frames_processed=self._next, held_frames=len(self._poses),
                          updates=len(self._update_times), busy_seconds=self._busy,
                          update_seconds_mean=float(ut.mean()), update_seconds_max=float(ut.max()),
                          window_poses_max=self._window_max, window_dofs_max=self._dofs_max,
                          iterations_mean=float(np.mean(self._iters)) if self._iters else 0.0,
-                         grasps=len(self._grasps), problems=tuple(self._problems))
+                         grasps=len(self._grasps), problems=tuple(self._problems), busy_cpu_seconds=self._busy_cpu,
+                         update_cpu_seconds_mean=float(uc.mean()), update_cpu_seconds_max=float(uc.max()))
 
     @property
     def processed_time(self) -> float:
@@ -635,6 +642,8 @@ class LiveReconstructor:
             "estimator": "sliding-window Gauss-Newton with Schur-complement marginalisation",
             "batch_seconds": self.p.batch_seconds, "updates": st.updates, "busy_seconds": st.busy_seconds,
             "update_seconds_mean": st.update_seconds_mean, "update_seconds_max": st.update_seconds_max,
+            "update_cpu_seconds_mean": st.update_cpu_seconds_mean, "update_cpu_seconds_max": st.update_cpu_seconds_max,
+            "busy_cpu_seconds": st.busy_cpu_seconds,
             "window_poses_max": st.window_poses_max, "window_dofs_max": st.window_dofs_max,
             "iterations_mean": st.iterations_mean, "frames_processed": st.frames_processed,
             "drift": (f"knots every {self.gp.drift.interval} s from each grasp's start, {self.gp.drift.model} prior, "
