@@ -247,14 +247,14 @@ class LiveReconstructor:
         """Per-frame LS fits (eq. 4) of the known diode estimates onto the sightings; frames without three
         known diodes take the previous pose; new diodes are placed by the first frame that sees them."""
         B = D.shape[0]
-        uk, inv = np.unique(keys, return_inverse=True)       # per diode, not per sighting
-        known = np.array([k in self._dval for k in uk.tolist()], bool)[inv]
+        dkeys, inv = np.unique(keys, return_inverse=True)     # per diode, not per sighting
+        known = np.array([k in self._dval for k in dkeys.tolist()], bool)[inv]
 
         def fit(sel_frames, use):
             src = np.full((B, 16, 3), np.nan)
             dst = np.full((B, 16, 3), np.nan)
             col = pslot * 8 + keys % 8
-            Pu = np.array([self._dval.get(k, (np.nan,) * 3) for k in uk.tolist()], float).reshape(-1, 3)
+            Pu = np.array([self._dval.get(k, (np.nan,) * 3) for k in dkeys.tolist()], float).reshape(-1, 3)
             src[pl[use], col[use]] = Pu[inv[use]]
             dst[pl[use], col[use]] = z[use]
             Tf, st = rigid_fit_batch(src[sel_frames], dst[sel_frames])

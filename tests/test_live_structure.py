@@ -1,0 +1,193 @@
+"""The live estimator's structured fast paths against their plain references: the window information factored as
+a banded pose block and a dense border (against the dense Cholesky of the whole window, window by window and over
+whole runs), the rigid sightings' normal equations from per-pose moments (against the per-sighting Jacobians), the
+FSR front end taken in blocks (against the frame-by-frame debounce), and the correlated errors' Toeplitz pass
+(against its definition)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dualgrasp_fg.estimate import _live_window as lw
+from dualgrasp_fg.estimate._live_banded import POSE_BAND, WindowFactor
+from dualgrasp_fg.estimate._live_errors import TAU_GRID, _toeplitz
+from dualgrasp_fg.estimate._live_front import _Debounce
+from dualgrasp_fg.estimate.graph import DriftParams, GraphParams
+from dualgrasp_fg.estimate.live import LiveParams, LiveReconstructor
+
+
+def _run(rec, gp: GraphParams, capture: list | None = None, dense: bool = False, monkeypatch=None):
+    """The live estimator over ``rec``; with ``capture``, every window and its solution are kept."""
+    if capture is not None:
+        solve = lw._Window.solve
+
+        def keep(self, iterations, step_tol):
+            out = solve(self, iterations, step_tol)
+            capture.append((self, out))
+            return out
+
+        monkeypatch.setattr(lw._Window, "solve", keep)
+    if monkeypatch is not None:
+        monkeypatch.setattr(lw._Window, "dense", dense)
+    live = LiveReconstructor(rate=rec.rate, params=LiveParams(graph=gp))
+    for s in range(0, rec.n_frames, 48):
+        live.push(rec.t[s:s + 48], rec.diodes[s:s + 48], rec.fsr[s:s + 48])
+    return live.finish(), live
+
+
+@pytest.fixture(scope="module")
+def rec():
+    from drivers.sim import simulate
+
+    return simulate("bottle", seed=0, rate=240.0, duration=8.0)
+
+
+@pytest.fixture(scope="module")
+def windows(rec):
+    """Windows of a drift-knot run (the richest structure: knots in the border, carried knots in the prior)."""
+    mp = pytest.MonkeyPatch()
+    got: list = []
+    try:
+        _run(rec, GraphParams(drift=DriftParams(enabled=True)), capture=got, monkeypatch=mp)
+    finally:
+        mp.undo()
+    return got
+
+
+def test_the_pose_block_is_banded_and_the_factor_is_the_dense_algebra(windows):
+    """Every window's pose-pose information lies within the band; the factor's step, marginal information,
+    rows of ``H^-1`` and diode covariances are the dense path's to rounding."""
+    checked = 0
+    for win, (T, P, K, H, g, _, _) in windows[1::3]:
+        nx = 6 * win.n_p
+        A = H[:nx, :nx]
+        r, c = np.nonzero(A)
+        assert np.abs(r - c).max() <= POSE_BAND
+        fac = WindowFactor.of(H, win.n_p)
+        assert fac is not None and fac.nb == 6 * max(win.n_p - 2, 0)
+        b = np.random.default_rng(checked).normal(size=H.shape[0])
+        ref = lw._spd_solve(H, b)
+        assert np.allclose(fac.solve(b), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+        keep = np.concatenate([np.arange(nx - 12, nx), nx + np.arange(0, 3 * win.n_d, 2)])
+        Hk, gk = fac.marginal_information(g, keep)
+        Hr, gr = lw._marginalise(H, g, keep)
+        assert np.allclose(Hk, Hr, rtol=1e-9, atol=1e-9 * np.abs(Hr).max())
+        assert np.allclose(gk, gr, rtol=1e-9, atol=1e-9 * np.abs(gr).max())
+        rows = win.inverse_rows(H, keep)
+        E = np.zeros((H.shape[0], keep.size))
+        E[keep, np.arange(keep.size)] = 1.0
+        Mr = np.linalg.solve(H, E).T
+        assert np.allclose(rows, Mr, rtol=1e-8, atol=1e-9 * np.abs(Mr).max())
+        dofs = nx + np.arange(3 * win.n_d)
+        assert np.allclose(win.cov_blocks(H, dofs), lw._cov_blocks(H, dofs), rtol=1e-8,
+                           atol=1e-9 * np.abs(lw._cov_blocks(H, dofs)).max())
+        checked += 1
+    assert checked >= 5 and any(w.n_k for w, _ in windows) and any(w.prior is not None for w, _ in windows)
+
+
+def test_a_singular_border_falls_back_to_the_dense_path():
+    H = np.eye(20)
+    H[19, 19] = 0.0
+    assert WindowFactor.of(H, 2) is None
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_a_whole_run_equals_the_dense_path(rec, drift, monkeypatch):
+    """The live final pose, every pose and the final covariance (correlated and white) with the structured
+    factor equal the dense Cholesky's to the solver's rounding."""
+    gp = GraphParams(drift=DriftParams(enabled=drift))
+    fast, _ = _run(rec, gp, monkeypatch=monkeypatch)
+    dense, _ = _run(rec, gp, dense=True, monkeypatch=monkeypatch)
+    assert np.array_equal(fast.frames, dense.frames)
+    d = np.abs(fast.world_T_object - dense.world_T_object).max()
+    assert d < 1e-9
+    sd = np.sqrt(np.diag(dense.final_covariance))
+    assert np.allclose(fast.final_covariance, dense.final_covariance, rtol=1e-7, atol=1e-9 * sd.max() ** 2)
+    w_f = np.array(fast.meta["error_model"]["white_final_covariance"])
+    w_d = np.array(dense.meta["error_model"]["white_final_covariance"])
+    assert np.allclose(w_f, w_d, rtol=1e-7, atol=1e-9 * np.abs(w_d).max())
+
+
+def test_rigid_moments_give_the_per_sighting_normal_equations(rec, monkeypatch):
+    """A rigid window's information and gradient from per-pose moments equal those of the per-sighting
+    Jacobians (the general path, forced by identity drift rotations)."""
+    got: list = []
+    _run(rec, GraphParams(), capture=got, monkeypatch=monkeypatch)
+    from dualgrasp_fg.estimate import factors as fx
+
+    def identity_drift(self, K):
+        return fx.HandDrift(rotation=np.broadcast_to(np.eye(3), (self.ka.size, 3, 3)).copy(), centre=self.c,
+                            axis=self.u)
+
+    from dualgrasp_fg.geometry import se3_exp
+
+    rng = np.random.default_rng(3)
+    for win, (T, P, K, *_rest) in got[2::5][:4]:
+        assert win.drift.hand(K) is None
+        gate = win.lin[3]
+        # away from the solution (there the gradient's terms cancel to rounding)
+        T = T @ se3_exp(rng.normal(scale=1e-3, size=(T.shape[0], 6)))
+        P = P + rng.normal(scale=1e-3, size=P.shape)
+        H, g, c = win.system(T, P, K, gate)
+        with monkeypatch.context() as m:
+            m.setattr(lw._Drift, "hand", identity_drift)
+            Hg, gg, cg = win.system(T, P, K, gate)
+        assert np.allclose(H, Hg, rtol=1e-10, atol=1e-12 * np.abs(Hg).max())
+        assert np.allclose(g, gg, rtol=1e-10, atol=1e-12 * np.abs(gg).max())
+        assert np.isclose(c, cg, rtol=1e-12)
+
+
+class _FrameByFrame:
+    """The debounce one frame at a time (the front end's reference rule)."""
+
+    def __init__(self, n, m):
+        self.m, self.state, self.run_start, self.out, self.n = m, np.zeros(n, bool), np.full(n, -1), [], 0
+
+    def step(self, raw):
+        i = self.n
+        self.out.append(self.state.copy())
+        diff = raw != self.state
+        self.run_start[~diff] = -1
+        self.run_start[diff & (self.run_start < 0)] = i
+        for c in np.flatnonzero(diff & (i - self.run_start + 1 >= self.m)):
+            for j in range(int(self.run_start[c]), i + 1):
+                self.out[j][c] = raw[c]
+            self.state[c], self.run_start[c] = raw[c], -1
+        self.n += 1
+
+
+def test_the_block_debounce_is_the_frame_by_frame_one():
+    rng = np.random.default_rng(0)
+    for trial in range(60):
+        m, n, T = int(rng.integers(1, 8)), int(rng.integers(1, 6)), int(rng.integers(1, 300))
+        raw = np.cumsum(rng.random((T, n)) < rng.uniform(0.02, 0.6), axis=0) % 2 == 1
+        ref, blk = _FrameByFrame(n, m), _Debounce(n, m)
+        s = 0
+        while s < T:
+            k = int(rng.integers(1, 60))
+            for r in raw[s:s + k]:
+                ref.step(r)
+            blk.push(raw[s:s + k])
+            s += k
+            assert np.array_equal(np.array(ref.out), blk.out), trial
+            assert np.array_equal(ref.run_start, blk.run_start) and blk.final_upto() <= blk.n
+
+
+def test_the_toeplitz_pass_is_its_definition():
+    rng = np.random.default_rng(1)
+    nk, B, L = 7, 40, 5
+    Y = rng.normal(size=(nk, B, L))
+    t = np.cumsum(rng.uniform(0.0008, 0.0012, B))
+    t[20:] += 0.3                                             # a gap, as between held periods
+    taus = TAU_GRID[:, None]
+    R = np.exp(-np.abs(t[:, None] - t[None]) / taus[:, :, None])
+    ref = np.einsum("gkl,ikc,jlc->gij", R, Y, Y)
+    assert np.allclose(_toeplitz(Y, t, taus), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+def test_stats_report_the_window_solves_cpu_time(rec, monkeypatch):
+    _, live = _run(rec, GraphParams().with_(covariance="white"), monkeypatch=monkeypatch)
+    st = live.stats
+    assert st.updates > 0 and 0 < st.update_cpu_seconds_mean <= st.update_cpu_seconds_max
+    assert 0 < st.busy_cpu_seconds and st.update_cpu_seconds_mean * st.updates <= st.busy_cpu_seconds * 1.01
