@@ -43,7 +43,9 @@ How it stays bounded (a sliding-window filter/smoother, the information form of 
 - Frames are taken ``batch_seconds`` at a time (default 0.1 s, 48 frames at 480 Hz). For each batch the small
   problem {two carried poses + the batch's poses + the open grasps' diodes and knots} (~360 unknowns) is solved
   by a few Gauss-Newton iterations with the prior (IRLS weights for the Huber loss, step halving, the poses
-  retracted on the right ``T <- T Exp(xi)`` as in gtsam), dense and vectorised in numpy.
+  retracted on the right ``T <- T Exp(xi)`` as in gtsam), vectorised in numpy; the information is factored as a
+  banded pose block (the motion prior couples poses two apart) and a dense border of diodes and knots
+  (:mod:`._live_banded`), so a window's cost grows linearly with its number of frames, not cubically.
 - Then every pose but the last two, every knot but the open grasps' current ones, and the diodes and knots of
   grasps that have ended, are marginalised into the prior (Schur complement of the Gauss-Newton information at
   the solution). A grasp's diode set keeps the estimate and marginal covariance it had when it left the window.
