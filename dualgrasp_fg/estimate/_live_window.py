@@ -433,14 +433,19 @@ class _Window:
                 K + lam * d[nk0:])
 
     def solve(self, iterations: int, step_tol: float):
-        """Gauss-Newton with IRLS weights and step halving; the outlier gate from the second iteration on.
-        Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
+        """Gauss-Newton with IRLS weights and step halving (none for a step below ``step_tol``, taken as it is);
+        the outlier gate from the second iteration on. Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
         T, P, K = self.T, self.P, self.K
         gate = None
         it = 0
         for it in range(1, iterations + 1):
             H, g, c0 = self.system(T, P, K, gate)
             d = self.spd_solve(H, -g)
+            if np.max(np.abs(d), initial=0.0) < step_tol and (gate is not None or self.gp.noise.outlier_gate is None):
+                # converged: a step below step_tol moves the cost by rounding only, so it is taken without the line
+                # search (which would halve it six times on rounding noise); the cost is the quadratic model's
+                Hd = H @ d
+                return (*self._step(T, P, K, d, 1.0), H, g + Hd, c0 + float(g @ d + 0.5 * d @ Hd), it)
             lam = 1.0
             for _ in range(6):
                 Tn, Pn, Kn = self._step(T, P, K, d, lam)
