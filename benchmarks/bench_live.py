@@ -81,6 +81,34 @@ def compare_with_batch(rec, live_model, drift: bool = False, contrast: bool = Tr
     return out
 
 
+def _print_summary(summary: dict, rec) -> None:
+    """The summary as a few lines of text."""
+    lv = summary["live"]
+    print(f"live on {rec.duration:.0f} s at {rec.rate:.0f} Hz: busy {lv['busy_fraction']:.0%} of real time, "
+          f"lag behind the stream median {lv['lag_seconds_median'] * 1e3:.0f} ms, max {lv['lag_seconds_max'] * 1e3:.0f} ms, "
+          f"trend {lv['lag_slope_s_per_s'] * 1e3:+.2f} ms/s; max lag per 10 s: "
+          f"{[round(x * 1e3) for x in summary['lag_by_10s']]} ms")
+    print(f"window solves (per {lv['batch_seconds']:g} s of data): wall mean {lv['update_seconds_mean'] * 1e3:.1f} ms, "
+          f"max {lv['update_seconds_max'] * 1e3:.1f} ms; CPU mean {lv.get('update_cpu_seconds_mean', float('nan')) * 1e3:.1f} ms, "
+          f"max {lv.get('update_cpu_seconds_max', float('nan')) * 1e3:.1f} ms; busy CPU "
+          f"{lv.get('busy_cpu_seconds', float('nan')) / max(lv['stream_seconds'], 1e-9):.0%} of real time; "
+          f"{lv['updates']} windows, {lv['iterations_mean']:.2f} Gauss-Newton iterations, "
+          f"at most {lv['window_dofs_max']} unknowns")
+    vb = summary["vs_batch"]
+    if isinstance(vb, dict):
+        for key in [k for k in ("batch", "batch_other") if k in vb]:
+            b = vb[key]
+            label = f"{key} ({'with' if vb['live_drift'] != (key == 'batch_other') else 'without'} drift knots)"
+            print(f"vs {label}: final frame {b['final_frame']} (live {vb['final_frame_live']}); difference in its "
+                  f"sigmas {np.round(b['diff_in_sigmas'], 2).tolist()}, within 3 sigma: {b['within_3_sigma']}, "
+                  f"NEES {b['diff_nees']:.2f}; live sigma / batch sigma "
+                  f"{np.round(b['live_sigma_over_batch_sigma'], 2).tolist()}")
+    else:
+        print(f"vs batch: {vb}")
+    print(f"load average (1, 5, 15 min) before {summary['load_average_1_5_15']['before']}, after "
+          f"{summary['load_average_1_5_15']['after']}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -139,30 +167,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(summary, indent=1))
     else:
-        lv = summary["live"]
-        print(f"live on {rec.duration:.0f} s at {rec.rate:.0f} Hz: busy {lv['busy_fraction']:.0%} of real time, "
-              f"lag behind the stream median {lv['lag_seconds_median'] * 1e3:.0f} ms, max {lv['lag_seconds_max'] * 1e3:.0f} ms, "
-              f"trend {lv['lag_slope_s_per_s'] * 1e3:+.2f} ms/s; max lag per 10 s: "
-              f"{[round(x * 1e3) for x in summary['lag_by_10s']]} ms")
-        print(f"window solves (per {lv['batch_seconds']:g} s of data): wall mean {lv['update_seconds_mean'] * 1e3:.1f} ms, "
-              f"max {lv['update_seconds_max'] * 1e3:.1f} ms; CPU mean {lv.get('update_cpu_seconds_mean', float('nan')) * 1e3:.1f} ms, "
-              f"max {lv.get('update_cpu_seconds_max', float('nan')) * 1e3:.1f} ms; busy CPU "
-              f"{lv.get('busy_cpu_seconds', float('nan')) / max(lv['stream_seconds'], 1e-9):.0%} of real time; "
-              f"{lv['updates']} windows, {lv['iterations_mean']:.2f} Gauss-Newton iterations, "
-              f"at most {lv['window_dofs_max']} unknowns")
-        vb = summary["vs_batch"]
-        if isinstance(vb, dict):
-            for key in [k for k in ("batch", "batch_other") if k in vb]:
-                b = vb[key]
-                label = f"{key} ({'with' if vb['live_drift'] != (key == 'batch_other') else 'without'} drift knots)"
-                print(f"vs {label}: final frame {b['final_frame']} (live {vb['final_frame_live']}); difference in its "
-                      f"sigmas {np.round(b['diff_in_sigmas'], 2).tolist()}, within 3 sigma: {b['within_3_sigma']}, "
-                      f"NEES {b['diff_nees']:.2f}; live sigma / batch sigma "
-                      f"{np.round(b['live_sigma_over_batch_sigma'], 2).tolist()}")
-        else:
-            print(f"vs batch: {vb}")
-        print(f"load average (1, 5, 15 min) before {summary['load_average_1_5_15']['before']}, after "
-              f"{summary['load_average_1_5_15']['after']}")
+        _print_summary(summary, rec)
     return 0
 
 

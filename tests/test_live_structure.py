@@ -59,7 +59,7 @@ def test_the_pose_block_is_banded_and_the_factor_is_the_dense_algebra(windows):
     """Every window's pose-pose information lies within the band; the factor's step, marginal information,
     rows of ``H^-1`` and diode covariances are the dense path's to rounding."""
     checked = 0
-    for win, (T, P, K, H, g, _, _) in windows[1::3]:
+    for win, (*_, H, g, _, _) in windows[1::3]:
         nx = 6 * win.n_p
         A = H[:nx, :nx]
         r, c = np.nonzero(A)
