@@ -1,0 +1,90 @@
+"""Where does a live window's time go? CPU time per part of the window solve, in ms per window (= per 0.1 s of data).
+
+    PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_live_profile.py [--object bottle] [--seed 0] \
+        [--rate 960] [--seconds 15]
+
+Simulates ``drivers.sim.simulate(object, seed, duration=60, rate)`` (the recording of ``bench_live.py``), feeds its
+first ``--seconds`` to the live estimator directly (48 frames at a time, its own FSR front end, no LSL, no
+``finish()``) under cProfile with the thread's CPU clock (``time.thread_time``), and prints the cumulative CPU
+time of each part: the Gauss-Newton builds, line-search costs and factorisations, the marginalisation, the
+correlated errors' propagation and its pieces, the window input, the front end. cProfile adds its own overhead
+(some 10-20 %); the machine's load average is printed before and after (CPU times rise with it too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+#: (label, file, function, caller file or None, caller function): cumulative time of the function (as called there)
+PARTS = [
+    ("window solve, total", "live.py", "_solve_window", None, None),
+    ("  Gauss-Newton: information and gradient", "_live_window.py", "system", None, None),
+    ("  Gauss-Newton: line-search costs", "_live_window.py", "cost", None, None),
+    ("  Gauss-Newton: factorisation and step", "_live_window.py", "spd_solve", "_live_window.py", "solve"),
+    ("  Gauss-Newton: (dense path) factorisation and step", "_live_window.py", "_spd_solve", "_live_window.py", "solve"),
+    ("  marginalisation, ended diodes' covariances", "live.py", "_marginalise_window", None, None),
+    ("  error propagation, total", "_live_errors.py", "window", None, None),
+    ("    rows of H^-1 and sighting maps", "_live_errors.py", "window_terms", None, None),
+    ("    the diodes' slow part", "_live_errors.py", "_slow", None, None),
+    ("      of which the Toeplitz pass", "_live_errors.py", "_toeplitz", None, None),
+    ("    the wobble", "_live_errors.py", "_wobble", None, None),
+    ("  window input, initial poses", "live.py", "_window_input", None, None),
+    ("FSR front end", "_live_front.py", "push", None, None),
+    ("per-frame bookkeeping", "live.py", "_frame", None, None),
+]
+
+
+def _part(stats: dict, file: str, name: str, cfile: str | None, cname: str | None) -> float:
+    best = 0.0
+    for (f, _, fn), v in stats.items():
+        if not (f.endswith(file) and fn == name):
+            continue
+        if cfile is None:
+            best = max(best, v[3])
+        else:
+            best = max(best, sum(cv[3] for (cf, _, cfn), cv in v[4].items() if cf.endswith(cfile) and cfn == cname))
+    return best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--object", default="bottle")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rate", type=float, default=960.0)
+    ap.add_argument("--seconds", type=float, default=15.0, help="seconds of the recording fed (default 15)")
+    a = ap.parse_args(argv)
+    from drivers.sim import simulate
+    from dualgrasp_fg.estimate.live import LiveReconstructor
+
+    rec = simulate(a.object, seed=a.seed, duration=60.0, rate=a.rate)
+    n = min(rec.n_frames, int(round(a.seconds * rec.rate)))
+    live = LiveReconstructor(rate=rec.rate)
+    prof = cProfile.Profile(time.thread_time)
+    load = os.getloadavg()
+    prof.enable()
+    for s in range(0, n, 48):
+        live.push(rec.t[s:s + 48], rec.diodes[s:s + 48], rec.fsr[s:s + 48])
+    prof.disable()
+    st = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+    w = max(live.stats.updates, 1)
+    print(f"{a.object} seed {a.seed}, {a.rate:g} Hz, first {n / rec.rate:g} s: {live.stats.updates} windows, "
+          f"at most {live.stats.window_dofs_max} unknowns; load average {load[0]:.2f} -> {os.getloadavg()[0]:.2f}")
+    for label, *where in PARTS:
+        v = _part(st, *where)
+        if v or "dense" not in label:
+            print(f"{label:55s} {v:7.2f} s CPU  {1e3 * v / w:7.1f} ms per window")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
