@@ -48,7 +48,6 @@ from ..layout import RIGID_ROLES
 from ._common import pivots
 from ._graph_errors import estimate_error_model
 from ._graph_params import ErrorModel, GraphParams
-from ._live_window import _spd_solve
 
 __all__ = ["TAU_GRID", "WOBBLE_TAU_GRID", "ErrorPropagation"]
 
@@ -100,15 +99,15 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     G = taus.shape[0]
     dt = (np.diff(t)[None] / taus).T                                                    # (B - 1, grid)
     a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt))[:, :, None]
-    Yf = np.ascontiguousarray(np.swapaxes(Y, 0, 1)).reshape(B, 1, -1)                 # frames first
-    W = np.empty((B, G, Yf.shape[2]))
+    Yf = np.ascontiguousarray(np.swapaxes(Y, 0, 1)).reshape(B, 1, -1)                 # frames first: each step
+    W = np.empty((B, G, Yf.shape[2]))                                                  # of the pass contiguous
     W[B - 1] = Yf[B - 1]
     for j in range(B - 2, -1, -1):
         np.multiply(a[j], W[j + 1], out=W[j])
         W[j] += Yf[j]
     W[1:] *= c
-    W = np.ascontiguousarray(W.reshape(B, G, nk, -1).transpose(1, 2, 0, 3)).reshape(G, nk, -1)
-    return np.stack([w @ w.T for w in W])
+    Wf = np.ascontiguousarray(W.reshape(B, G, nk, -1).transpose(1, 2, 0, 3)).reshape(G, nk, -1)
+    return Wf @ np.swapaxes(Wf, 1, 2)
 
 
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
@@ -137,9 +136,7 @@ def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.
     0: it has no error), through the sightings' and the prior's Jacobians at the window's last linearisation.
     ``tracks``, ``gids`` ``[S]``: each sighting's diode track and grasp; ``wobble_dir(blocks)``: ``j_s`` ``[S, 3]``
     (object frame, m per rad) or None (no wobble)."""
-    E = np.zeros((H.shape[0], keep.size))
-    E[keep, np.arange(keep.size)] = 1.0
-    M = _spd_solve(H, E).T
+    M = win.inverse_rows(H, keep)
     f = win.fixed_dofs
     M[:, f] = 0.0
     M[np.isin(keep, f)] = 0.0

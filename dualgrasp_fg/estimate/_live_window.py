@@ -15,9 +15,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import scipy.linalg as sla
 
-from ..geometry import pose_between, se3_exp, se3_log, se3_right_jacobian_inv
+from ..geometry import hat, pose_between, se3_exp, se3_log, se3_right_jacobian_inv
 from ..layout import FINGERS
 from . import factors as fx
+from ._live_banded import WindowFactor
 
 if TYPE_CHECKING:
     from .graph import GraphParams
@@ -109,6 +110,43 @@ def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians:
     return r, Js, float(0.5 * np.sum(r * r))
 
 
+def _sum_rows(idx: np.ndarray, V: np.ndarray, n: int) -> np.ndarray:
+    """``out[i] = sum of V[s] over idx[s] == i``, ``(n, ...)`` (``np.add.at``, by sorted segments: the same
+    sums in the same order)."""
+    out = np.zeros((n,) + V.shape[1:])
+    if idx.size:
+        order = np.argsort(idx, kind="stable")
+        i = idx[order]
+        starts = np.flatnonzero(np.concatenate([[True], i[1:] != i[:-1]]))
+        out[i[starts]] = np.add.reduceat(V[order], starts, axis=0)
+    return out
+
+
+def _rigid_blocks(blk: fx.SightingBlocks, w: np.ndarray, si: np.ndarray, sj: np.ndarray, n_p: int, n_d: int):
+    """The rigid sightings' normal-equation blocks from per-pose moments of the lever arms ``l`` (no per-sighting
+    6 x 6 products): with ``J_x = [-[l]x, I] / sigma`` and ``J_p = I / sigma``,
+    ``J_x^T J_x = [[|l|^2 I - l l^T, [l]x], [-[l]x, I]] / sigma^2``, ``J_x^T e = [l x e, e] / sigma``,
+    ``J_x^T J_p = [[l]x; I] / sigma^2``, ``J_p^T J_p = I / sigma^2``, each weighted by the IRLS weight ``w``.
+    Returns ``hxx (n_p, 6, 6), gx (n_p, 6), hpp (n_d, 3, 3), gp (n_d, 3), hxp (n_p * n_d, 6, 3)``."""
+    s2 = blk.sigma ** -2
+    lev, e = blk.lever, blk.e
+    wl = w[:, None] * lev
+    we = w[:, None] * e
+    mom = _sum_rows(si, np.concatenate([w[:, None], wl, (wl[:, :, None] * lev[:, None, :]).reshape(-1, 9),
+                                        np.cross(wl, e), we], axis=1), n_p)
+    m0, m1, m2 = mom[:, 0], mom[:, 1:4], mom[:, 4:13].reshape(n_p, 3, 3)
+    hxx = np.zeros((n_p, 6, 6))
+    hxx[:, :3, :3] = (np.trace(m2, axis1=1, axis2=2)[:, None, None] * np.eye(3) - m2) * s2
+    hxx[:, :3, 3:] = hat(m1) * s2
+    hxx[:, 3:, :3] = -hxx[:, :3, 3:]
+    hxx[:, 3:, 3:] = (m0 * s2)[:, None, None] * np.eye(3)
+    gx = mom[:, 13:19] / blk.sigma
+    dm = _sum_rows(sj, np.concatenate([w[:, None], we], axis=1), n_d)
+    hpp = (dm[:, 0] * s2)[:, None, None] * np.eye(3)
+    hxp = np.concatenate([hat(wl), w[:, None, None] * np.eye(3)], axis=1) * s2
+    return hxx, gx, hpp, dm[:, 1:] / blk.sigma, _sum_rows(si * n_d + sj, hxp, n_p * n_d)
+
+
 @dataclasses.dataclass
 class _Prior:
     """A Gaussian prior in information form on the carried poses (the first ``n_pose`` window poses), the
@@ -150,8 +188,11 @@ class _Drift:
         Kx = np.append(K, 0.0)  # index -1 -> 0
         return (1.0 - self.alpha) * Kx[self.ka] + self.alpha * Kx[self.kb]
 
-    def hand(self, K: np.ndarray) -> fx.HandDrift:
-        """The sightings' drift rotations at knots ``K``."""
+    def hand(self, K: np.ndarray) -> fx.HandDrift | None:
+        """The sightings' drift rotations at knots ``K``; None (a rigid hand: the same blocks, without the
+        identity rotations) when no sighting has a free knot."""
+        if not (np.any(self.ka >= 0) or np.any(self.kb >= 0)):
+            return None
         return fx.HandDrift(rotation=fx.drift_rotation(self.theta(K), self.u), centre=self.c, axis=self.u)
 
     def prior_terms(self, K: np.ndarray):
@@ -180,6 +221,11 @@ class _Window:
         self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
         self.gp = gp
         self.lin: tuple | None = None   # (T, P, K, gate) of the last system built
+        self._fac: WindowFactor | None = None   # the factor of the last information matrix factored
+
+    #: solve with dense Cholesky factorisations of the whole window (the reference path) instead of the banded
+    #: pose block and dense border (:mod:`._live_banded`); the two agree to rounding
+    dense = False
 
     @property
     def n(self) -> int:
@@ -218,8 +264,10 @@ class _Window:
         nx = 6 * self.n_p
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
-        H4 = np.zeros((self.n_p, 6, self.n_p, 6))   # the pose-pose blocks
-        gx = np.zeros((self.n_p, 6))
+        H4 = H[:nx, :nx].view()             # the pose-pose blocks, in place (setting the shape never copies)
+        H4.shape = (self.n_p, 6, self.n_p, 6)
+        gx = g[:nx].view()
+        gx.shape = (self.n_p, 6)
         cost = 0.0
         if self.si.size:
             cost += self._add_sightings(H, g, H4, gx, T, P, K, gate)
@@ -231,8 +279,6 @@ class _Window:
                 gx[ia] += np.einsum("mri,mr->mi", Js[a], r)
                 for b in range(3):
                     H4[ia, :, self.ks - 1 + b, :] += np.swapaxes(Js[a], 1, 2) @ Js[b]
-        H[:nx, :nx] = H4.reshape(nx, nx)
-        g[:nx] = gx.ravel()
         if self.drift.ib.size:
             cost += self._add_drift_prior(H, g, K)
         if self.prior is not None:
@@ -251,20 +297,21 @@ class _Window:
         nx = 6 * n_p
         nk0 = nx + 3 * n_d                 # first knot dof
         blk, w, cost = self._sightings(T, P, K, gate)
-        e, Jx, Jp = blk.e, blk.pose_jacobian(), blk.point_jacobian()
-        wJx = Jx * w[:, None, None]
-        wJp = Jp * w[:, None, None]
-        hxx = np.zeros((n_p, 6, 6))
-        np.add.at(hxx, self.si, np.swapaxes(wJx, 1, 2) @ Jx)
+        if blk.rotation is None:
+            hxx, gxs, hpp, gpd, hxp = _rigid_blocks(blk, w, self.si, self.sj, n_p, n_d)
+            wJx = wJp = None
+        else:
+            e, Jx, Jp = blk.e, blk.pose_jacobian(), blk.point_jacobian()
+            wJx = Jx * w[:, None, None]
+            wJp = Jp * w[:, None, None]
+            hxx = _sum_rows(self.si, np.swapaxes(wJx, 1, 2) @ Jx, n_p)
+            gxs = _sum_rows(self.si, np.einsum("sai,sa->si", wJx, e), n_p)
+            hpp = _sum_rows(self.sj, np.swapaxes(wJp, 1, 2) @ Jp, n_d)
+            gpd = _sum_rows(self.sj, np.einsum("sai,sa->si", wJp, e), n_d)
+            hxp = _sum_rows(self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp, n_p * n_d)
         ar = np.arange(n_p)
         H4[ar, :, ar, :] += hxx
-        np.add.at(gx, self.si, np.einsum("sai,sa->si", wJx, e))
-        hpp = np.zeros((n_d, 3, 3))
-        np.add.at(hpp, self.sj, np.swapaxes(wJp, 1, 2) @ Jp)
-        gpd = np.zeros((n_d, 3))
-        np.add.at(gpd, self.sj, np.einsum("sai,sa->si", wJp, e))
-        hxp = np.zeros((n_p * n_d, 6, 3))
-        np.add.at(hxp, self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp)
+        gx += gxs
         B = hxp.reshape(n_p, n_d, 6, 3).transpose(0, 2, 1, 3).reshape(nx, 3 * n_d)
         H[:nx, nx:nk0] = B
         H[nx:nk0, :nx] = B.T
@@ -274,7 +321,7 @@ class _Window:
                 H[dd + a, dd + b] = hpp[:, a, b]
         g[nx:nk0] = gpd.ravel()
         if self.n_k and blk.jt is not None:
-            self._add_knot_terms(H, g, e, w, wJx, wJp, blk.jt)
+            self._add_knot_terms(H, g, blk.e, w, wJx, wJp, blk.jt)
         return cost
 
     def _add_knot_terms(self, H, g, e, w, wJx, wJp, Jt) -> None:
@@ -343,20 +390,62 @@ class _Window:
             J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
         return dx, J
 
+    def factor(self, H: np.ndarray) -> WindowFactor | None:
+        """``H``'s banded-and-border factor (:mod:`._live_banded`), cached for the last ``H``; None on the dense
+        path or where it fails."""
+        if self.dense:
+            return None
+        if self._fac is None or self._fac.H is not H:
+            self._fac = WindowFactor.of(H, self.n_p)
+        return self._fac
+
+    def _border(self, H: np.ndarray, dofs: np.ndarray) -> WindowFactor | None:
+        fac = self.factor(H)
+        return fac if fac is not None and (dofs.size == 0 or int(dofs.min()) >= fac.nb) else None
+
+    def spd_solve(self, H: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``H^-1 b``."""
+        fac = self.factor(H)
+        return fac.solve(b) if fac is not None else _spd_solve(H, b)
+
+    def marginalise(self, H: np.ndarray, g: np.ndarray, keep: np.ndarray):
+        """The information on ``keep`` with every other unknown marginalised (:func:`_marginalise`)."""
+        fac = self._border(H, keep)
+        return fac.marginal_information(g, keep) if fac is not None else _marginalise(H, g, keep)
+
+    def cov_blocks(self, H: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+        """Rows/columns ``dofs`` of ``H^-1`` (:func:`_cov_blocks`)."""
+        fac = self._border(H, dofs)
+        return fac.border_inverse(dofs) if fac is not None else _cov_blocks(H, dofs)
+
+    def inverse_rows(self, H: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+        """Rows ``dofs`` of ``H^-1``, ``(len(dofs), n)``."""
+        fac = self._border(H, dofs)
+        if fac is not None:
+            return fac.inverse_rows(dofs)
+        E = np.zeros((H.shape[0], dofs.size))
+        E[dofs, np.arange(dofs.size)] = 1.0
+        return _spd_solve(H, E).T
+
     def _step(self, T, P, K, d, lam):
         nx, nk0 = 6 * self.n_p, 6 * self.n_p + 3 * self.n_d
         return (T @ se3_exp(lam * d[:nx].reshape(-1, 6)), P + lam * d[nx:nk0].reshape(-1, 3),
                 K + lam * d[nk0:])
 
     def solve(self, iterations: int, step_tol: float):
-        """Gauss-Newton with IRLS weights and step halving; the outlier gate from the second iteration on.
-        Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
+        """Gauss-Newton with IRLS weights and step halving (none for a step below ``step_tol``, taken as it is);
+        the outlier gate from the second iteration on. Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
         T, P, K = self.T, self.P, self.K
         gate = None
         it = 0
         for it in range(1, iterations + 1):
             H, g, c0 = self.system(T, P, K, gate)
-            d = _spd_solve(H, -g)
+            d = self.spd_solve(H, -g)
+            if np.max(np.abs(d), initial=0.0) < step_tol and (gate is not None or self.gp.noise.outlier_gate is None):
+                # converged: a step below step_tol moves the cost by rounding only, so it is taken without the line
+                # search (which would halve it six times on rounding noise); the cost is the quadratic model's
+                Hd = H @ d
+                return (*self._step(T, P, K, d, 1.0), H, g + Hd, c0 + float(g @ d + 0.5 * d @ Hd), it)
             lam = 1.0
             for _ in range(6):
                 Tn, Pn, Kn = self._step(T, P, K, d, lam)

@@ -43,7 +43,9 @@ How it stays bounded (a sliding-window filter/smoother, the information form of 
 - Frames are taken ``batch_seconds`` at a time (default 0.1 s, 48 frames at 480 Hz). For each batch the small
   problem {two carried poses + the batch's poses + the open grasps' diodes and knots} (~360 unknowns) is solved
   by a few Gauss-Newton iterations with the prior (IRLS weights for the Huber loss, step halving, the poses
-  retracted on the right ``T <- T Exp(xi)`` as in gtsam), dense and vectorised in numpy.
+  retracted on the right ``T <- T Exp(xi)`` as in gtsam), vectorised in numpy; the information is factored as a
+  banded pose block (the motion prior couples poses two apart) and a dense border of diodes and knots
+  (:mod:`._live_banded`), so a window's cost grows linearly with its number of frames, not cubically.
 - Then every pose but the last two, every knot but the open grasps' current ones, and the diodes and knots of
   grasps that have ended, are marginalised into the prior (Schur complement of the Gauss-Newton information at
   the solution). A grasp's diode set keeps the estimate and marginal covariance it had when it left the window.
@@ -105,10 +107,8 @@ from ._live_errors import ErrorPropagation
 from ._live_front import THUMB, GivenTimeline, OnlineTimeline
 from ._live_params import LiveParams, LiveStats
 from ._live_window import (
-    _cov_blocks,
     _Drift,
     _Grasp,
-    _marginalise,
     _Prior,
     _Window,
     _WindowInput,
@@ -171,7 +171,9 @@ class LiveReconstructor:
         self._error_record: dict | None = None
         self._problems: list[str] = []
         self._busy = 0.0
+        self._busy_cpu = 0.0                     # the same in this thread's CPU time (less affected by load)
         self._update_times: list[float] = []
+        self._update_cpu: list[float] = []
         self._iters: list[int] = []
         self._window_max = 0
         self._dofs_max = 0
@@ -207,13 +209,14 @@ class LiveReconstructor:
         return self._next
 
     def _process(self, upto: int) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         while self._next < upto:
             self._frame(self._next)
             self._next += 1
             if len(self._pending) >= self.batch_frames:
                 self._solve()
         self._busy += time.perf_counter() - t0
+        self._busy_cpu += time.thread_time() - c0
 
     # -- one frame: grasp bookkeeping (eqs. 1-2) ---------------------------------------------------------
     def _frame(self, i: int) -> None:
@@ -246,13 +249,15 @@ class LiveReconstructor:
         """Per-frame LS fits (eq. 4) of the known diode estimates onto the sightings; frames without three
         known diodes take the previous pose; new diodes are placed by the first frame that sees them."""
         B = D.shape[0]
-        known = np.array([k in self._dval for k in keys], bool)
+        dkeys, inv = np.unique(keys, return_inverse=True)     # per diode, not per sighting
+        known = np.array([k in self._dval for k in dkeys.tolist()], bool)[inv]
 
         def fit(sel_frames, use):
             src = np.full((B, 16, 3), np.nan)
             dst = np.full((B, 16, 3), np.nan)
             col = pslot * 8 + keys % 8
-            src[pl[use], col[use]] = np.array([self._dval[k] for k in keys[use]]).reshape(-1, 3)
+            Pu = np.array([self._dval.get(k, (np.nan,) * 3) for k in dkeys.tolist()], float).reshape(-1, 3)
+            src[pl[use], col[use]] = Pu[inv[use]]
             dst[pl[use], col[use]] = z[use]
             Tf, st = rigid_fit_batch(src[sel_frames], dst[sel_frames])
             return Tf, np.asarray(st) == FIT_OK
@@ -337,15 +342,16 @@ class LiveReconstructor:
         g.pivot_c, g.pivot_u = C[0], U[0]
 
     def _solve_window(self) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pend, self._pending = self._pending, []
         wi = self._window_input(pend)
         T, P, K, H, g, kkeys, win, it = self._solve_with_pivots(wi)
         self._store_window(wi, T, P, K, kkeys)
-        keep = self._marginalise_window(wi, T, P, K, H, g, kkeys)
+        keep = self._marginalise_window(wi, win, T, P, K, H, g, kkeys)
         if self._errors is not None:
             self._errors.window(self, wi, win, H, keep)
         self._update_times.append(time.perf_counter() - t0)
+        self._update_cpu.append(time.thread_time() - c0)
         self._iters.append(it)
         self._window_max = max(self._window_max, wi.n_p)
         self._dofs_max = max(self._dofs_max, win.n)
@@ -398,7 +404,7 @@ class LiveReconstructor:
             T=np.concatenate([np.array(self._poses[len(self._poses) - n_carry:]).reshape(n_carry, 4, 4), Tnew]),
             tw=np.concatenate([np.array(self._pose_t[len(self._pose_t) - n_carry:]), tt]),
             P=np.array([self._dval[k] for k in wkeys]).reshape(-1, 3), si=n_carry + pl[pair],
-            sj=np.array([kidx[k] for k in keys.tolist()], np.int64), wkeys=wkeys,
+            sj=np.array([kidx[k] for k in uk.tolist()], np.int64)[np.searchsorted(uk, keys)], wkeys=wkeys,
             fixed=[0 - base] if base <= 0 < base + n_p else [], P_fej=P_fej, pair_k=pair_k,
             pair_al=np.clip(pair_t / ivl - pair_k, 0.0, 1.0))
 
@@ -419,12 +425,15 @@ class LiveReconstructor:
                 ib.append(kpos[(gid, m)])
                 a_c.append(ac)
                 var_c.append(vc)
-        sg, sk = wi.pg[wi.pair], wi.pair_k[wi.pair]
-        act = np.array([int(g) in active for g in sg], bool)
-        ka = np.array([kpos.get((int(g), int(m)), -1) for g, m in zip(sg, sk)], np.int64)
-        kb = np.array([kpos.get((int(g), int(m) + 1), -1) for g, m in zip(sg, sk)], np.int64)
+        sg = wi.pg[wi.pair]
+        # per (frame, grasp) pair, then per sighting
+        pg, pk = wi.pg.tolist(), wi.pair_k.tolist()
+        act = np.array([g in active for g in pg], bool)
+        ka = np.array([kpos.get((g, m), -1) for g, m in zip(pg, pk)], np.int64)
+        kb = np.array([kpos.get((g, m + 1), -1) for g, m in zip(pg, pk)], np.int64)
         ka[~act] = -1
         kb[~act] = -1
+        act, ka, kb = act[wi.pair], ka[wi.pair], kb[wi.pair]
         dr = _Drift.none(wi.pair.size)
         dr.ka, dr.kb, dr.alpha = ka, kb, np.where(act, wi.pair_al[wi.pair], 0.0)
         for gid in active:
@@ -494,7 +503,7 @@ class LiveReconstructor:
                 self._grasps[gid].wrist_sum += w
                 self._grasps[gid].wrist_n += 1
 
-    def _marginalise_window(self, wi: _WindowInput, T, P, K, H, g, kkeys) -> np.ndarray:
+    def _marginalise_window(self, wi: _WindowInput, win: _Window, T, P, K, H, g, kkeys) -> np.ndarray:
         """The next prior: marginalise every pose but the last two, the diodes of grasps that have ended, and
         every knot but the open grasps' current ones (the knot that starts the interval of their last frame, and
         the next); an ended grasp's diodes keep their marginal covariance."""
@@ -511,13 +520,13 @@ class LiveReconstructor:
         if drop_d:
             self._check_handovers({wkeys[j] // N_RIGID for j in drop_d}, wi.tt[-1])
             dofs = (nx + 3 * np.array(drop_d)[:, None] + np.arange(3)).ravel()
-            S = _cov_blocks(H, dofs)
+            S = win.cov_blocks(H, dofs)
             for a, j in enumerate(drop_d):
                 self._dcov[wkeys[j]] = S[3 * a:3 * a + 3, 3 * a:3 * a + 3]
         keep = np.concatenate([np.arange(6 * (n_p - nk), nx),
                                (nx + 3 * np.array(keep_d, np.int64)[:, None] + np.arange(3)).ravel(),
                                nk0 + np.array(keep_k, np.int64)])
-        Hk, gk = _marginalise(H, g, keep)
+        Hk, gk = win.marginalise(H, g, keep)
         for j in keep_d:
             self._pfej.setdefault(wkeys[j], P[j].copy())
         self._prior = _Prior(T0=T[n_p - nk:].copy(), keys=[wkeys[j] for j in keep_d],
@@ -546,7 +555,7 @@ class LiveReconstructor:
         """Process every remaining frame (the front end takes pending changes as they are), solve the last
         window and return the final :class:`ObjectModel` (with the final pose's covariance and every diode's)."""
         if not self._finished:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             self.front.flush()
             self._process(self.front.final)
             self._solve()
@@ -568,18 +577,21 @@ class LiveReconstructor:
                     o = 6 * n_pose + 3 * j
                     self._dcov[k] = S[o:o + 3, o:o + 3]
             self._busy += time.perf_counter() - t0
+            self._busy_cpu += time.thread_time() - c0
             self._finished = True
         return self.snapshot()
 
     @property
     def stats(self) -> LiveStats:
         ut = np.array(self._update_times) if self._update_times else np.zeros(1)
+        uc = np.array(self._update_cpu) if self._update_cpu else np.zeros(1)
         return LiveStats(frames_in=len(self._t), frames_processed=self._next, held_frames=len(self._poses),
                          updates=len(self._update_times), busy_seconds=self._busy,
                          update_seconds_mean=float(ut.mean()), update_seconds_max=float(ut.max()),
                          window_poses_max=self._window_max, window_dofs_max=self._dofs_max,
                          iterations_mean=float(np.mean(self._iters)) if self._iters else 0.0,
-                         grasps=len(self._grasps), problems=tuple(self._problems))
+                         grasps=len(self._grasps), problems=tuple(self._problems), busy_cpu_seconds=self._busy_cpu,
+                         update_cpu_seconds_mean=float(uc.mean()), update_cpu_seconds_max=float(uc.max()))
 
     @property
     def processed_time(self) -> float:
@@ -632,6 +644,8 @@ class LiveReconstructor:
             "estimator": "sliding-window Gauss-Newton with Schur-complement marginalisation",
             "batch_seconds": self.p.batch_seconds, "updates": st.updates, "busy_seconds": st.busy_seconds,
             "update_seconds_mean": st.update_seconds_mean, "update_seconds_max": st.update_seconds_max,
+            "update_cpu_seconds_mean": st.update_cpu_seconds_mean, "update_cpu_seconds_max": st.update_cpu_seconds_max,
+            "busy_cpu_seconds": st.busy_cpu_seconds,
             "window_poses_max": st.window_poses_max, "window_dofs_max": st.window_dofs_max,
             "iterations_mean": st.iterations_mean, "frames_processed": st.frames_processed,
             "drift": (f"knots every {self.gp.drift.interval} s from each grasp's start, {self.gp.drift.model} prior, "
