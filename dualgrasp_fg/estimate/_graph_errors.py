@@ -26,9 +26,10 @@ from ..noise.model import autocovariance, segment_designs
 from ..noise.sets import frame_interval, measure_set, set_lag_sums
 from . import _graph_core as core
 from ._graph_params import ErrorModel
-from ._graph_sandwich import sandwich_final_covariance
+from ._graph_sandwich import sandwich_covariances
 
-__all__ = ["WHITE_FLOOR", "diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance"]
+__all__ = ["WHITE_FLOOR", "diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance",
+           "correlated_covariances"]
 
 #: metres: the smallest white part an error model gets (a measured 0 is a smoothed or noise-free record)
 WHITE_FLOOR = 1e-7
@@ -243,7 +244,16 @@ def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fa
 
 def correlated_final_covariance(rec, timeline, prob, res, fact, rejected, params, filled=None):
     """``(cov [6, 6], record)``: the final pose's covariance under the told or measured :class:`ErrorModel`
-    (:func:`~._graph_sandwich.sandwich_final_covariance`, on ``fact``, the factorisation at the solution) and what
+    (:func:`correlated_covariances` of the final pose's six dofs) and what ``meta["error_model"]`` records of it."""
+    dofs = fact.red_index[prob.N - 1] + np.arange(6)
+    covs, record = correlated_covariances(rec, timeline, prob, res, fact, rejected, params, filled, [dofs])
+    return covs[0], record
+
+
+def correlated_covariances(rec, timeline, prob, res, fact, rejected, params, filled=None, groups=()):
+    """``(covs, record)``: the joint covariance of each group of reduced dofs (e.g. the final pose's six, each
+    grasp's diode set) under the told or measured :class:`ErrorModel`
+    (:func:`~._graph_sandwich.sandwich_covariances`, on ``fact``, the factorisation at the solution) and what
     ``meta["error_model"]`` records of it."""
     told = params.noise.errors
     if told is not None:
@@ -251,8 +261,8 @@ def correlated_final_covariance(rec, timeline, prob, res, fact, rejected, params
     else:
         em, notes = estimate_error_model(rec, timeline, prob, res.state, filled, rejected, params.noise.sigma)
         source = "measured"
-    cov = sandwich_final_covariance(prob, res.state, res.lin, fact, rejected, em)
+    covs = sandwich_covariances(prob, res.state, res.lin, fact, rejected, em, list(groups))
     record = {"source": source, "white_m": em.white, "slow_m": em.slow, "tau_s": em.tau, "wobble_rad": em.wobble,
               "wobble_tau_s": em.wobble_tau, "wobble_in_covariance": bool(em.wobble > 0 and not prob.drift),
               "notes": list(notes)}
-    return cov, record
+    return covs, record

@@ -22,7 +22,7 @@ from ._common import contacts_with_covariance, grasp_estimate, offset_std, sourc
 from ._graph_params import GraphParams
 from ._graph_problem import held_diodes
 
-__all__ = ["GraphExtra", "covariances", "grasp_models", "sigma_hat", "noise_message", "report_extra",
+__all__ = ["GraphExtra", "covariances", "marginal_groups", "grasp_models", "sigma_hat", "noise_message", "report_extra",
            "SIGMA_WARN_RATIO"]
 
 _CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
@@ -56,11 +56,22 @@ class GraphExtra(TypedDict):
     timeline_grasps: list[int]
 
 
+def marginal_groups(prob, fact, n_grasps: int) -> list[np.ndarray]:
+    """The reduced dofs whose joint covariances the report gives: the final pose's six, then each grasp's diode
+    variables (``3 n``, in diode order)."""
+    nS = 6 * int(prob.sep.sum())
+    groups = [fact.red_index[prob.N - 1] + np.arange(6)]
+    for gi in range(n_grasps):
+        vars_g = prob.shape_index[gi]
+        groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
+    return groups
+
+
 def covariances(prob, res, n_grasps: int, frame_covariances: bool):
     """``(pose covariances [N, 6, 6], marginals, factorisation)`` from the information at the solution: the final
     pose's (every frame's with ``frame_covariances``, the gauge frame 0), ``marginals[1 + g]`` the joint covariance
-    of grasp ``g``'s diode variables (``3 n x 3 n``, in diode order), and the factorisation they came from (for the
-    correlated final covariance, which needs it again)."""
+    of grasp ``g``'s diode variables (``3 n x 3 n``, in diode order; :func:`marginal_groups`), and the factorisation
+    they came from (for the correlated covariances, which need it again)."""
     fact = res.fact
     if fact is None:  # the last accepted step was not followed by a factorisation at the new state
         _, _, fact = core.solve_step(prob, res.lin, keep=frame_covariances)
@@ -68,11 +79,7 @@ def covariances(prob, res, n_grasps: int, frame_covariances: bool):
     nS = 6 * int(prob.sep.sum())
     cov = np.full((N, 6, 6), np.nan)
     cov[0] = 0.0
-    groups = [fact.red_index[N - 1] + np.arange(6)]
-    for gi in range(n_grasps):
-        vars_g = prob.shape_index[gi]
-        groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
-    sigs = core.reduced_marginals(fact, groups)
+    sigs = core.reduced_marginals(fact, marginal_groups(prob, fact, n_grasps))
     if frame_covariances:
         cov = core.interior_frame_covariances(prob, fact, nS, res.lin)
     else:

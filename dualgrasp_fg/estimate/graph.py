@@ -113,7 +113,7 @@ from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-export
 from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
 from ._common import require_chain, shift_model, source_of, validate_inputs
 from ._graph_checks import bridge_warnings, pinned_frames, row_warnings, weak_handover_policy, weak_handovers
-from ._graph_errors import correlated_final_covariance
+from ._graph_errors import correlated_covariances
 from ._graph_markers import rigidity_problems as marker_rigidity_problems
 from ._graph_params import (
     ContactUncertainty,
@@ -132,6 +132,7 @@ from ._graph_report import (
     GraphExtra,
     covariances,
     grasp_models,
+    marginal_groups,
     noise_message,
     report_extra,
     sigma_hat,
@@ -498,8 +499,10 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     error_model = None
     if params.noise.covariance == "correlated":
         white = cov[-1].copy()
-        cov[-1], error_model = correlated_final_covariance(rec, timeline, prob, res, fact, solve.rejected, params,
-                                                           filled)
+        # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
+        sigs, error_model = correlated_covariances(rec, timeline, prob, res, fact, solve.rejected, params, filled,
+                                                   marginal_groups(prob, fact, len(timeline.grasps)))
+        cov[-1] = sigs[0]
         error_model["white_final_covariance"] = white.tolist()
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
