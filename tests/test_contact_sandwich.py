@@ -1,0 +1,183 @@
+"""The diode sets' (and so the contacts') covariance under correlated errors: the sandwich of
+estimate/_graph_sandwich.py for any group of unknowns, against the white marginals, the final pose's own
+influence, and a dense ``H^-1 (J^T W Σ W J + H_prior) H^-1`` on a tiny problem."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dualgrasp_fg.estimate import _graph_core as core
+from dualgrasp_fg.estimate import _graph_sandwich as sw
+from dualgrasp_fg.estimate import graph as graph_mod
+from dualgrasp_fg.estimate._graph_report import marginal_groups
+from dualgrasp_fg.estimate._graph_solve import _backward, _forward, _offpiece_product
+from dualgrasp_fg.estimate.graph import ErrorModel, GraphParams, NoiseParams, estimate_graph
+
+from .test_graph import OFFSETS, synthetic
+
+SIGMA = 1e-3
+
+
+@pytest.fixture(scope="module")
+def solved():
+    """A small two-hand recording solved to convergence, white model, no robust weights (``w = 1 / sigma^2``)."""
+    rec, tl, _ = synthetic(seed=5, rate=10.0, duration=3.0, n_grasps=3, sigma=SIGMA)
+    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white"))
+    prob, st = graph_mod._setup(rec, tl, params, None, None, {})
+    res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
+    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
+    return rec, tl, prob, res, fact, marginal_groups(prob, fact, len(tl.grasps))
+
+
+def _old_final_influence(prob, lin, fact):
+    """The final pose's influence as the estimator computed it before it was generalised (one off-piece product
+    per column, then the pieces' forward and backward passes)."""
+    N, plan = prob.N, fact.plan
+    E = np.zeros((fact.n_red, 6))
+    E[fact.red_index[N - 1] + np.arange(6), np.arange(6)] = 1.0
+    d_red = fact.lu.solve(E)
+    Gx = np.zeros((N, 6, 6))
+    Gx[plan.sep_frames] = d_red[:plan.nS].reshape(-1, 6, 6)
+    Gy = d_red[plan.nS:]
+    v = np.stack([_offpiece_product(prob, lin, Gx[:, :, k], Gy[:, k]) for k in range(6)], axis=-1)
+    for bt, fac in zip(plan.batches, fact.factors):
+        rhs = np.where(bt.valid[..., None, None], v[bt.fr], 0.0)
+        x = _backward(fac, _forward(fac, rhs))
+        Gx[bt.fr[bt.valid]] = -x[bt.valid]
+    return Gx, Gy
+
+
+def test_the_general_influence_of_the_final_pose_is_the_old_one(solved):
+    _, _, prob, res, fact, groups = solved
+    Gx, Gy = sw.final_influence(prob, res.lin, fact)
+    Gx0, Gy0 = _old_final_influence(prob, res.lin, fact)
+    scale = np.abs(Gx0).max()
+    np.testing.assert_allclose(Gx, Gx0, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(Gy, Gy0, rtol=0, atol=1e-10 * scale)
+    # and a diode set's columns are H^-1's columns there: its rows of G are the white marginal
+    Gx, Gy = sw.influence(prob, res.lin, fact, groups[1])
+    np.testing.assert_allclose(sw._at_dofs(fact, Gx, Gy, groups[1]), core.reduced_marginal(fact, groups[1]),
+                               rtol=1e-9, atol=1e-12 * scale)
+
+
+def test_told_white_errors_give_the_white_marginals(solved):
+    _, _, prob, res, fact, groups = solved
+    white = core.reduced_marginals(fact, groups)
+    honest = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, ErrorModel(white=SIGMA), groups)
+    assert len(honest) == len(groups) == 4
+    for a, b in zip(honest, white):
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
+
+
+def test_one_pass_or_many_and_chunked_sightings_give_the_same(solved, monkeypatch):
+    _, _, prob, res, fact, groups = solved
+    em = ErrorModel(white=SIGMA, slow=SIGMA, tau=0.7, wobble=0.01, wobble_tau=0.4)
+    whole = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    monkeypatch.setattr(sw, "COLUMN_BYTES", 1)          # one group per pass
+    monkeypatch.setattr(sw, "SIGHTING_CHUNK", 50)
+    parts = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    for a, b in zip(whole, parts):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(a).max())
+    assert sw._column_chunks(groups, prob.N) == [[0], [1], [2], [3]]
+
+
+def test_linear_in_the_error_variances(solved):
+    """``Cov = A + white^2 B_w + slow^2 B_s + wobble^2 B_o``: equal steps of the variances, equal steps of Cov."""
+    _, _, prob, res, fact, groups = solved
+
+    def cov(lam):
+        em = ErrorModel(white=SIGMA * np.sqrt(lam), slow=2 * SIGMA * np.sqrt(lam), tau=0.5,
+                        wobble=0.02 * np.sqrt(lam), wobble_tau=0.3)
+        return sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+
+    c1, c2, c3 = cov(1.0), cov(2.0), cov(3.0)
+    for a, b, c in zip(c1, c2, c3):
+        np.testing.assert_allclose(c - b, b - a, rtol=1e-7, atol=1e-9 * np.abs(c).max())
+        assert np.trace(c - b) > 0.1 * np.trace(a)       # the correlated parts are not negligible here
+
+
+def _dense_reference(prob, res, em: ErrorModel, rows: list[np.ndarray]) -> list[np.ndarray]:
+    """``E^T H^-1 (J^T W Σ W J + H_prior) H^-1 E`` with every matrix dense: ``H`` assembled from the linear
+    system's blocks and inverted whole, ``J`` the sightings' kernel blocks, ``Σ`` the errors' covariance of every
+    pair of sightings (white; the slow part per track, world axes; the wobble per grasp, starting at 0)."""
+    lin, st = res.lin, res.state
+    N, M, S = prob.N, prob.M, prob.s_fg.size
+    n = 6 * N + M
+    H = np.zeros((n, n))
+    for i in range(N):
+        H[6 * i:6 * i + 6, 6 * i:6 * i + 6] = lin.D[i]
+    for o, Ob in ((1, lin.O1), (2, lin.O2)):
+        for i in range(N - o):
+            H[6 * i:6 * i + 6, 6 * (i + o):6 * (i + o) + 6] = Ob[i]
+            H[6 * (i + o):6 * (i + o) + 6, 6 * i:6 * i + 6] = Ob[i].T
+    for f in range(prob.fg_i.size):
+        for c in range(lin.Bcols.shape[1]):
+            if lin.Bcols[f, c] >= 0:
+                i, y = 6 * prob.fg_i[f], 6 * N + lin.Bcols[f, c]
+                H[i:i + 6, y] = lin.B[f, :, c]
+                H[y, i:i + 6] = lin.B[f, :, c]
+    H[6 * N:, 6 * N:] = lin.Hyy.toarray()
+    e, blk = core.sighting_residuals(prob, st, jacobians=True)
+    w = core._irls(prob, e, None, slice(0, S))[0]
+    J = np.zeros((3 * S, n))
+    fr = prob.fg_i[prob.s_fg]
+    Jp, Jq = blk.pose_jacobian(), blk.point_jacobian()
+    for s in range(S):
+        J[3 * s:3 * s + 3, 6 * fr[s]:6 * fr[s] + 6] = Jp[s]
+        J[3 * s:3 * s + 3, 6 * N + 3 * prob.s_var[s]:6 * N + 3 * prob.s_var[s] + 3] = Jq[s]
+    W = np.repeat(w, 3)
+    H_prior = H - J.T @ (W[:, None] * J)
+    dt = float(np.median(np.diff(prob.t)))
+    g = prob.fg_g[prob.s_fg]
+    track = prob.grasp_hand[g] * core.N_SLOTS + prob.s_slot
+    R = st.T[fr, :3, :3]
+    lag = np.abs(fr[:, None] - fr[None, :]) * dt
+    same = track[:, None] == track[None, :]
+    Sig = np.kron(np.eye(S), np.eye(3)) * em.white**2
+    slow = np.where(same, em.slow**2 * np.exp(-lag / em.tau), 0.0)
+    Sig += np.einsum("st,sba,tbc->satc", slow, R, R).reshape(3 * S, 3 * S)       # R_s^T R_t per pair
+    j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
+    i0 = (fr - prob.grasp_range[g, 0]) * dt
+    ou = em.wobble**2 * (np.exp(-lag / em.wobble_tau) - np.exp(-(i0[:, None] + i0[None, :]) / em.wobble_tau))
+    Sig += np.einsum("st,sa,tb->satb", np.where(g[:, None] == g[None, :], ou, 0.0), j, j).reshape(3 * S, 3 * S)
+    Hi = np.linalg.inv(H)
+    WJ = W[:, None] * J
+    mid = WJ.T @ Sig @ WJ + H_prior
+    return [Hi[r][:, :] @ mid @ Hi[:, r] for r in rows]
+
+
+def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved):
+    _, _, prob, res, fact, groups = solved
+    em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
+    nS = fact.plan.nS
+    rows = [6 * (prob.N - 1) + np.arange(6)] + [6 * prob.N + (gr - nS) for gr in groups[1:]]
+    ref = _dense_reference(prob, res, em, rows)
+    got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    white = core.reduced_marginals(fact, groups)
+    for a, b, c in zip(got, ref, white):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8 * np.abs(b).max())
+        assert np.trace(b) > 2 * np.trace(c)              # far from the white model's
+
+
+def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():
+    """Through estimate_graph: the told white errors give back the white model's diode and contact covariances;
+    a slow part and a wobble only add to them (positive semi-definite difference), and the final pose is the same
+    estimate whichever covariance is asked for."""
+    rec, tl, _ = synthetic(seed=4, rate=20.0, duration=3.0, n_grasps=3, sigma=SIGMA)
+    base = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None)
+    m_white = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, covariance="white")))
+    m_told = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, errors=ErrorModel(SIGMA))))
+    em = ErrorModel(white=SIGMA, slow=SIGMA, tau=1.0, wobble=0.01, wobble_tau=0.5)
+    m_slow = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, errors=em)))
+    np.testing.assert_array_equal(m_slow.world_T_object, m_white.world_T_object)
+    for gw, gt, gs in zip(m_white.grasps, m_told.grasps, m_slow.grasps):
+        ok = np.isfinite(gw.diodes_cov[:, 0, 0])
+        assert ok.sum() >= 5
+        np.testing.assert_allclose(gt.diodes_cov[ok], gw.diodes_cov[ok], rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(gt.contact_cov, gw.contact_cov, rtol=1e-6, atol=1e-14)
+        for d in np.flatnonzero(ok):
+            assert np.linalg.eigvalsh(gs.diodes_cov[d] - gw.diodes_cov[d]).min() > -1e-14
+        assert np.trace(gs.diodes_cov[ok].sum(axis=0)) > 2 * np.trace(gw.diodes_cov[ok].sum(axis=0))
