@@ -14,18 +14,21 @@ from dualgrasp_fg.estimate import _graph_sandwich as sw
 from dualgrasp_fg.estimate import graph as graph_mod
 from dualgrasp_fg.estimate._graph_report import marginal_groups
 from dualgrasp_fg.estimate._graph_solve import _backward, _forward, _offpiece_product
-from dualgrasp_fg.estimate.graph import ErrorModel, GraphParams, NoiseParams, estimate_graph
+from dualgrasp_fg.estimate.graph import ErrorModel, GraphParams, NoiseParams, SolverParams, estimate_graph
 
 from .test_graph import OFFSETS, synthetic
 
 SIGMA = 1e-3
 
 
-@pytest.fixture(scope="module")
-def solved():
-    """A small two-hand recording solved to convergence, white model, no robust weights (``w = 1 / sigma^2``)."""
+@pytest.fixture(scope="module", params=[480, 4])
+def solved(request):
+    """A small two-hand recording solved to convergence, white model, no robust weights (``w = 1 / sigma^2``);
+    pieces as long as the handovers allow, or of four frames (many pieces and separators: the cross-segment
+    terms)."""
     rec, tl, _ = synthetic(seed=5, rate=10.0, duration=3.0, n_grasps=3, sigma=SIGMA)
-    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white"))
+    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white"),
+                         solver=SolverParams(max_piece=request.param))
     prob, st = graph_mod._setup(rec, tl, params, None, None, {})
     res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
     fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
@@ -81,7 +84,7 @@ def test_one_pass_or_many_and_chunked_sightings_give_the_same(solved, monkeypatc
     parts = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
     for a, b in zip(whole, parts):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(a).max())
-    assert sw._column_chunks(groups, prob.N) == [[0], [1], [2], [3]]
+    assert sw._column_chunks(groups, fact.n_red) == [[0], [1], [2], [3]]
 
 
 def test_linear_in_the_error_variances(solved):
@@ -154,6 +157,7 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved):
     em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
     nS = fact.plan.nS
     rows = [6 * (prob.N - 1) + np.arange(6)] + [6 * prob.N + (gr - nS) for gr in groups[1:]]
+    assert len(prob.pieces) >= 2 and fact.plan.sep_frames.size >= 4
     ref = _dense_reference(prob, res, em, rows)
     got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
     white = core.reduced_marginals(fact, groups)

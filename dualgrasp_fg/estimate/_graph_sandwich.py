@@ -19,6 +19,8 @@ Toeplitz sums from first-order recursions along each track (``sum_ij phi^|i-j| X
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.signal import lfilter
 
@@ -74,20 +76,22 @@ def final_influence(prob, lin, fact) -> tuple[np.ndarray, np.ndarray]:
     return influence(prob, lin, fact, fact.red_index[prob.N - 1] + np.arange(6))
 
 
-def _responses(prob, st, Gx: np.ndarray, Gy: np.ndarray, rejected, sl: slice | np.ndarray | None = None):
+def _responses(prob, st, Gx: np.ndarray | None, Gy: np.ndarray, rejected, sl: slice | np.ndarray | None = None,
+               g: np.ndarray | None = None):
     """Per sighting: ``u = J G`` ``[S, 3, k]`` (the whitened residual's response, sigma = 1 blocks), the solve's
     weights ``w`` ``[S]`` (``1 / sigma^2`` times the robust weight) and the blocks; of the sightings ``sl`` (a
-    slice or indices) only where given (the sandwich takes them in chunks, which bounds its memory)."""
+    slice or indices) only where given. ``g`` ``[S, 6, k]``: the sightings' poses' response, if not ``Gx`` at
+    their frames (a segment's, :func:`_segment`)."""
     if sl is None:
         sl = slice(0, prob.s_fg.shape[0])
         e, blk = core.sighting_residuals(prob, st, jacobians=True)
     else:
         e, blk = _sighting_blocks(prob, st, sl)
-    k = Gx.shape[-1]
+    k = Gy.shape[-1]
     s_fg = prob.s_fg[sl]
     w = core._irls(prob, e, None if rejected is None else rejected[sl], sl)[0]
-    fr = prob.fg_i[s_fg]
-    g = Gx[fr]                                                    # [S, 6, k]
+    if g is None:
+        g = np.asarray(Gx)[prob.fg_i[s_fg]]                       # [S, 6, k]
     u = -hat(blk.lever) @ g[:, :3, :] + g[:, 3:, :]
     Gp = Gy[:3 * prob.n_shape].reshape(prob.n_shape, 3, k)
     u += blk.point_jacobian() @ Gp[prob.s_var[sl]]
@@ -158,9 +162,99 @@ def _at_dofs(fact, Gx: np.ndarray, Gy: np.ndarray, dofs: np.ndarray) -> np.ndarr
     return out
 
 
-def _column_chunks(groups: list, n_frames: int) -> list[list[int]]:
-    """Groups taken together per pass: at most :data:`COLUMN_BYTES` of ``[N, 6 + 3, k]`` arrays, whole groups."""
-    k_max = max(6, COLUMN_BYTES // (8 * 9 * max(n_frames, 1)))
+@dataclasses.dataclass
+class _Segment:
+    """A piece's interior frames or one separator frame, with what the sandwich needs of its sightings, in terms
+    of the reduced dofs ``idx`` it couples to (the response of its sightings to any right-hand side is linear in
+    those: ``u_s = Phi_s d_red[idx]``)."""
+
+    lo: int                 # frames lo .. hi-1
+    hi: int
+    idx: np.ndarray         # [c] reduced dofs (-1: padding)
+    M: np.ndarray           # [c, c] the segment's own terms: white less the model's, slow and wobble inside it
+    slow: list              # (track, a [c, 3], b [c, 3]): phi-weighted sums towards its last / from its first frame
+    wobble: list            # (grasp, a [c], b [c])
+
+
+def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, lo: int, hi: int,
+             idx: np.ndarray, sel: np.ndarray, g: np.ndarray) -> _Segment:
+    """:class:`_Segment` of frames ``lo .. hi-1`` from its sightings ``sel`` and their poses' response ``g``
+    ``[n, 6, c]`` to the reduced dofs ``idx`` (the globals' response is the unit selection)."""
+    nS = 6 * int(prob.sep.sum())
+    c = idx.size
+    if sel.size == 0:
+        return _Segment(lo=lo, hi=hi, idx=idx, M=np.zeros((c, c)), slow=[], wobble=[])
+    Gy = np.zeros((prob.M, c))
+    glob = np.flatnonzero(idx >= nS)
+    Gy[idx[glob] - nS, glob] = 1.0
+    u, w, blk = _responses(prob, st, None, Gy, rejected, sel, g=g)
+    fr = prob.fg_i[prob.s_fg[sel]]
+    cw = model.white**2 * w**2 - w             # the errors' white part less the model's own sightings term
+    U = u.reshape(-1, c)
+    M = (np.repeat(cw, 3)[:, None] * U).T @ U
+    slow, wob = [], []
+    n = hi - lo
+    back = None
+    if phi_b > 0:
+        X = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr, :3, :3])   # world error -> response
+        track = prob.grasp_hand[prob.fg_g[prob.s_fg[sel]]] * core.N_SLOTS + prob.s_slot[sel]
+        back = phi_b ** np.arange(n)
+        for t, m in _groups(track, (2 + prob.n_marker_sets) * core.N_SLOTS):
+            Xt = np.zeros((n, c, 3))
+            Xt[fr[m] - lo] = X[m]
+            M += model.slow**2 * _toeplitz_sum(Xt, phi_b)
+            slow.append((t, np.tensordot(back[::-1], Xt, axes=(0, 0)), np.tensordot(back, Xt, axes=(0, 0))))
+    if phi_w > 0:
+        gs = prob.fg_g[prob.s_fg[sel]]
+        j = np.cross(prob.axis[gs], blk.lever - prob.centroid[gs])
+        v = w[:, None] * np.einsum("sai,sa->si", u, j)
+        back = phi_w ** np.arange(n)
+        for h, m in _groups(gs, prob.n_hand_grasps):       # the object markers' sets have no hand to wobble
+            Vg = np.zeros((n, c))
+            np.add.at(Vg, fr[m] - lo, v[m])
+            M += model.wobble**2 * _toeplitz_sum(Vg[:, :, None], phi_w)
+            wob.append((h, back[::-1] @ Vg, back @ Vg))
+    return _Segment(lo=lo, hi=hi, idx=idx, M=0.5 * (M + M.T), slow=slow, wobble=wob)
+
+
+def _segments(prob, st, lin, fact, rejected, model: ErrorModel, phi_b: float, phi_w: float) -> list[_Segment]:
+    """Every piece (its interior's response to its reduced dofs, ``-A^-1 C``, from the piece factors) and every
+    separator frame as a :class:`_Segment`, in time order."""
+    plan = fact.plan
+    fr_all = prob.fg_i[prob.s_fg]
+    order = np.argsort(fr_all, kind="stable")
+    fs = fr_all[order]
+
+    def sightings(lo: int, hi: int) -> np.ndarray:
+        return order[np.searchsorted(fs, lo):np.searchsorted(fs, hi)]
+
+    out = []
+    for bt, fac in zip(plan.batches, fact.factors):
+        C, idx = _full_coupling(lin, bt)
+        Xc = _backward(fac, _forward(fac, C))              # [P, m, 6, c]
+        del C
+        for q in range(bt.fr.shape[0]):
+            lo, n = int(bt.a[q]), int(bt.n[q])
+            sel = sightings(lo, lo + n)
+            out.append(_segment(prob, st, rejected, model, phi_b, phi_w, lo, lo + n, idx[q], sel,
+                                -Xc[q][fr_all[sel] - lo]))
+        del Xc
+    six = np.arange(6)
+    for f in plan.sep_frames:
+        sel = sightings(int(f), int(f) + 1)
+        pairs = slice(np.searchsorted(prob.fg_i, f), np.searchsorted(prob.fg_i, f, side="right"))
+        cols = np.unique(lin.Bcols[pairs])
+        idx = np.concatenate([fact.red_index[f] + six, plan.nS + cols[cols >= 0]])
+        g = np.zeros((sel.size, 6, idx.size))
+        g[:, six, six] = 1.0
+        out.append(_segment(prob, st, rejected, model, phi_b, phi_w, int(f), int(f) + 1, idx, sel, g))
+    out.sort(key=lambda sg: sg.lo)
+    return out
+
+
+def _column_chunks(groups: list, n_red: int) -> list[list[int]]:
+    """Groups taken together: at most :data:`COLUMN_BYTES` of ``[n_red, k]`` responses, whole groups."""
+    k_max = max(6, COLUMN_BYTES // (8 * max(n_red, 1)))
     chunks: list[list[int]] = []
     k = 0
     for i, g in enumerate(groups):
@@ -175,22 +269,80 @@ def _column_chunks(groups: list, n_frames: int) -> list[list[int]]:
 def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, groups) -> list[np.ndarray]:
     """The joint covariance of each group of reduced dofs (``[k_g, k_g]``, as :func:`._graph_core.reduced_marginals`
     gives the model's own) under ``model`` (module docstring): e.g. the final pose's six dofs (Pose3 tangent,
-    body frame) or a grasp's diode set (object frame). Only the blocks within a group are formed: the sums cost
-    ``sum k_g^2`` per sighting, the responses ``sum k_g``. Groups are taken in passes of at most
-    :data:`COLUMN_BYTES`; within one, the sightings one track at a time (:func:`_sandwich_pass`)."""
+    body frame) or a grasp's diode set (object frame).
+
+    Every sighting's response is linear in the reduced dofs its segment couples to (a piece's interior, or one
+    separator frame): ``u_s = Phi_s d``, ``d = S^-1 E`` the reduced system's solution. So the sums are formed once
+    per segment as ``[c, c]`` forms in those dofs, whatever the columns (:func:`_segments`), and each group's
+    block is ``sum d^T M d`` plus the slow part's and the wobble's cross-segment terms, by first-order recursions
+    in time (:func:`_sum_segments`). Only the blocks within a group are formed."""
     groups = [np.asarray(g, dtype=np.int64).ravel() for g in groups]
     out: list = [np.zeros((g.size, g.size)) for g in groups]
-    for chunk in _column_chunks(groups, prob.N):
+    N = prob.N
+    dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
+    phi_b = float(np.exp(-dt / model.tau)) if model.slow > 0 else 0.0
+    phi_w = float(np.exp(-dt / model.wobble_tau)) if model.wobble > 0 and not prob.drift else 0.0
+    segs = _segments(prob, st, lin, fact, rejected, model, phi_b, phi_w)
+    for chunk in _column_chunks(groups, fact.n_red):
         chunk = [i for i in chunk if groups[i].size]
         if not chunk:
             continue
+        dofs = np.concatenate([groups[i] for i in chunk])
         sizes = np.array([groups[i].size for i in chunk])
         ends = np.cumsum(sizes)
         spans = list(zip((ends - sizes).tolist(), ends.tolist()))
-        for i, c in zip(chunk, _sandwich_pass(prob, st, lin, fact, rejected, model,
-                                              np.concatenate([groups[i] for i in chunk]), spans)):
+        E = np.zeros((fact.n_red, dofs.size))
+        E[dofs, np.arange(dofs.size)] = 1.0
+        d = fact.lu.solve(E)
+        for i, c in zip(chunk, _sum_segments(prob, segs, d, dofs, spans, model, phi_b, phi_w)):
             out[i] = c
     return out
+
+
+def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, spans, model: ErrorModel,
+                  phi_b: float, phi_w: float) -> list[np.ndarray]:
+    """The blocks ``spans`` of the sandwich for the columns ``d = S^-1 E_dofs`` ``[n_red, k]`` (time-ordered
+    ``segs``): the model's marginal ``d[dofs]``, each segment's ``d^T M d``, and between segments the slow part
+    per track and the wobble per grasp (``sum_{i<j} phi^(j-i) X_i X_j^T = sum phi^gap a b^T``, a running sum of
+    the earlier segments' ``a``), the wobble's start at 0 last."""
+    k = d.shape[1]
+    d_pad = np.vstack([d, np.zeros((1, k))])
+    cov = [d[dofs[a:b], a:b].copy() for a, b in spans]
+    run_b: dict = {}    # track -> (frame, running sum [k, 3])
+    run_w: dict = {}    # grasp -> (frame, running sum [k])
+    start: dict = {}    # grasp -> sum phi^(t - t0) v_t [k]
+    for sg in segs:
+        D = d_pad[sg.idx]
+        MD = sg.M @ D
+        for c, (a, b) in zip(cov, spans):
+            c += D[:, a:b].T @ MD[:, a:b]
+        for t, a_, b_ in sg.slow:
+            bk = D.T @ b_
+            if t in run_b:
+                f, R = run_b[t]
+                X = phi_b ** (sg.lo - f) * R
+                for c, (a, b) in zip(cov, spans):
+                    A = X[a:b].reshape(b - a, -1) @ bk[a:b].reshape(b - a, -1).T
+                    c += model.slow**2 * (A + A.T)
+                run_b[t] = (sg.hi - 1, phi_b ** (sg.hi - 1 - f) * R + D.T @ a_)
+            else:
+                run_b[t] = (sg.hi - 1, D.T @ a_)
+        for h, a_, b_ in sg.wobble:
+            bk = D.T @ b_
+            start[h] = start.get(h, 0.0) + phi_w ** (sg.lo - int(prob.grasp_range[h, 0])) * bk
+            if h in run_w:
+                f, R = run_w[h]
+                X = phi_w ** (sg.lo - f) * R
+                for c, (a, b) in zip(cov, spans):
+                    A = np.outer(X[a:b], bk[a:b])
+                    c += model.wobble**2 * (A + A.T)
+                run_w[h] = (sg.hi - 1, phi_w ** (sg.hi - 1 - f) * R + D.T @ a_)
+            else:
+                run_w[h] = (sg.hi - 1, D.T @ a_)
+    for s0 in start.values():
+        for c, (a, b) in zip(cov, spans):
+            c -= model.wobble**2 * np.outer(s0[a:b], s0[a:b])     # the OU starts at 0 at the grasp's start
+    return [0.5 * (c + c.T) for c in cov]
 
 
 def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) -> np.ndarray:
@@ -198,72 +350,3 @@ def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) 
     (:func:`sandwich_covariances` of its six dofs)."""
     dofs = fact.red_index[prob.N - 1] + np.arange(6)
     return sandwich_covariances(prob, st, lin, fact, rejected, model, [dofs])[0]
-
-
-def _sandwich_pass(prob, st, lin, fact, rejected, model: ErrorModel, dofs: np.ndarray, spans) -> list[np.ndarray]:
-    """The diagonal blocks ``spans`` of ``G^T (J^T W Σ W J + H_prior) G`` for the columns ``dofs``.
-
-    ``E^T H^-1 E`` (the model's marginal) less the model's own sightings term ``G^T H_sight G``, plus the errors'
-    true one; the sightings one track (a diode of a hand, or an object marker) at a time, in chunks of
-    :data:`SIGHTING_CHUNK` ``* 6 / k``: the slow part has no cross-track terms, the wobble's sums are kept per
-    grasp, so no per-sighting array of the whole recording is formed."""
-    N = prob.N
-    Gx, Gy = influence(prob, lin, fact, dofs)
-    k = dofs.size
-    base = _at_dofs(fact, Gx, Gy, dofs)
-    cov = [base[a:b, a:b].copy() for a, b in spans]
-    dt = float(np.median(np.diff(prob.t))) if N > 1 else 1.0
-    wob = model.wobble > 0 and not prob.drift
-    V = ({gi: np.zeros((int(b) - int(a), k)) for gi, (a, b) in enumerate(prob.grasp_range[:prob.n_hand_grasps])}
-         if wob else None)
-    model_term, white, slow = _track_sums(prob, st, Gx, Gy, rejected, model, dt, spans, V)
-    for c, m, w_, s_ in zip(cov, model_term, white, slow):
-        c += model.white**2 * w_ + model.slow**2 * s_ - m
-    if V is not None:
-        phi = float(np.exp(-dt / model.wobble_tau))
-        for Vg in V.values():
-            if not Vg.any():
-                continue
-            start = np.sum(phi ** np.arange(Vg.shape[0])[:, None] * Vg, axis=0)  # the OU starts at 0
-            for c, t_, (a, b) in zip(cov, _toeplitz_sum(Vg[:, :, None], phi, spans), spans):
-                c += model.wobble**2 * (t_ - np.outer(start[a:b], start[a:b]))
-    return [0.5 * (c + c.T) for c in cov]
-
-
-def _track_sums(prob, st, Gx, Gy, rejected, model: ErrorModel, dt: float, spans, V):
-    """Per span: the model's sightings term ``G^T H_sight G``, the white and the slow parts' sums (per unit
-    variance), summed track by track; the wobble's per-frame responses added into ``V`` (per grasp) if given."""
-    k = Gx.shape[-1]
-    fr = prob.fg_i[prob.s_fg]
-    g_all = prob.fg_g[prob.s_fg]
-    phi_b = float(np.exp(-dt / model.tau)) if model.slow > 0 else 0.0
-    zero = [np.zeros((b - a, b - a)) for a, b in spans]
-    model_term, white, slow = [z.copy() for z in zero], [z.copy() for z in zero], [z.copy() for z in zero]
-    chunk = max(1000, SIGHTING_CHUNK * 6 // max(k, 1))
-    # a track per diode of each hand and per object marker (grasp_hand 2 + set): the same capture system's errors
-    track = prob.grasp_hand[g_all] * core.N_SLOTS + prob.s_slot
-    for _t, idx in _groups(track, (2 + prob.n_marker_sets) * core.N_SLOTS):
-        f0 = int(fr[idx].min())
-        Xt = np.zeros((int(fr[idx].max()) - f0 + 1, k, 3)) if model.slow > 0 else None
-        for lo in range(0, idx.size, chunk):
-            sel = idx[lo:lo + chunk]
-            u, w, blk = _responses(prob, st, Gx, Gy, rejected, sel)
-            # the model's own sightings term G^T H_sight G, replaced by the errors' true one
-            for acc, blk_sum in zip(model_term, _gram(_rows(np.sqrt(w)[:, None, None] * np.swapaxes(u, 1, 2)), spans)):
-                acc += blk_sum
-            X = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr[sel], :3, :3])  # world error -> pose
-            for acc, blk_sum in zip(white, _gram(_rows(X), spans)):
-                acc += blk_sum
-            if Xt is not None:
-                Xt[fr[sel] - f0] = X
-            if V is not None:
-                g = g_all[sel]
-                j = np.cross(prob.axis[g], blk.lever - prob.centroid[g])
-                v = w[:, None] * np.einsum("sai,sa->si", u, j)
-                for gi, m in _groups(g, prob.n_hand_grasps):   # the object markers' sets have no hand to wobble
-                    np.add.at(V[gi], fr[sel[m]] - int(prob.grasp_range[gi, 0]), v[m])
-            del u, w, blk, X
-        if Xt is not None:
-            for acc, blk_sum in zip(slow, _toeplitz_sum(Xt, phi_b, spans)):
-                acc += blk_sum
-    return model_term, white, slow
