@@ -192,28 +192,31 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     cw = model.white**2 * w**2 - w             # the errors' white part less the model's own sightings term
     U = u.reshape(-1, c)
     M = (np.repeat(cw, 3)[:, None] * U).T @ U
-    slow, wob = [], []
+    slow: list = []
+    wob: list = []
     n = hi - lo
-    back = None
     if phi_b > 0:
         X = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr, :3, :3])   # world error -> response
         track = prob.grasp_hand[prob.fg_g[prob.s_fg[sel]]] * core.N_SLOTS + prob.s_slot[sel]
         back = phi_b ** np.arange(n)
-        for t, m in _groups(track, (2 + prob.n_marker_sets) * core.N_SLOTS):
-            Xt = np.zeros((n, c, 3))
-            Xt[fr[m] - lo] = X[m]
-            M += model.slow**2 * _toeplitz_sum(Xt, phi_b)
-            slow.append((t, np.tensordot(back[::-1], Xt, axes=(0, 0)), np.tensordot(back, Xt, axes=(0, 0))))
+        tracks, pos = np.unique(track, return_inverse=True)
+        Xt = np.zeros((n, tracks.size, c, 3))                     # the segment's tracks side by side
+        Xt[fr - lo, pos] = X
+        M += model.slow**2 * _toeplitz_sum(Xt, phi_b)
+        a_, b_ = np.tensordot(back[::-1], Xt, axes=(0, 0)), np.tensordot(back, Xt, axes=(0, 0))
+        slow = [(int(t), a_[i], b_[i]) for i, t in enumerate(tracks)]
     if phi_w > 0:
         gs = prob.fg_g[prob.s_fg[sel]]
         j = np.cross(prob.axis[gs], blk.lever - prob.centroid[gs])
         v = w[:, None] * np.einsum("sai,sa->si", u, j)
         back = phi_w ** np.arange(n)
-        for h, m in _groups(gs, prob.n_hand_grasps):       # the object markers' sets have no hand to wobble
-            Vg = np.zeros((n, c))
-            np.add.at(Vg, fr[m] - lo, v[m])
-            M += model.wobble**2 * _toeplitz_sum(Vg[:, :, None], phi_w)
-            wob.append((h, back[::-1] @ Vg, back @ Vg))
+        hand = gs < prob.n_hand_grasps                     # the object markers' sets have no hand to wobble
+        hs, pos = np.unique(gs[hand], return_inverse=True)
+        Vg = np.zeros((n, hs.size, c))
+        np.add.at(Vg, (fr[hand] - lo, pos), v[hand])
+        M += model.wobble**2 * _toeplitz_sum(Vg[..., None], phi_w)
+        a_, b_ = np.tensordot(back[::-1], Vg, axes=(0, 0)), np.tensordot(back, Vg, axes=(0, 0))
+        wob = [(int(h), a_[i], b_[i]) for i, h in enumerate(hs)]
     return _Segment(lo=lo, hi=hi, idx=idx, M=0.5 * (M + M.T), slow=slow, wobble=wob)
 
 
