@@ -256,16 +256,18 @@ def _segments(prob, st, lin, fact, rejected, model: ErrorModel, phi_b: float, ph
 
 
 def _column_chunks(groups: list, n_red: int) -> list[list[int]]:
-    """Groups taken together: at most :data:`COLUMN_BYTES` of ``[n_red, k]`` responses, whole groups."""
+    """Groups taken together: at most :data:`COLUMN_BYTES` of ``[n_red, k]`` responses (each group padded to the
+    largest one's width), whole groups."""
     k_max = max(6, COLUMN_BYTES // (8 * max(n_red, 1)))
     chunks: list[list[int]] = []
-    k = 0
+    width = 0
     for i, g in enumerate(groups):
-        if not chunks or (k + g.size > k_max and k > 0):
+        w = max(width, g.size)
+        if not chunks or (w * (len(chunks[-1]) + 1) > k_max and chunks[-1]):
             chunks.append([])
-            k = 0
+            w = g.size
         chunks[-1].append(i)
-        k += g.size
+        width = w
     return chunks
 
 
@@ -278,7 +280,8 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
     separator frame): ``u_s = Phi_s d``, ``d = S^-1 E`` the reduced system's solution. So the sums are formed once
     per segment as ``[c, c]`` forms in those dofs, whatever the columns (:func:`_segments`), and each group's
     block is ``sum d^T M d`` plus the slow part's and the wobble's cross-segment terms, by first-order recursions
-    in time (:func:`_sum_segments`). Only the blocks within a group are formed."""
+    in time (:func:`_sum_segments`). Only the blocks within a group are formed (all groups at once, each padded
+    to the widest)."""
     groups = [np.asarray(g, dtype=np.int64).ravel() for g in groups]
     out: list = [np.zeros((g.size, g.size)) for g in groups]
     N = prob.N
@@ -290,62 +293,56 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
         chunk = [i for i in chunk if groups[i].size]
         if not chunk:
             continue
-        dofs = np.concatenate([groups[i] for i in chunk])
-        sizes = np.array([groups[i].size for i in chunk])
-        ends = np.cumsum(sizes)
-        spans = list(zip((ends - sizes).tolist(), ends.tolist()))
-        E = np.zeros((fact.n_red, dofs.size))
-        E[dofs, np.arange(dofs.size)] = 1.0
-        d = fact.lu.solve(E)
-        for i, c in zip(chunk, _sum_segments(prob, segs, d, dofs, spans, model, phi_b, phi_w)):
-            out[i] = c
+        w = max(groups[i].size for i in chunk)
+        E = np.zeros((fact.n_red, len(chunk), w))
+        dofs = np.full((len(chunk), w), -1)
+        for q, i in enumerate(chunk):
+            E[groups[i], q, np.arange(groups[i].size)] = 1.0
+            dofs[q, :groups[i].size] = groups[i]
+        d = fact.lu.solve(E.reshape(fact.n_red, -1)).reshape(fact.n_red, len(chunk), w)
+        covs = _sum_segments(prob, segs, d, dofs, model, phi_b, phi_w)
+        for q, i in enumerate(chunk):
+            out[i] = covs[q, :groups[i].size, :groups[i].size]
     return out
 
 
-def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, spans, model: ErrorModel,
-                  phi_b: float, phi_w: float) -> list[np.ndarray]:
-    """The blocks ``spans`` of the sandwich for the columns ``d = S^-1 E_dofs`` ``[n_red, k]`` (time-ordered
-    ``segs``): the model's marginal ``d[dofs]``, each segment's ``d^T M d``, and between segments the slow part
-    per track and the wobble per grasp (``sum_{i<j} phi^(j-i) X_i X_j^T = sum phi^gap a b^T``, a running sum of
-    the earlier segments' ``a``), the wobble's start at 0 last."""
-    k = d.shape[1]
-    d_pad = np.vstack([d, np.zeros((1, k))])
-    cov = [d[dofs[a:b], a:b].copy() for a, b in spans]
-    run_b: dict = {}    # track -> (frame, running sum [k, 3])
-    run_w: dict = {}    # grasp -> (frame, running sum [k])
-    start: dict = {}    # grasp -> sum phi^(t - t0) v_t [k]
+def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, model: ErrorModel,
+                  phi_b: float, phi_w: float) -> np.ndarray:
+    """The groups' blocks ``[G, w, w]`` of the sandwich for the columns ``d = S^-1 E`` ``[n_red, G, w]`` (group
+    ``q``'s unit columns at its reduced dofs ``dofs[q]``, -1 padding; time-ordered ``segs``): the model's
+    marginal ``d[dofs]``, each segment's ``d^T M d``, and between segments the slow part per track and the wobble
+    per grasp (``sum_{i<j} phi^(j-i) X_i X_j^T = sum phi^gap a b^T``, a running sum of the earlier segments'
+    ``a``), the wobble's start at 0 last."""
+    n_red, G, w = d.shape
+    d_pad = np.concatenate([d, np.zeros((1, G, w))])
+    q = np.arange(G)
+    cov = d_pad[dofs, q[:, None], :]                              # [G, w, w]: each group's rows at its own dofs
+    run_b: dict = {}    # track -> (frame, running sum [G, w, 3])
+    run_w: dict = {}    # grasp -> (frame, running sum [G, w])
+    start: dict = {}    # grasp -> sum phi^(t - t0) v_t [G, w]
     for sg in segs:
-        D = d_pad[sg.idx]
-        MD = sg.M @ D
-        for c, (a, b) in zip(cov, spans):
-            c += D[:, a:b].T @ MD[:, a:b]
+        D = d_pad[sg.idx]                                         # [c, G, w]
+        cov += np.einsum("cgi,cgj->gij", D, np.tensordot(sg.M, D, axes=(1, 0)))
         for t, a_, b_ in sg.slow:
-            bk = D.T @ b_
-            if t in run_b:
-                f, R = run_b[t]
-                X = phi_b ** (sg.lo - f) * R
-                for c, (a, b) in zip(cov, spans):
-                    A = X[a:b].reshape(b - a, -1) @ bk[a:b].reshape(b - a, -1).T
-                    c += model.slow**2 * (A + A.T)
-                run_b[t] = (sg.hi - 1, phi_b ** (sg.hi - 1 - f) * R + D.T @ a_)
-            else:
-                run_b[t] = (sg.hi - 1, D.T @ a_)
+            bk = np.tensordot(D, b_, axes=(0, 0))                 # [G, w, 3]
+            f, R = run_b.get(t, (sg.lo, None))
+            if R is not None:
+                A = np.einsum("gia,gja->gij", phi_b ** (sg.lo - f) * R, bk)
+                cov += model.slow**2 * (A + np.swapaxes(A, 1, 2))
+                R = phi_b ** (sg.hi - 1 - f) * R
+            run_b[t] = (sg.hi - 1, np.tensordot(D, a_, axes=(0, 0)) + (0.0 if R is None else R))
         for h, a_, b_ in sg.wobble:
-            bk = D.T @ b_
+            bk = np.tensordot(D, b_, axes=(0, 0))                 # [G, w]
             start[h] = start.get(h, 0.0) + phi_w ** (sg.lo - int(prob.grasp_range[h, 0])) * bk
-            if h in run_w:
-                f, R = run_w[h]
-                X = phi_w ** (sg.lo - f) * R
-                for c, (a, b) in zip(cov, spans):
-                    A = np.outer(X[a:b], bk[a:b])
-                    c += model.wobble**2 * (A + A.T)
-                run_w[h] = (sg.hi - 1, phi_w ** (sg.hi - 1 - f) * R + D.T @ a_)
-            else:
-                run_w[h] = (sg.hi - 1, D.T @ a_)
-    for s0 in start.values():
-        for c, (a, b) in zip(cov, spans):
-            c -= model.wobble**2 * np.outer(s0[a:b], s0[a:b])     # the OU starts at 0 at the grasp's start
-    return [0.5 * (c + c.T) for c in cov]
+            f, R = run_w.get(h, (sg.lo, None))
+            if R is not None:
+                A = (phi_w ** (sg.lo - f) * R)[:, :, None] * bk[:, None, :]
+                cov += model.wobble**2 * (A + np.swapaxes(A, 1, 2))
+                R = phi_w ** (sg.hi - 1 - f) * R
+            run_w[h] = (sg.hi - 1, np.tensordot(D, a_, axes=(0, 0)) + (0.0 if R is None else R))
+    for s0 in start.values():                                     # the OU starts at 0 at the grasp's start
+        cov -= model.wobble**2 * s0[:, :, None] * s0[:, None, :]
+    return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
 
 def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) -> np.ndarray:
