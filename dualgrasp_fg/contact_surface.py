@@ -115,7 +115,8 @@ class SurfaceDirections:
 
 
 def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.ndarray, offsets: np.ndarray,
-                       rule_std: float, params: SurfaceParams | None = None) -> SurfaceDirections:
+                       rule_std: float, params: SurfaceParams | None = None,
+                       nail_cov: np.ndarray | None = None) -> SurfaceDirections:
     """Pad directions from the surface all grasps' nails sample (module docstring).
 
     Parameters
@@ -129,6 +130,12 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     rule_std : float
         Angular uncertainty [rad] of the paper's rule, for the contacts where the rule stands.
     params : SurfaceParams, optional
+    nail_cov : (G, 15, 15) array, optional
+        Each grasp's nails' joint covariance [m²] (thumb..little, x y z each; NaN where unknown), e.g. the
+        estimator's. A fitted normal's uncertainty is then at least what these errors put into the fit
+        (:func:`_nail_normal_cov`): the nails of different grasps are off by their own pose-chain errors, which
+        the residuals of a patch one or two grasps fix do not show. The fit itself (which nails a shape takes)
+        does not change.
     """
     from .calibration import offset_directions
 
@@ -145,8 +152,11 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     gi, fi = np.nonzero(F)
     X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
     for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
+        ncov = _nail_normal_cov(shape_, geo, cov, X, L, gi, fi, idx, nail_cov) if nail_cov is not None else None
         for k in idx:
             sd = _normal_std(shape_, geo, cov, X[k])
+            if ncov is not None:
+                sd = max(sd, _normal_std(shape_, geo, ncov, X[k]))
             out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
             std[gi[k], fi[k]] = float(np.hypot(sd, p.floor))
             shape[gi[k], fi[k]] = shape_
@@ -420,6 +430,38 @@ def _geo_cov(r, scale: float, spec) -> tuple:
     else:
         cov = np.linalg.inv(H) * s2
     return (cov, r.x, spec)
+
+
+def _nail_normal_cov(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, gi: np.ndarray, fi: np.ndarray,
+                     idx, nail_cov: np.ndarray) -> tuple | None:
+    """The shape's parameter covariance from its nails' own errors: ``H^-1 J^T Σ_r J H^-1`` (``J`` the residuals'
+    Jacobian in the parameters, ``H = J^T J``), each residual moving with its nail along the outward normal,
+    ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across grasps. Same
+    layout as the fit's own (``(C, q, spec)``); None where a taken nail has no covariance."""
+    C0, q, (shape_, base) = cov
+    idx = np.asarray(idx, dtype=int)
+    h = 1e-7
+    J = np.zeros((idx.size, len(q)))
+    for i in range(len(q)):
+        a, b = q.copy(), q.copy()
+        a[i] += h
+        b[i] -= h
+        J[:, i] = (_residual(shape, _unpack(shape_, a, base), X[idx], L[idx])
+                   - _residual(shape, _unpack(shape_, b, base), X[idx], L[idx])) / (2 * h)
+    n = np.stack([_normal(shape, geo, X[k]) for k in idx])
+    Sr = np.zeros((idx.size, idx.size))
+    for a_, ka in enumerate(idx):
+        for b_, kb in enumerate(idx):
+            if gi[ka] == gi[kb]:
+                blk = nail_cov[gi[ka], 3 * fi[ka]:3 * fi[ka] + 3, 3 * fi[kb]:3 * fi[kb] + 3]
+                Sr[a_, b_] = n[a_] @ blk @ n[b_]
+    if not np.all(np.isfinite(Sr)):
+        return None
+    H = J.T @ J
+    if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
+        return None
+    Hi = np.linalg.inv(H)
+    return (Hi @ J.T @ Sr @ J @ Hi, q, (shape_, base))
 
 
 def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:

@@ -108,7 +108,14 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         if sel.any():
             diodes[WRIST] = wrist_in_object(pose_inv(st.T[fr[sel] - prob.f0]), wv[sel])
         sets.append((diodes, dcov, ok))
-    dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts)
+    nail_cov = np.full((len(sets), 15, 15), np.nan)    # each grasp's nails' joint covariance, for the surface
+    for gi, (_, _, ok) in enumerate(sets):
+        pos = np.cumsum(ok) - 1
+        have = np.flatnonzero(ok[:5])
+        src = (3 * pos[have][:, None] + np.arange(3)).ravel()
+        dst = (3 * have[:, None] + np.arange(3)).ravel()
+        nail_cov[gi][np.ix_(dst, dst)] = sigs[1 + gi][np.ix_(src, src)]
+    dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
     out = []
     for gi, g in enumerate(timeline.grasps):
         diodes, dcov, ok = sets[gi]
@@ -124,16 +131,17 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
     return out
 
 
-def pad_directions(timeline: Timeline, diode_sets, offsets, contacts) -> tuple[list, list]:
+def pad_directions(timeline: Timeline, diode_sets, offsets, contacts, nail_cov=None) -> tuple[list, list]:
     """Per grasp, the pad directions ``[5, 3]`` (None: the paper's rule) and their angular uncertainty [rad]
-    (one value or ``[5]``), as ``ContactUncertainty.direction`` says (:mod:`dualgrasp_fg.contact_surface`)."""
+    (one value or ``[5]``), as ``ContactUncertainty.direction`` says (:mod:`dualgrasp_fg.contact_surface`;
+    ``nail_cov`` ``[G, 15, 15]``, the nails' covariances, for the fitted normals' uncertainty)."""
     G = len(timeline.grasps)
     if contacts.direction == "paper" or G == 0:
         return [None] * G, [contacts.direction_std] * G
     nails = np.stack([np.asarray(d)[:5] for d in diode_sets])
     fingers = np.stack([g.finger_mask for g in timeline.grasps])
     offs = np.stack([np.asarray(offsets)[g.hand] for g in timeline.grasps])
-    sd = surface_directions(nails, fingers, offs, contacts.direction_std)
+    sd = surface_directions(nails, fingers, offs, contacts.direction_std, nail_cov=nail_cov)
     return list(sd.directions), list(sd.direction_std)
 
 

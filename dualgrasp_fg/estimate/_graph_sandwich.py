@@ -196,7 +196,7 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     wob: list = []
     n = hi - lo
     if phi_b > 0:
-        X = w[:, None, None] * np.einsum("sai,sba->sib", u, st.T[fr, :3, :3])   # world error -> response
+        X = w[:, None, None] * (np.swapaxes(u, 1, 2) @ np.swapaxes(st.T[fr, :3, :3], 1, 2))  # world error
         track = prob.grasp_hand[prob.fg_g[prob.s_fg[sel]]] * core.N_SLOTS + prob.s_slot[sel]
         back = phi_b ** np.arange(n)
         tracks, pos = np.unique(track, return_inverse=True)
@@ -208,7 +208,7 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     if phi_w > 0:
         gs = prob.fg_g[prob.s_fg[sel]]
         j = np.cross(prob.axis[gs], blk.lever - prob.centroid[gs])
-        v = w[:, None] * np.einsum("sai,sa->si", u, j)
+        v = w[:, None] * (np.swapaxes(u, 1, 2) @ j[:, :, None])[:, :, 0]
         back = phi_w ** np.arange(n)
         hand = gs < prob.n_hand_grasps                     # the object markers' sets have no hand to wobble
         hs, pos = np.unique(gs[hand], return_inverse=True)
@@ -322,12 +322,13 @@ def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, m
     start: dict = {}    # grasp -> sum phi^(t - t0) v_t [G, w]
     for sg in segs:
         D = d_pad[sg.idx]                                         # [c, G, w]
-        cov += np.einsum("cgi,cgj->gij", D, np.tensordot(sg.M, D, axes=(1, 0)))
+        Dg = np.moveaxis(D, 0, 2)                                 # [G, w, c]
+        cov += Dg @ np.swapaxes(Dg @ sg.M, 1, 2)                  # D^T M D per group (M symmetric)
         for t, a_, b_ in sg.slow:
             bk = np.tensordot(D, b_, axes=(0, 0))                 # [G, w, 3]
             f, R = run_b.get(t, (sg.lo, None))
             if R is not None:
-                A = np.einsum("gia,gja->gij", phi_b ** (sg.lo - f) * R, bk)
+                A = (phi_b ** (sg.lo - f) * R) @ np.swapaxes(bk, 1, 2)
                 cov += model.slow**2 * (A + np.swapaxes(A, 1, 2))
                 R = phi_b ** (sg.hi - 1 - f) * R
             run_b[t] = (sg.hi - 1, np.tensordot(D, a_, axes=(0, 0)) + (0.0 if R is None else R))
