@@ -185,3 +185,40 @@ def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():
         for d in np.flatnonzero(ok):
             assert np.linalg.eigvalsh(gs.diodes_cov[d] - gw.diodes_cov[d]).min() > -1e-14
         assert np.trace(gs.diodes_cov[ok].sum(axis=0)) > 2 * np.trace(gw.diodes_cov[ok].sum(axis=0))
+
+
+def test_fitted_normals_carry_their_nails_errors():
+    """Each grasp's nails off by its own rigid shift (the pose chain's error, 2 mm per axis): the fit's residuals
+    do not show it, its normals err by degrees (mean (angle / std)^2 some 40 against its 2 degrees of freedom).
+    Told the nails' covariance (per grasp, the shift common to its nails), the normals' uncertainty covers most of
+    it: about 5 here, not 2, since the robust (soft-L1) fit is less efficient than the least squares the
+    propagation assumes (docs/limits.md). The directions themselves do not change."""
+    from dualgrasp_fg.contact_surface import surface_directions
+
+    from .test_contact_surface import OFFS, _angles_deg, _sphere_grasps
+
+    z_told, z_not = [], []
+    s = 0.002
+    cov = np.full((15, 15), 0.0)
+    for a in range(5):
+        for b in range(5):
+            cov[3 * a:3 * a + 3, 3 * b:3 * b + 3] = s**2 * np.eye(3)      # one shift for all five nails
+    cov += 1e-12 * np.eye(15)
+    for seed in range(2):
+        rng = np.random.default_rng(seed)
+        nails, normals = _sphere_grasps(rng, n=10)
+        nails = nails + rng.normal(0, s, (10, 1, 3))
+        fingers = np.ones(nails.shape[:2], bool)
+        offs = np.tile(OFFS, (10, 1))
+        plain = surface_directions(nails, fingers, offs, 0.25)
+        told = surface_directions(nails, fingers, offs, 0.25, nail_cov=np.tile(cov, (10, 1, 1)))
+        np.testing.assert_array_equal(told.directions, plain.directions)
+        fit = fingers & (told.shape != "rule")
+        ang = np.radians(_angles_deg(told.directions, normals, fingers))
+        fit_f = fit[fingers]
+        z_told.append((ang[fit_f] / told.direction_std[fit]) ** 2)
+        z_not.append((ang[fit_f] / plain.direction_std[fit]) ** 2)
+    z_told, z_not = np.concatenate(z_told), np.concatenate(z_not)
+    assert z_told.size > 80
+    assert 1.0 < z_told.mean() < 8.0, z_told.mean()
+    assert z_not.mean() > 4 * z_told.mean(), (z_not.mean(), z_told.mean())
