@@ -15,7 +15,8 @@ Two campaigns, each on the same recordings for both rules (``ContactUncertainty.
   ``gobb_containment`` (target >= 0.95 on every seed) and the mean ``clustering_ari``.
 
 Printed: one table per campaign; rates and grasps as given (default 60 Hz, 10 grasps). The recordings are
-simulated once per (object, seed) and reconstructed once per rule. Not a test: 2 x 90 reconstructions take
+simulated once per (object, seed) and reconstructed once per rule; a recording the estimator refuses (e.g. a
+weak handover) is listed under the table, with its error, and left out of it. Not a test: 2 x 90 reconstructions take
 some minutes.
 """
 
@@ -33,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
 from dualgrasp_fg import evaluate as ev
+from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.estimate.graph import GraphParams
 from dualgrasp_fg.layout import FINGERS
 from dualgrasp_fg.pipeline import reconstruct
@@ -107,20 +109,28 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="write every row here")
     a = ap.parse_args(argv)
     names = list(CAMPAIGNS) if a.campaign == "all" else [a.campaign]
-    everything = []
+    everything: list[dict] = []
+    failed: list[dict] = []
     for name in names:
         noise, seeds = CAMPAIGNS[name]
         rows = []
         for obj in a.objects:
             for seed in a.seeds or seeds:
-                rows += run_one(obj, seed, noise, a.rate, a.grasps)
+                try:
+                    rows += run_one(obj, seed, noise, a.rate, a.grasps)
+                except DualgraspError as e:     # e.g. a weak handover: listed, left out of the table
+                    failed.append(dict(object=obj, seed=seed, noise=noise, error=str(e)))
+                    print(f"{name} {obj} seed {seed}: FAILED: {str(e)[:160]}", flush=True)
+                    continue
                 r = rows[-2]
                 print(f"{name} {obj} seed {seed}: surface {1e3 * r['contact_rmse_m']:.3f} mm, paper "
                       f"{1e3 * rows[-1]['contact_rmse_m']:.3f} mm", flush=True)
         summary(rows, name)
+        for f in failed:
+            print(f"not in the table: {f['object']} seed {f['seed']} ({f['error'][:100]})")
         everything += rows
     if a.json:
-        a.json.write_text(json.dumps(everything, indent=1))
+        a.json.write_text(json.dumps(everything + failed, indent=1))
     return 0
 
 
