@@ -121,16 +121,18 @@ def _sighting_blocks(prob, st, sl: slice | np.ndarray):
 def _toeplitz_sum(X: np.ndarray, phi: float, spans=None):
     """``sum_ij phi^|i-j| X_i X_j^T`` over axis 0 of ``X`` ``[n, ..., k, a]`` (summed over the rest and ``a``);
     with ``spans`` (``(lo, hi)`` column ranges) only those diagonal blocks, as a list."""
-    F = lfilter([1.0], [1.0, -phi], X, axis=0)
-    Xm, Fm = _rows(X), _rows(F)
+    A, Xm = _toeplitz_half(X, phi)
     if spans is None:
-        A = Xm @ Fm.T
         return A + A.T - Xm @ Xm.T
-    out = []
-    for a, b in spans:
-        A = Xm[a:b] @ Fm[a:b].T
-        out.append(A + A.T - Xm[a:b] @ Xm[a:b].T)
-    return out
+    return [A[a:b, a:b] + A[a:b, a:b].T - Xm[a:b] @ Xm[a:b].T for a, b in spans]
+
+
+def _toeplitz_half(X: np.ndarray, phi: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(sum_i X_i F_i^T, X as rows)`` with ``F_i = phi F_{i-1} + X_i`` (the forward filter): the double sum is
+    ``A + A^T - X X^T``."""
+    F = lfilter([1.0], [1.0, -phi], X, axis=0)
+    Xm = _rows(X)
+    return Xm @ _rows(F).T, Xm
 
 
 def _gram(Xm: np.ndarray, spans) -> list[np.ndarray]:
@@ -189,7 +191,9 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     Gy[idx[glob] - nS, glob] = 1.0
     u, w, blk = _responses(prob, st, None, Gy, rejected, sel, g=g)
     fr = prob.fg_i[prob.s_fg[sel]]
-    cw = model.white**2 * w**2 - w             # the errors' white part less the model's own sightings term
+    # the errors' white part less the model's own sightings term; and the slow part's own-lag term, X_s X_s^T =
+    # w^2 u^T u (the Toeplitz sum's diagonal, taken out of its A + A^T below)
+    cw = (model.white**2 - (model.slow**2 if phi_b > 0 else 0.0)) * w**2 - w
     U = u.reshape(-1, c)
     M = (np.repeat(cw, 3)[:, None] * U).T @ U
     slow: list = []
@@ -202,7 +206,8 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
         tracks, pos = np.unique(track, return_inverse=True)
         Xt = np.zeros((n, tracks.size, c, 3))                     # the segment's tracks side by side
         Xt[fr - lo, pos] = X
-        M += model.slow**2 * _toeplitz_sum(Xt, phi_b)
+        A, _ = _toeplitz_half(Xt, phi_b)
+        M += model.slow**2 * (A + A.T)
         a_, b_ = np.tensordot(back[::-1], Xt, axes=(0, 0)), np.tensordot(back, Xt, axes=(0, 0))
         slow = [(int(t), a_[i], b_[i]) for i, t in enumerate(tracks)]
     if phi_w > 0:
