@@ -1,20 +1,29 @@
-"""The final pose's covariance under time-correlated errors: the sandwich ``H^-1 (J^T W Σ W J) H^-1``.
+"""Covariances under time-correlated errors: the sandwich ``H^-1 (J^T W Σ W J + H_prior) H^-1``, for the final pose
+and for each grasp's diode set (from which the contact points' covariances, the GOBBs' margins and the features'
+uncertainties follow).
 
 The solve weighs every sighting as an independent measurement (white noise of ``sigma``). Real mocap errors are
 not independent: each diode's error has a slowly varying part (a first-order Gauss-Markov process of standard
 deviation ``slow`` and correlation time ``tau``) on top of a white part, and a holding hand wobbles about its grasp
 (an Ornstein-Uhlenbeck rotation about the grasp's pivot axis, ``wobble`` rad, ``wobble_tau`` s), which moves all of
 its diodes together. The information ``H`` then overstates what the data know: at 120 Hz and ``tau = 1 s`` a diode's
-slow error is counted 240 times over. The estimate itself stays unbiased; its covariance is
+slow error is counted 240 times over. The estimate itself stays unbiased; the covariance of any group of unknowns
+(columns ``E``) is
 
-    Cov = G^T (J^T W Σ W J + H_prior) G,      G = H^-1 E_final,
+    Cov = G^T (J^T W Σ W J + H_prior) G,      G = H^-1 E,
 
 with ``Σ`` the errors' true covariance (block Toeplitz in time per diode track and per grasp; an object marker
 is a track of its own with the diodes' white and slow parts — the same capture system — and no wobble) and ``W`` the solve's
-own (IRLS) weights. With ``Σ = sigma^2 I`` it is the model's marginal ``(H^-1)_final``. Everything is linear in the
-data's size: ``G`` comes from one solve with six right-hand sides on the factorisation the solve already has, the
-Toeplitz sums from first-order recursions along each track (``sum_ij phi^|i-j| X_i X_j^T`` from the forward filter
-``F_i = phi F_{i-1} + X_i``).
+own (IRLS) weights. With ``Σ = sigma^2 I`` it is the model's marginal ``(H^-1)_EE``.
+
+Linear in the data's size for a fixed number of columns: ``G`` at the separator frames and the globals is the
+reduced system's solution (one solve with ``k`` right-hand sides on the factorisation the solve already has), and
+each sighting's response is linear in the reduced dofs its *segment* (a piece's interior, or a separator frame)
+couples to, ``u_s = Phi_s d``. The sums are therefore formed once per segment as small forms in those dofs
+(:func:`_segments`) and each group's block follows from ``d`` (:func:`_sum_segments`); the Toeplitz sums within a
+segment come from first-order recursions along each track (``sum_ij phi^|i-j| X_i X_j^T`` from the forward filter
+``F_i = phi F_{i-1} + X_i``), those between segments from running sums in time. Only the blocks within a group
+are formed: the diode sets' cross-covariances between grasps are not.
 """
 
 from __future__ import annotations
