@@ -62,7 +62,7 @@ def test_the_general_influence_of_the_final_pose_is_the_old_one(solved):
     np.testing.assert_allclose(Gy, Gy0, rtol=0, atol=1e-10 * scale)
     # and a diode set's columns are H^-1's columns there: its rows of G are the white marginal
     Gx, Gy = sw.influence(prob, res.lin, fact, groups[1])
-    np.testing.assert_allclose(sw._at_dofs(fact, Gx, Gy, groups[1]), core.reduced_marginal(fact, groups[1]),
+    np.testing.assert_allclose(Gy[groups[1] - fact.plan.nS], core.reduced_marginal(fact, groups[1]),
                                rtol=1e-9, atol=1e-12 * scale)
 
 

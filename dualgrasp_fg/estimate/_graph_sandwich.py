@@ -127,13 +127,10 @@ def _sighting_blocks(prob, st, sl: slice | np.ndarray):
     return blk.e, blk
 
 
-def _toeplitz_sum(X: np.ndarray, phi: float, spans=None):
-    """``sum_ij phi^|i-j| X_i X_j^T`` over axis 0 of ``X`` ``[n, ..., k, a]`` (summed over the rest and ``a``);
-    with ``spans`` (``(lo, hi)`` column ranges) only those diagonal blocks, as a list."""
+def _toeplitz_sum(X: np.ndarray, phi: float) -> np.ndarray:
+    """``sum_ij phi^|i-j| X_i X_j^T`` over axis 0 of ``X`` ``[n, ..., k, a]`` (summed over the rest and ``a``)."""
     A, Xm = _toeplitz_half(X, phi)
-    if spans is None:
-        return A + A.T - Xm @ Xm.T
-    return [A[a:b, a:b] + A[a:b, a:b].T - Xm[a:b] @ Xm[a:b].T for a, b in spans]
+    return A + A.T - Xm @ Xm.T
 
 
 def _toeplitz_half(X: np.ndarray, phi: float) -> tuple[np.ndarray, np.ndarray]:
@@ -142,11 +139,6 @@ def _toeplitz_half(X: np.ndarray, phi: float) -> tuple[np.ndarray, np.ndarray]:
     F = lfilter([1.0], [1.0, -phi], X, axis=0)
     Xm = _rows(X)
     return Xm @ _rows(F).T, Xm
-
-
-def _gram(Xm: np.ndarray, spans) -> list[np.ndarray]:
-    """The diagonal blocks ``Xm[a:b] Xm[a:b]^T`` of the row matrix ``Xm`` ``[k, r]`` (one per span)."""
-    return [Xm[a:b] @ Xm[a:b].T for a, b in spans]
 
 
 def _groups(labels: np.ndarray, n: int):
@@ -160,17 +152,6 @@ def _groups(labels: np.ndarray, n: int):
 def _rows(X: np.ndarray) -> np.ndarray:
     """``[k, rest]``: the column axis of ``X`` ``[..., k, a]`` first, everything else flattened (sums by BLAS)."""
     return np.moveaxis(X, -2, 0).reshape(X.shape[-2], -1)
-
-
-def _at_dofs(fact, Gx: np.ndarray, Gy: np.ndarray, dofs: np.ndarray) -> np.ndarray:
-    """Rows ``dofs`` (reduced dofs) of ``G = H^-1 E`` ``[k', k]``: ``E_dofs^T H^-1 E``, the model's own marginal."""
-    nS = fact.plan.nS
-    out = np.empty((dofs.size, Gx.shape[-1]))
-    sep = dofs < nS
-    fr = fact.plan.sep_frames[dofs[sep] // 6]
-    out[sep] = Gx[fr, dofs[sep] % 6]
-    out[~sep] = Gy[dofs[~sep] - nS]
-    return out
 
 
 @dataclasses.dataclass
