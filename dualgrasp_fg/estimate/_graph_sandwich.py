@@ -194,12 +194,13 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
         track = prob.grasp_hand[prob.fg_g[prob.s_fg[sel]]] * core.N_SLOTS + prob.s_slot[sel]
         back = phi_b ** np.arange(n)
         tracks, pos = np.unique(track, return_inverse=True)
-        Xt = np.zeros((n, tracks.size, c, 3))                     # the segment's tracks side by side
-        Xt[fr - lo, pos] = X
-        A, _ = _toeplitz_half(Xt, phi_b)
+        Xt = np.zeros((c, tracks.size, 3, n))                     # the segment's tracks side by side, time last
+        Xt[:, pos, :, fr - lo] = X
+        F = lfilter([1.0], [1.0, -phi_b], Xt, axis=-1)
+        A = Xt.reshape(c, -1) @ F.reshape(c, -1).T                # sum_i X_i F_i^T (its diagonal is in cw)
         M += model.slow**2 * (A + A.T)
-        a_, b_ = np.tensordot(back[::-1], Xt, axes=(0, 0)), np.tensordot(back, Xt, axes=(0, 0))
-        slow = [(int(t), a_[i], b_[i]) for i, t in enumerate(tracks)]
+        a_, b_ = Xt @ back[::-1], Xt @ back                       # [c, tracks, 3]
+        slow = [(int(t), a_[:, i], b_[:, i]) for i, t in enumerate(tracks)]
     if phi_w > 0:
         gs = prob.fg_g[prob.s_fg[sel]]
         j = np.cross(prob.axis[gs], blk.lever - prob.centroid[gs])
@@ -207,11 +208,14 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
         back = phi_w ** np.arange(n)
         hand = gs < prob.n_hand_grasps                     # the object markers' sets have no hand to wobble
         hs, pos = np.unique(gs[hand], return_inverse=True)
-        Vg = np.zeros((n, hs.size, c))
-        np.add.at(Vg, (fr[hand] - lo, pos), v[hand])
-        M += model.wobble**2 * _toeplitz_sum(Vg[..., None], phi_w)
-        a_, b_ = np.tensordot(back[::-1], Vg, axes=(0, 0)), np.tensordot(back, Vg, axes=(0, 0))
-        wob = [(int(h), a_[i], b_[i]) for i, h in enumerate(hs)]
+        Vg = np.zeros((c, hs.size, n))                            # time last
+        np.add.at(Vg.transpose(1, 2, 0), (pos, fr[hand] - lo), v[hand])   # (a view: adds into Vg)
+        F = lfilter([1.0], [1.0, -phi_w], Vg, axis=-1)
+        Vm = Vg.reshape(c, -1)
+        A = Vm @ F.reshape(c, -1).T
+        M += model.wobble**2 * (A + A.T - Vm @ Vm.T)
+        a_, b_ = Vg @ back[::-1], Vg @ back                       # [c, grasps]
+        wob = [(int(h), a_[:, i], b_[:, i]) for i, h in enumerate(hs)]
     return _Segment(lo=lo, hi=hi, idx=idx, M=0.5 * (M + M.T), slow=slow, wobble=wob)
 
 
