@@ -22,7 +22,7 @@ from ._common import contacts_with_covariance, grasp_estimate, offset_std, sourc
 from ._graph_params import GraphParams
 from ._graph_problem import held_diodes
 
-__all__ = ["GraphExtra", "covariances", "grasp_models", "sigma_hat", "noise_message", "report_extra",
+__all__ = ["GraphExtra", "covariances", "marginal_groups", "grasp_models", "sigma_hat", "noise_message", "report_extra",
            "SIGMA_WARN_RATIO"]
 
 _CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
@@ -56,11 +56,22 @@ class GraphExtra(TypedDict):
     timeline_grasps: list[int]
 
 
+def marginal_groups(prob, fact, n_grasps: int) -> list[np.ndarray]:
+    """The reduced dofs whose joint covariances the report gives: the final pose's six, then each grasp's diode
+    variables (``3 n``, in diode order)."""
+    nS = 6 * int(prob.sep.sum())
+    groups = [fact.red_index[prob.N - 1] + np.arange(6)]
+    for gi in range(n_grasps):
+        vars_g = prob.shape_index[gi]
+        groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
+    return groups
+
+
 def covariances(prob, res, n_grasps: int, frame_covariances: bool):
     """``(pose covariances [N, 6, 6], marginals, factorisation)`` from the information at the solution: the final
     pose's (every frame's with ``frame_covariances``, the gauge frame 0), ``marginals[1 + g]`` the joint covariance
-    of grasp ``g``'s diode variables (``3 n x 3 n``, in diode order), and the factorisation they came from (for the
-    correlated final covariance, which needs it again)."""
+    of grasp ``g``'s diode variables (``3 n x 3 n``, in diode order; :func:`marginal_groups`), and the factorisation
+    they came from (for the correlated covariances, which need it again)."""
     fact = res.fact
     if fact is None:  # the last accepted step was not followed by a factorisation at the new state
         _, _, fact = core.solve_step(prob, res.lin, keep=frame_covariances)
@@ -68,11 +79,7 @@ def covariances(prob, res, n_grasps: int, frame_covariances: bool):
     nS = 6 * int(prob.sep.sum())
     cov = np.full((N, 6, 6), np.nan)
     cov[0] = 0.0
-    groups = [fact.red_index[N - 1] + np.arange(6)]
-    for gi in range(n_grasps):
-        vars_g = prob.shape_index[gi]
-        groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
-    sigs = core.reduced_marginals(fact, groups)
+    sigs = core.reduced_marginals(fact, marginal_groups(prob, fact, n_grasps))
     if frame_covariances:
         cov = core.interior_frame_covariances(prob, fact, nS, res.lin)
     else:
@@ -101,7 +108,14 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         if sel.any():
             diodes[WRIST] = wrist_in_object(pose_inv(st.T[fr[sel] - prob.f0]), wv[sel])
         sets.append((diodes, dcov, ok))
-    dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts)
+    nail_cov = np.full((len(sets), 15, 15), np.nan)    # each grasp's nails' joint covariance, for the surface
+    for gi, (_, _, ok) in enumerate(sets):
+        pos = np.cumsum(ok) - 1
+        have = np.flatnonzero(ok[:5])
+        src = (3 * pos[have][:, None] + np.arange(3)).ravel()
+        dst = (3 * have[:, None] + np.arange(3)).ravel()
+        nail_cov[gi][np.ix_(dst, dst)] = sigs[1 + gi][np.ix_(src, src)]
+    dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
     out = []
     for gi, g in enumerate(timeline.grasps):
         diodes, dcov, ok = sets[gi]
@@ -117,16 +131,17 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
     return out
 
 
-def pad_directions(timeline: Timeline, diode_sets, offsets, contacts) -> tuple[list, list]:
+def pad_directions(timeline: Timeline, diode_sets, offsets, contacts, nail_cov=None) -> tuple[list, list]:
     """Per grasp, the pad directions ``[5, 3]`` (None: the paper's rule) and their angular uncertainty [rad]
-    (one value or ``[5]``), as ``ContactUncertainty.direction`` says (:mod:`dualgrasp_fg.contact_surface`)."""
+    (one value or ``[5]``), as ``ContactUncertainty.direction`` says (:mod:`dualgrasp_fg.contact_surface`;
+    ``nail_cov`` ``[G, 15, 15]``, the nails' covariances, for the fitted normals' uncertainty)."""
     G = len(timeline.grasps)
     if contacts.direction == "paper" or G == 0:
         return [None] * G, [contacts.direction_std] * G
     nails = np.stack([np.asarray(d)[:5] for d in diode_sets])
     fingers = np.stack([g.finger_mask for g in timeline.grasps])
     offs = np.stack([np.asarray(offsets)[g.hand] for g in timeline.grasps])
-    sd = surface_directions(nails, fingers, offs, contacts.direction_std)
+    sd = surface_directions(nails, fingers, offs, contacts.direction_std, nail_cov=nail_cov)
     return list(sd.directions), list(sd.direction_std)
 
 
