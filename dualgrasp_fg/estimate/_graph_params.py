@@ -242,6 +242,11 @@ class SolverParams:
         A diode of a grasp becomes a variable when it is seen at least this often during the grasp.
     frame_covariances : bool
         Compute the marginal covariance of every frame's pose (slower); otherwise only the final pose's.
+    stretch_newton : float or None
+        Seconds: stretches at least this long in which no holding hand shows three diodes (the motion prior alone
+        carries the rotation about the diodes seen) are solved alone by Newton's method after every Gauss-Newton
+        step (:mod:`._graph_stretch`), where Gauss-Newton would converge only linearly and take many iterations
+        whatever the rest does; the solution is the same. None: not.
     centre : bool
         Solve in a world shifted to the object (the rigid diodes' centroid at the first held frame) and map the
         result back, so that the model does not depend on where the mocap origin is (the motion prior is on
@@ -256,6 +261,7 @@ class SolverParams:
     max_piece: int = 480
     min_sightings: int = 3
     frame_covariances: bool = False
+    stretch_newton: float | None = 0.25
     centre: bool = True
 
     def __post_init__(self) -> None:
@@ -265,6 +271,8 @@ class SolverParams:
         _positive("SolverParams", "rel_tol", self.rel_tol)
         _positive("SolverParams", "gate_tol", self.gate_tol)
         _at_least("SolverParams", "gate_after", self.gate_after, 1)
+        if self.stretch_newton is not None:
+            _positive("SolverParams", "stretch_newton", self.stretch_newton)
 
 
 @dataclasses.dataclass(frozen=True)

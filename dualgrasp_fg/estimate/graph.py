@@ -136,6 +136,7 @@ from ._graph_report import (
     report_extra,
     sigma_hat,
 )
+from ._graph_stretch import newton_blocks, relax_stretches, weak_stretches
 from .gtsam_graph import build_gtsam_graph, constant_velocity_factor, drift_factor, sighting_factor
 
 __all__ = [
@@ -214,25 +215,75 @@ class _Checks:
 # ----------------------------------------------------------------------------------------------------------------
 # Gauss-Newton
 # ----------------------------------------------------------------------------------------------------------------
-def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray) -> dict:
+#: a stretch the motion prior alone carries is solved until Gauss-Newton predicts a decrease below this fraction of
+#: the global convergence threshold (``rel_tol`` times the cost): it then no longer holds the global solve back
+STRETCH_TOL = 0.01
+
+def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray, newton: int | None = None) -> dict:
     """One log entry of a step: the cost reached, the step's scale, the decrease predicted for it, its largest
-    rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves)."""
+    rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves);
+    where there are stretches the motion prior alone carries, the Newton steps taken on them after this step."""
     rot = np.abs(dxi[:, :3]).max(axis=1) if dxi.size else np.zeros(1)
-    return {"cost": float(cost), "step_scale": scale, "predicted_decrease": predicted,
-            "max_rot": float(rot.max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)),
-            "max_rot_frame": int(np.argmax(rot))}
+    out = {"cost": float(cost), "step_scale": scale, "predicted_decrease": predicted,
+           "max_rot": float(rot.max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)),
+           "max_rot_frame": int(np.argmax(rot))}
+    if newton is not None:
+        out["stretch_newton_steps"] = int(newton)
+    return out
 
 
-def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7):
+class _Stretches:
+    """The stretches the motion prior alone carries (:mod:`._graph_stretch`) in one Gauss-Newton phase: ``relax``
+    solves each alone by Newton's method until the decrease Gauss-Newton predicts for it is below
+    :data:`STRETCH_TOL` times the phase's threshold; ``linearize`` puts their Newton Hessians into the
+    linearisation. Without such stretches both are the plain ones."""
+
+    def __init__(self, prob, rejected, solver: SolverParams, rel_tol: float) -> None:
+        self.prob, self.rejected, self.rel_tol = prob, rejected, rel_tol
+        self.stretches = weak_stretches(prob, solver.stretch_newton)
+        self.eliminated = np.zeros(prob.N, dtype=bool)
+
+    def relax(self, st, cost: float):
+        """``(state, Newton steps, decrease of the cost)``."""
+        return relax_stretches(self.prob, st, self.rejected, self.stretches,
+                               STRETCH_TOL * self.rel_tol * max(cost, 1e-300))
+
+    def linearize(self, st, cols):
+        lin = core.linearize(self.prob, st, self.rejected, cols)
+        if self.stretches:
+            self.eliminated = newton_blocks(self.prob, st, self.rejected, lin, self.stretches)
+        return lin
+
+    def step(self, prob, lin):
+        """The Gauss-Newton step (:func:`_graph_core.solve_step`) with the stretches' own part dropped where
+        their Newton Hessians are in ``lin`` (they are solved again after the step)."""
+        dxi, dy, fact = core.solve_step(prob, lin, keep=False)
+        if self.eliminated.any():
+            for a, b in self.stretches:
+                if self.eliminated[a]:
+                    lo, hi = dxi[a - 1], dxi[b] if b < prob.N else dxi[a - 1]
+                    al = (np.arange(a, b) - (a - 1))[:, None] / (b - a + 1)
+                    dxi[a:b] = (1 - al) * lo + al * hi
+        return dxi, dy, fact
+
+
+def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7,
+            ps=None):
     """Halve the step on the cost alone (cheaper than a linearisation) until it does not raise ``cost``: the
-    candidate state, its cost and scale. ``floor``: stop below this scale instead of after ``halvings``."""
-    cand = core.apply_step(prob, st, dxi, dy, scale)
+    candidate state, its cost and scale. ``floor``: stop below this scale instead of after ``halvings``. With
+    ``ps`` (:class:`_Stretches`) each candidate's stretches are solved first."""
+
+    def candidate(scale):
+        c = core.apply_step(prob, st, dxi, dy, scale)
+        return ps.relax(c, cost)[0] if ps is not None and ps.stretches else c
+
+    cand = candidate(scale)
     c_try = core.total_cost(prob, cand, rejected)[0]
     n = 0
     while not c_try <= cost and (scale > floor if floor is not None else n < halvings):
         scale *= 0.5
         n += 1
-        cand = core.apply_step(prob, st, dxi, dy, scale)
+        cand = candidate(scale)
         c_try = core.total_cost(prob, cand, rejected)[0]
     return cand, c_try, scale
 
@@ -250,25 +301,28 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     outlier gate) and linearises the changed graph itself.
     """
     cols = prob.fg_columns()
-    lin = core.linearize(prob, st, rejected, cols)
+    ps = _Stretches(prob, rejected, solver, rel_tol)
+    if ps.stretches:
+        st = ps.relax(st, core.total_cost(prob, st, rejected)[0])[0]
+    lin = ps.linearize(st, cols)
     cost = lin.cost
     iters = 0
     fact = None
     n_max = int(solver.max_iterations if max_iterations is None else max_iterations)
     for it in range(n_max):
-        dxi, dy, fact = core.solve_step(prob, lin, keep=False)
+        dxi, dy, fact = ps.step(prob, lin)
         predicted = -0.5 * (float(np.sum(lin.gf * dxi)) + float(lin.gy @ dy))
         if 0 <= predicted < rel_tol * max(cost, 1e-300):
             # converged: take this last (tiny) step without a new linearisation when it does not raise the
             # cost (in the flat directions a negligible decrease can still move the poses by ~1e-8)
-            cand = core.apply_step(prob, st, dxi, dy, 1.0)
+            cand = ps.relax(core.apply_step(prob, st, dxi, dy, 1.0), cost)[0]
             c_new = core.total_cost(prob, cand, rejected)[0]
             if c_new <= cost:
                 st, cost = cand, c_new
             log.append({"cost": float(cost), "predicted_decrease": predicted, "converged": True})
             return SolveResult(st, lin, cost, iters, True, fact)
         if defer_last and it == n_max - 1:
-            cand, c_try, scale = _halved(prob, st, rejected, dxi, dy, cost, 1.0, floor=0.01)
+            cand, c_try, scale = _halved(prob, st, rejected, dxi, dy, cost, 1.0, floor=0.01, ps=ps)
             log.append({**_step_entry(c_try, scale, predicted, dxi), "linearised": False})
             converged = False
             if c_try <= cost:
@@ -277,23 +331,24 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             return SolveResult(st, None, cost, iters + 1, converged, None)
         scale = 1.0
         cand = core.apply_step(prob, st, dxi, dy, scale)
+        cand, n_newton, _ = ps.relax(cand, cost)
         # the old linearisation and factorisation are freed while the candidate's is built (the largest arrays
         # of the solve); a step that raises the cost after halving, which is rare, linearises the old state again
         fact = None
         del lin
-        lin_c = core.linearize(prob, cand, rejected, cols)
+        lin_c = ps.linearize(cand, cols)
         if not (lin_c.cost <= cost or not np.isfinite(cost)):
             del lin_c
-            cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6)
-            lin_c = core.linearize(prob, cand, rejected, cols)
+            cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6, ps=ps)
+            lin_c = ps.linearize(cand, cols)
         iters += 1
         dec = cost - lin_c.cost
-        log.append(_step_entry(lin_c.cost, scale, predicted, dxi))
+        log.append(_step_entry(lin_c.cost, scale, predicted, dxi, n_newton if ps.stretches else None))
         if lin_c.cost <= cost:
             st, lin = cand, lin_c
         else:
             del lin_c
-            lin = core.linearize(prob, st, rejected, cols)
+            lin = ps.linearize(st, cols)
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
