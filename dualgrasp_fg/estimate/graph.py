@@ -242,15 +242,24 @@ class _Stretches:
         self.prob, self.rejected, self.rel_tol = prob, rejected, rel_tol
         self.stretches = weak_stretches(prob, solver.stretch_newton)
         self.eliminated = np.zeros(prob.N, dtype=bool)
+        self.active = False     # switched on once Gauss-Newton is near the solution (:meth:`activate`)
+
+    def activate(self, predicted: float, cost: float, threshold: float) -> None:
+        """Switch the pass on (for the rest of the phase) once the decrease Gauss-Newton predicts is below
+        ``threshold`` times the cost: far from the solution a stretch solved alone, or eliminated by its Newton
+        Hessian, can be carried into another minimum; near it Gauss-Newton's slow tail is what remains."""
+        self.active = self.active or (bool(self.stretches) and 0 <= predicted < threshold * max(cost, 1e-300))
 
     def relax(self, st, cost: float):
         """``(state, Newton steps, decrease of the cost)``."""
+        if not self.active:
+            return st, 0, 0.0
         return relax_stretches(self.prob, st, self.rejected, self.stretches,
                                STRETCH_TOL * self.rel_tol * max(cost, 1e-300))
 
     def linearize(self, st, cols):
         lin = core.linearize(self.prob, st, self.rejected, cols)
-        if self.stretches:
+        if self.active:
             self.eliminated = newton_blocks(self.prob, st, self.rejected, lin, self.stretches)
         return lin
 
@@ -302,8 +311,6 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     """
     cols = prob.fg_columns()
     ps = _Stretches(prob, rejected, solver, rel_tol)
-    if ps.stretches:
-        st = ps.relax(st, core.total_cost(prob, st, rejected)[0])[0]
     lin = ps.linearize(st, cols)
     cost = lin.cost
     iters = 0
@@ -312,6 +319,7 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     for it in range(n_max):
         dxi, dy, fact = ps.step(prob, lin)
         predicted = -0.5 * (float(np.sum(lin.gf * dxi)) + float(lin.gy @ dy))
+        ps.activate(predicted, cost, solver.gate_tol)
         if 0 <= predicted < rel_tol * max(cost, 1e-300):
             # converged: take this last (tiny) step without a new linearisation when it does not raise the
             # cost (in the flat directions a negligible decrease can still move the poses by ~1e-8)
@@ -343,7 +351,7 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             lin_c = ps.linearize(cand, cols)
         iters += 1
         dec = cost - lin_c.cost
-        log.append(_step_entry(lin_c.cost, scale, predicted, dxi, n_newton if ps.stretches else None))
+        log.append(_step_entry(lin_c.cost, scale, predicted, dxi, n_newton if ps.active else None))
         if lin_c.cost <= cost:
             st, lin = cand, lin_c
         else:
