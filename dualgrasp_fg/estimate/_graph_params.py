@@ -245,8 +245,10 @@ class SolverParams:
     stretch_newton : float or None
         Seconds: stretches at least this long in which no holding hand shows three diodes (the motion prior alone
         carries the rotation about the diodes seen) are solved alone by Newton's method after every Gauss-Newton
-        step (:mod:`._graph_stretch`), where Gauss-Newton would converge only linearly and take many iterations
-        whatever the rest does; the solution is the same. None: not.
+        step once the solve is near its solution, and eliminated from the global step by their Newton Hessians
+        (:mod:`._graph_stretch`), where Gauss-Newton alone converges only linearly (docs/results.md, issue 19).
+        None (the default): not; the pass is opt-in until it is shown to give the same answers on long
+        recordings (on the 600 s speed trial one variant stopped at a higher cost).
     centre : bool
         Solve in a world shifted to the object (the rigid diodes' centroid at the first held frame) and map the
         result back, so that the model does not depend on where the mocap origin is (the motion prior is on
@@ -261,7 +263,7 @@ class SolverParams:
     max_piece: int = 480
     min_sightings: int = 3
     frame_covariances: bool = False
-    stretch_newton: float | None = 0.25
+    stretch_newton: float | None = None
     centre: bool = True
 
     def __post_init__(self) -> None:

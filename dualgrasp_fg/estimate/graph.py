@@ -243,6 +243,7 @@ class _Stretches:
         self.stretches = weak_stretches(prob, solver.stretch_newton)
         self.eliminated = np.zeros(prob.N, dtype=bool)
         self.active = False     # switched on once Gauss-Newton is near the solution (:meth:`activate`)
+        self.blocks = True      # the stretches' Newton Hessians in the linearisation (off after a misjudged step)
 
     def activate(self, predicted: float, cost: float, threshold: float) -> None:
         """Switch the pass on (for the rest of the phase) once the decrease Gauss-Newton predicts is below
@@ -259,7 +260,8 @@ class _Stretches:
 
     def linearize(self, st, cols):
         lin = core.linearize(self.prob, st, self.rejected, cols)
-        if self.active:
+        self.eliminated[:] = False
+        if self.active and self.blocks:
             self.eliminated = newton_blocks(self.prob, st, self.rejected, lin, self.stretches)
         return lin
 
@@ -318,6 +320,7 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     n_max = int(solver.max_iterations if max_iterations is None else max_iterations)
     for it in range(n_max):
         dxi, dy, fact = ps.step(prob, lin)
+        by_newton = bool(ps.eliminated.any())
         predicted = -0.5 * (float(np.sum(lin.gf * dxi)) + float(lin.gy @ dy))
         ps.activate(predicted, cost, solver.gate_tol)
         if 0 <= predicted < rel_tol * max(cost, 1e-300):
@@ -359,6 +362,13 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             lin = ps.linearize(st, cols)
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
+        if by_newton and scale < 1.0:
+            # the step with the stretches eliminated by their Newton Hessians misjudged the cost: Gauss-Newton's
+            # blocks from here on (the stretches are still solved after each step); not a convergence
+            ps.blocks = False
+            del lin
+            lin = ps.linearize(st, cols)
+            continue
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
         if 0 <= rel < rel_tol or (dec < 0 and scale < 0.01) or small:
             return SolveResult(st, lin, cost, iters, True, None)
