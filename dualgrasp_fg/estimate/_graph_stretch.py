@@ -274,27 +274,3 @@ def relax_stretches(prob, st, rejected, stretches: list[tuple[int, int]], tol: f
         return st, 0, 0.0
     return core.State(T=T, P=st.P, K=st.K), steps, dec
 
-
-def newton_blocks(prob, st, rejected, lin, stretches: list[tuple[int, int]]) -> np.ndarray:
-    """Put each stretch's Newton Hessian (its poses' blocks, by forward differences) in place of Gauss-Newton's in
-    ``lin`` (changed in place), where it is positive definite; ``[N]`` bool: the frames changed.
-
-    At a state whose stretches are solved (:func:`relax_stretches`: their gradient is nil), the global step's
-    part in the other unknowns is then Newton's step for the cost with the stretches eliminated (their exact
-    response, not Gauss-Newton's, which misjudges the directions only the motion prior holds); the stretches' own
-    part of the step is dropped (the caller zeroes it) and they are solved again after the step. The gradient
-    is unchanged (the same fixed point)."""
-    done = np.zeros(prob.N, dtype=bool)
-    for a, b in stretches:
-        w = _window(prob, st, a, b)
-        H = _fd_hessian(prob, st, rejected, w, st.T[w.c0:w.c1])
-        try:
-            sla.cholesky_banded(_band(H), lower=False)
-        except np.linalg.LinAlgError:
-            continue
-        n = b - a
-        lin.D[a:b] = H[0]
-        lin.O1[a:b - 1] = H[1, :n - 1]
-        lin.O2[a:b - 2] = H[2, :n - 2]
-        done[a:b] = True
-    return done

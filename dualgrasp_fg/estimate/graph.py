@@ -136,7 +136,7 @@ from ._graph_report import (
     report_extra,
     sigma_hat,
 )
-from ._graph_stretch import newton_blocks, relax_stretches, weak_stretches
+from ._graph_stretch import relax_stretches, weak_stretches
 from .gtsam_graph import build_gtsam_graph, constant_velocity_factor, drift_factor, sighting_factor
 
 __all__ = [
@@ -233,22 +233,20 @@ def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray, ne
 
 
 class _Stretches:
-    """The stretches the motion prior alone carries (:mod:`._graph_stretch`) in one Gauss-Newton phase: ``relax``
-    solves each alone by Newton's method until the decrease Gauss-Newton predicts for it is below
-    :data:`STRETCH_TOL` times the phase's threshold; ``linearize`` puts their Newton Hessians into the
-    linearisation. Without such stretches both are the plain ones."""
+    """The stretches the motion prior alone carries (:mod:`._graph_stretch`) in one Gauss-Newton phase: once
+    :meth:`activate` is called, ``relax`` solves each alone by Newton's method until the decrease Gauss-Newton predicts for
+    it is below :data:`STRETCH_TOL` times the phase's threshold; before that, and without such stretches, it
+    returns the state as it is."""
 
     def __init__(self, prob, rejected, solver: SolverParams, rel_tol: float) -> None:
         self.prob, self.rejected, self.rel_tol = prob, rejected, rel_tol
         self.stretches = weak_stretches(prob, solver.stretch_newton)
-        self.eliminated = np.zeros(prob.N, dtype=bool)
         self.active = False     # switched on once Gauss-Newton is near the solution (:meth:`activate`)
-        self.blocks = True      # the stretches' Newton Hessians in the linearisation (off after a misjudged step)
 
     def activate(self, predicted: float, cost: float, threshold: float) -> None:
         """Switch the pass on (for the rest of the phase) once the decrease Gauss-Newton predicts is below
-        ``threshold`` times the cost: far from the solution a stretch solved alone, or eliminated by its Newton
-        Hessian, can be carried into another minimum; near it Gauss-Newton's slow tail is what remains."""
+        ``threshold`` times the cost: far from the solution (the diode sets still off) a stretch solved alone can
+        be carried into another minimum; near it Gauss-Newton's slow tail is what remains."""
         self.active = self.active or (bool(self.stretches) and 0 <= predicted < threshold * max(cost, 1e-300))
 
     def relax(self, st, cost: float):
@@ -257,25 +255,6 @@ class _Stretches:
             return st, 0, 0.0
         return relax_stretches(self.prob, st, self.rejected, self.stretches,
                                STRETCH_TOL * self.rel_tol * max(cost, 1e-300))
-
-    def linearize(self, st, cols):
-        lin = core.linearize(self.prob, st, self.rejected, cols)
-        self.eliminated[:] = False
-        if self.active and self.blocks:
-            self.eliminated = newton_blocks(self.prob, st, self.rejected, lin, self.stretches)
-        return lin
-
-    def step(self, prob, lin):
-        """The Gauss-Newton step (:func:`_graph_core.solve_step`) with the stretches' own part dropped where
-        their Newton Hessians are in ``lin`` (they are solved again after the step)."""
-        dxi, dy, fact = core.solve_step(prob, lin, keep=False)
-        if self.eliminated.any():
-            for a, b in self.stretches:
-                if self.eliminated[a]:
-                    lo, hi = dxi[a - 1], dxi[b] if b < prob.N else dxi[a - 1]
-                    al = (np.arange(a, b) - (a - 1))[:, None] / (b - a + 1)
-                    dxi[a:b] = (1 - al) * lo + al * hi
-        return dxi, dy, fact
 
 
 def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7,
@@ -313,14 +292,13 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     """
     cols = prob.fg_columns()
     ps = _Stretches(prob, rejected, solver, rel_tol)
-    lin = ps.linearize(st, cols)
+    lin = core.linearize(prob, st, rejected, cols)
     cost = lin.cost
     iters = 0
     fact = None
     n_max = int(solver.max_iterations if max_iterations is None else max_iterations)
     for it in range(n_max):
-        dxi, dy, fact = ps.step(prob, lin)
-        by_newton = bool(ps.eliminated.any())
+        dxi, dy, fact = core.solve_step(prob, lin, keep=False)
         predicted = -0.5 * (float(np.sum(lin.gf * dxi)) + float(lin.gy @ dy))
         ps.activate(predicted, cost, solver.gate_tol)
         if 0 <= predicted < rel_tol * max(cost, 1e-300):
@@ -347,11 +325,11 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
         # of the solve); a step that raises the cost after halving, which is rare, linearises the old state again
         fact = None
         del lin
-        lin_c = ps.linearize(cand, cols)
+        lin_c = core.linearize(prob, cand, rejected, cols)
         if not (lin_c.cost <= cost or not np.isfinite(cost)):
             del lin_c
             cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6, ps=ps)
-            lin_c = ps.linearize(cand, cols)
+            lin_c = core.linearize(prob, cand, rejected, cols)
         iters += 1
         dec = cost - lin_c.cost
         log.append(_step_entry(lin_c.cost, scale, predicted, dxi, n_newton if ps.active else None))
@@ -359,16 +337,9 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             st, lin = cand, lin_c
         else:
             del lin_c
-            lin = ps.linearize(st, cols)
+            lin = core.linearize(prob, st, rejected, cols)
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
-        if by_newton and scale < 1.0:
-            # the step with the stretches eliminated by their Newton Hessians misjudged the cost: Gauss-Newton's
-            # blocks from here on (the stretches are still solved after each step); not a convergence
-            ps.blocks = False
-            del lin
-            lin = ps.linearize(st, cols)
-            continue
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
         if 0 <= rel < rel_tol or (dec < 0 and scale < 0.01) or small:
             return SolveResult(st, lin, cost, iters, True, None)
