@@ -1,4 +1,5 @@
-"""Stretches the motion prior alone carries, solved by Newton's method inside every Gauss-Newton iteration.
+"""Stretches the motion prior alone carries, solved by Newton's method after the Gauss-Newton steps (opt-in:
+``SolverParams.stretch_newton``; the solve applies it once its predicted decrease is below ``gate_tol``).
 
 Where no holding hand shows three diodes for a while (occlusions), the sightings fix one or two points of the
 object and the rest of its pose — the rotation about those points — is held by the constant-velocity prior
@@ -16,6 +17,11 @@ couples three consecutive poses, so frames five apart are perturbed together, 30
 Gauss-Newton's step where that Hessian is not positive definite (far from the solution). Its gradient is the
 batch linearisation's own (:mod:`._graph_core`), so a state the global solve accepts as converged is the same
 fixed point as without this pass; the pass only lowers the cost, and it changes no pose outside the stretches.
+
+What it does not change: the global Gauss-Newton step still models each stretch by Gauss-Newton's curvature, and
+the rest of the step (the diode sets, the neighbouring poses) is computed against that model, so a slower tail
+remains on long recordings (docs/results.md, issue 19: 10 iterations instead of 11 on the 600 s speed trial,
+5-6 instead of 8 on a 480 Hz synthetic stretch).
 """
 
 from __future__ import annotations
