@@ -219,6 +219,7 @@ class _Checks:
 #: the global convergence threshold (``rel_tol`` times the cost): it then no longer holds the global solve back
 STRETCH_TOL = 0.01
 
+
 def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray, newton: int | None = None) -> dict:
     """One log entry of a step: the cost reached, the step's scale, the decrease predicted for it, its largest
     rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves);
@@ -234,9 +235,9 @@ def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray, ne
 
 class _Stretches:
     """The stretches the motion prior alone carries (:mod:`._graph_stretch`) in one Gauss-Newton phase: once
-    :meth:`activate` is called, ``relax`` solves each alone by Newton's method until the decrease Gauss-Newton predicts for
-    it is below :data:`STRETCH_TOL` times the phase's threshold; before that, and without such stretches, it
-    returns the state as it is."""
+    :meth:`activate` has switched it on, ``relax`` solves each alone by Newton's method until the decrease
+    Gauss-Newton predicts for it is below :data:`STRETCH_TOL` times the phase's threshold; before that, and
+    without such stretches, it returns the state as it is."""
 
     def __init__(self, prob, rejected, solver: SolverParams, rel_tol: float) -> None:
         self.prob, self.rejected, self.rel_tol = prob, rejected, rel_tol
