@@ -242,6 +242,12 @@ class SolverParams:
         A diode of a grasp becomes a variable when it is seen at least this often during the grasp.
     frame_covariances : bool
         Compute the marginal covariance of every frame's pose (slower); otherwise only the final pose's.
+    stretch_newton : float or None
+        Seconds: stretches at least this long in which no holding hand shows three diodes (the motion prior alone
+        carries the rotation about the diodes seen) are solved alone by Newton's method after every Gauss-Newton
+        step once the solve is near its solution (:mod:`._graph_stretch`), where Gauss-Newton alone converges
+        only linearly (docs/results.md, issue 19). None (the default): not; the pass is opt-in: it lowers the
+        cost, but has not been shown to save iterations on the 600 s speed trial.
     centre : bool
         Solve in a world shifted to the object (the rigid diodes' centroid at the first held frame) and map the
         result back, so that the model does not depend on where the mocap origin is (the motion prior is on
@@ -256,6 +262,7 @@ class SolverParams:
     max_piece: int = 480
     min_sightings: int = 3
     frame_covariances: bool = False
+    stretch_newton: float | None = None
     centre: bool = True
 
     def __post_init__(self) -> None:
@@ -265,6 +272,8 @@ class SolverParams:
         _positive("SolverParams", "rel_tol", self.rel_tol)
         _positive("SolverParams", "gate_tol", self.gate_tol)
         _at_least("SolverParams", "gate_after", self.gate_after, 1)
+        if self.stretch_newton is not None:
+            _positive("SolverParams", "stretch_newton", self.stretch_newton)
 
 
 @dataclasses.dataclass(frozen=True)

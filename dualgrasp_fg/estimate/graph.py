@@ -138,6 +138,7 @@ from ._graph_report import (
     report_extra,
     sigma_hat,
 )
+from ._graph_stretch import relax_stretches, weak_stretches
 from .gtsam_graph import build_gtsam_graph, constant_velocity_factor, drift_factor, sighting_factor
 
 __all__ = [
@@ -216,25 +217,66 @@ class _Checks:
 # ----------------------------------------------------------------------------------------------------------------
 # Gauss-Newton
 # ----------------------------------------------------------------------------------------------------------------
-def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray) -> dict:
+#: a stretch the motion prior alone carries is solved until Gauss-Newton predicts a decrease below this fraction of
+#: the global convergence threshold (``rel_tol`` times the cost): it then no longer holds the global solve back
+STRETCH_TOL = 0.01
+
+
+def _step_entry(cost: float, scale: float, predicted: float, dxi: np.ndarray, newton: int | None = None) -> dict:
     """One log entry of a step: the cost reached, the step's scale, the decrease predicted for it, its largest
-    rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves)."""
+    rotation and translation of a pose and the (local) frame of the largest rotation (where the solve still moves);
+    where there are stretches the motion prior alone carries, the Newton steps taken on them after this step."""
     rot = np.abs(dxi[:, :3]).max(axis=1) if dxi.size else np.zeros(1)
-    return {"cost": float(cost), "step_scale": scale, "predicted_decrease": predicted,
-            "max_rot": float(rot.max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)),
-            "max_rot_frame": int(np.argmax(rot))}
+    out = {"cost": float(cost), "step_scale": scale, "predicted_decrease": predicted,
+           "max_rot": float(rot.max(initial=0)), "max_trans": float(np.abs(dxi[:, 3:]).max(initial=0)),
+           "max_rot_frame": int(np.argmax(rot))}
+    if newton is not None:
+        out["stretch_newton_steps"] = int(newton)
+    return out
 
 
-def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7):
+class _Stretches:
+    """The stretches the motion prior alone carries (:mod:`._graph_stretch`) in one Gauss-Newton phase: once
+    :meth:`activate` has switched it on, ``relax`` solves each alone by Newton's method until the decrease
+    Gauss-Newton predicts for it is below :data:`STRETCH_TOL` times the phase's threshold; before that, and
+    without such stretches, it returns the state as it is."""
+
+    def __init__(self, prob, rejected, solver: SolverParams, rel_tol: float) -> None:
+        self.prob, self.rejected, self.rel_tol = prob, rejected, rel_tol
+        self.stretches = weak_stretches(prob, solver.stretch_newton)
+        self.active = False     # switched on once Gauss-Newton is near the solution (:meth:`activate`)
+
+    def activate(self, predicted: float, cost: float, threshold: float) -> None:
+        """Switch the pass on (for the rest of the phase) once the decrease Gauss-Newton predicts is below
+        ``threshold`` times the cost: far from the solution (the diode sets still off) a stretch solved alone can
+        be carried into another minimum; near it Gauss-Newton's slow tail is what remains."""
+        self.active = self.active or (bool(self.stretches) and 0 <= predicted < threshold * max(cost, 1e-300))
+
+    def relax(self, st, cost: float):
+        """``(state, Newton steps, decrease of the cost)``."""
+        if not self.active:
+            return st, 0, 0.0
+        return relax_stretches(self.prob, st, self.rejected, self.stretches,
+                               STRETCH_TOL * self.rel_tol * max(cost, 1e-300))
+
+
+def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float | None, halvings: int = 7,
+            ps=None):
     """Halve the step on the cost alone (cheaper than a linearisation) until it does not raise ``cost``: the
-    candidate state, its cost and scale. ``floor``: stop below this scale instead of after ``halvings``."""
-    cand = core.apply_step(prob, st, dxi, dy, scale)
+    candidate state, its cost and scale. ``floor``: stop below this scale instead of after ``halvings``. With
+    ``ps`` (:class:`_Stretches`) each candidate's stretches are solved first."""
+
+    def candidate(scale):
+        c = core.apply_step(prob, st, dxi, dy, scale)
+        return ps.relax(c, cost)[0] if ps is not None and ps.stretches else c
+
+    cand = candidate(scale)
     c_try = core.total_cost(prob, cand, rejected)[0]
     n = 0
     while not c_try <= cost and (scale > floor if floor is not None else n < halvings):
         scale *= 0.5
         n += 1
-        cand = core.apply_step(prob, st, dxi, dy, scale)
+        cand = candidate(scale)
         c_try = core.total_cost(prob, cand, rejected)[0]
     return cand, c_try, scale
 
@@ -252,6 +294,7 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     outlier gate) and linearises the changed graph itself.
     """
     cols = prob.fg_columns()
+    ps = _Stretches(prob, rejected, solver, rel_tol)
     lin = core.linearize(prob, st, rejected, cols)
     cost = lin.cost
     iters = 0
@@ -260,17 +303,18 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     for it in range(n_max):
         dxi, dy, fact = core.solve_step(prob, lin, keep=False)
         predicted = -0.5 * (float(np.sum(lin.gf * dxi)) + float(lin.gy @ dy))
+        ps.activate(predicted, cost, solver.gate_tol)
         if 0 <= predicted < rel_tol * max(cost, 1e-300):
             # converged: take this last (tiny) step without a new linearisation when it does not raise the
             # cost (in the flat directions a negligible decrease can still move the poses by ~1e-8)
-            cand = core.apply_step(prob, st, dxi, dy, 1.0)
+            cand = ps.relax(core.apply_step(prob, st, dxi, dy, 1.0), cost)[0]
             c_new = core.total_cost(prob, cand, rejected)[0]
             if c_new <= cost:
                 st, cost = cand, c_new
             log.append({"cost": float(cost), "predicted_decrease": predicted, "converged": True})
             return SolveResult(st, lin, cost, iters, True, fact)
         if defer_last and it == n_max - 1:
-            cand, c_try, scale = _halved(prob, st, rejected, dxi, dy, cost, 1.0, floor=0.01)
+            cand, c_try, scale = _halved(prob, st, rejected, dxi, dy, cost, 1.0, floor=0.01, ps=ps)
             log.append({**_step_entry(c_try, scale, predicted, dxi), "linearised": False})
             converged = False
             if c_try <= cost:
@@ -279,6 +323,7 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             return SolveResult(st, None, cost, iters + 1, converged, None)
         scale = 1.0
         cand = core.apply_step(prob, st, dxi, dy, scale)
+        cand, n_newton, _ = ps.relax(cand, cost)
         # the old linearisation and factorisation are freed while the candidate's is built (the largest arrays
         # of the solve); a step that raises the cost after halving, which is rare, linearises the old state again
         fact = None
@@ -286,11 +331,11 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
         lin_c = core.linearize(prob, cand, rejected, cols)
         if not (lin_c.cost <= cost or not np.isfinite(cost)):
             del lin_c
-            cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6)
+            cand, _, scale = _halved(prob, st, rejected, dxi, dy, cost, 0.5, floor=None, halvings=6, ps=ps)
             lin_c = core.linearize(prob, cand, rejected, cols)
         iters += 1
         dec = cost - lin_c.cost
-        log.append(_step_entry(lin_c.cost, scale, predicted, dxi))
+        log.append(_step_entry(lin_c.cost, scale, predicted, dxi, n_newton if ps.active else None))
         if lin_c.cost <= cost:
             st, lin = cand, lin_c
         else:
