@@ -1,4 +1,4 @@
-"""A grasp timeline from the diodes alone: for gloves without force sensors (issue 17, "kinematic").
+"""A grasp timeline from the diodes alone: for gloves without force sensors.
 
 The physics is the paper's assumption A2 and what follows from it:
 

@@ -1,4 +1,4 @@
-"""The kinematic timeline decided by markers fixed on the object (issue 17: "object markers decide it outright").
+"""The kinematic timeline decided by markers fixed on the object: where they are seen, they decide it outright.
 
 Where a recording has at least three object markers (``Recording.object_markers``, named by the layout's
 ``[object]`` section) seen together in at least :data:`MIN_FITTED_FRACTION` of its frames (else the diode-only

@@ -246,7 +246,7 @@ class SolverParams:
         Seconds: stretches at least this long in which no holding hand shows three diodes (the motion prior alone
         carries the rotation about the diodes seen) are solved alone by Newton's method after every Gauss-Newton
         step once the solve is near its solution (:mod:`._graph_stretch`), where Gauss-Newton alone converges
-        only linearly (docs/results.md, issue 19). None (the default): not; the pass is opt-in: it lowers the
+        only linearly (docs/results.md, "Speed and memory"). None (the default): not; the pass is opt-in: it lowers the
         cost, but has not been shown to save iterations on the 600 s speed trial.
     centre : bool
         Solve in a world shifted to the object (the rigid diodes' centroid at the first held frame) and map the

@@ -20,7 +20,7 @@ fixed point as without this pass; the pass only lowers the cost, and it changes 
 
 What it does not change: the global Gauss-Newton step still models each stretch by Gauss-Newton's curvature, and
 the rest of the step (the diode sets, the neighbouring poses) is computed against that model, so a slower tail
-remains on long recordings (docs/results.md, issue 19: 10 iterations instead of 11 on the 600 s speed trial,
+remains on long recordings (docs/results.md, "Speed and memory": 10 iterations instead of 11 on the 600 s speed trial,
 5-6 instead of 8 on a 480 Hz synthetic stretch).
 """
 
