@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
 from dualgrasp_fg.estimate import _graph_sandwich as sw
 from dualgrasp_fg.estimate import graph as graph_mod
@@ -185,6 +186,24 @@ def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():
         for d in np.flatnonzero(ok):
             assert np.linalg.eigvalsh(gs.diodes_cov[d] - gw.diodes_cov[d]).min() > -1e-14
         assert np.trace(gs.diodes_cov[ok].sum(axis=0)) > 2 * np.trace(gw.diodes_cov[ok].sum(axis=0))
+
+
+def test_without_correlated_diodes_the_diode_sets_are_white_and_the_final_pose_is_not():
+    """``correlated_diodes=False``: the diode sets (and contacts) get the white model's marginals, the final pose
+    still the sandwich under the same errors, to the last bit of the full run's."""
+    rec, tl, _ = synthetic(seed=4, rate=20.0, duration=3.0, n_grasps=3, sigma=SIGMA)
+    em = ErrorModel(white=SIGMA, slow=SIGMA, tau=1.0, wobble=0.01, wobble_tau=0.5)
+    base = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, errors=em)
+    m_all = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=base))
+    m_final = estimate_graph(rec, tl, OFFSETS, GraphParams().with_(noise=base, correlated_diodes=False))
+    m_white = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, covariance="white")))
+    np.testing.assert_allclose(m_final.final_covariance, m_all.final_covariance, rtol=1e-10, atol=1e-18)
+    assert np.trace(m_final.final_covariance) > 2 * np.trace(m_white.final_covariance)
+    for gf, gw in zip(m_final.grasps, m_white.grasps):
+        ok = np.isfinite(gw.diodes_cov[:, 0, 0])
+        np.testing.assert_allclose(gf.diodes_cov[ok], gw.diodes_cov[ok], rtol=1e-10, atol=1e-18)
+    with pytest.raises(EstimationError, match="correlated_diodes"):
+        NoiseParams(correlated_diodes="yes")
 
 
 def test_fitted_normals_carry_their_nails_errors():

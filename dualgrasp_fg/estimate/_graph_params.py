@@ -101,6 +101,12 @@ class NoiseParams:
         diode errors and the hands' wobble (:class:`ErrorModel`) — the sandwich ``H^-1 J^T W Σ W J H^-1`` of the
         solve (``_graph_sandwich``); ``"white"``: the inverse information of the graph's own model (every sighting
         an independent measurement of ``sigma``), over-confident wherever the errors are correlated in time.
+    correlated_diodes : bool
+        With ``"correlated"``: each grasp's diode set (so its contact points, the GOBB margins and the features'
+        uncertainties) gets the same sandwich as the final pose (True, default). Its cost grows with the number of
+        grasps times the recording's length — about a third more estimator time at 120 s and 480 Hz, more on long
+        recordings (docs/results.md); False gives the diode sets the white model's marginals and keeps the
+        final pose's sandwich.
     errors : ErrorModel or None
         The errors' model for ``"correlated"``; None (default): measured from the recording being solved (the
         gloves' back-of-hand diodes or the grasps' rigid diodes for the diodes' error, the handovers for the
@@ -118,6 +124,7 @@ class NoiseParams:
     robust_k: float | None = 3.0
     outlier_gate: float | None = 8.0
     covariance: CovarianceModel = "correlated"
+    correlated_diodes: bool = True
     errors: ErrorModel | None = None
     object_markers: bool = True
     object_marker_sigma: float | None = None
@@ -130,6 +137,8 @@ class NoiseParams:
             _positive("NoiseParams", "outlier_gate", self.outlier_gate)
         if self.covariance not in ("correlated", "white"):
             raise EstimationError(f"NoiseParams.covariance must be 'correlated' or 'white', got {self.covariance!r}")
+        if not isinstance(self.correlated_diodes, bool):
+            raise EstimationError(f"NoiseParams.correlated_diodes must be True or False, got {self.correlated_diodes!r}")
         if isinstance(self.errors, dict):
             object.__setattr__(self, "errors", ErrorModel(**self.errors))
         if self.errors is not None and not isinstance(self.errors, ErrorModel):
@@ -364,13 +373,14 @@ class ContactUncertainty:
 #: the flat names of :meth:`GraphParams.with_`: name -> (group, field)
 FLAT_NAMES: dict[str, tuple[str, str]] = {
     "sigma": ("noise", "sigma"), "robust_k": ("noise", "robust_k"), "outlier_gate": ("noise", "outlier_gate"),
-    "covariance": ("noise", "covariance"), "errors": ("noise", "errors"),
+    "covariance": ("noise", "covariance"), "correlated_diodes": ("noise", "correlated_diodes"),
+    "errors": ("noise", "errors"),
     "object_markers": ("noise", "object_markers"), "object_marker_sigma": ("noise", "object_marker_sigma"),
     "accel_psd": ("motion", "accel_psd"),
     "drift": ("drift", "enabled"), "drift_interval": ("drift", "interval"), "drift_model": ("drift", "model"),
     "drift_amplitude": ("drift", "amplitude"), "drift_tau": ("drift", "tau"), "drift_rate": ("drift", "rate"),
     **{k: ("solver", k) for k in ("max_iterations", "rel_tol", "gate_tol", "gate_after", "max_piece",
-                                  "min_sightings", "frame_covariances", "centre")},
+                                  "min_sightings", "frame_covariances", "stretch_newton", "centre")},
     **{k: ("handover", k) for k in ("max_bridge", "min_spread", "max_handover_gap", "on_weak_handover")},
     "contact_direction_std": ("contacts", "direction_std"),
     "contact_direction": ("contacts", "direction"), "offset_std": ("contacts", "offset_std"),

@@ -546,9 +546,12 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     if params.noise.covariance == "correlated":
         white = cov[-1].copy()
         # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
-        sigs, error_model = correlated_covariances(rec, timeline, prob, res, fact, solve.rejected, params, filled,
-                                                   marginal_groups(prob, fact, len(timeline.grasps)))
-        cov[-1] = sigs[0]
+        groups = marginal_groups(prob, fact, len(timeline.grasps))
+        corr, error_model = correlated_covariances(rec, timeline, prob, res, fact, solve.rejected, params, filled,
+                                                   groups if params.noise.correlated_diodes else groups[:1])
+        cov[-1] = corr[0]
+        if params.noise.correlated_diodes:
+            sigs = corr
         error_model["white_final_covariance"] = white.tolist()
     grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
