@@ -108,23 +108,23 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         if sel.any():
             diodes[WRIST] = wrist_in_object(pose_inv(st.T[fr[sel] - prob.f0]), wv[sel])
         sets.append((diodes, dcov, ok))
-    nail_cov = np.full((len(sets), 15, 15), np.nan)    # each grasp's nails' joint covariance, for the surface
+    # each grasp's nails' joint covariance: their rows of the grasp's marginal (over its variables, in diode
+    # order), in thumb..little x y z slots (NaN where a nail has no variable) for the surface fit
+    nail_cov = np.full((len(sets), 15, 15), np.nan)
+    nail_dofs = []
     for gi, (_, _, ok) in enumerate(sets):
         pos = np.cumsum(ok) - 1
         have = np.flatnonzero(ok[:5])
         src = (3 * pos[have][:, None] + np.arange(3)).ravel()
         dst = (3 * have[:, None] + np.arange(3)).ravel()
         nail_cov[gi][np.ix_(dst, dst)] = sigs[1 + gi][np.ix_(src, src)]
+        nail_dofs.append(dst)
     dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
     out = []
     for gi, g in enumerate(timeline.grasps):
         diodes, dcov, ok = sets[gi]
-        Sig = sigs[1 + gi]
-        # the nails' joint covariance: their rows of the grasp's marginal (over its variables, in diode order)
-        pos = np.cumsum(ok) - 1
-        dofs = (3 * pos[np.flatnonzero(ok[:5])][:, None] + np.arange(3)[None, :]).ravel()
         contacts, ccov = contacts_with_covariance(
-            diodes[:5], g.finger_mask, offsets[g.hand], Sig[np.ix_(dofs, dofs)], ok[:5],
+            diodes[:5], g.finger_mask, offsets[g.hand], nail_cov[gi][np.ix_(nail_dofs[gi], nail_dofs[gi])], ok[:5],
             offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi])
         out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
                                   contact_cov=ccov))
