@@ -8,7 +8,8 @@ saved, then each method's whole pipeline runs alone in a fresh process, which re
 estimator's own time, the iterations, its peak memory (``VmHWM``) and the final-pose error. The same as
 ``dualgrasp bench --campaign speed`` for those lengths, without Dask. Printed: one line per (length, method)
 and the machine's ``uptime`` after each length (compare ratios within one run on a shared machine); with
-``--jsonl``, every row appended to that file. Not a test: 600 s takes minutes and several GiB.
+``--jsonl``, every row appended to that file. Not a test: 600 s takes minutes and several GiB;
+1200 s about twice that.
 """
 
 from __future__ import annotations
@@ -26,13 +27,16 @@ KEYS = ("wall_s", "solver_seconds", "iterations", "peak_rss_mb", "final_position
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--durations", type=float, nargs="+", default=[120.0, 600.0],
-                    help="recording lengths [s], each one of the speed campaign's (30 60 120 300 600)")
+                    help="recording lengths [s]; a length the speed campaign lacks (e.g. 1200) is its 600 s "
+                         "trial with that duration")
     ap.add_argument("--jsonl", help="append every row to this file")
     args = ap.parse_args(argv)
     trials = {float(t["duration"]): t for t in campaign("speed").trials}
-    missing = [d for d in args.durations if d not in trials]
-    if missing:
-        ap.error(f"no speed trial of {missing} s; choose from {sorted(trials)}")
+    if any(d <= 0 for d in args.durations):
+        ap.error(f"recording lengths must be positive, got {args.durations}")
+    longest = trials[max(trials)]
+    for d in args.durations:
+        trials.setdefault(d, {**longest, "duration": d})
     for d in args.durations:
         for row in speed_trial(trials[d]):
             row = {k: v for k, v in row.items() if k != "launch_env"}
