@@ -177,12 +177,12 @@ def test_the_block_debounce_is_the_frame_by_frame_one():
 def test_the_toeplitz_pass_is_its_definition():
     rng = np.random.default_rng(1)
     nk, B, L = 7, 40, 5
-    Y = rng.normal(size=(nk, B, L))
+    Y = rng.normal(size=(B, L, nk))
     t = np.cumsum(rng.uniform(0.0008, 0.0012, B))
     t[20:] += 0.3                                             # a gap, as between held periods
     taus = TAU_GRID[:, None]
     R = np.exp(-np.abs(t[:, None] - t[None]) / taus[:, :, None])
-    ref = np.einsum("gkl,ikc,jlc->gij", R, Y, Y)
+    ref = np.einsum("gkl,kci,lcj->gij", R, Y, Y)
     assert np.allclose(_toeplitz(Y, t, taus), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
 
 

@@ -89,25 +89,29 @@ class _Terms:
 
 def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     """``[grid, n_k, n_k]``: ``sum_kl exp(-|t_k - t_l| / tau) Y_k Y_l^T`` over the frames ``k`` (times ``t`` ``[B]``)
-    of ``Y`` ``[n_k, B, L]`` (summed over ``L``), for each ``tau`` of ``taus`` ``[grid, 1]``.
+    of ``Y`` ``[B, L, n_k]`` (frames first; summed over ``L``), for each ``tau`` of ``taus`` ``[grid, 1]``.
 
     The correlation matrix is ``U U^T`` with ``U`` the first-order Gauss-Markov recursion's own factor,
     ``U_kl = exp(-(t_k - t_l) / tau) c_l`` (``l <= k``; ``c_0 = 1``, ``c_l = sqrt(1 - exp(-2 (t_l - t_{l-1}) / tau))``),
-    so the sum is ``W W^T`` with ``W_j = c_j S_j``, ``S_j = Y_j + exp(-(t_{j+1} - t_j) / tau) S_{j+1}`` (a backward
-    pass along the frames, then one symmetric product per ``tau``)."""
-    nk, B = Y.shape[:2]
+    so the sum is ``W^T W`` with ``W_j = c_j S_j``, ``S_j = Y_j + exp(-(t_{j+1} - t_j) / tau) S_{j+1}`` (a backward
+    pass along the frames, then one product per ``tau``). The frames-first layout keeps every step of the pass
+    and each ``tau``'s ``[B L, n_k]`` block contiguous, so neither needs a transposed copy."""
+    B, L, nk = Y.shape
     G = taus.shape[0]
     dt = (np.diff(t)[None] / taus).T                                                    # (B - 1, grid)
-    a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt))[:, :, None]
-    Yf = np.ascontiguousarray(np.swapaxes(Y, 0, 1)).reshape(B, 1, -1)                 # frames first: each step
-    W = np.empty((B, G, Yf.shape[2]))                                                  # of the pass contiguous
-    W[B - 1] = Yf[B - 1]
+    a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt)).T[:, :, None]     # (B - 1, grid, 1), (grid, B - 1, 1)
+    Yf = Y.reshape(B, L * nk)
+    W = np.empty((G, B, L * nk))
+    W[:, B - 1] = Yf[B - 1]
     for j in range(B - 2, -1, -1):
-        np.multiply(a[j], W[j + 1], out=W[j])
-        W[j] += Yf[j]
-    W[1:] *= c
-    Wf = np.ascontiguousarray(W.reshape(B, G, nk, -1).transpose(1, 2, 0, 3)).reshape(G, nk, -1)
-    return Wf @ np.swapaxes(Wf, 1, 2)
+        np.multiply(a[j], W[:, j + 1], out=W[:, j])
+        W[:, j] += Yf[j]
+    W[:, 1:] *= c
+    out = np.empty((G, nk, nk))
+    for g in range(G):
+        Wg = W[g].reshape(B * L, nk)
+        np.matmul(Wg.T, Wg, out=out[g])
+    return out
 
 
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
@@ -249,15 +253,15 @@ class ErrorPropagation:
         correlation with the carried error (``X`` ``[grid, n_c, 3 * tracks]``, track-major)."""
         A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.taus[:, None]
         utr, ti = np.unique(tm.track, return_inverse=True)
-        Y4 = np.zeros((nk, tm.t.size, utr.size, 3))
-        Y4[:, tm.frame, ti] = tm.Y.transpose(1, 0, 2)
-        Yt = Y4.reshape(nk, tm.t.size, -1)                            # (n_k, B, 3 * tracks seen)
+        Y4 = np.zeros((tm.t.size, utr.size, 3, nk))
+        Y4[tm.frame, ti] = tm.Y.transpose(0, 2, 1)
+        Yt = Y4.reshape(tm.t.size, -1, nk)                            # (B, 3 * tracks seen, n_k)
         cols = (3 * utr[:, None] + np.arange(3)).ravel()
         a = np.exp(-(tm.t - t_prev) / taus)                            # b(t_k) = a_k b(t_prev) + innovation
-        cross = A @ (self.X[:, :, cols] @ np.tensordot(a, Yt, axes=([1], [1])).transpose(0, 2, 1))
+        cross = A @ (self.X[:, :, cols] @ np.tensordot(a, Yt, axes=([1], [0])))
         self.C_slow = _sym(A @ self.C_slow @ A.T + cross + cross.transpose(0, 2, 1) + _toeplitz(Yt, tm.t, taus))
         X = (A @ self.X) * np.exp(-(t_end - t_prev) / taus)[:, :, None]
-        X[:, :, cols] += np.tensordot(np.exp(-(t_end - tm.t) / taus), Yt, axes=([1], [1]))
+        X[:, :, cols] += np.tensordot(np.exp(-(t_end - tm.t) / taus), Yt, axes=([1], [0])).transpose(0, 2, 1)
         self.X = X
 
     def _wobble(self, tm: _Terms, t_prev: float) -> None:
@@ -273,7 +277,7 @@ class ErrorPropagation:
             sel = tm.gid == g
             np.add.at(y, tm.frame[sel], tm.yw[sel])
             start = np.exp(-(tm.t - tr) / taus) @ y                    # (grid, n_k)
-            own = _toeplitz(y.T[:, :, None], tm.t, taus)
+            own = _toeplitz(y[:, None, :], tm.t, taus)
             own += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
             if g in self.V:
                 cr = (self.V[g] @ A.T)[:, :, None] * start[:, None, :]

@@ -260,6 +260,11 @@ class _Window:
     def system(self, T, P, K, gate):
         """Gauss-Newton information ``H (n, n)`` and gradient ``g (n)`` at ``(T, P, K)``, and the cost; the point
         and gate are kept in ``lin`` (the last system built is the one :meth:`solve` returns)."""
+        return self._system(T, P, K, gate, gate)[:3]
+
+    def _system(self, T, P, K, gate, cost_gate):
+        """:meth:`system` and also the cost under the outlier gate ``cost_gate`` (:meth:`cost` with it, the same
+        sums: the line search's test of a step, whose point the next system is built at anyway)."""
         self.lin = (T, P, K, gate)
         nx = 6 * self.n_p
         H = np.zeros((self.n, self.n))
@@ -268,35 +273,43 @@ class _Window:
         H4.shape = (self.n_p, 6, self.n_p, 6)
         gx = g[:nx].view()
         gx.shape = (self.n_p, 6)
-        cost = 0.0
+        cost, other = 0.0, 0.0               # other: the same sums with the sightings under cost_gate
         if self.si.size:
-            cost += self._add_sightings(H, g, H4, gx, T, P, K, gate)
+            c, o = self._add_sightings(H, g, H4, gx, T, P, K, gate, cost_gate)
+            cost, other = cost + c, other + o
         if self.ks.size:
             r, Js, c = cv_terms(T, self.t, self.ks, self.gp.motion.accel_psd)
-            cost += c
+            cost, other = cost + c, other + c
             for a in range(3):
                 ia = self.ks - 1 + a
                 gx[ia] += np.einsum("mri,mr->mi", Js[a], r)
                 for b in range(3):
                     H4[ia, :, self.ks - 1 + b, :] += np.swapaxes(Js[a], 1, 2) @ Js[b]
         if self.drift.ib.size:
-            cost += self._add_drift_prior(H, g, K)
+            c = self._add_drift_prior(H, g, K)
+            cost, other = cost + c, other + c
         if self.prior is not None:
-            cost += self._add_prior(H, g, T, P, K)
+            c = self._add_prior(H, g, T, P, K)
+            cost, other = cost + c, other + c
         f = self.fixed_dofs
         if f.size:
             H[f, :] = 0.0
             H[:, f] = 0.0
             H[f, f] = 1.0
             g[f] = 0.0
-        return H, g, cost
+        return H, g, cost, other
 
-    def _add_sightings(self, H, g, H4, gx, T, P, K, gate) -> float:
-        """The sightings' information and gradient: pose-pose blocks into ``H4``/``gx``, the rest into ``H``/``g``."""
+    def _add_sightings(self, H, g, H4, gx, T, P, K, gate, cost_gate) -> tuple[float, float]:
+        """The sightings' information and gradient: pose-pose blocks into ``H4``/``gx``, the rest into ``H``/``g``;
+        their cost, and their cost under the outlier gate ``cost_gate``."""
         n_p, n_d = self.n_p, self.n_d
         nx = 6 * n_p
         nk0 = nx + 3 * n_d                 # first knot dof
         blk, w, cost = self._sightings(T, P, K, gate)
+        other = cost
+        if cost_gate is not gate:
+            u = np.linalg.norm(blk.e, axis=1)
+            other = float(fx.huber(u, self.gp.noise.robust_k, None if cost_gate is None else u > cost_gate)[1].sum())
         if blk.rotation is None:
             hxx, gxs, hpp, gpd, hxp = _rigid_blocks(blk, w, self.si, self.sj, n_p, n_d)
             wJx = wJp = None
@@ -322,7 +335,7 @@ class _Window:
         g[nx:nk0] = gpd.ravel()
         if self.n_k and blk.jt is not None:
             self._add_knot_terms(H, g, blk.e, w, wJx, wJp, blk.jt)
-        return cost
+        return cost, other
 
     def _add_knot_terms(self, H, g, e, w, wJx, wJp, Jt) -> None:
         """The drift knots' sighting terms, ``theta = (1 - alpha) theta_a + alpha theta_b``."""
@@ -434,36 +447,53 @@ class _Window:
 
     def solve(self, iterations: int, step_tol: float):
         """Gauss-Newton with IRLS weights and step halving (none for a step below ``step_tol``, taken as it is);
-        the outlier gate from the second iteration on. Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g`` at the solution."""
+        the outlier gate from the second iteration on. Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g``
+        at the solution.
+
+        A full step is tested with the cost that the next iteration's system computes at its point anyway
+        (:meth:`_system`, also under this iteration's gate), so an accepted full step costs no separate cost
+        evaluation; only a rejected one is halved with :meth:`cost`."""
         T, P, K = self.T, self.P, self.K
         gate = None
+        tol = self.gp.solver.rel_tol
+        H, g, c0 = self.system(T, P, K, gate)
         it = 0
         for it in range(1, iterations + 1):
-            H, g, c0 = self.system(T, P, K, gate)
             d = self.spd_solve(H, -g)
-            if np.max(np.abs(d), initial=0.0) < step_tol and (gate is not None or self.gp.noise.outlier_gate is None):
+            final = gate is not None or self.gp.noise.outlier_gate is None
+            big = np.max(np.abs(d), initial=0.0)
+            if big < step_tol and final:
                 # converged: a step below step_tol moves the cost by rounding only, so it is taken without the line
                 # search (which would halve it six times on rounding noise); the cost is the quadratic model's
                 Hd = H @ d
                 return (*self._step(T, P, K, d, 1.0), H, g + Hd, c0 + float(g @ d + 0.5 * d @ Hd), it)
+            lin, nxt = self.lin, self.gp.noise.outlier_gate
+            Tn, Pn, Kn = self._step(T, P, K, d, 1.0)
+            Hn, gn, cn, c1 = self._system(Tn, Pn, Kn, nxt, gate)
             lam = 1.0
-            for _ in range(6):
-                Tn, Pn, Kn = self._step(T, P, K, d, lam)
-                c1 = self.cost(Tn, Pn, Kn, gate)
-                if c1 <= c0 + 1e-12 * abs(c0):
-                    break
-                lam *= 0.5
-            else:
-                Tn, Pn, Kn, c1 = T, P, K, c0
+            if not c1 <= c0 + 1e-12 * abs(c0):
+                Hn = None
+                for _ in range(5):
+                    lam *= 0.5
+                    Tn, Pn, Kn = self._step(T, P, K, d, lam)
+                    c1 = self.cost(Tn, Pn, Kn, gate)
+                    if c1 <= c0 + 1e-12 * abs(c0):
+                        break
+                else:
+                    Tn, Pn, Kn, c1, lam = T, P, K, c0, 0.5 * lam
             T, P, K = Tn, Pn, Kn
-            small = lam * np.max(np.abs(d), initial=0.0) < step_tol
-            flat = c0 - c1 <= self.gp.solver.rel_tol * max(c0, 1e-300)
-            if (small or flat) and (gate is not None or self.gp.noise.outlier_gate is None):
+            small = lam * big < step_tol
+            flat = c0 - c1 <= tol * max(c0, 1e-300)
+            if (small or flat) and final:
                 # converged: the information of this last linearisation, its gradient moved to the solution
+                self.lin = lin
                 return T, P, K, H, g + lam * (H @ d), c1, it
-            gate = self.gp.noise.outlier_gate
-        H, g, cost = self.system(T, P, K, gate)
-        return T, P, K, H, g, cost, it
+            gate = nxt
+            if Hn is None:
+                H, g, c0 = self.system(T, P, K, gate)
+            else:
+                H, g, c0 = Hn, gn, cn
+        return T, P, K, H, g, c0, it
 
 
 @dataclasses.dataclass
