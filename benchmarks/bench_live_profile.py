@@ -28,7 +28,7 @@ if str(REPO) not in sys.path:
 #: (label, file, function, caller file or None, caller function): cumulative time of the function (as called there)
 PARTS = [
     ("window solve, total", "live.py", "_solve_window", None, None),
-    ("  Gauss-Newton: information and gradient", "_live_window.py", "system", None, None),
+    ("  Gauss-Newton: information and gradient", "_live_window.py", "_system", None, None),
     ("  Gauss-Newton: line-search costs", "_live_window.py", "cost", None, None),
     ("  Gauss-Newton: factorisation and step", "_live_window.py", "spd_solve", "_live_window.py", "solve"),
     ("  Gauss-Newton: (dense path) factorisation and step", "_live_window.py", "_spd_solve", "_live_window.py", "solve"),

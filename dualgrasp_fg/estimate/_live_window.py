@@ -450,9 +450,12 @@ class _Window:
         the outlier gate from the second iteration on. Returns ``(T, P, K, H, g, cost, iterations)`` with ``H, g``
         at the solution.
 
-        A full step is tested with the cost that the next iteration's system computes at its point anyway
-        (:meth:`_system`, also under this iteration's gate), so an accepted full step costs no separate cost
-        evaluation; only a rejected one is halved with :meth:`cost`."""
+        Converged (after the gate is on) where the step is below ``step_tol`` or the quadratic model's decrease
+        ``-(g d + d H d / 2)`` is below ``rel_tol`` of the cost: the full step is taken without a cost evaluation.
+        Otherwise the full step is tested with the cost that the next iteration's system computes at its point
+        anyway (:meth:`_system`, also under this iteration's gate), so an accepted step costs no separate cost
+        evaluation; a rejected one is halved with :meth:`cost`.
+        """
         T, P, K = self.T, self.P, self.K
         gate = None
         tol = self.gp.solver.rel_tol
@@ -462,17 +465,20 @@ class _Window:
             d = self.spd_solve(H, -g)
             final = gate is not None or self.gp.noise.outlier_gate is None
             big = np.max(np.abs(d), initial=0.0)
-            if big < step_tol and final:
-                # converged: a step below step_tol moves the cost by rounding only, so it is taken without the line
-                # search (which would halve it six times on rounding noise); the cost is the quadratic model's
-                Hd = H @ d
-                return (*self._step(T, P, K, d, 1.0), H, g + Hd, c0 + float(g @ d + 0.5 * d @ Hd), it)
-            lin, nxt = self.lin, self.gp.noise.outlier_gate
+            Hd = H @ d
+            pred = -float(g @ d + 0.5 * d @ Hd)
             Tn, Pn, Kn = self._step(T, P, K, d, 1.0)
+            if final and (big < step_tol or pred <= tol * max(c0, 1e-300)):
+                # converged: a step below step_tol, or one whose model decrease is below rel_tol of the cost, moves
+                # the cost by rounding and first-estimate noise only, so it is taken without the line search (which
+                # would halve it six times on that noise): the information of this linearisation, its gradient
+                # moved to the solution, the quadratic model's cost
+                return Tn, Pn, Kn, H, g + Hd, c0 - pred, it
+            lin, nxt = self.lin, self.gp.noise.outlier_gate
             Hn, gn, cn, c1 = self._system(Tn, Pn, Kn, nxt, gate)
             lam = 1.0
-            if not c1 <= c0 + 1e-12 * abs(c0):
-                Hn = None
+            shared = c1 <= c0 + 1e-12 * abs(c0)     # the full step is accepted: its system is the next one
+            if not shared:
                 for _ in range(5):
                     lam *= 0.5
                     Tn, Pn, Kn = self._step(T, P, K, d, lam)
@@ -487,12 +493,9 @@ class _Window:
             if (small or flat) and final:
                 # converged: the information of this last linearisation, its gradient moved to the solution
                 self.lin = lin
-                return T, P, K, H, g + lam * (H @ d), c1, it
+                return T, P, K, H, g + lam * Hd, c1, it
             gate = nxt
-            if Hn is None:
-                H, g, c0 = self.system(T, P, K, gate)
-            else:
-                H, g, c0 = Hn, gn, cn
+            H, g, c0 = (Hn, gn, cn) if shared else self.system(T, P, K, gate)
         return T, P, K, H, g, c0, it
 
 
