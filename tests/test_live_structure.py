@@ -191,3 +191,37 @@ def test_stats_report_the_window_solves_cpu_time(rec, monkeypatch):
     st = live.stats
     assert st.updates > 0 and 0 < st.update_cpu_seconds_mean <= st.update_cpu_seconds_max
     assert 0 < st.busy_cpu_seconds and st.update_cpu_seconds_mean * st.updates <= st.busy_cpu_seconds * 1.01
+
+
+def test_finish_counts_its_busy_time_once(rec):
+    """Frames left for :meth:`finish` (here all of them: the front end holds every state until the end) are
+    inside finish's busy time, not added a second time by the processing it calls."""
+    import time
+
+    from dualgrasp_fg.estimate._live_front import OnlineTimeline
+
+    class Held(OnlineTimeline):
+        hold = True
+
+        @property
+        def final(self) -> int:
+            return 0 if self.hold else super().final
+
+        def flush(self) -> None:
+            self.hold = False
+            super().flush()
+
+    p = LiveParams(graph=GraphParams().with_(covariance="white"))
+    live = LiveReconstructor(rate=rec.rate, params=p, front=Held(p))
+    n = rec.n_frames // 2
+    for s in range(0, n, 48):
+        e = min(s + 48, n)
+        live.push(rec.t[s:e], rec.diodes[s:e], rec.fsr[s:e])
+    assert live.stats.frames_processed == 0
+    c0, t0 = time.thread_time(), time.perf_counter()
+    live.finish()
+    cpu, wall = time.thread_time() - c0, time.perf_counter() - t0
+    st = live.stats
+    assert st.frames_processed == n and st.updates > 0
+    assert 0.5 * cpu <= st.busy_cpu_seconds <= cpu * 1.02 + 1e-3
+    assert st.busy_seconds <= wall * 1.02 + 1e-3

@@ -555,7 +555,8 @@ class LiveReconstructor:
         """Process every remaining frame (the front end takes pending changes as they are), solve the last
         window and return the final :class:`ObjectModel` (with the final pose's covariance and every diode's)."""
         if not self._finished:
-            t0, c0 = time.perf_counter(), time.thread_time()
+            # the busy time of the whole finish, once (the frames processed here are inside it, not added again)
+            t0, c0, busy, busy_cpu = time.perf_counter(), time.thread_time(), self._busy, self._busy_cpu
             self.front.flush()
             self._process(self.front.final)
             self._solve()
@@ -576,8 +577,8 @@ class LiveReconstructor:
                 for j, k in enumerate(pr.keys):
                     o = 6 * n_pose + 3 * j
                     self._dcov[k] = S[o:o + 3, o:o + 3]
-            self._busy += time.perf_counter() - t0
-            self._busy_cpu += time.thread_time() - c0
+            self._busy = busy + time.perf_counter() - t0
+            self._busy_cpu = busy_cpu + time.thread_time() - c0
             self._finished = True
         return self.snapshot()
 
