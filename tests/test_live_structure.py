@@ -225,3 +225,106 @@ def test_finish_counts_its_busy_time_once(rec):
     assert st.frames_processed == n and st.updates > 0
     assert 0.5 * cpu <= st.busy_cpu_seconds <= cpu * 1.02 + 1e-3
     assert st.busy_seconds <= wall * 1.02 + 1e-3
+
+
+class _Kept:
+    """Keeps a captured window's last linearisation (``lin``, ``lin_sightings``, the cached factor) while a test
+    builds other systems on it (the fixture's windows are shared by the module's tests)."""
+
+    def __init__(self, win):
+        self.win = win
+
+    def __enter__(self):
+        self.saved = (self.win.lin, self.win.lin_sightings, self.win._fac)
+        return self.saved
+
+    def __exit__(self, *exc):
+        self.win.lin, self.win.lin_sightings, self.win._fac = self.saved
+
+
+def test_the_systems_cost_under_another_gate_is_the_cost_function(windows):
+    """The line search tests a full step with the cost the next system computes at its point (``_system``, also
+    under the step's own gate): it is :meth:`_Window.cost` with that gate, bit for bit, with and without the
+    outlier gate and away from the solution (where gating rejects sightings)."""
+    from dualgrasp_fg.geometry import se3_exp
+
+    rng = np.random.default_rng(5)
+    checked = 0
+    for win, (T, P, K, *_rest) in windows[::4][:6]:
+        T = T @ se3_exp(rng.normal(scale=3e-3, size=(T.shape[0], 6)))
+        P = P + rng.normal(scale=3e-3, size=P.shape)
+        with _Kept(win):
+            for gate, other in [(8.0, None), (None, 8.0), (8.0, 8.0), (2.0, None)]:
+                H, g, c, c_other = win._system(T, P, K, gate, other)
+                assert c == win.cost(T, P, K, gate) and c_other == win.cost(T, P, K, other)
+                H0, g0, c0 = win.system(T, P, K, gate)
+                assert np.array_equal(H, H0) and np.array_equal(g, g0) and c == c0
+        assert win.cost(T, P, K, 2.0) < win.cost(T, P, K, None)   # the gate rejected sightings here
+        checked += 1
+    assert checked >= 4
+
+
+def _solve_with_line_search(win, iterations: int, step_tol: float):
+    """The window solve as it was before the model-based convergence test and the shared costs: a cost
+    evaluation per tried step, six halvings at most (the reference of the test below)."""
+    T, P, K = win.T, win.P, win.K
+    gate = None
+    for _ in range(iterations):
+        H, g, c0 = win.system(T, P, K, gate)
+        d = win.spd_solve(H, -g)
+        final = gate is not None or win.gp.noise.outlier_gate is None
+        if np.max(np.abs(d), initial=0.0) < step_tol and final:
+            return (*win._step(T, P, K, d, 1.0), H)
+        lam = 1.0
+        for _ in range(6):
+            Tn, Pn, Kn = win._step(T, P, K, d, lam)
+            c1 = win.cost(Tn, Pn, Kn, gate)
+            if c1 <= c0 + 1e-12 * abs(c0):
+                break
+            lam *= 0.5
+        else:
+            Tn, Pn, Kn, c1 = T, P, K, c0
+        T, P, K = Tn, Pn, Kn
+        small = lam * np.max(np.abs(d), initial=0.0) < step_tol
+        if (small or c0 - c1 <= win.gp.solver.rel_tol * max(c0, 1e-300)) and final:
+            return T, P, K, H
+        gate = win.gp.noise.outlier_gate
+    return T, P, K, win.system(T, P, K, gate)[0]
+
+
+def test_the_solve_converges_where_the_line_search_did(windows):
+    """Every window's solution lies within the solver's tolerance of the old line search's: their difference,
+    in the metric of the window's information, is below ``sqrt(2 rel_tol cost)`` (the step the model-based test
+    may take without a cost evaluation); the returned cost is the cost function's at the solution to that
+    tolerance, and the returned information and sightings are those of one linearisation point."""
+    from dualgrasp_fg.geometry import pose_between, se3_log
+
+    checked = 0
+    for win, (T, P, K, _H, _g, cost, _it) in windows[::3]:
+        with _Kept(win) as (lin, _, _):
+            Tr, Pr, Kr, Hr = _solve_with_line_search(win, 5, 1e-7)
+            H2 = win.system(*lin)[0]
+        assert np.array_equal(_H, H2)
+        dx = np.concatenate([se3_log(pose_between(Tr, T)).ravel(), (P - Pr).ravel(), K - Kr])
+        dx[win.fixed_dofs] = 0.0
+        tol = win.gp.solver.rel_tol
+        assert float(dx @ Hr @ dx) <= 2.0 * tol * cost + 1e-18
+        assert abs(cost - win.cost(T, P, K, win.gp.noise.outlier_gate)) <= 2.0 * tol * cost
+        checked += 1
+    assert checked >= 5
+
+
+def test_the_propagation_reuses_the_last_systems_sightings(windows):
+    """The error propagation's sighting maps from the blocks the last system kept equal those recomputed at its
+    linearisation point."""
+    from dualgrasp_fg.estimate._live_errors import _sighting_maps
+
+    for win, (*_sol, H, _g, _c, _it) in windows[1::7][:4]:
+        M = win.inverse_rows(H, np.arange(6 * win.n_p - 12, 6 * win.n_p))
+        a = _sighting_maps(win, M)
+        kept, win.lin_sightings = win.lin_sightings, None
+        try:
+            b = _sighting_maps(win, M)
+        finally:
+            win.lin_sightings = kept
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])

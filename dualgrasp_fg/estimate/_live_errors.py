@@ -116,9 +116,9 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
 
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
     """``(MJ [S, n_k, 3], w [S], blocks)``: ``M J_s^T`` of every sighting at the window's last linearisation (the
-    information ``H`` was built there) and the solve's IRLS weights."""
+    information ``H`` was built there, which kept them) and the solve's IRLS weights."""
     T, P, K, gate = win.lin
-    blk, w, _ = win._sightings(T, P, K, gate)
+    blk, w = win.lin_sightings if win.lin_sightings is not None else win._sightings(T, P, K, gate)[:2]
     nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
     Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]             # (S, n_k, 6)
     Mp = M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 0, 2)[win.sj]           # (S, n_k, 3)

@@ -110,24 +110,32 @@ def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians:
     return r, Js, float(0.5 * np.sum(r * r))
 
 
-def _sum_rows(idx: np.ndarray, V: np.ndarray, n: int) -> np.ndarray:
+def _segments(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(order, rows, starts)`` of :func:`_sum_rows`: the stable sort of ``idx``, the row of each run of equal
+    values and where the runs start (the same for every Gauss-Newton build of a window: kept by the window)."""
+    order = np.argsort(idx, kind="stable")
+    i = idx[order]
+    starts = np.flatnonzero(np.concatenate([[True], i[1:] != i[:-1]])) if i.size else np.zeros(0, np.int64)
+    return order, i[starts], starts
+
+
+def _sum_rows(idx, V: np.ndarray, n: int) -> np.ndarray:
     """``out[i] = sum of V[s] over idx[s] == i``, ``(n, ...)`` (``np.add.at``, by sorted segments: the same
-    sums in the same order)."""
+    sums in the same order); ``idx`` an index array or its :func:`_segments`."""
     out = np.zeros((n,) + V.shape[1:])
-    if idx.size:
-        order = np.argsort(idx, kind="stable")
-        i = idx[order]
-        starts = np.flatnonzero(np.concatenate([[True], i[1:] != i[:-1]]))
-        out[i[starts]] = np.add.reduceat(V[order], starts, axis=0)
+    order, rows, starts = _segments(idx) if isinstance(idx, np.ndarray) else idx
+    if rows.size:
+        out[rows] = np.add.reduceat(V[order], starts, axis=0)
     return out
 
 
-def _rigid_blocks(blk: fx.SightingBlocks, w: np.ndarray, si: np.ndarray, sj: np.ndarray, n_p: int, n_d: int):
+def _rigid_blocks(blk: fx.SightingBlocks, w: np.ndarray, si, sj, sij, n_p: int, n_d: int):
     """The rigid sightings' normal-equation blocks from per-pose moments of the lever arms ``l`` (no per-sighting
     6 x 6 products): with ``J_x = [-[l]x, I] / sigma`` and ``J_p = I / sigma``,
     ``J_x^T J_x = [[|l|^2 I - l l^T, [l]x], [-[l]x, I]] / sigma^2``, ``J_x^T e = [l x e, e] / sigma``,
     ``J_x^T J_p = [[l]x; I] / sigma^2``, ``J_p^T J_p = I / sigma^2``, each weighted by the IRLS weight ``w``.
-    Returns ``hxx (n_p, 6, 6), gx (n_p, 6), hpp (n_d, 3, 3), gp (n_d, 3), hxp (n_p * n_d, 6, 3)``."""
+    ``si``, ``sj``, ``sij``: each sighting's pose, diode and ``pose * n_d + diode`` (arrays or their
+    :func:`_segments`). Returns ``hxx (n_p, 6, 6), gx (n_p, 6), hpp (n_d, 3, 3), gp (n_d, 3), hxp (n_p * n_d, 6, 3)``."""
     s2 = blk.sigma ** -2
     lev, e = blk.lever, blk.e
     wl = w[:, None] * lev
@@ -144,7 +152,7 @@ def _rigid_blocks(blk: fx.SightingBlocks, w: np.ndarray, si: np.ndarray, sj: np.
     dm = _sum_rows(sj, np.concatenate([w[:, None], we], axis=1), n_d)
     hpp = (dm[:, 0] * s2)[:, None, None] * np.eye(3)
     hxp = np.concatenate([hat(wl), w[:, None, None] * np.eye(3)], axis=1) * s2
-    return hxx, gx, hpp, dm[:, 1:] / blk.sigma, _sum_rows(si * n_d + sj, hxp, n_p * n_d)
+    return hxx, gx, hpp, dm[:, 1:] / blk.sigma, _sum_rows(sij, hxp, n_p * n_d)
 
 
 @dataclasses.dataclass
@@ -221,11 +229,20 @@ class _Window:
         self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
         self.gp = gp
         self.lin: tuple | None = None   # (T, P, K, gate) of the last system built
+        self.lin_sightings: tuple | None = None   # its sightings' (blocks, IRLS weights), for the error propagation
         self._fac: WindowFactor | None = None   # the factor of the last information matrix factored
+        self._segments: tuple | None = None
 
     #: solve with dense Cholesky factorisations of the whole window (the reference path) instead of the banded
     #: pose block and dense border (:mod:`._live_banded`); the two agree to rounding
     dense = False
+
+    @property
+    def segments(self) -> tuple:
+        """The sightings' pose, diode and pose-diode :func:`_segments` (computed once per window)."""
+        if self._segments is None:
+            self._segments = (_segments(self.si), _segments(self.sj), _segments(self.si * self.n_d + self.sj))
+        return self._segments
 
     @property
     def n(self) -> int:
@@ -265,7 +282,7 @@ class _Window:
     def _system(self, T, P, K, gate, cost_gate):
         """:meth:`system` and also the cost under the outlier gate ``cost_gate`` (:meth:`cost` with it, the same
         sums: the line search's test of a step, whose point the next system is built at anyway)."""
-        self.lin = (T, P, K, gate)
+        self.lin, self.lin_sightings = (T, P, K, gate), None
         nx = 6 * self.n_p
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
@@ -306,22 +323,25 @@ class _Window:
         nx = 6 * n_p
         nk0 = nx + 3 * n_d                 # first knot dof
         blk, w, cost = self._sightings(T, P, K, gate)
+        self.lin_sightings = (blk, w)
         other = cost
         if cost_gate is not gate:
             u = np.linalg.norm(blk.e, axis=1)
             other = float(fx.huber(u, self.gp.noise.robust_k, None if cost_gate is None else u > cost_gate)[1].sum())
         if blk.rotation is None:
-            hxx, gxs, hpp, gpd, hxp = _rigid_blocks(blk, w, self.si, self.sj, n_p, n_d)
+            ssi, ssj, ssij = self.segments
+            hxx, gxs, hpp, gpd, hxp = _rigid_blocks(blk, w, ssi, ssj, ssij, n_p, n_d)
             wJx = wJp = None
         else:
             e, Jx, Jp = blk.e, blk.pose_jacobian(), blk.point_jacobian()
             wJx = Jx * w[:, None, None]
             wJp = Jp * w[:, None, None]
-            hxx = _sum_rows(self.si, np.swapaxes(wJx, 1, 2) @ Jx, n_p)
-            gxs = _sum_rows(self.si, np.einsum("sai,sa->si", wJx, e), n_p)
-            hpp = _sum_rows(self.sj, np.swapaxes(wJp, 1, 2) @ Jp, n_d)
-            gpd = _sum_rows(self.sj, np.einsum("sai,sa->si", wJp, e), n_d)
-            hxp = _sum_rows(self.si * n_d + self.sj, np.swapaxes(wJx, 1, 2) @ Jp, n_p * n_d)
+            ssi, ssj, ssij = self.segments
+            hxx = _sum_rows(ssi, np.swapaxes(wJx, 1, 2) @ Jx, n_p)
+            gxs = _sum_rows(ssi, np.einsum("sai,sa->si", wJx, e), n_p)
+            hpp = _sum_rows(ssj, np.swapaxes(wJp, 1, 2) @ Jp, n_d)
+            gpd = _sum_rows(ssj, np.einsum("sai,sa->si", wJp, e), n_d)
+            hxp = _sum_rows(ssij, np.swapaxes(wJx, 1, 2) @ Jp, n_p * n_d)
         ar = np.arange(n_p)
         H4[ar, :, ar, :] += hxx
         gx += gxs
@@ -474,7 +494,7 @@ class _Window:
                 # would halve it six times on that noise): the information of this linearisation, its gradient
                 # moved to the solution, the quadratic model's cost
                 return Tn, Pn, Kn, H, g + Hd, c0 - pred, it
-            lin, nxt = self.lin, self.gp.noise.outlier_gate
+            lin, nxt = (self.lin, self.lin_sightings), self.gp.noise.outlier_gate
             Hn, gn, cn, c1 = self._system(Tn, Pn, Kn, nxt, gate)
             lam = 1.0
             shared = c1 <= c0 + 1e-12 * abs(c0)     # the full step is accepted: its system is the next one
@@ -492,7 +512,7 @@ class _Window:
             flat = c0 - c1 <= tol * max(c0, 1e-300)
             if (small or flat) and final:
                 # converged: the information of this last linearisation, its gradient moved to the solution
-                self.lin = lin
+                self.lin, self.lin_sightings = lin
                 return T, P, K, H, g + lam * Hd, c1, it
             gate = nxt
             H, g, c0 = (Hn, gn, cn) if shared else self.system(T, P, K, gate)
