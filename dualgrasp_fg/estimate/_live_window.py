@@ -110,6 +110,15 @@ def cv_terms(T: np.ndarray, t: np.ndarray, ks: np.ndarray, accel_psd, jacobians:
     return r, Js, float(0.5 * np.sum(r * r))
 
 
+def _pose_blocks(H4: np.ndarray, first: int, offset: int, m: int) -> np.ndarray:
+    """``(m, 6, 6)`` writable view of the pose-pose blocks ``(i, i + offset)``, ``i = first .. first + m - 1``, of
+    ``H4`` ``(n_p, 6, n_p, 6)`` (a view of the information matrix): one strided view where fancy indexing would
+    gather and scatter copies (the same elements, each once)."""
+    s0, s1, s2, s3 = H4.strides
+    return np.lib.stride_tricks.as_strided(H4[first:, :, first + offset:, :], shape=(m, 6, 6),
+                                           strides=(s0 + s2, s1, s3))
+
+
 def _segments(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(order, rows, starts)`` of :func:`_sum_rows`: the stable sort of ``idx``, the row of each run of equal
     values and where the runs start (the same for every Gauss-Newton build of a window: kept by the window)."""
@@ -225,7 +234,7 @@ class _Window:
         self.drift = drift
         self.prior, self.prior_dofs = prior, prior_dofs
         self.n_p, self.n_d, self.n_k = T.shape[0], P.shape[0], K.shape[0]
-        self.ks = np.arange(max(1, n_carry - 1), self.n_p - 1)
+        self.ks = np.arange(max(1, n_carry - 1), self.n_p - 1)   # a range (the system's pose blocks rely on it)
         self.fixed_dofs = (6 * np.asarray(sorted(fixed), dtype=np.int64)[:, None] + np.arange(6)).ravel()
         self.gp = gp
         self.lin: tuple | None = None   # (T, P, K, gate) of the last system built
@@ -297,11 +306,11 @@ class _Window:
         if self.ks.size:
             r, Js, c = cv_terms(T, self.t, self.ks, self.gp.motion.accel_psd)
             cost, other = cost + c, other + c
+            lo = int(self.ks[0]) - 1                # the triples' first poses: consecutive (ks is a range)
             for a in range(3):
-                ia = self.ks - 1 + a
-                gx[ia] += np.einsum("mri,mr->mi", Js[a], r)
+                gx[lo + a:lo + a + self.ks.size] += np.einsum("mri,mr->mi", Js[a], r)
                 for b in range(3):
-                    H4[ia, :, self.ks - 1 + b, :] += np.swapaxes(Js[a], 1, 2) @ Js[b]
+                    _pose_blocks(H4, lo + a, b - a, self.ks.size)[...] += np.swapaxes(Js[a], 1, 2) @ Js[b]
         if self.drift.ib.size:
             c = self._add_drift_prior(H, g, K)
             cost, other = cost + c, other + c
@@ -342,8 +351,7 @@ class _Window:
             hpp = _sum_rows(ssj, np.swapaxes(wJp, 1, 2) @ Jp, n_d)
             gpd = _sum_rows(ssj, np.einsum("sai,sa->si", wJp, e), n_d)
             hxp = _sum_rows(ssij, np.swapaxes(wJx, 1, 2) @ Jp, n_p * n_d)
-        ar = np.arange(n_p)
-        H4[ar, :, ar, :] += hxx
+        _pose_blocks(H4, 0, 0, n_p)[...] += hxx
         gx += gxs
         B = hxp.reshape(n_p, n_d, 6, 3).transpose(0, 2, 1, 3).reshape(nx, 3 * n_d)
         H[:nx, nx:nk0] = B
@@ -419,8 +427,10 @@ class _Window:
         retractions of the prior's unknowns (``Jr^-1`` of ``Log(T0^-1 T)`` per pose, the identity otherwise)."""
         dxp, dx = self._prior_dx(T, P, K)
         J = np.eye(dx.size)
-        for k in range(dxp.shape[0]):
-            J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = se3_right_jacobian_inv(dxp[k])
+        if dxp.shape[0]:
+            Jp = se3_right_jacobian_inv(dxp)
+            for k in range(dxp.shape[0]):
+                J[6 * k:6 * k + 6, 6 * k:6 * k + 6] = Jp[k]
         return dx, J
 
     def factor(self, H: np.ndarray) -> WindowFactor | None:
