@@ -10,13 +10,16 @@ knots meet every pose that sees them: a dense border of a few tens of unknowns, 
 
     H = [[A, B], [B^T, D]],   A: every pose but the last two (banded),   [B; D]: the last two poses, diodes, knots,
 
-factors ``A`` banded (LAPACK ``pbtrf`` through :func:`scipy.linalg.cholesky_banded`), forms ``X = A^-1 B`` and the
-Schur complement ``S = D - B^T X`` (the border's information with the earlier poses marginalised), and factors
-``S`` densely. Every operation of the window then costs ``O(n u^2 + n m u + n m^2)`` for ``n`` unknowns, border ``m``
-and bandwidth ``u``: linear in the window's length, where a dense Cholesky of ``H`` is cubic (eight times the work
-per window at twice the frame rate). The algebra is exact: the same Gauss-Newton step, the same Schur complement
-onto the kept unknowns (everything the next prior keeps lies in the border), the same rows of ``H^-1``, up to
-rounding. Where ``A`` or ``S`` is not numerically positive definite the caller falls back to the dense path
+factors ``A = L L^T`` banded (LAPACK ``pbtrf`` through :func:`scipy.linalg.cholesky_banded`), forms
+``Z = L^-1 B`` (one banded triangular solve, LAPACK ``tbtrs``) and the Schur complement ``S = D - Z^T Z`` (the
+border's information with the earlier poses marginalised), and factors ``S`` densely. ``A^-1 B = L^-T Z`` is never
+formed: each use applies ``L^-1`` or ``L^-T`` to what it needs (a vector for a step, the kept rows once per window
+for the error propagation), half the banded work of solving for ``A^-1 B`` in every Gauss-Newton build. Every
+operation of the window then costs ``O(n u^2 + n m u + n m^2)`` for ``n`` unknowns, border ``m`` and bandwidth ``u``:
+linear in the window's length, where a dense Cholesky of ``H`` is cubic (eight times the work per window at twice
+the frame rate). The algebra is exact: the same Gauss-Newton step, the same Schur complement onto the kept unknowns
+(everything the next prior keeps lies in the border), the same rows of ``H^-1``, up to rounding. Where ``A`` or
+``S`` is not numerically positive definite the caller falls back to the dense path
 (:func:`._live_window._spd_solve`, with its least-squares fallback).
 """
 
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dtbtrs
 
 __all__ = ["POSE_BAND", "WindowFactor"]
 
@@ -39,11 +43,11 @@ class WindowFactor:
     ----------
     H : the matrix factored (kept to tell which matrix a cached factor belongs to).
     nb : unknowns in the banded block (``6 * (n_poses - 2)``, at least 0).
-    X : (nb, m) ``A^-1 B``; S : (m, m) the border's Schur complement ``D - B^T X``.
+    Z : (nb, m) ``L^-1 B`` (``A = L L^T``); S : (m, m) the border's Schur complement ``D - Z^T Z``.
     """
 
-    def __init__(self, H: np.ndarray, nb: int, cb: np.ndarray | None, X: np.ndarray, S: np.ndarray, cs):
-        self.H, self.nb, self._cb, self.X, self.S, self._cs = H, nb, cb, X, S, cs
+    def __init__(self, H: np.ndarray, nb: int, cb: np.ndarray | None, Z: np.ndarray, S: np.ndarray, cs):
+        self.H, self.nb, self._cb, self.Z, self.S, self._cs = H, nb, cb, Z, S, cs
 
     @staticmethod
     def of(H: np.ndarray, n_poses: int, band: int = POSE_BAND) -> "WindowFactor | None":
@@ -59,28 +63,26 @@ class WindowFactor:
                 for k in range(u + 1):
                     ab[k, :nb - k] = np.diagonal(A, -k)
                 cb = sla.cholesky_banded(ab, lower=True, check_finite=False)
-                B = H[:nb, nb:]
-                X = sla.cho_solve_banded((cb, True), B, check_finite=False)
-                S = H[nb:, nb:] - B.T @ X
+                Z = _tb_solve(cb, H[:nb, nb:], "N")
+                S = H[nb:, nb:] - Z.T @ Z
             else:
-                X = np.zeros((0, H.shape[0]))
+                Z = np.zeros((0, H.shape[0]))
                 S = H
             S = 0.5 * (S + S.T)
             cs = sla.cho_factor(S, check_finite=False)
         except (np.linalg.LinAlgError, ValueError):
             return None
-        return WindowFactor(H, nb, cb, X, S, cs)
-
-    def _a_solve(self, b: np.ndarray) -> np.ndarray:
-        return sla.cho_solve_banded((self._cb, True), b, check_finite=False) if self.nb else b[:0]
+        return WindowFactor(H, nb, cb, Z, S, cs)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """``H^-1 b`` (``b`` (n,) or (n, k)): the border by its Schur complement, then the banded block."""
+        """``H^-1 b`` (``b`` (n,) or (n, k)): ``y = L^-1 b_1``, the border ``S^-1 (b_2 - Z^T y)``, then the banded
+        block ``L^-T (y - Z x_2)``."""
         nb = self.nb
-        b1, b2 = b[:nb], b[nb:]
-        x2 = sla.cho_solve(self._cs, b2 - self.X.T @ b1, check_finite=False)
-        x1 = self._a_solve(b1) - self.X @ x2 if nb else b1
-        return np.concatenate([x1, x2])
+        if not nb:
+            return sla.cho_solve(self._cs, b, check_finite=False)
+        y = _tb_solve(self._cb, b[:nb], "N")
+        x2 = sla.cho_solve(self._cs, b[nb:] - self.Z.T @ y, check_finite=False)
+        return np.concatenate([_tb_solve(self._cb, y - self.Z @ x2, "T"), x2])
 
     def border_inverse(self, dofs: np.ndarray) -> np.ndarray:
         """``(H^-1)[dofs, dofs]`` for border unknowns ``dofs`` (the border's block of ``H^-1`` is ``S^-1``)."""
@@ -90,19 +92,31 @@ class WindowFactor:
         return sla.cho_solve(self._cs, E, check_finite=False)[r]
 
     def inverse_rows(self, dofs: np.ndarray) -> np.ndarray:
-        """``(H^-1)[dofs, :]`` (k, n) for border unknowns ``dofs``: ``[-S^-1 X^T, S^-1]`` on those rows."""
+        """``(H^-1)[dofs, :]`` (k, n) for border unknowns ``dofs``: ``[-(L^-T Z S_r)^T, S_r^T]`` with ``S_r`` the
+        columns ``dofs`` of ``S^-1``."""
         r = np.asarray(dofs, np.int64) - self.nb
         E = np.zeros((self.S.shape[0], r.size))
         E[r, np.arange(r.size)] = 1.0
-        Si = sla.cho_solve(self._cs, E, check_finite=False).T   # (k, m) rows r of S^-1 (symmetric)
-        return np.concatenate([-(Si @ self.X.T), Si], axis=1)
+        Sr = sla.cho_solve(self._cs, E, check_finite=False)      # (m, k) columns r of S^-1 (symmetric)
+        if not self.nb:
+            return Sr.T
+        return np.concatenate([-_tb_solve(self._cb, self.Z @ Sr, "T").T, Sr.T], axis=1)
 
     def marginal_information(self, g: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The information on the border unknowns ``keep`` with every other unknown marginalised (the Schur
-        complement of :func:`._live_window._marginalise`): first the banded block (``S``, ``g_2 - X^T g_1``),
-        then the border's own unknowns outside ``keep``."""
+        complement of :func:`._live_window._marginalise`): first the banded block (``S``,
+        ``g_2 - Z^T L^-1 g_1``), then the border's own unknowns outside ``keep``."""
         from ._live_window import _marginalise
 
         nb = self.nb
-        gs = g[nb:] - self.X.T @ g[:nb] if nb else g
+        gs = g[nb:] - self.Z.T @ _tb_solve(self._cb, g[:nb], "N") if nb else g
         return _marginalise(self.S, gs, np.asarray(keep, np.int64) - nb)
+
+
+def _tb_solve(cb: np.ndarray | None, b: np.ndarray, trans: str) -> np.ndarray:
+    """``L^-1 b`` (``trans="N"``) or ``L^-T b`` (``"T"``) for the banded lower Cholesky factor ``cb`` (LAPACK
+    ``tbtrs``; ``b`` (nb,) or (nb, k))."""
+    x, info = dtbtrs(cb, b.reshape(b.shape[0], -1), uplo="L", trans=trans)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"banded triangular solve failed (LAPACK info {info})")
+    return x.reshape(b.shape)
