@@ -79,7 +79,7 @@ class _Terms:
 
     A: np.ndarray           # (n_k, n_c) the carried prior's error -> the kept error
     model: np.ndarray       # (n_k, n_k) the motion and drift priors' model covariance
-    Y: np.ndarray           # (S, n_k, 3) a sighting's world error (m) -> the kept error
+    Y: np.ndarray           # (S, 3, n_k) a sighting's world error (m) -> the kept error (transposed)
     yw: np.ndarray          # (S, n_k) its grasp's wobble (rad) -> the kept error
     frame: np.ndarray       # (S,) the window's new frame of each sighting
     track: np.ndarray       # (S,) its diode track (hand * 8 + rigid diode)
@@ -146,7 +146,7 @@ def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.
     M[np.isin(keep, f)] = 0.0
     MJ, w, blk = _sighting_maps(win, M)
     R = win.lin[0][win.si, :3, :3]
-    Y = (w / sigma)[:, None, None] * (MJ @ R.transpose(0, 2, 1))
+    Y = (w / sigma)[:, None, None] * (R @ MJ.transpose(0, 2, 1))           # (S, 3, n_k): Y_s^T
     j = wobble_dir(blk)
     yw = (w / sigma)[:, None] * (MJ @ j[:, :, None])[:, :, 0] if j is not None else np.zeros(MJ.shape[:2])
     Mk = M[:, keep]
@@ -233,8 +233,8 @@ class ErrorPropagation:
                           self._wobble_dir(live, win, wi.wkeys, gids), self.gp.noise.sigma)
         t_prev = self.t_prev if np.isfinite(self.t_prev) else float(tm.t[0])
         A = tm.A
-        Ym = tm.Y.transpose(1, 0, 2).reshape(A.shape[0], -1)
-        YY = Ym @ Ym.T
+        Ym = tm.Y.reshape(-1, A.shape[0])                  # (3 S, n_k), a view
+        YY = Ym.T @ Ym
         self.C_mot = _sym(A @ self.C_mot @ A.T + tm.model)
         self.C_white = _sym(A @ self.C_white @ A.T + YY)
         if self.taus.size:
@@ -254,7 +254,7 @@ class ErrorPropagation:
         A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.taus[:, None]
         utr, ti = np.unique(tm.track, return_inverse=True)
         Y4 = np.zeros((tm.t.size, utr.size, 3, nk))
-        Y4[tm.frame, ti] = tm.Y.transpose(0, 2, 1)
+        Y4[tm.frame, ti] = tm.Y
         Yt = Y4.reshape(tm.t.size, -1, nk)                            # (B, 3 * tracks seen, n_k)
         cols = (3 * utr[:, None] + np.arange(3)).ravel()
         a = np.exp(-(tm.t - t_prev) / taus)                            # b(t_k) = a_k b(t_prev) + innovation

@@ -307,10 +307,12 @@ class _Window:
             r, Js, c = cv_terms(T, self.t, self.ks, self.gp.motion.accel_psd)
             cost, other = cost + c, other + c
             lo = int(self.ks[0]) - 1                # the triples' first poses: consecutive (ks is a range)
+            J3 = np.stack(Js)                       # (3, m, 6, 6)
+            JJ = np.swapaxes(J3, 2, 3)[:, None] @ J3[None]   # (3, 3, m, 6, 6): J_a^T J_b
             for a in range(3):
                 gx[lo + a:lo + a + self.ks.size] += np.einsum("mri,mr->mi", Js[a], r)
                 for b in range(3):
-                    _pose_blocks(H4, lo + a, b - a, self.ks.size)[...] += np.swapaxes(Js[a], 1, 2) @ Js[b]
+                    _pose_blocks(H4, lo + a, b - a, self.ks.size)[...] += JJ[a, b]
         if self.drift.ib.size:
             c = self._add_drift_prior(H, g, K)
             cost, other = cost + c, other + c
@@ -356,10 +358,9 @@ class _Window:
         B = hxp.reshape(n_p, n_d, 6, 3).transpose(0, 2, 1, 3).reshape(nx, 3 * n_d)
         H[:nx, nx:nk0] = B
         H[nx:nk0, :nx] = B.T
-        dd = nx + 3 * np.arange(n_d)
-        for a in range(3):
-            for b in range(3):
-                H[dd + a, dd + b] = hpp[:, a, b]
+        if n_d:
+            s0, s1 = H.strides                 # the diodes' 3 x 3 diagonal blocks, one strided view
+            np.lib.stride_tricks.as_strided(H[nx:, nx:], shape=(n_d, 3, 3), strides=(3 * (s0 + s1), s0, s1))[...] = hpp
         g[nx:nk0] = gpd.ravel()
         if self.n_k and blk.jt is not None:
             self._add_knot_terms(H, g, blk.e, w, wJx, wJp, blk.jt)
