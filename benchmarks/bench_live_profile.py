@@ -12,8 +12,8 @@ correlated errors' propagation and its pieces, the window input, the front end. 
 printed before and after (CPU times rise with it too).
 
 ``--coarse``: no profiler; each part's function is wrapped with a thread-CPU timer instead (the same parts, without
-cProfile's per-call overhead), and the window solves' own mean (``LiveStats.update_cpu_seconds_mean``) is printed:
-the figures a run without instrumentation sees.
+cProfile's per-call overhead), and the window solves' own mean (``LiveStats.update_cpu_seconds_mean``) is printed.
+``--plain``: no instrumentation at all, that mean and the busy CPU alone (what a run without any sees).
 """
 
 from __future__ import annotations
@@ -69,8 +69,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=960.0)
     ap.add_argument("--seconds", type=float, default=15.0, help="seconds of the recording fed (default 15)")
     ap.add_argument("--coarse", action="store_true", help="thread-CPU timers on the parts instead of cProfile")
+    ap.add_argument("--plain", action="store_true", help="no instrumentation: the window solves' own CPU figures")
     a = ap.parse_args(argv)
-    if a.coarse:
+    if a.coarse or a.plain:
         return _coarse(a)
     from drivers.sim import simulate
     from dualgrasp_fg.estimate.live import LiveReconstructor
@@ -108,7 +109,7 @@ def _coarse(a) -> int:
     depth: dict[str, int] = {}
     undo = []
     for label, file, name, _, _ in PARTS:
-        if "dense" in label:
+        if "dense" in label or a.plain:
             continue
         mod = importlib.import_module("dualgrasp_fg.estimate." + file[:-3])
         found = [(c, nm) for nm in name.split("|") for c in vars(mod).values()
@@ -143,7 +144,8 @@ def _coarse(a) -> int:
     st = live.stats
     w = max(st.updates, 1)
     print(f"{a.object} seed {a.seed}, {a.rate:g} Hz, first {n / rec.rate:g} s: {st.updates} windows, at most "
-          f"{st.window_dofs_max} unknowns; load average {load[0]:.2f} -> {os.getloadavg()[0]:.2f}; no profiler: "
+          f"{st.window_dofs_max} unknowns; load average {load[0]:.2f} -> {os.getloadavg()[0]:.2f}; "
+          f"{'no instrumentation' if a.plain else 'no profiler'}: "
           f"window solves {1e3 * st.update_cpu_seconds_mean:.1f} ms CPU mean per window, busy CPU "
           f"{st.busy_cpu_seconds:.2f} s")
     for label, *_ in PARTS:
