@@ -241,3 +241,22 @@ def test_fitted_normals_carry_their_nails_errors():
     assert z_told.size > 80
     assert 1.0 < z_told.mean() < 8.0, z_told.mean()
     assert z_not.mean() > 4 * z_told.mean(), (z_not.mean(), z_told.mean())
+
+
+def test_the_rigid_segments_are_the_general_ones(solved, monkeypatch):
+    """The rigid grasps' segments (world axes, one dense layout per piece, the pieces in the worker threads) give
+    the sums of the general per-sighting ones (drift knots' path), to rounding."""
+    _, _, prob, res, fact, groups = solved
+    em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
+    fast = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    calls = []
+
+    def general(prob, st, w_all, model, phi_b, phi_w, lo, hi, idx, sel, gx):
+        calls.append(hi - lo)
+        return sw._segment(prob, st, None, model, phi_b, phi_w, lo, hi, idx, sel, gx[prob.fg_i[prob.s_fg[sel]] - lo])
+
+    monkeypatch.setattr(sw, "_segment_rigid", general)
+    old = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    assert len(calls) == len(prob.pieces) + fact.plan.sep_frames.size
+    for a, b in zip(fast, old):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())

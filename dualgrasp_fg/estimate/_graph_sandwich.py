@@ -164,8 +164,13 @@ class _Segment:
     hi: int
     idx: np.ndarray         # [c] reduced dofs (-1: padding)
     M: np.ndarray           # [c, c] the segment's own terms: white less the model's, slow and wobble inside it
-    slow: list              # (track, a [c, 3], b [c, 3]): phi-weighted sums towards its last / from its first frame
-    wobble: list            # (grasp, a [c], b [c])
+    slow: tuple             # (tracks [t], a [t, 3, c], b [t, 3, c]): phi-weighted sums towards its last / from its
+                            # first frame, per track
+    wobble: tuple           # (grasps [h], a [h, c], b [h, c]), the same per holding grasp
+
+
+def _no_terms(c: int, dims: tuple[int, ...]) -> tuple:
+    return (np.zeros(0, np.int64), np.zeros((0,) + dims + (c,)), np.zeros((0,) + dims + (c,)))
 
 
 def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, lo: int, hi: int,
@@ -175,7 +180,7 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     nS = 6 * int(prob.sep.sum())
     c = idx.size
     if sel.size == 0:
-        return _Segment(lo=lo, hi=hi, idx=idx, M=np.zeros((c, c)), slow=[], wobble=[])
+        return _Segment(lo=lo, hi=hi, idx=idx, M=np.zeros((c, c)), slow=_no_terms(c, (3,)), wobble=_no_terms(c, ()))
     Gy = np.zeros((prob.M, c))
     glob = np.flatnonzero(idx >= nS)
     Gy[idx[glob] - nS, glob] = 1.0
@@ -186,8 +191,7 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     cw = (model.white**2 - (model.slow**2 if phi_b > 0 else 0.0)) * w**2 - w
     U = u.reshape(-1, c)
     M = (np.repeat(cw, 3)[:, None] * U).T @ U
-    slow: list = []
-    wob: list = []
+    slow, wob = _no_terms(c, (3,)), _no_terms(c, ())
     n = hi - lo
     if phi_b > 0:
         X = w[:, None, None] * (np.swapaxes(u, 1, 2) @ np.swapaxes(st.T[fr, :3, :3], 1, 2))  # world error
@@ -200,7 +204,7 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
         A = Xt.reshape(c, -1) @ F.reshape(c, -1).T                # sum_i X_i F_i^T (its diagonal is in cw)
         M += model.slow**2 * (A + A.T)
         a_, b_ = Xt @ back[::-1], Xt @ back                       # [c, tracks, 3]
-        slow = [(int(t), a_[:, i], b_[:, i]) for i, t in enumerate(tracks)]
+        slow = (tracks, np.moveaxis(a_, 0, -1), np.moveaxis(b_, 0, -1))
     if phi_w > 0:
         gs = prob.fg_g[prob.s_fg[sel]]
         j = np.cross(prob.axis[gs], blk.lever - prob.centroid[gs])
@@ -215,41 +219,133 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
         A = Vm @ F.reshape(c, -1).T
         M += model.wobble**2 * (A + A.T - Vm @ Vm.T)
         a_, b_ = Vg @ back[::-1], Vg @ back                       # [c, grasps]
-        wob = [(int(h), a_[:, i], b_[:, i]) for i, h in enumerate(hs)]
+        wob = (hs, a_.T, b_.T)
     return _Segment(lo=lo, hi=hi, idx=idx, M=0.5 * (M + M.T), slow=slow, wobble=wob)
+
+
+def _ar1(Z: np.ndarray, phi: float) -> np.ndarray:
+    """``F_i = phi F_{i-1} + Z_i`` along axis 0 of ``Z`` (the forward filter of :func:`_toeplitz_half`), one frame
+    at a time over the rest of the axes at once (the same sums as ``lfilter``, in the same order)."""
+    F = np.empty_like(Z)
+    if Z.shape[0]:
+        F[0] = Z[0]
+    for i in range(1, Z.shape[0]):
+        np.multiply(F[i - 1], phi, out=F[i])
+        F[i] += Z[i]
+    return F
+
+
+def _segment_rigid(prob, st, w_all: np.ndarray, model: ErrorModel, phi_b: float, phi_w: float, lo: int, hi: int,
+                   idx: np.ndarray, sel: np.ndarray, gx: np.ndarray) -> _Segment:
+    """:func:`_segment` for rigid grasps (no drift knots), from the poses' response ``gx`` ``[n, 6, c]`` per frame
+    (not per sighting) and every sighting's weight ``w_all`` ``[S]``: the same sums, formed in the world's axes on
+    a dense ``[frame, track]`` layout (a track unseen in a frame has weight 0) with one product for the white
+    part and the slow part's Toeplitz sum together.
+
+    A sighting's whitened response in the world's axes is ``Y = R u = R g_t + (R g_r) x (R p) + R E`` (``E`` the
+    unit columns of its diode), so ``M = Y^T K + K^T Y`` with ``K = cw Y / 2 + slow^2 w F``, ``F`` the track's
+    forward filter of ``X = w Y`` (``u^T u = Y^T Y``: the white part does not depend on the axes)."""
+    nS = 6 * int(prob.sep.sum())
+    c, n = idx.size, hi - lo
+    if sel.size == 0:
+        return _Segment(lo=lo, hi=hi, idx=idx, M=np.zeros((c, c)), slow=_no_terms(c, (3,)), wobble=_no_terms(c, ()))
+    s_fg = prob.s_fg[sel]
+    fl = prob.fg_i[s_fg] - lo
+    gs = prob.fg_g[s_fg]
+    tracks, pos = np.unique(prob.grasp_hand[gs] * core.N_SLOTS + prob.s_slot[sel], return_inverse=True)
+    nt = tracks.size
+    R = st.T[lo:hi, :3, :3]
+    gr, gt = R @ gx[:, :3], R @ gx[:, 3:]                                   # [n, 3, c] each
+    p = st.P[prob.s_var[sel]]
+    qw = np.zeros((n, nt, 3))
+    qw[fl, pos] = np.einsum("sij,sj->si", R[fl], p)                        # the lever arms, world axes
+    W = np.zeros((n, nt))
+    W[fl, pos] = w_all[sel]
+    Y = np.empty((n, nt, 3, c))
+    for a_, b_, k_ in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):                    # R g_t + (R g_r) x (R p)
+        Y[:, :, a_] = gt[:, None, a_] + gr[:, None, b_] * qw[:, :, k_, None] - gr[:, None, k_] * qw[:, :, b_, None]
+    col = np.full(int(idx.max(initial=-1)) + 2, -1)
+    col[idx[idx >= 0]] = np.flatnonzero(idx >= 0)
+    for k in range(3):                                                      # the diode's own columns, R E
+        dof = nS + 3 * prob.s_var[sel] + k
+        ck = np.where(dof < col.size - 1, col[np.minimum(dof, col.size - 1)], -1)
+        ok = ck >= 0
+        Y[fl[ok], pos[ok], :, ck[ok]] += R[fl[ok], :, k]
+    cw = (model.white**2 - (model.slow**2 if phi_b > 0 else 0.0)) * W**2 - W
+    K = (0.5 * cw)[:, :, None, None] * Y
+    slow, wob = _no_terms(c, (3,)), _no_terms(c, ())
+    if phi_b > 0:
+        X = W[:, :, None, None] * Y
+        K += model.slow**2 * (W[:, :, None, None] * _ar1(X, phi_b))
+        back = phi_b ** np.arange(n)
+        slow = (tracks, np.tensordot(back[::-1], X, axes=(0, 0)), np.tensordot(back, X, axes=(0, 0)))
+    Yf = Y.reshape(-1, c)
+    M = Yf.T @ K.reshape(-1, c)
+    M = M + M.T
+    if phi_w > 0:
+        M_w, wob = _wobble_rigid(prob, st, R, Y, W, fl, pos, gs, sel, phi_w, n, c)
+        M += model.wobble**2 * M_w
+    return _Segment(lo=lo, hi=hi, idx=idx, M=0.5 * (M + M.T), slow=slow, wobble=wob)
+
+
+def _wobble_rigid(prob, st, R, Y, W, fl, pos, gs, sel, phi_w: float, n: int, c: int):
+    """The wobble's part of :func:`_segment_rigid`: ``(Toeplitz sum [c, c], (grasps, a, b))`` of
+    ``v = w Y . (R j)``, ``j = u_g x (p - c_g)``, summed per holding grasp (the object markers' sets do not
+    wobble)."""
+    hand = gs < prob.n_hand_grasps
+    j = np.cross(prob.axis[gs], st.P[prob.s_var[sel]] - prob.centroid[gs])
+    jw = np.zeros(W.shape + (3,))
+    jw[fl[hand], pos[hand]] = np.einsum("sij,sj->si", R[fl[hand]], j[hand])
+    v = np.einsum("ftkc,ftk->ftc", Y, W[:, :, None] * jw)                   # [n, t, c]
+    hs, hpos = np.unique(gs[hand], return_inverse=True)
+    Vg = np.zeros((hs.size, n, c))
+    np.add.at(Vg, (hpos, fl[hand]), v[fl[hand], pos[hand]])
+    F = np.moveaxis(_ar1(np.moveaxis(Vg, 1, 0), phi_w), 0, 1)
+    Vm = Vg.reshape(-1, c)
+    A = Vm.T @ F.reshape(-1, c)
+    back = phi_w ** np.arange(n)
+    return A + A.T - Vm.T @ Vm, (hs, Vg.transpose(0, 2, 1) @ back[::-1], Vg.transpose(0, 2, 1) @ back)
 
 
 def _segments(prob, st, lin, fact, rejected, model: ErrorModel, phi_b: float, phi_w: float) -> list[_Segment]:
     """Every piece (its interior's response to its reduced dofs, ``-A^-1 C``, from the piece factors) and every
-    separator frame as a :class:`_Segment`, in time order."""
+    separator frame as a :class:`_Segment`, in time order; rigid grasps by :func:`_segment_rigid` (each batch of
+    pieces in one of the solve's worker threads), drift knots by :func:`_segment`."""
     plan = fact.plan
     fr_all = prob.fg_i[prob.s_fg]
     order = np.argsort(fr_all, kind="stable")
     fs = fr_all[order]
+    rigid = not (prob.drift and prob.n_knot)
+    w_all = core._irls(prob, core.sighting_errors(prob, st), rejected)[0] if rigid else np.zeros(0)
 
     def sightings(lo: int, hi: int) -> np.ndarray:
         return order[np.searchsorted(fs, lo):np.searchsorted(fs, hi)]
 
-    out = []
-    for bt, fac in zip(plan.batches, fact.factors):
+    def one(lo: int, hi: int, idx: np.ndarray, gx: np.ndarray) -> _Segment:
+        sel = sightings(lo, hi)
+        if rigid:
+            return _segment_rigid(prob, st, w_all, model, phi_b, phi_w, lo, hi, idx, sel, gx)
+        return _segment(prob, st, rejected, model, phi_b, phi_w, lo, hi, idx, sel, gx[fr_all[sel] - lo])
+
+    def batch(k: int) -> list[_Segment]:
+        bt, fac = plan.batches[k], fact.factors[k]
         C, idx = _full_coupling(lin, bt)
         Xc = _backward(fac, _forward(fac, C))              # [P, m, 6, c]
         del C
-        for q in range(bt.fr.shape[0]):
-            lo, n = int(bt.a[q]), int(bt.n[q])
-            sel = sightings(lo, lo + n)
-            out.append(_segment(prob, st, rejected, model, phi_b, phi_w, lo, lo + n, idx[q], sel,
-                                -Xc[q][fr_all[sel] - lo]))
-        del Xc
+        return [one(int(bt.a[q]), int(bt.a[q] + bt.n[q]), idx[q], -Xc[q][:int(bt.n[q])])
+                for q in range(bt.fr.shape[0])]
+
+    ks = range(len(plan.batches))
+    parts = list(core._pool().map(batch, ks)) if core._THREADS > 1 and len(ks) > 1 else [batch(k) for k in ks]
+    out = [sg for part in parts for sg in part]
     six = np.arange(6)
     for f in plan.sep_frames:
-        sel = sightings(int(f), int(f) + 1)
         pairs = slice(np.searchsorted(prob.fg_i, f), np.searchsorted(prob.fg_i, f, side="right"))
         cols = np.unique(lin.Bcols[pairs])
         idx = np.concatenate([fact.red_index[f] + six, plan.nS + cols[cols >= 0]])
-        g = np.zeros((sel.size, 6, idx.size))
-        g[:, six, six] = 1.0
-        out.append(_segment(prob, st, rejected, model, phi_b, phi_w, int(f), int(f) + 1, idx, sel, g))
+        g = np.zeros((1, 6, idx.size))
+        g[0, six, six] = 1.0
+        out.append(one(int(f), int(f) + 1, idx, g))
     out.sort(key=lambda sg: sg.lo)
     return out
 
@@ -311,38 +407,54 @@ def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, m
     ``q``'s unit columns at its reduced dofs ``dofs[q]``, -1 padding; time-ordered ``segs``): the model's
     marginal ``d[dofs]``, each segment's ``d^T M d``, and between segments the slow part per track and the wobble
     per grasp (``sum_{i<j} phi^(j-i) X_i X_j^T = sum phi^gap a b^T``, a running sum of the earlier segments'
-    ``a``), the wobble's start at 0 last."""
+    ``a``, all tracks of a segment at once), the wobble's start at 0 last."""
     n_red, G, w = d.shape
     d_pad = np.concatenate([d, np.zeros((1, G, w))])
     q = np.arange(G)
     cov = d_pad[dofs, q[:, None], :]                              # [G, w, w]: each group's rows at its own dofs
-    run_b: dict = {}    # track -> (frame, running sum [G, w, 3])
-    run_w: dict = {}    # grasp -> (frame, running sum [G, w])
-    start: dict = {}    # grasp -> sum phi^(t - t0) v_t [G, w]
+    n_tracks = core.N_SLOTS * (int(np.max(prob.grasp_hand, initial=1)) + 1)
+    run_b = np.zeros((n_tracks, 3, G * w))                        # per track: the running sum, at frame last_b
+    last_b = np.full(n_tracks, -1, dtype=np.int64)
+    run_w = np.zeros((prob.n_grasps, G * w))
+    last_w = np.full(prob.n_grasps, -1, dtype=np.int64)
+    start = np.zeros((prob.n_grasps, G * w))                      # sum phi^(t - t0) v_t per grasp
     for sg in segs:
-        D = d_pad[sg.idx]                                         # [c, G, w]
-        Dg = np.moveaxis(D, 0, 2)                                 # [G, w, c]
+        D = d_pad[sg.idx].reshape(sg.idx.size, G * w)             # [c, G w]
+        Dg = np.moveaxis(D.reshape(-1, G, w), 0, 2)               # [G, w, c]
         cov += Dg @ np.swapaxes(Dg @ sg.M, 1, 2)                  # D^T M D per group (M symmetric)
-        for t, a_, b_ in sg.slow:
-            bk = np.tensordot(D, b_, axes=(0, 0))                 # [G, w, 3]
-            f, R = run_b.get(t, (sg.lo, None))
-            if R is not None:
-                A = (phi_b ** (sg.lo - f) * R) @ np.swapaxes(bk, 1, 2)
-                cov += model.slow**2 * (A + np.swapaxes(A, 1, 2))
-                R = phi_b ** (sg.hi - 1 - f) * R
-            run_b[t] = (sg.hi - 1, np.tensordot(D, a_, axes=(0, 0)) + (0.0 if R is None else R))
-        for h, a_, b_ in sg.wobble:
-            bk = np.tensordot(D, b_, axes=(0, 0))                 # [G, w]
-            start[h] = start.get(h, 0.0) + phi_w ** (sg.lo - int(prob.grasp_range[h, 0])) * bk
-            f, R = run_w.get(h, (sg.lo, None))
-            if R is not None:
-                A = (phi_w ** (sg.lo - f) * R)[:, :, None] * bk[:, None, :]
-                cov += model.wobble**2 * (A + np.swapaxes(A, 1, 2))
-                R = phi_w ** (sg.hi - 1 - f) * R
-            run_w[h] = (sg.hi - 1, np.tensordot(D, a_, axes=(0, 0)) + (0.0 if R is None else R))
-    for s0 in start.values():                                     # the OU starts at 0 at the grasp's start
-        cov -= model.wobble**2 * s0[:, :, None] * s0[:, None, :]
+        tr, a_, b_ = sg.slow
+        if tr.size:
+            cov += model.slow**2 * _cross_terms(run_b, last_b, tr, a_ @ D, b_ @ D, phi_b, sg.lo, sg.hi, G, w)
+        gr, a_, b_ = sg.wobble
+        if gr.size:
+            bk = b_ @ D                                           # [h, G w]
+            start[gr] += (phi_w ** (sg.lo - prob.grasp_range[gr, 0]))[:, None] * bk
+            cov += model.wobble**2 * _cross_terms(run_w, last_w, gr, a_ @ D, bk, phi_w, sg.lo, sg.hi, G, w)
+    s0 = start.reshape(-1, G, w)                                  # the OU starts at 0 at the grasp's start
+    cov -= model.wobble**2 * np.einsum("hgi,hgj->gij", s0, s0)
     return 0.5 * (cov + np.swapaxes(cov, 1, 2))
+
+
+def _cross_terms(run: np.ndarray, last: np.ndarray, keys: np.ndarray, ak: np.ndarray, bk: np.ndarray, phi: float,
+                 lo: int, hi: int, G: int, w: int) -> np.ndarray:
+    """``[G, w, w]``: ``A + A^T``, ``A = sum_k phi^(lo - last_k) run_k bk_k^T`` over the segment's tracks (or
+    grasps) ``keys`` seen before; then their running sums moved to the segment's last frame ``hi - 1`` with its
+    own ``ak`` added (``run``, ``last`` updated in place). ``ak``, ``bk`` ``[k, ..., G w]``."""
+    seen = last[keys] >= 0
+    out = np.zeros((G, w, w))
+    kept = np.zeros_like(ak)
+    if seen.any():
+        ks = keys[seen]
+        gap = (lo - last[ks]).astype(float)
+        Rr = run[ks] * (phi ** gap).reshape((-1,) + (1,) * (run.ndim - 1))
+        x = np.ascontiguousarray(Rr.reshape(-1, G, w).transpose(1, 2, 0))     # [G, w, rows (track, axis)]
+        y = np.ascontiguousarray(bk[seen].reshape(-1, G, w).transpose(1, 0, 2))
+        A = x @ y                                                 # (batched BLAS: an einsum is 8x slower)
+        out = A + np.swapaxes(A, 1, 2)
+        kept[seen] = run[ks] * (phi ** (hi - 1.0 - last[ks])).reshape((-1,) + (1,) * (run.ndim - 1))
+    run[keys] = ak + kept
+    last[keys] = hi - 1
+    return out
 
 
 def sandwich_final_covariance(prob, st, lin, fact, rejected, model: ErrorModel) -> np.ndarray:
