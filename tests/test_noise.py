@@ -349,3 +349,53 @@ def test_centred_lag_sums_closed_form_matches_the_matrix_sum():
             M = C - C.mean(axis=0, keepdims=True) - C.mean(axis=1, keepdims=True) + C.mean()
             want = [np.trace(M, offset=L) if L < n else 0.0 for L in range(n_lags + 1)]
             assert np.allclose(got, want, atol=1e-12)
+
+
+def test_fit_set_refits_only_the_frames_that_lost_a_marker():
+    """The second rigid fit (without the outliers) refits only the frames that lost a marker: the same numbers
+    as refitting every frame, as :func:`fit_set` did before."""
+    from dualgrasp_fg.geometry import FIT_OK, rigid_fit_batch, transform_points
+    from dualgrasp_fg.noise import sets
+
+    t, x = rigid_track(3000, 0.01, 0.0003, 0.0005, 0.2, seed=5, k=4)
+    rng = np.random.default_rng(2)
+    hit = rng.choice(3000, 40, replace=False)
+    x[hit, rng.integers(0, 4, 40)] += 0.01                      # outliers of 10 mm: frames that lose a marker
+    x[rng.choice(3000, 60, replace=False), 1] = np.nan
+    res = sets.fit_set(x)
+    assert res.outlier.any(axis=1).sum() >= 30
+    # every frame refitted, as before
+    seen = np.all(np.isfinite(x), axis=-1)
+    w = np.where(res.outlier, 0.0, seen.astype(float))
+    T, status = rigid_fit_batch(res.shape, x, w)
+    q = transform_points(T, res.shape)
+    proj, kept = sets._projection(q, w * (status == FIT_OK)[:, None])
+    np.testing.assert_array_equal(res.world_T_set, T)
+    np.testing.assert_array_equal(res.used, status == FIT_OK)
+    np.testing.assert_allclose(res.proj, proj, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(res.kept, kept, rtol=0, atol=1e-14)
+    # and the pooled figures and verdict do not need the per-marker ones
+    full, pooled = noise.measure_set("s", t, x, list("abcd")), noise.measure_set("s", t, x, list("abcd"),
+                                                                               per_marker_figures=False)
+    assert pooled.markers == () and len(full.markers) == 4
+    assert (pooled.figures, pooled.rigid, pooled.reason) == (full.figures, full.rigid, full.reason)
+
+
+def test_projection_is_the_three_operand_product():
+    from dualgrasp_fg.noise import sets
+
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(50, 4, 3)) * 0.03
+    w = (rng.random((50, 4)) > 0.2).astype(float)
+    P, kept = sets._projection(q, w)
+    c = q - q.mean(axis=1, keepdims=True)
+    J = np.zeros((50, 4, 3, 6))
+    J[..., 0, 1], J[..., 0, 2] = c[..., 2], -c[..., 1]
+    J[..., 1, 0], J[..., 1, 2] = -c[..., 2], c[..., 0]
+    J[..., 2, 0], J[..., 2, 1] = c[..., 1], -c[..., 0]
+    J[..., 3:] = np.eye(3)
+    Jf = (J * (w > 0)[..., None, None]).reshape(50, 12, 6)
+    N = np.linalg.pinv(np.einsum("tji,tjl->til", Jf, Jf), hermitian=True)
+    inside = np.repeat(w > 0, 3, axis=1).astype(float)
+    ref = (np.eye(12) - np.einsum("tji,til,tml->tjm", Jf, N, Jf)) * inside[:, :, None] * inside[:, None, :]
+    np.testing.assert_allclose(P, ref, rtol=0, atol=1e-13)

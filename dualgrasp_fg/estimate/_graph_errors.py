@@ -59,7 +59,8 @@ def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: flo
     notes: list[str] = []
     acc = []
     for h, roles in _back_roles(rec):
-        s = measure_set(f"hand {h} back", t, x_all[:, h, roles], [str(r) for r in roles], "glove")
+        s = measure_set(f"hand {h} back", t, x_all[:, h, roles], [str(r) for r in roles], "glove",
+                        per_marker_figures=False)
         if s.figures is not None and s.rigid and np.isfinite(s.figures.white_sigma_m):
             acc.append(s.figures)
     if not acc:
@@ -71,7 +72,7 @@ def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: flo
             if not segments or len(roles) < 3:
                 continue
             s = measure_set(f"hand {h} grasps", t, x_all[:, h, roles], [str(r) for r in roles], "grasp",
-                            segments=segments)
+                            segments=segments, per_marker_figures=False)
             if s.figures is not None and np.isfinite(s.figures.white_sigma_m):
                 acc.append(s.figures)
             else:
@@ -121,7 +122,7 @@ def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None, sel=None):
     M = np.einsum("nki,nkj->nij", q, q)
     M = np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - M
     with np.errstate(all="ignore"):
-        tr = np.trace(np.linalg.pinv(M), axis1=1, axis2=2)
+        tr = np.trace(np.linalg.pinv(M, hermitian=True), axis1=1, axis2=2)   # M is symmetric: eigh, not an SVD
     return T, ok, tr
 
 

@@ -204,7 +204,8 @@ def _projection(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Jf = J.reshape(T, 3 * k, 6)
     N = np.linalg.pinv(np.einsum("tji,tjl->til", Jf, Jf), hermitian=True)
     inside = np.repeat(w > 0, 3, axis=1).astype(np.float64)  # [T, 3k]
-    P = (np.eye(3 * k) - np.einsum("tji,til,tml->tjm", Jf, N, Jf)) * inside[:, :, None] * inside[:, None, :]
+    # J N J^T as two products (a three-operand einsum loops over every index at once: several times slower)
+    P = (np.eye(3 * k) - (Jf @ N) @ np.swapaxes(Jf, 1, 2)) * inside[:, :, None] * inside[:, None, :]
     diag = np.diagonal(P, axis1=1, axis2=2).reshape(T, k, 3)
     return P, np.where((w > 0)[..., None], diag, np.nan)
 
@@ -259,14 +260,20 @@ def fit_set(points: np.ndarray, params: NoiseParams | None = None) -> SetResidua
     w = seen.astype(np.float64)
     T, status = rigid_fit_batch(shape, x, w)
     q = transform_points(T, shape)
-    _, raw_kept = _projection(q, w * (status == FIT_OK)[:, None])
+    proj, raw_kept = _projection(q, w * (status == FIT_OK)[:, None])
     raw = np.where(np.isfinite(raw_kept), x - q, np.nan)
     out = outlier_mask(standardised(raw, raw_kept), p.outlier_mads) & np.isfinite(raw_kept[..., 0])
     w = np.where(out, 0.0, w)
-    T, status = rigid_fit_batch(shape, x, w)
+    # the second fit without the outliers: each frame's fit is its own, so only the frames that lost a marker
+    # change (the same numbers as refitting every frame)
+    rows = np.flatnonzero(out.any(axis=1))
+    T, status, q, kept = T.copy(), status.copy(), q.copy(), raw_kept.copy()
+    if rows.size:
+        T[rows], status[rows] = rigid_fit_batch(shape, x[rows], w[rows])
+        q[rows] = transform_points(T[rows], shape)
     used = status == FIT_OK
-    q = transform_points(T, shape)
-    proj, kept = _projection(q, w * used[:, None])
+    if rows.size:
+        proj[rows], kept[rows] = _projection(q[rows], w[rows] * used[rows, None])
     r = np.where(np.isfinite(kept), x - q, np.nan)
     return SetResiduals(shape=shape, world_T_set=T, residuals=r, kept=kept, proj=proj, used=used, outlier=out,
                         raw=raw, raw_kept=raw_kept)
@@ -408,7 +415,8 @@ def _speed_correlation(res: SetResiduals, dt: float) -> float:
 
 
 def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequence[str], kind: str = "cluster",
-                params: NoiseParams | None = None, segments: Sequence[tuple[int, int]] | None = None) -> SetNoise:
+                params: NoiseParams | None = None, segments: Sequence[tuple[int, int]] | None = None,
+                per_marker_figures: bool = True) -> SetNoise:
     """Measure one rigid set: fit, residual figures per marker and axis and pooled, outliers, gaps, verdict.
 
     Parameters
@@ -425,6 +433,9 @@ def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequ
     segments : sequence of (start, end), optional
         Frame ranges in which the set is rigid, each with its own shape (:func:`fit_segments`); default: the
         whole recording, one shape.
+    per_marker_figures : bool
+        False: the set's pooled figures and verdict only, ``markers=()`` (what the graph's error model needs;
+        each marker's and axis's fits are most of the rest of the work after the rigid fits).
 
     Returns
     -------
@@ -446,7 +457,8 @@ def measure_set(name: str, t: np.ndarray, points: np.ndarray, marker_names: Sequ
     sums = set_lag_sums(res.residuals, res.proj, dt, p, fitted_segments)
     # a shape per segment absorbs each segment's mean error: modelled as for still stretches
     lengths = None if fitted_segments is None else [b - a for a, b in fitted_segments]
-    markers = per_marker(marker_names, seen, res.residuals, res.kept, sums, res.outlier, fitted, dt, p, lengths)
+    markers = per_marker(marker_names, seen, res.residuals, res.kept, sums, res.outlier, fitted, dt, p, lengths) \
+        if per_marker_figures else ()
     fig = figures(sums, res.residuals.reshape(len(x), -1), res.kept.reshape(len(x), -1), dt, p,
                   segment_lengths=lengths)
     ratio = _spread_ratio(res.raw, res.raw_kept, dt, p)
