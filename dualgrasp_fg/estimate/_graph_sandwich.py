@@ -395,10 +395,23 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
             E[groups[i], q, np.arange(groups[i].size)] = 1.0
             dofs[q, :groups[i].size] = groups[i]
         d = fact.lu.solve(E.reshape(fact.n_red, -1)).reshape(fact.n_red, len(chunk), w)
-        covs = _sum_segments(prob, segs, d, dofs, model, phi_b, phi_w)
+        covs = _sum_halves(prob, segs, d, dofs, model, phi_b, phi_w)
         for q, i in enumerate(chunk):
             out[i] = covs[q, :groups[i].size, :groups[i].size]
     return out
+
+
+def _sum_halves(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, model: ErrorModel,
+                phi_b: float, phi_w: float) -> np.ndarray:
+    """:func:`_sum_segments` of the groups in two halves, one per worker thread (each group's blocks are its own
+    sums: the same numbers)."""
+    G = d.shape[1]
+    if core._THREADS < 2 or G < 4:
+        return _sum_segments(prob, segs, d, dofs, model, phi_b, phi_w)
+    h = G // 2
+    parts = core._pool().map(lambda sl: _sum_segments(prob, segs, np.ascontiguousarray(d[:, sl]), dofs[sl], model,
+                                                      phi_b, phi_w), (slice(0, h), slice(h, G)))
+    return np.concatenate(list(parts))
 
 
 def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, model: ErrorModel,

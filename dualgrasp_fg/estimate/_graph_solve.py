@@ -409,19 +409,25 @@ def _reduced_direct(prob: Problem, lin: Linear, plan: Plan) -> tuple[_Coo, np.nd
     return coo, g_red
 
 
+#: frame positions whose forward-solve blocks are summed into the Gram matrix by one product (:func:`_forward_gram`)
+GRAM_BLOCK = 48
+
+
 def _forward_gram(fac: PieceFactor, R: np.ndarray, n: np.ndarray):
     """``Y = L^-1 R`` for ``R`` ``[P, m, 6, k]`` reduced on the fly: ``(Y^T Y [P, k, k], Y at positions n-2, n-1
     [P, 2, 6, k])``, without keeping ``Y`` (what the Schur complement needs of it).
 
-    The Gram matrix is summed one frame position at a time (``[P, k, 6] @ [P, 6, k]``): small products that BLAS
-    runs on the calling thread, where one large ``Y^T Y`` per piece (``dsyrk``) wakes BLAS's own threads, which
-    then compete with the solve's worker threads for the cores (ten times slower on a loaded two-core machine).
+    The Gram matrix is summed :data:`GRAM_BLOCK` frame positions at a time (``[P, k, 6 B] @ [P, 6 B, k]``, a
+    small buffer of ``Y``): products that BLAS runs on the calling thread (the estimator keeps BLAS on one,
+    :mod:`._blas`), where one large ``Y^T Y`` per piece (``dsyrk``) with BLAS's own threads competes with the
+    solve's worker threads for the cores, and one product per position is four times slower in numpy's calls.
     Padding positions of shorter pieces have ``Y = 0`` and add nothing.
     """
     P, m, _, k = R.shape
     G = np.zeros((P, k, k))
     at = np.zeros((P, 2, 6, k))
     j_lo = np.maximum(n - 2, 0)
+    buf = np.empty((P, min(GRAM_BLOCK, max(m, 1)), 6, k))
     y1 = y2 = None   # Y[:, j-1], Y[:, j-2]
     for j in range(m):
         r = R[:, j]
@@ -429,13 +435,17 @@ def _forward_gram(fac: PieceFactor, R: np.ndarray, n: np.ndarray):
             r = r - fac.L1[:, j] @ y1
         if j >= 2:
             r = r - fac.L2[:, j] @ y2
-        y = fac.Li[:, j] @ r
-        G += _T(y) @ y
+        b = j % buf.shape[1]
+        y = buf[:, b]
+        np.matmul(fac.Li[:, j], r, out=y)
+        if b == buf.shape[1] - 1 or j == m - 1:
+            yb = buf[:, :b + 1].reshape(P, -1, k)
+            G += _T(yb) @ yb
         for slot, jj in ((0, j_lo), (1, n - 1)):
             hit = np.flatnonzero(jj == j)
             if hit.size:
                 at[hit, slot] = y[hit]
-        y2, y1 = y1, y
+        y2, y1 = y1, y.copy() if b == buf.shape[1] - 1 else y
     return G, at
 
 
