@@ -58,21 +58,24 @@ def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: flo
     t = np.asarray(rec.t)[::stride]
     notes: list[str] = []
     acc = []
-    for h, roles in _back_roles(rec):
-        s = measure_set(f"hand {h} back", t, x_all[:, h, roles], [str(r) for r in roles], "glove",
-                        per_marker_figures=False)
+    backs = _in_threads(lambda hr: measure_set(f"hand {hr[0]} back", t, x_all[:, hr[0], hr[1]],
+                                               [str(r) for r in hr[1]], "glove", per_marker_figures=False),
+                        _back_roles(rec))
+    for s in backs:
         if s.figures is not None and s.rigid and np.isfinite(s.figures.white_sigma_m):
             acc.append(s.figures)
     if not acc:
+        jobs = []
         for h in range(2):
             segments = [_trimmed(-(-g.start // stride), -(-g.end // stride), t, trim_s)
                         for g in timeline.grasps if g.hand == h]
             segments = [sg for sg in segments if sg[1] - sg[0] >= 10]
             roles = [r for r in RIGID_ROLES if np.isfinite(x_all[:, h, r, 0]).any()]
-            if not segments or len(roles) < 3:
-                continue
-            s = measure_set(f"hand {h} grasps", t, x_all[:, h, roles], [str(r) for r in roles], "grasp",
-                            segments=segments, per_marker_figures=False)
+            if segments and len(roles) >= 3:
+                jobs.append((h, roles, segments))
+        sets = _in_threads(lambda j: measure_set(f"hand {j[0]} grasps", t, x_all[:, j[0], j[1]], [str(r) for r in j[1]],
+                                                 "grasp", segments=j[2], per_marker_figures=False), jobs)
+        for (h, _, _), s in zip(jobs, sets):
             if s.figures is not None and np.isfinite(s.figures.white_sigma_m):
                 acc.append(s.figures)
             else:
@@ -86,6 +89,15 @@ def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: flo
     ok = np.isfinite(taus)
     tau = float(np.sum(n[ok] * taus[ok]) / n[ok].sum()) if ok.any() else math.nan
     return white, slow, tau, notes
+
+
+def _in_threads(fn, items) -> list:
+    """``[fn(x) for x in items]``, in the solve's worker threads where there are several (the fits release the
+    GIL; each item's result is its own)."""
+    items = list(items)
+    if core._THREADS > 1 and len(items) > 1:
+        return list(core._pool().map(fn, items))
+    return [fn(x) for x in items]
 
 
 def _back_roles(rec):
@@ -165,9 +177,9 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     if not windows:
         return math.nan, math.nan, [f"no handover of at least {min_frames} frames: the wobble cannot be measured"]
     series, lengths, diode_var = [], [], []
-    for ga, gb, both in windows:
-        Ta, oka, tra = _hand_fits(prob, st, ga, both, rejected, sights[ga])
-        Tb, okb, trb = _hand_fits(prob, st, gb, both, rejected, sights[gb])
+    fits = _in_threads(lambda wd: (_hand_fits(prob, st, wd[0], wd[2], rejected, sights[wd[0]]),
+                                   _hand_fits(prob, st, wd[1], wd[2], rejected, sights[wd[1]])), windows)
+    for (_, _, both), ((Ta, oka, tra), (Tb, okb, trb)) in zip(windows, fits):
         rel = np.linalg.inv(Ta) @ Tb
         w = so3_log(rel[:, :3, :3])
         ok = oka & okb
