@@ -255,15 +255,18 @@ def _segment_rigid(prob, st, w_all: np.ndarray, model: ErrorModel, phi_b: float,
     tracks, pos = np.unique(prob.grasp_hand[gs] * core.N_SLOTS + prob.s_slot[sel], return_inverse=True)
     nt = tracks.size
     R = st.T[lo:hi, :3, :3]
-    gr, gt = R @ gx[:, :3], R @ gx[:, 3:]                                   # [n, 3, c] each
+    Gw = np.concatenate([R @ gx[:, :3], R @ gx[:, 3:]], axis=1)            # [n, 6, c] the poses' response, world
     p = st.P[prob.s_var[sel]]
     qw = np.zeros((n, nt, 3))
     qw[fl, pos] = np.einsum("sij,sj->si", R[fl], p)                        # the lever arms, world axes
     W = np.zeros((n, nt))
     W[fl, pos] = w_all[sel]
-    Y = np.empty((n, nt, 3, c))
-    for a_, b_, k_ in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):                    # R g_t + (R g_r) x (R p)
-        Y[:, :, a_] = gt[:, None, a_] + gr[:, None, b_] * qw[:, :, k_, None] - gr[:, None, k_] * qw[:, :, b_, None]
+    Lw = np.zeros((n, nt, 3, 6))                                            # [-[R p]x, I] per frame and track
+    Lw[..., 0, 1], Lw[..., 0, 2] = qw[..., 2], -qw[..., 1]
+    Lw[..., 1, 0], Lw[..., 1, 2] = -qw[..., 2], qw[..., 0]
+    Lw[..., 2, 0], Lw[..., 2, 1] = qw[..., 1], -qw[..., 0]
+    Lw[..., 3:] = np.eye(3)
+    Y = (Lw.reshape(n, 3 * nt, 6) @ Gw).reshape(n, nt, 3, c)              # R g_t + (R g_r) x (R p)
     col = np.full(int(idx.max(initial=-1)) + 2, -1)
     col[idx[idx >= 0]] = np.flatnonzero(idx >= 0)
     for k in range(3):                                                      # the diode's own columns, R E
