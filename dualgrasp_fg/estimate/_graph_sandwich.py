@@ -338,17 +338,22 @@ def _segments(prob, st, lin, fact, rejected, model: ErrorModel, phi_b: float, ph
         return [one(int(bt.a[q]), int(bt.a[q] + bt.n[q]), idx[q], -Xc[q][:int(bt.n[q])])
                 for q in range(bt.fr.shape[0])]
 
-    ks = range(len(plan.batches))
-    parts = list(core._pool().map(batch, ks)) if core._THREADS > 1 and len(ks) > 1 else [batch(k) for k in ks]
+    def separators(_: int) -> list[_Segment]:
+        six = np.arange(6)
+        seps = []
+        for f in plan.sep_frames:
+            pairs = slice(np.searchsorted(prob.fg_i, f), np.searchsorted(prob.fg_i, f, side="right"))
+            cols = np.unique(lin.Bcols[pairs])
+            idx = np.concatenate([fact.red_index[f] + six, plan.nS + cols[cols >= 0]])
+            g = np.zeros((1, 6, idx.size))
+            g[0, six, six] = 1.0
+            seps.append(one(int(f), int(f) + 1, idx, g))
+        return seps
+
+    jobs = [batch] * len(plan.batches) + [separators]
+    ks = range(len(jobs))
+    parts = list(core._pool().map(lambda k: jobs[k](k), ks)) if core._THREADS > 1 else [jobs[k](k) for k in ks]
     out = [sg for part in parts for sg in part]
-    six = np.arange(6)
-    for f in plan.sep_frames:
-        pairs = slice(np.searchsorted(prob.fg_i, f), np.searchsorted(prob.fg_i, f, side="right"))
-        cols = np.unique(lin.Bcols[pairs])
-        idx = np.concatenate([fact.red_index[f] + six, plan.nS + cols[cols >= 0]])
-        g = np.zeros((1, 6, idx.size))
-        g[0, six, six] = 1.0
-        out.append(one(int(f), int(f) + 1, idx, g))
     out.sort(key=lambda sg: sg.lo)
     return out
 

@@ -366,10 +366,18 @@ def solve_step(prob: Problem, lin: Linear, keep: bool = False):
     dy = d_red[plan.nS:]
     # interior frames: A dx_I = -(g_I + H_IR d_R)
     v = lin.gf + _offpiece_product(prob, lin, dxi, dy)
-    for bt, fac in zip(plan.batches, factors):
+
+    def interior(k: int) -> None:   # each batch writes its own frames
+        bt, fac = plan.batches[k], factors[k]
         rhs = np.where(bt.valid[..., None], v[bt.fr], 0.0)[..., None]
         x = _backward(fac, _forward(fac, rhs))[..., 0]
         dxi[bt.fr[bt.valid]] = -x[bt.valid]
+
+    if len(plan.batches) > 1 and _THREADS > 1:
+        list(_pool().map(interior, range(len(plan.batches))))
+    else:
+        for k in range(len(plan.batches)):
+            interior(k)
     return dxi, dy, Factorization(plan.red_index, lu, plan.n_red, plan, factors, S)
 
 
