@@ -236,7 +236,7 @@ def _ar1(Z: np.ndarray, phi: float) -> np.ndarray:
 
 
 def _segment_rigid(prob, st, w_all: np.ndarray, model: ErrorModel, phi_b: float, phi_w: float, lo: int, hi: int,
-                   idx: np.ndarray, sel: np.ndarray, gx: np.ndarray) -> _Segment:
+                   idx: np.ndarray, sel: np.ndarray, gx: np.ndarray) -> _Segment | None:
     """:func:`_segment` for rigid grasps (no drift knots), from the poses' response ``gx`` ``[n, 6, c]`` per frame
     (not per sighting) and every sighting's weight ``w_all`` ``[S]``: the same sums, formed in the world's axes on
     a dense ``[frame, track]`` layout (a track unseen in a frame has weight 0) with one product for the white
@@ -244,7 +244,8 @@ def _segment_rigid(prob, st, w_all: np.ndarray, model: ErrorModel, phi_b: float,
 
     A sighting's whitened response in the world's axes is ``Y = R u = R g_t + (R g_r) x (R p) + R E`` (``E`` the
     unit columns of its diode), so ``M = Y^T K + K^T Y`` with ``K = cw Y / 2 + slow^2 w F``, ``F`` the track's
-    forward filter of ``X = w Y`` (``u^T u = Y^T Y``: the white part does not depend on the axes)."""
+    forward filter of ``X = w Y`` (``u^T u = Y^T Y``: the white part does not depend on the axes). None where a
+    track has two sightings in one frame (the caller then takes the general path)."""
     nS = 6 * int(prob.sep.sum())
     c, n = idx.size, hi - lo
     if sel.size == 0:
@@ -254,6 +255,8 @@ def _segment_rigid(prob, st, w_all: np.ndarray, model: ErrorModel, phi_b: float,
     gs = prob.fg_g[s_fg]
     tracks, pos = np.unique(prob.grasp_hand[gs] * core.N_SLOTS + prob.s_slot[sel], return_inverse=True)
     nt = tracks.size
+    if np.unique(fl * nt + pos).size < sel.size:
+        return None    # two sightings of one track in a frame (two grasps of a hand at once): the general path
     R = st.T[lo:hi, :3, :3]
     Gw = np.concatenate([R @ gx[:, :3], R @ gx[:, 3:]], axis=1)            # [n, 6, c] the poses' response, world
     p = st.P[prob.s_var[sel]]
@@ -326,8 +329,9 @@ def _segments(prob, st, lin, fact, rejected, model: ErrorModel, phi_b: float, ph
 
     def one(lo: int, hi: int, idx: np.ndarray, gx: np.ndarray) -> _Segment:
         sel = sightings(lo, hi)
-        if rigid:
-            return _segment_rigid(prob, st, w_all, model, phi_b, phi_w, lo, hi, idx, sel, gx)
+        sg = _segment_rigid(prob, st, w_all, model, phi_b, phi_w, lo, hi, idx, sel, gx) if rigid else None
+        if sg is not None:
+            return sg
         return _segment(prob, st, rejected, model, phi_b, phi_w, lo, hi, idx, sel, gx[fr_all[sel] - lo])
 
     def batch(k: int) -> list[_Segment]:
