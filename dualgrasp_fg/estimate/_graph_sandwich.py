@@ -223,15 +223,15 @@ def _segment(prob, st, rejected, model: ErrorModel, phi_b: float, phi_w: float, 
     return _Segment(lo=lo, hi=hi, idx=idx, M=0.5 * (M + M.T), slow=slow, wobble=wob)
 
 
-def _ar1(Z: np.ndarray, phi: float) -> np.ndarray:
+def _ar1(Z: np.ndarray, phi: float, in_place: bool = False) -> np.ndarray:
     """``F_i = phi F_{i-1} + Z_i`` along axis 0 of ``Z`` (the forward filter of :func:`_toeplitz_half`), one frame
-    at a time over the rest of the axes at once (the same sums as ``lfilter``, in the same order)."""
-    F = np.empty_like(Z)
-    if Z.shape[0]:
-        F[0] = Z[0]
-    for i in range(1, Z.shape[0]):
-        np.multiply(F[i - 1], phi, out=F[i])
-        F[i] += Z[i]
+    at a time over the rest of the axes at once (the same sums as ``lfilter``, in the same order); ``in_place``:
+    into ``Z`` itself (the sandwich's largest arrays are a piece's ``[frame, track, 3, c]``)."""
+    F = Z if in_place else Z.copy()
+    tmp = np.empty_like(F[0]) if F.shape[0] else None
+    for i in range(1, F.shape[0]):
+        np.multiply(F[i - 1], phi, out=tmp)
+        F[i] += tmp
     return F
 
 
@@ -282,9 +282,13 @@ def _segment_rigid(prob, st, w_all: np.ndarray, model: ErrorModel, phi_b: float,
     slow, wob = _no_terms(c, (3,)), _no_terms(c, ())
     if phi_b > 0:
         X = W[:, :, None, None] * Y
-        K += model.slow**2 * (W[:, :, None, None] * _ar1(X, phi_b))
         back = phi_b ** np.arange(n)
         slow = (tracks, np.tensordot(back[::-1], X, axes=(0, 0)), np.tensordot(back, X, axes=(0, 0)))
+        F = _ar1(X, phi_b, in_place=True)                                   # X is F from here
+        F *= W[:, :, None, None]
+        F *= model.slow**2
+        K += F
+        del X, F
     Yf = Y.reshape(-1, c)
     M = Yf.T @ K.reshape(-1, c)
     M = M + M.T
