@@ -37,7 +37,7 @@ from ..geometry import hat
 from . import _graph_core as core
 from . import factors as fx
 from ._graph_params import ErrorModel
-from ._graph_solve import _backward, _forward, _full_coupling
+from ._graph_solve import PieceFactor, _backward, _forward, _full_coupling
 
 __all__ = ["influence", "final_influence", "sandwich_covariances", "sandwich_final_covariance"]
 
@@ -45,6 +45,10 @@ __all__ = ["influence", "final_influence", "sandwich_covariances", "sandwich_fin
 #: ``[n, 3, k]`` blocks and temporaries are the sandwich's largest arrays; all at once they would be several
 #: hundred MiB at 120 s and 480 Hz)
 SIGHTING_CHUNK = 100_000
+
+#: pieces of a batch whose responses ``-A^-1 C`` are formed at a time (each worker thread holds its batch's ``C``
+#: and this many pieces' substitutions: with all of a batch at once, two threads doubled the sandwich's memory)
+PIECES_AT_ONCE = 8
 
 #: columns of ``G`` formed at a time: bytes of the ``[N, 6, k]`` responses and the ``[N, k, 3]`` track sums per
 #: pass (groups are never split; a group larger than this is one pass)
@@ -341,10 +345,15 @@ def _segments(prob, st, lin, fact, rejected, model: ErrorModel, phi_b: float, ph
     def batch(k: int) -> list[_Segment]:
         bt, fac = plan.batches[k], fact.factors[k]
         C, idx = _full_coupling(lin, bt)
-        Xc = _backward(fac, _forward(fac, C))              # [P, m, 6, c]
-        del C
-        return [one(int(bt.a[q]), int(bt.a[q] + bt.n[q]), idx[q], -Xc[q][:int(bt.n[q])])
-                for q in range(bt.fr.shape[0])]
+        segs = []
+        for p0 in range(0, bt.fr.shape[0], PIECES_AT_ONCE):        # the pieces are independent
+            sub = slice(p0, p0 + PIECES_AT_ONCE)
+            f_sub = PieceFactor(Li=fac.Li[sub], L1=fac.L1[sub], L2=fac.L2[sub])
+            Xc = _backward(f_sub, _forward(f_sub, C[sub]))         # [p, m, 6, c]
+            segs += [one(int(bt.a[q]), int(bt.a[q] + bt.n[q]), idx[q], -Xc[q - p0][:int(bt.n[q])])
+                     for q in range(p0, min(p0 + PIECES_AT_ONCE, bt.fr.shape[0]))]
+            del Xc
+        return segs
 
     def separators(_: int) -> list[_Segment]:
         six = np.arange(6)
