@@ -174,6 +174,7 @@ class _Segment:
 
 
 def _no_terms(c: int, dims: tuple[int, ...]) -> tuple:
+    """An empty ``(keys, a, b)`` of :class:`_Segment`'s cross-segment terms (no track or grasp seen)."""
     return (np.zeros(0, np.int64), np.zeros((0,) + dims + (c,)), np.zeros((0,) + dims + (c,)))
 
 
