@@ -14,6 +14,12 @@ Two campaigns, each on the same recordings for both rules (``ContactUncertainty.
   mean over all of the object's contacts against the 95 % interval of that many honest trials), the smallest
   ``gobb_containment`` (target >= 0.95 on every seed) and the mean ``clustering_ari``.
 
+``--variants`` picks the rules and their error models (``RULE[+RULE_ERROR]``, ``ContactUncertainty.direction``
+and ``.rule_error``; default ``surface paper``, each with its default error model; e.g. ``paper+calibrated``
+measures the paper rule's error on the recording by the surface fit, ``paper+fixed`` is the one fixed angular
+uncertainty of earlier versions). Besides the NEES mean: its median and the share of contacts above the 3-dof
+chi-square's 95 % point (7.81), which a heavy-tailed error raises while the mean stays honest.
+
 Printed: one table per campaign; rates and grasps as given (default 60 Hz, 10 grasps). The recordings are
 simulated once per (object, seed) and reconstructed once per rule; a recording the estimator refuses (e.g. a
 weak handover) is listed under the table, with its error, and left out of it. Not a test: 2 x 90 reconstructions take
@@ -42,6 +48,9 @@ from dualgrasp_fg.pipeline import reconstruct
 OBJECTS = ("bottle", "orange", "book", "hammer", "drill", "phone")
 CAMPAIGNS = {"noise-free": ("noise-free", tuple(range(5))), "default": ("default", tuple(range(20, 30)))}
 RULES = ("surface", "paper")
+ERROR_MODELS = ("fixed", "geometry", "calibrated")
+VARIANTS = RULES + tuple(f"{r}+{e}" for r in RULES for e in ERROR_MODELS)
+CHI2_3_95 = 7.814727903251178
 
 
 def contact_nees(model, rec) -> list[float]:
@@ -65,11 +74,13 @@ def contact_nees(model, rec) -> list[float]:
     return out
 
 
-def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None) -> list[dict]:
+def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
+            variants: tuple[str, ...] = RULES) -> list[dict]:
     rec = simulate(obj, seed=seed, rate=rate, noise=noise, grasps=grasps)
     rows = []
-    for rule in RULES:
-        gp = GraphParams().with_(contact_direction=rule)
+    for rule in variants:
+        direction, _, error = rule.partition("+")
+        gp = GraphParams().with_(contact_direction=direction, contact_rule_error=error or None)
         t0 = time.perf_counter()
         res = reconstruct(rec, "graph", estimator_params=gp)
         m = ev.evaluate(res.model, rec)
@@ -80,12 +91,12 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None) ->
     return rows
 
 
-def summary(rows: list[dict], campaign: str) -> None:
-    print(f"\n{campaign}: per object, both rules on the same recordings")
-    print(f"{'object':8} {'rule':8} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
-          f"{'95% interval':>14} {'min GOBB':>9} {'mean ARI':>9}")
+def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) -> None:
+    print(f"\n{campaign}: per object, every variant on the same recordings")
+    print(f"{'object':8} {'rule':16} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
+          f"{'95% interval':>14} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}")
     for obj in OBJECTS:
-        for rule in RULES:
+        for rule in variants:
             rs = [r for r in rows if r["object"] == obj and r["rule"] == rule]
             if not rs:
                 continue
@@ -94,8 +105,10 @@ def summary(rows: list[dict], campaign: str) -> None:
             lo, hi = ev.nees_interval(len(nees), dof=3) if len(nees) else (np.nan, np.nan)
             gobb = [r["gobb_containment"] for r in rs if r["gobb_containment"] is not None]
             ari = [r["clustering_ari"] for r in rs if r["clustering_ari"] is not None]
-            print(f"{obj:8} {rule:8} {len(rs):3d} {np.median(e):9.3f} mm {e.max():6.3f} mm "
-                  f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} "
+            med = np.median(nees) if len(nees) else np.nan
+            tail = np.mean(nees > CHI2_3_95) if len(nees) else np.nan
+            print(f"{obj:8} {rule:16} {len(rs):3d} {np.median(e):9.3f} mm {e.max():6.3f} mm "
+                  f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} {med:9.2f} {tail:6.3f} "
                   f"{min(gobb) if gobb else np.nan:9.3f} {np.mean(ari) if ari else np.nan:9.3f}")
 
 
@@ -106,6 +119,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, help="override the campaign's seeds")
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--grasps", type=int, default=None)
+    ap.add_argument("--variants", nargs="+", default=list(RULES), choices=VARIANTS,
+                    help="pad-direction rules and their error models, RULE[+RULE_ERROR] (default: surface paper)")
     ap.add_argument("--json", type=Path, help="write every row here")
     a = ap.parse_args(argv)
     names = list(CAMPAIGNS) if a.campaign == "all" else [a.campaign]
@@ -117,15 +132,15 @@ def main(argv=None) -> int:
         for obj in a.objects:
             for seed in a.seeds or seeds:
                 try:
-                    rows += run_one(obj, seed, noise, a.rate, a.grasps)
+                    new = run_one(obj, seed, noise, a.rate, a.grasps, tuple(a.variants))
                 except DualgraspError as e:     # e.g. a weak handover: listed, left out of the table
                     failed.append(dict(object=obj, seed=seed, noise=noise, error=str(e)))
                     print(f"{name} {obj} seed {seed}: FAILED: {str(e)[:160]}", flush=True)
                     continue
-                r = rows[-2]
-                print(f"{name} {obj} seed {seed}: surface {1e3 * r['contact_rmse_m']:.3f} mm, paper "
-                      f"{1e3 * rows[-1]['contact_rmse_m']:.3f} mm", flush=True)
-        summary(rows, name)
+                rows += new
+                print(f"{name} {obj} seed {seed}: " + ", ".join(
+                    f"{r['rule']} {1e3 * r['contact_rmse_m']:.3f} mm" for r in new), flush=True)
+        summary(rows, name, tuple(a.variants))
         for f in failed:
             print(f"not in the table: {f['object']} seed {f['seed']} ({f['error'][:100]})")
         everything += rows

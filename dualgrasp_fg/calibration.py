@@ -27,6 +27,9 @@ __all__ = [
     "offset_directions",
     "contact_model_covariance",
     "CONTACT_DIRECTION_STD",
+    "RULE_ERRORS",
+    "rule_across_row",
+    "rule_direction_moments",
     "DEFAULT_OFFSET_STD",
     "GloveCalibration",
     "RECOMMENDED_PRESSES",
@@ -115,7 +118,8 @@ DEFAULT_OFFSET_STD = 0.0017
 def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray,
                              offset_std: float | np.ndarray = DEFAULT_OFFSET_STD,
                              direction_std: float | np.ndarray = CONTACT_DIRECTION_STD,
-                             directions: np.ndarray | None = None) -> np.ndarray:
+                             directions: np.ndarray | None = None,
+                             direction_moment: np.ndarray | None = None) -> np.ndarray:
     """Covariance ``[5, 3, 3]`` of the error of :func:`contact_points` itself, beyond that of the nails.
 
     ``f' = f + d u``: an offset error ``delta d ~ N(0, offset_std²)`` moves the contact along ``u``, a direction
@@ -123,16 +127,103 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
     ``u``: ``Sigma = offset_std² u uᵀ + (d direction_std)² (I - u uᵀ)`` (first order). ``directions`` as in
     :func:`contact_points`. Add it to the propagated nail covariance to get an honest contact covariance. NaN
     rows where there is no contact.
+
+    ``direction_moment`` ``[5, 3, 3]`` (optional): the second moment ``M = E[(u_true - u)(u_true - u)ᵀ]`` of the
+    direction's error (:func:`rule_direction_moments`); where its row is finite it replaces the first-order
+    term: ``Sigma = offset_std² u uᵀ + d² M``, which also holds for large errors (a direction 90° off moves the
+    contact by ``d`` towards the nail as well as ``d`` across).
     """
     u = offset_directions(nails, fingers) if directions is None else np.asarray(directions, float)
     d = np.asarray(offsets, float).reshape(5)
     so = np.broadcast_to(np.asarray(offset_std, float), (5,))
     sd = np.broadcast_to(np.asarray(direction_std, float), (5,))
+    M = np.full((5, 3, 3), np.nan) if direction_moment is None else np.asarray(direction_moment, float)
     out = np.full((5, 3, 3), np.nan)
     for j in range(5):
-        if np.all(np.isfinite(u[j])) and np.isfinite(sd[j]):
-            P = np.outer(u[j], u[j])
+        if not np.all(np.isfinite(u[j])):
+            continue
+        P = np.outer(u[j], u[j])
+        if np.all(np.isfinite(M[j])):
+            out[j] = so[j] ** 2 * P + d[j] ** 2 * M[j]
+        elif np.isfinite(sd[j]):
             out[j] = so[j] ** 2 * P + (d[j] * sd[j]) ** 2 * (np.eye(3) - P)
+    return out
+
+
+#: How the paper rule's direction error is modelled (``ContactUncertainty.rule_error``): ``"fixed"`` one angular
+#: uncertainty for every contact (:data:`CONTACT_DIRECTION_STD`, the first-order model); ``"geometry"`` the same
+#: except where the grasp's geometry leaves the rule no way to tell the direction (:func:`rule_across_row`);
+#: ``"calibrated"`` as ``"geometry"``, with the angular error's moments measured on the recording itself
+#: (:func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`).
+RULE_ERRORS = ("fixed", "geometry", "calibrated")
+
+
+def rule_across_row(nails: np.ndarray, fingers: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Where :func:`offset_directions` cannot tell the pad direction: ``(mask [5] bool, row direction [3])``.
+
+    Without the thumb's nail (the thumb not in contact, or its diode seen too rarely to be estimated) the rule
+    takes the contacting nails' centroid for the grasp's centre; when those nails lie in a row (their second
+    principal spread under half the first, as the rule's own elongation test; always so for two nails), each
+    ``c - f`` runs along the row, while a pad faces across its finger row (the neighbouring fingers lie along
+    it): the rule's direction is then about 90° off, whichever way across the row the pad faces. Such contacts
+    are flagged, with the row's unit direction (None when none is flagged).
+    """
+    nails = np.asarray(nails, dtype=float)
+    fm = np.asarray(fingers, dtype=bool) & np.all(np.isfinite(nails), axis=1)
+    idx = np.flatnonzero(fm)
+    mask = np.zeros(5, bool)
+    if fm[0] or idx.size < 2:
+        return mask, None
+    X = nails[idx] - nails[idx].mean(axis=0)
+    _, s, vt = np.linalg.svd(X, full_matrices=False)
+    if s[0] <= 1e-6 or (len(s) >= 2 and s[1] >= 0.5 * s[0]):
+        return mask, None
+    mask[idx] = True
+    return mask, vt[0]
+
+
+def rule_direction_moments(nails: np.ndarray, fingers: np.ndarray, direction_std: float | np.ndarray,
+                           mode: str = "geometry", sin2: float | None = None,
+                           chord2: float | None = None, directions: np.ndarray | None = None) -> np.ndarray:
+    """Second moments ``M = E[(u_true - u)(u_true - u)ᵀ]`` ``[5, 3, 3]`` of the paper rule's direction error, for
+    :func:`contact_model_covariance` (NaN rows where there is no contact).
+
+    A rule failure is not a Gaussian scatter: its errors reach 90°. A covariance cannot hold their shape, but it
+    can hold their second moment, which is what makes the NEES (``eᵀ Σ⁻¹ e``) honest on average and the GOBB
+    margins wide enough; the along-``u`` part ``E[(1 - cos θ)²]`` (a large error also pulls the contact towards
+    the nail) is kept.
+
+    - ``mode="fixed"``: ``direction_std² (I - u uᵀ)``, the first-order model of one angular uncertainty.
+    - ``mode="geometry"``: the same, except at :func:`rule_across_row` contacts: the pad faces somewhere across
+      the row ``D``, each way alike, so ``u_true`` is taken uniform on the circle across ``D``:
+      ``M = (I - D Dᵀ) / 2 + u uᵀ`` (its mean is zero).
+    - ``mode="calibrated"``: as ``"geometry"``, with ``M = chord2 u uᵀ + (sin2 / 2)(I - u uᵀ)`` elsewhere, from
+      the angle ``θ`` 's measured moments ``sin2 = E[sin² θ]`` and ``chord2 = E[(1 - cos θ)²]`` (isotropic across
+      ``u``; :func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`).
+
+    ``directions`` ``[5, 3]`` (optional): the directions used where they are not the rule's (a surface fit's at a
+    :func:`rule_across_row` contact, whose fit was checked against the rule's wrong direction), ``u`` above.
+    """
+    if mode not in RULE_ERRORS:
+        raise CalibrationError(f"rule_direction_moments: mode must be one of {', '.join(RULE_ERRORS)}, got {mode!r}")
+    if mode == "calibrated" and (sin2 is None or chord2 is None):
+        raise CalibrationError("rule_direction_moments: mode='calibrated' needs the measured sin2 and chord2")
+    s2, c2 = float(sin2 or 0.0), float(chord2 or 0.0)
+    u = offset_directions(nails, fingers)
+    if directions is not None:
+        given = np.asarray(directions, float)
+        u = np.where(np.all(np.isfinite(given), axis=1)[:, None], given, u)
+    sd = np.broadcast_to(np.asarray(direction_std, float), (5,))
+    row, D = rule_across_row(nails, fingers) if mode != "fixed" else (np.zeros(5, bool), None)
+    out = np.full((5, 3, 3), np.nan)
+    for j in np.flatnonzero(np.all(np.isfinite(u), axis=1)):
+        P = np.outer(u[j], u[j])
+        if row[j] and D is not None:
+            out[j] = 0.5 * (np.eye(3) - np.outer(D, D)) + P
+        elif mode == "calibrated":
+            out[j] = c2 * P + 0.5 * s2 * (np.eye(3) - P)
+        else:
+            out[j] = sd[j] ** 2 * (np.eye(3) - P)
     return out
 
 

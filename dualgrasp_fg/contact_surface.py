@@ -42,7 +42,8 @@ from scipy.optimize import least_squares
 
 from .errors import EstimationError
 
-__all__ = ["SurfaceParams", "SurfaceDirections", "surface_directions", "SURFACE_DIRECTION_FLOOR", "DIRECTIONS"]
+__all__ = ["SurfaceParams", "SurfaceDirections", "surface_directions", "SURFACE_DIRECTION_FLOOR", "DIRECTIONS",
+           "RuleError", "rule_error_from_comparisons", "PadDirections", "pad_directions", "RULE_PRIOR_WEIGHT"]
 
 #: The pad-direction rules: the paper's (one grasp's geometry) and the object's surface (this module).
 DIRECTIONS = ("paper", "surface")
@@ -56,6 +57,9 @@ _MIN_POINTS = {"plane": 3, "sphere": 5, "cylinder": 6}
 _N_PARAMS = {"plane": 3, "sphere": 4, "cylinder": 5}
 #: fewest nails a shape must explain to be taken (fewer stay with the rule)
 _MIN_SUPPORT = 5
+#: How many comparisons the prior (the paper rule's fixed uncertainty) counts for in
+#: :func:`rule_error_from_comparisons`: with fewer the measured moments lean on it, with many they take over.
+RULE_PRIOR_WEIGHT = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,16 +111,73 @@ class SurfaceDirections:
         Their angular uncertainty [rad, 1 sigma] (the rule's where the rule stands).
     shape : (G, 5) array of str
         ``"plane"``, ``"sphere"``, ``"cylinder"``, ``"rule"`` (no fit taken) or ``""`` (no contact).
+    rule_error : RuleError or None
+        The paper rule's angular error measured where a fit took a contact (:func:`rule_error_from_comparisons`);
+        None when not asked for.
     """
 
     directions: np.ndarray
     direction_std: np.ndarray
     shape: np.ndarray
+    rule_error: RuleError | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RuleError:
+    """The paper rule's direction error on one recording, from its comparisons with the fitted surface.
+
+    Attributes
+    ----------
+    sin2 : float
+        ``E[sin² θ]`` of the angle ``θ`` between the rule's and the true pad direction (the part across ``u``).
+    chord2 : float
+        ``E[(1 - cos θ)²]`` (the part along ``u``: a large error also pulls the contact towards the nail).
+    n : int
+        Comparisons behind them (the prior counts for :data:`RULE_PRIOR_WEIGHT` more).
+    rms_deg : float
+        The comparisons' RMS angle [deg] alone (NaN without comparisons), for reports.
+    """
+
+    sin2: float
+    chord2: float
+    n: int
+    rms_deg: float
+
+    @property
+    def std(self) -> float:
+        """The equivalent per-axis angular uncertainty [rad] across the pad, ``sqrt(sin2 / 2)``."""
+        return float(np.sqrt(self.sin2 / 2))
+
+
+def rule_error_from_comparisons(rule: np.ndarray, fitted: np.ndarray, prior_std: float,
+                                prior_weight: float = RULE_PRIOR_WEIGHT) -> RuleError:
+    """The rule's direction-error moments from ``n`` comparisons of its directions ``rule`` ``[n, 3]`` with the
+    fitted surface's ``fitted`` ``[n, 3]`` (unit vectors) at the same contacts.
+
+    Where a surface fit takes a contact its direction errs by a degree or two, so the angle between the two is
+    the rule's own error there, on this object and hand; a part held once (where only the rule stands) was held
+    the same way. The rule's errors are heavy-tailed (a few grasps where its geometry is off by tens of degrees),
+    so their *second moments* are measured, not a Gaussian scale: ``sin2 = E[sin² θ]``, ``chord2 = E[(1 - cos
+    θ)²]``, each shrunk towards the prior ``prior_std`` (the first-order model's per-axis angle: ``sin2 = 2 σ²``,
+    ``chord2 = 2 σ⁴``, as for a Rayleigh angle) with the weight of ``prior_weight`` comparisons. The fit's own
+    error is left in (a slightly larger, conservative moment).
+    """
+    R = np.asarray(rule, float).reshape(-1, 3)
+    F = np.asarray(fitted, float).reshape(-1, 3)
+    ok = np.all(np.isfinite(R), axis=1) & np.all(np.isfinite(F), axis=1)
+    c = np.clip(np.einsum("ij,ij->i", R[ok], F[ok]), -1.0, 1.0)
+    n = int(c.size)
+    s0, c0 = 2 * prior_std**2, 2 * prior_std**4
+    w = float(prior_weight)
+    sin2 = (float(np.sum(1 - c**2)) + w * s0) / (n + w) if n + w > 0 else s0
+    chord2 = (float(np.sum((1 - c) ** 2)) + w * c0) / (n + w) if n + w > 0 else c0
+    rms = float(np.degrees(np.sqrt(np.mean(np.arccos(c) ** 2)))) if n else float("nan")
+    return RuleError(sin2, chord2, n, rms)
 
 
 def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.ndarray, offsets: np.ndarray,
                        rule_std: float, params: SurfaceParams | None = None,
-                       nail_cov: np.ndarray | None = None) -> SurfaceDirections:
+                       nail_cov: np.ndarray | None = None, compare: bool = False) -> SurfaceDirections:
     """Pad directions from the surface all grasps' nails sample (module docstring).
 
     Parameters
@@ -136,6 +197,10 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
         (:func:`_nail_normal_cov`): the nails of different grasps are off by their own pose-chain errors, which
         the residuals of a patch one or two grasps fix do not show. The fit itself (which nails a shape takes)
         does not change.
+    compare : bool
+        Also measure the paper rule's error where a fit took a contact (:attr:`SurfaceDirections.rule_error`,
+        :func:`rule_error_from_comparisons`; contacts where the rule cannot tell the direction,
+        :func:`~dualgrasp_fg.calibration.rule_across_row`, are not compared: their error has its own model).
     """
     from .calibration import offset_directions
 
@@ -160,7 +225,92 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
             out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
             std[gi[k], fi[k]] = float(np.hypot(sd, p.floor))
             shape[gi[k], fi[k]] = shape_
-    return SurfaceDirections(out, std, shape)
+    rerr = _compare(N, F, rule, out, shape, rule_std) if compare else None
+    return SurfaceDirections(out, std, shape, rerr)
+
+
+def _compare(N: np.ndarray, F: np.ndarray, rule: np.ndarray, fitted: np.ndarray, shape: np.ndarray,
+             rule_std: float) -> RuleError:
+    """:func:`rule_error_from_comparisons` over the fitted contacts ``shape`` ``[G, 5]`` whose rule direction the
+    geometry does not rule out (not :func:`~dualgrasp_fg.calibration.rule_across_row`)."""
+    from .calibration import rule_across_row
+
+    use = F & (shape != "rule") & (shape != "")
+    for g in range(N.shape[0]):
+        use[g] &= ~rule_across_row(N[g], F[g])[0]
+    return rule_error_from_comparisons(rule[use], fitted[use], rule_std)
+
+
+@dataclasses.dataclass(frozen=True)
+class PadDirections:
+    """Every grasp's pad directions with their error model, as ``ContactUncertainty`` asks (:func:`pad_directions`).
+
+    Attributes
+    ----------
+    directions : tuple of (5, 3) arrays or None
+        Per grasp, the unit pad directions, or None where the paper's rule is taken (a function of the nails,
+        so that :func:`~dualgrasp_fg.estimate._common.contacts_with_covariance` propagates through it).
+    direction_std : tuple of float or (5,) arrays
+        Per grasp, the angular uncertainty [rad] of the first-order model (a fitted direction's own).
+    moments : (G, 5, 3, 3) array
+        The direction error's second moment where it replaces the first-order model
+        (:func:`~dualgrasp_fg.calibration.rule_direction_moments`), NaN elsewhere (all NaN with
+        ``rule_error="fixed"``).
+    rule_error : RuleError or None
+        The rule's error measured on the recording (``rule_error="calibrated"``).
+    mode : str
+        The rule-error model used (one of :data:`~dualgrasp_fg.calibration.RULE_ERRORS`).
+    """
+
+    directions: tuple
+    direction_std: tuple
+    moments: np.ndarray
+    rule_error: RuleError | None
+    mode: str
+
+
+def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, direction: str = "paper",
+                   direction_std: float = 0.25, rule_error: str | None = None,
+                   nail_cov: np.ndarray | None = None, params: SurfaceParams | None = None) -> PadDirections:
+    """Pad directions and their error model for every grasp (``nails`` ``[G, 5, 3]`` in the object frame,
+    ``fingers`` ``[G, 5]``, ``offsets`` ``[G, 5]`` metres, ``nail_cov`` as in :func:`surface_directions`).
+
+    ``direction``: ``"paper"`` (the rule everywhere) or ``"surface"`` (:func:`surface_directions`, the rule where
+    no fit takes a contact). ``rule_error`` (:data:`~dualgrasp_fg.calibration.RULE_ERRORS`; None: ``"calibrated"``
+    with the surface, whose fit gives the comparisons at no cost, ``"geometry"`` with the paper's rule, which
+    would have to run the fit for them) sets the error of the contacts where the rule stands. ``"calibrated"``
+    with ``direction="paper"`` runs the surface fit for its comparisons only; the directions stay the rule's.
+    """
+    from .calibration import RULE_ERRORS, rule_across_row, rule_direction_moments
+
+    mode = rule_error if rule_error is not None else ("calibrated" if direction == "surface" else "geometry")
+    if mode not in RULE_ERRORS:
+        raise EstimationError(f"rule_error must be one of {', '.join(RULE_ERRORS)}, got {mode!r}")
+    if direction not in DIRECTIONS:
+        raise EstimationError(f"direction must be one of {', '.join(DIRECTIONS)}, got {direction!r}")
+    N = np.asarray(nails, float).reshape(-1, 5, 3)
+    F = np.asarray(fingers, bool).reshape(-1, 5)
+    G = N.shape[0]
+    sd = None
+    if G and (direction == "surface" or mode == "calibrated"):
+        sd = surface_directions(N, F, offsets, direction_std, params, nail_cov=nail_cov,
+                                compare=mode == "calibrated")
+    rerr = sd.rule_error if sd is not None else None
+    moments = np.full((G, 5, 3, 3), np.nan)
+    if mode != "fixed":
+        s2, c2 = (rerr.sin2, rerr.chord2) if rerr is not None else (None, None)
+        for g in range(G):
+            if direction == "surface" and sd is not None:
+                M = rule_direction_moments(N[g], F[g], direction_std, mode, s2, c2, directions=sd.directions[g])
+                # a fitted direction keeps the fit's own uncertainty, except across a finger row without the
+                # thumb: the fit was checked against the rule's direction there, which runs along the row
+                M[(sd.shape[g] != "rule") & ~rule_across_row(N[g], F[g])[0]] = np.nan
+            else:
+                M = rule_direction_moments(N[g], F[g], direction_std, mode, s2, c2)
+            moments[g] = M
+    if direction == "surface" and sd is not None:
+        return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode)
+    return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode)
 
 
 def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p: SurfaceParams) -> list:

@@ -142,7 +142,7 @@ def calibrated_offset_std(calib) -> tuple:
 
 def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets_hand: np.ndarray,
                              nail_cov: np.ndarray, use: np.ndarray, *, offset_std_hand, direction_std,
-                             directions: np.ndarray | None = None):
+                             directions: np.ndarray | None = None, direction_moment: np.ndarray | None = None):
     """Contact points ``[5, 3]`` (m) and their covariances ``[5, 3, 3]`` (m², NaN where unknown).
 
     The nails' covariance is propagated to first order through
@@ -172,6 +172,10 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
     directions : (5, 3) float, optional
         Unit pad directions; default: the paper's rule
         (:func:`~dualgrasp_fg.calibration.offset_directions`).
+    direction_moment : (5, 3, 3) float, optional
+        The direction error's second moment where it replaces ``direction_std``'s first-order model (finite
+        rows; :func:`~dualgrasp_fg.calibration.rule_direction_moments`, e.g. a rule that cannot tell the
+        direction or its error measured on the recording).
     """
     contacts = contact_points(nails, finger_mask, offsets_hand, directions)
     ccov = np.full((5, 3, 3), np.nan)
@@ -191,7 +195,8 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         J[:, j] = np.nan_to_num((ca - cb).ravel() / (2 * h))
     C = J @ nail_cov @ J.T
     rule = contact_model_covariance(nails, finger_mask & use, offsets_hand, offset_std=offset_std_hand,
-                                    direction_std=direction_std, directions=directions)
+                                    direction_std=direction_std, directions=directions,
+                                    direction_moment=direction_moment)
     for f in np.flatnonzero(np.all(np.isfinite(contacts), axis=1) & use & np.isfinite(rule[:, 0, 0])):
         blk = C[3 * f:3 * f + 3, 3 * f:3 * f + 3]
         ccov[f] = 0.5 * (blk + blk.T) + rule[f]

@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..calibration import CONTACT_DIRECTION_STD
+from ..calibration import CONTACT_DIRECTION_STD, RULE_ERRORS
 from ..contact_surface import DIRECTIONS
 from ..errors import EstimationError
 
@@ -346,14 +346,28 @@ class ContactUncertainty:
         passes the calibration session's own), or None: the rule of
         :func:`dualgrasp_fg.estimate._common.offset_std` (the default offsets' uncertainty when the offsets are
         the defaults, that of calibrated offsets otherwise). Stored as nested tuples (hashable, JSON-ready).
+    rule_error : {"fixed", "geometry", "calibrated"} or None
+        The error model of the contacts where the paper's rule stands
+        (:func:`dualgrasp_fg.calibration.rule_direction_moments`): ``"fixed"``, ``direction_std`` everywhere (the
+        first-order model); ``"geometry"``, the same except where the rule cannot tell the direction (no thumb
+        nail and the fingers' nails in a row: the pad faces somewhere across the row, and the rule's direction
+        runs along it, :func:`~dualgrasp_fg.calibration.rule_across_row`); ``"calibrated"``, as ``"geometry"``
+        with the rule's error moments measured on the recording where a surface fit takes a contact
+        (:func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`; with ``direction="paper"`` this runs
+        the surface fit, 1-5 s CPU per 10 grasps, for the comparisons only). None (default): ``"calibrated"``
+        with ``direction="surface"``, ``"geometry"`` with ``"paper"``.
     """
 
     direction_std: float = CONTACT_DIRECTION_STD
     offset_std: float | tuple | None = None
     direction: str = "paper"
+    rule_error: str | None = None
 
     def __post_init__(self) -> None:
         _non_negative("ContactUncertainty", "direction_std", self.direction_std, "radians")
+        if self.rule_error is not None and self.rule_error not in RULE_ERRORS:
+            raise EstimationError(f"ContactUncertainty.rule_error must be None or one of {', '.join(RULE_ERRORS)}, "
+                                  f"got {self.rule_error!r}")
         if self.direction not in DIRECTIONS:
             raise EstimationError(f"ContactUncertainty.direction must be one of {', '.join(DIRECTIONS)}, got "
                                   f"{self.direction!r}")
@@ -384,6 +398,7 @@ FLAT_NAMES: dict[str, tuple[str, str]] = {
     **{k: ("handover", k) for k in ("max_bridge", "min_spread", "max_handover_gap", "on_weak_handover")},
     "contact_direction_std": ("contacts", "direction_std"),
     "contact_direction": ("contacts", "direction"), "offset_std": ("contacts", "offset_std"),
+    "contact_rule_error": ("contacts", "rule_error"),
 }
 
 

@@ -11,7 +11,7 @@ from typing import TypedDict
 
 import numpy as np
 
-from ..contact_surface import surface_directions
+from ..contact_surface import pad_directions as _pad_directions
 from ..geometry import inverse_pose as pose_inv
 from ..layout import WRIST
 from ..model import GraspEstimate
@@ -119,30 +119,32 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         dst = (3 * have[:, None] + np.arange(3)).ravel()
         nail_cov[gi][np.ix_(dst, dst)] = sigs[1 + gi][np.ix_(src, src)]
         nail_dofs.append(dst)
-    dirs, dstd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
+    dirs, dstd, moms = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
     out = []
     for gi, g in enumerate(timeline.grasps):
         diodes, dcov, ok = sets[gi]
         contacts, ccov = contacts_with_covariance(
             diodes[:5], g.finger_mask, offsets[g.hand], nail_cov[gi][np.ix_(nail_dofs[gi], nail_dofs[gi])], ok[:5],
-            offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi])
+            offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi], direction_moment=moms[gi])
         out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
                                   contact_cov=ccov))
     return out
 
 
-def pad_directions(timeline: Timeline, diode_sets, offsets, contacts, nail_cov=None) -> tuple[list, list]:
-    """Per grasp, the pad directions ``[5, 3]`` (None: the paper's rule) and their angular uncertainty [rad]
-    (one value or ``[5]``), as ``ContactUncertainty.direction`` says (:mod:`dualgrasp_fg.contact_surface`;
-    ``nail_cov`` ``[G, 15, 15]``, the nails' covariances, for the fitted normals' uncertainty)."""
+def pad_directions(timeline: Timeline, diode_sets, offsets, contacts, nail_cov=None) -> tuple[list, list, list]:
+    """Per grasp, the pad directions ``[5, 3]`` (None: the paper's rule), their angular uncertainty [rad] (one
+    value or ``[5]``) and the direction error's second moments ``[5, 3, 3]`` where they replace it, as
+    ``ContactUncertainty`` says (:func:`dualgrasp_fg.contact_surface.pad_directions`; ``nail_cov``
+    ``[G, 15, 15]``, the nails' covariances, for the fitted normals' uncertainty)."""
     G = len(timeline.grasps)
-    if contacts.direction == "paper" or G == 0:
-        return [None] * G, [contacts.direction_std] * G
+    if G == 0:
+        return [], [], []
     nails = np.stack([np.asarray(d)[:5] for d in diode_sets])
     fingers = np.stack([g.finger_mask for g in timeline.grasps])
     offs = np.stack([np.asarray(offsets)[g.hand] for g in timeline.grasps])
-    sd = surface_directions(nails, fingers, offs, contacts.direction_std, nail_cov=nail_cov)
-    return list(sd.directions), list(sd.direction_std)
+    pd = _pad_directions(nails, fingers, offs, contacts.direction, contacts.direction_std, contacts.rule_error,
+                         nail_cov=nail_cov)
+    return list(pd.directions), list(pd.direction_std), list(pd.moments)
 
 
 def sigma_hat(prob, e: np.ndarray, rejected) -> float:
