@@ -185,3 +185,30 @@ def test_the_option_and_its_checks():
         pad_directions(GRASP[None], np.ones((1, 5), bool), D[None], "paper", 0.25, "bogus")
     with pytest.raises(DualgraspError, match="calibrated"):
         rule_direction_moments(GRASP, np.ones(5, bool), 0.25, "calibrated")
+
+
+def test_the_graph_report_passes_the_moments_to_the_contacts():
+    """The graph's hook (estimate._graph_report.pad_directions) gives the thumbless row its moments, the fixed
+    model none, and contacts_with_covariance turns them into the covariance of contact_model_covariance."""
+    from types import SimpleNamespace
+
+    from dualgrasp_fg.estimate._common import contacts_with_covariance
+    from dualgrasp_fg.estimate._graph_report import pad_directions as report_pad_directions
+
+    nails, fm = _thumbless_row()
+    timeline = SimpleNamespace(grasps=[SimpleNamespace(finger_mask=fm, hand=0),
+                                       SimpleNamespace(finger_mask=np.ones(5, bool), hand=1)])
+    diode_sets = [np.vstack([nails, np.zeros((4, 3))]), np.vstack([GRASP, np.zeros((4, 3))])]
+    offsets = np.tile(D, (2, 1))
+    dirs, dstd, moms = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty())
+    assert dirs == [None, None] and dstd == [0.25, 0.25]
+    assert np.isfinite(moms[0][1:]).all() and np.isnan(moms[0][0]).all()
+    u = offset_directions(GRASP, np.ones(5, bool))
+    np.testing.assert_allclose(moms[1][2], 0.25**2 * (np.eye(3) - np.outer(u[2], u[2])), atol=1e-15)
+    _, _, fixed = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty(rule_error="fixed"))
+    assert np.isnan(np.asarray(fixed)).all()
+    use = fm & np.isfinite(nails[:, 0])
+    _, C = contacts_with_covariance(nails, fm, D, np.zeros((12, 12)), use, offset_std_hand=0.0017,
+                                    direction_std=0.25, direction_moment=moms[0])
+    want = contact_model_covariance(nails, fm, D, offset_std=0.0017, direction_std=0.25, direction_moment=moms[0])
+    np.testing.assert_allclose(C[1:], want[1:], rtol=1e-12)
