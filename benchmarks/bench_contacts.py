@@ -20,6 +20,11 @@ measures the paper rule's error on the recording by the surface fit, ``paper+fix
 uncertainty of earlier versions). Besides the NEES mean: its median and the share of contacts above the 3-dof
 chi-square's 95 % point (7.81), which a heavy-tailed error raises while the mean stays honest.
 
+``--rule-angles`` adds, per object, the paper rule's angle to the true pad direction (the true contact less the
+true nail's mean over the grasp), apart for the contacts of a thumbless finger row
+(``calibration.rule_across_row``: the rule cannot tell the direction there) and the others, with those contacts'
+nail NEES (the nail's own error against its covariance) and contact NEES.
+
 Printed: one table per campaign; rates and grasps as given (default 60 Hz, 10 grasps). The recordings are
 simulated once per (object, seed) and reconstructed once per rule; a recording the estimator refuses (e.g. a
 weak handover) is listed under the table, with its error, and left out of it. Not a test: 2 x 90 reconstructions take
@@ -40,9 +45,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
 from dualgrasp_fg import evaluate as ev
+from dualgrasp_fg.calibration import offset_directions, rule_across_row
 from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.estimate.graph import GraphParams
-from dualgrasp_fg.layout import FINGERS
+from dualgrasp_fg.layout import FINGERS, NAIL
 from dualgrasp_fg.pipeline import reconstruct
 
 OBJECTS = ("bottle", "orange", "book", "hammer", "drill", "phone")
@@ -74,8 +80,58 @@ def contact_nees(model, rec) -> list[float]:
     return out
 
 
+def _true_nails(rec, tg, oTb: np.ndarray) -> np.ndarray:
+    """``[5, 3]``: the true nails' mean over the true grasp ``tg``, in the model's object frame."""
+    tr = rec.truth
+    fr = np.arange(tg.start, tg.end)
+    W = np.asarray(tr.world_T_hand, float)[fr, tg.hand]
+    world = ev._apply(W[:, None], np.asarray(tr.hand_diodes, float)[fr, tg.hand][:, list(NAIL)])
+    body = ev._apply(np.linalg.inv(np.asarray(tr.world_T_object, float)[fr])[:, None], world)
+    return ev._apply(oTb, body.mean(axis=0))
+
+
+def rule_angles(model, rec) -> list[dict]:
+    """Per matched contact: whether it is a thumbless row's, the paper rule's angle [deg] to the true pad direction,
+    the nail's NEES (3 dof, against the diode's covariance) and the contact's NEES."""
+    oTb = np.asarray(rec.truth.world_T_object, float)[int(model.frames[0])]
+    out = []
+    for gid, j in ev.match_grasps(model, rec).items():
+        g, tg = model.grasps[gid], rec.truth.grasps[j]
+        nails = np.asarray(g.diodes_object, float)[:5]
+        fm = np.array([f in g.fingers for f in FINGERS])
+        u, (row, _) = offset_directions(nails, fm), rule_across_row(nails, fm)
+        tc = ev._apply(oTb, np.asarray(tg.contacts_object, float))
+        tn = _true_nails(rec, tg, oTb)
+        for k in np.flatnonzero(fm & np.asarray(tg.fingers, bool) & np.all(np.isfinite(u), axis=1)):
+            ut = (tc[k] - tn[k]) / np.linalg.norm(tc[k] - tn[k])
+            en, Pn = nails[k] - tn[k], np.asarray(g.diodes_cov[NAIL[k]], float) if g.diodes_cov is not None else None
+            ec, Pc = np.asarray(g.contacts[k]) - tc[k], np.asarray(g.contact_cov[k]) if g.contact_cov is not None else None
+            out.append(dict(grasp=gid, finger=FINGERS[k], thumbless_row=bool(row[k]),
+                            angle_deg=float(np.degrees(np.arccos(np.clip(u[k] @ ut, -1, 1)))),
+                            nail_nees=float(en @ np.linalg.solve(Pn, en)) if Pn is not None and np.all(np.isfinite(Pn)) else None,
+                            nees=float(ec @ np.linalg.solve(Pc, ec)) if Pc is not None and np.all(np.isfinite(Pc)) else None))
+    return out
+
+
+def angle_summary(rows: list[dict]) -> None:
+    """The paper rule's angles to the truth per object: thumbless rows apart from the rest (``--rule-angles``)."""
+    print("\nthe paper rule's angle to the true pad direction [deg] (median / 90th percentile / max, n contacts)")
+    for obj in OBJECTS:
+        cs = [c for r in rows if r["object"] == obj and r["rule"] == rows[0]["rule"] for c in r.get("contacts", [])]
+        for name, sel in (("with the thumb", [c for c in cs if not c["thumbless_row"]]),
+                          ("thumbless row", [c for c in cs if c["thumbless_row"]])):
+            if not sel:
+                continue
+            a = np.array([c["angle_deg"] for c in sel])
+            nn = [c["nail_nees"] for c in sel if c["nail_nees"] is not None]
+            cn = [c["nees"] for c in sel if c["nees"] is not None]
+            print(f"{obj:8} {name:15} {np.median(a):6.1f} / {np.percentile(a, 90):6.1f} / {a.max():6.1f} "
+                  f"(n={a.size}); nail NEES mean {np.mean(nn) if nn else np.nan:.2f}, contact NEES mean "
+                  f"{np.mean(cn) if cn else np.nan:.2f} ({rows[0]['rule']})")
+
+
 def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
-            variants: tuple[str, ...] = RULES) -> list[dict]:
+            variants: tuple[str, ...] = RULES, angles: bool = False) -> list[dict]:
     rec = simulate(obj, seed=seed, rate=rate, noise=noise, grasps=grasps)
     rows = []
     for rule in variants:
@@ -88,6 +144,8 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
         rows.append(dict(object=obj, seed=seed, noise=noise, rule=rule, contact_rmse_m=m["contact_rmse_m"],
                          gobb_containment=m["gobb_containment"], clustering_ari=m["clustering_ari"],
                          nees=nees, seconds=time.perf_counter() - t0))
+        if angles:
+            rows[-1]["contacts"] = rule_angles(res.model, rec)
     return rows
 
 
@@ -121,6 +179,8 @@ def main(argv=None) -> int:
     ap.add_argument("--grasps", type=int, default=None)
     ap.add_argument("--variants", nargs="+", default=list(RULES), choices=VARIANTS,
                     help="pad-direction rules and their error models, RULE[+RULE_ERROR] (default: surface paper)")
+    ap.add_argument("--rule-angles", action="store_true",
+                    help="also the paper rule's angles to the true pad directions, thumbless finger rows apart")
     ap.add_argument("--json", type=Path, help="write every row here")
     a = ap.parse_args(argv)
     names = list(CAMPAIGNS) if a.campaign == "all" else [a.campaign]
@@ -132,7 +192,7 @@ def main(argv=None) -> int:
         for obj in a.objects:
             for seed in a.seeds or seeds:
                 try:
-                    new = run_one(obj, seed, noise, a.rate, a.grasps, tuple(a.variants))
+                    new = run_one(obj, seed, noise, a.rate, a.grasps, tuple(a.variants), a.rule_angles)
                 except DualgraspError as e:     # e.g. a weak handover: listed, left out of the table
                     failed.append(dict(object=obj, seed=seed, noise=noise, error=str(e)))
                     print(f"{name} {obj} seed {seed}: FAILED: {str(e)[:160]}", flush=True)
@@ -141,6 +201,8 @@ def main(argv=None) -> int:
                 print(f"{name} {obj} seed {seed}: " + ", ".join(
                     f"{r['rule']} {1e3 * r['contact_rmse_m']:.3f} mm" for r in new), flush=True)
         summary(rows, name, tuple(a.variants))
+        if a.rule_angles and rows:
+            angle_summary(rows)
         for f in failed:
             print(f"not in the table: {f['object']} seed {f['seed']} ({f['error'][:100]})")
         everything += rows
