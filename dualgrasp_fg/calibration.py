@@ -194,7 +194,10 @@ def rule_direction_moments(nails: np.ndarray, fingers: np.ndarray, direction_std
     the nail) is kept.
 
     - ``mode="fixed"``: ``direction_std² (I - u uᵀ)``, the first-order model of one angular uncertainty.
-    - ``mode="geometry"``: the same, except at :func:`rule_across_row` contacts: the pad faces somewhere across
+    - ``mode="geometry"``: the same with its along-``u`` part, ``2 σ⁴ u uᵀ + σ² (I - u uᵀ)`` (``σ`` =
+      ``direction_std``: a Rayleigh angle's ``E[(1 - cos θ)²]``; a direction off by ``θ`` also pulls the contact
+      ``d (1 - cos θ)`` towards the nail, which a calibrated offset's small uncertainty does not cover), except at
+      :func:`rule_across_row` contacts: the pad faces somewhere across
       the row ``D``, each way alike, so ``u_true`` is taken uniform on the circle across ``D``:
       ``M = (I - D Dᵀ) / 2 + u uᵀ`` (its mean is zero).
     - ``mode="calibrated"``: as ``"geometry"``, with ``M = chord2 u uᵀ + (sin2 / 2)(I - u uᵀ)`` elsewhere, from
@@ -222,6 +225,9 @@ def rule_direction_moments(nails: np.ndarray, fingers: np.ndarray, direction_std
             out[j] = 0.5 * (np.eye(3) - np.outer(D, D)) + P
         elif mode == "calibrated":
             out[j] = c2 * P + 0.5 * s2 * (np.eye(3) - P)
+        elif mode == "geometry":
+            # a Rayleigh angle of sd per axis: E[sin² θ] = 2 sd², E[(1 - cos θ)²] = 2 sd⁴ (to leading order)
+            out[j] = 2 * sd[j] ** 4 * P + sd[j] ** 2 * (np.eye(3) - P)
         else:
             out[j] = sd[j] ** 2 * (np.eye(3) - P)
     return out
