@@ -37,10 +37,15 @@ def _thumbless_row():
 def test_fixed_mode_is_the_old_first_order_model():
     fingers = np.ones(5, bool)
     old = contact_model_covariance(GRASP, fingers, D, offset_std=0.0017, direction_std=0.25)
-    for mode in ("fixed", "geometry"):  # with the thumb nothing is flagged: geometry is the fixed model too
-        M = rule_direction_moments(GRASP, fingers, 0.25, mode)
-        new = contact_model_covariance(GRASP, fingers, D, offset_std=0.0017, direction_std=0.25, direction_moment=M)
-        np.testing.assert_allclose(new, old, rtol=1e-12, atol=1e-20)
+    M = rule_direction_moments(GRASP, fingers, 0.25, "fixed")
+    new = contact_model_covariance(GRASP, fingers, D, offset_std=0.0017, direction_std=0.25, direction_moment=M)
+    np.testing.assert_allclose(new, old, rtol=1e-12, atol=1e-20)
+    # with the thumb nothing is flagged: "geometry" is the same angle with its along-the-pad part, 2 sigma^4 d²
+    G = rule_direction_moments(GRASP, fingers, 0.25, "geometry")
+    geo = contact_model_covariance(GRASP, fingers, D, offset_std=0.0017, direction_std=0.25, direction_moment=G)
+    u = offset_directions(GRASP, fingers)
+    for j in range(5):
+        np.testing.assert_allclose(geo[j] - old[j], 2 * 0.25**4 * D[j] ** 2 * np.outer(u[j], u[j]), atol=1e-18)
     pd = pad_directions(GRASP[None], fingers[None], D[None], "paper", 0.25, "fixed")
     assert np.isnan(pd.moments).all() and pd.directions == (None,) and pd.direction_std == (0.25,)
     nails, fm = _thumbless_row()  # a flagged row (next test); "fixed" keeps the one angular uncertainty there too
@@ -204,7 +209,8 @@ def test_the_graph_report_passes_the_moments_to_the_contacts():
     assert dirs == [None, None] and dstd == [0.25, 0.25]
     assert np.isfinite(moms[0][1:]).all() and np.isnan(moms[0][0]).all()
     u = offset_directions(GRASP, np.ones(5, bool))
-    np.testing.assert_allclose(moms[1][2], 0.25**2 * (np.eye(3) - np.outer(u[2], u[2])), atol=1e-15)
+    P = np.outer(u[2], u[2])
+    np.testing.assert_allclose(moms[1][2], 2 * 0.25**4 * P + 0.25**2 * (np.eye(3) - P), atol=1e-15)
     _, _, fixed = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty(rule_error="fixed"))
     assert np.isnan(np.asarray(fixed)).all()
     use = fm & np.isfinite(nails[:, 0])
@@ -212,3 +218,21 @@ def test_the_graph_report_passes_the_moments_to_the_contacts():
                                     direction_std=0.25, direction_moment=moms[0])
     want = contact_model_covariance(nails, fm, D, offset_std=0.0017, direction_std=0.25, direction_moment=moms[0])
     np.testing.assert_allclose(C[1:], want[1:], rtol=1e-12)
+
+
+def test_the_along_the_pad_part_matches_a_rayleigh_angle():
+    """A direction off by a Rayleigh angle (sigma per axis) pulls the contact d (1 - cos theta) towards the nail:
+    "geometry"'s 2 sigma^4 is that second moment to leading order, so with a calibrated offset's small
+    uncertainty the error along the pad is still covered (the fixed model leaves it out)."""
+    rng = np.random.default_rng(4)
+    sigma = 0.25
+    theta = sigma * np.sqrt(rng.chisquare(2, 200000))
+    emp = np.mean((1 - np.cos(theta)) ** 2)
+    assert abs(emp - 2 * sigma**4) < 0.1 * 2 * sigma**4
+    fingers = np.ones(5, bool)
+    u = offset_directions(GRASP, fingers)
+    G = rule_direction_moments(GRASP, fingers, sigma, "geometry")
+    F = rule_direction_moments(GRASP, fingers, sigma, "fixed")
+    for j in range(5):
+        assert u[j] @ F[j] @ u[j] < 1e-15
+        np.testing.assert_allclose(u[j] @ G[j] @ u[j], 2 * sigma**4, rtol=1e-12)
