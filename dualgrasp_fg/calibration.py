@@ -151,8 +151,9 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
 
 
 #: How the paper rule's direction error is modelled (``ContactUncertainty.rule_error``): ``"fixed"`` one angular
-#: uncertainty for every contact (:data:`CONTACT_DIRECTION_STD`, the first-order model); ``"geometry"`` the same
-#: except where the grasp's geometry leaves the rule no way to tell the direction (:func:`rule_across_row`);
+#: uncertainty for every contact (:data:`CONTACT_DIRECTION_STD`, the first-order model); ``"geometry"`` that angle
+#: with its pull along the pad, except where the grasp's geometry leaves the rule no way to tell the direction
+#: (:func:`rule_across_row`);
 #: ``"calibrated"`` as ``"geometry"``, with the angular error's moments measured on the recording itself
 #: (:func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`).
 RULE_ERRORS = ("fixed", "geometry", "calibrated")

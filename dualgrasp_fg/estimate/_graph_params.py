@@ -349,8 +349,8 @@ class ContactUncertainty:
     rule_error : {"fixed", "geometry", "calibrated"} or None
         The error model of the contacts where the paper's rule stands
         (:func:`dualgrasp_fg.calibration.rule_direction_moments`): ``"fixed"``, ``direction_std`` everywhere (the
-        first-order model); ``"geometry"``, the same except where the rule cannot tell the direction (no thumb
-        nail and the fingers' nails in a row: the pad faces somewhere across the row, and the rule's direction
+        first-order model); ``"geometry"``, that angle with its pull along the pad (a Rayleigh angle's second
+        moment), except where the rule cannot tell the direction (no thumb nail and the fingers' nails in a row: the pad faces somewhere across the row, and the rule's direction
         runs along it, :func:`~dualgrasp_fg.calibration.rule_across_row`); ``"calibrated"``, as ``"geometry"``
         with the rule's error moments measured on the recording where a surface fit takes a contact
         (:func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`; with ``direction="paper"`` this runs
