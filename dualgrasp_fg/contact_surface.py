@@ -25,7 +25,8 @@ the Bayesian information criterion prefers them. One grasp holds one part, and i
 fixes a barrel that its finger row alone does not. Each taken nail's pad direction is the opposite of its
 shape's normal there; its uncertainty is the fit's own (the parameters' covariance from the residuals, through
 the normal) plus :data:`SURFACE_DIRECTION_FLOOR`. A nail no shape takes (a part held once, a normal the
-neighbours do not fix to :attr:`SurfaceParams.max_std`) keeps the paper's rule and its uncertainty.
+neighbours do not fix to :attr:`SurfaceParams.max_std`) keeps the paper's rule and its error model
+(:func:`pad_directions`: measured against the fitted contacts, :func:`rule_error_from_comparisons`).
 
 Measured (``benchmarks/bench_contacts.py``, docs/results.md): noise-free, the six objects' contact RMSE falls
 from the rule's 2-5 mm to below 0.1 mm on most recordings; with white diode noise the directions err by
@@ -155,8 +156,8 @@ def rule_error_from_comparisons(rule: np.ndarray, fitted: np.ndarray, prior_std:
     fitted surface's ``fitted`` ``[n, 3]`` (unit vectors) at the same contacts.
 
     Where a surface fit takes a contact its direction errs by a degree or two, so the angle between the two is
-    the rule's own error there, on this object and hand; a part held once (where only the rule stands) was held
-    the same way. The rule's errors are heavy-tailed (a few grasps where its geometry is off by tens of degrees),
+    the rule's own error there, on this object and hand; a part held once (where only the rule stands) is taken to
+    be held the same way (an assumption: the comparisons cannot see a grasp no fit takes). The rule's errors are heavy-tailed (a few grasps where its geometry is off by tens of degrees),
     so their *second moments* are measured, not a Gaussian scale: ``sin2 = E[sin² θ]``, ``chord2 = E[(1 - cos
     θ)²]``, each shrunk towards the prior ``prior_std`` (the first-order model's per-axis angle: ``sin2 = 2 σ²``,
     ``chord2 = 2 σ⁴``, as for a Rayleigh angle) with the weight of ``prior_weight`` comparisons. The fit's own
