@@ -14,6 +14,17 @@ Two campaigns, each on the same recordings for both rules (``ContactUncertainty.
   mean over all of the object's contacts against the 95 % interval of that many honest trials), the smallest
   ``gobb_containment`` (target >= 0.95 on every seed) and the mean ``clustering_ari``.
 
+``--variants`` picks the rules and their error models (``RULE[+RULE_ERROR]``, ``ContactUncertainty.direction``
+and ``.rule_error``; default ``surface paper``, each with its default error model; e.g. ``paper+calibrated``
+measures the paper rule's error on the recording by the surface fit, ``paper+fixed`` is the one fixed angular
+uncertainty of earlier versions). Besides the NEES mean: its median and the share of contacts above the 3-dof
+chi-square's 95 % point (7.81), which a heavy-tailed error raises while the mean stays honest.
+
+``--rule-angles`` adds, per object, the paper rule's angle to the true pad direction (the true contact less the
+true nail's mean over the grasp), apart for the contacts of a thumbless finger row
+(``calibration.rule_across_row``: the rule cannot tell the direction there) and the others, with those contacts'
+nail NEES (the nail's own error against its covariance) and contact NEES.
+
 Printed: one table per campaign; rates and grasps as given (default 60 Hz, 10 grasps). The recordings are
 simulated once per (object, seed) and reconstructed once per rule; a recording the estimator refuses (e.g. a
 weak handover) is listed under the table, with its error, and left out of it. Not a test: 2 x 90 reconstructions take
@@ -34,14 +45,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
 from dualgrasp_fg import evaluate as ev
+from dualgrasp_fg.calibration import offset_directions, rule_across_row
 from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.estimate.graph import GraphParams
-from dualgrasp_fg.layout import FINGERS
+from dualgrasp_fg.layout import FINGERS, NAIL
 from dualgrasp_fg.pipeline import reconstruct
 
 OBJECTS = ("bottle", "orange", "book", "hammer", "drill", "phone")
 CAMPAIGNS = {"noise-free": ("noise-free", tuple(range(5))), "default": ("default", tuple(range(20, 30)))}
 RULES = ("surface", "paper")
+ERROR_MODELS = ("fixed", "geometry", "calibrated")
+VARIANTS = RULES + tuple(f"{r}+{e}" for r in RULES for e in ERROR_MODELS)
+CHI2_3_95 = 7.814727903251178
 
 
 def contact_nees(model, rec) -> list[float]:
@@ -65,11 +80,63 @@ def contact_nees(model, rec) -> list[float]:
     return out
 
 
-def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None) -> list[dict]:
+def _true_nails(rec, tg, oTb: np.ndarray) -> np.ndarray:
+    """``[5, 3]``: the true nails' mean over the true grasp ``tg``, in the model's object frame."""
+    tr = rec.truth
+    fr = np.arange(tg.start, tg.end)
+    W = np.asarray(tr.world_T_hand, float)[fr, tg.hand]
+    world = ev._apply(W[:, None], np.asarray(tr.hand_diodes, float)[fr, tg.hand][:, list(NAIL)])
+    body = ev._apply(np.linalg.inv(np.asarray(tr.world_T_object, float)[fr])[:, None], world)
+    return ev._apply(oTb, body.mean(axis=0))
+
+
+def rule_angles(model, rec) -> list[dict]:
+    """Per matched contact: whether it is a thumbless row's, the paper rule's angle [deg] to the true pad direction,
+    the nail's NEES (3 dof, against the diode's covariance) and the contact's NEES."""
+    oTb = np.asarray(rec.truth.world_T_object, float)[int(model.frames[0])]
+    out = []
+    for gid, j in ev.match_grasps(model, rec).items():
+        g, tg = model.grasps[gid], rec.truth.grasps[j]
+        nails = np.asarray(g.diodes_object, float)[:5]
+        fm = np.array([f in g.fingers for f in FINGERS])
+        u, (row, _) = offset_directions(nails, fm), rule_across_row(nails, fm)
+        tc = ev._apply(oTb, np.asarray(tg.contacts_object, float))
+        tn = _true_nails(rec, tg, oTb)
+        for k in np.flatnonzero(fm & np.asarray(tg.fingers, bool) & np.all(np.isfinite(u), axis=1)):
+            ut = (tc[k] - tn[k]) / np.linalg.norm(tc[k] - tn[k])
+            en, Pn = nails[k] - tn[k], np.asarray(g.diodes_cov[NAIL[k]], float) if g.diodes_cov is not None else None
+            ec, Pc = np.asarray(g.contacts[k]) - tc[k], np.asarray(g.contact_cov[k]) if g.contact_cov is not None else None
+            out.append(dict(grasp=gid, finger=FINGERS[k], thumbless_row=bool(row[k]),
+                            angle_deg=float(np.degrees(np.arccos(np.clip(u[k] @ ut, -1, 1)))),
+                            nail_nees=float(en @ np.linalg.solve(Pn, en)) if Pn is not None and np.all(np.isfinite(Pn)) else None,
+                            nees=float(ec @ np.linalg.solve(Pc, ec)) if Pc is not None and np.all(np.isfinite(Pc)) else None))
+    return out
+
+
+def angle_summary(rows: list[dict]) -> None:
+    """The paper rule's angles to the truth per object: thumbless rows apart from the rest (``--rule-angles``)."""
+    print("\nthe paper rule's angle to the true pad direction [deg] (median / 90th percentile / max, n contacts)")
+    for obj in OBJECTS:
+        cs = [c for r in rows if r["object"] == obj and r["rule"] == rows[0]["rule"] for c in r.get("contacts", [])]
+        for name, sel in (("with the thumb", [c for c in cs if not c["thumbless_row"]]),
+                          ("thumbless row", [c for c in cs if c["thumbless_row"]])):
+            if not sel:
+                continue
+            a = np.array([c["angle_deg"] for c in sel])
+            nn = [c["nail_nees"] for c in sel if c["nail_nees"] is not None]
+            cn = [c["nees"] for c in sel if c["nees"] is not None]
+            print(f"{obj:8} {name:15} {np.median(a):6.1f} / {np.percentile(a, 90):6.1f} / {a.max():6.1f} "
+                  f"(n={a.size}); nail NEES mean {np.mean(nn) if nn else np.nan:.2f}, contact NEES mean "
+                  f"{np.mean(cn) if cn else np.nan:.2f} ({rows[0]['rule']})")
+
+
+def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
+            variants: tuple[str, ...] = RULES, angles: bool = False) -> list[dict]:
     rec = simulate(obj, seed=seed, rate=rate, noise=noise, grasps=grasps)
     rows = []
-    for rule in RULES:
-        gp = GraphParams().with_(contact_direction=rule)
+    for rule in variants:
+        direction, _, error = rule.partition("+")
+        gp = GraphParams().with_(contact_direction=direction, contact_rule_error=error or None)
         t0 = time.perf_counter()
         res = reconstruct(rec, "graph", estimator_params=gp)
         m = ev.evaluate(res.model, rec)
@@ -77,15 +144,17 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None) ->
         rows.append(dict(object=obj, seed=seed, noise=noise, rule=rule, contact_rmse_m=m["contact_rmse_m"],
                          gobb_containment=m["gobb_containment"], clustering_ari=m["clustering_ari"],
                          nees=nees, seconds=time.perf_counter() - t0))
+        if angles:
+            rows[-1]["contacts"] = rule_angles(res.model, rec)
     return rows
 
 
-def summary(rows: list[dict], campaign: str) -> None:
-    print(f"\n{campaign}: per object, both rules on the same recordings")
-    print(f"{'object':8} {'rule':8} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
-          f"{'95% interval':>14} {'min GOBB':>9} {'mean ARI':>9}")
+def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) -> None:
+    print(f"\n{campaign}: per object, every variant on the same recordings")
+    print(f"{'object':8} {'rule':16} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
+          f"{'95% interval':>14} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}")
     for obj in OBJECTS:
-        for rule in RULES:
+        for rule in variants:
             rs = [r for r in rows if r["object"] == obj and r["rule"] == rule]
             if not rs:
                 continue
@@ -94,8 +163,10 @@ def summary(rows: list[dict], campaign: str) -> None:
             lo, hi = ev.nees_interval(len(nees), dof=3) if len(nees) else (np.nan, np.nan)
             gobb = [r["gobb_containment"] for r in rs if r["gobb_containment"] is not None]
             ari = [r["clustering_ari"] for r in rs if r["clustering_ari"] is not None]
-            print(f"{obj:8} {rule:8} {len(rs):3d} {np.median(e):9.3f} mm {e.max():6.3f} mm "
-                  f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} "
+            med = np.median(nees) if len(nees) else np.nan
+            tail = np.mean(nees > CHI2_3_95) if len(nees) else np.nan
+            print(f"{obj:8} {rule:16} {len(rs):3d} {np.median(e):9.3f} mm {e.max():6.3f} mm "
+                  f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} {med:9.2f} {tail:6.3f} "
                   f"{min(gobb) if gobb else np.nan:9.3f} {np.mean(ari) if ari else np.nan:9.3f}")
 
 
@@ -106,6 +177,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, help="override the campaign's seeds")
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--grasps", type=int, default=None)
+    ap.add_argument("--variants", nargs="+", default=list(RULES), choices=VARIANTS,
+                    help="pad-direction rules and their error models, RULE[+RULE_ERROR] (default: surface paper)")
+    ap.add_argument("--rule-angles", action="store_true",
+                    help="also the paper rule's angles to the true pad directions, thumbless finger rows apart")
     ap.add_argument("--json", type=Path, help="write every row here")
     a = ap.parse_args(argv)
     names = list(CAMPAIGNS) if a.campaign == "all" else [a.campaign]
@@ -117,15 +192,17 @@ def main(argv=None) -> int:
         for obj in a.objects:
             for seed in a.seeds or seeds:
                 try:
-                    rows += run_one(obj, seed, noise, a.rate, a.grasps)
+                    new = run_one(obj, seed, noise, a.rate, a.grasps, tuple(a.variants), a.rule_angles)
                 except DualgraspError as e:     # e.g. a weak handover: listed, left out of the table
                     failed.append(dict(object=obj, seed=seed, noise=noise, error=str(e)))
                     print(f"{name} {obj} seed {seed}: FAILED: {str(e)[:160]}", flush=True)
                     continue
-                r = rows[-2]
-                print(f"{name} {obj} seed {seed}: surface {1e3 * r['contact_rmse_m']:.3f} mm, paper "
-                      f"{1e3 * rows[-1]['contact_rmse_m']:.3f} mm", flush=True)
-        summary(rows, name)
+                rows += new
+                print(f"{name} {obj} seed {seed}: " + ", ".join(
+                    f"{r['rule']} {1e3 * r['contact_rmse_m']:.3f} mm" for r in new), flush=True)
+        summary(rows, name, tuple(a.variants))
+        if a.rule_angles and rows:
+            angle_summary(rows)
         for f in failed:
             print(f"not in the table: {f['object']} seed {f['seed']} ({f['error'][:100]})")
         everything += rows
