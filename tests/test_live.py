@@ -637,3 +637,29 @@ def test_live_cli_fsr_from_a_missing_file_is_one_clear_line(tmp_path, capsys):
     rc = main(["live", "--fsr-from", str(tmp_path / "nope.h5"), "--timeout", "0.1", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1 and "nope.h5" in err and len(err.strip().splitlines()) == 1
+
+
+def test_live_contacts_carry_the_paper_rules_error_as_the_batch_models_it(demo):
+    """Live's contact covariances use the batch graph's model of the paper rule's error (``"geometry"``: the
+    fixed angle with its pull along the pad, the pad anywhere across a thumbless finger row); ``"fixed"`` gives
+    the first-order model. The geometry model adds a positive semi-definite term to every contact's covariance."""
+    from dualgrasp_fg.estimate.graph import GraphParams
+
+    rec, _ = demo
+    live = LiveReconstructor(rate=rec.rate, params=LiveParams(graph=GraphParams().with_(covariance="white")))
+    for s in range(0, rec.n_frames, 48):
+        live.push(rec.t[s:s + 48], rec.diodes[s:s + 48], rec.fsr[s:s + 48])
+    geo = live.finish()
+    live.gp = live.gp.with_(contact_rule_error="fixed")
+    fixed = live.snapshot()
+    grew = 0
+    for a, b in zip(geo.grasps, fixed.grasps):
+        assert (a.contact_cov is None) == (b.contact_cov is None)
+        if a.contact_cov is None:
+            continue
+        ok = np.all(np.isfinite(a.contact_cov.reshape(5, -1)), axis=1)
+        assert np.array_equal(ok, np.all(np.isfinite(b.contact_cov.reshape(5, -1)), axis=1))
+        for j in np.flatnonzero(ok):
+            assert np.linalg.eigvalsh(a.contact_cov[j] - b.contact_cov[j]).min() > -1e-15
+            grew += np.trace(a.contact_cov[j]) > np.trace(b.contact_cov[j]) * (1 + 1e-9)
+    assert grew > 0

@@ -91,7 +91,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 
-from ..calibration import DEFAULT_OFFSETS, contact_points
+from ..calibration import DEFAULT_OFFSETS, contact_points, rule_direction_moments
 from ..errors import EstimationError
 from ..geometry import (
     FIT_OK,
@@ -622,10 +622,14 @@ class LiveReconstructor:
             # the nails' covariance through contact_points, plus the contact rule's own error (as the batch graph)
             nails, ncov = dio[list(NAIL)], dcov[list(NAIL)]
             use = mask & np.all(np.isfinite(nails), axis=1) & np.all(np.isfinite(ncov.reshape(5, -1)), axis=1)
+            # the paper rule's error as the batch graph models it; its "calibrated" needs the whole recording's
+            # surface fit, so live takes "geometry" for it
+            moment = (None if self.gp.contacts.rule_error == "fixed" else
+                      rule_direction_moments(nails, mask, self.gp.contacts.direction_std, "geometry"))
             _, ccov = contacts_with_covariance(
                 nails, mask, self.offsets[g.hand], sla.block_diag(*ncov[use]), use,
                 offset_std_hand=offset_std(self.offsets, self.gp.contacts.offset_std)[g.hand],
-                direction_std=self.gp.contacts.direction_std)
+                direction_std=self.gp.contacts.direction_std, direction_moment=moment)
             ccov[~mask] = np.nan
             end = g.end if g.end is not None else self._next
             t_end = g.t_end if g.end is not None else self.processed_time
