@@ -355,7 +355,8 @@ class ContactUncertainty:
         with the rule's error moments measured on the recording where a surface fit takes a contact
         (:func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`; with ``direction="paper"`` this runs
         the surface fit, 1-5 s CPU per 10 grasps, for the comparisons only). None (default): ``"calibrated"``
-        with ``direction="surface"``, ``"geometry"`` with ``"paper"``.
+        with ``direction="surface"``, ``"geometry"`` with ``"paper"``. The live estimator has no surface fit of
+        the whole recording: it takes ``"geometry"`` for ``"calibrated"`` (and for None), ``"fixed"`` when told.
     """
 
     direction_std: float = CONTACT_DIRECTION_STD
