@@ -18,6 +18,8 @@ from dualgrasp_fg.contact_surface import pad_directions, rule_error_from_compari
 from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.estimate._graph_params import ContactUncertainty, GraphParams
 
+from .test_contact_surface import OFFS, _sphere_grasps
+
 D = np.full(5, 0.011)
 # a thumb opposing four fingers in a row (x is the squeeze, y the row)
 GRASP = np.array([[0.0, 0.0, 0.0], [0.05, 0.03, 0.0], [0.05, 0.01, 0.0], [0.05, -0.01, 0.0], [0.05, -0.03, 0.0]])
@@ -142,18 +144,9 @@ def test_few_comparisons_lean_on_the_prior_and_many_take_over():
 
 
 def _ball_grasps(rng, n=8, r=0.04):
-    """Thumb-opposing-four grasps on a ball whose squeeze misses the centre (the rule is off by 10-30°)."""
-    offs = np.array([0.0125, 0.0112, 0.0115, 0.0106, 0.0095])
-    nails, normals = [], []
-    for _ in range(n):
-        a = _unit(rng.standard_normal(3))
-        y = _unit(np.cross(a, rng.standard_normal(3)))
-        u = np.cross(a, y)
-        pts = [-u + 0.35 * a + 0.2 * y] + [u + 0.35 * a + k * 0.45 * y for k in (1.5, 0.5, -0.5, -1.5)]
-        n_ = _unit(np.array(pts))
-        normals.append(n_)
-        nails.append(r * n_ + offs[:, None] * n_)
-    return np.array(nails), np.array(normals), np.tile(offs, (n, 1))
+    """:func:`tests.test_contact_surface._sphere_grasps` with each grasp's offsets."""
+    nails, normals = _sphere_grasps(rng, n, r)
+    return nails, normals, np.tile(OFFS, (n, 1))
 
 
 def test_the_recordings_own_comparison_measures_the_rules_error_on_a_ball():
