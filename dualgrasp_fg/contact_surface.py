@@ -261,6 +261,12 @@ class PadDirections:
         The rule's error measured on the recording (``rule_error="calibrated"``).
     mode : str
         The rule-error model used (one of :data:`~dualgrasp_fg.calibration.RULE_ERRORS`).
+    source : (G, 5) array of str
+        Where each contact's direction comes from: a fitted ``"plane"``, ``"sphere"`` or ``"cylinder"``, the
+        paper's ``"rule"``, or ``""`` (no contact).
+    across_row : (G, 5) bool array
+        Contacts of a finger row without the thumb (:func:`~dualgrasp_fg.calibration.rule_across_row`), where the
+        rule cannot tell the pad's direction about the row.
     """
 
     directions: tuple
@@ -268,6 +274,24 @@ class PadDirections:
     moments: np.ndarray
     rule_error: RuleError | None
     mode: str
+    source: np.ndarray
+    across_row: np.ndarray
+
+    def summary(self) -> dict:
+        """What a model records of its contacts' pad directions (``meta["contacts"]``): the rule-error model, the
+        error measured on the recording (or None), the count of contacts per source, the thumbless-row contacts
+        and every grasp's five sources."""
+        src = [s for s in self.source.ravel() if s]
+        r = self.rule_error
+        return {
+            "rule_error": self.mode,
+            "rule_error_measured": None if r is None else {
+                "sin2": float(r.sin2), "chord2": float(r.chord2), "n": int(r.n), "rms_deg": float(r.rms_deg),
+                "std_rad": r.std},
+            "sources": {k: src.count(k) for k in sorted(set(src))},
+            "across_row": int(self.across_row.sum()),
+            "per_grasp": [list(map(str, row)) for row in self.source],
+        }
 
 
 def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, direction: str = "paper",
@@ -298,6 +322,7 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
                                 compare=mode == "calibrated")
     rerr = sd.rule_error if sd is not None else None
     moments = np.full((G, 5, 3, 3), np.nan)
+    across = np.stack([rule_across_row(N[g], F[g])[0] for g in range(G)]) if G else np.zeros((0, 5), bool)
     if mode != "fixed":
         s2, c2 = (rerr.sin2, rerr.chord2) if rerr is not None else (None, None)
         for g in range(G):
@@ -305,13 +330,15 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
                 M = rule_direction_moments(N[g], F[g], direction_std, mode, s2, c2, directions=sd.directions[g])
                 # a fitted direction keeps the fit's own uncertainty, except across a finger row without the
                 # thumb: the fit was checked against the rule's direction there, which runs along the row
-                M[(sd.shape[g] != "rule") & ~rule_across_row(N[g], F[g])[0]] = np.nan
+                M[(sd.shape[g] != "rule") & ~across[g]] = np.nan
             else:
                 M = rule_direction_moments(N[g], F[g], direction_std, mode, s2, c2)
             moments[g] = M
     if direction == "surface" and sd is not None:
-        return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode)
-    return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode)
+        return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode,
+                             np.asarray(sd.shape, dtype=object), across)
+    source = np.where(F & np.all(np.isfinite(N), axis=2), "rule", "").astype(object)
+    return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode, source, across)
 
 
 def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p: SurfaceParams) -> list:

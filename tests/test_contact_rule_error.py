@@ -198,13 +198,14 @@ def test_the_graph_report_passes_the_moments_to_the_contacts():
                                        SimpleNamespace(finger_mask=np.ones(5, bool), hand=1)])
     diode_sets = [np.vstack([nails, np.zeros((4, 3))]), np.vstack([GRASP, np.zeros((4, 3))])]
     offsets = np.tile(D, (2, 1))
-    dirs, dstd, moms = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty())
+    pd = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty())
+    dirs, dstd, moms = list(pd.directions), list(pd.direction_std), list(pd.moments)
     assert dirs == [None, None] and dstd == [0.25, 0.25]
     assert np.isfinite(moms[0][1:]).all() and np.isnan(moms[0][0]).all()
     u = offset_directions(GRASP, np.ones(5, bool))
     P = np.outer(u[2], u[2])
     np.testing.assert_allclose(moms[1][2], 2 * 0.25**4 * P + 0.25**2 * (np.eye(3) - P), atol=1e-15)
-    _, _, fixed = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty(rule_error="fixed"))
+    fixed = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty(rule_error="fixed")).moments
     assert np.isnan(np.asarray(fixed)).all()
     use = fm & np.isfinite(nails[:, 0])
     _, C = contacts_with_covariance(nails, fm, D, np.zeros((12, 12)), use, offset_std_hand=0.0017,
@@ -229,3 +230,34 @@ def test_the_along_the_pad_part_matches_a_rayleigh_angle():
     for j in range(5):
         assert u[j] @ F[j] @ u[j] < 1e-15
         np.testing.assert_allclose(u[j] @ G[j] @ u[j], 2 * sigma**4, rtol=1e-12)
+
+
+def test_the_summary_names_each_contacts_source_and_the_thumbless_rows():
+    """What a model records in meta["contacts"]: the rule-error model, the measured error where there is one,
+    each contact's source and the thumbless-row contacts."""
+    nails, fm = _thumbless_row()
+    pd = pad_directions(np.stack([nails, GRASP]), np.stack([fm, np.ones(5, bool)]), np.tile(D, (2, 1)), "paper", 0.25)
+    s = pd.summary()
+    assert s["rule_error"] == "geometry" and s["rule_error_measured"] is None
+    assert s["per_grasp"] == [["", "rule", "rule", "rule", "rule"], ["rule"] * 5]
+    assert s["sources"] == {"rule": 9} and s["across_row"] == 4
+    balls, _, offs = _ball_grasps(np.random.default_rng(3))
+    fb = np.ones(balls.shape[:2], bool)
+    fit = pad_directions(balls, fb, offs, "surface", 0.25).summary()
+    assert fit["rule_error"] == "calibrated" and fit["rule_error_measured"]["n"] > 0
+    assert sum(fit["sources"].values()) == fb.sum() and fit["sources"].get("sphere", 0) > 0
+    assert len(fit["per_grasp"]) == len(balls)
+
+
+def test_a_graph_model_records_its_contacts_error_model():
+    from drivers.sim import simulate
+    from dualgrasp_fg.model import ObjectModel
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = simulate("bottle", seed=1, rate=40.0, grasps=4, noise="default", calibration=False)
+    m = reconstruct(rec, "graph").model
+    c = m.meta["contacts"]
+    assert c["direction"] == "paper" and c["rule_error"] == "geometry"
+    n = sum(int(np.isfinite(g.contacts).all(axis=1).sum()) for g in m.grasps)
+    assert sum(c["sources"].values()) == n and len(c["per_grasp"]) == len(m.grasps)
+    assert ObjectModel.from_dict(m.to_dict()).meta["contacts"] == c

@@ -11,6 +11,7 @@ from typing import TypedDict
 
 import numpy as np
 
+from ..contact_surface import PadDirections
 from ..contact_surface import pad_directions as _pad_directions
 from ..geometry import inverse_pose as pose_inv
 from ..layout import WRIST
@@ -88,8 +89,10 @@ def covariances(prob, res, n_grasps: int, frame_covariances: bool):
 
 
 def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, params: GraphParams,
-                  filled) -> list[GraspEstimate]:
-    """Each grasp's diode set with covariances, its wrist mean and its contact points with covariances."""
+                  filled) -> tuple[list[GraspEstimate], dict]:
+    """Each grasp's diode set with covariances, its wrist mean and its contact points with covariances; and what
+    the model records of the contacts' pad directions (:meth:`~dualgrasp_fg.contact_surface.PadDirections.summary`
+    with the direction rule, for ``meta["contacts"]``)."""
     off_std = offset_std(offsets, params.contacts.offset_std)
     Zall = held_diodes(rec, filled)
     sets = []
@@ -119,7 +122,8 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         dst = (3 * have[:, None] + np.arange(3)).ravel()
         nail_cov[gi][np.ix_(dst, dst)] = sigs[1 + gi][np.ix_(src, src)]
         nail_dofs.append(dst)
-    dirs, dstd, moms = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
+    pd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
+    dirs, dstd, moms = list(pd.directions), list(pd.direction_std), list(pd.moments)
     out = []
     for gi, g in enumerate(timeline.grasps):
         diodes, dcov, ok = sets[gi]
@@ -128,23 +132,21 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
             offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi], direction_moment=moms[gi])
         out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
                                   contact_cov=ccov))
-    return out
+    return out, {"direction": params.contacts.direction, **pd.summary()}
 
 
-def pad_directions(timeline: Timeline, diode_sets, offsets, contacts, nail_cov=None) -> tuple[list, list, list]:
-    """Per grasp, the pad directions ``[5, 3]`` (None: the paper's rule), their angular uncertainty [rad] (one
-    value or ``[5]``) and the direction error's second moments ``[5, 3, 3]`` where they replace it, as
-    ``ContactUncertainty`` says (:func:`dualgrasp_fg.contact_surface.pad_directions`; ``nail_cov``
-    ``[G, 15, 15]``, the nails' covariances, for the fitted normals' uncertainty)."""
+def pad_directions(timeline: Timeline, diode_sets, offsets, contacts, nail_cov=None) -> PadDirections:
+    """Every grasp's pad directions with their error model (:class:`~dualgrasp_fg.contact_surface.PadDirections`:
+    per grasp the directions ``[5, 3]``, None for the paper's rule; their angular uncertainty [rad]; the
+    direction error's second moments ``[5, 3, 3]`` where they replace it), as ``ContactUncertainty`` says
+    (:func:`dualgrasp_fg.contact_surface.pad_directions`; ``nail_cov`` ``[G, 15, 15]``, the nails' covariances,
+    for the fitted normals' uncertainty)."""
     G = len(timeline.grasps)
-    if G == 0:
-        return [], [], []
-    nails = np.stack([np.asarray(d)[:5] for d in diode_sets])
-    fingers = np.stack([g.finger_mask for g in timeline.grasps])
-    offs = np.stack([np.asarray(offsets)[g.hand] for g in timeline.grasps])
-    pd = _pad_directions(nails, fingers, offs, contacts.direction, contacts.direction_std, contacts.rule_error,
-                         nail_cov=nail_cov)
-    return list(pd.directions), list(pd.direction_std), list(pd.moments)
+    nails = (np.stack([np.asarray(d)[:5] for d in diode_sets]) if G else np.zeros((0, 5, 3)))
+    fingers = (np.stack([g.finger_mask for g in timeline.grasps]) if G else np.zeros((0, 5), bool))
+    offs = (np.stack([np.asarray(offsets)[g.hand] for g in timeline.grasps]) if G else np.zeros((0, 5)))
+    return _pad_directions(nails, fingers, offs, contacts.direction, contacts.direction_std, contacts.rule_error,
+                           nail_cov=nail_cov)
 
 
 def sigma_hat(prob, e: np.ndarray, rejected) -> float:

@@ -553,7 +553,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         if params.noise.correlated_diodes:
             sigs = corr
         error_model["white_final_covariance"] = white.tolist()
-    grasps = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
+    grasps, contact_model = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e = core.sighting_errors(prob, res.state)
     s_hat = sigma_hat(prob, e, solve.rejected)
@@ -569,6 +569,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         "object_frame": "world frame at the first held frame",
         "covariance_convention": "Pose3 tangent (rotation, translation), body frame; diode/contact covariances in the object frame",
         "params": dataclasses.asdict(params),
+        "contacts": contact_model,
     }
     if error_model is not None:
         meta["error_model"] = error_model
