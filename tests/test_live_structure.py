@@ -228,18 +228,18 @@ def test_finish_counts_its_busy_time_once(rec):
 
 
 class _Kept:
-    """Keeps a captured window's last linearisation (``lin``, ``lin_sightings``, the cached factor) while a test
+    """Keeps a captured window's last linearisation (``lin``, ``lin_sightings``, ``lin_priors``, the cached factor) while a test
     builds other systems on it (the fixture's windows are shared by the module's tests)."""
 
     def __init__(self, win):
         self.win = win
 
     def __enter__(self):
-        self.saved = (self.win.lin, self.win.lin_sightings, self.win._fac)
+        self.saved = (self.win.lin, self.win.lin_sightings, self.win.lin_priors, self.win._fac)
         return self.saved
 
     def __exit__(self, *exc):
-        self.win.lin, self.win.lin_sightings, self.win._fac = self.saved
+        self.win.lin, self.win.lin_sightings, self.win.lin_priors, self.win._fac = self.saved
 
 
 def test_the_systems_cost_under_another_gate_is_the_cost_function(windows):
@@ -301,7 +301,7 @@ def test_the_solve_converges_where_the_line_search_did(windows):
 
     checked = 0
     for win, (T, P, K, _H, _g, cost, _it) in windows[::3]:
-        with _Kept(win) as (lin, _, _):
+        with _Kept(win) as (lin, *_):
             Tr, Pr, Kr, Hr = _solve_with_line_search(win, 5, 1e-7)
             H2 = win.system(*lin)[0]
         assert np.array_equal(_H, H2)
@@ -328,3 +328,50 @@ def test_the_propagation_reuses_the_last_systems_sightings(windows):
         finally:
             win.lin_sightings = kept
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_the_window_terms_are_the_per_sighting_algebra(windows):
+    """The error propagation's sighting maps ``R_s J_s M^T`` (rigid: through each pose's rotated rows of ``M``) and the
+    priors' model covariance ``M H_prior M^T`` (from the motion and drift priors' own Jacobians) equal the plain
+    algebra: every sighting's full Jacobian row against ``M``, and ``M (H - H_sightings - H_carried) M^T``."""
+    from dualgrasp_fg.estimate._live_errors import _prior_model, _sighting_maps
+
+    kinds, pairs = set(), 0
+    for i, (win, (_T, _P, _K, H, *_rest)) in enumerate(windows):
+        if i % 5 and not win.drift.ib.size:
+            continue
+        pairs += win.drift.ib.size
+        nx, nk0, n = 6 * win.n_p, 6 * win.n_p + 3 * win.n_d, win.n
+        keep = np.arange(nx - 12, n)
+        M = win.inverse_rows(H, keep)
+        M[:, win.fixed_dofs] = 0.0
+        M[np.isin(keep, win.fixed_dofs)] = 0.0
+        RMJ, w, blk = _sighting_maps(win, M)
+        kinds.add(blk.rotation is None)
+        S = win.si.size
+        JT = np.zeros((S, n, 3))                     # every sighting's whitened Jacobian row (transposed), object axes
+        rows = np.arange(S)[:, None]
+        JT[rows, 6 * win.si[:, None] + np.arange(6)] = blk.pose_jacobian().transpose(0, 2, 1)
+        JT[rows, nx + 3 * win.sj[:, None] + np.arange(3)] = blk.point_jacobian().transpose(0, 2, 1)
+        if blk.jt is not None and win.n_k:
+            dr = win.drift
+            for k, b in ((dr.ka, 1.0 - dr.alpha), (dr.kb, dr.alpha)):
+                s = np.flatnonzero(k >= 0)
+                JT[s, nk0 + k[s]] += b[s, None] * blk.jt[s]
+        J = JT.transpose(0, 2, 1)
+        J[:, :, win.fixed_dofs] = 0.0
+        R = win.lin[0][win.si, :3, :3]
+        ref = R @ (J @ M.T)
+        assert np.allclose(RMJ, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+        Hs = np.einsum("s,sai,saj->ij", w, J, J)
+        Hp = np.zeros((n, n))
+        if win.prior is not None:
+            Jp = win.prior_jacobian(*win.lin[:3])[1]
+            Hp[np.ix_(win.prior_dofs, win.prior_dofs)] = Jp.T @ win.prior.H @ Jp
+            Hp[win.fixed_dofs] = 0.0
+            Hp[:, win.fixed_dofs] = 0.0
+        model = M @ (H - Hs - Hp) @ M.T
+        got = _prior_model(win, M)
+        assert np.allclose(got, model, rtol=0, atol=1e-12 * np.abs(M[:, keep]).max())
+        assert np.allclose(got, got.T) and np.linalg.eigvalsh(got).min() > -1e-12 * np.abs(got).max()
+    assert kinds == {True, False} and pairs        # rigid windows, windows with drift knots and the drift prior

@@ -115,23 +115,58 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
 
 
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
-    """``(MJ [S, n_k, 3], w [S], blocks)``: ``M J_s^T`` of every sighting at the window's last linearisation (the
-    information ``H`` was built there, which kept them) and the solve's IRLS weights."""
+    """``(RMJ [S, 3, n_k], w [S], blocks)``: ``R_s J_s M^T`` of every sighting (``R_s`` its pose's rotation) at the
+    window's last linearisation (the information ``H`` was built there, which kept the blocks) and the solve's IRLS
+    weights.
+
+    Rigid sightings (``J = [-[l]x, I] / sigma`` on the pose, ``I / sigma`` on the diode, lever ``l``) go through each
+    pose's rows of ``M`` rotated once, ``omega_k = R_k M_rot(k)^T``, ``tau_k = R_k M_trans(k)^T``:
+    ``R J M^T = (-[R l]x omega_k + tau_k + R M_diode^T) / sigma`` (``R (r x l) = (R r) x (R l)``), so no per-sighting
+    ``[n_k, 6]`` copy of ``M`` is made."""
     T, P, K, gate = win.lin
     blk, w = win.lin_sightings if win.lin_sightings is not None else win._sightings(T, P, K, gate)[:2]
     nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
-    Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]             # (S, n_k, 6)
-    Mp = M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 0, 2)[win.sj]           # (S, n_k, 3)
-    if blk.rotation is None:   # rigid: J = [-[lever]x, I] / sigma and I / sigma, so M J^T row by row r x lever
-        MJ = (np.cross(Mx[:, :, :3], blk.lever[:, None, :]) + Mx[:, :, 3:] + Mp) / blk.sigma
+    R = T[:, :3, :3]
+    Rs = R[win.si]
+    MdT = M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 2, 0)                 # (n_d, 3, n_k)
+    if blk.rotation is None:
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6)
+        om = (R @ Mx[:, :, :3].transpose(1, 2, 0))[win.si]                          # (S, 3, n_k)
+        out = (R @ Mx[:, :, 3:].transpose(1, 2, 0))[win.si]
+        out += Rs @ MdT[win.sj]
+        q = np.einsum("sab,sb->sa", Rs, blk.lever)[:, :, None]                     # the lever in the world's axes
+        out[:, 0] += q[:, 2] * om[:, 1] - q[:, 1] * om[:, 2]                        # -[q]x omega
+        out[:, 1] += q[:, 0] * om[:, 2] - q[:, 2] * om[:, 0]
+        out[:, 2] += q[:, 1] * om[:, 0] - q[:, 0] * om[:, 1]
+        out /= blk.sigma
     else:
-        MJ = Mx @ blk.pose_jacobian().transpose(0, 2, 1) + Mp @ blk.point_jacobian().transpose(0, 2, 1)
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]           # (S, n_k, 6)
+        out = Rs @ (blk.pose_jacobian() @ Mx.transpose(0, 2, 1) + blk.point_jacobian() @ MdT[win.sj])
     if win.n_k and blk.jt is not None:
         Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
         dr = win.drift
         mk = (1.0 - dr.alpha) * Mk[:, dr.ka] + dr.alpha * Mk[:, dr.kb]    # (n_k, S)
-        MJ += mk.T[:, :, None] * blk.jt[:, None, :]
-    return MJ, w, blk
+        out += np.einsum("sab,sb->sa", Rs, blk.jt)[:, :, None] * mk.T[:, None, :]
+    return out, w, blk
+
+
+def _prior_model(win, M: np.ndarray) -> np.ndarray:
+    """``M H_prior M^T``, ``[n_k, n_k]``: the motion prior's and the drift prior's information ``H_prior`` (what the
+    window's information holds beyond its sightings and its carried prior) between the kept rows ``M`` of ``H^-1``,
+    from their whitened Jacobians at the last linearisation, ``sum_m (M J_m^T)(M J_m^T)^T`` over the factors ``m``."""
+    nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
+    Js, dblk, _ = win.prior_blocks()
+    parts = [np.zeros((nk, 0))]
+    if Js is not None:
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6)
+        lo, m = int(win.ks[0]) - 1, win.ks.size          # the triples' first poses: consecutive (ks is a range)
+        G = sum(np.einsum("kmi,mri->kmr", Mx[:, lo + a:lo + a + m], Js[a]) for a in range(3))
+        parts.append(G.reshape(nk, -1))
+    if dblk is not None and dblk.r.size:
+        Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
+        parts.append(Mk[:, win.drift.ia] * dblk.ja + Mk[:, win.drift.ib] * dblk.jb)
+    Z = np.concatenate(parts, axis=1)
+    return Z @ Z.T
 
 
 def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.ndarray, gids: np.ndarray,
@@ -139,25 +174,27 @@ def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.
     """The window's error map (:class:`_Terms`): ``M``, the kept rows of ``H^-1`` (the gauge's rows and columns
     0: it has no error), through the sightings' and the prior's Jacobians at the window's last linearisation.
     ``tracks``, ``gids`` ``[S]``: each sighting's diode track and grasp; ``wobble_dir(blocks)``: ``j_s`` ``[S, 3]``
-    (object frame, m per rad) or None (no wobble)."""
+    (object frame, m per rad) or None (no wobble).
+
+    The priors' model covariance ``M (H - H_p - H_sightings) M^T`` is taken as what it is, ``M H_prior M^T``
+    (:func:`_prior_model`: the motion and drift priors' own factors, far fewer than the sightings)."""
     M = win.inverse_rows(H, keep)
     f = win.fixed_dofs
     M[:, f] = 0.0
     M[np.isin(keep, f)] = 0.0
-    MJ, w, blk = _sighting_maps(win, M)
-    R = win.lin[0][win.si, :3, :3]
-    Y = (w / sigma)[:, None, None] * (R @ MJ.transpose(0, 2, 1))           # (S, 3, n_k): Y_s^T
+    RMJ, w, blk = _sighting_maps(win, M)
+    Y = (w / sigma)[:, None, None] * RMJ                                    # (S, 3, n_k): Y_s^T
     j = wobble_dir(blk)
-    yw = (w / sigma)[:, None] * (MJ @ j[:, :, None])[:, :, 0] if j is not None else np.zeros(MJ.shape[:2])
-    Mk = M[:, keep]
-    Z = (np.sqrt(w)[:, None, None] * MJ).transpose(1, 0, 2).reshape(M.shape[0], -1)
-    model = 0.5 * (Mk + Mk.T) - Z @ Z.T
+    if j is None:
+        yw = np.zeros((RMJ.shape[0], RMJ.shape[2]))
+    else:                                   # M J^T j = (R M J^T)^T (R j)
+        Rj = np.einsum("sab,sb->sa", win.lin[0][win.si, :3, :3], j)
+        yw = (w / sigma)[:, None] * np.einsum("sak,sa->sk", RMJ, Rj)
+    model = _prior_model(win, M)
     A = np.zeros((keep.size, 0))
     if win.prior is not None:
-        _, J = win.prior_jacobian(*win.lin[:3])
-        Mp = M[:, win.prior_dofs]
-        A = Mp @ (J.T @ win.prior.H)
-        model -= A @ J @ Mp.T
+        J = win.prior_blocks()[2]
+        A = M[:, win.prior_dofs] @ (J.T @ win.prior.H)
     return _Terms(A=A, model=model, Y=Y, yw=yw, frame=win.si - n_carry, track=tracks, gid=gids, t=win.t[n_carry:])
 
 

@@ -239,6 +239,7 @@ class _Window:
         self.gp = gp
         self.lin: tuple | None = None   # (T, P, K, gate) of the last system built
         self.lin_sightings: tuple | None = None   # its sightings' (blocks, IRLS weights), for the error propagation
+        self.lin_priors: tuple | None = None      # its priors' Jacobians (prior_blocks), for the error propagation
         self._fac: WindowFactor | None = None   # the factor of the last information matrix factored
         self._segments: tuple | None = None
 
@@ -291,7 +292,8 @@ class _Window:
     def _system(self, T, P, K, gate, cost_gate):
         """:meth:`system` and also the cost under the outlier gate ``cost_gate`` (:meth:`cost` with it, the same
         sums: the line search's test of a step, whose point the next system is built at anyway)."""
-        self.lin, self.lin_sightings = (T, P, K, gate), None
+        self.lin, self.lin_sightings, self.lin_priors = (T, P, K, gate), None, None
+        cv_J = drift_blk = prior_J = None
         nx = 6 * self.n_p
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
@@ -305,7 +307,7 @@ class _Window:
             cost, other = cost + c, other + o
         if self.ks.size:
             r, Js, c = cv_terms(T, self.t, self.ks, self.gp.motion.accel_psd)
-            cost, other = cost + c, other + c
+            cost, other, cv_J = cost + c, other + c, Js
             lo = int(self.ks[0]) - 1                # the triples' first poses: consecutive (ks is a range)
             J3 = np.stack(Js)                       # (3, m, 6, 6)
             JJ = np.swapaxes(J3, 2, 3)[:, None] @ J3[None]   # (3, 3, m, 6, 6): J_a^T J_b
@@ -314,11 +316,12 @@ class _Window:
                 for b in range(3):
                     _pose_blocks(H4, lo + a, b - a, self.ks.size)[...] += JJ[a, b]
         if self.drift.ib.size:
-            c = self._add_drift_prior(H, g, K)
+            c, drift_blk = self._add_drift_prior(H, g, K)
             cost, other = cost + c, other + c
         if self.prior is not None:
-            c = self._add_prior(H, g, T, P, K)
+            c, prior_J = self._add_prior(H, g, T, P, K)
             cost, other = cost + c, other + c
+        self.lin_priors = (cv_J, drift_blk, prior_J)
         f = self.fixed_dofs
         if f.size:
             H[f, :] = 0.0
@@ -396,8 +399,9 @@ class _Window:
         H[nk0:, nk0:] = hkk[:n_k, :n_k]
         g[nk0:] = gk[:n_k]
 
-    def _add_drift_prior(self, H, g, K) -> float:
-        """The drift prior (OU AR(1) or random walk between knots), :func:`.factors.drift_prior`."""
+    def _add_drift_prior(self, H, g, K):
+        """The drift prior (OU AR(1) or random walk between knots), :func:`.factors.drift_prior`: its cost and
+        whitened blocks."""
         dr, n_k = self.drift, self.n_k
         nk0 = 6 * self.n_p + 3 * self.n_d
         blk, c = dr.prior_terms(K)
@@ -411,17 +415,31 @@ class _Window:
         np.add.at(hk, (dr.ib, dr.ia), blk.ja * blk.jb)
         H[nk0:, nk0:] += hk[:n_k, :n_k]
         g[nk0:] += gk[:n_k]
-        return c
+        return c, blk
 
-    def _add_prior(self, H, g, T, P, K) -> float:
-        """The carried Gaussian prior, its poses' deviations through ``Jr^-1`` of ``Log(T0^-1 T)``."""
+    def _add_prior(self, H, g, T, P, K):
+        """The carried Gaussian prior, its poses' deviations through ``Jr^-1`` of ``Log(T0^-1 T)``: its cost and
+        its Jacobian (:meth:`prior_jacobian`)."""
         pr = self.prior
         assert pr is not None
         dx, J = self.prior_jacobian(T, P, K)
         idx = self.prior_dofs
         H[np.ix_(idx, idx)] += J.T @ pr.H @ J
         g[idx] += J.T @ (pr.g + pr.H @ dx)
-        return float(pr.g @ dx + 0.5 * dx @ pr.H @ dx)
+        return float(pr.g @ dx + 0.5 * dx @ pr.H @ dx), J
+
+    def prior_blocks(self):
+        """``(cv, drift, prior)`` at the last linearisation ``lin``: the constant-velocity triples' whitened
+        Jacobians ``(J0, J1, J2)`` (:func:`cv_terms`), the drift prior's blocks and the carried prior's Jacobian
+        (:meth:`prior_jacobian`), each None where the window has no such factor; kept by the system built there,
+        else recomputed."""
+        if self.lin_priors is not None:
+            return self.lin_priors
+        T, P, K, _ = self.lin
+        cv = cv_terms(T, self.t, self.ks, self.gp.motion.accel_psd)[1] if self.ks.size else None
+        drift = self.drift.prior_terms(K)[0] if self.drift.ib.size else None
+        prior = self.prior_jacobian(T, P, K)[1] if self.prior is not None else None
+        return cv, drift, prior
 
     def prior_jacobian(self, T, P, K):
         """``(dx, J)``: the prior's deviation at ``(T, P, K)`` and its Jacobian with respect to the window's
@@ -505,7 +523,7 @@ class _Window:
                 # would halve it six times on that noise): the information of this linearisation, its gradient
                 # moved to the solution, the quadratic model's cost
                 return Tn, Pn, Kn, H, g + Hd, c0 - pred, it
-            lin, nxt = (self.lin, self.lin_sightings), self.gp.noise.outlier_gate
+            lin, nxt = (self.lin, self.lin_sightings, self.lin_priors), self.gp.noise.outlier_gate
             Hn, gn, cn, c1 = self._system(Tn, Pn, Kn, nxt, gate)
             lam = 1.0
             shared = c1 <= c0 + 1e-12 * abs(c0)     # the full step is accepted: its system is the next one
@@ -523,7 +541,7 @@ class _Window:
             flat = c0 - c1 <= tol * max(c0, 1e-300)
             if (small or flat) and final:
                 # converged: the information of this last linearisation, its gradient moved to the solution
-                self.lin, self.lin_sightings = lin
+                self.lin, self.lin_sightings, self.lin_priors = lin
                 return T, P, K, H, g + lam * Hd, c1, it
             gate = nxt
             H, g, c0 = (Hn, gn, cn) if shared else self.system(T, P, K, gate)
