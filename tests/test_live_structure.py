@@ -375,3 +375,29 @@ def test_the_window_terms_are_the_per_sighting_algebra(windows):
         assert np.allclose(got, model, rtol=0, atol=1e-12 * np.abs(M[:, keep]).max())
         assert np.allclose(got, got.T) and np.linalg.eigvalsh(got).min() > -1e-12 * np.abs(got).max()
     assert kinds == {True, False} and pairs        # rigid windows, windows with drift knots and the drift prior
+
+
+def test_the_borders_tail_columns_are_solved_on_the_tail_alone():
+    """``L^-1 B`` with columns that are zero above some row (the carried poses' unknowns meet only the last poses):
+    solved on the tail of the banded factor, they equal the whole banded solve's columns (and zero above)."""
+    import scipy.linalg as sla
+
+    from dualgrasp_fg.estimate._live_banded import _lower_solve, _tb_solve
+
+    rng = np.random.default_rng(3)
+    nb, u = 60, POSE_BAND
+    A = np.zeros((nb, nb))
+    for k in range(u + 1):
+        A += np.diag(rng.uniform(-0.1, 0.1, nb - k), -k)
+    A = A + A.T + np.eye(nb) * 4.0
+    ab = np.array([np.concatenate([np.diagonal(A, -k), np.zeros(k)]) for k in range(u + 1)])
+    cb = sla.cholesky_banded(ab, lower=True)
+    B = rng.normal(size=(nb, 9))
+    B[:47, [1, 4, 5]] = 0.0                             # tail columns, zero above row 47 (or later)
+    B[:52, 5] = 0.0
+    Z = _lower_solve(cb, B)
+    ref = _tb_solve(cb, B, "N")
+    assert np.allclose(Z, ref, rtol=1e-13, atol=1e-13 * np.abs(ref).max())
+    assert np.all(Z[:47, [1, 4, 5]] == 0.0)
+    L = np.linalg.cholesky(A)
+    assert np.allclose(L @ Z, B, atol=1e-12)

@@ -63,7 +63,7 @@ class WindowFactor:
                 for k in range(u + 1):
                     ab[k, :nb - k] = np.diagonal(A, -k)
                 cb = sla.cholesky_banded(ab, lower=True, check_finite=False)
-                Z = _tb_solve(cb, H[:nb, nb:], "N")
+                Z = _lower_solve(cb, H[:nb, nb:])
                 S = H[nb:, nb:] - Z.T @ Z
             else:
                 Z = np.zeros((0, H.shape[0]))
@@ -111,6 +111,26 @@ class WindowFactor:
         nb = self.nb
         gs = g[nb:] - self.Z.T @ _tb_solve(self._cb, g[:nb], "N") if nb else g
         return _marginalise(self.S, gs, np.asarray(keep, np.int64) - nb)
+
+
+def _lower_solve(cb: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``L^-1 B`` for the banded lower factor ``cb`` and a border ``B`` ``(nb, m)`` whose columns start at different
+    rows: the columns of the unknowns that meet only the last poses (the carried ones) are zero above their first
+    nonzero row ``r``, and so is their solution; they are solved on ``L[r:, r:]`` alone (the same arithmetic on the
+    rows that are not zero, half the banded work of the whole border or less)."""
+    nb = B.shape[0]
+    nz = B != 0.0
+    first = np.where(nz.any(axis=0), np.argmax(nz, axis=0), nb)
+    tail = first >= nb // 2
+    if not tail.any() or tail.all():
+        return _tb_solve(cb, B, "N")
+    Z = np.zeros(B.shape)
+    head = ~tail
+    Z[:, head] = _tb_solve(cb, B[:, head], "N")
+    r = int(first[tail].min())
+    if r < nb:
+        Z[r:, tail] = _tb_solve(cb[:, r:], B[r:, tail], "N")
+    return Z
 
 
 def _tb_solve(cb: np.ndarray | None, b: np.ndarray, trans: str) -> np.ndarray:

@@ -48,6 +48,7 @@ from ..layout import RIGID_ROLES
 from ._common import pivots
 from ._graph_errors import estimate_error_model
 from ._graph_params import ErrorModel, GraphParams
+from ._live_window import _sum_rows
 
 __all__ = ["TAU_GRID", "WOBBLE_TAU_GRID", "ErrorPropagation"]
 
@@ -303,25 +304,25 @@ class ErrorPropagation:
 
     def _wobble(self, tm: _Terms, t_prev: float) -> None:
         """The hands' wobble, all grid times at once: each grasp's Ornstein-Uhlenbeck rotation from 0 at its first
-        frame (``V[g]`` ``[grid, n_c]``: its covariance with the carried error)."""
+        frame (``V[g]`` ``[grid, n_c]``: its covariance with the carried error). The grasps are independent, so the
+        window's stationary part is one Toeplitz sum over them all (a grasp per row of :func:`_toeplitz`'s ``L``);
+        each grasp's start from 0 and its correlation with the carried error are added per grasp."""
         A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.wtaus[:, None]
-        C = A @ self.C_wob @ A.T
+        B = tm.t.size
+        ug, gi = np.unique(tm.gid, return_inverse=True)
+        y = _sum_rows(tm.frame * ug.size + gi, tm.yw, B * ug.size).reshape(B, ug.size, nk)   # per frame and grasp
+        C = A @ self.C_wob @ A.T + _toeplitz(y, tm.t, taus)
         V = {g: (v @ A.T) * np.exp(-(t_end - t_prev) / taus) for g, v in self.V.items()}
-        for g in np.unique(tm.gid).tolist():
+        for j, g in enumerate(ug.tolist()):
             t0 = self.t0[g]
             tr = max(t_prev, t0)
-            y = np.zeros((tm.t.size, nk))
-            sel = tm.gid == g
-            np.add.at(y, tm.frame[sel], tm.yw[sel])
-            start = np.exp(-(tm.t - tr) / taus) @ y                    # (grid, n_k)
-            own = _toeplitz(y[:, None, :], tm.t, taus)
-            own += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
+            start = np.exp(-(tm.t - tr) / taus) @ y[:, j]                   # (grid, n_k)
+            C += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
             if g in self.V:
                 cr = (self.V[g] @ A.T)[:, :, None] * start[:, None, :]
-                own += cr + cr.transpose(0, 2, 1)
-            C += own
+                C += cr + cr.transpose(0, 2, 1)
             var = -np.expm1(-2.0 * np.maximum(tm.t - t0, 0.0) / taus)
-            V[g] = V.get(g, np.zeros((taus.size, nk))) + (np.exp(-(t_end - tm.t) / taus) * var) @ y
+            V[g] = V.get(g, np.zeros((taus.size, nk))) + (np.exp(-(t_end - tm.t) / taus) * var) @ y[:, j]
         self.C_wob, self.V = _sym(C), V
 
     def _wobble_dir(self, live, win, wkeys, gids: np.ndarray):
