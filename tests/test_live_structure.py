@@ -401,3 +401,36 @@ def test_the_borders_tail_columns_are_solved_on_the_tail_alone():
     assert np.all(Z[:47, [1, 4, 5]] == 0.0)
     L = np.linalg.cholesky(A)
     assert np.allclose(L @ Z, B, atol=1e-12)
+
+
+def test_finish_counts_the_cpu_of_the_graphs_worker_threads(rec, monkeypatch):
+    """The error model measured at :meth:`finish` runs its fits on the graph's worker threads: their CPU time is
+    in ``busy_cpu_seconds`` (``finish_cpu_seconds``), not only the waiting thread's."""
+    import time
+
+    from dualgrasp_fg.estimate import _graph_solve, _live_errors
+
+    def burn(seconds: float) -> None:
+        c = time.thread_time()
+        while time.thread_time() - c < seconds:
+            pass
+
+    measure = _live_errors.ErrorPropagation.measure
+
+    def measure_on_a_worker(self, live):
+        _graph_solve._pool().submit(burn, 0.3).result()         # the calling thread waits, the worker spins
+        return measure(self, live)
+
+    monkeypatch.setattr(_live_errors.ErrorPropagation, "measure", measure_on_a_worker)
+    live = LiveReconstructor(rate=rec.rate)
+    n = rec.n_frames // 4
+    for s in range(0, n, 48):
+        e = min(s + 48, n)
+        live.push(rec.t[s:e], rec.diodes[s:e], rec.fsr[s:e])
+    before = live.stats.busy_cpu_seconds
+    c0 = time.thread_time()
+    live.finish()
+    own = time.thread_time() - c0
+    st = live.stats
+    assert st.finish_cpu_seconds >= own + 0.29 and st.busy_cpu_seconds >= before + own + 0.29
+    assert st.busy_cpu_seconds - before == pytest.approx(st.finish_cpu_seconds)

@@ -161,7 +161,9 @@ def _prior_model(win, M: np.ndarray) -> np.ndarray:
     if Js is not None:
         Mx = M[:, :nx].reshape(nk, win.n_p, 6)
         lo, m = int(win.ks[0]) - 1, win.ks.size          # the triples' first poses: consecutive (ks is a range)
-        G = sum(np.einsum("kmi,mri->kmr", Mx[:, lo + a:lo + a + m], Js[a]) for a in range(3))
+        G = np.einsum("kmi,mri->kmr", Mx[:, lo:lo + m], Js[0])
+        for a in (1, 2):
+            G += np.einsum("kmi,mri->kmr", Mx[:, lo + a:lo + a + m], Js[a])
         parts.append(G.reshape(nk, -1))
     if dblk is not None and dblk.r.size:
         Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0

@@ -6,6 +6,8 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -112,8 +114,10 @@ class LiveStats:
     ``updates`` (window solves) and their wall times (``update_seconds_mean``/``_max``, ``busy_seconds`` in
     total: everything :meth:`LiveReconstructor.push` spends after the front end), ``window_poses_max`` and
     ``window_dofs_max`` (the bounded problem), ``iterations_mean`` (Gauss-Newton per window), ``problems``;
-    ``busy_cpu_seconds`` and ``update_cpu_seconds_mean``/``_max``: the same in the solving thread's CPU time
-    (``time.thread_time``), which other processes on the machine affect less than the wall times."""
+    ``busy_cpu_seconds`` and ``update_cpu_seconds_mean``/``_max``: the same in CPU time, which other processes on
+    the machine affect less than the wall times (:class:`CpuClock`: the solving thread's ``time.thread_time``, and
+    during :meth:`LiveReconstructor.finish` also the graph's worker threads', where the error model's fits run;
+    ``finish_cpu_seconds``: that part of ``busy_cpu_seconds``)."""
 
     frames_in: int
     frames_processed: int
@@ -130,3 +134,44 @@ class LiveStats:
     busy_cpu_seconds: float = float("nan")
     update_cpu_seconds_mean: float = float("nan")
     update_cpu_seconds_max: float = float("nan")
+    finish_cpu_seconds: float = 0.0
+
+
+#: the names of the graph solve's worker threads (``._graph_solve``'s pool, which the error model's fits share)
+GRAPH_WORKER_PREFIX = "dualgrasp-graph"
+
+
+def _worker_clocks() -> dict[int, float] | None:
+    """CPU seconds so far of each graph worker thread, by thread id; None where a thread cannot read another's
+    clock (no ``time.pthread_getcpuclockid``)."""
+    getid = getattr(time, "pthread_getcpuclockid", None)
+    if getid is None:
+        return None
+    out = {}
+    for th in threading.enumerate():
+        if th.name.startswith(GRAPH_WORKER_PREFIX) and th.ident is not None:
+            try:
+                out[th.ident] = time.clock_gettime(getid(th.ident))
+            except OSError:                  # the thread ended in between
+                continue
+    return out
+
+
+class CpuClock:
+    """CPU seconds since it was made of the calling thread and of the graph's worker threads: the live estimator's
+    own work where part of it runs on those threads (the error model of :meth:`LiveReconstructor.finish`), without
+    the CPU of other threads of the process (a stream reader, a viewer). Workers started in between count from 0;
+    the pool's threads are the batch solve's too, so a graph solve running at the same time in another thread of
+    the process would be counted as well. Where another thread's clock cannot be read, the process's CPU time
+    (``time.process_time``: every thread) is counted instead."""
+
+    def __init__(self) -> None:
+        self._thread = time.thread_time()
+        self._workers = _worker_clocks()
+        self._process = time.process_time()
+
+    def seconds(self) -> float:
+        if self._workers is None:
+            return time.process_time() - self._process
+        now = _worker_clocks() or {}
+        return time.thread_time() - self._thread + sum(v - self._workers.get(k, 0.0) for k, v in now.items())

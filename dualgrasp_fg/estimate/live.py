@@ -105,7 +105,7 @@ from ._blas import single_blas_thread
 from ._common import contacts_with_covariance, offset_std, pivots, shift_model
 from ._live_errors import ErrorPropagation
 from ._live_front import THUMB, GivenTimeline, OnlineTimeline
-from ._live_params import LiveParams, LiveStats
+from ._live_params import CpuClock, LiveParams, LiveStats
 from ._live_window import (
     _Drift,
     _Grasp,
@@ -171,7 +171,8 @@ class LiveReconstructor:
         self._error_record: dict | None = None
         self._problems: list[str] = []
         self._busy = 0.0
-        self._busy_cpu = 0.0                     # the same in this thread's CPU time (less affected by load)
+        self._busy_cpu = 0.0                     # the same in CPU time (less affected by load; LiveStats)
+        self._finish_cpu = 0.0
         self._update_times: list[float] = []
         self._update_cpu: list[float] = []
         self._iters: list[int] = []
@@ -555,8 +556,9 @@ class LiveReconstructor:
         """Process every remaining frame (the front end takes pending changes as they are), solve the last
         window and return the final :class:`ObjectModel` (with the final pose's covariance and every diode's)."""
         if not self._finished:
-            # the busy time of the whole finish, once (the frames processed here are inside it, not added again)
-            t0, c0, busy, busy_cpu = time.perf_counter(), time.thread_time(), self._busy, self._busy_cpu
+            # the busy time of the whole finish, once (the frames processed here are inside it, not added again);
+            # its CPU with the graph's worker threads', where the error model's fits run (CpuClock)
+            t0, clock, busy, busy_cpu = time.perf_counter(), CpuClock(), self._busy, self._busy_cpu
             self.front.flush()
             self._process(self.front.final)
             self._solve()
@@ -578,7 +580,8 @@ class LiveReconstructor:
                     o = 6 * n_pose + 3 * j
                     self._dcov[k] = S[o:o + 3, o:o + 3]
             self._busy = busy + time.perf_counter() - t0
-            self._busy_cpu = busy_cpu + time.thread_time() - c0
+            self._finish_cpu = clock.seconds()
+            self._busy_cpu = busy_cpu + self._finish_cpu
             self._finished = True
         return self.snapshot()
 
@@ -592,7 +595,8 @@ class LiveReconstructor:
                          window_poses_max=self._window_max, window_dofs_max=self._dofs_max,
                          iterations_mean=float(np.mean(self._iters)) if self._iters else 0.0,
                          grasps=len(self._grasps), problems=tuple(self._problems), busy_cpu_seconds=self._busy_cpu,
-                         update_cpu_seconds_mean=float(uc.mean()), update_cpu_seconds_max=float(uc.max()))
+                         update_cpu_seconds_mean=float(uc.mean()), update_cpu_seconds_max=float(uc.max()),
+                         finish_cpu_seconds=self._finish_cpu)
 
     @property
     def processed_time(self) -> float:
@@ -650,7 +654,7 @@ class LiveReconstructor:
             "batch_seconds": self.p.batch_seconds, "updates": st.updates, "busy_seconds": st.busy_seconds,
             "update_seconds_mean": st.update_seconds_mean, "update_seconds_max": st.update_seconds_max,
             "update_cpu_seconds_mean": st.update_cpu_seconds_mean, "update_cpu_seconds_max": st.update_cpu_seconds_max,
-            "busy_cpu_seconds": st.busy_cpu_seconds,
+            "busy_cpu_seconds": st.busy_cpu_seconds, "finish_cpu_seconds": st.finish_cpu_seconds,
             "window_poses_max": st.window_poses_max, "window_dofs_max": st.window_dofs_max,
             "iterations_mean": st.iterations_mean, "frames_processed": st.frames_processed,
             "drift": (f"knots every {self.gp.drift.interval} s from each grasp's start, {self.gp.drift.model} prior, "
