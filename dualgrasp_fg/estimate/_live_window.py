@@ -133,7 +133,9 @@ def _sum_rows(idx, V: np.ndarray, n: int) -> np.ndarray:
     sums in the same order); ``idx`` an index array or its :func:`_segments`."""
     out = np.zeros((n,) + V.shape[1:])
     order, rows, starts = _segments(idx) if isinstance(idx, np.ndarray) else idx
-    if rows.size:
+    if rows.size == order.size:             # every run one long (a pose and diode seen once): no sums
+        out[rows] = V[order]
+    elif rows.size:
         out[rows] = np.add.reduceat(V[order], starts, axis=0)
     return out
 
@@ -281,7 +283,7 @@ class _Window:
         c += self.drift.prior_terms(K)[1]
         if self.prior is not None:
             _, dx = self._prior_dx(T, P, K)
-            c += float(self.prior.g @ dx + 0.5 * dx @ self.prior.H @ dx)
+            c += float(self.prior.g @ dx + 0.5 * dx @ (self.prior.H @ dx))   # as _add_prior, bit for bit
         return c
 
     def system(self, T, P, K, gate):
@@ -310,11 +312,14 @@ class _Window:
             cost, other, cv_J = cost + c, other + c, Js
             lo = int(self.ks[0]) - 1                # the triples' first poses: consecutive (ks is a range)
             J3 = np.stack(Js)                       # (3, m, 6, 6)
-            JJ = np.swapaxes(J3, 2, 3)[:, None] @ J3[None]   # (3, 3, m, 6, 6): J_a^T J_b
+            ia, ib = np.triu_indices(3)
+            JJ = np.swapaxes(J3[ia], 2, 3) @ J3[ib]   # (6, m, 6, 6): J_a^T J_b for a <= b (J_b^T J_a: transposed)
+            pair = {(a, b): k for k, (a, b) in enumerate(zip(ia.tolist(), ib.tolist()))}
             for a in range(3):
                 gx[lo + a:lo + a + self.ks.size] += np.einsum("mri,mr->mi", Js[a], r)
                 for b in range(3):
-                    _pose_blocks(H4, lo + a, b - a, self.ks.size)[...] += JJ[a, b]
+                    jj = JJ[pair[a, b]] if a <= b else JJ[pair[b, a]].transpose(0, 2, 1)
+                    _pose_blocks(H4, lo + a, b - a, self.ks.size)[...] += jj
         if self.drift.ib.size:
             c, drift_blk = self._add_drift_prior(H, g, K)
             cost, other = cost + c, other + c
@@ -424,9 +429,17 @@ class _Window:
         assert pr is not None
         dx, J = self.prior_jacobian(T, P, K)
         idx = self.prior_dofs
-        H[np.ix_(idx, idx)] += J.T @ pr.H @ J
-        g[idx] += J.T @ (pr.g + pr.H @ dx)
-        return float(pr.g @ dx + 0.5 * dx @ pr.H @ dx), J
+        m = 6 * pr.T0.shape[0]                 # J is the identity but for its first m x m (the poses') block
+        Jb = J[:m, :m]
+        JHJ = pr.H.copy()
+        JHJ[:, :m] = pr.H[:, :m] @ Jb
+        JHJ[:m] = Jb.T @ JHJ[:m]
+        Hdx = pr.H @ dx
+        gp = pr.g + Hdx
+        gp[:m] = Jb.T @ gp[:m]
+        H[np.ix_(idx, idx)] += JHJ
+        g[idx] += gp
+        return float(pr.g @ dx + 0.5 * dx @ Hdx), J
 
     def prior_blocks(self):
         """``(cv, drift, prior)`` at the last linearisation ``lin``: the constant-velocity triples' whitened

@@ -263,15 +263,11 @@ class LiveReconstructor:
             Tf, st = rigid_fit_batch(src[sel_frames], dst[sel_frames])
             return Tf, np.asarray(st) == FIT_OK
 
-        T = np.empty((B, 4, 4))
         allf = np.arange(B)
         Tf, ok = fit(allf, known) if known.any() else (None, np.zeros(B, bool))
-        for b in range(B):
-            if ok[b]:
-                T[b] = Tf[b]
-            else:
-                T[b] = prev
-            prev = T[b]
+        last = np.maximum.accumulate(np.where(ok, allf, -1))     # the last frame with a fit (-1: none yet)
+        T = np.where((last >= 0)[:, None, None], Tf[np.maximum(last, 0)], prev) if Tf is not None else \
+            np.repeat(np.asarray(prev, float)[None], B, axis=0)
         gauge = not self._poses
         if gauge:
             T[0] = np.eye(4)
