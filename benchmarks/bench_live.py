@@ -9,7 +9,8 @@ graph solve?
    on loopback, and waits for both.
 3. Reads live's report: how far the processed frames lag behind the stream clock over time (beyond the
    front end's fixed latency), the solver's busy fraction, the window size, and the window solves' CPU time
-   (the solving thread's ``time.thread_time``; less affected by other processes than the wall times).
+   (``LiveStats``: the solving thread's ``time.thread_time``, in ``finish()`` with the graph's worker threads'; less
+   affected by other processes than the wall times).
 4. Runs the batch graph solve on the same recording (default GraphParams — centred, rigid grasps — the model
    the live window solves by default; and, for contrast, with the hand's drift knots, GraphParams(drift=True))
    and checks the live pose of the batch's final frame within the batch model's 3 sigma (per tangent component,

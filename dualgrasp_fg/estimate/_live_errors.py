@@ -159,12 +159,11 @@ def _prior_model(win, M: np.ndarray) -> np.ndarray:
     Js, dblk, _ = win.prior_blocks()
     parts = [np.zeros((nk, 0))]
     if Js is not None:
-        Mx = M[:, :nx].reshape(nk, win.n_p, 6)
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)     # (n_p, n_k, 6)
         lo, m = int(win.ks[0]) - 1, win.ks.size          # the triples' first poses: consecutive (ks is a range)
-        G = np.einsum("kmi,mri->kmr", Mx[:, lo:lo + m], Js[0])
-        for a in (1, 2):
-            G += np.einsum("kmi,mri->kmr", Mx[:, lo + a:lo + a + m], Js[a])
-        parts.append(G.reshape(nk, -1))
+        M3 = np.concatenate([Mx[lo + a:lo + a + m] for a in range(3)], axis=2)          # (m, n_k, 18)
+        J3 = np.concatenate([np.swapaxes(J, 1, 2) for J in Js], axis=1)               # (m, 18, 6)
+        parts.append((M3 @ J3).transpose(1, 0, 2).reshape(nk, -1))                  # M J_m^T, triple by triple
     if dblk is not None and dblk.r.size:
         Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
         parts.append(Mk[:, win.drift.ia] * dblk.ja + Mk[:, win.drift.ib] * dblk.jb)
