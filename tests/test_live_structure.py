@@ -174,9 +174,11 @@ def test_the_block_debounce_is_the_frame_by_frame_one():
             assert np.array_equal(ref.run_start, blk.run_start) and blk.final_upto() <= blk.n
 
 
-def test_the_toeplitz_pass_is_its_definition():
+@pytest.mark.parametrize("L", [5, 1, 2])
+def test_the_toeplitz_pass_is_its_definition(L):
+    """Many rows per frame (the diodes' tracks) and few (the wobble's grasps: the frame-major pass)."""
     rng = np.random.default_rng(1)
-    nk, B, L = 7, 40, 5
+    nk, B = 7, 40
     Y = rng.normal(size=(B, L, nk))
     t = np.cumsum(rng.uniform(0.0008, 0.0012, B))
     t[20:] += 0.3                                             # a gap, as between held periods

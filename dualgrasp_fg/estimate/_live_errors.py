@@ -99,6 +99,8 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     and each ``tau``'s ``[B L, n_k]`` block contiguous, so neither needs a transposed copy."""
     B, L, nk = Y.shape
     G = taus.shape[0]
+    if L <= SMALL_L:
+        return _toeplitz_small(Y, t, taus)
     dt = (np.diff(t)[None] / taus).T                                                    # (B - 1, grid)
     a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt)).T[:, :, None]     # (B - 1, grid, 1), (grid, B - 1, 1)
     Yf = Y.reshape(B, L * nk)
@@ -111,6 +113,31 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     out = np.empty((G, nk, nk))
     for g in range(G):
         Wg = W[g].reshape(B * L, nk)
+        np.matmul(Wg.T, Wg, out=out[g])
+    return out
+
+
+#: rows per frame up to which :func:`_toeplitz` runs its pass frame-major (the wobble's one row per grasp)
+SMALL_L = 4
+
+
+def _toeplitz_small(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """:func:`_toeplitz` for a few rows per frame: the pass over ``[B, L, grid, n_k]``, each frame's step one
+    contiguous block (a grid-major pass would touch ``grid`` scattered pieces of a few hundred bytes per step), and
+    each ``tau``'s product on a strided view (rows ``grid * n_k`` apart), the same sums in the same order."""
+    B, L, nk = Y.shape
+    G = taus.shape[0]
+    dt = np.diff(t)[:, None] / taus[:, 0][None]                                        # (B - 1, grid)
+    a, c = np.exp(-dt)[:, None, :, None], np.sqrt(-np.expm1(-2.0 * dt))[:, None, :, None]
+    S = np.empty((B, L, G, nk))
+    S[B - 1] = Y[B - 1][:, None, :]
+    for j in range(B - 2, -1, -1):
+        np.multiply(a[j], S[j + 1], out=S[j])
+        S[j] += Y[j][:, None, :]
+    S[1:] *= c
+    out = np.empty((G, nk, nk))
+    for g in range(G):
+        Wg = S[:, :, g, :].reshape(B * L, nk)
         np.matmul(Wg.T, Wg, out=out[g])
     return out
 
