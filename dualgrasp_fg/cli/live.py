@@ -215,7 +215,7 @@ def _report(live, model, log: _Log, params) -> dict:
         "updates": st.updates, "update_seconds_mean": st.update_seconds_mean,
         "update_seconds_max": st.update_seconds_max, "window_poses_max": st.window_poses_max,
         "busy_cpu_seconds": st.busy_cpu_seconds, "update_cpu_seconds_mean": st.update_cpu_seconds_mean,
-        "update_cpu_seconds_max": st.update_cpu_seconds_max,
+        "update_cpu_seconds_max": st.update_cpu_seconds_max, "finish_cpu_seconds": st.finish_cpu_seconds,
         "window_dofs_max": st.window_dofs_max, "iterations_mean": st.iterations_mean,
         "batch_seconds": params.batch_seconds,
         "lag_seconds_max": float(lags.max()), "lag_seconds_median": float(np.median(lags)),
