@@ -48,6 +48,7 @@ from ..layout import RIGID_ROLES
 from ._common import pivots
 from ._graph_errors import estimate_error_model
 from ._graph_params import ErrorModel, GraphParams
+from ._live_window import _sum_rows
 
 __all__ = ["TAU_GRID", "WOBBLE_TAU_GRID", "ErrorPropagation"]
 
@@ -98,6 +99,8 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     and each ``tau``'s ``[B L, n_k]`` block contiguous, so neither needs a transposed copy."""
     B, L, nk = Y.shape
     G = taus.shape[0]
+    if L <= SMALL_L:
+        return _toeplitz_small(Y, t, taus)
     dt = (np.diff(t)[None] / taus).T                                                    # (B - 1, grid)
     a, c = np.exp(-dt)[:, :, None], np.sqrt(-np.expm1(-2.0 * dt)).T[:, :, None]     # (B - 1, grid, 1), (grid, B - 1, 1)
     Yf = Y.reshape(B, L * nk)
@@ -114,24 +117,85 @@ def _toeplitz(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
     return out
 
 
+#: rows per frame up to which :func:`_toeplitz` runs its pass frame-major (the wobble's one row per grasp)
+SMALL_L = 4
+
+
+def _toeplitz_small(Y: np.ndarray, t: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """:func:`_toeplitz` for a few rows per frame: the pass over ``[B, L, grid, n_k]``, each frame's step one
+    contiguous block (a grid-major pass would touch ``grid`` scattered pieces of a few hundred bytes per step), and
+    each ``tau``'s product on a strided view (rows ``grid * n_k`` apart), the same sums in the same order."""
+    B, L, nk = Y.shape
+    G = taus.shape[0]
+    dt = np.diff(t)[:, None] / taus[:, 0][None]                                        # (B - 1, grid)
+    a, c = np.exp(-dt)[:, None, :, None], np.sqrt(-np.expm1(-2.0 * dt))[:, None, :, None]
+    S = np.empty((B, L, G, nk))
+    S[B - 1] = Y[B - 1][:, None, :]
+    for j in range(B - 2, -1, -1):
+        np.multiply(a[j], S[j + 1], out=S[j])
+        S[j] += Y[j][:, None, :]
+    S[1:] *= c
+    out = np.empty((G, nk, nk))
+    for g in range(G):
+        Wg = S[:, :, g, :].reshape(B * L, nk)
+        np.matmul(Wg.T, Wg, out=out[g])
+    return out
+
+
 def _sighting_maps(win, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
-    """``(MJ [S, n_k, 3], w [S], blocks)``: ``M J_s^T`` of every sighting at the window's last linearisation (the
-    information ``H`` was built there, which kept them) and the solve's IRLS weights."""
+    """``(RMJ [S, 3, n_k], w [S], blocks)``: ``R_s J_s M^T`` of every sighting (``R_s`` its pose's rotation) at the
+    window's last linearisation (the information ``H`` was built there, which kept the blocks) and the solve's IRLS
+    weights.
+
+    Rigid sightings (``J = [-[l]x, I] / sigma`` on the pose, ``I / sigma`` on the diode, lever ``l``) go through each
+    pose's rows of ``M`` rotated once, ``omega_k = R_k M_rot(k)^T``, ``tau_k = R_k M_trans(k)^T``:
+    ``R J M^T = (-[R l]x omega_k + tau_k + R M_diode^T) / sigma`` (``R (r x l) = (R r) x (R l)``), so no per-sighting
+    ``[n_k, 6]`` copy of ``M`` is made."""
     T, P, K, gate = win.lin
     blk, w = win.lin_sightings if win.lin_sightings is not None else win._sightings(T, P, K, gate)[:2]
     nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
-    Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]             # (S, n_k, 6)
-    Mp = M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 0, 2)[win.sj]           # (S, n_k, 3)
-    if blk.rotation is None:   # rigid: J = [-[lever]x, I] / sigma and I / sigma, so M J^T row by row r x lever
-        MJ = (np.cross(Mx[:, :, :3], blk.lever[:, None, :]) + Mx[:, :, 3:] + Mp) / blk.sigma
+    R = T[:, :3, :3]
+    Rs = R[win.si]
+    MdT = M[:, nx:nk0].reshape(nk, win.n_d, 3).transpose(1, 2, 0)                 # (n_d, 3, n_k)
+    if blk.rotation is None:
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6)
+        om = (R @ Mx[:, :, :3].transpose(1, 2, 0))[win.si]                          # (S, 3, n_k)
+        out = (R @ Mx[:, :, 3:].transpose(1, 2, 0))[win.si]
+        out += Rs @ MdT[win.sj]
+        q = np.einsum("sab,sb->sa", Rs, blk.lever)[:, :, None]                     # the lever in the world's axes
+        out[:, 0] += q[:, 2] * om[:, 1] - q[:, 1] * om[:, 2]                        # -[q]x omega
+        out[:, 1] += q[:, 0] * om[:, 2] - q[:, 2] * om[:, 0]
+        out[:, 2] += q[:, 1] * om[:, 0] - q[:, 0] * om[:, 1]
+        out /= blk.sigma
     else:
-        MJ = Mx @ blk.pose_jacobian().transpose(0, 2, 1) + Mp @ blk.point_jacobian().transpose(0, 2, 1)
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)[win.si]           # (S, n_k, 6)
+        out = Rs @ (blk.pose_jacobian() @ Mx.transpose(0, 2, 1) + blk.point_jacobian() @ MdT[win.sj])
     if win.n_k and blk.jt is not None:
         Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
         dr = win.drift
         mk = (1.0 - dr.alpha) * Mk[:, dr.ka] + dr.alpha * Mk[:, dr.kb]    # (n_k, S)
-        MJ += mk.T[:, :, None] * blk.jt[:, None, :]
-    return MJ, w, blk
+        out += np.einsum("sab,sb->sa", Rs, blk.jt)[:, :, None] * mk.T[:, None, :]
+    return out, w, blk
+
+
+def _prior_model(win, M: np.ndarray) -> np.ndarray:
+    """``M H_prior M^T``, ``[n_k, n_k]``: the motion prior's and the drift prior's information ``H_prior`` (what the
+    window's information holds beyond its sightings and its carried prior) between the kept rows ``M`` of ``H^-1``,
+    from their whitened Jacobians at the last linearisation, ``sum_m (M J_m^T)(M J_m^T)^T`` over the factors ``m``."""
+    nk, nx, nk0 = M.shape[0], 6 * win.n_p, 6 * win.n_p + 3 * win.n_d
+    Js, dblk, _ = win.prior_blocks()
+    parts = [np.zeros((nk, 0))]
+    if Js is not None:
+        Mx = M[:, :nx].reshape(nk, win.n_p, 6).transpose(1, 0, 2)     # (n_p, n_k, 6)
+        lo, m = int(win.ks[0]) - 1, win.ks.size          # the triples' first poses: consecutive (ks is a range)
+        M3 = np.concatenate([Mx[lo + a:lo + a + m] for a in range(3)], axis=2)          # (m, n_k, 18)
+        J3 = np.concatenate([np.swapaxes(J, 1, 2) for J in Js], axis=1)               # (m, 18, 6)
+        parts.append((M3 @ J3).transpose(1, 0, 2).reshape(nk, -1))                  # M J_m^T, triple by triple
+    if dblk is not None and dblk.r.size:
+        Mk = np.concatenate([M[:, nk0:], np.zeros((nk, 1))], axis=1)     # column -1: a knot fixed at 0
+        parts.append(Mk[:, win.drift.ia] * dblk.ja + Mk[:, win.drift.ib] * dblk.jb)
+    Z = np.concatenate(parts, axis=1)
+    return Z @ Z.T
 
 
 def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.ndarray, gids: np.ndarray,
@@ -139,25 +203,27 @@ def window_terms(win, H: np.ndarray, keep: np.ndarray, n_carry: int, tracks: np.
     """The window's error map (:class:`_Terms`): ``M``, the kept rows of ``H^-1`` (the gauge's rows and columns
     0: it has no error), through the sightings' and the prior's Jacobians at the window's last linearisation.
     ``tracks``, ``gids`` ``[S]``: each sighting's diode track and grasp; ``wobble_dir(blocks)``: ``j_s`` ``[S, 3]``
-    (object frame, m per rad) or None (no wobble)."""
+    (object frame, m per rad) or None (no wobble).
+
+    The priors' model covariance ``M (H - H_p - H_sightings) M^T`` is taken as what it is, ``M H_prior M^T``
+    (:func:`_prior_model`: the motion and drift priors' own factors, far fewer than the sightings)."""
     M = win.inverse_rows(H, keep)
     f = win.fixed_dofs
     M[:, f] = 0.0
     M[np.isin(keep, f)] = 0.0
-    MJ, w, blk = _sighting_maps(win, M)
-    R = win.lin[0][win.si, :3, :3]
-    Y = (w / sigma)[:, None, None] * (R @ MJ.transpose(0, 2, 1))           # (S, 3, n_k): Y_s^T
+    RMJ, w, blk = _sighting_maps(win, M)
+    Y = (w / sigma)[:, None, None] * RMJ                                    # (S, 3, n_k): Y_s^T
     j = wobble_dir(blk)
-    yw = (w / sigma)[:, None] * (MJ @ j[:, :, None])[:, :, 0] if j is not None else np.zeros(MJ.shape[:2])
-    Mk = M[:, keep]
-    Z = (np.sqrt(w)[:, None, None] * MJ).transpose(1, 0, 2).reshape(M.shape[0], -1)
-    model = 0.5 * (Mk + Mk.T) - Z @ Z.T
+    if j is None:
+        yw = np.zeros((RMJ.shape[0], RMJ.shape[2]))
+    else:                                   # M J^T j = (R M J^T)^T (R j)
+        Rj = np.einsum("sab,sb->sa", win.lin[0][win.si, :3, :3], j)
+        yw = (w / sigma)[:, None] * np.einsum("sak,sa->sk", RMJ, Rj)
+    model = _prior_model(win, M)
     A = np.zeros((keep.size, 0))
     if win.prior is not None:
-        _, J = win.prior_jacobian(*win.lin[:3])
-        Mp = M[:, win.prior_dofs]
-        A = Mp @ (J.T @ win.prior.H)
-        model -= A @ J @ Mp.T
+        J = win.prior_blocks()[2]
+        A = M[:, win.prior_dofs] @ (J.T @ win.prior.H)
     return _Terms(A=A, model=model, Y=Y, yw=yw, frame=win.si - n_carry, track=tracks, gid=gids, t=win.t[n_carry:])
 
 
@@ -266,25 +332,25 @@ class ErrorPropagation:
 
     def _wobble(self, tm: _Terms, t_prev: float) -> None:
         """The hands' wobble, all grid times at once: each grasp's Ornstein-Uhlenbeck rotation from 0 at its first
-        frame (``V[g]`` ``[grid, n_c]``: its covariance with the carried error)."""
+        frame (``V[g]`` ``[grid, n_c]``: its covariance with the carried error). The grasps are independent, so the
+        window's stationary part is one Toeplitz sum over them all (a grasp per row of :func:`_toeplitz`'s ``L``);
+        each grasp's start from 0 and its correlation with the carried error are added per grasp."""
         A, nk, t_end, taus = tm.A, tm.A.shape[0], tm.t[-1], self.wtaus[:, None]
-        C = A @ self.C_wob @ A.T
+        B = tm.t.size
+        ug, gi = np.unique(tm.gid, return_inverse=True)
+        y = _sum_rows(tm.frame * ug.size + gi, tm.yw, B * ug.size).reshape(B, ug.size, nk)   # per frame and grasp
+        C = A @ self.C_wob @ A.T + _toeplitz(y, tm.t, taus)
         V = {g: (v @ A.T) * np.exp(-(t_end - t_prev) / taus) for g, v in self.V.items()}
-        for g in np.unique(tm.gid).tolist():
+        for j, g in enumerate(ug.tolist()):
             t0 = self.t0[g]
             tr = max(t_prev, t0)
-            y = np.zeros((tm.t.size, nk))
-            sel = tm.gid == g
-            np.add.at(y, tm.frame[sel], tm.yw[sel])
-            start = np.exp(-(tm.t - tr) / taus) @ y                    # (grid, n_k)
-            own = _toeplitz(y[:, None, :], tm.t, taus)
-            own += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
+            start = np.exp(-(tm.t - tr) / taus) @ y[:, j]                   # (grid, n_k)
+            C += (-np.expm1(-2.0 * (tr - t0) / taus) - 1.0)[:, :, None] * start[:, :, None] * start[:, None, :]
             if g in self.V:
                 cr = (self.V[g] @ A.T)[:, :, None] * start[:, None, :]
-                own += cr + cr.transpose(0, 2, 1)
-            C += own
+                C += cr + cr.transpose(0, 2, 1)
             var = -np.expm1(-2.0 * np.maximum(tm.t - t0, 0.0) / taus)
-            V[g] = V.get(g, np.zeros((taus.size, nk))) + (np.exp(-(t_end - tm.t) / taus) * var) @ y
+            V[g] = V.get(g, np.zeros((taus.size, nk))) + (np.exp(-(t_end - tm.t) / taus) * var) @ y[:, j]
         self.C_wob, self.V = _sym(C), V
 
     def _wobble_dir(self, live, win, wkeys, gids: np.ndarray):
