@@ -101,6 +101,7 @@ def rigid_fit_batch(
     *,
     collinear_tol: float = COLLINEAR_TOL,
     min_spread: float = 0.0,
+    fast: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Many LS rigid fits at once (eq. 4): ``dst_T_src`` for each batch entry.
 
@@ -117,6 +118,11 @@ def rigid_fit_batch(
         Metres: common points whose RMS spread along their second principal axis (their distance from the line
         that fits them best) is below this are also called collinear. With noisy points (noise ``sigma``) the
         rotation about that line is only known to about ``sigma / spread`` radians; 0 (default) disables it.
+    fast : bool
+        The same fits and status codes to rounding by cheaper means than one SVD per fit (the rotation by a polar
+        iteration, the degeneracy tests from ``3 x 3`` eigenvalues, each with the SVD where it could differ:
+        :mod:`dualgrasp_fg._fit_fast`); the graph estimator's many per-frame fits take it. Default False: Gander's
+        SVD method as written (the SVD baseline's).
 
     Returns
     -------
@@ -137,9 +143,16 @@ def rigid_fit_batch(
     sw = np.sqrt(w)[..., None]
     A = (a - ca[..., None, :]) * sw
     B = (b - cb[..., None, :]) * sw
-    R = _kabsch_rotation(A, B)
+    n_common = common.sum(axis=-1)
+    if fast and A.shape[-2] >= 3:
+        from ._fit_fast import polar_rotation
+
+        status = _fit_status(A, B, ca, cb, safe, n_common, collinear_tol, min_spread, fast=True)
+        R = polar_rotation(A, B, status == FIT_OK, _kabsch_rotation)
+    else:
+        R = _kabsch_rotation(A, B)
+        status = _fit_status(A, B, ca, cb, safe, n_common, collinear_tol, min_spread)
     t = cb - np.einsum("...ij,...j->...i", R, ca)
-    status = _fit_status(A, B, ca, cb, safe, common.sum(axis=-1), collinear_tol, min_spread)
     T = make_pose(R, t)
     bad = status != FIT_OK
     if np.any(bad):
@@ -190,25 +203,41 @@ def _kabsch_rotation(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
 
 
-def _fit_status(A, B, ca, cb, wsum, n, collinear_tol: float, min_spread: float) -> np.ndarray:
+def _fit_status(A, B, ca, cb, wsum, n, collinear_tol: float, min_spread: float, fast: bool = False) -> np.ndarray:
     """``[...]`` status codes of fits from the singular values of the centred, weighted point sets ``A``, ``B``
-    ``[..., N, 3]`` (centroids ``ca``, ``cb``, weight sums ``wsum`` > 0, ``n`` common points each)."""
+    ``[..., N, 3]`` (centroids ``ca``, ``cb``, weight sums ``wsum`` > 0, ``n`` common points each); ``fast``:
+    without their SVDs where the tests are certain (:func:`dualgrasp_fg._fit_fast.degeneracy`, the same codes)."""
+    def flags(s, c, ws):
+        return _degenerate(s, c, ws, collinear_tol, min_spread)
+
+    if fast and A.shape[-2] >= 3:
+        from ._fit_fast import degeneracy
+
+        ca_, la_ = degeneracy(A, ca, wsum, collinear_tol, min_spread, flags)
+        cb_, lb_ = degeneracy(B, cb, wsum, collinear_tol, min_spread, flags)
+        coincident, collinear = ca_ | cb_, la_ | lb_
+    else:
+        sa = np.linalg.svd(A, compute_uv=False) if A.shape[-2] >= 1 else np.zeros(A.shape[:-2] + (1,))
+        sb = np.linalg.svd(B, compute_uv=False) if B.shape[-2] >= 1 else np.zeros(B.shape[:-2] + (1,))
+        (ca_, la_), (cb_, lb_) = flags(sa, ca, wsum), flags(sb, cb, wsum)
+        coincident, collinear = ca_ | cb_, la_ | lb_
     status = np.full(A.shape[:-2], FIT_OK, dtype=np.int64)
-    sa = np.linalg.svd(A, compute_uv=False) if A.shape[-2] >= 1 else np.zeros(A.shape[:-2] + (1,))
-    sb = np.linalg.svd(B, compute_uv=False) if B.shape[-2] >= 1 else np.zeros(B.shape[:-2] + (1,))
-    # the scale of the coordinates (for the "coincident" test): rounding errors are ~eps * |x|
-    scale_a = np.sqrt(wsum) * (np.linalg.norm(ca, axis=-1) + 1e-300)
-    scale_b = np.sqrt(wsum) * (np.linalg.norm(cb, axis=-1) + 1e-300)
-    coincident = (sa[..., 0] <= 1e3 * _EPS * scale_a) | (sb[..., 0] <= 1e3 * _EPS * scale_b)
-    s2a = sa[..., 1] if sa.shape[-1] > 1 else np.zeros(sa.shape[:-1])
-    s2b = sb[..., 1] if sb.shape[-1] > 1 else np.zeros(sb.shape[:-1])
-    collinear = (s2a <= collinear_tol * sa[..., 0]) | (s2b <= collinear_tol * sb[..., 0])
-    if min_spread > 0:
-        root = np.sqrt(wsum)
-        collinear |= (s2a < min_spread * root) | (s2b < min_spread * root)
     status = np.where(collinear, FIT_COLLINEAR, status)
     status = np.where(coincident, FIT_COINCIDENT, status)
     return np.where(n < 3, FIT_TOO_FEW, status)
+
+
+def _degenerate(s, c, wsum, collinear_tol: float, min_spread: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(coincident, collinear)`` of point sets from their singular values ``s`` ``[..., k]`` (descending),
+    centroids ``c`` and weight sums ``wsum`` (the tests of :func:`_fit_status`)."""
+    # the scale of the coordinates (for the "coincident" test): rounding errors are ~eps * |x|
+    scale = np.sqrt(wsum) * (np.linalg.norm(c, axis=-1) + 1e-300)
+    coincident = s[..., 0] <= 1e3 * _EPS * scale
+    s2 = s[..., 1] if s.shape[-1] > 1 else np.zeros(s.shape[:-1])
+    collinear = s2 <= collinear_tol * s[..., 0]
+    if min_spread > 0:
+        collinear |= s2 < min_spread * np.sqrt(wsum)
+    return coincident, collinear
 
 
 def rigid_fit(

@@ -124,7 +124,7 @@ def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None, sel=None):
     sel, rows = sel[keep], rows[keep]
     src[rows, prob.s_slot[sel]] = st.P[prob.s_var[sel]]
     dst[rows, prob.s_slot[sel]] = prob.s_z[sel]
-    T, status = rigid_fit_batch(src, dst)
+    T, status = rigid_fit_batch(src, dst, fast=True)
     # a fit of three diodes turns freely about their plane's in-plane axes at the diodes' noise: four or more
     ok = (np.asarray(status) == FIT_OK) & (np.isfinite(src[..., 0]).sum(axis=1) >= 4)
     n_seen = np.isfinite(src[..., 0]).sum(axis=1)[:, None, None]

@@ -252,13 +252,15 @@ def _to_object(T: np.ndarray, Zw: np.ndarray) -> np.ndarray:
 
 
 def _rigid_fits(src: np.ndarray, dst: np.ndarray):
-    """:func:`~dualgrasp_fg.geometry.rigid_fit_batch` over a stack ``[n, k, 3]``, split in two threads when the
-    stack is large (LAPACK releases the GIL; the fits are independent)."""
+    """:func:`~dualgrasp_fg.geometry.rigid_fit_batch` (its ``fast`` path: the same fits to rounding) over a stack
+    ``[n, k, 3]``, split in two threads when the stack is large (numpy releases the GIL; the fits are
+    independent)."""
     n = dst.shape[0]
     if core._THREADS < 2 or n < 1000:
-        return rigid_fit_batch(src, dst)
+        return rigid_fit_batch(src, dst, fast=True)
     h = n // 2
-    parts = list(core._pool().map(lambda sl: rigid_fit_batch(src[sl], dst[sl]), (slice(0, h), slice(h, n))))
+    parts = list(core._pool().map(lambda sl: rigid_fit_batch(src[sl], dst[sl], fast=True),
+                                  (slice(0, h), slice(h, n))))
     return np.concatenate([parts[0][0], parts[1][0]]), np.concatenate([parts[0][1], parts[1][1]])
 
 

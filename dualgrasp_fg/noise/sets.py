@@ -179,7 +179,7 @@ def _reference_shape(points: np.ndarray, full: np.ndarray, iterations: int = 5) 
     start = int(np.argmin(np.abs(d - np.median(d, axis=0)).sum(axis=1)))
     shape = frames[start] - frames[start].mean(axis=0)
     for _ in range(iterations):
-        T, ok = rigid_fit_batch(shape, frames)
+        T, ok = rigid_fit_batch(shape, frames, fast=True)
         local = transform_points(inverse_pose(T[ok == FIT_OK]), frames[ok == FIT_OK])
         shape = np.median(local, axis=0)
         shape = shape - shape.mean(axis=0)
@@ -258,7 +258,7 @@ def fit_set(points: np.ndarray, params: NoiseParams | None = None) -> SetResidua
                              f"{p.min_frames} are needed for the reference shape)")
     shape = _reference_shape(x, full)
     w = seen.astype(np.float64)
-    T, status = rigid_fit_batch(shape, x, w)
+    T, status = rigid_fit_batch(shape, x, w, fast=True)
     q = transform_points(T, shape)
     proj, raw_kept = _projection(q, w * (status == FIT_OK)[:, None])
     raw = np.where(np.isfinite(raw_kept), x - q, np.nan)
@@ -269,7 +269,7 @@ def fit_set(points: np.ndarray, params: NoiseParams | None = None) -> SetResidua
     rows = np.flatnonzero(out.any(axis=1))
     T, status, q, kept = T.copy(), status.copy(), q.copy(), raw_kept.copy()
     if rows.size:
-        T[rows], status[rows] = rigid_fit_batch(shape, x[rows], w[rows])
+        T[rows], status[rows] = rigid_fit_batch(shape, x[rows], w[rows], fast=True)
         q[rows] = transform_points(T[rows], shape)
     used = status == FIT_OK
     if rows.size:
