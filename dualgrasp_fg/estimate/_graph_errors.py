@@ -133,9 +133,27 @@ def _hand_fits(prob, st, g: int, frames: np.ndarray, rejected=None, sel=None):
     q = np.nan_to_num(q)
     M = np.einsum("nki,nkj->nij", q, q)
     M = np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3) - M
+    return T, ok, _trace_inverse(M)
+
+
+def _trace_inverse(M: np.ndarray) -> np.ndarray:
+    """``tr(pinv(M))`` ``[n]`` of symmetric positive semi-definite ``M`` ``[n, 3, 3]``: ``c_2(M) / det(M)`` (the sum of
+    the principal 2 x 2 minors over the determinant, i.e. ``sum 1 / lambda_i``) where ``M`` is well conditioned
+    (``det M > 1e-6 (tr M / 3)^3``; the same value to rounding), the pseudo-inverse (one ``eigh`` per matrix)
+    elsewhere."""
+    m00, m11, m22 = M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]
+    m01, m02, m12 = M[:, 0, 1], M[:, 0, 2], M[:, 1, 2]
+    c2 = (m00 * m11 - m01 * m01) + (m00 * m22 - m02 * m02) + (m11 * m22 - m12 * m12)
+    det = m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02) + m02 * (m01 * m12 - m11 * m02)
+    t = m00 + m11 + m22
+    good = (det > 1e-6 * (t / 3.0) ** 3) & np.isfinite(det) & (t > 0)
+    out = np.empty(M.shape[0])
     with np.errstate(all="ignore"):
-        tr = np.trace(np.linalg.pinv(M, hermitian=True), axis1=1, axis2=2)   # M is symmetric: eigh, not an SVD
-    return T, ok, tr
+        out[good] = c2[good] / det[good]
+        rest = ~good
+        if rest.any():   # M is symmetric: eigh, not an SVD
+            out[rest] = np.trace(np.linalg.pinv(M[rest], hermitian=True), axis1=1, axis2=2)
+    return out
 
 
 def _robust_centred(series: list[np.ndarray], n_mads: float = 5.0) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 
 from .._arrays import runs
 from ..errors import EstimationError
-from ..geometry import FIT_OK, interp_poses, rigid_fit_batch
+from ..geometry import FIT_OK, interp_poses, pose_between, rigid_fit_batch, so3_log
 from ..geometry import inverse_pose as pose_inv
 from ..layout import DIODE_ROLES
 from ..model import ObjectModel
@@ -479,23 +479,36 @@ def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, ra
     out = np.zeros(have.shape, dtype=bool)
     if idx.size < 2 * window + 1:
         return out
-    pos = np.arange(idx.size)
-    xis = np.empty((2 * window, idx.size, 6))
-    dt = np.zeros(idx.size)
+    n = idx.size
+    pos = np.arange(n)
+    xis = np.empty((2 * window, n, 6))
+    dt = np.zeros(n)
     Ti = T[idx]
 
-    def neighbour(nk):
-        n, k = nk
-        p2 = pos + k
+    def neighbours(p2):
         p2 = np.where(p2 < 0, p2 + 2 * window + 1, p2)                      # at the ends: from the other side
-        p2 = np.where(p2 >= idx.size, p2 - 2 * window - 1, p2)
-        nb = idx[p2]
-        xis[n] = _log_between(Ti, T[nb])
-        return np.abs(t[nb] - t[idx])
+        return idx[np.where(p2 >= n, p2 - 2 * window - 1, p2)]
 
-    offsets = list(enumerate([k for k in range(-window, window + 1) if k]))
-    gaps = list(core._pool().map(neighbour, offsets)) if core._THREADS > 1 and idx.size >= 4000 else \
-        [neighbour(nk) for nk in offsets]
+    def pair(k):
+        # offset +k: Log(T_i^-1 T_{i+k}); offset -k from the same pairs reversed (rows k..n-1: row i is pair
+        # i - k's reverse, Log(E^-1) = (-w, -R_E^T t_E)), the ends and rotations near pi (where Log(R^T) and
+        # -Log(R) may take opposite axes) computed as +k's
+        nb = neighbours(pos + k)
+        E = pose_between(Ti, T[nb])
+        xp = np.concatenate([so3_log(E[:, :3, :3]), E[:, :3, 3]], axis=1)
+        xm = np.zeros_like(xp)
+        xm[k:, :3] = -xp[:n - k, :3]
+        xm[k:, 3:] = -np.einsum("nji,nj->ni", E[:n - k, :3, :3], xp[:n - k, 3:])
+        nb_m = neighbours(pos - k)
+        redo = np.flatnonzero((pos < k) | (np.linalg.norm(xm[:, :3], axis=1) > 3.0))
+        if redo.size:
+            xm[redo] = _log_between(Ti[redo], T[nb_m[redo]])
+        xis[window - k] = xm
+        xis[window + k - 1] = xp
+        return np.maximum(np.abs(t[nb] - t[idx]), np.abs(t[nb_m] - t[idx]))
+
+    ks = list(range(1, window + 1))
+    gaps = list(core._pool().map(pair, ks)) if core._THREADS > 1 and n >= 4000 else [pair(k) for k in ks]
     for g in gaps:
         dt = np.maximum(dt, g)
     med = np.median(xis, axis=0)
@@ -507,8 +520,6 @@ def _spikes(T: np.ndarray, have: np.ndarray, t: np.ndarray, window: int = 12, ra
 
 def _log_between(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     """``Log(Ta^-1 Tb)`` ``[n, 6]`` with the translation taken plainly (``R_a^T (t_b - t_a)``), robust at any angle."""
-    from ..geometry import pose_between, so3_log
-
     E = pose_between(Ta, Tb)
     return np.concatenate([so3_log(E[:, :3, :3]), E[:, :3, 3]], axis=1)
 
