@@ -1,0 +1,67 @@
+"""The graph estimator's speed-ups give the numbers of the computations they replace: the initial guess's spike
+test (each neighbour pair's ``Log`` taken once) and the error model's ``tr(pinv(M))`` in closed form."""
+
+import numpy as np
+
+from dualgrasp_fg import geometry as geo
+from dualgrasp_fg.estimate import _graph_errors as ge
+from dualgrasp_fg.estimate import _graph_problem as gp
+
+
+def _spikes_reference(T, have, t, window=12, rate_rot=1.5, rate_trans=0.5, tol_rot=0.03, tol_trans=0.005):
+    """The spike test as it was: ``Log(T_i^-1 T_j)`` of every frame and each of its 2 ``window`` neighbours."""
+    idx = np.flatnonzero(have)
+    out = np.zeros(have.shape, dtype=bool)
+    pos = np.arange(idx.size)
+    xis = np.empty((2 * window, idx.size, 6))
+    dt = np.zeros(idx.size)
+    for n, k in enumerate([k for k in range(-window, window + 1) if k]):
+        p2 = pos + k
+        p2 = np.where(p2 < 0, p2 + 2 * window + 1, p2)
+        p2 = np.where(p2 >= idx.size, p2 - 2 * window - 1, p2)
+        nb = idx[p2]
+        xis[n] = gp._log_between(T[idx], T[nb])
+        dt = np.maximum(dt, np.abs(t[nb] - t[idx]))
+    med = np.median(xis, axis=0)
+    bad = (np.linalg.norm(med[:, :3], axis=1) > tol_rot + rate_rot * dt) | \
+          (np.linalg.norm(med[:, 3:], axis=1) > tol_trans + rate_trans * dt)
+    out[idx[bad]] = True
+    return out
+
+
+def test_spikes_equal_the_per_neighbour_computation():
+    """A smooth motion with flipped (near pi, and exactly pi) and shifted fits, and gaps; also at the track's
+    ends, where the neighbours are taken from the other side."""
+    rng = np.random.default_rng(5)
+    N = 3000
+    t = np.arange(N) / 480.0
+    w = np.cumsum(0.01 * rng.standard_normal((N, 3)), axis=0)
+    T = geo.make_pose(geo.so3_exp(w), np.cumsum(1e-4 * rng.standard_normal((N, 3)), axis=0))
+    have = rng.random(N) > 0.1
+    flip = rng.choice(N, 60, replace=False)
+    for a, f in enumerate(flip[:40]):
+        T[f, :3, :3] = T[f, :3, :3] @ geo.so3_exp(np.array([np.pi - (1e-3 if a % 2 else 0.0), 0.0, 0.0]))
+    T[flip[40:], :3, 3] += 0.02
+    T[:5, :3, 3] += 0.05                                     # a spike at the start
+    T[-3:, :3, :3] = T[-3:, :3, :3] @ geo.so3_exp(np.array([0.0, 0.5, 0.0]))
+    ref = _spikes_reference(T, have, t)
+    got = gp._spikes(T, have, t)
+    assert ref.sum() >= 40
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_trace_inverse_equals_pinv():
+    rng = np.random.default_rng(2)
+    q = 0.03 * rng.standard_normal((4000, 8, 3))
+    q[:50, :, 1:] = 0.0                                      # collinear: singular M
+    q[50:100, 1:] = 0.0                                      # one point: M = 0
+    q[100:150, :, 2] = 1e-9 * rng.standard_normal((50, 8))   # nearly planar: still well conditioned
+    q -= q.mean(axis=1, keepdims=True)
+    Q = np.einsum("nki,nkj->nij", q, q)
+    M = np.trace(Q, axis1=1, axis2=2)[:, None, None] * np.eye(3) - Q
+    with np.errstate(all="ignore"):
+        ref = np.trace(np.linalg.pinv(M, hermitian=True), axis1=1, axis2=2)
+    got = ge._trace_inverse(M)
+    np.testing.assert_array_equal(np.isfinite(got), np.isfinite(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12, atol=0)
