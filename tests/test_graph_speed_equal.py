@@ -65,3 +65,29 @@ def test_trace_inverse_equals_pinv():
     np.testing.assert_array_equal(np.isfinite(got), np.isfinite(ref))
     fin = np.isfinite(ref)
     np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12, atol=0)
+
+
+def test_spread_test_equals_the_eigenvalue_one():
+    """:func:`_graph_checks._spread_at_least` against ``_spread2(...) >= min_spread``: rows, planes, spreads at
+    the threshold to 1e-9, fewer than three points."""
+    from dualgrasp_fg.estimate import _graph_checks as gc
+
+    rng = np.random.default_rng(9)
+    B, k, ms = 6000, 8, 5e-3
+    X = 0.04 * rng.standard_normal((B, k, 3))
+    X[:, :, 1] *= rng.choice([0.0, 1e-3, 0.1, 0.2, 1.0], size=(B, 1))       # rows of every spread
+    X[:, :, 2] *= rng.choice([0.0, 0.1, 1.0], size=(B, 1))
+    vis = rng.random((B, k)) > 0.3
+    # spreads straddling the threshold by 1e-9: a centred row with an orthogonal offset of known RMS
+    row = np.c_[np.linspace(-0.03, 0.03, 6), np.zeros(6), np.zeros(6)]
+    off = np.array([1.0, -1.0, 0.0, 0.0, -1.0, 1.0])        # centred, orthogonal to the row: spread h * 2 / sqrt(6)
+    for i, f in enumerate((1 - 1e-9, 1 + 1e-9)):
+        X[i, :6] = row + np.c_[np.zeros(6), f * ms * np.sqrt(6) / 2 * off, np.zeros(6)]
+        X[i, 6:] = 0.0
+        vis[i] = np.arange(k) < 6
+    Xa = np.where(vis[..., None], X, 0.0)
+    n, s, S = vis.sum(axis=1), Xa.sum(axis=1), np.einsum("nki,nkj->nij", Xa, Xa)
+    ref = gc._spread2(n, s, S) >= ms
+    got = gc._spread_at_least(n, s, S, ms)
+    np.testing.assert_array_equal(got, ref)
+    assert ref[:2].tolist() == [False, True] and 0.2 < ref.mean() < 0.8

@@ -54,11 +54,36 @@ def bridge_warnings(rec, prob, params) -> list[str]:
 def _spread2(n, s, S):
     """RMS spread ``[m]`` along the second principal axis of point sets given by count ``n``, sum ``s`` and
     sum of outer products ``S`` (NaN where fewer than three points)."""
-    nn = np.maximum(n, 1)[:, None]
-    m = s / nn
-    C = S / nn[..., None] - m[:, :, None] * m[:, None, :]
+    C = _covariances(n, s, S)
     ev = np.linalg.eigvalsh(C)                                    # ascending: ev[:, 1] is the middle one
     return np.where(n >= 3, np.sqrt(np.maximum(ev[:, 1], 0.0)), np.nan)
+
+
+def _covariances(n, s, S):
+    nn = np.maximum(n, 1)[:, None]
+    m = s / nn
+    return S / nn[..., None] - m[:, :, None] * m[:, None, :]
+
+
+def _spread_at_least(n, s, S, min_spread: float) -> np.ndarray:
+    """``_spread2(n, s, S) >= min_spread`` ``[n]`` bool without an eigenvalue call where the answer is certain:
+    the trace ``t`` and the sum ``c`` of the principal 2 x 2 minors of the covariance bound its middle eigenvalue,
+    ``c / (3 t) <= lambda <= 3 c / t``; the sets whose bounds straddle ``min_spread^2`` (by a margin far beyond
+    their rounding) are decided by :func:`_spread2` itself, so the answers are its own."""
+    C = _covariances(n, s, S)
+    c00, c11, c22, c01, c02, c12 = C[:, 0, 0], C[:, 1, 1], C[:, 2, 2], C[:, 0, 1], C[:, 0, 2], C[:, 1, 2]
+    t = c00 + c11 + c22
+    c = (c00 * c11 - c01 * c01) + (c00 * c22 - c02 * c02) + (c11 * c22 - c12 * c12)
+    thr = min_spread**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo, hi = c / (3 * t), 3 * c / t
+    yes = lo > thr * (1 + 1e-6)
+    no = hi < thr * (1 - 1e-6)
+    out = yes & (n >= 3)
+    unsure = np.flatnonzero(~(yes | no) & (n >= 3))
+    if unsure.size:
+        out[unsure] = _spread2(n[unsure], s[unsure], S[unsure]) >= min_spread
+    return out
 
 
 def pinned_frames(rec: Recording, timeline: Timeline, filled=None, min_spread: float = 5e-3) -> np.ndarray:
@@ -96,12 +121,12 @@ def _pinned_by_hand(rec: Recording, timeline: Timeline, filled, min_spread: floa
             sel = vis[::k, d] & (n[::k] >= 4)
             if sel.any():
                 x = X[::k][sel, d]
-                sp = _spread2(n[::k][sel] - 1, s[::k][sel] - x, S[::k][sel] - x[:, :, None] * x[:, None, :])
-                anchored[d] = bool(np.any(sp >= min_spread))
+                anchored[d] = bool(np.any(_spread_at_least(n[::k][sel] - 1, s[::k][sel] - x,
+                                                            S[::k][sel] - x[:, :, None] * x[:, None, :], min_spread)))
         va = vis & anchored[None, :]
         Xa = np.where(va[..., None], X, 0.0)
-        sp = _spread2(va.sum(axis=1), Xa.sum(axis=1), np.einsum("nki,nkj->nij", Xa, Xa))
-        out[g.start:g.end, g.hand] |= sp >= min_spread
+        out[g.start:g.end, g.hand] |= _spread_at_least(va.sum(axis=1), Xa.sum(axis=1),
+                                                        np.einsum("nki,nkj->nij", Xa, Xa), min_spread)
     return out
 
 
