@@ -47,16 +47,23 @@ def _inv_transpose(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _polar(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Orthogonal polar factors of ``X`` ``[m, 3, 3]`` (``det X > 0``) by the scaled Newton iteration, and
-    whether each converged."""
+    whether each converged. Each matrix is iterated until its own step is below :data:`STEP_TOL` and then
+    polished by :data:`POLISH_STEPS` unscaled steps, whatever the others need: a fit's result does not depend on
+    the batch it is computed in (a subset refitted gives the same numbers)."""
+    X = X.copy()
+    active = np.arange(X.shape[0])
     done = np.zeros(X.shape[0], dtype=bool)
     for _ in range(MAX_STEPS):
-        Xit, _ = _inv_transpose(X)
-        zeta = np.sqrt(np.linalg.norm(Xit, axis=(1, 2)) / np.linalg.norm(X, axis=(1, 2)))[:, None, None]
-        Xn = 0.5 * (zeta * X + Xit / zeta)
-        step = np.linalg.norm(Xn - X, axis=(1, 2))
-        X = Xn
-        done = step <= STEP_TOL
-        if done.all():
+        Xa = X[active]
+        Xit, _ = _inv_transpose(Xa)
+        zeta = np.sqrt(np.linalg.norm(Xit, axis=(1, 2)) / np.linalg.norm(Xa, axis=(1, 2)))[:, None, None]
+        Xn = 0.5 * (zeta * Xa + Xit / zeta)
+        step = np.linalg.norm(Xn - Xa, axis=(1, 2))
+        X[active] = Xn
+        conv = step <= STEP_TOL
+        done[active[conv]] = True
+        active = active[~conv]
+        if not active.size:
             break
     for _ in range(POLISH_STEPS):
         X = 0.5 * (X + _inv_transpose(X)[0])

@@ -63,3 +63,17 @@ def test_fast_fit_at_the_spread_threshold_and_broadcast():
     T1, b1 = geo.rigid_fit_batch(src[3], dst, fast=True)
     np.testing.assert_array_equal(b1, b0)
     np.testing.assert_allclose(T1, T0, rtol=0, atol=1e-12)
+
+
+def test_fast_fit_of_a_subset_gives_the_same_numbers():
+    """Each fit's result is its own (not the batch's): fitting a subset of the frames, or the batch in two halves
+    (as the estimator's two threads do), gives the same numbers bit for bit."""
+    rng = np.random.default_rng(11)
+    src, dst = _cases(rng, B=2000)
+    T, s = geo.rigid_fit_batch(src, dst, fast=True)
+    rows = rng.choice(2000, 300, replace=False)
+    Ts, ss = geo.rigid_fit_batch(src[rows], dst[rows], fast=True)
+    np.testing.assert_array_equal(Ts, T[rows])
+    np.testing.assert_array_equal(ss, s[rows])
+    halves = [geo.rigid_fit_batch(src[sl], dst[sl], fast=True)[0] for sl in (slice(0, 1000), slice(1000, 2000))]
+    np.testing.assert_array_equal(np.concatenate(halves), T)

@@ -367,7 +367,7 @@ def test_fit_set_refits_only_the_frames_that_lost_a_marker():
     # every frame refitted, as before
     seen = np.all(np.isfinite(x), axis=-1)
     w = np.where(res.outlier, 0.0, seen.astype(float))
-    T, status = rigid_fit_batch(res.shape, x, w)
+    T, status = rigid_fit_batch(res.shape, x, w, fast=True)        # fit_set's fits (the fast path)
     q = transform_points(T, res.shape)
     proj, kept = sets._projection(q, w * (status == FIT_OK)[:, None])
     np.testing.assert_array_equal(res.world_T_set, T)
