@@ -434,7 +434,11 @@ def _forward_gram(fac: PieceFactor, R: np.ndarray, n: np.ndarray):
     P, m, _, k = R.shape
     G = np.zeros((P, k, k))
     at = np.zeros((P, 2, 6, k))
-    j_lo = np.maximum(n - 2, 0)
+    # the pieces whose positions n-2, n-1 each frame position is, found once (not by a test per position)
+    hits: dict[int, list] = {}
+    for slot, jj in ((0, np.maximum(n - 2, 0)), (1, n - 1)):
+        for j in np.unique(jj):
+            hits.setdefault(int(j), []).append((slot, np.flatnonzero(jj == j)))
     buf = np.empty((P, min(GRAM_BLOCK, max(m, 1)), 6, k))
     y1 = y2 = None   # Y[:, j-1], Y[:, j-2]
     for j in range(m):
@@ -449,10 +453,8 @@ def _forward_gram(fac: PieceFactor, R: np.ndarray, n: np.ndarray):
         if b == buf.shape[1] - 1 or j == m - 1:
             yb = buf[:, :b + 1].reshape(P, -1, k)
             G += _T(yb) @ yb
-        for slot, jj in ((0, j_lo), (1, n - 1)):
-            hit = np.flatnonzero(jj == j)
-            if hit.size:
-                at[hit, slot] = y[hit]
+        for slot, hit in hits.get(j, ()):
+            at[hit, slot] = y[hit]
         y2, y1 = y1, y.copy() if b == buf.shape[1] - 1 else y
     return G, at
 
