@@ -24,11 +24,13 @@ from __future__ import annotations
 import numpy as np
 
 _EPS = np.finfo(np.float64).eps
-#: ``det H / |H|_F^3`` below which the rotation is taken from the SVD (``H`` near rank 2, or a reflection)
+#: ``det H / |H|_F^3`` below which the rotation is taken from the SVD (``H`` near rank 2, or a reflection); above
+#: it ``H``'s condition number is below ``1 / DET_TOL``
 DET_TOL = 1e-9
-#: scaled Newton steps at most (from a condition number of 1e9, about 9 are needed)
+#: scaled Newton steps at most (a fit not converged by then takes the SVD)
 MAX_STEPS = 25
-#: the iteration is stopped this many unscaled steps after every change fell below ``STEP_TOL``
+#: each fit's iteration stops once its own change is below ``STEP_TOL`` (Frobenius norm), then takes this many
+#: unscaled steps (the iteration converges quadratically: to rounding)
 POLISH_STEPS = 2
 STEP_TOL = 1e-9
 

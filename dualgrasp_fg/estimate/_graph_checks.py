@@ -60,6 +60,7 @@ def _spread2(n, s, S):
 
 
 def _covariances(n, s, S):
+    """``[n, 3, 3]`` covariances of point sets given by count ``n``, sum ``s`` and sum of outer products ``S``."""
     nn = np.maximum(n, 1)[:, None]
     m = s / nn
     return S / nn[..., None] - m[:, :, None] * m[:, None, :]
