@@ -91,3 +91,40 @@ def test_spread_test_equals_the_eigenvalue_one():
     got = gc._spread_at_least(n, s, S, ms)
     np.testing.assert_array_equal(got, ref)
     assert ref[:2].tolist() == [False, True] and 0.2 < ref.mean() < 0.8
+
+
+def _centred_lag_sums_reference(n, phi, n_lags):
+    """The lag sums as they were: the partial sums of ``m`` by a cumulative sum over the segment's samples."""
+    L = np.arange(n_lags + 1)
+    Lc = np.minimum(L, n)
+    t = np.arange(n)
+    out = []
+    for C, m in ((np.where(L == 0, 1.0, 0.0), np.full(n, 1.0 / n)),
+                 (phi ** L, ((2.0 - phi ** (t + 1) - phi ** (n - t)) / (1.0 - phi) - 1.0) / n)):
+        cm = np.r_[0.0, np.cumsum(m)]
+        s = (n - Lc) * C - cm[n - Lc] - (cm[n] - cm[Lc]) + (n - Lc) * m.mean()
+        out.append(np.where(L < n, s, 0.0))
+    return out
+
+
+def test_segment_designs_equal_the_cumulative_sums():
+    """:func:`noise.model.segment_designs` (every length at once, partial sums in closed form) against the
+    per-length cumulative sums, on handover-like and calibration-like lengths; and the per-length function."""
+    from dualgrasp_fg.noise import model as nm
+
+    rng = np.random.default_rng(4)
+    for lengths, dt in ((tuple(sorted(rng.integers(100, 3000, 45).tolist())), 1 / 480),
+                        (tuple(sorted(rng.integers(2, 400, 120).tolist())), 1 / 120)):
+        n_lags = int(max(1, np.median(lengths) // 2))
+        grid, designs = nm.segment_designs.__wrapped__(lengths, dt, n_lags)
+        n_all = np.asarray(lengths)
+        den = np.array([sum((n - L) * (1 - 1 / n) for n in n_all if n > L) for L in range(n_lags + 1)])
+        for tau, G in zip(grid, designs):
+            ref = np.zeros((n_lags + 1, 2))
+            for n in np.unique(n_all):
+                w, b = _centred_lag_sums_reference(int(n), np.exp(-dt / tau), n_lags)
+                ref += np.sum(n_all == n) * np.stack([w, b], axis=1)
+            np.testing.assert_allclose(G, ref / den[:, None], rtol=1e-12, atol=1e-14)
+    for n, phi, n_lags in ((1, 0.3, 4), (10, 0.5, 12), (3000, 0.9995, 700)):
+        for got, want in zip(nm._centred_lag_sums(n, phi, n_lags), _centred_lag_sums_reference(n, phi, n_lags)):
+            np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-11 * np.abs(want).max())

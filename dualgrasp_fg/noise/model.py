@@ -291,22 +291,38 @@ def fit_white_ar1(acov: np.ndarray, pairs: np.ndarray, dt: float, params: NoiseP
                         tau_limited=bool(limited), rms_m=rms_m, kept=kept, samples=n)
 
 
-def _centred_lag_sums(n: int, phi: float, n_lags: int) -> tuple[np.ndarray, np.ndarray]:
+def _centred_lag_sums(n, phi: float, n_lags: int) -> tuple[np.ndarray, np.ndarray]:
     """Expected lag sums ``sum_t E[(x_t - xbar)(x_{t+L} - xbar)]``, ``L = 0..n_lags``, over one segment of ``n``
-    samples about its own mean, for unit white noise and for a unit AR(1) process of coefficient ``phi``.
+    samples about its own mean, for unit white noise and for a unit AR(1) process of coefficient ``phi``
+    (``0 <= phi < 1``); ``n`` an int or an array of lengths (then ``[len(n), n_lags + 1]`` each).
 
     With ``m_t = (1/n) sum_u C(t - u)`` and ``g`` the mean of ``m``, the sum is
-    ``(n - L) C(L) - sum_{t < n-L} m_t - sum_{t >= L} m_t + (n - L) g`` (zero for ``L >= n``)."""
+    ``(n - L) C(L) - sum_{t < n-L} m_t - sum_{t >= L} m_t + (n - L) g`` (zero for ``L >= n``). The partial sums
+    of ``m`` are geometric series, taken in closed form (``O(n_lags)`` per length rather than ``O(n)``):
+    for AR(1), ``m_t = ((2 - phi^(t+1) - phi^(n-t)) / (1 - phi) - 1) / n``, so
+    ``sum_{t<k} m_t = ((2k - phi q_k - phi^(n-k+1) q_k) / (1 - phi) - k) / n`` with
+    ``q_k = (1 - phi^k) / (1 - phi)``; for white noise ``m_t = 1 / n``."""
+    n_arr = np.asarray(n, dtype=np.int64)
+    nn = n_arr.reshape(-1, 1).astype(np.float64)                   # [S, 1]
     L = np.arange(n_lags + 1)
-    Lc = np.minimum(L, n)
-    t = np.arange(n)
-    out = []
-    for C, m in ((np.where(L == 0, 1.0, 0.0), np.full(n, 1.0 / n)),
-                 (phi ** L, ((2.0 - phi ** (t + 1) - phi ** (n - t)) / (1.0 - phi) - 1.0) / n)):
-        cm = np.r_[0.0, np.cumsum(m)]
-        s = (n - Lc) * C - cm[n - Lc] - (cm[n] - cm[Lc]) + (n - Lc) * m.mean()
-        out.append(np.where(L < n, s, 0.0))
-    return out[0], out[1]
+    Lc = np.minimum(L[None, :], nn).astype(np.float64)              # [S, L+1]
+    live = L[None, :] < nn
+    white = np.where(live, (nn - Lc) * (np.where(L == 0, 1.0, 0.0)[None, :] - 1.0 / nn), 0.0)
+    if phi <= 0.0:
+        ar = white.copy()
+    else:
+        lg = math.log(phi)
+
+        def cm(k):                                                  # sum_{t<k} m_t, k = 0..n
+            q = -np.expm1(k * lg) / (1.0 - phi)
+            return ((2.0 * k - phi * q - np.exp((nn - k + 1.0) * lg) * q) / (1.0 - phi) - k) / nn
+
+        g = cm(nn) / nn
+        ar = (nn - Lc) * np.exp(L[None, :] * lg) - cm(nn - Lc) - (cm(nn) - cm(Lc)) + (nn - Lc) * g
+        ar = np.where(live, ar, 0.0)
+    if n_arr.ndim == 0:
+        return white[0], ar[0]
+    return white, ar
 
 
 @functools.lru_cache(maxsize=8)
@@ -320,12 +336,11 @@ def segment_designs(lengths: tuple[int, ...], dt: float, n_lags: int) -> tuple[n
     counts = {int(n): int(np.sum(n_all == n)) for n in np.unique(n_all)}
     grid = np.exp(np.linspace(math.log(0.5 * dt), math.log(4.0 * float(np.median(n_all)) * dt), 40))
     designs = []
+    ns = np.array(list(counts), dtype=np.int64)
+    cs = np.array([counts[int(n)] for n in ns], dtype=np.float64)[:, None]
     for tau in grid:
-        G = np.zeros((n_lags + 1, 2))
-        for n, c in counts.items():
-            w, b = _centred_lag_sums(n, math.exp(-dt / tau), n_lags)
-            G[:, 0] += c * w
-            G[:, 1] += c * b
+        w, b = _centred_lag_sums(ns, math.exp(-dt / tau), n_lags)      # every length at once
+        G = np.stack([np.sum(cs * w, axis=0), np.sum(cs * b, axis=0)], axis=1)
         designs.append(G / den[:, None])
     return grid, designs
 
