@@ -188,8 +188,13 @@ def _compare(a: str, b: str) -> None:
         if x.shape != y.shape:
             print(f"{k}: shapes {x.shape} and {y.shape}")
             continue
-        scale = max(float(np.abs(x).max(initial=0)), 1e-300)
-        rel = float(np.abs(x - y).max(initial=0)) / scale
+        fx, fy = np.isfinite(x), np.isfinite(y)
+        if not np.array_equal(fx, fy):
+            print(f"{k}: finite in different places ({int((fx != fy).sum())} entries)")
+            worst = np.inf
+            continue
+        scale = max(float(np.abs(x[fx]).max(initial=0)), 1e-300)
+        rel = float(np.abs(x[fx] - y[fx]).max(initial=0)) / scale
         worst = max(worst, rel) if not k.startswith("iter") else worst
         if rel > 1e-12 or k == "iterations":
             print(f"{k}: max relative difference {rel:.3g}" + (f" ({x} vs {y})" if x.size == 1 else ""))
