@@ -31,6 +31,7 @@ import scipy.sparse as sp
 from ..geometry import hat, se3_exp
 from ..layout import RIGID_ROLES
 from . import factors as fx
+from ._graph_retract import ride_points
 from ._graph_solve import (  # noqa: F401  (the solve's public names, used as core.* by graph.py and the tests)
     _THREADS,
     BATCH_FRAMES,
@@ -606,9 +607,10 @@ def linearize(prob: Problem, st: State, rejected, cols: np.ndarray) -> Linear:
 
 
 def apply_step(prob: Problem, st: State, dxi: np.ndarray, dy: np.ndarray, scale: float = 1.0) -> State:
-    """The state moved by ``scale`` times the step: poses ``T Exp(scale dxi)`` (frame 0 kept), the rest added."""
+    """The state moved by ``scale`` times the step: poses ``T Exp(scale dxi)`` (frame 0 kept), the diode sets with
+    their grasp's frames (:func:`._graph_retract.ride_points`), the drift knots added."""
     T = st.T @ se3_exp(scale * dxi)
     T[0] = st.T[0]
-    P = st.P + scale * dy[:3 * prob.n_shape].reshape(-1, 3)
+    P = ride_points(prob, st.P, scale * dy[:3 * prob.n_shape].reshape(-1, 3), scale * dxi)
     K = st.K + scale * dy[3 * prob.n_shape:]
     return State(T, P, K)

@@ -1,0 +1,53 @@
+"""How a Gauss-Newton step moves the grasps' diode sets: with their grasp's object frame, not added to it.
+
+A diode set ``p_{g,d}`` lives in the object frame, and a sighting sees ``T_i p`` only. Turning the poses of one
+grasp's frames by ``Exp(xi)`` and its diode set by ``Exp(xi)^-1`` leaves every one of its sightings as it was:
+that is the direction in which a chain of grasps drifts, tied only by the handovers and the motion prior, and so
+the direction in which the initial guess of a long recording is furthest off (the chained fits drift over
+hundreds of handovers) and Gauss-Newton's steps are longest. The step's linear part for the diode set along it is
+``-(omega x p + v)``; adding it (``p + dp``) is exact only to first order, and its second-order error,
+``|xi|^2 |p| / 2``, is what the sightings then see: on the 1,200 s speed trial a step turning the last third of
+the recording by 0.01-0.04 rad raised the cost by 1.4e6 where Gauss-Newton predicted a decrease of 8,600, so the
+solve took eighth steps for a hundred iterations (docs/results.md, "Speed and memory").
+
+:func:`ride_points` applies ``dp`` in the frame the grasp's poses moved to: ``Exp(xi_g)^-1 (p + dp + xi_g^ p)``,
+with ``xi_g`` the mean pose step over the grasp's frames and ``xi^ p = omega x p + v``. To first order it is
+``p + dp`` — the same step, so the same fixed point: convergence is judged on the gradient, which the update
+rule does not enter — and along a grasp's drift direction it is exact. The object markers' point sets (one set for
+every held frame: no drift direction of their own) are added as before.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import se3_exp
+
+__all__ = ["ride_points", "grasp_mean_steps"]
+
+#: False: add the step to the diode sets (the update before this module); for comparisons
+RIDE = True
+
+
+def grasp_mean_steps(prob, dxi: np.ndarray) -> np.ndarray:
+    """``[G, 6]`` the mean pose step over each grasp's frames (``prob.grasp_range``); zero for the object
+    markers' point sets (the problem's last ``n_marker_sets`` "grasps")."""
+    c = np.concatenate([np.zeros((1, 6)), np.cumsum(dxi, axis=0)])
+    rng = np.asarray(prob.grasp_range, dtype=np.int64)
+    n = np.maximum(rng[:, 1] - rng[:, 0], 1)[:, None]
+    out = (c[rng[:, 1]] - c[rng[:, 0]]) / n
+    out[prob.n_hand_grasps:] = 0.0
+    return out
+
+
+def ride_points(prob, P: np.ndarray, dP: np.ndarray, dxi: np.ndarray) -> np.ndarray:
+    """The diode sets ``[n_shape, 3]`` after a step ``dP`` ``[n_shape, 3]`` taken with the pose step ``dxi``
+    ``[N, 6]`` (both already scaled): ``Exp(xi_g)^-1 (P + dP + omega_g x P + v_g)`` for each diode's grasp ``g``
+    (module docstring); ``P + dP`` with :data:`RIDE` False."""
+    if not RIDE or P.shape[0] == 0:
+        return P + dP
+    xi = grasp_mean_steps(prob, dxi)[prob.var_g]
+    Q = P + dP + np.cross(xi[:, :3], P) + xi[:, 3:]
+    E = se3_exp(xi)
+    R, t = E[:, :3, :3], E[:, :3, 3]
+    return np.einsum("nji,nj->ni", R, Q - t)
