@@ -1,0 +1,102 @@
+"""The chain's drift direction: a Gauss-Newton step moves each grasp's diode set with its grasp's frames
+(:mod:`dualgrasp_fg.estimate._graph_retract`), which is the old additive update to first order (the same step and
+fixed point) and exact along that direction, so a long chain whose initial guess has drifted converges in full
+steps where the additive update had to halve them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dualgrasp_fg.estimate import _graph_core as core
+from dualgrasp_fg.estimate import _graph_retract as retract
+from dualgrasp_fg.estimate import graph as G
+from dualgrasp_fg.estimate._graph_problem import build_problem, initial_guess
+from dualgrasp_fg.estimate.graph import GraphParams, NoiseParams, SolverParams
+from dualgrasp_fg.geometry import se3_exp, se3_log
+
+from .test_graph import synthetic
+
+
+@pytest.fixture(scope="module")
+def solved():
+    """A 32 s synthetic chain (16 grasps, 60 Hz), its problem and its minimum (converged far below rel_tol)."""
+    rec, tl, _ = synthetic(seed=1, rate=60.0, duration=32.0, n_grasps=16)
+    params = GraphParams(noise=NoiseParams(covariance="white"))
+    T0, shapes = initial_guess(rec, tl, params)
+    prob, _ = build_problem(rec, tl, params, init_shapes=shapes)
+    P0 = np.array([shapes[g][d] for g, d in zip(prob.var_g, prob.var_d)])
+    sol = G._gauss_newton(prob, core.State(T0, P0, np.zeros(prob.n_knot)), None, SolverParams(), [], 1e-12)
+    assert sol.converged
+    return prob, sol.state
+
+
+def _turned(prob, st, xi_g: np.ndarray) -> core.State:
+    """``st`` with each grasp's frames turned by its ``xi_g`` (the mean of the grasps holding a frame) and its
+    diode set by the inverse: the chain's drift direction, which the sightings see only in the handovers."""
+    xi = np.zeros((prob.N, 6))
+    n = np.zeros(prob.N)
+    for g in range(prob.n_hand_grasps):
+        a, b = prob.grasp_range[g]
+        xi[a:b] += xi_g[g]
+        n[a:b] += 1
+    E = se3_exp(xi_g[prob.var_g])
+    P = np.einsum("nji,nj->ni", E[:, :3, :3], st.P - E[:, :3, 3])
+    return core.State(st.T @ se3_exp(xi / np.maximum(n, 1)[:, None]), P, st.K.copy())
+
+
+def test_riding_is_the_additive_step_to_first_order_and_exact_along_a_grasp_s_drift(solved, monkeypatch):
+    prob, st = solved
+    rng = np.random.default_rng(0)
+    g = prob.n_hand_grasps // 2
+    a, b = prob.grasp_range[g]
+    mine = prob.var_g == g
+    # grasp g's frames all turned by one xi, its diodes by the step's linear part: its sightings do not change
+    xi = np.array([0.2, -0.1, 0.15, 0.01, 0.02, -0.01])
+    dxi = np.zeros((prob.N, 6))
+    dxi[a:b] = xi
+    P = st.P
+    dP = -(np.cross(xi[:3], P) + xi[3:])
+    ride = retract.ride_points(prob, P, dP, dxi)
+    E = se3_exp(xi)
+    assert np.abs(P[mine] @ E[:3, :3].T + E[:3, 3] - P[mine]).max() > 1e-2                  # a real turn
+    np.testing.assert_allclose(ride[mine] @ E[:3, :3].T + E[:3, 3], P[mine], atol=1e-12)     # exactly undone
+    monkeypatch.setattr(retract, "RIDE", False)
+    added = retract.ride_points(prob, P, dP, dxi)
+    assert np.abs(added[mine] @ E[:3, :3].T + E[:3, 3] - P[mine]).max() > 1e-3               # off at 2nd order
+    monkeypatch.setattr(retract, "RIDE", True)
+    # any step, made small: the two updates agree to first order (their difference shrinks as the square)
+    d1, d2 = rng.normal(size=(prob.N, 6)), rng.normal(size=P.shape)
+    diff = [np.abs(retract.ride_points(prob, P, e * d2, e * d1) - (P + e * d2)).max() for e in (1e-3, 1e-4)]
+    assert diff[1] < 0.02 * diff[0]
+
+
+def test_a_drifted_chain_converges_in_full_steps_to_the_same_minimum(solved, monkeypatch):
+    """The chain turned along its drift direction by up to 0.3 rad at its end (what the initial guess of a long
+    recording has accumulated): the additive update overshoots (quarter steps, twice as many iterations); riding
+    takes full steps, and both end at the minimum."""
+    prob, sol = solved
+    G_ = prob.n_hand_grasps
+    xi_g = np.zeros((G_, 6))
+    xi_g[:, 0] = 0.3 * np.arange(G_) / G_
+    xi_g[:, 2] = 0.15 * np.arange(G_) / G_
+    start = _turned(prob, sol, xi_g)
+    c_min = core.total_cost(prob, sol, None)[0]
+    assert core.total_cost(prob, start, None)[0] > 10 * c_min
+    runs = {}
+    for ride in (False, True):
+        monkeypatch.setattr(retract, "RIDE", ride)
+        log: list[dict] = []
+        r = G._gauss_newton(prob, start, None, SolverParams(), log, 1e-6)
+        assert r.converged
+        scales = [e["step_scale"] for e in log if "step_scale" in e]
+        xi = se3_log(np.linalg.inv(sol.T[-1:]) @ r.state.T[-1:])[0]
+        runs[ride] = (r.iterations, min(scales), r.cost - c_min, np.abs(xi).max())
+    (it_add, s_add, dc_add, dx_add), (it_ride, s_ride, dc_ride, dx_ride) = runs[False], runs[True]
+    assert s_ride == 1.0 and s_add < 1.0, runs
+    assert it_ride <= 4 and it_ride + 2 <= it_add, runs
+    # the same minimum: within the tolerance's reach of it (rel_tol 1e-6 of a cost of ~2.3e4), the final pose
+    # within a small fraction of its white standard deviation (~1e-3 rad, 1e-3 m)
+    assert 0 <= dc_ride < 0.02 and 0 <= dc_add < 0.02, runs
+    assert dx_ride < 1e-4 and dx_add < 1e-4, runs
