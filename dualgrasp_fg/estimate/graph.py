@@ -286,8 +286,9 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     """Gauss-Newton with step halving until the relative decrease of the cost is below ``rel_tol``.
 
     Convergence is declared when either the decrease the Gauss-Newton model predicts for the next step
-    (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted step achieved is below
-    ``rel_tol`` times the cost. In the first case that last step is taken without a new linearisation and the
+    (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted full step achieved is below
+    ``rel_tol`` times the cost (a halved step that achieves little says the model was off, not that the minimum
+    is near). In the first case that last step is taken without a new linearisation and the
     returned ``lin`` and ``fact`` (the factorised normal equations, reused for the covariances) are those of
     the state just before it; otherwise ``fact`` is None. With ``defer_last`` the last allowed iteration's step
     is accepted on the cost alone and not linearised (``lin`` is None): the caller changes the graph there (the
@@ -344,7 +345,9 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
-        if 0 <= rel < rel_tol or (dec < 0 and scale < 0.01) or small:
+        # a small decrease counts as convergence only from a full step: a cut one achieves little because the
+        # model was off along it, not because the minimum is near (the predicted decrease above decides then)
+        if (0 <= rel < rel_tol and scale == 1.0) or (dec < 0 and scale < 0.01) or small:
             return SolveResult(st, lin, cost, iters, True, None)
     return SolveResult(st, lin, cost, iters, False, fact)
 
