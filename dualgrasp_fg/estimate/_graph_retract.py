@@ -6,7 +6,7 @@ that is the direction in which a chain of grasps drifts, tied only by the handov
 the direction in which the initial guess of a long recording is furthest off (the chained fits drift over
 hundreds of handovers) and Gauss-Newton's steps are longest. The step's linear part for the diode set along it is
 ``-(omega x p + v)``; adding it (``p + dp``) is exact only to first order, and its second-order error,
-``|xi|^2 |p| / 2``, is what the sightings then see: on the 1,200 s speed trial a step turning the last third of
+``|xi|^2 |p| / 2`` (a third of a 0.5 mm sigma for 0.04 rad at 0.2 m), is what every sighting then sees: on the 1,200 s speed trial a step turning the last third of
 the recording by 0.01-0.04 rad raised the cost by 1.4e6 where Gauss-Newton predicted a decrease of 8,600, so the
 solve took eighth steps for a hundred iterations (docs/results.md, "Speed and memory").
 
