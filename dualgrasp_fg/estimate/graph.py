@@ -57,7 +57,8 @@ Factors:
 The solve
 ---------
 Gauss-Newton with robust (IRLS) weights, retracting each pose on the right, ``T ← T Exp(xi)`` (GTSAM's Pose3
-``Expmap``/``retract``), with step halving if the cost rises, until the relative decrease of the cost — achieved by a step, or
+``Expmap``/``retract``) and moving each grasp's diode set with its grasp's frames (:mod:`._graph_retract`: exact
+along the chain's drift direction), with step halving if the cost rises, until the relative decrease of the cost — achieved by a full step, or
 predicted by the Gauss-Newton model for the next one — is below ``rel_tol`` (``SolverReport``: iterations, initial and final cost ``0.5 Σ whitened²`` with the Huber loss in
 place of the square for sightings — the value ``gtsam.NonlinearFactorGraph.error`` gives on the same graph —,
 wall time). The linear algebra is done by hand rather than by ``gtsam``'s optimizers (which grow
@@ -286,8 +287,9 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
     """Gauss-Newton with step halving until the relative decrease of the cost is below ``rel_tol``.
 
     Convergence is declared when either the decrease the Gauss-Newton model predicts for the next step
-    (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted step achieved is below
-    ``rel_tol`` times the cost. In the first case that last step is taken without a new linearisation and the
+    (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted full step achieved is below
+    ``rel_tol`` times the cost (a halved step that achieves little says the model was off, not that the minimum
+    is near). In the first case that last step is taken without a new linearisation and the
     returned ``lin`` and ``fact`` (the factorised normal equations, reused for the covariances) are those of
     the state just before it; otherwise ``fact`` is None. With ``defer_last`` the last allowed iteration's step
     is accepted on the cost alone and not linearised (``lin`` is None): the caller changes the graph there (the
@@ -344,7 +346,9 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
         rel = dec / max(cost, 1e-300)
         cost = lin.cost
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
-        if 0 <= rel < rel_tol or (dec < 0 and scale < 0.01) or small:
+        # a small decrease counts as convergence only from a full step: a cut one achieves little because the
+        # model was off along it, not because the minimum is near (the predicted decrease above decides then)
+        if (0 <= rel < rel_tol and scale == 1.0) or (dec < 0 and scale < 0.01) or small:
             return SolveResult(st, lin, cost, iters, True, None)
     return SolveResult(st, lin, cost, iters, False, fact)
 
