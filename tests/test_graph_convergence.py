@@ -100,3 +100,17 @@ def test_a_drifted_chain_converges_in_full_steps_to_the_same_minimum(solved, mon
     # within a small fraction of its white standard deviation (~1e-3 rad, 1e-3 m)
     assert 0 <= dc_ride < 0.02 and 0 <= dc_add < 0.02, runs
     assert dx_ride < 1e-4 and dx_add < 1e-4, runs
+
+
+def test_a_full_steps_small_decrease_ends_the_solve_only_when_the_model_agreed():
+    """The 1,200 s speed trial with the stretch pass: a full step achieved 4.1 where its model predicted 277,
+    below the 7.3 the tolerance allowed; that said the model was off, not that the minimum was near."""
+    from dualgrasp_fg.estimate.graph import MODEL_AGREEMENT, step_converged
+
+    cost, tol = 7.3e6, 1e-6
+    assert not step_converged(4.1, 277.0, cost, 1.0, tol)
+    assert step_converged(4.1, 5.0, cost, 1.0, tol)
+    assert step_converged(4.1, 4.1 / MODEL_AGREEMENT, cost, 1.0, tol)
+    assert not step_converged(4.1, 5.0, cost, 0.5, tol)  # a cut step
+    assert not step_converged(8.0, 9.0, cost, 1.0, tol)  # above the tolerance
+    assert not step_converged(-1.0, 5.0, cost, 1.0, tol)  # the cost rose

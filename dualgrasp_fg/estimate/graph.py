@@ -282,14 +282,29 @@ def _halved(prob, st, rejected, dxi, dy, cost: float, scale: float, floor: float
     return cand, c_try, scale
 
 
+#: A full step's small achieved decrease ends the solve only when it is at least this share of the decrease the
+#: Gauss-Newton model predicted for it (:func:`_gauss_newton`).
+MODEL_AGREEMENT = 0.25
+
+
+def step_converged(achieved: float, predicted: float, cost: float, scale: float, rel_tol: float) -> bool:
+    """Whether an accepted step's decrease ends the solve: below ``rel_tol`` times the cost, from a full step
+    (``scale`` 1) that achieved at least :data:`MODEL_AGREEMENT` of the decrease the model ``predicted``. A cut
+    step, or a full one far short of its model, achieves little because the model was off along it, not because
+    the minimum is near; the next step's predicted decrease decides then."""
+    rel = achieved / max(cost, 1e-300)
+    return bool(0 <= rel < rel_tol and scale == 1.0 and achieved >= MODEL_AGREEMENT * predicted)
+
+
 def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_iterations=None,
                   defer_last=False) -> SolveResult:
     """Gauss-Newton with step halving until the relative decrease of the cost is below ``rel_tol``.
 
     Convergence is declared when either the decrease the Gauss-Newton model predicts for the next step
     (``-g.delta / 2``, exact for the quadratic model) or the decrease an accepted full step achieved is below
-    ``rel_tol`` times the cost (a halved step that achieves little says the model was off, not that the minimum
-    is near). In the first case that last step is taken without a new linearisation and the
+    ``rel_tol`` times the cost, the latter only when that step achieved at least :data:`MODEL_AGREEMENT` of its
+    predicted decrease (a halved step, or a full one far short of its model, that achieves little says the model
+    was off, not that the minimum is near). In the first case that last step is taken without a new linearisation and the
     returned ``lin`` and ``fact`` (the factorised normal equations, reused for the covariances) are those of
     the state just before it; otherwise ``fact`` is None. With ``defer_last`` the last allowed iteration's step
     is accepted on the cost alone and not linearised (``lin`` is None): the caller changes the graph there (the
@@ -320,7 +335,7 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
             log.append({**_step_entry(c_try, scale, predicted, dxi), "linearised": False})
             converged = False
             if c_try <= cost:
-                converged = 0 <= (cost - c_try) / max(cost, 1e-300) < rel_tol
+                converged = step_converged(cost - c_try, predicted, cost, scale, rel_tol)
                 st, cost = cand, c_try
             return SolveResult(st, None, cost, iters + 1, converged, None)
         scale = 1.0
@@ -343,12 +358,10 @@ def _gauss_newton(prob, st, rejected, solver: SolverParams, log, rel_tol, max_it
         else:
             del lin_c
             lin = core.linearize(prob, st, rejected, cols)
-        rel = dec / max(cost, 1e-300)
-        cost = lin.cost
         small = max(np.abs(dxi).max(initial=0), np.abs(dy).max(initial=0)) * scale < 1e-10
-        # a small decrease counts as convergence only from a full step: a cut one achieves little because the
-        # model was off along it, not because the minimum is near (the predicted decrease above decides then)
-        if (0 <= rel < rel_tol and scale == 1.0) or (dec < 0 and scale < 0.01) or small:
+        done = step_converged(dec, predicted, cost, scale, rel_tol)
+        cost = lin.cost
+        if done or (dec < 0 and scale < 0.01) or small:
             return SolveResult(st, lin, cost, iters, True, None)
     return SolveResult(st, lin, cost, iters, False, fact)
 
