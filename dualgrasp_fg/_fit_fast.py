@@ -11,7 +11,7 @@ graph estimator's initial guess and error model, which fit every held frame. Her
   ``X <- (zeta X + X^-T / zeta) / 2`` (Higham 1986, with Frobenius-norm scaling), the
   ``3 x 3`` inverses by cofactors, vectorised over the fits. Where ``det H`` is not clearly positive (a reflection
   to correct, three points or a planar set: ``H`` of rank 2, or an ill-conditioned ``H``) or the iteration has not
-  converged, the SVD as before. Both are backward-stable computations of the same rotation, so they agree to
+  converged, the SVD. Both are backward-stable computations of the same rotation, so they agree to
   rounding (about ``eps`` times ``H``'s condition number).
 - **the degeneracy tests** (coincident, collinear) are decided from bounds on the singular values that the trace
   and the principal minors of the Gram matrix ``A^T A`` give (:func:`degeneracy`), a few array operations per

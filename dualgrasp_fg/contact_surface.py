@@ -283,11 +283,15 @@ class PadDirections:
         and every grasp's five sources."""
         src = [s for s in self.source.ravel() if s]
         r = self.rule_error
+
+        def num(x) -> float | None:  # as MODEL.json stores it (NaN: null)
+            return float(x) if np.isfinite(x) else None
+
         return {
             "rule_error": self.mode,
             "rule_error_measured": None if r is None else {
-                "sin2": float(r.sin2), "chord2": float(r.chord2), "n": int(r.n), "rms_deg": float(r.rms_deg),
-                "std_rad": r.std},
+                "sin2": num(r.sin2), "chord2": num(r.chord2), "n": int(r.n), "rms_deg": num(r.rms_deg),
+                "std_rad": num(r.std)},
             "sources": {k: src.count(k) for k in sorted(set(src))},
             "across_row": int(self.across_row.sum()),
             "per_grasp": [list(map(str, row)) for row in self.source],
@@ -337,7 +341,10 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
     if direction == "surface" and sd is not None:
         return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode,
                              np.asarray(sd.shape, dtype=object), across)
-    source = np.where(F & np.all(np.isfinite(N), axis=2), "rule", "").astype(object)
+    from .calibration import offset_directions
+
+    ruled = [np.all(np.isfinite(offset_directions(N[g], F[g])), axis=1) for g in range(G)]
+    source = np.where(F & np.stack(ruled), "rule", "").astype(object) if G else np.zeros((0, 5), dtype=object)
     return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode, source, across)
 
 

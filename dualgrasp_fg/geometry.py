@@ -122,7 +122,7 @@ def rigid_fit_batch(
         The same fits and status codes to rounding by cheaper means than one SVD per fit (the rotation by a polar
         iteration, the degeneracy tests from ``3 x 3`` eigenvalues, each with the SVD where it could differ:
         :mod:`dualgrasp_fg._fit_fast`); the graph estimator's many per-frame fits take it. Default False: Gander's
-        SVD method as written (the SVD baseline's).
+        SVD method, one SVD per fit (the SVD baseline's).
 
     Returns
     -------

@@ -4,6 +4,8 @@ tell the direction, and the error measured on the recording by comparison with t
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -241,6 +243,9 @@ def test_the_summary_names_each_contacts_source_and_the_thumbless_rows():
     assert s["rule_error"] == "geometry" and s["rule_error_measured"] is None
     assert s["per_grasp"] == [["", "rule", "rule", "rule", "rule"], ["rule"] * 5]
     assert s["sources"] == {"rule": 9} and s["across_row"] == 4
+    # one finger in contact: the rule gives no direction, so there is no contact and no source
+    lone = pad_directions(GRASP[None], np.array([[False, True, False, False, False]]), D[None], "paper", 0.25)
+    assert lone.summary()["per_grasp"] == [[""] * 5] and lone.summary()["sources"] == {}
     balls, _, offs = _ball_grasps(np.random.default_rng(3))
     fb = np.ones(balls.shape[:2], bool)
     fit = pad_directions(balls, fb, offs, "surface", 0.25).summary()
@@ -260,4 +265,4 @@ def test_a_graph_model_records_its_contacts_error_model():
     assert c["direction"] == "paper" and c["rule_error"] == "geometry"
     n = sum(int(np.isfinite(g.contacts).all(axis=1).sum()) for g in m.grasps)
     assert sum(c["sources"].values()) == n and len(c["per_grasp"]) == len(m.grasps)
-    assert ObjectModel.from_dict(m.to_dict()).meta["contacts"] == c
+    assert ObjectModel.from_dict(json.loads(json.dumps(m.to_dict()))).meta["contacts"] == c

@@ -103,8 +103,8 @@ def test_a_drifted_chain_converges_in_full_steps_to_the_same_minimum(solved, mon
 
 
 def test_a_full_steps_small_decrease_ends_the_solve_only_when_the_model_agreed():
-    """The 1,200 s speed trial with the stretch pass: a full step achieved 4.1 where its model predicted 277,
-    below the 7.3 the tolerance allowed; that said the model was off, not that the minimum was near."""
+    """A full step that achieves far less than its model predicted (4.1 of 277, under a tolerance of 7.3) says
+    the model was off along it, not that the minimum is near."""
     from dualgrasp_fg.estimate.graph import MODEL_AGREEMENT, step_converged
 
     cost, tol = 7.3e6, 1e-6

@@ -236,8 +236,9 @@ class SolverParams:
         hence the default of 100. Stopping short is reported as a :class:`GraphWarning` and
         ``solver.converged = False``.
     rel_tol : float
-        Convergence: relative decrease of the cost below this (the decrease an accepted step achieved, or the
-        one the Gauss-Newton model predicts for the next step).
+        Convergence: relative decrease of the cost below this (the one the Gauss-Newton model predicts for the
+        next step, or the one an accepted full step achieved when that was at least a quarter of its prediction:
+        :func:`~dualgrasp_fg.estimate.graph.step_converged`).
     gate_tol : float
         The outlier gate is applied once the relative decrease is below this (a loose first convergence: the
         residuals are then within a fraction of a sigma of their final values); the solve then continues to

@@ -6,15 +6,16 @@ that is the direction in which a chain of grasps drifts, tied only by the handov
 the direction in which the initial guess of a long recording is furthest off (the chained fits drift over
 hundreds of handovers) and Gauss-Newton's steps are longest. The step's linear part for the diode set along it is
 ``-(omega x p + v)``; adding it (``p + dp``) is exact only to first order, and its second-order error,
-``|xi|^2 |p| / 2`` (a third of a 0.5 mm sigma for 0.04 rad at 0.2 m), is what every sighting then sees: on the 1,200 s speed trial a step turning the last third of
-the recording by 0.01-0.04 rad raised the cost by 1.4e6 where Gauss-Newton predicted a decrease of 8,600, so the
-solve took eighth steps for a hundred iterations (docs/results.md, "Speed and memory").
+``|xi|^2 |p| / 2`` (a third of a 0.5 mm sigma for 0.04 rad at 0.2 m), is what every sighting then sees: over the
+millions of sightings of a long recording a step along the drift then raises the cost where the model predicts a
+decrease, and the line search cuts every step (docs/results.md, "Speed and memory").
 
 :func:`ride_points` applies ``dp`` in the frame the grasp's poses moved to: ``Exp(xi_g)^-1 (p + dp + xi_g^ p)``,
 with ``xi_g`` the mean pose step over the grasp's frames and ``xi^ p = omega x p + v``. To first order it is
-``p + dp`` — the same step, so the same fixed point: convergence is judged on the gradient, which the update
-rule does not enter — and along a grasp's drift direction it is exact. The object markers' point sets (one set for
-every held frame: no drift direction of their own) are added as before.
+``p + dp`` — the same step — and both leave the state as it is for a zero step, so the fixed point is the same;
+along a grasp's drift direction it is exact for a rigid grasp (with drift knots, whose wobble axis and centre stay
+fixed in the object frame, to first order only). The object markers' point sets (one set for every held frame: no
+drift direction of their own) are added to.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from ..geometry import se3_exp
 
 __all__ = ["ride_points", "grasp_mean_steps"]
 
-#: False: add the step to the diode sets (the update before this module); for comparisons
+#: False: add the step to the diode sets (``p + dp``), for comparisons
 RIDE = True
 
 

@@ -58,8 +58,8 @@ The solve
 ---------
 Gauss-Newton with robust (IRLS) weights, retracting each pose on the right, ``T ← T Exp(xi)`` (GTSAM's Pose3
 ``Expmap``/``retract``) and moving each grasp's diode set with its grasp's frames (:mod:`._graph_retract`: exact
-along the chain's drift direction), with step halving if the cost rises, until the relative decrease of the cost — achieved by a full step, or
-predicted by the Gauss-Newton model for the next one — is below ``rel_tol`` (``SolverReport``: iterations, initial and final cost ``0.5 Σ whitened²`` with the Huber loss in
+along the chain's drift direction for rigid grasps), with step halving if the cost rises, until the relative decrease of the cost — achieved by a full step that
+met a quarter of its prediction, or predicted by the Gauss-Newton model for the next one — is below ``rel_tol`` (``SolverReport``: iterations, initial and final cost ``0.5 Σ whitened²`` with the Huber loss in
 place of the square for sightings — the value ``gtsam.NonlinearFactorGraph.error`` gives on the same graph —,
 wall time). The linear algebra is done by hand rather than by ``gtsam``'s optimizers (which grow
 quadratically with Python factors, ../DESIGN.md): frames between *separator* frames form
