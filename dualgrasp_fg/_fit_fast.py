@@ -35,6 +35,17 @@ POLISH_STEPS = 2
 STEP_TOL = 1e-9
 
 
+def trace_and_minors(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, c)`` ``[...]`` of symmetric ``M`` ``[..., 3, 3]``: its trace and the sum of its principal 2 x 2 minors
+    (the sums of its eigenvalues and of their pairwise products), from which the bounds on eigenvalues used
+    here and by the graph's checks follow."""
+    m00, m11, m22 = M[..., 0, 0], M[..., 1, 1], M[..., 2, 2]
+    m01, m02, m12 = M[..., 0, 1], M[..., 0, 2], M[..., 1, 2]
+    t = m00 + m11 + m22
+    c = (m00 * m11 - m01 * m01) + (m00 * m22 - m02 * m02) + (m11 * m22 - m12 * m12)
+    return t, c
+
+
 def _swap(x: np.ndarray) -> np.ndarray:
     return np.swapaxes(x, -1, -2)
 
@@ -111,11 +122,7 @@ def degeneracy(A: np.ndarray, ca: np.ndarray, wsum: np.ndarray, collinear_tol: f
     certain where the threshold lies outside ``s_1``'s bounds; the rounding of ``t`` and ``c`` (of order
     ``eps t^2``) is far inside those margins. The other sets (nearly collinear ones, for instance) are decided by
     ``flags`` on their SVD."""
-    G = _swap(A) @ A
-    g00, g11, g22 = G[..., 0, 0], G[..., 1, 1], G[..., 2, 2]
-    g01, g02, g12 = G[..., 0, 1], G[..., 0, 2], G[..., 1, 2]
-    t = g00 + g11 + g22
-    c = (g00 * g11 - g01 * g01) + (g00 * g22 - g02 * g02) + (g11 * g22 - g12 * g12)
+    t, c = trace_and_minors(_swap(A) @ A)
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.sqrt(wsum) * (np.linalg.norm(ca, axis=-1) + 1e-300)
         sure = t / 3 > (1e6 * _EPS * scale) ** 2

@@ -310,7 +310,7 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
     would have to run the fit for them) sets the error of the contacts where the rule stands. ``"calibrated"``
     with ``direction="paper"`` runs the surface fit for its comparisons only; the directions stay the rule's.
     """
-    from .calibration import RULE_ERRORS, rule_across_row, rule_direction_moments
+    from .calibration import RULE_ERRORS, offset_directions, rule_across_row, rule_direction_moments
 
     mode = rule_error if rule_error is not None else ("calibrated" if direction == "surface" else "geometry")
     if mode not in RULE_ERRORS:
@@ -341,8 +341,6 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
     if direction == "surface" and sd is not None:
         return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode,
                              np.asarray(sd.shape, dtype=object), across)
-    from .calibration import offset_directions
-
     ruled = [np.all(np.isfinite(offset_directions(N[g], F[g])), axis=1) for g in range(G)]
     source = np.where(F & np.stack(ruled), "rule", "").astype(object) if G else np.zeros((0, 5), dtype=object)
     return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode, source, across)

@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 
 from .._arrays import runs
+from .._fit_fast import trace_and_minors
 from ..errors import EstimationError
 from ..layout import RIGID_ROLES
 from ..recording import Recording
@@ -71,10 +72,7 @@ def _spread_at_least(n, s, S, min_spread: float) -> np.ndarray:
     the trace ``t`` and the sum ``c`` of the principal 2 x 2 minors of the covariance bound its middle eigenvalue,
     ``c / (3 t) <= lambda <= 3 c / t``; the sets whose bounds straddle ``min_spread^2`` (by a margin far beyond
     their rounding) are decided by :func:`_spread2` itself, so the answers are its own."""
-    C = _covariances(n, s, S)
-    c00, c11, c22, c01, c02, c12 = C[:, 0, 0], C[:, 1, 1], C[:, 2, 2], C[:, 0, 1], C[:, 0, 2], C[:, 1, 2]
-    t = c00 + c11 + c22
-    c = (c00 * c11 - c01 * c01) + (c00 * c22 - c02 * c02) + (c11 * c22 - c12 * c12)
+    t, c = trace_and_minors(_covariances(n, s, S))
     thr = min_spread**2
     with np.errstate(divide="ignore", invalid="ignore"):
         lo, hi = c / (3 * t), 3 * c / t

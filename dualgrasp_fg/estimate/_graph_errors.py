@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from .._fit_fast import trace_and_minors
 from ..geometry import FIT_OK, rigid_fit_batch, so3_log
 from ..layout import BACK1, BACK2, BACK3, RIGID_ROLES
 from ..noise.model import autocovariance, segment_designs
@@ -141,11 +142,10 @@ def _trace_inverse(M: np.ndarray) -> np.ndarray:
     the principal 2 x 2 minors over the determinant, i.e. ``sum 1 / lambda_i``) where ``M`` is well conditioned
     (``det M > 1e-6 (tr M / 3)^3``; the same value to rounding), the pseudo-inverse (one ``eigh`` per matrix)
     elsewhere."""
+    t, c2 = trace_and_minors(M)
     m00, m11, m22 = M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]
     m01, m02, m12 = M[:, 0, 1], M[:, 0, 2], M[:, 1, 2]
-    c2 = (m00 * m11 - m01 * m01) + (m00 * m22 - m02 * m02) + (m11 * m22 - m12 * m12)
     det = m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02) + m02 * (m01 * m12 - m11 * m02)
-    t = m00 + m11 + m22
     good = (det > 1e-6 * (t / 3.0) ** 3) & np.isfinite(det) & (t > 0)
     out = np.empty(M.shape[0])
     with np.errstate(all="ignore"):
