@@ -114,3 +114,45 @@ def test_a_full_steps_small_decrease_ends_the_solve_only_when_the_model_agreed()
     assert not step_converged(4.1, 5.0, cost, 0.5, tol)  # a cut step
     assert not step_converged(8.0, 9.0, cost, 1.0, tol)  # above the tolerance
     assert not step_converged(-1.0, 5.0, cost, 1.0, tol)  # the cost rose
+
+
+
+def test_a_grasp_s_mean_step_leaves_out_the_frames_that_do_not_fix_its_rotation():
+    # a stretch in which the holding hand shows one diode: a step turns those frames along their flat direction;
+    # the grasp's diode set moves with the frames that show three of its diodes, not with that turn
+    from .test_graph_speed_stretch import _with_stretches
+
+    rec, tl = _with_stretches(8.0, 1)
+    params = GraphParams(noise=NoiseParams(covariance="white"))
+    T0, shapes = initial_guess(rec, tl, params)
+    prob, _ = build_problem(rec, tl, params, init_shapes=shapes)
+    seen = np.diff(prob.fg_start)
+    few_of = np.bincount(prob.fg_g[seen < retract.MIN_SEEN], minlength=prob.n_grasps)
+    g = int(few_of.argmax())
+    pairs = np.flatnonzero(prob.fg_g == g)
+    few = pairs[seen[pairs] < retract.MIN_SEEN]
+    assert few.size >= 50                                  # the one-second stretch
+    xi = np.array([0.02, -0.01, 0.015, 0.001, 0.002, -0.001])
+    dxi = np.zeros((prob.N, 6))
+    dxi[prob.fg_i[pairs]] = xi
+    dxi[prob.fg_i[few]] = [0.8, 0.0, 0.0, 0.0, 0.05, 0.0]  # the stretch's frames turned far
+    np.testing.assert_allclose(retract.grasp_mean_steps(prob, dxi)[g], xi, atol=1e-15)
+    P = np.array([shapes[q][d] for q, d in zip(prob.var_g, prob.var_d)])
+    mine = prob.var_g == g
+    dP = -(np.cross(xi[:3], P) + xi[3:])
+    E = se3_exp(xi)
+    ride = retract.ride_points(prob, P, dP, dxi)
+    np.testing.assert_allclose(ride[mine] @ E[:3, :3].T + E[:3, 3], P[mine], atol=1e-12)     # exactly undone
+
+
+def test_a_grasp_that_never_shows_three_diodes_keeps_the_plain_mean_of_its_frames():
+    import types
+
+    # two grasps over frames 0-3 and 2-5; the second shows two diodes in every frame
+    prob = types.SimpleNamespace(grasp_range=np.array([[0, 4], [2, 6]]), n_hand_grasps=2,
+                                 fg_i=np.array([0, 1, 2, 2, 3, 3, 4, 5]), fg_g=np.array([0, 0, 0, 1, 0, 1, 1, 1]))
+    prob.fg_start = np.concatenate([[0], np.cumsum([4, 1, 3, 2, 5, 2, 2, 2])])
+    dxi = np.arange(36, dtype=float).reshape(6, 6)
+    mean = retract.grasp_mean_steps(prob, dxi)
+    np.testing.assert_allclose(mean[0], (4 * dxi[0] + 3 * dxi[2] + 5 * dxi[3]) / 12)   # frame 1 shows one diode
+    np.testing.assert_allclose(mean[1], dxi[2:6].mean(axis=0))

@@ -11,7 +11,8 @@ millions of sightings of a long recording a step along the drift then raises the
 decrease, and the line search cuts every step (docs/results.md, "Speed and memory").
 
 :func:`ride_points` applies ``dp`` in the frame the grasp's poses moved to: ``Exp(xi_g)^-1 (p + dp + xi_g^ p)``,
-with ``xi_g`` the mean pose step over the grasp's frames and ``xi^ p = omega x p + v``. To first order it is
+with ``xi_g`` the grasp's mean pose step over the frames in which it shows three of its diodes
+(:func:`grasp_mean_steps`) and ``xi^ p = omega x p + v``. To first order it is
 ``p + dp`` — the same step — and both leave the state as it is for a zero step, so the fixed point is the same;
 along a grasp's drift direction it is exact for a rigid grasp (with drift knots, whose wobble axis and centre stay
 fixed in the object frame, to first order only). The object markers' point sets (one set for every held frame: no
@@ -29,14 +30,30 @@ __all__ = ["ride_points", "grasp_mean_steps"]
 #: False: add the step to the diode sets (``p + dp``), for comparisons
 RIDE = True
 
+#: sightings of a grasp's diodes in a frame for the frame to count in the grasp's mean step (three points fix
+#: a rotation)
+MIN_SEEN = 3
+
 
 def grasp_mean_steps(prob, dxi: np.ndarray) -> np.ndarray:
-    """``[G, 6]`` the mean pose step over each grasp's frames (``prob.grasp_range``); zero for the object
-    markers' point sets (the problem's last ``n_marker_sets`` "grasps")."""
-    c = np.concatenate([np.zeros((1, 6)), np.cumsum(dxi, axis=0)])
+    """``[G, 6]`` each grasp's pose step, the mean over the frames in which its hand shows at least
+    :data:`MIN_SEEN` of its diodes, weighted by how many it shows (the plain mean over the grasp's frames where
+    it has none such); zero for the object markers' point sets (the problem's last ``n_marker_sets`` "grasps").
+
+    Frames that show fewer diodes do not fix the object's rotation (a stretch the motion prior alone carries): a
+    step turns them far along their flat direction while the grasp's other frames stay, and a diode set moved by
+    their mean would be moved where its sightings are not."""
     rng = np.asarray(prob.grasp_range, dtype=np.int64)
+    G = rng.shape[0]
+    c = np.concatenate([np.zeros((1, 6)), np.cumsum(dxi, axis=0)])
     n = np.maximum(rng[:, 1] - rng[:, 0], 1)[:, None]
     out = (c[rng[:, 1]] - c[rng[:, 0]]) / n
+    seen = np.diff(np.asarray(prob.fg_start))
+    w = np.where(seen >= MIN_SEEN, seen, 0).astype(np.float64)
+    wsum = np.bincount(prob.fg_g, weights=w, minlength=G)
+    sums = np.stack([np.bincount(prob.fg_g, weights=w * dxi[prob.fg_i, j], minlength=G) for j in range(6)], axis=1)
+    ok = wsum > 0
+    out[ok] = sums[ok] / wsum[ok, None]
     out[prob.n_hand_grasps:] = 0.0
     return out
 
