@@ -21,7 +21,7 @@ import os
 from dualgrasp_fg.bench import campaign
 from dualgrasp_fg.bench.campaigns import speed_trial
 
-KEYS = ("wall_s", "solver_seconds", "iterations", "peak_rss_mb", "final_position_error_m", "error")
+KEYS = ("wall_s", "solver_seconds", "iterations", "converged", "peak_rss_mb", "final_position_error_m", "error")
 
 
 def main(argv=None) -> int:

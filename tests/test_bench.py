@@ -196,6 +196,7 @@ def test_speed_trial_measures_a_fresh_process():
     assert row["frames"] == pytest.approx(500, abs=2)
     assert row["wall_s"] > 0 and row["peak_rss_mb"] > 50  # a Python process with numpy and gtsam loaded
     assert row["rss_increase_mb"] >= 0 and row["final_position_error_m"] < 0.01
+    assert row["converged"] is True     # the solver's own verdict travels with the timing
 
 
 def test_peak_memory_of_a_child_is_its_own_not_its_parents():

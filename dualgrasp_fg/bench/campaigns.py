@@ -436,7 +436,7 @@ def _child_main() -> int:
     out = {"wall_s": wall, "peak_rss_mb": peak, "rss_before_mb": before,
            "rss_increase_mb": None if before is None else peak - before,
            "solver_seconds": _fin(r.model.solver.seconds), "iterations": int(r.model.solver.iterations),
-           "final_position_error_m": m["final_position_error_m"],
+           "converged": bool(r.model.solver.converged), "final_position_error_m": m["final_position_error_m"],
            "final_rotation_error_deg": m["final_rotation_error_deg"], "n_grasps": len(r.model.grasps)}
     sys.stdout.write(json.dumps(out) + "\n")
     return 0
