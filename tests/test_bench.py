@@ -1,6 +1,7 @@
 """bench: campaign definitions, serial and Dask runners (same numbers), summaries, outputs, the CLI."""
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -196,7 +197,34 @@ def test_speed_trial_measures_a_fresh_process():
     assert row["frames"] == pytest.approx(500, abs=2)
     assert row["wall_s"] > 0 and row["peak_rss_mb"] > 50  # a Python process with numpy and gtsam loaded
     assert row["rss_increase_mb"] >= 0 and row["final_position_error_m"] < 0.01
-    assert row["converged"] is True     # the solver's own verdict travels with the timing
+    assert row["converged"] is True
+
+
+def test_the_speed_child_reports_the_solver_s_verdict(tmp_path, monkeypatch, capsys):
+    import io as _io
+
+    import dualgrasp_fg.pipeline as pipeline
+    from drivers.sim import simulate
+    from dualgrasp_fg.bench import campaigns
+    from dualgrasp_fg.io import save_recording
+
+    rec = simulate("bottle", seed=0, rate=25.0, duration=20.0, noise="gaussian")
+    path = save_recording(rec, tmp_path / "rec.h5")
+    real = pipeline.reconstruct
+
+    def unconverged(*a, **k):
+        r = real(*a, **k)
+        solver = dataclasses.replace(r.model.solver, converged=False)
+        return dataclasses.replace(r, model=dataclasses.replace(r.model, solver=solver))
+
+    monkeypatch.setattr(pipeline, "reconstruct", unconverged)
+    monkeypatch.setattr("sys.stdin", _io.StringIO(json.dumps({"path": str(path), "method": "svd"})))
+    assert campaigns._child_main() == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["converged"] is False
+    summary = bench.summarize("speed", [{"duration": 20.0, "method": "graph", "converged": False, "wall_s": 1.0},
+                                        {"duration": 20.0, "method": "graph", "converged": True, "wall_s": 1.0}])
+    assert summary[0]["not_converged"] == 1
 
 
 def test_peak_memory_of_a_child_is_its_own_not_its_parents():

@@ -116,7 +116,6 @@ def test_a_full_steps_small_decrease_ends_the_solve_only_when_the_model_agreed()
     assert not step_converged(-1.0, 5.0, cost, 1.0, tol)  # the cost rose
 
 
-
 def test_a_grasp_s_mean_step_leaves_out_the_frames_that_do_not_fix_its_rotation():
     # a stretch in which the holding hand shows one diode: a step turns those frames along their flat direction;
     # the grasp's diode set moves with the frames that show three of its diodes, not with that turn
@@ -148,11 +147,14 @@ def test_a_grasp_s_mean_step_leaves_out_the_frames_that_do_not_fix_its_rotation(
 def test_a_grasp_that_never_shows_three_diodes_keeps_the_plain_mean_of_its_frames():
     import types
 
-    # two grasps over frames 0-3 and 2-5; the second shows two diodes in every frame
-    prob = types.SimpleNamespace(grasp_range=np.array([[0, 4], [2, 6]]), n_hand_grasps=2,
-                                 fg_i=np.array([0, 1, 2, 2, 3, 3, 4, 5]), fg_g=np.array([0, 0, 0, 1, 0, 1, 1, 1]))
-    prob.fg_start = np.concatenate([[0], np.cumsum([4, 1, 3, 2, 5, 2, 2, 2])])
-    dxi = np.arange(36, dtype=float).reshape(6, 6)
+    # two grasps over frames 0-3 and 2-5, the second showing two diodes in every frame; and an object-marker set
+    # over frames 0-5 (the problem's last "grasp"), seen by three markers in every frame
+    prob = types.SimpleNamespace(grasp_range=np.array([[0, 4], [2, 6], [0, 6]]), n_hand_grasps=2,
+                                 fg_i=np.array([0, 0, 1, 1, 2, 2, 2, 3, 3, 3, 4, 4, 5, 5]),
+                                 fg_g=np.array([0, 2, 0, 2, 0, 1, 2, 0, 1, 2, 1, 2, 1, 2]))
+    prob.fg_start = np.concatenate([[0], np.cumsum([4, 3, 1, 3, 3, 2, 3, 5, 2, 3, 2, 3, 2, 3])])
+    dxi = np.arange(36, dtype=float).reshape(6, 6) ** 1.5
     mean = retract.grasp_mean_steps(prob, dxi)
     np.testing.assert_allclose(mean[0], (4 * dxi[0] + 3 * dxi[2] + 5 * dxi[3]) / 12)   # frame 1 shows one diode
     np.testing.assert_allclose(mean[1], dxi[2:6].mean(axis=0))
+    np.testing.assert_array_equal(mean[2], 0.0)                                        # markers: added to

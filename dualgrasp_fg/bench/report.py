@@ -83,6 +83,7 @@ def summarize(name: str, rows: Sequence[Mapping[str, Any]]) -> list[dict]:
         for (dur, method), rs in sorted(_group(rows, "duration", "method").items(), key=lambda kv: (kv[0][0], kv[0][1])):
             out.append({"duration_s": dur, "method": method, "frames": _stat(np.max, _vals(rs, "frames")),
                         "failed": sum(bool(r.get("error")) for r in rs),
+                        "not_converged": sum(r.get("converged") is False for r in rs),
                         "wall_s": _stat(np.median, _vals(rs, "wall_s")),
                         "solver_s": _stat(np.median, _vals(rs, "solver_seconds")),
                         "peak_rss_mb": _stat(np.max, _vals(rs, "peak_rss_mb")),

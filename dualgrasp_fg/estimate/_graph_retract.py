@@ -30,8 +30,8 @@ __all__ = ["ride_points", "grasp_mean_steps"]
 #: False: add the step to the diode sets (``p + dp``), for comparisons
 RIDE = True
 
-#: sightings of a grasp's diodes in a frame for the frame to count in the grasp's mean step (three points fix
-#: a rotation)
+#: sightings of a grasp's diodes in a frame (at least) for the frame to count in the grasp's mean step (three
+#: points fix a rotation)
 MIN_SEEN = 3
 
 
@@ -40,9 +40,11 @@ def grasp_mean_steps(prob, dxi: np.ndarray) -> np.ndarray:
     :data:`MIN_SEEN` of its diodes, weighted by how many it shows (the plain mean over the grasp's frames where
     it has none such); zero for the object markers' point sets (the problem's last ``n_marker_sets`` "grasps").
 
-    Frames that show fewer diodes do not fix the object's rotation (a stretch the motion prior alone carries): a
-    step turns them far along their flat direction while the grasp's other frames stay, and a diode set moved by
-    their mean would be moved where its sightings are not."""
+    Frames in which the hand shows fewer diodes do not tie the diode set to the object's rotation (in a stretch
+    the motion prior alone carries, a step turns them far along their flat direction while the grasp's other
+    frames stay), and a diode set moved by their mean would be moved where its sightings are not. Each frame
+    counts by its sightings because they are what ties the set to it. The count is the problem's, gated
+    sightings included."""
     rng = np.asarray(prob.grasp_range, dtype=np.int64)
     G = rng.shape[0]
     c = np.concatenate([np.zeros((1, 6)), np.cumsum(dxi, axis=0)])
@@ -51,7 +53,8 @@ def grasp_mean_steps(prob, dxi: np.ndarray) -> np.ndarray:
     seen = np.diff(np.asarray(prob.fg_start))
     w = np.where(seen >= MIN_SEEN, seen, 0).astype(np.float64)
     wsum = np.bincount(prob.fg_g, weights=w, minlength=G)
-    sums = np.stack([np.bincount(prob.fg_g, weights=w * dxi[prob.fg_i, j], minlength=G) for j in range(6)], axis=1)
+    X = dxi[prob.fg_i] * w[:, None]
+    sums = np.stack([np.bincount(prob.fg_g, weights=X[:, j], minlength=G) for j in range(6)], axis=1)
     ok = wsum > 0
     out[ok] = sums[ok] / wsum[ok, None]
     out[prob.n_hand_grasps:] = 0.0
