@@ -163,11 +163,24 @@ class MotionParams:
     accel_psd : (2,) floats
         ``Qc``: power spectral densities of the white-noise angular acceleration [rad²/s³] and linear
         acceleration [m²/s³] (GTSAM order: rotation, then translation). Larger is weaker.
+    origin : {"smoothest", "diodes"}
+        The point of the object whose motion the prior is on (the object frame's origin; the prior is on body
+        twists, whose translational part depends on that point through the lever arm ``omega x r``). The solve
+        puts the origin there when ``SolverParams.centre`` is set, and the model is mapped back to the object
+        frame of the contract (the world at the first held frame) afterwards. ``"smoothest"`` (default): the
+        point whose motion along the initial trajectory the prior finds smoothest, a least-squares problem in
+        three unknowns (:func:`~dualgrasp_fg.estimate.graph.prior_origin`); a grasped object moves most smoothly
+        about a point of itself, not about the hands. ``"diodes"``: the centroid of the rigid diodes seen in the
+        first held frame, on the hand (the choice before; on long recordings the solve then bends the first
+        frames away from their sightings to move the origin, docs/limits.md *Convergence*).
     """
 
     accel_psd: tuple[float, float] = (400.0, 20.0)
+    origin: str = "smoothest"
 
     def __post_init__(self) -> None:
+        if self.origin not in ("smoothest", "diodes"):
+            raise EstimationError(f"MotionParams.origin must be 'smoothest' or 'diodes', got {self.origin!r}")
         if len(self.accel_psd) != 2:
             raise EstimationError(f"MotionParams.accel_psd must be (rotation, translation), got {self.accel_psd!r}")
         for v in self.accel_psd:
@@ -259,10 +272,9 @@ class SolverParams:
         only linearly (docs/results.md, "Speed and memory"). None (the default): not; the pass is opt-in: it lowers the
         cost, but has not been shown to save iterations on the 600 s speed trial.
     centre : bool
-        Solve in a world shifted to the object (the rigid diodes' centroid at the first held frame) and map the
-        result back, so that the model does not depend on where the mocap origin is (the motion prior is on
-        body twists, whose translational part depends on the frame origin). False solves in the recording's
-        world as it is (the live estimator's model).
+        Solve in a world shifted to the object (its origin at ``MotionParams.origin``) and map the result back,
+        so that the model does not depend on where the mocap origin is (the motion prior is on body twists,
+        whose translational part depends on the frame origin). False solves in the recording's world as it is.
     """
 
     max_iterations: int = 100

@@ -110,6 +110,7 @@ from ..model import ObjectModel, SolverReport
 from ..recording import Recording
 from ..timeline import Timeline
 from . import _graph_core as core
+from . import factors as fx
 from ._blas import single_blas_thread
 from ._common import CALIBRATED_OFFSET_STD as CALIBRATED_OFFSET_STD  # re-exported (the offset_std rule)
 from ._common import pivots as pivots  # re-exported (the live estimator's drift pivots)
@@ -495,22 +496,101 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
         warnings.warn(w, GraphWarning, stacklevel=2)
     timeline = decision.timeline
     checks = _Checks(decision.warnings, decision.solved_as, decision.pinned, t_begin)
-    # Solve in a world shifted to the diodes' centroid at the first held frame, so that the object frame's
-    # origin sits at the object rather than wherever the mocap system put its origin: the motion prior is on
-    # body twists, whose translational part depends on that origin through the lever arm (omega x r). The
-    # result is then the same whatever the world origin (tested), and is mapped back exactly below.
+    # Solve in a world shifted so that the object frame's origin sits at the object (MotionParams.origin) rather
+    # than wherever the mocap system put its origin: the motion prior is on body twists, whose translational part
+    # depends on that origin through the lever arm (omega x r). The result is then the same whatever the world
+    # origin (tested), and is mapped back exactly below.
     if not params.solver.centre:
         with single_blas_thread():
             return _estimate_graph(rec, timeline, offsets, params, filled, initial, checks)
     w0 = _centre(rec, timeline)
-    shifted = rec.with_diodes(np.asarray(rec.diodes) - w0)
-    if rec.object_markers is not None:
-        shifted = dataclasses.replace(shifted, object_markers=np.asarray(rec.object_markers) - w0)
+    shifted = _shift(rec, w0)
     if initial is not None:
         initial = shift_model(initial, -w0)
+    guess = None
+    if params.motion.origin == "smoothest":
+        t_ig = time.perf_counter()
+        check_diode_counts(shifted, timeline, params, diode_counts(shifted, timeline, filled))
+        with single_blas_thread():
+            T0, shapes0 = initial_guess(shifted, timeline, params, filled=filled, initial=initial)
+        g0 = timeline.grasps[0]
+        c = prior_origin(T0, rec.t[g0.start:g0.start + T0.shape[0]], params.motion.accel_psd)
+        # the same guess in the world shifted by a further c (the initial guess is equivariant to world shifts)
+        w0 = w0 + c
+        shifted = _shift(shifted, c)
+        guess = (*_shift_guess(T0, shapes0, c), time.perf_counter() - t_ig)
+        if initial is not None:
+            initial = shift_model(initial, -c)
     with single_blas_thread():   # the solve's own worker threads do the parallel work (._blas)
-        model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks)
+        model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks, guess)
     return shift_model(model, w0)
+
+
+#: Metres: the farthest the prior's origin may lie from the rigid diodes' centroid (a point of a hand-held
+#: object is within reach of the hands' diodes; a longer solution means the motion hardly turns).
+MAX_ORIGIN_SHIFT = 0.3
+#: The least decrease of the prior's cost (``0.5 |r|²``, whitened) for which the origin moves: less is no evidence
+#: (one degree of freedom's worth), as where the object does not turn.
+MIN_ORIGIN_GAIN = 1.0
+
+
+def prior_origin(T: np.ndarray, t: np.ndarray, accel_psd) -> np.ndarray:
+    """The point ``[3]`` (object frame of ``T``) about which the constant-velocity prior finds ``T`` smoothest.
+
+    Moving the object frame's origin to ``c`` (every pose ``T_k Tr(c)``) maps each body twist by
+    ``Ad(Tr(-c))``: the rotation stays, the translation gains ``c x omega``. The prior's residuals
+    (:func:`.factors.constant_velocity`) are therefore linear in ``c``, and their smallest sum of squares is a
+    least-squares problem in three unknowns, set up here by differences (exact for a linear map). A move that
+    lowers the prior's cost by less than ``MIN_ORIGIN_GAIN`` is not made; where the motion hardly turns, ``c`` is
+    poorly determined, and it is shortened to ``MAX_ORIGIN_SHIFT``.
+
+    Parameters
+    ----------
+    T : (N, 4, 4) array
+        A trajectory ``world_T_object`` (at least three poses; fewer give zero).
+    t : (N,) array
+        Its times [s].
+    accel_psd : (2,) floats
+        ``MotionParams.accel_psd``.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape[0] < 3:
+        return np.zeros(3)
+    dt = np.diff(np.asarray(t, dtype=np.float64))
+    q = np.repeat(np.asarray(accel_psd, dtype=np.float64), 3)
+    chunk = 50_000   # frames per call: bounds the memory of the residuals' intermediates
+
+    def residuals(c):
+        X = np.eye(4)
+        X[:3, 3] = c
+        TX = T @ X
+        return np.concatenate([fx.constant_velocity(TX[lo:lo + chunk + 2], dt[lo:lo + chunk + 1], q,
+                                                    jacobians=False).r.ravel()
+                               for lo in range(0, T.shape[0] - 2, chunk)])
+
+    r0 = residuals(np.zeros(3))
+    step = 0.1
+    M = np.stack([(residuals(step * e) - r0) / step for e in np.eye(3)], axis=1)
+    c = np.linalg.lstsq(M, -r0, rcond=None)[0]
+    if 0.5 * (r0 @ r0 - np.sum((r0 + M @ c) ** 2)) < MIN_ORIGIN_GAIN:
+        return np.zeros(3)
+    n = float(np.linalg.norm(c))
+    return c * (MAX_ORIGIN_SHIFT / n) if n > MAX_ORIGIN_SHIFT else c
+
+
+def _shift(rec: Recording, w: np.ndarray) -> Recording:
+    """``rec`` in a world moved by ``-w``."""
+    out = rec.with_diodes(np.asarray(rec.diodes) - w)
+    if rec.object_markers is not None:
+        out = dataclasses.replace(out, object_markers=np.asarray(rec.object_markers) - w)
+    return out
+
+
+def _shift_guess(T: np.ndarray, shapes: list, c: np.ndarray):
+    """An initial guess (``T[0] = I``) in a world moved by ``-c``: ``Tr(-c) T Tr(c)``, object-frame points ``- c``."""
+    X, Xinv = np.eye(4), np.eye(4)
+    X[:3, 3], Xinv[:3, 3] = c, -c
+    return Xinv[None] @ T @ X[None], [np.asarray(s) - c for s in shapes]
 
 
 def _centre(rec: Recording, timeline: Timeline) -> np.ndarray:
@@ -532,13 +612,13 @@ def _warn(w: str, out: list[str]) -> None:
 
 
 def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams, filled, initial,
-                    checks: _Checks = _Checks()) -> ObjectModel:
+                    checks: _Checks = _Checks(), guess=None) -> ObjectModel:
     """The solve in ``rec``'s world: set up, solve with the gate, covariances, grasps, report."""
     # the wall time counts from estimate_graph's start (the weak-handover checks come before this)
     t_ig = time.perf_counter()
     t_start = checks.t_begin if checks.t_begin is not None else t_ig
     timings = {"checks": t_ig - t_start}
-    prob, st = _setup(rec, timeline, params, filled, initial, timings)
+    prob, st = _setup(rec, timeline, params, filled, initial, timings, guess)
     pinned = checks.pinned.any(axis=1) if checks.pinned is not None else None
     warn_list: list[str] = []
     for w in bridge_warnings(rec, prob, params) + row_warnings(rec, timeline, prob, params, filled, pinned):
@@ -600,12 +680,17 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         meta=meta)
 
 
-def _setup(rec: Recording, timeline: Timeline, params: GraphParams, filled, initial, timings: dict):
-    """``(problem, initial state)``: the initial guess (:func:`initial_guess`) and the problem's layout."""
+def _setup(rec: Recording, timeline: Timeline, params: GraphParams, filled, initial, timings: dict, guess=None):
+    """``(problem, initial state)``: the initial guess (:func:`initial_guess`, or ``guess = (T, shapes, seconds)``
+    computed before, its time counted as the guess's) and the problem's layout."""
     t_ig = time.perf_counter()
-    check_diode_counts(rec, timeline, params, diode_counts(rec, timeline, filled))
-    T0, shapes0 = initial_guess(rec, timeline, params, filled=filled, initial=initial)
-    timings["initial_guess"] = time.perf_counter() - t_ig
+    if guess is None:
+        check_diode_counts(rec, timeline, params, diode_counts(rec, timeline, filled))
+        T0, shapes0 = initial_guess(rec, timeline, params, filled=filled, initial=initial)
+        timings["initial_guess"] = time.perf_counter() - t_ig
+    else:
+        T0, shapes0, timings["initial_guess"] = guess
+        timings["checks"] -= timings["initial_guess"]
     t1 = time.perf_counter()
     prob, _ = build_problem(rec, timeline, params, filled=filled, init_shapes=shapes0)
     P0 = np.array([shapes0[g][d] for g, d in zip(prob.var_g, prob.var_d)]).reshape(-1, 3)
