@@ -480,12 +480,13 @@ def test_live_agrees_with_the_batch_graph_within_its_3_sigma(demo, live_model):
 
 
 def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
-    """The live window solves the default batch graph's model (GraphParams(): centred world, rigid grasps): the
-    marginalisation loses only linearisation, so the final pose and its covariance agree closely (not just
-    within 3 sigma). Measured: 0.02 sigma, sigma ratios 0.998-1.000."""
+    """The live window solves the default batch graph's model but for the prior's point (GraphParams(): centred
+    world, rigid grasps; origin="diodes"): the marginalisation loses only linearisation, so the final pose and its
+    covariance agree closely (not just within 3 sigma). Measured: 0.02 sigma, sigma ratios 0.998-1.000."""
     rec, _ = demo
     model, _ = live_model
-    batch = _batch(rec)
+    assert model.meta["params"]["graph"]["motion"]["origin"] == "diodes"
+    batch = _batch(rec, origin="diodes")
     P = batch.final_covariance
     sd = np.sqrt(np.diag(P))
     xi = _tangent(batch.world_T_object[-1], model.world_T_object[-1])
@@ -508,7 +509,7 @@ def test_live_with_drift_knots_equals_the_batch_solve_with_them(demo):
     rec, _ = demo
     gp = GraphParams(drift=DriftParams(enabled=True))
     model = estimate_live(rec, params=LiveParams(graph=gp))
-    batch = _batch(rec, drift=True)
+    batch = _batch(rec, drift=True, origin="diodes")
     sd = np.sqrt(np.diag(batch.final_covariance))
     xi = _tangent(batch.world_T_object[-1], model.world_T_object[-1])
     assert np.all(np.abs(xi) <= 0.2 * sd), xi / sd

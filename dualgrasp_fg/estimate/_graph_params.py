@@ -404,7 +404,7 @@ FLAT_NAMES: dict[str, tuple[str, str]] = {
     "covariance": ("noise", "covariance"), "correlated_diodes": ("noise", "correlated_diodes"),
     "errors": ("noise", "errors"),
     "object_markers": ("noise", "object_markers"), "object_marker_sigma": ("noise", "object_marker_sigma"),
-    "accel_psd": ("motion", "accel_psd"),
+    "accel_psd": ("motion", "accel_psd"), "origin": ("motion", "origin"),
     "drift": ("drift", "enabled"), "drift_interval": ("drift", "interval"), "drift_model": ("drift", "model"),
     "drift_amplitude": ("drift", "amplitude"), "drift_tau": ("drift", "tau"), "drift_rate": ("drift", "rate"),
     **{k: ("solver", k) for k in ("max_iterations", "rel_tol", "gate_tol", "gate_after", "max_piece",

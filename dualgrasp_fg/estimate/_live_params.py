@@ -26,7 +26,8 @@ class LiveParams:
       ``outlier_gate``, ``accel_psd``, ``drift`` and its prior, ``centre``, ``min_sightings``, the contact
       covariance settings; ``noise.covariance``, ``"correlated"`` by default as the batch's, and ``noise.errors``:
       the final pose's covariance under the errors measured from the stream, or told — :mod:`._live_errors`);
-      the default is the batch's default model (:mod:`.live`).
+      the default is the batch's default model but for the motion prior's point, the diodes' centroid
+      (``MotionParams.origin="diodes"``, always: :mod:`.live`).
     - ``batch_seconds``: stream seconds per window solve (latency vs. Python overhead per frame).
     - ``first_estimate_jacobians``: the lever arms of the sighting Jacobians of a diode that is already in the
       prior are taken at its estimate when it entered the prior (first-estimate Jacobians), so that new frames

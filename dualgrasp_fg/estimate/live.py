@@ -18,9 +18,11 @@ random walk); the gauge: the first held pose is the identity (the object frame i
 held frame), fixed exactly.
 
 Like the batch solve (``GraphParams.centre``), the window solves in a world shifted to the object — by the
-centroid of the rigid diodes in the first held frame that shows any, the batch's own rule, chosen before the
-first window — so that the motion prior on body twists does not depend on where the mocap origin is; the model
-is mapped back exactly (``_common.shift_model``) whenever it is read.
+centroid of the rigid diodes in the first held frame that shows any, chosen before the first window — so that
+the motion prior on body twists does not depend on where the mocap origin is; the model is mapped back exactly
+(``_common.shift_model``) whenever it is read. That is the batch's ``MotionParams.origin="diodes"``; the batch's
+default, the point about which the whole trajectory moves most smoothly, needs frames no window has seen yet, so
+the live model is that of the batch with ``origin="diodes"`` whatever ``LiveParams.graph`` says.
 
 With drift knots, what differs from the batch model, causally forced: the batch spreads a grasp's knots evenly
 over the grasp (``ceil(duration / drift_interval)`` intervals), which needs the grasp's end; here knots are every
@@ -140,7 +142,9 @@ class LiveReconstructor:
     def __init__(self, rate: float = 480.0, offsets: np.ndarray | None = None, params: LiveParams | None = None,
                  front=None):
         self.p = params or LiveParams()
-        self.gp = self.p.graph
+        # the motion prior's point is the rigid diodes' centroid (MotionParams.origin="diodes"): the batch's default,
+        # the point about which the whole trajectory moves most smoothly, needs frames a window has not seen yet
+        self.gp = dataclasses.replace(self.p.graph, motion=dataclasses.replace(self.p.graph.motion, origin="diodes"))
         self.rate = float(rate)
         if not (np.isfinite(self.rate) and self.rate > 0):
             raise EstimationError(f"live: the frame rate must be a positive number of Hz, got {rate!r}")
@@ -664,7 +668,8 @@ class LiveReconstructor:
             world_T_object=np.array(self._poses).reshape(N, 4, 4), covariance=cov, grasps=tuple(grasps),
             solver=SolverReport(iterations=int(sum(self._iters)), final_error=self._cost, seconds=st.busy_seconds,
                                 converged=True, extra=extra),
-            meta={"problems": list(self._problems), "params": dataclasses.asdict(self.p),
+            meta={"problems": list(self._problems),
+                  "params": dataclasses.asdict(dataclasses.replace(self.p, graph=self.gp)),
                   "object_frame": "world frame at the first held frame",
                   "covariance_convention": "Pose3 tangent (rotation, translation), body frame; diode/contact "
                                            "covariances in the object frame"},
