@@ -30,10 +30,13 @@ METHODS = ("svd", "graph")
 #: named estimator variants beside :data:`METHODS` (for ``dualgrasp compare --methods`` and the benchmark
 #: campaigns): name -> (method, fields of its params). ``graph+drift``: the graph with the hand-wobble knots
 #: (``GraphParams.drift``, off by default); ``graph+white``: the graph whose final covariance is its own inverse
-#: information (every sighting independent) rather than the one under the measured, correlated errors. The
-#: fields are :meth:`GraphParams.with_`'s flat names.
+#: information (every sighting independent) rather than the one under the measured, correlated errors;
+#: ``graph+diodes``: the motion prior on the rigid diodes' centroid (``MotionParams.origin="diodes"``, the live
+#: estimator's) rather than the point about which the object moves most smoothly. The fields are
+#: :meth:`GraphParams.with_`'s flat names.
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"graph+drift": ("graph", {"drift": True}),
-                                                   "graph+white": ("graph", {"covariance": "white"})}
+                                                   "graph+white": ("graph", {"covariance": "white"}),
+                                                   "graph+diodes": ("graph", {"origin": "diodes"})}
 
 
 def method_and_params(name: str):

@@ -130,6 +130,8 @@ def test_method_variants():
     assert method_and_params("svd") == ("svd", None)
     m, p = method_and_params("graph+drift")
     assert m == "graph" and isinstance(p, GraphParams) and p.drift.enabled and not GraphParams().drift.enabled
+    m, p = method_and_params("graph+diodes")
+    assert m == "graph" and p.motion.origin == "diodes" and GraphParams().motion.origin == "smoothest"
     with pytest.raises(DualgraspError, match="graph\\+drift"):
         method_and_params("kalman")
 

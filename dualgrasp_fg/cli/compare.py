@@ -17,7 +17,8 @@ def register(sub) -> None:
     )
     p.add_argument("recording", metavar="REC", help="recording (HDF5, C3D, TSV, CSV, XDF by extension)")
     p.add_argument("--methods", default="svd,graph", type=_methods_option,
-                   help="comma-separated methods or variants: svd, graph, graph+drift, graph+white (default: svd,graph)")
+                   help="comma-separated methods or variants: svd, graph, graph+drift, graph+white, graph+diodes "
+                   "(default: svd,graph)")
     p.add_argument("--layout", metavar="LAYOUT.toml", help="marker/FSR names of the gloves")
     p.add_argument("--json", action="store_true", help="print one JSON object {method: metrics}")
     add_quiet(p)
