@@ -519,6 +519,7 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
         w0 = w0 + c
         shifted = _shift(shifted, c)
         guess = (*_shift_guess(T0, shapes0, c), time.perf_counter() - t_ig)
+        del T0, shapes0   # not kept through the solve
         if initial is not None:
             initial = shift_model(initial, -c)
     with single_blas_thread():   # the solve's own worker threads do the parallel work (._blas)
