@@ -395,13 +395,14 @@ def _solve(prob, st, params: GraphParams, log: list) -> _GatedSolve:
         r = _gauss_newton(prob, st, None, sp, log, sp.rel_tol)
         return _GatedSolve(r, None, 0, r.iterations, 0)
     tol1 = max(sp.rel_tol, sp.gate_tol)
-    r1 = _gauss_newton(prob, st, None, sp, log, tol1, sp.gate_after, defer_last=True)
-    return _regate_at_solution(prob, _gate_and_continue(prob, st, r1, params, log, tol1), gate, sp, log)
+    return _regate_at_solution(prob, _gate_and_continue(prob, st, params, log, tol1), gate, sp, log)
 
 
-def _gate_and_continue(prob, st0, r1: SolveResult, params: GraphParams, log: list, tol1: float) -> _GatedSolve:
-    """Reject the gate's outliers at the first phase's state and converge to ``rel_tol`` without them."""
+def _gate_and_continue(prob, st0, params: GraphParams, log: list, tol1: float) -> _GatedSolve:
+    """The first phase (to ``tol1``, or ``gate_after`` iterations), then the gate's outliers rejected at its state
+    and convergence to ``rel_tol`` without them."""
     sp, gate = params.solver, float(params.noise.outlier_gate or 0.0)
+    r1 = _gauss_newton(prob, st0, None, sp, log, tol1, sp.gate_after, defer_last=True)
     early = r1.iterations >= int(sp.gate_after) and not r1.converged
     rej = _outlier_gate(prob, r1.state, gate)
     n_rej = int(rej.sum())
@@ -410,8 +411,10 @@ def _gate_and_continue(prob, st0, r1: SolveResult, params: GraphParams, log: lis
         log.append({"phase": "outlier gate", "rejected": n_rej})
     if not (n_rej or tol1 > sp.rel_tol or not r1.converged or r1.lin is None):
         return _GatedSolve(r1, rejected, n_rej, r1.iterations, 0)
+    state1, it1 = r1.state, r1.iterations
+    del r1   # its linearisation and factorisation, the solve's largest arrays, are not kept through the next phase
     try:
-        r2 = _gauss_newton(prob, r1.state, rejected, sp, log, sp.rel_tol)
+        r2 = _gauss_newton(prob, state1, rejected, sp, log, sp.rel_tol)
     except EstimationError:
         if not early:
             raise
@@ -424,8 +427,8 @@ def _gate_and_continue(prob, st0, r1: SolveResult, params: GraphParams, log: lis
         rejected = rej if n_rej else None
         log.append({"phase": "outlier gate", "rejected": n_rej})
         r2 = _gauss_newton(prob, r1b.state, rejected, sp, log, sp.rel_tol)
-        return _GatedSolve(r2, rejected, n_rej, r1.iterations + r1b.iterations, r2.iterations)
-    return _GatedSolve(r2, rejected, n_rej, r1.iterations, r2.iterations)
+        return _GatedSolve(r2, rejected, n_rej, it1 + r1b.iterations, r2.iterations)
+    return _GatedSolve(r2, rejected, n_rej, it1, r2.iterations)
 
 
 def _regate_at_solution(prob, s: _GatedSolve, gate: float, sp: SolverParams, log: list) -> _GatedSolve:
