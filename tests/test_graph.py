@@ -457,13 +457,14 @@ def test_noise_free_is_exact():
 
 def test_matches_gtsam_optimizer_on_a_small_recording():
     rec, tl, truth = synthetic(seed=6, rate=30.0, duration=3.0, n_grasps=2, sigma=1e-3, drift=0.02)
-    # estimate_graph solves in a world centred at the object (graph._centre); give it one that already is, so
-    # that gtsam's graph below is the very same problem
-    from dualgrasp_fg.estimate.graph import _centre
+    # estimate_graph solves in a world centred at the object (graph._centre with origin="diodes"); give it one that
+    # already is, so that gtsam's graph below is the very same problem
+    from dualgrasp_fg.estimate.graph import MotionParams, _centre
 
     rec = rec.with_diodes(np.asarray(rec.diodes) - _centre(rec, tl))
     # the covariance compared is the graph's own inverse information (covariance="white"), which gtsam computes
     params = GraphParams(noise=NoiseParams(sigma=1e-3, outlier_gate=None, covariance="white"),
+                         motion=MotionParams(origin="diodes"),
                          drift=DriftParams(enabled=True, interval=1.0), solver=SolverParams(rel_tol=1e-12))
     m = estimate_graph(rec, tl, OFFSETS, params)
     # same centroids as the batch solve: rebuild with those of its problem

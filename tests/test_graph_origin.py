@@ -78,7 +78,7 @@ def test_a_motion_that_does_not_turn_leaves_the_origin_where_it_is():
     assert np.all(G.prior_origin(T[:2], t[:2], PSD) == 0.0)
 
 
-def test_a_poorly_determined_origin_is_held_within_reach_of_the_hands():
+def test_an_origin_beyond_the_hands_reach_is_shortened_to_it():
     point = np.array([2.0, 0.0, 0.0])
     T, t = _turning_about(point)
     c = G.prior_origin(T, t, PSD)
@@ -91,12 +91,29 @@ def test_an_unknown_origin_rule_is_refused():
         MotionParams(origin="centroid")
 
 
-def test_both_origin_rules_give_the_contract_s_object_frame_and_close_answers():
+def test_the_shifted_guess_is_the_guess_of_the_shifted_world():
+    rec, tl, _ = synthetic(seed=2, duration=3.0, n_grasps=2)
+    gp = GraphParams()
+    c = np.array([0.03, -0.05, 0.02])
+    T, shapes = G.initial_guess(rec, tl, gp)
+    T1, shapes1 = G._shift_guess(T, shapes, c)
+    T2, shapes2 = G.initial_guess(G._shift(rec, c), tl, gp)
+    np.testing.assert_allclose(T1, T2, atol=1e-9)
+    for a, b in zip(shapes1, shapes2):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_both_origin_rules_give_the_contract_s_object_frame_and_close_answers(monkeypatch):
     rec, tl, truth = synthetic(seed=1, duration=4.0, n_grasps=2)
     offsets = np.zeros((2, 5))
     gp = GraphParams()
+    found = []
+    real = G.prior_origin
+    monkeypatch.setattr(G, "prior_origin", lambda *a: found.append(real(*a)) or found[-1])
     a = G.estimate_graph(rec, tl, offsets, gp)
+    assert len(found) == 1 and np.linalg.norm(found[0]) > 1e-3   # the smoothest origin is not the diodes' centroid
     b = G.estimate_graph(rec, tl, offsets, dataclasses.replace(gp, motion=MotionParams(origin="diodes")))
+    assert len(found) == 1
     for m in (a, b):
         np.testing.assert_allclose(np.asarray(m.world_T_object)[0], np.eye(4), atol=1e-12)
     dp = np.linalg.norm(np.asarray(a.world_T_object)[-1, :3, 3] - np.asarray(b.world_T_object)[-1, :3, 3])

@@ -169,10 +169,10 @@ class MotionParams:
         puts the origin there when ``SolverParams.centre`` is set, and the model is mapped back to the object
         frame of the contract (the world at the first held frame) afterwards. ``"smoothest"`` (default): the
         point whose motion along the initial trajectory the prior finds smoothest, a least-squares problem in
-        three unknowns (:func:`~dualgrasp_fg.estimate.graph.prior_origin`); a grasped object moves most smoothly
-        about a point of itself, not about the hands. ``"diodes"``: the centroid of the rigid diodes seen in the
-        first held frame, on the hand (the choice before; on long recordings the solve then bends the first
-        frames away from their sightings to move the origin, docs/limits.md *Convergence*).
+        three unknowns (:func:`~dualgrasp_fg.estimate.graph.prior_origin`). ``"diodes"``: the centroid of both
+        hands' rigid diodes seen in the first held frame, wherever that lies on or off the object (the live
+        estimator's; on long recordings the solve then bends the first frames away from their sightings to move
+        the origin, docs/limits.md *Convergence*).
     """
 
     accel_psd: tuple[float, float] = (400.0, 20.0)
@@ -425,7 +425,8 @@ class GraphParams:
     noise : NoiseParams
         The sightings' noise: ``sigma`` [m], the Huber ``robust_k`` and the ``outlier_gate`` [sigmas].
     motion : MotionParams
-        The constant-velocity prior's ``accel_psd`` [rad²/s³, m²/s³].
+        The constant-velocity prior's ``accel_psd`` [rad²/s³, m²/s³] and the point of the object it is on
+        (``origin``).
     drift : DriftParams
         The hand's drift inside a grasp (off by default).
     solver : SolverParams

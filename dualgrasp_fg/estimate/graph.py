@@ -518,13 +518,12 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
             T0, shapes0 = initial_guess(shifted, timeline, params, filled=filled, initial=initial)
         g0 = timeline.grasps[0]
         c = prior_origin(T0, rec.t[g0.start:g0.start + T0.shape[0]], params.motion.accel_psd)
-        # the same guess in the world shifted by a further c (the initial guess is equivariant to world shifts)
-        w0 = w0 + c
-        shifted = _shift(shifted, c)
+        # the guess is re-expressed, not recomputed, in the world moved by a further -c: the solve starts where it
+        # would have with the diodes' origin (the guess's own outlier tests stay at the diodes' centroid)
         guess = (*_shift_guess(T0, shapes0, c), time.perf_counter() - t_ig)
         del T0, shapes0   # not kept through the solve
-        if initial is not None:
-            initial = shift_model(initial, -c)
+        w0 = w0 + c
+        shifted, initial = _shift(rec, w0), None   # the guess replaces the warm-start model
     with single_blas_thread():   # the solve's own worker threads do the parallel work (._blas)
         model = _estimate_graph(shifted, timeline, offsets, params, filled, initial, checks, guess)
     return shift_model(model, w0)
@@ -533,16 +532,16 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
 #: Metres: the farthest the prior's origin may lie from the rigid diodes' centroid (a point of a hand-held
 #: object is within reach of the hands' diodes; a longer solution means the motion hardly turns).
 MAX_ORIGIN_SHIFT = 0.3
-#: The least decrease of the prior's cost (``0.5 |r|²``, whitened) for which the origin moves: less is no evidence
-#: (one degree of freedom's worth), as where the object does not turn.
-MIN_ORIGIN_GAIN = 1.0
+#: The least decrease of the prior's cost (``0.5 |r|²``, whitened) for which the origin moves: half the 95 % point
+#: of a chi-square with 3 degrees of freedom, what fitting three unknowns to pure noise gains in 19 cases of 20.
+MIN_ORIGIN_GAIN = 3.9
 
 
 def prior_origin(T: np.ndarray, t: np.ndarray, accel_psd) -> np.ndarray:
     """The point ``[3]`` (object frame of ``T``) about which the constant-velocity prior finds ``T`` smoothest.
 
     Moving the object frame's origin to ``c`` (every pose ``T_k Tr(c)``) maps each body twist by
-    ``Ad(Tr(-c))``: the rotation stays, the translation gains ``c x omega``. The prior's residuals
+    ``Ad(Tr(-c))``: the rotation stays, the translation gains ``omega x c``. The prior's residuals
     (:func:`.factors.constant_velocity`) are therefore linear in ``c``, and their smallest sum of squares is a
     least-squares problem in three unknowns, set up here by differences (exact for a linear map). A move that
     lowers the prior's cost by less than ``MIN_ORIGIN_GAIN`` is not made; where the motion hardly turns, ``c`` is
