@@ -156,6 +156,7 @@ __all__ = [
     "SolveResult",
     "GraphExtra",
     "estimate_graph",
+    "prior_origin",
     "weak_handovers",
     "pinned_frames",
     "build_gtsam_graph",
