@@ -534,7 +534,7 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
 #: object is within reach of the hands' diodes; a longer solution means the motion hardly turns).
 MAX_ORIGIN_SHIFT = 0.3
 #: The least decrease of the prior's cost (``0.5 |r|²``, whitened) for which the origin moves: half the 95 % point
-#: of a chi-square with 3 degrees of freedom, what fitting three unknowns to pure noise gains in 19 cases of 20.
+#: of a chi-square with 3 degrees of freedom, which fitting three unknowns to pure noise stays below in 19 cases of 20.
 MIN_ORIGIN_GAIN = 3.9
 
 
