@@ -562,7 +562,7 @@ def prior_origin(T: np.ndarray, t: np.ndarray, accel_psd) -> np.ndarray:
         return np.zeros(3)
     dt = np.diff(np.asarray(t, dtype=np.float64))
     q = np.repeat(np.asarray(accel_psd, dtype=np.float64), 3)
-    chunk = 50_000   # frames per call: bounds the memory of the residuals' intermediates
+    chunk = core.MOTION_CHUNK   # factors per call, as the solve's own linearisation of the prior
 
     def residuals(c):
         X = np.eye(4)
