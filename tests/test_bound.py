@@ -319,3 +319,48 @@ def test_the_graphs_true_covariance_refuses_a_solve_with_object_markers():
     r = dg.reconstruct(rec, "graph")
     with pytest.raises(bd.BoundError, match="object markers"):
         bd.graph_true_covariance_at_truth(rec, r)
+
+
+def _model_estimator_dense(prob, model) -> np.ndarray:
+    """The final pose's covariance under ``prob``'s errors of the GLS that assumes ``model``'s, written out:
+    ``M Sigma M^T`` with ``M = (J^T Sigma_m^-1 J + prior)^-1 J^T Sigma_m^-1``."""
+    J, Sigma = bd.dense_system(prob)
+    _, Sigma_m = bd.dense_system(model)
+    Wj = np.linalg.solve(Sigma_m, J)
+    info = J.T @ Wj
+    info[: 6 * prob.n_pose, : 6 * prob.n_pose] += np.eye(6 * prob.n_pose) / prob.pose_prior**2
+    M = np.linalg.solve(info, Wj.T)[6 * prob.final:6 * prob.final + 6]
+    return M @ Sigma @ M.T
+
+
+def _gen_eig(C, P):
+    L = np.linalg.cholesky(P)
+    M = np.linalg.solve(L, np.linalg.solve(L, C).T)
+    return np.linalg.eigvalsh(0.5 * (M + M.T))
+
+
+@pytest.mark.parametrize("slow, wobble", [(True, True), (True, False), (False, True), (False, False)])
+def test_an_estimator_modelling_part_of_the_errors_has_the_dense_covariance_and_lies_above_the_bound(tiny, slow,
+                                                                                                   wobble):
+    rec, first, last = tiny
+    prob, _ = bd.bound_problem(rec, first, last)
+    model = bd.error_model_variant(prob, slow=slow, wobble=wobble)
+    assert (model.n_knots > 0) == wobble and (bd._biased(model).size > 0) == slow
+    cov = bd.estimator_covariance(prob, model)
+    assert _rel(cov, _model_estimator_dense(prob, model)) < 1e-7
+    crb = bd.crb_sparse(prob)
+    ev = _gen_eig(cov, crb)
+    if slow and wobble:                                    # the model is the truth: the estimator is efficient
+        assert _rel(cov, crb) < 1e-7
+    else:                                                  # any other linear unbiased estimator lies above it
+        assert ev.min() > 1.0 - 1e-7 and ev.max() > 1.01
+
+
+def test_the_white_model_is_the_white_least_squares_and_a_wrong_model_is_refused(tiny):
+    rec, first, last = tiny
+    prob, _ = bd.bound_problem(rec, first, last)
+    white = bd.error_model_variant(prob, slow=False, wobble=False)
+    assert white.white == pytest.approx(np.hypot(prob.white, prob.slow)) and white.n_knots == 0
+    assert _rel(bd.estimator_covariance(prob, white), _white_ls_final_covariance(prob)) < 1e-6
+    with pytest.raises(bd.BoundError, match="must hold the problem's sightings"):
+        bd.estimator_covariance(prob, dataclasses.replace(white, final=white.final - 1))

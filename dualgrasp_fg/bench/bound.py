@@ -76,9 +76,9 @@ from ..errors import DualgraspError
 from ..geometry import hat, inverse_pose, so3_exp, so3_log
 from ..layout import RIGID_ROLES
 
-__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "bound_problem",
-           "final_pose_bound", "bound_trial", "wobble_axis", "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR",
-           "N_DIODE_TRACKS"]
+__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
+           "final_pose_bound", "bound_trial", "error_model_variant", "estimator_covariance", "wobble_axis",
+           "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
 
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
@@ -187,6 +187,13 @@ def _bias_chain(prob: BoundProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
     """The augmented information ``A^T A`` (unknowns: poses, diode points, bias states, knots) and the columns of
     the final pose."""
+    A, cols = _augmented_rows(prob)
+    return (A.T @ A).tocsc(), cols
+
+
+def _augmented_rows(prob: BoundProblem) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The augmented system's whitened rows ``A`` (the ``3 S`` sighting rows first, one per axis, then the AR(1),
+    knot and pose-prior rows) and the columns of the final pose."""
     S, K = prob.n_sightings, prob.n_knots
     o_shape = 6 * prob.n_pose
     o_bias = o_shape + 3 * prob.n_shape
@@ -231,7 +238,7 @@ def _information(prob: BoundProblem) -> tuple[sp.csc_matrix, np.ndarray]:
     r0 += o_shape
     A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                       shape=(r0, o_knot + K))
-    return (A.T @ A).tocsc(), 6 * prob.final + np.arange(6)
+    return A, 6 * prob.final + np.arange(6)
 
 
 def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
@@ -259,18 +266,81 @@ def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
-def crb_sparse(prob: BoundProblem) -> np.ndarray:
-    """The final pose's ``6 x 6`` CRB: six columns of the augmented information's inverse, from a sparse LU of it
-    (symmetric mode, no pivoting: it is positive definite) in the order of :func:`_time_order`."""
-    H, cols = _information(prob)
+def _final_columns(prob: BoundProblem, H: sp.csc_matrix, cols: np.ndarray) -> np.ndarray:
+    """``H^-1 E``: the augmented information's inverse at the final pose's six columns (all rows), from a sparse LU
+    (symmetric mode, no pivoting: ``H`` is positive definite) in the order of :func:`_time_order`."""
     perm = _time_order(prob, H.shape[0], cols)
     where = np.empty_like(perm)
     where[perm] = np.arange(perm.size)
     E = np.zeros((H.shape[0], 6))
     E[where[cols], np.arange(6)] = 1.0
     lu = splu(H[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    X = lu.solve(E)[where[cols]]
+    return lu.solve(E)[where]
+
+
+def crb_sparse(prob: BoundProblem) -> np.ndarray:
+    """The final pose's ``6 x 6`` CRB: six columns of the augmented information's inverse (:func:`_final_columns`)."""
+    H, cols = _information(prob)
+    X = _final_columns(prob, H, cols)[cols]
     return 0.5 * (X + X.T)
+
+
+def error_model_variant(prob: BoundProblem, *, slow: bool = True, wobble: bool = True) -> BoundProblem:
+    """The same sightings under a partial model of their errors: what an estimator assumes that models only some
+    of them (:func:`estimator_covariance`). ``slow=False``: no slowly varying error, its variance counted as white
+    (``sqrt(white^2 + slow^2)`` per axis, independent between sightings); ``wobble=False``: rigid grasps, no wobble
+    states (the wobble adds nothing to the weights). Both False: the white-noise least squares every sighting
+    weighted alike, as the graph estimates (without its motion prior and robust loss)."""
+    out = prob
+    if not slow:
+        w, s = prob.white_std(), prob.slow_std()
+        out = dataclasses.replace(out, white=math.hypot(prob.white, prob.slow), slow=0.0,
+                                  sigma_white=None if prob.sigma_white is None and prob.sigma_slow is None
+                                  else np.hypot(w, s),
+                                  sigma_slow=None if prob.sigma_slow is None else np.zeros(prob.n_sightings))
+    if not wobble:
+        out = dataclasses.replace(out, basis=sp.csr_matrix((prob.n_sightings, 0)), knot_prior=sp.csr_matrix((0, 0)))
+    return out
+
+
+def estimator_covariance(prob: BoundProblem, model: BoundProblem) -> np.ndarray:
+    """The final pose's ``6 x 6`` covariance, under ``prob``'s true errors, of the linear estimator that is
+    efficient under ``model``'s: the generalised least squares of ``model`` (its augmented least squares, with
+    ``model``'s nuisance states; the same sightings and Jacobians as ``prob``, e.g. from
+    :func:`error_model_variant`). ``model`` is ``prob``: the CRB. What an estimator modelling only some of the
+    errors gives up: its final-pose response ``a`` to the sightings (``3 S x 6``, ``xi = a^T z``) is the model's,
+    its covariance ``a^T Sigma a`` the truth's (:func:`_response_covariance`)."""
+    if model.n_sightings != prob.n_sightings or model.final != prob.final:
+        raise BoundError("estimator_covariance: the model must hold the problem's sightings (error_model_variant)")
+    A, cols = _augmented_rows(model)
+    S3 = 3 * model.n_sightings
+    iw = np.repeat(1.0 / model.white_std(), 3)
+    a = iw[:, None] * (A[:S3] @ _final_columns(model, (A.T @ A).tocsc(), cols))
+    return _response_covariance(prob, a)
+
+
+def _response_covariance(prob: BoundProblem, a: np.ndarray) -> np.ndarray:
+    """``a^T Sigma a`` for a linear response ``a`` (``3 S x 6``) to the sightings, ``Sigma`` ``prob``'s true errors:
+    the white part, each track's AR(1) slow part (through the precision of its chain, :func:`_bias_chain`) and the
+    wobble (through its knots' prior)."""
+    S = prob.n_sightings
+    a3 = a.reshape(S, 3, 6)
+    C = np.einsum("s,sik,sil->kl", prob.white_std() ** 2, a3, a3)
+    b = _biased(prob)
+    if b.size:
+        prev, coef, step = _bias_chain(prob)
+        k = np.flatnonzero(prev >= 0)
+        L = sp.csc_matrix((np.r_[1.0 / step, -coef[k] / step[k]], (np.r_[np.arange(b.size), k],
+                                                                   np.r_[np.arange(b.size), prev[k]])),
+                          shape=(b.size, b.size))                      # L b ~ N(0, I): Sigma_b = (L^T L)^-1
+        lu = splu((L.T @ L).tocsc(), permc_spec="MMD_AT_PLUS_A")
+        for ax in range(3):
+            C += a3[b, ax].T @ lu.solve(a3[b, ax])
+    if prob.n_knots:
+        aG = np.asarray(prob.basis.T @ np.einsum("si,sik->sk", prob.j_wobble, a3))
+        Lk = prob.knot_prior
+        C += aG.T @ splu((Lk.T @ Lk).tocsc(), permc_spec="MMD_AT_PLUS_A").solve(aG)
+    return 0.5 * (C + C.T)
 
 
 def _knot_covariance(prob: BoundProblem) -> np.ndarray:
@@ -281,9 +351,19 @@ def _knot_covariance(prob: BoundProblem) -> np.ndarray:
 
 def crb_dense(prob: BoundProblem) -> np.ndarray:
     """The same bound as :func:`crb_sparse` the textbook way, ``(J^T Sigma^-1 J + prior)^-1``, with ``Sigma`` built
-    explicitly: white ``I`` (or each sighting's ``sigma_white^2``), ``slow^2 phi^|i - j|`` between sightings of one
-    track (per axis; its ``sigma_slow^2`` where given), and the wobble's
-    ``G P_x G^T``. Cubic in the number of sightings: for small problems (the tests' reference)."""
+    explicitly (:func:`dense_system`). Cubic in the number of sightings: for small problems (the tests' reference)."""
+    J, Sigma = dense_system(prob)
+    info = J.T @ np.linalg.solve(Sigma, J)
+    info[: 6 * prob.n_pose, : 6 * prob.n_pose] += np.eye(6 * prob.n_pose) / prob.pose_prior**2
+    X = np.linalg.inv(info)[6 * prob.final:6 * prob.final + 6, 6 * prob.final:6 * prob.final + 6]
+    return 0.5 * (X + X.T)
+
+
+def dense_system(prob: BoundProblem) -> tuple[np.ndarray, np.ndarray]:
+    """``(J, Sigma)`` written out: the sightings' Jacobian ``[3 S, 6 n_pose + 3 n_shape]`` (poses, then diode
+    points) and their error covariance — white ``I`` (or each sighting's ``sigma_white^2``), ``slow^2 phi^|i - j|``
+    between sightings of one track (per axis; its ``sigma_slow^2`` where given), and the wobble's ``G P_x G^T``.
+    Cubic in the number of sightings: for small problems (the tests' reference)."""
     S = prob.n_sightings
     m, n = 3 * S, 6 * prob.n_pose + 3 * prob.n_shape
     J3 = np.zeros((S, 3, n))
@@ -303,10 +383,7 @@ def crb_dense(prob: BoundProblem) -> np.ndarray:
     if prob.n_knots:
         G = (prob.basis.toarray()[:, None, :] * prob.j_wobble[:, :, None]).reshape(m, prob.n_knots)
         Sigma += G @ _knot_covariance(prob) @ G.T
-    info = J.T @ np.linalg.solve(Sigma, J)
-    info[: 6 * prob.n_pose, : 6 * prob.n_pose] += np.eye(6 * prob.n_pose) / prob.pose_prior**2
-    X = np.linalg.inv(info)[6 * prob.final:6 * prob.final + 6, 6 * prob.final:6 * prob.final + 6]
-    return 0.5 * (X + X.T)
+    return J, Sigma
 
 
 # -- the problem of a simulated recording ------------------------------------------------------------------
