@@ -59,6 +59,13 @@ pose keeps frames with fewer than three diodes seen regular; it
 adds at most ``N / POSE_PRIOR^2`` of information in any direction over ``N`` frames, below 1e-6 of the bound's
 own (a prior of 1 m and 1 rad, summed over the thousands of frames of a span, would lower the bound by some 15 % in
 the directions the slow errors and the wobble leave weakly observed).
+
+Estimators that model part of the errors
+----------------------------------------
+:func:`estimator_covariance` gives the final pose's covariance, under the true errors, of the generalised least
+squares of another error model of the same sightings (:func:`error_model_variant`: the slow error or the wobble
+left out, counted as white or as nothing): what an estimator gives up by not modelling them (the graph weighs its
+sightings as white and independent). With the true model it is the bound.
 """
 
 from __future__ import annotations
@@ -289,8 +296,8 @@ def error_model_variant(prob: BoundProblem, *, slow: bool = True, wobble: bool =
     """The same sightings under a partial model of their errors: what an estimator assumes that models only some
     of them (:func:`estimator_covariance`). ``slow=False``: no slowly varying error, its variance counted as white
     (``sqrt(white^2 + slow^2)`` per axis, independent between sightings); ``wobble=False``: rigid grasps, no wobble
-    states (the wobble adds nothing to the weights). Both False: the white-noise least squares every sighting
-    weighted alike, as the graph estimates (without its motion prior and robust loss)."""
+    states (the wobble adds nothing to the weights). Both False: the white-noise least squares, the graph's
+    weighting (without its motion prior and robust loss)."""
     out = prob
     if not slow:
         w, s = prob.white_std(), prob.slow_std()
