@@ -1,4 +1,4 @@
-"""What the graph's estimate would gain by modelling the errors' correlations (issue 16): the efficiency of
+"""What the graph's estimate would gain by modelling the errors' correlations: the efficiency of
 estimators that model part of the simulator's errors, against the Cramér–Rao bound.
 
     .venv/bin/python benchmarks/bench_error_models.py                          # 120 Hz, both profiles, 20 seeds
@@ -18,8 +18,8 @@ simulator's errors:
 - ``wobble``: the wobble modelled (the simulator's own knots, axis and centre told), the slow error as white;
 - ``full``: both — the bound itself.
 
-Printed per profile and rate: the RMS over the trials of each estimator's position and rotation std over the
-bound's (1.00 is efficient), and its mean whitened error ``tr(CRB^-1 C)`` (6 for the bound). Not a test: each
+Printed per profile and rate: each estimator's RMS position and rotation std over the trials, over the bound's
+RMS std (1.00 is efficient), and its mean whitened error ``tr(CRB^-1 C)`` (6 for the bound). Not a test: each
 estimator costs about one bound (seconds per trial at 120 Hz, tens of seconds at 480 Hz).
 """
 
@@ -35,11 +35,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dualgrasp_fg.bench import bound as bd  # noqa: E402
-from dualgrasp_fg.bench.campaigns import simulate_trial  # noqa: E402
-from dualgrasp_fg.evaluate import _true_contacts_body  # noqa: E402
-from dualgrasp_fg.geometry import hat  # noqa: E402
-from dualgrasp_fg.pipeline import reconstruct  # noqa: E402
+from dualgrasp_fg.bench import bound as bd
+from dualgrasp_fg.bench.campaigns import simulate_trial
+from dualgrasp_fg.evaluate import _true_contacts_body
+from dualgrasp_fg.geometry import hat
+from dualgrasp_fg.pipeline import reconstruct
 
 #: the estimators: name -> (models the slow error, models the wobble)
 MODELS = {"white": (False, False), "slow": (True, False), "wobble": (False, True), "full": (True, True)}
@@ -66,7 +66,7 @@ def trial(seed: int, noise: str, rate: float) -> dict:
 
 
 def summary(rows: list[dict]) -> str:
-    out = ["| profile | rate | trials | estimator | position std / bound's (RMS) | rotation std / bound's (RMS) | "
+    out = ["| profile | rate | trials | estimator | RMS position std / bound's | RMS rotation std / bound's | "
            "mean tr(CRB^-1 C) |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for noise in sorted({r["noise"] for r in rows}):
         for rate in sorted({r["rate"] for r in rows}):

@@ -364,3 +364,23 @@ def test_the_white_model_is_the_white_least_squares_and_a_wrong_model_is_refused
     assert _rel(bd.estimator_covariance(prob, white), _white_ls_final_covariance(prob)) < 1e-6
     with pytest.raises(bd.BoundError, match="must hold the problem's sightings"):
         bd.estimator_covariance(prob, dataclasses.replace(white, final=white.final - 1))
+    with pytest.raises(bd.BoundError, match="must hold the problem's sightings"):
+        bd.estimator_covariance(prob, dataclasses.replace(white, shape=np.roll(white.shape, 1)))
+
+
+@pytest.mark.parametrize("slow, wobble", [(False, True), (True, False)])
+def test_a_partial_model_keeps_the_markers_own_errors(tiny_markers, slow, wobble):
+    """Per-sighting errors (object markers with their own white and slow std): the partial model folds each
+    sighting's own slow std into its white one, and the covariance is still the dense one."""
+    rec, first, last = tiny_markers
+    prob, info = bd.bound_problem(rec, first, last, marker_noise=(1e-4, 2e-4))
+    is_m = prob.track >= bd.N_DIODE_TRACKS
+    assert info["marker_sightings"] > 0 and is_m.any()
+    model = bd.error_model_variant(prob, slow=slow, wobble=wobble)
+    if not slow:
+        assert np.allclose(model.white_std()[is_m], np.hypot(1e-4, 2e-4))
+        assert np.allclose(model.white_std()[~is_m], np.hypot(prob.white, prob.slow))
+        assert bd._biased(model).size == 0
+    cov = bd.estimator_covariance(prob, model)
+    assert _rel(cov, _model_estimator_dense(prob, model)) < 1e-7
+    assert _gen_eig(cov, bd.crb_sparse(prob)).min() > 1.0 - 1e-7

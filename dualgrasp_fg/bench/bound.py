@@ -317,7 +317,9 @@ def estimator_covariance(prob: BoundProblem, model: BoundProblem) -> np.ndarray:
     :func:`error_model_variant`). ``model`` is ``prob``: the CRB. What an estimator modelling only some of the
     errors gives up: its final-pose response ``a`` to the sightings (``3 S x 6``, ``xi = a^T z``) is the model's,
     its covariance ``a^T Sigma a`` the truth's (:func:`_response_covariance`)."""
-    if model.n_sightings != prob.n_sightings or model.final != prob.final:
+    same = (model.n_sightings == prob.n_sightings and model.final == prob.final
+            and all(np.array_equal(getattr(model, k), getattr(prob, k)) for k in ("pose", "shape", "track", "tick")))
+    if not same:
         raise BoundError("estimator_covariance: the model must hold the problem's sightings (error_model_variant)")
     A, cols = _augmented_rows(model)
     S3 = 3 * model.n_sightings
