@@ -37,8 +37,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dualgrasp_fg.bench import bound as bd
 from dualgrasp_fg.bench.campaigns import simulate_trial
-from dualgrasp_fg.evaluate import _true_contacts_body
-from dualgrasp_fg.geometry import hat
 from dualgrasp_fg.pipeline import reconstruct
 
 #: the estimators: name -> (models the slow error, models the wobble)
@@ -52,9 +50,7 @@ def trial(seed: int, noise: str, rate: float) -> dict:
     first, last = int(model.frames[0]), int(model.frames[-1])
     prob, info = bd.bound_problem(rec, first, last)
     crb = bd.crb_sparse(prob)
-    W0 = np.asarray(rec.truth.world_T_object, float)[first]
-    c = W0[:3, :3] @ _true_contacts_body(rec.truth).mean(axis=0) + W0[:3, 3]
-    A = np.hstack([-hat(c), np.eye(3)])                  # the pose's tangent -> the contact centroid's motion
+    A = bd.centroid_map(rec, first)                      # the pose's tangent -> the contact centroid's motion
     row = dict(seed=seed, noise=noise, rate=rate, sightings=info["sightings"], knots=info["knots"],
                crb_position_var=float(np.trace(A @ crb @ A.T)), crb_rotation_var=float(np.trace(crb[:3, :3])))
     for name, (slow, wobble) in MODELS.items():

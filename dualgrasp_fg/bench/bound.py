@@ -84,8 +84,8 @@ from ..geometry import hat, inverse_pose, so3_exp, so3_log
 from ..layout import RIGID_ROLES
 
 __all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
-           "final_pose_bound", "bound_trial", "error_model_variant", "estimator_covariance", "wobble_axis",
-           "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
+           "final_pose_bound", "centroid_map", "bound_trial", "error_model_variant", "estimator_covariance",
+           "wobble_axis", "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
 
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
@@ -645,19 +645,26 @@ class FinalPoseBound:
     marker_sightings: int = 0
 
 
+def centroid_map(rec, first: int) -> np.ndarray:
+    """``A`` ``[3, 6]``: the final pose's tangent (``xi``, rotation then translation) to the motion of the true
+    contact points' centroid, the point ``evaluate`` takes the position error at (object frame of the span from
+    ``first``). ``sqrt(trace(A P A^T))`` is a covariance ``P``'s position std there."""
+    from ..evaluate import _true_contacts_body
+
+    W0 = np.asarray(rec.truth.world_T_object, float)[first]
+    c = W0[:3, :3] @ _true_contacts_body(rec.truth).mean(axis=0) + W0[:3, 3]
+    return np.hstack([-hat(c), np.eye(3)])
+
+
 def final_pose_bound(rec, first: int, last: int, *, markers: bool = True,
                      marker_noise: tuple[float, float] | None = None) -> FinalPoseBound:
     """The CRB of the final pose of frames ``first..last`` (a model's ``frames[0]`` and ``frames[-1]``) of a
     recording of ``drivers.sim`` (module docstring); ``markers``, ``marker_noise``: the object markers' part, as
     for :func:`bound_problem` (``sightings`` then counts theirs too, ``marker_sightings`` theirs alone)."""
-    from ..evaluate import _true_contacts_body
-
     t0 = time.perf_counter()
     prob, info = bound_problem(rec, first, last, markers=markers, marker_noise=marker_noise)
     P = crb_sparse(prob)
-    W0 = np.asarray(rec.truth.world_T_object, float)[first]
-    c = W0[:3, :3] @ _true_contacts_body(rec.truth).mean(axis=0) + W0[:3, 3]        # object frame
-    A = np.hstack([-hat(c), np.eye(3)])                                           # xi -> the centroid's motion
+    A = centroid_map(rec, first)
     return FinalPoseBound(first, last, P, float(np.sqrt(np.trace(A @ P @ A.T))),
                           float(np.degrees(np.sqrt(np.trace(P[:3, :3])))), time.perf_counter() - t0,
                           info["sightings"], info["outliers"], info["knots"], info["marker_sightings"])

@@ -514,9 +514,8 @@ def estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPar
     guess = None
     if params.motion.origin == "smoothest":
         t_ig = time.perf_counter()
-        check_diode_counts(shifted, timeline, params, diode_counts(shifted, timeline, filled))
         with single_blas_thread():
-            T0, shapes0 = initial_guess(shifted, timeline, params, filled=filled, initial=initial)
+            T0, shapes0 = _checked_guess(shifted, timeline, params, filled, initial)
         g0 = timeline.grasps[0]
         c = prior_origin(T0, rec.t[g0.start:g0.start + T0.shape[0]], params.motion.accel_psd)
         # the guess is re-expressed, not recomputed, in the world moved by a further -c: the solve starts where it
@@ -684,13 +683,19 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         meta=meta)
 
 
+def _checked_guess(rec: Recording, timeline: Timeline, params: GraphParams, filled, initial):
+    """The initial guess (:func:`initial_guess`), after the check that every grasp has three rigid diodes seen
+    often enough (so that a grasp without them is named, not failed on inside the guess)."""
+    check_diode_counts(rec, timeline, params, diode_counts(rec, timeline, filled))
+    return initial_guess(rec, timeline, params, filled=filled, initial=initial)
+
+
 def _setup(rec: Recording, timeline: Timeline, params: GraphParams, filled, initial, timings: dict, guess=None):
     """``(problem, initial state)``: the initial guess (:func:`initial_guess`, or ``guess = (T, shapes, seconds)``
     computed before, its time counted as the guess's) and the problem's layout."""
     t_ig = time.perf_counter()
     if guess is None:
-        check_diode_counts(rec, timeline, params, diode_counts(rec, timeline, filled))
-        T0, shapes0 = initial_guess(rec, timeline, params, filled=filled, initial=initial)
+        T0, shapes0 = _checked_guess(rec, timeline, params, filled, initial)
         timings["initial_guess"] = time.perf_counter() - t_ig
     else:
         T0, shapes0, timings["initial_guess"] = guess
