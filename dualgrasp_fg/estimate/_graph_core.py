@@ -110,6 +110,10 @@ class Problem:
     # fixed on the object, up to N_SLOTS each, over every held frame, no drift; grasp_hand 2 + set index
     n_marker_sets: int = 0
     marker_sigma: float | None = None  # their sighting noise [m]; None: sigma
+    # each sighting's weight for the time-correlated errors (``_graph_errors.series_weights``); None: all 1
+    s_weight: np.ndarray | None = None
+    # the diodes' measured error figures (white, slow, tau, notes) the weights came from, for the error model
+    diode_error: tuple | None = None
 
     @property
     def N(self) -> int:
@@ -256,10 +260,7 @@ def motion_residuals(prob: Problem, T: np.ndarray, jacobians: bool = False) -> f
 
 
 def total_cost(prob: Problem, st: State, rejected) -> tuple[float, dict]:
-    e = sighting_errors(prob, st)
-    u = np.linalg.norm(e, axis=1) / prob.sighting_sigma()
-    _, rho = fx.huber(u, prob.robust_k, rejected)
-    c_s = float(rho.sum())
+    c_s = _irls(prob, sighting_errors(prob, st), rejected)[1]
     r = motion_residuals(prob, st.T).r
     c_m = float(0.5 * np.sum(r * r)) if r.size else 0.0
     c_d = drift_cost(prob, st.K)
@@ -432,11 +433,15 @@ class _Entries:
 
 def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice | np.ndarray = slice(None)):
     """Per-sighting weights ``w / sigma^2`` and the robust cost of object-frame residuals ``e`` (m) of the
-    sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`)."""
+    sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`; the robust weight and cost times the
+    sighting's ``Problem.s_weight``)."""
     sig = prob.sighting_sigma()
     sig = sig if np.ndim(sig) == 0 else sig[sl]
     u = np.linalg.norm(e, axis=1) / sig
     w, rho = fx.huber(u, prob.robust_k, rejected)
+    if prob.s_weight is not None:
+        sw = prob.s_weight[sl]
+        w, rho = w * sw, rho * sw
     return w / sig**2, float(rho.sum())
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg import solve_banded
 
 from .._fit_fast import trace_and_minors
 from ..geometry import FIT_OK, rigid_fit_batch, so3_log
@@ -29,8 +30,8 @@ from . import _graph_core as core
 from ._graph_params import ErrorModel
 from ._graph_sandwich import sandwich_covariances
 
-__all__ = ["WHITE_FLOOR", "diode_figures", "wobble_figures", "estimate_error_model", "correlated_final_covariance",
-           "correlated_covariances"]
+__all__ = ["WHITE_FLOOR", "diode_figures", "diode_errors", "series_weights", "sighting_weights", "wobble_figures",
+           "estimate_error_model", "correlated_final_covariance", "correlated_covariances"]
 
 #: metres: the smallest white part an error model gets (a measured 0 is a smoothed or noise-free record)
 WHITE_FLOOR = 1e-7
@@ -90,6 +91,92 @@ def diode_figures(rec, timeline, filled=None, trim_s: float = 0.3, max_rate: flo
     ok = np.isfinite(taus)
     tau = float(np.sum(n[ok] * taus[ok]) / n[ok].sum()) if ok.any() else math.nan
     return white, slow, tau, notes
+
+
+def diode_errors(rec, timeline, filled=None, fallback_sigma: float = 4e-4):
+    """``(white, slow, tau, notes)`` of :func:`diode_figures`, with the fallbacks the error model takes: where the
+    diodes' error cannot be measured, ``fallback_sigma`` white and no slow part (noted); where no correlation
+    time can be, no slow part; a white part at least :data:`WHITE_FLOOR`."""
+    white, slow, tau, notes = diode_figures(rec, timeline, filled)
+    if not np.isfinite(white):
+        notes.append(f"the diodes' error could not be measured: white {fallback_sigma * 1e3:g} mm assumed")
+        white, slow, tau = fallback_sigma, 0.0, 1.0
+    if not np.isfinite(tau):
+        slow, tau = 0.0, 1.0
+    # a smoothed or noise-free record can measure no white part at all: a floor far below any tracker's
+    return max(white, WHITE_FLOOR), slow, tau, notes
+
+
+def series_weights(series: np.ndarray, t: np.ndarray, white: float, slow: float, tau: float) -> np.ndarray:
+    """Per sighting, its weight in a least squares that counts each series' time-correlated error once.
+
+    A series is the sightings of one point (a grasp's diode, an object marker) in time order; its errors are white
+    (``white`` per axis) plus a first-order Gauss-Markov part (``slow``, correlation time ``tau``), across the
+    series' real time gaps. The generalised least squares of the point's constant position from its series weighs
+    the samples by ``Sigma^-1 1``: where the slow part dominates, a series' first and last samples (and those at
+    the edges of its gaps) carry what the samples between them add only as much as the slow error has changed
+    (an Ornstein-Uhlenbeck mean's estimate is ``(tau x(0) + integral x dt + tau x(L)) / (L + 2 tau)``), so a
+    long series at a high frame rate stops counting its every frame as new information.
+
+    The weights are scaled so that a sample in the middle of a long, unbroken series weighs 1 (the white model's
+    weight, at the series' median frame interval): the balance between the sightings and the motion prior stays
+    where the white model puts it inside a track, and what changes is the weight of a series' ends, its gaps and
+    short series against long ones. ``slow == 0``: every weight 1.
+
+    Parameters
+    ----------
+    series : (S,) int
+        Each sighting's series.
+    t : (S,) float
+        Each sighting's time [s].
+    white, slow, tau : float
+        The error model's white part and slow part per axis [m], and the slow part's correlation time [s].
+    """
+    series = np.asarray(series)
+    t = np.asarray(t, dtype=np.float64)
+    S = series.size
+    if S == 0 or not slow > 0:
+        return np.ones(S)
+    order = np.lexsort((t, series))
+    ts, ks = t[order], series[order]
+    link = np.r_[False, ks[1:] == ks[:-1]]                      # sample k continues sample k - 1's series
+    dt = np.r_[0.0, np.diff(ts)]
+    a = np.where(link, np.exp(-np.maximum(dt, 0.0) / tau), 0.0)
+    # Sigma = white^2 I + Q^-1, Q the AR(1) chains' precision (tridiagonal); Sigma^-1 1 = Q (I + white^2 Q)^-1 1,
+    # which stays well conditioned however small the white part is
+    q = 1.0 / (slow * slow * (1.0 - a * a))                     # each step's precision (a first sample: stationary)
+    diag = q.copy()
+    diag[:-1] += (a[1:] ** 2) * q[1:]
+    off = -a[1:] * q[1:]                                        # Q[k-1, k]
+    w2 = white * white
+    ab = np.zeros((3, S))
+    ab[0, 1:] = w2 * off
+    ab[1] = 1.0 + w2 * diag
+    ab[2, :-1] = w2 * off
+    y = solve_banded((1, 1), ab, np.ones(S))
+    v = diag * y
+    v[1:] += off * y[:-1]
+    v[:-1] += off * y[1:]
+    step = float(np.median(dt[link])) if link.any() else 0.0
+    phi = math.exp(-step / tau)
+    interior = 1.0 / (w2 + slow * slow * (1.0 + phi) / max(1.0 - phi, 1e-300))
+    out = np.empty(S)
+    out[order] = np.maximum(v, 0.0) / interior
+    return out
+
+
+def sighting_weights(rec, timeline, prob, params, filled=None):
+    """``(weights [S] or None, (white, slow, tau, notes))``: :func:`series_weights` of the problem's sightings (one
+    series per point variable) under the told (``NoiseParams.errors``) or measured (:func:`diode_errors`) diodes'
+    error; ``(None, None)`` where the solve weighs its sightings alike (``NoiseParams.series_weights``). The measured figures are returned for the
+    error model to reuse (None where told)."""
+    if not params.noise.series_weights:
+        return None, None
+    told = params.noise.errors
+    figs = (told.white, told.slow, told.tau, []) if told is not None else \
+        diode_errors(rec, timeline, filled, params.noise.sigma)
+    frame_t = prob.t[prob.fg_i[prob.s_fg]]
+    return series_weights(prob.s_var, frame_t, figs[0], figs[1], figs[2]), None if told is not None else figs
 
 
 def _in_threads(fn, items) -> list:
@@ -255,15 +342,11 @@ def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, t
 
 
 def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fallback_sigma: float = 4e-4):
-    """:class:`ErrorModel` of this recording and notes on what could not be measured."""
-    white, slow, tau, notes = diode_figures(rec, timeline, filled)
-    if not np.isfinite(white):
-        notes.append(f"the diodes' error could not be measured: white {fallback_sigma * 1e3:g} mm assumed")
-        white, slow, tau = fallback_sigma, 0.0, 1.0
-    if not np.isfinite(tau):
-        slow, tau = 0.0, 1.0
-    # a smoothed or noise-free record can measure no white part at all: a floor far below any tracker's
-    white = max(white, WHITE_FLOOR)
+    """:class:`ErrorModel` of this recording and notes on what could not be measured (the diodes' figures those the
+    problem was built with, :func:`sighting_weights`, where it keeps them)."""
+    figs = getattr(prob, "diode_error", None) or diode_errors(rec, timeline, filled, fallback_sigma)
+    white, slow, tau = figs[:3]
+    notes = list(figs[3])
     amp, tau_w, n2 = wobble_figures(prob, st, slow, tau, rejected)
     notes += n2
     if not np.isfinite(amp):

@@ -23,6 +23,7 @@ __all__ = ["GraphWarning", "ErrorModel", "NoiseParams", "MotionParams", "DriftPa
 
 DriftModel = Literal["ou", "brownian"]
 CovarianceModel = Literal["correlated", "white"]
+SightingWeights = Literal["auto", "series", "white"]
 WeakHandoverPolicy = Literal["error", "longest", "bridge"]
 
 
@@ -118,6 +119,16 @@ class NoiseParams:
     object_marker_sigma : float or None
         Standard deviation of an object marker's sighting per axis [m]; None (default): ``sigma`` (the same
         capture system sees diodes and markers).
+    weights : {"auto", "series", "white"}
+        How the solve weighs a point's sightings against each other. ``"series"``: by the generalised least
+        squares of the point's position from its time series under the diodes' error (told in ``errors``, else
+        measured from the recording as for the covariance): a series' ends and the edges of its gaps weigh more,
+        its frames in between less where the slowly varying error dominates, so that the solve stops counting the
+        same slow error once per frame (``_graph_errors.series_weights``; a sample inside a long series keeps the
+        white model's weight). ``"white"``: every sighting alike, an independent measurement of ``sigma``.
+        ``"auto"`` (default): ``"series"`` with the ``"correlated"`` covariance (the sandwich gives the weighted
+        solve's covariance under the error model), ``"white"`` with the ``"white"`` one (the inverse information
+        is the covariance only of a solve that weighs its sightings as the white model does).
     """
 
     sigma: float = 0.5e-3
@@ -128,9 +139,12 @@ class NoiseParams:
     errors: ErrorModel | None = None
     object_markers: bool = True
     object_marker_sigma: float | None = None
+    weights: SightingWeights = "auto"
 
     def __post_init__(self) -> None:
         _positive("NoiseParams", "sigma", self.sigma)
+        if self.weights not in ("auto", "series", "white"):
+            raise EstimationError(f"NoiseParams.weights must be 'auto', 'series' or 'white', got {self.weights!r}")
         if self.robust_k is not None:
             _positive("NoiseParams", "robust_k", self.robust_k)
         if self.outlier_gate is not None:
@@ -147,6 +161,11 @@ class NoiseParams:
             raise EstimationError(f"NoiseParams.object_markers must be True or False, got {self.object_markers!r}")
         if self.object_marker_sigma is not None:
             _positive("NoiseParams", "object_marker_sigma", self.object_marker_sigma)
+
+    @property
+    def series_weights(self) -> bool:
+        """Whether the solve weighs the sightings by their series (``weights``, ``"auto"`` resolved)."""
+        return self.weights == "series" or (self.weights == "auto" and self.covariance == "correlated")
 
     @property
     def marker_sigma(self) -> float:

@@ -25,6 +25,7 @@ from ..timeline import HandGrasp, Timeline
 from . import _graph_core as core
 from . import _graph_markers as mk
 from ._common import pivots, source_of
+from ._graph_errors import sighting_weights
 from ._graph_params import DriftParams, GraphParams, GraphWarning
 
 __all__ = ["build_problem", "initial_guess", "held_diodes", "diode_counts", "check_diode_counts", "robust_center"]
@@ -210,6 +211,7 @@ def build_problem(rec: Recording, timeline: Timeline, params: GraphParams, *, fi
         robust_k=None if noise.robust_k is None else float(noise.robust_k),
         sep=sep, pieces=pieces,
     )
+    prob.s_weight, prob.diode_error = sighting_weights(rec, timeline, prob, params, filled)
     return prob, []
 
 

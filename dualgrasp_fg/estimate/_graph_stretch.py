@@ -173,6 +173,8 @@ def _gradients(prob, st, rejected, w: _Window, Cs: np.ndarray) -> np.ndarray:
     sig = sig if np.ndim(sig) == 0 else rep(sig[sl])
     u = np.linalg.norm(blk.e, axis=1) / sig
     wgt, _ = fx.huber(u, prob.robust_k, None if rejected is None else rep(rejected[sl]))
+    if prob.s_weight is not None:
+        wgt = wgt * rep(prob.s_weight[sl])
     starts = prob.fg_start[w.f_lo:w.f_hi] - w.s_lo
     ends = prob.fg_start[w.f_lo + 1:w.f_hi + 1] - w.s_lo
     shift = (S * np.arange(K))[:, None]

@@ -209,10 +209,16 @@ def _add_sightings(graph, values, prob, params, inblock: np.ndarray, shapes) -> 
             k = int(prob.fg_k[f])
             dkeys = (D(g, k) if kv[k] >= 0 else None, D(g, k + 1) if kv[k + 1] >= 0 else None)
             used_d.update((g, kk) for kk in (k, k + 1) if kv[kk] >= 0)
+        # the sighting's weight w (Problem.s_weight): w rho(|e| / sigma) is gtsam's Huber of k sqrt(w) on the
+        # distance whitened by sigma / sqrt(w)
+        w = 1.0 if prob.s_weight is None else float(prob.s_weight[s])
+        if w <= 0.0:
+            continue
+        k = None if params.noise.robust_k is None else params.noise.robust_k * np.sqrt(w)
         if g >= prob.n_hand_grasps:   # an object marker: the rigid sighting of its own noise, no drift
-            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma, params.noise.robust_k))
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma / np.sqrt(w), k))
         else:
-            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma, params.noise.robust_k,
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma / np.sqrt(w), k,
                                       drift_keys=dkeys, alpha=float(prob.fg_alpha[f]), centroid=prob.centroid[g],
                                       axis=prob.axis[g]))
         used_p.add((g, d))

@@ -170,7 +170,8 @@ class SetResiduals:
 # -- the rigid fit and its residuals ----------------------------------------------------------------------
 def _reference_shape(points: np.ndarray, full: np.ndarray, iterations: int = 5) -> np.ndarray:
     """A robust shape ``[k, 3]`` from the frames with every marker seen: repeatedly fit the shape to those
-    frames, bring them into the shape's frame and take the per-coordinate median (robust to outliers)."""
+    frames, bring them into the shape's frame and take the per-coordinate median (robust to outliers). The shape's
+    frame is its principal axes at the start."""
     idx = np.flatnonzero(full)
     if idx.size > 2000:
         idx = idx[np.linspace(0, idx.size - 1, 2000).astype(int)]
@@ -178,6 +179,11 @@ def _reference_shape(points: np.ndarray, full: np.ndarray, iterations: int = 5) 
     d = np.linalg.norm(frames[:, :, None] - frames[:, None, :], axis=-1).reshape(len(idx), -1)
     start = int(np.argmin(np.abs(d - np.median(d, axis=0)).sum(axis=1)))
     shape = frames[start] - frames[start].mean(axis=0)
+    # in its own principal axes (a rotation, det +1): the per-coordinate median below is then taken along axes of
+    # the set, not of the capture system, and a rotated world gives the same shape and residuals
+    _, axes = np.linalg.eigh(shape.T @ shape)
+    axes[:, 2] *= np.sign(np.linalg.det(axes))
+    shape = shape @ axes
     for _ in range(iterations):
         T, ok = rigid_fit_batch(shape, frames, fast=True)
         local = transform_points(inverse_pose(T[ok == FIT_OK]), frames[ok == FIT_OK])
