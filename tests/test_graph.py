@@ -20,6 +20,7 @@ from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
 from dualgrasp_fg.estimate._graph_problem import build_problem, initial_guess
 from dualgrasp_fg.estimate.graph import (
+    ErrorModel,
     DriftParams,
     GraphParams,
     GraphWarning,
@@ -261,10 +262,10 @@ def test_constant_velocity_factor_jacobians_and_between_factor():
 # ----------------------------------------------------------------------------------------------------------------
 # the batch linearisation equals gtsam's linearisation of the same graph
 # ----------------------------------------------------------------------------------------------------------------
-def _small_problem(drift=True, seed=4):
+def _small_problem(drift=True, seed=4, errors=None):
     rec, tl, truth = synthetic(seed=seed, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3, drift=0.02,
                                outliers=0.02)
-    params = GraphParams(noise=NoiseParams(sigma=1e-3), drift=DriftParams(enabled=drift, interval=0.6),
+    params = GraphParams(noise=NoiseParams(sigma=1e-3, errors=errors), drift=DriftParams(enabled=drift, interval=0.6),
                          solver=SolverParams(max_piece=16))
     T0, shapes = initial_guess(rec, tl, params)
     rng = np.random.default_rng(seed)
@@ -277,9 +278,14 @@ def _small_problem(drift=True, seed=4):
     return rec, tl, params, prob, st, shapes
 
 
-@pytest.mark.parametrize("drift", [False, True])
-def test_batch_linearization_equals_gtsam(drift):
-    rec, tl, params, prob, st, shapes = _small_problem(drift)
+@pytest.mark.parametrize("drift,slow", [(False, False), (True, False), (False, True)])
+def test_batch_linearization_equals_gtsam(drift, slow):
+    """With ``slow``, a told error model whose slowly varying part dominates: the sightings' series weights
+    (``NoiseParams.weights``) are far from 1, and gtsam sees them as each factor's own noise and Huber threshold."""
+    errors = ErrorModel(white=2e-4, slow=1e-3, tau=0.5) if slow else None
+    rec, tl, params, prob, st, shapes = _small_problem(drift, errors=errors)
+    if slow:
+        assert prob.s_weight is not None and prob.s_weight.max() > 5 * prob.s_weight.min()
     # gtsam graph at the same values
     graph, values, prob2 = build_gtsam_graph(rec, tl, params, world_T_object=st.T, shapes=shapes,
                                              centroids=prob.centroid, axes=prob.axis, gauge=False)

@@ -132,3 +132,52 @@ def test_the_correlated_covariance_is_honest_where_the_white_one_is_not(default_
     white = np.array([w for _, w, _ in default_trials])
     assert corr.mean() < 12.0, corr
     assert white.mean() > 3 * corr.mean(), (white, corr)
+
+
+def test_series_weights_are_the_gls_weights_of_each_series_mean():
+    """Per series, the weights are ``Sigma^-1 1`` of its white + first-order Gauss-Markov errors over its real time
+    gaps, up to one scale for all series; a sample inside a long unbroken series weighs 1 and its ends far more;
+    without a slow part every weight is 1."""
+    from dualgrasp_fg.estimate._graph_errors import series_weights
+
+    rng = np.random.default_rng(4)
+    t = np.r_[np.sort(rng.uniform(0.0, 2.0, 60)), 5.0 + np.arange(400) / 120.0]
+    ser = np.r_[np.full(60, 7), np.full(400, 2)]
+    perm = rng.permutation(t.size)                       # the sightings in any order
+    white, slow, tau = 1e-4, 3e-4, 0.35
+    v = np.empty(t.size)
+    v[perm] = series_weights(ser[perm], t[perm], white, slow, tau)
+    scale = []
+    for k in (7, 2):
+        tk = t[ser == k]
+        Sig = white**2 * np.eye(tk.size) + slow**2 * np.exp(-np.abs(tk[:, None] - tk[None, :]) / tau)
+        ref = np.linalg.solve(Sig, np.ones(tk.size))
+        np.testing.assert_allclose(v[ser == k] / ref, v[ser == k][0] / ref[0], rtol=1e-9)
+        scale.append(v[ser == k][0] / ref[0])
+    assert scale[0] == pytest.approx(scale[1], rel=1e-9)
+    long = v[ser == 2]
+    assert long[200] == pytest.approx(1.0, rel=1e-6)
+    assert long[0] > 10 and long[-1] > 10
+    np.testing.assert_array_equal(series_weights(ser, t, white, 0.0, tau), np.ones(t.size))
+
+
+def test_the_solve_weighs_by_series_only_where_its_covariance_models_the_errors():
+    """``weights="auto"``: series weights with the correlated covariance, none with the white one (whose inverse
+    information is the covariance only of a solve that weighs as the white model does); each value as told."""
+    from dualgrasp_fg.estimate._graph_problem import build_problem, initial_guess
+
+    rec, tl, _ = synthetic(seed=5, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3)
+    em = ErrorModel(white=2e-4, slow=1e-3, tau=0.5)
+    got = {}
+    for cov in ("correlated", "white"):
+        for w in ("auto", "series", "white"):
+            params = GraphParams(noise=NoiseParams(sigma=1e-3, errors=em, covariance=cov, weights=w))
+            _, shapes = initial_guess(rec, tl, params)
+            prob, _ = build_problem(rec, tl, params, init_shapes=shapes)
+            got[cov, w] = prob.s_weight
+    assert got["correlated", "auto"] is not None and got["white", "series"] is not None
+    np.testing.assert_array_equal(got["correlated", "auto"], got["white", "series"])
+    assert got["correlated", "auto"].max() > 5 * got["correlated", "auto"].min()
+    assert got["white", "auto"] is None and got["correlated", "white"] is None and got["white", "white"] is None
+    with pytest.raises(EstimationError, match="weights"):
+        NoiseParams(weights="gls")

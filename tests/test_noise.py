@@ -325,8 +325,9 @@ def test_cli_hdf5_with_calibration_session(tmp_path, capsys):
 
 
 def test_set_figures_do_not_depend_on_the_world_frame():
-    """Moving the whole world by one rigid transform leaves a set's pooled figures as they were (the fit is
-    equivariant, the pooled sums are traces); per-axis figures turn with the axes."""
+    """Moving the whole world by one rigid transform leaves a set's pooled figures as they were, to rounding (the
+    fit is equivariant, the reference shape is taken in its own principal axes, the pooled sums are traces);
+    per-axis figures turn with the axes."""
     from scipy.spatial.transform import Rotation
 
     t, x = rigid_track(3000, 0.01, 0.0003, 0.0004, 0.15, 11, k=4)
@@ -334,10 +335,10 @@ def test_set_figures_do_not_depend_on_the_world_frame():
     moved = x @ world_T_old.T + np.array([1.5, -2.0, 0.3])
     a = noise.measure_set("s", t, x, list("abcd")).figures
     b = noise.measure_set("s", t, moved, list("abcd")).figures
-    assert b.white_sigma_m == pytest.approx(a.white_sigma_m, rel=0.02)
-    assert b.slow_sigma_m == pytest.approx(a.slow_sigma_m, rel=0.02)
-    assert b.tau_s == pytest.approx(a.tau_s, rel=0.05)
-    assert b.kept == pytest.approx(a.kept, abs=1e-3)
+    assert b.white_sigma_m == pytest.approx(a.white_sigma_m, rel=1e-7)
+    assert b.slow_sigma_m == pytest.approx(a.slow_sigma_m, rel=1e-7)
+    assert b.tau_s == pytest.approx(a.tau_s, rel=1e-6)
+    assert b.kept == pytest.approx(a.kept, abs=1e-9)
 
 
 def test_centred_lag_sums_closed_form_matches_the_matrix_sum():

@@ -421,7 +421,7 @@ class ContactUncertainty:
 FLAT_NAMES: dict[str, tuple[str, str]] = {
     "sigma": ("noise", "sigma"), "robust_k": ("noise", "robust_k"), "outlier_gate": ("noise", "outlier_gate"),
     "covariance": ("noise", "covariance"), "correlated_diodes": ("noise", "correlated_diodes"),
-    "errors": ("noise", "errors"),
+    "errors": ("noise", "errors"), "weights": ("noise", "weights"),
     "object_markers": ("noise", "object_markers"), "object_marker_sigma": ("noise", "object_marker_sigma"),
     "accel_psd": ("motion", "accel_psd"), "origin": ("motion", "origin"),
     "drift": ("drift", "enabled"), "drift_interval": ("drift", "interval"), "drift_model": ("drift", "model"),
