@@ -16,7 +16,10 @@ simulator's errors:
   robust loss);
 - ``slow``: each track's slow error modelled (AR(1) states), rigid grasps;
 - ``wobble``: the wobble modelled (the simulator's own knots, axis and centre told), the slow error as white;
-- ``full``: both — the bound itself.
+- ``full``: both — the bound itself;
+- ``series``: every sighting independent, each point's sightings weighed as one series
+  (:func:`dualgrasp_fg.estimate._graph_errors.series_weights` with the true white part, slow part and correlation
+  time: the graph's ``NoiseParams.weights="series"``, without its motion prior and robust loss).
 
 Printed per profile and rate: each estimator's RMS position and rotation std over the trials, over the bound's
 RMS std (1.00 is efficient), and its mean whitened error ``tr(CRB^-1 C)`` (6 for the bound). Not a test: each
@@ -37,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dualgrasp_fg.bench import bound as bd
 from dualgrasp_fg.bench.campaigns import simulate_trial
+from dualgrasp_fg.estimate._graph_errors import series_weights
 from dualgrasp_fg.pipeline import reconstruct
 
 #: the estimators: name -> (models the slow error, models the wobble)
@@ -53,12 +57,25 @@ def trial(seed: int, noise: str, rate: float) -> dict:
     A = bd.centroid_map(rec, first)                      # the pose's tangent -> the contact centroid's motion
     row = dict(seed=seed, noise=noise, rate=rate, sightings=info["sightings"], knots=info["knots"],
                crb_position_var=float(np.trace(A @ crb @ A.T)), crb_rotation_var=float(np.trace(crb[:3, :3])))
-    for name, (slow, wobble) in MODELS.items():
+    for name, (slow, wobble) in {**MODELS, "series": (False, False)}.items():
         t0 = time.perf_counter()
-        C = bd.estimator_covariance(prob, bd.error_model_variant(prob, slow=slow, wobble=wobble))
+        model = bd.error_model_variant(prob, slow=slow, wobble=wobble)
+        if name == "series":
+            model = series_model(prob, model, float(np.median(np.diff(rec.t))))
+        C = bd.estimator_covariance(prob, model)
         row[name] = dict(position_var=float(np.trace(A @ C @ A.T)), rotation_var=float(np.trace(C[:3, :3])),
                          whitened=float(np.trace(np.linalg.solve(crb, C))), seconds=time.perf_counter() - t0)
     return row
+
+
+def series_model(prob, white_model, dt: float):
+    """``white_model`` (:func:`~dualgrasp_fg.bench.bound.error_model_variant` with neither part) with each sighting's
+    std divided by the square root of its series weight: its least squares is the series-weighted one."""
+    import dataclasses
+
+    tau = -dt / np.log(prob.phi) if 0.0 < prob.phi < 1.0 else 1.0
+    v = series_weights(prob.shape, prob.tick * dt, prob.white, prob.slow, tau)
+    return dataclasses.replace(white_model, sigma_white=white_model.white_std() / np.sqrt(np.maximum(v, 1e-12)))
 
 
 def summary(rows: list[dict]) -> str:
@@ -71,7 +88,9 @@ def summary(rows: list[dict]) -> str:
                 continue
             pb = sum(r["crb_position_var"] for r in rs)
             rb = sum(r["crb_rotation_var"] for r in rs)
-            for name in MODELS:
+            for name in [*MODELS, "series"]:
+                if name not in rs[0]:
+                    continue
                 p = np.sqrt(sum(r[name]["position_var"] for r in rs) / pb)
                 q = np.sqrt(sum(r[name]["rotation_var"] for r in rs) / rb)
                 w = np.mean([r[name]["whitened"] for r in rs])
@@ -94,7 +113,7 @@ def main(argv=None) -> int:
                 rows.append(r)
                 print(f"seed {seed} {noise} {rate:g} Hz: " + ", ".join(
                     f"{m} {np.sqrt(r[m]['position_var'] / r['crb_position_var']):.3f} / "
-                    f"{np.sqrt(r[m]['rotation_var'] / r['crb_rotation_var']):.3f}" for m in MODELS), flush=True)
+                    f"{np.sqrt(r[m]['rotation_var'] / r['crb_rotation_var']):.3f}" for m in [*MODELS, "series"]), flush=True)
                 if a.json:
                     with a.json.open("a") as f:
                         f.write(json.dumps(r) + "\n")

@@ -20,8 +20,8 @@ from dualgrasp_fg.errors import EstimationError
 from dualgrasp_fg.estimate import _graph_core as core
 from dualgrasp_fg.estimate._graph_problem import build_problem, initial_guess
 from dualgrasp_fg.estimate.graph import (
-    ErrorModel,
     DriftParams,
+    ErrorModel,
     GraphParams,
     GraphWarning,
     HandoverParams,

@@ -1,4 +1,5 @@
-"""The sightings' error model estimated from the recording itself (:class:`ErrorModel` for the sandwich covariance).
+"""The sightings' error model estimated from the recording itself (:class:`ErrorModel` for the sandwich covariance),
+and the sightings' series weights that follow from it (:func:`series_weights`, for the solve).
 
 Two measurements, both of the recording being solved:
 

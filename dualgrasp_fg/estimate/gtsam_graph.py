@@ -214,11 +214,11 @@ def _add_sightings(graph, values, prob, params, inblock: np.ndarray, shapes) -> 
         w = 1.0 if prob.s_weight is None else float(prob.s_weight[s])
         if w <= 0.0:
             continue
-        k = None if params.noise.robust_k is None else params.noise.robust_k * np.sqrt(w)
+        huber_k = None if params.noise.robust_k is None else params.noise.robust_k * np.sqrt(w)
         if g >= prob.n_hand_grasps:   # an object marker: the rigid sighting of its own noise, no drift
-            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma / np.sqrt(w), k))
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma / np.sqrt(w), huber_k))
         else:
-            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma / np.sqrt(w), k,
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma / np.sqrt(w), huber_k,
                                       drift_keys=dkeys, alpha=float(prob.fg_alpha[f]), centroid=prob.centroid[g],
                                       axis=prob.axis[g]))
         used_p.add((g, d))
