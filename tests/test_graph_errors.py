@@ -163,7 +163,8 @@ def test_series_weights_are_the_gls_weights_of_each_series_mean():
 
 def test_the_solve_weighs_by_series_only_where_its_covariance_models_the_errors():
     """``weights="auto"``: series weights with the correlated covariance, none with the white one (whose inverse
-    information is the covariance only of a solve that weighs as the white model does); each value as told."""
+    information is the covariance only of a solve that weighs as the white model does) nor with drift knots; each
+    value as told."""
     from dualgrasp_fg.estimate._graph_problem import build_problem, initial_guess
 
     rec, tl, _ = synthetic(seed=5, rate=40.0, duration=3.0, n_grasps=2, sigma=1e-3)
@@ -179,5 +180,11 @@ def test_the_solve_weighs_by_series_only_where_its_covariance_models_the_errors(
     np.testing.assert_array_equal(got["correlated", "auto"], got["white", "series"])
     assert got["correlated", "auto"].max() > 5 * got["correlated", "auto"].min()
     assert got["white", "auto"] is None and got["correlated", "white"] is None and got["white", "white"] is None
+    for drift, w, on in ((True, "auto", False), (True, "series", True)):
+        params = GraphParams(noise=NoiseParams(sigma=1e-3, errors=em, weights=w),
+                             drift=graph_mod.DriftParams(enabled=drift))
+        _, shapes = initial_guess(rec, tl, params)
+        prob, _ = build_problem(rec, tl, params, init_shapes=shapes)
+        assert (prob.s_weight is not None) == on
     with pytest.raises(EstimationError, match="weights"):
         NoiseParams(weights="gls")

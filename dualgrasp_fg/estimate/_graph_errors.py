@@ -31,7 +31,8 @@ from . import _graph_core as core
 from ._graph_params import ErrorModel
 from ._graph_sandwich import sandwich_covariances
 
-__all__ = ["WHITE_FLOOR", "diode_figures", "diode_errors", "series_weights", "sighting_weights", "wobble_figures",
+__all__ = ["WHITE_FLOOR", "diode_figures", "diode_errors", "series_weights", "sighting_weights", "uses_series_weights",
+           "wobble_figures",
            "estimate_error_model", "correlated_final_covariance", "correlated_covariances"]
 
 #: metres: the smallest white part an error model gets (a measured 0 is a smoothed or noise-free record)
@@ -166,12 +167,19 @@ def series_weights(series: np.ndarray, t: np.ndarray, white: float, slow: float,
     return out
 
 
+def uses_series_weights(params) -> bool:
+    """Whether the solve weighs the sightings by their series: ``NoiseParams.weights``, with ``"auto"`` on for the
+    correlated covariance and rigid grasps (no drift knots)."""
+    w = params.noise.weights
+    return w == "series" or (w == "auto" and params.noise.covariance == "correlated" and not params.drift.enabled)
+
+
 def sighting_weights(rec, timeline, prob, params, filled=None):
     """``(weights [S] or None, (white, slow, tau, notes))``: :func:`series_weights` of the problem's sightings (one
     series per point variable) under the told (``NoiseParams.errors``) or measured (:func:`diode_errors`) diodes'
-    error; ``(None, None)`` where the solve weighs its sightings alike (``NoiseParams.series_weights``). The measured figures are returned for the
+    error; ``(None, None)`` where the solve weighs its sightings alike (:func:`uses_series_weights`). The measured figures are returned for the
     error model to reuse (None where told)."""
-    if not params.noise.series_weights:
+    if not uses_series_weights(params):
         return None, None
     told = params.noise.errors
     figs = (told.white, told.slow, told.tau, []) if told is not None else \

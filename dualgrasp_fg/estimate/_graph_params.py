@@ -127,8 +127,10 @@ class NoiseParams:
         same slow error once per frame (``_graph_errors.series_weights``; a sample inside a long series keeps the
         white model's weight). ``"white"``: every sighting alike, an independent measurement of ``sigma``.
         ``"auto"`` (default): ``"series"`` with the ``"correlated"`` covariance (the sandwich gives the weighted
-        solve's covariance under the error model), ``"white"`` with the ``"white"`` one (the inverse information
-        is the covariance only of a solve that weighs its sightings as the white model does).
+        solve's covariance under the error model) and rigid grasps; ``"white"`` with the ``"white"`` covariance (the
+        inverse information is the covariance only of a solve that weighs its sightings as the white model does)
+        and with ``DriftParams.enabled`` (the drift knots take up the slowly varying errors themselves; with the
+        series weights on top the paper campaign's errors grew, docs/results.md).
     """
 
     sigma: float = 0.5e-3
@@ -161,11 +163,6 @@ class NoiseParams:
             raise EstimationError(f"NoiseParams.object_markers must be True or False, got {self.object_markers!r}")
         if self.object_marker_sigma is not None:
             _positive("NoiseParams", "object_marker_sigma", self.object_marker_sigma)
-
-    @property
-    def series_weights(self) -> bool:
-        """Whether the solve weighs the sightings by their series (``weights``, ``"auto"`` resolved)."""
-        return self.weights == "series" or (self.weights == "auto" and self.covariance == "correlated")
 
     @property
     def marker_sigma(self) -> float:
