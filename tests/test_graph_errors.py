@@ -159,6 +159,8 @@ def test_series_weights_are_the_gls_weights_of_each_series_mean():
     assert long[200] == pytest.approx(1.0, rel=1e-6)
     assert long[0] > 10 and long[-1] > 10
     np.testing.assert_array_equal(series_weights(ser, t, white, 0.0, tau), np.ones(t.size))
+    with pytest.raises(EstimationError, match="same time"):
+        series_weights(np.zeros(3, int), np.array([0.0, 0.1, 0.1]), white, slow, tau)
 
 
 def test_the_solve_weighs_by_series_only_where_its_covariance_models_the_errors():

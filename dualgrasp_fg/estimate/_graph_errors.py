@@ -23,6 +23,7 @@ import numpy as np
 from scipy.linalg import solve_banded
 
 from .._fit_fast import trace_and_minors
+from ..errors import EstimationError
 from ..geometry import FIT_OK, rigid_fit_batch, so3_log
 from ..layout import BACK1, BACK2, BACK3, RIGID_ROLES
 from ..noise.model import autocovariance, segment_designs
@@ -143,7 +144,10 @@ def series_weights(series: np.ndarray, t: np.ndarray, white: float, slow: float,
     ts, ks = t[order], series[order]
     link = np.r_[False, ks[1:] == ks[:-1]]                      # sample k continues sample k - 1's series
     dt = np.r_[0.0, np.diff(ts)]
-    a = np.where(link, np.exp(-np.maximum(dt, 0.0) / tau), 0.0)
+    if np.any(link & ~(dt > 0)):
+        raise EstimationError("series_weights: two sightings of one series at the same time (a point is seen once "
+                              "per frame)")
+    a = np.where(link, np.exp(-dt / tau), 0.0)
     # Sigma = white^2 I + Q^-1, Q the AR(1) chains' precision (tridiagonal); Sigma^-1 1 = Q (I + white^2 Q)^-1 1,
     # which stays well conditioned however small the white part is
     q = 1.0 / (slow * slow * (1.0 - a * a))                     # each step's precision (a first sample: stationary)
@@ -177,8 +181,8 @@ def uses_series_weights(params) -> bool:
 def sighting_weights(rec, timeline, prob, params, filled=None):
     """``(weights [S] or None, (white, slow, tau, notes))``: :func:`series_weights` of the problem's sightings (one
     series per point variable) under the told (``NoiseParams.errors``) or measured (:func:`diode_errors`) diodes'
-    error; ``(None, None)`` where the solve weighs its sightings alike (:func:`uses_series_weights`). The measured figures are returned for the
-    error model to reuse (None where told)."""
+    error; ``(None, None)`` where the solve weighs its sightings alike (:func:`uses_series_weights`). The measured
+    figures are returned for the error model to reuse (None where told)."""
     if not uses_series_weights(params):
         return None, None
     told = params.noise.errors
