@@ -50,8 +50,13 @@ def _world(truth):
 
 # -- simulator ----------------------------------------------------------------------------------------------
 def test_markers_leave_the_gloves_data_bit_identical(plain, marked):
-    # golden values of this seed before object markers existed: the same recording, bit for bit
-    assert recording_fingerprint(plain) == "ce3c3677ab6821b0"
+    # golden values of this seed before object markers existed: the same recording. The diodes to rounding (their
+    # bits follow the CPU's vectorised trigonometry: a hash of them differs between machines), which diodes are
+    # seen exactly, the FSR bit for bit
+    d = np.asarray(plain.diodes)
+    assert int(np.isfinite(d).sum()) == 22098
+    assert float(np.nansum(d)) == pytest.approx(6728.135735162215, rel=1e-10)
+    assert float(np.nansum(d * d)) == pytest.approx(6567.91101983331, rel=1e-10)
     assert hashlib.sha256(np.ascontiguousarray(plain.fsr).tobytes()).hexdigest()[:16] == "144b77dd18708bb2"
     assert plain.object_markers is None and plain.truth.object_markers is None and plain.layout == default_layout()
     assert recording_fingerprint(marked) == recording_fingerprint(plain)
