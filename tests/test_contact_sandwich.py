@@ -22,14 +22,17 @@ from .test_graph import OFFSETS, synthetic
 SIGMA = 1e-3
 
 
-@pytest.fixture(scope="module", params=[480, 4])
+@pytest.fixture(scope="module", params=[(480, "white"), (4, "white"), (4, "series")])
 def solved(request):
-    """A small two-hand recording solved to convergence, white model, no robust weights (``w = 1 / sigma^2``);
-    pieces as long as the handovers allow, or of four frames (many pieces and separators: the cross-segment
-    terms)."""
+    """A small two-hand recording solved to convergence, no robust weights (``w = 1 / sigma^2``, or that times
+    each sighting's series weight under a told error model whose slow part dominates); pieces as long as the
+    handovers allow, or of four frames (many pieces and separators: the cross-segment terms)."""
     rec, tl, _ = synthetic(seed=5, rate=10.0, duration=3.0, n_grasps=3, sigma=SIGMA)
-    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white"),
-                         solver=SolverParams(max_piece=request.param))
+    max_piece, weights = request.param
+    errors = ErrorModel(white=0.5 * SIGMA, slow=SIGMA, tau=0.6) if weights == "series" else None
+    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white",
+                                           errors=errors, weights=weights),
+                         solver=SolverParams(max_piece=max_piece))
     prob, st = graph_mod._setup(rec, tl, params, None, None, {})
     res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
     fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
@@ -69,6 +72,8 @@ def test_the_general_influence_of_the_final_pose_is_the_old_one(solved):
 
 def test_told_white_errors_give_the_white_marginals(solved):
     _, _, prob, res, fact, groups = solved
+    if prob.s_weight is not None:
+        pytest.skip("the identity holds where the solve's weights are the white errors' precisions (no series weights)")
     white = core.reduced_marginals(fact, groups)
     honest = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, ErrorModel(white=SIGMA), groups)
     assert len(honest) == len(groups) == 4
@@ -159,6 +164,8 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved):
     nS = fact.plan.nS
     rows = [6 * (prob.N - 1) + np.arange(6)] + [6 * prob.N + (gr - nS) for gr in groups[1:]]
     assert len(prob.pieces) >= 2 and fact.plan.sep_frames.size >= 4
+    if prob.s_weight is not None:                         # the weighted solve's sandwich, weights far from 1
+        assert prob.s_weight.max() > 3 * prob.s_weight.min()
     ref = _dense_reference(prob, res, em, rows)
     got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
     white = core.reduced_marginals(fact, groups)
@@ -169,10 +176,10 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved):
 
 def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():
     """Through estimate_graph: the told white errors give back the white model's diode and contact covariances;
-    a slow part and a wobble only add to them (positive semi-definite difference), and the final pose is the same
-    estimate whichever covariance is asked for."""
+    a slow part and a wobble only add to them (positive semi-definite difference), and with the sightings weighed
+    alike (``weights="white"``) the final pose is the same estimate whichever covariance is asked for."""
     rec, tl, _ = synthetic(seed=4, rate=20.0, duration=3.0, n_grasps=3, sigma=SIGMA)
-    base = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None)
+    base = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, weights="white")
     m_white = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, covariance="white")))
     m_told = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, errors=ErrorModel(SIGMA))))
     em = ErrorModel(white=SIGMA, slow=SIGMA, tau=1.0, wobble=0.01, wobble_tau=0.5)
@@ -193,7 +200,8 @@ def test_without_correlated_diodes_the_diode_sets_are_white_and_the_final_pose_i
     still the sandwich under the same errors, to the last bit of the full run's."""
     rec, tl, _ = synthetic(seed=4, rate=20.0, duration=3.0, n_grasps=3, sigma=SIGMA)
     em = ErrorModel(white=SIGMA, slow=SIGMA, tau=1.0, wobble=0.01, wobble_tau=0.5)
-    base = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, errors=em)
+    # the sightings weighed alike, so that the white covariance's run solves the same problem
+    base = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, errors=em, weights="white")
     m_all = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=base))
     m_final = estimate_graph(rec, tl, OFFSETS, GraphParams().with_(noise=base, correlated_diodes=False))
     m_white = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(base, covariance="white")))

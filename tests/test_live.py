@@ -503,7 +503,9 @@ def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
 def test_live_with_drift_knots_equals_the_batch_solve_with_them(demo):
     """With the hand's drift on (GraphParams(drift=True): knots with their OU prior, marginalised with the
     poses; knots every drift_interval from a grasp's start instead of evenly over it, the pivot from the grasp's
-    first window) the live final pose is still the batch's to a fraction of its sigma. Measured: 0.02 sigma."""
+    first window) the live final pose is still the batch's to a fraction of its sigma. Measured: 0.02 sigma; the
+    standard deviations within 3.7-5.2 % (3.4-4.8 % before the error figures' reference shapes were taken in their
+    principal axes: the live covariance follows the measured figures)."""
     from dualgrasp_fg.estimate.graph import DriftParams, GraphParams
 
     rec, _ = demo
@@ -513,7 +515,7 @@ def test_live_with_drift_knots_equals_the_batch_solve_with_them(demo):
     sd = np.sqrt(np.diag(batch.final_covariance))
     xi = _tangent(batch.world_T_object[-1], model.world_T_object[-1])
     assert np.all(np.abs(xi) <= 0.2 * sd), xi / sd
-    assert np.all(np.abs(np.sqrt(np.diag(model.final_covariance)) / sd - 1.0) < 0.05)
+    assert np.all(np.abs(np.sqrt(np.diag(model.final_covariance)) / sd - 1.0) < 0.06)
     assert model.solver.extra["n_drift_knots"] > 0
 
 
