@@ -159,6 +159,7 @@ def test_series_weights_are_the_gls_weights_of_each_series_mean():
     assert long[200] == pytest.approx(1.0, rel=1e-6)
     assert long[0] > 10 and long[-1] > 10
     np.testing.assert_array_equal(series_weights(ser, t, white, 0.0, tau), np.ones(t.size))
+    np.testing.assert_array_equal(series_weights(np.arange(4), np.arange(4.0), white, slow, tau), np.ones(4))
     with pytest.raises(EstimationError, match="same time"):
         series_weights(np.zeros(3, int), np.array([0.0, 0.1, 0.1]), white, slow, tau)
 

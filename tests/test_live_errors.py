@@ -74,7 +74,8 @@ def correlated():
 
     rec = sim.simulate("bottle", seed=5, rate=120.0, duration=16.0)
     tl = build_timeline(rec, detect_contacts(rec))
-    return rec, tl, estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams())
+    # the batch weighed as live weighs (every sighting alike): the same estimate up to linearisation
+    return rec, tl, estimate_graph(rec, tl, DEFAULT_OFFSETS, GraphParams().with_(weights="white"))
 
 
 def test_correlated_is_larger_than_white_and_agrees_with_the_batch_sandwich(correlated):

@@ -163,8 +163,9 @@ def series_weights(series: np.ndarray, t: np.ndarray, white: float, slow: float,
     v = diag * y
     v[1:] += off * y[:-1]
     v[:-1] += off * y[1:]
-    step = float(np.median(dt[link])) if link.any() else 0.0
-    phi = math.exp(-step / tau)
+    if not link.any():                  # no point seen twice: no series to weigh
+        return np.ones(S)
+    phi = math.exp(-float(np.median(dt[link])) / tau)
     interior = 1.0 / (w2 + slow * slow * (1.0 + phi) / max(1.0 - phi, 1e-300))
     out = np.empty(S)
     out[order] = np.maximum(v, 0.0) / interior

@@ -2,7 +2,8 @@
 and for each grasp's diode set (from which the contact points' covariances, the GOBBs' margins and the features'
 uncertainties follow).
 
-The solve weighs every sighting as an independent measurement (white noise of ``sigma``). Real mocap errors are
+The solve weighs every sighting as an independent measurement (white noise of ``sigma``, at its series weight
+``Problem.s_weight`` where it has one: ``W`` holds both). Real mocap errors are
 not independent: each diode's error has a slowly varying part (a first-order Gauss-Markov process of standard
 deviation ``slow`` and correlation time ``tau``) on top of a white part, and a holding hand wobbles about its grasp
 (an Ornstein-Uhlenbeck rotation about the grasp's pivot axis, ``wobble`` rad, ``wobble_tau`` s), which moves all of

@@ -1,6 +1,7 @@
 """The live estimator's final-pose covariance under the errors as they are (``NoiseParams.covariance="correlated"``).
 
-The live window, like the batch solve, weighs every sighting as an independent measurement of ``sigma``; the
+The live window weighs every sighting as an independent measurement of ``sigma`` (the batch solve's
+``NoiseParams.weights="white"``; live has no series weights, which need a series' end); the
 inverse of its prior's information is that white model's covariance, over-confident wherever the errors are
 correlated in time (:mod:`._graph_sandwich`). For a linear-Gaussian problem with exact marginalisation the live
 final estimate is the batch's, a linear function of every sighting, and its true covariance is the batch's
