@@ -29,6 +29,7 @@ estimator costs about one bound (seconds per trial at 120 Hz, tens of seconds at
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -45,6 +46,8 @@ from dualgrasp_fg.pipeline import reconstruct
 
 #: the estimators: name -> (models the slow error, models the wobble)
 MODELS = {"white": (False, False), "slow": (True, False), "wobble": (False, True), "full": (True, True)}
+#: every estimator reported: the models' and ``series`` (``white`` with each sighting's series weight)
+ESTIMATORS = (*MODELS, "series")
 
 
 def trial(seed: int, noise: str, rate: float) -> dict:
@@ -57,8 +60,9 @@ def trial(seed: int, noise: str, rate: float) -> dict:
     A = bd.centroid_map(rec, first)                      # the pose's tangent -> the contact centroid's motion
     row = dict(seed=seed, noise=noise, rate=rate, sightings=info["sightings"], knots=info["knots"],
                crb_position_var=float(np.trace(A @ crb @ A.T)), crb_rotation_var=float(np.trace(crb[:3, :3])))
-    for name, (slow, wobble) in {**MODELS, "series": (False, False)}.items():
+    for name in ESTIMATORS:
         t0 = time.perf_counter()
+        slow, wobble = MODELS.get(name, (False, False))
         model = bd.error_model_variant(prob, slow=slow, wobble=wobble)
         if name == "series":
             model = series_model(prob, model, float(np.median(np.diff(rec.t))))
@@ -71,8 +75,6 @@ def trial(seed: int, noise: str, rate: float) -> dict:
 def series_model(prob, white_model, dt: float):
     """``white_model`` (:func:`~dualgrasp_fg.bench.bound.error_model_variant` with neither part) with each sighting's
     std divided by the square root of its series weight: its least squares is the series-weighted one."""
-    import dataclasses
-
     tau = -dt / np.log(prob.phi) if 0.0 < prob.phi < 1.0 else 1.0
     v = series_weights(prob.shape, prob.tick * dt, prob.white, prob.slow, tau)
     return dataclasses.replace(white_model, sigma_white=white_model.white_std() / np.sqrt(np.maximum(v, 1e-12)))
@@ -88,7 +90,7 @@ def summary(rows: list[dict]) -> str:
                 continue
             pb = sum(r["crb_position_var"] for r in rs)
             rb = sum(r["crb_rotation_var"] for r in rs)
-            for name in [*MODELS, "series"]:
+            for name in ESTIMATORS:
                 if name not in rs[0]:
                     continue
                 p = np.sqrt(sum(r[name]["position_var"] for r in rs) / pb)
@@ -113,7 +115,7 @@ def main(argv=None) -> int:
                 rows.append(r)
                 print(f"seed {seed} {noise} {rate:g} Hz: " + ", ".join(
                     f"{m} {np.sqrt(r[m]['position_var'] / r['crb_position_var']):.3f} / "
-                    f"{np.sqrt(r[m]['rotation_var'] / r['crb_rotation_var']):.3f}" for m in [*MODELS, "series"]), flush=True)
+                    f"{np.sqrt(r[m]['rotation_var'] / r['crb_rotation_var']):.3f}" for m in ESTIMATORS), flush=True)
                 if a.json:
                     with a.json.open("a") as f:
                         f.write(json.dumps(r) + "\n")

@@ -84,8 +84,8 @@ errors as they are: each diode's error white plus slowly varying (Gauss-Markov),
 their grasps (:class:`ErrorModel`, measured from the recording itself unless told; ``meta["error_model"]``). The
 solve's information counts every sighting (at its series weight) as an independent measurement; where the errors
 are correlated in time that information overstates what the data know, by about the number of frames in one
-correlation time, and grows with the frame rate. ``covariance="white"`` gives the graph's own inverse information instead, as do the other
-covariances below (the frames').
+correlation time, and grows with the frame rate. ``covariance="white"`` gives the graph's own inverse information
+instead, as do the other covariances below (the frames').
 
 The inverse of the Gauss-Newton information at the solution: marginal covariance of the final pose, of every
 frame's pose where ``frame_covariances`` is set (otherwise NaN except the gauge frame, 0, and the final frame),
