@@ -53,14 +53,16 @@ def test_with_drift_knots_a_white_error_of_sigma_gives_the_white_models_covarian
 
 def test_measured_on_white_errors_the_covariance_stays_the_white_one(white_demo):
     """Nothing told, on a recording whose errors are white: live measures them (the batch's functions, on the
-    frames it received) and its covariance stays within a few percent of the white model's."""
+    frames it received) and its covariance stays within a few percent of the white model's, but for the wobble
+    the few handovers of six seconds cannot rule out (the posterior mean: a few mrad, most of it about one axis)."""
     m = estimate_live(white_demo)
     em = m.meta["error_model"]
     assert em["source"] == "measured"
     assert 0.45e-3 < em["white_m"] < 0.55e-3                     # the demo's 0.5 mm
     white = np.array(em["white_final_covariance"])
     ratio = np.sqrt(np.diag(m.final_covariance) / np.diag(white))
-    assert np.all((ratio > 0.98) & (ratio < 1.1)), ratio
+    assert np.all((ratio > 0.98) & (ratio < 1.2)), ratio
+    assert np.sum(ratio > 1.1) <= 1 and em["wobble_rad"] < 5e-3, (ratio, em["wobble_rad"])
 
 
 @pytest.fixture(scope="module")

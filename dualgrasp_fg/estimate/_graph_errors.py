@@ -295,19 +295,26 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
                 windows.append((ga, gb, both))
     if not windows:
         return math.nan, math.nan, [f"no handover of at least {min_frames} frames: the wobble cannot be measured"]
-    series, lengths, diode_var = [], [], []
+    series, lengths, diode_var, anchors = [], [], [], []
     fits = _in_threads(lambda wd: (_hand_fits(prob, st, wd[0], wd[2], rejected, sights[wd[0]]),
                                    _hand_fits(prob, st, wd[1], wd[2], rejected, sights[wd[1]])), windows)
-    for (_, _, both), ((Ta, oka, tra), (Tb, okb, trb)) in zip(windows, fits):
+    for (ga, gb, both), ((Ta, oka, tra), (Tb, okb, trb)) in zip(windows, fits):
         rel = np.linalg.inv(Ta) @ Tb
         w = so3_log(rel[:, :3, :3])
         ok = oka & okb
+        tr = tra + trb
+        if ok.any():
+            # a frame whose diodes lie nearly on a line turns freely about it: its rotation is the diodes' noise
+            # many times over, and would set the diodes' share of the whole series
+            ok &= tr <= 4.0 * np.median(tr[ok])
         if ok.sum() < min_frames:
             continue
         w[~ok] = np.nan
         series.append(w)
         lengths.append(both.size)
-        diode_var.append(float(np.mean((tra + trb)[ok])))
+        diode_var.append(float(np.mean(tr[ok])))
+        # each hand's wobble is zero where its grasp starts (the sandwich's model): the times since then
+        anchors.append((prob.t[both] - prob.t[rng[ga, 0]], prob.t[both] - prob.t[rng[gb, 0]], np.where(ok, tr, np.nan)))
     if not series:
         return math.nan, math.nan, ["no handover with four diodes of each hand in enough frames: the wobble cannot "
                                     "be measured"]
@@ -323,17 +330,77 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
         return math.nan, math.nan, ["the handovers' relative rotation could not be fitted"]
     # the diodes' slow error puts slow^2 tr((sum [q]x^T [q]x)^-1) per hand into the three components' sum
     diode = (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var)) / 3.0
-    a2, tau_w = _fit_wobble(acov, dt, lengths, diode, tau_b if np.isfinite(tau_b) else 1.0)
-    # a slow part must stand out at lag 1 by three standard errors; else what varies between the hands is the
-    # diodes' error alone
-    if a2 <= 0 or acov[1] < 3.0 * acov[0] / math.sqrt(pairs[1]):
-        return 0.0, math.nan, []
-    # the wobble of both hands: 2 A^2 in the three components' sum
-    return math.sqrt(3.0 * a2 / 2.0), tau_w, []
+    tau_b = tau_b if np.isfinite(tau_b) else 1.0
+    white, a2, tau_w = _fit_wobble(acov, dt, lengths, diode, tau_b)
+    windows = [(*anc, r[a:b]) for anc, (a, b) in zip(anchors, segs)]
+    slow2 = slow**2 if np.isfinite(slow) else 0.0
+    amp2, tau_w = _wobble_posterior(windows, white, slow2 / 3.0, tau_b, dt, max(lengths) * dt)
+    return math.sqrt(amp2), tau_w, []
 
 
-def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> tuple[float, float]:
-    """``(A_c^2, tau)``: per component, the variance and time constant of the slow part the diodes' own slow error
+def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: float, tau_max: float,
+                      max_rate: float = 120.0) -> tuple[float, float]:
+    """``(E[A^2], tau)``: the posterior mean of the squared wobble angle of one hand and the posterior median of
+    its time constant, from the handovers' relative rotations (``windows``: each hand's time since its grasp
+    started, the two fits' ``tr((sum [q]x^T [q]x)^-1)`` per frame and the rotation ``[n, 3]`` about the
+    handover's mean, NaN where not fitted).
+
+    A handful of handovers, each about one time constant long, pin the wobble down to a factor of two or so; the
+    final pose's covariance is linear in ``A^2``, so the posterior mean of ``A^2`` is the covariance averaged over
+    what the recording leaves open, where the most likely value would be over-confident whenever it falls short
+    (and it falls to zero when the slow variance is about what the diodes' own slow error explains). The model
+    is the sandwich's: per component, ``A^2 / 3`` of each hand's OU from zero at its grasp's start, the diodes'
+    slow part (``diode`` per component and unit ``tr``, ``tau_b``) and a white part (``white``), both fixed; the handover's mean
+    unknown (restricted likelihood). Prior: uniform in ``A`` up to ten times the largest slow spread the
+    handovers show, log-uniform in ``tau`` from two frames to ``tau_max`` (the longest handover). Above
+    ``max_rate`` Hz every k-th sample is used: the slow part is what is measured."""
+    stride = max(1, int(round(1.0 / (dt * max_rate))))
+    data = []
+    spread = 0.0
+    for ta, tb, tr, r in windows:
+        ok = np.all(np.isfinite(r), axis=1) & np.isfinite(tr)
+        ok[np.arange(ok.size) % stride != 0] = False
+        if ok.sum() < 3:
+            continue
+        ta, tb, x, g = ta[ok], tb[ok], r[ok] - r[ok].mean(axis=0), np.sqrt(tr[ok])
+        spread = max(spread, float(np.mean(x * x)))
+        lag = np.abs(ta[:, None] - ta[None, :])
+        # the diodes' slow error turns each fit by its own geometry's amount: diode * sqrt(tr_i tr_j) exp(-lag/tau_b)
+        base = diode * np.outer(g, g) * np.exp(-lag / tau_b) + max(white, 1e-16) * np.eye(ta.size)
+        Lb = np.linalg.cholesky(base)
+        y = np.linalg.solve(Lb, np.concatenate([np.ones((ta.size, 1)), x], axis=1))    # L^-1 [1, x]
+        data.append((lag, ta[:, None] + ta[None, :], tb[:, None] + tb[None, :], Lb, y,
+                     2.0 * float(np.sum(np.log(np.diag(Lb))))))
+    if not data or spread <= 0:
+        return 0.0, 0.5
+    taus = np.geomspace(2 * dt * stride, max(tau_max, 4 * dt * stride), 16)
+    amps = np.linspace(0.0, 10.0 * math.sqrt(3.0 * spread), 801)[1:]       # A, uniform prior
+    a2 = amps**2
+    loglik = np.zeros((taus.size, amps.size))
+    for lag, sa, sb, Lb, y, ld_b in data:
+        c = y.shape[1] - 1
+        for i, tau in enumerate(taus):
+            # C = B + A^2 K = L (I + A^2 V diag(lam) V^T) L^T: one eigendecomposition for every A
+            K = (2.0 * np.exp(-lag / tau) - np.exp(-sa / tau) - np.exp(-sb / tau)) / 3.0
+            Li_K = np.linalg.solve(Lb, K)
+            lam, V = np.linalg.eigh(np.linalg.solve(Lb, Li_K.T))
+            lam = np.maximum(lam, 0.0)
+            v = V.T @ y                                                 # [n, 1 + c]
+            d = 1.0 + a2[:, None] * lam[None, :]                        # [A, n]
+            s11 = (v[:, 0] ** 2) @ (1.0 / d).T
+            s1x = (1.0 / d) @ (v[:, :1] * v[:, 1:])
+            q = (1.0 / d) @ np.sum(v[:, 1:] ** 2, axis=1) - np.sum(s1x**2, axis=1) / s11
+            ld = ld_b + np.sum(np.log(d), axis=1)
+            loglik[i] -= 0.5 * (c * (ld + np.log(s11)) + q)
+    post = np.exp(loglik - loglik.max())
+    post /= post.sum()
+    amp2 = float(np.sum(post * amps[None, :] ** 2))
+    cdf = np.cumsum(post.sum(axis=1))
+    return amp2, float(taus[int(np.searchsorted(cdf, 0.5))])
+
+
+def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> tuple[float, float, float]:
+    """``(white, A_c^2, tau)``: per component, the white part's variance and the variance and time constant of the slow part the diodes' own slow error
     (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
     autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`); ``tau`` is
     searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
@@ -343,7 +410,7 @@ def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, t
     grid_b, designs = segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
     ib = int(np.argmin(np.abs(np.log(grid_b / tau_b))))
     y = y - diode * designs[ib][:, 1]
-    best = (np.inf, 0.0, math.nan)
+    best = (np.inf, 0.0, 0.0, math.nan)
     for tau, G in zip(grid_b, designs):
         if tau < 2 * dt or tau > max(lengths) * dt:
             continue
@@ -351,8 +418,8 @@ def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, t
         x = np.maximum(x, 0.0)
         cost = float(np.sum((y - G @ x) ** 2))
         if cost < best[0]:
-            best = (cost, float(x[1]), float(tau))
-    return best[1], best[2]
+            best = (cost, float(x[0]), float(x[1]), float(tau))
+    return best[1], best[2], best[3]
 
 
 def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fallback_sigma: float = 4e-4):
