@@ -191,3 +191,52 @@ def test_the_solve_weighs_by_series_only_where_its_covariance_models_the_errors(
         assert (prob.s_weight is not None) == on
     with pytest.raises(EstimationError, match="weights"):
         NoiseParams(weights="gls")
+
+
+def _handover_windows(rng, n_windows: int, amp: float, tau: float = 0.5, n: int = 90, dt: float = 1 / 120,
+                      diode: float = (1.5e-4) ** 2 / 3, tr: float = 600.0, white: float = 1e-7):
+    """Relative rotations of ``n_windows`` handovers drawn from the wobble posterior's own model: hand A two
+    seconds into its grasp, hand B from its start, ``amp`` rad per hand (``A^2 / 3`` per component), the diodes'
+    slow part (``diode`` per unit ``tr``, 0.35 s) and a white part; each about its own mean."""
+    out = []
+    for _ in range(n_windows):
+        t = np.arange(n) * dt
+        ta, tb = t + 2.0, t
+        lag = np.abs(t[:, None] - t[None, :])
+        K = (2 * np.exp(-lag / tau) - np.exp(-(ta[:, None] + ta) / tau) - np.exp(-(tb[:, None] + tb) / tau)) / 3
+        C = amp**2 * K + diode * tr * np.exp(-lag / 0.35) + white * np.eye(n)
+        x = np.linalg.cholesky(C) @ rng.normal(size=(n, 3))
+        out.append((ta, tb, np.full(n, tr), x - x.mean(axis=0)))
+    return out
+
+
+def test_the_wobble_posterior_finds_the_wobble_its_model_draws():
+    """Thirty handovers of a second, drawn from its own model at 7.6 mrad and 0.5 s: the wobble within 15 %, the
+    time constant within a factor two; the figures are the same at 480 Hz, where every fourth sample is used."""
+    from dualgrasp_fg.estimate._graph_errors import _wobble_posterior
+
+    rng = np.random.default_rng(5)
+    wins = _handover_windows(rng, 30, 7.6e-3, n=120)
+    a2, tau = _wobble_posterior(wins, 1e-7, (1.5e-4) ** 2 / 3, 0.35, 1 / 120, 1.0)
+    assert np.sqrt(a2) == pytest.approx(7.6e-3, rel=0.15) and 0.25 < tau < 1.0, (np.sqrt(a2), tau)
+    step = np.tile(np.arange(4) / 480, 120)
+    fine = [(np.repeat(ta, 4) + step, np.repeat(tb, 4) + step, np.repeat(tr, 4), np.repeat(x, 4, axis=0))
+            for ta, tb, tr, x in wins]
+    a2_f, tau_f = _wobble_posterior(fine, 1e-7, (1.5e-4) ** 2 / 3, 0.35, 1 / 480, 1.0)
+    assert a2_f == pytest.approx(a2, rel=1e-9) and tau_f == pytest.approx(tau, rel=0.2)
+
+
+def test_the_wobble_posterior_is_what_the_handovers_cannot_rule_out():
+    """No wobble at all: the posterior mean is small against a real hand's (about 7.6 mrad), a tenth of it or
+    less (a wobble faster than a few frames looks like the white part); over many short recordings drawn with a
+    wobble, it seldom falls short of the truth (the mean of ``A^2 / E[A^2]``, what an honest covariance needs,
+    stays near one)."""
+    from dualgrasp_fg.estimate._graph_errors import _wobble_posterior
+
+    rng = np.random.default_rng(6)
+    args = (1e-7, (1.5e-4) ** 2 / 3, 0.35, 1 / 120, 90 / 120)
+    few = _wobble_posterior(_handover_windows(rng, 5, 0.0), *args)[0]
+    many = _wobble_posterior(_handover_windows(rng, 60, 0.0), *args)[0]
+    assert np.sqrt(few) < 1.5e-3 and np.sqrt(many) < 0.76e-3, (np.sqrt(few), np.sqrt(many))
+    ratio = [7.6e-3**2 / _wobble_posterior(_handover_windows(rng, 9, 7.6e-3), *args)[0] for _ in range(12)]
+    assert 0.6 < np.mean(ratio) < 1.3 and np.max(ratio) < 3.0, ratio

@@ -11,8 +11,11 @@ Two measurements, both of the recording being solved:
   and nothing else), visible in each handover, where both hands hold the same object: the rotation between the
   object poses the two hands' diode sets give, frame by frame (``log(T_A^-1 T_B)``), varies by the difference of
   the two hands' wobbles. Its autocovariance over the handovers, about each handover's mean (the landmarks absorb
-  that mean; modelled as for still frames), gives a slow part whose variance is the two wobbles' sum (``2 A^2``)
-  plus what the diodes' own slow error puts into the two fits (predicted from the fits' geometry and removed).
+  that mean; modelled as for still frames), gives the white part; the wobble is then the posterior mean of its
+  ``A^2`` under the restricted likelihood of the handovers' series (:func:`_wobble_posterior`: each hand's OU from
+  zero at its grasp's start, as the sandwich models it, with what the diodes' own slow error puts into each
+  frame's two fits predicted from their geometry). A handful of handovers leave the wobble open to a factor of
+  two or so; the posterior mean is the covariance averaged over what they leave open.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import solve_banded
+from scipy.linalg import solve_banded, solve_triangular
 
 from .._fit_fast import trace_and_minors
 from ..errors import EstimationError
@@ -331,10 +334,10 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     # the diodes' slow error puts slow^2 tr((sum [q]x^T [q]x)^-1) per hand into the three components' sum
     diode = (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var)) / 3.0
     tau_b = tau_b if np.isfinite(tau_b) else 1.0
-    white, a2, tau_w = _fit_wobble(acov, dt, lengths, diode, tau_b)
-    windows = [(*anc, r[a:b]) for anc, (a, b) in zip(anchors, segs)]
+    white = _fit_wobble(acov, dt, lengths, diode, tau_b)[0]         # the white part of the two fits
+    handovers = [(*anc, r[a:b]) for anc, (a, b) in zip(anchors, segs)]
     slow2 = slow**2 if np.isfinite(slow) else 0.0
-    amp2, tau_w = _wobble_posterior(windows, white, slow2 / 3.0, tau_b, dt, max(lengths) * dt)
+    amp2, tau_w = _wobble_posterior(handovers, white, slow2 / 3.0, tau_b, dt, max(lengths) * dt)
     return math.sqrt(amp2), tau_w, []
 
 
@@ -350,8 +353,8 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
     what the recording leaves open, where the most likely value would be over-confident whenever it falls short
     (and it falls to zero when the slow variance is about what the diodes' own slow error explains). The model
     is the sandwich's: per component, ``A^2 / 3`` of each hand's OU from zero at its grasp's start, the diodes'
-    slow part (``diode`` per component and unit ``tr``, ``tau_b``) and a white part (``white``), both fixed; the handover's mean
-    unknown (restricted likelihood). Prior: uniform in ``A`` up to ten times the largest slow spread the
+    slow part (``diode`` per component and unit ``tr``, ``tau_b``) and a white part (``white``), both fixed; the
+    handover's mean unknown (restricted likelihood). Prior: uniform in ``A`` up to ten times the largest slow spread the
     handovers show, log-uniform in ``tau`` from two frames to ``tau_max`` (the longest handover). Above
     ``max_rate`` Hz every k-th sample is used: the slow part is what is measured."""
     stride = max(1, int(round(1.0 / (dt * max_rate))))
@@ -368,22 +371,22 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
         # the diodes' slow error turns each fit by its own geometry's amount: diode * sqrt(tr_i tr_j) exp(-lag/tau_b)
         base = diode * np.outer(g, g) * np.exp(-lag / tau_b) + max(white, 1e-16) * np.eye(ta.size)
         Lb = np.linalg.cholesky(base)
-        y = np.linalg.solve(Lb, np.concatenate([np.ones((ta.size, 1)), x], axis=1))    # L^-1 [1, x]
-        data.append((lag, ta[:, None] + ta[None, :], tb[:, None] + tb[None, :], Lb, y,
+        Li = solve_triangular(Lb, np.eye(ta.size), lower=True)
+        y = Li @ np.concatenate([np.ones((ta.size, 1)), x], axis=1)                    # L^-1 [1, x]
+        data.append((lag, ta[:, None] + ta[None, :], tb[:, None] + tb[None, :], Li, y,
                      2.0 * float(np.sum(np.log(np.diag(Lb))))))
     if not data or spread <= 0:
         return 0.0, 0.5
-    taus = np.geomspace(2 * dt * stride, max(tau_max, 4 * dt * stride), 16)
-    amps = np.linspace(0.0, 10.0 * math.sqrt(3.0 * spread), 801)[1:]       # A, uniform prior
+    taus = np.geomspace(2 * dt * stride, max(tau_max, 4 * dt * stride), 12)
+    amps = np.linspace(0.0, 10.0 * math.sqrt(3.0 * spread), 401)[1:]       # A, uniform prior
     a2 = amps**2
     loglik = np.zeros((taus.size, amps.size))
-    for lag, sa, sb, Lb, y, ld_b in data:
+    for lag, sa, sb, Li, y, ld_b in data:
         c = y.shape[1] - 1
         for i, tau in enumerate(taus):
             # C = B + A^2 K = L (I + A^2 V diag(lam) V^T) L^T: one eigendecomposition for every A
             K = (2.0 * np.exp(-lag / tau) - np.exp(-sa / tau) - np.exp(-sb / tau)) / 3.0
-            Li_K = np.linalg.solve(Lb, K)
-            lam, V = np.linalg.eigh(np.linalg.solve(Lb, Li_K.T))
+            lam, V = np.linalg.eigh(Li @ K @ Li.T)
             lam = np.maximum(lam, 0.0)
             v = V.T @ y                                                 # [n, 1 + c]
             d = 1.0 + a2[:, None] * lam[None, :]                        # [A, n]
@@ -399,9 +402,10 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
     return amp2, float(taus[int(np.searchsorted(cdf, 0.5))])
 
 
-def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> tuple[float, float, float]:
-    """``(white, A_c^2, tau)``: per component, the white part's variance and the variance and time constant of the slow part the diodes' own slow error
-    (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
+def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float,
+                tau_b: float) -> tuple[float, float, float]:
+    """``(white, A_c^2, tau)``: per component, the white part's variance, and the variance and time constant of the
+    slow part the diodes' own slow error (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
     autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`); ``tau`` is
     searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
     extrapolated from too little)."""
