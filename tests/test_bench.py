@@ -313,3 +313,17 @@ def test_a_campaigns_extra_columns_join_each_row_and_their_failure_keeps_the_met
     (bad,) = method_rows(spec, broken)
     assert "no bound here" in bad["error"]
     assert bad["final_position_error_m"] == pytest.approx(row["final_position_error_m"], rel=1e-12)
+
+
+def test_a_seed_offset_shifts_every_trial_and_nothing_else():
+    """``campaign(name, seed_offset=K)`` (``dualgrasp bench --seed-offset K``): the same trials, each seed K on."""
+    from dualgrasp_fg.bench.campaigns import BenchError
+
+    for name in CAMPAIGNS:
+        base, moved = campaign(name, quick=True), campaign(name, quick=True, seed_offset=50)
+        assert len(moved.trials) == len(base.trials) > 0 and moved.trial == base.trial
+        for a, b in zip(base.trials, moved.trials):
+            assert b["seed"] == a["seed"] + 50 and {k: v for k, v in b.items() if k != "seed"} == \
+                {k: v for k, v in a.items() if k != "seed"}
+    with pytest.raises(BenchError, match="whole number"):
+        campaign("bound", seed_offset=-1)

@@ -126,8 +126,19 @@ def _trials(base: Mapping[str, Any], **axes: Sequence[Any]) -> list[dict]:
     return out
 
 
-def campaign(name: str, quick: bool = False) -> Campaign:
-    """The campaign ``name`` (one of :data:`CAMPAIGNS`), full or ``quick``."""
+def campaign(name: str, quick: bool = False, seed_offset: int = 0) -> Campaign:
+    """The campaign ``name`` (one of :data:`CAMPAIGNS`), full or ``quick``; ``seed_offset`` is added to every
+    trial's seed: the same trials on recordings the campaign's figures were not measured on."""
+    c = _campaign(name, quick)
+    if not seed_offset:
+        return c
+    if int(seed_offset) != seed_offset or seed_offset < 0:
+        raise BenchError(f"seed offset {seed_offset!r}: must be a whole number >= 0")
+    trials = tuple(dict(t, seed=int(t["seed"]) + int(seed_offset)) for t in c.trials)
+    return dataclasses.replace(c, trials=trials, title=f"{c.title} (seeds + {int(seed_offset)})")
+
+
+def _campaign(name: str, quick: bool) -> Campaign:
     methods = list(METHODS)
     if name == "paper":
         seeds = range(4) if quick else range(10)

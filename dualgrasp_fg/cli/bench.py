@@ -28,6 +28,8 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true", help="the small version of each campaign (a few minutes)")
     p.add_argument("--campaign", action="append", metavar="NAME",
                    help=f"campaign to run, repeatable or comma-separated: {', '.join(CAMPAIGNS)} (default: all)")
+    p.add_argument("--seed-offset", type=int, default=0, metavar="K",
+                   help="add K to every trial's seed: the same campaigns on other recordings (default: 0)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="use the Dask scheduler at ADDRESS (tcp://host:port)")
     p.add_argument("--scheduler-timeout", type=positive_float, default=10.0, metavar="S",
                    help="seconds to wait for --scheduler to answer (default: 10)")
@@ -88,7 +90,7 @@ def run(args) -> int:
             print(f"dask: {client.scheduler.address}, {len(client.scheduler_info().get('workers', {}))} workers",
                   file=sys.stderr)
         for name in names:
-            c = bench.campaign(name, quick=args.quick)
+            c = bench.campaign(name, quick=args.quick, seed_offset=args.seed_offset)
             partial = Path(args.out) / f"{name}.partial.jsonl"
             result = bench.run_campaign(c, client=client, progress=progress, partial=partial)
             partial.unlink(missing_ok=True)
