@@ -317,7 +317,8 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
         lengths.append(both.size)
         diode_var.append(float(np.mean(tr[ok])))
         # each hand's wobble is zero where its grasp starts (the sandwich's model): the times since then
-        anchors.append((prob.t[both] - prob.t[rng[ga, 0]], prob.t[both] - prob.t[rng[gb, 0]], np.where(ok, tr, np.nan)))
+        anchors.append((prob.t[both] - prob.t[rng[ga, 0]], prob.t[both] - prob.t[rng[gb, 0]],
+                        np.where(ok, tr, np.nan)))
     if not series:
         return math.nan, math.nan, ["no handover with four diodes of each hand in enough frames: the wobble cannot "
                                     "be measured"]
@@ -405,10 +406,11 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
 def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float,
                 tau_b: float) -> tuple[float, float, float]:
     """``(white, A_c^2, tau)``: per component, the white part's variance, and the variance and time constant of the
-    slow part the diodes' own slow error (``diode`` per component, ``tau_b``; fixed) does not explain, fitted with a free white part to the
-    autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`); ``tau`` is
+    slow part the diodes' own slow error (``diode`` per component, ``tau_b``; fixed) does not explain, fitted to
+    the autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`); ``tau`` is
     searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
-    extrapolated from too little)."""
+    extrapolated from too little). :func:`wobble_figures` keeps the white part (the slow part's fit on a few lags
+    is what :func:`_wobble_posterior` replaces)."""
     n_lags = int(min(len(acov) - 1, max(1, np.median(lengths) // 2)))
     y = acov[: n_lags + 1]
     grid_b, designs = segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
