@@ -240,3 +240,17 @@ def test_the_wobble_posterior_is_what_the_handovers_cannot_rule_out():
     assert np.sqrt(few) < 1.5e-3 and np.sqrt(many) < 0.76e-3, (np.sqrt(few), np.sqrt(many))
     ratio = [7.6e-3**2 / _wobble_posterior(_handover_windows(rng, 9, 7.6e-3), *args)[0] for _ in range(12)]
     assert 0.6 < np.mean(ratio) < 1.3 and np.max(ratio) < 3.0, ratio
+
+
+def test_the_wobble_posterior_says_when_it_cannot_measure_and_thins_long_handovers():
+    """Handovers of two samples each: NaN (a note, not a wobble of zero). One handover of 2,400 samples at 120 Hz
+    is thinned to :data:`MAX_HANDOVER_SAMPLES` and still finds a wobble of the size it was drawn with."""
+    from dualgrasp_fg.estimate import _graph_errors as ge
+
+    rng = np.random.default_rng(7)
+    args = (1e-7, (1.5e-4) ** 2 / 3, 0.35, 1 / 120, 0.75)
+    short = [(ta[:2], tb[:2], tr[:2], x[:2]) for ta, tb, tr, x in _handover_windows(rng, 3, 7.6e-3)]
+    assert all(np.isnan(v) for v in ge._wobble_posterior(short, *args))
+    (ta, tb, tr, x), = _handover_windows(rng, 1, 7.6e-3, n=2400)
+    a2, _ = ge._wobble_posterior([(ta, tb, tr, x)], 1e-7, (1.5e-4) ** 2 / 3, 0.35, 1 / 120, 2.0)
+    assert 2e-3 < np.sqrt(a2) < 2.5e-2 and ge.MAX_HANDOVER_SAMPLES == 300

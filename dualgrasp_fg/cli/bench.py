@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ..bench import CAMPAIGNS, BenchError
-from ._common import add_force, add_quiet, positive_float, positive_int
+from ._common import add_force, add_quiet, non_negative_int, positive_float, positive_int
 
 
 def register(sub) -> None:
@@ -28,7 +28,7 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true", help="the small version of each campaign (a few minutes)")
     p.add_argument("--campaign", action="append", metavar="NAME",
                    help=f"campaign to run, repeatable or comma-separated: {', '.join(CAMPAIGNS)} (default: all)")
-    p.add_argument("--seed-offset", type=int, default=0, metavar="K",
+    p.add_argument("--seed-offset", type=non_negative_int, default=0, metavar="K",
                    help="add K to every trial's seed: the same campaigns on other recordings (default: 0)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="use the Dask scheduler at ADDRESS (tcp://host:port)")
     p.add_argument("--scheduler-timeout", type=positive_float, default=10.0, metavar="S",

@@ -289,6 +289,9 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     cuts = np.searchsorted(s_g[order], np.arange(G + 1))
     sights = [order[cuts[g]:cuts[g + 1]] for g in range(G)]
     rng = np.asarray(prob.grasp_range)
+    # when each grasp started, where its wobble is zero (live's ranges cover only the handovers it kept)
+    t0 = np.asarray(getattr(prob, "grasp_t0", None) if getattr(prob, "grasp_t0", None) is not None
+                    else prob.t[rng[:, 0]], float)
     for ga in range(G):
         for gb in range(ga + 1, G):
             if prob.grasp_hand[ga] == prob.grasp_hand[gb] or rng[gb, 0] >= rng[ga, 1] or rng[ga, 0] >= rng[gb, 1]:
@@ -317,8 +320,7 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
         lengths.append(both.size)
         diode_var.append(float(np.mean(tr[ok])))
         # each hand's wobble is zero where its grasp starts (the sandwich's model): the times since then
-        anchors.append((prob.t[both] - prob.t[rng[ga, 0]], prob.t[both] - prob.t[rng[gb, 0]],
-                        np.where(ok, tr, np.nan)))
+        anchors.append((prob.t[both] - t0[ga], prob.t[both] - t0[gb], np.where(ok, tr, np.nan)))
     if not series:
         return math.nan, math.nan, ["no handover with four diodes of each hand in enough frames: the wobble cannot "
                                     "be measured"]
@@ -339,7 +341,14 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     handovers = [(*anc, r[a:b]) for anc, (a, b) in zip(anchors, segs)]
     slow2 = slow**2 if np.isfinite(slow) else 0.0
     amp2, tau_w = _wobble_posterior(handovers, white, slow2 / 3.0, tau_b, dt, max(lengths) * dt)
+    if not np.isfinite(amp2):
+        return math.nan, math.nan, ["the handovers are too short to measure the wobble"]
     return math.sqrt(amp2), tau_w, []
+
+
+#: samples of one handover the wobble's posterior uses at most (a longer one is thinned: its eigendecompositions
+#: cost the cube of its length)
+MAX_HANDOVER_SAMPLES = 300
 
 
 def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: float, tau_max: float,
@@ -357,15 +366,23 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
     slow part (``diode`` per component and unit ``tr``, ``tau_b``) and a white part (``white``), both fixed; the
     handover's mean unknown (restricted likelihood). Prior: uniform in ``A`` up to ten times the largest slow spread the
     handovers show, log-uniform in ``tau`` from two frames to ``tau_max`` (the longest handover). Above
-    ``max_rate`` Hz every k-th sample is used: the slow part is what is measured."""
+    ``max_rate`` Hz every k-th sample is used: the slow part is what is measured; a handover longer than
+    :data:`MAX_HANDOVER_SAMPLES` is thinned to that many. NaN where no handover has three samples left.
+
+    Each component is given a third of each hand's ``A^2``, where the sandwich turns each hand about its grasp's
+    pivot axis: with pivots that share one direction the components are not independent, and the posterior reads
+    more information than there is."""
     stride = max(1, int(round(1.0 / (dt * max_rate))))
     data = []
     spread = 0.0
     for ta, tb, tr, r in windows:
         ok = np.all(np.isfinite(r), axis=1) & np.isfinite(tr)
         ok[np.arange(ok.size) % stride != 0] = False
-        if ok.sum() < 3:
+        keep = np.flatnonzero(ok)
+        if keep.size < 3:
             continue
+        ok[:] = False
+        ok[keep[:: -(-keep.size // MAX_HANDOVER_SAMPLES)]] = True
         ta, tb, x, g = ta[ok], tb[ok], r[ok] - r[ok].mean(axis=0), np.sqrt(tr[ok])
         spread = max(spread, float(np.mean(x * x)))
         lag = np.abs(ta[:, None] - ta[None, :])
@@ -376,7 +393,9 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
         y = Li @ np.concatenate([np.ones((ta.size, 1)), x], axis=1)                    # L^-1 [1, x]
         data.append((lag, ta[:, None] + ta[None, :], tb[:, None] + tb[None, :], Li, y,
                      2.0 * float(np.sum(np.log(np.diag(Lb))))))
-    if not data or spread <= 0:
+    if not data:
+        return math.nan, math.nan
+    if spread <= 0:
         return 0.0, 0.5
     taus = np.geomspace(2 * dt * stride, max(tau_max, 4 * dt * stride), 12)
     amps = np.linspace(0.0, 10.0 * math.sqrt(3.0 * spread), 401)[1:]       # A, uniform prior

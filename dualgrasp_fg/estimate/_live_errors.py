@@ -418,6 +418,7 @@ class ErrorPropagation:
         G = len(live._grasps)
         prob = SimpleNamespace(n_hand_grasps=G, grasp_hand=hands, grasp_range=_frame_ranges(fr, gid, G), fg_i=fr,
                                fg_g=gid, s_fg=pair,
-                               s_slot=slot, s_var=var, s_z=Z[pair, slot], t=t)
+                               s_slot=slot, s_var=var, s_z=Z[pair, slot], t=t,
+                               grasp_t0=np.array([g.t_start for g in live._grasps], float))
         st = SimpleNamespace(P=np.array([live._dval[k] for k in uk.tolist()], float).reshape(-1, 3))
         return estimate_error_model(rec, timeline, prob, st, None, None, self.gp.noise.sigma)
