@@ -290,8 +290,8 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     sights = [order[cuts[g]:cuts[g + 1]] for g in range(G)]
     rng = np.asarray(prob.grasp_range)
     # when each grasp started, where its wobble is zero (live's ranges cover only the handovers it kept)
-    t0 = np.asarray(getattr(prob, "grasp_t0", None) if getattr(prob, "grasp_t0", None) is not None
-                    else prob.t[rng[:, 0]], float)
+    t0 = getattr(prob, "grasp_t0", None)
+    t0 = prob.t[rng[:, 0]] if t0 is None else np.asarray(t0, float)
     for ga in range(G):
         for gb in range(ga + 1, G):
             if prob.grasp_hand[ga] == prob.grasp_hand[gb] or rng[gb, 0] >= rng[ga, 1] or rng[ga, 0] >= rng[gb, 1]:
