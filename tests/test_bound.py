@@ -132,6 +132,33 @@ def test_the_local_wobble_states_give_the_simulators_angle_covariance():
     assert ref[0, 0] < 1e-6 * ref.max()                               # zero at the grasp's first A5 frame
 
 
+def test_told_the_true_pivots_the_graphs_sandwich_is_its_true_covariance():
+    """The graph's sandwich at the truth, told the simulator's error figures and each grasp's true pivot (squeeze
+    axis and centre), equals the graph's true covariance there (a per-frame OU against the simulator's spline
+    through OU knots, written independently) within 3 % in every direction; with the graph's own pivots (from
+    the nails) it does not: the pivot is what sets the wobble's shape where the wobble dominates."""
+    from dualgrasp_fg.pipeline import reconstruct
+
+    rec = simulate("bottle", seed=2001, rate=30.0, grasps=4, noise="measured")
+    r = reconstruct(rec, method="graph", features=False)
+    at = bd._graph_at_truth(rec, r)
+    C, _ = bd.graph_true_covariance_at_truth(rec, r, at=at)
+    L = np.linalg.cholesky(C)
+
+    def against(S):
+        M = np.linalg.solve(L, np.linalg.solve(L, S).T)
+        return np.linalg.eigvalsh(0.5 * (M + M.T))
+
+    axes, centres = bd.true_pivots(rec, r, at=at)
+    assert axes.shape == centres.shape == (len(r.timeline.grasps), 3)
+    told = against(bd.graph_sandwich_at_truth(rec, r, at=at, pivots=(axes, centres)))
+    assert told.min() > 0.97 and told.max() < 1.03, told
+    own = at[0].axis.copy()
+    mine = against(bd.graph_sandwich_at_truth(rec, r, at=at))
+    assert np.array_equal(at[0].axis, own)                       # the graph's own pivots are put back
+    assert mine.min() < 0.8 and mine.max() > 1.25, mine
+
+
 def test_the_sighting_jacobians_match_central_differences(tiny):
     rec, first, last = tiny
     prob, _ = bd.bound_problem(rec, first, last)

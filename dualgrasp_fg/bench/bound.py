@@ -85,7 +85,7 @@ from ..layout import RIGID_ROLES
 
 __all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
            "final_pose_bound", "centroid_map", "bound_trial", "error_model_variant", "estimator_covariance",
-           "wobble_axis", "wobble_angle", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
+           "wobble_axis", "wobble_angle", "true_pivots", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
 
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
@@ -741,6 +741,12 @@ def bound_trial(spec) -> list[dict]:
     return method_rows(spec, bound_columns)
 
 
+def _true_grasp_of(truth, g) -> int:
+    """The index of the true grasp of ``g``'s hand that overlaps the timeline's grasp ``g`` most (frames)."""
+    return max((k for k, tg in enumerate(truth.grasps) if tg.hand == g.hand),
+               key=lambda k: min(truth.grasps[k].end, g.end) - max(truth.grasps[k].start, g.start))
+
+
 def _graph_at_truth(rec, r, params=None):
     """``(prob, st, lin, fact, rejected, plan, noise)``: the graph's problem of ``r`` (its reconstruction of
     ``rec``) linearised and factorised at the truth: the true poses, each grasp's true diodes (object frame, at its
@@ -757,8 +763,7 @@ def _graph_at_truth(rec, r, params=None):
     f0 = int(prob.f0)
     P = np.array(st0.P, copy=True)
     for gi, g in enumerate(r.timeline.grasps):                      # each grasp's true diodes, object frame
-        k = max((k for k, tg in enumerate(truth.grasps) if tg.hand == g.hand),
-                key=lambda k: min(truth.grasps[k].end, g.end) - max(truth.grasps[k].start, g.start))
+        k = _true_grasp_of(truth, g)
         m = prob.var_g == gi
         d = truth.grasps[k].diodes_object[prob.var_d[m]]
         P[m] = d @ W[f0, :3, :3].T + W[f0, :3, 3]
@@ -769,14 +774,16 @@ def _graph_at_truth(rec, r, params=None):
     return prob, st, lin, fact, rejected, plan, p
 
 
-def graph_sandwich_at_truth(rec, r, params=None, at=None) -> np.ndarray:
+def graph_sandwich_at_truth(rec, r, params=None, at=None, pivots=None) -> np.ndarray:
     """The graph's own correlated covariance of the final pose (:mod:`dualgrasp_fg.estimate._graph_sandwich`)
     linearised at the truth instead of its solution, with the simulator's error figures told (white, slow part and
     its time, the wobble's stationary angle and time) — its own model of the errors (an OU wobble per frame about
     its own pivot axis, rigid grasps, its motion prior), so not bound to lie above the CRB by any theorem; the
     ``bound`` campaign reports how far it lies. ``r``: the graph's :class:`~dualgrasp_fg.pipeline.Reconstruction`
     of ``rec``; ``params``: the :class:`~dualgrasp_fg.estimate.graph.GraphParams` to build the graph with
-    (default: the defaults); ``at``: :func:`_graph_at_truth`'s result, when already computed."""
+    (default: the defaults); ``at``: :func:`_graph_at_truth`'s result, when already computed; ``pivots``:
+    ``(axes [G, 3], centres [G, 3])`` of the timeline's grasps to turn each hand about instead of the graph's own
+    (e.g. :func:`true_pivots`; object frame of the problem)."""
     from ..estimate._graph_params import ErrorModel
     from ..estimate._graph_sandwich import sandwich_final_covariance
 
@@ -786,7 +793,30 @@ def graph_sandwich_at_truth(rec, r, params=None, at=None) -> np.ndarray:
     em = ErrorModel(white=max(float(noise["diode_sigma"]), 1e-7), slow=float(noise["diode_bias_sigma"]),
                     tau=float(noise["diode_bias_tau"]), wobble=float(noise["hand_drift"]) / lever,
                     wobble_tau=float(noise["hand_drift_tau"]))
-    return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
+    if pivots is None:
+        return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
+    G = len(r.timeline.grasps)
+    own = prob.axis[:G].copy(), prob.centroid[:G].copy()
+    try:
+        prob.axis[:G], prob.centroid[:G] = (np.asarray(x, float) for x in pivots)
+        return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
+    finally:
+        prob.axis[:G], prob.centroid[:G] = own
+
+
+def true_pivots(rec, r, at=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(axes [G, 3], centres [G, 3])``: the simulator's squeeze axis and the centre its wobble turns about
+    (:func:`wobble_axis`) for each grasp of ``r``'s timeline (the true grasp of its hand it overlaps most), in the
+    object frame of :func:`_graph_at_truth`'s problem; the graph's own are ``prob.axis``, ``prob.centroid``."""
+    prob, st, lin, fact, rejected, plan, p = at or _graph_at_truth(rec, r)
+    truth = rec.truth
+    W0 = np.asarray(truth.world_T_object, float)[int(prob.f0)]
+    G = len(r.timeline.grasps)
+    axes, centres = np.zeros((G, 3)), np.zeros((G, 3))
+    for gi, g in enumerate(r.timeline.grasps):
+        k = _true_grasp_of(truth, g)
+        axes[gi], centres[gi] = wobble_axis(plan.grasps[k], W0)
+    return axes, centres
 
 
 def graph_true_covariance_at_truth(rec, r, params=None, at=None) -> tuple[np.ndarray, int]:
