@@ -370,8 +370,8 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
     :data:`MAX_HANDOVER_SAMPLES` is thinned to that many. NaN where no handover has three samples left.
 
     Each component is given a third of each hand's ``A^2``, where the sandwich turns each hand about its grasp's
-    pivot axis: with pivots that share one direction the components are not independent, and the posterior reads
-    more information than there is."""
+    pivot axis: a likelihood with each hand's own axis gives nearly the same posterior mean, at three times the
+    cost (docs/results.md, *What the covariance's shape rests on*)."""
     stride = max(1, int(round(1.0 / (dt * max_rate))))
     data = []
     spread = 0.0
