@@ -16,8 +16,6 @@ reconstructions per trial, seconds each at 120 Hz.
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
@@ -25,6 +23,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _honesty_trials import parser
+from _honesty_trials import rows as run_rows
 
 from drivers.sim.noise import NOISE_PROFILES
 from dualgrasp_fg.bench.bound import _simulation
@@ -61,19 +62,9 @@ def one(profile: str, rate: float, seed: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rate", type=float, default=120.0)
-    ap.add_argument("--seeds", type=int, nargs=2, default=(2150, 2175), metavar=("FIRST", "STOP"))
-    ap.add_argument("--profiles", nargs="+", default=["default", "measured"])
-    ap.add_argument("--json", type=Path, help="append each trial's row to this JSON-lines file")
-    a = ap.parse_args(argv)
+    a = parser(__doc__, (2150, 2175)).parse_args(argv)
     for profile in a.profiles:
-        rows = []
-        for seed in range(*a.seeds):
-            rows.append(one(profile, a.rate, seed))
-            if a.json:
-                with a.json.open("a") as fh:
-                    fh.write(json.dumps(rows[-1]) + "\n")
+        rows = run_rows(one, a, profile)
         lo, hi = nees_interval(len(rows))
         truth = float(np.median([r["true_wobble_rad"] for r in rows]))
         w = np.array([r["measured_wobble_rad"] for r in rows]) * 1e3

@@ -25,8 +25,6 @@ one, degrees; its centre's distance from the true line, mm). Not a test: seconds
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
@@ -34,6 +32,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _honesty_trials import parser
+from _honesty_trials import rows as run_rows
 
 from dualgrasp_fg.bench import bound
 from dualgrasp_fg.bench.campaigns import simulate_trial
@@ -73,19 +74,9 @@ def one(profile: str, rate: float, seed: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rate", type=float, default=120.0)
-    ap.add_argument("--seeds", type=int, nargs=2, default=(2000, 2008), metavar=("FIRST", "STOP"))
-    ap.add_argument("--profiles", nargs="+", default=["default", "measured"])
-    ap.add_argument("--json", type=Path, help="append each trial's row to this JSON-lines file")
-    a = ap.parse_args(argv)
+    a = parser(__doc__, (2000, 2008)).parse_args(argv)
     for profile in a.profiles:
-        rows = []
-        for seed in range(*a.seeds):
-            rows.append(one(profile, a.rate, seed))
-            if a.json:
-                with a.json.open("a") as fh:
-                    fh.write(json.dumps(rows[-1]) + "\n")
+        rows = run_rows(one, a, profile)
         print(f"{profile} {a.rate:g} Hz, seeds {a.seeds[0]}-{a.seeds[1] - 1} ({len(rows)} trials), medians:")
         for way in WAYS:
             v = np.median(np.array([r[way] for r in rows]), axis=0)
