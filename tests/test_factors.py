@@ -216,6 +216,66 @@ def test_huber_is_gtsams():
     np.testing.assert_allclose(rho2[u <= 2.0], 0.5 * u[u <= 2.0] ** 2)
 
 
+def test_a_series_weight_counts_in_full_only_inside_the_huber_threshold():
+    """``weighted_huber``: ``s`` times Huber inside the threshold; outside it the IRLS weight is the loss's
+    derivative over ``u`` (central differences), continuous at ``k``, and the influence ``u w`` falls from ``s k``
+    to Huber's ``k``; without a weight it is Huber, without a threshold the weight times least squares; rejected
+    sightings weigh 0."""
+    k, s = 3.0, np.array([1.0, 2.5, 40.0])
+    for sw in s:
+        u = np.array([0.0, 0.5, 2.9, k, 3.2, 6.0, 30.0, 1e4])
+        w, rho = fx.weighted_huber(u, k, np.full(u.size, sw))
+        wh, rh = fx.huber(u, k)
+        inside = u <= k
+        np.testing.assert_allclose(w[inside], sw * wh[inside], rtol=1e-14)
+        np.testing.assert_allclose(rho[inside], sw * rh[inside], rtol=1e-14)
+        h = 1e-6
+        up, um = u[~inside] + h, u[~inside] - h
+        d = (fx.weighted_huber(up, k, np.full(up.size, sw))[1] - fx.weighted_huber(um, k, np.full(um.size, sw))[1]) / (2 * h)
+        np.testing.assert_allclose(d, u[~inside] * w[~inside], rtol=1e-6)
+        eps = fx.weighted_huber(np.array([k - 1e-9, k + 1e-9]), k, np.full(2, sw))
+        assert np.ptp(eps[0]) < 1e-8 * sw and np.ptp(eps[1]) < 1e-6 * sw
+        assert (u * w)[-1] == pytest.approx(k * (1 + (sw - 1) * k / u[-1]), rel=1e-12)
+    u = np.array([0.5, 5.0])
+    assert np.array_equal(np.c_[fx.weighted_huber(u, k, None)], np.c_[fx.huber(u, k)])
+    np.testing.assert_allclose(fx.weighted_huber(u, None, np.array([2.0, 3.0]))[0], [2.0, 3.0])
+    w, rho = fx.weighted_huber(u, k, np.array([40.0, 40.0]), rejected=np.array([False, True]))
+    assert w[1] == 0.0 and rho[1] == 0.0 and w[0] == 40.0
+
+
+def test_a_series_end_that_left_the_model_does_not_pull_by_its_weight():
+    """One point seen as a short series (AR(1) slow error plus white, 120 Hz, a third of a second) whose last eight
+    samples drift off to 20 mm (a hand letting go): the series weights put about twenty inner samples' weight on
+    the last one. With the weights counting in full only inside the Huber threshold, the IRLS estimate of the
+    point moves about as little as plain Huber lets it (a quarter of a millimetre); the weights multiplied into
+    the Huber weight as they are let the end pull it four times as far."""
+    from dualgrasp_fg.estimate._graph_errors import series_weights
+
+    rng = np.random.default_rng(3)
+    n, dt, sigma, k = 40, 1 / 120, 5e-4, 3.0
+    t = np.arange(n) * dt
+    phi = np.exp(-dt / 0.35)
+    slow = np.zeros((n, 3))
+    for i in range(1, n):
+        slow[i] = phi * slow[i - 1] + np.sqrt(1 - phi**2) * 1.5e-4 * rng.normal(size=3)
+    z = slow + 5e-5 * rng.normal(size=(n, 3))
+    z[-8:] += np.linspace(0.0, 0.02, 8)[:, None] * np.array([1.0, 0.0, 0.0])
+    sw = series_weights(np.zeros(n, np.int64), t, 5e-5, 1.5e-4, 0.35)
+    assert sw[-1] > 10 * np.median(sw)
+
+    def irls(weigh) -> float:
+        p = np.median(z, axis=0)
+        for _ in range(100):
+            w = weigh(np.linalg.norm(z - p, axis=1) / sigma)
+            p = (w[:, None] * z).sum(axis=0) / w.sum()
+        return float(np.linalg.norm(p))
+
+    faded = irls(lambda u: fx.weighted_huber(u, k, sw)[0])
+    plain = irls(lambda u: fx.huber(u, k)[0])
+    multiplied = irls(lambda u: fx.huber(u, k)[0] * sw)
+    assert faded < 0.4e-3 and faded < 1.2 * plain and multiplied > 2.5 * faded, (faded, plain, multiplied)
+
+
 def test_a_robust_sighting_is_gtsams_robust_factor():
     """The sighting's Huber cost on the whitened distance is gtsam's noiseModel.Robust factor error."""
     rng = np.random.default_rng(60)

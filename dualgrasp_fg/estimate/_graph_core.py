@@ -433,15 +433,12 @@ class _Entries:
 
 def _irls(prob: Problem, e: np.ndarray, rejected, sl: slice | np.ndarray = slice(None)):
     """Per-sighting weights ``w / sigma^2`` and the robust cost of object-frame residuals ``e`` (m) of the
-    sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`; the robust weight and cost times the
-    sighting's ``Problem.s_weight``)."""
+    sightings ``sl`` (each with its own noise, :meth:`Problem.sighting_sigma`; with each sighting's
+    ``Problem.s_weight``, :func:`.factors.weighted_huber`)."""
     sig = prob.sighting_sigma()
     sig = sig if np.ndim(sig) == 0 else sig[sl]
     u = np.linalg.norm(e, axis=1) / sig
-    w, rho = fx.huber(u, prob.robust_k, rejected)
-    if prob.s_weight is not None:
-        sw = prob.s_weight[sl]
-        w, rho = w * sw, rho * sw
+    w, rho = fx.weighted_huber(u, prob.robust_k, None if prob.s_weight is None else prob.s_weight[sl], rejected)
     return w / sig**2, float(rho.sum())
 
 

@@ -172,9 +172,8 @@ def _gradients(prob, st, rejected, w: _Window, Cs: np.ndarray) -> np.ndarray:
     sig = prob.sighting_sigma()
     sig = sig if np.ndim(sig) == 0 else rep(sig[sl])
     u = np.linalg.norm(blk.e, axis=1) / sig
-    wgt, _ = fx.huber(u, prob.robust_k, None if rejected is None else rep(rejected[sl]))
-    if prob.s_weight is not None:
-        wgt = wgt * rep(prob.s_weight[sl])
+    wgt, _ = fx.weighted_huber(u, prob.robust_k, None if prob.s_weight is None else rep(prob.s_weight[sl]),
+                               None if rejected is None else rep(rejected[sl]))
     starts = prob.fg_start[w.f_lo:w.f_hi] - w.s_lo
     ends = prob.fg_start[w.f_lo + 1:w.f_hi + 1] - w.s_lo
     shift = (S * np.arange(K))[:, None]

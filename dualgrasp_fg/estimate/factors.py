@@ -29,7 +29,7 @@ object-marker sighting    pose ``T``, marker ``m``             :func:`object_mar
 drift sighting            ``T``, ``p``, two drift knots        :func:`sighting` with a :class:`HandDrift`
 constant velocity prior   three consecutive poses              :func:`constant_velocity`
 drift prior               two consecutive drift knots          :func:`drift_prior`
-robust (Huber) weighting  (the whitened distance of a factor)  :func:`huber`
+robust (Huber) weighting  (the whitened distance of a factor)  :func:`huber`, :func:`weighted_huber` with series weights
 ========================  ===================================  =============================================
 
 The object-marker sighting is a marker fixed on the object, at an unknown place ``m`` in the object frame, seen
@@ -60,6 +60,7 @@ __all__ = [
     "sighting",
     "object_marker",
     "huber",
+    "weighted_huber",
     "ConstantVelocityBlocks",
     "constant_velocity",
     "DriftPriorBlocks",
@@ -284,6 +285,40 @@ def huber(u: np.ndarray, k: float | None, rejected: np.ndarray | None = None) ->
         w = np.where(rejected, 0.0, w)
         rho = np.where(rejected, 0.0, rho)
     return w, rho
+
+
+def weighted_huber(u: np.ndarray, k: float | None, weight: np.ndarray | None,
+                   rejected: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    r""":func:`huber` of sightings that carry a series weight ``weight`` ``[S]`` (``Problem.s_weight``), the weight
+    counting in full only where a sighting fits the errors' model.
+
+    A series weight is what generalised least squares gives a sample of a time-correlated series (the ends of a
+    series and a sample after a gap stand for many frames: tens of times an inner sample's weight). That holds for
+    sightings that follow the model; a sighting beyond the Huber threshold does not (a reflection, a hand that has
+    let go, fingers still closing at a grasp's edge), and its bounded influence times a large weight would pull
+    tens of times as hard as the Huber loss allows. So the weight fades towards 1 as the Huber weight does:
+
+    .. math::
+
+        w_{eff}(u) = w_H(u)\,(1 + (s - 1)\,w_H(u)), \qquad
+        \rho_{eff}(u) = s\,u^2/2 \ (u \le k), \quad s k^2/2 + k (u - k) + (s - 1) k^2 \ln(u / k) \ (u > k)
+
+    (``s`` the series weight, ``w_H = min(1, k / u)``, ``rho_eff' = u w_eff``): the same as ``s`` times Huber inside
+    the threshold, the plain Huber influence ``k`` far outside it. ``weight`` None: :func:`huber`.
+    """
+    w, rho = huber(u, k, rejected)
+    if weight is None:
+        return w, rho
+    s = np.asarray(weight, dtype=np.float64)
+    if k is None:
+        return w * s, rho * s
+    big = u > k
+    ub = np.where(big, u, k)
+    w_eff = w * (1.0 + (s - 1.0) * w)
+    rho_eff = np.where(big, 0.5 * s * k * k + k * (ub - k) + (s - 1.0) * k * k * np.log(ub / k), s * rho)
+    if rejected is not None:
+        rho_eff = np.where(rejected, 0.0, rho_eff)
+    return w_eff, rho_eff
 
 
 # -- the constant-velocity (white-noise-on-acceleration) prior --------------------------------------------------------

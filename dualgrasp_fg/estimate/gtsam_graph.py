@@ -49,23 +49,42 @@ def D(g: int, k: int) -> int:
     return gtsam.symbol("d", 100000 * int(g) + int(k))
 
 
+def _sighting_noise(sigma: float, robust_k: float | None, series_weight: float | None):
+    """The noise model of :func:`sighting_factor`."""
+    import gtsam
+
+    w = 1.0 if series_weight is None else float(series_weight)
+    if robust_k is None:
+        return gtsam.noiseModel.Isotropic.Sigma(3, sigma / np.sqrt(w))
+    base = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+    if w == 1.0:
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(robust_k)), base)
+    k, s = float(robust_k), np.array([w])
+    est = gtsam.noiseModel.mEstimator.Custom(
+        lambda d: float(fx.weighted_huber(np.array([d]), k, s)[0][0]),
+        lambda d: float(fx.weighted_huber(np.array([d]), k, s)[1][0]),
+        gtsam.noiseModel.mEstimator.Base.ReweightScheme.Block, "weighted_huber")
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
 def sighting_factor(pose_key: int, point_key: int, z: np.ndarray, sigma: float, robust_k: float | None = None,
                     *, drift_keys: tuple[int | None, int | None] | None = None, alpha: float = 0.0,
-                    centroid: np.ndarray | None = None, axis: np.ndarray | None = None):
+                    centroid: np.ndarray | None = None, axis: np.ndarray | None = None,
+                    series_weight: float | None = None):
     """A ``gtsam.CustomFactor``: ``z = world_T_object · (c + Exp(theta u) (p - c)) + N(0, sigma² I)``.
 
     Without ``drift_keys`` the hand is rigid (``z = world_T_object · p``). With ``drift_keys = (k_a, k_b)``
     (1-vector values; a key may be None for a knot fixed at 0) ``theta = (1 - alpha) theta_a + alpha theta_b``
     about the pivot ``axis`` ``u`` through ``centroid`` ``c``. The Huber loss is ``gtsam.noiseModel.Robust``
-    with ``mEstimator.Huber(robust_k)`` over the whitened distance. The error is the world-frame residual
-    ``T q - z`` (m) and its Jacobians (:meth:`.factors.SightingBlocks.world`: ``Pose3.transformFrom``'s).
+    with ``mEstimator.Huber(robust_k)`` over the whitened distance; with a ``series_weight`` (``Problem.s_weight``)
+    it is :func:`.factors.weighted_huber`'s (an ``mEstimator.Custom``; the weight alone, without ``robust_k``, scales
+    the noise by ``1 / sqrt(weight)``). The error is the world-frame residual ``T q - z`` (m) and its Jacobians
+    (:meth:`.factors.SightingBlocks.world`: ``Pose3.transformFrom``'s).
     """
     import gtsam
 
     z = np.asarray(z, dtype=np.float64).reshape(1, 3)
-    base = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma))
-    noise = base if robust_k is None else gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Huber.Create(float(robust_k)), base)
+    noise = _sighting_noise(float(sigma), robust_k, series_weight)
     c = np.zeros((1, 3)) if centroid is None else np.asarray(centroid, dtype=np.float64).reshape(1, 3)
     u = np.array([[0.0, 0.0, 1.0]]) if axis is None else np.asarray(axis, dtype=np.float64).reshape(1, 3)
     dk = [k for k in (drift_keys or ()) if k is not None]
@@ -209,18 +228,18 @@ def _add_sightings(graph, values, prob, params, inblock: np.ndarray, shapes) -> 
             k = int(prob.fg_k[f])
             dkeys = (D(g, k) if kv[k] >= 0 else None, D(g, k + 1) if kv[k + 1] >= 0 else None)
             used_d.update((g, kk) for kk in (k, k + 1) if kv[kk] >= 0)
-        # the sighting's weight w (Problem.s_weight): w rho(|e| / sigma) is gtsam's Huber of k sqrt(w) on the
-        # distance whitened by sigma / sqrt(w)
-        w = 1.0 if prob.s_weight is None else float(prob.s_weight[s])
-        if w <= 0.0:
+        # the sighting's series weight (Problem.s_weight), as the batch weighs it (factors.weighted_huber)
+        w = None if prob.s_weight is None else float(prob.s_weight[s])
+        if w is not None and w <= 0.0:
             continue
-        huber_k = None if params.noise.robust_k is None else params.noise.robust_k * np.sqrt(w)
+        huber_k = params.noise.robust_k
         if g >= prob.n_hand_grasps:   # an object marker: the rigid sighting of its own noise, no drift
-            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma / np.sqrt(w), huber_k))
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.marker_sigma, huber_k,
+                                      series_weight=w))
         else:
-            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma / np.sqrt(w), huber_k,
+            graph.add(sighting_factor(X(i), P(g, d), prob.s_z[s], params.noise.sigma, huber_k,
                                       drift_keys=dkeys, alpha=float(prob.fg_alpha[f]), centroid=prob.centroid[g],
-                                      axis=prob.axis[g]))
+                                      axis=prob.axis[g], series_weight=w))
         used_p.add((g, d))
     for (g, d) in sorted(used_p):
         values.insert(P(g, d), np.asarray(shapes[g][d], dtype=np.float64))
