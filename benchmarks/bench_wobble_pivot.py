@@ -61,7 +61,7 @@ def one(profile: str, rate: float, seed: int) -> dict:
     C_true, _ = bound.graph_true_covariance_at_truth(rec, r, at=at)
     G = len(r.timeline.grasps)
     u_lib, c_lib = prob.axis[:G].copy(), prob.centroid[:G].copy()
-    u_true, c_true = bound.true_pivots(rec, r, at=at)
+    u_true, c_true = bound.true_pivots(rec, r)
     pivots = {"library": None, "true": (u_true, c_true), "true_axis": (u_true, c_lib), "true_centre": (u_lib, c_true)}
     row: dict = dict(profile=profile, rate=rate, seed=seed)
     for way in WAYS:

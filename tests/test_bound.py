@@ -134,9 +134,11 @@ def test_the_local_wobble_states_give_the_simulators_angle_covariance():
 
 def test_told_the_true_pivots_the_graphs_sandwich_is_its_true_covariance():
     """The graph's sandwich at the truth, told the simulator's error figures and each grasp's true pivot (squeeze
-    axis and centre), equals the graph's true covariance there (a per-frame OU against the simulator's spline
-    through OU knots, written independently) within 3 % in every direction; with the graph's own pivots (from
-    the nails) it does not: the pivot is what sets the wobble's shape where the wobble dominates."""
+    axis and centre), equals the graph's true covariance there (written independently: the simulator's spline
+    through OU knots, where the sandwich has a per-frame OU) within 5 % in every direction (at 30 Hz, three frames
+    per knot, the two differ by up to 5 %; by 1 % at 120 Hz); with the graph's own pivots (from the nails) it does
+    not: the pivot is what sets the wobble's shape where the wobble dominates (``measured``). A pivot per grasp
+    must be given, and the problem keeps its own."""
     from dualgrasp_fg.pipeline import reconstruct
 
     rec = simulate("bottle", seed=2001, rate=30.0, grasps=4, noise="measured")
@@ -149,14 +151,16 @@ def test_told_the_true_pivots_the_graphs_sandwich_is_its_true_covariance():
         M = np.linalg.solve(L, np.linalg.solve(L, S).T)
         return np.linalg.eigvalsh(0.5 * (M + M.T))
 
-    axes, centres = bd.true_pivots(rec, r, at=at)
+    axes, centres = bd.true_pivots(rec, r)
     assert axes.shape == centres.shape == (len(r.timeline.grasps), 3)
+    own = at[0].axis.copy(), at[0].centroid.copy()
     told = against(bd.graph_sandwich_at_truth(rec, r, at=at, pivots=(axes, centres)))
-    assert told.min() > 0.97 and told.max() < 1.03, told
-    own = at[0].axis.copy()
+    assert np.array_equal(at[0].axis, own[0]) and np.array_equal(at[0].centroid, own[1])   # put back
+    assert told.min() > 0.95 and told.max() < 1.05, told
     mine = against(bd.graph_sandwich_at_truth(rec, r, at=at))
-    assert np.array_equal(at[0].axis, own)                       # the graph's own pivots are put back
     assert mine.min() < 0.8 and mine.max() > 1.25, mine
+    with pytest.raises(bd.BoundError, match="pivots must be"):
+        bd.graph_sandwich_at_truth(rec, r, at=at, pivots=(axes[0], centres[0]))
 
 
 def test_the_sighting_jacobians_match_central_differences(tiny):

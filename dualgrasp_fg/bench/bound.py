@@ -796,21 +796,29 @@ def graph_sandwich_at_truth(rec, r, params=None, at=None, pivots=None) -> np.nda
     if pivots is None:
         return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
     G = len(r.timeline.grasps)
+    axes, centres = (np.asarray(x, float) for x in pivots)
+    if axes.shape != (G, 3) or centres.shape != (G, 3):
+        raise BoundError(f"graph_sandwich_at_truth: pivots must be two [{G}, 3] arrays (one axis and one centre per "
+                         f"grasp of the timeline), got {axes.shape} and {centres.shape}")
+    if prob.drift:
+        raise BoundError("graph_sandwich_at_truth: pivots with the drift knots on: the knots' Jacobians would turn "
+                         "about the new pivots while the factorisation keeps the old ones (solve without drift)")
     own = prob.axis[:G].copy(), prob.centroid[:G].copy()
     try:
-        prob.axis[:G], prob.centroid[:G] = (np.asarray(x, float) for x in pivots)
+        prob.axis[:G], prob.centroid[:G] = axes, centres
         return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
     finally:
         prob.axis[:G], prob.centroid[:G] = own
 
 
-def true_pivots(rec, r, at=None) -> tuple[np.ndarray, np.ndarray]:
+def true_pivots(rec, r) -> tuple[np.ndarray, np.ndarray]:
     """``(axes [G, 3], centres [G, 3])``: the simulator's squeeze axis and the centre its wobble turns about
     (:func:`wobble_axis`) for each grasp of ``r``'s timeline (the true grasp of its hand it overlaps most), in the
-    object frame of :func:`_graph_at_truth`'s problem; the graph's own are ``prob.axis``, ``prob.centroid``."""
-    prob, st, lin, fact, rejected, plan, p = at or _graph_at_truth(rec, r)
+    object frame of :func:`_graph_at_truth`'s problem (the world at the timeline's first held frame); the graph's
+    own are that problem's ``axis`` and ``centroid``."""
+    _, plan = _simulation(rec)
     truth = rec.truth
-    W0 = np.asarray(truth.world_T_object, float)[int(prob.f0)]
+    W0 = np.asarray(truth.world_T_object, float)[int(r.timeline.grasps[0].start)]
     G = len(r.timeline.grasps)
     axes, centres = np.zeros((G, 3)), np.zeros((G, 3))
     for gi, g in enumerate(r.timeline.grasps):
