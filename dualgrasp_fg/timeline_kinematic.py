@@ -15,7 +15,11 @@ The physics is the paper's assumption A2 and what follows from it:
   two hands' rigid diodes stay constant too (the *cross speed* is low). A still, carried run of one hand that
   overlaps a run of the other hand but is rigid with none of them (never for ``min_rigid_s`` on end) is a
   free hand moving with a fixed shape, and is dropped; so is one that overlaps no run of the other hand at all
-  (where other runs are linked by handovers): no handover can link it into the chain of grasps.
+  (where other runs are linked by handovers): no handover can link it into the chain of grasps. And a hand
+  holds during a handover only while the two move as one: a run that ends inside the other hand's run ends at
+  its last rigid frame where ``min_rigid_s`` or more of measured non-rigid motion follows (a hand that lets go
+  can keep its shape a while, e.g. with only its nails in view), and one that begins inside it begins at its
+  first rigid frame likewise.
 
 Where too few diodes of a hand are seen to measure its shape (fewer than ``min_pairs`` pairs with a nail in them),
 the shape is *unknown*, not moving: a still run goes on across such a stretch when the shape on both sides
@@ -389,6 +393,37 @@ def _linked(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: 
     return kept, scores, notes
 
 
+def _trimmed_to_rigid(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: float) -> list[_Run]:
+    """The runs with each handover's loose ends cut: where a run ends inside the other hand's run, the hand that
+    lets go is holding only while the two hands move as one body, so a stretch of ``min_rigid_s`` or more at the
+    overlap's end in which their cross speed is measured high and never low again ends the run at its last rigid
+    frame (a hand that has let go but keeps its shape, e.g. with only its nails in view, is not still holding);
+    likewise the start of a run that begins inside the other hand's run moves to its first rigid frame. Overlaps
+    without a rigid stretch of ``min_rigid_s`` are left as they are."""
+    need = max(1, int(round(p.min_rigid_s * rate)))
+    floor = float(np.nanmean(sig.noise_floor))
+    out = []
+    for r in runs_:
+        start, end = r.start, r.end
+        for o in runs_:
+            if o.hand == r.hand or min(r.end, o.end) - max(r.start, o.start) < need:
+                continue
+            s, e = max(r.start, o.start), min(r.end, o.end)
+            x = sig.cross_speed[s:e]
+            rigid = np.isfinite(x) & (x < p.rigid_k * floor)
+            loose = np.isfinite(x) & ~rigid
+            a, b = runs(rigid)
+            long = [(int(i), int(j)) for i, j in zip(a, b) if j - i >= need]
+            if not long:
+                continue
+            if o.start < r.end < o.end and loose[long[-1][1]:].sum() >= need:      # r lets go inside o
+                end = min(end, s + long[-1][1])
+            if o.start < r.start < o.end and loose[:long[0][0]].sum() >= need:     # r takes over inside o
+                start = max(start, s + long[0][0])
+        out.append(r if (start, end) == (r.start, r.end) else dataclasses.replace(r, start=start, end=end))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------------
 # fingers, confidence and the timeline
 
@@ -493,6 +528,7 @@ def kinematic_timeline(rec, params: KinematicParams | None = None) -> Timeline:
     if not kept:
         raise TimelineError(f"{src}: no grasp found from the diodes: every stretch in which a hand keeps its shape "
                             "while it moves is a free hand (" + "; ".join(problems) + ")")
+    kept = _trimmed_to_rigid(kept, sig, p, rate)
     cands = [HandGrasp(-1, r.hand, r.start, r.end, _fingers(rec, r, sig, p), _confidence(r, s, p))
              for r, s in zip(kept, rigid)]
     return _chain(rec, cands, problems, p, src)

@@ -377,3 +377,35 @@ def test_cli_no_object_markers_leaves_them_out_of_the_timeline(tmp_path, capsys)
     without = [(g.start, g.end) for g in kinematic_timeline(rec, KinematicParams(object_markers=False)).grasps]
     assert with_m != without and len(with_m) == len(without) == 2
     assert with_m == ranges[False] and without == ranges[True]  # the model keeps the timeline's [start, end)
+
+
+def test_a_handovers_loose_ends_are_cut_to_where_the_hands_move_as_one():
+    """Where a run ends inside the other hand's run, the hand that lets go holds only while the two hands are rigid
+    together: 0.3 s of measured high cross speed at the overlap's end ends it at the last rigid frame (a hand that
+    has let go but keeps its shape, e.g. with only three nails in view); 0.1 s does not, nor does a cross speed not
+    measured. A run that begins inside the other's starts at its first rigid frame likewise."""
+    from types import SimpleNamespace
+
+    from dualgrasp_fg.timeline_kinematic import _Run, _trimmed_to_rigid
+
+    rate, p = 100.0, KinematicParams()                  # min_rigid_s 0.15 s: 15 frames
+    a, b = _Run(0, 0, 200, 1.0, 0.1), _Run(1, 150, 400, 1.0, 0.1)
+
+    def cut(cross):
+        sig = SimpleNamespace(cross_speed=np.asarray(cross, float), noise_floor=np.array([0.005, 0.005]))
+        return [(r.start, r.end) for r in _trimmed_to_rigid([a, b], sig, p, rate)]
+
+    low, high = 0.005, 0.1
+    x = np.full(400, low)
+    x[170:200] = high                                   # the left hand lets go at frame 170
+    assert cut(x) == [(0, 170), (150, 400)]
+    x = np.full(400, low)
+    x[190:200] = high                                   # 0.1 s: within what the boundaries err by anyway
+    assert cut(x) == [(0, 200), (150, 400)]
+    x[170:200] = np.nan                                 # not measured: no evidence against holding
+    assert cut(x) == [(0, 200), (150, 400)]
+    x = np.full(400, low)
+    x[150:175] = high                                   # the right hand closes on the object at frame 175
+    assert cut(x) == [(0, 200), (175, 400)]
+    x[150:200] = high                                   # never rigid: left for the handover test to judge
+    assert cut(x) == [(0, 200), (150, 400)]
