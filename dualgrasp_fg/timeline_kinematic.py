@@ -393,16 +393,19 @@ def _linked(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: 
     return kept, scores, notes
 
 
-def _trimmed_to_rigid(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: float) -> list[_Run]:
-    """The runs with each handover's loose ends cut: where a run ends inside the other hand's run, the hand that
-    lets go is holding only while the two hands move as one body, so a stretch of ``min_rigid_s`` or more at the
-    overlap's end in which their cross speed is measured high and never low again ends the run at its last rigid
-    frame (a hand that has let go but keeps its shape, e.g. with only its nails in view, is not still holding);
-    likewise the start of a run that begins inside the other hand's run moves to its first rigid frame. Overlaps
-    without a rigid stretch of ``min_rigid_s`` are left as they are."""
+def _trimmed_to_rigid(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams,
+                      rate: float) -> tuple[list[_Run], list[str]]:
+    """``(runs, notes)``: the runs with each handover's loose ends cut. A hand that lets go inside the other hand's
+    run holds only while the two hands move as one body: where a run ends inside the other hand's run and its
+    last rigid stretch there (``min_rigid_s`` of low cross speed, unmeasured frames not counting against it, while
+    the hands move together by ``rigid_move_m``) is followed by ``min_rigid_s`` or more of measured high cross
+    speed, the run ends at that stretch's last rigid frame (a hand that has let go can keep its shape a while,
+    e.g. with only its nails in view); a run that begins inside the other's begins at its first rigid stretch's
+    first rigid frame likewise. A cut run's measured fraction and extent are its new frames'; each cut is noted.
+    Overlaps without such a stretch are left as they are (:func:`_linked` judges them)."""
     need = max(1, int(round(p.min_rigid_s * rate)))
     floor = float(np.nanmean(sig.noise_floor))
-    out = []
+    out, notes = [], []
     for r in runs_:
         start, end = r.start, r.end
         for o in runs_:
@@ -412,15 +415,36 @@ def _trimmed_to_rigid(runs_: list[_Run], sig: KinematicSignals, p: KinematicPara
             x = sig.cross_speed[s:e]
             rigid = np.isfinite(x) & (x < p.rigid_k * floor)
             loose = np.isfinite(x) & ~rigid
-            a, b = runs(rigid)
-            long = [(int(i), int(j)) for i, j in zip(a, b) if j - i >= need]
-            if not long:
+            P = sig.positions[s:e, r.hand]
+            stretches = []                      # (first, last + 1) rigid frame of each stretch that counts
+            for i, j in zip(*runs(~loose)):
+                k = np.flatnonzero(rigid[i:j])
+                if k.size >= need and _extent(P[i:j]) >= p.rigid_move_m:
+                    stretches.append((int(i + k[0]), int(i + k[-1] + 1)))
+            if not stretches:
                 continue
-            if o.start < r.end < o.end and loose[long[-1][1]:].sum() >= need:      # r lets go inside o
-                end = min(end, s + long[-1][1])
-            if o.start < r.start < o.end and loose[:long[0][0]].sum() >= need:     # r takes over inside o
-                start = max(start, s + long[0][0])
-        out.append(r if (start, end) == (r.start, r.end) else dataclasses.replace(r, start=start, end=end))
+            if o.start < r.end < o.end and loose[stretches[-1][1]:].sum() >= need:      # r lets go inside o
+                end = min(end, s + stretches[-1][1])
+            if o.start < r.start < o.end and loose[:stretches[0][0]].sum() >= need:     # r takes over inside o
+                start = max(start, s + stretches[0][0])
+        if (start, end) != (r.start, r.end):
+            notes.append(f"the {HANDS[r.hand]} hand's grasp (frames {r.start}-{r.end}) is cut to frames {start}-{end}: "
+                         "beyond them it does not move as one with the other hand's grasp")
+            r = dataclasses.replace(r, start=start, end=end,
+                                    seen=float(np.isfinite(sig.shape_speed[r.hand, start:end]).mean()),
+                                    extent=_extent(sig.positions[start:end, r.hand]))
+        out.append(r)
+    return out, notes
+
+
+def _rigidity_scores(runs_: list[_Run], sig: KinematicSignals, p: KinematicParams, rate: float) -> list[float]:
+    """Each run's best rigid fraction with the other hand's runs it overlaps (0.5 where it overlaps none), as
+    :func:`_linked` scores them."""
+    out = []
+    for r in runs_:
+        good = [f for o in runs_ if o.hand != r.hand and (f := _rigid_fraction(sig, r, o, p, rate)) is not None
+                and f > 0]
+        out.append(max(good) if good else 0.5)
     return out
 
 
@@ -528,7 +552,10 @@ def kinematic_timeline(rec, params: KinematicParams | None = None) -> Timeline:
     if not kept:
         raise TimelineError(f"{src}: no grasp found from the diodes: every stretch in which a hand keeps its shape "
                             "while it moves is a free hand (" + "; ".join(problems) + ")")
-    kept = _trimmed_to_rigid(kept, sig, p, rate)
+    kept, cut = _trimmed_to_rigid(kept, sig, p, rate)
+    if cut:
+        problems = problems + cut
+        rigid = _rigidity_scores(kept, sig, p, rate)
     cands = [HandGrasp(-1, r.hand, r.start, r.end, _fingers(rec, r, sig, p), _confidence(r, s, p))
              for r, s in zip(kept, rigid)]
     return _chain(rec, cands, problems, p, src)

@@ -218,10 +218,11 @@ def test_huber_is_gtsams():
 
 def test_a_series_weight_counts_in_full_only_inside_the_huber_threshold():
     """``weighted_huber``: ``s`` times Huber inside the threshold; outside it the IRLS weight is the loss's
-    derivative over ``u`` (central differences), continuous at ``k``, and the influence ``u w`` falls from ``s k``
-    to Huber's ``k``; without a weight it is Huber, without a threshold the weight times least squares; rejected
-    sightings weigh 0."""
-    k, s = 3.0, np.array([1.0, 2.5, 40.0])
+    derivative over ``u`` (central differences), continuous at ``k``, and for ``s > 1`` the influence ``u w``
+    falls from ``s k`` to Huber's ``k``; a weight of 1 or less is ``s`` times Huber everywhere (0: no pull at
+    all); without a weight it is Huber, without a threshold the weight times least squares; rejected sightings
+    weigh 0."""
+    k, s = 3.0, np.array([0.0, 0.34, 1.0, 2.5, 40.0])
     for sw in s:
         u = np.array([0.0, 0.5, 2.9, k, 3.2, 6.0, 30.0, 1e4])
         w, rho = fx.weighted_huber(u, k, np.full(u.size, sw))
@@ -234,8 +235,12 @@ def test_a_series_weight_counts_in_full_only_inside_the_huber_threshold():
         d = (fx.weighted_huber(up, k, np.full(up.size, sw))[1] - fx.weighted_huber(um, k, np.full(um.size, sw))[1]) / (2 * h)
         np.testing.assert_allclose(d, u[~inside] * w[~inside], rtol=1e-6)
         eps = fx.weighted_huber(np.array([k - 1e-9, k + 1e-9]), k, np.full(2, sw))
-        assert np.ptp(eps[0]) < 1e-8 * sw and np.ptp(eps[1]) < 1e-6 * sw
-        assert (u * w)[-1] == pytest.approx(k * (1 + (sw - 1) * k / u[-1]), rel=1e-12)
+        assert np.ptp(eps[0]) <= 1e-8 * sw and np.ptp(eps[1]) <= 1e-6 * sw
+        m = min(sw, 1.0)
+        assert (u * w)[-1] == pytest.approx(k * (m + (sw - m) * k / u[-1]), rel=1e-12)
+        if sw <= 1.0:
+            np.testing.assert_allclose(w, sw * wh, rtol=1e-14)
+            np.testing.assert_allclose(rho, sw * rh, rtol=1e-14)
     u = np.array([0.5, 5.0])
     assert np.array_equal(np.c_[fx.weighted_huber(u, k, None)], np.c_[fx.huber(u, k)])
     np.testing.assert_allclose(fx.weighted_huber(u, None, np.array([2.0, 3.0]))[0], [2.0, 3.0])
@@ -248,7 +253,7 @@ def test_a_series_end_that_left_the_model_does_not_pull_by_its_weight():
     samples drift off to 20 mm (a hand letting go): the series weights put about twenty inner samples' weight on
     the last one. With the weights counting in full only inside the Huber threshold, the IRLS estimate of the
     point moves about as little as plain Huber lets it (a quarter of a millimetre); the weights multiplied into
-    the Huber weight as they are let the end pull it four times as far."""
+    the Huber weight (``s w_H``) let the end pull it four times as far."""
     from dualgrasp_fg.estimate._graph_errors import series_weights
 
     rng = np.random.default_rng(3)

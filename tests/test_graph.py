@@ -281,7 +281,8 @@ def _small_problem(drift=True, seed=4, errors=None):
 @pytest.mark.parametrize("drift,slow", [(False, False), (True, False), (False, True)])
 def test_batch_linearization_equals_gtsam(drift, slow):
     """With ``slow``, a told error model whose slowly varying part dominates: the sightings' series weights
-    (``NoiseParams.weights``) are far from 1, and gtsam sees them as each factor's own noise and Huber threshold."""
+    (``NoiseParams.weights``) are far from 1, and gtsam sees them through each factor's robust loss
+    (:func:`~dualgrasp_fg.estimate.factors.weighted_huber` as an ``mEstimator.Custom``)."""
     errors = ErrorModel(white=2e-4, slow=1e-3, tau=0.5) if slow else None
     rec, tl, params, prob, st, shapes = _small_problem(drift, errors=errors)
     if slow:

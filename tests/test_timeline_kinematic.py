@@ -391,9 +391,15 @@ def test_a_handovers_loose_ends_are_cut_to_where_the_hands_move_as_one():
     rate, p = 100.0, KinematicParams()                  # min_rigid_s 0.15 s: 15 frames
     a, b = _Run(0, 0, 200, 1.0, 0.1), _Run(1, 150, 400, 1.0, 0.1)
 
-    def cut(cross):
-        sig = SimpleNamespace(cross_speed=np.asarray(cross, float), noise_floor=np.array([0.005, 0.005]))
-        return [(r.start, r.end) for r in _trimmed_to_rigid([a, b], sig, p, rate)]
+    moving = np.zeros((400, 2, 8, 3))
+    moving[:, :, :, 0] = np.linspace(0.0, 1.0, 400)[:, None, None]      # both hands carried 1 m together
+
+    def cut(cross, positions=moving):
+        sig = SimpleNamespace(cross_speed=np.asarray(cross, float), noise_floor=np.array([0.005, 0.005]),
+                              positions=positions, shape_speed=np.zeros((2, 400)))
+        runs_, notes = _trimmed_to_rigid([a, b], sig, p, rate)
+        assert len(notes) == sum((r.start, r.end) != (q.start, q.end) for r, q in zip(runs_, [a, b]))
+        return [(r.start, r.end) for r in runs_]
 
     low, high = 0.005, 0.1
     x = np.full(400, low)
@@ -409,3 +415,8 @@ def test_a_handovers_loose_ends_are_cut_to_where_the_hands_move_as_one():
     assert cut(x) == [(0, 200), (175, 400)]
     x[150:200] = high                                   # never rigid: left for the handover test to judge
     assert cut(x) == [(0, 200), (150, 400)]
+    x = np.full(400, low)
+    x[170:200] = high
+    x[160:170:3] = np.nan                               # dropouts inside the rigid stretch do not break it
+    assert cut(x) == [(0, 169), (150, 400)]
+    assert cut(x, positions=np.zeros_like(moving)) == [(0, 200), (150, 400)]   # rigid at rest proves nothing

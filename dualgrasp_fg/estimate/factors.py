@@ -296,15 +296,17 @@ def weighted_huber(u: np.ndarray, k: float | None, weight: np.ndarray | None,
     series and a sample after a gap stand for many frames: tens of times an inner sample's weight). That holds for
     sightings that follow the model; a sighting beyond the Huber threshold does not (a reflection, a hand that has
     let go, fingers still closing at a grasp's edge), and its bounded influence times a large weight would pull
-    tens of times as hard as the Huber loss allows. So the weight fades towards 1 as the Huber weight does:
+    tens of times as hard as the Huber loss allows. So a weight above 1 fades towards 1 as the Huber weight does
+    (``m = min(1, s)``; a weight of 1 or less is kept as it is, ``s`` times Huber):
 
     .. math::
 
-        w_{eff}(u) = w_H(u)\,(1 + (s - 1)\,w_H(u)), \qquad
-        \rho_{eff}(u) = s\,u^2/2 \ (u \le k), \quad s k^2/2 + k (u - k) + (s - 1) k^2 \ln(u / k) \ (u > k)
+        w_{eff}(u) = w_H(u)\,(m + (s - m)\,w_H(u)), \qquad
+        \rho_{eff}(u) = s\,u^2/2 \ (u \le k), \quad s k^2/2 + m k (u - k) + (s - m) k^2 \ln(u / k) \ (u > k)
 
-    (``s`` the series weight, ``w_H = min(1, k / u)``, ``rho_eff' = u w_eff``): the same as ``s`` times Huber inside
-    the threshold, the plain Huber influence ``k`` far outside it. ``weight`` None: :func:`huber`.
+    (``s`` the series weight, ``w_H = min(1, k / u)``, ``rho_eff' = u w_eff``): ``s`` times Huber inside the
+    threshold, the plain Huber influence ``k`` far outside it (``s k`` where ``s <= 1``). ``weight`` None:
+    :func:`huber`.
     """
     w, rho = huber(u, k, rejected)
     if weight is None:
@@ -312,10 +314,11 @@ def weighted_huber(u: np.ndarray, k: float | None, weight: np.ndarray | None,
     s = np.asarray(weight, dtype=np.float64)
     if k is None:
         return w * s, rho * s
+    m = np.minimum(s, 1.0)
     big = u > k
     ub = np.where(big, u, k)
-    w_eff = w * (1.0 + (s - 1.0) * w)
-    rho_eff = np.where(big, 0.5 * s * k * k + k * (ub - k) + (s - 1.0) * k * k * np.log(ub / k), s * rho)
+    w_eff = w * (m + (s - m) * w)
+    rho_eff = np.where(big, 0.5 * s * k * k + m * k * (ub - k) + (s - m) * k * k * np.log(ub / k), s * rho)
     if rejected is not None:
         rho_eff = np.where(rejected, 0.0, rho_eff)
     return w_eff, rho_eff

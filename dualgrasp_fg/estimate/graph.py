@@ -32,12 +32,13 @@ Factors:
   their hand's sightings in that frame are rejected outright and the solve continues without them; at the
   end the gate is evaluated again and a sighting it no longer rejects is put back (the solve then continues
   once more). Samples marked
-  ``filled`` by conditioning are interpolations, not measurements: they are left out. Each sighting's cost is
-  multiplied by its series weight (``NoiseParams.weights``; :func:`._graph_errors.series_weights`): the sightings
-  of one point are one time series whose errors are white plus a slowly varying part, and the generalised least
-  squares of the point from its series weighs its ends and the edges of its gaps more, the frames between them
-  less, so that the slow error is not counted once per frame; a sample inside a long series weighs 1 (in gtsam:
-  the noise ``sigma / sqrt(w)``, the Huber threshold ``robust_k sqrt(w)``).
+  ``filled`` by conditioning are interpolations, not measurements: they are left out. Each sighting carries its
+  series weight (``NoiseParams.weights``; :func:`._graph_errors.series_weights`): the sightings of one point are
+  one time series whose errors are white plus a slowly varying part, and the generalised least squares of the
+  point from its series weighs its ends and the edges of its gaps more, the frames between them less, so that the
+  slow error is not counted once per frame; a sample inside a long series weighs 1. The weight counts in full
+  inside the Huber threshold and a weight above 1 fades to 1 beyond it (:func:`.factors.weighted_huber`; in gtsam
+  an ``mEstimator.Custom``): a sighting that has left the errors' model pulls no harder than Huber lets it.
 - **one per object-marker sighting** where the recording has markers fixed on the object
   (``Recording.object_markers``; ``NoiseParams.object_markers``, on by default): marker ``j`` sits at an unknown
   ``m_j`` in the object frame, one rigid point set for the whole held period, seen in every frame,
