@@ -27,28 +27,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _honesty_trials import parser
 from _honesty_trials import rows as run_rows
 
-from drivers.sim.noise import NOISE_PROFILES
-from dualgrasp_fg.bench.bound import _simulation
+from dualgrasp_fg.bench.bound import _simulation, told_error_model
 from dualgrasp_fg.bench.campaigns import simulate_trial
 from dualgrasp_fg.estimate.graph import ErrorModel, GraphParams, NoiseParams
 from dualgrasp_fg.evaluate import evaluate, nees_interval
 from dualgrasp_fg.pipeline import reconstruct
 
 
-def true_error_model(rec, profile: str) -> ErrorModel:
-    """The profile's figures, the wobble as the angle its ``hand_drift`` makes at the recording's back-of-hand
-    lever (as :mod:`dualgrasp_fg.bench.bound` reads it)."""
-    p = NOISE_PROFILES[profile]
-    _, plan = _simulation(rec)
-    lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
-    return ErrorModel(white=max(p.diode_sigma, 1e-7), slow=p.diode_bias_sigma, tau=p.diode_bias_tau,
-                      wobble=p.hand_drift / lever, wobble_tau=p.hand_drift_tau)
+def true_error_model(rec) -> ErrorModel:
+    """The recording's simulator figures, the wobble as the angle its ``hand_drift`` makes at the back-of-hand
+    lever (:func:`dualgrasp_fg.bench.bound.told_error_model`)."""
+    p, plan = _simulation(rec)
+    return told_error_model(p["noise"], plan)
 
 
 def one(profile: str, rate: float, seed: int) -> dict:
     rec = simulate_trial(dict(object="bottle", grasps=10, rate=rate, noise=profile, seed=seed))
     row: dict = dict(profile=profile, rate=rate, seed=seed)
-    told = GraphParams(noise=NoiseParams(errors=true_error_model(rec, profile)))
+    told = GraphParams(noise=NoiseParams(errors=true_error_model(rec)))
     row["true_wobble_rad"] = told.noise.errors.wobble
     for name, gp in (("measured", GraphParams()), ("told", told)):
         with warnings.catch_warnings():

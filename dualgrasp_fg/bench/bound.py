@@ -85,7 +85,7 @@ from ..layout import RIGID_ROLES
 
 __all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
            "final_pose_bound", "centroid_map", "bound_trial", "error_model_variant", "estimator_covariance",
-           "wobble_axis", "wobble_angle", "true_pivots", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
+           "wobble_axis", "wobble_angle", "wobble_lever", "told_error_model", "true_pivots", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
 
 #: a sighting this many noise standard deviations from its true position is one of the simulator's outliers
 OUTLIER_SIGMAS = 10.0
@@ -514,7 +514,7 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR,
     WH, HD = np.asarray(truth.world_T_hand, float), np.asarray(truth.hand_diodes, float)
     world = np.einsum("thij,thkj->thki", WH[..., :3, :3], HD) + WH[:, :, None, :3, 3]
     limit = OUTLIER_SIGMAS * math.hypot(float(noise["diode_sigma"]), float(noise["diode_bias_sigma"]))
-    lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
+    lever = wobble_lever(plan)
     wobble = float(noise["hand_drift"]) > 0
     parts: list[dict] = []
     knots: list[tuple] = []
@@ -741,6 +741,24 @@ def bound_trial(spec) -> list[dict]:
     return method_rows(spec, bound_columns)
 
 
+def wobble_lever(plan) -> float:
+    """m: the lever at which the simulator states its hands' wobble (``hand_drift``, m at the back of the hand):
+    the mean distance of the back diodes from the hand's origin plus 7 cm, as ``drivers.sim.scenario.sample_frames``
+    turns it into an angle."""
+    return float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
+
+
+def told_error_model(noise, plan):
+    """The graph's :class:`~dualgrasp_fg.estimate.graph.ErrorModel` told the simulator's true figures: the noise
+    profile's diode white part (at least the graph's floor of 1e-7 m), slow part and its time, and the wobble's
+    angle at :func:`wobble_lever` and its time. ``noise``: the profile's fields (a mapping)."""
+    from ..estimate._graph_params import ErrorModel
+
+    return ErrorModel(white=max(float(noise["diode_sigma"]), 1e-7), slow=float(noise["diode_bias_sigma"]),
+                      tau=float(noise["diode_bias_tau"]), wobble=float(noise["hand_drift"]) / wobble_lever(plan),
+                      wobble_tau=float(noise["hand_drift_tau"]))
+
+
 def _true_grasp_of(truth, g) -> int:
     """The index of the true grasp of ``g``'s hand that overlaps the timeline's grasp ``g`` most (frames)."""
     return max((k for k, tg in enumerate(truth.grasps) if tg.hand == g.hand),
@@ -784,15 +802,10 @@ def graph_sandwich_at_truth(rec, r, params=None, at=None, pivots=None) -> np.nda
     (default: the defaults); ``at``: :func:`_graph_at_truth`'s result, when already computed; ``pivots``:
     ``(axes [G, 3], centres [G, 3])`` of the timeline's grasps to turn each hand about instead of the graph's own
     (e.g. :func:`true_pivots`; object frame of the problem)."""
-    from ..estimate._graph_params import ErrorModel
     from ..estimate._graph_sandwich import sandwich_final_covariance
 
     prob, st, lin, fact, rejected, plan, p = at or _graph_at_truth(rec, r, params)
-    noise = p["noise"]
-    lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
-    em = ErrorModel(white=max(float(noise["diode_sigma"]), 1e-7), slow=float(noise["diode_bias_sigma"]),
-                    tau=float(noise["diode_bias_tau"]), wobble=float(noise["hand_drift"]) / lever,
-                    wobble_tau=float(noise["hand_drift_tau"]))
+    em = told_error_model(p["noise"], plan)
     if pivots is None:
         return sandwich_final_covariance(prob, st, lin, fact, rejected, em)
     G = len(r.timeline.grasps)
@@ -865,7 +878,7 @@ def graph_true_covariance_at_truth(rec, r, params=None, at=None) -> tuple[np.nda
         cov += float(noise["diode_bias_sigma"]) ** 2 * _toeplitz_sum(Xt, phi)
     outside = 0
     if float(noise["hand_drift"]) > 0:
-        lever = float(np.mean(np.linalg.norm(plan.hands[0].back, axis=1))) + 0.07
+        lever = wobble_lever(plan)
         W = np.asarray(truth.world_T_object, float)
         for g, tg in zip(plan.grasps, truth.grasps):
             i0, i1 = np.searchsorted(rec.t, [np.min(g.down[np.isfinite(g.down)]), np.max(g.up[np.isfinite(g.up)])])

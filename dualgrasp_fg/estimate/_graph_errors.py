@@ -335,11 +335,10 @@ def wobble_figures(prob, st, slow: float, tau_b: float, rejected=None, min_frame
     if pairs.size < 2 or pairs[1] == 0 or not np.all(np.isfinite(acov[:2])):
         return math.nan, math.nan, ["the handovers' relative rotation could not be fitted"]
     # the diodes' slow error puts slow^2 tr((sum [q]x^T [q]x)^-1) per hand into the three components' sum
-    diode = (slow**2 if np.isfinite(slow) else 0.0) * float(np.mean(diode_var)) / 3.0
-    tau_b = tau_b if np.isfinite(tau_b) else 1.0
-    white = _fit_wobble(acov, dt, lengths, diode, tau_b)[0]         # the white part of the two fits
-    handovers = [(*anc, r[a:b]) for anc, (a, b) in zip(anchors, segs)]
     slow2 = slow**2 if np.isfinite(slow) else 0.0
+    tau_b = tau_b if np.isfinite(tau_b) else 1.0
+    white = _fit_white(acov, dt, lengths, slow2 * float(np.mean(diode_var)) / 3.0, tau_b)     # of the two fits
+    handovers = [(*anc, r[a:b]) for anc, (a, b) in zip(anchors, segs)]
     amp2, tau_w = _wobble_posterior(handovers, white, slow2 / 3.0, tau_b, dt, max(lengths) * dt)
     if not np.isfinite(amp2):
         return math.nan, math.nan, ["the handovers are too short to measure the wobble"]
@@ -422,20 +421,18 @@ def _wobble_posterior(windows, white: float, diode: float, tau_b: float, dt: flo
     return amp2, float(taus[int(np.searchsorted(cdf, 0.5))])
 
 
-def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float,
-                tau_b: float) -> tuple[float, float, float]:
-    """``(white, A_c^2, tau)``: per component, the white part's variance, and the variance and time constant of the
-    slow part the diodes' own slow error (``diode`` per component, ``tau_b``; fixed) does not explain, fitted to
-    the autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`); ``tau`` is
-    searched from two frames to the longest handover (a slower wobble is absorbed by the means and would be
-    extrapolated from too little). :func:`wobble_figures` keeps the white part (the slow part's fit on a few lags
-    is what :func:`_wobble_posterior` replaces)."""
+def _fit_white(acov: np.ndarray, dt: float, lengths: list[int], diode: float, tau_b: float) -> float:
+    """Per component, the white part's variance of the handovers' relative rotations: fitted to their
+    autocovariance about each handover's mean (the mean removal modelled, :func:`segment_designs`) beside the
+    diodes' own slow error (``diode`` per component, ``tau_b``; fixed) and a free slow part whose time constant is
+    searched from two frames to the longest handover (a slower wobble is absorbed by the means). The slow part's
+    own fit on a few lags is what :func:`_wobble_posterior` replaces."""
     n_lags = int(min(len(acov) - 1, max(1, np.median(lengths) // 2)))
     y = acov[: n_lags + 1]
     grid_b, designs = segment_designs(tuple(sorted(int(n) for n in lengths)), dt, n_lags)
     ib = int(np.argmin(np.abs(np.log(grid_b / tau_b))))
     y = y - diode * designs[ib][:, 1]
-    best = (np.inf, 0.0, 0.0, math.nan)
+    best = (np.inf, 0.0)
     for tau, G in zip(grid_b, designs):
         if tau < 2 * dt or tau > max(lengths) * dt:
             continue
@@ -443,8 +440,8 @@ def _fit_wobble(acov: np.ndarray, dt: float, lengths: list[int], diode: float,
         x = np.maximum(x, 0.0)
         cost = float(np.sum((y - G @ x) ** 2))
         if cost < best[0]:
-            best = (cost, float(x[0]), float(x[1]), float(tau))
-    return best[1], best[2], best[3]
+            best = (cost, float(x[0]))
+    return best[1]
 
 
 def estimate_error_model(rec, timeline, prob, st, filled=None, rejected=None, fallback_sigma: float = 4e-4):
