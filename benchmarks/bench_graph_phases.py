@@ -48,6 +48,7 @@ PHASES = (
     ("dualgrasp_fg.estimate._graph_errors", "diode_figures"),
     ("dualgrasp_fg.estimate._graph_errors", "wobble_figures"),
     ("dualgrasp_fg.estimate._graph_errors", "sandwich_covariances"),
+    ("dualgrasp_fg.estimate._graph_sandwich", "_sum_halves"),
     ("dualgrasp_fg.estimate._graph_sandwich", "_segments"),
     ("dualgrasp_fg.estimate._graph_sandwich", "_sum_segments"),
     ("dualgrasp_fg.estimate.graph", "grasp_models"),

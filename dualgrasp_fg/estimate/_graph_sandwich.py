@@ -51,9 +51,11 @@ SIGHTING_CHUNK = 100_000
 #: and this many pieces' substitutions: with all of a batch at once, two threads doubled the sandwich's memory)
 PIECES_AT_ONCE = 8
 
-#: columns of ``G`` formed at a time: bytes of the ``[N, 6, k]`` responses and the ``[N, k, 3]`` track sums per
-#: pass (groups are never split; a group larger than this is one pass)
-COLUMN_BYTES = 64 * 2**20
+#: columns of ``d = S^-1 E`` formed at a time: bytes of the ``[n_red, k]`` solution kept through a pass's sums
+#: (while it is formed, the right-hand sides and SuperLU's own output as well: about three times this). Groups are
+#: never split; a group larger than this is one pass. Every pass runs over every segment, so fewer, wider passes
+#: are faster on long recordings.
+COLUMN_BYTES = 128 * 2**20
 
 
 def influence(prob, lin, fact, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -421,7 +423,10 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
         for q, i in enumerate(chunk):
             E[groups[i], q, np.arange(groups[i].size)] = 1.0
             dofs[q, :groups[i].size] = groups[i]
-        d = fact.lu.solve(E.reshape(fact.n_red, -1)).reshape(fact.n_red, len(chunk), w)
+        # SuperLU gives the solution in column order; the sums gather its rows, so it is made row-major once (and
+        # the right-hand sides freed: the solution alone is kept through the sums)
+        d = np.ascontiguousarray(fact.lu.solve(E.reshape(fact.n_red, -1)).reshape(fact.n_red, len(chunk), w))
+        del E
         covs = _sum_halves(prob, segs, d, dofs, model, phi_b, phi_w)
         for q, i in enumerate(chunk):
             out[i] = covs[q, :groups[i].size, :groups[i].size]
@@ -431,13 +436,13 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
 def _sum_halves(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, model: ErrorModel,
                 phi_b: float, phi_w: float) -> np.ndarray:
     """:func:`_sum_segments` of the groups in two halves, one per worker thread (each group's blocks are its own
-    sums: the same numbers)."""
+    sums: the same numbers), on views of ``d`` (not copies)."""
     G = d.shape[1]
     if core._THREADS < 2 or G < 4:
         return _sum_segments(prob, segs, d, dofs, model, phi_b, phi_w)
     h = G // 2
-    parts = core._pool().map(lambda sl: _sum_segments(prob, segs, np.ascontiguousarray(d[:, sl]), dofs[sl], model,
-                                                      phi_b, phi_w), (slice(0, h), slice(h, G)))
+    parts = core._pool().map(lambda sl: _sum_segments(prob, segs, d[:, sl], dofs[sl], model, phi_b, phi_w),
+                             (slice(0, h), slice(h, G)))
     return np.concatenate(list(parts))
 
 
@@ -449,9 +454,8 @@ def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, m
     per grasp (``sum_{i<j} phi^(j-i) X_i X_j^T = sum phi^gap a b^T``, a running sum of the earlier segments'
     ``a``, all tracks of a segment at once), the wobble's start at 0 last."""
     n_red, G, w = d.shape
-    d_pad = np.concatenate([d, np.zeros((1, G, w))])
     q = np.arange(G)
-    cov = d_pad[dofs, q[:, None], :]                              # [G, w, w]: each group's rows at its own dofs
+    cov = _rows_at(d, dofs, q[:, None])                           # [G, w, w]: each group's rows at its own dofs
     n_tracks = core.N_SLOTS * (int(np.max(prob.grasp_hand, initial=1)) + 1)
     run_b = np.zeros((n_tracks, 3, G * w))                        # per track: the running sum, at frame last_b
     last_b = np.full(n_tracks, -1, dtype=np.int64)
@@ -459,12 +463,13 @@ def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, m
     last_w = np.full(prob.n_grasps, -1, dtype=np.int64)
     start = np.zeros((prob.n_grasps, G * w))                      # sum phi^(t - t0) v_t per grasp
     for sg in segs:
-        D = d_pad[sg.idx].reshape(sg.idx.size, G * w)             # [c, G w]
+        D = _rows_at(d, sg.idx).reshape(sg.idx.size, G * w)       # [c, G w]
         Dg = np.moveaxis(D.reshape(-1, G, w), 0, 2)               # [G, w, c]
         cov += Dg @ np.swapaxes(Dg @ sg.M, 1, 2)                  # D^T M D per group (M symmetric)
         tr, a_, b_ = sg.slow
         if tr.size:
-            cov += model.slow**2 * _cross_terms(run_b, last_b, tr, a_ @ D, b_ @ D, phi_b, sg.lo, sg.hi, G, w)
+            cov += model.slow**2 * _cross_terms(run_b, last_b, tr, _flat_product(a_, D), _flat_product(b_, D), phi_b,
+                                                sg.lo, sg.hi, G, w)
         gr, a_, b_ = sg.wobble
         if gr.size:
             bk = b_ @ D                                           # [h, G w]
@@ -473,6 +478,19 @@ def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, m
     s0 = start.reshape(-1, G, w)                                  # the OU starts at 0 at the grasp's start
     cov -= model.wobble**2 * np.einsum("hgi,hgj->gij", s0, s0)
     return 0.5 * (cov + np.swapaxes(cov, 1, 2))
+
+
+def _rows_at(d: np.ndarray, idx: np.ndarray, *more) -> np.ndarray:
+    """``d[idx, *more]`` with the rows of padding indices (-1) zero (a gather; ``d`` is not copied or padded)."""
+    out = d[(np.maximum(idx, 0),) + more]
+    out[idx < 0] = 0.0
+    return out
+
+
+def _flat_product(a: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """``a @ D`` for ``a`` ``[..., c]`` and ``D`` ``[c, n]`` as one matrix product (a broadcast ``matmul`` over the
+    leading axes is several times slower)."""
+    return (a.reshape(-1, a.shape[-1]) @ D).reshape(a.shape[:-1] + (D.shape[1],))
 
 
 def _cross_terms(run: np.ndarray, last: np.ndarray, keys: np.ndarray, ak: np.ndarray, bk: np.ndarray, phi: float,
