@@ -20,6 +20,11 @@ measures the paper rule's error on the recording by the surface fit, ``paper+fix
 uncertainty of earlier versions). Besides the NEES mean: its median and the share of contacts above the 3-dof
 chi-square's 95 % point (7.81), which a heavy-tailed error raises while the mean stays honest.
 
+``--bound`` adds, per recording, the Cramér–Rao bound of the contacts' nails (``bench.bound.contact_bound`` over
+the model's span: the smallest RMS contact error of any unbiased estimator told every offset and pad direction)
+and per object its median, beside the median contact RMSE; the default campaign's target (1.5 mm) is below what
+the diodes allow where the bound's median is above it.
+
 ``--rule-angles`` adds, per object, the paper rule's angle to the true pad direction (the true contact less the
 true nail's mean over the grasp), apart for the contacts of a thumbless finger row
 (``calibration.rule_across_row``: the rule cannot tell the direction there) and the others, with those contacts'
@@ -45,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
 from dualgrasp_fg import evaluate as ev
+from dualgrasp_fg.bench.bound import contact_bound
 from dualgrasp_fg.calibration import offset_directions, rule_across_row
 from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.estimate.graph import GraphParams
@@ -131,9 +137,10 @@ def angle_summary(rows: list[dict]) -> None:
 
 
 def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
-            variants: tuple[str, ...] = RULES, angles: bool = False) -> list[dict]:
+            variants: tuple[str, ...] = RULES, angles: bool = False, bound: bool = False) -> list[dict]:
     rec = simulate(obj, seed=seed, rate=rate, noise=noise, grasps=grasps)
     rows = []
+    bounds: dict = {}
     for rule in variants:
         direction, _, error = rule.partition("+")
         gp = GraphParams().with_(contact_direction=direction, contact_rule_error=error or None)
@@ -146,13 +153,19 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
                          nees=nees, seconds=time.perf_counter() - t0))
         if angles:
             rows[-1]["contacts"] = rule_angles(res.model, rec)
+        if bound:                      # the variants that solved the same frames share one bound
+            span = (int(res.model.frames[0]), int(res.model.frames[-1]))
+            if span not in bounds:
+                bounds[span] = contact_bound(rec, *span)
+            rows[-1]["bound_rmse_m"] = bounds[span].rms_m
     return rows
 
 
 def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) -> None:
     print(f"\n{campaign}: per object, every variant on the same recordings")
     print(f"{'object':8} {'rule':16} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
-          f"{'95% interval':>14} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}")
+          f"{'95% interval':>14} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}"
+          + (f" {'median bound':>13} {'max bound':>10}" if any("bound_rmse_m" in r for r in rows) else ""))
     for obj in OBJECTS:
         for rule in variants:
             rs = [r for r in rows if r["object"] == obj and r["rule"] == rule]
@@ -167,7 +180,14 @@ def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) 
             tail = np.mean(nees > CHI2_3_95) if len(nees) else np.nan
             print(f"{obj:8} {rule:16} {len(rs):3d} {np.median(e):9.3f} mm {e.max():6.3f} mm "
                   f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} {med:9.2f} {tail:6.3f} "
-                  f"{min(gobb) if gobb else np.nan:9.3f} {np.mean(ari) if ari else np.nan:9.3f}")
+                  f"{min(gobb) if gobb else np.nan:9.3f} {np.mean(ari) if ari else np.nan:9.3f}"
+                  + _bound_cells(rs))
+
+
+def _bound_cells(rs: list[dict]) -> str:
+    """The median and largest per-recording contact bound [mm] of ``rs`` (``--bound``), or nothing."""
+    b = np.array([r["bound_rmse_m"] for r in rs if "bound_rmse_m" in r], float) * 1e3
+    return f" {np.median(b):10.3f} mm {b.max():7.3f} mm" if b.size else ""
 
 
 def main(argv=None) -> int:
@@ -181,6 +201,8 @@ def main(argv=None) -> int:
                     help="pad-direction rules and their error models, RULE[+RULE_ERROR] (default: surface paper)")
     ap.add_argument("--rule-angles", action="store_true",
                     help="also the paper rule's angles to the true pad directions, thumbless finger rows apart")
+    ap.add_argument("--bound", action="store_true",
+                    help="also the Cramér–Rao bound of the contacts' nails per recording (bench.bound.contact_bound)")
     ap.add_argument("--json", type=Path, help="write every row here")
     a = ap.parse_args(argv)
     names = list(CAMPAIGNS) if a.campaign == "all" else [a.campaign]
@@ -192,14 +214,15 @@ def main(argv=None) -> int:
         for obj in a.objects:
             for seed in a.seeds or seeds:
                 try:
-                    new = run_one(obj, seed, noise, a.rate, a.grasps, tuple(a.variants), a.rule_angles)
+                    new = run_one(obj, seed, noise, a.rate, a.grasps, tuple(a.variants), a.rule_angles, a.bound)
                 except DualgraspError as e:     # e.g. a weak handover: listed, left out of the table
                     failed.append(dict(object=obj, seed=seed, noise=noise, error=str(e)))
                     print(f"{name} {obj} seed {seed}: FAILED: {str(e)[:160]}", flush=True)
                     continue
                 rows += new
                 print(f"{name} {obj} seed {seed}: " + ", ".join(
-                    f"{r['rule']} {1e3 * r['contact_rmse_m']:.3f} mm" for r in new), flush=True)
+                    f"{r['rule']} {1e3 * r['contact_rmse_m']:.3f} mm" for r in new)
+                    + (f"; bound {1e3 * new[0]['bound_rmse_m']:.3f} mm" if a.bound and new else ""), flush=True)
         summary(rows, name, tuple(a.variants))
         if a.rule_angles and rows:
             angle_summary(rows)

@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_graph_phases.py save inputs.pkl --duration 120
     .venv/bin/python benchmarks/bench_graph_phases.py run inputs.pkl --out answers.npz [--profile run.prof]
+        [--peak-of sandwich_covariances]
     .venv/bin/python benchmarks/bench_graph_phases.py compare a.npz b.npz
 
 ``save`` simulates the speed campaign's trial (``dualgrasp_fg.bench.campaign("speed")``: bottle, default noise,
@@ -11,7 +12,9 @@ that ``run`` can time the estimator alone, repeatedly. ``run`` prints, per phase
 CPU time (all threads: the estimator's two workers included; more robust than wall time on a shared machine),
 and the machine's ``uptime``; with ``--profile`` it runs under cProfile and writes the statistics (cProfile sees
 the calling thread only). ``--out`` keeps the answers: the final pose and its covariance, the diode sets' and the
-contacts' covariances, the iterations. ``compare`` prints the largest relative difference of each.
+contacts' covariances, the iterations. ``--peak-of NAME`` (a phase's name) prints the process's peak memory
+(``VmHWM``, Linux) before that phase and during it alone (the peak is reset on entering it through
+``/proc/self/clear_refs``). ``compare`` prints the largest relative difference of each.
 
 Not a test: 120 s takes tens of seconds.
 """
@@ -149,11 +152,45 @@ def _answers(model) -> dict:
     return out
 
 
-def _run(path: str, out: str | None, profile: str | None) -> None:
+def _vm_hwm_mib() -> float:
+    """The process's peak resident memory so far [MiB] (``VmHWM``)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
+
+
+class _Peak:
+    """The peak memory before a phase and during it alone (``VmHWM`` reset on entering it)."""
+
+    def __init__(self) -> None:
+        self.before = self.during = 0.0
+
+    def wrap(self, fn):
+        @functools.wraps(fn)
+        def inner(*a, **k):
+            self.before = max(self.before, _vm_hwm_mib())
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            try:
+                return fn(*a, **k)
+            finally:
+                self.during = max(self.during, _vm_hwm_mib())
+        return inner
+
+
+def _run(path: str, out: str | None, profile: str | None, peak_of: str | None = None) -> None:
+    import importlib
+
     from dualgrasp_fg.estimate.graph import estimate_graph
 
     with open(path, "rb") as f:
         job = pickle.load(f)
+    peak = _Peak()
+    if peak_of:
+        where = [(m, a) for m, a in PHASES if a == peak_of]
+        if not where:
+            raise SystemExit(f"--peak-of: {peak_of!r} is not a phase ({', '.join(a for _, a in PHASES)})")
+        mod = importlib.import_module(where[0][0])
+        setattr(mod, peak_of, peak.wrap(getattr(mod, peak_of)))
     timer = _Timer()
     warnings.simplefilter("ignore")
     print("uptime before:", os.popen("uptime").read().strip(), flush=True)
@@ -174,6 +211,8 @@ def _run(path: str, out: str | None, profile: str | None) -> None:
     for name in timer.wall:
         print(f"  {name:28s} wall {timer.wall[name]:7.2f} s  cpu {timer.cpu[name]:7.2f} s  calls {timer.calls[name]}")
     print("uptime after:", os.popen("uptime").read().strip(), flush=True)
+    if peak_of:
+        print(f"peak memory before {peak_of}: {peak.before:.0f} MiB; during it: {peak.during:.0f} MiB")
     if out:
         np.savez(out, **_answers(model))
 
@@ -212,6 +251,7 @@ def main(argv=None) -> int:
     r.add_argument("path")
     r.add_argument("--out")
     r.add_argument("--profile")
+    r.add_argument("--peak-of", help="a phase whose own peak memory to print (VmHWM, Linux)")
     c = sub.add_parser("compare")
     c.add_argument("a")
     c.add_argument("b")
@@ -219,7 +259,7 @@ def main(argv=None) -> int:
     if args.cmd == "save":
         _save(args.path, args.duration)
     elif args.cmd == "run":
-        _run(args.path, args.out, args.profile)
+        _run(args.path, args.out, args.profile, args.peak_of)
     else:
         _compare(args.a, args.b)
     return 0

@@ -263,6 +263,29 @@ def test_the_bound_is_of_the_error_evaluate_measures(tiny):
     assert np.mean([_pose_nees(x, T, b.covariance) for x in Te[:500]]) == pytest.approx(6.0, rel=0.1)
 
 
+def test_the_contact_bound_is_the_dense_bound_of_each_contacts_nail(tiny):
+    """The nails' blocks of the textbook inverse, one per finger in contact of each true grasp; a later grasp of
+    the chain is bounded less tightly than the first (its nails carry the handover's error)."""
+    from dualgrasp_fg.layout import NAIL
+
+    rec, first, last = tiny
+    b = bd.contact_bound(rec, first, last)
+    prob, _ = bd.bound_problem(rec, first, last)
+    J, Sigma = bd.dense_system(prob)
+    info = J.T @ np.linalg.solve(Sigma, J)
+    info[: 6 * prob.n_pose, : 6 * prob.n_pose] += np.eye(6 * prob.n_pose) / prob.pose_prior**2
+    inv = np.linalg.inv(info)
+    expected = [(k, f) for k, tg in enumerate(rec.truth.grasps) for f in np.flatnonzero(tg.fingers)]
+    assert list(zip(b.grasps.tolist(), b.fingers.tolist())) == expected
+    slot = {int(x): i for i, x in enumerate(prob.slots)}
+    for c, (k, f) in enumerate(expected):
+        o = 6 * prob.n_pose + 3 * slot[8 * k + NAIL[f]]
+        assert _rel(b.covariance[c], inv[o:o + 3, o:o + 3]) < 1e-8
+    tr = np.trace(b.covariance, axis1=1, axis2=2)
+    assert b.rms_m == pytest.approx(np.sqrt(tr.mean()))
+    assert np.median(tr[b.grasps == 1]) > 2 * np.median(tr[b.grasps == 0])
+
+
 # -- the object markers ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_markers(tiny):

@@ -81,9 +81,9 @@ from scipy.sparse.linalg import splu
 
 from ..errors import DualgraspError
 from ..geometry import hat, inverse_pose, so3_exp, so3_log
-from ..layout import RIGID_ROLES
+from ..layout import NAIL, RIGID_ROLES
 
-__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
+__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "ContactBound", "contact_bound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
            "final_pose_bound", "centroid_map", "bound_trial", "error_model_variant", "estimator_covariance",
            "wobble_axis", "wobble_angle", "wobble_lever", "told_error_model", "true_pivots", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
 
@@ -124,6 +124,9 @@ class BoundProblem:
         The white noise and the slow error's stationary std per axis [m], its AR(1) coefficient per frame.
     pose_prior : float
         Std of the weak prior on every pose (m, rad).
+    slots : (n_shape,) int array or None
+        The diode-set point each ``shape`` index is: ``8 k + role`` for role ``role`` (:data:`~dualgrasp_fg.layout.
+        RIGID_ROLES`) of the simulator's grasp ``k``, object marker ``j`` after every grasp's (``8 n_grasps + j``).
     sigma_white, sigma_slow : (S,) array or None
         Per sighting, its own white and slow std per axis [m] (None: ``white`` / ``slow`` for every sighting):
         for tracks whose errors differ from the diodes' (the object markers of a what-if bound, see
@@ -149,6 +152,7 @@ class BoundProblem:
     pose_prior: float = POSE_PRIOR
     sigma_white: np.ndarray | None = None
     sigma_slow: np.ndarray | None = None
+    slots: np.ndarray | None = None
 
     @property
     def n_sightings(self) -> int:
@@ -273,14 +277,16 @@ def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
-def _final_columns(prob: BoundProblem, H: sp.csc_matrix, cols: np.ndarray) -> np.ndarray:
-    """``H^-1 E``: the augmented information's inverse at the final pose's six columns (all rows), from a sparse LU
-    (symmetric mode, no pivoting: ``H`` is positive definite) in the order of :func:`_time_order`."""
+def _final_columns(prob: BoundProblem, H: sp.csc_matrix, cols: np.ndarray, want: np.ndarray | None = None) -> np.ndarray:
+    """``H^-1 E``: the augmented information's inverse at the columns ``want`` (all rows; default the final pose's
+    six, ``cols``), from a sparse LU (symmetric mode, no pivoting: ``H`` is positive definite) in the order of
+    :func:`_time_order` (the final pose last)."""
+    want = cols if want is None else np.asarray(want, dtype=np.int64)
     perm = _time_order(prob, H.shape[0], cols)
     where = np.empty_like(perm)
     where[perm] = np.arange(perm.size)
-    E = np.zeros((H.shape[0], 6))
-    E[where[cols], np.arange(6)] = 1.0
+    E = np.zeros((H.shape[0], want.size))
+    E[where[want], np.arange(want.size)] = 1.0
     lu = splu(H[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     return lu.solve(E)[where]
 
@@ -619,7 +625,7 @@ def _assemble(parts, knots, n_knot: int, noise: dict, rec, first: int, last: int
         n_shape=int(slots.size), shape=shape, j_shape=cat["j_shape"], track=cat["track"], tick=cat["f"],
         j_wobble=cat["j_wobble"], basis=basis, knot_prior=prior,
         white=float(noise["diode_sigma"]), slow=float(noise["diode_bias_sigma"]),
-        phi=math.exp(-dt / float(noise["diode_bias_tau"])), pose_prior=pose_prior)
+        phi=math.exp(-dt / float(noise["diode_bias_tau"])), pose_prior=pose_prior, slots=slots)
 
 
 # -- the bound of a recording, and the campaign's trial ----------------------------------------------------
@@ -668,6 +674,56 @@ def final_pose_bound(rec, first: int, last: int, *, markers: bool = True,
     return FinalPoseBound(first, last, P, float(np.sqrt(np.trace(A @ P @ A.T))),
                           float(np.degrees(np.sqrt(np.trace(P[:3, :3])))), time.perf_counter() - t0,
                           info["sightings"], info["outliers"], info["knots"], info["marker_sightings"])
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactBound:
+    """The CRB of the nail diodes at the true contacts of one span (object frame of the span, as ``evaluate``'s
+    ``contact_rmse_m``).
+
+    A contact is its nail plus the offset along the pad. An estimator told every offset and pad direction exactly
+    errs at the contact by its nail's error alone, so the nail's bound is a lower bound on the contact's error of
+    any unbiased estimator, however it finds the pad: ``rms_m = sqrt(mean trace)`` over the span's contacts bounds
+    the expected square of ``contact_rmse_m``.
+
+    ``grasps``, ``fingers``: per contact, the simulator's grasp and the finger (:data:`~dualgrasp_fg.layout.
+    FINGERS` index); ``covariance``: ``[C, 3, 3]``.
+    """
+
+    first: int
+    last: int
+    grasps: np.ndarray
+    fingers: np.ndarray
+    covariance: np.ndarray
+    rms_m: float
+    seconds: float
+
+
+def contact_bound(rec, first: int, last: int, *, markers: bool = True) -> ContactBound:
+    """The CRB of the nails at the true contacts of frames ``first..last`` (a model's ``frames[0]`` and
+    ``frames[-1]``) of a recording of ``drivers.sim``: every finger in contact of every true grasp with sightings
+    in the span (:class:`ContactBound`; ``markers`` as for :func:`bound_problem`)."""
+    t0 = time.perf_counter()
+    prob, _ = bound_problem(rec, first, last, markers=markers)
+    slot_pos = {int(sl): i for i, sl in enumerate(prob.slots)}
+    ks, fs, pts = [], [], []
+    for k, tg in enumerate(rec.truth.grasps):
+        for f in np.flatnonzero(np.asarray(tg.fingers, bool)):
+            i = slot_pos.get(8 * k + NAIL[f])
+            if i is not None and np.all(np.isfinite(np.asarray(tg.contacts_object, float)[f])):
+                ks.append(k)
+                fs.append(int(f))
+                pts.append(i)
+    if not pts:
+        raise BoundError(f"{rec.meta.get('source', 'the recording')}: no true contact's nail is seen in frames "
+                         f"{first}..{last}")
+    H, cols = _information(prob)
+    want = (6 * prob.n_pose + 3 * np.asarray(pts)[:, None] + np.arange(3)).ravel()
+    X = _final_columns(prob, H, cols, want)[want].reshape(len(pts), 3, len(pts), 3)
+    C = X[np.arange(len(pts)), :, np.arange(len(pts)), :]
+    C = 0.5 * (C + np.swapaxes(C, 1, 2))
+    return ContactBound(first, last, np.asarray(ks), np.asarray(fs), C,
+                        float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2)))), time.perf_counter() - t0)
 
 
 #: the bound's diagonal std columns: rotation [rad], translation [m] in the final pose's frame
