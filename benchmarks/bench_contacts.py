@@ -20,10 +20,11 @@ measures the paper rule's error on the recording by the surface fit, ``paper+fix
 uncertainty of earlier versions). Besides the NEES mean: its median and the share of contacts above the 3-dof
 chi-square's 95 % point (7.81), which a heavy-tailed error raises while the mean stays honest.
 
-``--bound`` adds, per recording, the Cramér–Rao bound of the contacts' nails (``bench.bound.contact_bound`` over
-the model's span: the smallest RMS contact error of any unbiased estimator told every offset and pad direction)
-and per object its median, beside the median contact RMSE; the default campaign's target (1.5 mm) is below what
-the diodes allow where the bound's median is above it.
+``--bound`` adds, per recording, the Cramér–Rao bound of the nails at the contacts the contact RMSE is taken over
+(``bench.bound.contact_bound`` over the model's span, at the true contacts the model matches: the square root of
+the mean bound, a lower bound on the expected mean square contact error of an unbiased estimator told every
+offset and pad direction; the graph's motion prior is outside it, and one recording can fall below it), and per
+object its median beside the median contact RMSE. A recording whose bound cannot be formed gets NaN.
 
 ``--rule-angles`` adds, per object, the paper rule's angle to the true pad direction (the true contact less the
 true nail's mean over the grasp), apart for the contacts of a thumbless finger row
@@ -50,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.sim import simulate
 from dualgrasp_fg import evaluate as ev
-from dualgrasp_fg.bench.bound import contact_bound
+from dualgrasp_fg.bench.bound import BoundError, contact_bound
 from dualgrasp_fg.calibration import offset_directions, rule_across_row
 from dualgrasp_fg.errors import DualgraspError
 from dualgrasp_fg.estimate.graph import GraphParams
@@ -156,9 +157,29 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
         if bound:                      # the variants that solved the same frames share one bound
             span = (int(res.model.frames[0]), int(res.model.frames[-1]))
             if span not in bounds:
-                bounds[span] = contact_bound(rec, *span)
-            rows[-1]["bound_rmse_m"] = bounds[span].rms_m
+                try:
+                    bounds[span] = contact_bound(rec, *span)
+                except BoundError as e:
+                    print(f"{obj} seed {seed}: no contact bound ({str(e)[:120]})", flush=True)
+                    bounds[span] = None
+            rows[-1]["bound_rmse_m"] = matched_bound(res.model, rec, bounds[span])
     return rows
+
+
+def matched_bound(model, rec, b) -> float:
+    """The contact bound ``b`` (:func:`dualgrasp_fg.bench.bound.contact_bound`) over the contacts
+    ``evaluate``'s ``contact_rmse_m`` is taken over (matched grasps, fingers the model has in contact, finite
+    contacts): ``sqrt(mean trace)``; NaN without a bound or such a contact."""
+    if b is None:
+        return float("nan")
+    at = {(int(k), int(f)): c for k, f, c in zip(b.grasps, b.fingers, b.covariance)}
+    tr = []
+    for gid, j in ev.match_grasps(model, rec).items():
+        g, tg = model.grasps[gid], rec.truth.grasps[j]
+        for k, f in enumerate(FINGERS):
+            if f in g.fingers and tg.fingers[k] and np.all(np.isfinite(g.contacts[k])) and (j, k) in at:
+                tr.append(float(np.trace(at[(j, k)])))
+    return float(np.sqrt(np.mean(tr))) if tr else float("nan")
 
 
 def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) -> None:
@@ -187,6 +208,7 @@ def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) 
 def _bound_cells(rs: list[dict]) -> str:
     """The median and largest per-recording contact bound [mm] of ``rs`` (``--bound``), or nothing."""
     b = np.array([r["bound_rmse_m"] for r in rs if "bound_rmse_m" in r], float) * 1e3
+    b = b[np.isfinite(b)]
     return f" {np.median(b):10.3f} mm {b.max():7.3f} mm" if b.size else ""
 
 
@@ -202,7 +224,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rule-angles", action="store_true",
                     help="also the paper rule's angles to the true pad directions, thumbless finger rows apart")
     ap.add_argument("--bound", action="store_true",
-                    help="also the Cramér–Rao bound of the contacts' nails per recording (bench.bound.contact_bound)")
+                    help="also the Cramér–Rao bound of the nails at the matched contacts per recording "
+                         "(bench.bound.contact_bound; a lower bound on the expected mean square error of an "
+                         "unbiased estimator told the offsets and pad directions)")
     ap.add_argument("--json", type=Path, help="write every row here")
     a = ap.parse_args(argv)
     names = list(CAMPAIGNS) if a.campaign == "all" else [a.campaign]

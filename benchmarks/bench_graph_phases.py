@@ -12,9 +12,10 @@ that ``run`` can time the estimator alone, repeatedly. ``run`` prints, per phase
 CPU time (all threads: the estimator's two workers included; more robust than wall time on a shared machine),
 and the machine's ``uptime``; with ``--profile`` it runs under cProfile and writes the statistics (cProfile sees
 the calling thread only). ``--out`` keeps the answers: the final pose and its covariance, the diode sets' and the
-contacts' covariances, the iterations. ``--peak-of NAME`` (a phase's name) prints the process's peak memory
-(``VmHWM``, Linux) before that phase and during it alone (the peak is reset on entering it through
-``/proc/self/clear_refs``). ``compare`` prints the largest relative difference of each.
+contacts' covariances, the iterations. ``--peak-of NAME`` (a phase the estimator calls from its own thread)
+prints the process's peak memory (``VmHWM``, Linux) before that phase's first call and during that call alone
+(the peak is reset on entering it through ``/proc/self/clear_refs``). ``compare`` prints the largest relative
+difference of each.
 
 Not a test: 120 s takes tens of seconds.
 """
@@ -152,6 +153,10 @@ def _answers(model) -> dict:
     return out
 
 
+#: phases that run in the estimator's worker threads (their peak memory cannot be taken alone)
+_THREADED = ("_sum_segments",)
+
+
 def _vm_hwm_mib() -> float:
     """The process's peak resident memory so far [MiB] (``VmHWM``)."""
     with open("/proc/self/status") as f:
@@ -159,21 +164,25 @@ def _vm_hwm_mib() -> float:
 
 
 class _Peak:
-    """The peak memory before a phase and during it alone (``VmHWM`` reset on entering it)."""
+    """The peak memory before a phase's first call and during that call alone (``VmHWM`` reset on entering it)."""
 
     def __init__(self) -> None:
         self.before = self.during = 0.0
+        self.calls = 0
 
     def wrap(self, fn):
         @functools.wraps(fn)
         def inner(*a, **k):
-            self.before = max(self.before, _vm_hwm_mib())
+            self.calls += 1
+            if self.calls > 1:                   # the first call's figures only (a reset would mix the calls)
+                return fn(*a, **k)
+            self.before = _vm_hwm_mib()
             with open("/proc/self/clear_refs", "w") as f:
                 f.write("5")
             try:
                 return fn(*a, **k)
             finally:
-                self.during = max(self.during, _vm_hwm_mib())
+                self.during = _vm_hwm_mib()
         return inner
 
 
@@ -186,9 +195,10 @@ def _run(path: str, out: str | None, profile: str | None, peak_of: str | None = 
         job = pickle.load(f)
     peak = _Peak()
     if peak_of:
-        where = [(m, a) for m, a in PHASES if a == peak_of]
+        where = [(m, a) for m, a in PHASES if a == peak_of and a not in _THREADED]
         if not where:
-            raise SystemExit(f"--peak-of: {peak_of!r} is not a phase ({', '.join(a for _, a in PHASES)})")
+            raise SystemExit(f"--peak-of: {peak_of!r} is not a phase called from the estimator's thread "
+                             f"({', '.join(a for _, a in PHASES if a not in _THREADED)})")
         mod = importlib.import_module(where[0][0])
         setattr(mod, peak_of, peak.wrap(getattr(mod, peak_of)))
     timer = _Timer()

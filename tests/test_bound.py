@@ -279,7 +279,10 @@ def test_the_contact_bound_is_the_dense_bound_of_each_contacts_nail(tiny):
     assert list(zip(b.grasps.tolist(), b.fingers.tolist())) == expected
     slot = {int(x): i for i, x in enumerate(prob.slots)}
     for c, (k, f) in enumerate(expected):
-        o = 6 * prob.n_pose + 3 * slot[8 * k + NAIL[f]]
+        i = slot[8 * k + NAIL[f]]
+        seen_by = np.unique(prob.track[prob.shape == i])          # the point's sightings are that hand's nail
+        assert seen_by.tolist() == [9 * rec.truth.grasps[k].hand + NAIL[f]]
+        o = 6 * prob.n_pose + 3 * i
         assert _rel(b.covariance[c], inv[o:o + 3, o:o + 3]) < 1e-8
     tr = np.trace(b.covariance, axis1=1, axis2=2)
     assert b.rms_m == pytest.approx(np.sqrt(tr.mean()))

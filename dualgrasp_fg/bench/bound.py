@@ -83,7 +83,8 @@ from ..errors import DualgraspError
 from ..geometry import hat, inverse_pose, so3_exp, so3_log
 from ..layout import NAIL, RIGID_ROLES
 
-__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "ContactBound", "contact_bound", "crb_sparse", "crb_dense", "dense_system", "bound_problem",
+__all__ = ["BoundProblem", "BoundError", "FinalPoseBound", "ContactBound", "contact_bound",
+           "crb_sparse", "crb_dense", "dense_system", "bound_problem",
            "final_pose_bound", "centroid_map", "bound_trial", "error_model_variant", "estimator_covariance",
            "wobble_axis", "wobble_angle", "wobble_lever", "told_error_model", "true_pivots", "OUTLIER_SIGMAS", "POSE_PRIOR", "N_DIODE_TRACKS"]
 
@@ -124,14 +125,14 @@ class BoundProblem:
         The white noise and the slow error's stationary std per axis [m], its AR(1) coefficient per frame.
     pose_prior : float
         Std of the weak prior on every pose (m, rad).
-    slots : (n_shape,) int array or None
-        The diode-set point each ``shape`` index is: ``8 k + role`` for role ``role`` (:data:`~dualgrasp_fg.layout.
-        RIGID_ROLES`) of the simulator's grasp ``k``, object marker ``j`` after every grasp's (``8 n_grasps + j``).
     sigma_white, sigma_slow : (S,) array or None
         Per sighting, its own white and slow std per axis [m] (None: ``white`` / ``slow`` for every sighting):
         for tracks whose errors differ from the diodes' (the object markers of a what-if bound, see
         :func:`bound_problem`). One track keeps one ``sigma_slow``; a sighting with ``sigma_slow == 0`` has no
         slow error (no bias state).
+    slots : (n_shape,) int array or None
+        The diode-set point each ``shape`` index is: ``8 k + role`` for role ``role`` (:data:`~dualgrasp_fg.layout.
+        RIGID_ROLES`) of the simulator's grasp ``k``, object marker ``j`` after every grasp's (``8 n_grasps + j``).
     """
 
     n_pose: int
@@ -277,17 +278,21 @@ def _time_order(prob: BoundProblem, n: int, final: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
-def _final_columns(prob: BoundProblem, H: sp.csc_matrix, cols: np.ndarray, want: np.ndarray | None = None) -> np.ndarray:
-    """``H^-1 E``: the augmented information's inverse at the columns ``want`` (all rows; default the final pose's
-    six, ``cols``), from a sparse LU (symmetric mode, no pivoting: ``H`` is positive definite) in the order of
-    :func:`_time_order` (the final pose last)."""
-    want = cols if want is None else np.asarray(want, dtype=np.int64)
+def _time_order_lu(prob: BoundProblem, H: sp.csc_matrix, cols: np.ndarray):
+    """``(lu, where)``: the sparse LU of ``H`` (symmetric mode, no pivoting: ``H`` is positive definite) in the order
+    of :func:`_time_order` (the final pose's ``cols`` last) and each unknown's position in that order."""
     perm = _time_order(prob, H.shape[0], cols)
     where = np.empty_like(perm)
     where[perm] = np.arange(perm.size)
-    E = np.zeros((H.shape[0], want.size))
-    E[where[want], np.arange(want.size)] = 1.0
     lu = splu(H[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    return lu, where
+
+
+def _final_columns(prob: BoundProblem, H: sp.csc_matrix, cols: np.ndarray) -> np.ndarray:
+    """``H^-1 E``: the augmented information's inverse at the final pose's six columns (all rows)."""
+    lu, where = _time_order_lu(prob, H, cols)
+    E = np.zeros((H.shape[0], 6))
+    E[where[cols], np.arange(6)] = 1.0
     return lu.solve(E)[where]
 
 
@@ -563,6 +568,9 @@ def bound_problem(rec, first: int, last: int, *, pose_prior: float = POSE_PRIOR,
                   "knots": n_knot, "marker_sightings": n_mk, "marker_outliers": m_out}
 
 
+#: bytes of the right-hand sides :func:`contact_bound` solves at a time (three columns of every unknown per contact)
+CONTACT_CHUNK_BYTES = 64 * 2**20
+
 #: the diode tracks (two hands of nine): an object marker ``j``'s slow error is track ``N_DIODE_TRACKS + j``
 N_DIODE_TRACKS = 18
 
@@ -682,9 +690,12 @@ class ContactBound:
     ``contact_rmse_m``).
 
     A contact is its nail plus the offset along the pad. An estimator told every offset and pad direction exactly
-    errs at the contact by its nail's error alone, so the nail's bound is a lower bound on the contact's error of
-    any unbiased estimator, however it finds the pad: ``rms_m = sqrt(mean trace)`` over the span's contacts bounds
-    the expected square of ``contact_rmse_m``.
+    errs at the contact by its nail's error alone, so each nail's bound is a lower bound on the expected square
+    error at that contact of any unbiased estimator, however it finds the pad. Over a set of contacts, the mean of
+    the traces bounds the expected mean square error there (``rms_m``: its square root over every contact of the
+    span; ``evaluate``'s ``contact_rmse_m`` averages over the contacts a model matches, a subset). An estimator with
+    a prior (the graph's motion prior) is biased and not strictly bound by it; a single recording's error can fall
+    below it.
 
     ``grasps``, ``fingers``: per contact, the simulator's grasp and the finger (:data:`~dualgrasp_fg.layout.
     FINGERS` index); ``covariance``: ``[C, 3, 3]``.
@@ -718,9 +729,16 @@ def contact_bound(rec, first: int, last: int, *, markers: bool = True) -> Contac
         raise BoundError(f"{rec.meta.get('source', 'the recording')}: no true contact's nail is seen in frames "
                          f"{first}..{last}")
     H, cols = _information(prob)
-    want = (6 * prob.n_pose + 3 * np.asarray(pts)[:, None] + np.arange(3)).ravel()
-    X = _final_columns(prob, H, cols, want)[want].reshape(len(pts), 3, len(pts), 3)
-    C = X[np.arange(len(pts)), :, np.arange(len(pts)), :]
+    lu, where = _time_order_lu(prob, H, cols)
+    want = where[6 * prob.n_pose + 3 * np.asarray(pts)[:, None] + np.arange(3)]      # [C, 3], in the LU's order
+    C = np.zeros((len(pts), 3, 3))
+    per = max(1, CONTACT_CHUNK_BYTES // (24 * H.shape[0]))          # contacts per solve: [n, 3 per] right-hand sides
+    for lo in range(0, len(pts), per):
+        w = want[lo:lo + per]
+        E = np.zeros((H.shape[0], w.size))
+        E[w.ravel(), np.arange(w.size)] = 1.0
+        X = lu.solve(E)[w.ravel()].reshape(w.shape[0], 3, w.shape[0], 3)     # only the chunk's own rows
+        C[lo:lo + per] = X[np.arange(w.shape[0]), :, np.arange(w.shape[0]), :]
     C = 0.5 * (C + np.swapaxes(C, 1, 2))
     return ContactBound(first, last, np.asarray(ks), np.asarray(fs), C,
                         float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2)))), time.perf_counter() - t0)

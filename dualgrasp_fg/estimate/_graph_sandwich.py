@@ -52,7 +52,7 @@ SIGHTING_CHUNK = 100_000
 PIECES_AT_ONCE = 8
 
 #: columns of ``d = S^-1 E`` formed at a time: bytes of the ``[n_red, k]`` solution kept through a pass's sums
-#: (while it is formed, the right-hand sides and SuperLU's own output as well: about three times this). Groups are
+#: (while it is formed, the right-hand sides or SuperLU's own output as well: about twice this). Groups are
 #: never split; a group larger than this is one pass. Every pass runs over every segment, so fewer, wider passes
 #: are faster on long recordings.
 COLUMN_BYTES = 128 * 2**20
@@ -423,10 +423,12 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
         for q, i in enumerate(chunk):
             E[groups[i], q, np.arange(groups[i].size)] = 1.0
             dofs[q, :groups[i].size] = groups[i]
-        # SuperLU gives the solution in column order; the sums gather its rows, so it is made row-major once (and
-        # the right-hand sides freed: the solution alone is kept through the sums)
-        d = np.ascontiguousarray(fact.lu.solve(E.reshape(fact.n_red, -1)).reshape(fact.n_red, len(chunk), w))
+        # SuperLU gives the solution in column order; the sums gather its rows, so it is made row-major once, the
+        # right-hand sides freed first (two copies of a pass at a time, and the solution alone through the sums)
+        x = fact.lu.solve(E.reshape(fact.n_red, -1))
         del E
+        d = np.ascontiguousarray(x.reshape(fact.n_red, len(chunk), w))
+        del x
         covs = _sum_halves(prob, segs, d, dofs, model, phi_b, phi_w)
         for q, i in enumerate(chunk):
             out[i] = covs[q, :groups[i].size, :groups[i].size]
