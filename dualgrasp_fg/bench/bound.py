@@ -716,6 +716,7 @@ def contact_bound(rec, first: int, last: int, *, markers: bool = True) -> Contac
     in the span (:class:`ContactBound`; ``markers`` as for :func:`bound_problem`)."""
     t0 = time.perf_counter()
     prob, _ = bound_problem(rec, first, last, markers=markers)
+    assert prob.slots is not None                                   # bound_problem names every point's slot
     slot_pos = {int(sl): i for i, sl in enumerate(prob.slots)}
     ks, fs, pts = [], [], []
     for k, tg in enumerate(rec.truth.grasps):

@@ -483,7 +483,8 @@ def _sum_segments(prob, segs: list[_Segment], d: np.ndarray, dofs: np.ndarray, m
 
 
 def _rows_at(d: np.ndarray, idx: np.ndarray, *more) -> np.ndarray:
-    """``d[idx, *more]`` with the rows of padding indices (-1) zero (a gather; ``d`` is not copied or padded)."""
+    """``d[idx, *more]`` with the rows of padding indices (-1) zero: a gather of those rows alone (no padded copy
+    of the whole of ``d``)."""
     out = d[(np.maximum(idx, 0),) + more]
     out[idx < 0] = 0.0
     return out
