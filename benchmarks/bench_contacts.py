@@ -24,7 +24,9 @@ chi-square's 95 % point (7.81), which a heavy-tailed error raises while the mean
 (``bench.bound.contact_bound`` over the model's span, at the true contacts the model matches: the square root of
 the mean bound, a lower bound on the expected mean square contact error of an unbiased estimator told every
 offset and pad direction; the graph's motion prior is outside it, and one recording can fall below it), and per
-object its median beside the median contact RMSE. A recording whose bound cannot be formed gets NaN.
+object its median beside the median contact RMSE, and the RMS error of the model's nails at the same contacts
+against the true nails the bound is of (the part of the contact error before any pad rule). A recording whose
+bound cannot be formed gets NaN.
 
 ``--rule-angles`` adds, per object, the paper rule's angle to the true pad direction (the true contact less the
 true nail's mean over the grasp), apart for the contacts of a thumbless finger row
@@ -163,7 +165,29 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
                     print(f"{obj} seed {seed}: no contact bound ({str(e)[:120]})", flush=True)
                     bounds[span] = None
             rows[-1]["bound_rmse_m"] = matched_bound(res.model, rec, bounds[span])
+            rows[-1]["nail_rmse_m"] = matched_nail_rmse(res.model, rec)
     return rows
+
+
+def _matched_contacts(model, rec):
+    """``(model grasp, true grasp index, finger index)`` of every contact ``evaluate``'s ``contact_rmse_m`` is
+    taken over: matched grasps, fingers the model has in contact and the truth too, finite model contacts."""
+    for gid, j in ev.match_grasps(model, rec).items():
+        g, tg = model.grasps[gid], rec.truth.grasps[j]
+        for k, f in enumerate(FINGERS):
+            if f in g.fingers and tg.fingers[k] and np.all(np.isfinite(g.contacts[k])):
+                yield g, j, k
+
+
+def matched_nail_rmse(model, rec) -> float:
+    """The RMS error of the model's nails at its matched contacts against the true nail points the contact bound
+    is of (``TrueGrasp.diodes_object``, the nail where the grasp's wobble is zero), in the model's object frame:
+    what the bound compares with before any pad rule."""
+    oTb = np.asarray(rec.truth.world_T_object, float)[int(model.frames[0])]
+    d2 = [float(np.sum((np.asarray(g.diodes_object, float)[NAIL[k]]
+                        - ev._apply(oTb, np.asarray(rec.truth.grasps[j].diodes_object, float)[NAIL[k]])) ** 2))
+          for g, j, k in _matched_contacts(model, rec)]
+    return float(np.sqrt(np.mean(d2))) if d2 else float("nan")
 
 
 def matched_bound(model, rec, b) -> float:
@@ -173,12 +197,7 @@ def matched_bound(model, rec, b) -> float:
     if b is None:
         return float("nan")
     at = {(int(k), int(f)): c for k, f, c in zip(b.grasps, b.fingers, b.covariance)}
-    tr = []
-    for gid, j in ev.match_grasps(model, rec).items():
-        g, tg = model.grasps[gid], rec.truth.grasps[j]
-        for k, f in enumerate(FINGERS):
-            if f in g.fingers and tg.fingers[k] and np.all(np.isfinite(g.contacts[k])) and (j, k) in at:
-                tr.append(float(np.trace(at[(j, k)])))
+    tr = [float(np.trace(at[(j, k)])) for _, j, k in _matched_contacts(model, rec) if (j, k) in at]
     return float(np.sqrt(np.mean(tr))) if tr else float("nan")
 
 
@@ -186,7 +205,8 @@ def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) 
     print(f"\n{campaign}: per object, every variant on the same recordings")
     print(f"{'object':8} {'rule':16} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
           f"{'95% interval':>14} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}"
-          + (f" {'median bound':>13} {'max bound':>10}" if any("bound_rmse_m" in r for r in rows) else ""))
+          + (f" {'median bound':>13} {'max bound':>10} {'nail RMSE':>10}" if any("bound_rmse_m" in r for r in rows)
+             else ""))
     for obj in OBJECTS:
         for rule in variants:
             rs = [r for r in rows if r["object"] == obj and r["rule"] == rule]
@@ -208,8 +228,9 @@ def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) 
 def _bound_cells(rs: list[dict]) -> str:
     """The median and largest per-recording contact bound [mm] of ``rs`` (``--bound``), or nothing."""
     b = np.array([r["bound_rmse_m"] for r in rs if "bound_rmse_m" in r], float) * 1e3
-    b = b[np.isfinite(b)]
-    return f" {np.median(b):10.3f} mm {b.max():7.3f} mm" if b.size else ""
+    n = np.array([r["nail_rmse_m"] for r in rs if "nail_rmse_m" in r], float) * 1e3
+    b, n = b[np.isfinite(b)], n[np.isfinite(n)]
+    return f" {np.median(b):10.3f} mm {b.max():7.3f} mm {np.median(n):7.3f} mm" if b.size else ""
 
 
 def main(argv=None) -> int:
