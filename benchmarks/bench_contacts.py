@@ -226,7 +226,8 @@ def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) 
 
 
 def _bound_cells(rs: list[dict]) -> str:
-    """The median and largest per-recording contact bound [mm] of ``rs`` (``--bound``), or nothing."""
+    """The median and largest per-recording contact bound and the median nail RMSE [mm] of ``rs`` (``--bound``),
+    or nothing."""
     b = np.array([r["bound_rmse_m"] for r in rs if "bound_rmse_m" in r], float) * 1e3
     n = np.array([r["nail_rmse_m"] for r in rs if "nail_rmse_m" in r], float) * 1e3
     b, n = b[np.isfinite(b)], n[np.isfinite(n)]
