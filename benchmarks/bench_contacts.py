@@ -171,12 +171,10 @@ def run_one(obj: str, seed: int, noise: str, rate: float, grasps: int | None,
 
 def _matched_contacts(model, rec):
     """``(model grasp, true grasp index, finger index)`` of every contact ``evaluate``'s ``contact_rmse_m`` is
-    taken over: matched grasps, fingers the model has in contact and the truth too, finite model contacts."""
-    for gid, j in ev.match_grasps(model, rec).items():
-        g, tg = model.grasps[gid], rec.truth.grasps[j]
-        for k, f in enumerate(FINGERS):
-            if f in g.fingers and tg.fingers[k] and np.all(np.isfinite(g.contacts[k])):
-                yield g, j, k
+    taken over (:func:`dualgrasp_fg.evaluate.matched_contacts`)."""
+    oTb = np.asarray(rec.truth.world_T_object, float)[int(model.frames[0])]
+    for g, j, k, _, _ in ev.matched_contacts(model, rec.truth, ev.match_grasps(model, rec), oTb):
+        yield g, j, k
 
 
 def matched_nail_rmse(model, rec) -> float:
@@ -192,8 +190,8 @@ def matched_nail_rmse(model, rec) -> float:
 
 def matched_bound(model, rec, b) -> float:
     """The contact bound ``b`` (:func:`dualgrasp_fg.bench.bound.contact_bound`) over the contacts
-    ``evaluate``'s ``contact_rmse_m`` is taken over (matched grasps, fingers the model has in contact, finite
-    contacts): ``sqrt(mean trace)``; NaN without a bound or such a contact."""
+    ``evaluate``'s ``contact_rmse_m`` is taken over (:func:`_matched_contacts`): ``sqrt(mean trace)``; NaN without
+    a bound or such a contact."""
     if b is None:
         return float("nan")
     at = {(int(k), int(f)): c for k, f, c in zip(b.grasps, b.fingers, b.covariance)}

@@ -48,6 +48,7 @@ __all__ = [
     "evaluate",
     "truth_in_object_frame",
     "match_grasps",
+    "matched_contacts",
     "rotation_angle_deg",
     "metrics_table",
     "nees_interval",
@@ -186,8 +187,12 @@ def _pose_nees(T_est: np.ndarray, T_true: np.ndarray, P: np.ndarray) -> float | 
         return None
 
 
-def _contact_rmse(model: ObjectModel, truth: GroundTruth, matches: Mapping[int, int], objframe_T_body: np.ndarray):
-    d2 = []
+def matched_contacts(model: ObjectModel, truth: GroundTruth, matches: Mapping[int, int],
+                     objframe_T_body: np.ndarray):
+    """``(grasp, true grasp index, finger index, estimated [3], true [3])`` of every contact ``contact_rmse_m`` is
+    taken over: the model's grasps matched to a true grasp (``matches``, :func:`match_grasps`), the fingers both
+    have in contact, both points finite; the true point mapped into the model's object frame by
+    ``objframe_T_body`` (``world_T_object`` at the model's first held frame)."""
     for g in model.grasps:
         j = matches.get(g.id)
         if j is None:
@@ -199,7 +204,11 @@ def _contact_rmse(model: ObjectModel, truth: GroundTruth, matches: Mapping[int, 
                 continue
             a, b = g.contacts[k], true_obj[k]
             if np.all(np.isfinite(a)) and np.all(np.isfinite(b)):
-                d2.append(float(np.sum((a - b) ** 2)))
+                yield g, j, k, a, b
+
+
+def _contact_rmse(model: ObjectModel, truth: GroundTruth, matches: Mapping[int, int], objframe_T_body: np.ndarray):
+    d2 = [float(np.sum((a - b) ** 2)) for *_, a, b in matched_contacts(model, truth, matches, objframe_T_body)]
     return float(np.sqrt(np.mean(d2))) if d2 else None
 
 
