@@ -70,22 +70,14 @@ CHI2_3_95 = 7.814727903251178
 
 def contact_nees(model, rec) -> list[float]:
     """``e^T P^-1 e`` of every matched contact that has a covariance (3 dof), in the model's object frame."""
-    truth = rec.truth
-    oTb = np.asarray(truth.world_T_object, float)[int(model.frames[0])]
+    oTb = np.asarray(rec.truth.world_T_object, float)[int(model.frames[0])]
     out = []
-    for gid, j in ev.match_grasps(model, rec).items():
-        g = model.grasps[gid]
-        tg = truth.grasps[j]
+    for g, _, k, a, b in ev.matched_contacts(model, rec.truth, ev.match_grasps(model, rec), oTb):
         if g.contact_cov is None:
             continue
-        true_obj = ev._apply(oTb, np.asarray(tg.contacts_object, float))
-        for k, f in enumerate(FINGERS):
-            if f not in g.fingers or not tg.fingers[k]:
-                continue
-            e = np.asarray(g.contacts[k]) - true_obj[k]
-            P = np.asarray(g.contact_cov[k], float)
-            if np.all(np.isfinite(e)) and np.all(np.isfinite(P)):
-                out.append(float(e @ np.linalg.solve(P, e)))
+        e, P = np.asarray(a) - b, np.asarray(g.contact_cov[k], float)
+        if np.all(np.isfinite(P)):
+            out.append(float(e @ np.linalg.solve(P, e)))
     return out
 
 
