@@ -238,6 +238,33 @@ def test_extents_std_follows_the_contact_noise():
     np.testing.assert_allclose(fm.grasps[0].gobb.extents_std, brute, rtol=0.35)
 
 
+def test_the_sampled_extents_are_each_draws_own_boxes():
+    # the Monte Carlo's extents (taken over the hull of each draw's points) are build_gobb's boxes of that draw,
+    # whose extents are taken over every point; also where a draw's points lie on a line of the plane
+    from dualgrasp_fg.features.gobb import build_gobb
+    from dualgrasp_fg.features.uncertainty import _batched_extents
+
+    rng = np.random.default_rng(3)
+    S, M, n = 6, 60, 4
+    pts = rng.normal(size=(S, M, 3)) * [0.08, 0.03, 0.02]
+    pts[1] = np.outer(rng.normal(size=M), [0.0, 1.0, 1.0]) + rng.normal(size=(M, 1)) * [1.0, 0.0, 0.0]
+    pts[2, 2:] = pts[2, :2].mean(axis=0)                      # all but two points at one place
+    W = np.zeros((2, M))
+    W[0, :30], W[1, 30:] = 1 / 30, 1 / 30
+    origins = rng.normal(size=(S, n, 3)) * 0.1
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    v1 = rng.normal(size=(S, 3))
+    v1[1] = [1.0, 0.0, 0.0]
+    v1 /= np.linalg.norm(v1, axis=1, keepdims=True)
+    ext = _batched_extents(pts, W, origins, dirs, v1)
+    for s in range(S):
+        centre = (W @ pts[s]).mean(axis=0)
+        for k in range(n):
+            box = build_gobb(pts[s], v1[s], centre, Approach(origin=origins[s, k], direction=dirs[k]))
+            np.testing.assert_allclose(ext[s, k], box.extents, rtol=1e-12, atol=1e-15)
+
+
 def test_model_without_covariances_gets_features_but_no_uncertainty():
     m, truth, parts, axes = synthetic_drill(0, cov=False)
     fm = F.extract_features(m)

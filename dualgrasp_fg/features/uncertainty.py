@@ -16,6 +16,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from ..model import Approach, GraspEstimate
 from .approach import _origin_covariance
@@ -58,6 +59,11 @@ def _batched_extents(
     ``W`` ``[k, M]`` maps points to grasp centers; ``origins`` ``[S, n_gobb, 3]`` approach origins;
     ``dirs`` ``[n_gobb, 3]`` nominal approach directions (for the degenerate v2 fall-back); ``v1`` ``[S, 3]``
     the body axis of each draw.
+
+    Every box of a draw shares that draw's body axis, and its other two axes lie in the plane square to it: the
+    extent along ``v1`` is one figure per draw, and those along ``v2``, ``v3`` are the widths of the points'
+    projection on that plane, which its convex hull's vertices give (:func:`_plane_widths`). So a draw costs the
+    points once and the boxes only the hull, not every box times every point.
     """
     centers = np.einsum("km,smi->ski", W, pts)
     mean = centers.mean(axis=1)  # [S, 3]
@@ -68,9 +74,32 @@ def _batched_extents(
     u = np.where(nu >= 1e-7, u / np.maximum(nu, 1e-300),
                  fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-300))
     v3 = np.cross(v1[:, None, :], u)
-    R = np.stack([np.broadcast_to(v1[:, None, :], u.shape), u, v3], axis=-2)  # [S, n, 3, 3]
-    local = np.einsum("snai,smi->snma", R, pts)
-    return local.max(axis=2) - local.min(axis=2)
+    along = np.einsum("smi,si->sm", pts, v1)
+    out = np.empty(u.shape)
+    out[..., 0] = (along.max(axis=1) - along.min(axis=1))[:, None]
+    for s_ in range(pts.shape[0]):
+        out[s_, :, 1:] = _plane_widths(pts[s_], np.stack([u[s_], v3[s_]], axis=1))
+    return out
+
+
+def _plane_widths(points: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """``[n, a]``: ``max - min`` of ``points`` ``[M, 3]`` projected on each of ``axes`` ``[n, a, 3]``, all of
+    which lie in one plane (the plane square to a draw's body axis): taken over the vertices of the points'
+    convex hull in that plane (the same maxima and minima), or over all points where the hull is degenerate
+    (fewer than three points, or all on a line)."""
+    if len(points) < 3:
+        ext = points
+    else:
+        a, b = axes[0, 0], axes[0, 1]
+        e1 = a / np.linalg.norm(a)
+        e2 = b - (b @ e1) * e1
+        e2 /= max(np.linalg.norm(e2), 1e-300)
+        try:
+            ext = points[ConvexHull(points @ np.stack([e1, e2], axis=1)).vertices]
+        except QhullError:
+            ext = points
+    proj = ext @ axes.reshape(-1, 3).T  # [h, n a]
+    return (proj.max(axis=0) - proj.min(axis=0)).reshape(axes.shape[:2])
 
 
 def _axis_draws(draws: np.ndarray, W: np.ndarray, sizes: Sequence[int], starts: Sequence[int],
