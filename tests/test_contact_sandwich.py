@@ -158,7 +158,8 @@ def _dense_reference(prob, res, em: ErrorModel, rows: list[np.ndarray]) -> list[
     return [Hi[r][:, :] @ mid @ Hi[:, r] for r in rows]
 
 
-def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved):
+@pytest.mark.parametrize("band", [True, False])
+def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved, band):
     _, _, prob, res, fact, groups = solved
     em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
     nS = fact.plan.nS
@@ -167,11 +168,55 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved):
     if prob.s_weight is not None:                         # the weighted solve's sandwich, weights far from 1
         assert prob.s_weight.max() > 3 * prob.s_weight.min()
     ref = _dense_reference(prob, res, em, rows)
-    got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=band)
     white = core.reduced_marginals(fact, groups)
     for a, b, c in zip(got, ref, white):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8 * np.abs(b).max())
         assert np.trace(b) > 2 * np.trace(c)              # far from the white model's
+
+
+@pytest.fixture(scope="module", params=[(480, "white"), (4, "series")])
+def long_solved(request):
+    """:func:`solved` on a recording long enough for the reduced system's band to run over several blocks (16 s,
+    10 grasps)."""
+    rec, tl, _ = synthetic(seed=5, rate=10.0, duration=16.0, n_grasps=10, sigma=SIGMA)
+    max_piece, weights = request.param
+    errors = ErrorModel(white=0.5 * SIGMA, slow=SIGMA, tau=0.6) if weights == "series" else None
+    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white",
+                                           errors=errors, weights=weights),
+                         solver=SolverParams(max_piece=max_piece))
+    prob, st = graph_mod._setup(rec, tl, params, None, None, {})
+    res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
+    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
+    return prob, res, fact, marginal_groups(prob, fact, len(tl.grasps))
+
+
+def test_the_band_sums_are_the_per_group_sums(long_solved):
+    """The sums along the reduced system's band in time order (every group at once) are the per-group passes over
+    the segments, with every error part and series weights, over six blocks of the band; the band path is the
+    one taken, and the one :func:`sandwich_covariances` takes by default."""
+    from dualgrasp_fg.estimate import _graph_sandwich_band as sb
+
+    prob, res, fact, groups = long_solved
+    groups = [np.asarray(g) for g in groups]
+    em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
+    dt = float(np.median(np.diff(prob.t)))
+    phi_b, phi_w = np.exp(-dt / em.tau), np.exp(-dt / em.wobble_tau)
+    segs = sw._segments(prob, res.state, res.lin, fact, None, em, phi_b, phi_w)
+    band = sb._time_band(fact, segs, groups)
+    assert band is not None and len(band.Sig) >= 5 and np.unique(band.lam).size == len(band.Sig)
+    direct = sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, groups)
+    cols = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=False)
+    default = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    for a, b, c in zip(direct, cols, default):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max())
+        np.testing.assert_array_equal(c, a)
+    # a group of two grasps' diode sets far apart in time leaves no narrow band: the per-group sums take over
+    two = [groups[0], np.concatenate([groups[1], groups[-1]])]
+    assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, two) == [None, None]
+    for a, b in zip(sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two),
+                    sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two, band=False)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():

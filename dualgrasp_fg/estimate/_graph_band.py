@@ -6,8 +6,9 @@ a grasp's diode set to the separators within the grasp. Solving ``S X = E`` for 
 (one SuperLU solve per column, each costing the whole factor) grows with the square of the recording's length,
 since both the number of columns and the cost of each grow with it.
 
-Reordered by reverse Cuthill-McKee, ``S`` is a band matrix of half bandwidth ``b`` (about a hundred for the
-default pieces, whatever the length): cut into blocks of ``b`` rows it is block tridiagonal, ``S = L L^T`` with
+Reordered by reverse Cuthill-McKee (or an order the caller gives, e.g. by time), ``S`` is a band matrix of half
+bandwidth ``b`` (about a hundred for the default pieces, whatever the length): cut into blocks of at least ``b``
+rows it is block tridiagonal, ``S = L L^T`` with
 ``L`` block bidiagonal (diagonal ``L_k``, sub-diagonal ``M_k``), and the diagonal and first sub-diagonal blocks of
 ``S^-1`` follow from the backward recursion (block Takahashi; ``U Sigma = L^-1`` with ``U = L^T``)
 
@@ -27,29 +28,41 @@ import scipy.sparse as sp
 from scipy.linalg import solve_triangular
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-__all__ = ["BandFactor", "band_factor", "band_marginals"]
+__all__ = ["BandFactor", "band_factor", "band_marginals", "band_diagonal"]
 
 
 @dataclasses.dataclass
 class BandFactor:
-    """The block bidiagonal Cholesky factor of ``S`` in the reverse Cuthill-McKee order ``perm``."""
+    """The block bidiagonal Cholesky factor of ``S`` in the order ``perm``, cut into blocks at ``starts``."""
 
     perm: np.ndarray      # [n] new position -> original dof
     pos: np.ndarray       # [n] original dof -> new position
-    bs: int               # block size (>= the half bandwidth)
+    bs: int               # the half bandwidth (no block but the last is smaller)
+    starts: np.ndarray    # [K + 1] first position of each block, then n
     Linv: list            # per block: L_k^-1
     M: list               # per block but the last: M_k = S_{k+1,k} L_k^-T
 
+    def block_of(self, q: np.ndarray) -> np.ndarray:
+        """The block of each position ``q``."""
+        return np.searchsorted(self.starts, q, side="right") - 1
 
-def band_factor(S: sp.spmatrix, max_block: int = 2000) -> BandFactor | None:
+
+def band_factor(S: sp.spmatrix, max_block: int = 2000, perm: np.ndarray | None = None,
+                cuts=None) -> BandFactor | None:
     """The factor of the symmetric positive definite ``S``, or None where it is no narrow band (half bandwidth
-    above ``max_block``) or not numerically positive definite (the caller then solves with its own factor)."""
+    above ``max_block``) or not numerically positive definite (the caller then solves with its own factor).
+
+    ``perm``: the order (new position -> dof; default reverse Cuthill-McKee). ``cuts(b)``: the blocks' first
+    positions given the half bandwidth ``b`` (starting at 0; each block but the last at least ``b`` long); by
+    default every ``b`` positions."""
     A = sp.csr_matrix(S, copy=True)
     A.eliminate_zeros()   # explicit zeros (padding of the assembly) would widen the band
     n = A.shape[0]
     if n == 0:
         return None
-    perm = reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
+    if perm is None:
+        perm = reverse_cuthill_mckee(A, symmetric_mode=True)
+    perm = np.asarray(perm, dtype=np.int64)
     pos = np.empty(n, dtype=np.int64)
     pos[perm] = np.arange(n)
     Ap = A[perm][:, perm].tocsr()
@@ -57,7 +70,10 @@ def band_factor(S: sp.spmatrix, max_block: int = 2000) -> BandFactor | None:
     bs = max(1, int(np.abs(c.row - c.col).max(initial=0)))
     if bs > max_block:
         return None
-    starts = list(range(0, n, bs)) + [n]
+    starts = np.arange(0, n, bs) if cuts is None else np.asarray(cuts(bs), dtype=np.int64)
+    starts = np.append(starts, n)
+    if starts[0] != 0 or np.any(np.diff(starts) <= 0) or np.any(np.diff(starts)[:-1] < bs):
+        raise ValueError("band_factor: blocks must start at 0, be ordered and (but the last) span the band")
     Linv: list[np.ndarray] = []
     M: list[np.ndarray] = []
     prev = None
@@ -75,7 +91,21 @@ def band_factor(S: sp.spmatrix, max_block: int = 2000) -> BandFactor | None:
         if k + 2 < len(starts):
             prev = Ap[hi:starts[k + 2], lo:hi].toarray() @ Li.T       # M_k = S_{k+1,k} L_k^-T
             M.append(prev)
-    return BandFactor(perm=perm, pos=pos, bs=bs, Linv=Linv, M=M)
+    return BandFactor(perm=perm, pos=pos, bs=bs, starts=starts, Linv=Linv, M=M)
+
+
+def band_diagonal(bf: BandFactor) -> tuple[list, list]:
+    """``(Sigma_kk, A_k)``: every diagonal block of ``S^-1`` and the maps ``A_k = -M_k L_k^-1`` ``[n_{k+1}, n_k]``
+    that carry a column of ``S^-1`` down the band (``Sigma_{i,k} = Sigma_{i,k+1} A_k`` for ``i > k``; the rows
+    above a block: ``Sigma_{i,k} = A_i^T Sigma_{i+1,k}`` for ``i < k``)."""
+    K = len(bf.Linv)
+    A = [-bf.M[k] @ bf.Linv[k] for k in range(K - 1)]
+    Sig: list = [None] * K
+    for k in range(K - 1, -1, -1):
+        Li = bf.Linv[k]
+        Sig[k] = Li.T @ Li if k == K - 1 else Li.T @ Li + A[k].T @ Sig[k + 1] @ A[k]
+        Sig[k] = 0.5 * (Sig[k] + Sig[k].T)
+    return Sig, A
 
 
 def band_marginals(bf: BandFactor, groups: list) -> list:
@@ -89,9 +119,9 @@ def band_marginals(bf: BandFactor, groups: list) -> list:
             out[i] = np.zeros((0, 0))
             continue
         q = bf.pos[g]
-        k0, k1 = int(q.min()) // bf.bs, int(q.max()) // bf.bs
+        k0, k1 = bf.block_of(np.array([q.min(), q.max()]))
         if k1 - k0 <= 1:
-            todo.setdefault(k0, []).append((i, q))
+            todo.setdefault(int(k0), []).append((i, q))
     sizes = [Li.shape[0] for Li in bf.Linv]
     S_next = S_off = None   # Sigma_{k+1,k+1}, Sigma_{k+1,k}
     for k in range(K - 1, -1, -1):
@@ -103,7 +133,7 @@ def band_marginals(bf: BandFactor, groups: list) -> list:
             S_off = -S_next @ bf.M[k] @ Li
             S_kk = Li.T @ (Li - bf.M[k].T @ S_off)
         for i, q in todo.get(k, []):
-            out[i] = _gather(q - k * bf.bs, sizes[k], S_kk, S_off if k < K - 1 else None, S_next)
+            out[i] = _gather(q - bf.starts[k], sizes[k], S_kk, S_off if k < K - 1 else None, S_next)
         S_next = S_kk
     return out
 

@@ -24,7 +24,9 @@ couples to, ``u_s = Phi_s d``. The sums are therefore formed once per segment as
 (:func:`_segments`) and each group's block follows from ``d`` (:func:`_sum_segments`); the Toeplitz sums within a
 segment come from first-order recursions along each track (``sum_ij phi^|i-j| X_i X_j^T`` from the forward filter
 ``F_i = phi F_{i-1} + X_i``), those between segments from running sums in time. Only the blocks within a group
-are formed: the diode sets' cross-covariances between grasps are not.
+are formed: the diode sets' cross-covariances between grasps are not. With a group per grasp, forming ``d`` and
+passing it over every segment grows with the square of the length; :mod:`._graph_sandwich_band` takes the same
+sums along the reduced system's band in time order, for every group at once, and is used wherever it applies.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from ..geometry import hat
 from . import _graph_core as core
 from . import factors as fx
 from ._graph_params import ErrorModel
+from ._graph_sandwich_band import band_sandwich
 from ._graph_solve import PieceFactor, _backward, _forward, _full_coupling
 
 __all__ = ["influence", "final_influence", "sandwich_covariances", "sandwich_final_covariance"]
@@ -395,7 +398,7 @@ def _column_chunks(groups: list, n_red: int) -> list[list[int]]:
     return chunks
 
 
-def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, groups) -> list[np.ndarray]:
+def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, groups, band: bool = True) -> list[np.ndarray]:
     """The joint covariance of each group of reduced dofs (``[k_g, k_g]``, as :func:`._graph_core.reduced_marginals`
     gives the model's own) under ``model`` (module docstring): e.g. the final pose's six dofs (Pose3 tangent,
     body frame) or a grasp's diode set (object frame).
@@ -404,8 +407,10 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
     separator frame): ``u_s = Phi_s d``, ``d = S^-1 E`` the reduced system's solution. So the sums are formed once
     per segment as ``[c, c]`` forms in those dofs, whatever the columns (:func:`_segments`), and each group's
     block is ``sum d^T M d`` plus the slow part's and the wobble's cross-segment terms, by first-order recursions
-    in time (:func:`_sum_segments`). Only the blocks within a group are formed (all groups at once, each padded
-    to the widest)."""
+    in time. With ``band`` (the default) those sums are taken along the reduced system's band in time order for
+    all groups at once (:func:`._graph_sandwich_band.band_sandwich`: linear in the length); the groups it cannot
+    take, or all without ``band``, from their columns ``d`` (:func:`_sum_segments`: a pass over every segment per
+    group, each group padded to the widest of its pass)."""
     groups = [np.asarray(g, dtype=np.int64).ravel() for g in groups]
     out: list = [np.zeros((g.size, g.size)) for g in groups]
     N = prob.N
@@ -413,8 +418,13 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
     phi_b = float(np.exp(-dt / model.tau)) if model.slow > 0 else 0.0
     phi_w = float(np.exp(-dt / model.wobble_tau)) if model.wobble > 0 and not prob.drift else 0.0
     segs = _segments(prob, st, lin, fact, rejected, model, phi_b, phi_w)
-    for chunk in _column_chunks(groups, fact.n_red):
-        chunk = [i for i in chunk if groups[i].size]
+    done = band_sandwich(prob, segs, fact, model, phi_b, phi_w, groups) if band else [None] * len(groups)
+    for i, C in enumerate(done):
+        if C is not None:
+            out[i] = C
+    todo = [i for i, C in enumerate(done) if C is None]
+    for chunk in _column_chunks([groups[i] for i in todo], fact.n_red):
+        chunk = [todo[i] for i in chunk if groups[todo[i]].size]
         if not chunk:
             continue
         w = max(groups[i].size for i in chunk)

@@ -1,0 +1,379 @@
+"""The sandwich's sums over the segments in time linear in the recording's length (:func:`band_sandwich`).
+
+:func:`._graph_sandwich._sum_segments` forms each group's block from the columns ``d = S^-1 E`` of the reduced
+system at every segment; with a group per grasp (its diode set) that is the number of grasps times the length,
+and the solves for ``d`` cost as much again. Here the reduced system is put in time order (a separator frame at
+its frame, a global unknown at the first segment it is seen in, a group's unknowns together) and cut into blocks
+at least its half bandwidth long, no group cut: ``S`` is then block tridiagonal, and a column block ``k`` of
+``S^-1`` follows the recursions of its band factor (:func:`._graph_band.band_diagonal`)
+
+    above the block (i < k):   Sigma_{i,k} = B_i B_{i+1} ... B_{k-1} Sigma_kk,    B_i = A_i^T,
+    below it (i > k):          Sigma_{i,k} = Sigma_ii A_{i-1} ... A_k.
+
+Each segment is placed at the block ``l`` of its first separator frame; its rows lie in blocks ``l - 1 .. l + 1``,
+and the segments of earlier blocks are earlier in time. For the columns of block ``k`` a segment of an earlier
+block responds as ``U_s B_{l+1} ... B_{k-1} Sigma_kk``, one of a later block as ``V_s A_{l-2} ... A_k``, one of
+block ``k`` as ``W_s`` (:func:`_forms`). So the segments' own terms sum into a form carried forward along the band
+(``F``, every ``U^T M U``) and one carried backward (``G``); the slow error's and the wobble's terms between
+segments become running sums per track and per grasp carried the same way (``a U``, ``b V``), met at each block;
+the wobble's start at zero is a sum per grasp. Every block gets its whole sandwich ``X_kk``, and a group's
+covariance is its rows of it: ``O(K n^3)`` for ``K`` blocks of ``n`` rows, linear in the length, the same sums
+as :func:`._graph_sandwich._sum_segments` in another order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ._graph_band import BandFactor, band_diagonal, band_factor
+
+__all__ = ["band_sandwich"]
+
+#: the widest band this path takes (half bandwidth, rows): beyond it the caller's per-group sums
+MAX_BLOCK = 1500
+
+
+@dataclasses.dataclass
+class _Band:
+    """The reduced system in time order: its band factor, ``Sigma_kk`` and ``A_k`` per block, the block of each
+    segment and its rows' positions (``-1``: padding)."""
+
+    bf: BandFactor
+    Sig: list
+    A: list
+    lam: np.ndarray
+    rows: list
+
+
+def band_sandwich(prob, segs, fact, model, phi_b: float, phi_w: float, groups: list) -> list:
+    """Each group's ``[k, k]`` block of the sandwich (as :func:`._graph_sandwich.sandwich_covariances` gives it),
+    or None for every group where the reduced system has no narrow band in time order, a group is not within one
+    block, or a segment's rows are not within its block's neighbours (the caller then sums per group)."""
+    band = _time_band(fact, segs, groups)
+    if band is None:
+        return [None] * len(groups)
+    blk = [band.bf.block_of(band.bf.pos[g]) if g.size else np.zeros(0, np.int64) for g in groups]
+    if any(b.size and b.min() != b.max() for b in blk):
+        return [None] * len(groups)
+    want = {int(b[0]) for b in blk if b.size}
+    X = _block_sandwiches(prob, segs, band, model, phi_b, phi_w, want)
+    out: list = []
+    for g, b in zip(groups, blk):
+        if not g.size:
+            out.append(np.zeros((0, 0)))
+            continue
+        k = int(b[0])
+        q = band.bf.pos[g] - band.bf.starts[k]
+        C = X[k][np.ix_(q, q)]
+        out.append(0.5 * (C + C.T))
+    return out
+
+
+def _time_band(fact, segs, groups) -> _Band | None:
+    """:class:`_Band` of the reduced system ``fact.S``, or None (:func:`band_sandwich`)."""
+    n_red, nS = fact.n_red, fact.plan.nS
+    if fact.S is None or not segs:
+        return None
+    key = np.full(n_red, np.inf)
+    key[:nS] = np.repeat(fact.plan.sep_frames, 6)
+    for sg in segs:
+        j = sg.idx[sg.idx >= nS]
+        key[j] = np.minimum(key[j], sg.lo)
+    unit = np.arange(n_red)                      # what is kept in one block: a separator's six dofs, a group
+    unit[:nS] = np.repeat(np.arange(0, nS, 6), 6)
+    for g in groups:
+        if g.size:
+            key[g] = key[g].min()
+            unit[g] = g.min()
+    if np.isinf(key).any():
+        return None
+    perm = np.lexsort((np.arange(n_red), unit, key))
+    us = unit[perm]
+    starts_of_units = np.flatnonzero(np.r_[True, us[1:] != us[:-1]])
+
+    def cuts(b: int) -> np.ndarray:
+        out = [0]
+        while True:
+            j = int(np.searchsorted(starts_of_units, out[-1] + b))
+            if j >= starts_of_units.size:
+                return np.array(out)
+            out.append(int(starts_of_units[j]))
+
+    bf = band_factor(fact.S, max_block=MAX_BLOCK, perm=perm, cuts=cuts)
+    if bf is None:
+        return None
+    lam = np.empty(len(segs), dtype=np.int64)
+    rows = []
+    for i, sg in enumerate(segs):
+        r = np.where(sg.idx >= 0, bf.pos[np.maximum(sg.idx, 0)], -1)
+        s = r[(sg.idx >= 0) & (sg.idx < nS)]
+        if not s.size:
+            return None
+        lam[i] = bf.block_of(s.min())
+        b = bf.block_of(r[r >= 0])
+        if b.min() < lam[i] - 1 or b.max() > lam[i] + 1:
+            return None
+        rows.append(r)
+    if np.any(np.diff(lam) < 0):
+        return None
+    Sig, A = band_diagonal(bf)
+    return _Band(bf=bf, Sig=Sig, A=A, lam=lam, rows=rows)
+
+
+def _forms(band: _Band, lam: int) -> dict:
+    """Block ``lam``'s window (blocks ``lam - 1 .. lam + 1``): its first position, and the responses of its rows
+    ``[w + 1, n]`` (a zero row last, for padding) to the columns of block ``lam + 1`` before ``Sigma`` (``U``),
+    of block ``lam - 1`` (``V``) and of block ``lam`` (``W``), where those blocks exist."""
+    Sig, A, st = band.Sig, band.A, band.bf.starts
+    K = len(Sig)
+    has_prev, has_next = lam >= 1, lam + 1 < K
+    lo = st[lam - 1] if has_prev else st[lam]
+    n = [Sig[k].shape[0] for k in range(K)]
+    out = {"lo": int(lo)}
+
+    def stack(parts, width):
+        return np.vstack(parts + [np.zeros((1, width))])
+
+    if has_next:
+        Bl = A[lam].T                                                   # [n_l, n_l+1]
+        out["U"] = stack(([A[lam - 1].T @ Bl] if has_prev else []) + [Bl, np.eye(n[lam + 1])], n[lam + 1])
+    if has_prev:
+        Ap = A[lam - 1]                                                 # [n_l, n_l-1]
+        out["V"] = stack([Sig[lam - 1], Sig[lam] @ Ap] + ([Sig[lam + 1] @ (A[lam] @ Ap)] if has_next else []),
+                         n[lam - 1])
+    out["W"] = stack(([A[lam - 1].T @ Sig[lam]] if has_prev else []) + [Sig[lam]]
+                     + ([Sig[lam + 1] @ A[lam]] if has_next else []), n[lam])
+    return out
+
+
+class _Runs:
+    """Running sums of one cross term, per key (a track or a grasp): ``[dims, n]`` in the current block's
+    columns, with the frame each is decayed to."""
+
+    def __init__(self, phi: float) -> None:
+        self.phi = phi
+        self.v: dict[int, np.ndarray] = {}
+        self.t: dict[int, int] = {}
+
+    def copy(self, T: np.ndarray | None = None) -> "_Runs":
+        """A copy, every sum times ``T`` on the right (new columns) if given."""
+        out = _Runs(self.phi)
+        out.t = dict(self.t)
+        out.v = {k: (v @ T if T is not None else v.copy()) for k, v in self.v.items()}
+        return out
+
+    def carry(self, T: np.ndarray) -> None:
+        """Every sum to the columns ``T`` maps onto (``v T``)."""
+        if self.v:
+            ks = list(self.v)
+            X = np.stack([self.v[k] for k in ks])
+            Y = (X.reshape(-1, X.shape[-1]) @ T).reshape(X.shape[:-1] + (T.shape[1],))
+            self.v = dict(zip(ks, Y))
+
+    def later(self, keys, a, b, lo: int, hi: int) -> np.ndarray | float:
+        """A segment (frames ``lo .. hi-1``) after every one summed: ``sum phi^(lo - t) v^T b`` ``[n, n]`` over
+        its keys seen before; then its ``a`` (weighted towards its last frame) joins the sums."""
+        return self._add(keys, a, b, lambda t: lo - t, lambda t: hi - 1 - t, hi - 1, first=False)
+
+    def earlier(self, keys, a, b, lo: int, hi: int) -> np.ndarray | float:
+        """A segment before every one summed (the backward pass): ``sum phi^(t - hi + 1) a^T v``; then its ``b``
+        (weighted from its first frame) joins the sums."""
+        return self._add(keys, b, a, lambda t: t - hi + 1, lambda t: t - lo, lo, first=True)
+
+    def _add(self, keys, new, other, gap, shift, t_new: int, first: bool) -> np.ndarray | float:
+        """:meth:`later` (``new = a``, ``other = b``) and :meth:`earlier` (``new = b``, ``other = a``): the pairs
+        with the sums so far, as one product over the keys seen, then ``new`` added to the decayed sums."""
+        ks = [int(k) for k in keys]
+        seen = [i for i, k in enumerate(ks) if k in self.v]
+        P: np.ndarray | float = 0.0
+        if seen:
+            t = np.array([self.t[ks[i]] for i in seen], dtype=float)
+            V = np.stack([self.v[ks[i]] for i in seen]) * (self.phi ** gap(t))[:, None, None]
+            n = V.shape[-1]
+            Vm, Om = V.reshape(-1, n), other[seen].reshape(-1, n)
+            P = Om.T @ Vm if first else Vm.T @ Om
+        for i, k in enumerate(ks):
+            if k in self.v:
+                self.v[k] = self.phi ** shift(self.t[k]) * self.v[k] + new[i]
+            else:
+                self.v[k] = new[i].copy()
+            self.t[k] = t_new
+        return P
+
+    def meet(self, later: "_Runs") -> np.ndarray | float:
+        """``sum phi^(t' - t) v^T v'`` over the keys of both (``later``: the sums of the segments after)."""
+        P: np.ndarray | float = 0.0
+        for k, v in self.v.items():
+            if k in later.v:
+                P = P + self.phi ** (later.t[k] - self.t[k]) * (v.T @ later.v[k])
+        return P
+
+
+def _local(band: _Band, segs, idx: np.ndarray, lo: int):
+    """The window's rows the segments ``idx`` touch (positions less ``lo``), their summed own terms over those rows
+    ``[r, r]``, and each segment's rows as indices into them (padding: ``r``, the forms' zero row is mapped
+    there by the caller)."""
+    loc = [band.rows[i] for i in idx]
+    used = np.unique(np.concatenate([r[r >= 0] for r in loc])) if idx.size else np.zeros(0, np.int64)
+    r = used.size
+    Bl = np.zeros((r, r))
+    where = []
+    for i, rw in zip(idx, loc):
+        j = np.where(rw >= 0, np.searchsorted(used, np.maximum(rw, 0)), r)
+        v = rw >= 0
+        Bl[np.ix_(j[v], j[v])] += segs[i].M[np.ix_(v, v)]
+        where.append(j)
+    return used - lo, Bl, where
+
+
+def _coefficients(sg, j, Zr: np.ndarray):
+    """``(slow (keys, a Z, b Z), wobble (keys, a Z, b Z))`` of a segment whose rows are ``j`` in the forms' rows
+    ``Zr`` ``[r + 1, n]`` (row ``r`` zero): its cross-segment sums as responses to the form's columns."""
+    Zs = Zr[j]                                                        # [c, n]
+    tr, a_, b_ = sg.slow
+    gr, aw, bw = sg.wobble
+    slow = (tr, _times(a_, Zs), _times(b_, Zs))
+    wob = (gr, _times(aw[:, None, :], Zs), _times(bw[:, None, :], Zs))
+    return slow, wob
+
+
+def _times(a: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """``a @ Z`` for ``a`` ``[k, d, c]`` as one matrix product."""
+    return (a.reshape(-1, a.shape[-1]) @ Z).reshape(a.shape[:-1] + (Z.shape[1],))
+
+
+def _restrict(form: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """The form's rows ``used`` and its zero row last."""
+    return np.vstack([form[used], form[-1:]])
+
+
+def _block_sandwiches(prob, segs, band: _Band, model, phi_b: float, phi_w: float, want: set) -> list:
+    """``X_kk`` of every block in ``want`` (None for the others): the backward pass stores, per block, the sums
+    of the segments after it; the forward pass carries those before it and adds the block's own."""
+    K = len(band.Sig)
+    per_block = [np.flatnonzero(band.lam == k) for k in range(K)]
+    lam_of: dict[int, tuple[int, int]] = {}
+    for sg, lm in zip(segs, band.lam.tolist()):
+        for h in sg.wobble[0]:
+            lo_, hi_ = lam_of.get(int(h), (lm, lm))
+            lam_of[int(h)] = (min(lo_, lm), max(hi_, lm))
+    t0 = np.asarray(prob.grasp_range)[:, 0]
+    s2, w2 = model.slow**2, model.wobble**2
+    cache = {}
+
+    def local(k):
+        if k not in cache:
+            f = _forms(band, k)
+            used, Bl, where = _local(band, segs, per_block[k], f["lo"])
+            cache[k] = (f, used, Bl, where)
+        return cache[k]
+
+    # backward: after block k (segments of blocks > k), in the columns of block k
+    after: list = [None] * K
+    n_last = band.Sig[K - 1].shape[0]
+    G = np.zeros((n_last, n_last))
+    Gx_b, Gx_w, Gs = G.copy(), G.copy(), G.copy()
+    Qb, Qw = _Runs(phi_b), _Runs(phi_w)
+    Sb: dict[int, np.ndarray] = {}
+    for k in range(K - 1, -1, -1):
+        after[k] = (G, Gx_b, Gx_w, Gs, Qb.copy(), Qw.copy(), {h: v.copy() for h, v in Sb.items()})
+        if k == 0:
+            break
+        Ak = band.A[k - 1]
+        G, Gx_b, Gx_w, Gs = (Ak.T @ F_ @ Ak for F_ in (G, Gx_b, Gx_w, Gs))
+        Qb.carry(Ak)
+        Qw.carry(Ak)
+        Sb = {h: v @ Ak for h, v in Sb.items()}
+        f, used, Bl, where = local(k)
+        V = _restrict(f["V"], used)
+        G = G + V[:-1].T @ Bl @ V[:-1]
+        Pb = Pw = 0.0
+        for i, j in zip(per_block[k][::-1], where[::-1]):
+            sg = segs[i]
+            (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, V)
+            Pb = Pb + Qb.earlier(tr, ab, bb, sg.lo, sg.hi)
+            Pw = Pw + Qw.earlier(gr, aw, bw, sg.lo, sg.hi)
+            for q, h in enumerate(gr):
+                h = int(h)
+                Sb[h] = Sb.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
+        Gx_b, Gx_w = Gx_b + _sym(Pb), Gx_w + _sym(Pw)
+        for h in [h for h in Sb if lam_of[h][0] == k]:              # all of the grasp after block k - 1
+            Gs = Gs + Sb[h].T @ Sb[h]
+            del Sb[h], Qw.v[h], Qw.t[h]
+
+    # forward: before block k (segments of blocks < k), in the columns of block k before Sigma_kk
+    out: list = [None] * K
+    n0 = band.Sig[0].shape[0]
+    F = np.zeros((n0, n0))
+    Fx_b, Fx_w, Fs = F.copy(), F.copy(), F.copy()
+    Rb, Rw = _Runs(phi_b), _Runs(phi_w)
+    Sa: dict[int, np.ndarray] = {}
+    for k in range(K):
+        f, used, Bl, where = local(k)
+        if k in want:
+            out[k] = _one_block(k, band, segs, per_block[k], where, f, used, Bl, after[k], (F, Fx_b, Fx_w, Fs),
+                                (Rb, Rw, Sa), lam_of, t0, phi_w, s2, w2)
+        cache.pop(k - 1, None)
+        if k + 1 == K:
+            break
+        Bk = band.A[k].T
+        F, Fx_b, Fx_w, Fs = (Bk.T @ F_ @ Bk for F_ in (F, Fx_b, Fx_w, Fs))
+        Rb.carry(Bk)
+        Rw.carry(Bk)
+        Sa = {h: v @ Bk for h, v in Sa.items()}
+        U = _restrict(f["U"], used)
+        F = F + U[:-1].T @ Bl @ U[:-1]
+        Pb = Pw = 0.0
+        for i, j in zip(per_block[k], where):
+            sg = segs[i]
+            (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, U)
+            Pb = Pb + Rb.later(tr, ab, bb, sg.lo, sg.hi)
+            Pw = Pw + Rw.later(gr, aw, bw, sg.lo, sg.hi)
+            for q, h in enumerate(gr):
+                h = int(h)
+                Sa[h] = Sa.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
+        Fx_b, Fx_w = Fx_b + _sym(Pb), Fx_w + _sym(Pw)
+        for h in [h for h in Sa if lam_of[h][1] == k]:              # all of the grasp before block k + 1
+            Fs = Fs + Sa[h].T @ Sa[h]
+            del Sa[h], Rw.v[h], Rw.t[h]
+    return out
+
+
+def _one_block(k, band, segs, idx, where, f, used, Bl, after, before, runs, lam_of, t0, phi_w, s2, w2):
+    """``X_kk``: the sums before block ``k`` (``before``, ``runs``: in its columns before ``Sigma_kk``), those after
+    it (``after``), the block's own segments, and the terms between the three."""
+    Sk = band.Sig[k]
+    F, Fx_b, Fx_w, Fs = before
+    Rb, Rw, Sa = runs
+    G, Gx_b, Gx_w, Gs, Qb, Qw, Sb = after
+    X = Sk + Sk @ (F + s2 * Fx_b + w2 * (Fx_w - Fs)) @ Sk + G + s2 * Gx_b + w2 * (Gx_w - Gs)
+    W = _restrict(f["W"], used)
+    X += W[:-1].T @ Bl @ W[:-1]
+    hb, hw = Rb.copy(Sk), Rw.copy(Sk)                               # the sums before, in the block's columns
+    s0 = {h: v @ Sk for h, v in Sa.items()}
+    Pb = Pw = 0.0
+    for i, j in zip(idx, where):
+        sg = segs[i]
+        (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, W)
+        Pb = Pb + hb.later(tr, ab, bb, sg.lo, sg.hi)
+        Pw = Pw + hw.later(gr, aw, bw, sg.lo, sg.hi)
+        for q, h in enumerate(gr):
+            h = int(h)
+            s0[h] = s0.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
+    Pb = Pb + hb.meet(Qb)
+    Pw = Pw + hw.meet(Qw)
+    X += s2 * _sym(Pb) + w2 * _sym(Pw)
+    for h, v in Sb.items():
+        s0[h] = s0.get(h, 0.0) + v
+    for h, v in s0.items():                                         # the grasps with segments on both sides or in it
+        lo_, hi_ = lam_of[h]
+        if lo_ <= k <= hi_:
+            X -= w2 * (v.T @ v)
+    return X
+
+
+def _sym(P) -> np.ndarray | float:
+    """``P + P^T`` (0 where nothing was summed)."""
+    return P + P.T if isinstance(P, np.ndarray) else 0.0
