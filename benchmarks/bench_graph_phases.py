@@ -55,6 +55,7 @@ PHASES = (
     ("dualgrasp_fg.estimate._graph_sandwich", "_sum_halves"),
     ("dualgrasp_fg.estimate._graph_sandwich", "_segments"),
     ("dualgrasp_fg.estimate._graph_sandwich", "_sum_segments"),
+    ("dualgrasp_fg.estimate._graph_sandwich", "band_sandwich"),
     ("dualgrasp_fg.estimate.graph", "grasp_models"),
     ("dualgrasp_fg.estimate.graph", "marginal_groups"),
 )

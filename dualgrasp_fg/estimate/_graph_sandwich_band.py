@@ -249,128 +249,124 @@ def _restrict(form: np.ndarray, used: np.ndarray) -> np.ndarray:
     return np.vstack([form[used], form[-1:]])
 
 
+@dataclasses.dataclass
+class _Side:
+    """The sums of the segments on one side of a block, in that block's columns (before ``Sigma_kk`` on the
+    earlier side): their own terms, the slow part's and the wobble's terms between them, the wobble's start of
+    the grasps wholly on this side (``start``) and of those still open (``open``, per grasp), and the running sums
+    that meet the segments beyond."""
+
+    own: np.ndarray
+    slow: np.ndarray
+    wob: np.ndarray
+    start: np.ndarray
+    runs_b: _Runs
+    runs_w: _Runs
+    open: dict
+
+    @classmethod
+    def empty(cls, n: int, phi_b: float, phi_w: float) -> "_Side":
+        z = np.zeros((n, n))
+        return cls(z, z, z, z, _Runs(phi_b), _Runs(phi_w), {})
+
+    def carried(self, T: np.ndarray) -> "_Side":
+        """A copy in the columns ``T`` maps onto (every form ``T^T F T``, every sum ``v T``)."""
+        own, slow, wob, start = (T.T @ F @ T for F in (self.own, self.slow, self.wob, self.start))
+        return _Side(own, slow, wob, start, self.runs_b.copy(T), self.runs_w.copy(T),
+                     {h: v @ T for h, v in self.open.items()})
+
+    def copy(self) -> "_Side":
+        return _Side(self.own, self.slow, self.wob, self.start, self.runs_b.copy(), self.runs_w.copy(),
+                     {h: v.copy() for h, v in self.open.items()})
+
+    def add(self, segs, idx, where, Z: np.ndarray, Bl: np.ndarray, t0: np.ndarray, later: bool) -> None:
+        """The segments ``idx`` of one block (rows ``where`` into the forms' rows ``Z``, own terms ``Bl``), after
+        everything summed so far (``later``, in time order) or before it (the backward pass)."""
+        self.own = self.own + Z[:-1].T @ Bl @ Z[:-1]
+        Pb: np.ndarray | float = 0.0
+        Pw: np.ndarray | float = 0.0
+        order = zip(idx, where) if later else zip(idx[::-1], where[::-1])
+        phi_w = self.runs_w.phi
+        for i, j in order:
+            sg = segs[i]
+            (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, Z)
+            add_b = self.runs_b.later if later else self.runs_b.earlier
+            add_w = self.runs_w.later if later else self.runs_w.earlier
+            Pb = Pb + add_b(tr, ab, bb, sg.lo, sg.hi)
+            Pw = Pw + add_w(gr, aw, bw, sg.lo, sg.hi)
+            for q, h in enumerate(gr.tolist()):
+                self.open[h] = self.open.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
+        self.slow = self.slow + _sym(Pb)
+        self.wob = self.wob + _sym(Pw)
+
+    def close(self, grasps) -> None:
+        """Grasps with no segment beyond: their start sums into ``start``, their running sums dropped."""
+        for h in grasps:
+            self.start = self.start + self.open[h].T @ self.open[h]
+            del self.open[h], self.runs_w.v[h], self.runs_w.t[h]
+
+    def total(self, s2: float, w2: float) -> np.ndarray:
+        return self.own + s2 * self.slow + w2 * (self.wob - self.start)
+
+
 def _block_sandwiches(prob, segs, band: _Band, model, phi_b: float, phi_w: float, want: set) -> list:
     """``X_kk`` of every block in ``want`` (None for the others): the backward pass stores, per block, the sums
     of the segments after it; the forward pass carries those before it and adds the block's own."""
     K = len(band.Sig)
     per_block = [np.flatnonzero(band.lam == k) for k in range(K)]
-    lam_of: dict[int, tuple[int, int]] = {}
+    lam_of: dict[int, tuple[int, int]] = {}          # each grasp's first and last block
     for sg, lm in zip(segs, band.lam.tolist()):
-        for h in sg.wobble[0]:
-            lo_, hi_ = lam_of.get(int(h), (lm, lm))
-            lam_of[int(h)] = (min(lo_, lm), max(hi_, lm))
+        for h in sg.wobble[0].tolist():
+            lo_, hi_ = lam_of.get(h, (lm, lm))
+            lam_of[h] = (min(lo_, lm), max(hi_, lm))
     t0 = np.asarray(prob.grasp_range)[:, 0]
     s2, w2 = model.slow**2, model.wobble**2
-    cache = {}
+    cache: dict = {}
 
     def local(k):
         if k not in cache:
             f = _forms(band, k)
-            used, Bl, where = _local(band, segs, per_block[k], f["lo"])
-            cache[k] = (f, used, Bl, where)
+            cache[k] = (f, *_local(band, segs, per_block[k], f["lo"]))
         return cache[k]
 
-    # backward: after block k (segments of blocks > k), in the columns of block k
-    after: list = [None] * K
-    n_last = band.Sig[K - 1].shape[0]
-    G = np.zeros((n_last, n_last))
-    Gx_b, Gx_w, Gs = G.copy(), G.copy(), G.copy()
-    Qb, Qw = _Runs(phi_b), _Runs(phi_w)
-    Sb: dict[int, np.ndarray] = {}
+    after: list = [None] * K                            # the segments of blocks > k, in block k's columns
+    side = _Side.empty(band.Sig[K - 1].shape[0], phi_b, phi_w)
     for k in range(K - 1, -1, -1):
-        after[k] = (G, Gx_b, Gx_w, Gs, Qb.copy(), Qw.copy(), {h: v.copy() for h, v in Sb.items()})
+        after[k] = side.copy()
         if k == 0:
             break
-        Ak = band.A[k - 1]
-        G, Gx_b, Gx_w, Gs = (Ak.T @ F_ @ Ak for F_ in (G, Gx_b, Gx_w, Gs))
-        Qb.carry(Ak)
-        Qw.carry(Ak)
-        Sb = {h: v @ Ak for h, v in Sb.items()}
+        side = side.carried(band.A[k - 1])
         f, used, Bl, where = local(k)
-        V = _restrict(f["V"], used)
-        G = G + V[:-1].T @ Bl @ V[:-1]
-        Pb = Pw = 0.0
-        for i, j in zip(per_block[k][::-1], where[::-1]):
-            sg = segs[i]
-            (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, V)
-            Pb = Pb + Qb.earlier(tr, ab, bb, sg.lo, sg.hi)
-            Pw = Pw + Qw.earlier(gr, aw, bw, sg.lo, sg.hi)
-            for q, h in enumerate(gr):
-                h = int(h)
-                Sb[h] = Sb.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
-        Gx_b, Gx_w = Gx_b + _sym(Pb), Gx_w + _sym(Pw)
-        for h in [h for h in Sb if lam_of[h][0] == k]:              # all of the grasp after block k - 1
-            Gs = Gs + Sb[h].T @ Sb[h]
-            del Sb[h], Qw.v[h], Qw.t[h]
-
-    # forward: before block k (segments of blocks < k), in the columns of block k before Sigma_kk
+        side.add(segs, per_block[k], where, _restrict(f["V"], used), Bl, t0, later=False)
+        side.close([h for h in side.open if lam_of[h][0] == k])
     out: list = [None] * K
-    n0 = band.Sig[0].shape[0]
-    F = np.zeros((n0, n0))
-    Fx_b, Fx_w, Fs = F.copy(), F.copy(), F.copy()
-    Rb, Rw = _Runs(phi_b), _Runs(phi_w)
-    Sa: dict[int, np.ndarray] = {}
+    side = _Side.empty(band.Sig[0].shape[0], phi_b, phi_w)   # the segments of blocks < k, before Sigma_kk
     for k in range(K):
         f, used, Bl, where = local(k)
         if k in want:
-            out[k] = _one_block(k, band, segs, per_block[k], where, f, used, Bl, after[k], (F, Fx_b, Fx_w, Fs),
-                                (Rb, Rw, Sa), lam_of, t0, phi_w, s2, w2)
+            Sk = band.Sig[k]
+            mid = side.carried(Sk)
+            mid.add(segs, per_block[k], where, _restrict(f["W"], used), Bl, t0, later=True)
+            out[k] = _one_block(Sk, mid, after[k], s2, w2)
         cache.pop(k - 1, None)
-        if k + 1 == K:
-            break
-        Bk = band.A[k].T
-        F, Fx_b, Fx_w, Fs = (Bk.T @ F_ @ Bk for F_ in (F, Fx_b, Fx_w, Fs))
-        Rb.carry(Bk)
-        Rw.carry(Bk)
-        Sa = {h: v @ Bk for h, v in Sa.items()}
-        U = _restrict(f["U"], used)
-        F = F + U[:-1].T @ Bl @ U[:-1]
-        Pb = Pw = 0.0
-        for i, j in zip(per_block[k], where):
-            sg = segs[i]
-            (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, U)
-            Pb = Pb + Rb.later(tr, ab, bb, sg.lo, sg.hi)
-            Pw = Pw + Rw.later(gr, aw, bw, sg.lo, sg.hi)
-            for q, h in enumerate(gr):
-                h = int(h)
-                Sa[h] = Sa.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
-        Fx_b, Fx_w = Fx_b + _sym(Pb), Fx_w + _sym(Pw)
-        for h in [h for h in Sa if lam_of[h][1] == k]:              # all of the grasp before block k + 1
-            Fs = Fs + Sa[h].T @ Sa[h]
-            del Sa[h], Rw.v[h], Rw.t[h]
+        if k + 1 < K:
+            side = side.carried(band.A[k].T)
+            side.add(segs, per_block[k], where, _restrict(f["U"], used), Bl, t0, later=True)
+            side.close([h for h in side.open if lam_of[h][1] == k])
     return out
 
 
-def _one_block(k, band, segs, idx, where, f, used, Bl, after, before, runs, lam_of, t0, phi_w, s2, w2):
-    """``X_kk``: the sums before block ``k`` (``before``, ``runs``: in its columns before ``Sigma_kk``), those after
-    it (``after``), the block's own segments, and the terms between the three."""
-    Sk = band.Sig[k]
-    F, Fx_b, Fx_w, Fs = before
-    Rb, Rw, Sa = runs
-    G, Gx_b, Gx_w, Gs, Qb, Qw, Sb = after
-    X = Sk + Sk @ (F + s2 * Fx_b + w2 * (Fx_w - Fs)) @ Sk + G + s2 * Gx_b + w2 * (Gx_w - Gs)
-    W = _restrict(f["W"], used)
-    X += W[:-1].T @ Bl @ W[:-1]
-    hb, hw = Rb.copy(Sk), Rw.copy(Sk)                               # the sums before, in the block's columns
-    s0 = {h: v @ Sk for h, v in Sa.items()}
-    Pb = Pw = 0.0
-    for i, j in zip(idx, where):
-        sg = segs[i]
-        (tr, ab, bb), (gr, aw, bw) = _coefficients(sg, j, W)
-        Pb = Pb + hb.later(tr, ab, bb, sg.lo, sg.hi)
-        Pw = Pw + hw.later(gr, aw, bw, sg.lo, sg.hi)
-        for q, h in enumerate(gr):
-            h = int(h)
-            s0[h] = s0.get(h, 0.0) + phi_w ** (sg.lo - t0[h]) * bw[q]
-    Pb = Pb + hb.meet(Qb)
-    Pw = Pw + hw.meet(Qw)
-    X += s2 * _sym(Pb) + w2 * _sym(Pw)
-    for h, v in Sb.items():
+def _one_block(Sk: np.ndarray, mid: _Side, after: _Side, s2: float, w2: float) -> np.ndarray:
+    """``X_kk`` from the sums up to and through block ``k`` (``mid``) and those after it: the model's marginal,
+    both sides' own and cross terms, their running sums met, and the wobble's start of every grasp open across
+    the block."""
+    X = Sk + mid.total(s2, w2) + after.total(s2, w2)
+    X += s2 * _sym(mid.runs_b.meet(after.runs_b)) + w2 * _sym(mid.runs_w.meet(after.runs_w))
+    s0 = dict(mid.open)
+    for h, v in after.open.items():
         s0[h] = s0.get(h, 0.0) + v
-    for h, v in s0.items():                                         # the grasps with segments on both sides or in it
-        lo_, hi_ = lam_of[h]
-        if lo_ <= k <= hi_:
-            X -= w2 * (v.T @ v)
+    for v in s0.values():
+        X -= w2 * (v.T @ v)
     return X
 
 
