@@ -169,6 +169,15 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved, band):
         assert prob.s_weight.max() > 3 * prob.s_weight.min()
     ref = _dense_reference(prob, res, em, rows)
     got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=band)
+    if band:                                              # the band path is the one taken
+        from dualgrasp_fg.estimate._graph_sandwich_band import band_sandwich
+
+        dt = float(np.median(np.diff(prob.t)))
+        phi_b, phi_w = np.exp(-dt / em.tau), np.exp(-dt / em.wobble_tau)
+        segs = sw._segments(prob, res.state, res.lin, fact, None, em, phi_b, phi_w)
+        direct = band_sandwich(prob, segs, fact, em, phi_b, phi_w, [np.asarray(g) for g in groups])
+        for a, b in zip(got, direct):
+            np.testing.assert_array_equal(a, b)
     white = core.reduced_marginals(fact, groups)
     for a, b, c in zip(got, ref, white):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8 * np.abs(b).max())
@@ -198,7 +207,7 @@ def test_the_band_sums_are_the_per_group_sums(long_solved):
     from dualgrasp_fg.estimate import _graph_sandwich_band as sb
 
     prob, res, fact, groups = long_solved
-    groups = [np.asarray(g) for g in groups]
+    groups = [np.asarray(g) for g in groups] + [np.zeros(0, np.int64)]
     em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
     dt = float(np.median(np.diff(prob.t)))
     phi_b, phi_w = np.exp(-dt / em.tau), np.exp(-dt / em.wobble_tau)
@@ -208,11 +217,12 @@ def test_the_band_sums_are_the_per_group_sums(long_solved):
     direct = sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, groups)
     cols = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=False)
     default = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    assert direct[-1].shape == (0, 0)
     for a, b, c in zip(direct, cols, default):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max())
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max(initial=0.0))
         np.testing.assert_array_equal(c, a)
     # a group of two grasps' diode sets far apart in time leaves no narrow band: the per-group sums take over
-    two = [groups[0], np.concatenate([groups[1], groups[-1]])]
+    two = [groups[0], np.concatenate([groups[1], groups[-2]])]
     assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, two) == [None, None]
     for a, b in zip(sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two),
                     sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two, band=False)):

@@ -242,7 +242,7 @@ def test_the_sampled_extents_are_each_draws_own_boxes():
     # the Monte Carlo's extents (taken over the hull of each draw's points) are build_gobb's boxes of that draw,
     # whose extents are taken over every point; also where a draw's points lie on a line of the plane
     from dualgrasp_fg.features.gobb import build_gobb
-    from dualgrasp_fg.features.uncertainty import _batched_extents
+    from dualgrasp_fg.features.uncertainty import _batched_extents, _plane_widths
 
     rng = np.random.default_rng(3)
     S, M, n = 6, 60, 4
@@ -263,6 +263,16 @@ def test_the_sampled_extents_are_each_draws_own_boxes():
         for k in range(n):
             box = build_gobb(pts[s], v1[s], centre, Approach(origin=origins[s, k], direction=dirs[k]))
             np.testing.assert_allclose(ext[s, k], box.extents, rtol=1e-12, atol=1e-15)
+    two = _batched_extents(pts[:, :2], W[:, :2] * 15, origins[:, 1:], dirs[1:], v1)   # two points a draw
+    for s in range(S):
+        box = build_gobb(pts[s, :2], v1[s], (W[:, :2] * 15 @ pts[s, :2]).mean(axis=0),
+                         Approach(origin=origins[s, 1], direction=dirs[1]))
+        np.testing.assert_allclose(two[s, 0], box.extents, rtol=1e-12, atol=1e-15)
+    # a box without a second axis (its approach along the body axis, from a point on it: zero rows) has zero
+    # widths, and the plane's hull does not depend on it
+    axes = np.stack([np.zeros((2, 3)), [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])
+    widths = _plane_widths(pts[0], np.array([1.0, 0.0, 0.0]), axes)
+    np.testing.assert_allclose(widths, [[0.0, 0.0], [np.ptp(pts[0, :, 1]), np.ptp(pts[0, :, 2])]], atol=1e-15)
 
 
 def test_model_without_covariances_gets_features_but_no_uncertainty():

@@ -164,14 +164,6 @@ class _Runs:
         out.v = {k: (v @ T if T is not None else v.copy()) for k, v in self.v.items()}
         return out
 
-    def carry(self, T: np.ndarray) -> None:
-        """Every sum to the columns ``T`` maps onto (``v T``)."""
-        if self.v:
-            ks = list(self.v)
-            X = np.stack([self.v[k] for k in ks])
-            Y = (X.reshape(-1, X.shape[-1]) @ T).reshape(X.shape[:-1] + (T.shape[1],))
-            self.v = dict(zip(ks, Y))
-
     def later(self, keys, a, b, lo: int, hi: int) -> np.ndarray | float:
         """A segment (frames ``lo .. hi-1``) after every one summed: ``sum phi^(lo - t) v^T b`` ``[n, n]`` over
         its keys seen before; then its ``a`` (weighted towards its last frame) joins the sums."""
@@ -319,7 +311,7 @@ def _block_sandwiches(prob, segs, band: _Band, model, phi_b: float, phi_w: float
         for h in sg.wobble[0].tolist():
             lo_, hi_ = lam_of.get(h, (lm, lm))
             lam_of[h] = (min(lo_, lm), max(hi_, lm))
-    t0 = np.asarray(prob.grasp_range)[:, 0]
+    t0 = np.asarray(prob.grasp_range).reshape(-1, 2)[:, 0]
     s2, w2 = model.slow**2, model.wobble**2
     cache: dict = {}
 

@@ -78,26 +78,23 @@ def _batched_extents(
     out = np.empty(u.shape)
     out[..., 0] = (along.max(axis=1) - along.min(axis=1))[:, None]
     for s_ in range(pts.shape[0]):
-        out[s_, :, 1:] = _plane_widths(pts[s_], np.stack([u[s_], v3[s_]], axis=1))
+        out[s_, :, 1:] = _plane_widths(pts[s_], v1[s_], np.stack([u[s_], v3[s_]], axis=1))
     return out
 
 
-def _plane_widths(points: np.ndarray, axes: np.ndarray) -> np.ndarray:
+def _plane_widths(points: np.ndarray, normal: np.ndarray, axes: np.ndarray) -> np.ndarray:
     """``[n, a]``: ``max - min`` of ``points`` ``[M, 3]`` projected on each of ``axes`` ``[n, a, 3]``, all of
-    which lie in one plane (the plane square to a draw's body axis): taken over the vertices of the points'
-    convex hull in that plane (the same maxima and minima), or over all points where the hull is degenerate
-    (fewer than three points, or all on a line)."""
-    if len(points) < 3:
-        ext = points
-    else:
-        a, b = axes[0, 0], axes[0, 1]
-        e1 = a / np.linalg.norm(a)
-        e2 = b - (b @ e1) * e1
-        e2 /= max(np.linalg.norm(e2), 1e-300)
+    which lie in the plane square to the unit ``normal`` (a draw's body axis): taken over the vertices of the
+    points' convex hull in that plane (the same maxima and minima), or over all points where the hull is
+    degenerate (fewer than three points, or all on a line)."""
+    ext = points
+    if len(points) >= 3:
+        e1 = np.cross(normal, np.eye(3)[int(np.argmin(np.abs(normal)))])
+        e1 /= np.linalg.norm(e1)
         try:
-            ext = points[ConvexHull(points @ np.stack([e1, e2], axis=1)).vertices]
+            ext = points[ConvexHull(points @ np.stack([e1, np.cross(normal, e1)], axis=1)).vertices]
         except QhullError:
-            ext = points
+            pass
     proj = ext @ axes.reshape(-1, 3).T  # [h, n a]
     return (proj.max(axis=0) - proj.min(axis=0)).reshape(axes.shape[:2])
 
