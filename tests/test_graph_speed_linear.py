@@ -16,7 +16,7 @@ from dualgrasp_fg.estimate import _graph_core as core
 from dualgrasp_fg.estimate import _graph_errors as gerr
 from dualgrasp_fg.estimate import _graph_solve as gsolve
 from dualgrasp_fg.estimate._blas import single_blas_thread
-from dualgrasp_fg.estimate._graph_band import band_factor, band_marginals
+from dualgrasp_fg.estimate._graph_band import band_diagonal, band_factor, band_marginals
 from dualgrasp_fg.estimate.graph import GraphParams, NoiseParams, estimate_graph
 
 from .test_graph import OFFSETS, _small_problem, synthetic
@@ -63,6 +63,32 @@ def test_band_marginals_equal_the_dense_inverse(n_blocks):
             continue
         np.testing.assert_allclose(Sig, inv[np.ix_(g, g)], rtol=1e-9, atol=1e-12)
     assert sum(s is not None for s in out) >= len(groups) - 1
+
+
+def test_an_ordered_band_cut_unevenly_gives_the_dense_inverses_blocks():
+    """``band_factor`` in an order and with block cuts the caller gives (the sandwich's time order): every
+    diagonal block of ``S^-1`` and the maps down the band (``band_diagonal``) are the dense inverse's, the
+    marginals too; cuts that leave a block narrower than the band are refused."""
+    rng = np.random.default_rng(4)
+    S, A = _chain_spd(9, 6, rng, explicit_zeros=False)
+    inv = np.linalg.inv(A)
+    order = band_factor(S).perm
+    b0 = band_factor(S).bs
+    bf = band_factor(S, perm=order, cuts=lambda b: np.array([0, b + 3, 2 * b + 4, 3 * b + 9]))
+    assert bf is not None and bf.bs == b0 and len(bf.Linv) == 4
+    Sig, Amap = band_diagonal(bf)
+    P = inv[np.ix_(bf.perm, bf.perm)]                   # the inverse in the band's order
+    st = bf.starts
+    for k in range(4):
+        np.testing.assert_allclose(Sig[k], P[st[k]:st[k + 1], st[k]:st[k + 1]], rtol=1e-9, atol=1e-12)
+    for k in range(3):                                  # Sigma_{i,k} = Sigma_{i,k+1} A_k below the block
+        below = P[st[k + 1]:, st[k]:st[k + 1]]
+        np.testing.assert_allclose(below, P[st[k + 1]:, st[k + 1]:st[k + 2]] @ Amap[k], rtol=1e-8, atol=1e-11)
+    g = bf.perm[st[2]:st[2] + 4]
+    (m,) = band_marginals(bf, [g])
+    np.testing.assert_allclose(m, inv[np.ix_(g, g)], rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="span the band"):
+        band_factor(S, perm=order, cuts=lambda b: np.array([0, b - 1, 2 * b]))
 
 
 def test_band_marginals_leave_far_apart_groups_to_the_caller_and_reduced_marginals_solves_them():
