@@ -168,14 +168,14 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved, band):
     if prob.s_weight is not None:                         # the weighted solve's sandwich, weights far from 1
         assert prob.s_weight.max() > 3 * prob.s_weight.min()
     ref = _dense_reference(prob, res, em, rows)
-    got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=band)
+    got = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=band or False)
     if band:                                              # the band path is the one taken
         from dualgrasp_fg.estimate._graph_sandwich_band import band_sandwich
 
         dt = float(np.median(np.diff(prob.t)))
         phi_b, phi_w = np.exp(-dt / em.tau), np.exp(-dt / em.wobble_tau)
         segs = sw._segments(prob, res.state, res.lin, fact, None, em, phi_b, phi_w)
-        direct = band_sandwich(prob, segs, fact, em, phi_b, phi_w, [np.asarray(g) for g in groups])
+        direct = band_sandwich(prob, segs, fact, em, phi_b, phi_w, [np.asarray(g) for g in groups], force=True)
         for a, b in zip(got, direct):
             np.testing.assert_array_equal(a, b)
     white = core.reduced_marginals(fact, groups)
@@ -202,8 +202,8 @@ def long_solved(request):
 
 def test_the_band_sums_are_the_per_group_sums(long_solved):
     """The sums along the reduced system's band in time order (every group at once) are the per-group passes over
-    the segments, with every error part and series weights, over six blocks of the band; the band path is the
-    one taken, and the one :func:`sandwich_covariances` takes by default."""
+    the segments, with every error part and series weights, over six blocks of the band. By default the band
+    path is not taken here: its band (84-108 rows) is wider than its 11 groups' columns make worth it."""
     from dualgrasp_fg.estimate import _graph_sandwich_band as sb
 
     prob, res, fact, groups = long_solved
@@ -214,17 +214,23 @@ def test_the_band_sums_are_the_per_group_sums(long_solved):
     segs = sw._segments(prob, res.state, res.lin, fact, None, em, phi_b, phi_w)
     band = sb._time_band(fact, segs, groups)
     assert band is not None and len(band.Sig) >= 5 and np.unique(band.lam).size == len(band.Sig)
-    direct = sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, groups)
+    direct = sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, groups, force=True)
     cols = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=False)
-    default = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    forced = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups, band=True)
     assert direct[-1].shape == (0, 0)
-    for a, b, c in zip(direct, cols, default):
+    for a, b, c in zip(direct, cols, forced):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max(initial=0.0))
         np.testing.assert_array_equal(c, a)
+    columns = sum(g.size for g in groups)
+    assert band.bf.bs > sb.CHEAPER_BELOW * np.sqrt(columns)
+    assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, groups) == [None] * len(groups)
+    default = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    for a, b in zip(default, cols):
+        np.testing.assert_array_equal(a, b)
     # a group of two grasps' diode sets far apart in time leaves no narrow band: the per-group sums take over
     two = [groups[0], np.concatenate([groups[1], groups[-2]])]
-    assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, two) == [None, None]
-    for a, b in zip(sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two),
+    assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, two, force=True) == [None, None]
+    for a, b in zip(sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two, band=True),
                     sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two, band=False)):
         np.testing.assert_array_equal(a, b)
 

@@ -398,7 +398,8 @@ def _column_chunks(groups: list, n_red: int) -> list[list[int]]:
     return chunks
 
 
-def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, groups, band: bool = True) -> list[np.ndarray]:
+def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, groups,
+                         band: bool | None = None) -> list[np.ndarray]:
     """The joint covariance of each group of reduced dofs (``[k_g, k_g]``, as :func:`._graph_core.reduced_marginals`
     gives the model's own) under ``model`` (module docstring): e.g. the final pose's six dofs (Pose3 tangent,
     body frame) or a grasp's diode set (object frame).
@@ -407,10 +408,11 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
     separator frame): ``u_s = Phi_s d``, ``d = S^-1 E`` the reduced system's solution. So the sums are formed once
     per segment as ``[c, c]`` forms in those dofs, whatever the columns (:func:`_segments`), and each group's
     block is ``sum d^T M d`` plus the slow part's and the wobble's cross-segment terms, by first-order recursions
-    in time. With ``band`` (the default) those sums are taken along the reduced system's band in time order for
-    all groups at once (:func:`._graph_sandwich_band.band_sandwich`: linear in the length); the groups it cannot
-    take, or all without ``band``, from their columns ``d`` (:func:`_sum_segments`: a pass over every segment per
-    group, each group padded to the widest of its pass)."""
+    in time. Those sums are taken along the reduced system's band in time order for all groups at once
+    (:func:`._graph_sandwich_band.band_sandwich`: linear in the length) where that is the cheaper (``band`` None,
+    the default) or wherever it applies (True); the groups it does not take, or all with ``band`` False, from
+    their columns ``d`` (:func:`_sum_segments`: a pass over every segment per group, each group padded to the
+    widest of its pass)."""
     groups = [np.asarray(g, dtype=np.int64).ravel() for g in groups]
     out: list = [np.zeros((g.size, g.size)) for g in groups]
     N = prob.N
@@ -418,7 +420,8 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
     phi_b = float(np.exp(-dt / model.tau)) if model.slow > 0 else 0.0
     phi_w = float(np.exp(-dt / model.wobble_tau)) if model.wobble > 0 and not prob.drift else 0.0
     segs = _segments(prob, st, lin, fact, rejected, model, phi_b, phi_w)
-    done = band_sandwich(prob, segs, fact, model, phi_b, phi_w, groups) if band else [None] * len(groups)
+    done = ([None] * len(groups) if band is False
+            else band_sandwich(prob, segs, fact, model, phi_b, phi_w, groups, force=bool(band)))
     for i, C in enumerate(done):
         if C is not None:
             out[i] = C

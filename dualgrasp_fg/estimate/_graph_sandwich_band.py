@@ -34,6 +34,13 @@ __all__ = ["band_sandwich"]
 #: the widest band this path takes (half bandwidth, rows): beyond it the caller's per-group sums
 MAX_BLOCK = 1500
 
+#: the band path costs about ``n_red b^2`` (``b`` its half bandwidth), the per-group passes about ``n_red`` times
+#: the groups' columns. On the speed trial (bottle, 480 Hz, ``b = 119``) the band took 0.8 s against 0.7 s at
+#: 120 s (1,128 columns) and 3 s against 20 s at 600 s (5,800): the two cost the same at ``b`` of 3.3 to 4 times
+#: the root of the columns. The band path is taken below ``CHEAPER_BELOW`` times it; wider bands come with few,
+#: long grasps, and so with few columns.
+CHEAPER_BELOW = 4.0
+
 
 @dataclasses.dataclass
 class _Band:
@@ -47,11 +54,16 @@ class _Band:
     rows: list
 
 
-def band_sandwich(prob, segs, fact, model, phi_b: float, phi_w: float, groups: list) -> list:
+def band_sandwich(prob, segs, fact, model, phi_b: float, phi_w: float, groups: list, force: bool = False) -> list:
     """Each group's ``[k, k]`` block of the sandwich (as :func:`._graph_sandwich.sandwich_covariances` gives it),
-    or None for every group where the reduced system has no narrow band in time order, a group is not within one
-    block, or a segment's rows are not within its block's neighbours (the caller then sums per group)."""
-    band = _time_band(fact, segs, groups)
+    or None for every group where the reduced system has no narrow band in time order (without ``force``: none
+    narrower than :data:`CHEAPER_BELOW` times the root of the groups' columns, where the per-group sums cost
+    less), a group is not within one block, or a segment's rows are not within its block's neighbours (the
+    caller then sums per group)."""
+    width = MAX_BLOCK
+    if not force:
+        width = min(width, int(CHEAPER_BELOW * np.sqrt(sum(g.size for g in groups))))
+    band = _time_band(fact, segs, groups, width)
     if band is None:
         return [None] * len(groups)
     blk = [band.bf.block_of(band.bf.pos[g]) if g.size else np.zeros(0, np.int64) for g in groups]
@@ -71,7 +83,7 @@ def band_sandwich(prob, segs, fact, model, phi_b: float, phi_w: float, groups: l
     return out
 
 
-def _time_band(fact, segs, groups) -> _Band | None:
+def _time_band(fact, segs, groups, max_block: int = MAX_BLOCK) -> _Band | None:
     """:class:`_Band` of the reduced system ``fact.S``, or None (:func:`band_sandwich`)."""
     n_red, nS = fact.n_red, fact.plan.nS
     if fact.S is None or not segs:
@@ -101,7 +113,7 @@ def _time_band(fact, segs, groups) -> _Band | None:
                 return np.array(out)
             out.append(int(starts_of_units[j]))
 
-    bf = band_factor(fact.S, max_block=MAX_BLOCK, perm=perm, cuts=cuts)
+    bf = band_factor(fact.S, max_block=max_block, perm=perm, cuts=cuts)
     if bf is None:
         return None
     lam = np.empty(len(segs), dtype=np.int64)
