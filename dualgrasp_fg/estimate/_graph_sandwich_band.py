@@ -121,8 +121,8 @@ def _time_band(fact, segs, groups, max_block: int = MAX_BLOCK) -> _Band | None:
     for i, sg in enumerate(segs):
         r = np.where(sg.idx >= 0, bf.pos[np.maximum(sg.idx, 0)], -1)
         s = r[(sg.idx >= 0) & (sg.idx < nS)]
-        if not s.size:
-            return None
+        if not s.size or np.unique(r[r >= 0]).size < np.count_nonzero(r >= 0):
+            return None          # no separator, or a dof twice (its own terms are summed by scatter)
         lam[i] = bf.block_of(s.min())
         b = bf.block_of(r[r >= 0])
         if b.min() < lam[i] - 1 or b.max() > lam[i] + 1:
