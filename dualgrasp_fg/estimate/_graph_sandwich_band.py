@@ -35,10 +35,9 @@ __all__ = ["band_sandwich"]
 MAX_BLOCK = 1500
 
 #: the band path costs about ``n_red b^2`` (``b`` its half bandwidth), the per-group passes about ``n_red`` times
-#: the groups' columns. On the speed trial (bottle, 480 Hz, ``b = 119``) the band took 0.8 s against 0.7 s at
-#: 120 s (1,128 columns) and 3 s against 20 s at 600 s (5,800): the two cost the same at ``b`` of 3.3 to 4 times
-#: the root of the columns. The band path is taken below ``CHEAPER_BELOW`` times it; wider bands come with few,
-#: long grasps, and so with few columns.
+#: the groups' columns; the two cost the same at ``b`` of about 3 to 4 times the root of the columns (the speed
+#: trial's timings, docs/results.md). The band path is taken below ``CHEAPER_BELOW`` times it; wider bands come
+#: with few, long grasps, and so with few columns.
 CHEAPER_BELOW = 4.0
 
 
