@@ -22,13 +22,11 @@ from .test_graph import OFFSETS, synthetic
 SIGMA = 1e-3
 
 
-@pytest.fixture(scope="module", params=[(480, "white"), (4, "white"), (4, "series")])
-def solved(request):
-    """A small two-hand recording solved to convergence, no robust weights (``w = 1 / sigma^2``, or that times
-    each sighting's series weight under a told error model whose slow part dominates); pieces as long as the
-    handovers allow, or of four frames (many pieces and separators: the cross-segment terms)."""
-    rec, tl, _ = synthetic(seed=5, rate=10.0, duration=3.0, n_grasps=3, sigma=SIGMA)
-    max_piece, weights = request.param
+def _solved(duration: float, n_grasps: int, max_piece: int, weights: str):
+    """A two-hand recording (10 Hz) solved to convergence, no robust weights (``w = 1 / sigma^2``, or that times
+    each sighting's series weight under a told error model whose slow part dominates), pieces of at most
+    ``max_piece`` frames: ``(rec, timeline, prob, result, factorisation, marginal groups)``."""
+    rec, tl, _ = synthetic(seed=5, rate=10.0, duration=duration, n_grasps=n_grasps, sigma=SIGMA)
     errors = ErrorModel(white=0.5 * SIGMA, slow=SIGMA, tau=0.6) if weights == "series" else None
     params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white",
                                            errors=errors, weights=weights),
@@ -37,6 +35,13 @@ def solved(request):
     res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
     fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
     return rec, tl, prob, res, fact, marginal_groups(prob, fact, len(tl.grasps))
+
+
+@pytest.fixture(scope="module", params=[(480, "white"), (4, "white"), (4, "series")])
+def solved(request):
+    """:func:`_solved` on a small recording (3 s, 3 grasps); pieces as long as the handovers allow, or of four
+    frames (many pieces and separators: the cross-segment terms)."""
+    return _solved(3.0, 3, *request.param)
 
 
 def _old_final_influence(prob, lin, fact):
@@ -186,18 +191,9 @@ def test_the_sandwich_is_the_dense_one_on_a_tiny_problem(solved, band):
 
 @pytest.fixture(scope="module", params=[(480, "white"), (4, "series")])
 def long_solved(request):
-    """:func:`solved` on a recording long enough for the reduced system's band to run over several blocks (16 s,
+    """:func:`_solved` on a recording long enough for the reduced system's band to run over several blocks (16 s,
     10 grasps)."""
-    rec, tl, _ = synthetic(seed=5, rate=10.0, duration=16.0, n_grasps=10, sigma=SIGMA)
-    max_piece, weights = request.param
-    errors = ErrorModel(white=0.5 * SIGMA, slow=SIGMA, tau=0.6) if weights == "series" else None
-    params = GraphParams(noise=NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, covariance="white",
-                                           errors=errors, weights=weights),
-                         solver=SolverParams(max_piece=max_piece))
-    prob, st = graph_mod._setup(rec, tl, params, None, None, {})
-    res = graph_mod._gauss_newton(prob, st, None, dataclasses.replace(params.solver, rel_tol=1e-14), [], 1e-14)
-    fact = res.fact if res.fact is not None else core.solve_step(prob, res.lin)[2]
-    return prob, res, fact, marginal_groups(prob, fact, len(tl.grasps))
+    return _solved(16.0, 10, *request.param)[2:]
 
 
 def test_the_band_sums_are_the_per_group_sums(long_solved):
