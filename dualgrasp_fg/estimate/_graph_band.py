@@ -122,19 +122,12 @@ def band_marginals(bf: BandFactor, groups: list) -> list:
         k0, k1 = bf.block_of(np.array([q.min(), q.max()]))
         if k1 - k0 <= 1:
             todo.setdefault(int(k0), []).append((i, q))
-    sizes = [Li.shape[0] for Li in bf.Linv]
-    S_next = S_off = None   # Sigma_{k+1,k+1}, Sigma_{k+1,k}
-    for k in range(K - 1, -1, -1):
-        Li = bf.Linv[k]
-        if k == K - 1:
-            S_kk = Li.T @ Li
-        else:
-            assert S_next is not None
-            S_off = -S_next @ bf.M[k] @ Li
-            S_kk = Li.T @ (Li - bf.M[k].T @ S_off)
-        for i, q in todo.get(k, []):
-            out[i] = _gather(q - bf.starts[k], sizes[k], S_kk, S_off if k < K - 1 else None, S_next)
-        S_next = S_kk
+    Sig, A = band_diagonal(bf)
+    for k, items in todo.items():
+        S_next = Sig[k + 1] if k < K - 1 else None
+        S_off = S_next @ A[k] if S_next is not None else None      # Sigma_{k+1,k}
+        for i, q in items:
+            out[i] = _gather(q - bf.starts[k], Sig[k].shape[0], Sig[k], S_off, S_next)
     return out
 
 
