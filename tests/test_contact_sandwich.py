@@ -231,6 +231,73 @@ def test_the_band_sums_are_the_per_group_sums(long_solved):
         np.testing.assert_array_equal(a, b)
 
 
+def _eig_ratios(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The generalised eigenvalues of ``a`` against ``b`` (1 where ``a`` is ``b``)."""
+    Li = np.linalg.inv(np.linalg.cholesky(b))
+    return np.linalg.eigvalsh(Li @ a @ Li.T)
+
+
+@pytest.mark.parametrize("weights", ["white", "series"])
+def test_every_frames_covariance_is_the_dense_sandwich_at_separators_and_near_it_between(weights):
+    """Every frame's covariance under the correlated errors (16 s, 10 grasps, 10 Hz): more separators give the
+    same final pose's and diode sets' sandwich; at each separator the frame's covariance is the dense
+    ``H^-1 (J^T W Σ W J + H_prior) H^-1``; between them within 10 % of it in every direction but next to the gauge
+    frame, where both grow from zero (within 17 % there; the frames' own inverse information is off by up to a
+    factor of 25)."""
+    from dualgrasp_fg.estimate._graph_report import frames_under_errors, separator_groups, with_frame_separators
+
+    _, _, prob, res, fact, groups = _solved(16.0, 10, 480, weights)
+    em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
+    fine, ff = with_frame_separators(prob, res.lin, seconds=0.6)
+    assert ff.plan.sep_frames.size > 1.4 * fact.plan.sep_frames.size
+    assert np.all(np.diff(ff.plan.sep_frames)[::2] <= 6)
+    fine_groups = marginal_groups(fine, ff, len(groups) - 1)
+    a = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
+    b = sw.sandwich_covariances(fine, res.state, res.lin, ff, None, em, fine_groups + separator_groups(ff))
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-9 * np.abs(x).max())
+    white = core.interior_frame_covariances(fine, ff, ff.plan.nS, res.lin)
+    got = frames_under_errors(white, ff.plan.sep_frames, b[len(fine_groups):], fine.t)
+    N = prob.N
+    ref = _dense_reference(prob, res, em, [6 * k + np.arange(6) for k in range(N)])
+    np.testing.assert_array_equal(got[0], 0.0)
+    sep = np.isin(np.arange(N), ff.plan.sep_frames)
+    r_got = np.array([_eig_ratios(got[k], ref[k])[[0, -1]] for k in range(1, N)])
+    r_white = np.array([_eig_ratios(white[k], ref[k])[[0, -1]] for k in range(1, N)])
+    np.testing.assert_allclose(r_got[sep[1:]], 1.0, rtol=1e-6)
+    away = np.arange(1, N) > ff.plan.sep_frames[2]               # past the gauge's first piece
+    assert 0.9 < r_got[away, 0].min() and r_got[away, 1].max() < 1.1
+    assert 0.83 < r_got[:, 0].min()
+    assert np.median(np.abs(r_got - 1.0)) < 0.01
+    assert r_white[:, 0].min() < 0.4 and np.median(r_white[:, 0]) < 0.5
+    assert np.all(np.linalg.eigvalsh(got[1:]) > 0)
+
+
+def test_the_estimator_gives_every_frame_its_correlated_covariance():
+    """``frame_covariances`` with the correlated covariance: every frame's covariance is finite and positive
+    definite (the gauge frame's zero), above the frames' own inverse information in every direction (the white
+    model's, which the series weights make meaningless as a covariance), and the final pose's and the diode sets' covariances are
+    those of the run without it."""
+    rec, tl, _ = synthetic(seed=4, rate=20.0, duration=6.0, n_grasps=4, sigma=SIGMA)
+    em = ErrorModel(white=0.5 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
+    noise = NoiseParams(sigma=SIGMA, outlier_gate=None, robust_k=None, errors=em)
+    base = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=noise))
+    every = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=noise, solver=SolverParams(frame_covariances=True)))
+    white = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(noise, covariance="white",
+                                                                                     weights="series"),
+                                                         solver=SolverParams(frame_covariances=True)))
+    np.testing.assert_array_equal(every.world_T_object, base.world_T_object)
+    np.testing.assert_array_equal(white.world_T_object, base.world_T_object)
+    np.testing.assert_allclose(every.covariance[-1], base.covariance[-1], rtol=1e-7, atol=1e-12)
+    for ga, gb in zip(every.grasps, base.grasps):
+        np.testing.assert_allclose(ga.diodes_cov, gb.diodes_cov, rtol=1e-7, atol=1e-14)
+    C = every.covariance
+    np.testing.assert_array_equal(C[0], 0.0)
+    assert np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(C[1:]) > 0)
+    ratios = np.array([_eig_ratios(C[k], white.covariance[k]).min() for k in range(1, C.shape[0])])
+    assert ratios.min() > 1.0 and np.median(ratios) > 2.0
+
+
 def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():
     """Through estimate_graph: the told white errors give back the white model's diode and contact covariances;
     a slow part and a wobble only add to them (positive semi-definite difference), and with the sightings weighed

@@ -28,7 +28,7 @@ from ._common import pivots, source_of
 from ._graph_errors import sighting_weights
 from ._graph_params import DriftParams, GraphParams, GraphWarning
 
-__all__ = ["build_problem", "initial_guess", "held_diodes", "diode_counts", "check_diode_counts", "robust_center"]
+__all__ = ["build_problem", "split_pieces", "initial_guess", "held_diodes", "diode_counts", "check_diode_counts", "robust_center"]
 
 #: rounds of joint refit + spike filter + diode sets in the initial guess; a second round changed no solution.
 JOINT_REFITS = 1
@@ -155,6 +155,13 @@ def _separators(grasps: Sequence[HandGrasp], f0: int, N: int, max_piece: int):
     ce = np.flatnonzero(change[1:N]) + 1
     sep[ce] = True
     sep[ce - 1] = True
+    return split_pieces(sep, max_piece)
+
+
+def split_pieces(sep: np.ndarray, max_piece: int):
+    """``(sep, pieces)``: the separators ``sep`` ``[N]`` with a pair added every ``max_piece`` frames of every run
+    between them (a copy), and the pieces, the runs between the separators."""
+    sep = np.array(sep, dtype=bool)
     for i, j in zip(*runs(~sep)):
         if j - i > max_piece:
             for c in range(int(i) + max_piece, int(j) - 2, max_piece + 2):

@@ -7,6 +7,7 @@ the object frame (m²).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TypedDict
 
 import numpy as np
@@ -21,9 +22,9 @@ from ..timeline import Timeline
 from . import _graph_core as core
 from ._common import contacts_with_covariance, grasp_estimate, offset_std, source_of, wrist_in_object
 from ._graph_params import GraphParams
-from ._graph_problem import held_diodes
+from ._graph_problem import held_diodes, split_pieces
 
-__all__ = ["GraphExtra", "covariances", "marginal_groups", "grasp_models", "sigma_hat", "noise_message", "report_extra",
+__all__ = ["GraphExtra", "covariances", "marginal_groups", "separator_groups", "with_frame_separators", "frames_under_errors", "grasp_models", "sigma_hat", "noise_message", "report_extra",
            "SIGMA_WARN_RATIO"]
 
 _CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
@@ -66,6 +67,75 @@ def marginal_groups(prob, fact, n_grasps: int) -> list[np.ndarray]:
         vars_g = prob.shape_index[gi]
         groups.append(nS + (3 * vars_g[vars_g >= 0][:, None] + np.arange(3)[None, :]).ravel())
     return groups
+
+
+#: Seconds: the longest interval between two frames whose covariance under the correlated errors is the
+#: sandwich's own (:func:`with_frame_separators`), a fraction of the shortest time constants of the errors it
+#: models (real motion capture's slow diode error: 0.3-0.5 s; the hands' wobble: about 0.5 s).
+FRAME_SEPARATION_S = 0.1
+
+
+def with_frame_separators(prob, lin, seconds: float = FRAME_SEPARATION_S):
+    """``(problem, factorisation)`` at the solution with a separator pair at most ``seconds`` apart (at least every
+    four frames), for every frame's covariance under the correlated errors (:func:`frames_under_errors`): the same
+    problem and the same normal equations, eliminated with more separators, so that the sandwich is exact at more
+    frames. The problem as it is where its separators are that close already."""
+    dt = float(np.median(np.diff(prob.t))) if prob.N > 1 else 1.0
+    every = max(4, int(np.floor(seconds / max(dt, 1e-12))) - 2)
+    sep, pieces = split_pieces(prob.sep, every)
+    if not np.any(sep != prob.sep):
+        fine = prob
+    else:
+        fine = dataclasses.replace(prob, sep=sep, pieces=pieces)
+    return fine, core.solve_step(fine, lin, keep=True)[2]
+
+
+def separator_groups(fact) -> list[np.ndarray]:
+    """The six reduced dofs of every separator frame (``fact.plan.sep_frames``, in time order): the frames whose
+    covariance the reduced system gives directly, under any error model."""
+    six = np.arange(6)
+    return [fact.red_index[f] + six for f in fact.plan.sep_frames]
+
+
+def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list, t: np.ndarray) -> np.ndarray:
+    """Every frame's covariance ``[N, 6, 6]`` under the correlated errors, from the inverse information ``white``
+    of every frame and the sandwich ``sep_cov`` at the separator frames ``sep_frames`` (both under the same
+    weights).
+
+    At a separator the sandwich itself. Between two separators the frame's own inverse information plus what the
+    errors' correlations add to it, ``sep_cov - white`` at the two separators, interpolated linearly in time. What
+    the correlations add comes from errors that vary slowly (each diode's slow part, the hands' wobble: time
+    constants of tenths of a second and more), and the separators sit at every change of the holding hands and at
+    most ``SolverParams.max_piece`` frames apart; what varies from frame to frame (the white part's share,
+    a frame without sightings) is each frame's own inverse information. A frame whose result would not be positive
+    semi-definite (two separators far apart in what they add) has its negative eigenvalues set to zero."""
+    N = white.shape[0]
+    out = white.copy()
+    sep_frames = np.asarray(sep_frames, dtype=np.int64)
+    if sep_frames.size == 0:
+        return out
+    C = np.asarray(sep_cov, dtype=np.float64).reshape(-1, 6, 6)
+    add = C - white[sep_frames]
+    add = 0.5 * (add + np.swapaxes(add, 1, 2))
+    k = np.arange(N)
+    hi = np.clip(np.searchsorted(sep_frames, k), 0, sep_frames.size - 1)       # the first separator at or after k
+    lo = np.clip(hi - (sep_frames[hi] > k), 0, sep_frames.size - 1)           # the last at or before k
+    ta, tb = t[sep_frames[lo]], t[sep_frames[hi]]
+    a = np.where(tb > ta, (t - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
+    a = np.clip(a, 0.0, 1.0)[:, None, None]
+    out = white + (1.0 - a) * add[lo] + a * add[hi]
+    out[sep_frames] = 0.5 * (C + np.swapaxes(C, 1, 2))
+    out = 0.5 * (out + np.swapaxes(out, 1, 2))
+    ok = np.all(np.isfinite(out.reshape(N, -1)), axis=1)
+    if ok.any():
+        lam, V = np.linalg.eigh(out[ok])
+        neg = lam.min(axis=1) < 0
+        if neg.any():
+            fixed = (V[neg] * np.maximum(lam[neg], 0.0)[:, None, :]) @ np.swapaxes(V[neg], 1, 2)
+            idx = np.flatnonzero(ok)[neg]
+            out[idx] = fixed
+    out[0] = 0.0
+    return out
 
 
 def covariances(prob, res, n_grasps: int, frame_covariances: bool):

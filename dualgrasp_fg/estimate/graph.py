@@ -140,11 +140,14 @@ from ._graph_report import (
     SIGMA_WARN_RATIO,
     GraphExtra,
     covariances,
+    frames_under_errors,
     grasp_models,
     marginal_groups,
     noise_message,
     report_extra,
+    separator_groups,
     sigma_hat,
+    with_frame_separators,
 )
 from ._graph_stretch import relax_stretches, weak_stretches
 from .gtsam_graph import build_gtsam_graph, constant_velocity_factor, drift_factor, sighting_factor
@@ -647,17 +650,29 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
               f"{last[-1].get('step_scale', 1.0):g}): the model is not a minimum of the graph's cost; look for the weak "
               "handovers or bridged stretches named above, or raise GraphParams.solver.max_iterations", warn_list)
     t3 = time.perf_counter()
-    cov, sigs, fact = covariances(prob, res, len(timeline.grasps), params.solver.frame_covariances)
+    correlated = params.noise.covariance == "correlated"
+    every_frame = params.solver.frame_covariances
+    cov, sigs, fact = covariances(prob, res, len(timeline.grasps), every_frame and not correlated)
     error_model = None
-    if params.noise.covariance == "correlated":
+    if correlated:
         white = cov[-1].copy()
+        # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
+        # between them interpolated (frames_under_errors)
+        pc, fc = with_frame_separators(prob, res.lin) if every_frame else (prob, fact)
         # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
-        groups = marginal_groups(prob, fact, len(timeline.grasps))
-        corr, error_model = correlated_covariances(rec, timeline, prob, res, fact, solve.rejected, params, filled,
-                                                   groups if params.noise.correlated_diodes else groups[:1])
+        groups = marginal_groups(pc, fc, len(timeline.grasps))
+        groups = groups if params.noise.correlated_diodes else groups[:1]
+        n_set = len(groups)
+        seps = separator_groups(fc) if every_frame else []
+        corr, error_model = correlated_covariances(rec, timeline, pc, res, fc, solve.rejected, params, filled,
+                                                   groups + seps)
+        if every_frame:
+            cov = frames_under_errors(core.interior_frame_covariances(pc, fc, fc.plan.nS, res.lin),
+                                      fc.plan.sep_frames, corr[n_set:], pc.t)
+            del fc
         cov[-1] = corr[0]
         if params.noise.correlated_diodes:
-            sigs = corr
+            sigs = corr[:n_set]
         error_model["white_final_covariance"] = white.tolist()
     grasps, contact_model = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
