@@ -223,12 +223,15 @@ def test_the_band_sums_are_the_per_group_sums(long_solved):
     default = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
     for a, b in zip(default, cols):
         np.testing.assert_array_equal(a, b)
-    # a group of two grasps' diode sets far apart in time leaves no narrow band: the per-group sums take over
+    # a group of two grasps' diode sets far apart in time leaves no narrow band (one block of nearly the whole
+    # system): the per-group sums take over by default, and the band forced gives the same
     two = [groups[0], np.concatenate([groups[1], groups[-2]])]
-    assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, two, force=True) == [None, None]
+    wide = sb._time_band(fact, segs, two)
+    assert wide is None or wide.bf.bs > 0.8 * fact.n_red
+    assert sb.band_sandwich(prob, segs, fact, em, phi_b, phi_w, two) == [None, None]
     for a, b in zip(sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two, band=True),
                     sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, two, band=False)):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max())
 
 
 def _eig_ratios(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -271,6 +274,34 @@ def test_every_frames_covariance_is_the_dense_sandwich_at_separators_and_near_it
     assert np.median(np.abs(r_got - 1.0)) < 0.01
     assert r_white[:, 0].min() < 0.4 and np.median(r_white[:, 0]) < 0.5
     assert np.all(np.linalg.eigvalsh(got[1:]) > 0)
+
+
+def test_the_band_keeps_each_run_of_separators_in_one_block():
+    """Every separator frame a group of its own (every frame's covariance): the band in time order still takes
+    them all, over several blocks. A piece's segment sits at its first separator's block, so a block cut between
+    the two frames of a separator pair would put the segments out of order, and the per-group sums, whose cost
+    grows with the groups times the length, would take over."""
+    from dualgrasp_fg.estimate import _graph_sandwich_band as sb
+    from dualgrasp_fg.estimate._graph_report import separator_groups, with_frame_separators
+
+    _, _, prob, res, fact, groups = _solved(16.0, 10, 480, "white")
+    em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
+    fine, ff = with_frame_separators(prob, res.lin, seconds=1.0)
+    dt = float(np.median(np.diff(prob.t)))
+    phi_b, phi_w = np.exp(-dt / em.tau), np.exp(-dt / em.wobble_tau)
+    segs = sw._segments(fine, res.state, res.lin, ff, None, em, phi_b, phi_w)
+    every = marginal_groups(fine, ff, len(groups) - 1) + separator_groups(ff)
+    for width in (90, 120, 200):
+        band = sb._time_band(ff, segs, every, width)
+        assert band is not None and len(band.Sig) >= 3
+        first, last = band.bf.perm[band.bf.starts[1:-1]], band.bf.perm[band.bf.starts[1:-1] - 1]
+        seps = (first < ff.plan.nS) & (last < ff.plan.nS)       # a block starts and the one before ends at separators
+        f = ff.plan.sep_frames
+        assert not np.any(np.abs(f[first[seps] // 6] - f[last[seps] // 6]) == 1)
+    got = sw.sandwich_covariances(fine, res.state, res.lin, ff, None, em, every, band=True)
+    ref = sw.sandwich_covariances(fine, res.state, res.lin, ff, None, em, every, band=False)
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max())
 
 
 def test_the_estimator_gives_every_frame_its_correlated_covariance():

@@ -70,16 +70,19 @@ def marginal_groups(prob, fact, n_grasps: int) -> list[np.ndarray]:
 
 
 #: Seconds: the longest interval between two frames whose covariance under the correlated errors is the
-#: sandwich's own (:func:`with_frame_separators`), a fraction of the shortest time constants of the errors it
-#: models (real motion capture's slow diode error: 0.3-0.5 s; the hands' wobble: about 0.5 s).
-FRAME_SEPARATION_S = 0.1
+#: sandwich's own (:func:`with_frame_separators`), about half the shortest time constants of the errors it
+#: models (real motion capture's slow diode error: 0.3-0.5 s; the hands' wobble: about 0.5 s). The sandwich's cost
+#: grows about as the inverse square of it (the band in time order is as wide as a grasp's separators).
+FRAME_SEPARATION_S = 0.25
 
 
-def with_frame_separators(prob, lin, seconds: float = FRAME_SEPARATION_S):
+def with_frame_separators(prob, lin, seconds: float | None = None):
     """``(problem, factorisation)`` at the solution with a separator pair at most ``seconds`` apart (at least every
     four frames), for every frame's covariance under the correlated errors (:func:`frames_under_errors`): the same
     problem and the same normal equations, eliminated with more separators, so that the sandwich is exact at more
-    frames. The problem as it is where its separators are that close already."""
+    frames (``seconds`` None: :data:`FRAME_SEPARATION_S`). The problem as it is where its separators are that
+    close already."""
+    seconds = FRAME_SEPARATION_S if seconds is None else float(seconds)
     dt = float(np.median(np.diff(prob.t))) if prob.N > 1 else 1.0
     every = max(4, int(np.floor(seconds / max(dt, 1e-12))) - 2)
     sep, pieces = split_pieces(prob.sep, every)
@@ -106,9 +109,12 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     errors' correlations add to it, ``sep_cov - white`` at the two separators, interpolated linearly in time. What
     the correlations add comes from errors that vary slowly (each diode's slow part, the hands' wobble: time
     constants of tenths of a second and more), and the separators sit at every change of the holding hands and at
-    most ``SolverParams.max_piece`` frames apart; what varies from frame to frame (the white part's share,
-    a frame without sightings) is each frame's own inverse information. A frame whose result would not be positive
-    semi-definite (two separators far apart in what they add) has its negative eigenvalues set to zero."""
+    most :data:`FRAME_SEPARATION_S` apart (:func:`with_frame_separators`); what varies from frame to frame (the
+    white part's share, a frame with fewer sightings) is each frame's own inverse information. It is an
+    approximation between separators: against separators 0.05 s apart, on the simulator's default profile at
+    120 Hz, within 0.75-1.38 of the variance in every direction on 98 % of the frames, up to 0.58-3.2 on a few
+    (docs/results.md, *Every frame's covariance*). A frame whose result would not be positive semi-definite has
+    its negative eigenvalues set to zero."""
     N = white.shape[0]
     out = white.copy()
     sep_frames = np.asarray(sep_frames, dtype=np.int64)

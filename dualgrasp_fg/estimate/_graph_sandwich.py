@@ -425,7 +425,9 @@ def sandwich_covariances(prob, st, lin, fact, rejected, model: ErrorModel, group
     for i, C in enumerate(done):
         if C is not None:
             out[i] = C
-    todo = [i for i, C in enumerate(done) if C is None]
+    # by width, so that a pass pads each group to about its own width (each frame's six columns are not padded
+    # to a diode set's 24)
+    todo = sorted((i for i, C in enumerate(done) if C is None), key=lambda i: groups[i].size)
     for chunk in _column_chunks([groups[i] for i in todo], fact.n_red):
         chunk = [todo[i] for i in chunk if groups[todo[i]].size]
         if not chunk:

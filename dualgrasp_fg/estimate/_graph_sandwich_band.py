@@ -92,12 +92,18 @@ def _time_band(fact, segs, groups, max_block: int = MAX_BLOCK) -> _Band | None:
     for sg in segs:
         j = sg.idx[sg.idx >= nS]
         key[j] = np.minimum(key[j], sg.lo)
-    unit = np.arange(n_red)                      # what is kept in one block: a separator's six dofs, a group
-    unit[:nS] = np.repeat(np.arange(0, nS, 6), 6)
+    # what is kept in one block: a run of consecutive separator frames (a piece's segment sits at the block of its
+    # first separator, the earlier pair: cut inside a pair, the separators' segments would come out of order), a
+    # group
+    unit = np.arange(n_red)
+    sf = fact.plan.sep_frames
+    k = np.arange(sf.size)
+    first = np.maximum.accumulate(np.where(np.r_[True, np.diff(sf) > 1], k, 0))
+    unit[:nS] = np.repeat(6 * first, 6)
     for g in groups:
         if g.size:
             key[g] = key[g].min()
-            unit[g] = g.min()
+            unit[g] = unit[g].min()
     if np.isinf(key).any():
         return None
     perm = np.lexsort((np.arange(n_red), unit, key))
