@@ -276,6 +276,33 @@ def test_every_frames_covariance_is_the_dense_sandwich_at_separators_and_near_it
     assert np.all(np.linalg.eigvalsh(got[1:]) > 0)
 
 
+def test_between_separators_each_frame_adds_the_interpolated_excess_to_its_own():
+    """``frames_under_errors`` on made-up matrices: the separators keep their sandwich; a frame between two gets
+    its own matrix plus the two separators' excess weighted by time; one that would not be positive definite is
+    raised to it (eigenvalues at least 1e-9 of the largest); the gauge frame is zero."""
+    from dualgrasp_fg.estimate._graph_report import frames_under_errors
+
+    t = np.arange(11) * 0.1
+    white = np.stack([np.eye(6) * (1.0 + k) for k in range(11)])
+    sep = np.array([0, 1, 10])
+    C = [np.zeros((6, 6)), 3.0 * np.eye(6), 11.0 * np.eye(6) + np.diag([5.0, 0, 0, 0, 0, 0])]
+    out = frames_under_errors(white, sep, C, t)
+    np.testing.assert_array_equal(out[0], 0.0)
+    np.testing.assert_allclose(out[10], C[2])
+    np.testing.assert_allclose(out[1], C[1])
+    a = (t[4] - t[1]) / (t[10] - t[1])
+    want = white[4] + (1 - a) * (C[1] - white[1]) + a * (C[2] - white[10])
+    np.testing.assert_allclose(out[4], want, rtol=1e-12)
+    white[9] = np.eye(6)                                    # a frame far better seen than its neighbours
+    C_neg = [np.zeros((6, 6)), 3.0 * np.eye(6), np.diag([1e-3, 11, 11, 11, 11, 11.0])]
+    out = frames_under_errors(white, sep, C_neg, t)
+    lam = np.linalg.eigvalsh(out[1:])
+    assert np.all(lam >= 1e-9 * lam.max(axis=1, keepdims=True) * (1 - 1e-9))
+    a = (t[9] - t[1]) / (t[10] - t[1])
+    raw = white[9] + (1 - a) * (C_neg[1] - white[1]) + a * (C_neg[2] - white[10])
+    assert np.linalg.eigvalsh(raw).min() < 0 < np.linalg.eigvalsh(out[9]).min()
+
+
 def test_the_band_keeps_each_run_of_separators_in_one_block():
     """Every separator frame a group of its own (every frame's covariance): the band in time order still takes
     them all, over several blocks. A piece's segment sits at its first separator's block, so a block cut between

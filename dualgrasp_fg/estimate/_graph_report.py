@@ -24,8 +24,8 @@ from ._common import contacts_with_covariance, grasp_estimate, offset_std, sourc
 from ._graph_params import GraphParams
 from ._graph_problem import held_diodes, split_pieces
 
-__all__ = ["GraphExtra", "covariances", "marginal_groups", "separator_groups", "with_frame_separators", "frames_under_errors", "grasp_models", "sigma_hat", "noise_message", "report_extra",
-           "SIGMA_WARN_RATIO"]
+__all__ = ["GraphExtra", "covariances", "marginal_groups", "separator_groups", "with_frame_separators",
+           "frames_under_errors", "grasp_models", "sigma_hat", "noise_message", "report_extra", "SIGMA_WARN_RATIO"]
 
 _CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
 #: warn when the sightings' robust scale at the solution exceeds GraphParams.noise.sigma by this factor
@@ -113,13 +113,12 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     white part's share, a frame with fewer sightings) is each frame's own inverse information. It is an
     approximation between separators: against separators 0.05 s apart, on the simulator's default profile at
     120 Hz, within 0.75-1.38 of the variance in every direction on 98 % of the frames, up to 0.58-3.2 on a few
-    (docs/results.md, *Every frame's covariance*). A frame whose result would not be positive semi-definite has
-    its negative eigenvalues set to zero."""
+    (docs/results.md, *Every frame's covariance*). A frame whose result would not be positive definite has its
+    eigenvalues raised to 1e-9 of its largest."""
     N = white.shape[0]
-    out = white.copy()
     sep_frames = np.asarray(sep_frames, dtype=np.int64)
     if sep_frames.size == 0:
-        return out
+        return white.copy()
     C = np.asarray(sep_cov, dtype=np.float64).reshape(-1, 6, 6)
     add = C - white[sep_frames]
     add = 0.5 * (add + np.swapaxes(add, 1, 2))
@@ -135,11 +134,11 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     ok = np.all(np.isfinite(out.reshape(N, -1)), axis=1)
     if ok.any():
         lam, V = np.linalg.eigh(out[ok])
-        neg = lam.min(axis=1) < 0
-        if neg.any():
-            fixed = (V[neg] * np.maximum(lam[neg], 0.0)[:, None, :]) @ np.swapaxes(V[neg], 1, 2)
-            idx = np.flatnonzero(ok)[neg]
-            out[idx] = fixed
+        floor = 1e-9 * lam.max(axis=1, keepdims=True)
+        low = np.any(lam < floor, axis=1) & (floor[:, 0] > 0)
+        if low.any():
+            raised = np.maximum(lam[low], floor[low])
+            out[np.flatnonzero(ok)[low]] = (V[low] * raised[:, None, :]) @ np.swapaxes(V[low], 1, 2)
     out[0] = 0.0
     return out
 

@@ -669,7 +669,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         if every_frame:
             cov = frames_under_errors(core.interior_frame_covariances(pc, fc, fc.plan.nS, res.lin),
                                       fc.plan.sep_frames, corr[n_set:], pc.t)
-            del fc
+            del pc, fc   # the second factorisation is not kept
         cov[-1] = corr[0]
         if params.noise.correlated_diodes:
             sigs = corr[:n_set]
