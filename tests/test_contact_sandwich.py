@@ -278,8 +278,9 @@ def test_every_frames_covariance_is_the_dense_sandwich_at_separators_and_near_it
 
 def test_between_separators_each_frame_adds_the_interpolated_excess_to_its_own():
     """``frames_under_errors`` on made-up matrices: the separators keep their sandwich; a frame between two gets
-    its own matrix plus the two separators' excess weighted by time; one that would not be positive definite is
-    raised to it (eigenvalues at least 1e-9 of the largest); the gauge frame is zero."""
+    its own matrix plus the two separators' excess weighted by time; an excess below zero in a direction (a
+    poorly seen separator) is not carried to its neighbours, which keep at least their own; the gauge frame is
+    zero."""
     from dualgrasp_fg.estimate._graph_report import frames_under_errors
 
     t = np.arange(11) * 0.1
@@ -296,11 +297,14 @@ def test_between_separators_each_frame_adds_the_interpolated_excess_to_its_own()
     white[9] = np.eye(6)                                    # a frame far better seen than its neighbours
     C_neg = [np.zeros((6, 6)), 3.0 * np.eye(6), np.diag([1e-3, 11, 11, 11, 11, 11.0])]
     out = frames_under_errors(white, sep, C_neg, t)
-    lam = np.linalg.eigvalsh(out[1:])
-    assert np.all(lam >= 1e-9 * lam.max(axis=1, keepdims=True) * (1 - 1e-9))
+    np.testing.assert_allclose(out[10], C_neg[2])
     a = (t[9] - t[1]) / (t[10] - t[1])
     raw = white[9] + (1 - a) * (C_neg[1] - white[1]) + a * (C_neg[2] - white[10])
-    assert np.linalg.eigvalsh(raw).min() < 0 < np.linalg.eigvalsh(out[9]).min()
+    assert np.linalg.eigvalsh(raw).min() < 0
+    kept = white[9] + (1 - a) * (C_neg[1] - white[1]) + a * np.diag([0, 0, 0, 0, 0, 0.0])
+    np.testing.assert_allclose(out[9], kept, rtol=1e-12)
+    for k in range(2, 10):
+        assert np.linalg.eigvalsh(out[k] - white[k]).min() > -1e-12
 
 
 def test_the_band_keeps_each_run_of_separators_in_one_block():

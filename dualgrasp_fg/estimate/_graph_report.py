@@ -106,39 +106,33 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     weights).
 
     At a separator the sandwich itself. Between two separators the frame's own inverse information plus what the
-    errors' correlations add to it, ``sep_cov - white`` at the two separators, interpolated linearly in time. What
-    the correlations add comes from errors that vary slowly (each diode's slow part, the hands' wobble: time
-    constants of tenths of a second and more), and the separators sit at every change of the holding hands and at
-    most :data:`FRAME_SEPARATION_S` apart (:func:`with_frame_separators`); what varies from frame to frame (the
-    white part's share, a frame with fewer sightings) is each frame's own inverse information. It is an
-    approximation between separators: against separators 0.05 s apart, on the simulator's default profile at
-    120 Hz, within 0.75-1.38 of the variance in every direction on 98 % of the frames, up to 0.58-3.2 on a few
-    (docs/results.md, *Every frame's covariance*). A frame whose result would not be positive definite has its
-    eigenvalues raised to 1e-9 of its largest."""
-    N = white.shape[0]
+    errors' correlations add to it at the two separators (the positive semi-definite part of ``sep_cov - white``),
+    interpolated linearly in time. What the correlations add comes from errors that vary slowly (each diode's slow
+    part, the hands' wobble: time constants of tenths of a second and more), and the separators sit at every
+    change of the holding hands and at most :data:`FRAME_SEPARATION_S` apart (:func:`with_frame_separators`); what
+    varies from frame to frame (the white part's share, a frame with fewer sightings) is each frame's own inverse
+    information. A separator whose own frame is poorly seen can show the sandwich below its inverse information in
+    a direction (its own geometry under the series weights, not the slow errors); carried to better seen
+    neighbours that part would take more than they hold, so it is left out, and every frame's covariance is at
+    least its inverse information. It is an approximation between separators: against separators 0.05 s apart, on
+    the simulator's default profile at 120 Hz, within 0.73-1.39 of the variance in every direction on 98 % of the
+    frames, up to 0.49-4.4 on a few (docs/results.md, *Every frame's covariance*)."""
     sep_frames = np.asarray(sep_frames, dtype=np.int64)
     if sep_frames.size == 0:
         return white.copy()
     C = np.asarray(sep_cov, dtype=np.float64).reshape(-1, 6, 6)
-    add = C - white[sep_frames]
-    add = 0.5 * (add + np.swapaxes(add, 1, 2))
-    k = np.arange(N)
+    C = 0.5 * (C + np.swapaxes(C, 1, 2))
+    lam, V = np.linalg.eigh(0.5 * (C - white[sep_frames] + np.swapaxes(C - white[sep_frames], 1, 2)))
+    add = (V * np.maximum(lam, 0.0)[:, None, :]) @ np.swapaxes(V, 1, 2)
+    k = np.arange(white.shape[0])
     hi = np.clip(np.searchsorted(sep_frames, k), 0, sep_frames.size - 1)       # the first separator at or after k
     lo = np.clip(hi - (sep_frames[hi] > k), 0, sep_frames.size - 1)           # the last at or before k
     ta, tb = t[sep_frames[lo]], t[sep_frames[hi]]
     a = np.where(tb > ta, (t - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
     a = np.clip(a, 0.0, 1.0)[:, None, None]
     out = white + (1.0 - a) * add[lo] + a * add[hi]
-    out[sep_frames] = 0.5 * (C + np.swapaxes(C, 1, 2))
+    out[sep_frames] = C
     out = 0.5 * (out + np.swapaxes(out, 1, 2))
-    ok = np.all(np.isfinite(out.reshape(N, -1)), axis=1)
-    if ok.any():
-        lam, V = np.linalg.eigh(out[ok])
-        floor = 1e-9 * lam.max(axis=1, keepdims=True)
-        low = np.any(lam < floor, axis=1) & (floor[:, 0] > 0)
-        if low.any():
-            raised = np.maximum(lam[low], floor[low])
-            out[np.flatnonzero(ok)[low]] = (V[low] * raised[:, None, :]) @ np.swapaxes(V[low], 1, 2)
     out[0] = 0.0
     return out
 
