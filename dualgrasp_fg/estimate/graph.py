@@ -144,6 +144,7 @@ from ._graph_report import (
     grasp_models,
     marginal_groups,
     noise_message,
+    poorly_seen,
     report_extra,
     separator_groups,
     sigma_hat,
@@ -656,9 +657,12 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     error_model = None
     if correlated:
         white = cov[-1].copy()
-        # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
-        # between them interpolated (frames_under_errors)
-        pc, fc = with_frame_separators(prob, res.lin) if every_frame else (prob, fact)
+        # every frame's: the sandwich at separators a fraction of the errors' time constants apart and around the
+        # poorly seen stretches, the frames between them interpolated (frames_under_errors)
+        pc, fc = prob, fact
+        if every_frame:
+            own = core.interior_frame_covariances(prob, fact, fact.plan.nS, res.lin)
+            pc, fc = with_frame_separators(prob, res.lin, extra=poorly_seen(own, prob.t))
         # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
         groups = marginal_groups(pc, fc, len(timeline.grasps))
         groups = groups if params.noise.correlated_diodes else groups[:1]
@@ -667,9 +671,8 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         corr, error_model = correlated_covariances(rec, timeline, pc, res, fc, solve.rejected, params, filled,
                                                    groups + seps)
         if every_frame:
-            cov = frames_under_errors(core.interior_frame_covariances(pc, fc, fc.plan.nS, res.lin),
-                                      fc.plan.sep_frames, corr[n_set:], pc.t)
-            del pc, fc   # the second factorisation is not kept
+            cov = frames_under_errors(own, fc.plan.sep_frames, corr[n_set:], pc.t)
+            del pc, fc, own   # the second factorisation is not kept
         cov[-1] = corr[0]
         if params.noise.correlated_diodes:
             sigs = corr[:n_set]
