@@ -307,22 +307,6 @@ def test_between_separators_each_frame_adds_the_interpolated_excess_to_its_own()
         assert np.linalg.eigvalsh(out[k] - white[k]).min() > -1e-12
 
 
-def test_a_run_of_poorly_seen_frames_is_marked_with_its_neighbours():
-    """``poorly_seen``: frames whose inverse information is over twice the median within half a second, and the
-    frame on each side of their run; a slow rise over seconds is not a run; the gauge frame never."""
-    from dualgrasp_fg.estimate._graph_report import poorly_seen
-
-    t = np.arange(600) / 120.0
-    tr = 1.0 + 0.5 * t / t[-1]                                # a slow rise (1 to 1.5)
-    tr[200:220] *= 10.0                                       # a hand showing a few diodes for 0.17 s
-    tr[0] = 50.0
-    white = tr[:, None, None] * np.eye(6) / 6.0
-    got = poorly_seen(white, t)
-    want = np.zeros(600, bool)
-    want[199:221] = True
-    np.testing.assert_array_equal(got, want)
-
-
 def test_the_band_keeps_each_run_of_separators_in_one_block():
     """Every separator frame a group of its own (every frame's covariance): the band in time order still takes
     them all, over several blocks. A piece's segment sits at its first separator's block, so a block cut between

@@ -25,7 +25,7 @@ from ._graph_params import GraphParams
 from ._graph_problem import held_diodes, split_pieces
 
 __all__ = ["GraphExtra", "covariances", "marginal_groups", "separator_groups", "with_frame_separators",
-           "poorly_seen", "frames_under_errors", "grasp_models", "sigma_hat", "noise_message", "report_extra", "SIGMA_WARN_RATIO"]
+           "frames_under_errors", "grasp_models", "sigma_hat", "noise_message", "report_extra", "SIGMA_WARN_RATIO"]
 
 _CHI3_MEDIAN = 1.5381722  # median of a chi distribution with 3 degrees of freedom (sqrt of chi2(3)'s 2.36597)
 #: warn when the sightings' robust scale at the solution exceeds GraphParams.noise.sigma by this factor
@@ -76,41 +76,9 @@ def marginal_groups(prob, fact, n_grasps: int) -> list[np.ndarray]:
 FRAME_SEPARATION_S = 0.25
 
 
-#: A frame whose inverse information (its trace) is this many times the median of the frames within
-#: :data:`POORLY_SEEN_WINDOW_S` of it is poorly seen (a hand showing a few diodes in a weak geometry): there its
-#: covariance, and what the correlations add to it, follow its own geometry from frame to frame
-#: (:func:`poorly_seen`).
-POORLY_SEEN = 2.0
-#: Seconds on each side of a frame that :data:`POORLY_SEEN` compares it with.
-POORLY_SEEN_WINDOW_S = 0.5
-
-
-def poorly_seen(white: np.ndarray, t: np.ndarray, seconds: float = POORLY_SEEN_WINDOW_S) -> np.ndarray:
-    """``[N]`` bool: the poorly seen frames (:data:`POORLY_SEEN`, from every frame's inverse information ``white``
-    ``[N, 6, 6]``) and the frame on each side of every run of them. As separators they get the sandwich itself:
-    what the correlations add to such a frame grows with its own inverse information, which the interpolation of
-    :func:`frames_under_errors` between better seen frames would not follow."""
-    from scipy.ndimage import median_filter
-
-    N = white.shape[0]
-    out = np.zeros(N, dtype=bool)
-    if N < 3:
-        return out
-    dt = float(np.median(np.diff(t)))
-    tr = np.trace(white, axis1=1, axis2=2)
-    tr = np.where(np.isfinite(tr), tr, 0.0)
-    size = 2 * max(1, int(round(seconds / max(dt, 1e-12)))) + 1
-    poor = tr > POORLY_SEEN * median_filter(tr, size=size, mode="nearest")
-    poor[0] = False
-    out[:] = poor
-    out[:-1] |= poor[1:]
-    out[1:] |= poor[:-1]
-    return out
-
-
 def with_frame_separators(prob, lin, seconds: float | None = None, extra: np.ndarray | None = None):
     """``(problem, factorisation)`` at the solution with a separator pair at most ``seconds`` apart (at least every
-    four frames) and at the frames ``extra`` (``[N]`` bool, e.g. :func:`poorly_seen`), for every frame's
+    four frames) and at the frames ``extra`` (``[N]`` bool), for every frame's
     covariance under the correlated errors (:func:`frames_under_errors`): the same problem and the same normal
     equations, eliminated with more separators, so that the sandwich is exact at more frames (``seconds`` None:
     :data:`FRAME_SEPARATION_S`). The problem as it is where its separators are that close already."""

@@ -144,7 +144,6 @@ from ._graph_report import (
     grasp_models,
     marginal_groups,
     noise_message,
-    poorly_seen,
     report_extra,
     separator_groups,
     sigma_hat,
@@ -657,12 +656,12 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
     error_model = None
     if correlated:
         white = cov[-1].copy()
-        # every frame's: the sandwich at separators a fraction of the errors' time constants apart and around the
-        # poorly seen stretches, the frames between them interpolated (frames_under_errors)
+        # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
+        # between them interpolated from their own inverse information (frames_under_errors)
         pc, fc = prob, fact
         if every_frame:
             own = core.interior_frame_covariances(prob, fact, fact.plan.nS, res.lin)
-            pc, fc = with_frame_separators(prob, res.lin, extra=poorly_seen(own, prob.t))
+            pc, fc = with_frame_separators(prob, res.lin)
         # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
         groups = marginal_groups(pc, fc, len(timeline.grasps))
         groups = groups if params.noise.correlated_diodes else groups[:1]
