@@ -1,5 +1,5 @@
 """Every frame's covariance against the truth: the NEES of each held frame's pose with
-``GraphParams().with_(frame_covariances=True)`` on the honesty campaign's recordings.
+``GraphParams().with_(frame_covariances=True, covariance=COVARIANCE[0])`` on the honesty campaign's recordings.
 
     .venv/bin/python benchmarks/bench_frame_covariances.py                          # 120 Hz, both profiles, 20 seeds
     .venv/bin/python benchmarks/bench_frame_covariances.py --rate 480 --seeds 2100 2110 --json out.jsonl
@@ -53,12 +53,13 @@ def frame_nees(model, rec) -> np.ndarray:
 
 
 AGAINST: list[float | None] = [None]
+COVARIANCE = ["correlated"]
 
 
 def _every_frame(rec):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return reconstruct(rec, method="graph", estimator_params=GraphParams().with_(frame_covariances=True),
+        return reconstruct(rec, method="graph", estimator_params=GraphParams().with_(frame_covariances=True, covariance=COVARIANCE[0]),
                            features=False).model
 
 
@@ -96,8 +97,10 @@ def one(profile: str, rate: float, seed: int) -> dict:
 def main(argv=None) -> int:
     ap = parser(__doc__, (2100, 2120))
     ap.add_argument("--against", type=float, help="also compare with separators this many seconds apart")
+    ap.add_argument("--covariance", default="correlated", choices=["correlated", "white"])
     a = ap.parse_args(argv)
     AGAINST[0] = a.against
+    COVARIANCE[0] = a.covariance
     ref = chi2.ppf([0.1, 0.5, 0.9], 6)
     print(f"chi-square, 6 dof: 10/50/90 % points {ref[0]:.2f} / {ref[1]:.2f} / {ref[2]:.2f}")
     for profile in a.profiles:

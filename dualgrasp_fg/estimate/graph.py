@@ -658,10 +658,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         white = cov[-1].copy()
         # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
         # between them interpolated from their own inverse information (frames_under_errors)
-        pc, fc = prob, fact
-        if every_frame:
-            own = core.interior_frame_covariances(prob, fact, fact.plan.nS, res.lin)
-            pc, fc = with_frame_separators(prob, res.lin)
+        pc, fc = with_frame_separators(prob, res.lin) if every_frame else (prob, fact)
         # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
         groups = marginal_groups(pc, fc, len(timeline.grasps))
         groups = groups if params.noise.correlated_diodes else groups[:1]
@@ -670,6 +667,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         corr, error_model = correlated_covariances(rec, timeline, pc, res, fc, solve.rejected, params, filled,
                                                    groups + seps)
         if every_frame:
+            own = core.interior_frame_covariances(pc, fc, fc.plan.nS, res.lin)
             cov = frames_under_errors(own, fc.plan.sep_frames, corr[n_set:], pc.t)
             del pc, fc, own   # the second factorisation is not kept
         cov[-1] = corr[0]
