@@ -252,8 +252,9 @@ def test_every_frames_covariance_is_the_dense_sandwich_at_separators_and_near_it
     _, _, prob, res, fact, groups = _solved(16.0, 10, 480, weights)
     em = ErrorModel(white=0.7 * SIGMA, slow=SIGMA, tau=0.6, wobble=0.01, wobble_tau=0.35)
     fine, ff = with_frame_separators(prob, res.lin, seconds=0.6)
+    assert with_frame_separators(fine, res.lin, ff, seconds=0.6) == (fine, ff)     # already that close
     assert ff.plan.sep_frames.size > 1.4 * fact.plan.sep_frames.size
-    assert np.all(np.diff(ff.plan.sep_frames)[::2] <= 6)
+    assert np.diff(ff.plan.sep_frames).max() <= 7                  # a pair at least every six frames (0.6 s)
     fine_groups = marginal_groups(fine, ff, len(groups) - 1)
     a = sw.sandwich_covariances(prob, res.state, res.lin, fact, None, em, groups)
     b = sw.sandwich_covariances(fine, res.state, res.lin, ff, None, em, fine_groups + separator_groups(ff))
@@ -362,6 +363,10 @@ def test_the_estimator_gives_every_frame_its_correlated_covariance():
     assert np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(C[1:]) > 0)
     ratios = np.array([_eig_ratios(C[k], white.covariance[k]).min() for k in range(1, C.shape[0])])
     assert ratios.min() > 1.0 and np.median(ratios) > 2.0
+    # the diode sets' white marginals beside every frame's sandwich: the frames the same
+    alone = estimate_graph(rec, tl, OFFSETS, GraphParams(noise=dataclasses.replace(noise, correlated_diodes=False),
+                                                         solver=SolverParams(frame_covariances=True)))
+    np.testing.assert_allclose(alone.covariance, C, rtol=1e-7, atol=1e-14)
 
 
 def test_the_estimator_gives_the_diode_sets_the_correlated_covariance():

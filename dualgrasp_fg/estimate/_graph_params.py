@@ -98,7 +98,8 @@ class NoiseParams:
         After the first (loose) convergence, sightings farther than this many sigmas, and more than three times
         the median distance of their hand's sightings in that frame, are rejected (None: never).
     covariance : {"correlated", "white"}
-        The final pose's covariance. ``"correlated"`` (default): under the errors as they are — time-correlated
+        The final pose's covariance (and every frame's, with ``SolverParams.frame_covariances``). ``"correlated"``
+        (default): under the errors as they are — time-correlated
         diode errors and the hands' wobble (:class:`ErrorModel`) — the sandwich ``H^-1 J^T W Σ W J H^-1`` of the
         solve (``_graph_sandwich``); ``"white"``: the inverse information of the graph's own model (every sighting
         an independent measurement of ``sigma``), over-confident wherever the errors are correlated in time.
@@ -280,7 +281,9 @@ class SolverParams:
     min_sightings : int
         A diode of a grasp becomes a variable when it is seen at least this often during the grasp.
     frame_covariances : bool
-        Compute the marginal covariance of every frame's pose (slower); otherwise only the final pose's.
+        Compute the covariance of every frame's pose; otherwise only the final pose's. With the correlated
+        covariance it is the sandwich at separators at least every 0.25 s and interpolated between them, about five
+        times the covariance step's time.
     stretch_newton : float or None
         Seconds: stretches at least this long in which no holding hand shows three diodes (the motion prior alone
         carries the rotation about the diodes seen) are solved alone by Newton's method after every Gauss-Newton

@@ -76,18 +76,19 @@ def marginal_groups(prob, fact, n_grasps: int) -> list[np.ndarray]:
 FRAME_SEPARATION_S = 0.25
 
 
-def with_frame_separators(prob, lin, seconds: float | None = None, extra: np.ndarray | None = None):
-    """``(problem, factorisation)`` at the solution with a separator pair at most ``seconds`` apart (at least every
-    four frames) and at the frames ``extra`` (``[N]`` bool), for every frame's
-    covariance under the correlated errors (:func:`frames_under_errors`): the same problem and the same normal
-    equations, eliminated with more separators, so that the sandwich is exact at more frames (``seconds`` None:
-    :data:`FRAME_SEPARATION_S`). The problem as it is where its separators are that close already."""
+def with_frame_separators(prob, lin, fact=None, seconds: float | None = None):
+    """``(problem, factorisation)`` at the solution with a separator pair at least every ``seconds`` (``None``:
+    :data:`FRAME_SEPARATION_S`; at least every four frames), for every frame's covariance under the correlated
+    errors (:func:`frames_under_errors`): the same problem and the same normal equations, eliminated with more
+    separators, so that the sandwich is exact at more frames. The problem and ``fact`` (its factorisation, where
+    given) as they are where its separators are that close already."""
     seconds = FRAME_SEPARATION_S if seconds is None else float(seconds)
     dt = float(np.median(np.diff(prob.t))) if prob.N > 1 else 1.0
     every = max(4, int(np.floor(seconds / max(dt, 1e-12))) - 2)
-    sep = prob.sep if extra is None else (prob.sep | np.asarray(extra, dtype=bool))
-    sep, pieces = split_pieces(sep, every)
+    sep, pieces = split_pieces(prob.sep, every)
     if not np.any(sep != prob.sep):
+        if fact is not None:
+            return prob, fact
         fine = prob
     else:
         fine = dataclasses.replace(prob, sep=sep, pieces=pieces)
@@ -117,8 +118,8 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     neighbours that part would take more than they hold, so it is left out, and every frame's covariance is at
     least its inverse information. A frame whose own inverse information is not positive definite (numerically)
     takes the two separators' sandwiches weighted by time. It is an approximation between separators: against separators 0.05 s apart, on
-    the simulator's default profile at 120 Hz, within 0.73-1.39 of the variance in every direction on 98 % of the
-    frames, up to 0.49-4.4 on a few (docs/results.md, *Every frame's covariance*)."""
+    the simulator's default profile at 120 Hz, within 0.64-1.43 of the variance in every direction on 98 % of the
+    frames, 0.35-2.45 at the extremes (docs/results.md, *Every frame's covariance*)."""
     sep_frames = np.asarray(sep_frames, dtype=np.int64)
     if sep_frames.size == 0:
         return white.copy()

@@ -87,18 +87,18 @@ def _time_band(fact, segs, groups, max_block: int = MAX_BLOCK) -> _Band | None:
     n_red, nS = fact.n_red, fact.plan.nS
     if fact.S is None or not segs:
         return None
-    key = np.full(n_red, np.inf)
-    key[:nS] = np.repeat(fact.plan.sep_frames, 6)
-    for sg in segs:
-        j = sg.idx[sg.idx >= nS]
-        key[j] = np.minimum(key[j], sg.lo)
-    # what is kept in one block: a run of consecutive separator frames (a piece's segment sits at the block of its
-    # first separator, the earlier pair: cut inside a pair, the separators' segments would come out of order), a
-    # group
-    unit = np.arange(n_red)
+    # what is kept in one block: a run of consecutive separator frames, at its first frame (a piece's segment sits
+    # at the block of its first separator, the earlier pair: cut inside a pair, the separators' segments would
+    # come out of order), a group
     sf = fact.plan.sep_frames
     k = np.arange(sf.size)
     first = np.maximum.accumulate(np.where(np.r_[True, np.diff(sf) > 1], k, 0))
+    key = np.full(n_red, np.inf)
+    key[:nS] = np.repeat(sf[first], 6)
+    for sg in segs:
+        j = sg.idx[sg.idx >= nS]
+        key[j] = np.minimum(key[j], sg.lo)
+    unit = np.arange(n_red)
     unit[:nS] = np.repeat(6 * first, 6)
     for g in groups:
         if g.size:

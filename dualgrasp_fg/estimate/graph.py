@@ -86,7 +86,8 @@ their grasps (:class:`ErrorModel`, measured from the recording itself unless tol
 solve's information counts every sighting (at its series weight) as an independent measurement; where the errors
 are correlated in time that information overstates what the data know, by about the number of frames in one
 correlation time, and grows with the frame rate. ``covariance="white"`` gives the graph's own inverse information
-instead, as do the other covariances below (the frames').
+instead. Every frame's covariance (``frame_covariances``) follows the same errors: the sandwich at separators at
+least every 0.25 s, the frames between them interpolated (:func:`._graph_report.frames_under_errors`).
 
 The inverse of the Gauss-Newton information at the solution: marginal covariance of the final pose, of every
 frame's pose where ``frame_covariances`` is set (otherwise NaN except the gauge frame, 0, and the final frame),
@@ -658,7 +659,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         white = cov[-1].copy()
         # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
         # between them interpolated from their own inverse information (frames_under_errors)
-        pc, fc = with_frame_separators(prob, res.lin) if every_frame else (prob, fact)
+        pc, fc = with_frame_separators(prob, res.lin, fact) if every_frame else (prob, fact)
         # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
         groups = marginal_groups(pc, fc, len(timeline.grasps))
         groups = groups if params.noise.correlated_diodes else groups[:1]
