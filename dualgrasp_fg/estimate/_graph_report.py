@@ -117,9 +117,10 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     a direction (its own geometry under the series weights, not the slow errors); carried to better seen
     neighbours that part would take more than they hold, so it is left out, and every frame's covariance is at
     least its inverse information. A frame whose own inverse information is not positive definite (numerically)
-    takes the two separators' sandwiches weighted by time. It is an approximation between separators: against separators 0.05 s apart, on
-    the simulator's default profile at 120 Hz, within 0.64-1.43 of the variance in every direction on 98 % of the
-    frames, 0.35-2.45 at the extremes (docs/results.md, *Every frame's covariance*)."""
+    takes the two separators' sandwiches weighted by time. It is an approximation between separators: against
+    separators 0.05 s apart, on the simulator's default profile at 120 Hz, within 0.64-1.43 of the variance in
+    every direction on 98 % of the frames, 0.35-2.45 at the extremes (docs/results.md, *Every frame's
+    covariance*)."""
     sep_frames = np.asarray(sep_frames, dtype=np.int64)
     if sep_frames.size == 0:
         return white.copy()
