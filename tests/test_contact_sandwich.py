@@ -306,10 +306,6 @@ def test_between_separators_each_frame_adds_the_interpolated_excess_to_its_own()
     np.testing.assert_allclose(out[9], kept, rtol=1e-12)
     for k in range(2, 10):
         assert np.linalg.eigvalsh(out[k] - white[k]).min() > -1e-12
-    white[5] = -np.eye(6)                                   # an own inverse information lost to rounding
-    out = frames_under_errors(white, sep, C, t)
-    a = (t[5] - t[1]) / (t[10] - t[1])
-    np.testing.assert_allclose(out[5], (1 - a) * C[1] + a * C[2], rtol=1e-12)
 
 
 def test_the_band_keeps_each_run_of_separators_in_one_block():

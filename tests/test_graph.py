@@ -392,6 +392,54 @@ def test_frame_and_reduced_covariances_equal_the_dense_inverse():
     assert len(prob.pieces) >= 3 and max(b - a for a, b in prob.pieces) > 3
 
 
+def test_frame_covariances_hold_over_long_pieces_the_motion_prior_dominates():
+    """The pieces' diagonal blocks of ``A^-1`` over hundreds of frames whose information is mostly the motion
+    prior's (second differences weighted ``w``, against a sighting share of 1-10 % of ``w``, as at 480 Hz): the
+    dense inverse's blocks, each positive definite. The band-only Takahashi recursion, exact in exact arithmetic,
+    grew a rounding error by about 1.8 per frame there (1e41 over this piece)."""
+    from types import SimpleNamespace
+
+    from dualgrasp_fg.estimate import _graph_solve as gs
+
+    rng = np.random.default_rng(7)
+    N = 303
+    w = 1e6 * (1.0 + 0.2 * rng.random(N))
+    Q = np.linalg.qr(rng.normal(size=(N, 6, 6)))[0]
+    D = Q @ (w[:, None, None] * np.eye(6) * rng.uniform(0.01, 0.1, (N, 1, 6))) @ np.swapaxes(Q, 1, 2)
+    O1, O2 = np.zeros((N - 1, 6, 6)), np.zeros((N - 2, 6, 6))
+    for r in range(N - 2):                                    # w_r (x_r - 2 x_r+1 + x_r+2)^2
+        for x, c in enumerate((1.0, 4.0, 1.0)):
+            D[r + x] += w[r] * c * np.eye(6)
+        O1[r] -= 2.0 * w[r] * np.eye(6)
+        O1[r + 1] -= 2.0 * w[r] * np.eye(6)
+        O2[r] += w[r] * np.eye(6)
+    lin = SimpleNamespace(D=D, O1=O1, O2=O2)
+    m = 301                                                   # odd: the pair recursion pads one frame
+    n = np.array([301, 150])
+    a = np.array([1, 2])
+    fr = a[:, None] + np.arange(m)[None, :]
+    valid = np.arange(m)[None, :] < n[:, None]
+    bt = SimpleNamespace(fr=np.where(valid, fr, 0), valid=valid, n=n, a=a)
+    fac = gs._factor_batch(None, lin, bt)
+    got = gs._takahashi_diag(fac)
+    for q in range(2):
+        k = int(n[q])
+        A = np.zeros((6 * k, 6 * k))
+        for j in range(k):
+            f = a[q] + j
+            A[6 * j:6 * j + 6, 6 * j:6 * j + 6] = D[f]
+            if j + 1 < k:
+                A[6 * j:6 * j + 6, 6 * j + 6:6 * j + 12] = O1[f]
+                A[6 * j + 6:6 * j + 12, 6 * j:6 * j + 6] = O1[f].T
+            if j + 2 < k:
+                A[6 * j:6 * j + 6, 6 * j + 12:6 * j + 18] = O2[f]
+                A[6 * j + 12:6 * j + 18, 6 * j:6 * j + 6] = O2[f].T
+        Ai = np.linalg.inv(A)
+        ref = np.array([Ai[6 * j:6 * j + 6, 6 * j:6 * j + 6] for j in range(k)])
+        np.testing.assert_allclose(got[q, :k], ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+        assert np.linalg.eigvalsh(got[q, :k]).min() > 0
+
+
 def test_ou_drift_prior_is_the_exact_ar1_discretisation():
     """The drift prior between knots is theta_b = a theta_a + w, a = exp(-dt/tau), var w = s^2 (1 - a^2):
     its stationary variance is s^2 whatever the knot spacing; the random walk option keeps var w = q dt."""

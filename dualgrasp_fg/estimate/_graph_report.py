@@ -116,8 +116,7 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     information. A separator whose own frame is poorly seen can show the sandwich below its inverse information in
     a direction (its own geometry under the series weights, not the slow errors); carried to better seen
     neighbours that part would take more than they hold, so it is left out, and every frame's covariance is at
-    least its inverse information. A frame whose own inverse information is not positive definite (numerically)
-    takes the two separators' sandwiches weighted by time. It is an approximation between separators: against
+    least its inverse information. It is an approximation between separators: against
     separators 0.05 s apart, on the simulator's default profile at 120 Hz, within 0.64-1.43 of the variance in
     every direction on 98 % of the frames, 0.35-2.45 at the extremes (docs/results.md, *Every frame's
     covariance*)."""
@@ -135,12 +134,6 @@ def frames_under_errors(white: np.ndarray, sep_frames: np.ndarray, sep_cov: list
     a = np.where(tb > ta, (t - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
     a = np.clip(a, 0.0, 1.0)[:, None, None]
     out = white + (1.0 - a) * add[lo] + a * add[hi]
-    # a frame whose own inverse information is not positive definite (the pieces' recursion loses it where the
-    # information spans many orders of magnitude, as at 480 Hz with many poorly seen frames) takes the two
-    # separators' sandwiches instead, weighted by time
-    own_ok = np.all(np.isfinite(white.reshape(white.shape[0], -1)), axis=1)
-    own_ok[own_ok] = np.linalg.eigvalsh(0.5 * (white[own_ok] + np.swapaxes(white[own_ok], 1, 2)))[:, 0] > 0
-    out[~own_ok] = ((1.0 - a) * C[lo] + a * C[hi])[~own_ok]
     out[sep_frames] = C
     out = 0.5 * (out + np.swapaxes(out, 1, 2))
     out[0] = 0.0

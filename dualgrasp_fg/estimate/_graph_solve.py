@@ -618,19 +618,40 @@ def interior_frame_covariances(prob: Problem, fact: Factorization, nS: int, lin:
 
 
 def _takahashi_diag(fac: PieceFactor) -> np.ndarray:
-    """Diagonal blocks ``[P, m, 6, 6]`` of ``A^-1 = L^-T L^-1`` (block Takahashi recursion, bandwidth 2)."""
+    """Diagonal blocks ``[P, m, 6, 6]`` of ``A^-1 = L^-T L^-1``.
+
+    The band of bandwidth 2 is taken as a block-tridiagonal one of frame pairs (12 x 12 blocks ``D_k`` on the
+    diagonal and ``E_k`` below it, the same factor regrouped), whose diagonal blocks of the inverse follow the
+    smoother's recursion ``Sigma_k = D_k^-T D_k^-1 + G_k^T Sigma_k+1 G_k``, ``G_k = E_k D_k^-1``: a sum of positive
+    semi-definite terms, so a rounding error is carried by ``G`` products that the inverse itself bounds. The
+    band-only Takahashi recursion in 6 x 6 blocks (``Sigma[j, j+1]``, ``Sigma[j, j+2]`` from the two below) is exact
+    too, but where the motion prior dominates the diagonal (high frame rates, frames with few sightings) it
+    multiplies a rounding error by about 1.8 per frame, and a piece of a few hundred frames came out at 1e70.
+    """
     Li, L1, L2 = fac.Li, fac.L1, fac.L2
     P, m = Li.shape[:2]
-    out = np.zeros((P, m, 6, 6))
+    if m % 2:                       # a decoupled identity frame makes the pairs whole
+        pad = np.zeros((P, 1, 6, 6))
+        Li = np.concatenate([Li, pad + np.eye(6)], axis=1)
+        L1 = np.concatenate([L1, pad], axis=1)
+        L2 = np.concatenate([L2, pad], axis=1)
+    K = Li.shape[1] // 2
     Z = np.zeros((P, 6, 6))
-    S11 = S22 = S12 = Z        # Sigma[j+1, j+1], Sigma[j+2, j+2], Sigma[j+1, j+2]
-    for j in range(m - 1, -1, -1):
-        l1 = L1[:, j + 1] if j + 1 < m else Z      # L[j+1, j]
-        l2 = L2[:, j + 2] if j + 2 < m else Z      # L[j+2, j]
-        LiT = _T(Li[:, j])
-        s02 = -LiT @ (_T(l1) @ S12 + _T(l2) @ S22)            # Sigma[j, j+2]
-        s01 = -LiT @ (_T(l1) @ S11 + _T(l2) @ _T(S12))        # Sigma[j, j+1]
-        s00 = LiT @ (Li[:, j] - _T(l1) @ _T(s01) - _T(l2) @ _T(s02))
-        out[:, j] = s00
-        S22, S11, S12 = S11, s00, s01
-    return out
+    out = np.zeros((P, 2 * K, 6, 6))
+    S = np.zeros((P, 12, 12))       # Sigma of the pair after this one
+    for k in range(K - 1, -1, -1):
+        a, b = 2 * k, 2 * k + 1
+        Di = np.zeros((P, 12, 12))  # D_k^-1 = [[La^-1, 0], [-Lb^-1 L[b,a] La^-1, Lb^-1]]
+        Di[:, :6, :6] = Li[:, a]
+        Di[:, 6:, 6:] = Li[:, b]
+        Di[:, 6:, :6] = -Li[:, b] @ L1[:, b] @ Li[:, a]
+        Sk = _T(Di) @ Di
+        if k + 1 < K:               # E_k = [[L[a+2, a], L[a+2, b]], [0, L[b+2, b]]]
+            E = np.concatenate([np.concatenate([L2[:, a + 2], L1[:, a + 2]], axis=2),
+                                np.concatenate([Z, L2[:, b + 2]], axis=2)], axis=1)
+            G = E @ Di
+            Sk = Sk + _T(G) @ S @ G
+        S = 0.5 * (Sk + _T(Sk))
+        out[:, a] = S[:, :6, :6]
+        out[:, b] = S[:, 6:, 6:]
+    return out[:, :m]
