@@ -581,8 +581,8 @@ def interior_frame_covariances(prob: Problem, fact: Factorization, nS: int, lin:
     """``[N, 6, 6]`` marginal covariance of every frame.
 
     Separator frames from the reduced system; interior frames ``Sigma_jj = (A^-1)_jj + X_j Sigma_RR X_j^T``
-    with ``X = A^-1 C``, where the diagonal blocks of ``A^-1`` come from the block Takahashi recursion on the
-    piece factors (``Sigma = L^-T L^-1``: O(n) per piece rather than O(n^2)).
+    with ``X = A^-1 C``, where the diagonal blocks of ``A^-1`` come from a backward recursion on the piece
+    factors (:func:`_takahashi_diag`, ``Sigma = L^-T L^-1``: O(n) per piece rather than O(n^2)).
     """
     N = prob.N
     out = np.full((N, 6, 6), np.nan)

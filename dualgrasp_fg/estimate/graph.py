@@ -91,7 +91,7 @@ least every 0.25 s, the frames between them interpolated (:func:`._graph_report.
 
 The inverse of the Gauss-Newton information at the solution: marginal covariance of the final pose, of every
 frame's pose where ``frame_covariances`` is set (otherwise NaN except the gauge frame, 0, and the final frame),
-(interior frames by the block Takahashi recursion on the piece factors, O(N)), of every grasp's diode set
+(interior frames by a smoother's recursion over frame pairs on the piece factors, O(N)), of every grasp's diode set
 (from the reduced system reordered into a band, by the block Takahashi recursion again, :mod:`._graph_band`),
 and of the contact points (``calibration.contact_points`` propagated to first
 order through its numerical Jacobian, plus the rule's own error, ``calibration.contact_model_covariance``). Pose covariances are 6x6 in GTSAM's tangent order (rotation, then
