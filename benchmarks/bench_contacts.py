@@ -11,7 +11,9 @@ Two campaigns, each on the same recordings for both rules (``ContactUncertainty.
   contact RMSE per object (target <= 0.5 mm on each).
 - ``default``: the default noise profile, seeds 20-29 (not in 0-9): per object the median contact RMSE
   (target <= 1.5 mm), the contact NEES (3 dof: ``e^T P^-1 e`` of every matched contact with its covariance,
-  mean over all of the object's contacts against the 95 % interval of that many honest trials), the smallest
+  mean over all of the object's contacts against the 95 % interval of that many honest trials; and the mean over
+  the recordings of each one's mean NEES with 1.96 standard errors over the recordings, since a recording's
+  contacts share its pose error and are not independent trials), the smallest
   ``gobb_containment`` (target >= 0.95 on every seed) and the mean ``clustering_ari``.
 
 ``--variants`` picks the rules and their error models (``RULE[+RULE_ERROR]``, ``ContactUncertainty.direction``
@@ -194,7 +196,7 @@ def matched_bound(model, rec, b) -> float:
 def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) -> None:
     print(f"\n{campaign}: per object, every variant on the same recordings")
     print(f"{'object':8} {'rule':16} {'n':>3} {'median RMSE':>12} {'max RMSE':>9} {'contact NEES':>13} "
-          f"{'95% interval':>14} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}"
+          f"{'95% interval':>14} {'per recording (95%)':>20} {'NEES med':>9} {'>7.81':>6} {'min GOBB':>9} {'mean ARI':>9}"
           + (f" {'median bound':>13} {'max bound':>10} {'nail RMSE':>10}" if any("bound_rmse_m" in r for r in rows)
              else ""))
     for obj in OBJECTS:
@@ -209,10 +211,24 @@ def summary(rows: list[dict], campaign: str, variants: tuple[str, ...] = RULES) 
             ari = [r["clustering_ari"] for r in rs if r["clustering_ari"] is not None]
             med = np.median(nees) if len(nees) else np.nan
             tail = np.mean(nees > CHI2_3_95) if len(nees) else np.nan
+            rm, rlo, rhi = recording_interval(rs)
             print(f"{obj:8} {rule:16} {len(rs):3d} {np.median(e):9.3f} mm {e.max():6.3f} mm "
-                  f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} {med:9.2f} {tail:6.3f} "
+                  f"{np.mean(nees) if len(nees) else np.nan:13.2f} {lo:6.2f}-{hi:<7.2f} "
+                  f"{rm:6.2f} ({rlo:5.2f}-{rhi:<5.2f}) {med:9.2f} {tail:6.3f} "
                   f"{min(gobb) if gobb else np.nan:9.3f} {np.mean(ari) if ari else np.nan:9.3f}"
                   + _bound_cells(rs))
+
+
+def recording_interval(rs: list[dict]) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean over recordings of each recording's mean contact NEES, with 1.96 standard
+    errors of it over the recordings (NaN with fewer than two). A recording's contacts share its pose chain's
+    error, so they are not independent trials: the interval of that many honest contacts is far narrower than
+    the spread an honest covariance shows from one recording to the next."""
+    m = np.array([np.mean(r["nees"]) for r in rs if r["nees"]], float)
+    if m.size < 2:
+        return (float(m.mean()) if m.size else np.nan), np.nan, np.nan
+    se = 1.96 * m.std(ddof=1) / np.sqrt(m.size)
+    return float(m.mean()), float(m.mean() - se), float(m.mean() + se)
 
 
 def _bound_cells(rs: list[dict]) -> str:

@@ -115,12 +115,18 @@ class SurfaceDirections:
     rule_error : RuleError or None
         The paper rule's angular error measured where a fit took a contact (:func:`rule_error_from_comparisons`);
         None when not asked for.
+    gradient : (G, 5, 3, 3) array or None
+        How each fitted direction turns with its own nail, ``d u / d x`` (the shape's normal evaluated at the
+        nail: ``-(I - n n^T) / |x - p|`` on a ball, the same across the axis on a barrel, zero on a plane and where
+        the rule stands). A nail off along the surface carries its contact less far than itself on a convex
+        part (by ``r / (r + d)``), so the direction's error and the nail's are not independent.
     """
 
     directions: np.ndarray
     direction_std: np.ndarray
     shape: np.ndarray
     rule_error: RuleError | None = None
+    gradient: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +221,7 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     out = np.where(F[..., None], rule, np.nan)
     std = np.where(F, float(rule_std), np.nan)
     shape = np.where(F, "rule", "").astype(object)
+    grad = np.zeros((G, 5, 3, 3))
     gi, fi = np.nonzero(F)
     X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
     for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
@@ -224,10 +231,28 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
             if ncov is not None:
                 sd = max(sd, _normal_std(shape_, geo, ncov, X[k]))
             out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
+            grad[gi[k], fi[k]] = -_normal_gradient(shape_, geo, X[k])
             std[gi[k], fi[k]] = float(np.hypot(sd, p.floor))
             shape[gi[k], fi[k]] = shape_
     rerr = _compare(N, F, rule, out, shape, rule_std) if compare else None
-    return SurfaceDirections(out, std, shape, rerr)
+    return SurfaceDirections(out, std, shape, rerr, grad)
+
+
+def _normal_gradient(shape: str, geo, x: np.ndarray) -> np.ndarray:
+    """``d n / d x`` ``[3, 3]`` of :func:`_normal` at ``x``, the shape held fixed."""
+    if shape == "plane":
+        return np.zeros((3, 3))
+    if shape == "sphere":
+        v = x - geo[0]
+        r = float(np.linalg.norm(v))
+        n = v / r
+        return (np.eye(3) - np.outer(n, n)) / r
+    a, o, _ = geo
+    v = x - o
+    w = v - (v @ a) * a
+    r = float(np.linalg.norm(w))
+    n = w / r
+    return (np.eye(3) - np.outer(n, n)) @ (np.eye(3) - np.outer(a, a)) / r
 
 
 def _compare(N: np.ndarray, F: np.ndarray, rule: np.ndarray, fitted: np.ndarray, shape: np.ndarray,
@@ -267,6 +292,9 @@ class PadDirections:
     across_row : (G, 5) bool array
         Contacts of a finger row without the thumb (:func:`~dualgrasp_fg.calibration.rule_across_row`), where the
         rule cannot tell the pad's direction about the row.
+    gradients : tuple of (5, 3, 3) arrays or None
+        Per grasp, how each given direction turns with its own nail (:attr:`SurfaceDirections.gradient`), for
+        the contacts' covariance; None where the directions are the rule's (a function of the nails already).
     """
 
     directions: tuple
@@ -276,6 +304,7 @@ class PadDirections:
     mode: str
     source: np.ndarray
     across_row: np.ndarray
+    gradients: tuple = ()
 
     def summary(self) -> dict:
         """What a model records of its contacts' pad directions (``meta["contacts"]``): the rule-error model, the
@@ -340,10 +369,11 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
             moments[g] = M
     if direction == "surface" and sd is not None:
         return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode,
-                             np.asarray(sd.shape, dtype=object), across)
+                             np.asarray(sd.shape, dtype=object), across,
+                             tuple(sd.gradient) if sd.gradient is not None else (None,) * G)
     ruled = [np.all(np.isfinite(offset_directions(N[g], F[g])), axis=1) for g in range(G)]
     source = np.where(F & np.stack(ruled), "rule", "").astype(object) if G else np.zeros((0, 5), dtype=object)
-    return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode, source, across)
+    return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode, source, across, (None,) * G)
 
 
 def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p: SurfaceParams) -> list:

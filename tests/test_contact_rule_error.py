@@ -200,14 +200,15 @@ def test_the_graph_report_passes_the_moments_to_the_contacts():
                                        SimpleNamespace(finger_mask=np.ones(5, bool), hand=1)])
     diode_sets = [np.vstack([nails, np.zeros((4, 3))]), np.vstack([GRASP, np.zeros((4, 3))])]
     offsets = np.tile(D, (2, 1))
-    pd = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty())
+    pd = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty(direction="paper"))
     dirs, dstd, moms = list(pd.directions), list(pd.direction_std), list(pd.moments)
     assert dirs == [None, None] and dstd == [0.25, 0.25]
     assert np.isfinite(moms[0][1:]).all() and np.isnan(moms[0][0]).all()
     u = offset_directions(GRASP, np.ones(5, bool))
     P = np.outer(u[2], u[2])
     np.testing.assert_allclose(moms[1][2], 2 * 0.25**4 * P + 0.25**2 * (np.eye(3) - P), atol=1e-15)
-    fixed = report_pad_directions(timeline, diode_sets, offsets, ContactUncertainty(rule_error="fixed")).moments
+    fixed = report_pad_directions(timeline, diode_sets, offsets,
+                                  ContactUncertainty(direction="paper", rule_error="fixed")).moments
     assert np.isnan(np.asarray(fixed)).all()
     use = fm & np.isfinite(nails[:, 0])
     _, C = contacts_with_covariance(nails, fm, D, np.zeros((12, 12)), use, offset_std_hand=0.0017,
@@ -260,9 +261,13 @@ def test_a_graph_model_records_its_contacts_error_model():
     from dualgrasp_fg.pipeline import reconstruct
 
     rec = simulate("bottle", seed=1, rate=40.0, grasps=4, noise="default", calibration=False)
+    from dualgrasp_fg.estimate.graph import GraphParams
+
+    paper = reconstruct(rec, "graph", estimator_params=GraphParams().with_(contact_direction="paper")).model
+    assert paper.meta["contacts"]["direction"] == "paper" and paper.meta["contacts"]["rule_error"] == "geometry"
     m = reconstruct(rec, "graph").model
     c = m.meta["contacts"]
-    assert c["direction"] == "paper" and c["rule_error"] == "geometry"
+    assert c["direction"] == "surface" and c["rule_error"] == "calibrated"
     n = sum(int(np.isfinite(g.contacts).all(axis=1).sum()) for g in m.grasps)
     assert sum(c["sources"].values()) == n and len(c["per_grasp"]) == len(m.grasps)
     assert ObjectModel.from_dict(json.loads(json.dumps(m.to_dict()))).meta["contacts"] == c

@@ -131,6 +131,42 @@ def test_lonely_grasp_keeps_the_rule_and_its_uncertainty():
     assert np.all(np.isnan(sd.directions[0, 4]))
 
 
+@pytest.mark.parametrize("make", [_sphere_grasps, _cylinder_grasps])
+def test_a_nail_off_along_a_convex_surface_carries_its_contact_less_far(make):
+    """One nail moved 0.5 mm along the surface and the surface fitted again: its contact moves by
+    ``(I + d du/dx)`` of that, ``r / (r + d)`` of it across a ball or a barrel, as the contacts' covariance
+    propagates it (``SurfaceDirections.gradient``), not one to one as a direction held fixed would."""
+    rng = np.random.default_rng(3)
+    nails, normals = make(rng)
+    G = len(nails)
+    fingers = np.ones((G, 5), bool)
+    offs = np.tile(OFFS, (G, 1))
+    sd = surface_directions(nails, fingers, offs, 0.25)
+    g, k = 2, 1
+    n = normals[g, k]
+    t = _unit(np.cross(n, rng.standard_normal(3)))
+    if make is _cylinder_grasps:
+        t = _unit(np.cross(n, [0.0, 0.0, 1.0]))           # round the barrel, not along its axis
+    moved = nails.copy()
+    moved[g, k] += 5e-4 * t
+    sd2 = surface_directions(moved, fingers, offs, 0.25)
+    before = nails[g, k] + OFFS[k] * sd.directions[g, k]
+    after = moved[g, k] + OFFS[k] * sd2.directions[g, k]
+    predicted = (np.eye(3) + OFFS[k] * sd.gradient[g, k]) @ (5e-4 * t)
+    r = np.linalg.norm(nails[g, k] - (0 if make is _sphere_grasps else (nails[g, k] @ [0, 0, 1.0]) * np.array([0, 0, 1.0])))
+    assert np.linalg.norm(predicted) == pytest.approx(5e-4 * (r - OFFS[k]) / r, rel=1e-6)
+    np.testing.assert_allclose(after - before, predicted, atol=0.05 * 5e-4)
+    assert np.linalg.norm(after - before - 5e-4 * t) > 0.15 * 5e-4
+    # the contacts' covariance follows the same Jacobian
+    P = np.eye(15) * 1e-8
+    _, cov = contacts_with_covariance(nails[g], fingers[g], OFFS, P, fingers[g], offset_std_hand=0.0,
+                                      direction_std=np.zeros(5), directions=sd.directions[g],
+                                      direction_gradient=sd.gradient[g])
+    J = np.eye(3) + OFFS[k] * sd.gradient[g, k]
+    np.testing.assert_allclose(cov[k], 1e-8 * J @ J.T, rtol=1e-6, atol=1e-16)
+    assert t @ cov[k] @ t < 0.7 * 1e-8
+
+
 def test_given_directions_through_contacts_and_covariance():
     nails = np.array([[0.0, 0, 0], [0.05, 0, 0], [0.05, 0.02, 0], [0.05, -0.02, 0], [np.nan] * 3])
     fingers = np.array([True, True, True, True, False])
@@ -151,8 +187,8 @@ def test_given_directions_through_contacts_and_covariance():
 
 
 def test_direction_option_checked_and_flat_name():
-    assert ContactUncertainty().direction == "paper"
-    assert GraphParams().with_(contact_direction="surface").contacts.direction == "surface"
+    assert ContactUncertainty().direction == "surface"
+    assert GraphParams().with_(contact_direction="paper").contacts.direction == "paper"
     with pytest.raises(EstimationError, match="direction must be one of"):
         ContactUncertainty(direction="normal")
     with pytest.raises(EstimationError, match="radius"):

@@ -109,6 +109,22 @@ def test_weak_handover_is_a_graph_option(tmp_path, capsys):
     assert json.loads(out.read_text())["meta"]["params"]["handover"]["on_weak_handover"] == "bridge"
 
 
+def test_contact_direction_is_a_graph_option(tmp_path, capsys):
+    path, rec, tl, truth = scene_file(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        main(["reconstruct", str(path), "--method", "svd", "--contact-direction", "paper", "--out", str(tmp_path / "m.json")])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "--contact-direction paper is a parameter of the graph method, not of svd" in err
+    for rule in ("paper", "surface"):
+        out = tmp_path / f"{rule}.json"
+        rc = main(["reconstruct", str(path), "--method", "graph", "--contact-direction", rule, "--no-condition",
+                   "--quiet", "--out", str(out)])
+        assert rc == 0, capsys.readouterr().err
+        d = json.loads(out.read_text())
+        assert d["meta"]["params"]["contacts"]["direction"] == rule
+        assert d["meta"]["contacts"]["direction"] == rule
+
+
 def test_the_summary_shows_the_estimators_notes(tmp_path, capsys):
     rec, tl, truth, _ = scene(seed=8)
     d = np.array(rec.diodes)

@@ -64,6 +64,10 @@ def register(sub) -> None:
                         "when the motion prior would have to bridge more than 0.1 s (GraphParams.on_weak_handover): "
                         "stop with an error (default), solve the longest soundly linked run of grasps, or let the "
                         "motion prior bridge it")
+    p.add_argument("--contact-direction", choices=("surface", "paper"), default=None,
+                   help="graph only: where each pad's direction comes from (ContactUncertainty.direction): the "
+                        "object's surface as every grasp's nails sample it (default), or the paper's rule from the "
+                        "grasp's own geometry (what the svd method uses)")
     p.add_argument("--no-object-markers", action="store_true",
                    help="leave the markers fixed on the object out of the solve (NoiseParams.object_markers, "
                         "SVDParams.object_markers) and out of a kinematic timeline (KinematicParams.object_markers), "
@@ -83,9 +87,10 @@ def register(sub) -> None:
 
 def check(p: argparse.ArgumentParser, args) -> None:
     """Options that go together and the outputs, before anything is read (a refusal exits 2)."""
-    if args.method != "graph" and (args.drift or args.weak_handover is not None):
+    if args.method != "graph" and (args.drift or args.weak_handover is not None or args.contact_direction):
         flags = " ".join(([] if not args.drift else ["--drift"])
-                         + ([] if args.weak_handover is None else [f"--weak-handover {args.weak_handover}"]))
+                         + ([] if args.weak_handover is None else [f"--weak-handover {args.weak_handover}"])
+                         + ([] if args.contact_direction is None else [f"--contact-direction {args.contact_direction}"]))
         p.error(f"{flags} {'is a parameter' if ' --' not in flags else 'are parameters'} of the graph method, "
                 f"not of {args.method}; use --method graph {flags}")
     usage = _timeline_usage(args)
@@ -147,6 +152,8 @@ def run(args) -> int:
         graph_fields["drift"] = True
     if args.weak_handover is not None:
         graph_fields["on_weak_handover"] = args.weak_handover
+    if args.contact_direction is not None:
+        graph_fields["contact_direction"] = args.contact_direction
     if args.no_object_markers and args.method == "graph":
         graph_fields["object_markers"] = False
     elif args.no_object_markers:

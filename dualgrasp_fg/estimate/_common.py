@@ -142,7 +142,8 @@ def calibrated_offset_std(calib) -> tuple:
 
 def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets_hand: np.ndarray,
                              nail_cov: np.ndarray, use: np.ndarray, *, offset_std_hand, direction_std,
-                             directions: np.ndarray | None = None, direction_moment: np.ndarray | None = None):
+                             directions: np.ndarray | None = None, direction_moment: np.ndarray | None = None,
+                             direction_gradient: np.ndarray | None = None):
     """Contact points ``[5, 3]`` (m) and their covariances ``[5, 3, 3]`` (m², NaN where unknown).
 
     The nails' covariance is propagated to first order through
@@ -176,6 +177,11 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         The direction error's second moment where it replaces ``direction_std``'s first-order model (finite
         rows; :func:`~dualgrasp_fg.calibration.rule_direction_moments`, e.g. a rule that cannot tell the
         direction or its error measured on the recording).
+    direction_gradient : (5, 3, 3) float, optional
+        With given ``directions``: how each turns with its own nail, ``d u_j / d f_j``
+        (:attr:`~dualgrasp_fg.contact_surface.SurfaceDirections.gradient`). The contact then moves with its nail
+        by ``I + d_j du_j/df_j``, not one to one: on a ball of radius ``r`` a nail off along the surface carries
+        its contact ``r / (r + d)`` as far.
     """
     contacts = contact_points(nails, finger_mask, offsets_hand, directions)
     ccov = np.full((5, 3, 3), np.nan)
@@ -193,6 +199,10 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         ca = contact_points(a, finger_mask, offsets_hand, directions)
         cb = contact_points(b, finger_mask, offsets_hand, directions)
         J[:, j] = np.nan_to_num((ca - cb).ravel() / (2 * h))
+        if directions is not None and direction_gradient is not None:
+            g = np.asarray(direction_gradient[n_idx], float)[:, c] * float(offsets_hand[n_idx])
+            if np.all(np.isfinite(g)) and np.all(np.isfinite(contacts[n_idx])):
+                J[3 * n_idx:3 * n_idx + 3, j] += g
     C = J @ nail_cov @ J.T
     rule = contact_model_covariance(nails, finger_mask & use, offsets_hand, offset_std=offset_std_hand,
                                     direction_std=direction_std, directions=directions,

@@ -366,13 +366,13 @@ class ContactUncertainty:
     direction_std : float
         Angular uncertainty [rad] of the paper's pad direction (with ``direction="surface"``: where no surface
         fit takes a contact; a fitted direction carries the fit's own).
-    direction : {"paper", "surface"}
-        Where the pad direction comes from: the paper's rule from the grasp's own geometry
-        (:func:`dualgrasp_fg.calibration.offset_directions`; the default), or the object's surface as every
-        grasp's nails sample it (:mod:`dualgrasp_fg.contact_surface`: noise-free contact RMSE below 0.15 mm where
-        the paper's rule gives 2-5 mm; with the default noise profile's pose errors its smaller direction
-        uncertainty leaves the contact covariances more over-confident and the GOBBs' containment lower,
-        docs/results.md).
+    direction : {"surface", "paper"}
+        Where the pad direction comes from: the object's surface as every grasp's nails sample it
+        (:mod:`dualgrasp_fg.contact_surface`; the default), or the paper's rule from the grasp's own geometry
+        (:func:`dualgrasp_fg.calibration.offset_directions`, what the SVD baseline and the live estimator use).
+        Noise-free, the surface gives a contact RMSE below 0.15 mm on six objects where the paper's rule gives
+        2-5 mm; on the default noise profile it lowers the median contact RMSE on five objects of six and its
+        contact covariances are nearer honest (docs/results.md, *Contact points*).
     offset_std : float, [2, 5] nested sequences or None
         Offset uncertainty [m]: one value, or one per finger (hand x thumb..little; ``pipeline.reconstruct``
         passes the calibration session's own), or None: the rule of
@@ -388,12 +388,13 @@ class ContactUncertainty:
         (:func:`dualgrasp_fg.contact_surface.rule_error_from_comparisons`; with ``direction="paper"`` this runs
         the surface fit, 1-5 s CPU per 10 grasps, for the comparisons only). None (default): ``"calibrated"``
         with ``direction="surface"``, ``"geometry"`` with ``"paper"``. The live estimator has no surface fit of
-        the whole recording: it takes ``"geometry"`` for ``"calibrated"`` (and for None), ``"fixed"`` when told.
+        the whole recording: it takes the paper's rule whatever ``direction`` says, ``"geometry"`` for
+        ``"calibrated"`` (and for None), ``"fixed"`` when told.
     """
 
     direction_std: float = CONTACT_DIRECTION_STD
     offset_std: float | tuple | None = None
-    direction: str = "paper"
+    direction: str = "surface"
     rule_error: str | None = None
 
     def __post_init__(self) -> None:

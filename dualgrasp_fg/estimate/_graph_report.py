@@ -196,12 +196,14 @@ def grasp_models(rec: Recording, timeline: Timeline, prob, st, sigs, offsets, pa
         nail_dofs.append(dst)
     pd = pad_directions(timeline, [s[0] for s in sets], offsets, params.contacts, nail_cov)
     dirs, dstd, moms = list(pd.directions), list(pd.direction_std), list(pd.moments)
+    grads = list(pd.gradients) or [None] * len(dirs)
     out = []
     for gi, g in enumerate(timeline.grasps):
         diodes, dcov, ok = sets[gi]
         contacts, ccov = contacts_with_covariance(
             diodes[:5], g.finger_mask, offsets[g.hand], nail_cov[gi][np.ix_(nail_dofs[gi], nail_dofs[gi])], ok[:5],
-            offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi], direction_moment=moms[gi])
+            offset_std_hand=off_std[g.hand], direction_std=dstd[gi], directions=dirs[gi], direction_moment=moms[gi],
+            direction_gradient=grads[gi])
         out.append(grasp_estimate(rec, gi, g, diodes, offsets[g.hand], contacts=contacts, diodes_cov=dcov,
                                   contact_cov=ccov))
     return out, {"direction": params.contacts.direction, **pd.summary()}

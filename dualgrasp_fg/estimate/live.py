@@ -144,7 +144,10 @@ class LiveReconstructor:
         self.p = params or LiveParams()
         # the motion prior's point is the rigid diodes' centroid (MotionParams.origin="diodes"): the batch's default,
         # the point about which the whole trajectory moves most smoothly, needs frames a window has not seen yet
-        self.gp = dataclasses.replace(self.p.graph, motion=dataclasses.replace(self.p.graph.motion, origin="diodes"))
+        # and the pad directions are the paper's rule (a surface fit needs every grasp of the recording): the model's
+        # params say so
+        self.gp = dataclasses.replace(self.p.graph, motion=dataclasses.replace(self.p.graph.motion, origin="diodes"),
+                                      contacts=dataclasses.replace(self.p.graph.contacts, direction="paper"))
         self.rate = float(rate)
         if not (np.isfinite(self.rate) and self.rate > 0):
             raise EstimationError(f"live: the frame rate must be a positive number of Hz, got {rate!r}")
