@@ -26,6 +26,7 @@ __all__ = [
     "contact_points",
     "offset_directions",
     "contact_model_covariance",
+    "direction_error_moments",
     "CONTACT_DIRECTION_STD",
     "RULE_ERRORS",
     "rule_across_row",
@@ -132,6 +133,12 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
     direction's error (:func:`rule_direction_moments`); where its row is finite it replaces the first-order
     term: ``Sigma = offset_std² u uᵀ + d² M``, which also holds for large errors (a direction 90° off moves the
     contact by ``d`` towards the nail as well as ``d`` across).
+
+    With given ``directions`` (a surface fit's, whose uncertainty can be anything up to none at all) the angular
+    error is taken as a von Mises-Fisher scatter of concentration ``1 / direction_std²`` and the term is its
+    second moment (:func:`direction_error_moments`): the first-order term while the angle is small, and for a
+    direction not known at all that of a uniform one, ``d² (I/3 + u uᵀ)``. A direction error moves the contact
+    by at most ``2 d``; the first-order term grows without bound.
     """
     u = offset_directions(nails, fingers) if directions is None else np.asarray(directions, float)
     d = np.asarray(offsets, float).reshape(5)
@@ -145,9 +152,33 @@ def contact_model_covariance(nails: np.ndarray, fingers: np.ndarray, offsets: np
         P = np.outer(u[j], u[j])
         if np.all(np.isfinite(M[j])):
             out[j] = so[j] ** 2 * P + d[j] ** 2 * M[j]
+        elif directions is not None and not np.isnan(sd[j]):
+            across, along = direction_error_moments(float(sd[j]))
+            out[j] = so[j] ** 2 * P + d[j] ** 2 * (across * (np.eye(3) - P) + along * P)
         elif np.isfinite(sd[j]):
             out[j] = so[j] ** 2 * P + (d[j] * sd[j]) ** 2 * (np.eye(3) - P)
     return out
+
+
+def direction_error_moments(std: float) -> tuple[float, float]:
+    """``(across, along)``: the second moment of ``u_true - u`` across ``u`` (per axis) and along it, for a unit
+    direction scattered about ``u`` by a von Mises-Fisher distribution of concentration ``k = 1 / std²``.
+
+    With ``A = coth k - 1/k`` (the mean cosine), ``E[sin² θ] = 2 A / k`` and ``E[(1 - cos θ)²] = 2 - 2 A - 2 A / k``:
+    ``(std², 2 std⁴)`` to leading order for a small ``std``, ``(1/3, 4/3)`` (a uniform direction) as ``std``
+    grows without bound.
+    """
+    if not std > 0:
+        return 0.0, 0.0
+    if not np.isfinite(std):
+        return 1.0 / 3.0, 4.0 / 3.0
+    k = 1.0 / std**2
+    if k > 50.0:                    # coth k = 1 to rounding: the series, without the cancellation
+        return (1.0 - 1.0 / k) / k, 2.0 / k**2
+    if k < 1e-4:
+        return 1.0 / 3.0 - k**2 / 45.0, 4.0 / 3.0 - 2.0 * k / 3.0
+    A = 1.0 / np.tanh(k) - 1.0 / k
+    return float(A / k), float(2.0 - 2.0 * A - 2.0 * A / k)
 
 
 #: How the paper rule's direction error is modelled (``ContactUncertainty.rule_error``): ``"fixed"`` one angular

@@ -175,8 +175,8 @@ def test_given_directions_through_contacts_and_covariance():
     np.testing.assert_allclose(c[:4], nails[:4] - OFFS[:4, None] * [0, 0, 1])
     std = np.array([0.01, 0.02, 0.03, 0.04, np.nan])
     cov = contact_model_covariance(nails, fingers, OFFS, offset_std=0.0003, direction_std=std, directions=dirs)
-    np.testing.assert_allclose(cov[2, 0, 0], (OFFS[2] * 0.03) ** 2)
-    np.testing.assert_allclose(cov[2, 2, 2], 0.0003 ** 2)
+    np.testing.assert_allclose(cov[2, 0, 0], (OFFS[2] * 0.03) ** 2, rtol=2e-3)      # first order, to 0.03²
+    np.testing.assert_allclose(cov[2, 2, 2], 0.0003 ** 2 + 2 * OFFS[2] ** 2 * 0.03 ** 4)
     # the nails' own covariance goes through one to one (a fixed direction), the direction's error is added
     use = fingers.copy()
     ncov = np.eye(12) * 1e-8
@@ -184,6 +184,35 @@ def test_given_directions_through_contacts_and_covariance():
                                         direction_std=std, directions=dirs)
     np.testing.assert_allclose(cc, c)
     np.testing.assert_allclose(ccov[1], np.eye(3) * 1e-8 + cov[1], rtol=1e-6)
+
+
+def test_a_direction_error_moves_the_contact_at_most_as_a_uniform_direction_would():
+    """The given direction's error term is the second moment of a von Mises-Fisher scatter: the first-order
+    ``std²`` across (and ``2 std⁴`` along) while small, and a uniform direction's ``I/3 + u u^T`` for a direction
+    not known at all, where the first-order term would put the contact metres away (a surface fit whose
+    neighbours' nails are that uncertain)."""
+    from scipy.stats import vonmises_fisher
+
+    from dualgrasp_fg.calibration import direction_error_moments
+
+    u = np.array([0.0, 0.0, -1.0])
+    for std in (0.3, 1.5):
+        x = vonmises_fisher(u, 1.0 / std**2).rvs(400_000, random_state=np.random.default_rng(2))
+        e = x - u
+        across, along = direction_error_moments(std)
+        assert np.mean(e[:, 0] ** 2) == pytest.approx(across, rel=0.02)
+        assert np.mean(e[:, 2] ** 2) == pytest.approx(along, rel=0.02)
+    assert direction_error_moments(0.01) == pytest.approx((0.01**2, 2 * 0.01**4), rel=1e-3)
+    assert direction_error_moments(np.inf) == (1 / 3, 4 / 3)
+    assert direction_error_moments(1e6) == pytest.approx((1 / 3, 4 / 3), rel=1e-6)
+    nails = np.array([[0.0, 0, 0], [0.05, 0, 0], [0.05, 0.02, 0], [0.05, -0.02, 0], [np.nan] * 3])
+    fingers = np.array([True, True, True, True, False])
+    dirs = np.tile(u, (5, 1))
+    cov = contact_model_covariance(nails, fingers, OFFS, offset_std=0.0, direction_std=np.full(5, 1e3),
+                                   directions=dirs)
+    P = np.outer(u, u)
+    np.testing.assert_allclose(cov[1], OFFS[1] ** 2 * ((np.eye(3) - P) / 3 + 4 / 3 * P), rtol=1e-3)
+    assert np.sqrt(np.trace(cov[1])) < 2 * OFFS[1]
 
 
 def test_direction_option_checked_and_flat_name():
