@@ -42,9 +42,11 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .errors import EstimationError
+from .layout import FINGERS as FINGER_NAMES
 
 __all__ = ["SurfaceParams", "SurfaceDirections", "surface_directions", "SURFACE_DIRECTION_FLOOR", "DIRECTIONS",
-           "RuleError", "rule_error_from_comparisons", "PadDirections", "pad_directions", "RULE_PRIOR_WEIGHT"]
+           "RuleError", "rule_error_from_comparisons", "PadDirections", "pad_directions", "RULE_PRIOR_WEIGHT",
+           "surface_meshes"]
 
 #: The pad-direction rules: the paper's (one grasp's geometry) and the object's surface (this module).
 DIRECTIONS = ("paper", "surface")
@@ -115,6 +117,11 @@ class SurfaceDirections:
     rule_error : RuleError or None
         The paper rule's angular error measured where a fit took a contact (:func:`rule_error_from_comparisons`);
         None when not asked for.
+    shapes : tuple of dict
+        The fitted shapes, each the surface the nails lie on at their offsets, in the nails' frame (metres):
+        ``{"kind": "plane", "normal": n, "offset": b}`` (the points with ``n . x = b``, ``n`` outward),
+        ``{"kind": "sphere", "center": c, "radius": r}``, ``{"kind": "cylinder", "axis": a, "point": o,
+        "radius": r}``, each with ``"contacts"``: the ``[grasp, finger]`` index pairs whose direction it gives.
     gradient : (G, 5, 3, 3) array or None
         How each fitted direction turns with its own nail, ``d u / d x`` (the shape's normal evaluated at the
         nail: ``-(I - n n^T) / |x - p|`` on a ball, the same across the axis on a barrel, zero on a plane and where
@@ -127,6 +134,7 @@ class SurfaceDirections:
     shape: np.ndarray
     rule_error: RuleError | None = None
     gradient: np.ndarray | None = None
+    shapes: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,7 +232,10 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     grad = np.zeros((G, 5, 3, 3))
     gi, fi = np.nonzero(F)
     X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
+    shapes = []
     for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
+        if len(idx):
+            shapes.append({**_describe(shape_, geo), "contacts": [[int(gi[k]), int(fi[k])] for k in idx]})
         ncov = _nail_normal_cov(shape_, geo, cov, X, L, gi, fi, idx, nail_cov) if nail_cov is not None else None
         for k in idx:
             sd = _normal_std(shape_, geo, cov, X[k])
@@ -235,7 +246,18 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
             std[gi[k], fi[k]] = float(np.hypot(sd, p.floor))
             shape[gi[k], fi[k]] = shape_
     rerr = _compare(N, F, rule, out, shape, rule_std) if compare else None
-    return SurfaceDirections(out, std, shape, rerr, grad)
+    return SurfaceDirections(out, std, shape, rerr, grad, tuple(shapes))
+
+
+def _describe(shape: str, geo) -> dict:
+    """A fitted shape as :attr:`SurfaceDirections.shapes` holds it (floats and lists: JSON-ready)."""
+    if shape == "plane":
+        return {"kind": "plane", "normal": [float(v) for v in geo[0]], "offset": float(geo[1])}
+    if shape == "sphere":
+        return {"kind": "sphere", "center": [float(v) for v in geo[0]], "radius": float(geo[1])}
+    a, o, r = geo
+    o = np.asarray(o, float) - (np.asarray(o, float) @ a) * a      # the axis point nearest the origin
+    return {"kind": "cylinder", "axis": [float(v) for v in a], "point": [float(v) for v in o], "radius": float(r)}
 
 
 def _normal_gradient(shape: str, geo, x: np.ndarray) -> np.ndarray:
@@ -295,6 +317,8 @@ class PadDirections:
     gradients : tuple of (5, 3, 3) arrays or None
         Per grasp, how each given direction turns with its own nail (:attr:`SurfaceDirections.gradient`), for
         the contacts' covariance; None where the directions are the rule's (a function of the nails already).
+    shapes : tuple of dict
+        The object's surface as the fit found it (:attr:`SurfaceDirections.shapes`; empty with the paper's rule).
     """
 
     directions: tuple
@@ -305,11 +329,12 @@ class PadDirections:
     source: np.ndarray
     across_row: np.ndarray
     gradients: tuple = ()
+    shapes: tuple = ()
 
     def summary(self) -> dict:
         """What a model records of its contacts' pad directions (``meta["contacts"]``): the rule-error model, the
-        error measured on the recording (or None), the count of contacts per source, the thumbless-row contacts
-        and every grasp's five sources."""
+        error measured on the recording (or None), the count of contacts per source, the thumbless-row contacts,
+        every grasp's five sources and the fitted surface (``shapes``, contacts named ``[grasp, finger]``)."""
         src = [s for s in self.source.ravel() if s]
         r = self.rule_error
 
@@ -324,6 +349,8 @@ class PadDirections:
             "sources": {k: src.count(k) for k in sorted(set(src))},
             "across_row": int(self.across_row.sum()),
             "per_grasp": [list(map(str, row)) for row in self.source],
+            "shapes": [{**{k: v for k, v in sh.items() if k != "contacts"},
+                        "contacts": [[int(g), FINGER_NAMES[f]] for g, f in sh["contacts"]]} for sh in self.shapes],
         }
 
 
@@ -370,7 +397,7 @@ def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, 
     if direction == "surface" and sd is not None:
         return PadDirections(tuple(sd.directions), tuple(sd.direction_std), moments, rerr, mode,
                              np.asarray(sd.shape, dtype=object), across,
-                             tuple(sd.gradient) if sd.gradient is not None else (None,) * G)
+                             tuple(sd.gradient) if sd.gradient is not None else (None,) * G, sd.shapes)
     ruled = [np.all(np.isfinite(offset_directions(N[g], F[g])), axis=1) for g in range(G)]
     source = np.where(F & np.stack(ruled), "rule", "").astype(object) if G else np.zeros((0, 5), dtype=object)
     return PadDirections((None,) * G, (float(direction_std),) * G, moments, rerr, mode, source, across, (None,) * G)
@@ -691,3 +718,82 @@ def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:
     Cn = J @ C @ J.T
     v = float(np.trace(Cn)) / 2
     return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else np.inf
+
+
+def surface_meshes(model, margin: float = 0.005, n: int = 24) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The model's fitted surface (``meta["contacts"]["shapes"]``) as triangle meshes over the part each shape
+    was seen on: ``[(name, vertices [V, 3], faces [F, 3])]`` in the object frame (metres), for a figure or a
+    scene. A ball whole; a barrel over the length its contacts span along the axis, ``margin`` beyond each end;
+    a plane over the convex hull of its contacts in the plane, ``margin`` wider. Empty when the model has no
+    fitted surface (the paper's rule, or no shape held twice). ``name`` is ``surface_<k>_<kind>``."""
+    meta = model.meta if isinstance(model.meta, dict) else dict(model.meta or {})
+    shapes = (meta.get("contacts") or {}).get("shapes") or []
+    grasps = {g.id: g for g in model.grasps}
+    out = []
+    for k, sh in enumerate(shapes):
+        pts = []
+        for gid, finger in sh.get("contacts", []):
+            g = grasps.get(int(gid))
+            if g is not None and finger in FINGER_NAMES:
+                c = np.asarray(g.contacts, float)[FINGER_NAMES.index(finger)]
+                if np.all(np.isfinite(c)):
+                    pts.append(c)
+        P = np.asarray(pts, float).reshape(-1, 3)
+        kind = sh.get("kind")
+        if kind == "sphere":
+            V, F = _sphere_mesh(np.asarray(sh["center"], float), float(sh["radius"]), n)
+        elif kind == "cylinder" and len(P):
+            a, o = _unit(np.asarray(sh["axis"], float)), np.asarray(sh["point"], float)
+            t = (P - o) @ a
+            V, F = _cylinder_mesh(a, o, float(sh["radius"]), t.min() - margin, t.max() + margin, n)
+        elif kind == "plane" and len(P) >= 3:
+            mesh = _plane_mesh(_unit(np.asarray(sh["normal"], float)), float(sh["offset"]), P, margin)
+            if mesh is None:
+                continue
+            V, F = mesh
+        else:
+            continue
+        out.append((f"surface_{k}_{kind}", V, F))
+    return out
+
+
+def _sphere_mesh(c: np.ndarray, r: float, n: int):
+    th, ph = np.linspace(0, np.pi, n // 2 + 1), np.linspace(0, 2 * np.pi, n, endpoint=False)
+    T, Ph = np.meshgrid(th, ph, indexing="ij")
+    V = c + r * np.stack([np.sin(T) * np.cos(Ph), np.sin(T) * np.sin(Ph), np.cos(T)], axis=-1).reshape(-1, 3)
+    return V, _grid_faces(th.size, n)
+
+
+def _cylinder_mesh(a: np.ndarray, o: np.ndarray, r: float, t0: float, t1: float, n: int):
+    e1, e2 = _basis(a)
+    ph = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = r * (np.outer(np.cos(ph), e1) + np.outer(np.sin(ph), e2))
+    V = np.concatenate([o + t0 * a + ring, o + t1 * a + ring])
+    return V, _grid_faces(2, n)
+
+
+def _grid_faces(rows: int, n: int) -> np.ndarray:
+    """Triangles of a ``rows x n`` grid closed around its second index."""
+    F = []
+    for i in range(rows - 1):
+        for j in range(n):
+            a, b = i * n + j, i * n + (j + 1) % n
+            F += [[a, b, b + n], [a, b + n, a + n]]
+    return np.asarray(F, dtype=np.int64)
+
+
+def _plane_mesh(nrm: np.ndarray, b: float, P: np.ndarray, margin: float):
+    from scipy.spatial import ConvexHull, QhullError
+
+    B = _basis(nrm)
+    Q = (P - np.outer(P @ nrm - b, nrm)) @ B.T               # in the plane's own 2-D coordinates
+    try:
+        hull = Q[ConvexHull(Q).vertices]
+    except (QhullError, ValueError):
+        return None
+    m = hull.mean(axis=0)
+    d = hull - m
+    hull = hull + margin * d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    V = np.concatenate([m[None], hull]) @ B + b * nrm
+    F = np.asarray([[0, 1 + i, 1 + (i + 1) % len(hull)] for i in range(len(hull))], dtype=np.int64)
+    return V, F

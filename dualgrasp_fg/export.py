@@ -5,7 +5,8 @@
   ``GripperTranslation``), its GOBB (Section IV-C) and its contact points. Units metres; quaternions
   ``x, y, z, w`` as ROS ``geometry_msgs/Quaternion``; every position in the object frame (the world frame at
   the first held frame), named by ``frame_id``. The format is documented in docs/formats.md.
-- :func:`scene` — a ``trimesh.Scene``: contacts as small spheres, GOBBs as boxes, approach vectors as arrows.
+- :func:`scene` — a ``trimesh.Scene``: contacts as small spheres, GOBBs as boxes, approach vectors as arrows,
+  and the object's surface as the contacts' fit found it (balls, barrels, planes), translucent.
 - :func:`export_model` — either one written to a file the project's one safe way (a failed export leaves no
   half-written file).
 
@@ -38,6 +39,7 @@ GRASPS_FORMAT = "dualgrasp-grasps"
 _HAND_RGBA = {"left": (40, 110, 230, 255), "right": (230, 80, 40, 255)}
 _BOX_RGBA = (90, 180, 90, 90)
 _ARROW_RGBA = (30, 30, 30, 255)
+_SURFACE_RGBA = (160, 160, 160, 70)
 
 
 class ExportError(DualgraspError):
@@ -206,7 +208,8 @@ def scene(model: ObjectModel, params: ExportParams | None = None):
 
     Geometry names say what each is: ``contact_<grasp>_<finger>`` (spheres, coloured by hand),
     ``gobb_<grasp>`` (one box per GOBB, translucent), ``approach_<grasp>`` (an arrow from the approach origin
-    to the grasp center).
+    to the grasp center), ``surface_<k>_<kind>`` (the fitted surface's shapes over the part each was seen on,
+    translucent, both sides; :func:`dualgrasp_fg.contact_surface.surface_meshes`).
     """
     trimesh = _trimesh()
     p = params if params is not None else ExportParams()
@@ -230,6 +233,12 @@ def scene(model: ObjectModel, params: ExportParams | None = None):
             arrow = _arrow(np.asarray(g.approach.origin, float), _center(g), p.arrow_radius_m)
             _colour(arrow, _ARROW_RGBA)
             out.add_geometry(arrow, geom_name=f"approach_{g.id}", node_name=f"approach_{g.id}")
+    from .contact_surface import surface_meshes
+
+    for name, V, F in surface_meshes(model):
+        mesh = trimesh.Trimesh(vertices=V, faces=np.concatenate([F, F[:, ::-1]]), process=False)
+        _colour(mesh, _SURFACE_RGBA)
+        out.add_geometry(mesh, geom_name=name, node_name=name)
     if not out.geometry:
         raise ExportError("the model has no contact point, GOBB or approach vector to draw")
     return out

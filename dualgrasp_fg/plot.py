@@ -26,6 +26,7 @@ __all__ = ["plot_model", "BODY_COLORS", "APPROACH_COLOR"]
 BODY_COLORS = ("tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
                "tab:cyan", "gold", "darkslategray")
 APPROACH_COLOR = "tab:blue"
+SURFACE_COLOR = "0.55"  # the fitted surface (grey)
 UNCLUSTERED_COLOR = "0.45"
 
 #: (title, elevation, azimuth, the axis looked along — None for the perspective view) of the default views
@@ -80,6 +81,12 @@ def _draw(ax, model: ObjectModel) -> list[np.ndarray]:
         extent.append(C)
         for a, b in _EDGES:
             ax.plot(*C[[a, b]].T, color=_color(g.body), lw=0.7, alpha=0.55)
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from .contact_surface import surface_meshes
+
+    for _, V, F in surface_meshes(model):  # the object's surface as the contacts' fit found it
+        ax.add_collection3d(Poly3DCollection(V[F], facecolor=SURFACE_COLOR, edgecolor="none", alpha=0.15))
     for g in model.grasps:
         if g.approach is None or g.center is None:
             continue
@@ -132,6 +139,13 @@ def _legend_handles(model: ObjectModel):
         handles.append(Line2D([], [], color="k", lw=0.8, label="GOBB (body colour)"))
     if any(g.approach is not None for g in model.grasps):
         handles.append(Line2D([], [], color=APPROACH_COLOR, lw=1.2, marker=">", ms=5, label="approach vector"))
+    from .contact_surface import surface_meshes
+
+    kinds = sorted({name.split("_")[-1] for name, _, _ in surface_meshes(model)})
+    if kinds:
+        from matplotlib.patches import Patch
+
+        handles.append(Patch(facecolor=SURFACE_COLOR, alpha=0.3, label=f"fitted surface ({', '.join(kinds)})"))
     return handles
 
 

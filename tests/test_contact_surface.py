@@ -230,8 +230,54 @@ def test_graph_surface_beats_paper_rule_noise_free():
     from dualgrasp_fg.pipeline import reconstruct
 
     rec = simulate("orange", seed=3, rate=30.0, noise="noise-free")
-    got = {}
+    got, models = {}, {}
     for rule in ("surface", "paper"):
         res = reconstruct(rec, "graph", estimator_params=GraphParams().with_(contact_direction=rule))
         got[rule] = evaluate(res.model, rec)["contact_rmse_m"]
+        models[rule] = res.model
     assert got["surface"] < 1e-4 < 2e-3 < got["paper"]
+    assert models["paper"].meta["contacts"]["shapes"] == []
+
+
+def test_the_fitted_surface_is_part_of_the_model():
+    """The surface rule's shapes go into MODEL.json (``meta["contacts"]["shapes"]``, in the object frame: each
+    shape's contacts lie on it), the figure and the 3-D scene."""
+    import json
+
+    from drivers.sim import simulate
+    from dualgrasp_fg.contact_surface import surface_meshes
+    from dualgrasp_fg.export import scene
+    from dualgrasp_fg.layout import FINGERS
+    from dualgrasp_fg.model import ObjectModel
+    from dualgrasp_fg.pipeline import reconstruct
+    from dualgrasp_fg.plot import plot_model
+
+    for obj, kinds in (("orange", {"sphere"}), ("bottle", {"cylinder"}), ("book", {"plane"})):
+        rec = simulate(obj, seed=3 if obj != "book" else 2, rate=30.0, noise="noise-free")
+        m = reconstruct(rec, "graph").model
+        shapes = m.meta["contacts"]["shapes"]
+        assert {sh["kind"] for sh in shapes} == kinds, (obj, shapes)
+        for sh in shapes:
+            P = np.array([m.grasps[g].contacts[FINGERS.index(f)] for g, f in sh["contacts"]])
+            if sh["kind"] == "plane":
+                r = P @ np.asarray(sh["normal"]) - sh["offset"]
+            elif sh["kind"] == "sphere":
+                r = np.linalg.norm(P - np.asarray(sh["center"]), axis=1) - sh["radius"]
+            else:
+                a, v = np.asarray(sh["axis"]), P - np.asarray(sh["point"])
+                r = np.linalg.norm(v - np.outer(v @ a, a), axis=1) - sh["radius"]
+            assert len(P) >= 5 and np.abs(r).max() < 1e-6, (obj, sh["kind"], np.abs(r).max())
+        if obj == "orange":
+            assert shapes[0]["radius"] == pytest.approx(0.040, abs=1e-4)
+        back = ObjectModel.from_dict(json.loads(json.dumps(m.to_dict())))
+        assert back.meta["contacts"]["shapes"] == shapes
+        names = [n for n, _, _ in surface_meshes(back)]
+        assert len(names) == len(shapes) and all(n.split("_")[-1] in kinds for n in names)
+        assert set(names) <= set(scene(back).geometry)
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = plot_model(back)                       # the book's planes, in every view
+    drawn = [c for a in fig.axes for c in a.collections if isinstance(c, Poly3DCollection)]
+    assert len(drawn) == len(fig.axes[:3]) * len(shapes)
+    labels = [t.get_text() for t in fig.legends[0].get_texts()] if fig.legends else []
+    assert any(t.startswith("fitted surface (plane)") for t in labels), labels

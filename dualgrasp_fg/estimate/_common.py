@@ -295,6 +295,24 @@ def shift_model(model: ObjectModel, w: np.ndarray) -> ObjectModel:
         # the white-noise final covariance the correlated one replaced moves with it
         white = A @ np.asarray(em["white_final_covariance"], dtype=float) @ A.T
         meta = {**meta, "error_model": {**em, "white_final_covariance": white.tolist()}}
+    contacts = (meta or {}).get("contacts")
+    if contacts and contacts.get("shapes"):
+        # the fitted surface is in the object frame too
+        meta = {**meta, "contacts": {**contacts, "shapes": [_shifted_shape(sh, w) for sh in contacts["shapes"]]}}
     grasps = tuple(dataclasses.replace(g, diodes_object=np.asarray(g.diodes_object) + w,
                                        contacts=np.asarray(g.contacts) + w) for g in model.grasps)
     return dataclasses.replace(model, world_T_object=poses, covariance=cov, grasps=grasps, meta=meta)
+
+
+def _shifted_shape(sh: dict, w: np.ndarray) -> dict:
+    """A fitted shape of ``meta["contacts"]["shapes"]`` with its points moved by ``+w``."""
+    out = dict(sh)
+    if sh.get("kind") == "plane":
+        out["offset"] = float(sh["offset"] + np.asarray(sh["normal"], float) @ w)
+    elif sh.get("kind") == "sphere":
+        out["center"] = (np.asarray(sh["center"], float) + w).tolist()
+    elif sh.get("kind") == "cylinder":
+        a = np.asarray(sh["axis"], float)
+        o = np.asarray(sh["point"], float) + w
+        out["point"] = (o - (o @ a) * a).tolist()
+    return out
