@@ -14,6 +14,7 @@ it is written with the Agg renderer when ``path`` is given.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -122,7 +123,7 @@ def _legend_handles(model: ObjectModel):
     from .features import approach_spread_deg
 
     spread = approach_spread_deg(model)
-    handles = []
+    handles: list[Any] = []
     for b in model.bodies:
         extra = f", approach spread {spread[b.id]:.0f}°" if b.id in spread else ""
         handles.append(Line2D([], [], ls="none", marker="s", mfc=_color(b.id), mec="k", mew=0.4, ms=6,
