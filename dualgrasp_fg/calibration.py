@@ -168,7 +168,11 @@ def direction_error_moments(std: float) -> tuple[float, float]:
     ``(std², 2 std⁴)`` to leading order for a small ``std``, ``(1/3, 4/3)`` (a uniform direction) as ``std``
     grows without bound.
     """
-    if not std > 0:
+    if np.isnan(std):
+        return float("nan"), float("nan")
+    if std < 0:
+        raise CalibrationError(f"direction_error_moments: the angular std must be >= 0 radians, got {std!r}")
+    if std == 0:
         return 0.0, 0.0
     if not np.isfinite(std):
         return 1.0 / 3.0, 4.0 / 3.0

@@ -122,11 +122,13 @@ class SurfaceDirections:
         ``{"kind": "plane", "normal": n, "offset": b}`` (the points with ``n . x = b``, ``n`` outward),
         ``{"kind": "sphere", "center": c, "radius": r}``, ``{"kind": "cylinder", "axis": a, "point": o,
         "radius": r}``, each with ``"contacts"``: the ``[grasp, finger]`` index pairs whose direction it gives.
-    gradient : (G, 5, 3, 3) array or None
-        How each fitted direction turns with its own nail, ``d u / d x`` (the shape's normal evaluated at the
-        nail: ``-(I - n n^T) / |x - p|`` on a ball, the same across the axis on a barrel, zero on a plane and where
-        the rule stands). A nail off along the surface carries its contact less far than itself on a convex
-        part (by ``r / (r + d)``), so the direction's error and the nail's are not independent.
+    gradient : (G, 5, 5, 3, 3) array or None
+        How each fitted direction turns with the nails of its own grasp, ``[g, j, i] = d u_j / d x_i``: the
+        shape's normal evaluated at the nail (``-(I - n n^T) / |x - p|`` on a ball, the same across the axis on a
+        barrel, zero on a plane) and the shape itself, which the grasp's nails help fix (the more, the fewer
+        grasps share it); zero where the rule stands. A nail off along a convex part carries its contact less
+        far than itself (by ``r / (r + d)`` on a shape many grasps fix), so the direction's error and the nails'
+        are not independent.
     """
 
     directions: np.ndarray
@@ -229,7 +231,7 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     out = np.where(F[..., None], rule, np.nan)
     std = np.where(F, float(rule_std), np.nan)
     shape = np.where(F, "rule", "").astype(object)
-    grad = np.zeros((G, 5, 3, 3))
+    grad = np.zeros((G, 5, 5, 3, 3))
     gi, fi = np.nonzero(F)
     X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
     shapes = []
@@ -237,12 +239,17 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
         if len(idx):
             shapes.append({**_describe(shape_, geo), "contacts": [[int(gi[k]), int(fi[k])] for k in idx]})
         ncov = _nail_normal_cov(shape_, geo, cov, X, L, gi, fi, idx, nail_cov) if nail_cov is not None else None
-        for k in idx:
+        infl = _shape_influence(shape_, geo, cov, X, L, idx)
+        for t, k in enumerate(idx):
             sd = _normal_std(shape_, geo, cov, X[k])
             if ncov is not None:
                 sd = max(sd, _normal_std(shape_, geo, ncov, X[k]))
             out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
-            grad[gi[k], fi[k]] = -_normal_gradient(shape_, geo, X[k])
+            grad[gi[k], fi[k], fi[k]] = -_normal_gradient(shape_, geo, X[k])
+            if infl is not None:    # and through the shape, which this grasp's nails help fix
+                for s_, i in enumerate(idx):
+                    if gi[i] == gi[k]:
+                        grad[gi[k], fi[k], fi[i]] -= infl[0][t] @ infl[1][s_]
             std[gi[k], fi[k]] = float(np.hypot(sd, p.floor))
             shape[gi[k], fi[k]] = shape_
     rerr = _compare(N, F, rule, out, shape, rule_std) if compare else None
@@ -258,6 +265,31 @@ def _describe(shape: str, geo) -> dict:
     a, o, r = geo
     o = np.asarray(o, float) - (np.asarray(o, float) @ a) * a      # the axis point nearest the origin
     return {"kind": "cylinder", "axis": [float(v) for v in a], "point": [float(v) for v in o], "radius": float(r)}
+
+
+def _shape_influence(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, idx) -> tuple | None:
+    """How the fitted shape moves with its nails ``idx``: ``(dn/dq [n, 3, nq] at each nail, dq/dx [n, nq, 3] of
+    each nail)`` for the least-squares fit of the level residuals (``dq/dx_k = -H^-1 J_k^T n_k^T``, ``J`` the
+    residuals' Jacobian in the parameters, ``H = J^T J``; a nail moves its residual along its normal). None where
+    the nails do not fix the shape."""
+    _, q, (shape_, base) = cov
+    idx = np.asarray(idx, dtype=int)
+    h = 1e-7
+    J = np.zeros((idx.size, len(q)))
+    Nq = np.zeros((idx.size, 3, len(q)))
+    for i in range(len(q)):
+        a, b = q.copy(), q.copy()
+        a[i] += h
+        b[i] -= h
+        ga, gb = _unpack(shape_, a, base), _unpack(shape_, b, base)
+        J[:, i] = (_residual(shape, ga, X[idx], L[idx]) - _residual(shape, gb, X[idx], L[idx])) / (2 * h)
+        Nq[:, :, i] = [(_normal(shape, ga, X[k]) - _normal(shape, gb, X[k])) / (2 * h) for k in idx]
+    H = J.T @ J
+    if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
+        return None
+    n = np.stack([_normal(shape, geo, X[k]) for k in idx])
+    dq_dr = -np.linalg.solve(H, J.T)                          # [nq, n]
+    return Nq, dq_dr.T[:, :, None] * n[:, None, :]
 
 
 def _normal_gradient(shape: str, geo, x: np.ndarray) -> np.ndarray:
@@ -314,8 +346,8 @@ class PadDirections:
     across_row : (G, 5) bool array
         Contacts of a finger row without the thumb (:func:`~dualgrasp_fg.calibration.rule_across_row`), where the
         rule cannot tell the pad's direction about the row.
-    gradients : tuple of (5, 3, 3) arrays or None
-        Per grasp, how each given direction turns with its own nail (:attr:`SurfaceDirections.gradient`), for
+    gradients : tuple of (5, 5, 3, 3) arrays or None
+        Per grasp, how each given direction turns with the grasp's nails (:attr:`SurfaceDirections.gradient`), for
         the contacts' covariance; None where the directions are the rule's (a function of the nails already).
     shapes : tuple of dict
         The object's surface as the fit found it (:attr:`SurfaceDirections.shapes`; empty with the paper's rule).
@@ -354,7 +386,7 @@ class PadDirections:
         }
 
 
-def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, direction: str = "paper",
+def pad_directions(nails: np.ndarray, fingers: np.ndarray, offsets: np.ndarray, direction: str = "surface",
                    direction_std: float = 0.25, rule_error: str | None = None,
                    nail_cov: np.ndarray | None = None, params: SurfaceParams | None = None) -> PadDirections:
     """Pad directions and their error model for every grasp (``nails`` ``[G, 5, 3]`` in the object frame,
@@ -723,7 +755,7 @@ def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:
 def surface_meshes(model, margin: float = 0.005, n: int = 24) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """The model's fitted surface (``meta["contacts"]["shapes"]``) as triangle meshes over the part each shape
     was seen on: ``[(name, vertices [V, 3], faces [F, 3])]`` in the object frame (metres), for a figure or a
-    scene. A ball whole; a barrel over the length its contacts span along the axis, ``margin`` beyond each end;
+    scene. A ball over the cap its contacts span, ``margin`` beyond; a barrel over the length its contacts span along the axis, ``margin`` beyond each end;
     a plane over the convex hull of its contacts in the plane, ``margin`` wider. Empty when the model has no
     fitted surface (the paper's rule, or no shape held twice). ``name`` is ``surface_<k>_<kind>``."""
     meta = model.meta if isinstance(model.meta, dict) else dict(model.meta or {})
@@ -740,8 +772,8 @@ def surface_meshes(model, margin: float = 0.005, n: int = 24) -> list[tuple[str,
                     pts.append(c)
         P = np.asarray(pts, float).reshape(-1, 3)
         kind = sh.get("kind")
-        if kind == "sphere":
-            V, F = _sphere_mesh(np.asarray(sh["center"], float), float(sh["radius"]), n)
+        if kind == "sphere" and len(P):
+            V, F = _sphere_mesh(np.asarray(sh["center"], float), float(sh["radius"]), P, margin, n)
         elif kind == "cylinder" and len(P):
             a, o = _unit(np.asarray(sh["axis"], float)), np.asarray(sh["point"], float)
             t = (P - o) @ a
@@ -757,11 +789,19 @@ def surface_meshes(model, margin: float = 0.005, n: int = 24) -> list[tuple[str,
     return out
 
 
-def _sphere_mesh(c: np.ndarray, r: float, n: int):
-    th, ph = np.linspace(0, np.pi, n // 2 + 1), np.linspace(0, 2 * np.pi, n, endpoint=False)
+def _sphere_mesh(c: np.ndarray, r: float, P: np.ndarray, margin: float, n: int):
+    """The cap of the ball about its contacts' mean direction from the centre, out to the farthest contact and
+    ``margin`` beyond (the whole ball where they surround it)."""
+    w = P - c
+    z = _unit(w.mean(axis=0)) if np.linalg.norm(w.mean(axis=0)) > 1e-9 else np.array([0.0, 0.0, 1.0])
+    cos = np.clip((w / np.linalg.norm(w, axis=1, keepdims=True)) @ z, -1.0, 1.0)
+    top = min(float(np.arccos(cos.min())) + margin / max(r, 1e-9), np.pi)
+    e1, e2 = _basis(z)
+    th, ph = np.linspace(0, top, n // 2 + 1), np.linspace(0, 2 * np.pi, n, endpoint=False)
     T, Ph = np.meshgrid(th, ph, indexing="ij")
-    V = c + r * np.stack([np.sin(T) * np.cos(Ph), np.sin(T) * np.sin(Ph), np.cos(T)], axis=-1).reshape(-1, 3)
-    return V, _grid_faces(th.size, n)
+    d = (np.sin(T)[..., None] * (np.cos(Ph)[..., None] * e1 + np.sin(Ph)[..., None] * e2)
+         + np.cos(T)[..., None] * z)
+    return c + r * d.reshape(-1, 3), _grid_faces(th.size, n)
 
 
 def _cylinder_mesh(a: np.ndarray, o: np.ndarray, r: float, t0: float, t1: float, n: int):

@@ -88,6 +88,7 @@ def _draw(ax, model: ObjectModel) -> list[np.ndarray]:
 
     for _, V, F in surface_meshes(model):  # the object's surface as the contacts' fit found it
         ax.add_collection3d(Poly3DCollection(V[F], facecolor=SURFACE_COLOR, edgecolor="none", alpha=0.15))
+        extent.append(V)
     for g in model.grasps:
         if g.approach is None or g.center is None:
             continue

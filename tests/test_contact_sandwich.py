@@ -357,6 +357,7 @@ def test_the_estimator_gives_every_frame_its_correlated_covariance():
     C = every.covariance
     np.testing.assert_array_equal(C[0], 0.0)
     assert np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(C[1:]) > 0)
+    assert not any("not positive definite" in w for w in every.solver.extra["warnings"])
     ratios = np.array([_eig_ratios(C[k], white.covariance[k]).min() for k in range(1, C.shape[0])])
     assert ratios.min() > 1.0 and np.median(ratios) > 2.0
     # the diode sets' white marginals beside every frame's sandwich: the frames the same
@@ -459,3 +460,16 @@ def test_the_rigid_segments_are_the_general_ones(solved, monkeypatch):
     assert len(calls) == len(prob.pieces) + fact.plan.sep_frames.size
     for a, b in zip(fast, old):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+
+
+def test_frames_whose_covariance_is_not_positive_definite_are_found():
+    """The estimator's check on every frame's covariance (a warning names how many and the first): finite
+    positive definite blocks pass, a NaN, an indefinite and a singular block do not."""
+    from dualgrasp_fg.estimate.graph import _not_positive_definite
+
+    C = np.stack([np.eye(6)] * 5)
+    C[1, 0, 0] = np.nan
+    C[3] = np.diag([1.0, 1, 1, 1, 1, -1e-9])
+    C[4] = np.diag([1.0, 1, 1, 1, 1, 0])
+    np.testing.assert_array_equal(_not_positive_definite(C), [1, 3, 4])
+    np.testing.assert_array_equal(_not_positive_definite(np.stack([np.eye(6)] * 3)), [])

@@ -134,8 +134,9 @@ def test_lonely_grasp_keeps_the_rule_and_its_uncertainty():
 @pytest.mark.parametrize("make", [_sphere_grasps, _cylinder_grasps])
 def test_a_nail_off_along_a_convex_surface_carries_its_contact_less_far(make):
     """One nail moved 0.5 mm along the surface and the surface fitted again: its contact moves by
-    ``(I + d du/dx)`` of that, ``r / (r + d)`` of it across a ball or a barrel, as the contacts' covariance
-    propagates it (``SurfaceDirections.gradient``), not one to one as a direction held fixed would."""
+    ``(I + d du/dx)`` of that, about ``r / (r + d)`` of it across a ball or a barrel that eight grasps fix, as the
+    contacts' covariance propagates it (``SurfaceDirections.gradient``), not one to one as a direction held fixed
+    would."""
     rng = np.random.default_rng(3)
     nails, normals = make(rng)
     G = len(nails)
@@ -150,21 +151,48 @@ def test_a_nail_off_along_a_convex_surface_carries_its_contact_less_far(make):
     moved = nails.copy()
     moved[g, k] += 5e-4 * t
     sd2 = surface_directions(moved, fingers, offs, 0.25)
-    before = nails[g, k] + OFFS[k] * sd.directions[g, k]
-    after = moved[g, k] + OFFS[k] * sd2.directions[g, k]
-    predicted = (np.eye(3) + OFFS[k] * sd.gradient[g, k]) @ (5e-4 * t)
+    before = nails[g] + OFFS[:, None] * sd.directions[g]
+    after = moved[g] + OFFS[:, None] * sd2.directions[g]
+    J = np.eye(3) + OFFS[k] * sd.gradient[g, k, k]
+    np.testing.assert_allclose(after[k] - before[k], J @ (5e-4 * t), atol=0.05 * 5e-4)
+    for j in range(5):                                        # and the grasp's other contacts, a little
+        if j != k:
+            np.testing.assert_allclose(after[j] - before[j], OFFS[j] * sd.gradient[g, j, k] @ (5e-4 * t),
+                                       atol=0.02 * 5e-4)
     r = np.linalg.norm(nails[g, k] - (0 if make is _sphere_grasps else (nails[g, k] @ [0, 0, 1.0]) * np.array([0, 0, 1.0])))
-    assert np.linalg.norm(predicted) == pytest.approx(5e-4 * (r - OFFS[k]) / r, rel=1e-6)
-    np.testing.assert_allclose(after - before, predicted, atol=0.05 * 5e-4)
-    assert np.linalg.norm(after - before - 5e-4 * t) > 0.15 * 5e-4
+    assert np.linalg.norm(J @ t) == pytest.approx((r - OFFS[k]) / r, abs=0.03)
+    assert np.linalg.norm(after[k] - before[k] - 5e-4 * t) > 0.15 * 5e-4
     # the contacts' covariance follows the same Jacobian
     P = np.eye(15) * 1e-8
     _, cov = contacts_with_covariance(nails[g], fingers[g], OFFS, P, fingers[g], offset_std_hand=0.0,
                                       direction_std=np.zeros(5), directions=sd.directions[g],
                                       direction_gradient=sd.gradient[g])
-    J = np.eye(3) + OFFS[k] * sd.gradient[g, k]
-    np.testing.assert_allclose(cov[k], 1e-8 * J @ J.T, rtol=1e-6, atol=1e-16)
+    Jall = np.eye(15) + np.block([[OFFS[a] * sd.gradient[g, a, b] for b in range(5)] for a in range(5)])
+    np.testing.assert_allclose(cov[k], 1e-8 * (Jall @ Jall.T)[3 * k:3 * k + 3, 3 * k:3 * k + 3], rtol=1e-6,
+                               atol=1e-16)
     assert t @ cov[k] @ t < 0.7 * 1e-8
+
+
+def test_a_shape_two_grasps_fix_moves_with_each_grasps_nails():
+    """A ball only two grasps sample: one grasp's nails all moved 0.5 mm along the surface, the ball fitted again
+    follows them part of the way, and the contacts move by what the gradient (the normal at the nail and the
+    shape's own response to the grasp's nails) says, not by the normal at the nail alone."""
+    rng = np.random.default_rng(5)
+    nails, normals = _sphere_grasps(rng, n=2)
+    fingers = np.ones((2, 5), bool)
+    offs = np.tile(OFFS, (2, 1))
+    sd = surface_directions(nails, fingers, offs, 0.25)
+    assert set(sd.shape.ravel()) == {"sphere"}
+    t = _unit(np.cross(normals[0].mean(axis=0), [0.3, 1.0, 0.2]))
+    moved = nails.copy()
+    moved[0] += 5e-4 * t
+    sd2 = surface_directions(moved, fingers, offs, 0.25)
+    dc = (moved[0] + OFFS[:, None] * sd2.directions[0]) - (nails[0] + OFFS[:, None] * sd.directions[0])
+    full = np.array([5e-4 * t + OFFS[j] * sum(sd.gradient[0, j, i] for i in range(5)) @ (5e-4 * t)
+                     for j in range(5)])
+    own = np.array([5e-4 * t + OFFS[j] * sd.gradient[0, j, j] @ (5e-4 * t) for j in range(5)])  # the shape held
+    err_full, err_own = np.abs(dc - full).max(), np.abs(dc - own).max()
+    assert err_full < 0.05 * 5e-4 and err_own > 2 * err_full, (err_full, err_own)
 
 
 def test_given_directions_through_contacts_and_covariance():

@@ -486,6 +486,7 @@ def test_live_equals_the_batch_solve_of_the_same_model(demo, live_model):
     rec, _ = demo
     model, _ = live_model
     assert model.meta["params"]["graph"]["motion"]["origin"] == "diodes"
+    assert model.meta["params"]["graph"]["contacts"]["direction"] == "paper"    # live has no surface fit
     batch = _batch(rec, origin="diodes")
     P = batch.final_covariance
     sd = np.sqrt(np.diag(P))

@@ -177,11 +177,11 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         The direction error's second moment where it replaces ``direction_std``'s first-order model (finite
         rows; :func:`~dualgrasp_fg.calibration.rule_direction_moments`, e.g. a rule that cannot tell the
         direction or its error measured on the recording).
-    direction_gradient : (5, 3, 3) float, optional
-        With given ``directions``: how each turns with its own nail, ``d u_j / d f_j``
-        (:attr:`~dualgrasp_fg.contact_surface.SurfaceDirections.gradient`). The contact then moves with its nail
-        by ``I + d_j du_j/df_j``, not one to one: on a ball of radius ``r`` a nail off along the surface carries
-        its contact ``r / (r + d)`` as far.
+    direction_gradient : (5, 5, 3, 3) float, optional
+        With given ``directions``: how each turns with the grasp's nails, ``[j, i] = d u_j / d f_i``
+        (:attr:`~dualgrasp_fg.contact_surface.SurfaceDirections.gradient`). Contact ``j`` then moves with nail
+        ``i`` by ``δ_ij I + d_j du_j/df_i``, not one to one: on a ball of radius ``r`` that many grasps fix, a
+        nail off along the surface carries its contact ``r / (r + d)`` as far.
     """
     contacts = contact_points(nails, finger_mask, offsets_hand, directions)
     ccov = np.full((5, 3, 3), np.nan)
@@ -200,9 +200,10 @@ def contacts_with_covariance(nails: np.ndarray, finger_mask: np.ndarray, offsets
         cb = contact_points(b, finger_mask, offsets_hand, directions)
         J[:, j] = np.nan_to_num((ca - cb).ravel() / (2 * h))
         if directions is not None and direction_gradient is not None:
-            g = np.asarray(direction_gradient[n_idx], float)[:, c] * float(offsets_hand[n_idx])
-            if np.all(np.isfinite(g)) and np.all(np.isfinite(contacts[n_idx])):
-                J[3 * n_idx:3 * n_idx + 3, j] += g
+            for k in np.flatnonzero(np.all(np.isfinite(contacts), axis=1)):
+                g = np.asarray(direction_gradient[k, n_idx], float)[:, c] * float(offsets_hand[k])
+                if np.all(np.isfinite(g)):
+                    J[3 * k:3 * k + 3, j] += g
     C = J @ nail_cov @ J.T
     rule = contact_model_covariance(nails, finger_mask & use, offsets_hand, offset_std=offset_std_hand,
                                     direction_std=direction_std, directions=directions,

@@ -619,6 +619,13 @@ def _centre(rec: Recording, timeline: Timeline) -> np.ndarray:
     return z.mean(axis=0) if len(z) else np.zeros(3)
 
 
+def _not_positive_definite(cov: np.ndarray) -> np.ndarray:
+    """Indices of the ``[n, 6, 6]`` covariances that are not finite or not positive definite."""
+    ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    ok[ok] = np.linalg.eigvalsh(0.5 * (cov[ok] + np.swapaxes(cov[ok], 1, 2)))[:, 0] > 0
+    return np.flatnonzero(~ok)
+
+
 def _warn(w: str, out: list[str]) -> None:
     out.append(w)
     warnings.warn(w, GraphWarning, stacklevel=3)
@@ -675,6 +682,12 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
         if params.noise.correlated_diodes:
             sigs = corr[:n_set]
         error_model["white_final_covariance"] = white.tolist()
+    if every_frame:
+        bad = _not_positive_definite(cov[1:])
+        if bad.size:
+            _warn(f"{rec.meta.get('source', '')}: the covariances of {bad.size} of {prob.N - 1} frames came out not "
+                  f"positive definite (numerically; the first at t = {prob.t[1 + bad[0]]:.3f} s): do not use them",
+                  warn_list)
     grasps, contact_model = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e = core.sighting_errors(prob, res.state)
