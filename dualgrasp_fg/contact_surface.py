@@ -210,9 +210,10 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     params : SurfaceParams, optional
     nail_cov : (G, 15, 15) array, optional
         Each grasp's nails' joint covariance [m²] (thumb..little, x y z each; NaN where unknown), e.g. the
-        estimator's. A fitted normal's uncertainty is then at least what these errors put into the fit
-        (:func:`_nail_normal_cov`): the nails of different grasps are off by their own pose-chain errors, which
-        the residuals of a patch one or two grasps fix do not show. The fit itself (which nails a shape takes)
+        estimator's. A fitted normal's uncertainty is then at least what the other grasps' errors put into the
+        fit (:func:`_nail_normal_cov`): the nails of different grasps are off by their own pose-chain errors,
+        which the residuals of a patch one or two grasps fix do not show. A grasp's own nails' errors reach its
+        contacts through :attr:`SurfaceDirections.gradient` instead, which moves them with the shape. The fit itself (which nails a shape takes)
         does not change.
     compare : bool
         Also measure the paper rule's error where a fit took a contact (:attr:`SurfaceDirections.rule_error`,
@@ -238,12 +239,16 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
         if len(idx):
             shapes.append({**_describe(shape_, geo), "contacts": [[int(gi[k]), int(fi[k])] for k in idx]})
-        ncov = _nail_normal_cov(shape_, geo, cov, X, L, gi, fi, idx, nail_cov) if nail_cov is not None else None
         infl = _shape_influence(shape_, geo, cov, X, L, idx)
+        # the other grasps' nails' errors in the fitted normal; a grasp's own reach its contacts through the
+        # gradient below (all of them, where the shape's response to its nails is not formed)
+        ncov = {int(g): _nail_normal_cov(shape_, geo, cov, X, L, gi, fi, idx, nail_cov,
+                                         without=int(g) if infl is not None else None)
+                for g in np.unique(gi[np.asarray(idx, dtype=int)])} if nail_cov is not None and len(idx) else {}
         for t, k in enumerate(idx):
             sd = _normal_std(shape_, geo, cov, X[k])
-            if ncov is not None:
-                sd = max(sd, _normal_std(shape_, geo, ncov, X[k]))
+            if ncov.get(int(gi[k])) is not None:
+                sd = max(sd, _normal_std(shape_, geo, ncov[int(gi[k])], X[k]))
             out[gi[k], fi[k]] = -_normal(shape_, geo, X[k])
             grad[gi[k], fi[k], fi[k]] = -_normal_gradient(shape_, geo, X[k])
             if infl is not None:    # and through the shape, which this grasp's nails help fix
@@ -705,11 +710,12 @@ def _geo_cov(r, scale: float, spec) -> tuple:
 
 
 def _nail_normal_cov(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, gi: np.ndarray, fi: np.ndarray,
-                     idx, nail_cov: np.ndarray) -> tuple | None:
+                     idx, nail_cov: np.ndarray, without: int | None = None) -> tuple | None:
     """The shape's parameter covariance from its nails' own errors: ``H^-1 J^T Σ_r J H^-1`` (``J`` the residuals'
     Jacobian in the parameters, ``H = J^T J``), each residual moving with its nail along the outward normal,
-    ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across grasps. Same
-    layout as the fit's own (``(C, q, spec)``); None where a taken nail has no covariance."""
+    ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across grasps; the nails
+    of grasp ``without`` left out of ``Σ_r`` (their share, which the contacts' Jacobian carries). Same layout as
+    the fit's own (``(C, q, spec)``); None where a counted nail has no covariance."""
     C0, q, (shape_, base) = cov
     idx = np.asarray(idx, dtype=int)
     h = 1e-7
@@ -724,7 +730,7 @@ def _nail_normal_cov(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, gi: np.
     Sr = np.zeros((idx.size, idx.size))
     for a_, ka in enumerate(idx):
         for b_, kb in enumerate(idx):
-            if gi[ka] == gi[kb]:
+            if gi[ka] == gi[kb] and gi[ka] != without:
                 blk = nail_cov[gi[ka], 3 * fi[ka]:3 * fi[ka] + 3, 3 * fi[kb]:3 * fi[kb] + 3]
                 Sr[a_, b_] = n[a_] @ blk @ n[b_]
     if not np.all(np.isfinite(Sr)):
