@@ -211,7 +211,7 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     nail_cov : (G, 15, 15) array, optional
         Each grasp's nails' joint covariance [m²] (thumb..little, x y z each; NaN where unknown), e.g. the
         estimator's. A fitted normal's uncertainty is then at least what the other grasps' errors put into the
-        fit (:func:`_nail_normal_cov`): the nails of different grasps are off by their own pose-chain errors,
+        fit (:func:`_nail_normal_covs`): the nails of different grasps are off by their own pose-chain errors,
         which the residuals of a patch one or two grasps fix do not show. A grasp's own nails' errors reach its
         contacts through :attr:`SurfaceDirections.gradient` instead, which moves them with the shape. The fit itself (which nails a shape takes)
         does not change.
@@ -239,12 +239,14 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
         if len(idx):
             shapes.append({**_describe(shape_, geo), "contacts": [[int(gi[k]), int(fi[k])] for k in idx]})
-        infl = _shape_influence(shape_, geo, cov, X, L, idx)
+        ii = np.asarray(idx, dtype=int)
+        Jq, Nq = _fit_jacobians(shape_, cov, X, L, ii)
+        Hi = _fit_hessian_inverse(Jq) if ii.size else None
+        infl = _shape_influence(shape_, geo, Jq, Nq, Hi, X, ii) if Hi is not None else None
         # the other grasps' nails' errors in the fitted normal; a grasp's own reach its contacts through the
         # gradient below (all of them, where the shape's response to its nails is not formed)
-        ncov = {int(g): _nail_normal_cov(shape_, geo, cov, X, L, gi, fi, idx, nail_cov,
-                                         without=int(g) if infl is not None else None)
-                for g in np.unique(gi[np.asarray(idx, dtype=int)])} if nail_cov is not None and len(idx) else {}
+        ncov = (_nail_normal_covs(shape_, geo, cov, Jq, Hi, X, gi, fi, ii, nail_cov, leave_own=infl is not None)
+                if nail_cov is not None and Hi is not None else {})
         for t, k in enumerate(idx):
             sd = _normal_std(shape_, geo, cov, X[k])
             if ncov.get(int(gi[k])) is not None:
@@ -272,13 +274,10 @@ def _describe(shape: str, geo) -> dict:
     return {"kind": "cylinder", "axis": [float(v) for v in a], "point": [float(v) for v in o], "radius": float(r)}
 
 
-def _shape_influence(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, idx) -> tuple | None:
-    """How the fitted shape moves with its nails ``idx``: ``(dn/dq [n, 3, nq] at each nail, dq/dx [n, nq, 3] of
-    each nail)`` for the least-squares fit of the level residuals (``dq/dx_k = -H^-1 J_k^T n_k^T``, ``J`` the
-    residuals' Jacobian in the parameters, ``H = J^T J``; a nail moves its residual along its normal). None where
-    the nails do not fix the shape."""
+def _fit_jacobians(shape: str, cov, X: np.ndarray, L: np.ndarray, idx: np.ndarray):
+    """Central-difference Jacobians in the shape's parameters ``q`` (``cov``'s) at the nails ``idx``: of the level
+    residuals ``[n, nq]`` and of the outward normals ``[n, 3, nq]``."""
     _, q, (shape_, base) = cov
-    idx = np.asarray(idx, dtype=int)
     h = 1e-7
     J = np.zeros((idx.size, len(q)))
     Nq = np.zeros((idx.size, 3, len(q)))
@@ -289,11 +288,24 @@ def _shape_influence(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, idx) ->
         ga, gb = _unpack(shape_, a, base), _unpack(shape_, b, base)
         J[:, i] = (_residual(shape, ga, X[idx], L[idx]) - _residual(shape, gb, X[idx], L[idx])) / (2 * h)
         Nq[:, :, i] = [(_normal(shape, ga, X[k]) - _normal(shape, gb, X[k])) / (2 * h) for k in idx]
+    return J, Nq
+
+
+def _fit_hessian_inverse(J: np.ndarray) -> np.ndarray | None:
+    """``(J^T J)^-1``, or None where the nails do not fix the shape."""
     H = J.T @ J
     if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
         return None
+    return np.linalg.inv(H)
+
+
+def _shape_influence(shape: str, geo, J: np.ndarray, Nq: np.ndarray, Hi: np.ndarray, X: np.ndarray,
+                     idx: np.ndarray) -> tuple:
+    """How the fitted shape moves with its nails ``idx``: ``(dn/dq [n, 3, nq] at each nail, dq/dx [n, nq, 3] of
+    each nail)`` for the least-squares fit of the level residuals (``dq/dx_k = -H^-1 J_k^T n_k^T``, ``J`` the
+    residuals' Jacobian in the parameters, ``H = J^T J``; a nail moves its residual along its normal)."""
     n = np.stack([_normal(shape, geo, X[k]) for k in idx])
-    dq_dr = -np.linalg.solve(H, J.T)                          # [nq, n]
+    dq_dr = -Hi @ J.T                                        # [nq, n]
     return Nq, dq_dr.T[:, :, None] * n[:, None, :]
 
 
@@ -709,37 +721,31 @@ def _geo_cov(r, scale: float, spec) -> tuple:
     return (cov, r.x, spec)
 
 
-def _nail_normal_cov(shape: str, geo, cov, X: np.ndarray, L: np.ndarray, gi: np.ndarray, fi: np.ndarray,
-                     idx, nail_cov: np.ndarray, without: int | None = None) -> tuple | None:
-    """The shape's parameter covariance from its nails' own errors: ``H^-1 J^T Σ_r J H^-1`` (``J`` the residuals'
-    Jacobian in the parameters, ``H = J^T J``), each residual moving with its nail along the outward normal,
-    ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across grasps; the nails
-    of grasp ``without`` left out of ``Σ_r`` (their share, which the contacts' Jacobian carries). Same layout as
-    the fit's own (``(C, q, spec)``); None where a counted nail has no covariance."""
-    C0, q, (shape_, base) = cov
-    idx = np.asarray(idx, dtype=int)
-    h = 1e-7
-    J = np.zeros((idx.size, len(q)))
-    for i in range(len(q)):
-        a, b = q.copy(), q.copy()
-        a[i] += h
-        b[i] -= h
-        J[:, i] = (_residual(shape, _unpack(shape_, a, base), X[idx], L[idx])
-                   - _residual(shape, _unpack(shape_, b, base), X[idx], L[idx])) / (2 * h)
+def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np.ndarray, gi: np.ndarray,
+                      fi: np.ndarray, idx: np.ndarray, nail_cov: np.ndarray, leave_own: bool) -> dict:
+    """Per grasp ``g`` of the shape, its parameter covariance from the nails' own errors: ``H^-1 J^T Σ_r J H^-1``
+    (``J`` the residuals' Jacobian in the parameters, ``H = J^T J``), each residual moving with its nail along the
+    outward normal, ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across
+    grasps; with ``leave_own`` grasp ``g``'s own nails left out of ``Σ_r`` (their share, which the contacts'
+    Jacobian carries). Same layout as the fit's own (``(C, q, spec)``); None for a grasp where a counted nail has
+    no covariance."""
+    _, q, spec = cov
     n = np.stack([_normal(shape, geo, X[k]) for k in idx])
-    Sr = np.zeros((idx.size, idx.size))
-    for a_, ka in enumerate(idx):
-        for b_, kb in enumerate(idx):
-            if gi[ka] == gi[kb] and gi[ka] != without:
-                blk = nail_cov[gi[ka], 3 * fi[ka]:3 * fi[ka] + 3, 3 * fi[kb]:3 * fi[kb] + 3]
-                Sr[a_, b_] = n[a_] @ blk @ n[b_]
-    if not np.all(np.isfinite(Sr)):
-        return None
-    H = J.T @ J
-    if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
-        return None
-    Hi = np.linalg.inv(H)
-    return (Hi @ J.T @ Sr @ J @ Hi, q, (shape_, base))
+    part: dict[int, np.ndarray | None] = {}                  # grasp -> its share H^-1 J^T Σ_r,g J H^-1
+    for g in np.unique(gi[idx]):
+        rows = np.flatnonzero(gi[idx] == g)
+        dofs = (3 * fi[idx[rows]][:, None] + np.arange(3)).ravel()
+        blk = nail_cov[g][np.ix_(dofs, dofs)].reshape(rows.size, 3, rows.size, 3)
+        Sg = np.einsum("ai,aibj,bj->ab", n[rows], blk, n[rows])
+        A = Hi @ J[rows].T
+        part[int(g)] = A @ Sg @ A.T if np.all(np.isfinite(Sg)) else None
+    out = {}
+    for g in part:
+        counted = [v for h, v in part.items() if not (leave_own and h == g)]
+        known = [v for v in counted if v is not None]
+        out[g] = ((np.sum(known, axis=0) if known else np.zeros_like(Hi)), q, spec) if len(known) == len(counted) \
+            else None
+    return out
 
 
 def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:

@@ -626,6 +626,14 @@ def _not_positive_definite(cov: np.ndarray) -> np.ndarray:
     return np.flatnonzero(~ok)
 
 
+def _check_frame_covariances(rec: Recording, t: np.ndarray, cov: np.ndarray, warn_list: list[str]) -> None:
+    """Warn where a frame's covariance (the gauge frame 0 aside) is not finite or not positive definite."""
+    bad = _not_positive_definite(cov[1:])
+    if bad.size:
+        _warn(f"{rec.meta.get('source', '')}: the covariances of {bad.size} of {len(cov) - 1} frames came out not "
+              f"positive definite (numerically; the first at t = {t[1 + bad[0]]:.3f} s): do not use them", warn_list)
+
+
 def _warn(w: str, out: list[str]) -> None:
     out.append(w)
     warnings.warn(w, GraphWarning, stacklevel=3)
@@ -683,11 +691,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
             sigs = corr[:n_set]
         error_model["white_final_covariance"] = white.tolist()
     if every_frame:
-        bad = _not_positive_definite(cov[1:])
-        if bad.size:
-            _warn(f"{rec.meta.get('source', '')}: the covariances of {bad.size} of {prob.N - 1} frames came out not "
-                  f"positive definite (numerically; the first at t = {prob.t[1 + bad[0]]:.3f} s): do not use them",
-                  warn_list)
+        _check_frame_covariances(rec, prob.t, cov, warn_list)
     grasps, contact_model = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e = core.sighting_errors(prob, res.state)
