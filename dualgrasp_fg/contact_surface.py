@@ -16,9 +16,10 @@ hammer, drill, phone: flat faces, balls, barrels):
 - a cylinder ``dist(x_i, axis) = r + d_i`` (5 dof).
 
 The object is cut into such shapes greedily, as RANSAC shape detection does (:func:`_segment`): candidate fits
-(robust least squares, soft-L1 loss at :attr:`SurfaceParams.scale`) to every grasp's nails, to every pair of
-grasps that come within :attr:`SurfaceParams.radius` of each other, and to the nails near each nail facing its
-way; the candidate that explains the most free nails (within three scales, its normal within
+(robust least squares, soft-L1 loss at :attr:`SurfaceParams.scale`, all of one shape at once:
+:mod:`dualgrasp_fg._batch_lsq`) to every grasp's nails, to each grasp with each of its nearest neighbours
+(:data:`_NEIGHBOURS`) that comes within :attr:`SurfaceParams.radius` of it, and to the nails near each nail
+facing its way; the candidate that explains the most free nails (within three scales, its normal within
 :attr:`SurfaceParams.max_deviation` of the rule's direction) is refitted to them and takes them, and again,
 while a shape explains five nails or more. A barrel that a slab's two faces also fit gives way to planes where
 the Bayesian information criterion prefers them. One grasp holds one part, and its thumb across the part is what
@@ -60,6 +61,8 @@ _MIN_POINTS = {"plane": 3, "sphere": 5, "cylinder": 6}
 _N_PARAMS = {"plane": 3, "sphere": 4, "cylinder": 5}
 #: fewest nails a shape must explain to be taken (fewer stay with the rule)
 _MIN_SUPPORT = 5
+#: grasps each grasp is paired with for the candidate fits, the nearest first (:func:`_candidates`)
+_NEIGHBOURS = 12
 #: How many comparisons the prior (the paper rule's fixed uncertainty) counts for in
 #: :func:`rule_error_from_comparisons`: with fewer the measured moments lean on it, with many they take over.
 RULE_PRIOR_WEIGHT = 5.0
@@ -304,7 +307,7 @@ def _shape_influence(shape: str, geo, J: np.ndarray, Nq: np.ndarray, Hi: np.ndar
     """How the fitted shape moves with its nails ``idx``: ``(dn/dq [n, 3, nq] at each nail, dq/dx [n, nq, 3] of
     each nail)`` for the least-squares fit of the level residuals (``dq/dx_k = -H^-1 J_k^T n_k^T``, ``J`` the
     residuals' Jacobian in the parameters, ``H = J^T J``; a nail moves its residual along its normal)."""
-    n = np.stack([_normal(shape, geo, X[k]) for k in idx])
+    n = _normals(shape, geo, X[idx])
     dq_dr = -Hi @ J.T                                        # [nq, n]
     return Nq, dq_dr.T[:, :, None] * n[:, None, :]
 
@@ -471,16 +474,26 @@ def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p:
 
 
 def _candidates(X: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParams):
-    """``(shape, nail indices)`` to fit: every grasp alone and with every grasp whose nails come within the
-    radius of its own, spheres and cylinders to all their nails, planes to the nails facing one way (a thin
+    """``(shape, nail indices)`` to fit: every grasp alone and with each of its :data:`_NEIGHBOURS` nearest grasps
+    whose nails come within the radius of its own, spheres and cylinders to all their nails, planes to the nails facing one way (a thin
     part's two faces are two planes); and planes to the nails within the radius of each nail facing its way."""
     gs = np.unique(grasp)
     sets = [grasp == g for g in gs]
+    dmin = np.full((gs.size, gs.size), np.inf)
     for i, g in enumerate(gs):
-        for h in gs[i + 1:]:
-            dmin = np.min(np.linalg.norm(X[grasp == g][:, None] - X[grasp == h][None], axis=2))
-            if dmin < p.radius:
-                sets.append((grasp == g) | (grasp == h))
+        for j in range(i + 1, gs.size):
+            dmin[i, j] = dmin[j, i] = np.min(np.linalg.norm(X[grasp == g][:, None] - X[grasp == gs[j]][None],
+                                                            axis=2))
+    # each grasp with its nearest neighbours only: the pairs' fits are seeds, refitted to every nail they explain,
+    # and a long recording's many grasps would otherwise make their number grow with its square
+    near = np.zeros_like(dmin, bool)
+    for i in range(gs.size):
+        order = np.argsort(dmin[i], kind="stable")[:_NEIGHBOURS]
+        near[i, order[dmin[i, order] < p.radius]] = True
+    for i in range(gs.size):
+        for j in range(i + 1, gs.size):
+            if near[i, j] or near[j, i]:
+                sets.append((grasp == gs[i]) | (grasp == gs[j]))
     out = []
     for m in sets:
         idx = np.flatnonzero(m)
@@ -500,22 +513,21 @@ def _segment(X: np.ndarray, L: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: 
     that explains the most free nails (a soft count: ``1 - (r / 3 scale)²`` per nail within three scales whose
     rule direction the normal agrees with) is refitted to them and takes those whose normal it fixes; repeated
     while a shape explains :data:`_MIN_SUPPORT` nails or more."""
-    fits = []
-    seen = set()
+    todo, seen = [], set()
     for shape, idx in _candidates(X, U, grasp, p):
         key = (shape, tuple(idx))
-        if key in seen or idx.size < _MIN_POINTS[shape]:
-            continue
-        seen.add(key)
-        f = _fit(shape, X[idx], L[idx], U[idx], _unit(-U[idx].mean(axis=0)), p.scale)
-        if f is not None:
-            fits.append((shape, f[0]))
+        if key not in seen and idx.size >= _MIN_POINTS[shape]:
+            seen.add(key)
+            todo.append((shape, idx))
+    fits = _fit_candidates(todo, X, L, U, p.scale)
     free = np.ones(len(X), bool)
     out = []
+    held = [_explained(sh, geo, X, L, U, p) for sh, geo in fits]   # a candidate's geometry does not change
     while fits:
-        scores = [_support(sh, geo, X, L, U, free, p)[0] - 0.1 * _N_PARAMS[sh] for sh, geo in fits]
+        scores = [float(np.sum(w[free[idx]])) - 0.1 * _N_PARAMS[sh] for (sh, _), (idx, w) in zip(fits, held)]
         i = int(np.argmax(scores))
         shape, geo = fits.pop(i)
+        held.pop(i)
         if scores[i] < _MIN_SUPPORT:
             break
         inl = np.flatnonzero(_support(shape, geo, X, L, U, free, p)[1])
@@ -533,11 +545,42 @@ def _segment(X: np.ndarray, L: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: 
     return out
 
 
+def _fit_candidates(todo: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, scale: float) -> list:
+    """``[(shape, geometry)]`` of the candidates ``todo`` ``[(shape, nail indices)]`` that fit, in their order:
+    the robust fit of :func:`_fit` from each of its starts (:func:`_starts`), the lowest cost kept, all of one
+    shape and about one size at once (:func:`~dualgrasp_fg._batch_lsq.robust_fits`)."""
+    from ._batch_lsq import robust_fits
+
+    rows: dict[tuple[str, int], list] = {}                   # (shape, padded size) -> [(candidate, q0, base, idx)]
+    for c, (shape, idx) in enumerate(todo):
+        for q0, base in _starts(shape, X[idx], L[idx], U[idx], _unit(-U[idx].mean(axis=0))):
+            rows.setdefault((shape, 1 << int(np.ceil(np.log2(idx.size)))), []).append((c, q0, base, idx))
+    best: dict[int, tuple[float, tuple]] = {}
+    for (shape, n), rs in rows.items():
+        pad = np.array([np.r_[idx, np.full(n - idx.size, idx[0])] for _, _, _, idx in rs])
+        mask = np.arange(n)[None] < np.array([idx.size for _, _, _, idx in rs])[:, None]
+        base = {k: np.array([b[k] for _, _, b, _ in rs]) for k in rs[0][2]}
+        Xb, Lb = X[pad], L[pad]
+
+        def fun_jac(q, sel, base=base, Xb=Xb, Lb=Lb, shape=shape):
+            return _batch_residuals(shape, q, {k: v[sel] for k, v in base.items()}, Xb[sel], Lb[sel])
+
+        q, cost = robust_fits(fun_jac, np.array([q0 for _, q0, _, _ in rs]), mask, scale)
+        for (c, _, b, _), qi, ci in zip(rs, q, cost):
+            if np.isfinite(ci) and np.all(np.isfinite(qi)) and (c not in best or ci < best[c][0]):
+                best[c] = (float(ci), _unpack(shape, qi, b))
+    out = []
+    for c, (shape, _) in enumerate(todo):
+        if c in best and (shape == "plane" or 0 < best[c][1][-1] < 1.0):   # a shape of plausible size
+            out.append((shape, best[c][1]))
+    return out
+
+
 def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
     """The nails ``inl`` a sphere or cylinder explains as planes instead, one per group facing one way, when
     that is the better model by the Bayesian information criterion (on the nails of the groups of four or more):
     a slab's two faces also lie near a barrel. None when the planes are not better or not fixed by their nails."""
-    nrm = np.stack([_normal(shape, geo, x) for x in X[inl]])
+    nrm = _normals(shape, geo, X[inl])
     groups, left = [], np.ones(len(inl), bool)
     while left.any():
         k = int(np.flatnonzero(left)[0])
@@ -570,11 +613,20 @@ def _as_planes(shape: str, geo, X, L, inl: np.ndarray, p: SurfaceParams):
 
 def _support(shape: str, geo, X, L, U, free, p: SurfaceParams):
     """``(soft count, inlier mask [n])`` of the free nails a fitted shape explains."""
+    idx, w = _explained(shape, geo, X, L, U, p)
+    inl = np.zeros(len(X), bool)
+    inl[idx[free[idx]]] = True
+    return float(np.sum(w[free[idx]])), inl
+
+
+def _explained(shape: str, geo, X, L, U, p: SurfaceParams) -> tuple[np.ndarray, np.ndarray]:
+    """The nails a fitted shape explains, free or not: their indices (ascending) and soft weights
+    ``1 - (r / 3 scale)²`` (within three scales, the normal within :attr:`SurfaceParams.max_deviation` of the
+    rule's direction). A shape's score over the free nails is the sum of the free ones' weights."""
     r = _residual(shape, geo, X, L) / (3 * p.scale)
-    nrm = np.stack([_normal(shape, geo, x) for x in X])
-    agree = np.einsum("ij,ij->i", -nrm, U) > np.cos(p.max_deviation)
-    inl = free & agree & (np.abs(r) < 1)
-    return float(np.sum(1 - r[inl] ** 2)), inl
+    agree = np.einsum("ij,ij->i", -_normals(shape, geo, X), U) > np.cos(p.max_deviation)
+    idx = np.flatnonzero(agree & (np.abs(r) < 1))
+    return idx, 1 - r[idx] ** 2
 
 
 def _start_of(shape: str, geo) -> list:
@@ -626,15 +678,57 @@ def _residual(shape: str, geo, X: np.ndarray, L: np.ndarray) -> np.ndarray:
     return np.linalg.norm(v - np.outer(v @ a, a), axis=1) - r - L
 
 
+def _residual_jacobian(shape: str, q: np.ndarray, base: dict, X: np.ndarray) -> np.ndarray:
+    """``d r / d q`` ``[n, nq]`` of :func:`_residual` at :func:`_unpack` ``(shape, q, base)`` (the levels do not
+    enter it)."""
+    one = {k: np.asarray(v, float)[None] for k, v in base.items()}
+    return _batch_residuals(shape, np.asarray(q, float)[None], one, X[None], np.zeros((1, len(X))))[1][0]
+
+
+def _batch_residuals(shape: str, Q: np.ndarray, base: dict, X: np.ndarray, L: np.ndarray):
+    """Level residuals ``[B, n]`` and their Jacobians ``[B, n, nq]`` of ``B`` fits of one shape at once: parameters
+    ``Q`` ``[B, nq]`` in :func:`_unpack`'s layout, ``base`` its entries stacked ``[B, ...]``, nails ``X`` ``[B, n, 3]``
+    at levels ``L`` ``[B, n]``. A tangent step ``s`` of a unit direction ``e = unit(e0 + s t)`` turns it by
+    ``(I - e eᵀ) t / |e0 + s t|``."""
+    if shape == "sphere":
+        v = X - Q[:, None, :3]
+        dist = np.linalg.norm(v, axis=2)
+        J = np.concatenate([-v / dist[..., None], -np.ones(dist.shape + (1,))], axis=2)
+        return dist - Q[:, 3:4] - L, J
+    t = base["t"]                                                       # [B, 2, 3]
+    m = base["n0" if shape == "plane" else "a0"] + np.einsum("bi,bij->bj", Q[:, :2], t)
+    mn = np.linalg.norm(m, axis=1)
+    e = m / mn[:, None]
+    de = (t - np.einsum("bi,bj->bij", np.einsum("bij,bj->bi", t, e), e)) / mn[:, None, None]   # d e / d s_i
+    ones = -np.ones(X.shape[:2] + (1,))
+    if shape == "plane":
+        return np.einsum("bnj,bj->bn", X, e) - Q[:, 2:3] - L, np.concatenate(
+            [np.einsum("bnj,bij->bni", X, de), ones], axis=2)
+    v = X - (base["o"] + np.einsum("bi,bij->bj", Q[:, 2:4], t))[:, None]
+    along = np.einsum("bnj,bj->bn", v, e)
+    w = v - along[..., None] * e[:, None]
+    dist = np.linalg.norm(w, axis=2)
+    w = w / dist[..., None]
+    # r = |w| - R - L with w the part of v across the axis: d r / d e = -(v . e) ŵ, d r / d o = -ŵ (ŵ ⊥ e)
+    J = np.concatenate([-along[..., None] * np.einsum("bnj,bij->bni", w, de),
+                        -np.einsum("bnj,bij->bni", w, t), ones], axis=2)
+    return dist - Q[:, 4:5] - L, J
+
+
 def _normal(shape: str, geo, x: np.ndarray) -> np.ndarray:
     """Outward unit normal ``[3]`` of the fitted shape at (the nail) ``x``."""
+    return _normals(shape, geo, np.asarray(x, float)[None])[0]
+
+
+def _normals(shape: str, geo, X: np.ndarray) -> np.ndarray:
+    """Outward unit normals ``[n, 3]`` of the fitted shape at the nails ``X`` ``[n, 3]``."""
     if shape == "plane":
-        return geo[0]
+        return np.broadcast_to(geo[0], X.shape).copy()
     if shape == "sphere":
-        return _unit(x - geo[0])
+        return _unit(X - geo[0])
     a, o, _ = geo
-    v = x - o
-    return _unit(v - (v @ a) * a)
+    v = X - o
+    return _unit(v - np.outer(v @ a, a))
 
 
 def _fit(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray | None, n0, scale: float, start=None):
@@ -646,6 +740,7 @@ def _fit(shape: str, X: np.ndarray, L: np.ndarray, U: np.ndarray | None, n0, sca
     for q0, base in (start if start is not None else _starts(shape, X, L, U, n0)):
         try:
             r = least_squares(lambda q, b=base: _residual(shape, _unpack(shape, q, b), X, L), q0,
+                              jac=lambda q, b=base: _residual_jacobian(shape, q, b, X),
                               loss="soft_l1", f_scale=scale, method="trf", max_nfev=60)
         except (ValueError, np.linalg.LinAlgError):
             continue
@@ -730,7 +825,7 @@ def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np
     Jacobian carries). Same layout as the fit's own (``(C, q, spec)``); None for a grasp where a counted nail has
     no covariance."""
     _, q, spec = cov
-    n = np.stack([_normal(shape, geo, X[k]) for k in idx])
+    n = _normals(shape, geo, X[idx])
     part: dict[int, np.ndarray | None] = {}                  # grasp -> its share H^-1 J^T Σ_r,g J H^-1
     for g in np.unique(gi[idx]):
         rows = np.flatnonzero(gi[idx] == g)

@@ -309,3 +309,75 @@ def test_the_fitted_surface_is_part_of_the_model():
     assert len(drawn) == len(fig.axes[:3]) * len(shapes)
     labels = [t.get_text() for t in fig.legends[0].get_texts()] if fig.legends else []
     assert any(t.startswith("fitted surface (plane)") for t in labels), labels
+
+
+@pytest.mark.parametrize("shape", ["plane", "sphere", "cylinder"])
+def test_residual_jacobian_is_the_residuals_derivative(shape):
+    from dualgrasp_fg import contact_surface as cs
+
+    rng = np.random.default_rng(11)
+    X = rng.normal(0, 0.05, (9, 3))
+    q = rng.normal(0, 0.05, cs._N_PARAMS[shape])
+    e0 = _unit(rng.standard_normal(3))
+    base = {"plane": {"n0": e0, "t": cs._basis(e0)}, "sphere": {},
+            "cylinder": {"a0": e0, "t": cs._basis(e0), "o": rng.normal(0, 0.01, 3)}}[shape]
+    J = cs._residual_jacobian(shape, q, base, X)
+    h = 1e-7
+    for i in range(q.size):
+        a, b = q.copy(), q.copy()
+        a[i] += h
+        b[i] -= h
+        fd = (cs._residual(shape, cs._unpack(shape, a, base), X, 0.0)
+              - cs._residual(shape, cs._unpack(shape, b, base), X, 0.0)) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd, atol=1e-8)
+
+
+def test_batched_robust_fits_find_scipys_minimum():
+    """The candidates' batched soft-L1 fits reach the minimum ``scipy.optimize.least_squares`` finds one at a time,
+    fits of different sizes padded into one batch, an outlier down-weighted the same way."""
+    from scipy.optimize import least_squares
+
+    from dualgrasp_fg import contact_surface as cs
+    from dualgrasp_fg._batch_lsq import robust_fits
+
+    rng = np.random.default_rng(4)
+    sizes, B, scale = [6, 9, 12, 7], 4, 0.0005
+    X = np.zeros((B, 12, 3))
+    mask = np.arange(12)[None] < np.array(sizes)[:, None]
+    q0 = np.zeros((B, 4))
+    for b, n in enumerate(sizes):        # noisy patches of balls, one nail 5 mm off
+        c, r = rng.normal(0, 0.02, 3), rng.uniform(0.02, 0.05)
+        u = _unit(_unit(rng.standard_normal(3)) + 0.6 * rng.standard_normal((n, 3)))
+        X[b, :n] = c + (r + rng.normal(0, 2e-4, (n, 1))) * u
+        X[b, 0] += 0.005 * u[0]
+        X[b, n:] = X[b, 0]
+        q0[b] = np.r_[c + rng.normal(0, 0.003, 3), r * 1.1]
+
+    def fun_jac(q, sel):
+        return cs._batch_residuals("sphere", q, {}, X[sel], np.zeros((sel.size, 12)))
+
+    q, cost = robust_fits(fun_jac, q0, mask, scale)
+    for b, n in enumerate(sizes):
+        ref = least_squares(lambda p, Xb=X[b, :n]: cs._residual("sphere", (p[:3], p[3]), Xb, 0.0), q0[b],
+                            loss="soft_l1", f_scale=scale, method="trf", xtol=1e-12, ftol=1e-12)
+        np.testing.assert_allclose(q[b], ref.x, atol=2e-6)
+        assert cost[b] == pytest.approx(ref.cost, rel=1e-5)
+
+
+def test_candidate_pairs_grow_with_the_grasps_not_their_square():
+    """Each grasp seeds fits with its nearest neighbours only: on a ball 40 grasps all touch, twice the grasps
+    make about twice the candidates (every pair of 40 would be four times those of 20), and the directions stay
+    within a degree."""
+    from dualgrasp_fg import contact_surface as cs
+
+    def count(n):
+        nails, normals = _sphere_grasps(np.random.default_rng(2), n=n)
+        gi, fi = np.nonzero(np.ones((n, 5), bool))
+        U = np.stack([offset_directions(nails[g], np.ones(5, bool)) for g in range(n)])[gi, fi]
+        return len(cs._candidates(nails[gi, fi], U, gi, SurfaceParams())), nails, normals
+
+    (c20, _, _), (c40, nails, normals) = count(20), count(40)
+    assert c40 < 2.4 * c20, (c20, c40)
+    fingers = np.ones(nails.shape[:2], bool)
+    sd = surface_directions(nails, fingers, np.tile(OFFS, (40, 1)), 0.25)
+    assert _angles_deg(sd.directions, normals, fingers).max() < 1.0
