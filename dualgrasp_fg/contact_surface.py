@@ -86,8 +86,9 @@ class SurfaceParams:
         Angular uncertainty [rad] added to the fit's own (:data:`SURFACE_DIRECTION_FLOOR`).
     max_std : float
         Largest angular uncertainty [rad] of a fitted normal for the fit to be taken (a larger one means
-        neighbours that do not fix the shape, e.g. one finger row on a barrel); below the paper rule's own
-        (0.25 rad), so that a fit is taken only where it is the better estimate.
+        neighbours that do not fix the shape, e.g. one finger row on a barrel), from the residuals and, where
+        the nails' covariance is given, from the nails' own errors; below the paper rule's own (0.25 rad), so
+        that a fit is taken only where it is the better estimate.
     """
 
     radius: float = 0.05
@@ -216,8 +217,10 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
         estimator's. A fitted normal's uncertainty is then at least what the other grasps' errors put into the
         fit (:func:`_nail_normal_covs`): the nails of different grasps are off by their own pose-chain errors,
         which the residuals of a patch one or two grasps fix do not show. A grasp's own nails' errors reach its
-        contacts through :attr:`SurfaceDirections.gradient` instead, which moves them with the shape. The fit itself (which nails a shape takes)
-        does not change.
+        contacts through :attr:`SurfaceDirections.gradient` instead, which moves them with the shape. A shape's
+        contact is taken only where its normal is fixed to :attr:`SurfaceParams.max_std` under every grasp's nail
+        errors as well (the others keep the rule): a patch that two grasps' finger rows fix along one line has
+        small residuals but a tilt about that line their pose chains leave open.
     compare : bool
         Also measure the paper rule's error where a fit took a contact (:attr:`SurfaceDirections.rule_error`,
         :func:`rule_error_from_comparisons`; contacts where the rule cannot tell the direction,
@@ -240,17 +243,24 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
     X, L, U = N[gi, fi], D[gi, fi], rule[gi, fi]
     shapes = []
     for shape_, geo, cov, idx in _with_strays(_segment(X, L, U, gi, p), X, L, U, p):
-        if len(idx):
-            shapes.append({**_describe(shape_, geo), "contacts": [[int(gi[k]), int(fi[k])] for k in idx]})
         ii = np.asarray(idx, dtype=int)
         Jq, Nq = _fit_jacobians(shape_, cov, X, L, ii)
         Hi = _fit_hessian_inverse(Jq) if ii.size else None
         infl = _shape_influence(shape_, geo, Jq, Nq, Hi, X, ii) if Hi is not None else None
         # the other grasps' nails' errors in the fitted normal; a grasp's own reach its contacts through the
         # gradient below (all of them, where the shape's response to its nails is not formed)
-        ncov = (_nail_normal_covs(shape_, geo, cov, Jq, Hi, X, gi, fi, ii, nail_cov, leave_own=infl is not None)
-                if nail_cov is not None and Hi is not None else {})
+        ncov, every = (_nail_normal_covs(shape_, geo, cov, Jq, Hi, X, gi, fi, ii, nail_cov,
+                                         leave_own=infl is not None)
+                       if nail_cov is not None and Hi is not None else ({}, None))
+        # a fit is taken where its normal is fixed to max_std under every nail's error too (the residuals of a patch
+        # two grasps' finger rows fix along one line do not show how little its tilt about that line is known)
+        taken = [every is None or _normal_std(shape_, geo, every, X[k]) < p.max_std for k in idx]
+        if any(taken):
+            shapes.append({**_describe(shape_, geo),
+                           "contacts": [[int(gi[k]), int(fi[k])] for k, ok in zip(idx, taken) if ok]})
         for t, k in enumerate(idx):
+            if not taken[t]:
+                continue
             sd = _normal_std(shape_, geo, cov, X[k])
             if ncov.get(int(gi[k])) is not None:
                 sd = max(sd, _normal_std(shape_, geo, ncov[int(gi[k])], X[k]))
@@ -817,13 +827,13 @@ def _geo_cov(r, scale: float, spec) -> tuple:
 
 
 def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np.ndarray, gi: np.ndarray,
-                      fi: np.ndarray, idx: np.ndarray, nail_cov: np.ndarray, leave_own: bool) -> dict:
+                      fi: np.ndarray, idx: np.ndarray, nail_cov: np.ndarray, leave_own: bool) -> tuple[dict, tuple | None]:
     """Per grasp ``g`` of the shape, its parameter covariance from the nails' own errors: ``H^-1 J^T Σ_r J H^-1``
     (``J`` the residuals' Jacobian in the parameters, ``H = J^T J``), each residual moving with its nail along the
     outward normal, ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across
     grasps; with ``leave_own`` grasp ``g``'s own nails left out of ``Σ_r`` (their share, which the contacts'
     Jacobian carries). Same layout as the fit's own (``(C, q, spec)``); None for a grasp where a counted nail has
-    no covariance."""
+    no covariance. Returned with the covariance from every grasp's nails (None where one has none)."""
     _, q, spec = cov
     n = _normals(shape, geo, X[idx])
     part: dict[int, np.ndarray | None] = {}                  # grasp -> its share H^-1 J^T Σ_r,g J H^-1
@@ -840,7 +850,8 @@ def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np
         known = [v for v in counted if v is not None]
         out[g] = ((np.sum(known, axis=0) if known else np.zeros_like(Hi)), q, spec) if len(known) == len(counted) \
             else None
-    return out
+    every = [v for v in part.values() if v is not None]
+    return out, ((np.sum(every, axis=0), q, spec) if every and len(every) == len(part) else None)
 
 
 def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:

@@ -381,3 +381,31 @@ def test_candidate_pairs_grow_with_the_grasps_not_their_square():
     fingers = np.ones(nails.shape[:2], bool)
     sd = surface_directions(nails, fingers, np.tile(OFFS, (40, 1)), 0.25)
     assert _angles_deg(sd.directions, normals, fingers).max() < 1.0
+
+
+def _two_rows_on_a_slab(across: float):
+    """Two pinches across a slab (faces z = ±15 mm) whose finger rows run along x, ``across`` metres apart in y."""
+    nails = []
+    for x0, y0 in [(0.0, 0.0), (0.03, across)]:
+        row = [np.array([x0 + k * 0.019, y0, 0.0]) for k in (1.5, 0.5, -0.5, -1.5)]
+        thumb = np.array([x0, y0 - 0.004, 0.0])
+        n_ = np.array([[0, 0, -1.0]] + [[0, 0, 1.0]] * 4)
+        nails.append(np.array([thumb] + row) + (0.015 + OFFS)[:, None] * n_)
+    return np.array(nails)
+
+
+@pytest.mark.parametrize("across, fitted", [(0.0015, False), (0.02, True)])
+def test_a_plane_two_finger_rows_fix_along_one_line_is_not_taken_under_the_nails_errors(across, fitted):
+    """The fit's residuals fix a plane through two finger rows 1.5 mm apart as well as through rows 20 mm apart;
+    each grasp's nails off together by 1 mm (their pose chain) leave its tilt about the rows unknown in the first
+    case only, where the contacts keep the rule."""
+    nails = _two_rows_on_a_slab(across)
+    fingers = np.ones((2, 5), bool)
+    offs = np.tile(OFFS, (2, 1))
+    alone = surface_directions(nails, fingers, offs, 0.25)
+    assert np.all(alone.shape[:, 1:] == "plane"), alone.shape
+    nail_cov = np.tile(np.kron(np.ones((5, 5)), np.eye(3)) * 1e-6 + np.eye(15) * 1e-10, (2, 1, 1))
+    sd = surface_directions(nails, fingers, offs, 0.25, nail_cov=nail_cov)
+    assert np.all(sd.shape[:, 1:] == ("plane" if fitted else "rule")), sd.shape
+    listed = [c for sh in sd.shapes for c in sh["contacts"]]
+    assert (len(listed) == 8) if fitted else not listed
