@@ -70,8 +70,9 @@ def robust_fits(fun_jac: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np
             break
         ra, Ja, ma = r[active], J[active], mask[active]
         w = np.where(ma, 1.0 / np.sqrt(1 + (ra / f_scale) ** 2), 0.0)
-        H = np.einsum("bn,bni,bnj->bij", w, Ja, Ja)
-        g = np.einsum("bn,bn,bni->bi", w, ra, Ja)
+        Jw = Ja * w[..., None]
+        H = np.matmul(Jw.transpose(0, 2, 1), Ja)
+        g = np.matmul((w * ra)[:, None, :], Ja)[:, 0]
         d = np.einsum("bii->bi", H)
         A = H + (lam[active, None] * d + 1e-12 * (1 + d.max(axis=1, keepdims=True)))[:, :, None] * eye
         with np.errstate(all="ignore"):
