@@ -7,10 +7,12 @@ at a time (``scipy.optimize.least_squares``) each costs some twenty iterations o
 recording's seeds took most of a minute. Here every fit of one shape takes the same iteration at once, each with
 its own damping, its own acceptance and its own stopping test, so a step costs a few array operations for all.
 
-The loss is scipy's ``soft_l1`` (``rho(z) = 2 (sqrt(1 + z) - 1)`` of ``z = (r / f_scale)^2``), minimised the way
-robust Gauss-Newton solvers do (GTSAM's robust noise models): each residual weighted by ``rho'(z) = (1 + z)^-1/2``
-at the current point, the damped normal equations ``(H + lambda diag H) d = -g`` solved per fit, a step kept
-only where it lowers the robust cost.
+The loss is scipy's ``soft_l1`` (``rho(z) = 2 (sqrt(1 + z) - 1)`` of ``z = (r / f_scale)^2``), minimised as
+``scipy.optimize.least_squares`` minimises it: the gradient ``g`` weights each residual by ``rho'(z) = (1 + z)^-1/2``
+and the Gauss-Newton curvature ``H`` by ``rho' + 2 z rho'' = (1 + z)^-3/2`` (Triggs et al.'s correction; plain
+reweighting, ``rho'`` in both, converges slowly where residuals lie well beyond ``f_scale``), the damped normal
+equations ``(H + lambda diag H) d = -g`` are solved per fit, and a step is kept only where it lowers the robust
+cost.
 """
 
 from __future__ import annotations
@@ -69,27 +71,33 @@ def robust_fits(fun_jac: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np
         if active.size == 0:
             break
         ra, Ja, ma = r[active], J[active], mask[active]
-        w = np.where(ma, 1.0 / np.sqrt(1 + (ra / f_scale) ** 2), 0.0)
-        Jw = Ja * w[..., None]
+        z1 = 1 + (ra / f_scale) ** 2
+        w = np.where(ma, 1.0 / np.sqrt(z1), 0.0)                  # rho'(z): the gradient's weights
+        Jw = Ja * (w / z1)[..., None]                             # rho' + 2 z rho'' = (1 + z)^-3/2: the curvature's
         H = np.matmul(Jw.transpose(0, 2, 1), Ja)
         g = np.matmul((w * ra)[:, None, :], Ja)[:, 0]
         d = np.einsum("bii->bi", H)
         A = H + (lam[active, None] * d + 1e-12 * (1 + d.max(axis=1, keepdims=True)))[:, :, None] * eye
         with np.errstate(all="ignore"):
-            step = -np.linalg.solve(A, g[..., None])[..., 0]
+            try:
+                step = -np.linalg.solve(A, g[..., None])[..., 0]
+            except np.linalg.LinAlgError:                         # a singular system: its fit's step is NaN
+                step = -np.matmul(np.linalg.pinv(A), g[..., None])[..., 0]
         qn = q[active] + step
         rn, Jn = fun_jac(qn, active)
         cn = _cost(rn, ma, f_scale)
         ok = np.isfinite(cn) & np.all(np.isfinite(step), axis=1)
         keep = ok & (cn < cost[active])
         kept = active[keep]
-        small = (np.linalg.norm(step, axis=1) <= xtol * (np.linalg.norm(qn, axis=1) + xtol)) | \
-            (cost[active] - cn <= ftol * cost[active])
+        tiny = np.linalg.norm(step, axis=1) <= xtol * (np.linalg.norm(qn, axis=1) + xtol)
+        small = tiny | (cost[active] - cn <= ftol * cost[active])
         q[kept], r[kept], J[kept] = qn[keep], rn[keep], Jn[keep]
         cost[kept] = cn[keep]
         lam[active] = np.where(keep, np.maximum(lam[active] / 3, 1e-12), lam[active] * 4)
         bad[active[~np.all(np.isfinite(step), axis=1)]] = True
-        done = (keep & small) | ~np.all(np.isfinite(step), axis=1) | (lam[active] > 1e12)
+        # stopped: a kept step within the tolerances, a rejected one too small to matter (at the minimum to
+        # rounding), a step that is not finite, or a damping that no longer moves the fit
+        done = (keep & small) | (~keep & ok & tiny) | ~np.all(np.isfinite(step), axis=1) | (lam[active] > 1e12)
         active = active[~done]
     q[bad] = np.nan
     cost[bad] = np.inf

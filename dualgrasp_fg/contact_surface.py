@@ -484,8 +484,8 @@ def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p:
 
 
 def _candidates(X: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParams):
-    """``(shape, nail indices)`` to fit: every grasp alone and with each of its :data:`_NEIGHBOURS` nearest grasps
-    whose nails come within the radius of its own, spheres and cylinders to all their nails, planes to the nails facing one way (a thin
+    """``(shape, nail indices)`` to fit: every grasp alone and with every grasp whose nails come within the radius
+    of its own and which is one of its :data:`_NEIGHBOURS` nearest or has it among its own, spheres and cylinders to all their nails, planes to the nails facing one way (a thin
     part's two faces are two planes); and planes to the nails within the radius of each nail facing its way."""
     gs = np.unique(grasp)
     sets = [grasp == g for g in gs]
@@ -557,8 +557,8 @@ def _segment(X: np.ndarray, L: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: 
 
 def _fit_candidates(todo: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, scale: float) -> list:
     """``[(shape, geometry)]`` of the candidates ``todo`` ``[(shape, nail indices)]`` that fit, in their order:
-    the robust fit of :func:`_fit` from each of its starts (:func:`_starts`), the lowest cost kept, all of one
-    shape and about one size at once (:func:`~dualgrasp_fg._batch_lsq.robust_fits`)."""
+    the soft-L1 fit of :func:`_fit`, by :func:`~dualgrasp_fg._batch_lsq.robust_fits` for all candidates of one
+    shape and about one size at once, from each of its starts (:func:`_starts`), the lowest cost kept."""
     from ._batch_lsq import robust_fits
 
     rows: dict[tuple[str, int], list] = {}                   # (shape, padded size) -> [(candidate, q0, base, idx)]
@@ -833,7 +833,7 @@ def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np
     outward normal, ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across
     grasps; with ``leave_own`` grasp ``g``'s own nails left out of ``Σ_r`` (their share, which the contacts'
     Jacobian carries). Same layout as the fit's own (``(C, q, spec)``); None for a grasp where a counted nail has
-    no covariance. Returned with the covariance from every grasp's nails (None where one has none)."""
+    no covariance. Returned with the covariance from every grasp's nails that has one (None where none has)."""
     _, q, spec = cov
     n = _normals(shape, geo, X[idx])
     part: dict[int, np.ndarray | None] = {}                  # grasp -> its share H^-1 J^T Σ_r,g J H^-1
@@ -850,8 +850,8 @@ def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np
         known = [v for v in counted if v is not None]
         out[g] = ((np.sum(known, axis=0) if known else np.zeros_like(Hi)), q, spec) if len(known) == len(counted) \
             else None
-    every = [v for v in part.values() if v is not None]
-    return out, ((np.sum(every, axis=0), q, spec) if every and len(every) == len(part) else None)
+    every = [v for v in part.values() if v is not None]     # each share adds: the known ones are a lower bound
+    return out, ((np.sum(every, axis=0), q, spec) if every else None)
 
 
 def _normal_std(shape: str, geo, cov, x: np.ndarray) -> float:

@@ -409,3 +409,30 @@ def test_a_plane_two_finger_rows_fix_along_one_line_is_not_taken_under_the_nails
     assert np.all(sd.shape[:, 1:] == ("plane" if fitted else "rule")), sd.shape
     listed = [c for sh in sd.shapes for c in sh["contacts"]]
     assert (len(listed) == 8) if fitted else not listed
+
+
+@pytest.mark.parametrize("make, shape", [(_cylinder_grasps, "cylinder"), (_slab_grasps, "plane"),
+                                         (_sphere_grasps, "sphere")])
+def test_batched_candidate_fits_agree_with_scipys_one_at_a_time(make, shape):
+    """``_fit_candidates`` (every start of every candidate batched, the lowest cost kept) gives the geometry
+    ``_fit`` (scipy, one fit at a time) gives, on a shape's own nails with 0.2 mm of noise: a barrel from several
+    axis guesses, a slab's face, a ball; in the candidates' order, two-grasp candidates (another bucket) among
+    them."""
+    from dualgrasp_fg import contact_surface as cs
+
+    rng = np.random.default_rng(8)
+    nails, _ = make(rng, n=6)
+    nails = nails + rng.normal(0, 2e-4, nails.shape)
+    gi, fi = np.nonzero(np.ones(nails.shape[:2], bool))
+    if shape == "plane":     # the fingers' face
+        gi, fi = gi[fi > 0], fi[fi > 0]
+    X, L = nails[gi, fi], OFFS[fi]
+    U = np.stack([offset_directions(nails[g], np.ones(5, bool)) for g in range(len(nails))])[gi, fi]
+    todo = [(shape, np.arange(len(X)))] + [(shape, np.flatnonzero((gi == a) | (gi == a + 1))) for a in (0, 2)]
+    batched = cs._fit_candidates(todo, X, L, U, 0.0005)
+    assert [s for s, _ in batched] == [shape] * 3
+    for (_, idx), (_, geo) in zip(todo, batched):
+        ref = cs._fit(shape, X[idx], L[idx], U[idx], cs._unit(-U[idx].mean(axis=0)), 0.0005)
+        assert ref is not None       # the same surface (a barrel's axis either way): residuals and normals
+        np.testing.assert_allclose(cs._residual(shape, geo, X, L), cs._residual(shape, ref[0], X, L), atol=1e-7)
+        np.testing.assert_allclose(cs._normals(shape, geo, X), cs._normals(shape, ref[0], X), atol=1e-6)
