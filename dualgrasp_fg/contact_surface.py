@@ -485,8 +485,9 @@ def _with_strays(segments: list, X: np.ndarray, L: np.ndarray, U: np.ndarray, p:
 
 def _candidates(X: np.ndarray, U: np.ndarray, grasp: np.ndarray, p: SurfaceParams):
     """``(shape, nail indices)`` to fit: every grasp alone and with every grasp whose nails come within the radius
-    of its own and which is one of its :data:`_NEIGHBOURS` nearest or has it among its own, spheres and cylinders to all their nails, planes to the nails facing one way (a thin
-    part's two faces are two planes); and planes to the nails within the radius of each nail facing its way."""
+    of its own and which is one of its :data:`_NEIGHBOURS` nearest or has it among its own; spheres and cylinders
+    to all their nails, planes to the nails facing one way (a thin part's two faces are two planes); and planes to
+    the nails within the radius of each nail facing its way."""
     gs = np.unique(grasp)
     sets = [grasp == g for g in gs]
     dmin = np.full((gs.size, gs.size), np.inf)
@@ -827,7 +828,8 @@ def _geo_cov(r, scale: float, spec) -> tuple:
 
 
 def _nail_normal_covs(shape: str, geo, cov, J: np.ndarray, Hi: np.ndarray, X: np.ndarray, gi: np.ndarray,
-                      fi: np.ndarray, idx: np.ndarray, nail_cov: np.ndarray, leave_own: bool) -> tuple[dict, tuple | None]:
+                      fi: np.ndarray, idx: np.ndarray, nail_cov: np.ndarray,
+                      leave_own: bool) -> tuple[dict, tuple | None]:
     """Per grasp ``g`` of the shape, its parameter covariance from the nails' own errors: ``H^-1 J^T Σ_r J H^-1``
     (``J`` the residuals' Jacobian in the parameters, ``H = J^T J``), each residual moving with its nail along the
     outward normal, ``Σ_r[i, j] = n_i^T Σ_ij n_j`` for nails of one grasp (their joint covariance) and 0 across
