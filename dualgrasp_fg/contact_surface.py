@@ -86,9 +86,10 @@ class SurfaceParams:
         Angular uncertainty [rad] added to the fit's own (:data:`SURFACE_DIRECTION_FLOOR`).
     max_std : float
         Largest angular uncertainty [rad] of a fitted normal for the fit to be taken (a larger one means
-        neighbours that do not fix the shape, e.g. one finger row on a barrel), from the residuals and, where
-        the nails' covariance is given, from the nails' own errors; below the paper rule's own (0.25 rad), so
-        that a fit is taken only where it is the better estimate.
+        neighbours that do not fix the shape, e.g. one finger row on a barrel), from the residuals; below the
+        paper rule's own (0.25 rad), so that a fit is taken only where it is the better estimate. (Where the
+        nails' covariance is given, the normal must also be better known than the rule under the nails' own
+        errors: :func:`surface_directions`.)
     """
 
     radius: float = 0.05
@@ -218,9 +219,9 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
         fit (:func:`_nail_normal_covs`): the nails of different grasps are off by their own pose-chain errors,
         which the residuals of a patch one or two grasps fix do not show. A grasp's own nails' errors reach its
         contacts through :attr:`SurfaceDirections.gradient` instead, which moves them with the shape. A shape's
-        contact is taken only where its normal is fixed to :attr:`SurfaceParams.max_std` under every grasp's nail
-        errors as well (the others keep the rule): a patch that two grasps' finger rows fix along one line has
-        small residuals but a tilt about that line their pose chains leave open.
+        contact is taken only where its normal is better known than the rule's direction (``rule_std``) under
+        every grasp's nail errors as well (the others keep the rule): a patch that two grasps' finger rows fix
+        along one line has small residuals but a tilt about that line their pose chains leave open.
     compare : bool
         Also measure the paper rule's error where a fit took a contact (:attr:`SurfaceDirections.rule_error`,
         :func:`rule_error_from_comparisons`; contacts where the rule cannot tell the direction,
@@ -252,9 +253,10 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
         ncov, every = (_nail_normal_covs(shape_, geo, cov, Jq, Hi, X, gi, fi, ii, nail_cov,
                                          leave_own=infl is not None)
                        if nail_cov is not None and Hi is not None else ({}, None))
-        # a fit is taken where its normal is fixed to max_std under every nail's error too (the residuals of a patch
-        # two grasps' finger rows fix along one line do not show how little its tilt about that line is known)
-        taken = [every is None or _normal_std(shape_, geo, every, X[k]) < p.max_std for k in idx]
+        # a fit is taken where its normal is better known than the rule's direction under every nail's error too
+        # (the residuals of a patch two grasps' finger rows fix along one line do not show how little its tilt
+        # about that line is known); first order, the grasps' errors independent, so an upper estimate
+        taken = [every is None or _normal_std(shape_, geo, every, X[k]) < rule_std for k in idx]
         if any(taken):
             shapes.append({**_describe(shape_, geo),
                            "contacts": [[int(gi[k]), int(fi[k])] for k, ok in zip(idx, taken) if ok]})
