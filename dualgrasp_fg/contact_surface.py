@@ -255,7 +255,7 @@ def surface_directions(nails: np.ndarray | Sequence[np.ndarray], fingers: np.nda
                        if nail_cov is not None and Hi is not None else ({}, None))
         # a fit is taken where its normal is better known than the rule's direction under every nail's error too
         # (the residuals of a patch two grasps' finger rows fix along one line do not show how little its tilt
-        # about that line is known); first order, the grasps' errors independent, so an upper estimate
+        # about that line is known); first order, the grasps' errors independent, which likely overstates it
         taken = [every is None or _normal_std(shape_, geo, every, X[k]) < rule_std for k in idx]
         if any(taken):
             shapes.append({**_describe(shape_, geo),
