@@ -639,6 +639,40 @@ def _warn(w: str, out: list[str]) -> None:
     warnings.warn(w, GraphWarning, stacklevel=3)
 
 
+def _covariances(rec: Recording, timeline: Timeline, prob, res, solve, params: GraphParams, filled,
+                 warn_list: list[str]):
+    """``(frame covariances [N, 6, 6], diode sets' covariances, error model or None)`` of the solved graph:
+    the white errors' inverse information, or, with ``covariance="correlated"``, the sandwich under the errors
+    estimated from the recording (the final pose, the diode sets and, with ``frame_covariances``, every frame)."""
+    correlated = params.noise.covariance == "correlated"
+    every_frame = params.solver.frame_covariances
+    cov, sigs, fact = covariances(prob, res, len(timeline.grasps), every_frame and not correlated)
+    error_model = None
+    if correlated:
+        white = cov[-1].copy()
+        # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
+        # between them interpolated from their own inverse information (frames_under_errors)
+        pc, fc = with_frame_separators(prob, res.lin, fact) if every_frame else (prob, fact)
+        # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
+        groups = marginal_groups(pc, fc, len(timeline.grasps))
+        groups = groups if params.noise.correlated_diodes else groups[:1]
+        n_set = len(groups)
+        seps = separator_groups(fc) if every_frame else []
+        corr, error_model = correlated_covariances(rec, timeline, pc, res, fc, solve.rejected, params, filled,
+                                                   groups + seps)
+        if every_frame:
+            own = core.interior_frame_covariances(pc, fc, fc.plan.nS, res.lin)
+            cov = frames_under_errors(own, fc.plan.sep_frames, corr[n_set:], pc.t)
+            del pc, fc, own   # the second factorisation is not kept
+        cov[-1] = corr[0]
+        if params.noise.correlated_diodes:
+            sigs = corr[:n_set]
+        error_model["white_final_covariance"] = white.tolist()
+    if every_frame:
+        _check_frame_covariances(rec, prob.t, cov, warn_list)
+    return cov, sigs, error_model
+
+
 def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphParams, filled, initial,
                     checks: _Checks = _Checks(), guess=None) -> ObjectModel:
     """The solve in ``rec``'s world: set up, solve with the gate, covariances, grasps, report."""
@@ -666,32 +700,7 @@ def _estimate_graph(rec: Recording, timeline: Timeline, offsets, params: GraphPa
               f"{last[-1].get('step_scale', 1.0):g}): the model is not a minimum of the graph's cost; look for the weak "
               "handovers or bridged stretches named above, or raise GraphParams.solver.max_iterations", warn_list)
     t3 = time.perf_counter()
-    correlated = params.noise.covariance == "correlated"
-    every_frame = params.solver.frame_covariances
-    cov, sigs, fact = covariances(prob, res, len(timeline.grasps), every_frame and not correlated)
-    error_model = None
-    if correlated:
-        white = cov[-1].copy()
-        # every frame's: the sandwich at separators a fraction of the errors' time constants apart, the frames
-        # between them interpolated from their own inverse information (frames_under_errors)
-        pc, fc = with_frame_separators(prob, res.lin, fact) if every_frame else (prob, fact)
-        # the diode sets' covariances too, under the same errors (the contacts' and the GOBBs' come from them)
-        groups = marginal_groups(pc, fc, len(timeline.grasps))
-        groups = groups if params.noise.correlated_diodes else groups[:1]
-        n_set = len(groups)
-        seps = separator_groups(fc) if every_frame else []
-        corr, error_model = correlated_covariances(rec, timeline, pc, res, fc, solve.rejected, params, filled,
-                                                   groups + seps)
-        if every_frame:
-            own = core.interior_frame_covariances(pc, fc, fc.plan.nS, res.lin)
-            cov = frames_under_errors(own, fc.plan.sep_frames, corr[n_set:], pc.t)
-            del pc, fc, own   # the second factorisation is not kept
-        cov[-1] = corr[0]
-        if params.noise.correlated_diodes:
-            sigs = corr[:n_set]
-        error_model["white_final_covariance"] = white.tolist()
-    if every_frame:
-        _check_frame_covariances(rec, prob.t, cov, warn_list)
+    cov, sigs, error_model = _covariances(rec, timeline, prob, res, solve, params, filled, warn_list)
     grasps, contact_model = grasp_models(rec, timeline, prob, res.state, sigs, offsets, params, filled)
     timings["covariance"] = time.perf_counter() - t3
     e = core.sighting_errors(prob, res.state)
